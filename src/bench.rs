@@ -1,0 +1,141 @@
+//! `pipeline bench etl`: the whole ETL (ingest → window) in a child process, timed, with the
+//! child's peak RSS, optionally on the input replicated N times to see how memory scales.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use flate2::write::GzEncoder;
+
+use crate::ingest::record::{icao_hex, StateRow};
+use crate::ingest::source::{collect_sources, read_source};
+
+const HEADER: &str = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
+
+fn fmt_f(v: f64) -> String {
+    if v.is_nan() {
+        String::new()
+    } else {
+        format!("{v}")
+    }
+}
+
+fn fmt_b(v: Option<bool>) -> &'static str {
+    match v {
+        Some(true) => "True",
+        Some(false) => "False",
+        None => "",
+    }
+}
+
+/// Writes rows as an OpenSky-style CSV line (the dump's header order).
+pub fn write_csv_row(w: &mut impl Write, r: &StateRow) -> std::io::Result<()> {
+    writeln!(
+        w,
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        r.time,
+        icao_hex(r.icao24),
+        fmt_f(r.lat),
+        fmt_f(r.lon),
+        fmt_f(r.velocity),
+        fmt_f(r.heading),
+        fmt_f(r.vertrate),
+        r.callsign.map(|c| format!("{:<8}", c.as_str())).unwrap_or_default(),
+        fmt_b(r.onground),
+        fmt_b(r.alert),
+        fmt_b(r.spi),
+        r.squawk.map(|c| c.as_str().to_string()).unwrap_or_default(),
+        fmt_f(r.baroaltitude),
+        fmt_f(r.geoaltitude),
+        fmt_f(r.lastposupdate),
+        fmt_f(r.lastcontact),
+    )
+}
+
+/// Copies of every input file, copy k shifted by k weeks, as `.csv.gz` in `dir`.
+fn replicate(files: &[PathBuf], scale: usize, dir: &Path) -> Result<u64> {
+    std::fs::create_dir_all(dir)?;
+    let mut n = 0u64;
+    for (i, f) in files.iter().enumerate() {
+        let mut rows = Vec::new();
+        read_source(f, &mut |r| rows.push(r)).with_context(|| format!("reading {}", f.display()))?;
+        for k in 0..scale {
+            let shift = (k as i64) * 7 * 86_400;
+            let out = std::fs::File::create(dir.join(format!("copy{k:03}_{i:05}.csv.gz")))?;
+            let mut gz = std::io::BufWriter::new(GzEncoder::new(out, flate2::Compression::fast()));
+            writeln!(gz, "{HEADER}")?;
+            for r in &rows {
+                let mut r = r.clone();
+                r.time += shift;
+                r.lastposupdate += shift as f64;
+                r.lastcontact += shift as f64;
+                write_csv_row(&mut gz, &r)?;
+                n += 1;
+            }
+            gz.into_inner().map_err(|e| e.into_error())?.finish()?;
+        }
+    }
+    Ok(n)
+}
+
+pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
+    let files = collect_sources(input)?;
+    if files.is_empty() {
+        bail!("no input files under {input:?}");
+    }
+    let tmp = std::env::temp_dir().join(format!("tcfm-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp)?;
+    let (inputs, rows) = if scale > 1 {
+        let dir = tmp.join("input");
+        let n = replicate(&files, scale, &dir)?;
+        (vec![dir], n)
+    } else {
+        let mut n = 0u64;
+        for f in &files {
+            read_source(f, &mut |_| n += 1)?;
+        }
+        (input.to_vec(), n)
+    };
+    let exe = std::env::current_exe()?;
+    let mut walls = Vec::new();
+    let mut peaks = Vec::new();
+    let mut last_out = String::new();
+    for i in 0..repeat.max(1) {
+        let work = tmp.join(format!("work{i}"));
+        let peak = tmp.join(format!("peak{i}"));
+        let t0 = Instant::now();
+        let out = Command::new(&exe)
+            .arg("--no-progress")
+            .arg("--peak-mem-file")
+            .arg(&peak)
+            .args(["run", "forecast", "--until", "window", "--workdir"])
+            .arg(&work)
+            .arg("--input")
+            .args(&inputs)
+            .output()?;
+        let wall = t0.elapsed().as_secs_f64();
+        if !out.status.success() {
+            bail!("ETL run failed: {}", String::from_utf8_lossy(&out.stderr));
+        }
+        last_out = String::from_utf8_lossy(&out.stdout).into_owned();
+        walls.push(wall);
+        peaks.push(std::fs::read_to_string(&peak).ok().and_then(|s| s.trim().parse::<u64>().ok()).unwrap_or(0));
+        let _ = std::fs::remove_dir_all(&work);
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+    walls.sort_by(f64::total_cmp);
+    let median = walls[walls.len() / 2];
+    let peak = peaks.iter().copied().max().unwrap_or(0);
+    print!("{last_out}");
+    println!(
+        "bench etl: {} files ×{scale}, {rows} rows: wall {median:.3} s median of {} (min {:.3} s), {:.0} rows/s, peak RSS {:.1} MiB",
+        files.len(),
+        walls.len(),
+        walls[0],
+        rows as f64 / median,
+        peak as f64 / (1024.0 * 1024.0)
+    );
+    Ok(())
+}

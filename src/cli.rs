@@ -1,0 +1,233 @@
+//! The `pipeline` command line. Exit status: 0 done, 1 error, 2 done but some input files were
+//! skipped (named on stderr).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+
+use crate::domains::{self, RunOptions};
+use crate::ingest::api::{self, ApiOptions, Credentials, Poller};
+use crate::ingest::source::collect_sources;
+use crate::store::Store;
+
+#[derive(Parser, Debug)]
+#[command(name = "pipeline", version, about = "OpenSky ADS-B → T-CFM trajectory forecasting pipeline")]
+pub struct Cli {
+    /// Print only errors and the final summaries.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    /// Hide progress bars (they are hidden anyway when stderr is not a terminal).
+    #[arg(long, global = true)]
+    no_progress: bool,
+    /// Write this process's peak resident memory (bytes) to FILE on exit (used by `bench`).
+    #[arg(long, global = true, hide = true)]
+    peak_mem_file: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Ingest OpenSky data into a raw store.
+    #[command(subcommand)]
+    Ingest(IngestCmd),
+    /// Run a pipeline's stages in order (skipping those whose inputs and config did not change).
+    Run(RunArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+    /// List pipelines and their stages.
+    List,
+}
+
+#[derive(Subcommand, Debug)]
+enum IngestCmd {
+    /// Historical dumps: files or folders of states_*.csv.tar, *.csv.gz, *.csv (and saved REST *.json).
+    Dump {
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+        #[arg(long)]
+        store: PathBuf,
+    },
+    /// Poll the live REST API `/api/states/all`.
+    Api(ApiArgs),
+}
+
+#[derive(Args, Debug)]
+struct ApiArgs {
+    #[arg(long)]
+    store: PathBuf,
+    /// Bounding box LAMIN,LOMIN,LAMAX,LOMAX in degrees.
+    #[arg(long, value_parser = parse_bbox, allow_hyphen_values = true)]
+    bbox: Option<[f64; 4]>,
+    /// Restrict to these aircraft (repeatable).
+    #[arg(long)]
+    icao24: Vec<String>,
+    /// Seconds between polls (OpenSky resolution: 10 s anonymous, 5 s authenticated).
+    #[arg(long, default_value_t = 10.0)]
+    every: f64,
+    /// Number of snapshots; 0 polls until stopped.
+    #[arg(long, default_value_t = 1)]
+    count: u64,
+    #[arg(long, default_value = api::DEFAULT_API_URL)]
+    api_url: String,
+    #[arg(long, default_value = api::DEFAULT_TOKEN_URL, env = "OPENSKY_TOKEN_URL")]
+    token_url: String,
+    /// Never spend more than this many API credits in this job.
+    #[arg(long)]
+    credits: Option<u64>,
+    /// Ingest spooled snapshots into parquet every N snapshots.
+    #[arg(long, default_value_t = 30)]
+    flush_every: usize,
+    /// Per-request timeout in seconds.
+    #[arg(long, default_value_t = 30.0)]
+    timeout: f64,
+    /// First retry delay in milliseconds (doubles per failure, capped at 120 s).
+    #[arg(long, default_value_t = 1000)]
+    backoff_ms: u64,
+    /// Failed attempts of one snapshot before giving up.
+    #[arg(long, default_value_t = 8)]
+    max_retries: u32,
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Pipeline name (see `pipeline list`).
+    domain: String,
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Read this existing raw store instead of ingesting inputs.
+    #[arg(long, conflicts_with = "input")]
+    store: Option<PathBuf>,
+    /// Files or folders to ingest into <workdir>/store first.
+    #[arg(long, num_args = 1..)]
+    input: Vec<PathBuf>,
+    #[arg(long)]
+    workdir: Option<PathBuf>,
+    /// Stop after this stage.
+    #[arg(long)]
+    until: Option<String>,
+    /// Re-run every stage even when up to date.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCmd {
+    /// ingest → window on a data set; prints wall time, rows/s and peak memory.
+    Etl {
+        #[arg(long, num_args = 1.., default_value = "../shared/data/opensky/paris")]
+        input: Vec<PathBuf>,
+        /// Replicate the input N times (shifted by whole weeks) to see how memory scales.
+        #[arg(long, default_value_t = 1)]
+        scale: usize,
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+    },
+}
+
+fn parse_bbox(s: &str) -> Result<[f64; 4], String> {
+    let v: Vec<f64> = s.split(',').map(|p| p.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("bbox: {e}"))?;
+    if v.len() != 4 {
+        return Err("bbox needs four numbers LAMIN,LOMIN,LAMAX,LOMAX".into());
+    }
+    if v[0] >= v[2] || v[1] >= v[3] {
+        return Err("bbox: LAMIN must be < LAMAX and LOMIN < LOMAX".into());
+    }
+    Ok([v[0], v[1], v[2], v[3]])
+}
+
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let filter = if cli.quiet { "warn" } else { "info" };
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("PIPELINE_LOG").unwrap_or_else(|_| filter.into()))
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .without_time()
+        .try_init();
+    let peak_file = cli.peak_mem_file.clone();
+    let code = match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    };
+    if let Some(p) = peak_file {
+        let _ = std::fs::write(p, crate::util::peak_rss_bytes().unwrap_or(0).to_string());
+    }
+    code
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    let progress = !cli.no_progress && !cli.quiet;
+    match cli.command {
+        Command::Ingest(IngestCmd::Dump { paths, store }) => {
+            let files = collect_sources(&paths)?;
+            let store = Store::open(&store)?;
+            let _lock = store.lock()?;
+            let s = store.ingest_files(&files, progress)?;
+            println!("{}", s.line());
+            for (f, why) in &s.files_failed {
+                eprintln!("warning: skipped {f}: {why}");
+            }
+            Ok(if s.files_failed.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(2) })
+        }
+        Command::Ingest(IngestCmd::Api(a)) => {
+            let store = Store::open(&a.store)?;
+            let _lock = store.lock()?;
+            let opts = ApiOptions {
+                api_url: a.api_url,
+                token_url: a.token_url,
+                bbox: a.bbox,
+                icao24: a.icao24,
+                every: Duration::from_secs_f64(a.every.max(0.0)),
+                count: (a.count > 0).then_some(a.count),
+                credits: a.credits,
+                flush_every: a.flush_every,
+                timeout: Duration::from_secs_f64(a.timeout.max(0.001)),
+                backoff: Duration::from_millis(a.backoff_ms),
+                max_backoff: Duration::from_secs(120),
+                max_retries: a.max_retries,
+                credentials: Credentials::from_env(),
+                show_progress: progress,
+            };
+            if opts.credentials.is_none() {
+                tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
+            }
+            let mut poller = Poller::new(&store, opts)?;
+            let s = poller.run().context("polling the OpenSky REST API")?;
+            println!("{}", s.line());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Run(r) => {
+            let domain = domains::find(&r.domain)?;
+            let opts = RunOptions {
+                config: r.config,
+                store: r.store,
+                input: r.input,
+                workdir: r.workdir,
+                until: r.until,
+                force: r.force,
+                quiet: cli.quiet,
+                progress,
+            };
+            domain.run(&opts)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench(BenchCmd::Etl { input, scale, repeat }) => {
+            crate::bench::etl(&input, scale, repeat)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::List => {
+            for d in domains::registry() {
+                println!("{:<10} {} (stages: {})", d.name(), d.about(), d.stages().join(" → "));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,176 @@
+//! The forecast pipeline's parameters. `pipelines/forecast.toml` lists every one with its default;
+//! unknown keys are refused so that a typo never silently falls back to a default.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ForecastConfig {
+    pub run: RunConfig,
+    pub clean: CleanConfig,
+    pub segment: SegmentConfig,
+    pub resample: ResampleConfig,
+    pub window: WindowConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Files or folders of OpenSky data ingested into `<workdir>/store` before the ETL.
+    pub input: Vec<PathBuf>,
+    /// An existing raw store to read instead of `input`.
+    pub store: Option<PathBuf>,
+    pub workdir: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct CleanConfig {
+    /// Drop a row whose `time - lastcontact` exceeds this (OpenSky keeps a state 15 s after contact).
+    pub max_contact_age_s: f64,
+    /// A row whose `lastposupdate` equals the previous row's carries no new position: drop it.
+    pub drop_repeated_positions: bool,
+    pub min_alt_m: f64,
+    pub max_alt_m: f64,
+    /// Reported ground speed above this is not physical for the traffic we forecast.
+    pub max_speed_ms: f64,
+    pub max_vertrate_ms: f64,
+    /// Speed implied by two consecutive positions above this marks the second as a jump (spoofing, glitches).
+    pub max_implied_speed_ms: f64,
+    /// After this many consecutive jumps the new positions are believed and the old anchor is dropped.
+    pub jump_reset_after: usize,
+    /// traffic's `FilterAboveSigmaMedian` cascade on altitude (in feet, as traffic does); empty disables it.
+    pub altitude_filter_kernels: Vec<usize>,
+    pub remove_onground: bool,
+    /// "baro" (barometric, OpenSky `baroaltitude`) or "geo" (`geoaltitude`); the other is never mixed in.
+    pub altitude_source: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegmentConfig {
+    /// Split a track where two consecutive points are more than this apart (traffic's 10 min).
+    pub max_gap_s: i64,
+    /// Also start a new flight when the callsign changes.
+    pub split_on_callsign: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ResampleConfig {
+    pub step_s: i64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct WindowConfig {
+    pub history: usize,
+    pub future: usize,
+    pub stride: usize,
+    /// Fractions of flights (not windows) in train/val/test.
+    pub split: [f64; 3],
+    pub seed: u64,
+    /// Leave out windows holding a point interpolated across a longer gap between raw positions
+    /// (a flight keeps its lost-position stretches, training data does not get straight lines).
+    pub max_position_gap_s: i64,
+}
+
+impl Default for ForecastConfig {
+    fn default() -> Self {
+        Self {
+            run: RunConfig::default(),
+            clean: CleanConfig::default(),
+            segment: SegmentConfig::default(),
+            resample: ResampleConfig::default(),
+            window: WindowConfig::default(),
+        }
+    }
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { input: vec![PathBuf::from("data/opensky")], store: None, workdir: PathBuf::from("work/forecast") }
+    }
+}
+
+impl Default for CleanConfig {
+    fn default() -> Self {
+        Self {
+            max_contact_age_s: 15.0,
+            drop_repeated_positions: true,
+            min_alt_m: -500.0,
+            max_alt_m: 20_000.0,
+            max_speed_ms: 400.0,
+            max_vertrate_ms: 120.0,
+            max_implied_speed_ms: 400.0,
+            jump_reset_after: 5,
+            altitude_filter_kernels: vec![17, 53],
+            remove_onground: false,
+            altitude_source: "baro".into(),
+        }
+    }
+}
+
+impl Default for SegmentConfig {
+    fn default() -> Self {
+        Self { max_gap_s: 600, split_on_callsign: true }
+    }
+}
+
+impl Default for ResampleConfig {
+    fn default() -> Self {
+        Self { step_s: 30 }
+    }
+}
+
+impl Default for WindowConfig {
+    fn default() -> Self {
+        Self { history: 10, future: 60, stride: 1, split: [0.8, 0.1, 0.1], seed: 42, max_position_gap_s: 120 }
+    }
+}
+
+impl ForecastConfig {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        let cfg: Self = toml::from_str(&text).with_context(|| format!("parsing config {}", path.display()))?;
+        cfg.validate().with_context(|| format!("invalid config {}", path.display()))?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(self.resample.step_s > 0, "resample.step_s must be > 0");
+        anyhow::ensure!(self.window.history >= 1, "window.history must be >= 1");
+        anyhow::ensure!(self.window.future >= 1, "window.future must be >= 1");
+        anyhow::ensure!(self.window.stride >= 1, "window.stride must be >= 1");
+        let s: f64 = self.window.split.iter().sum();
+        anyhow::ensure!(
+            self.window.split.iter().all(|f| *f >= 0.0) && (s - 1.0).abs() < 1e-6,
+            "window.split must be three non-negative fractions summing to 1, got {:?}",
+            self.window.split
+        );
+        anyhow::ensure!(self.segment.max_gap_s > 0, "segment.max_gap_s must be > 0");
+        anyhow::ensure!(
+            matches!(self.clean.altitude_source.as_str(), "baro" | "geo"),
+            "clean.altitude_source must be \"baro\" or \"geo\", got {:?}",
+            self.clean.altitude_source
+        );
+        anyhow::ensure!(
+            self.clean.altitude_filter_kernels.iter().all(|k| k % 2 == 1),
+            "clean.altitude_filter_kernels must be odd"
+        );
+        Ok(())
+    }
+
+    /// Shortest flight that is sure to give one window's worth of grid points, in seconds.
+    pub fn min_flight_duration_s(&self) -> i64 {
+        (self.window.history + self.window.future) as i64 * self.resample.step_s
+    }
+
+    /// Canonical text of one section, used in stage fingerprints.
+    pub fn section_json<T: Serialize>(section: &T) -> String {
+        serde_json::to_string(section).unwrap_or_default()
+    }
+}

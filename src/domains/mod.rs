@@ -1,0 +1,41 @@
+//! Domains plug in here: each is a folder with a type implementing [`Domain`] and one line in
+//! [`registry`]. `pipeline run <name>` dispatches on the name.
+
+pub mod forecast;
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+/// What `pipeline run <domain>` was asked to do.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub config: Option<PathBuf>,
+    pub store: Option<PathBuf>,
+    pub input: Vec<PathBuf>,
+    pub workdir: Option<PathBuf>,
+    pub until: Option<String>,
+    pub force: bool,
+    pub quiet: bool,
+    pub progress: bool,
+}
+
+pub trait Domain: Sync {
+    fn name(&self) -> &'static str;
+    fn about(&self) -> &'static str;
+    /// Stage names in run order (what `--until` accepts).
+    fn stages(&self) -> &'static [&'static str];
+    fn run(&self, opts: &RunOptions) -> Result<()>;
+}
+
+pub fn registry() -> Vec<&'static dyn Domain> {
+    vec![&forecast::Forecast]
+}
+
+pub fn find(name: &str) -> Result<&'static dyn Domain> {
+    let all = registry();
+    all.iter().copied().find(|d| d.name() == name).ok_or_else(|| {
+        let names: Vec<&str> = all.iter().map(|d| d.name()).collect();
+        anyhow::anyhow!("unknown pipeline {name:?}; available: {}", names.join(", "))
+    })
+}

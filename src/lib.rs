@@ -1,0 +1,12 @@
+//! tcfm-pipeline: OpenSky ADS-B state vectors in, analyst-ready parquet windows out, for
+//! trajectory forecasting with Trajectory Conditional Flow Matching. See ARCHITECTURE.md.
+
+pub mod bench;
+pub mod cli;
+pub mod config;
+pub mod domains;
+pub mod ingest;
+pub mod pipeline;
+pub mod stages;
+pub mod store;
+pub mod util;

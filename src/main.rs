@@ -1,0 +1,3 @@
+fn main() -> std::process::ExitCode {
+    tcfm_pipeline::cli::main()
+}

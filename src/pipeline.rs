@@ -1,0 +1,76 @@
+//! Stage bookkeeping shared by every domain: a stage re-runs only when its fingerprint
+//! (code version, its config, its upstream's fingerprint) changed or its outputs are gone.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+use crate::stages::StageSummary;
+use crate::util;
+
+/// Bump when a stage's output for the same input and config changes.
+pub const STAGE_CODE_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+etl1");
+
+#[derive(Debug, Serialize, Deserialize)]
+struct StageRecord {
+    stage: String,
+    fingerprint: String,
+    summary: StageSummary,
+    finished_at: String,
+}
+
+pub struct StageRunner {
+    pub workdir: PathBuf,
+    pub force: bool,
+    pub quiet: bool,
+}
+
+pub struct StageResult {
+    pub fingerprint: String,
+    pub summary: StageSummary,
+    pub skipped: bool,
+}
+
+impl StageRunner {
+    pub fn dir(&self, stage: &str) -> PathBuf {
+        self.workdir.join(stage)
+    }
+
+    /// Runs `f` unless a previous run with the same fingerprint left all `outputs` in place.
+    pub fn run(
+        &self,
+        stage: &str,
+        inputs: &[&str],
+        outputs: &[PathBuf],
+        f: impl FnOnce(&Path) -> Result<StageSummary>,
+    ) -> Result<StageResult> {
+        let mut parts = vec![stage, STAGE_CODE_VERSION];
+        parts.extend_from_slice(inputs);
+        let fingerprint = util::fingerprint(parts);
+        let dir = self.dir(stage);
+        let record_path = dir.join("_stage.json");
+        if !self.force {
+            if let Ok(text) = std::fs::read_to_string(&record_path) {
+                if let Ok(rec) = serde_json::from_str::<StageRecord>(&text) {
+                    if rec.fingerprint == fingerprint && outputs.iter().all(|o| o.exists()) {
+                        if !self.quiet {
+                            println!("{} (up to date, skipped)", rec.summary.line());
+                        }
+                        return Ok(StageResult { fingerprint, summary: rec.summary, skipped: true });
+                    }
+                }
+            }
+        }
+        std::fs::create_dir_all(&dir)?;
+        // A stale record must not vouch for half-replaced outputs if this run dies.
+        let _ = std::fs::remove_file(&record_path);
+        let summary = f(&dir)?;
+        if !self.quiet {
+            println!("{}", summary.line());
+        }
+        let rec = StageRecord { stage: stage.into(), fingerprint: fingerprint.clone(), summary: summary.clone(), finished_at: util::now_iso() };
+        util::write_json_atomic(&record_path, &rec)?;
+        Ok(StageResult { fingerprint, summary, skipped: false })
+    }
+}

@@ -1,0 +1,144 @@
+//! The track point handed between clean, segment and resample, and its parquet form.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{anyhow, Context, Result};
+use arrow_array::builder::{BooleanBuilder, Float64Builder, Int64Builder, StringBuilder};
+use arrow_array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+use crate::ingest::record::{icao_hex, parse_icao, ShortStr};
+
+/// One cleaned position. Altitude is in metres (barometric unless configured otherwise).
+#[derive(Clone, Debug)]
+pub struct Point {
+    pub icao24: u32,
+    pub callsign: Option<ShortStr>,
+    pub time: i64,
+    pub lat: f64,
+    pub lon: f64,
+    pub alt_m: f64,
+    pub velocity: f64,
+    pub heading: f64,
+    pub vertrate: f64,
+    pub onground: Option<bool>,
+    /// Longest silence (no row at all from this aircraft) since the previous kept point, in
+    /// seconds (`i64::MAX` after a position discontinuity). Segment splits on it, so positions
+    /// dropped by cleaning never split a flight.
+    pub contact_gap_s: i64,
+}
+
+pub fn points_schema(with_flight_id: bool) -> SchemaRef {
+    let mut fields = Vec::new();
+    if with_flight_id {
+        fields.push(Field::new("flight_id", DataType::Utf8, false));
+    }
+    fields.extend([
+        Field::new("icao24", DataType::Utf8, false),
+        Field::new("callsign", DataType::Utf8, true),
+        Field::new("time", DataType::Int64, false),
+        Field::new("lat", DataType::Float64, false),
+        Field::new("lon", DataType::Float64, false),
+        Field::new("alt_m", DataType::Float64, false),
+        Field::new("velocity", DataType::Float64, true),
+        Field::new("heading", DataType::Float64, true),
+        Field::new("vertrate", DataType::Float64, true),
+        Field::new("onground", DataType::Boolean, true),
+        Field::new("contact_gap_s", DataType::Int64, false),
+    ]);
+    Arc::new(Schema::new(fields))
+}
+
+fn opt_floats(points: &[Point], get: impl Fn(&Point) -> f64) -> ArrayRef {
+    let mut b = Float64Builder::with_capacity(points.len());
+    for p in points {
+        let v = get(p);
+        if v.is_nan() {
+            b.append_null()
+        } else {
+            b.append_value(v)
+        }
+    }
+    Arc::new(b.finish())
+}
+
+/// `flight_ids[i]` names point i's flight when given.
+pub fn points_to_batch(points: &[Point], flight_ids: Option<&[&str]>) -> RecordBatch {
+    let mut cols: Vec<ArrayRef> = Vec::new();
+    if let Some(ids) = flight_ids {
+        cols.push(Arc::new(StringArray::from_iter_values(ids.iter())));
+    }
+    let mut icao = StringBuilder::with_capacity(points.len(), points.len() * 6);
+    let mut cs = StringBuilder::with_capacity(points.len(), points.len() * 8);
+    let mut time = Int64Builder::with_capacity(points.len());
+    let mut og = BooleanBuilder::with_capacity(points.len());
+    for p in points {
+        icao.append_value(icao_hex(p.icao24));
+        cs.append_option(p.callsign.as_ref().map(|c| c.as_str()));
+        time.append_value(p.time);
+        og.append_option(p.onground);
+    }
+    cols.push(Arc::new(icao.finish()));
+    cols.push(Arc::new(cs.finish()));
+    cols.push(Arc::new(time.finish()));
+    cols.push(Arc::new(Float64Array::from_iter_values(points.iter().map(|p| p.lat))));
+    cols.push(Arc::new(Float64Array::from_iter_values(points.iter().map(|p| p.lon))));
+    cols.push(Arc::new(Float64Array::from_iter_values(points.iter().map(|p| p.alt_m))));
+    cols.push(opt_floats(points, |p| p.velocity));
+    cols.push(opt_floats(points, |p| p.heading));
+    cols.push(opt_floats(points, |p| p.vertrate));
+    cols.push(Arc::new(og.finish()));
+    cols.push(Arc::new(Int64Array::from_iter_values(points.iter().map(|p| p.contact_gap_s))));
+    RecordBatch::try_new(points_schema(flight_ids.is_some()), cols).expect("columns match the points schema")
+}
+
+pub fn column<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> Result<&'a T> {
+    b.column_by_name(name)
+        .ok_or_else(|| anyhow!("missing column {name:?}"))?
+        .as_any()
+        .downcast_ref::<T>()
+        .ok_or_else(|| anyhow!("column {name:?} has an unexpected type"))
+}
+
+/// Points of a batch, with their flight id when the batch has one.
+pub fn batch_to_points(b: &RecordBatch, out: &mut Vec<(Option<String>, Point)>) -> Result<()> {
+    let fid = b.column_by_name("flight_id").and_then(|c| c.as_any().downcast_ref::<StringArray>());
+    let icao = column::<StringArray>(b, "icao24")?;
+    let cs = column::<StringArray>(b, "callsign")?;
+    let time = column::<Int64Array>(b, "time")?;
+    let (lat, lon, alt) = (column::<Float64Array>(b, "lat")?, column::<Float64Array>(b, "lon")?, column::<Float64Array>(b, "alt_m")?);
+    let (vel, hdg, vr) = (column::<Float64Array>(b, "velocity")?, column::<Float64Array>(b, "heading")?, column::<Float64Array>(b, "vertrate")?);
+    let og = column::<BooleanArray>(b, "onground")?;
+    let gap = column::<Int64Array>(b, "contact_gap_s")?;
+    let f = |a: &Float64Array, i: usize| if a.is_null(i) { f64::NAN } else { a.value(i) };
+    for i in 0..b.num_rows() {
+        let p = Point {
+            icao24: parse_icao(icao.value(i)).ok_or_else(|| anyhow!("bad icao24 {:?}", icao.value(i)))?,
+            callsign: if cs.is_null(i) { None } else { ShortStr::new(cs.value(i)) },
+            time: time.value(i),
+            lat: lat.value(i),
+            lon: lon.value(i),
+            alt_m: alt.value(i),
+            velocity: f(vel, i),
+            heading: f(hdg, i),
+            vertrate: f(vr, i),
+            onground: if og.is_null(i) { None } else { Some(og.value(i)) },
+            contact_gap_s: gap.value(i),
+        };
+        out.push((fid.map(|a| a.value(i).to_string()), p));
+    }
+    Ok(())
+}
+
+/// Streams the record batches of a parquet file.
+pub fn read_batches(path: &Path) -> Result<impl Iterator<Item = Result<RecordBatch>>> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .with_context(|| format!("reading {}", path.display()))?
+        .with_batch_size(65_536)
+        .build()?;
+    let p = path.display().to_string();
+    Ok(reader.map(move |b| b.with_context(|| format!("reading {p}"))))
+}

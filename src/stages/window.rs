@@ -1,0 +1,328 @@
+//! Window: `resample/` → `window/{train,val,test}.parquet` + `window/metadata.json`.
+//!
+//! Flights (never windows) are split train/val/test with a seeded shuffle, so no flight leaks
+//! across splits. lon/lat/alt are min/max-normalised to [−1, 1] with ranges taken from the
+//! train flights only and stored in the metadata. A window is `history` consecutive grid points
+//! followed directly by `future` points (future[0] is one step after the last history point).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{bail, Result};
+use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder};
+use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::points::{column, read_batches};
+use super::resample::{read_flights, FlightSummary};
+use super::StageSummary;
+use crate::config::{ForecastConfig, WindowConfig};
+use crate::store::StreamingParquet;
+
+pub const SPLITS: [&str; 3] = ["train", "val", "test"];
+pub const FEATURES: [&str; 3] = ["lon", "lat", "alt_m"];
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct Range {
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Range {
+    pub fn normalise(&self, x: f64) -> f64 {
+        let span = if self.max > self.min { self.max - self.min } else { 1.0 };
+        2.0 * (x - self.min) / span - 1.0
+    }
+    pub fn denormalise(&self, x: f64) -> f64 {
+        let span = if self.max > self.min { self.max - self.min } else { 1.0 };
+        (x + 1.0) / 2.0 * span + self.min
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Normalisation {
+    pub lon: Range,
+    pub lat: Range,
+    pub alt_m: Range,
+}
+
+impl Normalisation {
+    pub fn ranges(&self) -> [Range; 3] {
+        [self.lon, self.lat, self.alt_m]
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct SplitCounts {
+    pub flights: usize,
+    pub windows: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct WindowMetadata {
+    pub schema_version: u32,
+    pub step_s: i64,
+    pub history: usize,
+    pub future: usize,
+    pub stride: usize,
+    pub seed: u64,
+    pub split_fractions: [f64; 3],
+    pub normalisation: Normalisation,
+    pub counts: BTreeMap<String, SplitCounts>,
+    pub flights: BTreeMap<String, Vec<String>>,
+    pub store_fingerprint: String,
+    pub config: ForecastConfig,
+    pub created_at: String,
+}
+
+pub fn windows_schema() -> SchemaRef {
+    let list64 = |n: &str| Field::new(n, DataType::List(Arc::new(Field::new("item", DataType::Float64, true))), false);
+    let list32 = |n: &str| Field::new(n, DataType::List(Arc::new(Field::new("item", DataType::Float32, true))), false);
+    let mut fields = vec![
+        Field::new("window_id", DataType::Int64, false),
+        Field::new("flight_id", DataType::Utf8, false),
+        Field::new("start_time", DataType::Int64, false),
+        Field::new("forecast_time", DataType::Int64, false),
+    ];
+    for part in ["history", "future"] {
+        for f in FEATURES {
+            fields.push(list64(&format!("{part}_{f}")));
+        }
+    }
+    for part in ["history", "future"] {
+        for f in FEATURES {
+            fields.push(list32(&format!("{part}_{f}_n")));
+        }
+    }
+    Arc::new(Schema::new(fields))
+}
+
+/// Assigns flights to splits: sort by id, shuffle with the seed, cut by the fractions.
+/// With three or more flights, a split with a non-zero fraction gets at least one flight.
+pub fn assign_splits(mut ids: Vec<String>, fractions: [f64; 3], seed: u64) -> [Vec<String>; 3] {
+    ids.sort();
+    ids.dedup();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    ids.shuffle(&mut rng);
+    let n = ids.len();
+    let mut n_val = (fractions[1] * n as f64).round() as usize;
+    let mut n_test = (fractions[2] * n as f64).round() as usize;
+    if n >= 3 {
+        if fractions[1] > 0.0 {
+            n_val = n_val.max(1);
+        }
+        if fractions[2] > 0.0 {
+            n_test = n_test.max(1);
+        }
+    }
+    n_val = n_val.min(n);
+    n_test = n_test.min(n - n_val);
+    let n_train = n - n_val - n_test;
+    let test = ids.split_off(n_train + n_val);
+    let val = ids.split_off(n_train);
+    [ids, val, test]
+}
+
+struct Buffers {
+    ids: Vec<i64>,
+    flight: Vec<String>,
+    start: Vec<i64>,
+    forecast: Vec<i64>,
+    raw: Vec<ListBuilder<Float64Builder>>,
+    norm: Vec<ListBuilder<Float32Builder>>,
+}
+
+impl Buffers {
+    fn new() -> Self {
+        Self {
+            ids: vec![],
+            flight: vec![],
+            start: vec![],
+            forecast: vec![],
+            raw: (0..6).map(|_| ListBuilder::new(Float64Builder::new())).collect(),
+            norm: (0..6).map(|_| ListBuilder::new(Float32Builder::new())).collect(),
+        }
+    }
+
+    fn batch(&mut self) -> RecordBatch {
+        let mut cols: Vec<ArrayRef> = vec![
+            Arc::new(Int64Array::from(std::mem::take(&mut self.ids))),
+            Arc::new(StringArray::from(std::mem::take(&mut self.flight))),
+            Arc::new(Int64Array::from(std::mem::take(&mut self.start))),
+            Arc::new(Int64Array::from(std::mem::take(&mut self.forecast))),
+        ];
+        for b in &mut self.raw {
+            cols.push(Arc::new(b.finish()));
+        }
+        for b in &mut self.norm {
+            cols.push(Arc::new(b.finish()));
+        }
+        RecordBatch::try_new(windows_schema(), cols).expect("columns match the windows schema")
+    }
+}
+
+/// Cuts one resampled flight into windows, appending them to `buf`. Returns the count.
+#[allow(clippy::too_many_arguments)]
+fn cut_windows(
+    flight_id: &str,
+    time: &[i64],
+    gaps: &[i64],
+    feats: [&[f64]; 3],
+    cfg: &WindowConfig,
+    norm: &Normalisation,
+    next_id: &mut i64,
+    buf: &mut Buffers,
+    summary: &mut StageSummary,
+) -> usize {
+    let len = cfg.history + cfg.future;
+    let n = time.len();
+    let mut count = 0;
+    let ranges = norm.ranges();
+    let mut s = 0;
+    while s + len <= n {
+        if gaps[s..s + len].iter().any(|g| *g > cfg.max_position_gap_s) {
+            summary.add("windows_over_position_gap", 1);
+            s += cfg.stride;
+            continue;
+        }
+        buf.ids.push(*next_id);
+        *next_id += 1;
+        buf.flight.push(flight_id.to_string());
+        buf.start.push(time[s]);
+        buf.forecast.push(time[s + cfg.history - 1]);
+        for (part, (lo, hi)) in [(s, s + cfg.history), (s + cfg.history, s + len)].into_iter().enumerate() {
+            for f in 0..3 {
+                let col = part * 3 + f;
+                let vals = &feats[f][lo..hi];
+                buf.raw[col].values().append_slice(vals);
+                buf.raw[col].append(true);
+                for v in vals {
+                    buf.norm[col].values().append_value(ranges[f].normalise(*v) as f32);
+                }
+                buf.norm[col].append(true);
+            }
+        }
+        count += 1;
+        s += cfg.stride;
+    }
+    count
+}
+
+/// The grid points of the flight being read.
+#[derive(Default)]
+struct FlightBuf {
+    id: String,
+    time: Vec<i64>,
+    gap: Vec<i64>,
+    lon: Vec<f64>,
+    lat: Vec<f64>,
+    alt: Vec<f64>,
+}
+
+impl FlightBuf {
+    fn clear(&mut self) {
+        self.time.clear();
+        self.gap.clear();
+        self.lon.clear();
+        self.lat.clear();
+        self.alt.clear();
+    }
+}
+
+pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, out_dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let wcfg = &cfg.window;
+    let mut s = StageSummary::new("window");
+    let flights: Vec<FlightSummary> = read_flights(&resample_dir.join("flights.parquet"))?;
+    let splits = assign_splits(flights.iter().map(|f| f.flight_id.clone()).collect(), wcfg.split, wcfg.seed);
+    let split_of: HashMap<&str, usize> =
+        splits.iter().enumerate().flat_map(|(i, ids)| ids.iter().map(move |id| (id.as_str(), i))).collect();
+    let train: Vec<&FlightSummary> = flights.iter().filter(|f| split_of.get(f.flight_id.as_str()) == Some(&0)).collect();
+    if train.is_empty() {
+        bail!("no flight long enough for a window reached the train split ({} flights in all); nothing to normalise on", flights.len());
+    }
+    let range = |get: fn(&FlightSummary) -> (f64, f64)| {
+        let (lo, hi) = train.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), f| (lo.min(get(f).0), hi.max(get(f).1)));
+        Range { min: lo, max: hi }
+    };
+    let norm = Normalisation { lon: range(|f| f.lon), lat: range(|f| f.lat), alt_m: range(|f| f.alt_m) };
+
+    let mut writers: Vec<StreamingParquet> =
+        SPLITS.iter().map(|name| StreamingParquet::create(&out_dir.join(format!("{name}.parquet")), windows_schema())).collect::<Result<_>>()?;
+    let mut bufs: Vec<Buffers> = (0..3).map(|_| Buffers::new()).collect();
+    let mut next_id = [0i64; 3];
+    let mut counts: Vec<SplitCounts> = (0..3).map(|_| SplitCounts::default()).collect();
+    for (i, ids) in splits.iter().enumerate() {
+        counts[i].flights = ids.len();
+    }
+
+    let mut cur = FlightBuf::default();
+    let mut flush_flight = |f: &mut FlightBuf, s: &mut StageSummary| -> Result<()> {
+        let id = f.id.as_str();
+        if let Some(&k) = split_of.get(id) {
+            let n = cut_windows(id, &f.time, &f.gap, [&f.lon, &f.lat, &f.alt], wcfg, &norm, &mut next_id[k], &mut bufs[k], s);
+            counts[k].windows += n;
+            s.rows_out += n as u64;
+            if bufs[k].ids.len() >= 4096 {
+                writers[k].write(&bufs[k].batch())?;
+            }
+        }
+        f.clear();
+        Ok(())
+    };
+    for b in read_batches(&resample_dir.join("points.parquet"))? {
+        let b = b?;
+        let ids = column::<StringArray>(&b, "flight_id")?;
+        let t = column::<Int64Array>(&b, "time")?;
+        let (lo, la, al) = (column::<Float64Array>(&b, "lon")?, column::<Float64Array>(&b, "lat")?, column::<Float64Array>(&b, "alt_m")?);
+        let gap = column::<Int64Array>(&b, "source_gap_s")?;
+        for i in 0..b.num_rows() {
+            s.rows_in += 1;
+            if ids.value(i) != cur.id {
+                if !cur.id.is_empty() {
+                    flush_flight(&mut cur, &mut s)?;
+                }
+                cur.id = ids.value(i).to_string();
+            }
+            cur.time.push(t.value(i));
+            cur.gap.push(gap.value(i));
+            cur.lon.push(lo.value(i));
+            cur.lat.push(la.value(i));
+            cur.alt.push(al.value(i));
+        }
+    }
+    if !cur.id.is_empty() {
+        flush_flight(&mut cur, &mut s)?;
+    }
+    for (k, mut w) in writers.into_iter().enumerate() {
+        w.write(&bufs[k].batch())?;
+        w.finish()?;
+    }
+    let meta = WindowMetadata {
+        schema_version: 1,
+        step_s: cfg.resample.step_s,
+        history: wcfg.history,
+        future: wcfg.future,
+        stride: wcfg.stride,
+        seed: wcfg.seed,
+        split_fractions: wcfg.split,
+        normalisation: norm,
+        counts: SPLITS.iter().zip(counts.iter()).map(|(n, c)| (n.to_string(), c.clone())).collect(),
+        flights: SPLITS.iter().zip(splits.iter()).map(|(n, ids)| (n.to_string(), ids.clone())).collect(),
+        store_fingerprint: store_fingerprint.to_string(),
+        config: cfg.clone(),
+        created_at: crate::util::now_iso(),
+    };
+    crate::util::write_json_atomic(&out_dir.join("metadata.json"), &meta)?;
+    for (n, c) in SPLITS.iter().zip(counts.iter()) {
+        s.add(&format!("{n}_windows"), c.windows as u64);
+        s.add(&format!("{n}_flights"), c.flights as u64);
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
