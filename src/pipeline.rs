@@ -9,8 +9,18 @@ use serde::{Deserialize, Serialize};
 use crate::stages::StageSummary;
 use crate::util;
 
-/// Bump when a stage's output for the same input and config changes.
-pub const STAGE_CODE_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+etl1");
+/// Identity of the code that computes a stage: the package version plus the executable's size
+/// and modification time, so a rebuilt binary never trusts artefacts of an older one.
+pub fn code_identity() -> String {
+    let exe = std::env::current_exe().ok().and_then(|p| std::fs::metadata(p).ok());
+    let stamp = exe
+        .map(|m| {
+            let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos());
+            format!("{}-{mtime}", m.len())
+        })
+        .unwrap_or_default();
+    format!("{}+{stamp}", env!("CARGO_PKG_VERSION"))
+}
 
 #[derive(Debug, Serialize, Deserialize)]
 struct StageRecord {
@@ -45,7 +55,8 @@ impl StageRunner {
         outputs: &[PathBuf],
         f: impl FnOnce(&Path) -> Result<StageSummary>,
     ) -> Result<StageResult> {
-        let mut parts = vec![stage, STAGE_CODE_VERSION];
+        let code = code_identity();
+        let mut parts = vec![stage, code.as_str()];
         parts.extend_from_slice(inputs);
         let fingerprint = util::fingerprint(parts);
         let dir = self.dir(stage);

@@ -129,10 +129,27 @@ pub fn reason_class(reason: &str) -> String {
     }
 }
 
-fn writer_props() -> WriterProperties {
-    WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid zstd level")))
-        .build()
+/// How a parquet file is compressed: the store is kept for months (zstd, ~30 % smaller);
+/// stage artefacts are rewritten every run and read once (snappy: zstd's per-page decoder
+/// set-up showed at 6 % of a run in profiles).
+#[derive(Clone, Copy)]
+pub enum Codec {
+    Archive,
+    Fast,
+}
+
+/// Dictionary pages only for the repetitive string columns (dictionary-encoding floats cost
+/// more time than it saved space on our data).
+fn writer_props(codec: Codec) -> WriterProperties {
+    let compression = match codec {
+        Codec::Archive => Compression::ZSTD(ZstdLevel::try_new(1).expect("valid zstd level")),
+        Codec::Fast => Compression::SNAPPY,
+    };
+    let mut b = WriterProperties::builder().set_compression(compression).set_dictionary_enabled(false);
+    for c in ["icao24", "callsign", "squawk", "flight_id"] {
+        b = b.set_column_dictionary_enabled(c.into(), true);
+    }
+    b.build()
 }
 
 pub fn partition_rel(hour: i64) -> String {
@@ -365,7 +382,7 @@ impl Store {
             return Ok((0, dups));
         }
         let batch_rb = rows_to_batch(&kept);
-        write_parquet_atomic(&dest, &batch_rb)?;
+        write_parquet_batches_atomic(&dest, batch_rb.schema(), std::slice::from_ref(&batch_rb), Codec::Archive)?;
         Ok((kept.len() as u64, dups))
     }
 
@@ -478,9 +495,9 @@ pub fn read_parquet_rows(path: &Path, out: &mut Vec<StateRow>) -> Result<()> {
 }
 
 /// Writes record batches to `dest` atomically.
-pub fn write_parquet_batches_atomic(dest: &Path, schema: arrow_schema::SchemaRef, batches: &[RecordBatch]) -> Result<()> {
+pub fn write_parquet_batches_atomic(dest: &Path, schema: arrow_schema::SchemaRef, batches: &[RecordBatch], codec: Codec) -> Result<()> {
     util::write_atomic(dest, |f| {
-        let mut w = ArrowWriter::try_new(f, schema, Some(writer_props()))?;
+        let mut w = ArrowWriter::try_new(f, schema, Some(writer_props(codec)))?;
         for b in batches {
             w.write(b)?;
         }
@@ -489,11 +506,12 @@ pub fn write_parquet_batches_atomic(dest: &Path, schema: arrow_schema::SchemaRef
     })
 }
 
+/// A small stage artefact written in one go.
 pub fn write_parquet_atomic(dest: &Path, batch: &RecordBatch) -> Result<()> {
-    write_parquet_batches_atomic(dest, batch.schema(), std::slice::from_ref(batch))
+    write_parquet_batches_atomic(dest, batch.schema(), std::slice::from_ref(batch), Codec::Fast)
 }
 
-/// A parquet file written in row groups as data arrives, committed by rename on `finish`.
+/// A stage artefact written in row groups as data arrives, committed by rename on `finish`.
 pub struct StreamingParquet {
     tmp: PathBuf,
     dest: PathBuf,
@@ -507,7 +525,7 @@ impl StreamingParquet {
         }
         let tmp = util::temp_path_for(dest);
         let f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let writer = ArrowWriter::try_new(f, schema, Some(writer_props()))?;
+        let writer = ArrowWriter::try_new(f, schema, Some(writer_props(Codec::Fast)))?;
         Ok(Self { tmp, dest: dest.to_path_buf(), writer: Some(writer) })
     }
 

@@ -428,3 +428,25 @@ impl<'a> Poller<'a> {
     }
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn credit_cost_follows_the_bbox_area() {
+        assert_eq!(request_cost(None), 4);
+        assert_eq!(request_cost(Some([48.0, 1.5, 49.5, 3.5])), 1);
+        assert_eq!(request_cost(Some([40.0, 0.0, 50.0, 10.0])), 2);
+        assert_eq!(request_cost(Some([30.0, 0.0, 50.0, 20.0])), 3);
+        assert_eq!(request_cost(Some([0.0, 0.0, 50.0, 50.0])), 4);
+    }
+
+    #[test]
+    fn debug_never_shows_the_secret() {
+        let c = Credentials { client_id: "me".into(), client_secret: "hunter2-secret".into() };
+        assert!(!format!("{c:?}").contains("hunter2"));
+        let o = ApiOptions { credentials: Some(c), ..Default::default() };
+        assert!(!format!("{o:?}").contains("hunter2"));
+    }
+}

@@ -370,3 +370,83 @@ fn parse_api_state(time: i64, s: &serde_json::Value) -> Result<StateRow, String>
     r.spi = boolean(15, "spi")?;
     Ok(r)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> (Vec<StateRow>, Vec<Reject>) {
+        let mut rows = Vec::new();
+        let mut rejects = Vec::new();
+        read_csv(text.as_bytes(), "t.csv", &mut |r| rows.push(r), &mut rejects).unwrap();
+        (rows, rejects)
+    }
+
+    // Two real savan rows, with the columns reordered and OpenSky's extra `serials`/`hour` columns added.
+    const REAL: &str = "hour,icao24,time,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact,serials\n\
+        1647421200,39B415,1647421385,43.21407,6.774968,84.369,100.555,7.8029,SAVAN17 ,FALSE,,,4720,3535.68,3733.8,1647421383.84,1647421385.0,\"[1,2]\"\n\
+        1647421200,39b415,1647421386,43.213852,6.77652,84.369,100.211,7.8029,  SAVAN17,true,,,4720,3535.68,,1647421385.372,1647421386.0,\n";
+
+    #[test]
+    fn columns_by_name_booleans_any_case_empty_is_null_callsign_trimmed() {
+        let (rows, rejects) = parse(REAL);
+        assert!(rejects.is_empty(), "{rejects:?}");
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0].icao24, 0x39b415, "upper-case hex accepted");
+        assert_eq!(rows[0].time, 1647421385);
+        assert_eq!(rows[0].lat, 43.21407);
+        assert_eq!(rows[0].callsign.unwrap().as_str(), "SAVAN17");
+        assert_eq!(rows[1].callsign.unwrap().as_str(), "SAVAN17");
+        assert_eq!(rows[0].onground, Some(false));
+        assert_eq!(rows[1].onground, Some(true));
+        assert_eq!(rows[0].alert, None);
+        assert!(rows[1].geoaltitude.is_nan(), "empty field is null");
+        assert_eq!(rows[0].squawk.unwrap().as_str(), "4720");
+    }
+
+    #[test]
+    fn malformed_rows_are_rejected_with_line_and_reason() {
+        let text = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact\n\
+            1647421385,39b415,43.21407,6.774968,84.369,100.555,7.8029,SAVAN17 ,False,,,4720,3535.68,3733.8,1647421383.84,1647421385.0\n\
+            1647421387,39b415,abc,6.77,,,,,,,,,,,,\n\
+            1647421388,zzzzzz,43.2,6.77,,,,,,,,,,,,\n\
+            1647421389,39b415,43.2\n\
+            1647421390,39b415,43.2,6.7,,,,,maybe,,,,,,,\n";
+        let (rows, rejects) = parse(text);
+        assert_eq!(rows.len(), 1, "the good row survives");
+        let got: Vec<(u64, &str)> = rejects.iter().map(|r| (r.line, r.reason.as_str())).collect();
+        assert_eq!(got.len(), 4, "{got:?}");
+        assert_eq!(got.iter().map(|g| g.0).collect::<Vec<_>>(), vec![3, 4, 5, 6]);
+        assert!(got[0].1.contains("field lat") && got[0].1.contains("abc"), "{got:?}");
+        assert!(got[1].1.contains("icao24"), "{got:?}");
+        assert!(got[2].1.contains("expected 16 fields, found 3"), "{got:?}");
+        assert!(got[3].1.contains("onground"), "{got:?}");
+        assert!(rejects[0].raw.starts_with("1647421387,39b415,abc"));
+    }
+
+    #[test]
+    fn header_without_time_is_an_error() {
+        let mut rows = Vec::new();
+        let err = read_csv("icao24,lat\n39b415,1\n".as_bytes(), "x", &mut |r| rows.push(r), &mut Vec::new()).unwrap_err();
+        assert!(format!("{err:#}").contains("\"time\""), "{err:#}");
+    }
+
+    #[test]
+    fn api_snapshot_positional_fields() {
+        let body = br#"{"time": 1633608601, "states": [["0a0047", "DAH1000 ", null, 1633608600, 1633608601, 3.73, 48.47, 4000.5, false, 158.4, 321.4, -6.5, null, 4100.0, "1010", false, 0], ["bad"]]}"#;
+        let mut rows = Vec::new();
+        let mut rejects = Vec::new();
+        read_api_json(body, "s.json", &mut |r| rows.push(r), &mut rejects).unwrap();
+        assert_eq!(rows.len(), 1);
+        let r = &rows[0];
+        assert_eq!((r.time, r.lon, r.lat, r.baroaltitude, r.geoaltitude), (1633608601, 3.73, 48.47, 4000.5, 4100.0));
+        assert_eq!((r.lastposupdate, r.lastcontact), (1633608600.0, 1633608601.0));
+        assert_eq!(r.callsign.unwrap().as_str(), "DAH1000");
+        assert_eq!(rejects.len(), 1);
+        assert_eq!(rejects[0].line, 2);
+        assert!(read_api_json(&body[..60], "s.json", &mut |_| {}, &mut Vec::new()).is_err(), "truncated JSON is a file error");
+        let mut n = 0;
+        read_api_json(br#"{"time": 5, "states": null}"#, "e.json", &mut |_| n += 1, &mut Vec::new()).unwrap();
+        assert_eq!(n, 0);
+    }
+}

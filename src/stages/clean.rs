@@ -192,19 +192,28 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
 /// a point is an outlier when e² > sqrt(medfilt(e², k)). (traffic compares a squared error with a
 /// root; we keep that, in feet, so that results match.) Kernels longer than the series are
 /// skipped; each kernel of the cascade runs on the series and their outliers are united.
-/// Unlike scipy's zero padding, windows shrink at the ends, so a run's first and last points
-/// are not judged against zeros.
+/// Unlike scipy's zero padding (which flags the end of every descent), the series is extended
+/// by odd reflection, see [`pad_odd`].
 pub fn altitude_outliers(y: &[f64], kernels: &[usize]) -> Vec<bool> {
     let mut out = vec![false; y.len()];
+    let mut scratch = Vec::new();
     for &k in kernels {
         if k < 3 || k > y.len() {
             continue;
         }
         let m = median_filter(y, k);
         let e2: Vec<f64> = y.iter().zip(&m).map(|(a, b)| (a - b) * (a - b)).collect();
-        let s = median_filter(&e2, k);
+        let h = k / 2;
         for i in 0..y.len() {
-            if e2[i] > s[i].sqrt() {
+            // e² = 0 is never above a root of a non-negative median, so the second median is
+            // needed only where the point deviates at all (few points): select, don't slide.
+            if e2[i] == 0.0 {
+                continue;
+            }
+            let (lo, hi) = (i.saturating_sub(h), (i + h + 1).min(y.len()));
+            scratch.clear();
+            scratch.extend_from_slice(&e2[lo..hi]);
+            if e2[i] > median_of(&mut scratch).sqrt() {
                 out[i] = true;
             }
         }
@@ -212,30 +221,58 @@ pub fn altitude_outliers(y: &[f64], kernels: &[usize]) -> Vec<bool> {
     out
 }
 
-/// Centred running median of odd width `k` (windows shrink at the ends); O(n·k) on a sorted window.
+/// Median of a non-empty slice (reorders it).
+fn median_of(v: &mut [f64]) -> f64 {
+    let n = v.len();
+    let (_, hi, _) = v.select_nth_unstable_by(n / 2, f64::total_cmp);
+    let hi = *hi;
+    if n % 2 == 1 {
+        hi
+    } else {
+        let lo = v[..n / 2].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lo + hi)
+    }
+}
+
+/// Odd reflection about the end points (y[−j] = 2·y[0] − y[j]): a straight climb or descent
+/// continues straight, so the ends of a run are not judged against a bent window.
+pub fn pad_odd(y: &[f64], h: usize) -> Vec<f64> {
+    let n = y.len();
+    let mut p = Vec::with_capacity(n + 2 * h);
+    if n == 0 {
+        return p;
+    }
+    for j in (1..=h).rev() {
+        p.push(2.0 * y[0] - y[j.min(n - 1)]);
+    }
+    p.extend_from_slice(y);
+    for j in 1..=h {
+        p.push(2.0 * y[n - 1] - y[(n - 1).saturating_sub(j)]);
+    }
+    p
+}
+
+/// Centred running median of odd width `k` over the odd-reflected series; O(n·k) on a sorted window.
 pub fn median_filter(y: &[f64], k: usize) -> Vec<f64> {
     let h = k / 2;
     let n = y.len();
-    let mut win: Vec<f64> = Vec::with_capacity(k + 1);
+    let p = pad_odd(y, h);
     let mut out = Vec::with_capacity(n);
-    let insert = |w: &mut Vec<f64>, v: f64| {
-        let pos = w.partition_point(|x| x.total_cmp(&v).is_lt());
-        w.insert(pos, v);
-    };
-    for v in y.iter().take(h.min(n)) {
-        insert(&mut win, *v);
+    if n == 0 {
+        return out;
     }
-    for i in 0..n {
-        if i + h < n {
-            insert(&mut win, y[i + h]);
-        }
-        if i > h {
-            let v = y[i - h - 1];
-            let pos = win.partition_point(|x| x.total_cmp(&v).is_lt());
-            win.remove(pos);
-        }
-        let len = win.len();
-        out.push(if len % 2 == 1 { win[len / 2] } else { 0.5 * (win[len / 2 - 1] + win[len / 2]) });
+    // Values are finite (NaN altitudes never reach the filter), so plain `<` orders them.
+    let mut win: Vec<f64> = p[..2 * h + 1].to_vec();
+    win.sort_by(f64::total_cmp);
+    out.push(win[h]);
+    for i in 1..n {
+        let old = p[i - 1];
+        let pos = win.partition_point(|x| *x < old);
+        win.remove(pos);
+        let new = p[i + 2 * h];
+        let pos = win.partition_point(|x| *x < new);
+        win.insert(pos, new);
+        out.push(win[h]);
     }
     out
 }
@@ -268,4 +305,155 @@ pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Pat
     let mut s = cleaner.summary;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ingest::record::{parse_icao, ShortStr};
+
+    /// Real consecutive rows of 39b415 (savan, 2022-03-16 09:03), one per second.
+    fn real_rows() -> Vec<StateRow> {
+        let raw = [
+            (1647421385, 43.21407, 6.774968, 3535.68, 1647421383.84),
+            (1647421386, 43.213852, 6.77652, 3535.68, 1647421385.372),
+            (1647421387, 43.213715, 6.777734, 3550.92, 1647421386.62),
+            (1647421388, 43.213558, 6.778891, 3558.54, 1647421387.552),
+        ];
+        let mut rows = Vec::new();
+        for k in 0..10 {
+            // Continue the four-second pattern along the track (still climbing) so kernels have room.
+            for (t, lat, lon, alt, lpu) in raw {
+                let dt = (k * 4) as i64;
+                let mut r = StateRow::new(t + dt, parse_icao("39b415").unwrap());
+                r.lat = lat - 0.0006 * k as f64;
+                r.lon = lon + 0.0047 * k as f64;
+                r.baroaltitude = alt + 30.48 * k as f64;
+                r.lastposupdate = lpu + dt as f64;
+                r.lastcontact = (t + dt) as f64;
+                r.velocity = 84.369;
+                r.callsign = ShortStr::new("SAVAN17");
+                rows.push(r);
+            }
+        }
+        rows
+    }
+
+    fn clean(rows: &[StateRow], cfg: &CleanConfig) -> (Vec<Point>, StageSummary) {
+        let seg = SegmentConfig::default();
+        let mut c = Cleaner::new(cfg, &seg);
+        for r in rows {
+            c.push(r);
+        }
+        c.finish_all();
+        (c.take_output(), c.summary.clone())
+    }
+
+    fn no_filter() -> CleanConfig {
+        CleanConfig { altitude_filter_kernels: vec![], ..CleanConfig::default() }
+    }
+
+    #[test]
+    fn real_rows_pass_untouched() {
+        let rows = real_rows();
+        let (out, s) = clean(&rows, &CleanConfig::default());
+        assert_eq!(out.len(), rows.len(), "{:?}", s.counts);
+        assert_eq!(s.rows_out, rows.len() as u64);
+    }
+
+    #[test]
+    fn stale_contact_is_dropped() {
+        let mut rows = real_rows();
+        rows[7].lastcontact = rows[7].time as f64 - 16.0;
+        rows[8].lastcontact = rows[8].time as f64 - 15.0; // exactly at the limit: kept
+        let (out, s) = clean(&rows, &no_filter());
+        assert_eq!(s.counts.get("stale_contact"), Some(&1));
+        assert_eq!(out.len(), rows.len() - 1);
+        assert!(out.iter().all(|p| p.time != rows[7].time));
+    }
+
+    #[test]
+    fn unchanged_lastposupdate_carries_no_new_position() {
+        let mut rows = real_rows();
+        rows[5].lastposupdate = rows[4].lastposupdate;
+        rows[5].lat = rows[4].lat;
+        rows[5].lon = rows[4].lon;
+        let (out, s) = clean(&rows, &no_filter());
+        assert_eq!(s.counts.get("repeated_position"), Some(&1));
+        assert!(out.iter().all(|p| p.time != rows[5].time));
+        let (out2, s2) = clean(&rows, &CleanConfig { drop_repeated_positions: false, ..no_filter() });
+        assert_eq!(out2.len(), rows.len());
+        assert!(!s2.counts.contains_key("repeated_position"));
+    }
+
+    #[test]
+    fn missing_position_altitude_and_impossible_values() {
+        let mut rows = real_rows();
+        rows[2].lat = f64::NAN;
+        rows[3].baroaltitude = f64::NAN;
+        rows[4].baroaltitude = 25_000.0;
+        rows[6].velocity = 900.0;
+        rows[9].onground = Some(true);
+        let (out, s) = clean(&rows, &no_filter());
+        assert_eq!(s.counts.get("no_position"), Some(&1));
+        assert_eq!(s.counts.get("no_altitude"), Some(&1));
+        assert_eq!(s.counts.get("impossible_value"), Some(&2));
+        assert_eq!(out.len(), rows.len() - 4, "on-ground rows stay by default");
+        let (_, s2) = clean(&rows, &CleanConfig { remove_onground: true, ..no_filter() });
+        assert_eq!(s2.counts.get("onground"), Some(&1));
+    }
+
+    #[test]
+    fn spoofed_position_is_a_jump() {
+        let mut rows = real_rows();
+        rows[20].lat += 1.0; // 111 km away for one second
+        let (out, s) = clean(&rows, &no_filter());
+        assert_eq!(s.counts.get("position_jump"), Some(&1));
+        assert_eq!(out.len(), rows.len() - 1);
+        assert!(out.iter().all(|p| p.time != rows[20].time));
+    }
+
+    #[test]
+    fn altitude_spike_is_removed_by_the_median_filter() {
+        let mut rows = real_rows();
+        rows[17].baroaltitude += 900.0; // a 3,000 ft glitch, physically possible on its own
+        let (out, s) = clean(&rows, &CleanConfig::default());
+        assert!(s.counts.get("altitude_outlier").copied().unwrap_or(0) >= 1, "{:?}", s.counts);
+        assert!(out.iter().all(|p| p.time != rows[17].time));
+        let (out2, _) = clean(&rows, &no_filter());
+        assert!(out2.iter().any(|p| p.time == rows[17].time));
+    }
+
+    #[test]
+    fn silence_longer_than_the_gap_starts_a_new_run() {
+        let mut rows = real_rows();
+        for r in rows.iter_mut().skip(20) {
+            r.time += 700;
+            r.lastcontact += 700.0;
+            r.lastposupdate += 700.0;
+        }
+        let (out, _) = clean(&rows, &no_filter());
+        let gaps: Vec<i64> = out.iter().map(|p| p.contact_gap_s).collect();
+        assert!(gaps[20] > 600 && gaps[20] <= 701, "{gaps:?}");
+        assert!(gaps[21..].iter().all(|g| *g <= 4));
+    }
+
+    #[test]
+    fn median_filter_matches_a_naive_one() {
+        let y: Vec<f64> = (0..300).map(|i| ((i * 7919) % 101) as f64 + (i / 10) as f64).collect();
+        for k in [3, 17, 53] {
+            let fast = median_filter(&y, k);
+            let p = pad_odd(&y, k / 2);
+            for i in 0..y.len() {
+                let mut w = p[i..i + k].to_vec();
+                w.sort_by(f64::total_cmp);
+                assert_eq!(fast[i], w[k / 2], "k={k} i={i}");
+            }
+        }
+        // A straight climb is its own median everywhere, ends included.
+        let climb: Vec<f64> = (0..100).map(|i| 1000.0 + 25.0 * i as f64).collect();
+        for k in [17, 53] {
+            assert_eq!(median_filter(&climb, k), climb);
+        }
+    }
 }

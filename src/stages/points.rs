@@ -102,8 +102,8 @@ pub fn column<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> Result<&'a T> {
         .ok_or_else(|| anyhow!("column {name:?} has an unexpected type"))
 }
 
-/// Points of a batch, with their flight id when the batch has one.
-pub fn batch_to_points(b: &RecordBatch, out: &mut Vec<(Option<String>, Point)>) -> Result<()> {
+/// Hands each point of a batch to `f`, with its flight id ("" when the batch has none).
+pub fn for_each_point(b: &RecordBatch, f: &mut dyn FnMut(&str, Point) -> Result<()>) -> Result<()> {
     let fid = b.column_by_name("flight_id").and_then(|c| c.as_any().downcast_ref::<StringArray>());
     let icao = column::<StringArray>(b, "icao24")?;
     let cs = column::<StringArray>(b, "callsign")?;
@@ -112,7 +112,7 @@ pub fn batch_to_points(b: &RecordBatch, out: &mut Vec<(Option<String>, Point)>) 
     let (vel, hdg, vr) = (column::<Float64Array>(b, "velocity")?, column::<Float64Array>(b, "heading")?, column::<Float64Array>(b, "vertrate")?);
     let og = column::<BooleanArray>(b, "onground")?;
     let gap = column::<Int64Array>(b, "contact_gap_s")?;
-    let f = |a: &Float64Array, i: usize| if a.is_null(i) { f64::NAN } else { a.value(i) };
+    let fl = |a: &Float64Array, i: usize| if a.is_null(i) { f64::NAN } else { a.value(i) };
     for i in 0..b.num_rows() {
         let p = Point {
             icao24: parse_icao(icao.value(i)).ok_or_else(|| anyhow!("bad icao24 {:?}", icao.value(i)))?,
@@ -121,13 +121,13 @@ pub fn batch_to_points(b: &RecordBatch, out: &mut Vec<(Option<String>, Point)>) 
             lat: lat.value(i),
             lon: lon.value(i),
             alt_m: alt.value(i),
-            velocity: f(vel, i),
-            heading: f(hdg, i),
-            vertrate: f(vr, i),
+            velocity: fl(vel, i),
+            heading: fl(hdg, i),
+            vertrate: fl(vr, i),
             onground: if og.is_null(i) { None } else { Some(og.value(i)) },
             contact_gap_s: gap.value(i),
         };
-        out.push((fid.map(|a| a.value(i).to_string()), p));
+        f(fid.map_or("", |a| a.value(i)), p)?;
     }
     Ok(())
 }

@@ -12,7 +12,7 @@ use anyhow::Result;
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
-use super::points::{batch_to_points, read_batches, Point};
+use super::points::{for_each_point, read_batches, Point};
 use super::StageSummary;
 use crate::config::ResampleConfig;
 use crate::ingest::record::icao_hex;
@@ -277,7 +277,6 @@ pub fn run(input: &Path, cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSu
     let mut pending_rows = 0usize;
     let mut cur_id: Option<String> = None;
     let mut cur: Vec<Point> = Vec::new();
-    let mut buf = Vec::new();
     let finish_flight = |id: &str, pts: &mut Vec<Point>, pending: &mut Vec<Resampled>, pending_rows: &mut usize, s: &mut StageSummary| {
         let r = resample_flight(id, pts, cfg.step_s);
         pts.clear();
@@ -290,19 +289,17 @@ pub fn run(input: &Path, cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSu
         pending.push(r);
     };
     for batch in read_batches(input)? {
-        buf.clear();
-        batch_to_points(&batch?, &mut buf)?;
-        for (id, p) in buf.drain(..) {
+        for_each_point(&batch?, &mut |id, p| {
             s.rows_in += 1;
-            let id = id.unwrap_or_default();
-            if cur_id.as_deref() != Some(id.as_str()) {
+            if cur_id.as_deref() != Some(id) {
                 if let Some(prev) = cur_id.take() {
                     finish_flight(&prev, &mut cur, &mut pending, &mut pending_rows, &mut s);
                 }
-                cur_id = Some(id);
+                cur_id = Some(id.to_string());
             }
             cur.push(p);
-        }
+            Ok(())
+        })?;
         if pending_rows >= 65_536 {
             points_w.write(&resampled_to_batch(&pending))?;
             all_flights.extend(pending.drain(..).map(|f| FlightSummary::from(&f)));
@@ -321,3 +318,34 @@ pub fn run(input: &Path, cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSu
     Ok(s)
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pt(time: i64, lat: f64, lon: f64, alt: f64, heading: f64) -> Point {
+        Point { icao24: 1, callsign: None, time, lat, lon, alt_m: alt, velocity: 100.0, heading, vertrate: 0.0, onground: None, contact_gap_s: 1 }
+    }
+
+    #[test]
+    fn grid_points_interpolate_linearly_between_raw_points() {
+        let pts = vec![pt(1000, 43.0, 6.0, 3000.0, 90.0), pt(1040, 43.4, 6.8, 3400.0, 90.0), pt(1100, 43.4, 7.4, 3400.0, 90.0)];
+        let r = resample_flight("f", &pts, 30);
+        assert_eq!(r.time, vec![1020, 1050, 1080]);
+        assert!((r.lat[0] - 43.2).abs() < 1e-12);
+        assert!((r.lon[0] - 6.4).abs() < 1e-12);
+        assert!((r.alt_m[0] - 3200.0).abs() < 1e-9);
+        assert!((r.lon[1] - 6.9).abs() < 1e-12);
+        assert_eq!(r.source_gap_s, vec![40, 60, 60]);
+    }
+
+    #[test]
+    fn track_and_longitude_are_unwrapped_then_wrapped() {
+        let pts = vec![pt(0, 0.0, 179.9, 1000.0, 359.0), pt(60, 0.0, -179.9, 1000.0, 1.0)];
+        let r = resample_flight("f", &pts, 30);
+        assert_eq!(r.time, vec![0, 30, 60]);
+        assert!((r.track[1] - 0.0).abs() < 1e-9 || (r.track[1] - 360.0).abs() < 1e-9, "{:?}", r.track);
+        assert!((r.lon[1].abs() - 180.0).abs() < 1e-9, "crosses the antimeridian, not 0°: {:?}", r.lon);
+        assert!((r.lon[2] + 179.9).abs() < 1e-9);
+    }
+}

@@ -11,10 +11,10 @@ use std::path::Path;
 
 use anyhow::Result;
 
-use super::points::{batch_to_points, points_schema, points_to_batch, read_batches, Point};
+use super::points::{for_each_point, points_schema, points_to_batch, read_batches, Point};
 use super::StageSummary;
 use crate::config::SegmentConfig;
-use crate::ingest::record::icao_hex;
+use crate::ingest::record::{icao_hex, ShortStr};
 use crate::store::StreamingParquet;
 
 pub fn flight_id(p: &Point, callsign: Option<&str>) -> String {
@@ -26,7 +26,7 @@ pub struct Segmenter<'a> {
     cfg: &'a SegmentConfig,
     min_duration_s: i64,
     current: Vec<Point>,
-    callsign: Option<String>,
+    callsign: Option<ShortStr>,
     pub summary: StageSummary,
     pub flights: usize,
 }
@@ -40,18 +40,17 @@ impl<'a> Segmenter<'a> {
     pub fn push(&mut self, mut p: Point, emit: &mut dyn FnMut(String, Vec<Point>) -> Result<()>) -> Result<()> {
         self.summary.rows_in += 1;
         if let Some(last) = self.current.last() {
-            let cs = p.callsign.map(|c| c.as_str().to_string());
-            let callsign_change = self.cfg.split_on_callsign && cs.is_some() && self.callsign.is_some() && cs != self.callsign;
+            let callsign_change = self.cfg.split_on_callsign && p.callsign.is_some() && self.callsign.is_some() && p.callsign != self.callsign;
             if last.icao24 != p.icao24 || p.contact_gap_s > self.cfg.max_gap_s || p.time <= last.time || callsign_change {
                 self.close(emit)?;
             }
         }
         if self.callsign.is_none() {
-            self.callsign = p.callsign.map(|c| c.as_str().to_string());
+            self.callsign = p.callsign;
         }
         if p.callsign.is_none() {
             // Forward-fill, as traffic does for string columns.
-            p.callsign = self.callsign.as_deref().and_then(crate::ingest::record::ShortStr::new);
+            p.callsign = self.callsign;
         }
         self.current.push(p);
         Ok(())
@@ -71,46 +70,47 @@ impl<'a> Segmenter<'a> {
         }
         self.flights += 1;
         self.summary.rows_out += pts.len() as u64;
-        let id = flight_id(&pts[0], cs.as_deref());
+        let id = flight_id(&pts[0], cs.as_ref().map(|c| c.as_str()));
         emit(id, pts)
+    }
+}
+
+/// Finished flights waiting to be written, flushed in batches of about 64k points.
+struct Pending {
+    ids: Vec<String>,
+    points: Vec<Point>,
+    writer: StreamingParquet,
+}
+
+impl Pending {
+    fn add(&mut self, id: String, pts: Vec<Point>) -> Result<()> {
+        self.ids.extend(std::iter::repeat_n(id, pts.len()));
+        self.points.extend(pts);
+        if self.points.len() >= 65_536 {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        let refs: Vec<&str> = self.ids.iter().map(String::as_str).collect();
+        self.writer.write(&points_to_batch(&self.points, Some(&refs)))?;
+        self.ids.clear();
+        self.points.clear();
+        Ok(())
     }
 }
 
 pub fn run(input: &Path, cfg: &SegmentConfig, min_duration_s: i64, out_path: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
-    let mut writer = StreamingParquet::create(out_path, points_schema(true))?;
+    let mut out = Pending { ids: vec![], points: vec![], writer: StreamingParquet::create(out_path, points_schema(true))? };
     let mut seg = Segmenter::new(cfg, min_duration_s);
-    let mut buf: Vec<(Option<String>, Point)> = Vec::new();
-    let mut pending_ids: Vec<String> = Vec::new();
-    let mut pending: Vec<Point> = Vec::new();
-    let flush = |ids: &mut Vec<String>, pts: &mut Vec<Point>, w: &mut StreamingParquet, force: bool| -> Result<()> {
-        if pts.len() >= 65_536 || (force && !pts.is_empty()) {
-            let refs: Vec<&str> = ids.iter().map(String::as_str).collect();
-            w.write(&points_to_batch(pts, Some(&refs)))?;
-            ids.clear();
-            pts.clear();
-        }
-        Ok(())
-    };
     for batch in read_batches(input)? {
-        buf.clear();
-        batch_to_points(&batch?, &mut buf)?;
-        for (_, p) in buf.drain(..) {
-            seg.push(p, &mut |id, pts| {
-                pending_ids.extend(std::iter::repeat_n(id, pts.len()));
-                pending.extend(pts);
-                Ok(())
-            })?;
-        }
-        flush(&mut pending_ids, &mut pending, &mut writer, false)?;
+        for_each_point(&batch?, &mut |_, p| seg.push(p, &mut |id, pts| out.add(id, pts)))?;
     }
-    seg.close(&mut |id, pts| {
-        pending_ids.extend(std::iter::repeat_n(id, pts.len()));
-        pending.extend(pts);
-        Ok(())
-    })?;
-    flush(&mut pending_ids, &mut pending, &mut writer, true)?;
-    writer.finish()?;
+    seg.close(&mut |id, pts| out.add(id, pts))?;
+    out.flush()?;
+    out.writer.finish()?;
     let mut s = seg.summary;
     s.add("flights", seg.flights as u64);
     s.seconds = t0.elapsed().as_secs_f64();

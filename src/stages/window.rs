@@ -326,3 +326,32 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_are_disjoint_complete_seeded() {
+        let ids: Vec<String> = (0..18).map(|i| format!("f{i:02}")).collect();
+        let a = assign_splits(ids.clone(), [0.8, 0.1, 0.1], 42);
+        assert_eq!(a.iter().map(Vec::len).collect::<Vec<_>>(), vec![14, 2, 2]);
+        let mut all: Vec<String> = a.iter().flatten().cloned().collect();
+        all.sort();
+        assert_eq!(all, ids);
+        let mut shuffled = ids.clone();
+        shuffled.reverse();
+        assert_eq!(assign_splits(shuffled, [0.8, 0.1, 0.1], 42), a, "input order must not matter");
+        assert_ne!(assign_splits(ids.clone(), [0.8, 0.1, 0.1], 7), a, "seed changes the split");
+        let small = assign_splits(ids[..3].to_vec(), [0.8, 0.1, 0.1], 1);
+        assert_eq!(small.iter().map(Vec::len).collect::<Vec<_>>(), vec![1, 1, 1]);
+    }
+
+    #[test]
+    fn normalisation_round_trips_and_maps_range_to_unit_interval() {
+        let r = Range { min: -88.0, max: -69.97 };
+        assert!((r.normalise(-88.0) + 1.0).abs() < 1e-12);
+        assert!((r.normalise(-69.97) - 1.0).abs() < 1e-12);
+        assert!((r.denormalise(r.normalise(-75.5)) + 75.5).abs() < 1e-12);
+    }
+}
