@@ -175,17 +175,37 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
         let alt_ft: Vec<f64> = run.iter().map(|p| p.alt_m * FT_PER_M).collect();
         let outlier = altitude_outliers(&alt_ft, &cfg.altitude_filter_kernels);
         let n = outlier.iter().filter(|o| **o).count();
-        if n > 0 {
+        if n > 0 && n < run.len() {
+            // Like traffic, the altitude value is replaced, not the row dropped: the position is
+            // good. We interpolate in time between the nearest good altitudes (traffic: bfill/ffill).
             summary.add("altitude_outlier", n as u64);
-            let mut i = 0;
-            run.retain(|_| {
-                i += 1;
-                !outlier[i - 1]
-            });
+            fill_altitudes(&mut run, &outlier);
         }
     }
     summary.rows_out += run.len() as u64;
     out.extend(run);
+}
+
+/// Replaces the flagged altitudes by linear interpolation in time between the nearest
+/// unflagged neighbours (or the nearest one at the ends of the run).
+fn fill_altitudes(run: &mut [Point], bad: &[bool]) {
+    let good: Vec<usize> = (0..run.len()).filter(|i| !bad[*i]).collect();
+    if good.is_empty() {
+        return;
+    }
+    let mut g = 0; // good[g] is the last good index <= i (or the first one)
+    for i in 0..run.len() {
+        while g + 1 < good.len() && good[g + 1] <= i {
+            g += 1;
+        }
+        if !bad[i] {
+            continue;
+        }
+        let (a, b) = if good[g] > i { (good[g], good[g]) } else { (good[g], good.get(g + 1).copied().unwrap_or(good[g])) };
+        let (ta, tb) = (run[a].time, run[b].time);
+        let w = if tb > ta { (run[i].time - ta) as f64 / (tb - ta) as f64 } else { 0.0 };
+        run[i].alt_m = run[a].alt_m + (run[b].alt_m - run[a].alt_m) * w;
+    }
 }
 
 /// traffic's `FilterAboveSigmaMedian` test, literally: with m = medfilt(y, k), e² = (y − m)²,
@@ -414,14 +434,17 @@ mod tests {
     }
 
     #[test]
-    fn altitude_spike_is_removed_by_the_median_filter() {
+    fn altitude_spike_is_replaced_by_the_median_filter() {
         let mut rows = real_rows();
+        let truth = rows[17].baroaltitude;
         rows[17].baroaltitude += 900.0; // a 3,000 ft glitch, physically possible on its own
         let (out, s) = clean(&rows, &CleanConfig::default());
         assert!(s.counts.get("altitude_outlier").copied().unwrap_or(0) >= 1, "{:?}", s.counts);
-        assert!(out.iter().all(|p| p.time != rows[17].time));
+        assert_eq!(out.len(), rows.len(), "the row (and its good position) stays");
+        let fixed = out.iter().find(|p| p.time == rows[17].time).unwrap().alt_m;
+        assert!((fixed - truth).abs() < 20.0, "interpolated from its neighbours: {fixed} vs {truth}");
         let (out2, _) = clean(&rows, &no_filter());
-        assert!(out2.iter().any(|p| p.time == rows[17].time));
+        assert_eq!(out2.iter().find(|p| p.time == rows[17].time).unwrap().alt_m, truth + 900.0);
     }
 
     #[test]

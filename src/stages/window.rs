@@ -9,7 +9,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder};
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
@@ -72,7 +72,8 @@ pub struct WindowMetadata {
     pub stride: usize,
     pub seed: u64,
     pub split_fractions: [f64; 3],
-    pub normalisation: Normalisation,
+    /// `None` when no flight was long enough for a window (all splits are then empty).
+    pub normalisation: Option<Normalisation>,
     pub counts: BTreeMap<String, SplitCounts>,
     pub flights: BTreeMap<String, Vec<String>>,
     pub store_fingerprint: String,
@@ -244,13 +245,20 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
         splits.iter().enumerate().flat_map(|(i, ids)| ids.iter().map(move |id| (id.as_str(), i))).collect();
     let train: Vec<&FlightSummary> = flights.iter().filter(|f| split_of.get(f.flight_id.as_str()) == Some(&0)).collect();
     if train.is_empty() {
-        bail!("no flight long enough for a window reached the train split ({} flights in all); nothing to normalise on", flights.len());
+        tracing::warn!("no flight long enough for one window ({} flights in all): the splits are empty", flights.len());
     }
     let range = |get: fn(&FlightSummary) -> (f64, f64)| {
         let (lo, hi) = train.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), f| (lo.min(get(f).0), hi.max(get(f).1)));
         Range { min: lo, max: hi }
     };
-    let norm = Normalisation { lon: range(|f| f.lon), lat: range(|f| f.lat), alt_m: range(|f| f.alt_m) };
+    let normalisation =
+        (!train.is_empty()).then(|| Normalisation { lon: range(|f| f.lon), lat: range(|f| f.lat), alt_m: range(|f| f.alt_m) });
+    // Only train flights exist when normalisation is None, and there are none; any value works.
+    let norm = normalisation.clone().unwrap_or(Normalisation {
+        lon: Range { min: -180.0, max: 180.0 },
+        lat: Range { min: -90.0, max: 90.0 },
+        alt_m: Range { min: 0.0, max: 20_000.0 },
+    });
 
     let mut writers: Vec<StreamingParquet> =
         SPLITS.iter().map(|name| StreamingParquet::create(&out_dir.join(format!("{name}.parquet")), windows_schema())).collect::<Result<_>>()?;
@@ -311,7 +319,7 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
         stride: wcfg.stride,
         seed: wcfg.seed,
         split_fractions: wcfg.split,
-        normalisation: norm,
+        normalisation,
         counts: SPLITS.iter().zip(counts.iter()).map(|(n, c)| (n.to_string(), c.clone())).collect(),
         flights: SPLITS.iter().zip(splits.iter()).map(|(n, ids)| (n.to_string(), ids.clone())).collect(),
         store_fingerprint: store_fingerprint.to_string(),

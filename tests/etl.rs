@@ -1,0 +1,452 @@
+//! End-to-end tests of the `pipeline` binary on the real OpenSky recordings in `../shared/data`.
+//! One test binary on purpose (each extra binary relinks polars-sized dependency trees).
+//! Python with pyarrow and duckdb is required (`.ci/run` installs them): analysts read our
+//! parquet with them, so the tests do too.
+
+use std::collections::HashSet;
+use std::fs;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_pipeline")
+}
+
+fn shared() -> PathBuf {
+    let p = std::env::var("TCFM_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky"));
+    assert!(p.join("savan").is_dir(), "real data not found at {} (set TCFM_SHARED_DATA)", p.display());
+    p
+}
+
+fn tmp() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
+}
+
+fn pipeline(args: &[&str]) -> Output {
+    Command::new(exe()).arg("--no-progress").args(args).output().unwrap()
+}
+
+fn ok(out: &Output) -> String {
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "pipeline failed ({:?})\nstdout:\n{stdout}\nstderr:\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    stdout
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Runs a Python snippet (with duckdb/pyarrow) and returns its stdout.
+fn python(code: &str, args: &[&str]) -> String {
+    let out = Command::new("python3").arg("-c").arg(code).args(args).output().expect("python3 is needed by the tests");
+    assert!(out.status.success(), "python failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
+}
+
+/// (rows, distinct (icao24, time)) of a store, as DuckDB reads it.
+fn store_counts(store: &Path) -> (u64, u64) {
+    let out = python(
+        "import duckdb,sys; print(*duckdb.connect().execute(f\"select count(*), count(distinct (icao24, time)) from read_parquet('{sys.argv[1]}/**/*.parquet', hive_partitioning=true)\").fetchone())",
+        &[s(store)],
+    );
+    let v: Vec<u64> = out.split_whitespace().map(|x| x.parse().unwrap()).collect();
+    (v[0], v[1])
+}
+
+/// Rows in the OpenSky files themselves, counted independently with Python's tarfile/gzip/csv.
+fn rows_in_files(dir: &Path) -> u64 {
+    python(
+        "import sys,tarfile,gzip,csv,io,glob\nn=0\nfor f in glob.glob(sys.argv[1]+'/*.tar'):\n  t=tarfile.open(f)\n  for m in t.getmembers():\n    r=csv.reader(io.TextIOWrapper(gzip.open(t.extractfile(m)),'utf-8'))\n    next(r); n+=sum(1 for _ in r)\nprint(n)",
+        &[s(dir)],
+    )
+    .parse()
+    .unwrap()
+}
+
+fn line<'a>(stdout: &'a str, prefix: &str) -> &'a str {
+    stdout.lines().find(|l| l.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix:?} line in:\n{stdout}"))
+}
+
+fn count_in(line: &str, key: &str) -> u64 {
+    let i = line.find(&format!("{key} ")).unwrap_or_else(|| panic!("no {key:?} in {line:?}"));
+    line[i + key.len() + 1..].split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+}
+
+#[test]
+fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
+    let d = tmp();
+    let (store, work) = (d.path().join("store"), d.path().join("work"));
+    let savan = shared().join("savan");
+    let out = ok(&pipeline(&["ingest", "dump", s(&savan), "--store", s(&store)]));
+    let expected_rows = rows_in_files(&savan);
+    assert!(out.contains(&format!("{expected_rows} rows read, {expected_rows} stored")), "{out}");
+    let out = ok(&pipeline(&["run", "forecast", "--store", s(&store), "--workdir", s(&work), "--until", "window"]));
+    assert_eq!(count_in(line(&out, "segment:"), "flights"), 18, "{out}");
+    // Every stage prints one summary line with rows in/out and its time.
+    for st in ["clean:", "segment:", "resample:", "window:"] {
+        let l = line(&out, st);
+        assert!(l.contains("rows in") && l.contains(" out") && l.ends_with(" s"), "{l}");
+    }
+    let n_flights = python(
+        "import duckdb,sys; print(duckdb.connect().execute(f\"select count(distinct flight_id) from read_parquet('{sys.argv[1]}/segment/points.parquet')\").fetchone()[0])",
+        &[s(&work)],
+    );
+    assert_eq!(n_flights, "18");
+    let check = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/check_windows.py");
+    let out = Command::new("python3").arg(&check).arg(&work).arg(&store).output().unwrap();
+    assert!(out.status.success(), "window check failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+
+    // Re-running with nothing changed skips every stage; a new window config re-runs only window.
+    let again = ok(&pipeline(&["run", "forecast", "--store", s(&store), "--workdir", s(&work)]));
+    for st in ["clean:", "segment:", "resample:", "window:"] {
+        assert!(line(&again, st).ends_with("(up to date, skipped)"), "{again}");
+    }
+    let cfg = d.path().join("stride.toml");
+    fs::write(&cfg, "[window]\nstride = 5\n").unwrap();
+    let third = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--store", s(&store), "--workdir", s(&work)]));
+    assert!(line(&third, "resample:").ends_with("(up to date, skipped)"), "{third}");
+    let w1 = count_in(line(&again, "window:"), "train_windows");
+    let w5 = count_in(line(&third, "window:"), "train_windows");
+    assert!(!line(&third, "window:").ends_with("skipped)") && w5 * 4 < w1, "stride 5 must cut the windows ~5×: {w1} → {w5}");
+}
+
+#[test]
+fn ingest_is_idempotent_and_rows_stay_unique_across_overlapping_sources() {
+    let d = tmp();
+    let store = d.path().join("store");
+    let ga = shared().join("ga");
+    let files: Vec<PathBuf> = fs::read_dir(&ga).unwrap().map(|e| e.unwrap().path()).filter(|p| p.to_string_lossy().contains("2017-12-01")).collect();
+    assert!(files.len() >= 3);
+    let mut args = vec!["ingest", "dump"];
+    args.extend(files.iter().map(|p| s(p)));
+    args.extend(["--store", s(&store)]);
+    let first = ok(&pipeline(&args));
+    let (rows, keys) = store_counts(&store);
+    assert_eq!(rows, keys);
+    assert!(first.contains(&format!("{rows} stored")), "{first}");
+    let second = ok(&pipeline(&args));
+    assert!(second.contains(&format!("0 new, {} already stored", files.len())), "{second}");
+    assert_eq!(store_counts(&store), (rows, keys));
+
+    // The same rows in another format (plain CSV, extra column, other row order): new content, no new rows.
+    let csv = d.path().join("overlap.csv");
+    python(
+        "import sys,tarfile,gzip,io\nt=tarfile.open(sys.argv[1]); m=t.getmembers()[0]\nlines=gzip.open(t.extractfile(m)).read().decode().splitlines()\nout=[lines[0]+',serials']+[l+',' for l in reversed(lines[1:])]\nopen(sys.argv[2],'w').write('\\n'.join(out)+'\\n')",
+        &[s(&files[0]), s(&csv)],
+    );
+    let third = ok(&pipeline(&["ingest", "dump", s(&csv), "--store", s(&store)]));
+    assert!(third.contains("1 new") && third.contains(" 0 stored"), "{third}");
+    assert_eq!(store_counts(&store), (rows, keys));
+}
+
+#[test]
+fn bad_files_are_named_and_skipped_and_malformed_rows_kept_aside() {
+    let d = tmp();
+    let (input, store) = (d.path().join("in"), d.path().join("store"));
+    fs::create_dir_all(&input).unwrap();
+    let savan = shared().join("savan");
+    let mut real: Vec<PathBuf> = fs::read_dir(&savan).unwrap().map(|e| e.unwrap().path()).collect();
+    real.sort();
+    fs::copy(&real[0], input.join("states_2022-03-16-09.csv.tar")).unwrap();
+    let bytes = fs::read(&real[1]).unwrap();
+    fs::write(input.join("states_truncated.csv.tar"), &bytes[..bytes.len() / 3]).unwrap();
+    fs::write(input.join("states_badgzip.csv.gz"), b"\x1f\x8b\x08\x00this is not deflate data at all").unwrap();
+    // A tar whose member escapes its folder, and a CSV with broken rows among real ones.
+    python(
+        "import sys,tarfile,io\nsrc=tarfile.open(sys.argv[1]); m=src.getmembers()[0]; data=src.extractfile(m).read()\nt=tarfile.open(sys.argv[2],'w'); i=tarfile.TarInfo('../evil.csv.gz'); i.size=len(data); t.addfile(i, io.BytesIO(data)); t.close()",
+        &[s(&real[2]), s(&input.join("states_evil.csv.tar"))],
+    );
+    let header = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
+    let good = "1647421385,39b415,43.21407,6.774968,84.369,100.555,7.8029,SAVAN17 ,False,,,4720,3535.68,3733.8,1647421383.84,1647421385.0";
+    fs::write(
+        input.join("broken_rows.csv"),
+        format!("{header}\n{good}\n1647421386,39b415,forty-three,6.77652,84.369,100.211,7.8029,SAVAN17 ,False,,,4720,3535.68,,1647421385.372,1647421386.0\n1647421387,39b415,43.2\n"),
+    )
+    .unwrap();
+    let out = pipeline(&["ingest", "dump", s(&input), "--store", s(&store)]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(2), "partial success exits 2\n{stdout}\n{stderr}");
+    for name in ["states_truncated.csv.tar", "states_badgzip.csv.gz", "states_evil.csv.tar"] {
+        assert!(stderr.lines().any(|l| l.contains("skipped") && l.contains(name)), "{name} not reported:\n{stderr}");
+    }
+    assert!(stderr.contains("unsafe path"), "{stderr}");
+    assert!(stdout.contains("3 failed") && stdout.contains("2 rejected"), "{stdout}");
+    // The good tar and the good CSV row are stored (the CSV row repeats the tar's first row: stored once).
+    let expected = rows_in_files(&{
+        let one = d.path().join("one");
+        fs::create_dir_all(&one).unwrap();
+        fs::copy(&real[0], one.join("a.csv.tar")).unwrap();
+        one
+    });
+    assert_eq!(store_counts(&store), (expected, expected));
+    let rejects: Vec<PathBuf> = fs::read_dir(store.join("_rejects")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(rejects.len(), 1);
+    let text = fs::read_to_string(&rejects[0]).unwrap();
+    assert!(text.contains("broken_rows.csv") && text.contains("field lat: invalid number") && text.contains("forty-three"), "{text}");
+    assert!(text.contains(",3,") && text.contains(",4,") && text.contains("expected 16 fields, found 3"), "line numbers kept: {text}");
+}
+
+#[test]
+fn killed_ingest_leaves_every_row_once_after_a_rerun() {
+    let savan = shared().join("savan");
+    let expected = rows_in_files(&savan);
+    for delay_ms in [10u64, 40, 90, 160, 250] {
+        let d = tmp();
+        let store = d.path().join("store");
+        let mut child = Command::new(exe())
+            .args(["--no-progress", "ingest", "dump", s(&savan), "--store", s(&store)])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        let _ = child.kill(); // SIGKILL: no cleanup runs
+        let _ = child.wait();
+        ok(&pipeline(&["ingest", "dump", s(&savan), "--store", s(&store)]));
+        assert_eq!(store_counts(&store), (expected, expected), "after a kill at {delay_ms} ms");
+        let leftovers: Vec<String> = walk(&store).into_iter().filter(|n| n.contains(".tmp-")).collect();
+        assert!(leftovers.is_empty(), "temp files left: {leftovers:?}");
+    }
+}
+
+fn walk(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    for e in fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p.to_string_lossy().into_owned());
+        }
+    }
+    out
+}
+
+#[test]
+fn every_shared_set_runs_through_window_without_panic() {
+    for set in ["savan", "ga", "paris", "noisy", "n202ga", "api"] {
+        let d = tmp();
+        let out = Command::new(exe())
+            .args(["--no-progress", "run", "forecast", "--input"])
+            .arg(shared().join(set))
+            .arg("--workdir")
+            .arg(d.path())
+            .output()
+            .unwrap();
+        let stdout = ok(&out);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!stderr.contains("panicked"), "{set}: {stderr}");
+        let ingest = line(&stdout, "ingest:");
+        assert!(ingest.contains("0 failed"), "{set}: {ingest}");
+        let clean = line(&stdout, "clean:");
+        // Every row that went in is either out or counted under a rule.
+        let rows_in = clean.split(' ').nth(1).unwrap().parse::<u64>().unwrap();
+        let rows_out = clean.split(" out").next().unwrap().rsplit(' ').next().unwrap().parse::<u64>().unwrap();
+        let dropped: u64 = ["stale_contact", "no_position", "repeated_position", "onground", "no_altitude", "impossible_value", "position_jump"]
+            .iter()
+            .filter(|k| clean.contains(&format!("{k} ")))
+            .map(|k| count_in(clean, k))
+            .sum();
+        assert_eq!(rows_in, rows_out + dropped, "{set}: {clean}");
+        assert!(d.path().join("window/metadata.json").is_file(), "{set}");
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// REST API: a real HTTP server on loopback replays the recorded snapshots and injects faults.
+
+struct Replay {
+    snapshots: Vec<Vec<u8>>,
+    next: usize,
+    request: usize,
+    token_gen: u32,
+    tokens_issued: u32,
+    faults: Vec<&'static str>,
+    seen_secret_in_query: bool,
+}
+
+fn snapshots() -> Vec<Vec<u8>> {
+    let mut files: Vec<PathBuf> = fs::read_dir(shared().join("api")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    files.iter().map(|f| fs::read(f).unwrap()).collect()
+}
+
+/// Serves `/token` and `/api/states/all`. `faults[i]` decides the i-th states request:
+/// "ok", "500", "429", "slow", "truncated", "401" (the token is revoked first).
+fn serve(faults: Vec<&'static str>, auth: bool) -> (String, Arc<Mutex<Replay>>) {
+    let server = Arc::new(tiny_http::Server::http("127.0.0.1:0").unwrap());
+    let url = format!("http://{}", server.server_addr().to_ip().unwrap());
+    let state = Arc::new(Mutex::new(Replay { snapshots: snapshots(), next: 0, request: 0, token_gen: 0, tokens_issued: 0, faults, seen_secret_in_query: false }));
+    let st = state.clone();
+    std::thread::spawn(move || {
+        for mut req in server.incoming_requests() {
+            let st = st.clone();
+            std::thread::spawn(move || {
+                let url = req.url().to_string();
+                if url.contains("secret") {
+                    st.lock().unwrap().seen_secret_in_query = true;
+                }
+                if url.starts_with("/token") {
+                    let mut body = String::new();
+                    req.as_reader().read_to_string(&mut body).unwrap();
+                    let mut g = st.lock().unwrap();
+                    if !(body.contains("client_id=tester") && body.contains("client_secret=s3cr3t-value") && body.contains("grant_type=client_credentials")) {
+                        drop(g);
+                        let _ = req.respond(tiny_http::Response::from_string("{}").with_status_code(401));
+                        return;
+                    }
+                    g.token_gen += 1;
+                    g.tokens_issued += 1;
+                    let tok = format!("{{\"access_token\":\"tok{}\",\"expires_in\":1800,\"token_type\":\"Bearer\"}}", g.token_gen);
+                    drop(g);
+                    let _ = req.respond(tiny_http::Response::from_string(tok));
+                    return;
+                }
+                let authz = req.headers().iter().find(|h| h.field.equiv("Authorization")).map(|h| h.value.to_string());
+                let mut g = st.lock().unwrap();
+                let fault = g.faults.get(g.request).copied().unwrap_or("ok");
+                g.request += 1;
+                if auth && authz.as_deref() != Some(&format!("Bearer tok{}", g.token_gen)) {
+                    drop(g);
+                    let _ = req.respond(tiny_http::Response::from_string("Unauthorized").with_status_code(401));
+                    return;
+                }
+                let remaining = tiny_http::Header::from_bytes("X-Rate-Limit-Remaining", (4000 - g.request).to_string()).unwrap();
+                let idx = g.next.min(g.snapshots.len() - 1);
+                let body = g.snapshots[idx].clone();
+                match fault {
+                    "500" => {
+                        drop(g);
+                        let _ = req.respond(tiny_http::Response::from_string("oops").with_status_code(500));
+                    }
+                    "429" => {
+                        drop(g);
+                        let h = tiny_http::Header::from_bytes("X-Rate-Limit-Retry-After-Seconds", "1").unwrap();
+                        let _ = req.respond(tiny_http::Response::from_string("slow down").with_status_code(429).with_header(h));
+                    }
+                    "401" => {
+                        g.token_gen += 1; // the client's token expires now
+                        drop(g);
+                        let _ = req.respond(tiny_http::Response::from_string("Unauthorized").with_status_code(401));
+                    }
+                    "slow" => {
+                        drop(g);
+                        std::thread::sleep(Duration::from_millis(1500));
+                        let _ = req.respond(tiny_http::Response::from_data(body));
+                    }
+                    "truncated" => {
+                        drop(g);
+                        let _ = req.respond(tiny_http::Response::from_data(body[..body.len() / 2].to_vec()).with_header(remaining));
+                    }
+                    _ => {
+                        g.next += 1;
+                        drop(g);
+                        let _ = req.respond(tiny_http::Response::from_data(body).with_header(remaining));
+                    }
+                }
+            });
+        }
+    });
+    (url, state)
+}
+
+fn api_rows_expected() -> u64 {
+    let mut keys = HashSet::new();
+    for snap in snapshots() {
+        let v: serde_json::Value = serde_json::from_slice(&snap).unwrap();
+        let t = v["time"].as_i64().unwrap();
+        for st in v["states"].as_array().unwrap() {
+            keys.insert((st[0].as_str().unwrap().to_string(), t));
+        }
+    }
+    keys.len() as u64
+}
+
+#[test]
+fn api_poll_survives_faults_and_stores_every_snapshot_once() {
+    let faults = vec!["ok", "500", "ok", "429", "ok", "slow", "ok", "truncated", "ok", "401", "ok", "500", "500", "ok"];
+    let (url, state) = serve(faults, true);
+    let d = tmp();
+    let store = d.path().join("store");
+    let t0 = Instant::now();
+    let out = Command::new(exe())
+        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--bbox", "48.0,1.5,49.5,3.5", "--every", "0", "--count", "30"])
+        .args(["--api-url", &format!("{url}/api"), "--token-url", &format!("{url}/token"), "--timeout", "0.5", "--backoff-ms", "50", "--flush-every", "7"])
+        .env("OPENSKY_CLIENT_ID", "tester")
+        .env("OPENSKY_CLIENT_SECRET", "s3cr3t-value")
+        .output()
+        .unwrap();
+    let stdout = ok(&out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(t0.elapsed() < Duration::from_secs(60));
+    assert!(stdout.contains("30 snapshots"), "{stdout}");
+    assert!(stdout.contains("429: 1") && stdout.contains("5xx: 3") && stdout.contains("timeouts: 1") && stdout.contains("bad bodies: 1"), "{stdout}");
+    let manifests = fs::read_dir(store.join("_manifest")).unwrap().count();
+    assert_eq!(manifests, 30, "one manifest entry per snapshot");
+    let expected = api_rows_expected();
+    assert_eq!(store_counts(&store), (expected, expected));
+    assert!(state.lock().unwrap().tokens_issued >= 2, "the 401 must make the client fetch a new token");
+    // The secret never leaves the process except in the token request body.
+    assert!(!state.lock().unwrap().seen_secret_in_query);
+    assert!(!stdout.contains("s3cr3t") && !stderr.contains("s3cr3t"));
+    for f in walk(&store) {
+        let bytes = fs::read(&f).unwrap();
+        assert!(!bytes.windows(12).any(|w| w == b"s3cr3t-value"), "secret written to {f}");
+    }
+    assert!(!store.join("_spool").exists() || fs::read_dir(store.join("_spool")).unwrap().filter(|e| e.as_ref().unwrap().path().is_file()).count() == 0);
+
+    // A second run repeats the last snapshot (the server has no newer one): nothing is added.
+    let again = ok(&Command::new(exe())
+        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--every", "0", "--count", "2", "--api-url", &format!("{url}/api"), "--token-url", &format!("{url}/token")])
+        .env("OPENSKY_CLIENT_ID", "tester")
+        .env("OPENSKY_CLIENT_SECRET", "s3cr3t-value")
+        .output()
+        .unwrap());
+    assert!(again.contains("0 snapshots (2 repeats skipped)"), "{again}");
+    assert_eq!(store_counts(&store), (expected, expected));
+}
+
+#[test]
+fn api_poll_never_spends_more_than_its_credit_budget() {
+    let (url, state) = serve(vec![], false);
+    let d = tmp();
+    let store = d.path().join("store");
+    // A 4°×4° box costs 1 credit per call; a budget of 5 allows five calls out of ten asked for.
+    let stdout = ok(&Command::new(exe())
+        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--bbox", "47,0,51,4", "--every", "0", "--count", "10", "--credits", "5"])
+        .args(["--api-url", &format!("{url}/api")])
+        .env_remove("OPENSKY_CLIENT_ID")
+        .output()
+        .unwrap());
+    assert!(stdout.contains("5 credits spent") && stdout.contains("credit budget of 5 reached"), "{stdout}");
+    assert_eq!(state.lock().unwrap().request, 5, "no request beyond the budget reached the server");
+    assert_eq!(fs::read_dir(store.join("_manifest")).unwrap().count(), 5);
+}
+
+#[test]
+fn a_second_writer_is_refused_while_the_store_is_locked() {
+    let (url, _state) = serve(vec!["slow", "slow", "slow"], false);
+    let d = tmp();
+    let store = d.path().join("store");
+    let mut poller = Command::new(exe())
+        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--every", "0", "--count", "1", "--timeout", "5", "--api-url", &format!("{url}/api")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    let out = pipeline(&["ingest", "dump", s(&shared().join("savan")), "--store", s(&store)]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr.contains("being written by another job"), "{stderr}");
+    assert!(poller.wait().unwrap().success());
+    // Once the first job is gone the lock is free again.
+    ok(&pipeline(&["ingest", "dump", s(&shared().join("savan")), "--store", s(&store)]));
+    let _ = std::io::stdout().flush();
+}

@@ -1,0 +1,95 @@
+"""Checks the window parquet of a workdir against the raw store, with pyarrow and DuckDB.
+
+Usage: check_windows.py WORKDIR STORE. Exits non-zero, saying why, on the first failure.
+Prints one JSON line of what it checked.
+"""
+import bisect
+import json
+import sys
+
+import duckdb
+import pyarrow.parquet as pq
+
+work, store = sys.argv[1], sys.argv[2]
+meta = json.load(open(f"{work}/window/metadata.json"))
+step = meta["step_s"]
+norm = meta["normalisation"]
+con = duckdb.connect()
+
+# The raw store is Hive-partitioned parquet that DuckDB reads as is.
+raw = con.execute(
+    f"select icao24, time, lat, lon, baroaltitude, date, hour from read_parquet('{store}/**/*.parquet', hive_partitioning=true)"
+).fetchall()
+assert raw, "empty store"
+keys = {(r[0], r[1]) for r in raw}
+assert len(keys) == len(raw), f"store rows not unique on (icao24, time): {len(raw)} rows, {len(keys)} keys"
+for r in raw[:1000]:
+    import datetime as dt
+    d = dt.datetime.fromtimestamp(r[1], dt.timezone.utc)
+    assert str(r[5]) == d.strftime("%Y-%m-%d") and int(r[6]) == d.hour, f"row {r[:2]} in partition date={r[5]}/hour={r[6]}"
+by_icao = {}
+for icao, t, lat, lon, alt, _, _ in raw:
+    by_icao.setdefault(icao, []).append((t, lat, lon, alt))
+times = {}
+for k, v in by_icao.items():
+    v.sort()
+    times[k] = [r[0] for r in v]
+
+# Cleaned points that survived into flights, to know which raw rows the grid was built from.
+seg = con.execute(f"select flight_id, time, lat, lon, alt_m from read_parquet('{work}/segment/points.parquet')").fetchall()
+kept = {(fid, t): (lat, lon, alt) for fid, t, lat, lon, alt in seg}
+
+flights_by_split = {}
+checked_points = exact_points = 0
+for split in ("train", "val", "test"):
+    t = pq.read_table(f"{work}/window/{split}.parquet")
+    assert t.num_rows == meta["counts"][split]["windows"], f"{split}: {t.num_rows} rows vs metadata {meta['counts'][split]}"
+    cols = t.to_pydict()
+    flights_by_split[split] = set(cols["flight_id"])
+    assert flights_by_split[split] <= set(meta["flights"][split]), f"{split}: window of a flight not in its split"
+    for i in range(0, t.num_rows, max(1, t.num_rows // 60)):
+        fid = cols["flight_id"][i]
+        icao = fid.split("_")[0]
+        start = cols["start_time"][i]
+        assert cols["forecast_time"][i] == start + (meta["history"] - 1) * step
+        for part, n, t0 in (("history", meta["history"], start), ("future", meta["future"], start + meta["history"] * step)):
+            lon, lat, alt = cols[f"{part}_lon"][i], cols[f"{part}_lat"][i], cols[f"{part}_alt_m"][i]
+            assert len(lon) == len(lat) == len(alt) == n, f"{part} length"
+            for f, vals in (("lon", lon), ("lat", lat), ("alt_m", alt)):
+                r = norm[f]
+                for x, xn in zip(vals, cols[f"{part}_{f}_n"][i]):
+                    want = 2 * (x - r["min"]) / (r["max"] - r["min"]) - 1
+                    assert abs(want - xn) < 1e-5, f"normalised {f}: {xn} vs {want}"
+            rows, ts = by_icao[icao], times[icao]
+            for j in range(n):
+                tj = t0 + j * step
+                # The raw rows around tj.
+                k = bisect.bisect_right(ts, tj)
+                assert 0 < k, f"{fid}: grid time {tj} before the raw rows"
+                lo = rows[k - 1]
+                hi = lo if lo[0] == tj else (rows[k] if k < len(rows) else None)
+                assert hi, f"{fid}: grid time {tj} after the raw rows"
+                checked_points += 1
+                if (fid, lo[0]) in kept and (fid, hi[0]) in kept and kept[(fid, lo[0])][:2] == (lo[1], lo[2]) and kept[(fid, hi[0])][:2] == (hi[1], hi[2]):
+                    w = 0.0 if hi[0] == lo[0] else (tj - lo[0]) / (hi[0] - lo[0])
+                    want_lat = lo[1] + (hi[1] - lo[1]) * w
+                    want_lon = lo[2] + (hi[2] - lo[2]) * w
+                    assert abs(lat[j] - want_lat) < 1e-9, f"{fid} t={tj}: lat {lat[j]} vs raw interpolation {want_lat}"
+                    assert abs(lon[j] - want_lon) < 1e-9, f"{fid} t={tj}: lon {lon[j]} vs raw interpolation {want_lon}"
+                    exact_points += 1
+                else:
+                    # A raw neighbour was cleaned away: the point still lies between nearby raw positions.
+                    g = meta["config"]["window"]["max_position_gap_s"]
+                    near = rows[bisect.bisect_left(ts, tj - g) : bisect.bisect_right(ts, tj + g)]
+                    assert min(r[1] for r in near) - 1e-9 <= lat[j] <= max(r[1] for r in near) + 1e-9, f"{fid} t={tj}: lat off the raw track"
+
+a, b, c = flights_by_split["train"], flights_by_split["val"], flights_by_split["test"]
+assert not (a & b or a & c or b & c), "a flight is in two splits"
+# Normalisation ranges come from train flights only.
+train_ids = ",".join(f"'{f}'" for f in meta["flights"]["train"])
+lo_lon, hi_lon = con.execute(
+    f"select min(lon), max(lon) from read_parquet('{work}/resample/points.parquet') where flight_id in ({train_ids})"
+).fetchone()
+assert abs(lo_lon - norm["lon"]["min"]) < 1e-12 and abs(hi_lon - norm["lon"]["max"]) < 1e-12, "lon range is not the train range"
+assert exact_points >= 0.5 * checked_points, f"only {exact_points}/{checked_points} points had both raw neighbours kept"
+print(json.dumps({"checked_points": checked_points, "exact_points": exact_points, "flights": {k: len(v) for k, v in flights_by_split.items()}}))
