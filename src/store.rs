@@ -145,7 +145,11 @@ fn writer_props(codec: Codec) -> WriterProperties {
         Codec::Archive => Compression::ZSTD(ZstdLevel::try_new(1).expect("valid zstd level")),
         Codec::Fast => Compression::SNAPPY,
     };
-    let mut b = WriterProperties::builder().set_compression(compression).set_dictionary_enabled(false);
+    // Row groups of 128k rows bound the writer's buffer (memory stays flat as inputs grow).
+    let mut b = WriterProperties::builder()
+        .set_compression(compression)
+        .set_dictionary_enabled(false)
+        .set_max_row_group_row_count(Some(131_072));
     for c in ["icao24", "callsign", "squawk", "flight_id"] {
         b = b.set_column_dictionary_enabled(c.into(), true);
     }
@@ -302,7 +306,13 @@ impl Store {
             rows.extend(src.rows);
             rejects.extend(src.rejects.into_iter().map(|r| (src.source.clone(), r)));
         }
-        rows.sort_unstable_by_key(|r| (r.time.div_euclid(3600), r.icao24, r.time));
+        // Dumps arrive sorted by time: then a stable sort on (hour, icao24) alone gives (hour, icao24, time).
+        let group = |r: &StateRow| ((r.time.div_euclid(3600) as u64) << 24) | r.icao24 as u64;
+        if rows.is_sorted_by_key(|r| r.time) {
+            rows.sort_by_key(group);
+        } else {
+            rows.sort_unstable_by_key(|r| (group(r), r.time));
+        }
         let before = rows.len();
         rows.dedup_by_key(|r| (r.icao24, r.time));
         let mut duplicates = (before - rows.len()) as u64;
@@ -410,7 +420,10 @@ impl Store {
         for f in part_files(&p.dir)? {
             read_parquet_rows(&f, &mut rows)?;
         }
-        rows.sort_unstable_by_key(|r| (r.icao24, r.time));
+        // Each part is written sorted; only several parts in one hour need a merge.
+        if !rows.is_sorted_by_key(|r| (r.icao24, r.time)) {
+            rows.sort_unstable_by_key(|r| (r.icao24, r.time));
+        }
         rows.dedup_by_key(|r| (r.icao24, r.time));
         Ok(rows)
     }

@@ -83,7 +83,17 @@ impl StateRow {
 }
 
 pub fn icao_hex(icao: u32) -> String {
-    format!("{icao:06x}")
+    String::from_utf8_lossy(&icao_hex_bytes(icao)).into_owned()
+}
+
+/// Six lower-case hex digits without going through `format!` (hot in every writer).
+pub fn icao_hex_bytes(icao: u32) -> [u8; 6] {
+    const HEX: &[u8; 16] = b"0123456789abcdef";
+    let mut out = [0u8; 6];
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = HEX[((icao >> (20 - 4 * i)) & 0xf) as usize];
+    }
+    out
 }
 
 pub fn parse_icao(s: &str) -> Option<u32> {
@@ -154,7 +164,7 @@ pub fn rows_to_batch(rows: &[StateRow]) -> RecordBatch {
     let mut icao = StringBuilder::with_capacity(rows.len(), rows.len() * 6);
     for r in rows {
         time.append_value(r.time);
-        icao.append_value(icao_hex(r.icao24));
+        icao.append_value(std::str::from_utf8(&icao_hex_bytes(r.icao24)).unwrap_or_default());
     }
     let cols: Vec<ArrayRef> = vec![
         Arc::new(time.finish()),
@@ -186,38 +196,44 @@ pub fn batch_to_rows(batch: &RecordBatch, out: &mut Vec<StateRow>) -> anyhow::Re
             .downcast_ref::<T>()
             .ok_or_else(|| anyhow::anyhow!("store column {name:?} has an unexpected type"))
     }
-    let time = col::<Int64Array>(batch, "time")?;
+    let time = col::<Int64Array>(batch, "time")?.values();
     let icao = col::<StringArray>(batch, "icao24")?;
-    let fl = |n| col::<Float64Array>(batch, n);
-    let (lat, lon, vel, hdg, vr) = (fl("lat")?, fl("lon")?, fl("velocity")?, fl("heading")?, fl("vertrate")?);
-    let (baro, geo, lpu, lc) = (fl("baroaltitude")?, fl("geoaltitude")?, fl("lastposupdate")?, fl("lastcontact")?);
+    // Plain slices plus null checks: `PrimitiveArray::value` did not inline and showed at 7 % in profiles.
+    fn floats<'a>(b: &'a RecordBatch, n: &str) -> anyhow::Result<Vec<f64>> {
+        let a = col::<Float64Array>(b, n)?;
+        Ok(match a.nulls() {
+            None => a.values().to_vec(),
+            Some(nulls) => a.values().iter().enumerate().map(|(i, v)| if nulls.is_null(i) { f64::NAN } else { *v }).collect(),
+        })
+    }
+    let (lat, lon, vel, hdg, vr) = (floats(batch, "lat")?, floats(batch, "lon")?, floats(batch, "velocity")?, floats(batch, "heading")?, floats(batch, "vertrate")?);
+    let (baro, geo, lpu, lc) = (floats(batch, "baroaltitude")?, floats(batch, "geoaltitude")?, floats(batch, "lastposupdate")?, floats(batch, "lastcontact")?);
     let cs = col::<StringArray>(batch, "callsign")?;
     let sq = col::<StringArray>(batch, "squawk")?;
     let bo = |n| col::<BooleanArray>(batch, n);
     let (og, al, spi) = (bo("onground")?, bo("alert")?, bo("spi")?);
-    let f = |a: &Float64Array, i: usize| if a.is_null(i) { f64::NAN } else { a.value(i) };
     let b = |a: &BooleanArray, i: usize| if a.is_null(i) { None } else { Some(a.value(i)) };
     let s = |a: &StringArray, i: usize| if a.is_null(i) { None } else { ShortStr::new(a.value(i)) };
     out.reserve(batch.num_rows());
     for i in 0..batch.num_rows() {
         let icao24 = parse_icao(icao.value(i)).ok_or_else(|| anyhow::anyhow!("bad icao24 {:?} in store", icao.value(i)))?;
         out.push(StateRow {
-            time: time.value(i),
+            time: time[i],
             icao24,
-            lat: f(lat, i),
-            lon: f(lon, i),
-            velocity: f(vel, i),
-            heading: f(hdg, i),
-            vertrate: f(vr, i),
+            lat: lat[i],
+            lon: lon[i],
+            velocity: vel[i],
+            heading: hdg[i],
+            vertrate: vr[i],
             callsign: s(cs, i),
             onground: b(og, i),
             alert: b(al, i),
             spi: b(spi, i),
             squawk: s(sq, i),
-            baroaltitude: f(baro, i),
-            geoaltitude: f(geo, i),
-            lastposupdate: f(lpu, i),
-            lastcontact: f(lc, i),
+            baroaltitude: baro[i],
+            geoaltitude: geo[i],
+            lastposupdate: lpu[i],
+            lastcontact: lc[i],
         });
     }
     Ok(())

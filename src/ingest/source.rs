@@ -191,13 +191,27 @@ impl Columns {
     }
 }
 
-fn field<'a>(rec: &'a csv::ByteRecord, idx: Option<usize>, name: &str) -> Result<&'a str, String> {
-    match idx {
-        None => Ok(""),
-        Some(i) => std::str::from_utf8(rec.get(i).unwrap_or(b""))
-            .map(str::trim)
-            .map_err(|_| format!("field {name}: not UTF-8")),
+/// A record whose bytes were checked as UTF-8 once, so fields are sliced, not re-validated.
+struct Fields<'a> {
+    text: &'a str,
+    rec: &'a csv::ByteRecord,
+}
+
+impl<'a> Fields<'a> {
+    fn new(rec: &'a csv::ByteRecord) -> Result<Self, String> {
+        let text = std::str::from_utf8(rec.as_slice()).map_err(|e| format!("not UTF-8 at byte {}", e.valid_up_to()))?;
+        Ok(Self { text, rec })
     }
+    fn get(&self, idx: Option<usize>) -> &'a str {
+        match idx.and_then(|i| self.rec.range(i)) {
+            Some(r) => self.text[r].trim(),
+            None => "",
+        }
+    }
+}
+
+fn field<'a>(rec: &Fields<'a>, idx: Option<usize>, _name: &str) -> Result<&'a str, String> {
+    Ok(rec.get(idx))
 }
 
 fn parse_f64(s: &str, name: &str) -> Result<f64, String> {
@@ -238,6 +252,7 @@ pub fn parse_time(s: &str) -> Result<i64, String> {
 }
 
 fn parse_csv_row(rec: &csv::ByteRecord, c: &Columns) -> Result<StateRow, String> {
+    let rec = &Fields::new(rec)?;
     let time_s = field(rec, Some(c.time), "time")?;
     if time_s.is_empty() {
         return Err("field time: empty".into());

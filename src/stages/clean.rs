@@ -297,24 +297,40 @@ pub fn median_filter(y: &[f64], k: usize) -> Vec<f64> {
     out
 }
 
-/// Runs the clean stage over a whole store.
+/// Runs the clean stage over a whole store. A reader thread decodes the next hour while this
+/// one cleans the current (two cores: decoding parquet is about half the work).
 pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Path, show_progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let parts = store.partitions()?;
     let pb = show_progress.then(|| crate::util::progress(parts.len() as u64, "clean"));
     let mut writer = StreamingParquet::create(out_path, points_schema(false))?;
     let mut cleaner = Cleaner::new(cfg, seg);
-    for p in &parts {
-        for r in store.read_partition(p)? {
-            cleaner.push(&r);
+    std::thread::scope(|scope| -> Result<()> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(i64, Vec<StateRow>)>>(1);
+        let parts = &parts;
+        scope.spawn(move || {
+            for p in parts {
+                let r = store.read_partition(p).map(|rows| (p.hour, rows));
+                let failed = r.is_err();
+                if tx.send(r).is_err() || failed {
+                    return;
+                }
+            }
+        });
+        for msg in rx {
+            let (hour, rows) = msg?;
+            for r in &rows {
+                cleaner.push(r);
+            }
+            cleaner.close_idle((hour + 1) * 3600);
+            let pts = cleaner.take_output();
+            writer.write(&points_to_batch(&pts, None))?;
+            if let Some(pb) = &pb {
+                pb.inc(1);
+            }
         }
-        cleaner.close_idle((p.hour + 1) * 3600);
-        let pts = cleaner.take_output();
-        writer.write(&points_to_batch(&pts, None))?;
-        if let Some(pb) = &pb {
-            pb.inc(1);
-        }
-    }
+        Ok(())
+    })?;
     cleaner.finish_all();
     let pts = cleaner.take_output();
     writer.write(&points_to_batch(&pts, None))?;
@@ -326,7 +342,6 @@ pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Pat
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -9,7 +9,7 @@ use arrow_array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array, Recor
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-use crate::ingest::record::{icao_hex, parse_icao, ShortStr};
+use crate::ingest::record::{icao_hex_bytes, parse_icao, ShortStr};
 
 /// One cleaned position. Altitude is in metres (barometric unless configured otherwise).
 #[derive(Clone, Debug)]
@@ -75,7 +75,7 @@ pub fn points_to_batch(points: &[Point], flight_ids: Option<&[&str]>) -> RecordB
     let mut time = Int64Builder::with_capacity(points.len());
     let mut og = BooleanBuilder::with_capacity(points.len());
     for p in points {
-        icao.append_value(icao_hex(p.icao24));
+        icao.append_value(std::str::from_utf8(&icao_hex_bytes(p.icao24)).unwrap_or_default());
         cs.append_option(p.callsign.as_ref().map(|c| c.as_str()));
         time.append_value(p.time);
         og.append_option(p.onground);
