@@ -297,14 +297,19 @@ pub fn median_filter(y: &[f64], k: usize) -> Vec<f64> {
     out
 }
 
-/// Runs the clean stage over a whole store. A reader thread decodes the next hour while this
-/// one cleans the current (two cores: decoding parquet is about half the work).
+/// Runs the clean stage over a whole store. Aircraft are independent, so they are sharded by
+/// icao24 over the cores (a shard keeps its aircraft for the whole run, so results do not
+/// depend on the shard count); a reader thread decodes the next hour meanwhile. Output order
+/// is shard by shard within each hour: deterministic for a given shard count.
 pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Path, show_progress: bool) -> Result<StageSummary> {
+    use arrow_array::RecordBatch;
+    use rayon::prelude::*;
     let t0 = std::time::Instant::now();
     let parts = store.partitions()?;
     let pb = show_progress.then(|| crate::util::progress(parts.len() as u64, "clean"));
     let mut writer = StreamingParquet::create(out_path, points_schema(false))?;
-    let mut cleaner = Cleaner::new(cfg, seg);
+    let shards = rayon::current_num_threads().clamp(1, 8);
+    let mut cleaners: Vec<Cleaner> = (0..shards).map(|_| Cleaner::new(cfg, seg)).collect();
     std::thread::scope(|scope| -> Result<()> {
         let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(i64, Vec<StateRow>)>>(1);
         let parts = &parts;
@@ -319,29 +324,40 @@ pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Pat
         });
         for msg in rx {
             let (hour, rows) = msg?;
-            for r in &rows {
-                cleaner.push(r);
+            let batches: Vec<RecordBatch> = cleaners
+                .par_iter_mut()
+                .enumerate()
+                .map(|(k, c)| {
+                    for r in rows.iter().filter(|r| r.icao24 as usize % shards == k) {
+                        c.push(r);
+                    }
+                    c.close_idle((hour + 1) * 3600);
+                    points_to_batch(&c.take_output(), None)
+                })
+                .collect();
+            for b in &batches {
+                writer.write(b)?;
             }
-            cleaner.close_idle((hour + 1) * 3600);
-            let pts = cleaner.take_output();
-            writer.write(&points_to_batch(&pts, None))?;
             if let Some(pb) = &pb {
                 pb.inc(1);
             }
         }
         Ok(())
     })?;
-    cleaner.finish_all();
-    let pts = cleaner.take_output();
-    writer.write(&points_to_batch(&pts, None))?;
+    let mut summary = StageSummary::new("clean");
+    for mut c in cleaners {
+        c.finish_all();
+        writer.write(&points_to_batch(&c.take_output(), None))?;
+        summary.merge(&c.summary);
+    }
     writer.finish()?;
     if let Some(pb) = pb {
         pb.finish_and_clear();
     }
-    let mut s = cleaner.summary;
-    s.seconds = t0.elapsed().as_secs_f64();
-    Ok(s)
+    summary.seconds = t0.elapsed().as_secs_f64();
+    Ok(summary)
 }
+
 #[cfg(test)]
 mod tests {
     use super::*;

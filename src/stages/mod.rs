@@ -30,6 +30,15 @@ impl StageSummary {
         *self.counts.entry(key.to_string()).or_default() += n;
     }
 
+    /// Adds another part's counts (a shard of the same stage).
+    pub fn merge(&mut self, o: &StageSummary) {
+        self.rows_in += o.rows_in;
+        self.rows_out += o.rows_out;
+        for (k, v) in &o.counts {
+            self.add(k, *v);
+        }
+    }
+
     pub fn line(&self) -> String {
         let mut s = format!("{}: {} rows in, {} out", self.stage, self.rows_in, self.rows_out);
         let parts: Vec<String> = self.counts.iter().map(|(k, v)| format!("{k} {v}")).collect();
