@@ -14,6 +14,7 @@ pub struct ForecastConfig {
     pub segment: SegmentConfig,
     pub resample: ResampleConfig,
     pub window: WindowConfig,
+    pub evaluate: EvaluateConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -24,6 +25,8 @@ pub struct RunConfig {
     /// An existing raw store to read instead of `input`.
     pub store: Option<PathBuf>,
     pub workdir: PathBuf,
+    /// Each report is also copied to `<reports_dir>/<run-id>/`.
+    pub reports_dir: PathBuf,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -78,6 +81,22 @@ pub struct WindowConfig {
     pub max_position_gap_s: i64,
 }
 
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvaluateConfig {
+    /// Evaluation seeds 0..seeds; results are reported as mean ± std over them.
+    pub seeds: u64,
+    /// Samples drawn per window by the generative models.
+    pub k: usize,
+    pub kalman: crate::models::baselines::KalmanConfig,
+}
+
+impl Default for EvaluateConfig {
+    fn default() -> Self {
+        Self { seeds: 3, k: 10, kalman: Default::default() }
+    }
+}
+
 impl Default for ForecastConfig {
     fn default() -> Self {
         Self {
@@ -86,13 +105,19 @@ impl Default for ForecastConfig {
             segment: SegmentConfig::default(),
             resample: ResampleConfig::default(),
             window: WindowConfig::default(),
+            evaluate: EvaluateConfig::default(),
         }
     }
 }
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { input: vec![PathBuf::from("data/opensky")], store: None, workdir: PathBuf::from("work/forecast") }
+        Self {
+            input: vec![PathBuf::from("data/opensky")],
+            store: None,
+            workdir: PathBuf::from("work/forecast"),
+            reports_dir: PathBuf::from("reports/forecast"),
+        }
     }
 }
 
@@ -151,6 +176,7 @@ impl ForecastConfig {
             "window.split must be three non-negative fractions summing to 1, got {:?}",
             self.window.split
         );
+        anyhow::ensure!(self.evaluate.seeds >= 1 && self.evaluate.k >= 1, "evaluate.seeds and evaluate.k must be >= 1");
         anyhow::ensure!(self.segment.max_gap_s > 0, "segment.max_gap_s must be > 0");
         anyhow::ensure!(
             matches!(self.clean.altitude_source.as_str(), "baro" | "geo"),

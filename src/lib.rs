@@ -6,6 +6,8 @@ pub mod cli;
 pub mod config;
 pub mod domains;
 pub mod ingest;
+pub mod metrics;
+pub mod models;
 pub mod pipeline;
 pub mod stages;
 pub mod store;

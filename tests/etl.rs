@@ -102,17 +102,48 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     assert!(out.status.success(), "window check failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 
     // Re-running with nothing changed skips every stage; a new window config re-runs only window.
-    let again = ok(&pipeline(&["run", "forecast", "--store", s(&store), "--workdir", s(&work)]));
-    for st in ["clean:", "segment:", "resample:", "window:"] {
+    let rcfg = d.path().join("reports.toml");
+    fs::write(&rcfg, format!("[run]\nreports_dir = {:?}\n", s(&d.path().join("reports")))).unwrap();
+    ok(&pipeline(&["run", "forecast", "--config", s(&rcfg), "--store", s(&store), "--workdir", s(&work)]));
+    let again = ok(&pipeline(&["run", "forecast", "--config", s(&rcfg), "--store", s(&store), "--workdir", s(&work)]));
+    for st in ["clean:", "segment:", "resample:", "window:", "evaluate:", "report:"] {
         assert!(line(&again, st).ends_with("(up to date, skipped)"), "{again}");
     }
     let cfg = d.path().join("stride.toml");
-    fs::write(&cfg, "[window]\nstride = 5\n").unwrap();
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n", s(&d.path().join("reports")))).unwrap();
     let third = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--store", s(&store), "--workdir", s(&work)]));
     assert!(line(&third, "resample:").ends_with("(up to date, skipped)"), "{third}");
     let w1 = count_in(line(&again, "window:"), "train_windows");
+    assert!(again.contains("evaluate:") && again.contains("report:"), "{again}");
     let w5 = count_in(line(&third, "window:"), "train_windows");
     assert!(!line(&third, "window:").ends_with("skipped)") && w5 * 4 < w1, "stride 5 must cut the windows ~5×: {w1} → {w5}");
+}
+
+#[test]
+fn report_holds_the_baselines_table_and_flat_metrics() {
+    let d = tmp();
+    let work = d.path().join("work");
+    let cfg = d.path().join("c.toml");
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n", s(&d.path().join("reports")))).unwrap();
+    let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
+    let report_line = out.lines().find(|l| l.starts_with("report: ") && l.ends_with("report.md")).expect("report path printed");
+    let copied = PathBuf::from(&report_line["report: ".len()..]);
+    assert!(copied.starts_with(d.path().join("reports")), "{copied:?}");
+    let md = fs::read_to_string(&copied).unwrap();
+    assert_eq!(md, fs::read_to_string(work.join("report/report.md")).unwrap());
+    for needle in ["| constant_velocity |", "| kalman_cv |", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
+        assert!(md.contains(needle), "{needle} missing from report:\n{md}");
+    }
+    // Flat metrics rows, read by pyarrow: 2 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
+    let got = python(
+        "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pylist()\nprint(len(t), sorted(t[0].keys()))\n\
+         m={(r['model'],r['seed'],r['aggregate'],r['metric'],r['feature'],r['horizon_min']):r['value'] for r in t}\n\
+         cv=[m[('constant_velocity',0,'mean_of_k','mae','lat',h)] for h in (0.0,15.0,30.0)]\nprint(cv[0] < cv[1] < cv[2], m[('kalman_cv',2,'best_of_k','fde_km','pos',30.0)] > 0)",
+        &[s(&work.join("evaluate/metrics.parquet"))],
+    );
+    let mut lines = got.lines();
+    assert_eq!(lines.next().unwrap(), "240 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
+    assert_eq!(lines.next().unwrap(), "True True", "constant-velocity error must grow with the horizon");
 }
 
 #[test]
@@ -233,7 +264,7 @@ fn every_shared_set_runs_through_window_without_panic() {
     for set in ["savan", "ga", "paris", "noisy", "n202ga", "api"] {
         let d = tmp();
         let out = Command::new(exe())
-            .args(["--no-progress", "run", "forecast", "--input"])
+            .args(["--no-progress", "run", "forecast", "--until", "window", "--input"])
             .arg(shared().join(set))
             .arg("--workdir")
             .arg(d.path())

@@ -1,7 +1,9 @@
 //! The ETL stages. Each reads the previous stage's parquet artefact and writes its own.
 
 pub mod clean;
+pub mod evaluate;
 pub mod points;
+pub mod report;
 pub mod resample;
 pub mod segment;
 pub mod window;

@@ -363,3 +363,39 @@ mod tests {
         assert!((r.denormalise(r.normalise(-75.5)) + 75.5).abs() < 1e-12);
     }
 }
+
+/// One window read back: raw positions [lon, lat, alt_m].
+#[derive(Debug, Clone)]
+pub struct Window {
+    pub flight_id: String,
+    pub start_time: i64,
+    pub history: Vec<[f64; 3]>,
+    pub future: Vec<[f64; 3]>,
+}
+
+/// Reads a split's windows (raw values) from its parquet file.
+pub fn read_windows(path: &Path) -> Result<Vec<Window>> {
+    use arrow_array::{Array, ListArray};
+    let mut out = Vec::new();
+    for b in read_batches(path)? {
+        let b = b?;
+        let ids = column::<StringArray>(&b, "flight_id")?;
+        let start = column::<Int64Array>(&b, "start_time")?;
+        let lists: Vec<&ListArray> =
+            ["history_lon", "history_lat", "history_alt_m", "future_lon", "future_lat", "future_alt_m"].iter().map(|n| column::<ListArray>(&b, n)).collect::<Result<_>>()?;
+        for i in 0..b.num_rows() {
+            let get = |k: usize| -> Vec<f64> {
+                let v = lists[k].value(i);
+                v.as_any().downcast_ref::<Float64Array>().map(|a| a.values().to_vec()).unwrap_or_default()
+            };
+            let zip3 = |a: Vec<f64>, b: Vec<f64>, c: Vec<f64>| a.into_iter().zip(b).zip(c).map(|((x, y), z)| [x, y, z]).collect::<Vec<_>>();
+            out.push(Window {
+                flight_id: ids.value(i).to_string(),
+                start_time: start.value(i),
+                history: zip3(get(0), get(1), get(2)),
+                future: zip3(get(3), get(4), get(5)),
+            });
+        }
+    }
+    Ok(out)
+}

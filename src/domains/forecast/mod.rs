@@ -13,7 +13,7 @@ use crate::store::Store;
 
 pub struct Forecast;
 
-pub const STAGES: &[&str] = &["ingest", "clean", "segment", "resample", "window"];
+pub const STAGES: &[&str] = &["ingest", "clean", "segment", "resample", "window", "evaluate", "report"];
 
 /// Config from `--config`, else `pipelines/forecast.toml` when present, else the defaults;
 /// then the command line's `--store`, `--input` and `--workdir` win.
@@ -121,8 +121,26 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
     let win_dir = runner.dir("window");
     let mut outs: Vec<PathBuf> = SPLITS.iter().map(|s| win_dir.join(format!("{s}.parquet"))).collect();
     outs.push(win_dir.join("metadata.json"));
-    runner.run("window", &[&resample.fingerprint, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample)], &outs, |d| {
+    let window = runner.run("window", &[&resample.fingerprint, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample)], &outs, |d| {
         stages::window::run(&rs_dir, cfg, &store_fp, d)
+    })?;
+    if until == 4 {
+        return Ok(());
+    }
+    let ev_dir = runner.dir("evaluate");
+    let evaluate = runner.run(
+        "evaluate",
+        &[&window.fingerprint, &ForecastConfig::section_json(&cfg.evaluate)],
+        &[ev_dir.join("metrics.parquet"), ev_dir.join("metrics.json")],
+        |d| stages::evaluate::run(&win_dir, &cfg.evaluate, cfg.resample.step_s, d),
+    )?;
+    if until == 5 {
+        return Ok(());
+    }
+    let rep_dir = runner.dir("report");
+    let fp = evaluate.fingerprint.clone();
+    runner.run("report", &[&evaluate.fingerprint, &cfg.run.reports_dir.to_string_lossy()], &[rep_dir.join("report.md")], |d| {
+        stages::report::run(&ev_dir, &win_dir, cfg, &store_fp, &fp, &cfg.run.reports_dir, d)
     })?;
     Ok(())
 }

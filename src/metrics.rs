@@ -1,0 +1,180 @@
+//! Forecast errors, un-normalised: lon and lat in degrees, altitude in feet (as the T-CFM paper
+//! reports), positions as geodesic (WGS84, Karney) distance in km.
+//!
+//! Horizons: "0, 15, 30 min" are future indices 0, 29 and 59 on the 30-s grid, i.e. 30 s,
+//! 15 min and 30 min after the last history point (the definition; index 0 is the
+//! first forecast step, not the present).
+
+use geo::{Distance, Geodesic, Point};
+use serde::{Deserialize, Serialize};
+
+use crate::models::Pos;
+
+pub const FT_PER_M: f64 = 1.0 / 0.3048;
+
+/// One flat metrics row, as written to `metrics.parquet` / `metrics.json`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct MetricRow {
+    pub model: String,
+    /// Sampling steps of a generative model; 0 for deterministic baselines.
+    pub sampling_steps: i64,
+    pub seed: u64,
+    /// "mean_of_k" or "best_of_k".
+    pub aggregate: String,
+    pub k: i64,
+    /// "mae", "rmse", "ade_km" or "fde_km".
+    pub metric: String,
+    /// "lon", "lat", "alt_ft" or "pos".
+    pub feature: String,
+    pub horizon_min: f64,
+    pub value: f64,
+}
+
+/// (future index, label in minutes) of the reported horizons for a grid step.
+pub fn horizons(step_s: i64, future: usize) -> Vec<(usize, f64)> {
+    [0.0, 15.0, 30.0]
+        .iter()
+        .filter_map(|&m| {
+            let idx = if m == 0.0 { 0 } else { ((m * 60.0) / step_s as f64).round() as usize - 1 };
+            (idx < future).then_some((idx, m))
+        })
+        .collect()
+}
+
+pub fn geodesic_km(a: &Pos, b: &Pos) -> f64 {
+    Geodesic.distance(Point::new(a[0], a[1]), Point::new(b[0], b[1])) / 1000.0
+}
+
+/// The element-wise mean of K samples.
+pub fn mean_sample(samples: &[Vec<Pos>]) -> Vec<Pos> {
+    let n = samples[0].len();
+    let k = samples.len() as f64;
+    (0..n)
+        .map(|j| {
+            let mut m = [0.0; 3];
+            for s in samples {
+                for f in 0..3 {
+                    m[f] += s[j][f] / k;
+                }
+            }
+            m
+        })
+        .collect()
+}
+
+/// The sample with the smallest summed geodesic error over the horizon.
+pub fn best_sample<'a>(samples: &'a [Vec<Pos>], truth: &[Pos]) -> &'a Vec<Pos> {
+    let err = |s: &Vec<Pos>| s.iter().zip(truth).map(|(p, t)| geodesic_km(p, t)).sum::<f64>();
+    samples.iter().min_by(|a, b| err(a).total_cmp(&err(b))).expect("at least one sample")
+}
+
+/// All metric rows of one model and seed. `preds[w]` holds the K samples of window `w`.
+pub fn evaluate(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Pos>>], truths: &[Vec<Pos>], step_s: i64) -> Vec<MetricRow> {
+    assert_eq!(preds.len(), truths.len());
+    let mut rows = Vec::new();
+    if truths.is_empty() {
+        return rows;
+    }
+    let future = truths[0].len();
+    let k = preds[0].len() as i64;
+    for aggregate in ["mean_of_k", "best_of_k"] {
+        let chosen: Vec<Vec<Pos>> = preds
+            .iter()
+            .zip(truths)
+            .map(|(p, t)| if aggregate == "mean_of_k" { mean_sample(p) } else { best_sample(p, t).clone() })
+            .collect();
+        let row = |metric: &str, feature: &str, horizon_min: f64, value: f64| MetricRow {
+            model: model.to_string(),
+            sampling_steps,
+            seed,
+            aggregate: aggregate.to_string(),
+            k,
+            metric: metric.to_string(),
+            feature: feature.to_string(),
+            horizon_min,
+            value,
+        };
+        for (idx, minutes) in horizons(step_s, future) {
+            for (f, name, scale) in [(0, "lon", 1.0), (1, "lat", 1.0), (2, "alt_ft", FT_PER_M)] {
+                let errs: Vec<f64> = chosen.iter().zip(truths).map(|(p, t)| (p[idx][f] - t[idx][f]) * scale).collect();
+                rows.push(row("mae", name, minutes, mae(&errs)));
+                rows.push(row("rmse", name, minutes, rmse(&errs)));
+            }
+        }
+        let n = chosen.len() as f64;
+        let ade = chosen.iter().zip(truths).map(|(p, t)| p.iter().zip(t).map(|(a, b)| geodesic_km(a, b)).sum::<f64>() / future as f64).sum::<f64>() / n;
+        let fde = chosen.iter().zip(truths).map(|(p, t)| geodesic_km(&p[future - 1], &t[future - 1])).sum::<f64>() / n;
+        let horizon = (future as i64 * step_s) as f64 / 60.0;
+        rows.push(row("ade_km", "pos", horizon, ade));
+        rows.push(row("fde_km", "pos", horizon, fde));
+    }
+    rows
+}
+
+pub fn mae(e: &[f64]) -> f64 {
+    e.iter().map(|x| x.abs()).sum::<f64>() / e.len() as f64
+}
+
+pub fn rmse(e: &[f64]) -> f64 {
+    (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt()
+}
+
+/// Mean and sample standard deviation (0 for a single value).
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 { v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (m, var.sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mae_rmse_mean_std_by_hand() {
+        let e = [1.0, -2.0, 3.0, -4.0];
+        assert_eq!(mae(&e), 2.5);
+        assert!((rmse(&e) - (30.0f64 / 4.0).sqrt()).abs() < 1e-12);
+        let (m, s) = mean_std(&[2.0, 4.0, 6.0]);
+        assert_eq!((m, s), (4.0, 2.0));
+    }
+
+    #[test]
+    fn horizons_are_indices_0_29_59_at_30_s() {
+        assert_eq!(horizons(30, 60), vec![(0, 0.0), (29, 15.0), (59, 30.0)]);
+        assert_eq!(horizons(60, 30), vec![(0, 0.0), (14, 15.0), (29, 30.0)]);
+    }
+
+    #[test]
+    fn geodesic_distance_of_one_degree_of_latitude() {
+        // 1° of latitude at the equator on WGS84 is 110.574 km.
+        let d = geodesic_km(&[0.0, 0.0, 0.0], &[0.0, 1.0, 0.0]);
+        assert!((d - 110.574).abs() < 0.01, "{d}");
+    }
+
+    #[test]
+    fn evaluate_hand_computed_case() {
+        // Two windows, two samples each, three future steps on a 300-s grid (horizons 0 and 15 min).
+        let truth = vec![vec![[0.0, 0.0, 0.0]; 3], vec![[1.0, 1.0, 304.8]; 3]];
+        let preds = vec![
+            vec![vec![[0.1, 0.0, 0.0]; 3], vec![[0.3, 0.0, 0.0]; 3]],
+            vec![vec![[1.0, 1.2, 304.8]; 3], vec![[1.0, 1.0, 0.0]; 3]],
+        ];
+        let rows = evaluate("m", 0, 1, &preds, &truth, 300);
+        let get = |agg: &str, metric: &str, feature: &str, h: f64| {
+            rows.iter().find(|r| r.aggregate == agg && r.metric == metric && r.feature == feature && r.horizon_min == h).unwrap().value
+        };
+        // mean of K: window 1 lon error 0.2, window 2 lon error 0 → MAE 0.1, RMSE sqrt(0.02).
+        assert!((get("mean_of_k", "mae", "lon", 0.0) - 0.1).abs() < 1e-12);
+        assert!((get("mean_of_k", "rmse", "lon", 0.0) - 0.02f64.sqrt()).abs() < 1e-12);
+        // window 2's mean altitude is 152.4 m off = 500 ft; window 1 exact → MAE 250 ft.
+        assert!((get("mean_of_k", "mae", "alt_ft", 15.0) - 250.0).abs() < 1e-9);
+        // best of K: window 1 takes sample 0 (0.1° off), window 2 sample 1 (lat exact, alt 1000 ft off).
+        assert!((get("best_of_k", "mae", "lon", 0.0) - 0.05).abs() < 1e-12);
+        assert!((get("best_of_k", "mae", "lat", 0.0) - 0.0).abs() < 1e-12);
+        assert!((get("best_of_k", "mae", "alt_ft", 0.0) - 500.0).abs() < 1e-9);
+        let fde = get("best_of_k", "fde_km", "pos", 15.0);
+        assert!((fde - geodesic_km(&[0.1, 0.0, 0.0], &[0.0, 0.0, 0.0]) / 2.0).abs() < 1e-9, "{fde}");
+    }
+}

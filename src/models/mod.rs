@@ -1,0 +1,18 @@
+//! Forecasters. Each maps a history window (raw lon °, lat °, alt m on the 30-s grid) to K
+//! sampled futures in the same units. Deterministic baselines return one sample.
+
+pub mod baselines;
+
+/// One position on the grid: [lon deg, lat deg, alt m].
+pub type Pos = [f64; 3];
+
+pub trait Forecaster {
+    fn name(&self) -> String;
+    /// `k` futures of `future` steps each, one step = `step_s` seconds after the previous
+    /// (the first one step after the last history point).
+    fn forecast(&self, history: &[Pos], future: usize, step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>>;
+    /// True when the forecast ignores `seed` and `k` (evaluated once, reported for every seed).
+    fn deterministic(&self) -> bool {
+        false
+    }
+}

@@ -1,0 +1,81 @@
+//! Evaluate: test windows → `evaluate/metrics.{parquet,json}` (flat rows, see [`MetricRow`]).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::Result;
+use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt64Array};
+use arrow_schema::{DataType, Field, Schema};
+
+use super::window::read_windows;
+use super::StageSummary;
+use crate::config::EvaluateConfig;
+use crate::metrics::{evaluate, MetricRow};
+use crate::models::baselines::{ConstantVelocity, KalmanCv};
+use crate::models::Forecaster;
+
+pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("model", DataType::Utf8, false),
+        Field::new("sampling_steps", DataType::Int64, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("aggregate", DataType::Utf8, false),
+        Field::new("k", DataType::Int64, false),
+        Field::new("metric", DataType::Utf8, false),
+        Field::new("feature", DataType::Utf8, false),
+        Field::new("horizon_min", DataType::Float64, false),
+        Field::new("value", DataType::Float64, false),
+    ]));
+    let s = |f: fn(&MetricRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
+    let cols: Vec<ArrayRef> = vec![
+        s(|r| &r.model),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.sampling_steps))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
+        s(|r| &r.aggregate),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.k))),
+        s(|r| &r.metric),
+        s(|r| &r.feature),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.horizon_min))),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.value))),
+    ];
+    RecordBatch::try_new(schema, cols).expect("columns match the metrics schema")
+}
+
+/// The forecasters evaluated so far (the learned models join here).
+pub fn models(cfg: &EvaluateConfig) -> Vec<Box<dyn Forecaster>> {
+    vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))]
+}
+
+pub fn run(window_dir: &Path, cfg: &EvaluateConfig, step_s: i64, out_dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("evaluate");
+    let test = read_windows(&window_dir.join("test.parquet"))?;
+    s.rows_in = test.len() as u64;
+    let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
+    let mut rows = Vec::new();
+    for m in models(cfg) {
+        let mut once: Option<Vec<MetricRow>> = None;
+        for seed in 0..cfg.seeds {
+            if let Some(first) = &once {
+                rows.extend(first.iter().cloned().map(|r| MetricRow { seed, ..r }));
+                continue;
+            }
+            let preds: Vec<Vec<Vec<[f64; 3]>>> =
+                test.iter().map(|w| m.forecast(&w.history, w.future.len(), step_s as f64, cfg.k, seed)).collect();
+            let r = evaluate(&m.name(), 0, seed, &preds, &truths, step_s);
+            if m.deterministic() {
+                once = Some(r.clone());
+            }
+            rows.extend(r);
+        }
+        s.add("models", 1);
+    }
+    if test.is_empty() {
+        tracing::warn!("the test split holds no window: no metrics");
+    }
+    s.rows_out = rows.len() as u64;
+    crate::store::write_parquet_atomic(&out_dir.join("metrics.parquet"), &metrics_to_batch(&rows))?;
+    crate::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}

@@ -1,0 +1,166 @@
+//! Report: metrics → `<workdir>/report/report.md` (the paper-style table) + `metrics.json`,
+//! `metrics.parquet`, `provenance.json`; copied to `<reports_dir>/<run-id>/`.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use super::StageSummary;
+use crate::config::ForecastConfig;
+use crate::metrics::{mean_std, MetricRow};
+
+#[derive(Serialize)]
+pub struct Provenance {
+    pub run_id: String,
+    pub created_at: String,
+    pub commit: Option<String>,
+    pub store_fingerprint: String,
+    pub windows: serde_json::Value,
+    pub seeds: u64,
+    pub split_seed: u64,
+    pub config: ForecastConfig,
+}
+
+/// The git commit of the working directory, if it is a checkout (with "-dirty" when modified).
+pub fn git_commit() -> Option<String> {
+    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
+    if !out.status.success() {
+        return None;
+    }
+    let mut c = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    let dirty = std::process::Command::new("git").args(["status", "--porcelain", "--untracked-files=no"]).output().ok();
+    if dirty.is_some_and(|d| !d.stdout.is_empty()) {
+        c.push_str("-dirty");
+    }
+    Some(c)
+}
+
+fn cell(rows: &[&MetricRow]) -> String {
+    if rows.is_empty() {
+        return "–".into();
+    }
+    let v: Vec<f64> = rows.iter().map(|r| r.value).collect();
+    let (m, s) = mean_std(&v);
+    let digits = if m.abs() >= 100.0 { 0 } else if m.abs() >= 1.0 { 2 } else { 4 };
+    format!("{m:.digits$} ± {s:.digits$}")
+}
+
+/// Markdown tables: models as rows, feature × horizon as columns, mean ± std over seeds.
+pub fn tables(rows: &[MetricRow]) -> String {
+    let mut models: Vec<String> = rows.iter().map(|r| r.model.clone()).collect();
+    models.sort();
+    models.dedup();
+    let mut horizons: Vec<f64> = rows.iter().filter(|r| r.feature != "pos").map(|r| r.horizon_min).collect();
+    horizons.sort_by(f64::total_cmp);
+    horizons.dedup();
+    let mut md = String::new();
+    for aggregate in ["mean_of_k", "best_of_k"] {
+        for metric in ["mae", "rmse"] {
+            let _ = writeln!(md, "\n### {} ({})\n", metric.to_uppercase(), aggregate.replace('_', " "));
+            let mut head = "| model |".to_string();
+            let mut rule = "|---|".to_string();
+            for f in ["lon (deg)", "lat (deg)", "alt (ft)"] {
+                for h in &horizons {
+                    let _ = write!(head, " {f} {h} min |");
+                    rule.push_str("---|");
+                }
+            }
+            let _ = writeln!(md, "{head}\n{rule}");
+            for m in &models {
+                let mut line = format!("| {m} |");
+                for f in ["lon", "lat", "alt_ft"] {
+                    for h in &horizons {
+                        let sel: Vec<&MetricRow> = rows
+                            .iter()
+                            .filter(|r| &r.model == m && r.aggregate == aggregate && r.metric == metric && r.feature == f && r.horizon_min == *h)
+                            .collect();
+                        let _ = write!(line, " {} |", cell(&sel));
+                    }
+                }
+                let _ = writeln!(md, "{line}");
+            }
+        }
+        let _ = writeln!(md, "\n### ADE / FDE, km ({})\n\n| model | ADE | FDE |\n|---|---|---|", aggregate.replace('_', " "));
+        for m in &models {
+            let pick = |metric: &str| -> Vec<&MetricRow> { rows.iter().filter(|r| &r.model == m && r.aggregate == aggregate && r.metric == metric).collect() };
+            let _ = writeln!(md, "| {m} | {} | {} |", cell(&pick("ade_km")), cell(&pick("fde_km")));
+        }
+    }
+    md
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    metrics_dir: &Path,
+    window_dir: &Path,
+    cfg: &ForecastConfig,
+    store_fingerprint: &str,
+    fingerprint: &str,
+    reports_dir: &Path,
+    out_dir: &Path,
+) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("report");
+    let text = std::fs::read_to_string(metrics_dir.join("metrics.json")).context("reading metrics.json")?;
+    let rows: Vec<MetricRow> = serde_json::from_str(&text).context("parsing metrics.json")?;
+    s.rows_in = rows.len() as u64;
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(window_dir.join("metadata.json")).context("reading window metadata")?)?;
+    let created = chrono::Utc::now();
+    let run_id = format!("{}-{}", created.format("%Y%m%dT%H%M%SZ"), &fingerprint[..8]);
+    let prov = Provenance {
+        run_id: run_id.clone(),
+        created_at: crate::util::now_iso(),
+        commit: git_commit(),
+        store_fingerprint: store_fingerprint.to_string(),
+        windows: meta["counts"].clone(),
+        seeds: cfg.evaluate.seeds,
+        split_seed: cfg.window.seed,
+        config: cfg.clone(),
+    };
+    let counts: BTreeMap<String, serde_json::Value> = serde_json::from_value(meta["counts"].clone()).unwrap_or_default();
+    let mut md = String::new();
+    let _ = writeln!(md, "# Forecast report `{run_id}`\n");
+    let _ = writeln!(
+        md,
+        "Test windows: {} (history {} × {} s, future {} steps). Errors un-normalised: lon/lat in degrees, altitude in feet; \
+         horizons 0/15/30 min are future indices 0, 29 and 59 (30 s, 15 min and 30 min after the last history point). \
+         Each cell: mean ± std over {} seeds.\n",
+        counts.get("test").map(|c| c["windows"].to_string()).unwrap_or_default(),
+        cfg.window.history,
+        cfg.resample.step_s,
+        cfg.window.future,
+        cfg.evaluate.seeds
+    );
+    let _ = writeln!(
+        md,
+        "Models evaluated: constant velocity and constant-velocity Kalman. T-CFM, DDPM and the FlightBERT-style baseline are not built yet (issue 3 is in progress); they will appear as rows here.\n"
+    );
+    md.push_str(&tables(&rows));
+    let _ = writeln!(
+        md,
+        "\n## Provenance\n\n- commit: `{}`\n- store fingerprint: `{}`\n- split seed: {}; evaluation seeds: 0..{}\n- windows: {}\n- config: see `provenance.json`\n",
+        prov.commit.as_deref().unwrap_or("unknown"),
+        store_fingerprint,
+        cfg.window.seed,
+        cfg.evaluate.seeds,
+        meta["counts"]
+    );
+    crate::util::write_bytes_atomic(&out_dir.join("report.md"), md.as_bytes())?;
+    crate::util::write_json_atomic(&out_dir.join("provenance.json"), &prov)?;
+    for f in ["metrics.json", "metrics.parquet"] {
+        std::fs::copy(metrics_dir.join(f), out_dir.join(f)).with_context(|| format!("copying {f}"))?;
+    }
+    let dest: PathBuf = reports_dir.join(&run_id);
+    std::fs::create_dir_all(&dest).with_context(|| format!("creating {}", dest.display()))?;
+    for f in ["report.md", "provenance.json", "metrics.json", "metrics.parquet"] {
+        std::fs::copy(out_dir.join(f), dest.join(f)).with_context(|| format!("copying {f} to {}", dest.display()))?;
+    }
+    println!("report: {}", dest.join("report.md").display());
+    s.rows_out = rows.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
