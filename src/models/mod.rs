@@ -2,6 +2,7 @@
 //! sampled futures in the same units. Deterministic baselines return one sample.
 
 pub mod baselines;
+pub mod unet;
 
 /// One position on the grid: [lon deg, lat deg, alt m].
 pub type Pos = [f64; 3];

@@ -1,0 +1,233 @@
+//! The authors' ConditionalUnet1D (diffusion_policy's temporal U-Net with FiLM), on burn.
+//!
+//! dim 32, dim_mults (1, 4, 8), kernel 3, GroupNorm(8), Mish; conditional residual blocks whose
+//! FiLM is bias-only from [history encoding (LSTM h_n, 32) | time embedding (32)]; a one-layer
+//! LSTM encodes the 10-step history. 2,389,603 parameters at this size (unit-tested).
+//!
+//! Quirks of the reference, decided on purpose:
+//! - the top skip (the 60-long, 32-channel map) is computed by the reference and never used; we
+//!   do not keep it either: using it would change the architecture and the parameter count.
+//! - both up stages upsample (so the horizon must be divisible by 4), as in the reference.
+//! - the sinusoidal embedding is fed the raw time: t ∈ [0, 1) for CFM (most frequencies then
+//!   barely move, a known weakness of the reference) and the integer step for DDPM. We keep
+//!   it for faithfulness; `time_scale` multiplies t before the sinusoid if one wants the
+//!   diffusion-style scaling (default 1, the reference).
+
+use burn::module::Module;
+use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
+use burn::nn::{GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig, Lstm, LstmConfig, PaddingConfig1d};
+use burn::prelude::*;
+use burn::tensor::activation::mish;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct UnetConfig {
+    pub dim: usize,
+    pub dim_mults: Vec<usize>,
+    pub kernel_size: usize,
+    pub n_groups: usize,
+    /// Features per step of the predicted future (lon, lat, alt).
+    pub transition_dim: usize,
+    /// Features per step of the history fed to the LSTM.
+    pub history_dim: usize,
+    pub lstm_dim: usize,
+    pub time_scale: f64,
+}
+
+impl Default for UnetConfig {
+    fn default() -> Self {
+        Self { dim: 32, dim_mults: vec![1, 4, 8], kernel_size: 3, n_groups: 8, transition_dim: 3, history_dim: 3, lstm_dim: 32, time_scale: 1.0 }
+    }
+}
+
+/// Conv1d → GroupNorm → Mish.
+#[derive(Module, Debug)]
+pub struct Conv1dBlock {
+    conv: Conv1d,
+    norm: GroupNorm,
+}
+
+impl Conv1dBlock {
+    fn new(c_in: usize, c_out: usize, k: usize, groups: usize, device: &Device) -> Self {
+        Self {
+            conv: Conv1dConfig::new(c_in, c_out, k).with_padding(PaddingConfig1d::Explicit(k / 2, k / 2)).init(device),
+            norm: GroupNormConfig::new(groups, c_out).init(device),
+        }
+    }
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        mish(self.norm.forward(self.conv.forward(x)))
+    }
+}
+
+/// Conditional residual block: block1 → + Linear(Mish(cond)) → block2 → + residual.
+#[derive(Module, Debug)]
+pub struct ResBlock {
+    block1: Conv1dBlock,
+    block2: Conv1dBlock,
+    cond: Linear,
+    residual: Option<Conv1d>,
+}
+
+impl ResBlock {
+    fn new(c_in: usize, c_out: usize, cond_dim: usize, cfg: &UnetConfig, device: &Device) -> Self {
+        Self {
+            block1: Conv1dBlock::new(c_in, c_out, cfg.kernel_size, cfg.n_groups, device),
+            block2: Conv1dBlock::new(c_out, c_out, cfg.kernel_size, cfg.n_groups, device),
+            cond: LinearConfig::new(cond_dim, c_out).init(device),
+            residual: (c_in != c_out).then(|| Conv1dConfig::new(c_in, c_out, 1).init(device)),
+        }
+    }
+    fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
+        let h = self.block1.forward(x.clone());
+        let e: Tensor<3> = self.cond.forward(mish(cond)).unsqueeze_dim(2);
+        let h = self.block2.forward(h + e);
+        let r = match &self.residual {
+            Some(c) => c.forward(x),
+            None => x,
+        };
+        h + r
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Down {
+    res1: ResBlock,
+    res2: ResBlock,
+    down: Option<Conv1d>,
+}
+
+#[derive(Module, Debug)]
+pub struct Up {
+    res1: ResBlock,
+    res2: ResBlock,
+    up: ConvTranspose1d,
+}
+
+#[derive(Module, Debug)]
+pub struct ConditionalUnet1d {
+    time1: Linear,
+    time2: Linear,
+    lstm: Lstm,
+    downs: Vec<Down>,
+    mid1: ResBlock,
+    mid2: ResBlock,
+    ups: Vec<Up>,
+    final_block: Conv1dBlock,
+    final_conv: Conv1d,
+    dim: usize,
+    time_scale: f64,
+}
+
+impl ConditionalUnet1d {
+    pub fn new(cfg: &UnetConfig, device: &Device) -> Self {
+        let dims: Vec<usize> = std::iter::once(cfg.transition_dim).chain(cfg.dim_mults.iter().map(|m| m * cfg.dim)).collect();
+        let in_out: Vec<(usize, usize)> = dims.windows(2).map(|w| (w[0], w[1])).collect();
+        let cond_dim = cfg.dim + cfg.lstm_dim;
+        let n = in_out.len();
+        let downs = in_out
+            .iter()
+            .enumerate()
+            .map(|(i, &(a, b))| Down {
+                res1: ResBlock::new(a, b, cond_dim, cfg, device),
+                res2: ResBlock::new(b, b, cond_dim, cfg, device),
+                down: (i + 1 < n).then(|| Conv1dConfig::new(b, b, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(device)),
+            })
+            .collect();
+        let mid = *dims.last().expect("at least one level");
+        // Up stages mirror in_out[1..] in reverse; every one of them upsamples (reference quirk).
+        let ups = in_out[1..]
+            .iter()
+            .rev()
+            .map(|&(a, b)| Up {
+                res1: ResBlock::new(b * 2, a, cond_dim, cfg, device),
+                res2: ResBlock::new(a, a, cond_dim, cfg, device),
+                up: ConvTranspose1dConfig::new([a, a], 4).with_stride(2).with_padding(1).init(device),
+            })
+            .collect();
+        let bound = 1.0 / (cfg.lstm_dim as f64).sqrt();
+        Self {
+            time1: LinearConfig::new(cfg.dim, cfg.dim * 4).init(device),
+            time2: LinearConfig::new(cfg.dim * 4, cfg.dim).init(device),
+            // PyTorch's LSTM init: every weight and bias ~ U(−1/√hidden, 1/√hidden).
+            lstm: LstmConfig::new(cfg.history_dim, cfg.lstm_dim, true)
+                .with_initializer(Initializer::Uniform { min: -bound, max: bound })
+                .init(device),
+            downs,
+            mid1: ResBlock::new(mid, mid, cond_dim, cfg, device),
+            mid2: ResBlock::new(mid, mid, cond_dim, cfg, device),
+            ups,
+            final_block: Conv1dBlock::new(cfg.dim, cfg.dim, cfg.kernel_size, cfg.n_groups, device),
+            final_conv: Conv1dConfig::new(cfg.dim, cfg.transition_dim, 1).init(device),
+            dim: cfg.dim,
+            time_scale: cfg.time_scale,
+        }
+    }
+
+    /// LSTM over the (B, T, F) normalised history, oldest first → final hidden state (B, lstm_dim).
+    pub fn encode_history(&self, history: Tensor<3>) -> Tensor<2> {
+        let (_, state) = self.lstm.forward(history, None);
+        state.hidden
+    }
+
+    /// Sinusoidal embedding [sin | cos] of t (B) with the reference's frequencies.
+    fn time_embedding(&self, t: Tensor<1>) -> Tensor<2> {
+        let half = self.dim / 2;
+        let scale = (10000f64).ln() / (half as f64 - 1.0);
+        let freqs: Vec<f32> = (0..half).map(|k| (-(k as f64) * scale).exp() as f32).collect();
+        let device = t.device();
+        let f: Tensor<2> = Tensor::<1>::from_floats(freqs.as_slice(), &device).unsqueeze_dim(0);
+        let arg = (t * self.time_scale).unsqueeze_dim(1) * f;
+        Tensor::cat(vec![arg.clone().sin(), arg.cos()], 1)
+    }
+
+    /// Velocity (CFM) or x0 (DDPM) for x (B, H, F) at time t (B), given the history encoding.
+    pub fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3> {
+        let te = self.time_embedding(t);
+        let te = self.time2.forward(mish(self.time1.forward(te)));
+        let cond = Tensor::cat(vec![history_encoding, te], 1);
+        let mut h = x.swap_dims(1, 2);
+        let mut skips = Vec::new();
+        for (i, d) in self.downs.iter().enumerate() {
+            h = d.res1.forward(h, cond.clone());
+            h = d.res2.forward(h, cond.clone());
+            if i > 0 {
+                // The top skip is never consumed by the reference either (see the module doc).
+                skips.push(h.clone());
+            }
+            if let Some(down) = &d.down {
+                h = down.forward(h);
+            }
+        }
+        h = self.mid1.forward(h, cond.clone());
+        h = self.mid2.forward(h, cond.clone());
+        for u in &self.ups {
+            let skip = skips.pop().expect("one skip per up stage");
+            h = Tensor::cat(vec![h, skip], 1);
+            h = u.res1.forward(h, cond.clone());
+            h = u.res2.forward(h, cond.clone());
+            h = u.up.forward(h);
+        }
+        let h = self.final_conv.forward(self.final_block.forward(h));
+        h.swap_dims(1, 2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_size_has_the_reference_parameter_count_and_shapes() {
+        let device = Device::flex();
+        let net = ConditionalUnet1d::new(&UnetConfig::default(), &device);
+        assert_eq!(net.num_params(), 2_389_603);
+        let x = Tensor::<3>::zeros([2, 60, 3], &device);
+        let hist = Tensor::<3>::zeros([2, 10, 3], &device);
+        let enc = net.encode_history(hist);
+        assert_eq!(enc.dims(), [2, 32]);
+        let t = Tensor::<1>::from_floats([0.0, 0.5], &device);
+        let v = net.forward(t, x, enc);
+        assert_eq!(v.dims(), [2, 60, 3]);
+    }
+}
