@@ -139,3 +139,55 @@ pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
     );
     Ok(())
 }
+
+/// `pipeline bench models`: one training step (2 × 32 windows, Adam) and sampling at the
+/// paper's size on the given device, on random windows (speed does not depend on values).
+pub fn models(device_name: &str, repeat: usize) -> Result<()> {
+    use crate::models::cfm::{cfm_sample, Cfm};
+    use crate::models::train::Objective;
+    use crate::models::unet::{ConditionalUnet1d, UnetConfig};
+    use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams};
+    use burn::prelude::*;
+    use rand::SeedableRng;
+    let device = crate::models::device(device_name)?;
+    let ad = device.clone().autodiff();
+    let cfg = UnetConfig::default();
+    let mut net = ConditionalUnet1d::new_seeded(&cfg, &ad, 0);
+    let mut optim = AdamConfig::new().init();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let obj = Cfm { sigma: 0.0 };
+    let rand3 = |rng: &mut rand_chacha::ChaCha8Rng, s: [usize; 3], d: &Device| crate::models::cfm::tensor3(crate::models::cfm::randn(rng, s[0] * s[1] * s[2]), s, d);
+    let mut times = Vec::new();
+    for _ in 0..repeat.max(1) + 1 {
+        let t0 = Instant::now();
+        let mut acc = GradientsAccumulator::new();
+        for _ in 0..2 {
+            let (h, f) = (rand3(&mut rng, [32, 10, 3], &ad), rand3(&mut rng, [32, 60, 3], &ad));
+            let loss = obj.loss(&net, f, h, &mut rng) / 2.0;
+            let g = GradientsParams::from_grads(loss.backward(), &net);
+            acc.accumulate(&net, g);
+        }
+        net = optim.step(2e-4, net, acc.grads());
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    times.remove(0); // warm-up
+    times.sort_by(f64::total_cmp);
+    println!("bench models [{device_name}]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", times[times.len() / 2] * 1e3, times.len());
+    let inf = net.valid();
+    for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
+        let mut t = Vec::new();
+        for _ in 0..(if steps > 1 { 2 } else { repeat.max(1) + 1 }) {
+            let h = rand3(&mut rng, [1, 10, 3], &device);
+            let t0 = Instant::now();
+            let x = cfm_sample(&inf, h, 60, k, steps, &mut rng, None);
+            let _ = x.into_data();
+            t.push(t0.elapsed().as_secs_f64());
+        }
+        if t.len() > 1 {
+            t.remove(0);
+        }
+        t.sort_by(f64::total_cmp);
+        println!("bench models [{device_name}]: {k} samples, {steps} Euler steps, one window: {:.1} ms", t[t.len() / 2] * 1e3);
+    }
+    Ok(())
+}

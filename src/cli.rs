@@ -113,6 +113,12 @@ struct RunArgs {
     /// Re-run every stage even when up to date.
     #[arg(long)]
     force: bool,
+    /// Model sizes and steps: "quick" (default; minutes on 2 cores) or "paper" (the reference's).
+    #[arg(long)]
+    profile: Option<String>,
+    /// Evaluation seeds (results are mean ± std over them).
+    #[arg(long)]
+    seeds: Option<u64>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -125,6 +131,13 @@ enum BenchCmd {
         #[arg(long, default_value_t = 1)]
         scale: usize,
         #[arg(long, default_value_t = 3)]
+        repeat: usize,
+    },
+    /// One training step and 1-/100-step sampling of T-CFM at the paper's size.
+    Models {
+        #[arg(long, default_value = "flex")]
+        device: String,
+        #[arg(long, default_value_t = 5)]
         repeat: usize,
     },
 }
@@ -215,12 +228,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 force: r.force,
                 quiet: cli.quiet,
                 progress,
+                profile: r.profile,
+                seeds: r.seeds,
             };
             domain.run(&opts)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench(BenchCmd::Etl { input, scale, repeat }) => {
             crate::bench::etl(&input, scale, repeat)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench(BenchCmd::Models { device, repeat }) => {
+            crate::bench::models(&device, repeat)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::List => {

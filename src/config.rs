@@ -15,6 +15,7 @@ pub struct ForecastConfig {
     pub resample: ResampleConfig,
     pub window: WindowConfig,
     pub evaluate: EvaluateConfig,
+    pub models: crate::models::tcfm::ModelsConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -106,6 +107,7 @@ impl Default for ForecastConfig {
             resample: ResampleConfig::default(),
             window: WindowConfig::default(),
             evaluate: EvaluateConfig::default(),
+            models: Default::default(),
         }
     }
 }

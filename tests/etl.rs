@@ -11,6 +11,9 @@ use std::process::{Command, Output, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+/// A model configuration small enough for tests (seconds on 2 cores).
+const TINY_MODELS: &str = "[models]\nsampling_steps = 2\neval_windows = 12\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\n[models.train]\nsteps = 6\nbatch_size = 8\nval_every = 3\nval_windows = 16\ncheckpoint_every = 3\nema_start = 2\n";
+
 fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_pipeline")
 }
@@ -103,14 +106,14 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
 
     // Re-running with nothing changed skips every stage; a new window config re-runs only window.
     let rcfg = d.path().join("reports.toml");
-    fs::write(&rcfg, format!("[run]\nreports_dir = {:?}\n", s(&d.path().join("reports")))).unwrap();
+    fs::write(&rcfg, format!("[run]\nreports_dir = {:?}\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
     ok(&pipeline(&["run", "forecast", "--config", s(&rcfg), "--store", s(&store), "--workdir", s(&work)]));
     let again = ok(&pipeline(&["run", "forecast", "--config", s(&rcfg), "--store", s(&store), "--workdir", s(&work)]));
-    for st in ["clean:", "segment:", "resample:", "window:", "evaluate:", "report:"] {
+    for st in ["clean:", "segment:", "resample:", "window:", "train:", "evaluate:", "report:"] {
         assert!(line(&again, st).ends_with("(up to date, skipped)"), "{again}");
     }
     let cfg = d.path().join("stride.toml");
-    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n", s(&d.path().join("reports")))).unwrap();
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
     let third = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--store", s(&store), "--workdir", s(&work)]));
     assert!(line(&third, "resample:").ends_with("(up to date, skipped)"), "{third}");
     let w1 = count_in(line(&again, "window:"), "train_windows");
@@ -120,21 +123,21 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
 }
 
 #[test]
-fn report_holds_the_baselines_table_and_flat_metrics() {
+fn report_holds_the_models_table_and_flat_metrics() {
     let d = tmp();
     let work = d.path().join("work");
     let cfg = d.path().join("c.toml");
-    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n", s(&d.path().join("reports")))).unwrap();
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
     let report_line = out.lines().find(|l| l.starts_with("report: ") && l.ends_with("report.md")).expect("report path printed");
     let copied = PathBuf::from(&report_line["report: ".len()..]);
     assert!(copied.starts_with(d.path().join("reports")), "{copied:?}");
     let md = fs::read_to_string(&copied).unwrap();
     assert_eq!(md, fs::read_to_string(work.join("report/report.md")).unwrap());
-    for needle in ["| constant_velocity |", "| kalman_cv |", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
+    for needle in ["| constant_velocity |", "| kalman_cv |", "| tcfm |", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
         assert!(md.contains(needle), "{needle} missing from report:\n{md}");
     }
-    // Flat metrics rows, read by pyarrow: 2 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
+    // Flat metrics rows, read by pyarrow: 3 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
     let got = python(
         "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pylist()\nprint(len(t), sorted(t[0].keys()))\n\
          m={(r['model'],r['seed'],r['aggregate'],r['metric'],r['feature'],r['horizon_min']):r['value'] for r in t}\n\
@@ -142,7 +145,7 @@ fn report_holds_the_baselines_table_and_flat_metrics() {
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     let mut lines = got.lines();
-    assert_eq!(lines.next().unwrap(), "240 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
+    assert_eq!(lines.next().unwrap(), "360 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
     assert_eq!(lines.next().unwrap(), "True True", "constant-velocity error must grow with the horizon");
 }
 
@@ -480,4 +483,84 @@ fn a_second_writer_is_refused_while_the_store_is_locked() {
     // Once the first job is gone the lock is free again.
     ok(&pipeline(&["ingest", "dump", s(&shared().join("savan")), "--store", s(&store)]));
     let _ = std::io::stdout().flush();
+}
+
+// ---------------------------------------------------------------------------------------------
+// T-CFM on real windows, through the library.
+
+use tcfm_pipeline::models::cfm::{cfm_sample, Cfm};
+use tcfm_pipeline::models::train::{train, TrainConfig, WindowSet};
+use tcfm_pipeline::models::unet::UnetConfig;
+use tcfm_pipeline::stages::window::{read_windows, WindowMetadata};
+
+fn savan_windows() -> (tempfile::TempDir, Vec<tcfm_pipeline::stages::window::Window>, WindowMetadata) {
+    let d = tmp();
+    let work = d.path().join("w");
+    ok(&pipeline(&["run", "forecast", "--input", s(&shared().join("savan")), "--workdir", s(&work), "--until", "window"]));
+    let meta: WindowMetadata = serde_json::from_str(&fs::read_to_string(work.join("window/metadata.json")).unwrap()).unwrap();
+    let w = read_windows(&work.join("window/train.parquet")).unwrap();
+    (d, w, meta)
+}
+
+fn tiny_unet() -> UnetConfig {
+    UnetConfig { dim: 8, dim_mults: vec![1, 2], ..UnetConfig::default() }
+}
+
+#[test]
+fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
+    let (d, windows, meta) = savan_windows();
+    let norm = meta.normalisation.clone().unwrap();
+    // A handful of real windows, spread over the flights.
+    let few: Vec<_> = (0..8).map(|i| windows[i * windows.len() / 8].clone()).collect();
+    let set = WindowSet::new(&few, &norm);
+    let device = burn::prelude::Device::flex();
+    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7 };
+    let obj = Cfm { sigma: 0.0 };
+    let full = train(&obj, &tiny_unet(), &cfg, &set, &set, &device, &d.path().join("full"), false).unwrap();
+    let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;
+    let last: f64 = full.curve[390..].iter().map(|p| p.train).sum::<f64>() / 10.0;
+    assert!(last < 0.5 * first, "the loss must fall on 8 windows: {first:.4} -> {last:.4}");
+
+    // Stop at 50 steps, then resume to the end: the same curve, step for step.
+    let part = d.path().join("part");
+    train(&obj, &tiny_unet(), &TrainConfig { steps: 50, ..cfg.clone() }, &set, &set, &device, &part, false).unwrap();
+    let resumed = train(&obj, &tiny_unet(), &cfg, &set, &set, &device, &part, false).unwrap();
+    assert_eq!(resumed.resumed_from, Some(50));
+    assert_eq!(resumed.curve.len(), full.curve.len());
+    for (a, b) in resumed.curve.iter().zip(&full.curve) {
+        assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
+    }
+
+    // Samples of the trained model stay in (a margin around) the data range.
+    let (h, _) = set.batch(&[0, 1, 2, 3], &device);
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+    let x = cfm_sample(&full.net, h, set.h, 5, 20, &mut rng, None);
+    let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
+    let inside = v.iter().filter(|x| x.is_finite() && x.abs() <= 1.2).count() as f64 / v.len() as f64;
+    eprintln!("first {first:.4} last {last:.4} inside {inside:.4} max {}", v.iter().fold(0f32, |m, x| m.max(x.abs())));
+    assert!(inside >= 0.99, "samples outside the normalised data range: {:.1} % inside [-1.2, 1.2]", inside * 100.0);
+    // And a NaN learning rate is refused with a clear error, not trained through.
+    let err = train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, &device, &d.path().join("nan"), false);
+    assert!(err.is_err() || err.as_ref().unwrap().curve.iter().all(|p| p.train.is_finite()));
+}
+
+#[test]
+fn inpainting_pins_states_at_every_step() {
+    let (_d, windows, meta) = savan_windows();
+    let set = WindowSet::new(&windows[..2], meta.normalisation.as_ref().unwrap());
+    let device = burn::prelude::Device::flex();
+    let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&tiny_unet(), &device, 0);
+    let (h, _) = set.batch(&[0, 1], &device);
+    let pin = |x: burn::prelude::Tensor<3>| {
+        let [b, _, f] = x.dims();
+        x.slice_assign([0..b, 59..60, 0..f], burn::prelude::Tensor::<3>::full([b, 1, f], 0.25, &device))
+    };
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
+    let x = cfm_sample(&net, h, set.h, 3, 4, &mut rng, Some(&pin));
+    let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
+    for s in 0..6 {
+        for f in 0..3 {
+            assert_eq!(v[(s * set.h + 59) * 3 + f], 0.25);
+        }
+    }
 }

@@ -2,6 +2,9 @@
 //! sampled futures in the same units. Deterministic baselines return one sample.
 
 pub mod baselines;
+pub mod cfm;
+pub mod tcfm;
+pub mod train;
 pub mod unet;
 
 /// One position on the grid: [lon deg, lat deg, alt m].
@@ -15,5 +18,32 @@ pub trait Forecaster {
     /// True when the forecast ignores `seed` and `k` (evaluated once, reported for every seed).
     fn deterministic(&self) -> bool {
         false
+    }
+    /// Many windows at once (models that batch override this).
+    fn forecast_batch(&self, histories: &[Vec<Pos>], future: usize, step_s: f64, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
+        histories.iter().map(|h| self.forecast(h, future, step_s, k, seed)).collect()
+    }
+    /// Sampling steps of a generative model; 0 for deterministic baselines.
+    fn sampling_steps(&self) -> i64 {
+        0
+    }
+}
+
+/// The compute device by name: "flex" (pure-Rust CPU, the default), "ndarray" (deprecated,
+/// slower; `--features ndarray`), "cuda" / "wgpu" (GPU builds with those features).
+pub fn device(name: &str) -> anyhow::Result<burn::prelude::Device> {
+    use burn::prelude::Device;
+    match name {
+        "flex" | "cpu" => Ok(Device::flex()),
+        #[cfg(feature = "ndarray")]
+        "ndarray" => Ok(Device::ndarray()),
+        #[cfg(feature = "cuda")]
+        "cuda" => Ok(Device::cuda(0)),
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok(Device::wgpu(Default::default())),
+        other => anyhow::bail!("unknown or not compiled-in device {other:?} (this build has: flex{}{}{})",
+            if cfg!(feature = "ndarray") { ", ndarray" } else { "" },
+            if cfg!(feature = "cuda") { ", cuda" } else { "" },
+            if cfg!(feature = "wgpu") { ", wgpu" } else { "" }),
     }
 }

@@ -164,6 +164,15 @@ impl ConditionalUnet1d {
         }
     }
 
+    /// Initialises the weights from `seed`. Backends seed a process-wide generator, so seeding
+    /// and drawing happen under one lock: concurrent initialisations cannot interleave.
+    pub fn new_seeded(cfg: &UnetConfig, device: &Device, seed: u64) -> Self {
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(seed);
+        Self::new(cfg, device)
+    }
+
     /// LSTM over the (B, T, F) normalised history, oldest first → final hidden state (B, lstm_dim).
     pub fn encode_history(&self, history: Tensor<3>) -> Tensor<2> {
         let (_, state) = self.lstm.forward(history, None);

@@ -9,10 +9,14 @@ use arrow_schema::{DataType, Field, Schema};
 
 use super::window::read_windows;
 use super::StageSummary;
-use crate::config::EvaluateConfig;
+use crate::config::ForecastConfig;
 use crate::metrics::{evaluate, MetricRow};
 use crate::models::baselines::{ConstantVelocity, KalmanCv};
+use crate::models::tcfm::{ModelsConfig, TcfmForecaster};
+use crate::models::train::{load_module, model_path};
+use crate::models::unet::ConditionalUnet1d;
 use crate::models::Forecaster;
+use crate::stages::window::Normalisation;
 
 pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
     let schema = Arc::new(Schema::new(vec![
@@ -41,28 +45,47 @@ pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
     RecordBatch::try_new(schema, cols).expect("columns match the metrics schema")
 }
 
-/// The forecasters evaluated so far (the learned models join here).
-pub fn models(cfg: &EvaluateConfig) -> Vec<Box<dyn Forecaster>> {
-    vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))]
+/// The trained T-CFM of a workdir's train stage, ready to sample.
+pub fn load_tcfm(train_dir: &Path, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
+    let device = crate::models::device(&models.device)?;
+    let mut net = ConditionalUnet1d::new_seeded(&models.unet, &device, 0);
+    load_module(&mut net, &model_path(&train_dir.join("tcfm")))?;
+    Ok(TcfmForecaster { net, norm: norm.clone(), steps, batch: models.eval_batch, device })
 }
 
-pub fn run(window_dir: &Path, cfg: &EvaluateConfig, step_s: i64, out_dir: &Path) -> Result<StageSummary> {
+/// Evenly spaced windows, at most `n` (0 = all): the same subset for every model.
+pub fn subset<T: Clone>(v: &[T], n: usize) -> Vec<T> {
+    if n == 0 || v.len() <= n {
+        return v.to_vec();
+    }
+    (0..n).map(|i| v[i * v.len() / n].clone()).collect()
+}
+
+pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
+    let cfg = &fcfg.evaluate;
+    let step_s = fcfg.resample.step_s;
     let mut s = StageSummary::new("evaluate");
-    let test = read_windows(&window_dir.join("test.parquet"))?;
+    let test = subset(&read_windows(&window_dir.join("test.parquet"))?, fcfg.models.eval_windows);
     s.rows_in = test.len() as u64;
+    let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
+    let meta = super::train::metadata(window_dir)?;
+    if let (Some(norm), false) = (meta.normalisation.as_ref(), test.is_empty()) {
+        models.push(Box::new(load_tcfm(train_dir, &fcfg.models, norm, fcfg.models.sampling_steps)?));
+    }
+    let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
     let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
     let mut rows = Vec::new();
-    for m in models(cfg) {
+    for m in models {
         let mut once: Option<Vec<MetricRow>> = None;
         for seed in 0..cfg.seeds {
             if let Some(first) = &once {
                 rows.extend(first.iter().cloned().map(|r| MetricRow { seed, ..r }));
                 continue;
             }
-            let preds: Vec<Vec<Vec<[f64; 3]>>> =
-                test.iter().map(|w| m.forecast(&w.history, w.future.len(), step_s as f64, cfg.k, seed)).collect();
-            let r = evaluate(&m.name(), 0, seed, &preds, &truths, step_s);
+            let future = truths.first().map_or(0, |t| t.len());
+            let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed);
+            let r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
             if m.deterministic() {
                 once = Some(r.clone());
             }

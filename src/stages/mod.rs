@@ -6,6 +6,7 @@ pub mod points;
 pub mod report;
 pub mod resample;
 pub mod segment;
+pub mod train;
 pub mod window;
 
 use std::collections::BTreeMap;

@@ -137,7 +137,9 @@ pub fn run(
     );
     let _ = writeln!(
         md,
-        "Models evaluated: constant velocity and constant-velocity Kalman. T-CFM, DDPM and the FlightBERT-style baseline are not built yet (issue 3 is in progress); they will appear as rows here.\n"
+        "Models: constant velocity, constant-velocity Kalman, and T-CFM ({} profile: U-Net dim {}, {} training steps, {} Euler steps, K = {} samples, {} test windows). \
+         The DDPM and FlightBERT-style baselines are not built yet.\n",
+        cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
     );
     md.push_str(&tables(&rows));
     let _ = writeln!(

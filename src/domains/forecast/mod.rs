@@ -13,7 +13,7 @@ use crate::store::Store;
 
 pub struct Forecast;
 
-pub const STAGES: &[&str] = &["ingest", "clean", "segment", "resample", "window", "evaluate", "report"];
+pub const STAGES: &[&str] = &["ingest", "clean", "segment", "resample", "window", "train", "evaluate", "report"];
 
 /// Config from `--config`, else `pipelines/forecast.toml` when present, else the defaults;
 /// then the command line's `--store`, `--input` and `--workdir` win.
@@ -33,6 +33,13 @@ pub fn resolve_config(opts: &RunOptions) -> Result<ForecastConfig> {
     }
     if let Some(w) = &opts.workdir {
         cfg.run.workdir = w.clone();
+    }
+    if let Some(p) = &opts.profile {
+        anyhow::ensure!(matches!(p.as_str(), "quick" | "paper"), "unknown profile {p:?} (quick or paper)");
+        cfg.models = crate::models::tcfm::ModelsConfig::profile(p);
+    }
+    if let Some(n) = opts.seeds {
+        cfg.evaluate.seeds = n;
     }
     cfg.validate()?;
     Ok(cfg)
@@ -127,14 +134,22 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
     if until == 4 {
         return Ok(());
     }
+    let json = |v: &dyn erased::Json| v.json();
+    let train_dir = runner.dir("train");
+    let train = runner.run("train", &[&window.fingerprint, &json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm"))], |d| {
+        stages::train::run(&win_dir, &cfg.models, &d.join("tcfm"), opts.progress)
+    })?;
+    if until == 5 {
+        return Ok(());
+    }
     let ev_dir = runner.dir("evaluate");
     let evaluate = runner.run(
         "evaluate",
-        &[&window.fingerprint, &ForecastConfig::section_json(&cfg.evaluate)],
+        &[&train.fingerprint, &json(&cfg.evaluate)],
         &[ev_dir.join("metrics.parquet"), ev_dir.join("metrics.json")],
-        |d| stages::evaluate::run(&win_dir, &cfg.evaluate, cfg.resample.step_s, d),
+        |d| stages::evaluate::run(&win_dir, &train_dir, cfg, d),
     )?;
-    if until == 5 {
+    if until == 6 {
         return Ok(());
     }
     let rep_dir = runner.dir("report");
@@ -143,4 +158,16 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
         stages::report::run(&ev_dir, &win_dir, cfg, &store_fp, &fp, &cfg.run.reports_dir, d)
     })?;
     Ok(())
+}
+
+/// Canonical JSON of any config section, for fingerprints.
+mod erased {
+    pub trait Json {
+        fn json(&self) -> String;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn json(&self) -> String {
+            serde_json::to_string(self).unwrap_or_default()
+        }
+    }
 }

@@ -1,0 +1,127 @@
+//! T-CFM as a [`Forecaster`]: normalise the history, draw K samples with N Euler steps, and
+//! un-normalise. Windows are sampled in batches (one network call covers many windows).
+
+use burn::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::cfm::cfm_sample;
+use super::train::TrainConfig;
+use super::unet::{ConditionalUnet1d, UnetConfig};
+use super::{Forecaster, Pos};
+use crate::stages::window::Normalisation;
+
+/// Everything that defines a T-CFM run. `profile` picks the defaults: "quick" (a small network
+/// and few steps, minutes on 2 cores) or "paper" (the reference's sizes and steps).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelsConfig {
+    pub profile: String,
+    /// "flex" (CPU), or "cuda"/"wgpu" in builds with those features.
+    pub device: String,
+    pub sigma: f64,
+    /// Euler steps used for the main evaluation.
+    pub sampling_steps: usize,
+    /// Test windows evaluated (evenly spaced over the split; 0 = all). The reference uses 100.
+    pub eval_windows: usize,
+    /// Windows sampled per network call.
+    pub eval_batch: usize,
+    pub unet: UnetConfig,
+    pub train: TrainConfig,
+}
+
+impl Default for ModelsConfig {
+    fn default() -> Self {
+        Self::profile("quick")
+    }
+}
+
+impl ModelsConfig {
+    pub fn profile(name: &str) -> Self {
+        match name {
+            "paper" => Self {
+                profile: "paper".into(),
+                device: "flex".into(),
+                sigma: 0.0,
+                sampling_steps: 100,
+                eval_windows: 100,
+                eval_batch: 16,
+                unet: UnetConfig::default(),
+                train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
+            },
+            _ => Self {
+                profile: "quick".into(),
+                device: "flex".into(),
+                sigma: 0.0,
+                sampling_steps: 10,
+                eval_windows: 100,
+                eval_batch: 32,
+                unet: UnetConfig { dim: 16, ..UnetConfig::default() },
+                train: TrainConfig { steps: 400, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
+            },
+        }
+    }
+}
+
+pub struct TcfmForecaster {
+    pub net: ConditionalUnet1d,
+    pub norm: Normalisation,
+    pub steps: usize,
+    pub batch: usize,
+    pub device: Device,
+}
+
+impl TcfmForecaster {
+    /// Samples for many windows: `k` per window, windows in chunks of `self.batch`.
+    pub fn forecast_many(&self, histories: &[Vec<Pos>], future: usize, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
+        let r = self.norm.ranges();
+        let mut out = Vec::with_capacity(histories.len());
+        for (c, chunk) in histories.chunks(self.batch.max(1)).enumerate() {
+            let t = chunk[0].len();
+            let mut flat = Vec::with_capacity(chunk.len() * t * 3);
+            for h in chunk {
+                for p in h {
+                    for f in 0..3 {
+                        flat.push(r[f].normalise(p[f]) as f32);
+                    }
+                }
+            }
+            let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, 3]), &self.device);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(c as u64);
+            let x = cfm_sample(&self.net, hist, future, k, self.steps, &mut rng, None);
+            let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
+            for w in 0..chunk.len() {
+                let samples = (0..k)
+                    .map(|s| {
+                        let base = (w * k + s) * future * 3;
+                        (0..future)
+                            .map(|j| {
+                                let o = base + j * 3;
+                                [r[0].denormalise(v[o] as f64), r[1].denormalise(v[o + 1] as f64), r[2].denormalise(v[o + 2] as f64)]
+                            })
+                            .collect()
+                    })
+                    .collect();
+                out.push(samples);
+            }
+        }
+        out
+    }
+}
+
+impl Forecaster for TcfmForecaster {
+    fn name(&self) -> String {
+        "tcfm".into()
+    }
+    fn forecast(&self, history: &[Pos], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>> {
+        self.forecast_many(&[history.to_vec()], future, k, seed).pop().unwrap_or_default()
+    }
+    fn forecast_batch(&self, histories: &[Vec<Pos>], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
+        self.forecast_many(histories, future, k, seed)
+    }
+    fn sampling_steps(&self) -> i64 {
+        self.steps as i64
+    }
+}

@@ -1,0 +1,279 @@
+//! Training of the U-Net models (T-CFM, DDPM): Adam, gradient accumulation, a real EMA of the
+//! weights, validation loss, checkpoints with exact resume, and a refusal when the loss turns NaN.
+//!
+//! Reproducibility: every micro-batch draws its windows and noise from its own ChaCha8 stream
+//! (seed, stream = step·accumulate + micro), so no RNG state needs saving and a resumed run
+//! draws exactly what the uninterrupted run would have.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::unet::{ConditionalUnet1d, UnetConfig};
+use crate::stages::window::{Normalisation, Window};
+
+/// Windows as flat, normalised f32 arrays: history (N, T, 3) and future (N, H, 3).
+#[derive(Clone)]
+pub struct WindowSet {
+    pub n: usize,
+    pub t: usize,
+    pub h: usize,
+    pub history: Vec<f32>,
+    pub future: Vec<f32>,
+}
+
+impl WindowSet {
+    pub fn new(windows: &[Window], norm: &Normalisation) -> Self {
+        let r = norm.ranges();
+        let flat = |pts: &[[f64; 3]], out: &mut Vec<f32>| {
+            for p in pts {
+                for f in 0..3 {
+                    out.push(r[f].normalise(p[f]) as f32);
+                }
+            }
+        };
+        let mut history = Vec::new();
+        let mut future = Vec::new();
+        for w in windows {
+            flat(&w.history, &mut history);
+            flat(&w.future, &mut future);
+        }
+        Self { n: windows.len(), t: windows.first().map_or(0, |w| w.history.len()), h: windows.first().map_or(0, |w| w.future.len()), history, future }
+    }
+
+    /// (history, future) tensors of the given windows.
+    pub fn batch(&self, idx: &[usize], device: &Device) -> (Tensor<3>, Tensor<3>) {
+        let (t3, h3) = (self.t * 3, self.h * 3);
+        let mut hist = Vec::with_capacity(idx.len() * t3);
+        let mut fut = Vec::with_capacity(idx.len() * h3);
+        for &i in idx {
+            hist.extend_from_slice(&self.history[i * t3..(i + 1) * t3]);
+            fut.extend_from_slice(&self.future[i * h3..(i + 1) * h3]);
+        }
+        (
+            Tensor::from_data(TensorData::new(hist, [idx.len(), self.t, 3]), device),
+            Tensor::from_data(TensorData::new(fut, [idx.len(), self.h, 3]), device),
+        )
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    pub batch_size: usize,
+    /// Micro-batches per optimiser step (each loss divided by this).
+    pub accumulate: usize,
+    pub lr: f64,
+    /// EMA decay of the weights; the EMA copy is what evaluation uses. 0 disables it.
+    pub ema_decay: f64,
+    /// Steps before the EMA starts (until then it copies the weights).
+    pub ema_start: usize,
+    pub val_every: usize,
+    /// Windows of the validation loss (a fixed draw, so curves are comparable).
+    pub val_windows: usize,
+    pub checkpoint_every: usize,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0 }
+    }
+}
+
+/// What a training objective needs: its loss on a batch.
+pub trait Objective {
+    fn name(&self) -> &'static str;
+    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, history: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<1>;
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LossPoint {
+    pub step: usize,
+    pub train: f64,
+    pub val: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    curve: Vec<LossPoint>,
+    config: TrainConfig,
+    unet: UnetConfig,
+    objective: String,
+}
+
+/// A trained model: the weights to evaluate (EMA when enabled) and the loss curve.
+pub struct Trained {
+    pub net: ConditionalUnet1d,
+    pub curve: Vec<LossPoint>,
+    pub resumed_from: Option<usize>,
+}
+
+fn stream_rng(seed: u64, stream: u64) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    r.set_stream(stream);
+    r
+}
+
+/// Flattened copies of a module's float parameters, in visit order.
+struct Collect(Vec<Tensor<1>>);
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let v = param.val();
+        let n = v.shape().num_elements();
+        self.0.push(v.reshape([n]));
+    }
+}
+
+/// ema ← decay·ema + (1 − decay)·current, parameter by parameter in visit order.
+struct EmaUpdate {
+    current: std::vec::IntoIter<Tensor<1>>,
+    decay: f64,
+}
+impl ModuleMapper for EmaUpdate {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let cur = self.current.next().expect("same module structure");
+        let decay = self.decay;
+        param.map(|e| {
+            let (shape, device) = (e.shape(), e.device());
+            e * decay + cur.to_device(&device).reshape(shape) * (1.0 - decay)
+        })
+    }
+}
+
+fn ema_update(ema: ConditionalUnet1d, current: &ConditionalUnet1d, decay: f64) -> ConditionalUnet1d {
+    let mut c = Collect(Vec::new());
+    current.valid().visit(&mut c);
+    ema.map(&mut EmaUpdate { current: c.0.into_iter(), decay })
+}
+
+fn save_module(net: &ConditionalUnet1d, path: &Path) -> Result<()> {
+    let tmp = path.with_extension("bpk.tmp");
+    let mut store = BurnpackStore::from_file(&tmp).auto_extension(false).overwrite(true);
+    net.save_into(&mut store).map_err(|e| anyhow::anyhow!("saving {}: {e:?}", path.display()))?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+pub fn load_module(net: &mut ConditionalUnet1d, path: &Path) -> Result<()> {
+    let mut store = BurnpackStore::from_file(path).auto_extension(false);
+    net.load_from(&mut store).map_err(|e| anyhow::anyhow!("loading {}: {e:?}", path.display()))?;
+    Ok(())
+}
+
+/// Validation loss on a fixed draw of validation windows and noise.
+pub fn validation_loss(obj: &dyn Objective, net: &ConditionalUnet1d, val: &WindowSet, cfg: &TrainConfig, device: &Device) -> Option<f64> {
+    if val.n == 0 {
+        return None;
+    }
+    let mut rng = stream_rng(cfg.seed, u64::MAX);
+    let n = cfg.val_windows.min(val.n).max(1);
+    let idx: Vec<usize> = (0..n).map(|i| i * val.n / n).collect();
+    let mut total = 0.0;
+    let mut count = 0.0;
+    for chunk in idx.chunks(cfg.batch_size.max(1)) {
+        let (h, f) = val.batch(chunk, device);
+        let l = obj.loss(net, f, h, &mut rng).into_scalar::<f32>() as f64;
+        total += l * chunk.len() as f64;
+        count += chunk.len() as f64;
+    }
+    Some(total / count)
+}
+
+/// Trains (or resumes from `dir`) until `cfg.steps`, checkpointing into `dir`.
+pub fn train(
+    obj: &dyn Objective,
+    unet: &UnetConfig,
+    cfg: &TrainConfig,
+    train_set: &WindowSet,
+    val_set: &WindowSet,
+    device: &Device,
+    dir: &Path,
+    show_progress: bool,
+) -> Result<Trained> {
+    anyhow::ensure!(train_set.n > 0, "no training windows");
+    std::fs::create_dir_all(dir)?;
+    let ad = device.clone().autodiff();
+    let mut net = ConditionalUnet1d::new_seeded(unet, &ad, cfg.seed);
+    let mut ema = net.valid();
+    let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut curve = Vec::new();
+    let mut start = 0;
+    let state_path = dir.join("state.json");
+    let mut resumed_from = None;
+    if let Ok(text) = std::fs::read_to_string(&state_path) {
+        let st: TrainState = serde_json::from_str(&text).with_context(|| format!("reading {}", state_path.display()))?;
+        let same = st.unet == *unet && st.objective == obj.name() && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
+        if same && st.step <= cfg.steps {
+            load_module(&mut net, &dir.join("model.bpk"))?;
+            load_module(&mut ema, &dir.join("ema.bpk"))?;
+            let rec = burn::optim::OptimizerRecord::load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser state: {e:?}"))?;
+            optim = optim.load_record(rec);
+            start = st.step;
+            curve = st.curve;
+            resumed_from = Some(start);
+        }
+    }
+    let pb = (show_progress && start < cfg.steps).then(|| crate::util::progress((cfg.steps - start) as u64, obj.name()));
+    let checkpoint = |net: &ConditionalUnet1d, ema: &ConditionalUnet1d, optim: &ModuleOptimizer, step: usize, curve: &Vec<LossPoint>| -> Result<()> {
+        save_module(net, &dir.join("model.bpk"))?;
+        save_module(ema, &dir.join("ema.bpk"))?;
+        let tmp = dir.join("optim.bpk.tmp");
+        optim.to_record().save(&tmp).map_err(|e| anyhow::anyhow!("saving optimiser state: {e:?}"))?;
+        std::fs::rename(&tmp, dir.join("optim.bpk"))?;
+        let st = TrainState { step, curve: curve.clone(), config: cfg.clone(), unet: unet.clone(), objective: obj.name().into() };
+        crate::util::write_json_atomic(&state_path, &st)
+    };
+    for step in start..cfg.steps {
+        let mut acc = GradientsAccumulator::new();
+        let mut step_loss = 0.0;
+        for micro in 0..cfg.accumulate.max(1) {
+            let mut rng = stream_rng(cfg.seed, (step * cfg.accumulate.max(1) + micro) as u64);
+            let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..train_set.n)).collect();
+            let (h, f) = train_set.batch(&idx, &ad);
+            let loss = obj.loss(&net, f, h, &mut rng) / cfg.accumulate.max(1) as f64;
+            let value = loss.clone().into_scalar::<f32>() as f64;
+            if !value.is_finite() {
+                bail!("{} training loss became {value} at step {step}: refusing to continue (lower the learning rate?)", obj.name());
+            }
+            step_loss += value;
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            acc.accumulate(&net, grads);
+        }
+        net = optim.step(cfg.lr, net, acc.grads());
+        ema = if cfg.ema_decay > 0.0 && step + 1 > cfg.ema_start { ema_update(ema, &net, cfg.ema_decay) } else { net.valid() };
+        let done = step + 1;
+        let val = (cfg.val_every > 0 && (done % cfg.val_every == 0 || done == cfg.steps))
+            .then(|| validation_loss(obj, &ema, val_set, cfg, device))
+            .flatten();
+        curve.push(LossPoint { step: done, train: step_loss, val });
+        if let Some(pb) = &pb {
+            pb.inc(1);
+            pb.set_message(format!("loss {step_loss:.4}{}", val.map(|v| format!(" val {v:.4}")).unwrap_or_default()));
+        }
+        if cfg.checkpoint_every > 0 && (done % cfg.checkpoint_every == 0 || done == cfg.steps) {
+            checkpoint(&net, &ema, &optim, done, &curve)?;
+        }
+    }
+    if let Some(pb) = pb {
+        pb.finish_and_clear();
+    }
+    if cfg.steps == start && resumed_from.is_none() {
+        checkpoint(&net, &ema, &optim, start, &curve)?;
+    }
+    Ok(Trained { net: if cfg.ema_decay > 0.0 { ema } else { net.valid() }, curve, resumed_from })
+}
+
+pub fn model_path(dir: &Path) -> PathBuf {
+    dir.join("ema.bpk")
+}

@@ -1,0 +1,43 @@
+//! Train: `window/train.parquet` (+ val) → `train/tcfm/{model,ema,optim}.bpk`, `state.json`
+//! (step, loss curve, configs). An interrupted training resumes from its last checkpoint.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use super::window::{read_windows, WindowMetadata};
+use super::StageSummary;
+use crate::models::cfm::Cfm;
+use crate::models::tcfm::ModelsConfig;
+use crate::models::train::{train, WindowSet};
+
+pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
+    let p = window_dir.join("metadata.json");
+    serde_json::from_str(&std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?)
+        .with_context(|| format!("parsing {}", p.display()))
+}
+
+pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("train");
+    let meta = metadata(window_dir)?;
+    let norm = meta.normalisation.context("no normalisation: the train split is empty, nothing to train on")?;
+    let train_w = read_windows(&window_dir.join("train.parquet"))?;
+    let val_w = read_windows(&window_dir.join("val.parquet"))?;
+    let device = crate::models::device(&cfg.device)?;
+    let (ts, vs) = (WindowSet::new(&train_w, &norm), WindowSet::new(&val_w, &norm));
+    s.rows_in = ts.n as u64;
+    let trained = train(&Cfm { sigma: cfg.sigma }, &cfg.unet, &cfg.train, &ts, &vs, &device, out_dir, show_progress)?;
+    s.add("tcfm_steps", cfg.train.steps as u64);
+    if let Some(from) = trained.resumed_from {
+        s.add("tcfm_resumed_from_step", from as u64);
+    }
+    if let Some(last) = trained.curve.last() {
+        let val = trained.curve.iter().rev().find_map(|p| p.val);
+        println!("train: tcfm final loss {:.4}{}", last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
+    }
+    crate::util::write_json_atomic(&out_dir.join("curve.json"), &trained.curve)?;
+    s.rows_out = trained.curve.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
