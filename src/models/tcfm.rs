@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::cfm::cfm_sample;
-use super::train::TrainConfig;
+use super::train::{TargetTransform, TrainConfig};
 use super::unet::{ConditionalUnet1d, UnetConfig};
 use super::{Forecaster, Pos};
 use crate::stages::window::Normalisation;
@@ -27,6 +27,9 @@ pub struct ModelsConfig {
     pub eval_windows: usize,
     /// Windows sampled per network call.
     pub eval_batch: usize,
+    /// "absolute" (the reference: normalised positions) or "relative" (displacement from the
+    /// last history point, see `TargetTransform`).
+    pub target: String,
     pub unet: UnetConfig,
     pub train: TrainConfig,
 }
@@ -47,6 +50,7 @@ impl ModelsConfig {
                 sampling_steps: 100,
                 eval_windows: 100,
                 eval_batch: 16,
+                target: "absolute".into(),
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
             },
@@ -57,8 +61,9 @@ impl ModelsConfig {
                 sampling_steps: 10,
                 eval_windows: 100,
                 eval_batch: 32,
+                target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
-                train: TrainConfig { steps: 400, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
+                train: TrainConfig { steps: 400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
             },
         }
     }
@@ -67,6 +72,7 @@ impl ModelsConfig {
 pub struct TcfmForecaster {
     pub net: ConditionalUnet1d,
     pub norm: Normalisation,
+    pub target: TargetTransform,
     pub steps: usize,
     pub batch: usize,
     pub device: Device,
@@ -93,13 +99,16 @@ impl TcfmForecaster {
             let x = cfm_sample(&self.net, hist, future, k, self.steps, &mut rng, None);
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for w in 0..chunk.len() {
+                let last = chunk[w][t - 1];
+                let last_n = [r[0].normalise(last[0]), r[1].normalise(last[1]), r[2].normalise(last[2])];
                 let samples = (0..k)
                     .map(|s| {
                         let base = (w * k + s) * future * 3;
                         (0..future)
                             .map(|j| {
                                 let o = base + j * 3;
-                                [r[0].denormalise(v[o] as f64), r[1].denormalise(v[o + 1] as f64), r[2].denormalise(v[o + 2] as f64)]
+                                let p = |f: usize| r[f].denormalise(self.target.inverse(v[o + f] as f64, last_n[f], j, f));
+                                [p(0), p(1), p(2)]
                             })
                             .collect()
                     })

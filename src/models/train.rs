@@ -29,21 +29,81 @@ pub struct WindowSet {
     pub future: Vec<f32>,
 }
 
-impl WindowSet {
-    pub fn new(windows: &[Window], norm: &Normalisation) -> Self {
+/// What the generative models learn to produce from the normalised future.
+/// `absolute` is the reference (normalised positions); `relative` is the displacement from the
+/// last history point, divided per future step and feature by `scale` (the largest
+/// displacement seen in train at that step), which leaves the network only the motion to learn
+/// and gives the near steps the same resolution as the far ones.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TargetTransform {
+    pub relative: bool,
+    /// scale[j][f]; empty for `absolute`.
+    pub scale: Vec<[f64; 3]>,
+}
+
+impl TargetTransform {
+    pub fn absolute() -> Self {
+        Self { relative: false, scale: vec![] }
+    }
+
+    /// Fits the relative scale on the train windows.
+    pub fn fit(windows: &[Window], norm: &Normalisation, relative: bool) -> Self {
+        if !relative {
+            return Self::absolute();
+        }
         let r = norm.ranges();
-        let flat = |pts: &[[f64; 3]], out: &mut Vec<f32>| {
-            for p in pts {
+        let h = windows.first().map_or(0, |w| w.future.len());
+        let mut scale = vec![[1e-4f64; 3]; h];
+        for w in windows {
+            let last = w.history[w.history.len() - 1];
+            for (j, p) in w.future.iter().enumerate() {
                 for f in 0..3 {
-                    out.push(r[f].normalise(p[f]) as f32);
+                    scale[j][f] = scale[j][f].max((r[f].normalise(p[f]) - r[f].normalise(last[f])).abs());
                 }
             }
-        };
+        }
+        Self { relative: true, scale }
+    }
+
+    /// Normalised future value at step j → model space, given the normalised last history value.
+    pub fn forward(&self, x_n: f64, last_n: f64, j: usize, f: usize) -> f64 {
+        if self.relative {
+            (x_n - last_n) / self.scale[j][f]
+        } else {
+            x_n
+        }
+    }
+
+    pub fn inverse(&self, y: f64, last_n: f64, j: usize, f: usize) -> f64 {
+        if self.relative {
+            last_n + y * self.scale[j][f]
+        } else {
+            y
+        }
+    }
+}
+
+impl WindowSet {
+    pub fn new(windows: &[Window], norm: &Normalisation) -> Self {
+        Self::with_target(windows, norm, &TargetTransform::absolute())
+    }
+
+    pub fn with_target(windows: &[Window], norm: &Normalisation, target: &TargetTransform) -> Self {
+        let r = norm.ranges();
         let mut history = Vec::new();
         let mut future = Vec::new();
         for w in windows {
-            flat(&w.history, &mut history);
-            flat(&w.future, &mut future);
+            for p in &w.history {
+                for f in 0..3 {
+                    history.push(r[f].normalise(p[f]) as f32);
+                }
+            }
+            let last = w.history[w.history.len() - 1];
+            for (j, p) in w.future.iter().enumerate() {
+                for f in 0..3 {
+                    future.push(target.forward(r[f].normalise(p[f]), r[f].normalise(last[f]), j, f) as f32);
+                }
+            }
         }
         Self { n: windows.len(), t: windows.first().map_or(0, |w| w.history.len()), h: windows.first().map_or(0, |w| w.future.len()), history, future }
     }

@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt64Array};
 use arrow_schema::{DataType, Field, Schema};
 
@@ -13,7 +13,7 @@ use crate::config::ForecastConfig;
 use crate::metrics::{evaluate, MetricRow};
 use crate::models::baselines::{ConstantVelocity, KalmanCv};
 use crate::models::tcfm::{ModelsConfig, TcfmForecaster};
-use crate::models::train::{load_module, model_path};
+use crate::models::train::{load_module, model_path, TargetTransform};
 use crate::models::unet::ConditionalUnet1d;
 use crate::models::Forecaster;
 use crate::stages::window::Normalisation;
@@ -49,8 +49,10 @@ pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
 pub fn load_tcfm(train_dir: &Path, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
     let device = crate::models::device(&models.device)?;
     let mut net = ConditionalUnet1d::new_seeded(&models.unet, &device, 0);
-    load_module(&mut net, &model_path(&train_dir.join("tcfm")))?;
-    Ok(TcfmForecaster { net, norm: norm.clone(), steps, batch: models.eval_batch, device })
+    let dir = train_dir.join("tcfm");
+    load_module(&mut net, &model_path(&dir))?;
+    let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
+    Ok(TcfmForecaster { net, norm: norm.clone(), target, steps, batch: models.eval_batch, device })
 }
 
 /// Evenly spaced windows, at most `n` (0 = all): the same subset for every model.

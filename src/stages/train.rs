@@ -9,7 +9,7 @@ use super::window::{read_windows, WindowMetadata};
 use super::StageSummary;
 use crate::models::cfm::Cfm;
 use crate::models::tcfm::ModelsConfig;
-use crate::models::train::{train, WindowSet};
+use crate::models::train::{train, TargetTransform, WindowSet};
 
 pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
     let p = window_dir.join("metadata.json");
@@ -25,7 +25,11 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let train_w = read_windows(&window_dir.join("train.parquet"))?;
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
     let device = crate::models::device(&cfg.device)?;
-    let (ts, vs) = (WindowSet::new(&train_w, &norm), WindowSet::new(&val_w, &norm));
+    anyhow::ensure!(matches!(cfg.target.as_str(), "absolute" | "relative"), "models.target must be \"absolute\" or \"relative\"");
+    let target = TargetTransform::fit(&train_w, &norm, cfg.target == "relative");
+    std::fs::create_dir_all(out_dir)?;
+    crate::util::write_json_atomic(&out_dir.join("target.json"), &target)?;
+    let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
     s.rows_in = ts.n as u64;
     let trained = train(&Cfm { sigma: cfg.sigma }, &cfg.unet, &cfg.train, &ts, &vs, &device, out_dir, show_progress)?;
     s.add("tcfm_steps", cfg.train.steps as u64);
