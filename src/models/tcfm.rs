@@ -27,6 +27,10 @@ pub struct ModelsConfig {
     pub eval_windows: usize,
     /// Windows sampled per network call.
     pub eval_batch: usize,
+    /// The sampling-steps study: T-CFM's accuracy and time per window at each N ...
+    pub steps_study: Vec<usize>,
+    /// ... on this many test windows (0 = all).
+    pub steps_study_windows: usize,
     /// "absolute" (the reference: normalised positions) or "relative" (displacement from the
     /// last history point, see `TargetTransform`).
     pub target: String,
@@ -50,6 +54,8 @@ impl ModelsConfig {
                 sampling_steps: 100,
                 eval_windows: 100,
                 eval_batch: 16,
+                steps_study: vec![1, 2, 5, 10, 20, 50, 100],
+                steps_study_windows: 100,
                 target: "absolute".into(),
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
@@ -61,6 +67,8 @@ impl ModelsConfig {
                 sampling_steps: 10,
                 eval_windows: 100,
                 eval_batch: 32,
+                steps_study: vec![1, 2, 5, 10, 20, 50, 100],
+                steps_study_windows: 20,
                 target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 train: TrainConfig { steps: 400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },

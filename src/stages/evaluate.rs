@@ -72,8 +72,10 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     s.rows_in = test.len() as u64;
     let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
     let meta = super::train::metadata(window_dir)?;
+    let mut study = Vec::new();
     if let (Some(norm), false) = (meta.normalisation.as_ref(), test.is_empty()) {
         models.push(Box::new(load_tcfm(train_dir, &fcfg.models, norm, fcfg.models.sampling_steps)?));
+        study = steps_study(&test, train_dir, fcfg, norm)?;
     }
     let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
     let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
@@ -98,9 +100,48 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     if test.is_empty() {
         tracing::warn!("the test split holds no window: no metrics");
     }
+    let timings: Vec<StepTiming> = study.iter().map(|(t, _)| t.clone()).collect();
+    for (_, r) in study {
+        rows.extend(r);
+    }
+    crate::util::write_json_atomic(&out_dir.join("steps_study.json"), &timings)?;
     s.rows_out = rows.len() as u64;
     crate::store::write_parquet_atomic(&out_dir.join("metrics.parquet"), &metrics_to_batch(&rows))?;
     crate::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// Wall time of T-CFM sampling at one number of Euler steps.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct StepTiming {
+    pub model: String,
+    pub sampling_steps: usize,
+    pub windows: usize,
+    pub k: usize,
+    pub seconds_per_window: f64,
+}
+
+/// Accuracy and time per window of T-CFM at each N of `models.steps_study`, over all seeds.
+fn steps_study(test: &[super::window::Window], train_dir: &Path, fcfg: &ForecastConfig, norm: &Normalisation) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
+    let windows = subset(test, fcfg.models.steps_study_windows);
+    let histories: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.history.clone()).collect();
+    let truths: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.future.clone()).collect();
+    let future = truths.first().map_or(0, |t| t.len());
+    let k = fcfg.evaluate.k;
+    let mut out = Vec::new();
+    for &n in &fcfg.models.steps_study {
+        let m = load_tcfm(train_dir, &fcfg.models, norm, n)?;
+        let mut rows = Vec::new();
+        let mut secs = 0.0;
+        for seed in 0..fcfg.evaluate.seeds {
+            let t0 = std::time::Instant::now();
+            let preds = m.forecast_batch(&histories, future, fcfg.resample.step_s as f64, k, seed);
+            secs += t0.elapsed().as_secs_f64();
+            rows.extend(evaluate("tcfm_steps_study", n as i64, seed, &preds, &truths, fcfg.resample.step_s));
+        }
+        let per_window = secs / (fcfg.evaluate.seeds as f64 * windows.len().max(1) as f64);
+        out.push((StepTiming { model: "tcfm".into(), sampling_steps: n, windows: windows.len(), k, seconds_per_window: per_window }, rows));
+    }
+    Ok(out)
 }

@@ -92,6 +92,36 @@ pub fn tables(rows: &[MetricRow]) -> String {
     md
 }
 
+/// Accuracy and time per window against the number of sampling steps.
+fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
+    let timings: Vec<crate::stages::evaluate::StepTiming> = std::fs::read_to_string(metrics_dir.join("steps_study.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    if timings.is_empty() {
+        return String::new();
+    }
+    let mut md = format!(
+        "\n## T-CFM: accuracy and time vs sampling steps\n\n{} test windows, K = {}; mean ± std over seeds.\n\n| Euler steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | ms per window (K samples) |\n|---|---|---|---|---|\n",
+        timings[0].windows, timings[0].k
+    );
+    for t in &timings {
+        let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
+            rows.iter().filter(|r| r.model == "tcfm_steps_study" && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg).collect()
+        };
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {:.1} |",
+            t.sampling_steps,
+            cell(&pick("ade_km", "mean_of_k")),
+            cell(&pick("fde_km", "mean_of_k")),
+            cell(&pick("ade_km", "best_of_k")),
+            t.seconds_per_window * 1e3
+        );
+    }
+    md
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     metrics_dir: &Path,
@@ -141,7 +171,9 @@ pub fn run(
          The DDPM and FlightBERT-style baselines are not built yet.\n",
         cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
     );
-    md.push_str(&tables(&rows));
+    let main: Vec<MetricRow> = rows.iter().filter(|r| r.model != "tcfm_steps_study").cloned().collect();
+    md.push_str(&tables(&main));
+    md.push_str(&steps_table(&rows, metrics_dir));
     let _ = writeln!(
         md,
         "\n## Provenance\n\n- commit: `{}`\n- store fingerprint: `{}`\n- split seed: {}; evaluation seeds: 0..{}\n- windows: {}\n- config: see `provenance.json`\n",
