@@ -3,6 +3,7 @@
 
 pub mod baselines;
 pub mod cfm;
+pub mod ddpm;
 pub mod tcfm;
 pub mod train;
 pub mod unet;

@@ -31,6 +31,10 @@ pub struct ModelsConfig {
     pub steps_study: Vec<usize>,
     /// ... on this many test windows (0 = all).
     pub steps_study_windows: usize,
+    /// Diffusion steps T of the DDPM baseline (the reference: 100).
+    pub ddpm_timesteps: usize,
+    /// Steps of the DDPM main evaluation (= T: the reference's ancestral chain; fewer: DDIM).
+    pub ddpm_sampling_steps: usize,
     /// "absolute" (the reference: normalised positions) or "relative" (displacement from the
     /// last history point, see `TargetTransform`).
     pub target: String,
@@ -56,6 +60,8 @@ impl ModelsConfig {
                 eval_batch: 16,
                 steps_study: vec![1, 2, 5, 10, 20, 50, 100],
                 steps_study_windows: 100,
+                ddpm_timesteps: 100,
+                ddpm_sampling_steps: 100,
                 target: "absolute".into(),
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
@@ -68,7 +74,9 @@ impl ModelsConfig {
                 eval_windows: 100,
                 eval_batch: 32,
                 steps_study: vec![1, 2, 5, 10, 20, 50, 100],
-                steps_study_windows: 20,
+                steps_study_windows: 10,
+                ddpm_timesteps: 100,
+                ddpm_sampling_steps: 10,
                 target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 train: TrainConfig { steps: 400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
@@ -77,7 +85,15 @@ impl ModelsConfig {
     }
 }
 
+/// Which generative sampler a [`TcfmForecaster`] runs on its U-Net.
+pub enum Sampler {
+    Cfm,
+    Ddpm(super::ddpm::Schedule),
+}
+
+/// A trained U-Net model (T-CFM or DDPM) as a forecaster.
 pub struct TcfmForecaster {
+    pub sampler: Sampler,
     pub net: ConditionalUnet1d,
     pub norm: Normalisation,
     pub target: TargetTransform,
@@ -104,7 +120,10 @@ impl TcfmForecaster {
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, 3]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
-            let x = cfm_sample(&self.net, hist, future, k, self.steps, &mut rng, None);
+            let x = match &self.sampler {
+                Sampler::Cfm => cfm_sample(&self.net, hist, future, k, self.steps, &mut rng, None),
+                Sampler::Ddpm(s) => super::ddpm::ddpm_sample(&self.net, s, hist, future, k, self.steps, &mut rng),
+            };
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for w in 0..chunk.len() {
                 let last = chunk[w][t - 1];
@@ -130,7 +149,10 @@ impl TcfmForecaster {
 
 impl Forecaster for TcfmForecaster {
     fn name(&self) -> String {
-        "tcfm".into()
+        match self.sampler {
+            Sampler::Cfm => "tcfm".into(),
+            Sampler::Ddpm(_) => "ddpm".into(),
+        }
     }
     fn forecast(&self, history: &[Pos], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>> {
         self.forecast_many(&[history.to_vec()], future, k, seed).pop().unwrap_or_default()

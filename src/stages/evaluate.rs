@@ -12,7 +12,7 @@ use super::StageSummary;
 use crate::config::ForecastConfig;
 use crate::metrics::{evaluate, MetricRow};
 use crate::models::baselines::{ConstantVelocity, KalmanCv};
-use crate::models::tcfm::{ModelsConfig, TcfmForecaster};
+use crate::models::tcfm::{ModelsConfig, Sampler, TcfmForecaster};
 use crate::models::train::{load_module, model_path, TargetTransform};
 use crate::models::unet::ConditionalUnet1d;
 use crate::models::Forecaster;
@@ -45,14 +45,15 @@ pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
     RecordBatch::try_new(schema, cols).expect("columns match the metrics schema")
 }
 
-/// The trained T-CFM of a workdir's train stage, ready to sample.
-pub fn load_tcfm(train_dir: &Path, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
+/// A trained U-Net model ("tcfm" or "ddpm") of a workdir's train stage, ready to sample.
+pub fn load_model(train_dir: &Path, name: &str, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
     let device = crate::models::device(&models.device)?;
     let mut net = ConditionalUnet1d::new_seeded(&models.unet, &device, 0);
-    let dir = train_dir.join("tcfm");
+    let dir = train_dir.join(name);
+    let sampler = if name == "ddpm" { Sampler::Ddpm(crate::models::ddpm::Schedule::cosine(models.ddpm_timesteps)) } else { Sampler::Cfm };
     load_module(&mut net, &model_path(&dir))?;
     let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
-    Ok(TcfmForecaster { net, norm: norm.clone(), target, steps, batch: models.eval_batch, device })
+    Ok(TcfmForecaster { sampler, net, norm: norm.clone(), target, steps, batch: models.eval_batch, device })
 }
 
 /// Evenly spaced windows, at most `n` (0 = all): the same subset for every model.
@@ -74,8 +75,11 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let meta = super::train::metadata(window_dir)?;
     let mut study = Vec::new();
     if let (Some(norm), false) = (meta.normalisation.as_ref(), test.is_empty()) {
-        models.push(Box::new(load_tcfm(train_dir, &fcfg.models, norm, fcfg.models.sampling_steps)?));
-        study = steps_study(&test, train_dir, fcfg, norm)?;
+        for name in ["tcfm", "ddpm"] {
+            let n = if name == "ddpm" { fcfg.models.ddpm_sampling_steps } else { fcfg.models.sampling_steps };
+            models.push(Box::new(load_model(train_dir, name, &fcfg.models, norm, n)?));
+            study.extend(steps_study(&test, train_dir, name, fcfg, norm)?);
+        }
     }
     let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
     let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
@@ -123,7 +127,7 @@ pub struct StepTiming {
 }
 
 /// Accuracy and time per window of T-CFM at each N of `models.steps_study`, over all seeds.
-fn steps_study(test: &[super::window::Window], train_dir: &Path, fcfg: &ForecastConfig, norm: &Normalisation) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
+fn steps_study(test: &[super::window::Window], train_dir: &Path, name: &str, fcfg: &ForecastConfig, norm: &Normalisation) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
     let windows = subset(test, fcfg.models.steps_study_windows);
     let histories: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.history.clone()).collect();
     let truths: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.future.clone()).collect();
@@ -131,17 +135,17 @@ fn steps_study(test: &[super::window::Window], train_dir: &Path, fcfg: &Forecast
     let k = fcfg.evaluate.k;
     let mut out = Vec::new();
     for &n in &fcfg.models.steps_study {
-        let m = load_tcfm(train_dir, &fcfg.models, norm, n)?;
+        let m = load_model(train_dir, name, &fcfg.models, norm, n)?;
         let mut rows = Vec::new();
         let mut secs = 0.0;
         for seed in 0..fcfg.evaluate.seeds {
             let t0 = std::time::Instant::now();
             let preds = m.forecast_batch(&histories, future, fcfg.resample.step_s as f64, k, seed);
             secs += t0.elapsed().as_secs_f64();
-            rows.extend(evaluate("tcfm_steps_study", n as i64, seed, &preds, &truths, fcfg.resample.step_s));
+            rows.extend(evaluate(&format!("{name}_steps_study"), n as i64, seed, &preds, &truths, fcfg.resample.step_s));
         }
         let per_window = secs / (fcfg.evaluate.seeds as f64 * windows.len().max(1) as f64);
-        out.push((StepTiming { model: "tcfm".into(), sampling_steps: n, windows: windows.len(), k, seconds_per_window: per_window }, rows));
+        out.push((StepTiming { model: name.into(), sampling_steps: n, windows: windows.len(), k, seconds_per_window: per_window }, rows));
     }
     Ok(out)
 }

@@ -102,16 +102,18 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
         return String::new();
     }
     let mut md = format!(
-        "\n## T-CFM: accuracy and time vs sampling steps\n\n{} test windows, K = {}; mean ± std over seeds.\n\n| Euler steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | ms per window (K samples) |\n|---|---|---|---|---|\n",
+        "\n## Accuracy and time vs sampling steps (T-CFM: Euler steps; DDPM: strided DDIM steps, ancestral at N = T)\n\n{} test windows, K = {}; mean ± std over seeds.\n\n| model | steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | ms per window (K samples) |\n|---|---|---|---|---|---|\n",
         timings[0].windows, timings[0].k
     );
     for t in &timings {
+        let study = format!("{}_steps_study", t.model);
         let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
-            rows.iter().filter(|r| r.model == "tcfm_steps_study" && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg).collect()
+            rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg).collect()
         };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {:.1} |",
+            "| {} | {} | {} | {} | {} | {:.1} |",
+            t.model,
             t.sampling_steps,
             cell(&pick("ade_km", "mean_of_k")),
             cell(&pick("fde_km", "mean_of_k")),
@@ -167,11 +169,11 @@ pub fn run(
     );
     let _ = writeln!(
         md,
-        "Models: constant velocity, constant-velocity Kalman, and T-CFM ({} profile: U-Net dim {}, {} training steps, {} Euler steps, K = {} samples, {} test windows). \
-         The DDPM and FlightBERT-style baselines are not built yet.\n",
-        cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
+        "Models: constant velocity, constant-velocity Kalman, T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, {} training steps each, \
+         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} test windows). The FlightBERT-style baseline is not built yet.\n",
+        cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.target, cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
     );
-    let main: Vec<MetricRow> = rows.iter().filter(|r| r.model != "tcfm_steps_study").cloned().collect();
+    let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
     md.push_str(&tables(&main));
     md.push_str(&steps_table(&rows, metrics_dir));
     let _ = writeln!(

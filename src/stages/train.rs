@@ -1,4 +1,4 @@
-//! Train: `window/train.parquet` (+ val) → `train/tcfm/{model,ema,optim}.bpk`, `state.json`
+//! Train: `window/train.parquet` (+ val) → `train/{tcfm,ddpm}/{model,ema,optim}.bpk`, `state.json`
 //! (step, loss curve, configs). An interrupted training resumes from its last checkpoint.
 
 use std::path::Path;
@@ -8,8 +8,9 @@ use anyhow::{Context, Result};
 use super::window::{read_windows, WindowMetadata};
 use super::StageSummary;
 use crate::models::cfm::Cfm;
+use crate::models::ddpm::{Ddpm, Schedule};
 use crate::models::tcfm::ModelsConfig;
-use crate::models::train::{train, TargetTransform, WindowSet};
+use crate::models::train::{train, Objective, TargetTransform, WindowSet};
 
 pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
     let p = window_dir.join("metadata.json");
@@ -27,21 +28,26 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let device = crate::models::device(&cfg.device)?;
     anyhow::ensure!(matches!(cfg.target.as_str(), "absolute" | "relative"), "models.target must be \"absolute\" or \"relative\"");
     let target = TargetTransform::fit(&train_w, &norm, cfg.target == "relative");
-    std::fs::create_dir_all(out_dir)?;
-    crate::util::write_json_atomic(&out_dir.join("target.json"), &target)?;
     let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
     s.rows_in = ts.n as u64;
-    let trained = train(&Cfm { sigma: cfg.sigma }, &cfg.unet, &cfg.train, &ts, &vs, &device, out_dir, show_progress)?;
-    s.add("tcfm_steps", cfg.train.steps as u64);
-    if let Some(from) = trained.resumed_from {
-        s.add("tcfm_resumed_from_step", from as u64);
+    let ddpm = Ddpm { schedule: Schedule::cosine(cfg.ddpm_timesteps) };
+    let objectives: [(&dyn Objective, &str); 2] = [(&Cfm { sigma: cfg.sigma }, "tcfm"), (&ddpm, "ddpm")];
+    for (obj, name) in objectives {
+        let dir = out_dir.join(name);
+        std::fs::create_dir_all(&dir)?;
+        crate::util::write_json_atomic(&dir.join("target.json"), &target)?;
+        let trained = train(obj, &cfg.unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
+        s.add(&format!("{name}_steps"), cfg.train.steps as u64);
+        if let Some(from) = trained.resumed_from {
+            s.add(&format!("{name}_resumed_from_step"), from as u64);
+        }
+        if let Some(last) = trained.curve.last() {
+            let val = trained.curve.iter().rev().find_map(|p| p.val);
+            println!("train: {name} final loss {:.4}{}", last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
+        }
+        crate::util::write_json_atomic(&dir.join("curve.json"), &trained.curve)?;
+        s.rows_out += trained.curve.len() as u64;
     }
-    if let Some(last) = trained.curve.last() {
-        let val = trained.curve.iter().rev().find_map(|p| p.val);
-        println!("train: tcfm final loss {:.4}{}", last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
-    }
-    crate::util::write_json_atomic(&out_dir.join("curve.json"), &trained.curve)?;
-    s.rows_out = trained.curve.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }

@@ -136,8 +136,8 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
     }
     let json = |v: &dyn erased::Json| v.json();
     let train_dir = runner.dir("train");
-    let train = runner.run("train", &[&window.fingerprint, &json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm"))], |d| {
-        stages::train::run(&win_dir, &cfg.models, &d.join("tcfm"), opts.progress)
+    let train = runner.run("train", &[&window.fingerprint, &json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm"))], |d| {
+        stages::train::run(&win_dir, &cfg.models, d, opts.progress)
     })?;
     if until == 5 {
         return Ok(());
