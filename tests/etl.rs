@@ -137,6 +137,13 @@ fn report_holds_the_models_table_and_flat_metrics() {
     for needle in ["| constant_velocity |", "| kalman_cv |", "| tcfm |", "| ddpm |", "Accuracy and time vs sampling steps", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
         assert!(md.contains(needle), "{needle} missing from report:\n{md}");
     }
+    // The HTML report: the same tables plus the charts (error vs horizon, 3 maps, steps study).
+    let html = fs::read_to_string(copied.with_file_name("report.html")).unwrap();
+    assert!(html.starts_with("<!doctype html>") && html.contains("<table>") && html.contains("| tcfm |") == false, "tables rendered as HTML");
+    assert_eq!(html.matches("<svg").count(), 5, "error-vs-horizon, three maps and the steps charts");
+    for needle in ["Geodesic error of the mean forecast vs horizon", "history, truth and forecasts", "ADE (mean of K) vs sampling steps", "<td>tcfm</td>"] {
+        assert!(html.contains(needle), "{needle} missing from report.html");
+    }
     // Flat metrics rows, read by pyarrow: 4 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
     let got = python(
         "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pylist()\nprint(len(t), sorted(t[0].keys()))\n\

@@ -82,6 +82,16 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         }
     }
     let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
+    // For the report's plots: per-step error curves (mean of K, seed 0) and a few examples.
+    let mut curves: Vec<ErrorCurve> = Vec::new();
+    let n_examples = test.len().min(3);
+    let mut examples: Vec<Example> = (0..n_examples)
+        .map(|i| {
+            let w = &test[i * test.len() / n_examples.max(1)];
+            Example { flight_id: w.flight_id.clone(), history: w.history.clone(), truth: w.future.clone(), forecasts: Default::default() }
+        })
+        .collect();
+    let example_idx: Vec<usize> = (0..n_examples).map(|i| i * test.len() / n_examples.max(1)).collect();
     let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
     let mut rows = Vec::new();
     for m in models {
@@ -94,6 +104,12 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
             let future = truths.first().map_or(0, |t| t.len());
             let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed);
             let r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
+            if seed == 0 {
+                curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
+                for (e, &i) in examples.iter_mut().zip(&example_idx) {
+                    e.forecasts.insert(m.name(), preds[i].clone());
+                }
+            }
             if m.deterministic() {
                 once = Some(r.clone());
             }
@@ -109,6 +125,8 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         rows.extend(r);
     }
     crate::util::write_json_atomic(&out_dir.join("steps_study.json"), &timings)?;
+    crate::util::write_json_atomic(&out_dir.join("curves.json"), &curves)?;
+    crate::util::write_json_atomic(&out_dir.join("examples.json"), &examples)?;
     s.rows_out = rows.len() as u64;
     crate::store::write_parquet_atomic(&out_dir.join("metrics.parquet"), &metrics_to_batch(&rows))?;
     crate::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
@@ -148,4 +166,32 @@ fn steps_study(test: &[super::window::Window], train_dir: &Path, name: &str, fcf
         out.push((StepTiming { model: name.into(), sampling_steps: n, windows: windows.len(), k, seconds_per_window: per_window }, rows));
     }
     Ok(out)
+}
+
+/// Mean geodesic error (km) of the mean-of-K forecast at every future step.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ErrorCurve {
+    pub model: String,
+    pub km: Vec<f64>,
+}
+
+/// One test window with every model's samples, for the map plot.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Example {
+    pub flight_id: String,
+    pub history: Vec<[f64; 3]>,
+    pub truth: Vec<[f64; 3]>,
+    pub forecasts: std::collections::BTreeMap<String, Vec<Vec<[f64; 3]>>>,
+}
+
+fn per_step_error(preds: &[Vec<Vec<[f64; 3]>>], truths: &[Vec<[f64; 3]>]) -> Vec<f64> {
+    let h = truths.first().map_or(0, |t| t.len());
+    let mut km = vec![0.0; h];
+    for (p, t) in preds.iter().zip(truths) {
+        let m = crate::metrics::mean_sample(p);
+        for j in 0..h {
+            km[j] += crate::metrics::geodesic_km(&m[j], &t[j]) / truths.len() as f64;
+        }
+    }
+    km
 }

@@ -2,6 +2,7 @@
 
 pub mod clean;
 pub mod evaluate;
+pub mod html;
 pub mod points;
 pub mod report;
 pub mod resample;

@@ -1,4 +1,5 @@
-//! Report: metrics → `<workdir>/report/report.md` (the paper-style table) + `metrics.json`,
+//! Report: metrics → `<workdir>/report/report.md` (the paper-style table), `report.html`
+//! (the same with SVG charts), `metrics.json`,
 //! `metrics.parquet`, `provenance.json`; copied to `<reports_dir>/<run-id>/`.
 
 use std::collections::BTreeMap;
@@ -186,13 +187,14 @@ pub fn run(
         meta["counts"]
     );
     crate::util::write_bytes_atomic(&out_dir.join("report.md"), md.as_bytes())?;
+    super::html::write(&md, metrics_dir, &rows, cfg.resample.step_s, &out_dir.join("report.html"))?;
     crate::util::write_json_atomic(&out_dir.join("provenance.json"), &prov)?;
     for f in ["metrics.json", "metrics.parquet"] {
         std::fs::copy(metrics_dir.join(f), out_dir.join(f)).with_context(|| format!("copying {f}"))?;
     }
     let dest: PathBuf = reports_dir.join(&run_id);
     std::fs::create_dir_all(&dest).with_context(|| format!("creating {}", dest.display()))?;
-    for f in ["report.md", "provenance.json", "metrics.json", "metrics.parquet"] {
+    for f in ["report.md", "report.html", "provenance.json", "metrics.json", "metrics.parquet"] {
         std::fs::copy(out_dir.join(f), dest.join(f)).with_context(|| format!("copying {f} to {}", dest.display()))?;
     }
     println!("report: {}", dest.join("report.md").display());

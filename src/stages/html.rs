@@ -1,0 +1,232 @@
+//! `report.html`: the report's tables plus SVG charts (plotters): error against horizon per
+//! model, sample forecasts against the truth on a lon/lat map, and accuracy and time against
+//! sampling steps.
+
+use std::path::Path;
+
+use anyhow::Result;
+use plotters::prelude::*;
+
+use super::evaluate::{ErrorCurve, Example, StepTiming};
+use crate::metrics::MetricRow;
+
+const COLOURS: [RGBColor; 6] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189), RGBColor(140, 86, 75)];
+
+fn colour(i: usize) -> RGBColor {
+    COLOURS[i % COLOURS.len()]
+}
+
+fn err(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("drawing a chart: {e}")
+}
+
+fn error_vs_horizon(curves: &[ErrorCurve], step_s: i64) -> Result<String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (720, 420)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let h = curves.iter().map(|c| c.km.len()).max().unwrap_or(1);
+        let ymax = curves.iter().flat_map(|c| c.km.iter().copied()).fold(1e-9, f64::max) * 1.05;
+        let xmax = h as f64 * step_s as f64 / 60.0;
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Geodesic error of the mean forecast vs horizon", ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..xmax, 0.0..ymax)
+            .map_err(err)?;
+        chart.configure_mesh().x_desc("minutes ahead").y_desc("km").draw().map_err(err)?;
+        for (i, c) in curves.iter().enumerate() {
+            let col = colour(i);
+            let pts: Vec<(f64, f64)> = c.km.iter().enumerate().map(|(j, v)| ((j + 1) as f64 * step_s as f64 / 60.0, *v)).collect();
+            chart
+                .draw_series(LineSeries::new(pts, col.stroke_width(2)))
+                .map_err(err)?
+                .label(c.model.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+        }
+        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
+}
+
+fn example_map(ex: &Example) -> Result<String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (520, 460)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let all = ex.history.iter().chain(&ex.truth).chain(ex.forecasts.values().flatten().flatten());
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for p in all {
+            x0 = x0.min(p[0]);
+            x1 = x1.max(p[0]);
+            y0 = y0.min(p[1]);
+            y1 = y1.max(p[1]);
+        }
+        let pad = ((x1 - x0).max(y1 - y0) * 0.05).max(1e-3);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(format!("{}: history, truth and forecasts", ex.flight_id), ("sans-serif", 14))
+            .margin(10)
+            .x_label_area_size(32)
+            .y_label_area_size(52)
+            .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
+            .map_err(err)?;
+        chart.configure_mesh().x_desc("lon (deg)").y_desc("lat (deg)").draw().map_err(err)?;
+        for (i, (name, samples)) in ex.forecasts.iter().enumerate() {
+            let col = colour(i + 1);
+            for (s, sample) in samples.iter().enumerate() {
+                let series = chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.5).stroke_width(1))).map_err(err)?;
+                if s == 0 {
+                    series.label(name.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+                }
+            }
+        }
+        chart
+            .draw_series(LineSeries::new(ex.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2)))
+            .map_err(err)?
+            .label("truth")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
+        chart
+            .draw_series(ex.history.iter().map(|p| Circle::new((p[0], p[1]), 3, BLACK.filled())))
+            .map_err(err)?
+            .label("history")
+            .legend(|(x, y)| Circle::new((x + 9, y), 3, BLACK.filled()));
+        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
+}
+
+fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (900, 380)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let (left, right) = root.split_horizontally(450);
+        let mut models: Vec<String> = timings.iter().map(|t| t.model.clone()).collect();
+        models.dedup();
+        let nmax = timings.iter().map(|t| t.sampling_steps).max().unwrap_or(1) as f64;
+        let ade = |m: &str, n: usize| -> f64 {
+            let v: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.model == format!("{m}_steps_study") && r.sampling_steps == n as i64 && r.metric == "ade_km" && r.aggregate == "mean_of_k")
+                .map(|r| r.value)
+                .collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        let amax = timings.iter().map(|t| ade(&t.model, t.sampling_steps)).fold(1e-9, f64::max) * 1.1;
+        let tmax = timings.iter().map(|t| t.seconds_per_window * 1e3).fold(1e-9, f64::max) * 1.1;
+        let mut a = ChartBuilder::on(&left)
+            .caption("ADE (mean of K) vs sampling steps", ("sans-serif", 15))
+            .margin(10)
+            .x_label_area_size(32)
+            .y_label_area_size(50)
+            .build_cartesian_2d((1.0..nmax.max(2.0)).log_scale(), 0.0..amax)
+            .map_err(err)?;
+        a.configure_mesh().x_desc("steps").y_desc("km").draw().map_err(err)?;
+        let mut t = ChartBuilder::on(&right)
+            .caption("time per window (K samples) vs steps", ("sans-serif", 15))
+            .margin(10)
+            .x_label_area_size(32)
+            .y_label_area_size(60)
+            .build_cartesian_2d((1.0..nmax.max(2.0)).log_scale(), 0.0..tmax)
+            .map_err(err)?;
+        t.configure_mesh().x_desc("steps").y_desc("ms").draw().map_err(err)?;
+        for (i, m) in models.iter().enumerate() {
+            let col = colour(i + 2);
+            let ts: Vec<&StepTiming> = timings.iter().filter(|x| &x.model == m).collect();
+            a.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, ade(m, x.sampling_steps))), col.stroke_width(2)))
+                .map_err(err)?
+                .label(m.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            t.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, x.seconds_per_window * 1e3)), col.stroke_width(2))).map_err(err)?;
+        }
+        a.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
+}
+
+/// Minimal markdown → HTML for the report's own text: headings, tables, paragraphs, lists.
+fn md_to_html(md: &str) -> String {
+    let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
+    let code = |s: &str| {
+        let parts: Vec<&str> = s.split('`').collect();
+        parts.iter().enumerate().map(|(i, p)| if i % 2 == 1 { format!("<code>{}</code>", esc(p)) } else { esc(p) }).collect::<String>()
+    };
+    let mut out = String::new();
+    let mut in_table = false;
+    for line in md.lines() {
+        let l = line.trim();
+        if l.starts_with('|') {
+            let cells: Vec<&str> = l.trim_matches('|').split('|').map(str::trim).collect();
+            if cells.iter().all(|c| c.chars().all(|ch| ch == '-')) {
+                continue;
+            }
+            if !in_table {
+                out.push_str("<table><tr>");
+                for c in &cells {
+                    out.push_str(&format!("<th>{}</th>", code(c)));
+                }
+                out.push_str("</tr>\n");
+                in_table = true;
+            } else {
+                out.push_str("<tr>");
+                for c in &cells {
+                    out.push_str(&format!("<td>{}</td>", code(c)));
+                }
+                out.push_str("</tr>\n");
+            }
+            continue;
+        }
+        if in_table {
+            out.push_str("</table>\n");
+            in_table = false;
+        }
+        if let Some(h) = l.strip_prefix("### ") {
+            out.push_str(&format!("<h3>{}</h3>\n", code(h)));
+        } else if let Some(h) = l.strip_prefix("## ") {
+            out.push_str(&format!("<h2>{}</h2>\n", code(h)));
+        } else if let Some(h) = l.strip_prefix("# ") {
+            out.push_str(&format!("<h1>{}</h1>\n", code(h)));
+        } else if let Some(item) = l.strip_prefix("- ") {
+            out.push_str(&format!("<li>{}</li>\n", code(item)));
+        } else if !l.is_empty() {
+            out.push_str(&format!("<p>{}</p>\n", code(l)));
+        }
+    }
+    if in_table {
+        out.push_str("</table>\n");
+    }
+    out
+}
+
+pub fn write(md: &str, metrics_dir: &Path, rows: &[MetricRow], step_s: i64, dest: &Path) -> Result<()> {
+    let read = |name: &str| std::fs::read_to_string(metrics_dir.join(name)).unwrap_or_else(|_| "[]".into());
+    let curves: Vec<ErrorCurve> = serde_json::from_str(&read("curves.json"))?;
+    let examples: Vec<Example> = serde_json::from_str(&read("examples.json"))?;
+    let timings: Vec<StepTiming> = serde_json::from_str(&read("steps_study.json"))?;
+    let mut body = String::new();
+    if !curves.is_empty() {
+        body.push_str("<h2>Error vs horizon</h2>\n");
+        body.push_str(&error_vs_horizon(&curves, step_s)?);
+    }
+    if !examples.is_empty() {
+        body.push_str("<h2>Sample forecasts against the truth</h2>\n<div class=\"maps\">");
+        for ex in &examples {
+            body.push_str(&example_map(ex)?);
+        }
+        body.push_str("</div>\n");
+    }
+    if !timings.is_empty() {
+        body.push_str("<h2>Accuracy and time vs sampling steps</h2>\n");
+        body.push_str(&steps_charts(&timings, rows)?);
+    }
+    let html = format!(
+        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>Forecast report</title>\n<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;margin:1em 0;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}th{{background:#f4f4f4}}.maps svg{{margin:4px}}</style></head>\n<body>\n{}\n{}\n</body></html>\n",
+        md_to_html(md),
+        body
+    );
+    crate::util::write_bytes_atomic(dest, html.as_bytes())
+}
