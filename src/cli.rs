@@ -41,6 +41,25 @@ enum Command {
     Bench(BenchCmd),
     /// List pipelines and their stages.
     List,
+    /// Forecast from a history with a trained model (JSON on stdout).
+    Predict {
+        /// A trained model folder, e.g. work/forecast/train/tcfm.
+        #[arg(long)]
+        model: PathBuf,
+        /// CSV with columns lon,lat,alt_m (oldest first, one row per grid step) or JSON
+        /// {"history": [[lon, lat, alt_m], ...]}.
+        #[arg(long)]
+        history: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        k: usize,
+        /// Sampling steps (default: the model's evaluation setting).
+        #[arg(long)]
+        steps: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "flex")]
+        device: String,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -240,6 +259,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Bench(BenchCmd::Models { device, repeat }) => {
             crate::bench::models(&device, repeat)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Predict { model, history, k, steps, seed, device } => {
+            let out = crate::predict::predict(&model, &history, k, steps, seed, &device)?;
+            println!("{}", serde_json::to_string_pretty(&out)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::List => {

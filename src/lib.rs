@@ -9,6 +9,7 @@ pub mod ingest;
 pub mod metrics;
 pub mod models;
 pub mod pipeline;
+pub mod predict;
 pub mod stages;
 pub mod store;
 pub mod util;

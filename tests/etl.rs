@@ -144,6 +144,31 @@ fn report_holds_the_models_table_and_flat_metrics() {
     for needle in ["Geodesic error of the mean forecast vs horizon", "history, truth and forecasts", "ADE (mean of K) vs sampling steps", "<td>tcfm</td>"] {
         assert!(html.contains(needle), "{needle} missing from report.html");
     }
+    // `pipeline predict` on a real test history, as CSV and as JSON.
+    let w = &read_windows(&work.join("window/test.parquet")).unwrap()[0];
+    let csv: String = std::iter::once("lon,lat,alt_m".to_string()).chain(w.history.iter().map(|p| format!("{},{},{}", p[0], p[1], p[2]))).collect::<Vec<_>>().join("\n");
+    let hist_csv = d.path().join("h.csv");
+    fs::write(&hist_csv, csv).unwrap();
+    let hist_json = d.path().join("h.json");
+    fs::write(&hist_json, serde_json::json!({"history": w.history}).to_string()).unwrap();
+    for (model, file) in [("tcfm", &hist_csv), ("ddpm", &hist_json)] {
+        let out = ok(&pipeline(&["predict", "--model", s(&work.join("train").join(model)), "--history", s(file), "--k", "4"]));
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(v["model"], model);
+        let samples = v["samples"].as_array().unwrap();
+        assert_eq!(samples.len(), 4);
+        for smp in samples {
+            let pts = smp.as_array().unwrap();
+            assert_eq!(pts.len(), 60);
+            let p0 = pts[0].as_array().unwrap();
+            let (lon, lat) = (p0[0].as_f64().unwrap(), p0[1].as_f64().unwrap());
+            let last = w.history[9];
+            assert!((lon - last[0]).abs() < 2.0 && (lat - last[1]).abs() < 2.0, "{model}: first step far from the history: {p0:?} vs {last:?}");
+        }
+    }
+    let bad = pipeline(&["predict", "--model", s(&work.join("train/tcfm")), "--history", s(&cfg)]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no column \"lon\""), "{}", String::from_utf8_lossy(&bad.stderr));
     // Flat metrics rows, read by pyarrow: 4 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
     let got = python(
         "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pylist()\nprint(len(t), sorted(t[0].keys()))\n\

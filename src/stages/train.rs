@@ -18,6 +18,20 @@ pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
         .with_context(|| format!("parsing {}", p.display()))
 }
 
+/// A trained model's description, beside its weights.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ModelCard {
+    pub model: String,
+    pub unet: crate::models::unet::UnetConfig,
+    pub normalisation: crate::stages::window::Normalisation,
+    pub target: TargetTransform,
+    pub ddpm_timesteps: usize,
+    pub sampling_steps: usize,
+    pub history: usize,
+    pub future: usize,
+    pub step_s: i64,
+}
+
 pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
@@ -36,6 +50,19 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         let dir = out_dir.join(name);
         std::fs::create_dir_all(&dir)?;
         crate::util::write_json_atomic(&dir.join("target.json"), &target)?;
+        // Everything `pipeline predict --model <dir>` needs besides the weights.
+        let card = ModelCard {
+            model: name.to_string(),
+            unet: cfg.unet.clone(),
+            normalisation: norm.clone(),
+            target: target.clone(),
+            ddpm_timesteps: cfg.ddpm_timesteps,
+            sampling_steps: if name == "ddpm" { cfg.ddpm_sampling_steps } else { cfg.sampling_steps },
+            history: meta.history,
+            future: meta.future,
+            step_s: meta.step_s,
+        };
+        crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
         let trained = train(obj, &cfg.unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
         s.add(&format!("{name}_steps"), cfg.train.steps as u64);
         if let Some(from) = trained.resumed_from {
