@@ -159,13 +159,14 @@ pub fn run(
     let _ = writeln!(md, "# Forecast report `{run_id}`\n");
     let _ = writeln!(
         md,
-        "Test windows: {} (history {} × {} s, future {} steps). Errors un-normalised: lon/lat in degrees, altitude in feet; \
+        "Test split: {} windows (history {} × {} s, future {} steps); every model is scored on the same {} of them. Errors un-normalised: lon/lat in degrees, altitude in feet; \
          horizons 0/15/30 min are future indices 0, 29 and 59 (30 s, 15 min and 30 min after the last history point). \
          Each cell: mean ± std over {} seeds.\n",
         counts.get("test").map(|c| c["windows"].to_string()).unwrap_or_default(),
         cfg.window.history,
         cfg.resample.step_s,
         cfg.window.future,
+        rows.first().map(|_| if cfg.models.eval_windows == 0 { "all".to_string() } else { format!("{} (evenly spaced)", cfg.models.eval_windows) }).unwrap_or_else(|| "0".into()),
         cfg.evaluate.seeds
     );
     let _ = writeln!(
