@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// A model configuration small enough for tests (seconds on 2 cores).
-const TINY_MODELS: &str = "[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\neval_windows = 12\nsteps_study = [1, 2]\nsteps_study_windows = 4\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\n[models.train]\nsteps = 6\nbatch_size = 8\nval_every = 3\nval_windows = 16\ncheckpoint_every = 3\nema_start = 2\n";
+const TINY_MODELS: &str = "[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\neval_windows = 12\nsteps_study = [1, 2]\nsteps_study_windows = 4\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\n[models.train]\nsteps = 6\nbatch_size = 8\nval_every = 3\nval_windows = 16\ncheckpoint_every = 3\nema_start = 2\n[models.flightbert]\nd_model = 16\nn_layers = 1\nd_ff = 32\nsteps = 5\nbatch_size = 8\n";
 
 fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_pipeline")
@@ -134,7 +134,7 @@ fn report_holds_the_models_table_and_flat_metrics() {
     assert!(copied.starts_with(d.path().join("reports")), "{copied:?}");
     let md = fs::read_to_string(&copied).unwrap();
     assert_eq!(md, fs::read_to_string(work.join("report/report.md")).unwrap());
-    for needle in ["| constant_velocity |", "| kalman_cv |", "| tcfm |", "| ddpm |", "Accuracy and time vs sampling steps", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
+    for needle in ["| constant_velocity |", "| kalman_cv |", "| tcfm |", "| ddpm |", "| flightbert |", "Accuracy and time vs sampling steps", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
         assert!(md.contains(needle), "{needle} missing from report:\n{md}");
     }
     // The HTML report: the same tables plus the charts (error vs horizon, 3 maps, steps study).
@@ -169,7 +169,7 @@ fn report_holds_the_models_table_and_flat_metrics() {
     let bad = pipeline(&["predict", "--model", s(&work.join("train/tcfm")), "--history", s(&cfg)]);
     assert_eq!(bad.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("no column \"lon\""), "{}", String::from_utf8_lossy(&bad.stderr));
-    // Flat metrics rows, read by pyarrow: 4 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
+    // Flat metrics rows, read by pyarrow: 5 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
     let got = python(
         "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pylist()\nprint(len(t), sorted(t[0].keys()))\n\
          m={(r['model'],r['seed'],r['aggregate'],r['metric'],r['feature'],r['horizon_min']):r['value'] for r in t}\n\
@@ -178,7 +178,7 @@ fn report_holds_the_models_table_and_flat_metrics() {
     );
     let mut lines = got.lines();
     // + the sampling-steps studies: 2 models × 2 step counts × 3 seeds × 2 aggregates × 20.
-    assert_eq!(lines.next().unwrap(), "960 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
+    assert_eq!(lines.next().unwrap(), "1080 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
     assert_eq!(lines.next().unwrap(), "True True", "constant-velocity error must grow with the horizon");
 }
 

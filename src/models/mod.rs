@@ -4,6 +4,7 @@
 pub mod baselines;
 pub mod cfm;
 pub mod ddpm;
+pub mod flightbert;
 pub mod tcfm;
 pub mod train;
 pub mod unet;

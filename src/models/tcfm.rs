@@ -40,6 +40,7 @@ pub struct ModelsConfig {
     pub target: String,
     pub unet: UnetConfig,
     pub train: TrainConfig,
+    pub flightbert: super::flightbert::FlightBertConfig,
 }
 
 impl Default for ModelsConfig {
@@ -65,6 +66,8 @@ impl ModelsConfig {
                 target: "absolute".into(),
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
+                // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
+                flightbert: super::flightbert::FlightBertConfig { d_model: 768, n_heads: 4, n_layers: 4, d_ff: 768, steps: 20_000, batch_size: 64, lr: 1e-4, seed: 0 },
             },
             _ => Self {
                 profile: "quick".into(),
@@ -80,6 +83,7 @@ impl ModelsConfig {
                 target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 train: TrainConfig { steps: 400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
+                flightbert: Default::default(),
             },
         }
     }

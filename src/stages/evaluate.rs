@@ -75,6 +75,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let meta = super::train::metadata(window_dir)?;
     let mut study = Vec::new();
     if let (Some(norm), false) = (meta.normalisation.as_ref(), test.is_empty()) {
+        models.push(Box::new(load_flightbert(train_dir, fcfg, &test)?));
         for name in ["tcfm", "ddpm"] {
             let n = if name == "ddpm" { fcfg.models.ddpm_sampling_steps } else { fcfg.models.sampling_steps };
             models.push(Box::new(load_model(train_dir, name, &fcfg.models, norm, n)?));
@@ -194,4 +195,15 @@ fn per_step_error(preds: &[Vec<Vec<[f64; 3]>>], truths: &[Vec<[f64; 3]>]) -> Vec
         }
     }
     km
+}
+
+fn load_flightbert(train_dir: &Path, fcfg: &ForecastConfig, test: &[super::window::Window]) -> Result<crate::models::flightbert::FlightBertForecaster> {
+    use burn::store::{BurnpackStore, ModuleSnapshot};
+    let device = crate::models::device(&fcfg.models.device)?;
+    let (t, h) = (test[0].history.len(), test[0].future.len());
+    let mut net = crate::models::flightbert::FlightBert::new(&fcfg.models.flightbert, t, h, &device);
+    let path = train_dir.join("flightbert/model.bpk");
+    let mut store = BurnpackStore::from_file(&path).auto_extension(false);
+    net.load_from(&mut store).map_err(|e| anyhow::anyhow!("loading {}: {e:?}", path.display()))?;
+    Ok(crate::models::flightbert::FlightBertForecaster { net, device })
 }

@@ -171,8 +171,8 @@ pub fn run(
     );
     let _ = writeln!(
         md,
-        "Models: constant velocity, constant-velocity Kalman, T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, {} training steps each, \
-         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} test windows). The FlightBERT-style baseline is not built yet.\n",
+        "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, {} training steps each, \
+         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} test windows).\n",
         cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.target, cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
     );
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();

@@ -44,6 +44,22 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let target = TargetTransform::fit(&train_w, &norm, cfg.target == "relative");
     let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
     s.rows_in = ts.n as u64;
+    // The FlightBERT-style baseline learns from the raw windows (its own binary encoding).
+    {
+        let fb_dir = out_dir.join("flightbert");
+        std::fs::create_dir_all(&fb_dir)?;
+        let hist: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.history.clone()).collect();
+        let fut: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.future.clone()).collect();
+        let (fb, curve) = crate::models::flightbert::train_flightbert(&cfg.flightbert, &hist, &fut, meta.step_s as f64, &device)?;
+        let mut store = burn::store::BurnpackStore::from_file(fb_dir.join("model.bpk")).auto_extension(false).overwrite(true);
+        use burn::store::ModuleSnapshot;
+        fb.net.save_into(&mut store).map_err(|e| anyhow::anyhow!("saving flightbert: {e:?}"))?;
+        crate::util::write_json_atomic(&fb_dir.join("curve.json"), &curve)?;
+        if let Some(l) = curve.last() {
+            println!("train: flightbert final loss {l:.4}");
+        }
+        s.add("flightbert_steps", cfg.flightbert.steps as u64);
+    }
     let ddpm = Ddpm { schedule: Schedule::cosine(cfg.ddpm_timesteps) };
     let objectives: [(&dyn Objective, &str); 2] = [(&Cfm { sigma: cfg.sigma }, "tcfm"), (&ddpm, "ddpm")];
     for (obj, name) in objectives {

@@ -136,7 +136,7 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
     }
     let json = |v: &dyn erased::Json| v.json();
     let train_dir = runner.dir("train");
-    let train = runner.run("train", &[&window.fingerprint, &json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm"))], |d| {
+    let train = runner.run("train", &[&window.fingerprint, &json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm")), train_dir.join("flightbert/model.bpk")], |d| {
         stages::train::run(&win_dir, &cfg.models, d, opts.progress)
     })?;
     if until == 5 {
