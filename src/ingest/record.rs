@@ -127,10 +127,10 @@ pub fn store_schema() -> SchemaRef {
     ]))
 }
 
-fn floats(rows: &[StateRow], get: impl Fn(&StateRow) -> f64) -> ArrayRef {
-    let mut b = Float64Builder::with_capacity(rows.len());
-    for r in rows {
-        let v = get(r);
+/// A Float64 column where NaN (our in-memory "no value") becomes a parquet null.
+pub fn nan_as_null(values: impl ExactSizeIterator<Item = f64>) -> ArrayRef {
+    let mut b = Float64Builder::with_capacity(values.len());
+    for v in values {
         if v.is_nan() {
             b.append_null()
         } else {
@@ -138,6 +138,10 @@ fn floats(rows: &[StateRow], get: impl Fn(&StateRow) -> f64) -> ArrayRef {
         }
     }
     Arc::new(b.finish())
+}
+
+fn floats(rows: &[StateRow], get: impl Fn(&StateRow) -> f64) -> ArrayRef {
+    nan_as_null(rows.iter().map(get))
 }
 
 fn bools(rows: &[StateRow], get: impl Fn(&StateRow) -> Option<bool>) -> ArrayRef {

@@ -4,12 +4,12 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{anyhow, Context, Result};
-use arrow_array::builder::{BooleanBuilder, Float64Builder, Int64Builder, StringBuilder};
+use arrow_array::builder::{BooleanBuilder, Int64Builder, StringBuilder};
 use arrow_array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-use crate::ingest::record::{icao_hex_bytes, parse_icao, ShortStr};
+use crate::ingest::record::{icao_hex_bytes, nan_as_null, parse_icao, ShortStr};
 
 /// One cleaned position. Altitude is in metres (barometric unless configured otherwise).
 #[derive(Clone, Debug)]
@@ -52,16 +52,7 @@ pub fn points_schema(with_flight_id: bool) -> SchemaRef {
 }
 
 fn opt_floats(points: &[Point], get: impl Fn(&Point) -> f64) -> ArrayRef {
-    let mut b = Float64Builder::with_capacity(points.len());
-    for p in points {
-        let v = get(p);
-        if v.is_nan() {
-            b.append_null()
-        } else {
-            b.append_value(v)
-        }
-    }
-    Arc::new(b.finish())
+    nan_as_null(points.iter().map(get))
 }
 
 /// `flight_ids[i]` names point i's flight when given.

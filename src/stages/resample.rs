@@ -160,7 +160,7 @@ pub fn resample_flight(flight_id: &str, pts: &[Point], step_s: i64) -> Resampled
 }
 
 fn opt(v: &[f64]) -> ArrayRef {
-    Arc::new(Float64Array::from_iter(v.iter().map(|x| if x.is_nan() { None } else { Some(*x) })))
+    crate::ingest::record::nan_as_null(v.iter().copied())
 }
 
 pub fn resampled_to_batch(flights: &[Resampled]) -> RecordBatch {
