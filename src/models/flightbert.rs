@@ -176,12 +176,7 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
     let (t, h) = (hist[0].len(), fut[0].len());
     let xs: Vec<Vec<f32>> = hist.iter().map(|x| encode_history(x, step_s)).collect();
     let ys: Vec<Vec<f32>> = hist.iter().zip(fut).map(|(x, f)| encode_future(&x[x.len() - 1], f)).collect();
-    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let mut net = {
-        let _g = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        ad.seed(cfg.seed);
-        FlightBert::new(cfg, t, h, &ad)
-    };
+    let mut net = super::seeded_init(&ad, cfg.seed, || FlightBert::new(cfg, t, h, &ad));
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut curve = Vec::with_capacity(cfg.steps);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);

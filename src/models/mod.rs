@@ -49,3 +49,12 @@ pub fn device(name: &str) -> anyhow::Result<burn::prelude::Device> {
             if cfg!(feature = "wgpu") { ", wgpu" } else { "" }),
     }
 }
+
+/// Builds a module with weights drawn from `seed`. burn seeds a process-wide generator, so
+/// every seeded initialisation shares this one lock: two cannot interleave their draws.
+pub fn seeded_init<T>(device: &burn::prelude::Device, seed: u64, init: impl FnOnce() -> T) -> T {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    init()
+}

@@ -164,13 +164,9 @@ impl ConditionalUnet1d {
         }
     }
 
-    /// Initialises the weights from `seed`. Backends seed a process-wide generator, so seeding
-    /// and drawing happen under one lock: concurrent initialisations cannot interleave.
+    /// Initialises the weights from `seed` (see [`super::seeded_init`]).
     pub fn new_seeded(cfg: &UnetConfig, device: &Device, seed: u64) -> Self {
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        device.seed(seed);
-        Self::new(cfg, device)
+        super::seeded_init(device, seed, || Self::new(cfg, device))
     }
 
     /// LSTM over the (B, T, F) normalised history, oldest first → final hidden state (B, lstm_dim).
