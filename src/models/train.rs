@@ -31,8 +31,8 @@ pub struct WindowSet {
 
 /// What the generative models learn to produce from the normalised future.
 /// `absolute` is the reference (normalised positions); `relative` is the displacement from the
-/// last history point, divided per future step and feature by `scale` (the largest
-/// displacement seen in train at that step), which leaves the network only the motion to learn
+/// last history point, divided per future step and feature by `scale` (the 99th percentile of
+/// the displacement seen in train at that step), which leaves the network only the motion to learn
 /// and gives the near steps the same resolution as the far ones.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct TargetTransform {
@@ -53,15 +53,31 @@ impl TargetTransform {
         }
         let r = norm.ranges();
         let h = windows.first().map_or(0, |w| w.future.len());
-        let mut scale = vec![[1e-4f64; 3]; h];
+        // A high quantile, not the maximum: one glitchy window must not shrink every other
+        // window's targets (a maximum made T-CFM's near-term altitude noisy).
+        let mut abs: Vec<Vec<Vec<f64>>> = vec![vec![Vec::with_capacity(windows.len()); 3]; h];
         for w in windows {
             let last = w.history[w.history.len() - 1];
             for (j, p) in w.future.iter().enumerate() {
                 for f in 0..3 {
-                    scale[j][f] = scale[j][f].max((r[f].normalise(p[f]) - r[f].normalise(last[f])).abs());
+                    abs[j][f].push((r[f].normalise(p[f]) - r[f].normalise(last[f])).abs());
                 }
             }
         }
+        let scale: Vec<[f64; 3]> = abs
+            .into_iter()
+            .map(|mut per| {
+                let mut s = [1e-4f64; 3];
+                for (f, v) in per.iter_mut().enumerate() {
+                    if !v.is_empty() {
+                        let k = ((v.len() - 1) as f64 * 0.99).round() as usize;
+                        let (_, q, _) = v.select_nth_unstable_by(k, f64::total_cmp);
+                        s[f] = q.max(1e-4);
+                    }
+                }
+                s
+            })
+            .collect();
         Self { relative: true, scale }
     }
 
