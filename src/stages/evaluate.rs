@@ -153,8 +153,10 @@ fn steps_study(test: &[super::window::Window], train_dir: &Path, name: &str, fcf
     let future = truths.first().map_or(0, |t| t.len());
     let k = fcfg.evaluate.k;
     let mut out = Vec::new();
+    // One load of the weights; only the number of steps changes between runs.
+    let mut m = load_model(train_dir, name, &fcfg.models, norm, 1)?;
     for &n in &fcfg.models.steps_study {
-        let m = load_model(train_dir, name, &fcfg.models, norm, n)?;
+        m.steps = n;
         let mut rows = Vec::new();
         let mut secs = 0.0;
         for seed in 0..fcfg.evaluate.seeds {

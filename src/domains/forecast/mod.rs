@@ -134,9 +134,8 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
     if until == 4 {
         return Ok(());
     }
-    let json = |v: &dyn erased::Json| v.json();
     let train_dir = runner.dir("train");
-    let train = runner.run("train", &[&window.fingerprint, &json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm")), train_dir.join("flightbert/model.bpk")], |d| {
+    let train = runner.run("train", &[&window.fingerprint, &ForecastConfig::section_json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm")), train_dir.join("flightbert/model.bpk")], |d| {
         stages::train::run(&win_dir, &cfg.models, d, opts.progress)
     })?;
     if until == 5 {
@@ -145,7 +144,7 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
     let ev_dir = runner.dir("evaluate");
     let evaluate = runner.run(
         "evaluate",
-        &[&train.fingerprint, &json(&cfg.evaluate)],
+        &[&train.fingerprint, &ForecastConfig::section_json(&cfg.evaluate)],
         &[ev_dir.join("metrics.parquet"), ev_dir.join("metrics.json")],
         |d| stages::evaluate::run(&win_dir, &train_dir, cfg, d),
     )?;
@@ -160,14 +159,3 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
     Ok(())
 }
 
-/// Canonical JSON of any config section, for fingerprints.
-mod erased {
-    pub trait Json {
-        fn json(&self) -> String;
-    }
-    impl<T: serde::Serialize> Json for T {
-        fn json(&self) -> String {
-            serde_json::to_string(self).unwrap_or_default()
-        }
-    }
-}
