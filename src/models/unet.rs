@@ -17,7 +17,6 @@ use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig, Lstm, LstmConfig, PaddingConfig1d};
 use burn::prelude::*;
-use burn::tensor::activation::mish;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -39,6 +38,17 @@ impl Default for UnetConfig {
     fn default() -> Self {
         Self { dim: 32, dim_mults: vec![1, 4, 8], kernel_size: 3, n_groups: 8, transition_dim: 3, history_dim: 3, lstm_dim: 32, time_scale: 1.0 }
     }
+}
+
+/// Mish, x·tanh(softplus(x)), with one exponential: with e = exp(x) and n = e(e + 2),
+/// tanh(log(1 + e)) = n / (n + 2). burn's `mish` calls exp, log1p and tanh (scalar libm on
+/// burn-flex), which was a third of a training step; this is the same function to f32
+/// rounding (unit-tested against burn's, values and gradients). x is capped at 20 inside the
+/// exponential: there n/(n + 2) is 1 in f32 and its gradient 0, as for the exact function.
+pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let e = x.clone().clamp_max(20.0).exp();
+    let n = e.clone() * (e + 2.0);
+    x * (n.clone() / (n + 2.0))
 }
 
 /// Conv1d → GroupNorm → Mish.
@@ -221,6 +231,26 @@ impl ConditionalUnet1d {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_exponential_mish_matches_burns_mish_and_its_gradient() {
+        let device = Device::flex();
+        let ad = device.clone().autodiff();
+        let xs: Vec<f32> = (0..=400).map(|i| -40.0 + 0.2 * i as f32).collect();
+        let x1 = Tensor::<1>::from_floats(xs.as_slice(), &ad).require_grad();
+        let x2 = Tensor::<1>::from_floats(xs.as_slice(), &ad).require_grad();
+        let (y1, y2) = (mish(x1.clone()), burn::tensor::activation::mish(x2.clone()));
+        let g1 = y1.clone().sum().backward();
+        let g2 = y2.clone().sum().backward();
+        let v1: Vec<f32> = y1.into_data().to_vec().unwrap();
+        let v2: Vec<f32> = y2.into_data().to_vec().unwrap();
+        let d1: Vec<f32> = x1.grad(&g1).unwrap().into_data().to_vec().unwrap();
+        let d2: Vec<f32> = x2.grad(&g2).unwrap().into_data().to_vec().unwrap();
+        for i in 0..xs.len() {
+            assert!((v1[i] - v2[i]).abs() <= 1e-5 * (1.0 + v2[i].abs()), "mish({}) = {} vs {}", xs[i], v1[i], v2[i]);
+            assert!((d1[i] - d2[i]).abs() <= 1e-4, "mish'({}) = {} vs {}", xs[i], d1[i], d2[i]);
+        }
+    }
 
     #[test]
     fn paper_size_has_the_reference_parameter_count_and_shapes() {
