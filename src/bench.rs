@@ -174,20 +174,24 @@ pub fn models(device_name: &str, repeat: usize) -> Result<()> {
     times.sort_by(f64::total_cmp);
     println!("bench models [{device_name}]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", times[times.len() / 2] * 1e3, times.len());
     let inf = net.valid();
-    for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
-        let mut t = Vec::new();
-        for _ in 0..(if steps > 1 { 2 } else { repeat.max(1) + 1 }) {
-            let h = rand3(&mut rng, [1, 10, 3], &device);
-            let t0 = Instant::now();
-            let x = cfm_sample(&inf, h, 60, k, steps, &mut rng, None);
-            let _ = x.into_data();
-            t.push(t0.elapsed().as_secs_f64());
+    let fast = crate::models::unet::FastUnet::new(&inf);
+    let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if matches!(device_name, "flex" | "cpu") { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };
+    for (path, denoiser) in paths {
+        for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
+            let mut t = Vec::new();
+            for _ in 0..(if steps > 1 { 2 } else { 5 * repeat.max(1) + 1 }) {
+                let h = rand3(&mut rng, [1, 10, 3], &device);
+                let t0 = Instant::now();
+                let x = cfm_sample(denoiser, h, 60, k, steps, &mut rng, None);
+                let _ = x.into_data();
+                t.push(t0.elapsed().as_secs_f64());
+            }
+            if t.len() > 1 {
+                t.remove(0);
+            }
+            t.sort_by(f64::total_cmp);
+            println!("bench models [{device_name}, {path} sampling]: {k} samples, {steps} Euler steps, one window: {:.1} ms (median of {})", t[t.len() / 2] * 1e3, t.len());
         }
-        if t.len() > 1 {
-            t.remove(0);
-        }
-        t.sort_by(f64::total_cmp);
-        println!("bench models [{device_name}]: {k} samples, {steps} Euler steps, one window: {:.1} ms", t[t.len() / 2] * 1e3);
     }
     Ok(())
 }

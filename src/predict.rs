@@ -56,13 +56,14 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     if h.len() != card.history {
         bail!("{}: the model takes {} history points ({} s apart), the file has {}", history.display(), card.history, card.step_s, h.len());
     }
-    let device = crate::models::device(device)?;
+    let device_name = device;
+    let device = crate::models::device(device_name)?;
     let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
     load_module(&mut net, &model_path(model_dir))?;
     let sampler = if card.model == "ddpm" { Sampler::Ddpm(Schedule::cosine(card.ddpm_timesteps)) } else { Sampler::Cfm };
     let steps = steps.unwrap_or(card.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
-    let f = TcfmForecaster { sampler, net, norm: card.normalisation.clone(), target: card.target.clone(), steps, batch: 1, device };
+    let f = TcfmForecaster::new(sampler, net, card.normalisation.clone(), card.target.clone(), steps, 1, device_name, device);
     let samples = f.forecast(&h, card.future, card.step_s as f64, k.max(1), seed);
     Ok(Prediction { model: card.model, sampling_steps: steps, step_s: card.step_s, k: k.max(1), samples })
 }

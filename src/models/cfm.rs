@@ -10,7 +10,7 @@ use burn::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::unet::ConditionalUnet1d;
+use super::unet::{ConditionalUnet1d, Denoiser};
 
 /// Standard normal draws (host-side, so runs are reproducible on every backend).
 pub fn randn(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
@@ -81,7 +81,7 @@ pub type Pin<'a> = &'a dyn Fn(Tensor<3>) -> Tensor<3>;
 /// K samples per window: `history` (B, T, F) → (B·K, H, F), sample r of window r / K
 /// (samples of one window are adjacent). `steps` Euler steps from t = 0 to 1.
 pub fn cfm_sample(
-    net: &ConditionalUnet1d,
+    net: &dyn Denoiser,
     history: Tensor<3>,
     horizon: usize,
     k: usize,

@@ -9,7 +9,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::cfm::{randn, tensor3};
-use super::unet::ConditionalUnet1d;
+use super::unet::{ConditionalUnet1d, Denoiser};
 
 #[derive(Debug, Clone)]
 pub struct Schedule {
@@ -61,7 +61,7 @@ impl super::train::Objective for Ddpm {
 }
 
 /// K samples per window (B·K, H, F) in `steps` steps (see the module doc).
-pub fn ddpm_sample(net: &ConditionalUnet1d, sched: &Schedule, history: Tensor<3>, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng) -> Tensor<3> {
+pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, history: Tensor<3>, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng) -> Tensor<3> {
     let [b, t_len, f] = history.dims();
     let device = history.device();
     let n_rows = b * k;

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::cfm::cfm_sample;
 use super::train::{TargetTransform, TrainConfig};
-use super::unet::{ConditionalUnet1d, UnetConfig};
+use super::unet::{ConditionalUnet1d, Denoiser, FastUnet, UnetConfig};
 use super::{Forecaster, Pos};
 use crate::stages::window::Normalisation;
 
@@ -104,9 +104,26 @@ pub struct TcfmForecaster {
     pub steps: usize,
     pub batch: usize,
     pub device: Device,
+    /// The fused CPU path over the same weights, when the device is the CPU (flex).
+    pub fast: Option<FastUnet>,
 }
 
 impl TcfmForecaster {
+    /// `device_name` as given to [`super::device`]: on the CPU ("flex"), sampling runs the
+    /// fused path ([`FastUnet`], the same function, several times faster than burn there).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(sampler: Sampler, net: ConditionalUnet1d, norm: Normalisation, target: TargetTransform, steps: usize, batch: usize, device_name: &str, device: Device) -> Self {
+        let fast = matches!(device_name, "flex" | "cpu").then(|| FastUnet::new(&net));
+        Self { sampler, net, norm, target, steps, batch, device, fast }
+    }
+
+    fn denoiser(&self) -> &dyn Denoiser {
+        match &self.fast {
+            Some(f) => f,
+            None => &self.net,
+        }
+    }
+
     /// Samples for many windows: `k` per window, windows in chunks of `self.batch`.
     pub fn forecast_many(&self, histories: &[Vec<Pos>], future: usize, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
         let r = self.norm.ranges();
@@ -125,8 +142,8 @@ impl TcfmForecaster {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
             let x = match &self.sampler {
-                Sampler::Cfm => cfm_sample(&self.net, hist, future, k, self.steps, &mut rng, None),
-                Sampler::Ddpm(s) => super::ddpm::ddpm_sample(&self.net, s, hist, future, k, self.steps, &mut rng),
+                Sampler::Cfm => cfm_sample(self.denoiser(), hist, future, k, self.steps, &mut rng, None),
+                Sampler::Ddpm(s) => super::ddpm::ddpm_sample(self.denoiser(), s, hist, future, k, self.steps, &mut rng),
             };
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for w in 0..chunk.len() {

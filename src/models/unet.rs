@@ -19,6 +19,27 @@ use burn::nn::{GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig, Ls
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
+mod fast;
+pub use fast::FastUnet;
+
+/// The network as the samplers see it: burn's forward ([`ConditionalUnet1d`], any device) or
+/// the fused CPU path ([`FastUnet`]), which compute the same function.
+pub trait Denoiser {
+    /// LSTM over the (B, T, F) normalised history → (B, lstm_dim).
+    fn encode_history(&self, history: Tensor<3>) -> Tensor<2>;
+    /// Velocity (CFM) or x0 (DDPM) for x (B, H, F) at time t (B).
+    fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3>;
+}
+
+impl Denoiser for ConditionalUnet1d {
+    fn encode_history(&self, history: Tensor<3>) -> Tensor<2> {
+        ConditionalUnet1d::encode_history(self, history)
+    }
+    fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3> {
+        ConditionalUnet1d::forward(self, t, x, history_encoding)
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct UnetConfig {
@@ -51,6 +72,110 @@ pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     x * (n.clone() / (n + 2.0))
 }
 
+/// Channels-last layers. The network runs on (batch, length, channels) activations so that a
+/// convolution is one matrix product of (batch·length, k·c_in) rows with (k·c_in, c_out)
+/// weights: burn-flex's NCL convolution multiplies each window's small (c_out × c_in)·(c_in × L)
+/// blocks one by one on one core, while one tall product fills both cores. The parameters stay
+/// burn's `Conv1d`/`GroupNorm`/`ConvTranspose1d` with their usual shapes (records and the
+/// parameter count unchanged); only the forward differs, and unit tests check it against
+/// burn's own NCL forward.
+mod cl {
+    use burn::nn::conv::{Conv1d, ConvTranspose1d};
+    use burn::nn::GroupNorm;
+    use burn::prelude::*;
+
+    /// Zero rows before and after along the length axis.
+    fn pad_len(x: Tensor<3>, before: usize, after: usize) -> Tensor<3> {
+        let [b, _, c] = x.dims();
+        let device = x.device();
+        let mut parts = Vec::with_capacity(3);
+        if before > 0 {
+            parts.push(Tensor::zeros([b, before, c], &device));
+        }
+        parts.push(x);
+        if after > 0 {
+            parts.push(Tensor::zeros([b, after, c], &device));
+        }
+        Tensor::cat(parts, 1)
+    }
+
+    /// (rows, k_in) · (k_in, c_out) + bias → (b, l, c_out).
+    fn project(rows: Tensor<3>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<3> {
+        let [b, l, k_in] = rows.dims();
+        let c_out = w.dims()[1];
+        let mut y = rows.reshape([b * l, k_in]).matmul(w);
+        if let Some(bias) = bias {
+            y = y + bias.unsqueeze_dim(0);
+        }
+        y.reshape([b, l, c_out])
+    }
+
+    /// Conv1d weight (c_out, c_in, k) → (k·c_in, c_out), rows ordered kernel tap first.
+    fn taps(conv: &Conv1d) -> Tensor<2> {
+        let [c_out, c_in, k] = conv.weight.dims();
+        conv.weight.val().permute([2, 1, 0]).reshape([k * c_in, c_out])
+    }
+
+    /// Conv1d with stride 1 and "same" padding k/2 (k odd), or stride 2, kernel 3, padding 1.
+    pub fn conv(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
+        let [b, l, c] = x.dims();
+        let k = conv.kernel_size;
+        let bias = conv.bias.as_ref().map(|p| p.val());
+        if k == 1 {
+            let [c_out, c_in, _] = conv.weight.dims();
+            return project(x, conv.weight.val().reshape([c_out, c_in]).transpose(), bias);
+        }
+        let xp = pad_len(x, k / 2, k / 2);
+        let rows = if conv.stride == 1 {
+            Tensor::cat((0..k).map(|j| xp.clone().slice([0..b, j..j + l, 0..c])).collect(), 2)
+        } else {
+            assert!(conv.stride == 2 && k == 3 && l % 2 == 0, "channels-last conv: stride 2 needs kernel 3 and an even length");
+            // Row o needs xp[2o], xp[2o + 1], xp[2o + 2]: pairs by reshaping, then the third tap.
+            let pairs = xp.clone().slice([0..b, 0..l, 0..c]).reshape([b, l / 2, 2 * c]);
+            let third = xp.slice([0..b, 2..l + 2, 0..c]).reshape([b, l / 2, 2 * c]).slice([0..b, 0..l / 2, 0..c]);
+            Tensor::cat(vec![pairs, third], 2)
+        };
+        project(rows, taps(conv), bias)
+    }
+
+    /// ConvTranspose1d with kernel 4, stride 2, padding 1 (length doubles): output 2m is
+    /// W₁ᵀx[m] + W₃ᵀx[m−1] and output 2m+1 is W₂ᵀx[m] + W₀ᵀx[m+1], so one product of the rows
+    /// [x[m−1] | x[m] | x[m+1]] with a (3·c_in, 2·c_out) weight gives both, interleaved.
+    pub fn conv_transpose(conv: &ConvTranspose1d, x: Tensor<3>) -> Tensor<3> {
+        assert!(conv.kernel_size == 4 && conv.stride == 2 && conv.padding == 1 && conv.groups == 1, "channels-last transposed conv: kernel 4, stride 2, padding 1 only");
+        let [b, l, c] = x.dims();
+        let [c_in, c_out, _] = conv.weight.dims();
+        let device = x.device();
+        let xp = pad_len(x, 1, 1);
+        let rows = Tensor::cat((0..3).map(|j| xp.clone().slice([0..b, j..j + l, 0..c])).collect(), 2);
+        let w = |k: usize| conv.weight.val().slice([0..c_in, 0..c_out, k..k + 1]).reshape([c_in, c_out]);
+        let zero = || Tensor::<2>::zeros([c_in, c_out], &device);
+        let even = Tensor::cat(vec![w(3), w(1), zero()], 0);
+        let odd = Tensor::cat(vec![zero(), w(2), w(0)], 0);
+        let y = project(rows, Tensor::cat(vec![even, odd], 1), None).reshape([b, 2 * l, c_out]);
+        match &conv.bias {
+            Some(bias) => y + bias.val().unsqueeze_dims(&[0, 1]),
+            None => y,
+        }
+    }
+
+    /// GroupNorm over (length, channels of the group), affine per channel.
+    pub fn group_norm(norm: &GroupNorm, x: Tensor<3>) -> Tensor<3> {
+        let [b, l, c] = x.dims();
+        let g = norm.num_groups;
+        let n = (l * (c / g)) as f64;
+        let x = x.reshape([b, l, g, c / g]);
+        let mean = x.clone().sum_dim(3).sum_dim(1) / n;
+        let xc = x - mean;
+        let var = xc.clone().square().sum_dim(3).sum_dim(1) / n;
+        let y = (xc / (var + norm.epsilon).sqrt()).reshape([b, l, c]);
+        match (&norm.gamma, &norm.beta) {
+            (Some(gamma), Some(beta)) => y * gamma.val().unsqueeze_dims(&[0, 1]) + beta.val().unsqueeze_dims(&[0, 1]),
+            _ => y,
+        }
+    }
+}
+
 /// Conv1d → GroupNorm → Mish.
 #[derive(Module, Debug)]
 pub struct Conv1dBlock {
@@ -65,8 +190,9 @@ impl Conv1dBlock {
             norm: GroupNormConfig::new(groups, c_out).init(device),
         }
     }
+    /// x and the result are channels-last (B, L, C).
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(self.norm.forward(self.conv.forward(x)))
+        mish(cl::group_norm(&self.norm, cl::conv(&self.conv, x)))
     }
 }
 
@@ -88,12 +214,13 @@ impl ResBlock {
             residual: (c_in != c_out).then(|| Conv1dConfig::new(c_in, c_out, 1).init(device)),
         }
     }
-    fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
+    /// x channels-last (B, L, C); `cond_act` is Mish(cond), shared by every block.
+    fn forward(&self, x: Tensor<3>, cond_act: Tensor<2>) -> Tensor<3> {
         let h = self.block1.forward(x.clone());
-        let e: Tensor<3> = self.cond.forward(mish(cond)).unsqueeze_dim(2);
+        let e: Tensor<3> = self.cond.forward(cond_act).unsqueeze_dim(1);
         let h = self.block2.forward(h + e);
         let r = match &self.residual {
-            Some(c) => c.forward(x),
+            Some(c) => cl::conv(c, x),
             None => x,
         };
         h + r
@@ -201,7 +328,10 @@ impl ConditionalUnet1d {
         let te = self.time_embedding(t);
         let te = self.time2.forward(mish(self.time1.forward(te)));
         let cond = Tensor::cat(vec![history_encoding, te], 1);
-        let mut h = x.swap_dims(1, 2);
+        // Every block's FiLM applies Mish to the same cond first: do it once.
+        let cond = mish(cond);
+        // Channels-last throughout: x is already (B, H, F).
+        let mut h = x;
         let mut skips = Vec::new();
         for (i, d) in self.downs.iter().enumerate() {
             h = d.res1.forward(h, cond.clone());
@@ -211,26 +341,51 @@ impl ConditionalUnet1d {
                 skips.push(h.clone());
             }
             if let Some(down) = &d.down {
-                h = down.forward(h);
+                h = cl::conv(down, h);
             }
         }
         h = self.mid1.forward(h, cond.clone());
         h = self.mid2.forward(h, cond.clone());
         for u in &self.ups {
             let skip = skips.pop().expect("one skip per up stage");
-            h = Tensor::cat(vec![h, skip], 1);
+            h = Tensor::cat(vec![h, skip], 2);
             h = u.res1.forward(h, cond.clone());
             h = u.res2.forward(h, cond.clone());
-            h = u.up.forward(h);
+            h = cl::conv_transpose(&u.up, h);
         }
-        let h = self.final_conv.forward(self.final_block.forward(h));
-        h.swap_dims(1, 2)
+        cl::conv(&self.final_conv, self.final_block.forward(h))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn close(a: Tensor<3>, b: Tensor<3>, what: &str) {
+        assert_eq!(a.dims(), b.dims(), "{what}: shapes");
+        let (a, b): (Vec<f32>, Vec<f32>) = (a.into_data().try_to_vec().unwrap(), b.into_data().try_to_vec().unwrap());
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-4, "{what}: channels-last differs from burn's NCL forward by {worst}");
+    }
+
+    #[test]
+    fn channels_last_layers_equal_burns_ncl_layers() {
+        let device = Device::flex();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        use rand::SeedableRng;
+        let x = crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, 3 * 12 * 16), [3, 12, 16], &device);
+        let ncl = |t: Tensor<3>| t.swap_dims(1, 2);
+        for (k, stride, pad) in [(3, 1, 1), (5, 1, 2), (1, 1, 0), (3, 2, 1)] {
+            let conv = super::super::seeded_init(&device, 1, || Conv1dConfig::new(16, 8, k).with_stride(stride).with_padding(PaddingConfig1d::Explicit(pad, pad)).init(&device));
+            close(cl::conv(&conv, x.clone()), ncl(conv.forward(ncl(x.clone()))), &format!("conv k{k} s{stride}"));
+        }
+        let up = super::super::seeded_init(&device, 2, || ConvTranspose1dConfig::new([16, 8], 4).with_stride(2).with_padding(1).init(&device));
+        close(cl::conv_transpose(&up, x.clone()), ncl(up.forward(ncl(x.clone()))), "transposed conv");
+        let mut norm = GroupNormConfig::new(4, 16).init(&device);
+        norm.gamma = Some(burn::module::Param::from_tensor(Tensor::<1>::from_floats((0..16).map(|i| 0.5 + i as f32 * 0.1).collect::<Vec<_>>().as_slice(), &device)));
+        norm.beta = Some(burn::module::Param::from_tensor(Tensor::<1>::from_floats((0..16).map(|i| i as f32 * -0.05).collect::<Vec<_>>().as_slice(), &device)));
+        close(cl::group_norm(&norm, x.clone() * 3.0 + 1.0), ncl(norm.forward(ncl(x * 3.0 + 1.0))), "group norm");
+    }
 
     #[test]
     fn one_exponential_mish_matches_burns_mish_and_its_gradient() {
@@ -242,10 +397,10 @@ mod tests {
         let (y1, y2) = (mish(x1.clone()), burn::tensor::activation::mish(x2.clone()));
         let g1 = y1.clone().sum().backward();
         let g2 = y2.clone().sum().backward();
-        let v1: Vec<f32> = y1.into_data().to_vec().unwrap();
-        let v2: Vec<f32> = y2.into_data().to_vec().unwrap();
-        let d1: Vec<f32> = x1.grad(&g1).unwrap().into_data().to_vec().unwrap();
-        let d2: Vec<f32> = x2.grad(&g2).unwrap().into_data().to_vec().unwrap();
+        let v1: Vec<f32> = y1.into_data().try_to_vec().unwrap();
+        let v2: Vec<f32> = y2.into_data().try_to_vec().unwrap();
+        let d1: Vec<f32> = x1.grad(&g1).unwrap().into_data().try_to_vec().unwrap();
+        let d2: Vec<f32> = x2.grad(&g2).unwrap().into_data().try_to_vec().unwrap();
         for i in 0..xs.len() {
             assert!((v1[i] - v2[i]).abs() <= 1e-5 * (1.0 + v2[i].abs()), "mish({}) = {} vs {}", xs[i], v1[i], v2[i]);
             assert!((d1[i] - d2[i]).abs() <= 1e-4, "mish'({}) = {} vs {}", xs[i], d1[i], d2[i]);

@@ -53,7 +53,7 @@ pub fn load_model(train_dir: &Path, name: &str, models: &ModelsConfig, norm: &No
     let sampler = if name == "ddpm" { Sampler::Ddpm(crate::models::ddpm::Schedule::cosine(models.ddpm_timesteps)) } else { Sampler::Cfm };
     load_module(&mut net, &model_path(&dir))?;
     let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
-    Ok(TcfmForecaster { sampler, net, norm: norm.clone(), target, steps, batch: models.eval_batch, device })
+    Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, &models.device, device))
 }
 
 /// Evenly spaced windows, at most `n` (0 = all): the same subset for every model.

@@ -1,0 +1,449 @@
+//! A fused CPU inference path for the trained U-Net: the same function as
+//! [`ConditionalUnet1d::forward`] (unit-tested against it), for sampling on the CPU.
+//!
+//! Why it exists: a 1-step forecast of 10 samples is ~750 MFLOP, a few milliseconds of matrix
+//! products, but through burn it is ~800 small tensor ops (slices, concatenations, reductions,
+//! broadcasts), each allocating and walking memory, which cost 30–40 ms on burn-flex. Here the
+//! weights are laid out once as (k·c_in × c_out) matrices, every convolution is one `gemm` of
+//! unfolded rows, GroupNorm + Mish (+ the FiLM bias) is one pass, and the samples of a call
+//! are split over the cores. Training stays on burn (autodiff); the LSTM history encoder, run
+//! once per window, stays on burn too.
+
+use burn::nn::conv::{Conv1d, ConvTranspose1d};
+use burn::nn::{GroupNorm, Linear};
+use burn::prelude::*;
+use rayon::prelude::*;
+
+use super::{Conv1dBlock, ConditionalUnet1d, Denoiser, ResBlock};
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
+}
+
+/// y = x·w + b with w (k × n) row-major.
+struct Lin {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+impl Lin {
+    /// `x` (m × k) → (m × n).
+    fn apply(&self, x: &[f32], m: usize) -> Vec<f32> {
+        let (k, n) = (self.k, self.n);
+        debug_assert_eq!(x.len(), m * k);
+        let mut out = vec![0f32; m * n];
+        if !self.b.is_empty() {
+            for row in out.chunks_exact_mut(n) {
+                row.copy_from_slice(&self.b);
+            }
+        }
+        if m == 0 {
+            return out;
+        }
+        // SAFETY: the pointers cover m×n, m×k and k×n row-major f32 buffers owned above.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                out.as_mut_ptr(),
+                1,
+                n as isize,
+                true,
+                x.as_ptr(),
+                1,
+                k as isize,
+                self.w.as_ptr(),
+                1,
+                n as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        out
+    }
+
+    fn linear(l: &Linear) -> Self {
+        let [k, n] = l.weight.dims();
+        Self { w: values(l.weight.val()), b: l.bias.as_ref().map(|b| values(b.val())).unwrap_or_default(), k, n }
+    }
+
+    /// Conv1d weight (c_out, c_in, k) → rows ordered tap-major: w[(j·c_in + c)·c_out + o].
+    fn conv(conv: &Conv1d) -> Self {
+        let [c_out, c_in, k] = conv.weight.dims();
+        let src = values(conv.weight.val());
+        let mut w = vec![0f32; k * c_in * c_out];
+        for o in 0..c_out {
+            for c in 0..c_in {
+                for j in 0..k {
+                    w[(j * c_in + c) * c_out + o] = src[(o * c_in + c) * k + j];
+                }
+            }
+        }
+        Self { w, b: conv.bias.as_ref().map(|b| values(b.val())).unwrap_or_default(), k: k * c_in, n: c_out }
+    }
+
+    /// ConvTranspose1d (kernel 4, stride 2, padding 1) weight (c_in, c_out, 4) → (3·c_in × 2·c_out):
+    /// rows [x[m−1] | x[m] | x[m+1]], columns [output 2m | output 2m+1] (see `cl::conv_transpose`).
+    fn conv_transpose(conv: &ConvTranspose1d) -> Self {
+        let [c_in, c_out, _] = conv.weight.dims();
+        let src = values(conv.weight.val());
+        let tap = |j: usize, parity: usize| -> Option<usize> {
+            match (j, parity) {
+                (0, 0) => Some(3),
+                (1, 0) => Some(1),
+                (1, 1) => Some(2),
+                (2, 1) => Some(0),
+                _ => None,
+            }
+        };
+        let mut w = vec![0f32; 3 * c_in * 2 * c_out];
+        for j in 0..3 {
+            for p in 0..2 {
+                if let Some(kk) = tap(j, p) {
+                    for c in 0..c_in {
+                        for o in 0..c_out {
+                            w[(j * c_in + c) * 2 * c_out + p * c_out + o] = src[(c * c_out + o) * 4 + kk];
+                        }
+                    }
+                }
+            }
+        }
+        let b = conv.bias.as_ref().map(|b| values(b.val())).map(|b| [b.clone(), b].concat()).unwrap_or_default();
+        Self { w, b, k: 3 * c_in, n: 2 * c_out }
+    }
+}
+
+/// Rows (b·l_out × k·c) of k taps each: row (s, o), tap j = x(s, stride·o + j − k/2), zero outside.
+fn unfold(x: &[f32], b: usize, l: usize, c: usize, k: usize, stride: usize) -> (Vec<f32>, usize) {
+    let l_out = l.div_ceil(stride);
+    let mut rows = vec![0f32; b * l_out * k * c];
+    for s in 0..b {
+        for o in 0..l_out {
+            let dst = &mut rows[(s * l_out + o) * k * c..(s * l_out + o + 1) * k * c];
+            for j in 0..k {
+                let p = (stride * o + j) as isize - (k / 2) as isize;
+                if p >= 0 && (p as usize) < l {
+                    let p = p as usize;
+                    dst[j * c..(j + 1) * c].copy_from_slice(&x[(s * l + p) * c..(s * l + p + 1) * c]);
+                }
+            }
+        }
+    }
+    (rows, l_out)
+}
+
+/// e^x for x ≤ 20 to ~2 ulp (Cephes' polynomial), written so that the compiler vectorises it.
+#[inline(always)]
+fn exp_small(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 20.0);
+    let z = x * std::f32::consts::LOG2_E;
+    // Round to nearest by the 1.5·2²³ trick (no libm call, vectorisable).
+    let n = (z + 12_582_912.0) - 12_582_912.0;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_2e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+#[inline(always)]
+fn mish_kernel(v: &mut [f32]) {
+    for x in v.iter_mut() {
+        let e = exp_small(*x);
+        let n = e * (e + 2.0);
+        *x *= n / (n + 2.0);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn mish_avx2(v: &mut [f32]) {
+    mish_kernel(v)
+}
+
+/// Mish in place (the same function as `super::mish`).
+fn mish_inplace(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for (checked above).
+        return unsafe { mish_avx2(v) };
+    }
+    mish_kernel(v)
+}
+
+struct Norm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    groups: usize,
+    eps: f32,
+}
+
+impl Norm {
+    fn new(n: &GroupNorm) -> Self {
+        let c = n.num_channels;
+        let gamma = n.gamma.as_ref().map(|g| values(g.val())).unwrap_or_else(|| vec![1.0; c]);
+        let beta = n.beta.as_ref().map(|g| values(g.val())).unwrap_or_else(|| vec![0.0; c]);
+        Self { gamma, beta, groups: n.num_groups, eps: n.epsilon as f32 }
+    }
+
+    /// GroupNorm → Mish (→ + film[s, c]) in place on (b·l × c) channels-last values.
+    fn apply_mish(&self, y: &mut [f32], b: usize, l: usize, c: usize, film: Option<&[f32]>) {
+        let cg = c / self.groups;
+        let count = (l * cg) as f32;
+        let mut csum = vec![0f32; c];
+        let mut mean_c = vec![0f32; c];
+        let mut scale = vec![0f32; c];
+        let mut shift = vec![0f32; c];
+        for s in 0..b {
+            let ys = &mut y[s * l * c..(s + 1) * l * c];
+            csum.iter_mut().for_each(|v| *v = 0.0);
+            for row in ys.chunks_exact(c) {
+                csum.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+            }
+            for g in 0..self.groups {
+                let m = csum[g * cg..(g + 1) * cg].iter().sum::<f32>() / count;
+                mean_c[g * cg..(g + 1) * cg].iter_mut().for_each(|v| *v = m);
+            }
+            csum.iter_mut().for_each(|v| *v = 0.0);
+            for row in ys.chunks_exact(c) {
+                for ((a, v), m) in csum.iter_mut().zip(row).zip(&mean_c) {
+                    *a += (v - m) * (v - m);
+                }
+            }
+            for g in 0..self.groups {
+                let var = csum[g * cg..(g + 1) * cg].iter().sum::<f32>() / count;
+                let rstd = 1.0 / (var + self.eps).sqrt();
+                for ch in g * cg..(g + 1) * cg {
+                    scale[ch] = self.gamma[ch] * rstd;
+                    shift[ch] = self.beta[ch] - mean_c[ch] * scale[ch];
+                }
+            }
+            for row in ys.chunks_exact_mut(c) {
+                row.iter_mut().zip(&scale).zip(&shift).for_each(|((v, a), d)| *v = *v * a + d);
+            }
+            mish_inplace(ys);
+            if let Some(f) = film {
+                let f = &f[s * c..(s + 1) * c];
+                for row in ys.chunks_exact_mut(c) {
+                    row.iter_mut().zip(f).for_each(|(v, e)| *v += e);
+                }
+            }
+        }
+    }
+}
+
+struct Block {
+    conv: Lin,
+    k: usize,
+    norm: Norm,
+}
+
+impl Block {
+    fn new(b: &Conv1dBlock) -> Self {
+        Self { conv: Lin::conv(&b.conv), k: b.conv.kernel_size, norm: Norm::new(&b.norm) }
+    }
+    fn forward(&self, x: &[f32], b: usize, l: usize, c: usize, film: Option<&[f32]>) -> Vec<f32> {
+        let (rows, _) = unfold(x, b, l, c, self.k, 1);
+        let mut y = self.conv.apply(&rows, b * l);
+        self.norm.apply_mish(&mut y, b, l, self.conv.n, film);
+        y
+    }
+}
+
+struct Res {
+    block1: Block,
+    block2: Block,
+    cond: Lin,
+    residual: Option<Lin>,
+}
+
+impl Res {
+    fn new(r: &ResBlock) -> Self {
+        Self { block1: Block::new(&r.block1), block2: Block::new(&r.block2), cond: Lin::linear(&r.cond), residual: r.residual.as_ref().map(Lin::conv) }
+    }
+    /// `cond_act` is Mish(cond), (b × cond_dim).
+    fn forward(&self, x: &[f32], b: usize, l: usize, c: usize, cond_act: &[f32]) -> Vec<f32> {
+        let film = self.cond.apply(cond_act, b);
+        let h = self.block1.forward(x, b, l, c, Some(&film));
+        let c_out = self.block1.conv.n;
+        let mut h = self.block2.forward(&h, b, l, c_out, None);
+        match &self.residual {
+            Some(r) => h.iter_mut().zip(r.apply(x, b * l)).for_each(|(a, v)| *a += v),
+            None => h.iter_mut().zip(x).for_each(|(a, v)| *a += v),
+        }
+        h
+    }
+    fn c_out(&self) -> usize {
+        self.block1.conv.n
+    }
+}
+
+/// The U-Net's weights laid out for [`FastUnet::forward_values`]; built once per trained model.
+pub struct FastUnet {
+    /// The burn network, for the LSTM history encoder.
+    net: ConditionalUnet1d,
+    freqs: Vec<f32>,
+    time_scale: f32,
+    time1: Lin,
+    time2: Lin,
+    downs: Vec<(Res, Res, Option<Lin>)>,
+    mid: [Res; 2],
+    ups: Vec<(Res, Res, Lin)>,
+    final_block: Block,
+    final_conv: Lin,
+    transition_dim: usize,
+}
+
+impl FastUnet {
+    pub fn new(net: &ConditionalUnet1d) -> Self {
+        let half = net.dim / 2;
+        let scale = (10000f64).ln() / (half as f64 - 1.0);
+        Self {
+            net: net.clone(),
+            freqs: (0..half).map(|k| (-(k as f64) * scale).exp() as f32).collect(),
+            time_scale: net.time_scale as f32,
+            time1: Lin::linear(&net.time1),
+            time2: Lin::linear(&net.time2),
+            downs: net.downs.iter().map(|d| (Res::new(&d.res1), Res::new(&d.res2), d.down.as_ref().map(Lin::conv))).collect(),
+            mid: [Res::new(&net.mid1), Res::new(&net.mid2)],
+            ups: net.ups.iter().map(|u| (Res::new(&u.res1), Res::new(&u.res2), Lin::conv_transpose(&u.up))).collect(),
+            final_block: Block::new(&net.final_block),
+            final_conv: Lin::conv(&net.final_conv),
+            transition_dim: net.final_conv.weight.dims()[0],
+        }
+    }
+
+    /// The network on plain values: t (b), x (b × h × f), encoding (b × lstm_dim) → (b × h × f).
+    /// The rows are split over the cores (every sample is independent).
+    pub fn forward_values(&self, t: &[f32], x: &[f32], enc: &[f32], h: usize) -> Vec<f32> {
+        let b = t.len();
+        let f = self.transition_dim;
+        let e = if b == 0 { 0 } else { enc.len() / b };
+        let parts = rayon::current_num_threads().clamp(1, b.max(1));
+        let per = b.div_ceil(parts.max(1)).max(1);
+        let chunks: Vec<Vec<f32>> = (0..b.div_ceil(per))
+            .into_par_iter()
+            .map(|i| {
+                let (s0, s1) = (i * per, ((i + 1) * per).min(b));
+                self.forward_chunk(&t[s0..s1], &x[s0 * h * f..s1 * h * f], &enc[s0 * e..s1 * e], h)
+            })
+            .collect();
+        chunks.concat()
+    }
+
+    fn forward_chunk(&self, t: &[f32], x: &[f32], enc: &[f32], len: usize) -> Vec<f32> {
+        let b = t.len();
+        let half = self.freqs.len();
+        let mut te = Vec::with_capacity(b * 2 * half);
+        for &ti in t {
+            let args: Vec<f32> = self.freqs.iter().map(|f| ti * self.time_scale * f).collect();
+            te.extend(args.iter().map(|a| a.sin()));
+            te.extend(args.iter().map(|a| a.cos()));
+        }
+        let mut te = self.time1.apply(&te, b);
+        mish_inplace(&mut te);
+        let te = self.time2.apply(&te, b);
+        let e = enc.len() / b.max(1);
+        let mut cond = Vec::with_capacity(b * (e + te.len() / b.max(1)));
+        for s in 0..b {
+            cond.extend_from_slice(&enc[s * e..(s + 1) * e]);
+            cond.extend_from_slice(&te[s * self.time2.n..(s + 1) * self.time2.n]);
+        }
+        mish_inplace(&mut cond);
+
+        let (mut h, mut l, mut c) = (x.to_vec(), len, self.transition_dim);
+        let mut skips = Vec::new();
+        for (i, (r1, r2, down)) in self.downs.iter().enumerate() {
+            h = r1.forward(&h, b, l, c, &cond);
+            c = r1.c_out();
+            h = r2.forward(&h, b, l, c, &cond);
+            if i > 0 {
+                skips.push((h.clone(), c));
+            }
+            if let Some(d) = down {
+                let (rows, l_out) = unfold(&h, b, l, c, 3, 2);
+                h = d.apply(&rows, b * l_out);
+                l = l_out;
+            }
+        }
+        for r in &self.mid {
+            h = r.forward(&h, b, l, c, &cond);
+        }
+        for (r1, r2, up) in &self.ups {
+            let (skip, cs) = skips.pop().expect("one skip per up stage");
+            let mut cat = Vec::with_capacity(b * l * (c + cs));
+            for (row, srow) in h.chunks_exact(c).zip(skip.chunks_exact(cs)) {
+                cat.extend_from_slice(row);
+                cat.extend_from_slice(srow);
+            }
+            c += cs;
+            h = r1.forward(&cat, b, l, c, &cond);
+            c = r1.c_out();
+            h = r2.forward(&h, b, l, c, &cond);
+            let (rows, _) = unfold(&h, b, l, c, 3, 1);
+            h = up.apply(&rows, b * l);
+            l *= 2;
+        }
+        let h = self.final_block.forward(&h, b, l, c, None);
+        self.final_conv.apply(&h, b * l)
+    }
+}
+
+impl Denoiser for FastUnet {
+    fn encode_history(&self, history: Tensor<3>) -> Tensor<2> {
+        self.net.encode_history(history)
+    }
+    fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3> {
+        let [b, h, f] = x.dims();
+        let device = x.device();
+        let y = self.forward_values(&values(t), &values(x), &values(history_encoding), h);
+        Tensor::from_data(TensorData::new(y, [b, h, f]), &device)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::UnetConfig;
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn fused_path_computes_the_burn_forward() {
+        let device = Device::flex();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for cfg in [UnetConfig { dim: 16, ..UnetConfig::default() }, UnetConfig { dim: 8, kernel_size: 5, n_groups: 4, ..UnetConfig::default() }] {
+            let net = ConditionalUnet1d::new_seeded(&cfg, &device, 5);
+            let fast = FastUnet::new(&net);
+            let (b, h) = (5, 24);
+            let x = crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * h * 3), [b, h, 3], &device);
+            let hist = crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * 10 * 3), [b, 10, 3], &device);
+            let t = Tensor::<1>::from_floats([0.0, 0.3, 0.5, 0.9, 42.0], &device);
+            let enc = net.encode_history(hist);
+            let want = values(ConditionalUnet1d::forward(&net, t.clone(), x.clone(), enc.clone()));
+            let got = values(Denoiser::forward(&fast, t, x, enc));
+            let scale = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
+            let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(scale > 1e-3 && worst <= 1e-4 * scale.max(1.0), "fused path differs by {worst} (outputs up to {scale})");
+        }
+    }
+
+    #[test]
+    fn polynomial_exp_is_accurate() {
+        for i in 0..=2000 {
+            let x = -80.0 + i as f32 * 0.05;
+            let (a, b) = (exp_small(x), x.exp());
+            assert!((a - b).abs() <= 3e-7 * b, "exp({x}) = {a} vs {b}");
+        }
+    }
+}
