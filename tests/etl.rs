@@ -597,3 +597,68 @@ fn inpainting_pins_states_at_every_step() {
         }
     }
 }
+
+#[test]
+fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
+    use tcfm_pipeline::models::train::TargetTransform;
+    let (_d, windows, meta) = savan_windows();
+    let norm = meta.normalisation.clone().unwrap();
+    let target = TargetTransform::fit(&windows, &norm, true);
+    assert_eq!(target.history_features(), 6);
+    let rel = WindowSet::with_target(&windows, &norm, &target);
+    let abs = WindowSet::new(&windows, &norm);
+    assert_eq!((rel.hf, abs.hf), (6, 3));
+    let (t, h) = (rel.t, rel.h);
+    let mut within = 0usize;
+    for i in 0..rel.n {
+        for j in 0..t {
+            let r = &rel.history[(i * t + j) * 6..(i * t + j + 1) * 6];
+            let a = &abs.history[(i * t + j) * 3..(i * t + j + 1) * 3];
+            // The position half is the reference's input, unchanged.
+            assert_eq!(&r[3..], a, "window {i} step {j}: positions");
+            if j == t - 1 {
+                assert_eq!(&r[..3], &[0.0, 0.0, 0.0], "the last point is its own origin");
+            }
+        }
+        let oldest = &rel.history[i * t * 6..i * t * 6 + 3];
+        within += oldest.iter().all(|v| v.abs() <= 1.0) as usize;
+        // Model space → positions: the future comes back exactly.
+        let r = norm.ranges();
+        let last = windows[i].history[t - 1];
+        for (jj, p) in windows[i].future.iter().enumerate().step_by(7) {
+            for f in 0..3 {
+                let y = rel.future[(i * h + jj) * 3 + f] as f64;
+                let back = r[f].denormalise(target.inverse(y, r[f].normalise(last[f]), jj, f));
+                assert!((back - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "window {i} step {jj} feature {f}: {back} vs {}", p[f]);
+            }
+        }
+    }
+    // The scale is the 99th percentile of the oldest displacement per feature: nearly all lie in ±1.
+    assert!(within as f64 >= 0.95 * rel.n as f64, "{within} of {} windows within ±1", rel.n);
+
+    // A model of this target forecasts in raw units with either sampler, on burn and on the
+    // fused CPU path alike (they compute the same function).
+    use tcfm_pipeline::models::tcfm::{Sampler, TcfmForecaster};
+    use tcfm_pipeline::models::Forecaster;
+    let device = burn::prelude::Device::flex();
+    let unet = tcfm_pipeline::models::train::unet_for(&tiny_unet(), &target);
+    assert_eq!(unet.history_dim, 6);
+    let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
+    let hist: Vec<Vec<[f64; 3]>> = windows.iter().step_by(windows.len() / 3).take(3).map(|w| w.history.clone()).collect();
+    for sampler in [Sampler::Cfm, Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100))] {
+        let ddpm = matches!(sampler, Sampler::Ddpm(_));
+        let mk = |sampler, dev: &str| TcfmForecaster::new(sampler, net.clone(), norm.clone(), target.clone(), 3, 2, dev, device.clone());
+        let (fused, plain) = (mk(sampler, "flex"), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm }, "burn-only"));
+        assert!(fused.fast.is_some() && plain.fast.is_none());
+        let (a, b) = (fused.forecast_batch(&hist, h, 30.0, 4, 9), plain.forecast_batch(&hist, h, 30.0, 4, 9));
+        assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
+        for (wa, wb) in a.iter().zip(&b) {
+            for (sa, sb) in wa.iter().zip(wb) {
+                for (pa, pb) in sa.iter().zip(sb) {
+                    assert!(pa.iter().all(|v| v.is_finite()));
+                    assert!((pa[0] - pb[0]).abs() < 1e-3 && (pa[1] - pb[1]).abs() < 1e-3 && (pa[2] - pb[2]).abs() < 1.0, "ddpm {ddpm}: fused {pa:?} vs burn {pb:?}");
+                }
+            }
+        }
+    }
+}

@@ -89,9 +89,10 @@ pub fn cfm_sample(
     rng: &mut ChaCha8Rng,
     pin: Option<Pin>,
 ) -> Tensor<3> {
-    let [b, t_len, f] = history.dims();
+    let [b, t_len, hf] = history.dims();
+    let f = net.transition_dim();
     let device = history.device();
-    let hist = history.unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, t_len, f]);
+    let hist = history.unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, t_len, hf]);
     let enc = net.encode_history(hist);
     let mut x = tensor3(randn(rng, b * k * horizon * f), [b * k, horizon, f], &device);
     if let Some(p) = pin {

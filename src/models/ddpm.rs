@@ -62,10 +62,11 @@ impl super::train::Objective for Ddpm {
 
 /// K samples per window (B·K, H, F) in `steps` steps (see the module doc).
 pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, history: Tensor<3>, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng) -> Tensor<3> {
-    let [b, t_len, f] = history.dims();
+    let [b, t_len, hf] = history.dims();
+    let f = net.transition_dim();
     let device = history.device();
     let n_rows = b * k;
-    let hist = history.unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([n_rows, t_len, f]);
+    let hist = history.unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([n_rows, t_len, hf]);
     let enc = net.encode_history(hist);
     let mut x = tensor3(randn(rng, n_rows * horizon * f), [n_rows, horizon, f], &device);
     let ab = &sched.alphas_cumprod;

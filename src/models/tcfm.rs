@@ -130,15 +130,13 @@ impl TcfmForecaster {
         let mut out = Vec::with_capacity(histories.len());
         for (c, chunk) in histories.chunks(self.batch.max(1)).enumerate() {
             let t = chunk[0].len();
-            let mut flat = Vec::with_capacity(chunk.len() * t * 3);
+            let hf = self.target.history_features();
+            let mut flat = Vec::with_capacity(chunk.len() * t * hf);
             for h in chunk {
-                for p in h {
-                    for f in 0..3 {
-                        flat.push(r[f].normalise(p[f]) as f32);
-                    }
-                }
+                let hist_n: Vec<[f64; 3]> = h.iter().map(|p| [r[0].normalise(p[0]), r[1].normalise(p[1]), r[2].normalise(p[2])]).collect();
+                self.target.encode_history(&hist_n, &mut flat);
             }
-            let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, 3]), &self.device);
+            let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
             let x = match &self.sampler {

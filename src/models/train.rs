@@ -19,12 +19,14 @@ use serde::{Deserialize, Serialize};
 use super::unet::{ConditionalUnet1d, UnetConfig};
 use crate::stages::window::{Normalisation, Window};
 
-/// Windows as flat, normalised f32 arrays: history (N, T, 3) and future (N, H, 3).
+/// Windows as flat, normalised f32 arrays: history (N, T, hf) and future (N, H, 3).
 #[derive(Clone)]
 pub struct WindowSet {
     pub n: usize,
     pub t: usize,
     pub h: usize,
+    /// History features per step (see [`TargetTransform::history_features`]).
+    pub hf: usize,
     pub history: Vec<f32>,
     pub future: Vec<f32>,
 }
@@ -34,16 +36,24 @@ pub struct WindowSet {
 /// last history point, divided per future step and feature by `scale` (the 99th percentile of
 /// the displacement seen in train at that step), which leaves the network only the motion to learn
 /// and gives the near steps the same resolution as the far ones.
+///
+/// With `relative`, the history encoder also sees each history point's displacement from the
+/// last one (divided by `history_scale`, the 99th percentile of the oldest point's) beside its
+/// normalised position: in positions normalised over the whole region, 30 s of flight is
+/// ~0.01, so the speed and heading the forecast hinges on would otherwise be a faint signal.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct TargetTransform {
     pub relative: bool,
     /// scale[j][f]; empty for `absolute`.
     pub scale: Vec<[f64; 3]>,
+    /// Per feature; empty: the history is given as normalised positions only (the reference).
+    #[serde(default)]
+    pub history_scale: Vec<f64>,
 }
 
 impl TargetTransform {
     pub fn absolute() -> Self {
-        Self { relative: false, scale: vec![] }
+        Self { relative: false, scale: vec![], history_scale: vec![] }
     }
 
     /// Fits the relative scale on the train windows.
@@ -69,16 +79,40 @@ impl TargetTransform {
             .map(|mut per| {
                 let mut s = [1e-4f64; 3];
                 for (f, v) in per.iter_mut().enumerate() {
-                    if !v.is_empty() {
-                        let k = ((v.len() - 1) as f64 * 0.99).round() as usize;
-                        let (_, q, _) = v.select_nth_unstable_by(k, f64::total_cmp);
-                        s[f] = q.max(1e-4);
-                    }
+                    s[f] = quantile99(v).max(1e-4);
                 }
                 s
             })
             .collect();
-        Self { relative: true, scale }
+        let mut oldest: Vec<Vec<f64>> = vec![Vec::with_capacity(windows.len()); 3];
+        for w in windows {
+            let (first, last) = (w.history[0], w.history[w.history.len() - 1]);
+            for f in 0..3 {
+                oldest[f].push((r[f].normalise(first[f]) - r[f].normalise(last[f])).abs());
+            }
+        }
+        let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
+        Self { relative: true, scale, history_scale }
+    }
+
+    /// Features per history step the encoder sees: 3 (positions) or 6 (displacement | position).
+    pub fn history_features(&self) -> usize {
+        if self.history_scale.is_empty() {
+            3
+        } else {
+            6
+        }
+    }
+
+    /// Appends one window's encoder input: `hist_n` normalised positions, oldest first.
+    pub fn encode_history(&self, hist_n: &[[f64; 3]], out: &mut Vec<f32>) {
+        let Some(last) = hist_n.last() else { return };
+        for p in hist_n {
+            if !self.history_scale.is_empty() {
+                out.extend((0..3).map(|f| ((p[f] - last[f]) / self.history_scale[f]) as f32));
+            }
+            out.extend(p.iter().map(|&v| v as f32));
+        }
     }
 
     /// Normalised future value at step j → model space, given the normalised last history value.
@@ -99,6 +133,21 @@ impl TargetTransform {
     }
 }
 
+/// The 99th percentile (0 for no values); reorders `v`.
+fn quantile99(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let k = ((v.len() - 1) as f64 * 0.99).round() as usize;
+    *v.select_nth_unstable_by(k, f64::total_cmp).1
+}
+
+/// The U-Net configuration a model with this target is built with: the history encoder's input
+/// width follows the target's history features.
+pub fn unet_for(base: &UnetConfig, target: &TargetTransform) -> UnetConfig {
+    UnetConfig { history_dim: target.history_features(), ..base.clone() }
+}
+
 impl WindowSet {
     pub fn new(windows: &[Window], norm: &Normalisation) -> Self {
         Self::with_target(windows, norm, &TargetTransform::absolute())
@@ -109,11 +158,8 @@ impl WindowSet {
         let mut history = Vec::new();
         let mut future = Vec::new();
         for w in windows {
-            for p in &w.history {
-                for f in 0..3 {
-                    history.push(r[f].normalise(p[f]) as f32);
-                }
-            }
+            let hist_n: Vec<[f64; 3]> = w.history.iter().map(|p| [r[0].normalise(p[0]), r[1].normalise(p[1]), r[2].normalise(p[2])]).collect();
+            target.encode_history(&hist_n, &mut history);
             let last = w.history[w.history.len() - 1];
             for (j, p) in w.future.iter().enumerate() {
                 for f in 0..3 {
@@ -121,12 +167,12 @@ impl WindowSet {
                 }
             }
         }
-        Self { n: windows.len(), t: windows.first().map_or(0, |w| w.history.len()), h: windows.first().map_or(0, |w| w.future.len()), history, future }
+        Self { n: windows.len(), t: windows.first().map_or(0, |w| w.history.len()), h: windows.first().map_or(0, |w| w.future.len()), hf: target.history_features(), history, future }
     }
 
     /// (history, future) tensors of the given windows.
     pub fn batch(&self, idx: &[usize], device: &Device) -> (Tensor<3>, Tensor<3>) {
-        let (t3, h3) = (self.t * 3, self.h * 3);
+        let (t3, h3) = (self.t * self.hf, self.h * 3);
         let mut hist = Vec::with_capacity(idx.len() * t3);
         let mut fut = Vec::with_capacity(idx.len() * h3);
         for &i in idx {
@@ -134,7 +180,7 @@ impl WindowSet {
             fut.extend_from_slice(&self.future[i * h3..(i + 1) * h3]);
         }
         (
-            Tensor::from_data(TensorData::new(hist, [idx.len(), self.t, 3]), device),
+            Tensor::from_data(TensorData::new(hist, [idx.len(), self.t, self.hf]), device),
             Tensor::from_data(TensorData::new(fut, [idx.len(), self.h, 3]), device),
         )
     }

@@ -29,6 +29,8 @@ pub trait Denoiser {
     fn encode_history(&self, history: Tensor<3>) -> Tensor<2>;
     /// Velocity (CFM) or x0 (DDPM) for x (B, H, F) at time t (B).
     fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3>;
+    /// F: features per future step (the history may have more, see `TargetTransform`).
+    fn transition_dim(&self) -> usize;
 }
 
 impl Denoiser for ConditionalUnet1d {
@@ -37,6 +39,9 @@ impl Denoiser for ConditionalUnet1d {
     }
     fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3> {
         ConditionalUnet1d::forward(self, t, x, history_encoding)
+    }
+    fn transition_dim(&self) -> usize {
+        self.final_conv.weight.dims()[0]
     }
 }
 
@@ -49,7 +54,8 @@ pub struct UnetConfig {
     pub n_groups: usize,
     /// Features per step of the predicted future (lon, lat, alt).
     pub transition_dim: usize,
-    /// Features per step of the history fed to the LSTM.
+    /// Features per step of the history fed to the LSTM: 3 (positions). Models trained with the
+    /// relative target get 6 (displacement from the last point | position), set by the train stage.
     pub history_dim: usize,
     pub lstm_dim: usize,
     pub time_scale: f64,

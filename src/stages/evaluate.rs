@@ -48,11 +48,11 @@ pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
 /// A trained U-Net model ("tcfm" or "ddpm") of a workdir's train stage, ready to sample.
 pub fn load_model(train_dir: &Path, name: &str, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
     let device = crate::models::device(&models.device)?;
-    let mut net = ConditionalUnet1d::new_seeded(&models.unet, &device, 0);
     let dir = train_dir.join(name);
+    let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
+    let mut net = ConditionalUnet1d::new_seeded(&crate::models::train::unet_for(&models.unet, &target), &device, 0);
     let sampler = if name == "ddpm" { Sampler::Ddpm(crate::models::ddpm::Schedule::cosine(models.ddpm_timesteps)) } else { Sampler::Cfm };
     load_module(&mut net, &model_path(&dir))?;
-    let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
     Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, &models.device, device))
 }
 

@@ -10,7 +10,7 @@ use super::StageSummary;
 use crate::models::cfm::Cfm;
 use crate::models::ddpm::{Ddpm, Schedule};
 use crate::models::tcfm::ModelsConfig;
-use crate::models::train::{train, Objective, TargetTransform, WindowSet};
+use crate::models::train::{train, unet_for, Objective, TargetTransform, WindowSet};
 
 pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
     let p = window_dir.join("metadata.json");
@@ -43,6 +43,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     anyhow::ensure!(matches!(cfg.target.as_str(), "absolute" | "relative"), "models.target must be \"absolute\" or \"relative\"");
     let target = TargetTransform::fit(&train_w, &norm, cfg.target == "relative");
     let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
+    let unet = unet_for(&cfg.unet, &target);
     s.rows_in = ts.n as u64;
     // The FlightBERT-style baseline learns from the raw windows (its own binary encoding).
     {
@@ -69,7 +70,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         // Everything `pipeline predict --model <dir>` needs besides the weights.
         let card = ModelCard {
             model: name.to_string(),
-            unet: cfg.unet.clone(),
+            unet: unet.clone(),
             normalisation: norm.clone(),
             target: target.clone(),
             ddpm_timesteps: cfg.ddpm_timesteps,
@@ -79,7 +80,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
             step_s: meta.step_s,
         };
         crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
-        let trained = train(obj, &cfg.unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
+        let trained = train(obj, &unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
         s.add(&format!("{name}_steps"), cfg.train.steps as u64);
         if let Some(from) = trained.resumed_from {
             s.add(&format!("{name}_resumed_from_step"), from as u64);

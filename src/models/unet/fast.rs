@@ -410,6 +410,9 @@ impl Denoiser for FastUnet {
         let y = self.forward_values(&values(t), &values(x), &values(history_encoding), h);
         Tensor::from_data(TensorData::new(y, [b, h, f]), &device)
     }
+    fn transition_dim(&self) -> usize {
+        self.transition_dim
+    }
 }
 
 #[cfg(test)]
