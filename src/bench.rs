@@ -142,7 +142,7 @@ pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
 
 /// `pipeline bench models`: one training step (2 × 32 windows, Adam) and sampling at the
 /// paper's size on the given device, on random windows (speed does not depend on values).
-pub fn models(device_name: &str, repeat: usize) -> Result<()> {
+pub fn models(device_name: &str, repeat: usize, dim: usize) -> Result<()> {
     use crate::models::cfm::{cfm_sample, Cfm};
     use crate::models::train::Objective;
     use crate::models::unet::{ConditionalUnet1d, UnetConfig};
@@ -151,7 +151,7 @@ pub fn models(device_name: &str, repeat: usize) -> Result<()> {
     use rand::SeedableRng;
     let device = crate::models::device(device_name)?;
     let ad = device.clone().autodiff();
-    let cfg = UnetConfig::default();
+    let cfg = UnetConfig { dim, ..UnetConfig::default() };
     let mut net = ConditionalUnet1d::new_seeded(&cfg, &ad, 0);
     let mut optim = AdamConfig::new().init();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -172,7 +172,7 @@ pub fn models(device_name: &str, repeat: usize) -> Result<()> {
     }
     times.remove(0); // warm-up
     times.sort_by(f64::total_cmp);
-    println!("bench models [{device_name}]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", times[times.len() / 2] * 1e3, times.len());
+    println!("bench models [{device_name}, dim {dim}]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", times[times.len() / 2] * 1e3, times.len());
     let inf = net.valid();
     let fast = crate::models::unet::FastUnet::new(&inf);
     let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if matches!(device_name, "flex" | "cpu") { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };

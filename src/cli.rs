@@ -158,6 +158,9 @@ enum BenchCmd {
         device: String,
         #[arg(long, default_value_t = 5)]
         repeat: usize,
+        /// U-Net width (32: the paper's size; the quick profile uses 16).
+        #[arg(long, default_value_t = 32)]
+        dim: usize,
     },
 }
 
@@ -257,8 +260,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             crate::bench::etl(&input, scale, repeat)?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Bench(BenchCmd::Models { device, repeat }) => {
-            crate::bench::models(&device, repeat)?;
+        Command::Bench(BenchCmd::Models { device, repeat, dim }) => {
+            crate::bench::models(&device, repeat, dim)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Predict { model, history, k, steps, seed, device } => {

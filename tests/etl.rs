@@ -547,7 +547,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let few: Vec<_> = (0..8).map(|i| windows[i * windows.len() / 8].clone()).collect();
     let set = WindowSet::new(&few, &norm);
     let device = burn::prelude::Device::flex();
-    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7 };
+    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: "constant".into(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7 };
     let obj = Cfm { sigma: 0.0 };
     let full = train(&obj, &tiny_unet(), &cfg, &set, &set, &device, &d.path().join("full"), false).unwrap();
     let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;

@@ -82,7 +82,7 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 10,
                 target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
-                train: TrainConfig { steps: 400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
+                train: TrainConfig { steps: 1600, lr: 1e-3, lr_schedule: "cosine".into(), ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
                 flightbert: Default::default(),
             },
         }

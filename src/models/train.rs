@@ -195,6 +195,9 @@ pub struct TrainConfig {
     /// Micro-batches per optimiser step (each loss divided by this).
     pub accumulate: usize,
     pub lr: f64,
+    /// "constant" (the reference) or "cosine": from `lr` down to lr/10 at the last step, which
+    /// settles a short training instead of leaving it at full step size.
+    pub lr_schedule: String,
     /// EMA decay of the weights; the EMA copy is what evaluation uses. 0 disables it.
     pub ema_decay: f64,
     /// Steps before the EMA starts (until then it copies the weights).
@@ -208,7 +211,21 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0 }
+        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, lr_schedule: "constant".into(), ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0 }
+    }
+}
+
+impl TrainConfig {
+    /// The learning rate of optimiser step `step` (0-based); an unknown schedule is an error.
+    pub fn lr_at(&self, step: usize) -> Result<f64> {
+        match self.lr_schedule.as_str() {
+            "constant" => Ok(self.lr),
+            "cosine" => {
+                let p = step as f64 / (self.steps.max(2) - 1) as f64;
+                Ok(self.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos())))
+            }
+            other => bail!("models.train.lr_schedule must be \"constant\" or \"cosine\", not {other:?}"),
+        }
     }
 }
 
@@ -335,7 +352,9 @@ pub fn train(
     let mut resumed_from = None;
     if let Ok(text) = std::fs::read_to_string(&state_path) {
         let st: TrainState = serde_json::from_str(&text).with_context(|| format!("reading {}", state_path.display()))?;
-        let same = st.unet == *unet && st.objective == obj.name() && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
+        // More steps may continue a constant-rate run; a cosine schedule depends on the total.
+        let steps_ok = st.config.steps == cfg.steps || cfg.lr_schedule == "constant";
+        let same = steps_ok && st.unet == *unet && st.objective == obj.name() && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
         if same && st.step <= cfg.steps {
             load_module(&mut net, &dir.join("model.bpk"))?;
             load_module(&mut ema, &dir.join("ema.bpk"))?;
@@ -372,7 +391,7 @@ pub fn train(
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             acc.accumulate(&net, grads);
         }
-        net = optim.step(cfg.lr, net, acc.grads());
+        net = optim.step(cfg.lr_at(step)?, net, acc.grads());
         ema = if cfg.ema_decay > 0.0 && step + 1 > cfg.ema_start { ema_update(ema, &net, cfg.ema_decay) } else { net.valid() };
         let done = step + 1;
         let val = (cfg.val_every > 0 && (done % cfg.val_every == 0 || done == cfg.steps))
@@ -398,4 +417,22 @@ pub fn train(
 
 pub fn model_path(dir: &Path) -> PathBuf {
     dir.join("ema.bpk")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosine_schedule_runs_from_lr_down_to_a_tenth_and_unknown_ones_are_refused() {
+        let cfg = TrainConfig { steps: 101, lr: 1e-3, lr_schedule: "cosine".into(), ..TrainConfig::default() };
+        let lrs: Vec<f64> = (0..cfg.steps).map(|s| cfg.lr_at(s).unwrap()).collect();
+        assert!((lrs[0] - 1e-3).abs() < 1e-12 && (lrs[100] - 1e-4).abs() < 1e-12);
+        assert!((lrs[50] - 5.5e-4).abs() < 1e-12, "half way: the mean of both ends");
+        assert!(lrs.windows(2).all(|w| w[1] <= w[0]));
+        let constant = TrainConfig { lr_schedule: "constant".into(), ..cfg.clone() };
+        assert!((0..101).all(|s| constant.lr_at(s).unwrap() == 1e-3));
+        let err = TrainConfig { lr_schedule: "linear".into(), ..cfg }.lr_at(0).unwrap_err().to_string();
+        assert!(err.contains("lr_schedule") && err.contains("linear"), "{err}");
+    }
 }
