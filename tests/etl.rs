@@ -603,7 +603,8 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     use tcfm_pipeline::models::train::TargetTransform;
     let (_d, windows, meta) = savan_windows();
     let norm = meta.normalisation.clone().unwrap();
-    let target = TargetTransform::fit(&windows, &norm, true);
+    let target = TargetTransform::from_name("relative", &windows, &norm).unwrap();
+    assert!(TargetTransform::from_name("sideways", &windows, &norm).unwrap_err().to_string().contains("models.target"));
     assert_eq!(target.history_features(), 6);
     let rel = WindowSet::with_target(&windows, &norm, &target);
     let abs = WindowSet::new(&windows, &norm);
@@ -624,17 +625,37 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         within += oldest.iter().all(|v| v.abs() <= 1.0) as usize;
         // Model space → positions: the future comes back exactly.
         let r = norm.ranges();
-        let last = windows[i].history[t - 1];
         for (jj, p) in windows[i].future.iter().enumerate().step_by(7) {
             for f in 0..3 {
                 let y = rel.future[(i * h + jj) * 3 + f] as f64;
-                let back = r[f].denormalise(target.inverse(y, r[f].normalise(last[f]), jj, f));
+                let back = r[f].denormalise(target.inverse(y, target.origin(&tcfm_pipeline::models::train::normalised(&windows[i].history, &norm), jj, f), jj, f));
                 assert!((back - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "window {i} step {jj} feature {f}: {back} vs {}", p[f]);
             }
         }
     }
     // The scale is the 99th percentile of the oldest displacement per feature: nearly all lie in ±1.
     assert!(within as f64 >= 0.95 * rel.n as f64, "{within} of {} windows within ±1", rel.n);
+
+    // The residual target measures from the constant-velocity extrapolation (over 2 steps):
+    // real futures still come back exactly, and on these flights the residual at 15 min is
+    // smaller than the plain displacement for most windows (aircraft mostly fly straight).
+    let res = TargetTransform::from_name("residual", &windows, &norm).unwrap();
+    let res_set = WindowSet::with_target(&windows, &norm, &res);
+    let (mut smaller, r) = (0usize, norm.ranges());
+    for (i, w) in windows.iter().enumerate() {
+        let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
+        let n = hist_n.len();
+        for f in 0..2 {
+            let o = res.origin(&hist_n, 29, f);
+            assert!((o - (hist_n[n - 1][f] + 30.0 * (hist_n[n - 1][f] - hist_n[n - 3][f]) / 2.0)).abs() < 1e-12);
+            let y = res_set.future[(i * h + 29) * 3 + f] as f64;
+            let back = r[f].denormalise(res.inverse(y, o, 29, f));
+            assert!((back - w.future[29][f]).abs() < 1e-4, "residual round trip {back} vs {}", w.future[29][f]);
+        }
+        let d = |o: [f64; 2]| ((r[0].normalise(w.future[29][0]) - o[0]).powi(2) + (r[1].normalise(w.future[29][1]) - o[1]).powi(2)).sqrt();
+        smaller += (d([res.origin(&hist_n, 29, 0), res.origin(&hist_n, 29, 1)]) < d([hist_n[n - 1][0], hist_n[n - 1][1]])) as usize;
+    }
+    assert!(smaller * 2 > windows.len(), "constant velocity should beat standing still at 15 min: {smaller} of {}", windows.len());
 
     // A model of this target forecasts in raw units with either sampler, on burn and on the
     // fused CPU path alike (they compute the same function).

@@ -35,7 +35,8 @@ pub struct ModelsConfig {
     pub ddpm_timesteps: usize,
     /// Steps of the DDPM main evaluation (= T: the reference's ancestral chain; fewer: DDIM).
     pub ddpm_sampling_steps: usize,
-    /// "absolute" (the reference: normalised positions) or "relative" (displacement from the
+    /// "absolute" (the reference: normalised positions), "residual" (displacement from the
+    /// constant-velocity extrapolation of the last history point) or "relative" (displacement from the
     /// last history point, see `TargetTransform`).
     pub target: String,
     pub unet: UnetConfig,
@@ -82,7 +83,7 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 10,
                 target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
-                train: TrainConfig { steps: 1600, lr: 1e-3, lr_schedule: "cosine".into(), ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
+                train: TrainConfig { steps: 1600, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
                 flightbert: Default::default(),
             },
         }
@@ -133,8 +134,7 @@ impl TcfmForecaster {
             let hf = self.target.history_features();
             let mut flat = Vec::with_capacity(chunk.len() * t * hf);
             for h in chunk {
-                let hist_n: Vec<[f64; 3]> = h.iter().map(|p| [r[0].normalise(p[0]), r[1].normalise(p[1]), r[2].normalise(p[2])]).collect();
-                self.target.encode_history(&hist_n, &mut flat);
+                self.target.encode_history(&super::train::normalised(h, &self.norm), &mut flat);
             }
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -145,15 +145,15 @@ impl TcfmForecaster {
             };
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for w in 0..chunk.len() {
-                let last = chunk[w][t - 1];
-                let last_n = [r[0].normalise(last[0]), r[1].normalise(last[1]), r[2].normalise(last[2])];
+                let hist_n = super::train::normalised(&chunk[w], &self.norm);
+                let origins: Vec<[f64; 3]> = (0..future).map(|j| [0, 1, 2].map(|f| self.target.origin(&hist_n, j, f))).collect();
                 let samples = (0..k)
                     .map(|s| {
                         let base = (w * k + s) * future * 3;
                         (0..future)
                             .map(|j| {
                                 let o = base + j * 3;
-                                let p = |f: usize| r[f].denormalise(self.target.inverse(v[o + f] as f64, last_n[f], j, f));
+                                let p = |f: usize| r[f].denormalise(self.target.inverse(v[o + f] as f64, origins[j][f], j, f));
                                 [p(0), p(1), p(2)]
                             })
                             .collect()

@@ -49,28 +49,55 @@ pub struct TargetTransform {
     /// Per feature; empty: the history is given as normalised positions only (the reference).
     #[serde(default)]
     pub history_scale: Vec<f64>,
+    /// 0: displacements are from the last history point. n > 0 (`residual`): from its
+    /// constant-velocity extrapolation, the velocity taken over the last n history steps, so the
+    /// network learns only how the flight departs from straight, steady motion.
+    #[serde(default)]
+    pub velocity_steps: usize,
 }
 
 impl TargetTransform {
     pub fn absolute() -> Self {
-        Self { relative: false, scale: vec![], history_scale: vec![] }
+        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0 }
+    }
+
+    /// The target of `models.target`: "absolute", "relative" or "residual" (fitted on `windows`).
+    pub fn from_name(name: &str, windows: &[Window], norm: &Normalisation) -> Result<Self> {
+        match name {
+            "absolute" => Ok(Self::absolute()),
+            "relative" => Ok(Self::fit(windows, norm, true, 0)),
+            "residual" => Ok(Self::fit(windows, norm, true, 2)),
+            other => bail!("models.target must be \"absolute\", \"relative\" or \"residual\", not {other:?}"),
+        }
+    }
+
+    /// Where step j's target is measured from (normalised), given the normalised history.
+    pub fn origin(&self, hist_n: &[[f64; 3]], j: usize, f: usize) -> f64 {
+        let n = hist_n.len();
+        let last = hist_n[n - 1][f];
+        let k = self.velocity_steps;
+        if k == 0 || n <= k {
+            return last;
+        }
+        last + (j + 1) as f64 * (last - hist_n[n - 1 - k][f]) / k as f64
     }
 
     /// Fits the relative scale on the train windows.
-    pub fn fit(windows: &[Window], norm: &Normalisation, relative: bool) -> Self {
+    pub fn fit(windows: &[Window], norm: &Normalisation, relative: bool, velocity_steps: usize) -> Self {
         if !relative {
             return Self::absolute();
         }
+        let probe = Self { velocity_steps, ..Self::absolute() };
         let r = norm.ranges();
         let h = windows.first().map_or(0, |w| w.future.len());
         // A high quantile, not the maximum: one glitchy window must not shrink every other
         // window's targets (a maximum made T-CFM's near-term altitude noisy).
         let mut abs: Vec<Vec<Vec<f64>>> = vec![vec![Vec::with_capacity(windows.len()); 3]; h];
         for w in windows {
-            let last = w.history[w.history.len() - 1];
+            let hist_n = normalised(&w.history, norm);
             for (j, p) in w.future.iter().enumerate() {
                 for f in 0..3 {
-                    abs[j][f].push((r[f].normalise(p[f]) - r[f].normalise(last[f])).abs());
+                    abs[j][f].push((r[f].normalise(p[f]) - probe.origin(&hist_n, j, f)).abs());
                 }
             }
         }
@@ -92,7 +119,7 @@ impl TargetTransform {
             }
         }
         let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
-        Self { relative: true, scale, history_scale }
+        Self { relative: true, scale, history_scale, velocity_steps }
     }
 
     /// Features per history step the encoder sees: 3 (positions) or 6 (displacement | position).
@@ -115,22 +142,28 @@ impl TargetTransform {
         }
     }
 
-    /// Normalised future value at step j → model space, given the normalised last history value.
-    pub fn forward(&self, x_n: f64, last_n: f64, j: usize, f: usize) -> f64 {
+    /// Normalised future value at step j → model space, given [`Self::origin`] of that step.
+    pub fn forward(&self, x_n: f64, origin: f64, j: usize, f: usize) -> f64 {
         if self.relative {
-            (x_n - last_n) / self.scale[j][f]
+            (x_n - origin) / self.scale[j][f]
         } else {
             x_n
         }
     }
 
-    pub fn inverse(&self, y: f64, last_n: f64, j: usize, f: usize) -> f64 {
+    pub fn inverse(&self, y: f64, origin: f64, j: usize, f: usize) -> f64 {
         if self.relative {
-            last_n + y * self.scale[j][f]
+            origin + y * self.scale[j][f]
         } else {
             y
         }
     }
+}
+
+/// Positions → normalised positions.
+pub fn normalised(points: &[[f64; 3]], norm: &Normalisation) -> Vec<[f64; 3]> {
+    let r = norm.ranges();
+    points.iter().map(|p| [r[0].normalise(p[0]), r[1].normalise(p[1]), r[2].normalise(p[2])]).collect()
 }
 
 /// The 99th percentile (0 for no values); reorders `v`.
@@ -158,12 +191,11 @@ impl WindowSet {
         let mut history = Vec::new();
         let mut future = Vec::new();
         for w in windows {
-            let hist_n: Vec<[f64; 3]> = w.history.iter().map(|p| [r[0].normalise(p[0]), r[1].normalise(p[1]), r[2].normalise(p[2])]).collect();
+            let hist_n = normalised(&w.history, norm);
             target.encode_history(&hist_n, &mut history);
-            let last = w.history[w.history.len() - 1];
             for (j, p) in w.future.iter().enumerate() {
                 for f in 0..3 {
-                    future.push(target.forward(r[f].normalise(p[f]), r[f].normalise(last[f]), j, f) as f32);
+                    future.push(target.forward(r[f].normalise(p[f]), target.origin(&hist_n, j, f), j, f) as f32);
                 }
             }
         }

@@ -40,8 +40,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let train_w = read_windows(&window_dir.join("train.parquet"))?;
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
     let device = crate::models::device(&cfg.device)?;
-    anyhow::ensure!(matches!(cfg.target.as_str(), "absolute" | "relative"), "models.target must be \"absolute\" or \"relative\"");
-    let target = TargetTransform::fit(&train_w, &norm, cfg.target == "relative");
+    let target = TargetTransform::from_name(&cfg.target, &train_w, &norm)?;
     let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
     s.rows_in = ts.n as u64;
