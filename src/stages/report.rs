@@ -125,6 +125,73 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
     md
 }
 
+/// Mean over seeds of one metric cell (None when absent).
+fn mean_of(rows: &[MetricRow], model: &str, steps: Option<i64>, metric: &str, feature: &str, horizon: Option<f64>) -> Option<f64> {
+    let v: Vec<f64> = rows
+        .iter()
+        .filter(|r| {
+            r.model == model
+                && r.aggregate == "mean_of_k"
+                && r.metric == metric
+                && r.feature == feature
+                && steps.is_none_or(|s| r.sampling_steps == s)
+                && horizon.is_none_or(|h| (r.horizon_min - h).abs() < 1e-9)
+        })
+        .map(|r| r.value)
+        .collect();
+    (!v.is_empty()).then(|| mean_std(&v).0)
+}
+
+/// The paper's question answered from the numbers: T-CFM's mean-of-K MAE against each
+/// baseline at 15 and 30 min, and 1-step against many-step sampling.
+pub fn findings(rows: &[MetricRow]) -> String {
+    let mut md = String::from("\n## Findings (computed from the tables above)\n\n");
+    if !rows.iter().any(|r| r.model == "tcfm") {
+        md.push_str("No T-CFM results in this run.\n");
+        return md;
+    }
+    let names = [("constant_velocity", "constant velocity"), ("kalman_cv", "the CV Kalman filter"), ("flightbert", "the FlightBERT-style model"), ("ddpm", "DDPM")];
+    let features = [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")];
+    for (model, label) in names {
+        let mut wins = Vec::new();
+        let mut losses = Vec::new();
+        for h in [15.0, 30.0] {
+            for (f, fl) in features {
+                if let (Some(a), Some(b)) = (mean_of(rows, "tcfm", None, "mae", f, Some(h)), mean_of(rows, model, None, "mae", f, Some(h))) {
+                    let pct = 100.0 * (a - b) / b.abs().max(1e-12);
+                    let item = format!("{fl} {h:.0} min {pct:+.0} %");
+                    if a < b {
+                        wins.push(item)
+                    } else {
+                        losses.push(item)
+                    }
+                }
+            }
+        }
+        if wins.is_empty() && losses.is_empty() {
+            continue;
+        }
+        let verdict = match (wins.is_empty(), losses.is_empty()) {
+            (false, true) => "**beats** it on every feature at 15 and 30 min".to_string(),
+            (true, _) => "**does not beat** it on any feature at 15 or 30 min".to_string(),
+            (false, false) => format!("beats it on {} of {}, **not** on {}", wins.len(), wins.len() + losses.len(), losses.iter().map(|l| l.split(" min").next().unwrap_or(l).to_string()).collect::<Vec<_>>().join(", ") + " min"),
+        };
+        let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", wins.iter().chain(&losses).cloned().collect::<Vec<_>>().join("; "));
+    }
+    let study: Vec<i64> = {
+        let mut v: Vec<i64> = rows.iter().filter(|r| r.model == "tcfm_steps_study").map(|r| r.sampling_steps).collect();
+        v.sort();
+        v.dedup();
+        v
+    };
+    if let (Some(&lo), Some(&hi)) = (study.first(), study.last()) {
+        if let (Some(a), Some(b)) = (mean_of(rows, "tcfm_steps_study", Some(lo), "ade_km", "pos", None), mean_of(rows, "tcfm_steps_study", Some(hi), "ade_km", "pos", None)) {
+            let _ = writeln!(md, "- {lo}-step T-CFM: ADE {a:.2} km against {b:.2} km with {hi} steps ({:+.1} %, steps study windows).", 100.0 * (a - b) / b.max(1e-12));
+        }
+    }
+    md
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     metrics_dir: &Path,
@@ -176,6 +243,7 @@ pub fn run(
         cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.target, cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
     );
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
+    md.push_str(&findings(&rows));
     md.push_str(&tables(&main));
     md.push_str(&steps_table(&rows, metrics_dir));
     let _ = writeln!(
@@ -202,4 +270,38 @@ pub fn run(
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(model: &str, steps: i64, seed: u64, metric: &str, feature: &str, horizon: f64, value: f64) -> MetricRow {
+        MetricRow { model: model.into(), sampling_steps: steps, seed, aggregate: "mean_of_k".into(), k: 10, metric: metric.into(), feature: feature.into(), horizon_min: horizon, value }
+    }
+
+    #[test]
+    fn findings_state_wins_and_losses_from_the_numbers() {
+        let mut rows = Vec::new();
+        for seed in 0..2 {
+            for h in [0.0, 15.0, 30.0] {
+                for f in ["lon", "lat", "alt_ft"] {
+                    // T-CFM: better than CV everywhere; better than FlightBERT except altitude.
+                    let t = if f == "alt_ft" { 700.0 } else { 0.2 } * (1.0 + h / 30.0) + seed as f64 * 0.001;
+                    rows.push(row("tcfm", 10, seed, "mae", f, h, t));
+                    rows.push(row("constant_velocity", 0, seed, "mae", f, h, t * 2.0));
+                    rows.push(row("flightbert", 0, seed, "mae", f, h, if f == "alt_ft" { t * 0.8 } else { t * 1.25 }));
+                }
+            }
+            rows.push(row("tcfm_steps_study", 1, seed, "ade_km", "pos", f64::NAN, 21.0));
+            rows.push(row("tcfm_steps_study", 100, seed, "ade_km", "pos", f64::NAN, 20.0));
+        }
+        let md = findings(&rows);
+        let line = |who: &str| md.lines().find(|l| l.contains(who)).unwrap_or_else(|| panic!("no line for {who}:\n{md}")).to_string();
+        assert!(line("constant velocity").contains("**beats** it on every feature"), "{md}");
+        let fb = line("FlightBERT");
+        assert!(fb.contains("beats it on 4 of 6") && fb.contains("**not** on alt 15, alt 30 min") && fb.contains("alt 15 min +25 %"), "{fb}");
+        assert!(!md.contains("Kalman"), "absent baselines are not judged");
+        assert!(line("1-step").contains("+5.0 %"), "{md}");
+    }
 }
