@@ -153,7 +153,8 @@ fn md_to_html(md: &str) -> String {
     let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
     let code = |s: &str| {
         let parts: Vec<&str> = s.split('`').collect();
-        parts.iter().enumerate().map(|(i, p)| if i % 2 == 1 { format!("<code>{}</code>", esc(p)) } else { esc(p) }).collect::<String>()
+        let strong = |t: String| t.split("**").enumerate().map(|(i, p)| if i % 2 == 1 { format!("<strong>{p}</strong>") } else { p.to_string() }).collect::<String>();
+        parts.iter().enumerate().map(|(i, p)| if i % 2 == 1 { format!("<code>{}</code>", esc(p)) } else { strong(esc(p)) }).collect::<String>()
     };
     let mut out = String::new();
     let mut in_table = false;
@@ -229,4 +230,14 @@ pub fn write(md: &str, metrics_dir: &Path, rows: &[MetricRow], step_s: i64, dest
         body
     );
     crate::util::write_bytes_atomic(dest, html.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn report_markdown_keeps_emphasis_and_code() {
+        let html = super::md_to_html("## Findings\n\n- T-CFM **beats** it, **not** on `alt` <x>\n");
+        assert!(html.contains("<strong>beats</strong>") && html.contains("<strong>not</strong>"), "{html}");
+        assert!(html.contains("<code>alt</code>") && html.contains("&lt;x&gt;") && !html.contains("**"), "{html}");
+    }
 }
