@@ -78,7 +78,7 @@ impl ModelsConfig {
                 eval_windows: 100,
                 eval_batch: 32,
                 steps_study: vec![1, 2, 5, 10, 20, 50, 100],
-                steps_study_windows: 50,
+                steps_study_windows: 20,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 10,
                 target: "relative".into(),

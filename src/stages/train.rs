@@ -61,48 +61,25 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         s.add("flightbert_steps", cfg.flightbert.steps as u64);
     }
     let ddpm = Ddpm { schedule: Schedule::cosine(cfg.ddpm_timesteps) };
-    let cfm = Cfm { sigma: cfg.sigma };
-    let objectives: [(&(dyn Objective + Sync), &str); 2] = [(&cfm, "tcfm"), (&ddpm, "ddpm")];
-    // T-CFM and DDPM train side by side, each on its own share of the cores: burn-flex's
-    // kernels at these sizes scale poorly past one thread (a paper-size step: 449 ms on one
-    // thread, 500–550 ms on two), so two one-thread trainings finish in about half the time
-    // of two two-thread ones. Each has its own seeded streams, so the results do not change.
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let per = (cores / objectives.len()).max(1);
-    let (history, future, step_s) = (meta.history, meta.future, meta.step_s);
-    let (unet, ts, vs, device, target, norm) = (&unet, &ts, &vs, &device, &target, &norm);
-    let results: Vec<Result<(&str, crate::models::train::Trained)>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = objectives
-            .iter()
-            .map(|&(obj, name)| {
-                scope.spawn(move || -> Result<(&str, crate::models::train::Trained)> {
-                    let dir = out_dir.join(name);
-                    std::fs::create_dir_all(&dir)?;
-                    crate::util::write_json_atomic(&dir.join("target.json"), target)?;
-                    // Everything `pipeline predict --model <dir>` needs besides the weights.
-                    let card = ModelCard {
-                        model: name.to_string(),
-                        unet: unet.clone(),
-                        normalisation: norm.clone(),
-                        target: target.clone(),
-                        ddpm_timesteps: cfg.ddpm_timesteps,
-                        sampling_steps: if name == "ddpm" { cfg.ddpm_sampling_steps } else { cfg.sampling_steps },
-                        history,
-                        future,
-                        step_s,
-                    };
-                    crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
-                    let pool = rayon::ThreadPoolBuilder::new().num_threads(per).build()?;
-                    let trained = pool.install(|| train(obj, unet, &cfg.train, ts, vs, device, &dir, show_progress))?;
-                    crate::util::write_json_atomic(&dir.join("curve.json"), &trained.curve)?;
-                    Ok((name, trained))
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training thread panicked")))).collect()
-    });
-    for r in results {
-        let (name, trained) = r?;
+    let objectives: [(&dyn Objective, &str); 2] = [(&Cfm { sigma: cfg.sigma }, "tcfm"), (&ddpm, "ddpm")];
+    for (obj, name) in objectives {
+        let dir = out_dir.join(name);
+        std::fs::create_dir_all(&dir)?;
+        crate::util::write_json_atomic(&dir.join("target.json"), &target)?;
+        // Everything `pipeline predict --model <dir>` needs besides the weights.
+        let card = ModelCard {
+            model: name.to_string(),
+            unet: unet.clone(),
+            normalisation: norm.clone(),
+            target: target.clone(),
+            ddpm_timesteps: cfg.ddpm_timesteps,
+            sampling_steps: if name == "ddpm" { cfg.ddpm_sampling_steps } else { cfg.sampling_steps },
+            history: meta.history,
+            future: meta.future,
+            step_s: meta.step_s,
+        };
+        crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
+        let trained = train(obj, &unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
         s.add(&format!("{name}_steps"), cfg.train.steps as u64);
         if let Some(from) = trained.resumed_from {
             s.add(&format!("{name}_resumed_from_step"), from as u64);
@@ -111,6 +88,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
             let val = trained.curve.iter().rev().find_map(|p| p.val);
             println!("train: {name} final loss {:.4}{}", last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
         }
+        crate::util::write_json_atomic(&dir.join("curve.json"), &trained.curve)?;
         s.rows_out += trained.curve.len() as u64;
     }
     s.seconds = t0.elapsed().as_secs_f64();
