@@ -175,7 +175,7 @@ pub fn models(device_name: &str, repeat: usize, dim: usize) -> Result<()> {
     println!("bench models [{device_name}, dim {dim}]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", times[times.len() / 2] * 1e3, times.len());
     let inf = net.valid();
     let fast = crate::models::unet::FastUnet::new(&inf);
-    let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if matches!(device_name, "flex" | "cpu") { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };
+    let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if crate::models::fused_sampling(device_name) { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };
     for (path, denoiser) in paths {
         for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
             let mut t = Vec::new();

@@ -50,6 +50,11 @@ pub fn device(name: &str) -> anyhow::Result<burn::prelude::Device> {
     }
 }
 
+/// Whether sampling on this device runs the fused CPU path ([`unet::FastUnet`]).
+pub fn fused_sampling(device_name: &str) -> bool {
+    matches!(device_name, "flex" | "cpu")
+}
+
 /// Builds a module with weights drawn from `seed`. burn seeds a process-wide generator, so
 /// every seeded initialisation shares this one lock: two cannot interleave their draws.
 pub fn seeded_init<T>(device: &burn::prelude::Device, seed: u64, init: impl FnOnce() -> T) -> T {

@@ -114,7 +114,7 @@ impl TcfmForecaster {
     /// fused path ([`FastUnet`], the same function, several times faster than burn there).
     #[allow(clippy::too_many_arguments)]
     pub fn new(sampler: Sampler, net: ConditionalUnet1d, norm: Normalisation, target: TargetTransform, steps: usize, batch: usize, device_name: &str, device: Device) -> Self {
-        let fast = matches!(device_name, "flex" | "cpu").then(|| FastUnet::new(&net));
+        let fast = super::fused_sampling(device_name).then(|| FastUnet::new(&net));
         Self { sampler, net, norm, target, steps, batch, device, fast }
     }
 
@@ -132,9 +132,10 @@ impl TcfmForecaster {
         for (c, chunk) in histories.chunks(self.batch.max(1)).enumerate() {
             let t = chunk[0].len();
             let hf = self.target.history_features();
+            let hists_n: Vec<Vec<[f64; 3]>> = chunk.iter().map(|h| super::train::normalised(h, &self.norm)).collect();
             let mut flat = Vec::with_capacity(chunk.len() * t * hf);
-            for h in chunk {
-                self.target.encode_history(&super::train::normalised(h, &self.norm), &mut flat);
+            for hist_n in &hists_n {
+                self.target.encode_history(hist_n, &mut flat);
             }
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -144,9 +145,8 @@ impl TcfmForecaster {
                 Sampler::Ddpm(s) => super::ddpm::ddpm_sample(self.denoiser(), s, hist, future, k, self.steps, &mut rng),
             };
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
-            for w in 0..chunk.len() {
-                let hist_n = super::train::normalised(&chunk[w], &self.norm);
-                let origins: Vec<[f64; 3]> = (0..future).map(|j| [0, 1, 2].map(|f| self.target.origin(&hist_n, j, f))).collect();
+            for (w, hist_n) in hists_n.iter().enumerate() {
+                let origins: Vec<[f64; 3]> = (0..future).map(|j| [0, 1, 2].map(|f| self.target.origin(hist_n, j, f))).collect();
                 let samples = (0..k)
                     .map(|s| {
                         let base = (w * k + s) * future * 3;

@@ -93,8 +93,13 @@ impl TargetTransform {
         // A high quantile, not the maximum: one glitchy window must not shrink every other
         // window's targets (a maximum made T-CFM's near-term altitude noisy).
         let mut abs: Vec<Vec<Vec<f64>>> = vec![vec![Vec::with_capacity(windows.len()); 3]; h];
+        let mut oldest: Vec<Vec<f64>> = vec![Vec::with_capacity(windows.len()); 3];
         for w in windows {
             let hist_n = normalised(&w.history, norm);
+            let (first, last) = (hist_n[0], hist_n[hist_n.len() - 1]);
+            for f in 0..3 {
+                oldest[f].push((first[f] - last[f]).abs());
+            }
             for (j, p) in w.future.iter().enumerate() {
                 for f in 0..3 {
                     abs[j][f].push((r[f].normalise(p[f]) - probe.origin(&hist_n, j, f)).abs());
@@ -103,21 +108,8 @@ impl TargetTransform {
         }
         let scale: Vec<[f64; 3]> = abs
             .into_iter()
-            .map(|mut per| {
-                let mut s = [1e-4f64; 3];
-                for (f, v) in per.iter_mut().enumerate() {
-                    s[f] = quantile99(v).max(1e-4);
-                }
-                s
-            })
+            .map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4)))
             .collect();
-        let mut oldest: Vec<Vec<f64>> = vec![Vec::with_capacity(windows.len()); 3];
-        for w in windows {
-            let (first, last) = (w.history[0], w.history[w.history.len() - 1]);
-            for f in 0..3 {
-                oldest[f].push((r[f].normalise(first[f]) - r[f].normalise(last[f])).abs());
-            }
-        }
         let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
         Self { relative: true, scale, history_scale, velocity_steps }
     }

@@ -78,6 +78,13 @@ pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     x * (n.clone() / (n + 2.0))
 }
 
+/// The reference's sinusoidal-embedding frequencies: dim/2 of them, 1 down to 1/10000.
+fn sinusoid_freqs(dim: usize) -> Vec<f32> {
+    let half = dim / 2;
+    let scale = (10000f64).ln() / (half as f64 - 1.0);
+    (0..half).map(|k| (-(k as f64) * scale).exp() as f32).collect()
+}
+
 /// Channels-last layers. The network runs on (batch, length, channels) activations so that a
 /// convolution is one matrix product of (batch·length, k·c_in) rows with (k·c_in, c_out)
 /// weights: burn-flex's NCL convolution multiplies each window's small (c_out × c_in)·(c_in × L)
@@ -320,9 +327,7 @@ impl ConditionalUnet1d {
 
     /// Sinusoidal embedding [sin | cos] of t (B) with the reference's frequencies.
     fn time_embedding(&self, t: Tensor<1>) -> Tensor<2> {
-        let half = self.dim / 2;
-        let scale = (10000f64).ln() / (half as f64 - 1.0);
-        let freqs: Vec<f32> = (0..half).map(|k| (-(k as f64) * scale).exp() as f32).collect();
+        let freqs = sinusoid_freqs(self.dim);
         let device = t.device();
         let f: Tensor<2> = Tensor::<1>::from_floats(freqs.as_slice(), &device).unsqueeze_dim(0);
         let arg = (t * self.time_scale).unsqueeze_dim(1) * f;

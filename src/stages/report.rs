@@ -145,7 +145,7 @@ fn mean_of(rows: &[MetricRow], model: &str, steps: Option<i64>, metric: &str, fe
 /// The paper's question answered from the numbers: T-CFM's mean-of-K MAE against each
 /// baseline at 15 and 30 min, and 1-step against many-step sampling.
 pub fn findings(rows: &[MetricRow]) -> String {
-    let mut md = String::from("\n## Findings (computed from the tables above)\n\n");
+    let mut md = String::from("\n## Findings (computed from the tables below)\n\n");
     if !rows.iter().any(|r| r.model == "tcfm") {
         md.push_str("No T-CFM results in this run.\n");
         return md;
@@ -158,8 +158,7 @@ pub fn findings(rows: &[MetricRow]) -> String {
         for h in [15.0, 30.0] {
             for (f, fl) in features {
                 if let (Some(a), Some(b)) = (mean_of(rows, "tcfm", None, "mae", f, Some(h)), mean_of(rows, model, None, "mae", f, Some(h))) {
-                    let pct = 100.0 * (a - b) / b.abs().max(1e-12);
-                    let item = format!("{fl} {h:.0} min {pct:+.0} %");
+                    let item = (format!("{fl} {h:.0}"), 100.0 * (a - b) / b.abs().max(1e-12));
                     if a < b {
                         wins.push(item)
                     } else {
@@ -174,9 +173,10 @@ pub fn findings(rows: &[MetricRow]) -> String {
         let verdict = match (wins.is_empty(), losses.is_empty()) {
             (false, true) => "**beats** it on every feature at 15 and 30 min".to_string(),
             (true, _) => "**does not beat** it on any feature at 15 or 30 min".to_string(),
-            (false, false) => format!("beats it on {} of {}, **not** on {}", wins.len(), wins.len() + losses.len(), losses.iter().map(|l| l.split(" min").next().unwrap_or(l).to_string()).collect::<Vec<_>>().join(", ") + " min"),
+            (false, false) => format!("beats it on {} of {}, **not** on {} min", wins.len(), wins.len() + losses.len(), losses.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>().join(", ")),
         };
-        let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", wins.iter().chain(&losses).cloned().collect::<Vec<_>>().join("; "));
+        let pcts: Vec<String> = wins.iter().chain(&losses).map(|(l, pct)| format!("{l} min {pct:+.0} %")).collect();
+        let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", pcts.join("; "));
     }
     let study: Vec<i64> = {
         let mut v: Vec<i64> = rows.iter().filter(|r| r.model == "tcfm_steps_study").map(|r| r.sampling_steps).collect();

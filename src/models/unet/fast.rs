@@ -14,7 +14,7 @@ use burn::nn::{GroupNorm, Linear};
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::{Conv1dBlock, ConditionalUnet1d, Denoiser, ResBlock};
+use super::{sinusoid_freqs, Conv1dBlock, ConditionalUnet1d, Denoiser, ResBlock};
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
@@ -302,16 +302,13 @@ pub struct FastUnet {
     ups: Vec<(Res, Res, Lin)>,
     final_block: Block,
     final_conv: Lin,
-    transition_dim: usize,
 }
 
 impl FastUnet {
     pub fn new(net: &ConditionalUnet1d) -> Self {
-        let half = net.dim / 2;
-        let scale = (10000f64).ln() / (half as f64 - 1.0);
         Self {
             net: net.clone(),
-            freqs: (0..half).map(|k| (-(k as f64) * scale).exp() as f32).collect(),
+            freqs: sinusoid_freqs(net.dim),
             time_scale: net.time_scale as f32,
             time1: Lin::linear(&net.time1),
             time2: Lin::linear(&net.time2),
@@ -320,7 +317,6 @@ impl FastUnet {
             ups: net.ups.iter().map(|u| (Res::new(&u.res1), Res::new(&u.res2), Lin::conv_transpose(&u.up))).collect(),
             final_block: Block::new(&net.final_block),
             final_conv: Lin::conv(&net.final_conv),
-            transition_dim: net.final_conv.weight.dims()[0],
         }
     }
 
@@ -328,7 +324,7 @@ impl FastUnet {
     /// The rows are split over the cores (every sample is independent).
     pub fn forward_values(&self, t: &[f32], x: &[f32], enc: &[f32], h: usize) -> Vec<f32> {
         let b = t.len();
-        let f = self.transition_dim;
+        let f = self.final_conv.n;
         let e = if b == 0 { 0 } else { enc.len() / b };
         let parts = rayon::current_num_threads().clamp(1, b.max(1));
         let per = b.div_ceil(parts.max(1)).max(1);
@@ -362,7 +358,7 @@ impl FastUnet {
         }
         mish_inplace(&mut cond);
 
-        let (mut h, mut l, mut c) = (x.to_vec(), len, self.transition_dim);
+        let (mut h, mut l, mut c) = (x.to_vec(), len, self.final_conv.n);
         let mut skips = Vec::new();
         for (i, (r1, r2, down)) in self.downs.iter().enumerate() {
             h = r1.forward(&h, b, l, c, &cond);
@@ -411,7 +407,7 @@ impl Denoiser for FastUnet {
         Tensor::from_data(TensorData::new(y, [b, h, f]), &device)
     }
     fn transition_dim(&self) -> usize {
-        self.transition_dim
+        self.final_conv.n
     }
 }
 
