@@ -163,7 +163,7 @@ pub fn models(device_name: &str, repeat: usize, dim: usize) -> Result<()> {
         let mut acc = GradientsAccumulator::new();
         for _ in 0..2 {
             let (h, f) = (rand3(&mut rng, [32, 10, 3], &ad), rand3(&mut rng, [32, 60, 3], &ad));
-            let loss = obj.loss(&net, f, h, &mut rng) / 2.0;
+            let loss = obj.loss(&net, f, &crate::models::unet::Cond::tokens(h), None, &mut rng) / 2.0;
             let g = GradientsParams::from_grads(loss.backward(), &net);
             acc.accumulate(&net, g);
         }
@@ -182,7 +182,7 @@ pub fn models(device_name: &str, repeat: usize, dim: usize) -> Result<()> {
             for _ in 0..(if steps > 1 { 2 } else { 5 * repeat.max(1) + 1 }) {
                 let h = rand3(&mut rng, [1, 10, 3], &device);
                 let t0 = Instant::now();
-                let x = cfm_sample(denoiser, h, 60, k, steps, &mut rng, None);
+                let x = cfm_sample(denoiser, &crate::models::unet::Cond::tokens(h), 1, 60, k, steps, &mut rng, None, &device);
                 let _ = x.into_data();
                 t.push(t0.elapsed().as_secs_f64());
             }

@@ -138,6 +138,9 @@ struct RunArgs {
     /// Evaluation seeds (results are mean ± std over them).
     #[arg(long)]
     seeds: Option<u64>,
+    /// Tracking: which dataset(s), low, medium, high or all (default: the config's, all three).
+    #[arg(long)]
+    dataset: Option<String>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -161,6 +164,16 @@ enum BenchCmd {
         /// U-Net width (32: the paper's size; the quick profile uses 16).
         #[arg(long, default_value_t = 32)]
         dim: usize,
+    },
+    /// Prisoner Escape episodes simulated per second (one dataset's 300 train + 100 test episodes).
+    Tracking {
+        #[arg(long, default_value = "data/prisoner/forest.png")]
+        terrain: PathBuf,
+        /// Detection factor (3, 4 or 7 for Low, Medium, High).
+        #[arg(long, default_value_t = 4.0)]
+        detection_factor: f64,
+        #[arg(long, default_value_t = 400)]
+        episodes: u64,
     },
 }
 
@@ -252,12 +265,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 progress,
                 profile: r.profile,
                 seeds: r.seeds,
+                dataset: r.dataset,
             };
             domain.run(&opts)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench(BenchCmd::Etl { input, scale, repeat }) => {
             crate::bench::etl(&input, scale, repeat)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench(BenchCmd::Tracking { terrain, detection_factor, episodes }) => {
+            crate::domains::tracking::bench(&terrain, detection_factor, episodes)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench(BenchCmd::Models { device, repeat, dim }) => {

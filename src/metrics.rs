@@ -15,6 +15,10 @@ pub const FT_PER_M: f64 = 1.0 / 0.3048;
 /// One flat metrics row, as written to `metrics.parquet` / `metrics.json`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct MetricRow {
+    /// The dataset of a domain that has several (tracking: "low", "medium", "high"); absent
+    /// for the aircraft pipeline.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset: Option<String>,
     pub model: String,
     /// Sampling steps of a generative model; 0 for deterministic baselines.
     pub sampling_steps: i64,
@@ -84,6 +88,7 @@ pub fn evaluate(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Po
             .map(|(p, t)| if aggregate == "mean_of_k" { mean_sample(p) } else { best_sample(p, t).clone() })
             .collect();
         let row = |metric: &str, feature: &str, horizon_min: f64, value: f64| MetricRow {
+            dataset: None,
             model: model.to_string(),
             sampling_steps,
             seed,
@@ -125,6 +130,51 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
     let m = v.iter().sum::<f64>() / n;
     let var = if v.len() > 1 { v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
     (m, var.sqrt())
+}
+
+/// Distance errors of K samples per window at the given (future index, horizon label) pairs,
+/// for any trajectory type and distance: the mean over samples and windows (`mean_of_k`, the
+/// tracking papers' ADE), and the sample with the smallest summed distance over the whole
+/// horizon (`best_of_k`), each averaged over windows. Also the mean-of-K error at every step.
+pub fn sample_distance_errors<P>(preds: &[Vec<Vec<P>>], truths: &[Vec<P>], dist: impl Fn(&P, &P) -> f64 + Sync, horizons: &[(usize, f64)]) -> SampleErrors
+where
+    P: Sync,
+{
+    use rayon::prelude::*;
+    let h = truths.first().map_or(0, |t| t.len());
+    let n = truths.len().max(1) as f64;
+    let per_window: Vec<(Vec<f64>, Vec<f64>)> = preds
+        .par_iter()
+        .zip(truths)
+        .map(|(samples, truth)| {
+            let d: Vec<Vec<f64>> = samples.iter().map(|s| s.iter().zip(truth).map(|(p, t)| dist(p, t)).collect()).collect();
+            let k = d.len().max(1) as f64;
+            let mean: Vec<f64> = (0..h).map(|j| d.iter().map(|row| row[j]).sum::<f64>() / k).collect();
+            let best = d.iter().min_by(|a, b| a.iter().sum::<f64>().total_cmp(&b.iter().sum::<f64>())).cloned().unwrap_or_else(|| vec![0.0; h]);
+            (mean, best)
+        })
+        .collect();
+    let mut per_step = vec![0.0; h];
+    let mut best_step = vec![0.0; h];
+    for (m, b) in &per_window {
+        for j in 0..h {
+            per_step[j] += m[j] / n;
+            best_step[j] += b[j] / n;
+        }
+    }
+    SampleErrors {
+        mean_of_k: horizons.iter().map(|&(j, label)| (label, per_step[j])).collect(),
+        best_of_k: horizons.iter().map(|&(j, label)| (label, best_step[j])).collect(),
+        per_step,
+    }
+}
+
+/// See [`sample_distance_errors`].
+#[derive(Debug, Clone)]
+pub struct SampleErrors {
+    pub mean_of_k: Vec<(f64, f64)>,
+    pub best_of_k: Vec<(f64, f64)>,
+    pub per_step: Vec<f64>,
 }
 
 #[cfg(test)]

@@ -85,3 +85,31 @@ impl StageRunner {
         Ok(StageResult { fingerprint, summary, skipped: false })
     }
 }
+
+/// One stage of a domain's declared list: a name (what `--until` accepts) and what it does
+/// with the run's context (typically: call [`StageRunner::run`] and keep the fingerprint).
+pub struct Stage<'a, C> {
+    pub name: &'static str,
+    #[allow(clippy::type_complexity)]
+    run: Box<dyn Fn(&mut C, &StageRunner) -> Result<()> + 'a>,
+}
+
+impl<'a, C> Stage<'a, C> {
+    pub fn new(name: &'static str, run: impl Fn(&mut C, &StageRunner) -> Result<()> + 'a) -> Self {
+        Self { name, run: Box::new(run) }
+    }
+}
+
+/// Runs the declared stages in order, up to and including `until` (all when `None`).
+pub fn run_stages<C>(stages: &[Stage<C>], ctx: &mut C, runner: &StageRunner, until: Option<&str>) -> Result<()> {
+    let last = match until {
+        None => stages.len().saturating_sub(1),
+        Some(u) => stages.iter().position(|s| s.name == u).ok_or_else(|| {
+            anyhow::anyhow!("unknown stage {u:?} for --until; stages: {}", stages.iter().map(|s| s.name).collect::<Vec<_>>().join(", "))
+        })?,
+    };
+    for s in &stages[..=last.min(stages.len().saturating_sub(1))] {
+        (s.run)(ctx, runner)?;
+    }
+    Ok(())
+}

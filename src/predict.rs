@@ -5,8 +5,7 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use crate::models::ddpm::Schedule;
-use crate::models::tcfm::{Sampler, TcfmForecaster};
+use crate::models::tcfm::TcfmForecaster;
 use crate::models::train::{load_module, model_path};
 use crate::models::unet::ConditionalUnet1d;
 use crate::models::{Forecaster, Pos};
@@ -60,10 +59,10 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     let device = crate::models::device(device_name)?;
     let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
     load_module(&mut net, &model_path(model_dir))?;
-    let sampler = if card.model == "ddpm" { Sampler::Ddpm(Schedule::cosine(card.ddpm_timesteps)) } else { Sampler::Cfm };
+    let sampler = card.model.sampler(card.ddpm_timesteps);
     let steps = steps.unwrap_or(card.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
     let f = TcfmForecaster::new(sampler, net, card.normalisation.clone(), card.target.clone(), steps, 1, device_name, device);
     let samples = f.forecast(&h, card.future, card.step_s as f64, k.max(1), seed);
-    Ok(Prediction { model: card.model, sampling_steps: steps, step_s: card.step_s, k: k.max(1), samples })
+    Ok(Prediction { model: card.model.name().to_string(), sampling_steps: steps, step_s: card.step_s, k: k.max(1), samples })
 }

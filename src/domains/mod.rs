@@ -2,6 +2,7 @@
 //! [`registry`]. `pipeline run <name>` dispatches on the name.
 
 pub mod forecast;
+pub mod tracking;
 
 use std::path::PathBuf;
 
@@ -22,6 +23,8 @@ pub struct RunOptions {
     pub profile: Option<String>,
     /// Overrides `evaluate.seeds`.
     pub seeds: Option<u64>,
+    /// Domains with several datasets (tracking: low, medium, high or all).
+    pub dataset: Option<String>,
 }
 
 pub trait Domain: Sync {
@@ -33,7 +36,7 @@ pub trait Domain: Sync {
 }
 
 pub fn registry() -> Vec<&'static dyn Domain> {
-    vec![&forecast::Forecast]
+    vec![&forecast::Forecast, &tracking::Tracking]
 }
 
 pub fn find(name: &str) -> Result<&'static dyn Domain> {

@@ -10,7 +10,7 @@ use burn::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::unet::{ConditionalUnet1d, Denoiser};
+use super::unet::{Cond, ConditionalUnet1d, Denoiser};
 
 /// Standard normal draws (host-side, so runs are reproducible on every backend).
 pub fn randn(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
@@ -48,17 +48,57 @@ pub fn cfm_path(x0: Tensor<3>, x1: Tensor<3>, t: Tensor<1>, sigma: f64, eps: Opt
     (xt, x1 - x0)
 }
 
-/// The CFM loss of one batch: `x1` (B, H, F) futures, `history` (B, T, F), all normalised.
-pub fn cfm_loss(net: &ConditionalUnet1d, x1: Tensor<3>, history: Tensor<3>, sigma: f64, rng: &mut ChaCha8Rng) -> Tensor<1> {
+/// Inpainting: some entries of the generated trajectory are known (planning: the start and goal
+/// states). `mask` (1, H, F) is 1 where an entry is pinned, `values` (B, H, F) hold them.
+#[derive(Clone, Debug)]
+pub struct Pin {
+    pub mask: Tensor<3>,
+    pub values: Tensor<3>,
+}
+
+impl Pin {
+    /// x with the pinned entries replaced by their values.
+    pub fn apply(&self, x: Tensor<3>) -> Tensor<3> {
+        let keep = self.mask.clone().neg() + 1.0;
+        x * keep + self.values.clone() * self.mask.clone()
+    }
+
+    /// The same pin for K samples per window (rows repeated in place, as [`Cond::repeat_each`]).
+    pub fn repeat_each(&self, k: usize) -> Self {
+        let [b, h, f] = self.values.dims();
+        Self { mask: self.mask.clone(), values: self.values.clone().unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, h, f]) }
+    }
+}
+
+/// Mean squared error over the entries that are not pinned (all of them without a mask): a
+/// pinned entry is given, so the network is not asked to produce it.
+pub fn masked_mse(pred: Tensor<3>, target: Tensor<3>, pin_mask: Option<&Tensor<3>>) -> Tensor<1> {
+    match pin_mask {
+        None => (pred - target).powi_scalar(2).mean(),
+        Some(m) => {
+            let [b, _, _] = pred.dims();
+            let free = m.clone().neg() + 1.0;
+            let n = (free.clone().sum().into_scalar::<f32>() as f64 * b as f64).max(1.0);
+            ((pred - target) * free).powi_scalar(2).sum() / n
+        }
+    }
+}
+
+/// The CFM loss of one batch: `x1` (B, H, F) targets, all normalised. With a pin mask, x_t
+/// holds the data at the pinned entries (as sampling will) and the loss skips them.
+pub fn cfm_loss(net: &ConditionalUnet1d, x1: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, sigma: f64, rng: &mut ChaCha8Rng) -> Tensor<1> {
     let [b, h, f] = x1.dims();
     let device = x1.device();
     let x0 = tensor3(randn(rng, b * h * f), [b, h, f], &device);
     let t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
     let t = Tensor::<1>::from_floats(t.as_slice(), &device);
     let eps = (sigma > 0.0).then(|| tensor3(randn(rng, b * h * f), [b, h, f], &device));
-    let (xt, target) = cfm_path(x0, x1, t.clone(), sigma, eps);
-    let v = net.forward(t, xt, net.encode_history(history));
-    (v - target).powi_scalar(2).mean()
+    let (mut xt, target) = cfm_path(x0, x1.clone(), t.clone(), sigma, eps);
+    if let Some(m) = pin_mask {
+        xt = Pin { mask: m.clone(), values: x1 }.apply(xt);
+    }
+    let v = net.forward(t, xt, net.encode(cond));
+    masked_mse(v, target, pin_mask)
 }
 
 /// T-CFM's training objective.
@@ -70,41 +110,40 @@ impl super::train::Objective for Cfm {
     fn name(&self) -> &'static str {
         "tcfm"
     }
-    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, history: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<1> {
-        cfm_loss(net, future, history, self.sigma, rng)
+    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1> {
+        cfm_loss(net, future, cond, pin_mask, self.sigma, rng)
     }
 }
 
-/// Pins states at given future indices (inpainting): applied after every Euler step.
-pub type Pin<'a> = &'a dyn Fn(Tensor<3>) -> Tensor<3>;
-
-/// K samples per window: `history` (B, T, F) → (B·K, H, F), sample r of window r / K
-/// (samples of one window are adjacent). `steps` Euler steps from t = 0 to 1.
+/// K samples for each of `b` windows → (B·K, H, F), sample r of window r / K (samples of one
+/// window are adjacent). `steps` Euler steps from t = 0 to 1; a pin is applied to the initial
+/// noise and after every step (inpainting).
+#[allow(clippy::too_many_arguments)]
 pub fn cfm_sample(
     net: &dyn Denoiser,
-    history: Tensor<3>,
+    cond: &Cond,
+    b: usize,
     horizon: usize,
     k: usize,
     steps: usize,
     rng: &mut ChaCha8Rng,
-    pin: Option<Pin>,
+    pin: Option<&Pin>,
+    device: &Device,
 ) -> Tensor<3> {
-    let [b, t_len, hf] = history.dims();
     let f = net.transition_dim();
-    let device = history.device();
-    let hist = history.unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, t_len, hf]);
-    let enc = net.encode_history(hist);
-    let mut x = tensor3(randn(rng, b * k * horizon * f), [b * k, horizon, f], &device);
-    if let Some(p) = pin {
-        x = p(x);
+    let enc = net.encode(&cond.repeat_each(k));
+    let pin = pin.map(|p| p.repeat_each(k));
+    let mut x = tensor3(randn(rng, b * k * horizon * f), [b * k, horizon, f], device);
+    if let Some(p) = &pin {
+        x = p.apply(x);
     }
     let n = steps.max(1);
     for i in 0..n {
-        let t = Tensor::<1>::full([b * k], i as f32 / n as f32, &device);
+        let t = Tensor::<1>::full([b * k], i as f32 / n as f32, device);
         let v = net.forward(t, x.clone(), enc.clone());
         x = x + v / n as f32;
-        if let Some(p) = pin {
-            x = p(x);
+        if let Some(p) = &pin {
+            x = p.apply(x);
         }
     }
     x

@@ -8,8 +8,8 @@ use burn::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::cfm::{randn, tensor3};
-use super::unet::{ConditionalUnet1d, Denoiser};
+use super::cfm::{masked_mse, randn, tensor3, Pin};
+use super::unet::{Cond, ConditionalUnet1d, Denoiser};
 
 #[derive(Debug, Clone)]
 pub struct Schedule {
@@ -43,7 +43,7 @@ impl super::train::Objective for Ddpm {
     fn name(&self) -> &'static str {
         "ddpm"
     }
-    fn loss(&self, net: &ConditionalUnet1d, x0: Tensor<3>, history: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<1> {
+    fn loss(&self, net: &ConditionalUnet1d, x0: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1> {
         let [b, h, f] = x0.dims();
         let device = x0.device();
         let ts: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.schedule.t)).collect();
@@ -52,23 +52,31 @@ impl super::train::Objective for Ddpm {
         let sb: Vec<f32> = ts.iter().map(|&t| (1.0 - self.schedule.alphas_cumprod[t]).sqrt() as f32).collect();
         let sa: Tensor<3> = Tensor::<1>::from_floats(sa.as_slice(), &device).reshape([b, 1, 1]);
         let sb: Tensor<3> = Tensor::<1>::from_floats(sb.as_slice(), &device).reshape([b, 1, 1]);
-        let xt = sa * x0.clone() + sb * noise;
+        let mut xt = sa * x0.clone() + sb * noise;
+        if let Some(m) = pin_mask {
+            // Diffuser's apply_conditioning: the noisy plan holds the known states.
+            xt = Pin { mask: m.clone(), values: x0.clone() }.apply(xt);
+        }
         // The reference feeds the integer step to the sinusoidal embedding.
         let t = Tensor::<1>::from_floats(ts.iter().map(|&t| t as f32).collect::<Vec<_>>().as_slice(), &device);
-        let pred = net.forward(t, xt, net.encode_history(history));
-        (pred - x0).powi_scalar(2).mean()
+        let pred = net.forward(t, xt, net.encode(cond));
+        masked_mse(pred, x0, pin_mask)
     }
 }
 
-/// K samples per window (B·K, H, F) in `steps` steps (see the module doc).
-pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, history: Tensor<3>, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng) -> Tensor<3> {
-    let [b, t_len, hf] = history.dims();
+/// K samples for each of `b` windows (B·K, H, F) in `steps` steps (see the module doc); a pin
+/// holds its entries at every step, as Diffuser's apply_conditioning.
+#[allow(clippy::too_many_arguments)]
+pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, cond: &Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng, pin: Option<&Pin>, device: &Device) -> Tensor<3> {
     let f = net.transition_dim();
-    let device = history.device();
+    let device = device.clone();
     let n_rows = b * k;
-    let hist = history.unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([n_rows, t_len, hf]);
-    let enc = net.encode_history(hist);
+    let enc = net.encode(&cond.repeat_each(k));
+    let pin = pin.map(|p| p.repeat_each(k));
     let mut x = tensor3(randn(rng, n_rows * horizon * f), [n_rows, horizon, f], &device);
+    if let Some(p) = &pin {
+        x = p.apply(x);
+    }
     let ab = &sched.alphas_cumprod;
     let n = steps.clamp(1, sched.t);
     // Strided steps from T−1 down to 0 (exactly every step when n = T).
@@ -97,6 +105,9 @@ pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, history: Tensor<3>, hor
             let next = taus[i + 1];
             let eps = (x - x0.clone() * ab[tau].sqrt()) / (1.0 - ab[tau]).sqrt();
             x = x0 * ab[next].sqrt() + eps * (1.0 - ab[next]).sqrt();
+        }
+        if let Some(p) = &pin {
+            x = p.apply(x);
         }
     }
     x

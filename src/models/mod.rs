@@ -9,6 +9,90 @@ pub mod tcfm;
 pub mod train;
 pub mod unet;
 
+/// Model sizes and training budgets: `quick` (minutes on 2 cores) or `paper` (the reference's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Profile {
+    #[default]
+    Quick,
+    Paper,
+}
+
+impl Profile {
+    /// From a command-line name; an unknown one is an error, never a default.
+    pub fn from_name(name: &str) -> anyhow::Result<Self> {
+        serde_json::from_value(serde_json::Value::String(name.to_string())).map_err(|_| anyhow::anyhow!("unknown profile {name:?} (quick or paper)"))
+    }
+}
+
+/// The compute device (serde names as in the config files). GPU kinds exist in every build so
+/// that a config naming one reads the same everywhere; [`DeviceKind::device`] says when this
+/// build lacks it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeviceKind {
+    /// burn-flex, the pure-Rust CPU backend ("cpu" reads as this too).
+    #[default]
+    #[serde(alias = "cpu")]
+    Flex,
+    Ndarray,
+    Cuda,
+    Wgpu,
+}
+
+impl DeviceKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceKind::Flex => "flex",
+            DeviceKind::Ndarray => "ndarray",
+            DeviceKind::Cuda => "cuda",
+            DeviceKind::Wgpu => "wgpu",
+        }
+    }
+    pub fn device(self) -> anyhow::Result<burn::prelude::Device> {
+        device(self.name())
+    }
+    /// Whether sampling runs the fused CPU path.
+    pub fn fused(self) -> bool {
+        self == DeviceKind::Flex
+    }
+}
+
+/// The two generative models on the shared U-Net; their names are the folder and metric names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Generative {
+    Tcfm,
+    Ddpm,
+}
+
+impl Generative {
+    pub const ALL: [Generative; 2] = [Generative::Tcfm, Generative::Ddpm];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Generative::Tcfm => "tcfm",
+            Generative::Ddpm => "ddpm",
+        }
+    }
+
+    /// Its sampler; `ddpm_timesteps` is DDPM's T.
+    pub fn sampler(self, ddpm_timesteps: usize) -> tcfm::Sampler {
+        match self {
+            Generative::Tcfm => tcfm::Sampler::Cfm,
+            Generative::Ddpm => tcfm::Sampler::Ddpm(ddpm::Schedule::cosine(ddpm_timesteps)),
+        }
+    }
+
+    /// Its training objective.
+    pub fn objective(self, sigma: f64, ddpm_timesteps: usize) -> Box<dyn train::Objective> {
+        match self {
+            Generative::Tcfm => Box::new(cfm::Cfm { sigma }),
+            Generative::Ddpm => Box::new(ddpm::Ddpm { schedule: ddpm::Schedule::cosine(ddpm_timesteps) }),
+        }
+    }
+}
+
 /// One position on the grid: [lon deg, lat deg, alt m].
 pub type Pos = [f64; 3];
 

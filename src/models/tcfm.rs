@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::cfm::cfm_sample;
 use super::train::{TargetTransform, TrainConfig};
-use super::unet::{ConditionalUnet1d, Denoiser, FastUnet, UnetConfig};
+use super::unet::{Cond, ConditionalUnet1d, Denoiser, FastUnet, UnetConfig};
 use super::{Forecaster, Pos};
 use crate::stages::window::Normalisation;
 
@@ -90,10 +90,39 @@ impl ModelsConfig {
     }
 }
 
-/// Which generative sampler a [`TcfmForecaster`] runs on its U-Net.
+impl ModelsConfig {
+    /// Sampling steps of a model's main evaluation.
+    pub fn sampling_steps_of(&self, model: super::Generative) -> usize {
+        match model {
+            super::Generative::Tcfm => self.sampling_steps,
+            super::Generative::Ddpm => self.ddpm_sampling_steps,
+        }
+    }
+}
+
+/// Which generative sampler a U-Net model runs (T-CFM's Euler steps or DDPM's chain).
 pub enum Sampler {
     Cfm,
     Ddpm(super::ddpm::Schedule),
+}
+
+impl Sampler {
+    /// K samples for each of `b` windows (B·K, H, F), see [`cfm_sample`] / [`super::ddpm::ddpm_sample`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample(&self, net: &dyn Denoiser, cond: &Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng, device: &Device) -> Tensor<3> {
+        match self {
+            Sampler::Cfm => cfm_sample(net, cond, b, horizon, k, steps, rng, None, device),
+            Sampler::Ddpm(s) => super::ddpm::ddpm_sample(net, s, cond, b, horizon, k, steps, rng, None, device),
+        }
+    }
+
+    /// The model's name in metric rows and folders.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Sampler::Cfm => "tcfm",
+            Sampler::Ddpm(_) => "ddpm",
+        }
+    }
 }
 
 /// A trained U-Net model (T-CFM or DDPM) as a forecaster.
@@ -140,10 +169,7 @@ impl TcfmForecaster {
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
-            let x = match &self.sampler {
-                Sampler::Cfm => cfm_sample(self.denoiser(), hist, future, k, self.steps, &mut rng, None),
-                Sampler::Ddpm(s) => super::ddpm::ddpm_sample(self.denoiser(), s, hist, future, k, self.steps, &mut rng),
-            };
+            let x = self.sampler.sample(self.denoiser(), &Cond::tokens(hist), chunk.len(), future, k, self.steps, &mut rng, &self.device);
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for (w, hist_n) in hists_n.iter().enumerate() {
                 let origins: Vec<[f64; 3]> = (0..future).map(|j| [0, 1, 2].map(|f| self.target.origin(hist_n, j, f))).collect();
@@ -168,10 +194,7 @@ impl TcfmForecaster {
 
 impl Forecaster for TcfmForecaster {
     fn name(&self) -> String {
-        match self.sampler {
-            Sampler::Cfm => "tcfm".into(),
-            Sampler::Ddpm(_) => "ddpm".into(),
-        }
+        self.sampler.name().into()
     }
     fn forecast(&self, history: &[Pos], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>> {
         self.forecast_many(&[history.to_vec()], future, k, seed).pop().unwrap_or_default()

@@ -16,19 +16,30 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::unet::{ConditionalUnet1d, UnetConfig};
+use super::unet::{Cond, ConditionalUnet1d, UnetConfig};
 use crate::stages::window::{Normalisation, Window};
 
-/// Windows as flat, normalised f32 arrays: history (N, T, hf) and future (N, H, 3).
-#[derive(Clone)]
+/// Training windows of any domain as flat, normalised f32 arrays: the trajectory to generate
+/// (N, H, F) and what it is conditioned on: a token sequence (N, T, hf), right-padded to T with
+/// `lengths` valid tokens per window (empty: all T), and/or a global vector (N, G).
+#[derive(Clone, Default)]
 pub struct WindowSet {
     pub n: usize,
+    /// Tokens per window (the longest, when they differ); 0 without a token sequence.
     pub t: usize,
     pub h: usize,
-    /// History features per step (see [`TargetTransform::history_features`]).
+    /// Token features (aircraft: see [`TargetTransform::history_features`]).
     pub hf: usize,
+    /// Trajectory features per step.
+    pub f: usize,
+    /// Global conditioning features.
+    pub g: usize,
     pub history: Vec<f32>,
+    pub lengths: Vec<usize>,
+    pub global: Vec<f32>,
     pub future: Vec<f32>,
+    /// (H·F) 1 where the trajectory is pinned (inpainting), for every window; `None`: nothing pinned.
+    pub pin_mask: Option<Vec<f32>>,
 }
 
 /// What the generative models learn to produce from the normalised future.
@@ -191,22 +202,40 @@ impl WindowSet {
                 }
             }
         }
-        Self { n: windows.len(), t: windows.first().map_or(0, |w| w.history.len()), h: windows.first().map_or(0, |w| w.future.len()), hf: target.history_features(), history, future }
+        Self {
+            n: windows.len(),
+            t: windows.first().map_or(0, |w| w.history.len()),
+            h: windows.first().map_or(0, |w| w.future.len()),
+            hf: target.history_features(),
+            f: 3,
+            history,
+            future,
+            ..Self::default()
+        }
     }
 
-    /// (history, future) tensors of the given windows.
-    pub fn batch(&self, idx: &[usize], device: &Device) -> (Tensor<3>, Tensor<3>) {
-        let (t3, h3) = (self.t * self.hf, self.h * 3);
-        let mut hist = Vec::with_capacity(idx.len() * t3);
-        let mut fut = Vec::with_capacity(idx.len() * h3);
+    /// The conditioning and trajectory tensors of the given windows.
+    pub fn batch(&self, idx: &[usize], device: &Device) -> (Cond, Tensor<3>) {
+        let (tk, hf, g) = (self.t * self.hf, self.h * self.f, self.g);
+        let mut hist = Vec::with_capacity(idx.len() * tk);
+        let mut glob = Vec::with_capacity(idx.len() * g);
+        let mut fut = Vec::with_capacity(idx.len() * hf);
         for &i in idx {
-            hist.extend_from_slice(&self.history[i * t3..(i + 1) * t3]);
-            fut.extend_from_slice(&self.future[i * h3..(i + 1) * h3]);
+            hist.extend_from_slice(&self.history[i * tk..(i + 1) * tk]);
+            glob.extend_from_slice(&self.global[i * g..(i + 1) * g]);
+            fut.extend_from_slice(&self.future[i * hf..(i + 1) * hf]);
         }
-        (
-            Tensor::from_data(TensorData::new(hist, [idx.len(), self.t, self.hf]), device),
-            Tensor::from_data(TensorData::new(fut, [idx.len(), self.h, 3]), device),
-        )
+        let cond = Cond {
+            tokens: (tk > 0).then(|| Tensor::from_data(TensorData::new(hist, [idx.len(), self.t, self.hf]), device)),
+            lengths: (!self.lengths.is_empty()).then(|| idx.iter().map(|&i| self.lengths[i]).collect()),
+            global: (g > 0).then(|| Tensor::from_data(TensorData::new(glob, [idx.len(), g]), device)),
+        };
+        (cond, Tensor::from_data(TensorData::new(fut, [idx.len(), self.h, self.f]), device))
+    }
+
+    /// The pin mask as a (1, H, F) tensor.
+    pub fn pin_tensor(&self, device: &Device) -> Option<Tensor<3>> {
+        self.pin_mask.as_ref().map(|m| Tensor::from_data(TensorData::new(m.clone(), [1, self.h, self.f]), device))
     }
 }
 
@@ -253,10 +282,10 @@ impl TrainConfig {
     }
 }
 
-/// What a training objective needs: its loss on a batch.
-pub trait Objective {
+/// What a training objective needs: its loss on a batch (`pin_mask`: see [`WindowSet::pin_mask`]).
+pub trait Objective: Sync {
     fn name(&self) -> &'static str;
-    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, history: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<1>;
+    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1>;
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -344,9 +373,10 @@ pub fn validation_loss(obj: &dyn Objective, net: &ConditionalUnet1d, val: &Windo
     let idx: Vec<usize> = (0..n).map(|i| i * val.n / n).collect();
     let mut total = 0.0;
     let mut count = 0.0;
+    let pin = val.pin_tensor(device);
     for chunk in idx.chunks(cfg.batch_size.max(1)) {
-        let (h, f) = val.batch(chunk, device);
-        let l = obj.loss(net, f, h, &mut rng).into_scalar::<f32>() as f64;
+        let (c, f) = val.batch(chunk, device);
+        let l = obj.loss(net, f, &c, pin.as_ref(), &mut rng).into_scalar::<f32>() as f64;
         total += l * chunk.len() as f64;
         count += chunk.len() as f64;
     }
@@ -399,14 +429,15 @@ pub fn train(
         let st = TrainState { step, curve: curve.clone(), config: cfg.clone(), unet: unet.clone(), objective: obj.name().into() };
         crate::util::write_json_atomic(&state_path, &st)
     };
+    let pin = train_set.pin_tensor(&ad);
     for step in start..cfg.steps {
         let mut acc = GradientsAccumulator::new();
         let mut step_loss = 0.0;
         for micro in 0..cfg.accumulate.max(1) {
             let mut rng = stream_rng(cfg.seed, (step * cfg.accumulate.max(1) + micro) as u64);
             let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..train_set.n)).collect();
-            let (h, f) = train_set.batch(&idx, &ad);
-            let loss = obj.loss(&net, f, h, &mut rng) / cfg.accumulate.max(1) as f64;
+            let (c, f) = train_set.batch(&idx, &ad);
+            let loss = obj.loss(&net, f, &c, pin.as_ref(), &mut rng) / cfg.accumulate.max(1) as f64;
             let value = loss.clone().into_scalar::<f32>() as f64;
             if !value.is_finite() {
                 bail!("{} training loss became {value} at step {step}: refusing to continue (lower the learning rate?)", obj.name());

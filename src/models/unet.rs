@@ -22,23 +22,56 @@ use serde::{Deserialize, Serialize};
 mod fast;
 pub use fast::FastUnet;
 
+/// What a window is conditioned on, batched: a sequence of tokens for the LSTM (aircraft
+/// history, prisoner detections; right-padded when `lengths` differ), a global vector, both or
+/// neither (planning: the U-Net then sees only the time embedding).
+#[derive(Clone, Debug, Default)]
+pub struct Cond {
+    /// (B, T, token features).
+    pub tokens: Option<Tensor<3>>,
+    /// Valid tokens per row (1..=T); `None`: every row is T long.
+    pub lengths: Option<Vec<usize>>,
+    /// (B, global features).
+    pub global: Option<Tensor<2>>,
+}
+
+impl Cond {
+    pub fn tokens(tokens: Tensor<3>) -> Self {
+        Self { tokens: Some(tokens), lengths: None, global: None }
+    }
+
+    /// Every row repeated `k` times in place (row r → rows r·k .. r·k + k − 1), for K samples.
+    pub fn repeat_each(&self, k: usize) -> Self {
+        let tokens = self.tokens.as_ref().map(|t| {
+            let [b, l, f] = t.dims();
+            t.clone().unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, l, f])
+        });
+        let global = self.global.as_ref().map(|g| {
+            let [b, f] = g.dims();
+            g.clone().unsqueeze_dim::<3>(1).repeat_dim(1, k).reshape([b * k, f])
+        });
+        let lengths = self.lengths.as_ref().map(|ls| ls.iter().flat_map(|&l| std::iter::repeat_n(l, k)).collect());
+        Self { tokens, lengths, global }
+    }
+}
+
 /// The network as the samplers see it: burn's forward ([`ConditionalUnet1d`], any device) or
 /// the fused CPU path ([`FastUnet`]), which compute the same function.
 pub trait Denoiser {
-    /// LSTM over the (B, T, F) normalised history → (B, lstm_dim).
-    fn encode_history(&self, history: Tensor<3>) -> Tensor<2>;
+    /// The conditioning vector [LSTM(tokens) | global] (B, E), `None` for an unconditional net.
+    fn encode(&self, cond: &Cond) -> Option<Tensor<2>>;
     /// Velocity (CFM) or x0 (DDPM) for x (B, H, F) at time t (B).
-    fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3>;
+    fn forward(&self, t: Tensor<1>, x: Tensor<3>, encoding: Option<Tensor<2>>) -> Tensor<3>;
     /// F: features per future step (the history may have more, see `TargetTransform`).
     fn transition_dim(&self) -> usize;
 }
 
 impl Denoiser for ConditionalUnet1d {
-    fn encode_history(&self, history: Tensor<3>) -> Tensor<2> {
-        ConditionalUnet1d::encode_history(self, history)
+    fn encode(&self, cond: &Cond) -> Option<Tensor<2>> {
+        ConditionalUnet1d::encode(self, cond)
     }
-    fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3> {
-        ConditionalUnet1d::forward(self, t, x, history_encoding)
+    fn forward(&self, t: Tensor<1>, x: Tensor<3>, encoding: Option<Tensor<2>>) -> Tensor<3> {
+        ConditionalUnet1d::forward(self, t, x, encoding)
     }
     fn transition_dim(&self) -> usize {
         self.final_conv.weight.dims()[0]
@@ -52,18 +85,30 @@ pub struct UnetConfig {
     pub dim_mults: Vec<usize>,
     pub kernel_size: usize,
     pub n_groups: usize,
-    /// Features per step of the predicted future (lon, lat, alt).
+    /// Features per step of the generated trajectory (aircraft: lon, lat, alt; prisoner: x, y;
+    /// planning: action | observation).
     pub transition_dim: usize,
-    /// Features per step of the history fed to the LSTM: 3 (positions). Models trained with the
-    /// relative target get 6 (displacement from the last point | position), set by the train stage.
+    /// Features per token of the sequence the LSTM encodes; 0: no LSTM. Aircraft: 3 (positions),
+    /// or 6 with the relative target (displacement from the last point | position), set by the
+    /// train stage; prisoner: 3 (Δt, x, y of a detection).
     pub history_dim: usize,
     pub lstm_dim: usize,
+    /// Width of a global conditioning vector appended to the LSTM encoding (prisoner: known
+    /// hideout and start time, 3); 0: none.
+    pub global_dim: usize,
     pub time_scale: f64,
 }
 
 impl Default for UnetConfig {
     fn default() -> Self {
-        Self { dim: 32, dim_mults: vec![1, 4, 8], kernel_size: 3, n_groups: 8, transition_dim: 3, history_dim: 3, lstm_dim: 32, time_scale: 1.0 }
+        Self { dim: 32, dim_mults: vec![1, 4, 8], kernel_size: 3, n_groups: 8, transition_dim: 3, history_dim: 3, lstm_dim: 32, global_dim: 0, time_scale: 1.0 }
+    }
+}
+
+impl UnetConfig {
+    /// Width of the conditioning vector the FiLM layers see besides the time embedding.
+    pub fn cond_dim(&self) -> usize {
+        if self.history_dim > 0 { self.lstm_dim } else { 0 }.saturating_add(self.global_dim)
     }
 }
 
@@ -258,7 +303,7 @@ pub struct Up {
 pub struct ConditionalUnet1d {
     time1: Linear,
     time2: Linear,
-    lstm: Lstm,
+    lstm: Option<Lstm>,
     downs: Vec<Down>,
     mid1: ResBlock,
     mid2: ResBlock,
@@ -266,6 +311,7 @@ pub struct ConditionalUnet1d {
     final_block: Conv1dBlock,
     final_conv: Conv1d,
     dim: usize,
+    global_dim: usize,
     time_scale: f64,
 }
 
@@ -273,7 +319,7 @@ impl ConditionalUnet1d {
     pub fn new(cfg: &UnetConfig, device: &Device) -> Self {
         let dims: Vec<usize> = std::iter::once(cfg.transition_dim).chain(cfg.dim_mults.iter().map(|m| m * cfg.dim)).collect();
         let in_out: Vec<(usize, usize)> = dims.windows(2).map(|w| (w[0], w[1])).collect();
-        let cond_dim = cfg.dim + cfg.lstm_dim;
+        let cond_dim = cfg.dim + cfg.cond_dim();
         let n = in_out.len();
         let downs = in_out
             .iter()
@@ -300,9 +346,9 @@ impl ConditionalUnet1d {
             time1: LinearConfig::new(cfg.dim, cfg.dim * 4).init(device),
             time2: LinearConfig::new(cfg.dim * 4, cfg.dim).init(device),
             // PyTorch's LSTM init: every weight and bias ~ U(−1/√hidden, 1/√hidden).
-            lstm: LstmConfig::new(cfg.history_dim, cfg.lstm_dim, true)
-                .with_initializer(Initializer::Uniform { min: -bound, max: bound })
-                .init(device),
+            lstm: (cfg.history_dim > 0).then(|| {
+                LstmConfig::new(cfg.history_dim, cfg.lstm_dim, true).with_initializer(Initializer::Uniform { min: -bound, max: bound }).init(device)
+            }),
             downs,
             mid1: ResBlock::new(mid, mid, cond_dim, cfg, device),
             mid2: ResBlock::new(mid, mid, cond_dim, cfg, device),
@@ -310,6 +356,7 @@ impl ConditionalUnet1d {
             final_block: Conv1dBlock::new(cfg.dim, cfg.dim, cfg.kernel_size, cfg.n_groups, device),
             final_conv: Conv1dConfig::new(cfg.dim, cfg.transition_dim, 1).init(device),
             dim: cfg.dim,
+            global_dim: cfg.global_dim,
             time_scale: cfg.time_scale,
         }
     }
@@ -319,10 +366,38 @@ impl ConditionalUnet1d {
         super::seeded_init(device, seed, || Self::new(cfg, device))
     }
 
-    /// LSTM over the (B, T, F) normalised history, oldest first → final hidden state (B, lstm_dim).
-    pub fn encode_history(&self, history: Tensor<3>) -> Tensor<2> {
-        let (_, state) = self.lstm.forward(history, None);
-        state.hidden
+    /// LSTM over the (B, T, F) tokens, oldest first → the hidden state after each row's last
+    /// valid token (B, lstm_dim): a packed sequence's result for right-padded rows.
+    pub fn encode_tokens(&self, tokens: Tensor<3>, lengths: Option<&[usize]>) -> Option<Tensor<2>> {
+        let lstm = self.lstm.as_ref()?;
+        let [b, t, _] = tokens.dims();
+        let (out, state) = lstm.forward(tokens, None);
+        match lengths {
+            Some(ls) if ls.iter().any(|&l| l != t) => {
+                // One-hot over time at the last valid token; gradients flow only through it.
+                let mut sel = vec![0f32; b * t];
+                for (r, &l) in ls.iter().enumerate() {
+                    sel[r * t + l.clamp(1, t) - 1] = 1.0;
+                }
+                let sel: Tensor<3> = Tensor::from_data(TensorData::new(sel, [b, t, 1]), &out.device());
+                let h = out.dims()[2];
+                Some((out * sel).sum_dim(1).reshape([b, h]))
+            }
+            _ => Some(state.hidden),
+        }
+    }
+
+    /// The conditioning vector [LSTM(tokens) | global] (B, E); `None` when the net has neither.
+    pub fn encode(&self, cond: &Cond) -> Option<Tensor<2>> {
+        let tokens = match (&self.lstm, &cond.tokens) {
+            (Some(_), Some(t)) => self.encode_tokens(t.clone(), cond.lengths.as_deref()),
+            _ => None,
+        };
+        let global = if self.global_dim > 0 { cond.global.clone() } else { None };
+        match (tokens, global) {
+            (Some(a), Some(g)) => Some(Tensor::cat(vec![a, g], 1)),
+            (a, g) => a.or(g),
+        }
     }
 
     /// Sinusoidal embedding [sin | cos] of t (B) with the reference's frequencies.
@@ -334,11 +409,15 @@ impl ConditionalUnet1d {
         Tensor::cat(vec![arg.clone().sin(), arg.cos()], 1)
     }
 
-    /// Velocity (CFM) or x0 (DDPM) for x (B, H, F) at time t (B), given the history encoding.
-    pub fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3> {
+    /// Velocity (CFM) or x0 (DDPM) for x (B, H, F) at time t (B), given the conditioning
+    /// vector of [`Self::encode`].
+    pub fn forward(&self, t: Tensor<1>, x: Tensor<3>, encoding: Option<Tensor<2>>) -> Tensor<3> {
         let te = self.time_embedding(t);
         let te = self.time2.forward(mish(self.time1.forward(te)));
-        let cond = Tensor::cat(vec![history_encoding, te], 1);
+        let cond = match encoding {
+            Some(e) => Tensor::cat(vec![e, te], 1),
+            None => te,
+        };
         // Every block's FiLM applies Mish to the same cond first: do it once.
         let cond = mish(cond);
         // Channels-last throughout: x is already (B, H, F).
@@ -425,10 +504,10 @@ mod tests {
         assert_eq!(net.num_params(), 2_389_603);
         let x = Tensor::<3>::zeros([2, 60, 3], &device);
         let hist = Tensor::<3>::zeros([2, 10, 3], &device);
-        let enc = net.encode_history(hist);
+        let enc = net.encode(&Cond::tokens(hist)).unwrap();
         assert_eq!(enc.dims(), [2, 32]);
         let t = Tensor::<1>::from_floats([0.0, 0.5], &device);
-        let v = net.forward(t, x, enc);
+        let v = net.forward(t, x, Some(enc));
         assert_eq!(v.dims(), [2, 60, 3]);
     }
 }

@@ -12,14 +12,20 @@ use super::StageSummary;
 use crate::config::ForecastConfig;
 use crate::metrics::{evaluate, MetricRow};
 use crate::models::baselines::{ConstantVelocity, KalmanCv};
-use crate::models::tcfm::{ModelsConfig, Sampler, TcfmForecaster};
+use crate::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::models::train::{load_module, model_path, TargetTransform};
 use crate::models::unet::ConditionalUnet1d;
-use crate::models::Forecaster;
+use crate::models::{Forecaster, Generative};
 use crate::stages::window::Normalisation;
 
+/// Metric rows as a flat table (a `dataset` column first when the rows carry one).
 pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
-    let schema = Arc::new(Schema::new(vec![
+    let with_dataset = rows.iter().any(|r| r.dataset.is_some());
+    let mut fields = Vec::new();
+    if with_dataset {
+        fields.push(Field::new("dataset", DataType::Utf8, false));
+    }
+    fields.extend([
         Field::new("model", DataType::Utf8, false),
         Field::new("sampling_steps", DataType::Int64, false),
         Field::new("seed", DataType::UInt64, false),
@@ -29,9 +35,14 @@ pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
         Field::new("feature", DataType::Utf8, false),
         Field::new("horizon_min", DataType::Float64, false),
         Field::new("value", DataType::Float64, false),
-    ]));
+    ]);
+    let schema = Arc::new(Schema::new(fields));
     let s = |f: fn(&MetricRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
-    let cols: Vec<ArrayRef> = vec![
+    let mut cols: Vec<ArrayRef> = Vec::new();
+    if with_dataset {
+        cols.push(s(|r| r.dataset.as_deref().unwrap_or("")));
+    }
+    cols.extend([
         s(|r| &r.model),
         Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.sampling_steps))),
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
@@ -41,17 +52,17 @@ pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
         s(|r| &r.feature),
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.horizon_min))),
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.value))),
-    ];
+    ]);
     RecordBatch::try_new(schema, cols).expect("columns match the metrics schema")
 }
 
-/// A trained U-Net model ("tcfm" or "ddpm") of a workdir's train stage, ready to sample.
-pub fn load_model(train_dir: &Path, name: &str, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
+/// A trained U-Net model of a workdir's train stage, ready to sample.
+pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
     let device = crate::models::device(&models.device)?;
-    let dir = train_dir.join(name);
+    let dir = train_dir.join(model.name());
     let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
     let mut net = ConditionalUnet1d::new_seeded(&crate::models::train::unet_for(&models.unet, &target), &device, 0);
-    let sampler = if name == "ddpm" { Sampler::Ddpm(crate::models::ddpm::Schedule::cosine(models.ddpm_timesteps)) } else { Sampler::Cfm };
+    let sampler = model.sampler(models.ddpm_timesteps);
     load_module(&mut net, &model_path(&dir))?;
     Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, &models.device, device))
 }
@@ -76,10 +87,10 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let mut study = Vec::new();
     if let (Some(norm), false) = (meta.normalisation.as_ref(), test.is_empty()) {
         models.push(Box::new(load_flightbert(train_dir, fcfg, &test)?));
-        for name in ["tcfm", "ddpm"] {
-            let n = if name == "ddpm" { fcfg.models.ddpm_sampling_steps } else { fcfg.models.sampling_steps };
-            models.push(Box::new(load_model(train_dir, name, &fcfg.models, norm, n)?));
-            study.extend(steps_study(&test, train_dir, name, fcfg, norm)?);
+        for model in Generative::ALL {
+            let n = fcfg.models.sampling_steps_of(model);
+            models.push(Box::new(load_model(train_dir, model, &fcfg.models, norm, n)?));
+            study.extend(steps_study(&test, train_dir, model, fcfg, norm)?);
         }
     }
     let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
@@ -146,7 +157,7 @@ pub struct StepTiming {
 }
 
 /// Accuracy and time per window of T-CFM at each N of `models.steps_study`, over all seeds.
-fn steps_study(test: &[super::window::Window], train_dir: &Path, name: &str, fcfg: &ForecastConfig, norm: &Normalisation) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
+fn steps_study(test: &[super::window::Window], train_dir: &Path, model: Generative, fcfg: &ForecastConfig, norm: &Normalisation) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
     let windows = subset(test, fcfg.models.steps_study_windows);
     let histories: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.history.clone()).collect();
     let truths: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.future.clone()).collect();
@@ -154,7 +165,8 @@ fn steps_study(test: &[super::window::Window], train_dir: &Path, name: &str, fcf
     let k = fcfg.evaluate.k;
     let mut out = Vec::new();
     // One load of the weights; only the number of steps changes between runs.
-    let mut m = load_model(train_dir, name, &fcfg.models, norm, 1)?;
+    let mut m = load_model(train_dir, model, &fcfg.models, norm, 1)?;
+    let name = model.name();
     for &n in &fcfg.models.steps_study {
         m.steps = n;
         let mut rows = Vec::new();

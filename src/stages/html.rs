@@ -12,12 +12,48 @@ use crate::metrics::MetricRow;
 
 const COLOURS: [RGBColor; 6] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189), RGBColor(140, 86, 75)];
 
-fn colour(i: usize) -> RGBColor {
+pub fn colour(i: usize) -> RGBColor {
     COLOURS[i % COLOURS.len()]
 }
 
-fn err(e: impl std::fmt::Display) -> anyhow::Error {
+pub fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("drawing a chart: {e}")
+}
+
+/// A line chart of named series (x, y), one colour per series in the order given.
+pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Vec<(f64, f64)>)], log_x: bool) -> Result<String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (560, 380)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let pts = || series.iter().flat_map(|(_, p)| p.iter().copied());
+        let (xmin, xmax) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| (a.min(x), b.max(x)));
+        let ymax = pts().fold(1e-9_f64, |a, (_, y)| a.max(y)) * 1.1;
+        let (xmin, xmax) = if xmin.is_finite() { (xmin, xmax.max(xmin + 1e-9)) } else { (0.0, 1.0) };
+        let tx = |x: f64| if log_x { x.max(1e-9).log10() } else { x };
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 16))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(tx(xmin)..tx(xmax), 0.0..ymax)
+            .map_err(err)?;
+        let fmt = |v: &f64| if log_x { format!("{:.0}", 10f64.powf(*v)) } else { format!("{v:.0}") };
+        chart.configure_mesh().x_desc(x_desc).y_desc(y_desc).x_label_formatter(&fmt).draw().map_err(err)?;
+        for (i, (name, p)) in series.iter().enumerate() {
+            let col = colour(i);
+            let p: Vec<(f64, f64)> = p.iter().map(|&(x, y)| (tx(x), y)).collect();
+            chart
+                .draw_series(LineSeries::new(p.clone(), col.stroke_width(2)))
+                .map_err(err)?
+                .label(name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            chart.draw_series(p.iter().map(|&q| Circle::new(q, 3, col.filled()))).map_err(err)?;
+        }
+        chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
 }
 
 fn error_vs_horizon(curves: &[ErrorCurve], step_s: i64) -> Result<String> {
@@ -149,7 +185,7 @@ fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
 }
 
 /// Minimal markdown → HTML for the report's own text: headings, tables, paragraphs, lists.
-fn md_to_html(md: &str) -> String {
+pub fn md_to_html(md: &str) -> String {
     let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
     let code = |s: &str| {
         let parts: Vec<&str> = s.split('`').collect();
@@ -224,12 +260,15 @@ pub fn write(md: &str, metrics_dir: &Path, rows: &[MetricRow], step_s: i64, dest
         body.push_str("<h2>Accuracy and time vs sampling steps</h2>\n");
         body.push_str(&steps_charts(&timings, rows)?);
     }
-    let html = format!(
-        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>Forecast report</title>\n<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;margin:1em 0;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}th{{background:#f4f4f4}}.maps svg{{margin:4px}}</style></head>\n<body>\n{}\n{}\n</body></html>\n",
-        md_to_html(md),
-        body
-    );
-    crate::util::write_bytes_atomic(dest, html.as_bytes())
+    crate::util::write_bytes_atomic(dest, page("Forecast report", md, &body).as_bytes())
+}
+
+/// A whole report page: the markdown report as HTML, then the charts' `body`.
+pub fn page(title: &str, md: &str, body: &str) -> String {
+    format!(
+        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>\n<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;margin:1em 0;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}th{{background:#f4f4f4}}.maps svg{{margin:4px}}</style></head>\n<body>\n{}\n{body}\n</body></html>\n",
+        md_to_html(md)
+    )
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result};
 use serde::Serialize;
@@ -39,7 +39,7 @@ pub fn git_commit() -> Option<String> {
     Some(c)
 }
 
-fn cell(rows: &[&MetricRow]) -> String {
+pub fn cell(rows: &[&MetricRow]) -> String {
     if rows.is_empty() {
         return "–".into();
     }
@@ -258,18 +258,24 @@ pub fn run(
     crate::util::write_bytes_atomic(&out_dir.join("report.md"), md.as_bytes())?;
     super::html::write(&md, metrics_dir, &rows, cfg.resample.step_s, &out_dir.join("report.html"))?;
     crate::util::write_json_atomic(&out_dir.join("provenance.json"), &prov)?;
+    publish(metrics_dir, out_dir, &reports_dir.join(&run_id))?;
+    s.rows_out = rows.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// Copies the metrics beside the report in `out_dir`, then the whole report to `dest`
+/// (`<reports_dir>/<run-id>/`), and says where it is.
+pub fn publish(metrics_dir: &Path, out_dir: &Path, dest: &Path) -> Result<()> {
     for f in ["metrics.json", "metrics.parquet"] {
         std::fs::copy(metrics_dir.join(f), out_dir.join(f)).with_context(|| format!("copying {f}"))?;
     }
-    let dest: PathBuf = reports_dir.join(&run_id);
-    std::fs::create_dir_all(&dest).with_context(|| format!("creating {}", dest.display()))?;
+    std::fs::create_dir_all(dest).with_context(|| format!("creating {}", dest.display()))?;
     for f in ["report.md", "report.html", "provenance.json", "metrics.json", "metrics.parquet"] {
         std::fs::copy(out_dir.join(f), dest.join(f)).with_context(|| format!("copying {f} to {}", dest.display()))?;
     }
     println!("report: {}", dest.join("report.md").display());
-    s.rows_out = rows.len() as u64;
-    s.seconds = t0.elapsed().as_secs_f64();
-    Ok(s)
+    Ok(())
 }
 
 #[cfg(test)]
@@ -277,7 +283,7 @@ mod tests {
     use super::*;
 
     fn row(model: &str, steps: i64, seed: u64, metric: &str, feature: &str, horizon: f64, value: f64) -> MetricRow {
-        MetricRow { model: model.into(), sampling_steps: steps, seed, aggregate: "mean_of_k".into(), k: 10, metric: metric.into(), feature: feature.into(), horizon_min: horizon, value }
+        MetricRow { dataset: None, model: model.into(), sampling_steps: steps, seed, aggregate: "mean_of_k".into(), k: 10, metric: metric.into(), feature: feature.into(), horizon_min: horizon, value }
     }
 
     #[test]

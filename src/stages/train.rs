@@ -7,10 +7,9 @@ use anyhow::{Context, Result};
 
 use super::window::{read_windows, WindowMetadata};
 use super::StageSummary;
-use crate::models::cfm::Cfm;
-use crate::models::ddpm::{Ddpm, Schedule};
 use crate::models::tcfm::ModelsConfig;
-use crate::models::train::{train, unet_for, Objective, TargetTransform, WindowSet};
+use crate::models::train::{train, unet_for, TargetTransform, WindowSet};
+use crate::models::Generative;
 
 pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
     let p = window_dir.join("metadata.json");
@@ -21,7 +20,7 @@ pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
 /// A trained model's description, beside its weights.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ModelCard {
-    pub model: String,
+    pub model: Generative,
     pub unet: crate::models::unet::UnetConfig,
     pub normalisation: crate::stages::window::Normalisation,
     pub target: TargetTransform,
@@ -60,26 +59,26 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         }
         s.add("flightbert_steps", cfg.flightbert.steps as u64);
     }
-    let ddpm = Ddpm { schedule: Schedule::cosine(cfg.ddpm_timesteps) };
-    let objectives: [(&dyn Objective, &str); 2] = [(&Cfm { sigma: cfg.sigma }, "tcfm"), (&ddpm, "ddpm")];
-    for (obj, name) in objectives {
+    for model in Generative::ALL {
+        let name = model.name();
+        let obj = model.objective(cfg.sigma, cfg.ddpm_timesteps);
         let dir = out_dir.join(name);
         std::fs::create_dir_all(&dir)?;
         crate::util::write_json_atomic(&dir.join("target.json"), &target)?;
         // Everything `pipeline predict --model <dir>` needs besides the weights.
         let card = ModelCard {
-            model: name.to_string(),
+            model,
             unet: unet.clone(),
             normalisation: norm.clone(),
             target: target.clone(),
             ddpm_timesteps: cfg.ddpm_timesteps,
-            sampling_steps: if name == "ddpm" { cfg.ddpm_sampling_steps } else { cfg.sampling_steps },
+            sampling_steps: cfg.sampling_steps_of(model),
             history: meta.history,
             future: meta.future,
             step_s: meta.step_s,
         };
         crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
-        let trained = train(obj, &unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
+        let trained = train(obj.as_ref(), &unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
         s.add(&format!("{name}_steps"), cfg.train.steps as u64);
         if let Some(from) = trained.resumed_from {
             s.add(&format!("{name}_resumed_from_step"), from as u64);

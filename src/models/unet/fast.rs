@@ -16,8 +16,14 @@ use rayon::prelude::*;
 
 use super::{sinusoid_freqs, Conv1dBlock, ConditionalUnet1d, Denoiser, ResBlock};
 
+/// A tensor's values on the host. The fused path runs only on burn-flex, whose tensors always
+/// read back; a failure there is a broken invariant, never an input error, so it stops loudly
+/// instead of sampling from an empty buffer.
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
+    match t.into_data().convert::<f32>().try_to_vec::<f32>() {
+        Ok(v) => v,
+        Err(e) => panic!("fused U-Net: reading a tensor back from the device failed: {e:?}"),
+    }
 }
 
 /// y = x·w + b with w (k × n) row-major.
@@ -32,7 +38,9 @@ impl Lin {
     /// `x` (m × k) → (m × n).
     fn apply(&self, x: &[f32], m: usize) -> Vec<f32> {
         let (k, n) = (self.k, self.n);
-        debug_assert_eq!(x.len(), m * k);
+        // The unsafe gemm below reads m×k values of x: a real check, not a debug one.
+        assert_eq!(x.len(), m * k, "fused U-Net: input of {} values for a {m}×{k} product", x.len());
+        assert_eq!(self.w.len(), k * n, "fused U-Net: weight of {} values for {k}×{n}", self.w.len());
         let mut out = vec![0f32; m * n];
         if !self.b.is_empty() {
             for row in out.chunks_exact_mut(n) {
@@ -291,7 +299,7 @@ impl Res {
 
 /// The U-Net's weights laid out for [`FastUnet::forward_values`]; built once per trained model.
 pub struct FastUnet {
-    /// The burn network, for the LSTM history encoder.
+    /// The burn network, for the LSTM encoder (once per window).
     net: ConditionalUnet1d,
     freqs: Vec<f32>,
     time_scale: f32,
@@ -320,7 +328,8 @@ impl FastUnet {
         }
     }
 
-    /// The network on plain values: t (b), x (b × h × f), encoding (b × lstm_dim) → (b × h × f).
+    /// The network on plain values: t (b), x (b × h × f), encoding (b × E, empty for an
+    /// unconditional net) → (b × h × f).
     /// The rows are split over the cores (every sample is independent).
     pub fn forward_values(&self, t: &[f32], x: &[f32], enc: &[f32], h: usize) -> Vec<f32> {
         let b = t.len();
@@ -397,13 +406,14 @@ impl FastUnet {
 }
 
 impl Denoiser for FastUnet {
-    fn encode_history(&self, history: Tensor<3>) -> Tensor<2> {
-        self.net.encode_history(history)
+    fn encode(&self, cond: &super::Cond) -> Option<Tensor<2>> {
+        self.net.encode(cond)
     }
-    fn forward(&self, t: Tensor<1>, x: Tensor<3>, history_encoding: Tensor<2>) -> Tensor<3> {
+    fn forward(&self, t: Tensor<1>, x: Tensor<3>, encoding: Option<Tensor<2>>) -> Tensor<3> {
         let [b, h, f] = x.dims();
         let device = x.device();
-        let y = self.forward_values(&values(t), &values(x), &values(history_encoding), h);
+        let enc = encoding.map(values).unwrap_or_default();
+        let y = self.forward_values(&values(t), &values(x), &enc, h);
         Tensor::from_data(TensorData::new(y, [b, h, f]), &device)
     }
     fn transition_dim(&self) -> usize {
@@ -417,24 +427,70 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
+    /// One fused-vs-burn comparison: `tokens` (features, count per row), `global` width.
+    fn compare(cfg: UnetConfig, b: usize, h: usize, lengths: Option<Vec<usize>>, seed: u64) {
+        use super::super::Cond;
+        let device = Device::flex();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let net = ConditionalUnet1d::new_seeded(&cfg, &device, 5);
+        let fast = FastUnet::new(&net);
+        let f = cfg.transition_dim;
+        let x = crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * h * f), [b, h, f], &device);
+        let mut cond = Cond::default();
+        if cfg.history_dim > 0 {
+            let t = lengths.as_ref().map_or(10, |l| *l.iter().max().unwrap());
+            cond.tokens = Some(crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * t * cfg.history_dim), [b, t, cfg.history_dim], &device));
+            cond.lengths = lengths.clone();
+        }
+        if cfg.global_dim > 0 {
+            let g = crate::models::cfm::randn(&mut rng, b * cfg.global_dim);
+            cond.global = Some(Tensor::from_data(TensorData::new(g, [b, cfg.global_dim]), &device));
+        }
+        let ts: Vec<f32> = (0..b).map(|i| [0.0, 0.3, 0.5, 0.9, 42.0][i % 5]).collect();
+        let t = Tensor::<1>::from_floats(ts.as_slice(), &device);
+        let enc = net.encode(&cond);
+        assert_eq!(enc.as_ref().map(|e| e.dims()[1]), (cfg.cond_dim() > 0).then_some(cfg.cond_dim()));
+        let want = values(ConditionalUnet1d::forward(&net, t.clone(), x.clone(), enc.clone()));
+        let got = values(Denoiser::forward(&fast, t, x, Denoiser::encode(&fast, &cond)));
+        let scale = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
+        let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(scale > 1e-3 && worst <= 1e-4 * scale.max(1.0), "{cfg:?}: fused path differs by {worst} (outputs up to {scale})");
+    }
+
     #[test]
     fn fused_path_computes_the_burn_forward() {
+        compare(UnetConfig { dim: 16, ..UnetConfig::default() }, 5, 24, None, 11);
+        compare(UnetConfig { dim: 8, kernel_size: 5, n_groups: 4, ..UnetConfig::default() }, 5, 24, None, 12);
+    }
+
+    #[test]
+    fn fused_path_computes_the_burn_forward_for_every_domains_shape() {
+        // Aircraft: F = 3, H = 60, an LSTM over the 10-step history.
+        compare(UnetConfig { dim: 16, ..UnetConfig::default() }, 3, 60, None, 21);
+        // Prisoner: F = 2, H = 120, an LSTM over 1..32 detections of different counts + a global vector.
+        compare(UnetConfig { dim: 16, transition_dim: 2, global_dim: 3, ..UnetConfig::default() }, 4, 120, Some(vec![1, 32, 7, 19]), 22);
+        // Planning: F = 6, H = 384, unconditional (time embedding only).
+        compare(UnetConfig { dim: 8, transition_dim: 6, history_dim: 0, ..UnetConfig::default() }, 2, 384, None, 23);
+    }
+
+    #[test]
+    fn padded_tokens_do_not_change_a_rows_encoding() {
+        use super::super::Cond;
         let device = Device::flex();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        for cfg in [UnetConfig { dim: 16, ..UnetConfig::default() }, UnetConfig { dim: 8, kernel_size: 5, n_groups: 4, ..UnetConfig::default() }] {
-            let net = ConditionalUnet1d::new_seeded(&cfg, &device, 5);
-            let fast = FastUnet::new(&net);
-            let (b, h) = (5, 24);
-            let x = crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * h * 3), [b, h, 3], &device);
-            let hist = crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * 10 * 3), [b, 10, 3], &device);
-            let t = Tensor::<1>::from_floats([0.0, 0.3, 0.5, 0.9, 42.0], &device);
-            let enc = net.encode_history(hist);
-            let want = values(ConditionalUnet1d::forward(&net, t.clone(), x.clone(), enc.clone()));
-            let got = values(Denoiser::forward(&fast, t, x, enc));
-            let scale = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
-            let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            assert!(scale > 1e-3 && worst <= 1e-4 * scale.max(1.0), "fused path differs by {worst} (outputs up to {scale})");
-        }
+        let cfg = UnetConfig { dim: 8, transition_dim: 2, global_dim: 3, ..UnetConfig::default() };
+        let net = ConditionalUnet1d::new_seeded(&cfg, &device, 3);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let short = crate::models::cfm::randn(&mut rng, 5 * 3);
+        let g = vec![0.1f32, -0.2, 0.3];
+        let one = Cond { tokens: Some(crate::models::cfm::tensor3(short.clone(), [1, 5, 3], &device)), lengths: None, global: Some(Tensor::from_data(TensorData::new(g.clone(), [1, 3]), &device)) };
+        let mut padded = short.clone();
+        padded.extend(crate::models::cfm::randn(&mut rng, 27 * 3));
+        let two = Cond { tokens: Some(crate::models::cfm::tensor3(padded, [1, 32, 3], &device)), lengths: Some(vec![5]), global: Some(Tensor::from_data(TensorData::new(g, [1, 3]), &device)) };
+        let (a, b) = (values(net.encode(&one).unwrap()), values(net.encode(&two).unwrap()));
+        assert_eq!(a.len(), 35);
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-6, "padding after the last token moved the encoding by {worst}");
+        assert_eq!(&a[32..], &[0.1, -0.2, 0.3], "the global vector follows the LSTM state");
     }
 
     #[test]

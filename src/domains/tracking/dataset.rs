@@ -1,0 +1,366 @@
+//! Episodes and learning windows of the Prisoner Escape datasets as parquet (B5, B6).
+//!
+//! `episodes.parquet`: one row per episode and minute. `windows.parquet`: one row per window
+//! start (every `stride`-th minute of an episode): the next H positions normalised to [−1, 1],
+//! the last ≤ 32 detections at or before the start as [Δt/4320, x', y'] (the start forced as the
+//! first detection, as the reference's `global_lstm_include_start`), and the global vector
+//! [known hideout x/2428, y/2428, start/4320].
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use arrow_array::builder::{Float32Builder, ListBuilder};
+use arrow_array::{Array, ArrayRef, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, ListArray, RecordBatch, StringArray, UInt64Array};
+use arrow_schema::{DataType, Field, Schema};
+use serde::{Deserialize, Serialize};
+
+use super::sim::Episode;
+use super::world::{MAX_STEPS, SIZE};
+
+/// Prisoner-Low / Medium / High: detection factor 3 / 4 / 7.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
+#[serde(rename_all = "snake_case")]
+pub enum Dataset {
+    Low,
+    Medium,
+    High,
+}
+
+impl Dataset {
+    pub const ALL: [Dataset; 3] = [Dataset::Low, Dataset::Medium, Dataset::High];
+    pub fn detection_factor(self) -> f64 {
+        match self {
+            Dataset::Low => 3.0,
+            Dataset::Medium => 4.0,
+            Dataset::High => 7.0,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Dataset::Low => "low",
+            Dataset::Medium => "medium",
+            Dataset::High => "high",
+        }
+    }
+    /// The detection rate the GrAMMI paper gives for its dataset (unverified, see the reference).
+    pub fn paper_detection_rate(self) -> f64 {
+        match self {
+            Dataset::Low => 0.129,
+            Dataset::Medium => 0.440,
+            Dataset::High => 0.631,
+        }
+    }
+}
+
+pub const HORIZON: usize = 120;
+pub const MAX_DETECTIONS: usize = 32;
+pub const TOKEN: usize = 3;
+pub const GLOBAL: usize = 3;
+
+pub fn normalise(v: f64) -> f64 {
+    2.0 * v / SIZE as f64 - 1.0
+}
+pub fn denormalise(v: f64) -> f64 {
+    (v + 1.0) * SIZE as f64 / 2.0
+}
+
+/// One learning window.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackWindow {
+    pub window_id: String,
+    pub split: String,
+    pub seed: u64,
+    pub start: usize,
+    /// H × [x', y'] normalised.
+    pub future: Vec<[f32; 2]>,
+    /// ≤ 32 × [Δt/4320, x', y'], oldest first.
+    pub detections: Vec<[f32; 3]>,
+    pub global: [f32; 3],
+}
+
+impl TrackWindow {
+    /// The true future in map cells.
+    pub fn truth(&self) -> Vec<[f64; 2]> {
+        self.future.iter().map(|p| [denormalise(p[0] as f64), denormalise(p[1] as f64)]).collect()
+    }
+}
+
+/// The windows of an episode, every `stride`-th start (B6: starts 0 … len − 2, the path
+/// edge-padded with its last position).
+pub fn windows_of(e: &Episode, dataset: Dataset, split: &str, stride: usize) -> Vec<TrackWindow> {
+    let n = e.steps.len();
+    let pos = |t: usize| {
+        let s = &e.steps[t.min(n - 1)];
+        [normalise(s.x as f64) as f32, normalise(s.y as f64) as f32]
+    };
+    let mut dets: Vec<(usize, [f32; 2])> = vec![(0, pos(0))];
+    dets.extend(e.steps.iter().filter(|s| s.t > 0 && s.detected_by.is_some()).map(|s| (s.t, pos(s.t))));
+    let mut out = Vec::new();
+    for start in (0..n.saturating_sub(1)).step_by(stride.max(1)) {
+        let upto = dets.partition_point(|d| d.0 <= start);
+        let from = upto.saturating_sub(MAX_DETECTIONS);
+        let detections = dets[from..upto].iter().map(|&(t, p)| [((start - t) as f64 / MAX_STEPS as f64) as f32, p[0], p[1]]).collect();
+        out.push(TrackWindow {
+            window_id: format!("{}/{split}/{}/{start}", dataset.name(), e.seed),
+            split: split.to_string(),
+            seed: e.seed,
+            start,
+            future: (start..start + HORIZON).map(pos).collect(),
+            detections,
+            global: [(e.known_hideout.0 as f64 / SIZE as f64) as f32, (e.known_hideout.1 as f64 / SIZE as f64) as f32, (start as f64 / MAX_STEPS as f64) as f32],
+        });
+    }
+    out
+}
+
+pub fn episodes_batch(dataset: Dataset, split: &str, episodes: &[Episode]) -> Result<RecordBatch> {
+    let rows: Vec<(&Episode, &super::sim::Step)> = episodes.iter().flat_map(|e| e.steps.iter().map(move |s| (e, s))).collect();
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("t_min", DataType::Int64, false),
+        Field::new("x", DataType::Int32, false),
+        Field::new("y", DataType::Int32, false),
+        Field::new("speed", DataType::Float64, false),
+        Field::new("detected", DataType::Boolean, false),
+        Field::new("detected_by", DataType::Utf8, true),
+        Field::new("reported_x", DataType::Int32, true),
+        Field::new("reported_y", DataType::Int32, true),
+        Field::new("known_hideout_x", DataType::Int32, false),
+        Field::new("known_hideout_y", DataType::Int32, false),
+        Field::new("unknown_hideout_1_x", DataType::Int32, false),
+        Field::new("unknown_hideout_1_y", DataType::Int32, false),
+        Field::new("unknown_hideout_2_x", DataType::Int32, false),
+        Field::new("unknown_hideout_2_y", DataType::Int32, false),
+        Field::new("helicopter_x", DataType::Int32, false),
+        Field::new("helicopter_y", DataType::Int32, false),
+    ]));
+    let i32s = |f: &dyn Fn(&Episode, &super::sim::Step) -> i32| -> ArrayRef { Arc::new(Int32Array::from_iter_values(rows.iter().map(|(e, s)| f(e, s)))) };
+    let opt = |f: &dyn Fn(&super::sim::Step) -> i32| -> ArrayRef { Arc::new(Int32Array::from(rows.iter().map(|(_, s)| s.detected_by.map(|_| f(s))).collect::<Vec<_>>())) };
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|_| dataset.name()))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|_| split))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|(e, _)| e.seed))),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|(_, s)| s.t as i64))),
+        i32s(&|_, s| s.x),
+        i32s(&|_, s| s.y),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|(_, s)| s.speed))),
+        Arc::new(BooleanArray::from(rows.iter().map(|(_, s)| s.detected_by.is_some()).collect::<Vec<_>>())),
+        Arc::new(StringArray::from(rows.iter().map(|(_, s)| s.detected_by.map(|d| d.name())).collect::<Vec<_>>())),
+        opt(&|s| s.x),
+        opt(&|s| s.y),
+        i32s(&|e, _| e.known_hideout.0),
+        i32s(&|e, _| e.known_hideout.1),
+        i32s(&|e, _| e.unknown_hideouts[0].0),
+        i32s(&|e, _| e.unknown_hideouts[0].1),
+        i32s(&|e, _| e.unknown_hideouts[1].0),
+        i32s(&|e, _| e.unknown_hideouts[1].1),
+        i32s(&|_, s| s.helicopter.0),
+        i32s(&|_, s| s.helicopter.1),
+    ];
+    Ok(RecordBatch::try_new(schema, cols)?)
+}
+
+/// Episodes back from `episodes.parquet`, with their split, in file order.
+pub fn read_episodes(path: &Path) -> Result<Vec<(String, Episode)>> {
+    use super::sim::{Detector, Step};
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
+    let mut out: Vec<(String, Episode)> = Vec::new();
+    for b in reader {
+        let b = b.with_context(|| format!("reading {}", path.display()))?;
+        let col = |n: &str| b.column_by_name(n).with_context(|| format!("{}: no column {n}", path.display()));
+        let i32c = |n: &str| -> Result<Int32Array> { Ok(col(n)?.as_any().downcast_ref::<Int32Array>().with_context(|| format!("{}: {n} is not int32", path.display()))?.clone()) };
+        let split = col("split")?.as_any().downcast_ref::<StringArray>().context("split")?.clone();
+        let by = col("detected_by")?.as_any().downcast_ref::<StringArray>().context("detected_by")?.clone();
+        let seed = col("seed")?.as_any().downcast_ref::<UInt64Array>().context("seed")?.clone();
+        let t = col("t_min")?.as_any().downcast_ref::<Int64Array>().context("t_min")?.clone();
+        let speed = col("speed")?.as_any().downcast_ref::<Float64Array>().context("speed")?.clone();
+        let [x, y, kx, ky, u1x, u1y, u2x, u2y, hx, hy] =
+            ["x", "y", "known_hideout_x", "known_hideout_y", "unknown_hideout_1_x", "unknown_hideout_1_y", "unknown_hideout_2_x", "unknown_hideout_2_y", "helicopter_x", "helicopter_y"].map(i32c);
+        let (x, y, kx, ky, u1x, u1y, u2x, u2y, hx, hy) = (x?, y?, kx?, ky?, u1x?, u1y?, u2x?, u2y?, hx?, hy?);
+        for i in 0..b.num_rows() {
+            let detected_by = if by.is_null(i) {
+                None
+            } else {
+                Some(match by.value(i) {
+                    "camera" => Detector::Camera,
+                    "helicopter" => Detector::Helicopter,
+                    "search_party" => Detector::SearchParty,
+                    other => anyhow::bail!("{}: row {i}: unknown detector {other:?}", path.display()),
+                })
+            };
+            let step = Step { t: t.value(i) as usize, x: x.value(i), y: y.value(i), speed: speed.value(i), detected_by, helicopter: (hx.value(i), hy.value(i)) };
+            let new_episode = out.last().is_none_or(|(sp, e)| sp != split.value(i) || e.seed != seed.value(i));
+            if new_episode {
+                anyhow::ensure!(step.t == 0, "{}: row {i}: episode {} does not start at minute 0", path.display(), seed.value(i));
+                out.push((
+                    split.value(i).to_string(),
+                    Episode {
+                        seed: seed.value(i),
+                        detection_factor: 0.0,
+                        start: (step.x, step.y),
+                        known_hideout: (kx.value(i), ky.value(i)),
+                        unknown_hideouts: [(u1x.value(i), u1y.value(i)), (u2x.value(i), u2y.value(i))],
+                        steps: Vec::new(),
+                        reached_hideout: false,
+                    },
+                ));
+            }
+            let e = &mut out.last_mut().expect("pushed above").1;
+            anyhow::ensure!(step.t == e.steps.len(), "{}: row {i}: episode {} skips from minute {} to {}", path.display(), e.seed, e.steps.len(), step.t);
+            e.steps.push(step);
+        }
+    }
+    Ok(out)
+}
+
+fn windows_schema() -> Arc<Schema> {
+    let list32 = |n: &str| Field::new(n, DataType::List(Arc::new(Field::new("item", DataType::Float32, true))), false);
+    Arc::new(Schema::new(vec![
+        Field::new("window_id", DataType::Utf8, false),
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("start_min", DataType::Int64, false),
+        Field::new("n_detections", DataType::Int32, false),
+        list32("future_x"),
+        list32("future_y"),
+        list32("detection_dt"),
+        list32("detection_x"),
+        list32("detection_y"),
+        list32("global"),
+    ]))
+}
+
+pub fn windows_batch(dataset: Dataset, windows: &[TrackWindow]) -> Result<RecordBatch> {
+    let list = |f: &dyn Fn(&TrackWindow) -> Vec<f32>| -> ArrayRef {
+        let mut b = ListBuilder::new(Float32Builder::new());
+        for w in windows {
+            b.values().append_slice(&f(w));
+            b.append(true);
+        }
+        Arc::new(b.finish())
+    };
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(windows.iter().map(|w| w.window_id.as_str()))),
+        Arc::new(StringArray::from_iter_values(windows.iter().map(|_| dataset.name()))),
+        Arc::new(StringArray::from_iter_values(windows.iter().map(|w| w.split.as_str()))),
+        Arc::new(UInt64Array::from_iter_values(windows.iter().map(|w| w.seed))),
+        Arc::new(Int64Array::from_iter_values(windows.iter().map(|w| w.start as i64))),
+        Arc::new(Int32Array::from_iter_values(windows.iter().map(|w| w.detections.len() as i32))),
+        list(&|w| w.future.iter().map(|p| p[0]).collect()),
+        list(&|w| w.future.iter().map(|p| p[1]).collect()),
+        list(&|w| w.detections.iter().map(|d| d[0]).collect()),
+        list(&|w| w.detections.iter().map(|d| d[1]).collect()),
+        list(&|w| w.detections.iter().map(|d| d[2]).collect()),
+        list(&|w| w.global.to_vec()),
+    ];
+    Ok(RecordBatch::try_new(windows_schema(), cols)?)
+}
+
+pub fn read_windows(path: &Path) -> Result<Vec<TrackWindow>> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.with_context(|| format!("reading {}", path.display()))?;
+        let col = |n: &str| b.column_by_name(n).with_context(|| format!("{}: no column {n}", path.display()));
+        let s = |n: &str| -> Result<StringArray> { Ok(col(n)?.as_any().downcast_ref::<StringArray>().with_context(|| format!("{}: {n} is not a string", path.display()))?.clone()) };
+        let (ids, split) = (s("window_id")?, s("split")?);
+        let seed = col("seed")?.as_any().downcast_ref::<UInt64Array>().context("seed")?.clone();
+        let start = col("start_min")?.as_any().downcast_ref::<Int64Array>().context("start_min")?.clone();
+        let lists: Vec<ListArray> = ["future_x", "future_y", "detection_dt", "detection_x", "detection_y", "global"]
+            .iter()
+            .map(|n| Ok(col(n)?.as_any().downcast_ref::<ListArray>().with_context(|| format!("{}: {n} is not a list", path.display()))?.clone()))
+            .collect::<Result<_>>()?;
+        for i in 0..b.num_rows() {
+            let get = |k: usize| -> Vec<f32> { lists[k].value(i).as_any().downcast_ref::<Float32Array>().map(|a| a.values().to_vec()).unwrap_or_default() };
+            let (fx, fy) = (get(0), get(1));
+            let (dt, dx, dy) = (get(2), get(3), get(4));
+            let g = get(5);
+            anyhow::ensure!(fx.len() == HORIZON && fy.len() == HORIZON && g.len() == GLOBAL && dt.len() == dx.len() && dx.len() == dy.len(), "{}: window {} has malformed lists", path.display(), ids.value(i));
+            out.push(TrackWindow {
+                window_id: ids.value(i).to_string(),
+                split: split.value(i).to_string(),
+                seed: seed.value(i),
+                start: start.value(i) as usize,
+                future: fx.into_iter().zip(fy).map(|(x, y)| [x, y]).collect(),
+                detections: dt.into_iter().zip(dx).zip(dy).map(|((t, x), y)| [t, x, y]).collect(),
+                global: [g[0], g[1], g[2]],
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The windows as the shared trainer's flat arrays (tokens right-padded to 32).
+pub fn window_set(windows: &[TrackWindow]) -> crate::models::train::WindowSet {
+    let t = MAX_DETECTIONS;
+    let mut ws = crate::models::train::WindowSet { n: windows.len(), t, h: HORIZON, hf: TOKEN, f: 2, g: GLOBAL, ..Default::default() };
+    for w in windows {
+        for k in 0..t {
+            ws.history.extend_from_slice(&w.detections.get(k).copied().unwrap_or([0.0; 3]));
+        }
+        ws.lengths.push(w.detections.len().max(1));
+        ws.global.extend_from_slice(&w.global);
+        ws.future.extend(w.future.iter().flatten());
+    }
+    ws
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::sim::{Detector, Step};
+    use super::*;
+
+    fn episode() -> Episode {
+        let steps = (0..50)
+            .map(|t| Step { t, x: 2000 - t as i32 * 7, y: 2100, speed: 7.0, detected_by: (t % 10 == 5).then_some(Detector::Camera), helicopter: (0, 0) })
+            .collect();
+        Episode { seed: 3, detection_factor: 4.0, start: (2000, 2100), known_hideout: (1214, 607), unknown_hideouts: [(1, 2), (3, 4)], steps, reached_hideout: true }
+    }
+
+    #[test]
+    fn windows_follow_the_reference_encoding() {
+        let w = windows_of(&episode(), Dataset::Medium, "train", 1);
+        assert_eq!(w.len(), 49, "starts 0 … len − 2");
+        let w20 = &w[20];
+        assert_eq!(w20.future.len(), HORIZON);
+        assert!((w20.future[0][0] as f64 - normalise(2000.0 - 140.0)).abs() < 1e-6, "index 0 is the position at the start");
+        // Edge padding: past the end the last position repeats.
+        assert_eq!(w20.future[100], w20.future[119]);
+        // Start forced as a detection, then t = 5 and 15 (≤ 20), oldest first.
+        assert_eq!(w20.detections.len(), 3);
+        assert!((w20.detections[0][0] - 20.0 / 4320.0).abs() < 1e-7 && (w20.detections[2][0] - 5.0 / 4320.0).abs() < 1e-7);
+        assert!((w20.global[0] - 0.5).abs() < 1e-6 && (w20.global[1] - 0.25).abs() < 1e-6 && (w20.global[2] - 20.0 / 4320.0).abs() < 1e-7);
+        let ws = window_set(&w);
+        assert_eq!(ws.lengths[20], 3);
+        assert_eq!(ws.history.len(), 49 * 32 * 3);
+        assert_eq!(ws.future.len(), 49 * 120 * 2);
+    }
+
+    #[test]
+    fn episodes_round_trip_through_parquet() {
+        let e = episode();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("e.parquet");
+        crate::store::write_parquet_atomic(&p, &episodes_batch(Dataset::Medium, "val", std::slice::from_ref(&e)).unwrap()).unwrap();
+        let back = read_episodes(&p).unwrap();
+        assert_eq!(back.len(), 1);
+        assert_eq!(back[0].0, "val");
+        assert_eq!(back[0].1.steps, e.steps);
+        assert_eq!(back[0].1.known_hideout, e.known_hideout);
+    }
+
+    #[test]
+    fn windows_round_trip_through_parquet() {
+        let w = windows_of(&episode(), Dataset::Low, "test", 7);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("w.parquet");
+        crate::store::write_parquet_atomic(&p, &windows_batch(Dataset::Low, &w).unwrap()).unwrap();
+        assert_eq!(read_windows(&p).unwrap(), w);
+    }
+}

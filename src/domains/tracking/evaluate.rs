@@ -1,0 +1,240 @@
+//! Evaluate: every model on the same test windows of each dataset, all seeds → flat metric rows
+//! (`dataset`, `model`, `sampling_steps`, `seed`, `aggregate`, `k`, metric `ade`, feature `pos`,
+//! `horizon_min`), the sampling-steps study with time per window, and a few windows for the maps.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use burn::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::baselines::{constant_velocity, particle_filter};
+use super::dataset::{self, denormalise, Dataset, TrackWindow, HORIZON};
+use super::{ModelCard, TrackingConfig};
+use crate::metrics::{sample_distance_errors, MetricRow};
+use crate::models::tcfm::Sampler;
+use crate::models::train::{load_module, model_path};
+use crate::models::unet::{ConditionalUnet1d, Denoiser, FastUnet};
+use crate::models::Generative;
+use crate::stages::StageSummary;
+
+/// Reported horizons: future indices 0, 29, 59, 89, 119 as 0/30/60/90/120 min (the reference's).
+pub const HORIZONS: [(usize, f64); 5] = [(0, 0.0), (29, 30.0), (59, 60.0), (89, 90.0), (119, 120.0)];
+
+/// Distance as a fraction of the map side (the papers' unit).
+fn map_distance(a: &[f64; 2], b: &[f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() / super::world::SIZE as f64
+}
+
+/// A trained U-Net of one dataset, ready to sample (fused CPU path on flex).
+pub struct UnetTracker {
+    pub model: Generative,
+    net: ConditionalUnet1d,
+    fast: Option<FastUnet>,
+    sampler: Sampler,
+    device: Device,
+    batch: usize,
+}
+
+impl UnetTracker {
+    pub fn load(cfg: &TrackingConfig, train_dir: &Path, d: Dataset, model: Generative) -> Result<Self> {
+        let dir = train_dir.join(d.name()).join(model.name());
+        let card: ModelCard = serde_json::from_str(&std::fs::read_to_string(dir.join("model.json")).with_context(|| format!("reading {}", dir.join("model.json").display()))?)?;
+        let device = cfg.models.device.device()?;
+        let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
+        load_module(&mut net, &model_path(&dir))?;
+        let fast = cfg.models.device.fused().then(|| FastUnet::new(&net));
+        Ok(Self { model, net, fast, sampler: model.sampler(card.ddpm_timesteps), device, batch: cfg.models.eval_batch.max(1) })
+    }
+
+    /// K samples per window in map cells.
+    pub fn predict(&self, windows: &[TrackWindow], k: usize, steps: usize, seed: u64) -> Result<Vec<Vec<Vec<[f64; 2]>>>> {
+        let den: &dyn Denoiser = match &self.fast {
+            Some(f) => f,
+            None => &self.net,
+        };
+        let mut out = Vec::with_capacity(windows.len());
+        for (c, chunk) in windows.chunks(self.batch).enumerate() {
+            let ws = dataset::window_set(chunk);
+            let idx: Vec<usize> = (0..chunk.len()).collect();
+            let (cond, _) = ws.batch(&idx, &self.device);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(c as u64);
+            let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, &self.device);
+            let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading samples back from the device: {e:?}"))?;
+            for w in 0..chunk.len() {
+                out.push(
+                    (0..k)
+                        .map(|s| {
+                            let base = (w * k + s) * HORIZON * 2;
+                            (0..HORIZON).map(|j| [denormalise(v[base + 2 * j] as f64), denormalise(v[base + 2 * j + 1] as f64)]).collect()
+                        })
+                        .collect(),
+                );
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// What a model is in the evaluation loop.
+enum Model {
+    ConstantVelocity,
+    ParticleFilter,
+    Unet(Box<UnetTracker>, usize),
+}
+
+impl Model {
+    fn name(&self) -> String {
+        match self {
+            Model::ConstantVelocity => "constant_velocity".into(),
+            Model::ParticleFilter => "particle_filter".into(),
+            Model::Unet(u, _) => u.model.name().into(),
+        }
+    }
+    fn steps(&self) -> i64 {
+        match self {
+            Model::Unet(_, n) => *n as i64,
+            _ => 0,
+        }
+    }
+    fn predict(&self, cfg: &TrackingConfig, w: &[TrackWindow], k: usize, seed: u64) -> Result<Vec<Vec<Vec<[f64; 2]>>>> {
+        Ok(match self {
+            Model::ConstantVelocity => w.iter().map(|w| vec![constant_velocity(w)]).collect(),
+            Model::ParticleFilter => w.par_iter().enumerate().map(|(i, w)| particle_filter(w, k, &cfg.evaluate.particle_filter, seed * 1_000_003 + i as u64)).collect(),
+            Model::Unet(u, n) => u.predict(w, k, *n, seed)?,
+        })
+    }
+}
+
+/// Per-step mean-of-K error of one model (seed 0), for the chart.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Curve {
+    pub dataset: Dataset,
+    pub model: String,
+    pub per_step: Vec<f64>,
+}
+
+/// Time per window of a generative model at N sampling steps.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Timing {
+    pub dataset: Dataset,
+    pub model: String,
+    pub sampling_steps: usize,
+    pub windows: usize,
+    pub k: usize,
+    pub seconds_per_window: f64,
+}
+
+/// A test window with every model's first samples, for the maps.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MapWindow {
+    pub dataset: Dataset,
+    pub window_id: String,
+    pub detections: Vec<[f64; 2]>,
+    pub truth: Vec<[f64; 2]>,
+    pub known_hideout: [f64; 2],
+    pub samples: BTreeMap<String, Vec<Vec<[f64; 2]>>>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn rows_of(d: Dataset, model: &str, steps: i64, seed: u64, k: usize, preds: &[Vec<Vec<[f64; 2]>>], truths: &[Vec<[f64; 2]>]) -> (Vec<MetricRow>, Vec<f64>) {
+    let e = sample_distance_errors(preds, truths, map_distance, &HORIZONS);
+    let k_eff = preds.first().map_or(k, |p| p.len()) as i64;
+    let row = |aggregate: &str, h: f64, v: f64| MetricRow {
+        dataset: Some(d.name().into()),
+        model: model.into(),
+        sampling_steps: steps,
+        seed,
+        aggregate: aggregate.into(),
+        k: k_eff,
+        metric: "ade".into(),
+        feature: "pos".into(),
+        horizon_min: h,
+        value: v,
+    };
+    let mut rows: Vec<MetricRow> = e.mean_of_k.iter().map(|&(h, v)| row("mean_of_k", h, v)).collect();
+    rows.extend(e.best_of_k.iter().map(|&(h, v)| row("best_of_k", h, v)));
+    (rows, e.per_step)
+}
+
+pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, _sim_dir: &Path, out: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("evaluate");
+    let (mut rows, mut curves, mut timings, mut maps) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let k = cfg.evaluate.k;
+    for &d in &cfg.run.datasets {
+        let test = crate::stages::evaluate::subset(&dataset::read_windows(&win_dir.join(d.name()).join("test.parquet"))?, cfg.evaluate.eval_windows);
+        anyhow::ensure!(!test.is_empty(), "{}: no test windows", d.name());
+        s.rows_in += test.len() as u64;
+        let truths: Vec<Vec<[f64; 2]>> = test.iter().map(|w| w.truth()).collect();
+        let mut models = vec![Model::ConstantVelocity, Model::ParticleFilter];
+        for m in Generative::ALL {
+            models.push(Model::Unet(Box::new(UnetTracker::load(cfg, train_dir, d, m)?), cfg.models.sampling_steps_of(m)));
+        }
+        let map_idx: Vec<usize> = (0..cfg.evaluate.map_windows.min(test.len())).map(|i| (2 * i + 1) * test.len() / (2 * cfg.evaluate.map_windows.max(1))).collect();
+        let mut dmaps: Vec<MapWindow> = map_idx
+            .iter()
+            .map(|&i| {
+                let w = &test[i];
+                MapWindow {
+                    dataset: d,
+                    window_id: w.window_id.clone(),
+                    detections: w.detections.iter().map(|p| [denormalise(p[1] as f64), denormalise(p[2] as f64)]).collect(),
+                    truth: truths[i].clone(),
+                    known_hideout: [w.global[0] as f64 * 2428.0, w.global[1] as f64 * 2428.0],
+                    samples: BTreeMap::new(),
+                }
+            })
+            .collect();
+        for m in &models {
+            let deterministic = matches!(m, Model::ConstantVelocity);
+            let mut first: Option<Vec<MetricRow>> = None;
+            for seed in 0..cfg.evaluate.seeds {
+                if let (true, Some(f)) = (deterministic, &first) {
+                    rows.extend(f.iter().cloned().map(|r| MetricRow { seed, ..r }));
+                    continue;
+                }
+                let preds = m.predict(cfg, &test, k, seed)?;
+                let (r, per_step) = rows_of(d, &m.name(), m.steps(), seed, k, &preds, &truths);
+                if seed == 0 {
+                    curves.push(Curve { dataset: d, model: m.name(), per_step });
+                    for (mw, &i) in dmaps.iter_mut().zip(&map_idx) {
+                        mw.samples.insert(m.name(), preds[i].iter().take(10).cloned().collect());
+                    }
+                }
+                first.get_or_insert_with(|| r.clone());
+                rows.extend(r);
+            }
+            s.add("models", 1);
+        }
+        // The sampling-steps study (seed 0): accuracy and time per window at each N.
+        let study = crate::stages::evaluate::subset(&test, cfg.evaluate.steps_study_windows);
+        let study_truths: Vec<Vec<[f64; 2]>> = study.iter().map(|w| w.truth()).collect();
+        for m in &models {
+            let Model::Unet(u, _) = m else { continue };
+            for &n in &cfg.evaluate.steps_study {
+                let t1 = std::time::Instant::now();
+                let preds = u.predict(&study, k, n, 0)?;
+                let secs = t1.elapsed().as_secs_f64();
+                let (r, _) = rows_of(d, &format!("{}_steps_study", u.model.name()), n as i64, 0, k, &preds, &study_truths);
+                rows.extend(r);
+                timings.push(Timing { dataset: d, model: u.model.name().into(), sampling_steps: n, windows: study.len(), k, seconds_per_window: secs / study.len().max(1) as f64 });
+            }
+        }
+        maps.extend(dmaps);
+        println!("evaluate: {} done ({} test windows) after {:.0} s", d.name(), test.len(), t0.elapsed().as_secs_f64());
+    }
+    s.rows_out = rows.len() as u64;
+    crate::util::write_json_atomic(&out.join("curves.json"), &curves)?;
+    crate::util::write_json_atomic(&out.join("steps_study.json"), &timings)?;
+    crate::util::write_json_atomic(&out.join("maps.json"), &maps)?;
+    crate::store::write_parquet_atomic(&out.join("metrics.parquet"), &crate::stages::evaluate::metrics_to_batch(&rows))?;
+    crate::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}

@@ -1,0 +1,451 @@
+//! Adversarial tracking on the Prisoner Escape world: simulate → window → train → evaluate →
+//! report, per dataset (Prisoner-Low / Medium / High). The models, trainer, samplers, metric rows,
+//! stage runner and report rendering are the shared engine's; this folder brings the world, its
+//! datasets, its baselines and its report layout.
+
+pub mod baselines;
+pub mod dataset;
+mod evaluate;
+mod report;
+pub mod sim;
+pub mod world;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::{Domain, RunOptions};
+use crate::models::train::TrainConfig;
+use crate::models::unet::UnetConfig;
+use crate::models::{Generative, Profile};
+use crate::pipeline::{run_stages, Stage, StageRunner};
+use crate::stages::StageSummary;
+use dataset::Dataset;
+
+pub struct Tracking;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackingConfig {
+    pub run: RunConfig,
+    pub simulate: SimulateConfig,
+    pub window: WindowConfig,
+    pub models: ModelsConfig,
+    pub evaluate: EvaluateConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    pub workdir: PathBuf,
+    pub reports_dir: PathBuf,
+    /// The forest-visibility picture (see `data/prisoner/README.md`).
+    pub terrain: PathBuf,
+    pub datasets: Vec<Dataset>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimulateConfig {
+    /// Episode seeds [first, end) of each split (B5: train 0–299, test 500–599; validation is ours).
+    pub train_seeds: [u64; 2],
+    pub val_seeds: [u64; 2],
+    pub test_seeds: [u64; 2],
+    /// Episodes this long or longer are discarded, as the reference's collector does ("got stuck").
+    pub max_episode_steps: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct WindowConfig {
+    /// Every n-th start of a train episode is a window (the reference takes every start).
+    pub train_stride: usize,
+    /// Every n-th start of a validation or test episode.
+    pub eval_stride: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelsConfig {
+    pub profile: Profile,
+    pub device: crate::models::DeviceKind,
+    pub sigma: f64,
+    /// T-CFM Euler steps of the main evaluation.
+    pub sampling_steps: usize,
+    pub ddpm_timesteps: usize,
+    pub ddpm_sampling_steps: usize,
+    /// Windows per network call when sampling.
+    pub eval_batch: usize,
+    pub unet: UnetConfig,
+    pub train: TrainConfig,
+}
+
+impl ModelsConfig {
+    pub fn profile(p: Profile) -> Self {
+        let unet = UnetConfig { transition_dim: 2, history_dim: dataset::TOKEN, global_dim: dataset::GLOBAL, ..UnetConfig::default() };
+        match p {
+            Profile::Paper => Self {
+                profile: p,
+                device: Default::default(),
+                sigma: 0.0,
+                sampling_steps: 100,
+                ddpm_timesteps: 100,
+                ddpm_sampling_steps: 100,
+                eval_batch: 8,
+                unet,
+                train: TrainConfig { steps: 500_000, batch_size: 32, accumulate: 1, lr: 2e-4, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
+            },
+            Profile::Quick => Self {
+                profile: p,
+                device: Default::default(),
+                sigma: 0.0,
+                sampling_steps: 10,
+                ddpm_timesteps: 100,
+                ddpm_sampling_steps: 10,
+                eval_batch: 8,
+                unet: UnetConfig { dim: 16, ..unet },
+                train: TrainConfig { steps: 500, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
+            },
+        }
+    }
+
+    pub fn sampling_steps_of(&self, m: Generative) -> usize {
+        match m {
+            Generative::Tcfm => self.sampling_steps,
+            Generative::Ddpm => self.ddpm_sampling_steps,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvaluateConfig {
+    /// Results are mean ± std over seeds 0..seeds.
+    pub seeds: u64,
+    /// Samples per window (the reference: 30).
+    pub k: usize,
+    /// Test windows scored (evenly spaced over the test split; 0 = all).
+    pub eval_windows: usize,
+    pub steps_study: Vec<usize>,
+    pub steps_study_windows: usize,
+    /// Windows drawn on the report's maps.
+    pub map_windows: usize,
+    pub particle_filter: baselines::ParticleFilterConfig,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        Self {
+            run: RunConfig::default(),
+            simulate: SimulateConfig { train_seeds: [0, 300], val_seeds: [400, 450], test_seeds: [500, 600], max_episode_steps: 2000 },
+            window: WindowConfig { train_stride: 5, eval_stride: 10 },
+            models: ModelsConfig::profile(Profile::Quick),
+            evaluate: EvaluateConfig::default(),
+        }
+    }
+}
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { workdir: "work/tracking".into(), reports_dir: "reports/tracking".into(), terrain: "data/prisoner/forest.png".into(), datasets: Dataset::ALL.to_vec() }
+    }
+}
+impl Default for SimulateConfig {
+    fn default() -> Self {
+        TrackingConfig::default().simulate
+    }
+}
+impl Default for WindowConfig {
+    fn default() -> Self {
+        TrackingConfig::default().window
+    }
+}
+impl Default for ModelsConfig {
+    fn default() -> Self {
+        Self::profile(Profile::Quick)
+    }
+}
+impl Default for EvaluateConfig {
+    fn default() -> Self {
+        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 20, map_windows: 3, particle_filter: Default::default() }
+    }
+}
+
+impl TrackingConfig {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}: invalid tracking config", path.display()))
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(!self.run.datasets.is_empty(), "run.datasets: name at least one of low, medium, high");
+        for (name, [a, b]) in [("train_seeds", self.simulate.train_seeds), ("val_seeds", self.simulate.val_seeds), ("test_seeds", self.simulate.test_seeds)] {
+            anyhow::ensure!(a < b, "simulate.{name}: [{a}, {b}) is empty");
+        }
+        let overlap = |x: [u64; 2], y: [u64; 2]| x[0] < y[1] && y[0] < x[1];
+        anyhow::ensure!(
+            !overlap(self.simulate.train_seeds, self.simulate.test_seeds) && !overlap(self.simulate.train_seeds, self.simulate.val_seeds) && !overlap(self.simulate.val_seeds, self.simulate.test_seeds),
+            "simulate: train, validation and test seeds must be disjoint"
+        );
+        anyhow::ensure!(self.evaluate.k >= 1 && self.evaluate.seeds >= 1, "evaluate.k and evaluate.seeds must be at least 1");
+        anyhow::ensure!(self.window.train_stride >= 1 && self.window.eval_stride >= 1, "window strides must be at least 1");
+        Ok(())
+    }
+
+    /// The part of the config a stage depends on, as canonical JSON for its fingerprint.
+    fn section<T: Serialize>(v: &T) -> String {
+        serde_json::to_string(v).unwrap_or_default()
+    }
+}
+
+pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
+    let default_path = PathBuf::from("pipelines/tracking.toml");
+    let mut cfg = match &opts.config {
+        Some(p) => TrackingConfig::load(p)?,
+        None if default_path.is_file() => TrackingConfig::load(&default_path)?,
+        None => TrackingConfig::default(),
+    };
+    if let Some(w) = &opts.workdir {
+        cfg.run.workdir = w.clone();
+    }
+    if let Some(p) = &opts.profile {
+        cfg.models = ModelsConfig::profile(Profile::from_name(p)?);
+    }
+    if let Some(n) = opts.seeds {
+        cfg.evaluate.seeds = n;
+    }
+    if let Some(d) = &opts.dataset {
+        cfg.run.datasets = match d.as_str() {
+            "all" => Dataset::ALL.to_vec(),
+            other => vec![serde_json::from_value(serde_json::Value::String(other.into())).map_err(|_| anyhow::anyhow!("unknown dataset {other:?} (low, medium, high or all)"))?],
+        };
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+pub const STAGES: &[&str] = &["simulate", "window", "train", "evaluate", "report"];
+
+/// What the stages hand each other: the upstream fingerprint.
+struct Ctx {
+    cfg: TrackingConfig,
+    opts: RunOptions,
+    fingerprint: String,
+}
+
+fn datasets_key(cfg: &TrackingConfig) -> String {
+    cfg.run.datasets.iter().map(|d| d.name()).collect::<Vec<_>>().join(",")
+}
+
+fn stages() -> Vec<Stage<'static, Ctx>> {
+    vec![
+        Stage::new("simulate", |c: &mut Ctx, r: &StageRunner| {
+            let terrain_fp = crate::util::sha256_file(&c.cfg.run.terrain).with_context(|| format!("reading the terrain {}", c.cfg.run.terrain.display()))?;
+            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().map(|d| r.dir("simulate").join(d.name()).join("episodes.parquet")).collect();
+            let res = r.run("simulate", &[&terrain_fp, &TrackingConfig::section(&c.cfg.simulate), &datasets_key(&c.cfg)], &outs, |dir| simulate_stage(&c.cfg, dir, c.opts.progress))?;
+            c.fingerprint = res.fingerprint;
+            Ok(())
+        }),
+        Stage::new("window", |c: &mut Ctx, r: &StageRunner| {
+            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| ["train", "val", "test"].map(|s| r.dir("window").join(d.name()).join(format!("{s}.parquet")))).collect();
+            let sim_dir = r.dir("simulate");
+            let res = r.run("window", &[&c.fingerprint, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))?;
+            c.fingerprint = res.fingerprint;
+            Ok(())
+        }),
+        Stage::new("train", |c: &mut Ctx, r: &StageRunner| {
+            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::models::train::model_path(&r.dir("train").join(d.name()).join(m.name())))).collect();
+            let win_dir = r.dir("window");
+            // Evaluation settings are not part of training: changing them retrains nothing.
+            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device);
+            let res = r.run("train", &[&c.fingerprint, &TrackingConfig::section(&train_part)], &outs, |dir| train_stage(&c.cfg, &win_dir, dir, c.opts.progress))?;
+            c.fingerprint = res.fingerprint;
+            Ok(())
+        }),
+        Stage::new("evaluate", |c: &mut Ctx, r: &StageRunner| {
+            let (win_dir, train_dir) = (r.dir("window"), r.dir("train"));
+            let eval_part = (&c.cfg.evaluate, c.cfg.models.sampling_steps, c.cfg.models.ddpm_sampling_steps, c.cfg.models.eval_batch);
+            let dir = r.dir("evaluate");
+            let res = r.run("evaluate", &[&c.fingerprint, &TrackingConfig::section(&eval_part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| {
+                evaluate::run(&c.cfg, &win_dir, &train_dir, &r.dir("simulate"), dir)
+            })?;
+            c.fingerprint = res.fingerprint;
+            Ok(())
+        }),
+        Stage::new("report", |c: &mut Ctx, r: &StageRunner| {
+            let ev = r.dir("evaluate");
+            let fp = c.fingerprint.clone();
+            let res = r.run("report", &[&c.fingerprint, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir("report").join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), &fp, dir))?;
+            c.fingerprint = res.fingerprint;
+            Ok(())
+        }),
+    ]
+}
+
+impl Domain for Tracking {
+    fn name(&self) -> &'static str {
+        "tracking"
+    }
+    fn about(&self) -> &'static str {
+        "adversarial tracking (Prisoner Escape): predict the evader's next two hours from sparse detections"
+    }
+    fn stages(&self) -> &'static [&'static str] {
+        STAGES
+    }
+    fn run(&self, opts: &RunOptions) -> Result<()> {
+        let cfg = resolve_config(opts)?;
+        std::fs::create_dir_all(&cfg.run.workdir).with_context(|| format!("creating {}", cfg.run.workdir.display()))?;
+        let runner = StageRunner { workdir: cfg.run.workdir.clone(), force: opts.force, quiet: opts.quiet };
+        let mut ctx = Ctx { cfg, opts: opts.clone(), fingerprint: String::new() };
+        run_stages(&stages(), &mut ctx, &runner, opts.until.as_deref())
+    }
+}
+
+/// The episodes of one dataset's split, simulated in parallel; those that ran too long are
+/// dropped (counted).
+pub fn simulate_split(terrain: &world::Terrain, grid: &sim::PlanGrid, d: Dataset, seeds: [u64; 2], max_steps: usize) -> (Vec<sim::Episode>, u64) {
+    let all: Vec<sim::Episode> = (seeds[0]..seeds[1]).into_par_iter().map(|s| sim::simulate(terrain, grid, s, d.detection_factor())).collect();
+    let n = all.len();
+    let kept: Vec<sim::Episode> = all.into_iter().filter(|e| e.steps.len() < max_steps).collect();
+    let dropped = (n - kept.len()) as u64;
+    (kept, dropped)
+}
+
+/// Per dataset: detection rate and episode counts, beside the episodes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SimSummary {
+    pub dataset: Dataset,
+    pub episodes: u64,
+    pub discarded_long: u64,
+    pub reached_hideout: u64,
+    pub mean_minutes: f64,
+    pub detection_rate: f64,
+    pub detection_rate_train: f64,
+    pub seconds: f64,
+}
+
+fn simulate_stage(cfg: &TrackingConfig, dir: &Path, progress: bool) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("simulate");
+    let terrain = world::Terrain::load(&cfg.run.terrain)?;
+    let grid = sim::PlanGrid::new(&terrain);
+    let _ = progress;
+    for &d in &cfg.run.datasets {
+        let t1 = std::time::Instant::now();
+        let mut batches = Vec::new();
+        let mut all = Vec::new();
+        let mut dropped = 0;
+        let mut train_rate = 0.0;
+        for (split, seeds) in [("train", cfg.simulate.train_seeds), ("val", cfg.simulate.val_seeds), ("test", cfg.simulate.test_seeds)] {
+            let (eps, drop) = simulate_split(&terrain, &grid, d, seeds, cfg.simulate.max_episode_steps);
+            dropped += drop;
+            if split == "train" {
+                train_rate = eps.iter().map(|e| e.detection_rate()).sum::<f64>() / eps.len().max(1) as f64;
+            }
+            batches.push(dataset::episodes_batch(d, split, &eps)?);
+            all.extend(eps);
+        }
+        let out = dir.join(d.name());
+        std::fs::create_dir_all(&out)?;
+        let schema = batches[0].schema();
+        crate::store::write_parquet_batches_atomic(&out.join("episodes.parquet"), schema, &batches, crate::store::Codec::Fast)?;
+        let summary = SimSummary {
+            dataset: d,
+            episodes: all.len() as u64,
+            discarded_long: dropped,
+            reached_hideout: all.iter().filter(|e| e.reached_hideout).count() as u64,
+            mean_minutes: all.iter().map(|e| e.steps.len() as f64).sum::<f64>() / all.len().max(1) as f64,
+            detection_rate: all.iter().map(|e| e.detection_rate()).sum::<f64>() / all.len().max(1) as f64,
+            detection_rate_train: train_rate,
+            seconds: t1.elapsed().as_secs_f64(),
+        };
+        crate::util::write_json_atomic(&out.join("summary.json"), &summary)?;
+        s.rows_out += all.iter().map(|e| e.steps.len() as u64).sum::<u64>();
+        s.add(&format!("{}_episodes", d.name()), summary.episodes);
+        s.add(&format!("{}_discarded_long", d.name()), dropped);
+        s.add(&format!("{}_detection_rate_pct", d.name()), (summary.detection_rate * 100.0).round() as u64);
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+fn window_stage(cfg: &TrackingConfig, sim_dir: &Path, dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("window");
+    for &d in &cfg.run.datasets {
+        let eps = dataset::read_episodes(&sim_dir.join(d.name()).join("episodes.parquet"))?;
+        s.rows_in += eps.len() as u64;
+        let out = dir.join(d.name());
+        std::fs::create_dir_all(&out)?;
+        for split in ["train", "val", "test"] {
+            let stride = if split == "train" { cfg.window.train_stride } else { cfg.window.eval_stride };
+            let w: Vec<dataset::TrackWindow> = eps.iter().filter(|(sp, _)| sp == split).flat_map(|(_, e)| dataset::windows_of(e, d, split, stride)).collect();
+            s.add(&format!("{}_{split}", d.name()), w.len() as u64);
+            s.rows_out += w.len() as u64;
+            crate::store::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(d, &w)?)?;
+        }
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// A trained tracking model's description, beside its weights.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelCard {
+    pub model: Generative,
+    pub dataset: Dataset,
+    pub unet: UnetConfig,
+    pub ddpm_timesteps: usize,
+    pub horizon: usize,
+}
+
+fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("train");
+    let device = cfg.models.device.device()?;
+    for &d in &cfg.run.datasets {
+        let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
+        let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
+        let (ts, vs) = (dataset::window_set(&train_w), dataset::window_set(&val_w));
+        s.rows_in += ts.n as u64;
+        for m in Generative::ALL {
+            let mdir = dir.join(d.name()).join(m.name());
+            std::fs::create_dir_all(&mdir)?;
+            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, horizon: dataset::HORIZON };
+            crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
+            let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps);
+            let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, &device, &mdir, progress)?;
+            crate::util::write_json_atomic(&mdir.join("curve.json"), &trained.curve)?;
+            if let Some(last) = trained.curve.last() {
+                let val = trained.curve.iter().rev().find_map(|p| p.val);
+                println!("train: {} {} final loss {:.4}{}", d.name(), m.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
+            }
+            s.add(&format!("{}_{}_steps", d.name(), m.name()), cfg.models.train.steps as u64);
+            s.rows_out += trained.curve.len() as u64;
+        }
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// `pipeline bench tracking`: simulation speed on this machine.
+pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let terrain = world::Terrain::load(terrain)?;
+    let grid = sim::PlanGrid::new(&terrain);
+    let setup = t0.elapsed().as_secs_f64();
+    let t1 = std::time::Instant::now();
+    let eps: Vec<sim::Episode> = (0..episodes).into_par_iter().map(|s| sim::simulate(&terrain, &grid, s, detection_factor)).collect();
+    let secs = t1.elapsed().as_secs_f64();
+    let minutes: usize = eps.iter().map(|e| e.steps.len()).sum();
+    let rate = eps.iter().map(|e| e.detection_rate()).sum::<f64>() / eps.len().max(1) as f64;
+    println!(
+        "bench tracking [detection factor {detection_factor}, {} threads]: terrain + planning grid {setup:.2} s; {episodes} episodes ({minutes} simulated minutes) in {secs:.2} s = {:.1} episodes/s, {:.0} minutes/s; detection rate {:.1} %",
+        rayon::current_num_threads(),
+        episodes as f64 / secs,
+        minutes as f64 / secs,
+        rate * 100.0
+    );
+    Ok(())
+}

@@ -1,0 +1,317 @@
+//! The tracking report: the paper's Table I layout (ADE and best-of-K at 0–120 min per dataset
+//! and model, mean ± std over seeds), detection rates against GrAMMI's, the sampling-steps study,
+//! findings computed from the numbers, maps, provenance.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use plotters::prelude::*;
+use serde::Serialize;
+
+use super::dataset::Dataset;
+use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
+use super::{SimSummary, TrackingConfig};
+use crate::metrics::{mean_std, MetricRow};
+use crate::stages::html::{colour, err, line_chart, page};
+use crate::stages::report::{cell, git_commit};
+use crate::stages::StageSummary;
+
+const MODELS: [&str; 4] = ["tcfm", "ddpm", "particle_filter", "constant_velocity"];
+
+#[derive(Serialize)]
+struct Provenance<'a> {
+    run_id: String,
+    created_at: String,
+    commit: Option<String>,
+    terrain_sha256: String,
+    detection_rates: &'a [SimSummary],
+    config: &'a TrackingConfig,
+}
+
+fn mean(rows: &[MetricRow], d: Dataset, model: &str, agg: &str, h: Option<f64>, steps: Option<i64>) -> Option<f64> {
+    let v: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.dataset.as_deref() == Some(d.name()) && r.model == model && r.aggregate == agg && h.is_none_or(|h| r.horizon_min == h) && steps.is_none_or(|s| r.sampling_steps == s))
+        .map(|r| r.value)
+        .collect();
+    (!v.is_empty()).then(|| mean_std(&v).0)
+}
+
+/// What the numbers say, per dataset: T-CFM against each baseline at every horizon, 1 vs 100 steps, DDPM.
+pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
+    let mut md = String::from("## Findings\n\n");
+    for &d in datasets {
+        for base in ["particle_filter", "constant_velocity", "ddpm"] {
+            let mut lost = Vec::new();
+            let mut gaps = Vec::new();
+            for &(_, h) in &HORIZONS {
+                if let (Some(t), Some(b)) = (mean(rows, d, "tcfm", "mean_of_k", Some(h), None), mean(rows, d, base, "mean_of_k", Some(h), None)) {
+                    gaps.push(format!("{h:.0} min {:+.0} %", 100.0 * (t - b) / b));
+                    if t >= b {
+                        lost.push(format!("{h:.0}"));
+                    }
+                }
+            }
+            if gaps.is_empty() {
+                continue;
+            }
+            let verdict = if lost.is_empty() { "**beats** it at every horizon".to_string() } else { format!("does **not** beat it at {} min", lost.join(", ")) };
+            let _ = writeln!(md, "- {}: T-CFM against {base}: {verdict} (ADE, T-CFM relative to it: {}).", d.name(), gaps.join(", "));
+        }
+        let avg = |m: &str, n: i64| -> Option<f64> { mean(rows, d, m, "mean_of_k", None, Some(n)) };
+        for m in ["tcfm", "ddpm"] {
+            let study = format!("{m}_steps_study");
+            if let (Some(one), Some(many)) = (avg(&study, 1), avg(&study, 100)) {
+                let gap = 100.0 * (one - many) / many;
+                let ok = if gap.abs() <= 5.0 { "within 5 %" } else { "**more than 5 %** apart" };
+                let _ = writeln!(md, "- {}: {m} ADE averaged over the horizons with 1 sampling step {one:.4} vs 100 steps {many:.4} ({gap:+.1} %, {ok}).", d.name());
+            }
+        }
+    }
+    md.push('\n');
+    md
+}
+
+fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
+    let mut md = String::from("## Table I layout: ADE (mean of K) and best of K, fraction of the map side\n\n");
+    md.push_str("| dataset | model | steps |");
+    for (_, h) in HORIZONS {
+        let _ = write!(md, " ADE {h:.0} min |");
+    }
+    for (_, h) in HORIZONS {
+        let _ = write!(md, " best {h:.0} min |");
+    }
+    md.push_str("\n|---|---|---|");
+    md.push_str(&"---|".repeat(2 * HORIZONS.len()));
+    md.push('\n');
+    for &d in datasets {
+        for m in MODELS {
+            let of = |agg: &str, h: f64| -> Vec<&MetricRow> { rows.iter().filter(|r| r.dataset.as_deref() == Some(d.name()) && r.model == m && r.aggregate == agg && r.horizon_min == h).collect() };
+            let steps = rows.iter().find(|r| r.dataset.as_deref() == Some(d.name()) && r.model == m).map_or(0, |r| r.sampling_steps);
+            let _ = write!(md, "| {} | {m} | {steps} |", d.name());
+            for agg in ["mean_of_k", "best_of_k"] {
+                for (_, h) in HORIZONS {
+                    let _ = write!(md, " {} |", cell(&of(agg, h)));
+                }
+            }
+            md.push('\n');
+        }
+    }
+    md.push_str(
+        "\nThe T-CFM paper's Table I figures are not in our reference material, so they are not printed here. The one published reference run we have is the \
+         authors' notebook output for the CADENCE (DDPM) baseline on their 4-detect (Medium) data: ADE 0.0455 / 0.0760 / 0.1034 and best-of-30 0.0288 / 0.0455 / 0.0603 at 0 / 30 / 60 min.\n\n",
+    );
+    md
+}
+
+fn steps_table(rows: &[MetricRow], timings: &[Timing], datasets: &[Dataset]) -> String {
+    if timings.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from("## ADE against sampling steps (seed 0, study windows)\n\n| dataset | model | N | ADE 0 | ADE 60 min | ADE 120 min | mean over horizons | ms per window (K samples) |\n|---|---|---|---|---|---|---|---|\n");
+    for &d in datasets {
+        for t in timings.iter().filter(|t| t.dataset == d) {
+            let m = format!("{}_steps_study", t.model);
+            let n = Some(t.sampling_steps as i64);
+            let f = |h: Option<f64>| mean(rows, d, &m, "mean_of_k", h, n).map_or("–".into(), |v| format!("{v:.4}"));
+            let _ = writeln!(md, "| {} | {} | {} | {} | {} | {} | {} | {:.1} |", d.name(), t.model, t.sampling_steps, f(Some(0.0)), f(Some(60.0)), f(Some(120.0)), f(None), t.seconds_per_window * 1e3);
+        }
+    }
+    md.push('\n');
+    md
+}
+
+fn detection_table(sims: &[SimSummary]) -> String {
+    let mut md = String::from("## The simulated datasets\n\n| dataset | detection factor | episodes kept | discarded (≥ 2000 min) | reached a hideout | mean length (min) | detection rate | GrAMMI's |\n|---|---|---|---|---|---|---|---|\n");
+    let mut notes = Vec::new();
+    for s in sims {
+        let (ours, paper) = (s.detection_rate * 100.0, s.dataset.paper_detection_rate() * 100.0);
+        let _ = writeln!(md, "| {} | {} | {} | {} | {} | {:.0} | {ours:.1} % | {paper:.1} % |", s.dataset.name(), s.dataset.detection_factor(), s.episodes, s.discarded_long, s.reached_hideout, s.mean_minutes);
+        if (ours - paper).abs() > 5.0 {
+            notes.push(format!("{} ({ours:.1} % vs {paper:.1} %)", s.dataset.name()));
+        }
+    }
+    if !notes.is_empty() {
+        let _ = writeln!(
+            md,
+            "\nOur detection rates differ from GrAMMI's by more than five points on {}. We did not tune the world to hit them. Why they differ: the forest map is the \
+             authors' rendered picture (ρ = G/255, dense patches 0.25 where the simulator's map has 0.2), the camera list is `original_and_more.txt` while GrAMMI's \
+             datasets report 55 known / 26 unknown cameras and possibly two helicopters (unverified), and our trackers' chase is a simplified intercept rule \
+             (ARCHITECTURE.md); GrAMMI's rates themselves are unverified in our reference.",
+            notes.join(", ")
+        );
+    }
+    md.push('\n');
+    md
+}
+
+/// A map of one window: mountain, hideouts, detections, truth and samples of each model.
+fn map_svg(w: &MapWindow) -> Result<String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (460, 460)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let pts = w.truth.iter().chain(&w.detections).chain(w.samples.values().flatten().flatten());
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for p in pts {
+            x0 = x0.min(p[0]);
+            x1 = x1.max(p[0]);
+            y0 = y0.min(p[1]);
+            y1 = y1.max(p[1]);
+        }
+        // Equal scales on both axes: a square view around everything drawn.
+        let half = ((x1 - x0).max(y1 - y0) / 2.0 + 40.0).max(100.0);
+        let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(format!("{} window {}", w.dataset.name(), w.window_id), ("sans-serif", 13))
+            .margin(8)
+            .x_label_area_size(28)
+            .y_label_area_size(44)
+            .build_cartesian_2d((cx - half)..(cx + half), (cy - half)..(cy + half))
+            .map_err(err)?;
+        chart.configure_mesh().x_desc("x (cells)").y_desc("y (cells)").draw().map_err(err)?;
+        let (mx, my) = (super::world::MOUNTAIN.0 as f64, super::world::MOUNTAIN.1 as f64);
+        let (a, b) = (super::world::MOUNTAIN_ARM as f64, super::world::MOUNTAIN_HALF_WIDTH as f64);
+        chart.draw_series([Rectangle::new([(mx - a, my - b), (mx + a, my + b)], RGBColor(150, 150, 150).filled()), Rectangle::new([(mx - b, my - a), (mx + b, my + a)], RGBColor(150, 150, 150).filled())]).map_err(err)?;
+        for (i, m) in ["tcfm", "ddpm", "particle_filter", "constant_velocity"].iter().enumerate() {
+            let Some(samples) = w.samples.get(*m) else { continue };
+            let col = colour(i);
+            for (s, sample) in samples.iter().enumerate() {
+                let series = chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.45).stroke_width(1))).map_err(err)?;
+                if s == 0 {
+                    series.label(m.to_string()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+                }
+            }
+        }
+        chart.draw_series(LineSeries::new(w.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2))).map_err(err)?.label("truth").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
+        chart.draw_series(w.detections.iter().map(|p| Cross::new((p[0], p[1]), 4, RED.stroke_width(2)))).map_err(err)?.label("detections").legend(|(x, y)| Cross::new((x + 9, y), 4, RED.stroke_width(2)));
+        chart.draw_series(std::iter::once(TriangleMarker::new((w.known_hideout[0], w.known_hideout[1]), 6, BLUE.filled()))).map_err(err)?.label("known hideout").legend(|(x, y)| TriangleMarker::new((x + 9, y), 5, BLUE.filled()));
+        chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 11)).draw().map_err(err)?;
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
+}
+
+pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("report");
+    let read = |name: &str| std::fs::read_to_string(ev.join(name)).with_context(|| format!("reading {}", ev.join(name).display()));
+    let rows: Vec<MetricRow> = serde_json::from_str(&read("metrics.json")?)?;
+    let curves: Vec<Curve> = serde_json::from_str(&read("curves.json")?)?;
+    let timings: Vec<Timing> = serde_json::from_str(&read("steps_study.json")?)?;
+    let maps: Vec<MapWindow> = serde_json::from_str(&read("maps.json")?)?;
+    let sims: Vec<SimSummary> = cfg
+        .run
+        .datasets
+        .iter()
+        .map(|d| {
+            let p = sim_dir.join(d.name()).join("summary.json");
+            serde_json::from_str(&std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("parsing {}", p.display()))
+        })
+        .collect::<Result<_>>()?;
+    s.rows_in = rows.len() as u64;
+    let run_id = format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())]);
+    let terrain_sha = crate::util::sha256_file(&cfg.run.terrain).unwrap_or_default();
+    let ds = &cfg.run.datasets;
+    let mut md = String::new();
+    let _ = writeln!(md, "# Tracking report `{run_id}`: Prisoner Escape, {} (simulated)\n", ds.iter().map(|d| d.name()).collect::<Vec<_>>().join(", "));
+    let sc = &cfg.simulate;
+    let _ = writeln!(
+        md,
+        "Data: episodes simulated in Rust on the authors' terrain picture (`{}`, sha256 `{}`), train seeds {}–{}, validation {}–{}, test {}–{} (split by episode); \
+         train windows every {} minutes, test windows every {} minutes, {} of them scored per dataset (evenly spaced; 0 = all). \
+         ADE: Euclidean distance over 2428 (the map side) at future indices 0, 29, 59, 89, 119 (0/30/60/90/120 min; index 0 is the position at the window's start), \
+         for the mean over K = {} samples and for the best of K (the sample with the smallest summed distance); mean ± std over {} evaluation seeds.\n",
+        cfg.run.terrain.display(),
+        &terrain_sha[..12.min(terrain_sha.len())],
+        sc.train_seeds[0],
+        sc.train_seeds[1] - 1,
+        sc.val_seeds[0],
+        sc.val_seeds[1] - 1,
+        sc.test_seeds[0],
+        sc.test_seeds[1] - 1,
+        cfg.window.train_stride,
+        cfg.window.eval_stride,
+        cfg.evaluate.eval_windows,
+        cfg.evaluate.k,
+        cfg.evaluate.seeds
+    );
+    let m = &cfg.models;
+    let _ = writeln!(
+        md,
+        "Models: T-CFM and DDPM (the CADENCE-style baseline, T = {}) on the same U-Net ({:?} profile: dim {}, an LSTM over the last ≤ 32 detections + the global vector \
+         [known hideout, start time], {} training steps of batch {}, lr {}), T-CFM with {} Euler steps and DDPM with {} sampling steps in the main table; a particle filter \
+         ({} particles, the same detections, the mountain, {} % of particles heading for the known hideout); constant velocity from the last two detections.\n",
+        m.ddpm_timesteps,
+        m.profile,
+        m.unet.dim,
+        m.train.steps,
+        m.train.batch_size * m.train.accumulate,
+        m.train.lr,
+        m.sampling_steps,
+        m.ddpm_sampling_steps,
+        cfg.evaluate.particle_filter.particles,
+        (cfg.evaluate.particle_filter.hideout_share * 100.0).round()
+    );
+    md.push_str(&findings(&rows, ds));
+    md.push_str(&detection_table(&sims));
+    md.push_str(&table_one(&rows, ds));
+    md.push_str(&steps_table(&rows, &timings, ds));
+    let commit = git_commit();
+    let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: episodes as above; training seed {}; evaluation seeds 0..{}\n", commit.as_deref().unwrap_or("unknown"), m.profile, m.train.seed, cfg.evaluate.seeds);
+    crate::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
+
+    let mut body = String::new();
+    for &d in ds {
+        let series: Vec<(String, Vec<(f64, f64)>)> = MODELS
+            .iter()
+            .filter_map(|m| curves.iter().find(|c| c.dataset == d && c.model == *m))
+            .map(|c| (c.model.clone(), c.per_step.iter().enumerate().map(|(j, v)| (j as f64, *v)).collect()))
+            .collect();
+        let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", d.name());
+        body.push_str(&line_chart(&format!("{}: ADE (mean of K) vs minutes ahead", d.name()), "minutes ahead", "ADE (map fraction)", &series, false)?);
+        let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
+            .iter()
+            .map(|m| {
+                let pts = timings.iter().filter(|t| t.dataset == d && t.model == *m).filter_map(|t| mean(&rows, d, &format!("{m}_steps_study"), "mean_of_k", None, Some(t.sampling_steps as i64)).map(|v| (t.sampling_steps as f64, v))).collect();
+                (m.to_string(), pts)
+            })
+            .collect();
+        body.push_str(&line_chart(&format!("{}: ADE vs sampling steps", d.name()), "sampling steps (log)", "ADE (map fraction)", &study, true)?);
+        for w in maps.iter().filter(|w| w.dataset == d) {
+            body.push_str(&map_svg(w)?);
+        }
+        body.push_str("</div>\n");
+    }
+    crate::util::write_bytes_atomic(&out.join("report.html"), page("Tracking report", &md, &body).as_bytes())?;
+    let prov = Provenance { run_id: run_id.clone(), created_at: crate::util::now_iso(), commit, terrain_sha256: terrain_sha, detection_rates: &sims, config: cfg };
+    crate::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
+    crate::stages::report::publish(ev, out, &cfg.run.reports_dir.join(&run_id))?;
+    s.rows_out = rows.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(model: &str, h: f64, v: f64) -> MetricRow {
+        MetricRow { dataset: Some("low".into()), model: model.into(), sampling_steps: 0, seed: 0, aggregate: "mean_of_k".into(), k: 30, metric: "ade".into(), feature: "pos".into(), horizon_min: h, value: v }
+    }
+
+    #[test]
+    fn findings_say_where_tcfm_wins_and_loses() {
+        let mut rows = Vec::new();
+        for (_, h) in HORIZONS {
+            rows.push(row("tcfm", h, 0.05 + h / 1000.0));
+            rows.push(row("particle_filter", h, 0.06 + h / 1000.0));
+            // Constant velocity better at 0 min only.
+            rows.push(row("constant_velocity", h, if h == 0.0 { 0.01 } else { 0.5 }));
+        }
+        let f = findings(&rows, &[Dataset::Low]);
+        assert!(f.contains("against particle_filter: **beats** it at every horizon"), "{f}");
+        assert!(f.contains("against constant_velocity: does **not** beat it at 0 min"), "{f}");
+    }
+}

@@ -1,0 +1,581 @@
+//! The Prisoner Escape simulation (reference Part B): a fugitive that plans an A* path through
+//! dense forest to an unknown hideout and evades the trackers it sees; five search parties and
+//! a helicopter that search, then chase the detections; static cameras. Every episode is a pure
+//! function of (seed, detection factor): the world and the policies draw from one ChaCha8 stream.
+//!
+//! Simplified on purpose (documented in ARCHITECTURE.md): the trackers' chase is one intercept
+//! rule (go to the foot of the perpendicular onto the fugitive's estimated line, then follow it)
+//! instead of the reference's chase/meet phases and buffers; the fugitive's evasion follows
+//! rules B3.1–B3.5 with one evasive heading per episode of being tracked.
+
+use std::collections::{BinaryHeap, VecDeque};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::world::{self, dist, in_mountain, Terrain, HIDEOUT_RADIUS, KNOWN_HIDEOUTS, MAX_STEPS, SIZE, UNKNOWN_HIDEOUTS};
+
+/// Who saw the fugitive (the first detector that did, in camera → helicopter → search party order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Detector {
+    Camera,
+    Helicopter,
+    SearchParty,
+}
+
+impl Detector {
+    /// The type factor c of the detection radius.
+    pub fn factor(self) -> f64 {
+        match self {
+            Detector::Camera => 1.0,
+            Detector::Helicopter => 0.5,
+            Detector::SearchParty => 0.75,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Detector::Camera => "camera",
+            Detector::Helicopter => "helicopter",
+            Detector::SearchParty => "search_party",
+        }
+    }
+}
+
+pub const FUGITIVE_MAX_SPEED: f64 = 7.5;
+pub const SEARCH_PARTY_SPEED: f64 = 6.5;
+pub const HELICOPTER_SPEED: f64 = 127.0;
+pub const SEARCH_PARTIES: usize = 5;
+/// The helicopter flies t mod 240 < 200: 200 minutes of battery, 40 of recharge.
+pub fn helicopter_flying(t: usize) -> bool {
+    t % 240 < 200
+}
+
+/// Detection probability at distance d of a detector with radius r: certain inside r, falling
+/// linearly to zero at 3r (B2).
+pub fn detection_probability(d: f64, r: f64) -> f64 {
+    if r <= 0.0 || d > 3.0 * r {
+        0.0
+    } else if d < r {
+        1.0
+    } else {
+        1.0 - (d - r) / (2.0 * r)
+    }
+}
+
+/// r = detection_factor · ρ(detector's cell) · c_type · s (s: the fugitive's commanded speed).
+pub fn detection_radius(factor: f64, density_at_detector: f64, kind: Detector, speed: f64) -> f64 {
+    factor * density_at_detector * kind.factor() * speed
+}
+
+/// One minute of an episode, recorded after the step (t = 0 is the start).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub t: usize,
+    pub x: i32,
+    pub y: i32,
+    /// The fugitive's commanded speed (cells/min).
+    pub speed: f64,
+    pub detected_by: Option<Detector>,
+    /// Where the search parties and helicopter were (for maps).
+    pub helicopter: (i32, i32),
+}
+
+#[derive(Debug, Clone)]
+pub struct Episode {
+    pub seed: u64,
+    pub detection_factor: f64,
+    pub start: (i32, i32),
+    pub known_hideout: (i32, i32),
+    pub unknown_hideouts: [(i32, i32); 2],
+    pub steps: Vec<Step>,
+    /// True when the fugitive reached a hideout (false: out of time).
+    pub reached_hideout: bool,
+}
+
+impl Episode {
+    /// Detected minutes / minutes (t ≥ 1), as the reference's collector prints it.
+    pub fn detection_rate(&self) -> f64 {
+        let n = self.steps.len().saturating_sub(1).max(1);
+        self.steps.iter().skip(1).filter(|s| s.detected_by.is_some()).count() as f64 / n as f64
+    }
+}
+
+/// The evader's coarse planning grid (B3): the forest map with mountain cells at −1, min-pooled
+/// over 20 × 20 blocks, the last 8 blocks cut (114 × 114; the reference's cut of blocks, not
+/// pixels, kept), read back at 2428/114 cells per index.
+pub struct PlanGrid {
+    pub n: usize,
+    pub value: Vec<f64>,
+    pub scale: f64,
+}
+
+impl PlanGrid {
+    pub fn new(terrain: &Terrain) -> Self {
+        let blocks = (SIZE as usize).div_ceil(20);
+        let n = blocks - 8;
+        let mut value = vec![f64::INFINITY; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                let mut m = f64::INFINITY;
+                for x in (20 * i) as i32..(20 * i + 20) as i32 {
+                    for y in (20 * j) as i32..(20 * j + 20) as i32 {
+                        let v = if x >= SIZE || y >= SIZE {
+                            0.0
+                        } else if in_mountain(x, y) {
+                            -1.0
+                        } else {
+                            terrain.density(x, y)
+                        };
+                        m = m.min(v);
+                    }
+                }
+                value[i * n + j] = m;
+            }
+        }
+        Self { n, value, scale: SIZE as f64 / n as f64 }
+    }
+
+    fn index(&self, p: (i32, i32)) -> (usize, usize) {
+        let f = |v: i32| ((v as f64 / self.scale) as usize).min(self.n - 1);
+        (f(p.0), f(p.1))
+    }
+
+    /// A* (8-connected; entering a cell costs its step plus value·1000, the priority adds the
+    /// euclidean distance and the value·1000 again, as the reference) from `from` to `to`:
+    /// waypoints in map cells, first the true start, last the true goal.
+    pub fn plan(&self, from: (i32, i32), to: (i32, i32)) -> Vec<(i32, i32)> {
+        let n = self.n;
+        let (s, g) = (self.index(from), self.index(to));
+        let idx = |c: (usize, usize)| c.0 * n + c.1;
+        let mut cost = vec![f64::INFINITY; n * n];
+        let mut prev = vec![usize::MAX; n * n];
+        #[derive(PartialEq)]
+        struct Q(f64, usize);
+        impl Eq for Q {}
+        impl PartialOrd for Q {
+            fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+                Some(self.cmp(o))
+            }
+        }
+        impl Ord for Q {
+            fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+                o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+            }
+        }
+        let mut heap = BinaryHeap::new();
+        cost[idx(s)] = 0.0;
+        heap.push(Q(0.0, idx(s)));
+        let mut done = vec![false; n * n];
+        while let Some(Q(_, u)) = heap.pop() {
+            if done[u] {
+                continue;
+            }
+            done[u] = true;
+            if u == idx(g) {
+                break;
+            }
+            let (ui, uj) = (u / n, u % n);
+            for (di, dj) in [(-1i64, -1i64), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)] {
+                let (vi, vj) = (ui as i64 + di, uj as i64 + dj);
+                if vi < 0 || vj < 0 || vi >= n as i64 || vj >= n as i64 {
+                    continue;
+                }
+                let v = vi as usize * n + vj as usize;
+                let val = self.value[v];
+                if val <= 0.0 && v != idx(g) {
+                    continue;
+                }
+                let step = if di != 0 && dj != 0 { std::f64::consts::SQRT_2 } else { 1.0 };
+                let c = cost[u] + step + val.max(0.0) * 1000.0;
+                if c < cost[v] {
+                    cost[v] = c;
+                    prev[v] = u;
+                    let h = (((vi - g.0 as i64).pow(2) + (vj - g.1 as i64).pow(2)) as f64).sqrt();
+                    heap.push(Q(c + h + val.max(0.0) * 1000.0, v));
+                }
+            }
+        }
+        let mut cells = Vec::new();
+        let mut u = idx(g);
+        if prev[u] == usize::MAX && u != idx(s) {
+            return vec![from, to];
+        }
+        while u != idx(s) {
+            cells.push(u);
+            u = prev[u];
+        }
+        cells.reverse();
+        let mut path = vec![from];
+        // Interior cells back to map coordinates; the goal cell is the true goal.
+        if !cells.is_empty() {
+            cells.pop();
+        }
+        path.extend(cells.iter().map(|&c| (((c / n) as f64 * self.scale) as i32, ((c % n) as f64 * self.scale) as i32)));
+        path.push(to);
+        path
+    }
+}
+
+/// A tracker: where it is and the legs it still has to fly or walk.
+struct Agent {
+    kind: Detector,
+    pos: (i32, i32),
+    speed: f64,
+    legs: VecDeque<((i32, i32), f64)>,
+    /// After the intercept point: follow this heading (the fugitive's estimated direction).
+    follow: Option<f64>,
+}
+
+fn random_free_point(rng: &mut ChaCha8Rng) -> (i32, i32) {
+    loop {
+        let p = (rng.random_range(0..SIZE), rng.random_range(0..SIZE));
+        if !in_mountain(p.0, p.1) {
+            return p;
+        }
+    }
+}
+
+fn clip(v: f64) -> i32 {
+    (v.round() as i32).clamp(0, SIZE - 1)
+}
+
+/// Heading `desired` bent around the mountain (B3): inside 140 of its centre run straight away,
+/// inside 150 take the tangent closest to the desired heading.
+fn avoid_mountain(pos: (i32, i32), desired: f64) -> f64 {
+    let (dx, dy) = ((pos.0 - world::MOUNTAIN.0) as f64, (pos.1 - world::MOUNTAIN.1) as f64);
+    let d = (dx * dx + dy * dy).sqrt();
+    let away = dy.atan2(dx);
+    if d < 140.0 {
+        away
+    } else if d < 150.0 {
+        let (t1, t2) = (away + std::f64::consts::FRAC_PI_2, away - std::f64::consts::FRAC_PI_2);
+        let diff = |a: f64| (a - desired).sin().abs() + (1.0 - (a - desired).cos());
+        if diff(t1) <= diff(t2) {
+            t1
+        } else {
+            t2
+        }
+    } else {
+        desired
+    }
+}
+
+impl Agent {
+    /// One minute of movement toward the current leg (or along the followed heading).
+    fn step(&mut self, rng: &mut ChaCha8Rng) {
+        if self.legs.is_empty() && self.follow.is_none() {
+            self.plan_search(rng);
+        }
+        let (dir, speed) = if let Some(((tx, ty), cap)) = self.legs.front().copied() {
+            let (dx, dy) = ((tx - self.pos.0) as f64, (ty - self.pos.1) as f64);
+            let d = (dx * dx + dy * dy).sqrt();
+            if d < 10.0 {
+                self.legs.pop_front();
+                if self.legs.is_empty() && self.follow.is_none() && self.kind != Detector::Camera {
+                    self.plan_spiral();
+                }
+                return;
+            }
+            (dy.atan2(dx), d.min(self.speed.min(cap)))
+        } else if let Some(h) = self.follow {
+            (h, self.speed.min(22.0))
+        } else {
+            return;
+        };
+        let dir = avoid_mountain(self.pos, dir);
+        let next = (clip(self.pos.0 as f64 + speed * dir.cos()), clip(self.pos.1 as f64 + speed * dir.sin()));
+        if !in_mountain(next.0, next.1) {
+            self.pos = next;
+        }
+        if self.follow.is_some() && (next.0 == 0 || next.1 == 0 || next.0 == SIZE - 1 || next.1 == SIZE - 1) {
+            self.follow = None;
+        }
+    }
+
+    fn plan_search(&mut self, rng: &mut ChaCha8Rng) {
+        let p = random_free_point(rng);
+        self.legs.push_back((p, self.speed));
+    }
+
+    /// A square spiral around the point reached: legs 44·k, k = 1…7, east, north, west, south.
+    fn plan_spiral(&mut self) {
+        let mut p = self.pos;
+        for i in 0..14 {
+            let len = 44 * (i as i32 / 2 + 1);
+            let (dx, dy) = [(1, 0), (0, 1), (-1, 0), (0, -1)][i % 4];
+            p = ((p.0 + dx * len).clamp(0, SIZE - 1), (p.1 + dy * len).clamp(0, SIZE - 1));
+            self.legs.push_back((p, 30.0));
+        }
+    }
+
+    /// A detection arrived: go where it was (the first one), or intercept the fugitive's line.
+    fn on_detection(&mut self, last: (i32, i32), velocity: Option<(f64, f64)>, rng: &mut ChaCha8Rng) {
+        self.legs.clear();
+        self.follow = None;
+        match velocity {
+            Some((vx, vy)) if vx.hypot(vy) > 1e-6 => {
+                let heading = vy.atan2(vx);
+                let (ux, uy) = (heading.cos(), heading.sin());
+                let (ax, ay) = ((self.pos.0 - last.0) as f64, (self.pos.1 - last.1) as f64);
+                // Foot of the perpendicular from the agent onto the line, not behind the detection.
+                let along = (ax * ux + ay * uy).max(0.0);
+                let foot = (clip(last.0 as f64 + along * ux), clip(last.1 as f64 + along * uy));
+                self.legs.push_back((foot, self.speed));
+                self.follow = Some(heading);
+            }
+            _ => {
+                let mut p = last;
+                if dist((p.0 as f64, p.1 as f64), (world::MOUNTAIN.0 as f64, world::MOUNTAIN.1 as f64)) < 161.0 {
+                    p = (clip((p.0 + rng.random_range(-200..=200)) as f64), clip((p.1 + rng.random_range(-200..=200)) as f64));
+                }
+                self.legs.push_back((p, self.speed));
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Mode {
+    /// Follow the A* plan.
+    Plan,
+    /// Evasive heading; `first` at speed 5 (B3.3/B3.4), then 7.5 until in dense forest.
+    Evade { heading: f64, first: bool },
+    /// Straight to the closest known hideout.
+    Dash,
+}
+
+/// Simulates one episode (B1–B5). `grid` is the planning grid of `terrain`.
+pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor: f64) -> Episode {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let ki = rng.random_range(0..KNOWN_HIDEOUTS.len());
+    let u1 = rng.random_range(0..UNKNOWN_HIDEOUTS.len());
+    let mut u2 = rng.random_range(0..UNKNOWN_HIDEOUTS.len() - 1);
+    if u2 >= u1 {
+        u2 += 1;
+    }
+    let known = KNOWN_HIDEOUTS[ki];
+    let unknown = [UNKNOWN_HIDEOUTS[u1], UNKNOWN_HIDEOUTS[u2]];
+    let start = (rng.random_range(2078..SIZE), rng.random_range(2078..SIZE));
+    let mut known_cams = world::listed_known_cameras();
+    known_cams.push(start);
+    known_cams.push(known);
+    let cameras: Vec<((i32, i32), f64)> = known_cams.iter().chain(world::unknown_cameras().iter()).map(|&p| (p, terrain.density(p.0, p.1))).collect();
+    let mut agents: Vec<Agent> = (0..SEARCH_PARTIES)
+        .map(|_| Agent { kind: Detector::SearchParty, pos: random_free_point(&mut rng), speed: SEARCH_PARTY_SPEED, legs: VecDeque::new(), follow: None })
+        .collect();
+    agents.push(Agent { kind: Detector::Helicopter, pos: random_free_point(&mut rng), speed: HELICOPTER_SPEED, legs: VecDeque::new(), follow: None });
+
+    let f = |p: (i32, i32)| (p.0 as f64, p.1 as f64);
+    let closest = |from: (i32, i32), list: &[(i32, i32)]| *list.iter().min_by(|a, b| dist(f(from), f(**a)).total_cmp(&dist(f(from), f(**b)))).expect("non-empty");
+    let mut goal = closest(start, &unknown);
+    let mut path: VecDeque<(i32, i32)> = grid.plan(start, goal).into_iter().collect();
+    path.pop_front();
+    let mut mode = Mode::Plan;
+    let mut pos = start;
+    let mut tracked: VecDeque<bool> = VecDeque::with_capacity(200);
+    let mut steps = vec![Step { t: 0, x: start.0, y: start.1, speed: 0.0, detected_by: None, helicopter: agents[SEARCH_PARTIES].pos }];
+    let mut detections: Vec<(usize, (i32, i32))> = vec![(0, start)];
+    let mut reached = false;
+    for t in 1..=MAX_STEPS {
+        // What the fugitive sees of the trackers (B2, centred on the fugitive).
+        let rho = terrain.density(pos.0, pos.1);
+        let heli = &agents[SEARCH_PARTIES];
+        let heli_d = dist(f(pos), f(heli.pos));
+        let seen_heli = helicopter_flying(t) && rng.random::<f64>() < detection_probability(heli_d, detection_factor * rho * 0.5 * 8.0);
+        let sp_d = agents[..SEARCH_PARTIES].iter().map(|a| dist(f(pos), f(a.pos))).fold(f64::INFINITY, f64::min);
+        let seen_sp = agents[..SEARCH_PARTIES].iter().any(|a| rng.random::<f64>() < detection_probability(dist(f(pos), f(a.pos)), detection_factor * rho * 0.75 * 3.0));
+        let cam_near = known_cams.iter().any(|&c| dist(f(pos), f(c)) <= 4.0 * 7.5 * 3.0 + 5.0);
+        if tracked.len() == 200 {
+            tracked.pop_front();
+        }
+        tracked.push_back(seen_heli || seen_sp || cam_near);
+        let last_n = |n: usize| tracked.iter().rev().take(n).filter(|&&b| b).count();
+        let dense_here = terrain.is_dense(pos.0, pos.1);
+
+        // The fugitive's policy (B3).
+        if mode != Mode::Dash {
+            if (cam_near && seen_heli && seen_sp) || (seen_heli && seen_sp && last_n(200) > 50) || last_n(200) > 180 {
+                mode = Mode::Dash;
+            } else if mode == Mode::Plan {
+                let threat = if seen_heli && last_n(10) >= 7 && !(heli_d > 100.0 || (dense_here && heli_d > 50.0)) {
+                    true
+                } else {
+                    seen_sp && last_n(10) >= 7 && !(sp_d > 50.0 || (dense_here && sp_d > 20.0))
+                };
+                if threat {
+                    let target = nearest_dense_patch(terrain, pos).unwrap_or((1500, 1500));
+                    mode = Mode::Evade { heading: ((target.1 - pos.1) as f64).atan2((target.0 - pos.0) as f64), first: true };
+                }
+            }
+        }
+        let (speed, heading) = match mode {
+            Mode::Plan => {
+                while let Some(&w) = path.front() {
+                    if w == pos {
+                        path.pop_front();
+                    } else {
+                        break;
+                    }
+                }
+                match path.front() {
+                    Some(&w) => {
+                        let d = dist(f(pos), f(w));
+                        (d.min(FUGITIVE_MAX_SPEED), ((w.1 - pos.1) as f64).atan2((w.0 - pos.0) as f64))
+                    }
+                    None => (0.0, 0.0),
+                }
+            }
+            Mode::Evade { heading, first } => {
+                if dense_here && !first {
+                    // Hidden: head for the other unknown hideout, on a new plan.
+                    goal = if goal == unknown[0] { unknown[1] } else { unknown[0] };
+                    path = grid.plan(pos, goal).into_iter().collect();
+                    path.pop_front();
+                    mode = Mode::Plan;
+                    (1.0_f64.min(dist(f(pos), f(goal))), ((goal.1 - pos.1) as f64).atan2((goal.0 - pos.0) as f64))
+                } else {
+                    mode = Mode::Evade { heading, first: false };
+                    (if first { 5.0 } else { FUGITIVE_MAX_SPEED }, avoid_mountain(pos, heading))
+                }
+            }
+            Mode::Dash => {
+                let k = closest(pos, &[known]);
+                (FUGITIVE_MAX_SPEED.min(dist(f(pos), f(k))), avoid_mountain(pos, ((k.1 - pos.1) as f64).atan2((k.0 - pos.0) as f64)))
+            }
+        };
+        let next = (clip(pos.0 as f64 + speed * heading.cos()), clip(pos.1 as f64 + speed * heading.sin()));
+        if !in_mountain(next.0, next.1) {
+            pos = next;
+        }
+        // The trackers move (the helicopter only while its battery lasts).
+        for a in agents.iter_mut() {
+            if a.kind == Detector::Helicopter && !helicopter_flying(t) {
+                continue;
+            }
+            a.step(&mut rng);
+        }
+        // Detection of the fugitive (B2): cameras, then the helicopter, then the search parties.
+        let mut by = None;
+        for &(c, rho_c) in &cameras {
+            if rng.random::<f64>() < detection_probability(dist(f(pos), f(c)), detection_radius(detection_factor, rho_c, Detector::Camera, speed)) {
+                by = Some(Detector::Camera);
+                break;
+            }
+        }
+        for a in &agents {
+            if by.is_some() {
+                break;
+            }
+            if a.kind == Detector::Helicopter && !helicopter_flying(t) {
+                continue;
+            }
+            let r = detection_radius(detection_factor, terrain.density(a.pos.0, a.pos.1), a.kind, speed);
+            if rng.random::<f64>() < detection_probability(dist(f(pos), f(a.pos)), r) {
+                by = Some(a.kind);
+            }
+        }
+        if by.is_some() {
+            let prev = detections.last().copied();
+            detections.push((t, pos));
+            let velocity = prev.filter(|&(tp, _)| t > tp).map(|(tp, p)| ((pos.0 - p.0) as f64 / (t - tp) as f64, (pos.1 - p.1) as f64 / (t - tp) as f64));
+            let velocity = if detections.len() > 2 { velocity } else { None };
+            for a in agents.iter_mut() {
+                a.on_detection(pos, velocity, &mut rng);
+            }
+        }
+        steps.push(Step { t, x: pos.0, y: pos.1, speed, detected_by: by, helicopter: agents[SEARCH_PARTIES].pos });
+        if [known, unknown[0], unknown[1]].iter().any(|&h| dist(f(pos), f(h)) <= HIDEOUT_RADIUS) {
+            reached = true;
+            break;
+        }
+    }
+    Episode { seed, detection_factor, start, known_hideout: known, unknown_hideouts: unknown, steps, reached_hideout: reached }
+}
+
+/// The nearest cell within ±250 whose 6 × 6 neighbourhood has at least 18 dense values (B3.3),
+/// searched on a 10-cell lattice.
+fn nearest_dense_patch(terrain: &Terrain, pos: (i32, i32)) -> Option<(i32, i32)> {
+    let mut best: Option<((i32, i32), i32)> = None;
+    for dx in (-250..=250).step_by(10) {
+        for dy in (-250..=250).step_by(10) {
+            let (x, y) = (pos.0 + dx, pos.1 + dy);
+            if !(0..SIZE).contains(&x) || !(0..SIZE).contains(&y) || in_mountain(x, y) {
+                continue;
+            }
+            let d2 = dx * dx + dy * dy;
+            if best.is_some_and(|(_, b)| b <= d2) {
+                continue;
+            }
+            let dense = (0..6).flat_map(|i| (0..6).map(move |j| (i, j))).filter(|&(i, j)| terrain.is_dense(x + i - 3, y + j - 3)).count();
+            if dense >= 18 {
+                best = Some(((x, y), d2));
+            }
+        }
+    }
+    best.map(|b| b.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn detection_is_certain_inside_r_half_at_2r_and_zero_beyond_3r() {
+        let r = detection_radius(4.0, 1.0, Detector::Camera, 7.5);
+        assert_eq!(r, 30.0);
+        assert_eq!(detection_probability(r * 0.99, r), 1.0);
+        assert!((detection_probability(2.0 * r, r) - 0.5).abs() < 1e-12);
+        assert!(detection_probability(3.0 * r, r).abs() < 1e-12);
+        assert_eq!(detection_probability(3.0 * r + 0.01, r), 0.0);
+        // Forest at the detector shrinks the radius; a standing fugitive is never seen.
+        assert_eq!(detection_radius(4.0, 0.25, Detector::Camera, 7.5), 7.5);
+        assert_eq!(detection_radius(4.0, 1.0, Detector::SearchParty, 7.5), 22.5);
+        assert_eq!(detection_radius(4.0, 1.0, Detector::Helicopter, 7.5), 15.0);
+        assert_eq!(detection_probability(1.0, detection_radius(7.0, 1.0, Detector::Camera, 0.0)), 0.0);
+    }
+
+    #[test]
+    fn helicopter_is_grounded_forty_minutes_of_every_240() {
+        let flying: Vec<bool> = (0..480).map(helicopter_flying).collect();
+        assert_eq!(flying.iter().filter(|&&f| !f).count(), 80);
+        assert!(flying[199] && !flying[200] && !flying[239] && flying[240]);
+    }
+
+    #[test]
+    fn evader_avoids_the_mountain_reaches_a_hideout_and_episodes_repeat_by_seed() {
+        let terrain = Terrain::uniform(0.8);
+        let grid = PlanGrid::new(&terrain);
+        let mut reached = 0;
+        for seed in 0..6 {
+            let e = simulate(&terrain, &grid, seed, 4.0);
+            assert!(e.steps.iter().all(|s| !in_mountain(s.x, s.y)), "seed {seed} entered the mountain");
+            assert!(e.steps.windows(2).all(|w| dist((w[0].x as f64, w[0].y as f64), (w[1].x as f64, w[1].y as f64)) <= FUGITIVE_MAX_SPEED + 1.0), "seed {seed}: a step longer than the top speed");
+            if e.reached_hideout {
+                reached += 1;
+                let last = e.steps.last().unwrap();
+                let hs = [e.known_hideout, e.unknown_hideouts[0], e.unknown_hideouts[1]];
+                assert!(hs.iter().any(|h| dist((last.x as f64, last.y as f64), (h.0 as f64, h.1 as f64)) <= HIDEOUT_RADIUS));
+            }
+            let again = simulate(&terrain, &grid, seed, 4.0);
+            assert_eq!(again.steps, e.steps, "seed {seed} is not reproducible");
+        }
+        assert!(reached >= 5, "only {reached} of 6 episodes reached a hideout");
+    }
+
+    #[test]
+    fn plans_prefer_dense_forest() {
+        let mut terrain = Terrain::uniform(1.0);
+        // A dense corridor along y = 1000 from x = 200 to 2200.
+        for x in (200..2200).step_by(40) {
+            terrain.paint(x, 1000, 40, 0.25);
+        }
+        let grid = PlanGrid::new(&terrain);
+        let path = grid.plan((200, 1000), (2200, 1000));
+        let dense = path.iter().filter(|p| terrain.is_dense(p.0, p.1)).count();
+        assert!(dense as f64 >= 0.8 * path.len() as f64, "{dense} of {} waypoints in the dense corridor", path.len());
+        let detour = grid.plan((200, 400), (2200, 400));
+        assert!(detour.iter().any(|p| (p.1 - 1000).abs() < 60), "a path 600 cells off the corridor should detour through it: {detour:?}");
+    }
+}
