@@ -565,37 +565,60 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     }
 
     // Samples of the trained model stay in (a margin around) the data range.
-    let (h, _) = set.batch(&[0, 1, 2, 3], &device);
+    let (cond, _) = set.batch(&[0, 1, 2, 3], &device);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
-    let x = cfm_sample(&full.net, h, set.h, 5, 20, &mut rng, None);
+    let x = cfm_sample(&full.net, &cond, 4, set.h, 5, 20, &mut rng, None, &device);
     let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
     let inside = v.iter().filter(|x| x.is_finite() && x.abs() <= 1.2).count() as f64 / v.len() as f64;
     eprintln!("first {first:.4} last {last:.4} inside {inside:.4} max {}", v.iter().fold(0f32, |m, x| m.max(x.abs())));
     assert!(inside >= 0.99, "samples outside the normalised data range: {:.1} % inside [-1.2, 1.2]", inside * 100.0);
     // And a NaN learning rate is refused with a clear error, not trained through.
     let err = train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, &device, &d.path().join("nan"), false);
-    assert!(err.is_err() || err.as_ref().unwrap().curve.iter().all(|p| p.train.is_finite()));
+    let msg = err.err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(msg.contains("training loss became NaN") && msg.contains("refusing"), "a NaN learning rate must stop training with a clear error, got {msg:?}");
 }
 
 #[test]
-fn inpainting_pins_states_at_every_step() {
+fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them() {
+    use burn::prelude::{Tensor, TensorData};
+    use tcfm_pipeline::models::cfm::{cfm_loss, Pin};
     let (_d, windows, meta) = savan_windows();
     let set = WindowSet::new(&windows[..2], meta.normalisation.as_ref().unwrap());
     let device = burn::prelude::Device::flex();
     let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&tiny_unet(), &device, 0);
-    let (h, _) = set.batch(&[0, 1], &device);
-    let pin = |x: burn::prelude::Tensor<3>| {
-        let [b, _, f] = x.dims();
-        x.slice_assign([0..b, 59..60, 0..f], burn::prelude::Tensor::<3>::full([b, 1, f], 0.25, &device))
-    };
+    let (cond, future) = set.batch(&[0, 1], &device);
+    // Pin the first and the last state (planning's start and goal) to per-window values.
+    let (h, f) = (set.h, 3);
+    let mut mask = vec![0f32; h * f];
+    for ff in 0..f {
+        mask[ff] = 1.0;
+        mask[(h - 1) * f + ff] = 1.0;
+    }
+    let values: Vec<f32> = (0..2 * h * f).map(|i| if i < h * f { 0.25 } else { -0.5 }).collect();
+    let pin = Pin { mask: Tensor::from_data(TensorData::new(mask.clone(), [1, h, f]), &device), values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device) };
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
-    let x = cfm_sample(&net, h, set.h, 3, 4, &mut rng, Some(&pin));
-    let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
-    for s in 0..6 {
-        for f in 0..3 {
-            assert_eq!(v[(s * set.h + 59) * 3 + f], 0.25);
+    let sched = tcfm_pipeline::models::ddpm::Schedule::cosine(20);
+    for (name, x) in [
+        ("cfm", cfm_sample(&net, &cond, 2, h, 3, 4, &mut rng, Some(&pin), &device)),
+        ("ddpm", tcfm_pipeline::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&pin), &device)),
+    ] {
+        let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
+        for s in 0..6 {
+            let want = if s < 3 { 0.25 } else { -0.5 };
+            for ff in 0..f {
+                assert_eq!((v[(s * h) * f + ff], v[(s * h + h - 1) * f + ff]), (want, want), "{name}: sample {s} lost its pins");
+            }
+            assert!(v[(s * h + 30) * f] != want, "{name}: an unpinned state was pinned");
         }
     }
+    // The loss skips pinned entries (start and goal): it differs from the unmasked loss on the
+    // same draws and stays finite.
+    let m = Tensor::from_data(TensorData::new(mask, [1, h, f]), &device);
+    let mut r1 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+    let mut r2 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+    let with = cfm_loss(&net, future.clone(), &cond, Some(&m), 0.0, &mut r1).into_scalar::<f32>();
+    let without = cfm_loss(&net, future, &cond, None, 0.0, &mut r2).into_scalar::<f32>();
+    assert!(with.is_finite() && with > 0.0 && (with - without).abs() > 1e-7, "masked {with} vs unmasked {without}");
 }
 
 #[test]
@@ -682,4 +705,64 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
             }
         }
     }
+}
+
+/// A tracking configuration small enough for tests.
+fn tiny_tracking(dir: &Path) -> PathBuf {
+    let text = format!(
+        "[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nterrain = \"{t}\"\n[simulate]\ntrain_seeds = [0, 12]\nval_seeds = [400, 403]\ntest_seeds = [500, 504]\n\
+         [window]\ntrain_stride = 10\neval_stride = 20\n[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\ntransition_dim = 2\nglobal_dim = 3\n\
+         [models.train]\nsteps = 4\nbatch_size = 8\naccumulate = 1\nval_every = 2\nval_windows = 8\ncheckpoint_every = 2\nema_start = 1\n\
+         [evaluate]\nseeds = 2\nk = 4\neval_windows = 6\nsteps_study = [1, 3]\nsteps_study_windows = 2\nmap_windows = 1\n[evaluate.particle_filter]\nparticles = 40\n",
+        w = s(&dir.join("work")),
+        r = s(&dir.join("reports")),
+        t = s(&Path::new(env!("CARGO_MANIFEST_DIR")).join("data/prisoner/forest.png")),
+    );
+    let p = dir.join("tracking.toml");
+    fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
+    let d = tmp();
+    let cfg = tiny_tracking(d.path());
+    let out = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
+    assert!(out.contains("simulate:") && out.contains("report:"), "{out}");
+    let work = d.path().join("work");
+    // Windows as the reference encodes them, read by DuckDB; train and test episodes disjoint.
+    let got = python(
+        "import duckdb,sys; c=duckdb.connect(); w=sys.argv[1]; \
+         print(*c.execute(f\"select min(len(future_x)), max(len(future_y)), min(n_detections), max(n_detections), bool_and(len(detection_dt)=n_detections), bool_and(len(global)=3) from read_parquet('{w}/window/low/*.parquet')\").fetchone()); \
+         print(c.execute(f\"select count(*) from (select seed from read_parquet('{w}/window/low/train.parquet') intersect select seed from read_parquet('{w}/window/low/test.parquet'))\").fetchone()[0]); \
+         print(*c.execute(f\"select count(distinct seed), bool_and(x between 0 and 2427 and y between 0 and 2427), bool_and(detected = (detected_by is not null)), bool_and(detected = (reported_x is not null)) from read_parquet('{w}/simulate/low/episodes.parquet')\").fetchone())",
+        &[s(&work)],
+    );
+    let lines: Vec<&str> = got.lines().collect();
+    assert_eq!(lines[0], "120 120 1 32 True True", "windows: {got}");
+    assert_eq!(lines[1], "0", "train and test share episodes");
+    let eps: Vec<&str> = lines[2].split_whitespace().collect();
+    assert!(eps[0].parse::<u32>().unwrap() >= 15 && eps[1..] == ["True", "True", "True"], "episodes: {got}");
+    // Flat metric rows with a dataset column: four models × seeds × horizons × aggregates.
+    let m = python(
+        "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if not r['model'].endswith('_steps_study')]; \
+         print(sorted({r['model'] for r in main}), sorted({r['horizon_min'] for r in main}), {r['dataset'] for r in t}, len(main), all(r['value'] >= 0 for r in t))",
+        &[s(&work.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(m, "['constant_velocity', 'ddpm', 'particle_filter', 'tcfm'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 80 True", "metrics: {m}");
+    let md = fs::read_to_string(work.join("report/report.md")).unwrap();
+    assert!(md.contains("## Table I layout") && md.contains("| low | tcfm |") && md.contains("detection rate"), "{md}");
+    let html = fs::read_to_string(work.join("report/report.html")).unwrap();
+    assert!(html.matches("<svg").count() >= 3, "charts and a map");
+    // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.
+    let again = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
+    assert_eq!(again.matches("up to date, skipped").count(), 5, "{again}");
+    let text = fs::read_to_string(&cfg).unwrap().replace("eval_windows = 6", "eval_windows = 5");
+    fs::write(&cfg, text).unwrap();
+    let third = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
+    assert!(third.lines().any(|l| l.starts_with("train:") && l.contains("skipped")), "evaluation settings must not retrain: {third}");
+    assert!(third.lines().any(|l| l.starts_with("evaluate:") && !l.contains("skipped")), "{third}");
+    // Unknown names are errors, not defaults.
+    let bad = pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "extreme"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown dataset"));
 }

@@ -296,8 +296,30 @@ pub fn read_windows(path: &Path) -> Result<Vec<TrackWindow>> {
     Ok(out)
 }
 
+/// What the U-Net generates from a window's normalised future.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Target {
+    /// Normalised positions (B6, the reference).
+    Absolute,
+    /// Displacement from the last detection (normalised units): the network learns the motion,
+    /// not where on the map the fugitive was last seen (which the tokens already say).
+    #[default]
+    Relative,
+}
+
+impl Target {
+    /// The position each window's target is measured from (normalised).
+    pub fn origin(self, w: &TrackWindow) -> [f32; 2] {
+        match (self, w.detections.last()) {
+            (Target::Relative, Some(d)) => [d[1], d[2]],
+            _ => [0.0, 0.0],
+        }
+    }
+}
+
 /// The windows as the shared trainer's flat arrays (tokens right-padded to 32).
-pub fn window_set(windows: &[TrackWindow]) -> crate::models::train::WindowSet {
+pub fn window_set(windows: &[TrackWindow], target: Target) -> crate::models::train::WindowSet {
     let t = MAX_DETECTIONS;
     let mut ws = crate::models::train::WindowSet { n: windows.len(), t, h: HORIZON, hf: TOKEN, f: 2, g: GLOBAL, ..Default::default() };
     for w in windows {
@@ -306,7 +328,8 @@ pub fn window_set(windows: &[TrackWindow]) -> crate::models::train::WindowSet {
         }
         ws.lengths.push(w.detections.len().max(1));
         ws.global.extend_from_slice(&w.global);
-        ws.future.extend(w.future.iter().flatten());
+        let o = target.origin(w);
+        ws.future.extend(w.future.iter().flat_map(|p| [p[0] - o[0], p[1] - o[1]]));
     }
     ws
 }
@@ -336,8 +359,12 @@ mod tests {
         assert_eq!(w20.detections.len(), 3);
         assert!((w20.detections[0][0] - 20.0 / 4320.0).abs() < 1e-7 && (w20.detections[2][0] - 5.0 / 4320.0).abs() < 1e-7);
         assert!((w20.global[0] - 0.5).abs() < 1e-6 && (w20.global[1] - 0.25).abs() < 1e-6 && (w20.global[2] - 20.0 / 4320.0).abs() < 1e-7);
-        let ws = window_set(&w);
+        let ws = window_set(&w, Target::Absolute);
         assert_eq!(ws.lengths[20], 3);
+        let rel = window_set(&w, Target::Relative);
+        let at = 20 * 120 * 2;
+        assert!((rel.future[at] - (w20.future[0][0] - w20.detections[2][1])).abs() < 1e-7, "relative: from the last detection");
+        assert_eq!(ws.future[at], w20.future[0][0]);
         assert_eq!(ws.history.len(), 49 * 32 * 3);
         assert_eq!(ws.future.len(), 49 * 120 * 2);
     }

@@ -38,6 +38,7 @@ pub struct UnetTracker {
     sampler: Sampler,
     device: Device,
     batch: usize,
+    target: dataset::Target,
 }
 
 impl UnetTracker {
@@ -48,7 +49,7 @@ impl UnetTracker {
         let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
         load_module(&mut net, &model_path(&dir))?;
         let fast = cfg.models.device.fused().then(|| FastUnet::new(&net));
-        Ok(Self { model, net, fast, sampler: model.sampler(card.ddpm_timesteps), device, batch: cfg.models.eval_batch.max(1) })
+        Ok(Self { model, net, fast, sampler: model.sampler(card.ddpm_timesteps), device, batch: cfg.models.eval_batch.max(1), target: card.target })
     }
 
     /// K samples per window in map cells.
@@ -59,19 +60,20 @@ impl UnetTracker {
         };
         let mut out = Vec::with_capacity(windows.len());
         for (c, chunk) in windows.chunks(self.batch).enumerate() {
-            let ws = dataset::window_set(chunk);
+            let ws = dataset::window_set(chunk, self.target);
             let idx: Vec<usize> = (0..chunk.len()).collect();
             let (cond, _) = ws.batch(&idx, &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
             let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, &self.device);
             let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading samples back from the device: {e:?}"))?;
-            for w in 0..chunk.len() {
+            for (w, win) in chunk.iter().enumerate() {
+                let o = self.target.origin(win);
                 out.push(
                     (0..k)
                         .map(|s| {
                             let base = (w * k + s) * HORIZON * 2;
-                            (0..HORIZON).map(|j| [denormalise(v[base + 2 * j] as f64), denormalise(v[base + 2 * j + 1] as f64)]).collect()
+                            (0..HORIZON).map(|j| [denormalise((v[base + 2 * j] + o[0]) as f64), denormalise((v[base + 2 * j + 1] + o[1]) as f64)]).collect()
                         })
                         .collect(),
                 );

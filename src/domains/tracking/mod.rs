@@ -78,6 +78,8 @@ pub struct ModelsConfig {
     pub ddpm_sampling_steps: usize,
     /// Windows per network call when sampling.
     pub eval_batch: usize,
+    /// "absolute" (the reference's normalised positions) or "relative" (from the last detection).
+    pub target: dataset::Target,
     pub unet: UnetConfig,
     pub train: TrainConfig,
 }
@@ -94,6 +96,7 @@ impl ModelsConfig {
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 100,
                 eval_batch: 8,
+                target: dataset::Target::Absolute,
                 unet,
                 train: TrainConfig { steps: 500_000, batch_size: 32, accumulate: 1, lr: 2e-4, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
             },
@@ -105,6 +108,7 @@ impl ModelsConfig {
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 10,
                 eval_batch: 8,
+                target: dataset::Target::Relative,
                 unet: UnetConfig { dim: 16, ..unet },
                 train: TrainConfig { steps: 500, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
             },
@@ -258,7 +262,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::models::train::model_path(&r.dir("train").join(d.name()).join(m.name())))).collect();
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
-            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device);
+            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target);
             let res = r.run("train", &[&c.fingerprint, &TrackingConfig::section(&train_part)], &outs, |dir| train_stage(&c.cfg, &win_dir, dir, c.opts.progress))?;
             c.fingerprint = res.fingerprint;
             Ok(())
@@ -398,6 +402,7 @@ pub struct ModelCard {
     pub unet: UnetConfig,
     pub ddpm_timesteps: usize,
     pub horizon: usize,
+    pub target: dataset::Target,
 }
 
 fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
@@ -407,12 +412,12 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
-        let (ts, vs) = (dataset::window_set(&train_w), dataset::window_set(&val_w));
+        let (ts, vs) = (dataset::window_set(&train_w, cfg.models.target), dataset::window_set(&val_w, cfg.models.target));
         s.rows_in += ts.n as u64;
         for m in Generative::ALL {
             let mdir = dir.join(d.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, horizon: dataset::HORIZON };
+            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, horizon: dataset::HORIZON, target: cfg.models.target };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps);
             let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, &device, &mdir, progress)?;
