@@ -560,6 +560,10 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let resumed = train(&obj, &tiny_unet(), &cfg, &set, &set, &device, &part, false).unwrap();
     assert_eq!(resumed.resumed_from, Some(50));
     assert_eq!(resumed.curve.len(), full.curve.len());
+    // Other windows in the same folder start afresh: a checkpoint of other data is never resumed.
+    let other = WindowSet::new(&windows[..8], &norm);
+    let fresh = train(&obj, &tiny_unet(), &TrainConfig { steps: 60, ..cfg.clone() }, &other, &other, &device, &part, false).unwrap();
+    assert_eq!(fresh.resumed_from, None, "resumed a checkpoint trained on other windows");
     for (a, b) in resumed.curve.iter().zip(&full.curve) {
         assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
     }

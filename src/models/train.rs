@@ -185,6 +185,22 @@ pub fn unet_for(base: &UnetConfig, target: &TargetTransform) -> UnetConfig {
 }
 
 impl WindowSet {
+    /// A hash of everything the trainer feeds the network.
+    pub fn fingerprint(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        for v in [&self.history, &self.global, &self.future] {
+            for x in v.iter() {
+                h.update(x.to_le_bytes());
+            }
+        }
+        for l in &self.lengths {
+            h.update((*l as u64).to_le_bytes());
+        }
+        h.update(format!("{} {} {} {} {} {} {:?}", self.n, self.t, self.h, self.hf, self.f, self.g, self.pin_mask).as_bytes());
+        hex::encode(h.finalize())
+    }
+
     pub fn new(windows: &[Window], norm: &Normalisation) -> Self {
         Self::with_target(windows, norm, &TargetTransform::absolute())
     }
@@ -302,6 +318,10 @@ struct TrainState {
     config: TrainConfig,
     unet: UnetConfig,
     objective: String,
+    /// Hash of the training windows as the network sees them: a checkpoint of other data (or
+    /// of another target transform) is never resumed.
+    #[serde(default)]
+    data: String,
 }
 
 /// A trained model: the weights to evaluate (EMA when enabled) and the loss curve.
@@ -403,12 +423,13 @@ pub fn train(
     let mut curve = Vec::new();
     let mut start = 0;
     let state_path = dir.join("state.json");
+    let data = train_set.fingerprint();
     let mut resumed_from = None;
     if let Ok(text) = std::fs::read_to_string(&state_path) {
         let st: TrainState = serde_json::from_str(&text).with_context(|| format!("reading {}", state_path.display()))?;
         // More steps may continue a constant-rate run; a cosine schedule depends on the total.
         let steps_ok = st.config.steps == cfg.steps || cfg.lr_schedule == "constant";
-        let same = steps_ok && st.unet == *unet && st.objective == obj.name() && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
+        let same = steps_ok && st.unet == *unet && st.objective == obj.name() && st.data == data && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
         if same && st.step <= cfg.steps {
             load_module(&mut net, &dir.join("model.bpk"))?;
             load_module(&mut ema, &dir.join("ema.bpk"))?;
@@ -426,7 +447,7 @@ pub fn train(
         let tmp = dir.join("optim.bpk.tmp");
         optim.to_record().save(&tmp).map_err(|e| anyhow::anyhow!("saving optimiser state: {e:?}"))?;
         std::fs::rename(&tmp, dir.join("optim.bpk"))?;
-        let st = TrainState { step, curve: curve.clone(), config: cfg.clone(), unet: unet.clone(), objective: obj.name().into() };
+        let st = TrainState { step, curve: curve.clone(), config: cfg.clone(), unet: unet.clone(), objective: obj.name().into(), data: data.clone() };
         crate::util::write_json_atomic(&state_path, &st)
     };
     let pin = train_set.pin_tensor(&ad);

@@ -302,10 +302,54 @@ pub fn read_windows(path: &Path) -> Result<Vec<TrackWindow>> {
 pub enum Target {
     /// Normalised positions (B6, the reference).
     Absolute,
-    /// Displacement from the last detection (normalised units): the network learns the motion,
-    /// not where on the map the fugitive was last seen (which the tokens already say).
+    /// Displacement from the last detection, divided per future step and axis by the 99th
+    /// percentile of its size in train (as the aircraft `relative` target): the network learns
+    /// the motion at unit scale, not where on the map the fugitive was last seen (which the
+    /// tokens already say).
     #[default]
     Relative,
+}
+
+/// A target with its fitted scale (`scale[j]` per axis; empty for `absolute`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct FittedTarget {
+    pub target: Target,
+    pub scale: Vec<[f32; 2]>,
+}
+
+impl FittedTarget {
+    /// Fits the per-step scale on the train windows.
+    pub fn fit(target: Target, windows: &[TrackWindow]) -> Self {
+        if target == Target::Absolute || windows.is_empty() {
+            return Self { target, scale: vec![] };
+        }
+        let scale = (0..HORIZON)
+            .map(|j| {
+                [0, 1].map(|a| {
+                    let mut v: Vec<f32> = windows.iter().map(|w| (w.future[j][a] - target.origin(w)[a]).abs()).collect();
+                    let k = ((v.len() - 1) as f64 * 0.99).round() as usize;
+                    v.select_nth_unstable_by(k, f32::total_cmp).1.max(1e-3)
+                })
+            })
+            .collect();
+        Self { target, scale }
+    }
+
+    /// Model space of step j, axis a, from a normalised position.
+    pub fn forward(&self, w: &TrackWindow, j: usize, a: usize, x: f32) -> f32 {
+        match self.scale.get(j) {
+            Some(s) => (x - self.target.origin(w)[a]) / s[a],
+            None => x,
+        }
+    }
+
+    /// Normalised position from model space.
+    pub fn inverse(&self, w: &TrackWindow, j: usize, a: usize, y: f32) -> f32 {
+        match self.scale.get(j) {
+            Some(s) => self.target.origin(w)[a] + y * s[a],
+            None => y,
+        }
+    }
 }
 
 impl Target {
@@ -319,7 +363,7 @@ impl Target {
 }
 
 /// The windows as the shared trainer's flat arrays (tokens right-padded to 32).
-pub fn window_set(windows: &[TrackWindow], target: Target) -> crate::models::train::WindowSet {
+pub fn window_set(windows: &[TrackWindow], target: &FittedTarget) -> crate::models::train::WindowSet {
     let t = MAX_DETECTIONS;
     let mut ws = crate::models::train::WindowSet { n: windows.len(), t, h: HORIZON, hf: TOKEN, f: 2, g: GLOBAL, ..Default::default() };
     for w in windows {
@@ -328,8 +372,7 @@ pub fn window_set(windows: &[TrackWindow], target: Target) -> crate::models::tra
         }
         ws.lengths.push(w.detections.len().max(1));
         ws.global.extend_from_slice(&w.global);
-        let o = target.origin(w);
-        ws.future.extend(w.future.iter().flat_map(|p| [p[0] - o[0], p[1] - o[1]]));
+        ws.future.extend(w.future.iter().enumerate().flat_map(|(j, p)| [target.forward(w, j, 0, p[0]), target.forward(w, j, 1, p[1])]));
     }
     ws
 }
@@ -359,11 +402,14 @@ mod tests {
         assert_eq!(w20.detections.len(), 3);
         assert!((w20.detections[0][0] - 20.0 / 4320.0).abs() < 1e-7 && (w20.detections[2][0] - 5.0 / 4320.0).abs() < 1e-7);
         assert!((w20.global[0] - 0.5).abs() < 1e-6 && (w20.global[1] - 0.25).abs() < 1e-6 && (w20.global[2] - 20.0 / 4320.0).abs() < 1e-7);
-        let ws = window_set(&w, Target::Absolute);
+        let ws = window_set(&w, &FittedTarget::fit(Target::Absolute, &w));
         assert_eq!(ws.lengths[20], 3);
-        let rel = window_set(&w, Target::Relative);
+        let fitted = FittedTarget::fit(Target::Relative, &w);
+        let rel = window_set(&w, &fitted);
         let at = 20 * 120 * 2;
-        assert!((rel.future[at] - (w20.future[0][0] - w20.detections[2][1])).abs() < 1e-7, "relative: from the last detection");
+        assert!((rel.future[at] * fitted.scale[0][0] - (w20.future[0][0] - w20.detections[2][1])).abs() < 1e-6, "relative: from the last detection, scaled");
+        assert!((fitted.inverse(w20, 0, 0, rel.future[at]) - w20.future[0][0]).abs() < 1e-6, "and back");
+        assert!(rel.future.iter().filter(|v| v.abs() <= 1.0).count() as f64 >= 0.98 * rel.future.len() as f64, "the 99th percentile scale puts nearly all targets in ±1");
         assert_eq!(ws.future[at], w20.future[0][0]);
         assert_eq!(ws.history.len(), 49 * 32 * 3);
         assert_eq!(ws.future.len(), 49 * 120 * 2);

@@ -38,7 +38,7 @@ pub struct UnetTracker {
     sampler: Sampler,
     device: Device,
     batch: usize,
-    target: dataset::Target,
+    target: dataset::FittedTarget,
 }
 
 impl UnetTracker {
@@ -60,7 +60,7 @@ impl UnetTracker {
         };
         let mut out = Vec::with_capacity(windows.len());
         for (c, chunk) in windows.chunks(self.batch).enumerate() {
-            let ws = dataset::window_set(chunk, self.target);
+            let ws = dataset::window_set(chunk, &self.target);
             let idx: Vec<usize> = (0..chunk.len()).collect();
             let (cond, _) = ws.batch(&idx, &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -68,12 +68,12 @@ impl UnetTracker {
             let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, &self.device);
             let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading samples back from the device: {e:?}"))?;
             for (w, win) in chunk.iter().enumerate() {
-                let o = self.target.origin(win);
+                let back = |j: usize, a: usize, y: f32| denormalise(self.target.inverse(win, j, a, y) as f64);
                 out.push(
                     (0..k)
                         .map(|s| {
                             let base = (w * k + s) * HORIZON * 2;
-                            (0..HORIZON).map(|j| [denormalise((v[base + 2 * j] + o[0]) as f64), denormalise((v[base + 2 * j + 1] + o[1]) as f64)]).collect()
+                            (0..HORIZON).map(|j| [back(j, 0, v[base + 2 * j]), back(j, 1, v[base + 2 * j + 1])]).collect()
                         })
                         .collect(),
                 );

@@ -402,7 +402,7 @@ pub struct ModelCard {
     pub unet: UnetConfig,
     pub ddpm_timesteps: usize,
     pub horizon: usize,
-    pub target: dataset::Target,
+    pub target: dataset::FittedTarget,
 }
 
 fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
@@ -412,12 +412,13 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
-        let (ts, vs) = (dataset::window_set(&train_w, cfg.models.target), dataset::window_set(&val_w, cfg.models.target));
+        let target = dataset::FittedTarget::fit(cfg.models.target, &train_w);
+        let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
         s.rows_in += ts.n as u64;
         for m in Generative::ALL {
             let mdir = dir.join(d.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, horizon: dataset::HORIZON, target: cfg.models.target };
+            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, horizon: dataset::HORIZON, target: target.clone() };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps);
             let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, &device, &mdir, progress)?;

@@ -123,6 +123,16 @@ mod tests {
     }
 
     #[test]
+    fn the_terrain_picture_decodes_to_the_documented_densities() {
+        let t = Terrain::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("data/prisoner/forest.png")).unwrap();
+        let dense = t.dense_share();
+        assert!((0.17..0.19).contains(&dense), "dense forest (ρ < 0.4) on {:.1} % of the map, the picture's README says 17.8 %", dense * 100.0);
+        let mean = t.green.iter().map(|&g| g as f64 / 255.0).sum::<f64>() / t.green.len() as f64;
+        assert!((0.6..0.66).contains(&mean), "mean density {mean:.3}, documented ≈ 0.63");
+        assert!(Terrain::load(Path::new("Cargo.toml")).unwrap_err().to_string().contains("not a PNG"));
+    }
+
+    #[test]
     fn camera_lists_have_the_documented_counts() {
         assert_eq!(listed_known_cameras().len(), 43);
         assert_eq!(unknown_cameras().len(), 33);
