@@ -267,8 +267,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 seeds: r.seeds,
                 dataset: r.dataset,
             };
-            domain.run(&opts)?;
-            Ok(ExitCode::SUCCESS)
+            let outcome = domain.run(&opts)?;
+            // 2: done, but some input files were skipped (each named on stderr), as the README says.
+            Ok(if outcome.skipped_inputs == 0 { ExitCode::SUCCESS } else { ExitCode::from(2) })
         }
         Command::Bench(BenchCmd::Etl { input, scale, repeat }) => {
             crate::bench::etl(&input, scale, repeat)?;

@@ -257,6 +257,10 @@ fn bad_files_are_named_and_skipped_and_malformed_rows_kept_aside() {
     let text = fs::read_to_string(&rejects[0]).unwrap();
     assert!(text.contains("broken_rows.csv") && text.contains("field lat: invalid number") && text.contains("forty-three"), "{text}");
     assert!(text.contains(",3,") && text.contains(",4,") && text.contains("expected 16 fields, found 3"), "line numbers kept: {text}");
+    // `run forecast` over the same folder also says so with exit status 2 (the rest is stored).
+    let run = pipeline(&["run", "forecast", "--input", s(&input), "--workdir", s(&d.path().join("w")), "--until", "ingest"]);
+    assert_eq!(run.status.code(), Some(2), "run forecast with skipped inputs: {}", String::from_utf8_lossy(&run.stderr));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("states_badgzip.csv.gz"));
 }
 
 #[test]
@@ -306,11 +310,18 @@ fn every_shared_set_runs_through_window_without_panic() {
             .arg(d.path())
             .output()
             .unwrap();
-        let stdout = ok(&out);
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!stderr.contains("panicked"), "{set}: {stderr}");
         let ingest = line(&stdout, "ingest:");
-        assert!(ingest.contains("0 failed"), "{set}: {ingest}");
+        if set == "n202ga" {
+            // Its segments.csv (the authors' split, not state vectors) is named, skipped, and says so in the exit status.
+            assert_eq!(out.status.code(), Some(2), "{set}: {stderr}");
+            assert!(ingest.contains(" 1 failed") && stderr.contains("segments.csv"), "{set}: {ingest}\n{stderr}");
+        } else {
+            assert!(out.status.success(), "{set}: {stdout}\n{stderr}");
+            assert!(ingest.contains(" 0 failed"), "{set}: {ingest}");
+        }
         let clean = line(&stdout, "clean:");
         // Every row that went in is either out or counted under a rule.
         let rows_in = clean.split(' ').nth(1).unwrap().parse::<u64>().unwrap();

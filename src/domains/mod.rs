@@ -27,12 +27,19 @@ pub struct RunOptions {
     pub dataset: Option<String>,
 }
 
+/// How a run ended when it did not fail.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Outcome {
+    /// Input files named on stderr and skipped (exit status 2, as `ingest dump`).
+    pub skipped_inputs: usize,
+}
+
 pub trait Domain: Sync {
     fn name(&self) -> &'static str;
     fn about(&self) -> &'static str;
     /// Stage names in run order (what `--until` accepts).
     fn stages(&self) -> &'static [&'static str];
-    fn run(&self, opts: &RunOptions) -> Result<()>;
+    fn run(&self, opts: &RunOptions) -> Result<Outcome>;
 }
 
 pub fn registry() -> Vec<&'static dyn Domain> {

@@ -87,19 +87,17 @@ fn error_vs_horizon(curves: &[ErrorCurve], step_s: i64) -> Result<String> {
     Ok(svg)
 }
 
+/// (x min, x max, y min, y max) of the first two coordinates of points.
+pub fn bounds<'a, const N: usize>(points: impl Iterator<Item = &'a [f64; N]>) -> (f64, f64, f64, f64) {
+    points.fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |(x0, x1, y0, y1), p| (x0.min(p[0]), x1.max(p[0]), y0.min(p[1]), y1.max(p[1])))
+}
+
 fn example_map(ex: &Example) -> Result<String> {
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (520, 460)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
-        let all = ex.history.iter().chain(&ex.truth).chain(ex.forecasts.values().flatten().flatten());
-        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-        for p in all {
-            x0 = x0.min(p[0]);
-            x1 = x1.max(p[0]);
-            y0 = y0.min(p[1]);
-            y1 = y1.max(p[1]);
-        }
+        let (x0, x1, y0, y1) = bounds(ex.history.iter().chain(&ex.truth).chain(ex.forecasts.values().flatten().flatten()));
         let pad = ((x1 - x0).max(y1 - y0) * 0.05).max(1e-3);
         let mut chart = ChartBuilder::on(&root)
             .caption(format!("{}: history, truth and forecasts", ex.flight_id), ("sans-serif", 14))

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 
-use super::{Domain, RunOptions};
+use super::{Domain, Outcome, RunOptions};
 use crate::config::ForecastConfig;
 use crate::ingest::source::collect_sources;
 use crate::pipeline::StageRunner;
@@ -56,7 +56,7 @@ impl Domain for Forecast {
         STAGES
     }
 
-    fn run(&self, opts: &RunOptions) -> Result<()> {
+    fn run(&self, opts: &RunOptions) -> Result<Outcome> {
         let cfg = resolve_config(opts)?;
         let until = match &opts.until {
             None => STAGES.len() - 1,
@@ -70,7 +70,13 @@ impl Domain for Forecast {
 }
 
 /// Runs the ETL stages up to index `until` of [`STAGES`].
-pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<()> {
+pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<Outcome> {
+    let mut outcome = Outcome::default();
+    run_etl_into(cfg, until, opts, &mut outcome)?;
+    Ok(outcome)
+}
+
+fn run_etl_into(cfg: &ForecastConfig, until: usize, opts: &RunOptions, outcome: &mut Outcome) -> Result<()> {
     let workdir = cfg.run.workdir.clone();
     std::fs::create_dir_all(&workdir)?;
     let runner = StageRunner { workdir: workdir.clone(), force: opts.force, quiet: opts.quiet };
@@ -92,6 +98,7 @@ pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<
             for (f, why) in &s.files_failed {
                 eprintln!("warning: skipped {f}: {why}");
             }
+            outcome.skipped_inputs += s.files_failed.len();
             store
         }
     };

@@ -16,7 +16,7 @@ use anyhow::{Context, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{Domain, RunOptions};
+use super::{Domain, Outcome, RunOptions};
 use crate::models::train::TrainConfig;
 use crate::models::unet::UnetConfig;
 use crate::models::{Generative, Profile};
@@ -297,12 +297,13 @@ impl Domain for Tracking {
     fn stages(&self) -> &'static [&'static str] {
         STAGES
     }
-    fn run(&self, opts: &RunOptions) -> Result<()> {
+    fn run(&self, opts: &RunOptions) -> Result<Outcome> {
         let cfg = resolve_config(opts)?;
         std::fs::create_dir_all(&cfg.run.workdir).with_context(|| format!("creating {}", cfg.run.workdir.display()))?;
         let runner = StageRunner { workdir: cfg.run.workdir.clone(), force: opts.force, quiet: opts.quiet };
         let mut ctx = Ctx { cfg, opts: opts.clone(), fingerprint: String::new() };
-        run_stages(&stages(), &mut ctx, &runner, opts.until.as_deref())
+        run_stages(&stages(), &mut ctx, &runner, opts.until.as_deref())?;
+        Ok(Outcome::default())
     }
 }
 

@@ -13,7 +13,7 @@ use super::dataset::Dataset;
 use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
 use super::{SimSummary, TrackingConfig};
 use crate::metrics::{mean_std, MetricRow};
-use crate::stages::html::{colour, err, line_chart, page};
+use crate::stages::html::{bounds, colour, err, line_chart, page};
 use crate::stages::report::{cell, git_commit};
 use crate::stages::StageSummary;
 
@@ -152,14 +152,7 @@ fn map_svg(w: &MapWindow) -> Result<String> {
     {
         let root = SVGBackend::with_string(&mut svg, (460, 460)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
-        let pts = w.truth.iter().chain(&w.detections).chain(w.samples.values().flatten().flatten());
-        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-        for p in pts {
-            x0 = x0.min(p[0]);
-            x1 = x1.max(p[0]);
-            y0 = y0.min(p[1]);
-            y1 = y1.max(p[1]);
-        }
+        let (x0, x1, y0, y1) = bounds(w.truth.iter().chain(&w.detections).chain(w.samples.values().flatten().flatten()));
         // Equal scales on both axes: a square view around everything drawn.
         let half = ((x1 - x0).max(y1 - y0) / 2.0 + 40.0).max(100.0);
         let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);

@@ -129,7 +129,8 @@ mod tests {
         assert!((0.17..0.19).contains(&dense), "dense forest (ρ < 0.4) on {:.1} % of the map, the picture's README says 17.8 %", dense * 100.0);
         let mean = t.green.iter().map(|&g| g as f64 / 255.0).sum::<f64>() / t.green.len() as f64;
         assert!((0.6..0.66).contains(&mean), "mean density {mean:.3}, documented ≈ 0.63");
-        assert!(Terrain::load(Path::new("Cargo.toml")).unwrap_err().to_string().contains("not a PNG"));
+        let e = Terrain::load(Path::new("Cargo.toml")).err().expect("Cargo.toml is no picture");
+        assert!(e.to_string().contains("not a PNG"), "{e}");
     }
 
     #[test]
