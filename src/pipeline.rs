@@ -86,30 +86,39 @@ impl StageRunner {
     }
 }
 
+/// What a declared stage is called with: its name and its upstream stage's fingerprint (empty
+/// for the first), to pass on to [`StageRunner::run`].
+pub struct StageCall<'a> {
+    pub name: &'static str,
+    pub upstream: &'a str,
+}
+
 /// One stage of a domain's declared list: a name (what `--until` accepts) and what it does
-/// with the run's context (typically: call [`StageRunner::run`] and keep the fingerprint).
+/// with the run's context (typically one [`StageRunner::run`]).
 pub struct Stage<'a, C> {
     pub name: &'static str,
     #[allow(clippy::type_complexity)]
-    run: Box<dyn Fn(&mut C, &StageRunner) -> Result<()> + 'a>,
+    run: Box<dyn Fn(&C, &StageRunner, &StageCall) -> Result<StageResult> + 'a>,
 }
 
 impl<'a, C> Stage<'a, C> {
-    pub fn new(name: &'static str, run: impl Fn(&mut C, &StageRunner) -> Result<()> + 'a) -> Self {
+    pub fn new(name: &'static str, run: impl Fn(&C, &StageRunner, &StageCall) -> Result<StageResult> + 'a) -> Self {
         Self { name, run: Box::new(run) }
     }
 }
 
-/// Runs the declared stages in order, up to and including `until` (all when `None`).
-pub fn run_stages<C>(stages: &[Stage<C>], ctx: &mut C, runner: &StageRunner, until: Option<&str>) -> Result<()> {
+/// Runs the declared stages in order, up to and including `until` (all when `None`), each
+/// with its upstream's fingerprint.
+pub fn run_stages<C>(stages: &[Stage<C>], ctx: &C, runner: &StageRunner, until: Option<&str>) -> Result<()> {
     let last = match until {
         None => stages.len().saturating_sub(1),
         Some(u) => stages.iter().position(|s| s.name == u).ok_or_else(|| {
             anyhow::anyhow!("unknown stage {u:?} for --until; stages: {}", stages.iter().map(|s| s.name).collect::<Vec<_>>().join(", "))
         })?,
     };
+    let mut upstream = String::new();
     for s in &stages[..=last.min(stages.len().saturating_sub(1))] {
-        (s.run)(ctx, runner)?;
+        upstream = (s.run)(ctx, runner, &StageCall { name: s.name, upstream: &upstream })?.fingerprint;
     }
     Ok(())
 }

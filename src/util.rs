@@ -94,6 +94,11 @@ pub fn sha256_bytes(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
+/// The value of an enum whose serde name (as in the config files) is `name`; `None` for an unknown name.
+pub fn from_serde_name<T: serde::de::DeserializeOwned>(name: &str) -> Option<T> {
+    serde_json::from_value(serde_json::Value::String(name.to_string())).ok()
+}
+
 /// Stable fingerprint of a sequence of strings (order matters).
 pub fn fingerprint<I, S>(parts: I) -> String
 where

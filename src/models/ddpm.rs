@@ -69,11 +69,10 @@ impl super::train::Objective for Ddpm {
 #[allow(clippy::too_many_arguments)]
 pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, cond: &Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng, pin: Option<&Pin>, device: &Device) -> Tensor<3> {
     let f = net.transition_dim();
-    let device = device.clone();
     let n_rows = b * k;
     let enc = net.encode(&cond.repeat_each(k));
     let pin = pin.map(|p| p.repeat_each(k));
-    let mut x = tensor3(randn(rng, n_rows * horizon * f), [n_rows, horizon, f], &device);
+    let mut x = tensor3(randn(rng, n_rows * horizon * f), [n_rows, horizon, f], device);
     if let Some(p) = &pin {
         x = p.apply(x);
     }
@@ -83,7 +82,7 @@ pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, cond: &Cond, b: usize, 
     let taus: Vec<usize> = (0..n).map(|i| ((n - 1 - i) * (sched.t - 1)) / (n - 1).max(1)).collect();
     let taus: Vec<usize> = if n == 1 { vec![sched.t - 1] } else { taus };
     for (i, &tau) in taus.iter().enumerate() {
-        let t = Tensor::<1>::full([n_rows], tau as f32, &device);
+        let t = Tensor::<1>::full([n_rows], tau as f32, device);
         let x0 = net.forward(t, x.clone(), enc.clone()).clamp(-1.0, 1.0);
         let last = i + 1 == taus.len();
         if n == sched.t {
@@ -95,7 +94,7 @@ pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, cond: &Cond, b: usize, 
             let mean = x0 * c1 + x * c2;
             x = if tau > 0 {
                 let var = (beta * (1.0 - ab_prev) / (1.0 - ab[tau])).max(1e-20);
-                mean + tensor3(randn(rng, n_rows * horizon * f), [n_rows, horizon, f], &device) * var.sqrt()
+                mean + tensor3(randn(rng, n_rows * horizon * f), [n_rows, horizon, f], device) * var.sqrt()
             } else {
                 mean
             };

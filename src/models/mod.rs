@@ -21,7 +21,7 @@ pub enum Profile {
 impl Profile {
     /// From a command-line name; an unknown one is an error, never a default.
     pub fn from_name(name: &str) -> anyhow::Result<Self> {
-        serde_json::from_value(serde_json::Value::String(name.to_string())).map_err(|_| anyhow::anyhow!("unknown profile {name:?} (quick or paper)"))
+        crate::util::from_serde_name(name).ok_or_else(|| anyhow::anyhow!("unknown profile {name:?} (quick or paper)"))
     }
 }
 
@@ -54,7 +54,7 @@ impl DeviceKind {
     }
     /// Whether sampling runs the fused CPU path.
     pub fn fused(self) -> bool {
-        self == DeviceKind::Flex
+        fused_sampling(self.name())
     }
 }
 
@@ -70,9 +70,14 @@ impl Generative {
     pub const ALL: [Generative; 2] = [Generative::Tcfm, Generative::Ddpm];
 
     pub fn name(self) -> &'static str {
+        self.pick("tcfm", "ddpm")
+    }
+
+    /// The T-CFM or the DDPM value of a per-model setting.
+    pub fn pick<T>(self, tcfm: T, ddpm: T) -> T {
         match self {
-            Generative::Tcfm => "tcfm",
-            Generative::Ddpm => "ddpm",
+            Generative::Tcfm => tcfm,
+            Generative::Ddpm => ddpm,
         }
     }
 

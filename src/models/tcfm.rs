@@ -93,10 +93,7 @@ impl ModelsConfig {
 impl ModelsConfig {
     /// Sampling steps of a model's main evaluation.
     pub fn sampling_steps_of(&self, model: super::Generative) -> usize {
-        match model {
-            super::Generative::Tcfm => self.sampling_steps,
-            super::Generative::Ddpm => self.ddpm_sampling_steps,
-        }
+        model.pick(self.sampling_steps, self.ddpm_sampling_steps)
     }
 }
 
@@ -116,11 +113,11 @@ impl Sampler {
         }
     }
 
-    /// The model's name in metric rows and folders.
-    pub fn name(&self) -> &'static str {
+    /// Which generative model this sampler belongs to (its name is the metric and folder name).
+    pub fn generative(&self) -> super::Generative {
         match self {
-            Sampler::Cfm => "tcfm",
-            Sampler::Ddpm(_) => "ddpm",
+            Sampler::Cfm => super::Generative::Tcfm,
+            Sampler::Ddpm(_) => super::Generative::Ddpm,
         }
     }
 }
@@ -194,7 +191,7 @@ impl TcfmForecaster {
 
 impl Forecaster for TcfmForecaster {
     fn name(&self) -> String {
-        self.sampler.name().into()
+        self.sampler.generative().name().into()
     }
     fn forecast(&self, history: &[Pos], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>> {
         self.forecast_many(&[history.to_vec()], future, k, seed).pop().unwrap_or_default()

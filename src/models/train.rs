@@ -170,7 +170,7 @@ pub fn normalised(points: &[[f64; 3]], norm: &Normalisation) -> Vec<[f64; 3]> {
 }
 
 /// The 99th percentile (0 for no values); reorders `v`.
-fn quantile99(v: &mut [f64]) -> f64 {
+pub fn quantile99(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return 0.0;
     }

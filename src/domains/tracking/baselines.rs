@@ -92,7 +92,8 @@ impl Particle {
 pub fn particle_filter(w: &TrackWindow, k: usize, cfg: &ParticleFilterConfig, seed: u64) -> Vec<Vec<[f64; 2]>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let d = detections(w);
-    let hideout = (w.global[0] as f64 * SIZE as f64, w.global[1] as f64 * SIZE as f64);
+    let [hx, hy] = w.known_hideout();
+    let hideout = (hx, hy);
     let (ago0, x0, y0) = d[0];
     let n = cfg.particles.max(k).max(1);
     let mut ps: Vec<Particle> = (0..n)

@@ -80,6 +80,11 @@ pub struct TrackWindow {
 }
 
 impl TrackWindow {
+    /// The known hideout in map cells (from the global vector).
+    pub fn known_hideout(&self) -> [f64; 2] {
+        [self.global[0] as f64 * SIZE as f64, self.global[1] as f64 * SIZE as f64]
+    }
+
     /// The true future in map cells.
     pub fn truth(&self) -> Vec<[f64; 2]> {
         self.future.iter().map(|p| [denormalise(p[0] as f64), denormalise(p[1] as f64)]).collect()
@@ -163,8 +168,8 @@ pub fn episodes_batch(dataset: Dataset, split: &str, episodes: &[Episode]) -> Re
     Ok(RecordBatch::try_new(schema, cols)?)
 }
 
-/// Episodes back from `episodes.parquet`, with their split, in file order.
-pub fn read_episodes(path: &Path) -> Result<Vec<(String, Episode)>> {
+/// Episodes of `dataset` back from its `episodes.parquet`, with their split, in file order.
+pub fn read_episodes(path: &Path, dataset: Dataset) -> Result<Vec<(String, Episode)>> {
     use super::sim::{Detector, Step};
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
@@ -200,12 +205,11 @@ pub fn read_episodes(path: &Path) -> Result<Vec<(String, Episode)>> {
                     split.value(i).to_string(),
                     Episode {
                         seed: seed.value(i),
-                        detection_factor: 0.0,
+                        detection_factor: dataset.detection_factor(),
                         start: (step.x, step.y),
                         known_hideout: (kx.value(i), ky.value(i)),
                         unknown_hideouts: [(u1x.value(i), u1y.value(i)), (u2x.value(i), u2y.value(i))],
                         steps: Vec::new(),
-                        reached_hideout: false,
                     },
                 ));
             }
@@ -326,9 +330,8 @@ impl FittedTarget {
         let scale = (0..HORIZON)
             .map(|j| {
                 [0, 1].map(|a| {
-                    let mut v: Vec<f32> = windows.iter().map(|w| (w.future[j][a] - target.origin(w)[a]).abs()).collect();
-                    let k = ((v.len() - 1) as f64 * 0.99).round() as usize;
-                    v.select_nth_unstable_by(k, f32::total_cmp).1.max(1e-3)
+                    let mut v: Vec<f64> = windows.iter().map(|w| (w.future[j][a] - target.origin(w)[a]).abs() as f64).collect();
+                    (crate::models::train::quantile99(&mut v) as f32).max(1e-3)
                 })
             })
             .collect();
@@ -386,7 +389,7 @@ mod tests {
         let steps = (0..50)
             .map(|t| Step { t, x: 2000 - t as i32 * 7, y: 2100, speed: 7.0, detected_by: (t % 10 == 5).then_some(Detector::Camera), helicopter: (0, 0) })
             .collect();
-        Episode { seed: 3, detection_factor: 4.0, start: (2000, 2100), known_hideout: (1214, 607), unknown_hideouts: [(1, 2), (3, 4)], steps, reached_hideout: true }
+        Episode { seed: 3, detection_factor: 4.0, start: (2000, 2100), known_hideout: (1214, 607), unknown_hideouts: [(1, 2), (3, 4)], steps }
     }
 
     #[test]
@@ -421,11 +424,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("e.parquet");
         crate::store::write_parquet_atomic(&p, &episodes_batch(Dataset::Medium, "val", std::slice::from_ref(&e)).unwrap()).unwrap();
-        let back = read_episodes(&p).unwrap();
+        let back = read_episodes(&p, Dataset::Medium).unwrap();
         assert_eq!(back.len(), 1);
         assert_eq!(back[0].0, "val");
         assert_eq!(back[0].1.steps, e.steps);
         assert_eq!(back[0].1.known_hideout, e.known_hideout);
+        assert_eq!(back[0].1.detection_factor, 4.0);
     }
 
     #[test]

@@ -164,7 +164,7 @@ fn rows_of(d: Dataset, model: &str, steps: i64, seed: u64, k: usize, preds: &[Ve
     (rows, e.per_step)
 }
 
-pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, _sim_dir: &Path, out: &Path) -> Result<StageSummary> {
+pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
     let (mut rows, mut curves, mut timings, mut maps) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -188,7 +188,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, _sim_dir: &Pa
                     window_id: w.window_id.clone(),
                     detections: w.detections.iter().map(|p| [denormalise(p[1] as f64), denormalise(p[2] as f64)]).collect(),
                     truth: truths[i].clone(),
-                    known_hideout: [w.global[0] as f64 * 2428.0, w.global[1] as f64 * 2428.0],
+                    known_hideout: w.known_hideout(),
                     samples: BTreeMap::new(),
                 }
             })

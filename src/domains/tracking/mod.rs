@@ -20,13 +20,13 @@ use super::{Domain, Outcome, RunOptions};
 use crate::models::train::TrainConfig;
 use crate::models::unet::UnetConfig;
 use crate::models::{Generative, Profile};
-use crate::pipeline::{run_stages, Stage, StageRunner};
+use crate::pipeline::{run_stages, Stage, StageCall, StageRunner};
 use crate::stages::StageSummary;
 use dataset::Dataset;
 
 pub struct Tracking;
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrackingConfig {
     pub run: RunConfig,
@@ -116,10 +116,7 @@ impl ModelsConfig {
     }
 
     pub fn sampling_steps_of(&self, m: Generative) -> usize {
-        match m {
-            Generative::Tcfm => self.sampling_steps,
-            Generative::Ddpm => self.ddpm_sampling_steps,
-        }
+        m.pick(self.sampling_steps, self.ddpm_sampling_steps)
     }
 }
 
@@ -139,17 +136,6 @@ pub struct EvaluateConfig {
     pub particle_filter: baselines::ParticleFilterConfig,
 }
 
-impl Default for TrackingConfig {
-    fn default() -> Self {
-        Self {
-            run: RunConfig::default(),
-            simulate: SimulateConfig { train_seeds: [0, 300], val_seeds: [400, 450], test_seeds: [500, 600], max_episode_steps: 2000 },
-            window: WindowConfig { train_stride: 5, eval_stride: 10 },
-            models: ModelsConfig::profile(Profile::Quick),
-            evaluate: EvaluateConfig::default(),
-        }
-    }
-}
 impl Default for RunConfig {
     fn default() -> Self {
         Self { workdir: "work/tracking".into(), reports_dir: "reports/tracking".into(), terrain: "data/prisoner/forest.png".into(), datasets: Dataset::ALL.to_vec() }
@@ -157,12 +143,12 @@ impl Default for RunConfig {
 }
 impl Default for SimulateConfig {
     fn default() -> Self {
-        TrackingConfig::default().simulate
+        Self { train_seeds: [0, 300], val_seeds: [400, 450], test_seeds: [500, 600], max_episode_steps: 2000 }
     }
 }
 impl Default for WindowConfig {
     fn default() -> Self {
-        TrackingConfig::default().window
+        Self { train_stride: 5, eval_stride: 10 }
     }
 }
 impl Default for ModelsConfig {
@@ -222,7 +208,7 @@ pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
     if let Some(d) = &opts.dataset {
         cfg.run.datasets = match d.as_str() {
             "all" => Dataset::ALL.to_vec(),
-            other => vec![serde_json::from_value(serde_json::Value::String(other.into())).map_err(|_| anyhow::anyhow!("unknown dataset {other:?} (low, medium, high or all)"))?],
+            other => vec![crate::util::from_serde_name(other).ok_or_else(|| anyhow::anyhow!("unknown dataset {other:?} (low, medium, high or all)"))?],
         };
     }
     cfg.validate()?;
@@ -231,11 +217,10 @@ pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
 
 pub const STAGES: &[&str] = &["simulate", "window", "train", "evaluate", "report"];
 
-/// What the stages hand each other: the upstream fingerprint.
+/// What every stage reads: the resolved config and the command line.
 struct Ctx {
     cfg: TrackingConfig,
     opts: RunOptions,
-    fingerprint: String,
 }
 
 fn datasets_key(cfg: &TrackingConfig) -> String {
@@ -244,45 +229,32 @@ fn datasets_key(cfg: &TrackingConfig) -> String {
 
 fn stages() -> Vec<Stage<'static, Ctx>> {
     vec![
-        Stage::new("simulate", |c: &mut Ctx, r: &StageRunner| {
+        Stage::new("simulate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let terrain_fp = crate::util::sha256_file(&c.cfg.run.terrain).with_context(|| format!("reading the terrain {}", c.cfg.run.terrain.display()))?;
-            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().map(|d| r.dir("simulate").join(d.name()).join("episodes.parquet")).collect();
-            let res = r.run("simulate", &[&terrain_fp, &TrackingConfig::section(&c.cfg.simulate), &datasets_key(&c.cfg)], &outs, |dir| simulate_stage(&c.cfg, dir, c.opts.progress))?;
-            c.fingerprint = res.fingerprint;
-            Ok(())
+            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().map(|d| r.dir(s.name).join(d.name()).join("episodes.parquet")).collect();
+            r.run(s.name, &[&terrain_fp, &TrackingConfig::section(&c.cfg.simulate), &datasets_key(&c.cfg)], &outs, |dir| simulate_stage(&c.cfg, dir))
         }),
-        Stage::new("window", |c: &mut Ctx, r: &StageRunner| {
-            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| ["train", "val", "test"].map(|s| r.dir("window").join(d.name()).join(format!("{s}.parquet")))).collect();
+        Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| ["train", "val", "test"].map(|sp| r.dir(s.name).join(d.name()).join(format!("{sp}.parquet")))).collect();
             let sim_dir = r.dir("simulate");
-            let res = r.run("window", &[&c.fingerprint, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))?;
-            c.fingerprint = res.fingerprint;
-            Ok(())
+            r.run(s.name, &[s.upstream, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
-        Stage::new("train", |c: &mut Ctx, r: &StageRunner| {
-            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::models::train::model_path(&r.dir("train").join(d.name()).join(m.name())))).collect();
+        Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))).collect();
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
             let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target);
-            let res = r.run("train", &[&c.fingerprint, &TrackingConfig::section(&train_part)], &outs, |dir| train_stage(&c.cfg, &win_dir, dir, c.opts.progress))?;
-            c.fingerprint = res.fingerprint;
-            Ok(())
+            r.run(s.name, &[s.upstream, &TrackingConfig::section(&train_part)], &outs, |dir| train_stage(&c.cfg, &win_dir, dir, c.opts.progress))
         }),
-        Stage::new("evaluate", |c: &mut Ctx, r: &StageRunner| {
+        Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, train_dir) = (r.dir("window"), r.dir("train"));
             let eval_part = (&c.cfg.evaluate, c.cfg.models.sampling_steps, c.cfg.models.ddpm_sampling_steps, c.cfg.models.eval_batch);
-            let dir = r.dir("evaluate");
-            let res = r.run("evaluate", &[&c.fingerprint, &TrackingConfig::section(&eval_part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| {
-                evaluate::run(&c.cfg, &win_dir, &train_dir, &r.dir("simulate"), dir)
-            })?;
-            c.fingerprint = res.fingerprint;
-            Ok(())
+            let dir = r.dir(s.name);
+            r.run(s.name, &[s.upstream, &TrackingConfig::section(&eval_part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| evaluate::run(&c.cfg, &win_dir, &train_dir, dir))
         }),
-        Stage::new("report", |c: &mut Ctx, r: &StageRunner| {
+        Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");
-            let fp = c.fingerprint.clone();
-            let res = r.run("report", &[&c.fingerprint, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir("report").join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), &fp, dir))?;
-            c.fingerprint = res.fingerprint;
-            Ok(())
+            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
         }),
     ]
 }
@@ -301,8 +273,7 @@ impl Domain for Tracking {
         let cfg = resolve_config(opts)?;
         std::fs::create_dir_all(&cfg.run.workdir).with_context(|| format!("creating {}", cfg.run.workdir.display()))?;
         let runner = StageRunner { workdir: cfg.run.workdir.clone(), force: opts.force, quiet: opts.quiet };
-        let mut ctx = Ctx { cfg, opts: opts.clone(), fingerprint: String::new() };
-        run_stages(&stages(), &mut ctx, &runner, opts.until.as_deref())?;
+        run_stages(&stages(), &Ctx { cfg, opts: opts.clone() }, &runner, opts.until.as_deref())?;
         Ok(Outcome::default())
     }
 }
@@ -330,12 +301,11 @@ pub struct SimSummary {
     pub seconds: f64,
 }
 
-fn simulate_stage(cfg: &TrackingConfig, dir: &Path, progress: bool) -> Result<StageSummary> {
+fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("simulate");
     let terrain = world::Terrain::load(&cfg.run.terrain)?;
     let grid = sim::PlanGrid::new(&terrain);
-    let _ = progress;
     for &d in &cfg.run.datasets {
         let t1 = std::time::Instant::now();
         let mut batches = Vec::new();
@@ -359,7 +329,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path, progress: bool) -> Result<St
             dataset: d,
             episodes: all.len() as u64,
             discarded_long: dropped,
-            reached_hideout: all.iter().filter(|e| e.reached_hideout).count() as u64,
+            reached_hideout: all.iter().filter(|e| e.reached_hideout()).count() as u64,
             mean_minutes: all.iter().map(|e| e.steps.len() as f64).sum::<f64>() / all.len().max(1) as f64,
             detection_rate: all.iter().map(|e| e.detection_rate()).sum::<f64>() / all.len().max(1) as f64,
             detection_rate_train: train_rate,
@@ -379,7 +349,7 @@ fn window_stage(cfg: &TrackingConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("window");
     for &d in &cfg.run.datasets {
-        let eps = dataset::read_episodes(&sim_dir.join(d.name()).join("episodes.parquet"))?;
+        let eps = dataset::read_episodes(&sim_dir.join(d.name()).join("episodes.parquet"), d)?;
         s.rows_in += eps.len() as u64;
         let out = dir.join(d.name());
         std::fs::create_dir_all(&out)?;
@@ -455,4 +425,13 @@ pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64) -> Result<()>
         rate * 100.0
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_declared_stages_are_the_listed_ones() {
+        // `pipeline list` and `--until` read STAGES; the run loop reads the declared list.
+        assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
+    }
 }

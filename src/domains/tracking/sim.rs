@@ -52,6 +52,11 @@ pub fn helicopter_flying(t: usize) -> bool {
     t % 240 < 200
 }
 
+/// Within the hideout radius of any of `hideouts` (the episode ends there).
+pub fn at_hideout(p: (i32, i32), hideouts: &[(i32, i32)]) -> bool {
+    hideouts.iter().any(|h| dist((p.0 as f64, p.1 as f64), (h.0 as f64, h.1 as f64)) <= HIDEOUT_RADIUS)
+}
+
 /// Detection probability at distance d of a detector with radius r: certain inside r, falling
 /// linearly to zero at 3r (B2).
 pub fn detection_probability(d: f64, r: f64) -> f64 {
@@ -90,11 +95,14 @@ pub struct Episode {
     pub known_hideout: (i32, i32),
     pub unknown_hideouts: [(i32, i32); 2],
     pub steps: Vec<Step>,
-    /// True when the fugitive reached a hideout (false: out of time).
-    pub reached_hideout: bool,
 }
 
 impl Episode {
+    /// True when the episode ended at a hideout (false: out of time).
+    pub fn reached_hideout(&self) -> bool {
+        self.steps.last().is_some_and(|s| at_hideout((s.x, s.y), &[self.known_hideout, self.unknown_hideouts[0], self.unknown_hideouts[1]]))
+    }
+
     /// Detected minutes / minutes (t ≥ 1), as the reference's collector prints it.
     pub fn detection_rate(&self) -> f64 {
         let n = self.steps.len().saturating_sub(1).max(1);
@@ -377,7 +385,6 @@ pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor:
     let mut tracked: VecDeque<bool> = VecDeque::with_capacity(200);
     let mut steps = vec![Step { t: 0, x: start.0, y: start.1, speed: 0.0, detected_by: None, helicopter: agents[SEARCH_PARTIES].pos }];
     let mut detections: Vec<(usize, (i32, i32))> = vec![(0, start)];
-    let mut reached = false;
     for t in 1..=MAX_STEPS {
         // What the fugitive sees of the trackers (B2, centred on the fugitive).
         let rho = terrain.density(pos.0, pos.1);
@@ -441,7 +448,8 @@ pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor:
                 }
             }
             Mode::Dash => {
-                let k = closest(pos, &[known]);
+                // There is one known hideout, so it is the closest.
+                let k = known;
                 (FUGITIVE_MAX_SPEED.min(dist(f(pos), f(k))), avoid_mountain(pos, ((k.1 - pos.1) as f64).atan2((k.0 - pos.0) as f64)))
             }
         };
@@ -486,12 +494,11 @@ pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor:
             }
         }
         steps.push(Step { t, x: pos.0, y: pos.1, speed, detected_by: by, helicopter: agents[SEARCH_PARTIES].pos });
-        if [known, unknown[0], unknown[1]].iter().any(|&h| dist(f(pos), f(h)) <= HIDEOUT_RADIUS) {
-            reached = true;
+        if at_hideout(pos, &[known, unknown[0], unknown[1]]) {
             break;
         }
     }
-    Episode { seed, detection_factor, start, known_hideout: known, unknown_hideouts: unknown, steps, reached_hideout: reached }
+    Episode { seed, detection_factor, start, known_hideout: known, unknown_hideouts: unknown, steps }
 }
 
 /// The nearest cell within ±250 whose 6 × 6 neighbourhood has at least 18 dense values (B3.3),
@@ -552,11 +559,10 @@ mod tests {
             let e = simulate(&terrain, &grid, seed, 4.0);
             assert!(e.steps.iter().all(|s| !in_mountain(s.x, s.y)), "seed {seed} entered the mountain");
             assert!(e.steps.windows(2).all(|w| dist((w[0].x as f64, w[0].y as f64), (w[1].x as f64, w[1].y as f64)) <= FUGITIVE_MAX_SPEED + 1.0), "seed {seed}: a step longer than the top speed");
-            if e.reached_hideout {
+            if e.reached_hideout() {
                 reached += 1;
-                let last = e.steps.last().unwrap();
-                let hs = [e.known_hideout, e.unknown_hideouts[0], e.unknown_hideouts[1]];
-                assert!(hs.iter().any(|h| dist((last.x as f64, last.y as f64), (h.0 as f64, h.1 as f64)) <= HIDEOUT_RADIUS));
+            } else {
+                assert_eq!(e.steps.len(), MAX_STEPS + 1, "seed {seed} stopped before a hideout and before the time limit");
             }
             let again = simulate(&terrain, &grid, seed, 4.0);
             assert_eq!(again.steps, e.steps, "seed {seed} is not reproducible");
