@@ -83,7 +83,7 @@ pub struct Step {
     /// The fugitive's commanded speed (cells/min).
     pub speed: f64,
     pub detected_by: Option<Detector>,
-    /// Where the search parties and helicopter were (for maps).
+    /// Where the helicopter was (for maps).
     pub helicopter: (i32, i32),
 }
 
