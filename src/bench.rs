@@ -142,21 +142,57 @@ pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
 
 /// `pipeline bench models`: one training step (2 × 32 windows, Adam) and sampling at the
 /// paper's size on the given device, on random windows (speed does not depend on values).
-pub fn models(device_name: &str, repeat: usize, dim: usize) -> Result<()> {
+pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only: bool) -> Result<()> {
     use crate::models::cfm::{cfm_sample, Cfm};
     use crate::models::train::Objective;
     use crate::models::unet::{ConditionalUnet1d, UnetConfig};
     use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams};
     use burn::prelude::*;
     use rand::SeedableRng;
-    let device = crate::models::device(device_name)?;
+    let kind = crate::util::from_serde_name::<crate::models::DeviceKind>(device_name).ok_or_else(|| anyhow::anyhow!("unknown device {device_name:?}"))?;
+    let device = kind.device()?;
     let ad = device.clone().autodiff();
     let cfg = UnetConfig { dim, ..UnetConfig::default() };
     let mut net = ConditionalUnet1d::new_seeded(&cfg, &ad, 0);
     let mut optim = AdamConfig::new().init();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let obj = Cfm { sigma: 0.0 };
+    let obj = Cfm { sigma: 0.0, prediction: Default::default() };
     let rand3 = |rng: &mut rand_chacha::ChaCha8Rng, s: [usize; 3], d: &Device| crate::models::cfm::tensor3(crate::models::cfm::randn(rng, s[0] * s[1] * s[2]), s, d);
+    let median = |mut t: Vec<f64>| -> f64 {
+        t.remove(0); // warm-up
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2]
+    };
+    // The fused CPU training path (what `pipeline run` trains with on flex).
+    if kind.fused() {
+        use crate::models::train::masked_mse_host;
+        use crate::models::unet::{Adam, Batch, FlatParams, FusedUnet};
+        let template = ConditionalUnet1d::new_seeded(&cfg, &device, 0);
+        let flat = FlatParams::of(&template);
+        let mut fused = FusedUnet::new(&template, &flat);
+        let mut params = flat.values;
+        let mut adam = Adam::new(params.len(), 1e-8);
+        let mut times = Vec::new();
+        for _ in 0..repeat.max(1) + 1 {
+            let t0 = Instant::now();
+            fused.load(&params);
+            let mut grads = vec![0f32; params.len()];
+            for _ in 0..2 {
+                let hist = crate::models::cfm::randn(&mut rng, 32 * 10 * 3);
+                let x1 = crate::models::cfm::randn(&mut rng, 32 * 60 * 3);
+                let d = obj.draw(&x1, [32, 60, 3], None, &mut rng);
+                let batch = Batch { t: &d.t, x: &d.xt, h: 60, tokens: &hist, n_tokens: 10, lengths: None, global: &[] };
+                let (_, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, None, 0.5).1);
+                grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
+            }
+            adam.update(&mut params, &grads, 2e-4);
+            times.push(t0.elapsed().as_secs_f64());
+        }
+        println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", median(times) * 1e3, repeat.max(1));
+    }
+    if fused_training_only {
+        return Ok(());
+    }
     let mut times = Vec::new();
     for _ in 0..repeat.max(1) + 1 {
         let t0 = Instant::now();
@@ -170,19 +206,17 @@ pub fn models(device_name: &str, repeat: usize, dim: usize) -> Result<()> {
         net = optim.step(2e-4, net, acc.grads());
         times.push(t0.elapsed().as_secs_f64());
     }
-    times.remove(0); // warm-up
-    times.sort_by(f64::total_cmp);
-    println!("bench models [{device_name}, dim {dim}]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", times[times.len() / 2] * 1e3, times.len());
+    println!("bench models [{device_name}, dim {dim}, burn training]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", median(times) * 1e3, repeat.max(1));
     let inf = net.valid();
     let fast = crate::models::unet::FastUnet::new(&inf);
-    let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if crate::models::fused_sampling(device_name) { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };
+    let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if kind.fused() { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };
     for (path, denoiser) in paths {
         for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
             let mut t = Vec::new();
             for _ in 0..(if steps > 1 { 2 } else { 5 * repeat.max(1) + 1 }) {
                 let h = rand3(&mut rng, [1, 10, 3], &device);
                 let t0 = Instant::now();
-                let x = cfm_sample(denoiser, &crate::models::unet::Cond::tokens(h), 1, 60, k, steps, &mut rng, None, &device);
+                let x = cfm_sample(denoiser, Default::default(), &crate::models::unet::Cond::tokens(h), 1, 60, k, steps, &mut rng, None, &device);
                 let _ = x.into_data();
                 t.push(t0.elapsed().as_secs_f64());
             }

@@ -164,6 +164,9 @@ enum BenchCmd {
         /// U-Net width (32: the paper's size; the quick profile uses 16).
         #[arg(long, default_value_t = 32)]
         dim: usize,
+        /// Only the fused training step (for profiling it).
+        #[arg(long)]
+        fused_training_only: bool,
     },
     /// Prisoner Escape episodes simulated per second (one dataset's 300 train + 100 test episodes).
     Tracking {
@@ -279,8 +282,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             crate::domains::tracking::bench(&terrain, detection_factor, episodes)?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Bench(BenchCmd::Models { device, repeat, dim }) => {
-            crate::bench::models(&device, repeat, dim)?;
+        Command::Bench(BenchCmd::Models { device, repeat, dim, fused_training_only }) => {
+            crate::bench::models(&device, repeat, dim, fused_training_only)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Predict { model, history, k, steps, seed, device } => {

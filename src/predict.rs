@@ -55,14 +55,14 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     if h.len() != card.history {
         bail!("{}: the model takes {} history points ({} s apart), the file has {}", history.display(), card.history, card.step_s, h.len());
     }
-    let device_name = device;
-    let device = crate::models::device(device_name)?;
+    let kind = crate::util::from_serde_name::<crate::models::DeviceKind>(device).ok_or_else(|| anyhow::anyhow!("unknown device {device:?} (expected flex, ndarray, wgpu)"))?;
+    let device = kind.device()?;
     let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
     load_module(&mut net, &model_path(model_dir))?;
-    let sampler = card.model.sampler(card.ddpm_timesteps);
+    let sampler = card.model.sampler(card.ddpm_timesteps, card.cfm_prediction);
     let steps = steps.unwrap_or(card.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
-    let f = TcfmForecaster::new(sampler, net, card.normalisation.clone(), card.target.clone(), steps, 1, device_name, device);
+    let f = TcfmForecaster::new(sampler, net, card.normalisation.clone(), card.target.clone(), steps, 1, kind, device);
     let samples = f.forecast(&h, card.future, card.step_s as f64, k.max(1), seed);
     Ok(Prediction { model: card.model.name().to_string(), sampling_steps: steps, step_s: card.step_s, k: k.max(1), samples })
 }

@@ -558,37 +558,46 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let few: Vec<_> = (0..8).map(|i| windows[i * windows.len() / 8].clone()).collect();
     let set = WindowSet::new(&few, &norm);
     let device = burn::prelude::Device::flex();
-    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: "constant".into(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7 };
-    let obj = Cfm { sigma: 0.0 };
-    let full = train(&obj, &tiny_unet(), &cfg, &set, &set, &device, &d.path().join("full"), false).unwrap();
+    let flex = tcfm_pipeline::models::DeviceKind::Flex;
+    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: Default::default(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7 };
+    let obj = Cfm { sigma: 0.0, prediction: Default::default() };
+    let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, &d.path().join("full"), false).unwrap();
     let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;
     let last: f64 = full.curve[390..].iter().map(|p| p.train).sum::<f64>() / 10.0;
     assert!(last < 0.5 * first, "the loss must fall on 8 windows: {first:.4} -> {last:.4}");
 
     // Stop at 50 steps, then resume to the end: the same curve, step for step.
     let part = d.path().join("part");
-    train(&obj, &tiny_unet(), &TrainConfig { steps: 50, ..cfg.clone() }, &set, &set, &device, &part, false).unwrap();
-    let resumed = train(&obj, &tiny_unet(), &cfg, &set, &set, &device, &part, false).unwrap();
+    train(&obj, &tiny_unet(), &TrainConfig { steps: 50, ..cfg.clone() }, &set, &set, flex, &part, false).unwrap();
+    let resumed = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, &part, false).unwrap();
     assert_eq!(resumed.resumed_from, Some(50));
     assert_eq!(resumed.curve.len(), full.curve.len());
     // Other windows in the same folder start afresh: a checkpoint of other data is never resumed.
     let other = WindowSet::new(&windows[..8], &norm);
-    let fresh = train(&obj, &tiny_unet(), &TrainConfig { steps: 60, ..cfg.clone() }, &other, &other, &device, &part, false).unwrap();
+    let fresh = train(&obj, &tiny_unet(), &TrainConfig { steps: 60, ..cfg.clone() }, &other, &other, flex, &part, false).unwrap();
     assert_eq!(fresh.resumed_from, None, "resumed a checkpoint trained on other windows");
     for (a, b) in resumed.curve.iter().zip(&full.curve) {
         assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
     }
 
+    // The fused CPU path (above) and burn's autodiff train the same model: same draws, losses
+    // equal to float rounding at first, and still within a few per cent after 30 steps.
+    let burn = tcfm_pipeline::models::train::train_on(&obj, &tiny_unet(), &TrainConfig { steps: 30, ..cfg.clone() }, &set, &set, flex, tcfm_pipeline::models::train::TrainPath::Burn, &d.path().join("burn"), false).unwrap();
+    for (a, b) in burn.curve.iter().zip(&full.curve) {
+        let tol = if a.step <= 3 { 1e-4 } else { 3e-2 };
+        assert!((a.train - b.train).abs() <= tol * b.train, "step {}: burn's loss {} vs the fused path's {}", a.step, a.train, b.train);
+    }
+
     // Samples of the trained model stay in (a margin around) the data range.
     let (cond, _) = set.batch(&[0, 1, 2, 3], &device);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
-    let x = cfm_sample(&full.net, &cond, 4, set.h, 5, 20, &mut rng, None, &device);
+    let x = cfm_sample(&full.net, Default::default(), &cond, 4, set.h, 5, 20, &mut rng, None, &device);
     let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
     let inside = v.iter().filter(|x| x.is_finite() && x.abs() <= 1.2).count() as f64 / v.len() as f64;
     eprintln!("first {first:.4} last {last:.4} inside {inside:.4} max {}", v.iter().fold(0f32, |m, x| m.max(x.abs())));
     assert!(inside >= 0.99, "samples outside the normalised data range: {:.1} % inside [-1.2, 1.2]", inside * 100.0);
     // And a NaN learning rate is refused with a clear error, not trained through.
-    let err = train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, &device, &d.path().join("nan"), false);
+    let err = train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, flex, &d.path().join("nan"), false);
     let msg = err.err().map(|e| e.to_string()).unwrap_or_default();
     assert!(msg.contains("training loss became NaN") && msg.contains("refusing"), "a NaN learning rate must stop training with a clear error, got {msg:?}");
 }
@@ -596,7 +605,8 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
 #[test]
 fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them() {
     use burn::prelude::{Tensor, TensorData};
-    use tcfm_pipeline::models::cfm::{cfm_loss, Pin};
+    use tcfm_pipeline::models::cfm::{Cfm, Pin};
+    use tcfm_pipeline::models::train::Objective;
     let (_d, windows, meta) = savan_windows();
     let set = WindowSet::new(&windows[..2], meta.normalisation.as_ref().unwrap());
     let device = burn::prelude::Device::flex();
@@ -614,7 +624,7 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
     let sched = tcfm_pipeline::models::ddpm::Schedule::cosine(20);
     for (name, x) in [
-        ("cfm", cfm_sample(&net, &cond, 2, h, 3, 4, &mut rng, Some(&pin), &device)),
+        ("cfm", cfm_sample(&net, Default::default(), &cond, 2, h, 3, 4, &mut rng, Some(&pin), &device)),
         ("ddpm", tcfm_pipeline::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&pin), &device)),
     ] {
         let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
@@ -631,8 +641,8 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let m = Tensor::from_data(TensorData::new(mask, [1, h, f]), &device);
     let mut r1 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
     let mut r2 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
-    let with = cfm_loss(&net, future.clone(), &cond, Some(&m), 0.0, &mut r1).into_scalar::<f32>();
-    let without = cfm_loss(&net, future, &cond, None, 0.0, &mut r2).into_scalar::<f32>();
+    let with = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future.clone(), &cond, Some(&m), &mut r1).into_scalar::<f32>();
+    let without = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future, &cond, None, &mut r2).into_scalar::<f32>();
     assert!(with.is_finite() && with > 0.0 && (with - without).abs() > 1e-7, "masked {with} vs unmasked {without}");
 }
 
@@ -704,10 +714,10 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     assert_eq!(unet.history_dim, 6);
     let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
     let hist: Vec<Vec<[f64; 3]>> = windows.iter().step_by(windows.len() / 3).take(3).map(|w| w.history.clone()).collect();
-    for sampler in [Sampler::Cfm, Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100))] {
+    for sampler in [Sampler::Cfm(Default::default()), Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100))] {
         let ddpm = matches!(sampler, Sampler::Ddpm(_));
         let mk = |sampler, dev: &str| TcfmForecaster::new(sampler, net.clone(), norm.clone(), target.clone(), 3, 2, dev, device.clone());
-        let (fused, plain) = (mk(sampler, "flex"), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm }, "burn-only"));
+        let (fused, plain) = (mk(sampler, "flex"), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm(Default::default()) }, "burn-only"));
         assert!(fused.fast.is_some() && plain.fast.is_none());
         let (a, b) = (fused.forecast_batch(&hist, h, 30.0, 4, 9), plain.forecast_batch(&hist, h, 30.0, 4, 9));
         assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));

@@ -10,7 +10,7 @@ use burn::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::unet::{Cond, ConditionalUnet1d, Denoiser};
+use super::unet::{Cond, Denoiser};
 
 /// Standard normal draws (host-side, so runs are reproducible on every backend).
 pub fn randn(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
@@ -34,18 +34,6 @@ fn rand_distr_normal() -> impl rand::distr::Distribution<f32> {
 
 pub fn tensor3(data: Vec<f32>, shape: [usize; 3], device: &Device) -> Tensor<3> {
     Tensor::from_data(TensorData::new(data, shape), device)
-}
-
-/// The point on the probability path and its target velocity: x_t = t·x1 + (1 − t)·x0 + σ·ε,
-/// u = x1 − x0 (independent CFM with a straight path, torchcfm's `ConditionalFlowMatcher`).
-pub fn cfm_path(x0: Tensor<3>, x1: Tensor<3>, t: Tensor<1>, sigma: f64, eps: Option<Tensor<3>>) -> (Tensor<3>, Tensor<3>) {
-    let b = t.dims()[0];
-    let tb: Tensor<3> = t.reshape([b, 1, 1]);
-    let mut xt = tb.clone() * x1.clone() + (tb.neg() + 1.0) * x0.clone();
-    if let (true, Some(e)) = (sigma > 0.0, eps) {
-        xt = xt + e * sigma;
-    }
-    (xt, x1 - x0)
 }
 
 /// Inpainting: some entries of the generated trajectory are known (planning: the start and goal
@@ -84,43 +72,70 @@ pub fn masked_mse(pred: Tensor<3>, target: Tensor<3>, pin_mask: Option<&Tensor<3
     }
 }
 
-/// The CFM loss of one batch: `x1` (B, H, F) targets, all normalised. With a pin mask, x_t
-/// holds the data at the pinned entries (as sampling will) and the loss skips them.
-pub fn cfm_loss(net: &ConditionalUnet1d, x1: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, sigma: f64, rng: &mut ChaCha8Rng) -> Tensor<1> {
-    let [b, h, f] = x1.dims();
-    let device = x1.device();
-    let x0 = tensor3(randn(rng, b * h * f), [b, h, f], &device);
-    let t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
-    let t = Tensor::<1>::from_floats(t.as_slice(), &device);
-    let eps = (sigma > 0.0).then(|| tensor3(randn(rng, b * h * f), [b, h, f], &device));
-    let (mut xt, target) = cfm_path(x0, x1.clone(), t.clone(), sigma, eps);
-    if let Some(m) = pin_mask {
-        xt = Pin { mask: m.clone(), values: x1 }.apply(xt);
-    }
-    let v = net.forward(t, xt, net.encode(cond));
-    masked_mse(v, target, pin_mask)
+/// What the network outputs for T-CFM (serde names as in the config files).
+///
+/// `velocity` is the reference: v(t, x_t) regressed on x1 − x0. The network must then carry
+/// −x0, white noise at every position, through its output; the reference U-Net has no skip at
+/// full resolution (its top skip is computed and never used), so with a short training the
+/// noise leaks into the samples (measured on Prisoner Escape: 1-step samples worst at the first
+/// and last steps, ADE far above DDPM's). `data` regresses x1 itself and samples with the
+/// same straight-path Euler steps through v = (x̂1 − x_t)/(1 − t): the same flow at the optimum,
+/// and every sample is a network output, so no noise is left in it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CfmPrediction {
+    #[default]
+    Velocity,
+    Data,
 }
 
-/// T-CFM's training objective.
+impl CfmPrediction {
+    /// In words, for reports.
+    pub fn describe(self) -> &'static str {
+        match self {
+            CfmPrediction::Velocity => "the velocity x1 − x0",
+            CfmPrediction::Data => "the data",
+        }
+    }
+}
+
+/// T-CFM's training objective: x1 = data, x0 ~ N(0, I), t ~ U[0, 1) per window,
+/// x_t = t·x1 + (1 − t)·x0 (+ σ·ε), target x1 − x0 (or x1, see [`CfmPrediction`]). With a pin
+/// mask, x_t holds the data at the pinned entries (as sampling will) and the loss skips them.
 pub struct Cfm {
     pub sigma: f64,
+    pub prediction: CfmPrediction,
 }
 
 impl super::train::Objective for Cfm {
     fn name(&self) -> &'static str {
         "tcfm"
     }
-    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1> {
-        cfm_loss(net, future, cond, pin_mask, self.sigma, rng)
+    fn draw(&self, x1: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
+        let x0 = randn(rng, b * h * f);
+        let t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+        let eps = (self.sigma > 0.0).then(|| randn(rng, b * h * f));
+        let per = h * f;
+        let mut xt: Vec<f32> = (0..b * per).map(|i| t[i / per] * x1[i] + (1.0 - t[i / per]) * x0[i]).collect();
+        if let Some(e) = eps {
+            xt.iter_mut().zip(e).for_each(|(v, e)| *v += e * self.sigma as f32);
+        }
+        super::train::pin_host(&mut xt, x1, pin_mask);
+        let target = match self.prediction {
+            CfmPrediction::Velocity => x1.iter().zip(&x0).map(|(a, z)| a - z).collect(),
+            CfmPrediction::Data => x1.to_vec(),
+        };
+        super::train::Draw { t, xt, target }
     }
 }
 
 /// K samples for each of `b` windows → (B·K, H, F), sample r of window r / K (samples of one
 /// window are adjacent). `steps` Euler steps from t = 0 to 1; a pin is applied to the initial
-/// noise and after every step (inpainting).
+/// noise and after every step (inpainting). `prediction`: what the network outputs.
 #[allow(clippy::too_many_arguments)]
 pub fn cfm_sample(
     net: &dyn Denoiser,
+    prediction: CfmPrediction,
     cond: &Cond,
     b: usize,
     horizon: usize,
@@ -140,8 +155,12 @@ pub fn cfm_sample(
     let n = steps.max(1);
     for i in 0..n {
         let t = Tensor::<1>::full([b * k], i as f32 / n as f32, device);
-        let v = net.forward(t, x.clone(), enc.clone());
-        x = x + v / n as f32;
+        let y = net.forward(t, x.clone(), enc.clone());
+        x = match prediction {
+            CfmPrediction::Velocity => x + y / n as f32,
+            // v = (x̂1 − x)/(1 − t) with 1 − t = (n − i)/n: the last step lands on x̂1.
+            CfmPrediction::Data => x.clone() + (y - x) / (n - i) as f32,
+        };
         if let Some(p) = &pin {
             x = p.apply(x);
         }
@@ -154,20 +173,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn cfm_path_at_t0_is_noise_at_t1_is_data_and_the_target_is_the_difference() {
-        let device = Device::flex();
+    fn cfm_draw_lies_on_the_straight_path_and_its_target_is_data_minus_noise() {
+        use crate::models::train::Objective;
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(3);
-        let x0 = tensor3(randn(&mut rng, 2 * 4 * 3), [2, 4, 3], &device);
-        let x1 = tensor3(randn(&mut rng, 2 * 4 * 3), [2, 4, 3], &device);
-        let diff = |a: Tensor<3>, b: Tensor<3>| (a - b).abs().max().into_scalar::<f32>();
-        let (xt, u) = cfm_path(x0.clone(), x1.clone(), Tensor::from_floats([0.0, 1.0], &device), 0.0, None);
-        let xt0 = xt.clone().slice([0..1, 0..4, 0..3]);
-        let xt1 = xt.slice([1..2, 0..4, 0..3]);
-        assert!(diff(xt0, x0.clone().slice([0..1, 0..4, 0..3])) < 1e-7, "t = 0 gives the noise");
-        assert!(diff(xt1, x1.clone().slice([1..2, 0..4, 0..3])) < 1e-7, "t = 1 gives the data");
-        assert!(diff(u, x1.clone() - x0.clone()) < 1e-7, "target x1 − x0 whatever t");
-        let (xm, _) = cfm_path(x0.clone(), x1.clone(), Tensor::from_floats([0.25, 0.25], &device), 0.0, None);
-        assert!(diff(xm, x1 * 0.25 + x0 * 0.75) < 1e-6);
+        let x1 = randn(&mut rng, 64 * 4 * 3);
+        let d = Cfm { sigma: 0.0, prediction: CfmPrediction::Velocity }.draw(&x1, [64, 4, 3], None, &mut rng);
+        assert!(d.t.iter().all(|t| (0.0..1.0).contains(t)) && d.t.iter().any(|&t| t < 0.2) && d.t.iter().any(|&t| t > 0.8));
+        for (i, (&xt, &u)) in d.xt.iter().zip(&d.target).enumerate() {
+            let (t, x0) = (d.t[i / 12], x1[i] - u);
+            assert!((xt - (t * x1[i] + (1.0 - t) * x0)).abs() < 1e-5, "x_t = t·x1 + (1 − t)·x0");
+        }
+        // A pin holds the data in x_t.
+        let mask: Vec<f32> = (0..12).map(|i| (i < 3) as u8 as f32).collect();
+        let d = Cfm { sigma: 0.0, prediction: CfmPrediction::Data }.draw(&x1, [64, 4, 3], Some(&mask), &mut rng);
+        assert!((0..64).all(|s| (0..3).all(|j| d.xt[s * 12 + j] == x1[s * 12 + j])) && d.xt[3] != x1[3]);
+        assert_eq!(d.target, x1, "data prediction regresses x1 itself");
     }
 
     #[test]

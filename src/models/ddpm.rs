@@ -8,8 +8,8 @@ use burn::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::cfm::{masked_mse, randn, tensor3, Pin};
-use super::unet::{Cond, ConditionalUnet1d, Denoiser};
+use super::cfm::{randn, tensor3, Pin};
+use super::unet::{Cond, Denoiser};
 
 #[derive(Debug, Clone)]
 pub struct Schedule {
@@ -43,24 +43,17 @@ impl super::train::Objective for Ddpm {
     fn name(&self) -> &'static str {
         "ddpm"
     }
-    fn loss(&self, net: &ConditionalUnet1d, x0: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1> {
-        let [b, h, f] = x0.dims();
-        let device = x0.device();
+    fn draw(&self, x0: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
         let ts: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.schedule.t)).collect();
-        let noise = tensor3(randn(rng, b * h * f), [b, h, f], &device);
+        let noise = randn(rng, b * h * f);
         let sa: Vec<f32> = ts.iter().map(|&t| self.schedule.alphas_cumprod[t].sqrt() as f32).collect();
         let sb: Vec<f32> = ts.iter().map(|&t| (1.0 - self.schedule.alphas_cumprod[t]).sqrt() as f32).collect();
-        let sa: Tensor<3> = Tensor::<1>::from_floats(sa.as_slice(), &device).reshape([b, 1, 1]);
-        let sb: Tensor<3> = Tensor::<1>::from_floats(sb.as_slice(), &device).reshape([b, 1, 1]);
-        let mut xt = sa * x0.clone() + sb * noise;
-        if let Some(m) = pin_mask {
-            // Diffuser's apply_conditioning: the noisy plan holds the known states.
-            xt = Pin { mask: m.clone(), values: x0.clone() }.apply(xt);
-        }
-        // The reference feeds the integer step to the sinusoidal embedding.
-        let t = Tensor::<1>::from_floats(ts.iter().map(|&t| t as f32).collect::<Vec<_>>().as_slice(), &device);
-        let pred = net.forward(t, xt, net.encode(cond));
-        masked_mse(pred, x0, pin_mask)
+        let per = h * f;
+        let mut xt: Vec<f32> = (0..b * per).map(|i| sa[i / per] * x0[i] + sb[i / per] * noise[i]).collect();
+        // Diffuser's apply_conditioning: the noisy plan holds the known states.
+        super::train::pin_host(&mut xt, x0, pin_mask);
+        // The reference feeds the integer step to the sinusoidal embedding; the target is x0.
+        super::train::Draw { t: ts.iter().map(|&t| t as f32).collect(), xt, target: x0.to_vec() }
     }
 }
 

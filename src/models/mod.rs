@@ -50,7 +50,22 @@ impl DeviceKind {
         }
     }
     pub fn device(self) -> anyhow::Result<burn::prelude::Device> {
-        device(self.name())
+        use burn::prelude::Device;
+        match self {
+            DeviceKind::Flex => Ok(Device::flex()),
+            #[cfg(feature = "ndarray")]
+            DeviceKind::Ndarray => Ok(Device::ndarray()),
+            #[cfg(feature = "wgpu")]
+            DeviceKind::Wgpu => Ok(Device::wgpu(Default::default())),
+            // No `cuda` feature: burn's cuda backend downloads an LLVM bundle in its build
+            // script, which fails offline (Cargo.toml). wgpu reaches NVIDIA GPUs through Vulkan.
+            DeviceKind::Cuda => anyhow::bail!("device \"cuda\" is not available: burn's cuda backend cannot be built offline (its build script downloads LLVM); build with `--features wgpu` and use device \"wgpu\" (Vulkan) for NVIDIA GPUs"),
+            #[allow(unreachable_patterns)]
+            other => anyhow::bail!("device {:?} is not compiled into this build (this build has: flex{}{}); rebuild with `--features {}`", other.name(),
+                if cfg!(feature = "ndarray") { ", ndarray" } else { "" },
+                if cfg!(feature = "wgpu") { ", wgpu" } else { "" },
+                other.name()),
+        }
     }
     /// Whether sampling runs the fused CPU path.
     pub fn fused(self) -> bool {
@@ -81,18 +96,18 @@ impl Generative {
         }
     }
 
-    /// Its sampler; `ddpm_timesteps` is DDPM's T.
-    pub fn sampler(self, ddpm_timesteps: usize) -> tcfm::Sampler {
+    /// Its sampler; `ddpm_timesteps` is DDPM's T, `prediction` what T-CFM's network outputs.
+    pub fn sampler(self, ddpm_timesteps: usize, prediction: cfm::CfmPrediction) -> tcfm::Sampler {
         match self {
-            Generative::Tcfm => tcfm::Sampler::Cfm,
+            Generative::Tcfm => tcfm::Sampler::Cfm(prediction),
             Generative::Ddpm => tcfm::Sampler::Ddpm(ddpm::Schedule::cosine(ddpm_timesteps)),
         }
     }
 
     /// Its training objective.
-    pub fn objective(self, sigma: f64, ddpm_timesteps: usize) -> Box<dyn train::Objective> {
+    pub fn objective(self, sigma: f64, ddpm_timesteps: usize, prediction: cfm::CfmPrediction) -> Box<dyn train::Objective> {
         match self {
-            Generative::Tcfm => Box::new(cfm::Cfm { sigma }),
+            Generative::Tcfm => Box::new(cfm::Cfm { sigma, prediction }),
             Generative::Ddpm => Box::new(ddpm::Ddpm { schedule: ddpm::Schedule::cosine(ddpm_timesteps) }),
         }
     }
@@ -120,28 +135,16 @@ pub trait Forecaster {
     }
 }
 
-/// The compute device by name: "flex" (pure-Rust CPU, the default), "ndarray" (deprecated,
-/// slower; `--features ndarray`), "cuda" / "wgpu" (GPU builds with those features).
+/// The compute device by its config name ([`DeviceKind`]'s serde names); unknown names are errors.
 pub fn device(name: &str) -> anyhow::Result<burn::prelude::Device> {
-    use burn::prelude::Device;
-    match name {
-        "flex" | "cpu" => Ok(Device::flex()),
-        #[cfg(feature = "ndarray")]
-        "ndarray" => Ok(Device::ndarray()),
-        #[cfg(feature = "cuda")]
-        "cuda" => Ok(Device::cuda(0)),
-        #[cfg(feature = "wgpu")]
-        "wgpu" => Ok(Device::wgpu(Default::default())),
-        other => anyhow::bail!("unknown or not compiled-in device {other:?} (this build has: flex{}{}{})",
-            if cfg!(feature = "ndarray") { ", ndarray" } else { "" },
-            if cfg!(feature = "cuda") { ", cuda" } else { "" },
-            if cfg!(feature = "wgpu") { ", wgpu" } else { "" }),
-    }
+    crate::util::from_serde_name::<DeviceKind>(name)
+        .ok_or_else(|| anyhow::anyhow!("unknown device {name:?} (expected flex, ndarray, wgpu)"))?
+        .device()
 }
 
 /// Whether sampling on this device runs the fused CPU path ([`unet::FastUnet`]).
 pub fn fused_sampling(device_name: &str) -> bool {
-    matches!(device_name, "flex" | "cpu")
+    crate::util::from_serde_name::<DeviceKind>(device_name) == Some(DeviceKind::Flex)
 }
 
 /// Builds a module with weights drawn from `seed`. burn seeds a process-wide generator, so

@@ -18,8 +18,7 @@ use crate::stages::window::Normalisation;
 #[serde(default, deny_unknown_fields)]
 pub struct ModelsConfig {
     pub profile: String,
-    /// "flex" (CPU), or "cuda"/"wgpu" in builds with those features.
-    pub device: String,
+    pub device: super::DeviceKind,
     pub sigma: f64,
     /// Euler steps used for the main evaluation.
     pub sampling_steps: usize,
@@ -35,6 +34,8 @@ pub struct ModelsConfig {
     pub ddpm_timesteps: usize,
     /// Steps of the DDPM main evaluation (= T: the reference's ancestral chain; fewer: DDIM).
     pub ddpm_sampling_steps: usize,
+    /// What T-CFM's network outputs: `velocity` (the reference) or `data` (see [`super::cfm::CfmPrediction`]).
+    pub cfm_prediction: super::cfm::CfmPrediction,
     /// "absolute" (the reference: normalised positions), "residual" (displacement from the
     /// constant-velocity extrapolation of the last history point) or "relative" (displacement from the
     /// last history point, see `TargetTransform`).
@@ -51,11 +52,18 @@ impl Default for ModelsConfig {
 }
 
 impl ModelsConfig {
+    /// The settings that decide the trained weights (the train stage's fingerprint): the
+    /// evaluation settings (eval windows, steps study, sampling steps) are left out, so changing
+    /// them never retrains.
+    pub fn training_part(&self) -> impl Serialize + '_ {
+        (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert)
+    }
+
     pub fn profile(name: &str) -> Self {
         match name {
             "paper" => Self {
                 profile: "paper".into(),
-                device: "flex".into(),
+                device: super::DeviceKind::Flex,
                 sigma: 0.0,
                 sampling_steps: 100,
                 eval_windows: 100,
@@ -64,6 +72,7 @@ impl ModelsConfig {
                 steps_study_windows: 100,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 100,
+                cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 target: "absolute".into(),
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
@@ -72,7 +81,7 @@ impl ModelsConfig {
             },
             _ => Self {
                 profile: "quick".into(),
-                device: "flex".into(),
+                device: super::DeviceKind::Flex,
                 sigma: 0.0,
                 sampling_steps: 10,
                 eval_windows: 100,
@@ -81,6 +90,7 @@ impl ModelsConfig {
                 steps_study_windows: 20,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 10,
+                cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 train: TrainConfig { steps: 1600, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
@@ -99,7 +109,7 @@ impl ModelsConfig {
 
 /// Which generative sampler a U-Net model runs (T-CFM's Euler steps or DDPM's chain).
 pub enum Sampler {
-    Cfm,
+    Cfm(super::cfm::CfmPrediction),
     Ddpm(super::ddpm::Schedule),
 }
 
@@ -108,7 +118,7 @@ impl Sampler {
     #[allow(clippy::too_many_arguments)]
     pub fn sample(&self, net: &dyn Denoiser, cond: &Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng, device: &Device) -> Tensor<3> {
         match self {
-            Sampler::Cfm => cfm_sample(net, cond, b, horizon, k, steps, rng, None, device),
+            Sampler::Cfm(p) => cfm_sample(net, *p, cond, b, horizon, k, steps, rng, None, device),
             Sampler::Ddpm(s) => super::ddpm::ddpm_sample(net, s, cond, b, horizon, k, steps, rng, None, device),
         }
     }
@@ -116,7 +126,7 @@ impl Sampler {
     /// Which generative model this sampler belongs to (its name is the metric and folder name).
     pub fn generative(&self) -> super::Generative {
         match self {
-            Sampler::Cfm => super::Generative::Tcfm,
+            Sampler::Cfm(_) => super::Generative::Tcfm,
             Sampler::Ddpm(_) => super::Generative::Ddpm,
         }
     }
@@ -139,8 +149,8 @@ impl TcfmForecaster {
     /// `device_name` as given to [`super::device`]: on the CPU ("flex"), sampling runs the
     /// fused path ([`FastUnet`], the same function, several times faster than burn there).
     #[allow(clippy::too_many_arguments)]
-    pub fn new(sampler: Sampler, net: ConditionalUnet1d, norm: Normalisation, target: TargetTransform, steps: usize, batch: usize, device_name: &str, device: Device) -> Self {
-        let fast = super::fused_sampling(device_name).then(|| FastUnet::new(&net));
+    pub fn new(sampler: Sampler, net: ConditionalUnet1d, norm: Normalisation, target: TargetTransform, steps: usize, batch: usize, device_kind: super::DeviceKind, device: Device) -> Self {
+        let fast = device_kind.fused().then(|| FastUnet::new(&net));
         Self { sampler, net, norm, target, steps, batch, device, fast }
     }
 

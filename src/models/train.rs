@@ -16,7 +16,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::cfm::{masked_mse, tensor3};
 use super::unet::{Cond, ConditionalUnet1d, UnetConfig};
+use super::DeviceKind;
 use crate::stages::window::{Normalisation, Window};
 
 /// Training windows of any domain as flat, normalised f32 arrays: the trajectory to generate
@@ -40,6 +42,14 @@ pub struct WindowSet {
     pub future: Vec<f32>,
     /// (H·F) 1 where the trajectory is pinned (inpainting), for every window; `None`: nothing pinned.
     pub pin_mask: Option<Vec<f32>>,
+}
+
+/// A batch of [`WindowSet`] rows on the host.
+pub struct HostBatch {
+    pub tokens: Vec<f32>,
+    pub lengths: Option<Vec<usize>>,
+    pub global: Vec<f32>,
+    pub future: Vec<f32>,
 }
 
 /// What the generative models learn to produce from the normalised future.
@@ -230,29 +240,46 @@ impl WindowSet {
         }
     }
 
+    /// The given windows' conditioning and trajectories, host-side.
+    pub fn batch_host(&self, idx: &[usize]) -> HostBatch {
+        let (tk, hf, g) = (self.t * self.hf, self.h * self.f, self.g);
+        let mut b = HostBatch { tokens: Vec::with_capacity(idx.len() * tk), lengths: None, global: Vec::with_capacity(idx.len() * g), future: Vec::with_capacity(idx.len() * hf) };
+        for &i in idx {
+            b.tokens.extend_from_slice(&self.history[i * tk..(i + 1) * tk]);
+            b.global.extend_from_slice(&self.global[i * g..(i + 1) * g]);
+            b.future.extend_from_slice(&self.future[i * hf..(i + 1) * hf]);
+        }
+        b.lengths = (!self.lengths.is_empty()).then(|| idx.iter().map(|&i| self.lengths[i]).collect());
+        b
+    }
+
     /// The conditioning and trajectory tensors of the given windows.
     pub fn batch(&self, idx: &[usize], device: &Device) -> (Cond, Tensor<3>) {
-        let (tk, hf, g) = (self.t * self.hf, self.h * self.f, self.g);
-        let mut hist = Vec::with_capacity(idx.len() * tk);
-        let mut glob = Vec::with_capacity(idx.len() * g);
-        let mut fut = Vec::with_capacity(idx.len() * hf);
-        for &i in idx {
-            hist.extend_from_slice(&self.history[i * tk..(i + 1) * tk]);
-            glob.extend_from_slice(&self.global[i * g..(i + 1) * g]);
-            fut.extend_from_slice(&self.future[i * hf..(i + 1) * hf]);
-        }
+        let HostBatch { tokens, lengths, global, future } = self.batch_host(idx);
         let cond = Cond {
-            tokens: (tk > 0).then(|| Tensor::from_data(TensorData::new(hist, [idx.len(), self.t, self.hf]), device)),
-            lengths: (!self.lengths.is_empty()).then(|| idx.iter().map(|&i| self.lengths[i]).collect()),
-            global: (g > 0).then(|| Tensor::from_data(TensorData::new(glob, [idx.len(), g]), device)),
+            tokens: (self.t * self.hf > 0).then(|| Tensor::from_data(TensorData::new(tokens, [idx.len(), self.t, self.hf]), device)),
+            lengths,
+            global: (self.g > 0).then(|| Tensor::from_data(TensorData::new(global, [idx.len(), self.g]), device)),
         };
-        (cond, Tensor::from_data(TensorData::new(fut, [idx.len(), self.h, self.f]), device))
+        (cond, Tensor::from_data(TensorData::new(future, [idx.len(), self.h, self.f]), device))
     }
 
     /// The pin mask as a (1, H, F) tensor.
     pub fn pin_tensor(&self, device: &Device) -> Option<Tensor<3>> {
         self.pin_mask.as_ref().map(|m| Tensor::from_data(TensorData::new(m.clone(), [1, self.h, self.f]), device))
     }
+}
+
+/// The learning-rate schedule (serde names as in the config files; an unknown name is an error).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// The reference's.
+    #[default]
+    Constant,
+    /// From `lr` down to lr/10 at the last step: settles a short training instead of leaving it
+    /// at full step size.
+    Cosine,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -264,9 +291,7 @@ pub struct TrainConfig {
     /// Micro-batches per optimiser step (each loss divided by this).
     pub accumulate: usize,
     pub lr: f64,
-    /// "constant" (the reference) or "cosine": from `lr` down to lr/10 at the last step, which
-    /// settles a short training instead of leaving it at full step size.
-    pub lr_schedule: String,
+    pub lr_schedule: LrSchedule,
     /// EMA decay of the weights; the EMA copy is what evaluation uses. 0 disables it.
     pub ema_decay: f64,
     /// Steps before the EMA starts (until then it copies the weights).
@@ -280,28 +305,77 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, lr_schedule: "constant".into(), ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0 }
+        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, lr_schedule: LrSchedule::Constant, ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0 }
     }
 }
 
 impl TrainConfig {
-    /// The learning rate of optimiser step `step` (0-based); an unknown schedule is an error.
-    pub fn lr_at(&self, step: usize) -> Result<f64> {
-        match self.lr_schedule.as_str() {
-            "constant" => Ok(self.lr),
-            "cosine" => {
+    /// The learning rate of optimiser step `step` (0-based).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => {
                 let p = step as f64 / (self.steps.max(2) - 1) as f64;
-                Ok(self.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos())))
+                self.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos()))
             }
-            other => bail!("models.train.lr_schedule must be \"constant\" or \"cosine\", not {other:?}"),
         }
     }
 }
 
-/// What a training objective needs: its loss on a batch (`pin_mask`: see [`WindowSet::pin_mask`]).
+/// One batch's network input and regression target, host-side: t (B), x_t and the target
+/// (B × H × F). Both training paths (burn's autodiff and the fused CPU one) start from the same
+/// draw, so they see the same noise and times for the same seed.
+pub struct Draw {
+    pub t: Vec<f32>,
+    pub xt: Vec<f32>,
+    pub target: Vec<f32>,
+}
+
+/// A training objective: how a batch of clean trajectories becomes the network's input and
+/// target (`pin_mask` (H·F), see [`WindowSet::pin_mask`]: pinned entries of x_t hold the data).
+/// The loss is the MSE over the entries that are not pinned.
 pub trait Objective: Sync {
     fn name(&self) -> &'static str;
-    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1>;
+    fn draw(&self, x1: &[f32], shape: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> Draw;
+
+    /// The loss through burn (autodiff when `net` is an autodiff module).
+    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1> {
+        let shape = future.dims();
+        let device = future.device();
+        let x1 = crate::models::unet::host_values(future);
+        let mask = pin_mask.map(|m| crate::models::unet::host_values(m.clone()));
+        let d = self.draw(&x1, shape, mask.as_deref(), rng);
+        let pred = net.forward(Tensor::<1>::from_floats(d.t.as_slice(), &device), tensor3(d.xt, shape, &device), net.encode(cond));
+        masked_mse(pred, tensor3(d.target, shape, &device), pin_mask)
+    }
+}
+
+/// x_t with the pinned entries replaced by the data (`mask` (H·F) repeats over the batch).
+pub fn pin_host(xt: &mut [f32], x1: &[f32], mask: Option<&[f32]>) {
+    if let Some(m) = mask {
+        for (i, (v, d)) in xt.iter_mut().zip(x1).enumerate() {
+            if m[i % m.len()] > 0.5 {
+                *v = *d;
+            }
+        }
+    }
+}
+
+/// The masked MSE of `pred` against `target` and its gradient d loss / d pred, host-side
+/// (the same normalisation as [`masked_mse`]).
+pub fn masked_mse_host(pred: &[f32], target: &[f32], mask: Option<&[f32]>, scale: f32) -> (f64, Vec<f32>) {
+    let free = |i: usize| mask.is_none_or(|m| m[i % m.len()] < 0.5);
+    let count = (0..pred.len()).filter(|&i| free(i)).count().max(1) as f64;
+    let mut loss = 0f64;
+    let mut grad = vec![0f32; pred.len()];
+    for i in 0..pred.len() {
+        if free(i) {
+            let d = pred[i] - target[i];
+            loss += (d as f64) * (d as f64);
+            grad[i] = scale * 2.0 * d / count as f32;
+        }
+    }
+    (loss / count * scale as f64, grad)
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -322,6 +396,19 @@ struct TrainState {
     /// of another target transform) is never resumed.
     #[serde(default)]
     data: String,
+    /// Which training path wrote the optimiser state (its files differ).
+    #[serde(default)]
+    path: TrainPath,
+}
+
+/// burn's autodiff (GPU devices, and every state written before the fused path existed) or the
+/// fused CPU path ([`crate::models::unet::FusedUnet`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainPath {
+    #[default]
+    Burn,
+    Fused,
 }
 
 /// A trained model: the weights to evaluate (EMA when enabled) and the loss curve.
@@ -403,92 +490,226 @@ pub fn validation_loss(obj: &dyn Objective, net: &ConditionalUnet1d, val: &Windo
     Some(total / count)
 }
 
-/// Trains (or resumes from `dir`) until `cfg.steps`, checkpointing into `dir`.
+/// Trains (or resumes from `dir`) until `cfg.steps`, checkpointing into `dir`: on the CPU
+/// (`flex`) through the fused path, elsewhere through burn's autodiff. Both draw the same
+/// windows, noise and times for a seed; their weights differ by float rounding.
+#[allow(clippy::too_many_arguments)]
 pub fn train(
     obj: &dyn Objective,
     unet: &UnetConfig,
     cfg: &TrainConfig,
     train_set: &WindowSet,
     val_set: &WindowSet,
-    device: &Device,
+    device: DeviceKind,
+    dir: &Path,
+    show_progress: bool,
+) -> Result<Trained> {
+    let path = if device.fused() { TrainPath::Fused } else { TrainPath::Burn };
+    train_on(obj, unet, cfg, train_set, val_set, device, path, dir, show_progress)
+}
+
+/// [`train`] on a chosen path (tests and benchmarks compare the two).
+#[allow(clippy::too_many_arguments)]
+pub fn train_on(
+    obj: &dyn Objective,
+    unet: &UnetConfig,
+    cfg: &TrainConfig,
+    train_set: &WindowSet,
+    val_set: &WindowSet,
+    device: DeviceKind,
+    path: TrainPath,
     dir: &Path,
     show_progress: bool,
 ) -> Result<Trained> {
     anyhow::ensure!(train_set.n > 0, "no training windows");
+    anyhow::ensure!(path == TrainPath::Burn || device.fused(), "the fused training path runs on the CPU (flex) only, not on {}", device.name());
     std::fs::create_dir_all(dir)?;
-    let ad = device.clone().autodiff();
-    let mut net = ConditionalUnet1d::new_seeded(unet, &ad, cfg.seed);
-    let mut ema = net.valid();
-    let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
-    let mut curve = Vec::new();
-    let mut start = 0;
-    let state_path = dir.join("state.json");
-    let data = train_set.fingerprint();
-    let mut resumed_from = None;
-    if let Ok(text) = std::fs::read_to_string(&state_path) {
+    let device = device.device()?;
+    let run = Run { obj, unet, cfg, train_set, val_set, device: &device, dir, data: train_set.fingerprint(), path };
+    let resume = run.resumable()?;
+    let pb = (show_progress && resume.as_ref().map_or(0, |s| s.step) < cfg.steps).then(|| crate::util::progress((cfg.steps - resume.as_ref().map_or(0, |s| s.step)) as u64, obj.name()));
+    let out = match path {
+        TrainPath::Burn => run.burn(resume, pb.as_ref()),
+        TrainPath::Fused => run.fused(resume, pb.as_ref()),
+    };
+    if let Some(pb) = pb {
+        pb.finish_and_clear();
+    }
+    out
+}
+
+/// One training run's fixed inputs.
+struct Run<'a> {
+    obj: &'a dyn Objective,
+    unet: &'a UnetConfig,
+    cfg: &'a TrainConfig,
+    train_set: &'a WindowSet,
+    val_set: &'a WindowSet,
+    device: &'a Device,
+    dir: &'a Path,
+    data: String,
+    path: TrainPath,
+}
+
+impl Run<'_> {
+    /// The saved state in `dir` if it continues this very run.
+    fn resumable(&self) -> Result<Option<TrainState>> {
+        let state_path = self.dir.join("state.json");
+        let Ok(text) = std::fs::read_to_string(&state_path) else { return Ok(None) };
         let st: TrainState = serde_json::from_str(&text).with_context(|| format!("reading {}", state_path.display()))?;
+        let cfg = self.cfg;
         // More steps may continue a constant-rate run; a cosine schedule depends on the total.
-        let steps_ok = st.config.steps == cfg.steps || cfg.lr_schedule == "constant";
-        let same = steps_ok && st.unet == *unet && st.objective == obj.name() && st.data == data && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
-        if same && st.step <= cfg.steps {
+        let steps_ok = st.config.steps == cfg.steps || cfg.lr_schedule == LrSchedule::Constant;
+        let same = steps_ok && st.unet == *self.unet && st.objective == self.obj.name() && st.data == self.data && st.path == self.path && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
+        Ok((same && st.step <= cfg.steps).then_some(st))
+    }
+
+    fn save_state(&self, step: usize, curve: &[LossPoint]) -> Result<()> {
+        let st = TrainState { step, curve: curve.to_vec(), config: self.cfg.clone(), unet: self.unet.clone(), objective: self.obj.name().into(), data: self.data.clone(), path: self.path };
+        crate::util::write_json_atomic(&self.dir.join("state.json"), &st)
+    }
+
+    fn rng(&self, step: usize, micro: usize) -> ChaCha8Rng {
+        stream_rng(self.cfg.seed, (step * self.cfg.accumulate.max(1) + micro) as u64)
+    }
+
+    fn due(every: usize, done: usize, last: usize) -> bool {
+        every > 0 && (done % every == 0 || done == last)
+    }
+
+    fn record(&self, curve: &mut Vec<LossPoint>, done: usize, loss: f64, val: Option<f64>, pb: Option<&indicatif::ProgressBar>) {
+        curve.push(LossPoint { step: done, train: loss, val });
+        if let Some(pb) = pb {
+            pb.inc(1);
+            pb.set_message(format!("loss {loss:.4}{}", val.map(|v| format!(" val {v:.4}")).unwrap_or_default()));
+        }
+    }
+
+    fn finite(&self, value: f64, step: usize) -> Result<()> {
+        if !value.is_finite() {
+            bail!("{} training loss became {value} at step {step}: refusing to continue (lower the learning rate?)", self.obj.name());
+        }
+        Ok(())
+    }
+
+    fn burn(&self, resume: Option<TrainState>, pb: Option<&indicatif::ProgressBar>) -> Result<Trained> {
+        let (obj, cfg, dir) = (self.obj, self.cfg, self.dir);
+        let ad = self.device.clone().autodiff();
+        let mut net = ConditionalUnet1d::new_seeded(self.unet, &ad, cfg.seed);
+        let mut ema = net.valid();
+        let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
+        let (mut start, mut curve, mut resumed_from) = (0, Vec::new(), None);
+        if let Some(st) = resume {
             load_module(&mut net, &dir.join("model.bpk"))?;
             load_module(&mut ema, &dir.join("ema.bpk"))?;
             let rec = burn::optim::OptimizerRecord::load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser state: {e:?}"))?;
             optim = optim.load_record(rec);
-            start = st.step;
-            curve = st.curve;
-            resumed_from = Some(start);
+            (start, curve, resumed_from) = (st.step, st.curve, Some(st.step));
         }
-    }
-    let pb = (show_progress && start < cfg.steps).then(|| crate::util::progress((cfg.steps - start) as u64, obj.name()));
-    let checkpoint = |net: &ConditionalUnet1d, ema: &ConditionalUnet1d, optim: &ModuleOptimizer, step: usize, curve: &Vec<LossPoint>| -> Result<()> {
-        save_module(net, &dir.join("model.bpk"))?;
-        save_module(ema, &dir.join("ema.bpk"))?;
-        let tmp = dir.join("optim.bpk.tmp");
-        optim.to_record().save(&tmp).map_err(|e| anyhow::anyhow!("saving optimiser state: {e:?}"))?;
-        std::fs::rename(&tmp, dir.join("optim.bpk"))?;
-        let st = TrainState { step, curve: curve.clone(), config: cfg.clone(), unet: unet.clone(), objective: obj.name().into(), data: data.clone() };
-        crate::util::write_json_atomic(&state_path, &st)
-    };
-    let pin = train_set.pin_tensor(&ad);
-    for step in start..cfg.steps {
-        let mut acc = GradientsAccumulator::new();
-        let mut step_loss = 0.0;
-        for micro in 0..cfg.accumulate.max(1) {
-            let mut rng = stream_rng(cfg.seed, (step * cfg.accumulate.max(1) + micro) as u64);
-            let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..train_set.n)).collect();
-            let (c, f) = train_set.batch(&idx, &ad);
-            let loss = obj.loss(&net, f, &c, pin.as_ref(), &mut rng) / cfg.accumulate.max(1) as f64;
-            let value = loss.clone().into_scalar::<f32>() as f64;
-            if !value.is_finite() {
-                bail!("{} training loss became {value} at step {step}: refusing to continue (lower the learning rate?)", obj.name());
+        let checkpoint = |net: &ConditionalUnet1d, ema: &ConditionalUnet1d, optim: &ModuleOptimizer, step: usize, curve: &[LossPoint]| -> Result<()> {
+            save_module(net, &dir.join("model.bpk"))?;
+            save_module(ema, &dir.join("ema.bpk"))?;
+            let tmp = dir.join("optim.bpk.tmp");
+            optim.to_record().save(&tmp).map_err(|e| anyhow::anyhow!("saving optimiser state: {e:?}"))?;
+            std::fs::rename(&tmp, dir.join("optim.bpk"))?;
+            self.save_state(step, curve)
+        };
+        let pin = self.train_set.pin_tensor(&ad);
+        for step in start..cfg.steps {
+            let mut acc = GradientsAccumulator::new();
+            let mut step_loss = 0.0;
+            for micro in 0..cfg.accumulate.max(1) {
+                let mut rng = self.rng(step, micro);
+                let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..self.train_set.n)).collect();
+                let (c, f) = self.train_set.batch(&idx, &ad);
+                let loss = obj.loss(&net, f, &c, pin.as_ref(), &mut rng) / cfg.accumulate.max(1) as f64;
+                let value = loss.clone().into_scalar::<f32>() as f64;
+                self.finite(value, step)?;
+                step_loss += value;
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                acc.accumulate(&net, grads);
             }
-            step_loss += value;
-            let grads = GradientsParams::from_grads(loss.backward(), &net);
-            acc.accumulate(&net, grads);
+            net = optim.step(cfg.lr_at(step), net, acc.grads());
+            ema = if cfg.ema_decay > 0.0 && step + 1 > cfg.ema_start { ema_update(ema, &net, cfg.ema_decay) } else { net.valid() };
+            let done = step + 1;
+            let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &ema, self.val_set, cfg, self.device)).flatten();
+            self.record(&mut curve, done, step_loss, val, pb);
+            if Self::due(cfg.checkpoint_every, done, cfg.steps) {
+                checkpoint(&net, &ema, &optim, done, &curve)?;
+            }
         }
-        net = optim.step(cfg.lr_at(step)?, net, acc.grads());
-        ema = if cfg.ema_decay > 0.0 && step + 1 > cfg.ema_start { ema_update(ema, &net, cfg.ema_decay) } else { net.valid() };
-        let done = step + 1;
-        let val = (cfg.val_every > 0 && (done % cfg.val_every == 0 || done == cfg.steps))
-            .then(|| validation_loss(obj, &ema, val_set, cfg, device))
-            .flatten();
-        curve.push(LossPoint { step: done, train: step_loss, val });
-        if let Some(pb) = &pb {
-            pb.inc(1);
-            pb.set_message(format!("loss {step_loss:.4}{}", val.map(|v| format!(" val {v:.4}")).unwrap_or_default()));
+        if cfg.steps == start && resumed_from.is_none() {
+            checkpoint(&net, &ema, &optim, start, &curve)?;
         }
-        if cfg.checkpoint_every > 0 && (done % cfg.checkpoint_every == 0 || done == cfg.steps) {
-            checkpoint(&net, &ema, &optim, done, &curve)?;
+        Ok(Trained { net: if cfg.ema_decay > 0.0 { ema } else { net.valid() }, curve, resumed_from })
+    }
+
+    fn fused(&self, resume: Option<TrainState>, pb: Option<&indicatif::ProgressBar>) -> Result<Trained> {
+        use crate::models::unet::{Adam, Batch, FlatParams, FusedUnet};
+        let (obj, cfg, dir, ws) = (self.obj, self.cfg, self.dir, self.train_set);
+        let mut template = ConditionalUnet1d::new_seeded(self.unet, self.device, cfg.seed);
+        let (mut start, mut curve, mut resumed_from) = (0, Vec::new(), None);
+        let mut ema_net = template.clone();
+        let mut adam = None;
+        if let Some(st) = resume {
+            load_module(&mut template, &dir.join("model.bpk"))?;
+            load_module(&mut ema_net, &dir.join("ema.bpk"))?;
+            let file = dir.join("adam.bin");
+            let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            adam = Some(Adam::from_bytes(&bytes).with_context(|| format!("{}: not an optimiser state (truncated or of another version)", file.display()))?);
+            (start, curve, resumed_from) = (st.step, st.curve, Some(st.step));
         }
+        let flat = FlatParams::of(&template);
+        let mut fused = FusedUnet::new(&template, &flat);
+        let mut params = flat.values;
+        let mut ema = FlatParams::of(&ema_net).values;
+        let mut adam = adam.unwrap_or_else(|| Adam::new(params.len(), 1e-8));
+        anyhow::ensure!(adam.m.len() == params.len(), "{}: the optimiser state of another network", dir.join("adam.bin").display());
+        let to_net = |values: &[f32]| FlatParams::write_into(values, template.clone());
+        let checkpoint = |params: &[f32], ema: &[f32], adam: &Adam, step: usize, curve: &[LossPoint]| -> Result<()> {
+            save_module(&to_net(params), &dir.join("model.bpk"))?;
+            save_module(&to_net(ema), &dir.join("ema.bpk"))?;
+            crate::util::write_bytes_atomic(&dir.join("adam.bin"), &adam.to_bytes())?;
+            self.save_state(step, curve)
+        };
+        let (shape_h, shape_f) = (ws.h, ws.f);
+        for step in start..cfg.steps {
+            fused.load(&params);
+            let mut grads = vec![0f32; params.len()];
+            let mut step_loss = 0.0;
+            let micro_n = cfg.accumulate.max(1);
+            for micro in 0..micro_n {
+                let mut rng = self.rng(step, micro);
+                let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..ws.n)).collect();
+                let hb = ws.batch_host(&idx);
+                let d = obj.draw(&hb.future, [idx.len(), shape_h, shape_f], ws.pin_mask.as_deref(), &mut rng);
+                let batch = Batch { t: &d.t, x: &d.xt, h: shape_h, tokens: &hb.tokens, n_tokens: ws.t, lengths: hb.lengths.as_deref(), global: &hb.global };
+                let scale = 1.0 / micro_n as f32;
+                let (out, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, ws.pin_mask.as_deref(), scale).1);
+                let (value, _) = masked_mse_host(&out, &d.target, ws.pin_mask.as_deref(), scale);
+                self.finite(value, step)?;
+                step_loss += value;
+                grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
+            }
+            adam.update(&mut params, &grads, cfg.lr_at(step) as f32);
+            if cfg.ema_decay > 0.0 && step + 1 > cfg.ema_start {
+                let d = cfg.ema_decay as f32;
+                ema.iter_mut().zip(&params).for_each(|(e, p)| *e = *e * d + p * (1.0 - d));
+            } else {
+                ema.copy_from_slice(&params);
+            }
+            let done = step + 1;
+            let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &to_net(&ema), self.val_set, cfg, self.device)).flatten();
+            self.record(&mut curve, done, step_loss, val, pb);
+            if Self::due(cfg.checkpoint_every, done, cfg.steps) {
+                checkpoint(&params, &ema, &adam, done, &curve)?;
+            }
+        }
+        if cfg.steps == start && resumed_from.is_none() {
+            checkpoint(&params, &ema, &adam, start, &curve)?;
+        }
+        Ok(Trained { net: to_net(if cfg.ema_decay > 0.0 { &ema } else { &params }), curve, resumed_from })
     }
-    if let Some(pb) = pb {
-        pb.finish_and_clear();
-    }
-    if cfg.steps == start && resumed_from.is_none() {
-        checkpoint(&net, &ema, &optim, start, &curve)?;
-    }
-    Ok(Trained { net: if cfg.ema_decay > 0.0 { ema } else { net.valid() }, curve, resumed_from })
 }
 
 pub fn model_path(dir: &Path) -> PathBuf {
@@ -501,14 +722,14 @@ mod tests {
 
     #[test]
     fn cosine_schedule_runs_from_lr_down_to_a_tenth_and_unknown_ones_are_refused() {
-        let cfg = TrainConfig { steps: 101, lr: 1e-3, lr_schedule: "cosine".into(), ..TrainConfig::default() };
-        let lrs: Vec<f64> = (0..cfg.steps).map(|s| cfg.lr_at(s).unwrap()).collect();
+        let cfg = TrainConfig { steps: 101, lr: 1e-3, lr_schedule: LrSchedule::Cosine, ..TrainConfig::default() };
+        let lrs: Vec<f64> = (0..cfg.steps).map(|s| cfg.lr_at(s)).collect();
         assert!((lrs[0] - 1e-3).abs() < 1e-12 && (lrs[100] - 1e-4).abs() < 1e-12);
         assert!((lrs[50] - 5.5e-4).abs() < 1e-12, "half way: the mean of both ends");
         assert!(lrs.windows(2).all(|w| w[1] <= w[0]));
-        let constant = TrainConfig { lr_schedule: "constant".into(), ..cfg.clone() };
-        assert!((0..101).all(|s| constant.lr_at(s).unwrap() == 1e-3));
-        let err = TrainConfig { lr_schedule: "linear".into(), ..cfg }.lr_at(0).unwrap_err().to_string();
-        assert!(err.contains("lr_schedule") && err.contains("linear"), "{err}");
+        let constant = TrainConfig { lr_schedule: LrSchedule::Constant, ..cfg.clone() };
+        assert!((0..101).all(|s| constant.lr_at(s) == 1e-3));
+        let err = toml::from_str::<TrainConfig>("lr_schedule = \"linear\"").unwrap_err().to_string();
+        assert!(err.contains("linear") && err.contains("cosine"), "an unknown schedule is refused, naming the known ones: {err}");
     }
 }

@@ -20,7 +20,14 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 mod fast;
+mod fused;
 pub use fast::FastUnet;
+pub use fused::{Adam, Batch, FlatParams, FusedUnet};
+
+/// A tensor's values on the host (panics if the device cannot read it back: a broken invariant).
+pub fn host_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    fast::values(t)
+}
 
 /// What a window is conditioned on, batched: a sequence of tokens for the LSTM (aircraft
 /// history, prisoner detections; right-padded when `lengths` differ), a global vector, both or

@@ -58,13 +58,13 @@ pub fn metrics_to_batch(rows: &[MetricRow]) -> RecordBatch {
 
 /// A trained U-Net model of a workdir's train stage, ready to sample.
 pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
-    let device = crate::models::device(&models.device)?;
+    let device = models.device.device()?;
     let dir = train_dir.join(model.name());
     let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
     let mut net = ConditionalUnet1d::new_seeded(&crate::models::train::unet_for(&models.unet, &target), &device, 0);
-    let sampler = model.sampler(models.ddpm_timesteps);
+    let sampler = model.sampler(models.ddpm_timesteps, models.cfm_prediction);
     load_module(&mut net, &model_path(&dir))?;
-    Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, &models.device, device))
+    Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, models.device, device))
 }
 
 /// Evenly spaced windows, at most `n` (0 = all): the same subset for every model.
@@ -213,7 +213,7 @@ fn per_step_error(preds: &[Vec<Vec<[f64; 3]>>], truths: &[Vec<[f64; 3]>]) -> Vec
 
 fn load_flightbert(train_dir: &Path, fcfg: &ForecastConfig, test: &[super::window::Window]) -> Result<crate::models::flightbert::FlightBertForecaster> {
     use burn::store::{BurnpackStore, ModuleSnapshot};
-    let device = crate::models::device(&fcfg.models.device)?;
+    let device = fcfg.models.device.device()?;
     let (t, h) = (test[0].history.len(), test[0].future.len());
     let mut net = crate::models::flightbert::FlightBert::new(&fcfg.models.flightbert, t, h, &device);
     let path = train_dir.join("flightbert/model.bpk");

@@ -25,6 +25,9 @@ pub struct ModelCard {
     pub normalisation: crate::stages::window::Normalisation,
     pub target: TargetTransform,
     pub ddpm_timesteps: usize,
+    /// Absent in cards written before the option existed: those models predict velocity.
+    #[serde(default)]
+    pub cfm_prediction: crate::models::cfm::CfmPrediction,
     pub sampling_steps: usize,
     pub history: usize,
     pub future: usize,
@@ -38,7 +41,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let norm = meta.normalisation.context("no normalisation: the train split is empty, nothing to train on")?;
     let train_w = read_windows(&window_dir.join("train.parquet"))?;
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
-    let device = crate::models::device(&cfg.device)?;
+    let device = cfg.device.device()?;
     let target = TargetTransform::from_name(&cfg.target, &train_w, &norm)?;
     let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
@@ -61,7 +64,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     }
     for model in Generative::ALL {
         let name = model.name();
-        let obj = model.objective(cfg.sigma, cfg.ddpm_timesteps);
+        let obj = model.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction);
         let dir = out_dir.join(name);
         std::fs::create_dir_all(&dir)?;
         crate::util::write_json_atomic(&dir.join("target.json"), &target)?;
@@ -72,13 +75,14 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
             normalisation: norm.clone(),
             target: target.clone(),
             ddpm_timesteps: cfg.ddpm_timesteps,
+            cfm_prediction: cfg.cfm_prediction,
             sampling_steps: cfg.sampling_steps_of(model),
             history: meta.history,
             future: meta.future,
             step_s: meta.step_s,
         };
         crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
-        let trained = train(obj.as_ref(), &unet, &cfg.train, &ts, &vs, &device, &dir, show_progress)?;
+        let trained = train(obj.as_ref(), &unet, &cfg.train, &ts, &vs, cfg.device, &dir, show_progress)?;
         s.add(&format!("{name}_steps"), cfg.train.steps as u64);
         if let Some(from) = trained.resumed_from {
             s.add(&format!("{name}_resumed_from_step"), from as u64);

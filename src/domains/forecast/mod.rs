@@ -142,7 +142,7 @@ fn run_etl_into(cfg: &ForecastConfig, until: usize, opts: &RunOptions, outcome: 
         return Ok(());
     }
     let train_dir = runner.dir("train");
-    let train = runner.run("train", &[&window.fingerprint, &ForecastConfig::section_json(&cfg.models)], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm")), train_dir.join("flightbert/model.bpk")], |d| {
+    let train = runner.run("train", &[&window.fingerprint, &ForecastConfig::section_json(&cfg.models.training_part())], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm")), train_dir.join("flightbert/model.bpk")], |d| {
         stages::train::run(&win_dir, &cfg.models, d, opts.progress)
     })?;
     if until == 5 {

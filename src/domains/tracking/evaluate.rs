@@ -49,7 +49,7 @@ impl UnetTracker {
         let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
         load_module(&mut net, &model_path(&dir))?;
         let fast = cfg.models.device.fused().then(|| FastUnet::new(&net));
-        Ok(Self { model, net, fast, sampler: model.sampler(card.ddpm_timesteps), device, batch: cfg.models.eval_batch.max(1), target: card.target })
+        Ok(Self { model, net, fast, sampler: model.sampler(card.ddpm_timesteps, card.cfm_prediction), device, batch: cfg.models.eval_batch.max(1), target: card.target })
     }
 
     /// K samples per window in map cells.

@@ -76,6 +76,8 @@ pub struct ModelsConfig {
     pub sampling_steps: usize,
     pub ddpm_timesteps: usize,
     pub ddpm_sampling_steps: usize,
+    /// What T-CFM's network outputs: `velocity` (the reference) or `data` (see [`crate::models::cfm::CfmPrediction`]).
+    pub cfm_prediction: crate::models::cfm::CfmPrediction,
     /// Windows per network call when sampling.
     pub eval_batch: usize,
     /// "absolute" (the reference's normalised positions) or "relative" (from the last detection).
@@ -95,6 +97,7 @@ impl ModelsConfig {
                 sampling_steps: 100,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 100,
+                cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 eval_batch: 8,
                 target: dataset::Target::Absolute,
                 unet,
@@ -107,10 +110,11 @@ impl ModelsConfig {
                 sampling_steps: 10,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 10,
+                cfm_prediction: crate::models::cfm::CfmPrediction::Data,
                 eval_batch: 8,
                 target: dataset::Target::Relative,
                 unet: UnetConfig { dim: 16, ..unet },
-                train: TrainConfig { steps: 500, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
+                train: TrainConfig { steps: 1000, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
             },
         }
     }
@@ -158,7 +162,7 @@ impl Default for ModelsConfig {
 }
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 20, map_windows: 3, particle_filter: Default::default() }
+        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 10, map_windows: 3, particle_filter: Default::default() }
     }
 }
 
@@ -243,7 +247,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))).collect();
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
-            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target);
+            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target, c.cfg.models.cfm_prediction);
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&train_part)], &outs, |dir| train_stage(&c.cfg, &win_dir, dir, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
@@ -372,6 +376,8 @@ pub struct ModelCard {
     pub dataset: Dataset,
     pub unet: UnetConfig,
     pub ddpm_timesteps: usize,
+    #[serde(default)]
+    pub cfm_prediction: crate::models::cfm::CfmPrediction,
     pub horizon: usize,
     pub target: dataset::FittedTarget,
 }
@@ -379,7 +385,6 @@ pub struct ModelCard {
 fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
-    let device = cfg.models.device.device()?;
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
@@ -389,10 +394,10 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
         for m in Generative::ALL {
             let mdir = dir.join(d.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, horizon: dataset::HORIZON, target: target.clone() };
+            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, cfm_prediction: cfg.models.cfm_prediction, horizon: dataset::HORIZON, target: target.clone() };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
-            let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps);
-            let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, &device, &mdir, progress)?;
+            let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction);
+            let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, cfg.models.device, &mdir, progress)?;
             crate::util::write_json_atomic(&mdir.join("curve.json"), &trained.curve)?;
             if let Some(last) = trained.curve.last() {
                 let val = trained.curve.iter().rev().find_map(|p| p.val);

@@ -234,7 +234,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let _ = writeln!(
         md,
         "Models: T-CFM and DDPM (the CADENCE-style baseline, T = {}) on the same U-Net ({:?} profile: dim {}, an LSTM over the last ≤ 32 detections + the global vector \
-         [known hideout, start time], {} training steps of batch {}, lr {}), T-CFM with {} Euler steps and DDPM with {} sampling steps in the main table; a particle filter \
+         [known hideout, start time], {} training steps of batch {}, lr {}), T-CFM's network predicting {} ({}) with {} Euler steps and DDPM with {} sampling steps in the main table; a particle filter \
          ({} particles, the same detections, the mountain, {} % of particles heading for the known hideout); constant velocity from the last two detections.\n",
         m.ddpm_timesteps,
         m.profile,
@@ -242,6 +242,8 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         m.train.steps,
         m.train.batch_size * m.train.accumulate,
         m.train.lr,
+        crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
+        if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
         m.sampling_steps,
         m.ddpm_sampling_steps,
         cfg.evaluate.particle_filter.particles,

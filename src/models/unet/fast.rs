@@ -19,7 +19,7 @@ use super::{sinusoid_freqs, Conv1dBlock, ConditionalUnet1d, Denoiser, ResBlock};
 /// A tensor's values on the host. The fused path runs only on burn-flex, whose tensors always
 /// read back; a failure there is a broken invariant, never an input error, so it stops loudly
 /// instead of sampling from an empty buffer.
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+pub(super) fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     match t.into_data().convert::<f32>().try_to_vec::<f32>() {
         Ok(v) => v,
         Err(e) => panic!("fused U-Net: reading a tensor back from the device failed: {e:?}"),
@@ -129,7 +129,7 @@ impl Lin {
 }
 
 /// Rows (b·l_out × k·c) of k taps each: row (s, o), tap j = x(s, stride·o + j − k/2), zero outside.
-fn unfold(x: &[f32], b: usize, l: usize, c: usize, k: usize, stride: usize) -> (Vec<f32>, usize) {
+pub(super) fn unfold(x: &[f32], b: usize, l: usize, c: usize, k: usize, stride: usize) -> (Vec<f32>, usize) {
     let l_out = l.div_ceil(stride);
     let mut rows = vec![0f32; b * l_out * k * c];
     for s in 0..b {
@@ -149,7 +149,7 @@ fn unfold(x: &[f32], b: usize, l: usize, c: usize, k: usize, stride: usize) -> (
 
 /// e^x for x ≤ 20 to ~2 ulp (Cephes' polynomial), written so that the compiler vectorises it.
 #[inline(always)]
-fn exp_small(x: f32) -> f32 {
+pub(super) fn exp_small(x: f32) -> f32 {
     let x = x.clamp(-87.0, 20.0);
     let z = x * std::f32::consts::LOG2_E;
     // Round to nearest by the 1.5·2²³ trick (no libm call, vectorisable).
@@ -181,7 +181,7 @@ unsafe fn mish_avx2(v: &mut [f32]) {
 }
 
 /// Mish in place (the same function as `super::mish`).
-fn mish_inplace(v: &mut [f32]) {
+pub(super) fn mish_inplace(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the function is compiled for (checked above).
