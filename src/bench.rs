@@ -142,7 +142,8 @@ pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
 
 /// `pipeline bench models`: one training step (2 × 32 windows, Adam) and sampling at the
 /// paper's size on the given device, on random windows (speed does not depend on values).
-pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only: bool) -> Result<()> {
+pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only: bool) -> Result<Vec<(&'static str, f64)>> {
+    let mut ours = Vec::new();
     use crate::models::cfm::{cfm_sample, Cfm};
     use crate::models::train::Objective;
     use crate::models::unet::{ConditionalUnet1d, UnetConfig};
@@ -188,10 +189,12 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
             adam.update(&mut params, &grads, 2e-4);
             times.push(t0.elapsed().as_secs_f64());
         }
-        println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", median(times) * 1e3, repeat.max(1));
+        let ms = median(times) * 1e3;
+        println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
+        ours.push(("train_step_2x32", ms));
     }
     if fused_training_only {
-        return Ok(());
+        return Ok(ours);
     }
     let mut times = Vec::new();
     for _ in 0..repeat.max(1) + 1 {
@@ -206,10 +209,15 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
         net = optim.step(2e-4, net, acc.grads());
         times.push(t0.elapsed().as_secs_f64());
     }
-    println!("bench models [{device_name}, dim {dim}, burn training]: training step (2 × 32 windows, Adam): {:.1} ms (median of {})", median(times) * 1e3, repeat.max(1));
+    let ms = median(times) * 1e3;
+    println!("bench models [{device_name}, dim {dim}, burn training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
+    if !kind.fused() {
+        ours.push(("train_step_2x32", ms));
+    }
     let inf = net.valid();
     let fast = crate::models::unet::FastUnet::new(&inf);
     let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if kind.fused() { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };
+    let paths_first = paths[0].0;
     for (path, denoiser) in paths {
         for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
             let mut t = Vec::new();
@@ -225,7 +233,46 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
             }
             t.sort_by(f64::total_cmp);
             println!("bench models [{device_name}, {path} sampling]: {k} samples, {steps} Euler steps, one window: {:.1} ms (median of {})", t[t.len() / 2] * 1e3, t.len());
+            if path == paths_first {
+                ours.push((match (k, steps) { (10, 1) => "forecast_euler1_10samples", (1, 1) => "forecast_euler1_1sample", _ => "forecast_euler100_10samples" }, t[t.len() / 2] * 1e3));
+            }
         }
     }
-    Ok(())
+    Ok(ours)
+}
+
+/// A python that imports torch: $TCFM_TORCH_PYTHON, the tools README's venv, or python3.
+fn torch_python() -> Option<PathBuf> {
+    let home = std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/torchenv/bin/python"));
+    std::env::var_os("TCFM_TORCH_PYTHON").map(PathBuf::from).into_iter().chain(home).chain([PathBuf::from("python3")]).find(|p| {
+        Command::new(p).args(["-c", "import torch"]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status().is_ok_and(|s| s.success())
+    })
+}
+
+/// Runs the PyTorch reference with 1 and 2 threads right after our figures and prints each
+/// figure beside PyTorch's best, with the ratio (> 1: ours is faster).
+pub fn beside_torch(ours: &[(&'static str, f64)], script: &Path, dim: usize, repeat: usize) {
+    let Some(python) = (script.exists()).then(torch_python).flatten() else {
+        println!("bench models: no PyTorch reference (needs {} and a python with torch; see its header)", script.display());
+        return;
+    };
+    let mut best: std::collections::HashMap<String, f64> = std::collections::HashMap::new();
+    for threads in [1, 2] {
+        let out = Command::new(&python).arg(script).args(["--threads", &threads.to_string(), "--dim", &dim.to_string(), "--reps", &(2 * repeat.max(1)).to_string(), "--reps100", "2"]).output();
+        let Ok(out) = out.map(|o| String::from_utf8_lossy(&o.stdout).into_owned()) else { continue };
+        for line in out.lines() {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            // "<name> <median> <min> <max>" in ms.
+            if let (Some(name), Some(Ok(ms))) = (f.first(), f.get(1).map(|v| v.parse::<f64>())) {
+                let e = best.entry(name.to_string()).or_insert(f64::INFINITY);
+                *e = e.min(ms);
+            }
+        }
+    }
+    println!("\n| dim {dim} | ours (ms) | PyTorch, best of 1 and 2 threads (ms) | ratio (PyTorch / ours) |\n|---|---|---|---|");
+    for (name, ms) in ours {
+        if let Some(t) = best.get(*name) {
+            println!("| {name} | {ms:.1} | {t:.1} | {:.2}× |", t / ms);
+        }
+    }
 }

@@ -167,6 +167,10 @@ enum BenchCmd {
         /// Only the fused training step (for profiling it).
         #[arg(long)]
         fused_training_only: bool,
+        /// The PyTorch reference (`bench_torch_ref.py`), run beside ours when a python with torch
+        /// is found ($TCFM_TORCH_PYTHON, ~/.cache/torchenv/bin/python, python3).
+        #[arg(long, default_value = "../shared/tools/bench_torch_ref.py")]
+        torch_ref: PathBuf,
     },
     /// Prisoner Escape episodes simulated per second (one dataset's 300 train + 100 test episodes).
     Tracking {
@@ -282,8 +286,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             crate::domains::tracking::bench(&terrain, detection_factor, episodes)?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Bench(BenchCmd::Models { device, repeat, dim, fused_training_only }) => {
-            crate::bench::models(&device, repeat, dim, fused_training_only)?;
+        Command::Bench(BenchCmd::Models { device, repeat, dim, fused_training_only, torch_ref }) => {
+            let ours = crate::bench::models(&device, repeat, dim, fused_training_only)?;
+            if !fused_training_only {
+                crate::bench::beside_torch(&ours, &torch_ref, dim, repeat);
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Predict { model, history, k, steps, seed, device } => {

@@ -559,22 +559,23 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let set = WindowSet::new(&few, &norm);
     let device = burn::prelude::Device::flex();
     let flex = tcfm_pipeline::models::DeviceKind::Flex;
+    let fused = tcfm_pipeline::models::train::TrainPath::Fused;
     let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: Default::default(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7 };
     let obj = Cfm { sigma: 0.0, prediction: Default::default() };
-    let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, &d.path().join("full"), false).unwrap();
+    let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, fused, &d.path().join("full"), false).unwrap();
     let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;
     let last: f64 = full.curve[390..].iter().map(|p| p.train).sum::<f64>() / 10.0;
     assert!(last < 0.5 * first, "the loss must fall on 8 windows: {first:.4} -> {last:.4}");
 
     // Stop at 50 steps, then resume to the end: the same curve, step for step.
     let part = d.path().join("part");
-    train(&obj, &tiny_unet(), &TrainConfig { steps: 50, ..cfg.clone() }, &set, &set, flex, &part, false).unwrap();
-    let resumed = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, &part, false).unwrap();
+    train(&obj, &tiny_unet(), &TrainConfig { steps: 50, ..cfg.clone() }, &set, &set, flex, fused, &part, false).unwrap();
+    let resumed = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, fused, &part, false).unwrap();
     assert_eq!(resumed.resumed_from, Some(50));
     assert_eq!(resumed.curve.len(), full.curve.len());
     // Other windows in the same folder start afresh: a checkpoint of other data is never resumed.
     let other = WindowSet::new(&windows[..8], &norm);
-    let fresh = train(&obj, &tiny_unet(), &TrainConfig { steps: 60, ..cfg.clone() }, &other, &other, flex, &part, false).unwrap();
+    let fresh = train(&obj, &tiny_unet(), &TrainConfig { steps: 60, ..cfg.clone() }, &other, &other, flex, fused, &part, false).unwrap();
     assert_eq!(fresh.resumed_from, None, "resumed a checkpoint trained on other windows");
     for (a, b) in resumed.curve.iter().zip(&full.curve) {
         assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
@@ -582,7 +583,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
 
     // The fused CPU path (above) and burn's autodiff train the same model: same draws, losses
     // equal to float rounding at first, and still within a few per cent after 30 steps.
-    let burn = tcfm_pipeline::models::train::train_on(&obj, &tiny_unet(), &TrainConfig { steps: 30, ..cfg.clone() }, &set, &set, flex, tcfm_pipeline::models::train::TrainPath::Burn, &d.path().join("burn"), false).unwrap();
+    let burn = train(&obj, &tiny_unet(), &TrainConfig { steps: 30, ..cfg.clone() }, &set, &set, flex, tcfm_pipeline::models::train::TrainPath::Burn, &d.path().join("burn"), false).unwrap();
     for (a, b) in burn.curve.iter().zip(&full.curve) {
         let tol = if a.step <= 3 { 1e-4 } else { 3e-2 };
         assert!((a.train - b.train).abs() <= tol * b.train, "step {}: burn's loss {} vs the fused path's {}", a.step, a.train, b.train);
@@ -597,7 +598,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     eprintln!("first {first:.4} last {last:.4} inside {inside:.4} max {}", v.iter().fold(0f32, |m, x| m.max(x.abs())));
     assert!(inside >= 0.99, "samples outside the normalised data range: {:.1} % inside [-1.2, 1.2]", inside * 100.0);
     // And a NaN learning rate is refused with a clear error, not trained through.
-    let err = train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, flex, &d.path().join("nan"), false);
+    let err = train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, flex, fused, &d.path().join("nan"), false);
     let msg = err.err().map(|e| e.to_string()).unwrap_or_default();
     assert!(msg.contains("training loss became NaN") && msg.contains("refusing"), "a NaN learning rate must stop training with a clear error, got {msg:?}");
 }
@@ -716,8 +717,10 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     let hist: Vec<Vec<[f64; 3]>> = windows.iter().step_by(windows.len() / 3).take(3).map(|w| w.history.clone()).collect();
     for sampler in [Sampler::Cfm(Default::default()), Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100))] {
         let ddpm = matches!(sampler, Sampler::Ddpm(_));
-        let mk = |sampler, dev: &str| TcfmForecaster::new(sampler, net.clone(), norm.clone(), target.clone(), 3, 2, dev, device.clone());
-        let (fused, plain) = (mk(sampler, "flex"), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm(Default::default()) }, "burn-only"));
+        // A kind that is not the CPU's makes the forecaster sample through burn (on the same device).
+        use tcfm_pipeline::models::DeviceKind;
+        let mk = |sampler, kind: DeviceKind| TcfmForecaster::new(sampler, net.clone(), norm.clone(), target.clone(), 3, 2, kind, device.clone());
+        let (fused, plain) = (mk(sampler, DeviceKind::Flex), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm(Default::default()) }, DeviceKind::Wgpu));
         assert!(fused.fast.is_some() && plain.fast.is_none());
         let (a, b) = (fused.forecast_batch(&hist, h, 30.0, 4, 9), plain.forecast_batch(&hist, h, 30.0, 4, 9));
         assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));

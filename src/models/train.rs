@@ -411,6 +411,17 @@ pub enum TrainPath {
     Fused,
 }
 
+impl TrainPath {
+    /// The fused path where it runs (the CPU), burn's elsewhere.
+    pub fn for_device(device: DeviceKind) -> Self {
+        if device.fused() {
+            TrainPath::Fused
+        } else {
+            TrainPath::Burn
+        }
+    }
+}
+
 /// A trained model: the weights to evaluate (EMA when enabled) and the loss curve.
 pub struct Trained {
     pub net: ConditionalUnet1d,
@@ -490,27 +501,11 @@ pub fn validation_loss(obj: &dyn Objective, net: &ConditionalUnet1d, val: &Windo
     Some(total / count)
 }
 
-/// Trains (or resumes from `dir`) until `cfg.steps`, checkpointing into `dir`: on the CPU
-/// (`flex`) through the fused path, elsewhere through burn's autodiff. Both draw the same
-/// windows, noise and times for a seed; their weights differ by float rounding.
+/// Trains (or resumes from `dir`) until `cfg.steps`, checkpointing into `dir`, on `path`
+/// ([`TrainPath::for_device`]: the fused path on the CPU, burn's autodiff elsewhere). Both draw
+/// the same windows, noise and times for a seed; their weights differ by float rounding.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
-    obj: &dyn Objective,
-    unet: &UnetConfig,
-    cfg: &TrainConfig,
-    train_set: &WindowSet,
-    val_set: &WindowSet,
-    device: DeviceKind,
-    dir: &Path,
-    show_progress: bool,
-) -> Result<Trained> {
-    let path = if device.fused() { TrainPath::Fused } else { TrainPath::Burn };
-    train_on(obj, unet, cfg, train_set, val_set, device, path, dir, show_progress)
-}
-
-/// [`train`] on a chosen path (tests and benchmarks compare the two).
-#[allow(clippy::too_many_arguments)]
-pub fn train_on(
     obj: &dyn Objective,
     unet: &UnetConfig,
     cfg: &TrainConfig,

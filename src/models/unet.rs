@@ -24,6 +24,20 @@ mod fused;
 pub use fast::FastUnet;
 pub use fused::{Adam, Batch, FlatParams, FusedUnet};
 
+/// The shapes every domain gives the network (for the fused paths' tests): name, config, batch,
+/// horizon, token counts per row (None: all equal).
+#[cfg(test)]
+fn domain_shapes() -> Vec<(&'static str, UnetConfig, usize, usize, Option<Vec<usize>>)> {
+    vec![
+        // Aircraft: F = 3, H = 60, an LSTM over the 10-step history.
+        ("aircraft", UnetConfig { dim: 16, ..UnetConfig::default() }, 3, 60, None),
+        // Prisoner: F = 2, H = 120, an LSTM over 1..32 detections of different counts + a global vector.
+        ("prisoner", UnetConfig { dim: 16, transition_dim: 2, global_dim: 3, ..UnetConfig::default() }, 4, 120, Some(vec![1, 32, 7, 19])),
+        // Planning: F = 6, H = 384, unconditional (time embedding only).
+        ("planning", UnetConfig { dim: 8, transition_dim: 6, history_dim: 0, ..UnetConfig::default() }, 2, 384, None),
+    ]
+}
+
 /// A tensor's values on the host (panics if the device cannot read it back: a broken invariant).
 pub fn host_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     fast::values(t)

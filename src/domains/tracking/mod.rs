@@ -397,7 +397,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
             let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, cfm_prediction: cfg.models.cfm_prediction, horizon: dataset::HORIZON, target: target.clone() };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction);
-            let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, cfg.models.device, &mdir, progress)?;
+            let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, cfg.models.device, crate::models::train::TrainPath::for_device(cfg.models.device), &mdir, progress)?;
             crate::util::write_json_atomic(&mdir.join("curve.json"), &trained.curve)?;
             if let Some(last) = trained.curve.last() {
                 let val = trained.curve.iter().rev().find_map(|p| p.val);

@@ -465,12 +465,9 @@ mod tests {
 
     #[test]
     fn fused_path_computes_the_burn_forward_for_every_domains_shape() {
-        // Aircraft: F = 3, H = 60, an LSTM over the 10-step history.
-        compare(UnetConfig { dim: 16, ..UnetConfig::default() }, 3, 60, None, 21);
-        // Prisoner: F = 2, H = 120, an LSTM over 1..32 detections of different counts + a global vector.
-        compare(UnetConfig { dim: 16, transition_dim: 2, global_dim: 3, ..UnetConfig::default() }, 4, 120, Some(vec![1, 32, 7, 19]), 22);
-        // Planning: F = 6, H = 384, unconditional (time embedding only).
-        compare(UnetConfig { dim: 8, transition_dim: 6, history_dim: 0, ..UnetConfig::default() }, 2, 384, None, 23);
+        for (i, (_, cfg, b, h, lengths)) in super::super::domain_shapes().into_iter().enumerate() {
+            compare(cfg, b, h, lengths, 21 + i as u64);
+        }
     }
 
     #[test]

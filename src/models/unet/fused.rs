@@ -1149,12 +1149,9 @@ mod tests {
 
     #[test]
     fn fused_gradients_equal_burns_autodiff_for_every_domains_shape() {
-        // Aircraft: F = 3, H = 60, an LSTM over a 10-step history.
-        compare(UnetConfig { dim: 16, ..UnetConfig::default() }, 3, 60, None, 31);
-        // Prisoner: F = 2, H = 120, LSTM over 1..32 detections of different counts + global.
-        compare(UnetConfig { dim: 16, transition_dim: 2, global_dim: 3, ..UnetConfig::default() }, 4, 120, Some(vec![1, 32, 7, 19]), 32);
-        // Planning: F = 6, H = 384 (here 64: the same layers), unconditional.
-        compare(UnetConfig { dim: 8, transition_dim: 6, history_dim: 0, ..UnetConfig::default() }, 2, 64, None, 33);
+        for (i, (_, cfg, b, h, lengths)) in super::super::domain_shapes().into_iter().enumerate() {
+            compare(cfg, b, h, lengths, 31 + i as u64);
+        }
     }
 
     #[test]
