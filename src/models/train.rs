@@ -522,7 +522,8 @@ pub fn train(
     let device = device.device()?;
     let run = Run { obj, unet, cfg, train_set, val_set, device: &device, dir, data: train_set.fingerprint(), path };
     let resume = run.resumable()?;
-    let pb = (show_progress && resume.as_ref().map_or(0, |s| s.step) < cfg.steps).then(|| crate::util::progress((cfg.steps - resume.as_ref().map_or(0, |s| s.step)) as u64, obj.name()));
+    let start = resume.as_ref().map_or(0, |s| s.step);
+    let pb = (show_progress && start < cfg.steps).then(|| crate::util::progress((cfg.steps - start) as u64, obj.name()));
     let out = match path {
         TrainPath::Burn => run.burn(resume, pb.as_ref()),
         TrainPath::Fused => run.fused(resume, pb.as_ref()),
@@ -680,8 +681,13 @@ impl Run<'_> {
                 let d = obj.draw(&hb.future, [idx.len(), shape_h, shape_f], ws.pin_mask.as_deref(), &mut rng);
                 let batch = Batch { t: &d.t, x: &d.xt, h: shape_h, tokens: &hb.tokens, n_tokens: ws.t, lengths: hb.lengths.as_deref(), global: &hb.global };
                 let scale = 1.0 / micro_n as f32;
-                let (out, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, ws.pin_mask.as_deref(), scale).1);
-                let (value, _) = masked_mse_host(&out, &d.target, ws.pin_mask.as_deref(), scale);
+                let value = std::cell::Cell::new(0.0);
+                let (_, g) = fused.forward_backward(&batch, |out| {
+                    let (loss, dout) = masked_mse_host(out, &d.target, ws.pin_mask.as_deref(), scale);
+                    value.set(loss);
+                    dout
+                });
+                let value = value.get();
                 self.finite(value, step)?;
                 step_loss += value;
                 grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);

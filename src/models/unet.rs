@@ -24,6 +24,47 @@ mod fused;
 pub use fast::FastUnet;
 pub use fused::{Adam, Batch, FlatParams, FusedUnet};
 
+/// Random network inputs for the fused paths' tests, drawn in one order (x, tokens, global).
+#[cfg(test)]
+struct TestInputs {
+    x: Vec<f32>,
+    tokens: Vec<f32>,
+    n_tokens: usize,
+    lengths: Option<Vec<usize>>,
+    global: Vec<f32>,
+    t: Vec<f32>,
+}
+
+#[cfg(test)]
+impl TestInputs {
+    /// Tokens: 10 per row, or up to the longest of `lengths`; t cycles through values inside
+    /// and outside [0, 1).
+    fn random(cfg: &UnetConfig, b: usize, h: usize, lengths: Option<Vec<usize>>, rng: &mut rand_chacha::ChaCha8Rng) -> Self {
+        use crate::models::cfm::randn;
+        let x = randn(rng, b * h * cfg.transition_dim);
+        let n_tokens = if cfg.history_dim > 0 { lengths.as_ref().map_or(10, |l| *l.iter().max().unwrap()) } else { 0 };
+        let tokens = randn(rng, b * n_tokens * cfg.history_dim);
+        let global = randn(rng, b * cfg.global_dim);
+        let t = (0..b).map(|i| [0.0, 0.3, 0.5, 0.9, 42.0][i % 5]).collect();
+        Self { x, tokens, n_tokens, lengths, global, t }
+    }
+
+    fn cond(&self, cfg: &UnetConfig, device: &Device) -> Cond {
+        let b = self.t.len();
+        Cond {
+            tokens: (self.n_tokens > 0).then(|| crate::models::cfm::tensor3(self.tokens.clone(), [b, self.n_tokens, cfg.history_dim], device)),
+            lengths: self.lengths.clone(),
+            global: (cfg.global_dim > 0).then(|| Tensor::from_data(TensorData::new(self.global.clone(), [b, cfg.global_dim]), device)),
+        }
+    }
+}
+
+/// The largest |a − b| and the largest |a| (the scale a difference is judged against).
+#[cfg(test)]
+fn worst_and_scale(a: &[f32], b: &[f32]) -> (f32, f32) {
+    (a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max), a.iter().map(|v| v.abs()).fold(0f32, f32::max))
+}
+
 /// The shapes every domain gives the network (for the fused paths' tests): name, config, batch,
 /// horizon, token counts per row (None: all equal).
 #[cfg(test)]

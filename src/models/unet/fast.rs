@@ -180,10 +180,22 @@ unsafe fn mish_avx2(v: &mut [f32]) {
     mish_kernel(v)
 }
 
+/// Whether the CPU runs the AVX2/FMA builds of the elementwise kernels.
+pub(super) fn avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Mish in place (the same function as `super::mish`).
 pub(super) fn mish_inplace(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if avx2_fma() {
         // SAFETY: the CPU has the features the function is compiled for (checked above).
         return unsafe { mish_avx2(v) };
     }
@@ -427,33 +439,21 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    /// One fused-vs-burn comparison: `tokens` (features, count per row), `global` width.
+    /// One fused-vs-burn comparison: `lengths`, token counts per row (None: all 10).
     fn compare(cfg: UnetConfig, b: usize, h: usize, lengths: Option<Vec<usize>>, seed: u64) {
-        use super::super::Cond;
         let device = Device::flex();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let net = ConditionalUnet1d::new_seeded(&cfg, &device, 5);
         let fast = FastUnet::new(&net);
-        let f = cfg.transition_dim;
-        let x = crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * h * f), [b, h, f], &device);
-        let mut cond = Cond::default();
-        if cfg.history_dim > 0 {
-            let t = lengths.as_ref().map_or(10, |l| *l.iter().max().unwrap());
-            cond.tokens = Some(crate::models::cfm::tensor3(crate::models::cfm::randn(&mut rng, b * t * cfg.history_dim), [b, t, cfg.history_dim], &device));
-            cond.lengths = lengths.clone();
-        }
-        if cfg.global_dim > 0 {
-            let g = crate::models::cfm::randn(&mut rng, b * cfg.global_dim);
-            cond.global = Some(Tensor::from_data(TensorData::new(g, [b, cfg.global_dim]), &device));
-        }
-        let ts: Vec<f32> = (0..b).map(|i| [0.0, 0.3, 0.5, 0.9, 42.0][i % 5]).collect();
-        let t = Tensor::<1>::from_floats(ts.as_slice(), &device);
+        let inp = super::super::TestInputs::random(&cfg, b, h, lengths, &mut rng);
+        let x = crate::models::cfm::tensor3(inp.x.clone(), [b, h, cfg.transition_dim], &device);
+        let cond = inp.cond(&cfg, &device);
+        let t = Tensor::<1>::from_floats(inp.t.as_slice(), &device);
         let enc = net.encode(&cond);
         assert_eq!(enc.as_ref().map(|e| e.dims()[1]), (cfg.cond_dim() > 0).then_some(cfg.cond_dim()));
         let want = values(ConditionalUnet1d::forward(&net, t.clone(), x.clone(), enc.clone()));
         let got = values(Denoiser::forward(&fast, t, x, Denoiser::encode(&fast, &cond)));
-        let scale = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
-        let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let (worst, scale) = super::super::worst_and_scale(&want, &got);
         assert!(scale > 1e-3 && worst <= 1e-4 * scale.max(1.0), "{cfg:?}: fused path differs by {worst} (outputs up to {scale})");
     }
 
@@ -485,7 +485,7 @@ mod tests {
         let two = Cond { tokens: Some(crate::models::cfm::tensor3(padded, [1, 32, 3], &device)), lengths: Some(vec![5]), global: Some(Tensor::from_data(TensorData::new(g, [1, 3]), &device)) };
         let (a, b) = (values(net.encode(&one).unwrap()), values(net.encode(&two).unwrap()));
         assert_eq!(a.len(), 35);
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        let (worst, _) = super::super::worst_and_scale(&a, &b);
         assert!(worst < 1e-6, "padding after the last token moved the encoding by {worst}");
         assert_eq!(&a[32..], &[0.1, -0.2, 0.3], "the global vector follows the LSTM state");
     }

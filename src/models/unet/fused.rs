@@ -20,7 +20,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::fast::{exp_small, unfold, values};
+use super::fast::{avx2_fma, exp_small, mish_inplace, unfold, values};
 use super::{sinusoid_freqs, ConditionalUnet1d};
 
 /// dst (m × n) (+)= a (m × k) · b (k × n); each operand with its own (row, column) strides.
@@ -308,31 +308,20 @@ fn fold(du: &[f32], b: usize, l: usize, c: usize, k: usize, stride: usize) -> Ve
     dx
 }
 
-/// Mish and its slope at z: d/dz z·tanh(softplus z) = tanh(sp) + z·(1 − tanh²(sp))·σ(z).
+/// Mish's slope at z: d/dz z·tanh(softplus z) = tanh(sp) + z·(1 − tanh²(sp))·σ(z).
 /// Above 20 the capped exponential makes tanh(sp) exactly 1 in f32, so the slope is 1 there
 /// as for burn's (whose capped branch has no gradient): no branch needed.
 #[inline(always)]
-fn mish_and_grad(z: f32) -> (f32, f32) {
+fn mish_slope(z: f32) -> f32 {
     let e = exp_small(z);
     let n = e * (e + 2.0);
     let tsp = n / (n + 2.0);
-    (z * tsp, tsp + z * (1.0 - tsp * tsp) * (e / (1.0 + e)))
-}
-
-#[inline(always)]
-fn mish_fwd_kernel(z: &[f32], out: &mut [f32]) {
-    out.iter_mut().zip(z).for_each(|(o, &z)| *o = mish_and_grad(z).0);
+    tsp + z * (1.0 - tsp * tsp) * (e / (1.0 + e))
 }
 
 #[inline(always)]
 fn mish_bwd_kernel(z: &[f32], dy: &mut [f32]) {
-    dy.iter_mut().zip(z).for_each(|(d, &z)| *d *= mish_and_grad(z).1);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn mish_fwd_avx2(z: &[f32], out: &mut [f32]) {
-    mish_fwd_kernel(z, out)
+    dy.iter_mut().zip(z).for_each(|(d, &z)| *d *= mish_slope(z));
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -341,26 +330,10 @@ unsafe fn mish_bwd_avx2(z: &[f32], dy: &mut [f32]) {
     mish_bwd_kernel(z, dy)
 }
 
-fn avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
+/// Mish(z), keeping z for the backward (the sampler's vectorised kernel).
 fn mish_fwd(z: &[f32]) -> Vec<f32> {
-    let mut out = vec![0f32; z.len()];
-    #[cfg(target_arch = "x86_64")]
-    if avx2() {
-        // SAFETY: the CPU has the features the function is compiled for (checked).
-        unsafe { mish_fwd_avx2(z, &mut out) };
-        return out;
-    }
-    mish_fwd_kernel(z, &mut out);
+    let mut out = z.to_vec();
+    mish_inplace(&mut out);
     out
 }
 
@@ -368,8 +341,8 @@ fn mish_fwd(z: &[f32]) -> Vec<f32> {
 fn mish_bwd(z: &[f32], dy: &[f32]) -> Vec<f32> {
     let mut d = dy.to_vec();
     #[cfg(target_arch = "x86_64")]
-    if avx2() {
-        // SAFETY: as above.
+    if avx2_fma() {
+        // SAFETY: the CPU has the features the function is compiled for (checked).
         unsafe { mish_bwd_avx2(z, &mut d) };
         return d;
     }
@@ -1075,11 +1048,26 @@ impl Adam {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{Cond, UnetConfig};
+    use super::super::UnetConfig;
     use super::*;
     use crate::models::cfm::{randn, tensor3};
     use burn::optim::GradientsParams;
     use rand::SeedableRng;
+
+    /// burn's gradients in `gp`, one vector per parameter of `net` in visit order (zeros where
+    /// a parameter got none).
+    fn burn_grads(gp: &GradientsParams, net: &ConditionalUnet1d) -> Vec<Vec<f32>> {
+        struct Grads<'a>(&'a GradientsParams, Vec<Vec<f32>>);
+        impl ModuleVisitor for Grads<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let n = param.val().shape().num_elements();
+                self.1.push(self.0.get::<D>(param.id).map(values).unwrap_or_else(|| vec![0.0; n]));
+            }
+        }
+        let mut g = Grads(gp, Vec::new());
+        net.visit(&mut g);
+        g.1
+    }
 
     /// burn's gradient of sum(out · w) for a random w against the fused backward, every
     /// parameter, relative to the largest gradient of that parameter tensor.
@@ -1089,62 +1077,36 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let net = ConditionalUnet1d::new_seeded(&cfg, &ad, 5);
         let f = cfg.transition_dim;
-        let x = randn(&mut rng, b * h * f);
-        let n_tok = if cfg.history_dim > 0 { lengths.as_ref().map_or(10, |l| *l.iter().max().unwrap()) } else { 0 };
-        let tokens = randn(&mut rng, b * n_tok * cfg.history_dim);
-        let global = randn(&mut rng, b * cfg.global_dim);
-        let t: Vec<f32> = (0..b).map(|i| [0.0, 0.3, 0.5, 0.9, 42.0][i % 5]).collect();
+        let inp = super::super::TestInputs::random(&cfg, b, h, lengths, &mut rng);
         let wout = randn(&mut rng, b * h * f);
-
-        let cond = Cond {
-            tokens: (n_tok > 0).then(|| tensor3(tokens.clone(), [b, n_tok, cfg.history_dim], &ad)),
-            lengths: lengths.clone(),
-            global: (cfg.global_dim > 0).then(|| Tensor::from_data(TensorData::new(global.clone(), [b, cfg.global_dim]), &ad)),
-        };
-        let out = net.forward(Tensor::<1>::from_floats(t.as_slice(), &ad), tensor3(x.clone(), [b, h, f], &ad), net.encode(&cond));
+        let out = net.forward(Tensor::<1>::from_floats(inp.t.as_slice(), &ad), tensor3(inp.x.clone(), [b, h, f], &ad), net.encode(&inp.cond(&cfg, &ad)));
         let loss = (out.clone() * tensor3(wout.clone(), [b, h, f], &ad)).sum();
         let want_out = values(out);
-        let gp = GradientsParams::from_grads(loss.backward(), &net);
+        let want_grads = burn_grads(&GradientsParams::from_grads(loss.backward(), &net), &net);
 
         let flat = FlatParams::of(&net.valid());
         let mut fused = FusedUnet::new(&net.valid(), &flat);
         fused.load(&flat.values);
-        let batch = Batch { t: &t, x: &x, h, tokens: &tokens, n_tokens: n_tok, lengths: lengths.as_deref(), global: &global };
+        let batch = Batch { t: &inp.t, x: &inp.x, h, tokens: &inp.tokens, n_tokens: inp.n_tokens, lengths: inp.lengths.as_deref(), global: &inp.global };
         let (got_out, grads) = fused.forward_backward(&batch, |_| wout.clone());
-        let scale = want_out.iter().map(|v| v.abs()).fold(0f32, f32::max);
-        let worst = want_out.iter().zip(&got_out).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let (worst, scale) = super::super::worst_and_scale(&want_out, &got_out);
         assert!(worst <= 1e-4 * scale.max(1.0), "{cfg:?}: fused forward differs by {worst}");
 
-        // burn's gradients by parameter, in the same visit order as the flat vector.
-        struct Grads<'a> {
-            gp: &'a GradientsParams,
-            out: Vec<(Vec<f32>, usize)>,
-        }
-        impl ModuleVisitor for Grads<'_> {
-            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                let n = param.val().shape().num_elements();
-                let g = self.gp.get::<D>(param.id).map(values).unwrap_or_else(|| vec![0.0; n]);
-                self.out.push((g, n));
-            }
-        }
-        let mut gv = Grads { gp: &gp, out: Vec::new() };
-        net.visit(&mut gv);
         // The conv biases before a GroupNorm have a gradient of exactly zero in theory (the norm
         // removes the mean), so both sides are rounding noise: a floor relative to the largest
         // gradient of the network keeps the check relative where there is a signal.
-        let global = gv.out.iter().flat_map(|(g, _)| g.iter()).map(|v| v.abs()).fold(0f32, f32::max);
+        let global = want_grads.iter().flatten().map(|v| v.abs()).fold(0f32, f32::max);
         let mut off = 0;
         let mut checked = 0;
-        for (i, (want, n)) in gv.out.iter().enumerate() {
-            let got = &grads[off..off + n];
-            let scale = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
-            let worst = want.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        for (i, want) in want_grads.iter().enumerate() {
+            let n = want.len();
+            let (worst, scale) = super::super::worst_and_scale(want, &grads[off..off + n]);
             assert!(worst <= 1e-4 * scale.max(1e-2 * global), "{cfg:?}: parameter #{i} ({n} values): fused gradient differs by {worst} (largest {scale}; of the network {global})");
             off += n;
             checked += (scale > 0.0) as usize;
         }
         assert_eq!(off, grads.len());
-        assert!(checked * 10 >= gv.out.len() * 9, "most parameters have a nonzero gradient ({checked} of {})", gv.out.len());
+        assert!(checked * 10 >= want_grads.len() * 9, "most parameters have a nonzero gradient ({checked} of {})", want_grads.len());
     }
 
     #[test]
@@ -1176,20 +1138,11 @@ mod tests {
             let x = randn(&mut rng, 2 * 16 * 2);
             let out = net.forward(Tensor::<1>::from_floats([0.1, 0.7], &ad), tensor3(x, [2, 16, 2], &ad), None);
             let gp = GradientsParams::from_grads((out * tensor3(w, [2, 16, 2], &ad)).sum().backward(), &net);
-            struct G<'a>(&'a GradientsParams, Vec<f32>);
-            impl ModuleVisitor for G<'_> {
-                fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-                    let n = p.val().shape().num_elements();
-                    self.1.extend(self.0.get::<D>(p.id).map(values).unwrap_or_else(|| vec![0.0; n]));
-                }
-            }
-            let mut g = G(&gp, Vec::new());
-            net.visit(&mut g);
-            let flat_grads = g.1;
+            let flat_grads: Vec<f32> = burn_grads(&gp, &net).concat();
             net = optim.step(1e-3, net, gp);
             adam.update(&mut params, &flat_grads, 1e-3);
             let want = FlatParams::of(&net.valid()).values;
-            let worst = want.iter().zip(&params).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let (worst, _) = super::super::worst_and_scale(&want, &params);
             assert!(worst < 1e-6, "step {step}: fused Adam differs from burn's by {worst}");
         }
         assert_eq!(Adam::from_bytes(&adam.to_bytes()), Some(adam.clone()));
