@@ -141,6 +141,12 @@ struct RunArgs {
     /// Tracking: which dataset(s), low, medium, high or all (default: the config's, all three).
     #[arg(long)]
     dataset: Option<String>,
+    /// Planning: which maze(s), umaze, medium, large or all (default: the config's, all three).
+    #[arg(long, conflicts_with = "dataset")]
+    maze: Option<String>,
+    /// Planning: evaluate Multi2D only (a random goal per episode) instead of the config's tasks.
+    #[arg(long)]
+    multi_task: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -272,7 +278,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 progress,
                 profile: r.profile,
                 seeds: r.seeds,
-                dataset: r.dataset,
+                dataset: r.dataset.or(r.maze),
+                multi_task: r.multi_task,
             };
             let outcome = domain.run(&opts)?;
             // 2: done, but some input files were skipped (each named on stderr), as the README says.

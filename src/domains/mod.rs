@@ -2,6 +2,7 @@
 //! [`registry`]. `pipeline run <name>` dispatches on the name.
 
 pub mod forecast;
+pub mod planning;
 pub mod tracking;
 
 use std::path::PathBuf;
@@ -23,8 +24,10 @@ pub struct RunOptions {
     pub profile: Option<String>,
     /// Overrides `evaluate.seeds`.
     pub seeds: Option<u64>,
-    /// Domains with several datasets (tracking: low, medium, high or all).
+    /// Domains with several datasets (tracking: low, medium, high or all; planning: the maze).
     pub dataset: Option<String>,
+    /// Planning: Multi2D (random goals) only.
+    pub multi_task: bool,
 }
 
 /// How a run ended when it did not fail.
@@ -43,7 +46,7 @@ pub trait Domain: Sync {
 }
 
 pub fn registry() -> Vec<&'static dyn Domain> {
-    vec![&forecast::Forecast, &tracking::Tracking]
+    vec![&forecast::Forecast, &tracking::Tracking, &planning::Planning]
 }
 
 pub fn find(name: &str) -> Result<&'static dyn Domain> {

@@ -114,12 +114,13 @@ pub enum Sampler {
 }
 
 impl Sampler {
-    /// K samples for each of `b` windows (B·K, H, F), see [`cfm_sample`] / [`super::ddpm::ddpm_sample`].
+    /// K samples for each of `b` windows (B·K, H, F), see [`cfm_sample`] / [`super::ddpm::ddpm_sample`];
+    /// a pin (B rows) holds its entries at every step.
     #[allow(clippy::too_many_arguments)]
-    pub fn sample(&self, net: &dyn Denoiser, cond: &Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng, device: &Device) -> Tensor<3> {
+    pub fn sample(&self, net: &dyn Denoiser, cond: &Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng, pin: Option<&super::cfm::Pin>, device: &Device) -> Tensor<3> {
         match self {
-            Sampler::Cfm(p) => cfm_sample(net, *p, cond, b, horizon, k, steps, rng, None, device),
-            Sampler::Ddpm(s) => super::ddpm::ddpm_sample(net, s, cond, b, horizon, k, steps, rng, None, device),
+            Sampler::Cfm(p) => cfm_sample(net, *p, cond, b, horizon, k, steps, rng, pin, device),
+            Sampler::Ddpm(s) => super::ddpm::ddpm_sample(net, s, cond, b, horizon, k, steps, rng, pin, device),
         }
     }
 
@@ -176,7 +177,7 @@ impl TcfmForecaster {
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
-            let x = self.sampler.sample(self.denoiser(), &Cond::tokens(hist), chunk.len(), future, k, self.steps, &mut rng, &self.device);
+            let x = self.sampler.sample(self.denoiser(), &Cond::tokens(hist), chunk.len(), future, k, self.steps, &mut rng, None, &self.device);
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for (w, hist_n) in hists_n.iter().enumerate() {
                 let origins: Vec<[f64; 3]> = (0..future).map(|j| [0, 1, 2].map(|f| self.target.origin(hist_n, j, f))).collect();

@@ -312,6 +312,11 @@ pub enum Target {
     /// tokens already say).
     #[default]
     Relative,
+    /// Displacement from the constant-velocity extrapolation of the last two detections (the
+    /// `constant_velocity` baseline, unclipped), scaled per step and axis as `relative`: the
+    /// network learns what the evader does beyond keeping its course, so where the course is
+    /// known (dense detections) the target is small and its error with it.
+    Residual,
 }
 
 /// A target with its fitted scale (`scale[j]` per axis; empty for `absolute`).
@@ -330,7 +335,7 @@ impl FittedTarget {
         let scale = (0..HORIZON)
             .map(|j| {
                 [0, 1].map(|a| {
-                    let mut v: Vec<f64> = windows.iter().map(|w| (w.future[j][a] - target.origin(w)[a]).abs() as f64).collect();
+                    let mut v: Vec<f64> = windows.iter().map(|w| (w.future[j][a] - target.origin(w, j)[a]).abs() as f64).collect();
                     (crate::models::train::quantile99(&mut v) as f32).max(1e-3)
                 })
             })
@@ -341,7 +346,7 @@ impl FittedTarget {
     /// Model space of step j, axis a, from a normalised position.
     pub fn forward(&self, w: &TrackWindow, j: usize, a: usize, x: f32) -> f32 {
         match self.scale.get(j) {
-            Some(s) => (x - self.target.origin(w)[a]) / s[a],
+            Some(s) => (x - self.target.origin(w, j)[a]) / s[a],
             None => x,
         }
     }
@@ -349,18 +354,28 @@ impl FittedTarget {
     /// Normalised position from model space.
     pub fn inverse(&self, w: &TrackWindow, j: usize, a: usize, y: f32) -> f32 {
         match self.scale.get(j) {
-            Some(s) => self.target.origin(w)[a] + y * s[a],
+            Some(s) => self.target.origin(w, j)[a] + y * s[a],
             None => y,
         }
     }
 }
 
 impl Target {
-    /// The position each window's target is measured from (normalised).
-    pub fn origin(self, w: &TrackWindow) -> [f32; 2] {
+    /// The position future step j's target is measured from (normalised).
+    pub fn origin(self, w: &TrackWindow, j: usize) -> [f32; 2] {
+        let n = w.detections.len();
         match (self, w.detections.last()) {
+            (Target::Absolute, _) | (_, None) => [0.0, 0.0],
             (Target::Relative, Some(d)) => [d[1], d[2]],
-            _ => [0.0, 0.0],
+            (Target::Residual, Some(d)) if n < 2 => [d[1], d[2]],
+            (Target::Residual, Some(d)) => {
+                // Minutes as the baseline counts them (Δt is stored over 4320).
+                let minutes = |dt: f32| (dt as f64 * super::world::MAX_STEPS as f64).round();
+                let p = w.detections[n - 2];
+                let (ago, ago0) = (minutes(d[0]), minutes(p[0]));
+                let k = ((ago + j as f64) / (ago0 - ago).max(1.0)) as f32;
+                [d[1] + k * (d[1] - p[1]), d[2] + k * (d[2] - p[2])]
+            }
         }
     }
 }
@@ -414,6 +429,15 @@ mod tests {
         assert!((fitted.inverse(w20, 0, 0, rel.future[at]) - w20.future[0][0]).abs() < 1e-6, "and back");
         assert!(rel.future.iter().filter(|v| v.abs() <= 1.0).count() as f64 >= 0.98 * rel.future.len() as f64, "the 99th percentile scale puts nearly all targets in ±1");
         assert_eq!(ws.future[at], w20.future[0][0]);
+        // Residual: from the constant-velocity baseline's own forecast (in cells), scaled.
+        let res = FittedTarget::fit(Target::Residual, &w);
+        let cv = super::super::baselines::constant_velocity(w20);
+        for j in [0, 59, 119] {
+            let origin = res.inverse(w20, j, 0, 0.0) as f64;
+            assert!((denormalise(origin) - cv[j][0]).abs() < 1e-2, "step {j}: origin {} vs the baseline's {}", denormalise(origin), cv[j][0]);
+            let y = window_set(&w, &res).future[20 * 120 * 2 + j * 2];
+            assert!((res.inverse(w20, j, 0, y) - w20.future[j][0]).abs() < 1e-5, "and back");
+        }
         assert_eq!(ws.history.len(), 49 * 32 * 3);
         assert_eq!(ws.future.len(), 49 * 120 * 2);
     }

@@ -65,7 +65,7 @@ impl UnetTracker {
             let (cond, _) = ws.batch(&idx, &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
-            let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, &self.device);
+            let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, None, &self.device);
             let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading samples back from the device: {e:?}"))?;
             for (w, win) in chunk.iter().enumerate() {
                 let back = |j: usize, a: usize, y: f32| denormalise(self.target.inverse(win, j, a, y) as f64);

@@ -1,0 +1,261 @@
+//! The expert stream as parquet, Diffuser's segmentation into paths (reference A5), windows of
+//! H steps of [action(2) | observation(4)] and the per-dimension limits normaliser.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use arrow_array::{Array, ArrayRef, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema};
+use serde::{Deserialize, Serialize};
+
+use super::expert::Stream;
+use super::maze::{Maze, MazeKind, GOAL_RADIUS};
+
+/// Features per plan step: [ux, uy, x, y, vx, vy] (Diffuser: actions first).
+pub const TRANSITION: usize = 6;
+
+/// Diffuser's `maze2d_set_terminals` against the fixed goal: a path ends at t when the ball is
+/// within 0.5 of G at t and not at t + 1. Returns each stream row's path id.
+pub fn segment(maze: &Maze, s: &Stream) -> Vec<i32> {
+    let g = maze.goal_point();
+    let at = |o: &[f64; 4]| ((o[0] - g[0]).powi(2) + (o[1] - g[1]).powi(2)).sqrt() <= GOAL_RADIUS;
+    let mut id = 0;
+    let mut out = Vec::with_capacity(s.obs.len());
+    for t in 0..s.obs.len() {
+        out.push(id);
+        if t + 1 < s.obs.len() && at(&s.obs[t]) && !at(&s.obs[t + 1]) {
+            id += 1;
+        }
+    }
+    out
+}
+
+/// The stream row `t` as a plan step.
+pub fn step_of(s: &Stream, t: usize) -> [f64; TRANSITION] {
+    let (a, o) = (s.act[t], s.obs[t]);
+    [a[0], a[1], o[0], o[1], o[2], o[3]]
+}
+
+/// Diffuser's `LimitsNormalizer`: each dimension's [min, max] over the data maps to [−1, 1].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Limits {
+    pub min: [f64; TRANSITION],
+    pub max: [f64; TRANSITION],
+}
+
+impl Limits {
+    pub fn fit(s: &Stream) -> Self {
+        let mut l = Limits { min: [f64::INFINITY; TRANSITION], max: [f64::NEG_INFINITY; TRANSITION] };
+        for t in 0..s.obs.len() {
+            for (d, v) in step_of(s, t).into_iter().enumerate() {
+                l.min[d] = l.min[d].min(v);
+                l.max[d] = l.max[d].max(v);
+            }
+        }
+        l
+    }
+    pub fn normalise(&self, d: usize, v: f64) -> f64 {
+        2.0 * (v - self.min[d]) / (self.max[d] - self.min[d]).max(1e-9) - 1.0
+    }
+    /// As Diffuser's: clipped to [−1, 1] first.
+    pub fn denormalise(&self, d: usize, y: f64) -> f64 {
+        (y.clamp(-1.0, 1.0) + 1.0) / 2.0 * (self.max[d] - self.min[d]) + self.min[d]
+    }
+}
+
+/// A window: `horizon` stream rows from `start`, all inside one path (no padding).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlanWindow {
+    pub path: i32,
+    pub start: usize,
+}
+
+/// Every window start that stays inside its path (Diffuser's `use_padding = False`; the last
+/// step of each path is dropped as `process_maze2d_episode` does), then `max_windows` of them
+/// evenly spaced (0 = all).
+pub fn windows(paths: &[i32], horizon: usize, max_windows: usize) -> Vec<PlanWindow> {
+    let mut all = Vec::new();
+    let mut a = 0;
+    while a < paths.len() {
+        let mut b = a;
+        while b < paths.len() && paths[b] == paths[a] {
+            b += 1;
+        }
+        let len = (b - a).saturating_sub(1);
+        for start in 0..len.saturating_sub(horizon) {
+            all.push(PlanWindow { path: paths[a], start: a + start });
+        }
+        a = b;
+    }
+    crate::stages::evaluate::subset(&all, max_windows)
+}
+
+/// Windows as the shared trainer's arrays: no tokens, no global vector; the observation part of
+/// the first and last step pinned (Diffuser's conditions {0: start, H−1: end}).
+pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize) -> crate::models::train::WindowSet {
+    let mut ws = crate::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f: TRANSITION, g: 0, pin_mask: Some(pin_mask(horizon)), ..Default::default() };
+    ws.future.reserve(w.len() * horizon * TRANSITION);
+    for win in w {
+        for t in win.start..win.start + horizon {
+            ws.future.extend(step_of(s, t).into_iter().enumerate().map(|(d, v)| lim.normalise(d, v) as f32));
+        }
+    }
+    ws
+}
+
+/// (H·F) 1 at the observation entries of steps 0 and H − 1.
+pub fn pin_mask(horizon: usize) -> Vec<f32> {
+    let mut m = vec![0.0; horizon * TRANSITION];
+    for t in [0, horizon - 1] {
+        for d in 2..TRANSITION {
+            m[t * TRANSITION + d] = 1.0;
+        }
+    }
+    m
+}
+
+fn stream_schema() -> Arc<Schema> {
+    let f = |n: &str| Field::new(n, DataType::Float64, false);
+    Arc::new(Schema::new(vec![
+        Field::new("maze", DataType::Utf8, false),
+        Field::new("step", DataType::Int64, false),
+        Field::new("path", DataType::Int32, false),
+        f("x"),
+        f("y"),
+        f("vx"),
+        f("vy"),
+        f("ux"),
+        f("uy"),
+        f("goal_x"),
+        f("goal_y"),
+    ]))
+}
+
+/// The stream with its path ids (one row per control step of 0.01 s).
+pub fn stream_batch(maze: MazeKind, s: &Stream, paths: &[i32]) -> Result<RecordBatch> {
+    let n = s.obs.len();
+    let f = |g: &dyn Fn(usize) -> f64| -> ArrayRef { Arc::new(Float64Array::from_iter_values((0..n).map(g))) };
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values((0..n).map(|_| maze.name()))),
+        Arc::new(Int64Array::from_iter_values(0..n as i64)),
+        Arc::new(Int32Array::from_iter_values(paths.iter().copied())),
+        f(&|t| s.obs[t][0]),
+        f(&|t| s.obs[t][1]),
+        f(&|t| s.obs[t][2]),
+        f(&|t| s.obs[t][3]),
+        f(&|t| s.act[t][0]),
+        f(&|t| s.act[t][1]),
+        f(&|t| s.goal[t][0]),
+        f(&|t| s.goal[t][1]),
+    ];
+    Ok(RecordBatch::try_new(stream_schema(), cols)?)
+}
+
+pub fn read_stream(path: &Path) -> Result<(Stream, Vec<i32>)> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
+    let (mut s, mut paths) = (Stream::default(), Vec::new());
+    for b in reader {
+        let b = b.with_context(|| format!("reading {}", path.display()))?;
+        let col = |n: &str| -> Result<Float64Array> {
+            Ok(b.column_by_name(n).with_context(|| format!("{}: no column {n}", path.display()))?.as_any().downcast_ref::<Float64Array>().with_context(|| format!("{}: {n} is not a double", path.display()))?.clone())
+        };
+        let c: Vec<Float64Array> = ["x", "y", "vx", "vy", "ux", "uy", "goal_x", "goal_y"].iter().map(|n| col(n)).collect::<Result<_>>()?;
+        let p = b.column_by_name("path").and_then(|a| a.as_any().downcast_ref::<Int32Array>().cloned()).with_context(|| format!("{}: no int column path", path.display()))?;
+        for i in 0..b.num_rows() {
+            s.obs.push([c[0].value(i), c[1].value(i), c[2].value(i), c[3].value(i)]);
+            s.act.push([c[4].value(i), c[5].value(i)]);
+            s.goal.push([c[6].value(i), c[7].value(i)]);
+            paths.push(p.value(i));
+        }
+    }
+    Ok((s, paths))
+}
+
+fn windows_schema() -> Arc<Schema> {
+    Arc::new(Schema::new(vec![
+        Field::new("maze", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("path", DataType::Int32, false),
+        Field::new("start_step", DataType::Int64, false),
+        Field::new("horizon", DataType::Int32, false),
+    ]))
+}
+
+/// Windows as an index into the stream (rows `start_step` .. `start_step + horizon`).
+pub fn windows_batch(maze: MazeKind, split: &str, w: &[PlanWindow], horizon: usize) -> Result<RecordBatch> {
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(w.iter().map(|_| maze.name()))),
+        Arc::new(StringArray::from_iter_values(w.iter().map(|_| split))),
+        Arc::new(Int32Array::from_iter_values(w.iter().map(|x| x.path))),
+        Arc::new(Int64Array::from_iter_values(w.iter().map(|x| x.start as i64))),
+        Arc::new(Int32Array::from_iter_values(w.iter().map(|_| horizon as i32))),
+    ];
+    Ok(RecordBatch::try_new(windows_schema(), cols)?)
+}
+
+pub fn read_windows(path: &Path) -> Result<Vec<PlanWindow>> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.with_context(|| format!("reading {}", path.display()))?;
+        let p = b.column_by_name("path").and_then(|a| a.as_any().downcast_ref::<Int32Array>().cloned()).with_context(|| format!("{}: no int column path", path.display()))?;
+        let s = b.column_by_name("start_step").and_then(|a| a.as_any().downcast_ref::<Int64Array>().cloned()).with_context(|| format!("{}: no int64 column start_step", path.display()))?;
+        for i in 0..b.num_rows() {
+            out.push(PlanWindow { path: p.value(i), start: s.value(i) as usize });
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::expert::generate;
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn paths_end_when_the_ball_leaves_the_goal_and_windows_stay_inside_them() {
+        let m = Maze::new(MazeKind::Umaze);
+        let s = generate(&m, 20_000, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        let paths = segment(&m, &s);
+        assert!(paths.last().copied().unwrap_or(0) >= 2, "the umaze stream passes its goal often");
+        let g = m.goal_point();
+        let at = |t: usize| ((s.obs[t][0] - g[0]).powi(2) + (s.obs[t][1] - g[1]).powi(2)).sqrt() <= GOAL_RADIUS;
+        for t in 1..paths.len() {
+            if paths[t] != paths[t - 1] {
+                assert!(at(t - 1) && !at(t), "a new path starts at {t} only as the ball leaves the goal");
+            }
+        }
+        let w = windows(&paths, 64, 0);
+        assert!(!w.is_empty());
+        for x in &w {
+            assert!(paths[x.start..x.start + 65].iter().all(|&p| p == x.path), "a window and the step after it lie in one path");
+        }
+        let lim = Limits::fit(&s);
+        let ws = window_set(&s, &lim, &w[..10], 64);
+        assert!(ws.future.iter().all(|v| (-1.0..=1.0).contains(v)));
+        assert!((lim.denormalise(2, lim.normalise(2, 2.5)) - 2.5).abs() < 1e-9);
+        assert_eq!(ws.pin_mask.as_ref().unwrap().iter().sum::<f32>(), 8.0, "4 observation entries at 2 steps");
+    }
+
+    #[test]
+    fn stream_and_windows_round_trip_through_parquet() {
+        let m = Maze::new(MazeKind::Medium);
+        let s = generate(&m, 3000, &mut rand_chacha::ChaCha8Rng::seed_from_u64(2));
+        let paths = segment(&m, &s);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.parquet");
+        crate::store::write_parquet_atomic(&p, &stream_batch(MazeKind::Medium, &s, &paths).unwrap()).unwrap();
+        let (back, bp) = read_stream(&p).unwrap();
+        assert_eq!(back.obs, s.obs);
+        assert_eq!(back.act, s.act);
+        assert_eq!(bp, paths);
+        let w = windows(&paths, 32, 50);
+        let q = dir.path().join("w.parquet");
+        crate::store::write_parquet_atomic(&q, &windows_batch(MazeKind::Medium, "train", &w, 32).unwrap()).unwrap();
+        assert_eq!(read_windows(&q).unwrap(), w);
+    }
+}

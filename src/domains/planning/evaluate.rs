@@ -1,0 +1,313 @@
+//! Evaluate: Diffuser's protocol (reference A5) for every model. Each episode resets the ball
+//! (a fresh seed, never in the data), picks the goal (fixed `G`, or a random one for Multi2D),
+//! plans once with the start observation and [goal, 0, 0] pinned at the plan's first and last
+//! step, then follows the plan for the whole episode with action = (plan position − position) +
+//! (plan velocity − velocity). Rows: normalised score (mean and standard error over episodes)
+//! per maze, task, model and sampling steps, and time per plan.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt64Array};
+use arrow_schema::{DataType, Field, Schema};
+use burn::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::dataset::{self, TRANSITION};
+use super::maze::{Maze, MazeKind, State};
+use super::{expert, mean_se, ModelCard, PlanningConfig, Task};
+use crate::models::cfm::{tensor3, Pin};
+use crate::models::tcfm::Sampler;
+use crate::models::train::{load_module, model_path};
+use crate::models::unet::{Cond, ConditionalUnet1d, Denoiser, FastUnet};
+use crate::models::Generative;
+use crate::stages::StageSummary;
+
+/// A trained planning U-Net (fused CPU path on flex).
+pub struct Planner {
+    pub model: Generative,
+    pub card: ModelCard,
+    net: ConditionalUnet1d,
+    fast: Option<FastUnet>,
+    sampler: Sampler,
+    device: Device,
+    batch: usize,
+}
+
+impl Planner {
+    pub fn load(cfg: &PlanningConfig, train_dir: &Path, maze: MazeKind, model: Generative) -> Result<Self> {
+        let dir = train_dir.join(maze.name()).join(model.name());
+        let card: ModelCard = serde_json::from_str(&std::fs::read_to_string(dir.join("model.json")).with_context(|| format!("reading {}", dir.join("model.json").display()))?)?;
+        let device = cfg.models.device.device()?;
+        let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
+        load_module(&mut net, &model_path(&dir))?;
+        let fast = cfg.models.device.fused().then(|| FastUnet::new(&net));
+        Ok(Self { model, sampler: model.sampler(card.ddpm_timesteps, card.cfm_prediction), card, net, fast, device, batch: cfg.models.eval_batch.max(1) })
+    }
+
+    /// The most sampling steps this model takes (DDPM: its T; T-CFM: the same, for the comparison).
+    pub fn max_steps(&self) -> usize {
+        self.card.ddpm_timesteps
+    }
+
+    /// One plan per (start observation, goal), in the environment's units: H × [ux, uy, x, y, vx, vy].
+    pub fn plan(&self, starts: &[[f64; 4]], goals: &[[f64; 2]], steps: usize, seed: u64) -> Result<Vec<Vec<[f64; TRANSITION]>>> {
+        let den: &dyn Denoiser = match &self.fast {
+            Some(f) => f,
+            None => &self.net,
+        };
+        let (h, lim) = (self.card.horizon, &self.card.limits);
+        let mask = tensor3(dataset::pin_mask(h), [1, h, TRANSITION], &self.device);
+        let mut out = Vec::with_capacity(starts.len());
+        for (c, (sc, gc)) in starts.chunks(self.batch).zip(goals.chunks(self.batch)).enumerate() {
+            let b = sc.len();
+            let mut values = vec![0.0f32; b * h * TRANSITION];
+            for (i, (s, g)) in sc.iter().zip(gc).enumerate() {
+                let first = i * h * TRANSITION;
+                let last = first + (h - 1) * TRANSITION;
+                for d in 0..4 {
+                    values[first + 2 + d] = lim.normalise(2 + d, s[d]) as f32;
+                    values[last + 2 + d] = lim.normalise(2 + d, if d < 2 { g[d] } else { 0.0 }) as f32;
+                }
+            }
+            let pin = Pin { mask: mask.clone(), values: tensor3(values, [b, h, TRANSITION], &self.device) };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(c as u64);
+            let x = self.sampler.sample(den, &Cond::default(), b, h, 1, steps, &mut rng, Some(&pin), &self.device);
+            let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading plans back from the device: {e:?}"))?;
+            for i in 0..b {
+                out.push((0..h).map(|t| std::array::from_fn(|d| lim.denormalise(d, v[(i * h + t) * TRANSITION + d] as f64))).collect());
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// An evaluation episode: the reset state and the goal (reward target).
+#[derive(Debug, Clone, Copy)]
+pub struct Episode {
+    pub start: State,
+    pub goal: [f64; 2],
+}
+
+/// `n` episodes of a task from `seed` (episode e draws from its own stream: adding episodes
+/// leaves the first ones as they were).
+pub fn episodes(maze: &Maze, task: Task, n: usize, seed: u64) -> Vec<Episode> {
+    (0..n)
+        .map(|e| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(1_000_003).wrapping_add(e as u64));
+            rng.set_stream(2);
+            let start = maze.reset(&mut rng);
+            let goal = match task {
+                Task::Single => maze.goal_point(),
+                Task::Multi => maze.random_target(&mut rng),
+            };
+            Episode { start, goal }
+        })
+        .collect()
+}
+
+/// Follows a plan for the maze's whole episode (A5 step 4): the return and the executed positions.
+pub fn follow(maze: &Maze, plan: &[[f64; TRANSITION]], ep: &Episode) -> (f64, Vec<[f64; 2]>) {
+    let mut s = ep.start;
+    let h = plan.len();
+    let mut ret = 0.0;
+    let mut path = Vec::with_capacity(maze.kind.episode_steps() + 1);
+    path.push(s.pos);
+    for t in 0..maze.kind.episode_steps() {
+        let wp = if t + 1 < h { plan[t + 1] } else { [0.0, 0.0, plan[h - 1][2], plan[h - 1][3], 0.0, 0.0] };
+        let a = [0, 1].map(|k| (wp[2 + k] - s.pos[k]) + (wp[4 + k] - s.vel[k]));
+        maze.step(&mut s, a);
+        ret += Maze::reward(s.pos, ep.goal);
+        path.push(s.pos);
+    }
+    (ret, path)
+}
+
+/// One metric row: `metric` is `score` (mean of 100 × the normalised return over `episodes`),
+/// `score_se` (its standard error) or `seconds_per_plan`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanRow {
+    pub maze: MazeKind,
+    pub task: Task,
+    /// `tcfm`, `ddpm` or `expert` (D4RL's controller on the true maze: no plan).
+    pub model: String,
+    pub sampling_steps: i64,
+    pub seed: u64,
+    pub episodes: u64,
+    /// `main` (the table's rows) or `steps_study`.
+    pub study: String,
+    pub metric: String,
+    pub value: f64,
+}
+
+pub fn rows_to_batch(rows: &[PlanRow]) -> Result<RecordBatch> {
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("maze", DataType::Utf8, false),
+        Field::new("task", DataType::Utf8, false),
+        Field::new("model", DataType::Utf8, false),
+        Field::new("sampling_steps", DataType::Int64, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("episodes", DataType::UInt64, false),
+        Field::new("study", DataType::Utf8, false),
+        Field::new("metric", DataType::Utf8, false),
+        Field::new("value", DataType::Float64, false),
+    ]));
+    let s = |f: &dyn Fn(&PlanRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
+    let cols: Vec<ArrayRef> = vec![
+        s(&|r| r.maze.name()),
+        s(&|r| r.task.name()),
+        s(&|r| &r.model),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.sampling_steps))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.episodes))),
+        s(&|r| &r.study),
+        s(&|r| &r.metric),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.value))),
+    ];
+    Ok(RecordBatch::try_new(schema, cols)?)
+}
+
+/// Plans and executed paths of a few episodes, for the pictures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MapEpisode {
+    pub maze: MazeKind,
+    pub start: [f64; 2],
+    pub goal: [f64; 2],
+    /// (model, sampling steps, plan positions, executed positions).
+    pub plans: Vec<(String, usize, Vec<[f64; 2]>, Vec<[f64; 2]>)>,
+}
+
+/// Scores of one model at N steps over the episodes, with the time per plan.
+struct Scored {
+    scores: Vec<f64>,
+    seconds_per_plan: f64,
+    plans: Vec<Vec<[f64; TRANSITION]>>,
+    paths: Vec<Vec<[f64; 2]>>,
+}
+
+fn score(maze: &Maze, p: &Planner, eps: &[Episode], steps: usize, seed: u64) -> Result<Scored> {
+    let starts: Vec<[f64; 4]> = eps.iter().map(|e| e.start.obs()).collect();
+    let goals: Vec<[f64; 2]> = eps.iter().map(|e| e.goal).collect();
+    let t0 = std::time::Instant::now();
+    let plans = p.plan(&starts, &goals, steps, seed)?;
+    let seconds_per_plan = t0.elapsed().as_secs_f64() / eps.len().max(1) as f64;
+    let (rets, paths): (Vec<f64>, Vec<Vec<[f64; 2]>>) = plans.par_iter().zip(eps).map(|(pl, e)| follow(maze, pl, e)).unzip();
+    Ok(Scored { scores: rets.iter().map(|&r| maze.score(r)).collect(), seconds_per_plan, plans, paths })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn push_rows(rows: &mut Vec<PlanRow>, maze: MazeKind, task: Task, model: &str, steps: usize, seed: u64, study: &str, scores: &[f64], seconds: Option<f64>) {
+    let (m, se) = mean_se(scores);
+    let base = PlanRow { maze, task, model: model.into(), sampling_steps: steps as i64, seed, episodes: scores.len() as u64, study: study.into(), metric: String::new(), value: 0.0 };
+    rows.push(PlanRow { metric: "score".into(), value: m, ..base.clone() });
+    rows.push(PlanRow { metric: "score_se".into(), value: se, ..base.clone() });
+    if let Some(s) = seconds {
+        rows.push(PlanRow { metric: "seconds_per_plan".into(), value: s, ..base });
+    }
+}
+
+pub fn run(cfg: &PlanningConfig, _sim_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("evaluate");
+    let (mut rows, mut maps) = (Vec::new(), Vec::new());
+    let seed = cfg.evaluate.seed;
+    for &k in &cfg.run.mazes {
+        let maze = Maze::new(k);
+        let planners: Vec<Planner> = Generative::ALL.iter().map(|&g| Planner::load(cfg, train_dir, k, g)).collect::<Result<_>>()?;
+        for &task in &cfg.run.tasks {
+            let eps = episodes(&maze, task, cfg.evaluate.episodes, seed);
+            s.rows_in += eps.len() as u64;
+            // The expert on the same episodes, replanning for each (a fresh controller): the
+            // ceiling the plans are measured against (D4RL's ref_max protocol does not replan).
+            let expert: Vec<f64> = eps
+                .par_iter()
+                .enumerate()
+                .map(|(i, e)| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ i as u64);
+                    maze.score(expert::run_episode(&maze, &mut expert::WaypointController::default(), e.start, e.goal, &mut rng))
+                })
+                .collect();
+            push_rows(&mut rows, k, task, "expert", 0, seed, "main", &expert, None);
+            for p in &planners {
+                for n in [1, p.max_steps()] {
+                    let sc = score(&maze, p, &eps, n, seed)?;
+                    push_rows(&mut rows, k, task, p.model.name(), n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
+                    let (m, se) = mean_se(&sc.scores);
+                    println!("evaluate: {} {} {} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s", k.name(), task.name(), p.model.name(), sc.seconds_per_plan * 1e3, t0.elapsed().as_secs_f64());
+                }
+            }
+        }
+        // The sampling-steps study (single goal, the first episodes) and the pictures.
+        let eps = episodes(&maze, Task::Single, cfg.evaluate.steps_study_episodes.max(cfg.evaluate.map_episodes), seed);
+        let study = &eps[..cfg.evaluate.steps_study_episodes.min(eps.len())];
+        for p in &planners {
+            for &n in cfg.evaluate.steps_study.iter().filter(|&&n| n <= p.max_steps()) {
+                let sc = score(&maze, p, study, n, seed)?;
+                push_rows(&mut rows, k, Task::Single, p.model.name(), n, seed, "steps_study", &sc.scores, Some(sc.seconds_per_plan));
+            }
+        }
+        for e in eps.iter().take(cfg.evaluate.map_episodes) {
+            let mut plans = Vec::new();
+            for p in &planners {
+                for n in [1, 2] {
+                    let sc = score(&maze, p, std::slice::from_ref(e), n, seed)?;
+                    plans.push((p.model.name().to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()));
+                }
+            }
+            maps.push(MapEpisode { maze: k, start: e.start.pos, goal: e.goal, plans });
+        }
+        s.add("mazes", 1);
+    }
+    s.rows_out = rows.len() as u64;
+    crate::util::write_json_atomic(&out.join("maps.json"), &maps)?;
+    crate::store::write_parquet_atomic(&out.join("metrics.parquet"), &rows_to_batch(&rows)?)?;
+    crate::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn following_the_experts_own_path_scores_like_the_expert() {
+        // A plan made of the expert's trajectory (as a perfect planner would produce) must be
+        // followed to the goal by the gain-1 tracking controller.
+        let maze = Maze::new(MazeKind::Umaze);
+        let eps = episodes(&maze, Task::Single, 20, 3);
+        let mut got = Vec::new();
+        for (i, e) in eps.iter().enumerate() {
+            let mut rng = ChaCha8Rng::seed_from_u64(i as u64);
+            let (mut st, mut ctl) = (e.start, expert::WaypointController::default());
+            let mut plan = vec![];
+            for _ in 0..maze.kind.episode_steps() {
+                let (a, _) = ctl.action(&maze, &st, e.goal, &mut rng);
+                plan.push([a[0], a[1], st.pos[0], st.pos[1], st.vel[0], st.vel[1]]);
+                maze.step(&mut st, a);
+            }
+            got.push(maze.score(follow(&maze, &plan, e).0));
+        }
+        let (m, _) = mean_se(&got);
+        assert!(m > 80.0, "following the expert's plan scores {m:.1}");
+        // Standing still (a plan that stays at the start) scores far less.
+        let still: Vec<f64> = eps.iter().map(|e| maze.score(follow(&maze, &vec![[0.0, 0.0, e.start.pos[0], e.start.pos[1], 0.0, 0.0]; 128], e).0)).collect();
+        assert!(mean_se(&still).0 < m - 40.0);
+    }
+
+    #[test]
+    fn episodes_are_reproducible_and_multi_task_goals_vary() {
+        let maze = Maze::new(MazeKind::Medium);
+        let a = episodes(&maze, Task::Multi, 30, 1);
+        let b = episodes(&maze, Task::Multi, 40, 1);
+        assert!(a.iter().zip(&b).all(|(x, y)| x.start == y.start && x.goal == y.goal), "more episodes leave the first ones unchanged");
+        let goals: std::collections::BTreeSet<(i64, i64)> = a.iter().map(|e| (e.goal[0].round() as i64, e.goal[1].round() as i64)).collect();
+        assert!(goals.len() > 5);
+        assert!(episodes(&maze, Task::Single, 5, 1).iter().all(|e| e.goal == maze.goal_point()));
+    }
+}

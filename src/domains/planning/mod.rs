@@ -1,0 +1,416 @@
+//! Long-horizon planning on Maze2D: simulate (the expert stream, as D4RL made it) → window →
+//! train (an unconditional U-Net per maze; T-CFM and the Diffuser-style DDPM) → evaluate (plan
+//! once with start and goal pinned by inpainting, follow the plan, D4RL's normalised score) →
+//! report. The models, trainer, samplers, pin, stage runner and report rendering are the shared
+//! engine's; this folder brings the mazes, the point mass, the expert and the score.
+
+pub mod dataset;
+mod evaluate;
+pub mod expert;
+pub mod maze;
+mod report;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{Domain, Outcome, RunOptions};
+use crate::models::train::TrainConfig;
+use crate::models::unet::UnetConfig;
+use crate::models::{Generative, Profile};
+use crate::pipeline::{run_stages, Stage, StageCall, StageRunner};
+use crate::stages::StageSummary;
+use maze::{Maze, MazeKind};
+
+pub struct Planning;
+
+/// Which goal an evaluation episode pursues (serde names as in the metric rows).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Task {
+    /// Maze2D: the layout's fixed `G` goal.
+    Single,
+    /// Multi2D: a random goal cell (+ U(−0.1, 0.1)) drawn after the reset.
+    Multi,
+}
+
+impl Task {
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Single => "single",
+            Task::Multi => "multi",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanningConfig {
+    pub run: RunConfig,
+    pub data: DataConfig,
+    pub models: ModelsConfig,
+    pub evaluate: EvaluateConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    pub workdir: PathBuf,
+    pub reports_dir: PathBuf,
+    pub mazes: Vec<MazeKind>,
+    pub tasks: Vec<Task>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Transitions of the expert stream per maze; 0: D4RL's sizes (1M / 2M / 4M).
+    pub stream_steps: usize,
+    pub seed: u64,
+    /// Train windows kept per maze (evenly spaced over all valid starts; 0 = all).
+    pub train_windows: usize,
+    /// Share of the stream's paths (the last ones) held out for the validation loss.
+    pub val_share: f64,
+    pub val_windows: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelsConfig {
+    pub profile: Profile,
+    pub device: crate::models::DeviceKind,
+    pub sigma: f64,
+    /// What T-CFM's network outputs (see [`crate::models::cfm::CfmPrediction`]).
+    pub cfm_prediction: crate::models::cfm::CfmPrediction,
+    /// Plans per network call when sampling.
+    pub eval_batch: usize,
+    /// The U-Net; `transition_dim` is 6, no LSTM, no global vector (set by the domain).
+    pub unet: UnetConfig,
+    pub train: TrainConfig,
+    /// Optimiser steps per maze (overrides `train.steps`; the horizons differ threefold).
+    pub steps: BTreeMap<MazeKind, usize>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvaluateConfig {
+    /// Evaluation episodes per maze, task, model and step count (fresh resets, never in the data).
+    pub episodes: usize,
+    pub seed: u64,
+    /// Sampling steps of the study (DDPM's capped at its T); the main table uses 1 and T.
+    pub steps_study: Vec<usize>,
+    pub steps_study_episodes: usize,
+    /// Episodes drawn on each maze's picture.
+    pub map_episodes: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { workdir: "work/planning".into(), reports_dir: "reports/planning".into(), mazes: MazeKind::ALL.to_vec(), tasks: vec![Task::Single, Task::Multi] }
+    }
+}
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self { stream_steps: 0, seed: 0, train_windows: 20_000, val_share: 0.05, val_windows: 256 }
+    }
+}
+impl Default for ModelsConfig {
+    fn default() -> Self {
+        Self::profile(Profile::Quick)
+    }
+}
+impl Default for EvaluateConfig {
+    fn default() -> Self {
+        Self { episodes: 100, seed: 0, steps_study: vec![1, 2, 5, 10, 20, 50, 100, 256], steps_study_episodes: 20, map_episodes: 3 }
+    }
+}
+
+impl ModelsConfig {
+    pub fn profile(p: Profile) -> Self {
+        let unet = UnetConfig { transition_dim: dataset::TRANSITION, history_dim: 0, global_dim: 0, ..UnetConfig::default() };
+        match p {
+            // Diffuser's Maze2D settings (DIFF-cfg): dim 32, 2e6 steps, batch 32 × 2, lr 2e-4.
+            Profile::Paper => Self {
+                profile: p,
+                device: Default::default(),
+                sigma: 0.0,
+                cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
+                eval_batch: 50,
+                unet,
+                train: TrainConfig { steps: 2_000_000, batch_size: 32, accumulate: 2, lr: 2e-4, ema_start: 2000, val_every: 5000, checkpoint_every: 5000, ..TrainConfig::default() },
+                steps: BTreeMap::new(),
+            },
+            Profile::Quick => Self {
+                profile: p,
+                device: Default::default(),
+                sigma: 0.0,
+                cfm_prediction: crate::models::cfm::CfmPrediction::Data,
+                eval_batch: 50,
+                unet: UnetConfig { dim: 16, ..unet },
+                train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
+                steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 2000), (MazeKind::Large, 2000)]),
+            },
+        }
+    }
+
+    /// The training settings of one maze.
+    pub fn train_of(&self, m: MazeKind) -> TrainConfig {
+        TrainConfig { steps: self.steps.get(&m).copied().unwrap_or(self.train.steps), ..self.train.clone() }
+    }
+
+    /// The U-Net of every maze: six features per step, unconditional (the pin carries start and goal).
+    pub fn unet_config(&self) -> UnetConfig {
+        UnetConfig { transition_dim: dataset::TRANSITION, history_dim: 0, global_dim: 0, ..self.unet.clone() }
+    }
+}
+
+impl PlanningConfig {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}: invalid planning config", path.display()))
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(!self.run.mazes.is_empty(), "run.mazes: name at least one of umaze, medium, large");
+        anyhow::ensure!(!self.run.tasks.is_empty(), "run.tasks: name single, multi or both");
+        anyhow::ensure!((0.0..0.5).contains(&self.data.val_share), "data.val_share must lie in [0, 0.5)");
+        anyhow::ensure!(self.evaluate.episodes >= 2, "evaluate.episodes must be at least 2 (a standard error needs two)");
+        anyhow::ensure!(self.models.unet.dim_mults.len() == 3, "models.unet.dim_mults: the planning horizons (128 / 256 / 384) need three levels");
+        Ok(())
+    }
+
+    /// The stream length of one maze.
+    pub fn stream_steps(&self, m: MazeKind) -> usize {
+        if self.data.stream_steps == 0 {
+            m.d4rl_stream_steps()
+        } else {
+            self.data.stream_steps
+        }
+    }
+}
+
+fn section<T: Serialize>(v: &T) -> String {
+    serde_json::to_string(v).unwrap_or_default()
+}
+
+pub fn resolve_config(opts: &RunOptions) -> Result<PlanningConfig> {
+    let default_path = PathBuf::from("pipelines/planning.toml");
+    let mut cfg = match &opts.config {
+        Some(p) => PlanningConfig::load(p)?,
+        None if default_path.is_file() => PlanningConfig::load(&default_path)?,
+        None => PlanningConfig::default(),
+    };
+    if let Some(w) = &opts.workdir {
+        cfg.run.workdir = w.clone();
+    }
+    if let Some(p) = &opts.profile {
+        cfg.models = ModelsConfig::profile(Profile::from_name(p)?);
+    }
+    if let Some(d) = &opts.dataset {
+        cfg.run.mazes = match d.as_str() {
+            "all" => MazeKind::ALL.to_vec(),
+            other => vec![crate::util::from_serde_name(other).ok_or_else(|| anyhow::anyhow!("unknown maze {other:?} (umaze, medium, large or all)"))?],
+        };
+    }
+    if opts.multi_task {
+        cfg.run.tasks = vec![Task::Multi];
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+pub const STAGES: &[&str] = &["simulate", "window", "train", "evaluate", "report"];
+
+struct Ctx {
+    cfg: PlanningConfig,
+    opts: RunOptions,
+}
+
+fn mazes_key(cfg: &PlanningConfig) -> String {
+    cfg.run.mazes.iter().map(|m| m.name()).collect::<Vec<_>>().join(",")
+}
+
+fn stages() -> Vec<Stage<'static, Ctx>> {
+    vec![
+        Stage::new("simulate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().map(|m| r.dir(s.name).join(m.name()).join("stream.parquet")).collect();
+            let steps: Vec<usize> = c.cfg.run.mazes.iter().map(|&m| c.cfg.stream_steps(m)).collect();
+            r.run(s.name, &[&section(&(&c.cfg.data.seed, &steps)), &mazes_key(&c.cfg)], &outs, |dir| simulate_stage(&c.cfg, dir))
+        }),
+        Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().flat_map(|m| ["train", "val"].map(|sp| r.dir(s.name).join(m.name()).join(format!("{sp}.parquet")))).collect();
+            let sim_dir = r.dir("simulate");
+            let part = (c.cfg.data.train_windows, c.cfg.data.val_share, c.cfg.data.val_windows);
+            r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
+        }),
+        Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().flat_map(|m| Generative::ALL.map(|g| crate::models::train::model_path(&r.dir(s.name).join(m.name()).join(g.name())))).collect();
+            let (sim_dir, win_dir) = (r.dir("simulate"), r.dir("window"));
+            // Evaluation settings are not part of training: changing them retrains nothing.
+            let m = &c.cfg.models;
+            let part = (&m.unet, &m.train, &m.steps, m.sigma, &m.device, m.cfm_prediction);
+            r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| train_stage(&c.cfg, &sim_dir, &win_dir, dir, c.opts.progress))
+        }),
+        Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let (sim_dir, train_dir) = (r.dir("simulate"), r.dir("train"));
+            let dir = r.dir(s.name);
+            let part = (&c.cfg.evaluate, &c.cfg.run.tasks, c.cfg.models.eval_batch);
+            r.run(s.name, &[s.upstream, &section(&part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| evaluate::run(&c.cfg, &sim_dir, &train_dir, dir))
+        }),
+        Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let ev = r.dir("evaluate");
+            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
+        }),
+    ]
+}
+
+impl Domain for Planning {
+    fn name(&self) -> &'static str {
+        "planning"
+    }
+    fn about(&self) -> &'static str {
+        "long-horizon planning (Maze2D): whole plans generated at once with start and goal pinned, followed by a controller"
+    }
+    fn stages(&self) -> &'static [&'static str] {
+        STAGES
+    }
+    fn run(&self, opts: &RunOptions) -> Result<Outcome> {
+        let cfg = resolve_config(opts)?;
+        std::fs::create_dir_all(&cfg.run.workdir).with_context(|| format!("creating {}", cfg.run.workdir.display()))?;
+        let runner = StageRunner { workdir: cfg.run.workdir.clone(), force: opts.force, quiet: opts.quiet };
+        run_stages(&stages(), &Ctx { cfg, opts: opts.clone() }, &runner, opts.until.as_deref())?;
+        Ok(Outcome::default())
+    }
+}
+
+/// Per maze: the stream's size and the expert's own score (the check on simulator and controller).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SimSummary {
+    pub maze: MazeKind,
+    pub stream_steps: usize,
+    pub paths: usize,
+    pub goals_reached: usize,
+    /// Normalised score of the expert controller over `expert_episodes` (single goal), by D4RL's
+    /// reference protocol (one controller for all episodes, see [`expert::reference_returns`]).
+    pub expert_score: f64,
+    pub expert_score_se: f64,
+    pub expert_episodes: usize,
+    pub seconds: f64,
+}
+
+/// Mean and standard error (std / √n, Diffuser's `read_results.py`).
+pub fn mean_se(v: &[f64]) -> (f64, f64) {
+    let (m, sd) = crate::metrics::mean_std(v);
+    (m, sd / (v.len().max(1) as f64).sqrt())
+}
+
+fn simulate_stage(cfg: &PlanningConfig, dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("simulate");
+    for &k in &cfg.run.mazes {
+        let t1 = std::time::Instant::now();
+        let maze = Maze::new(k);
+        let n = cfg.stream_steps(k);
+        let stream = expert::generate(&maze, n, &mut ChaCha8Rng::seed_from_u64(cfg.data.seed ^ (k as u64) << 32));
+        let paths = dataset::segment(&maze, &stream);
+        let out = dir.join(k.name());
+        std::fs::create_dir_all(&out)?;
+        crate::store::write_parquet_atomic(&out.join("stream.parquet"), &dataset::stream_batch(k, &stream, &paths)?)?;
+        // D4RL's reference-score protocol: 100 episodes of one controller, the fixed goal.
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.data.seed);
+        rng.set_stream(1);
+        let scores: Vec<f64> = expert::reference_returns(&maze, 100, &mut rng).iter().map(|&r| maze.score(r)).collect();
+        let (m, se) = mean_se(&scores);
+        let goals = stream.goal.windows(2).filter(|w| w[0] != w[1]).count();
+        let summary = SimSummary { maze: k, stream_steps: n, paths: paths.last().map_or(0, |&p| p as usize + 1), goals_reached: goals, expert_score: m, expert_score_se: se, expert_episodes: scores.len(), seconds: t1.elapsed().as_secs_f64() };
+        println!("simulate: {}: {} steps, {} paths, expert score {:.1} ± {:.1} by D4RL's reference protocol (its ref_max: 100)", k.name(), n, summary.paths, m, se);
+        crate::util::write_json_atomic(&out.join("summary.json"), &summary)?;
+        s.rows_out += n as u64;
+        s.add(&format!("{}_paths", k.name()), summary.paths as u64);
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("window");
+    for &k in &cfg.run.mazes {
+        let (_, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
+        s.rows_in += paths.len() as u64;
+        let h = k.horizon();
+        // Validation: the last paths of the stream (split by path, never inside one).
+        let n_paths = paths.last().map_or(0, |&p| p + 1);
+        let first_val = n_paths - ((n_paths as f64 * cfg.data.val_share).ceil() as i32).min(n_paths - 1).max(0);
+        let train_rows = paths.iter().take_while(|&&p| p < first_val).count();
+        let train = dataset::windows(&paths[..train_rows], h, cfg.data.train_windows);
+        let val: Vec<dataset::PlanWindow> = dataset::windows(&paths[train_rows..], h, cfg.data.val_windows).into_iter().map(|w| dataset::PlanWindow { start: w.start + train_rows, ..w }).collect();
+        anyhow::ensure!(!train.is_empty(), "{}: no path of the stream is {h} steps long; generate a longer stream (data.stream_steps)", k.name());
+        let out = dir.join(k.name());
+        std::fs::create_dir_all(&out)?;
+        for (split, w) in [("train", &train), ("val", &val)] {
+            crate::store::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(k, split, w, h)?)?;
+            s.add(&format!("{}_{split}", k.name()), w.len() as u64);
+            s.rows_out += w.len() as u64;
+        }
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// A trained planning model's description, beside its weights.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelCard {
+    pub model: Generative,
+    pub maze: MazeKind,
+    pub unet: UnetConfig,
+    pub horizon: usize,
+    pub ddpm_timesteps: usize,
+    pub cfm_prediction: crate::models::cfm::CfmPrediction,
+    pub limits: dataset::Limits,
+}
+
+fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("train");
+    let unet = cfg.models.unet_config();
+    for &k in &cfg.run.mazes {
+        let (stream, _) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
+        let limits = dataset::Limits::fit(&stream);
+        let h = k.horizon();
+        let tw = dataset::read_windows(&win_dir.join(k.name()).join("train.parquet"))?;
+        let vw = dataset::read_windows(&win_dir.join(k.name()).join("val.parquet"))?;
+        let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h), dataset::window_set(&stream, &limits, &vw, h));
+        s.rows_in += ts.n as u64;
+        let tcfg = cfg.models.train_of(k);
+        for m in Generative::ALL {
+            let mdir = dir.join(k.name()).join(m.name());
+            std::fs::create_dir_all(&mdir)?;
+            let card = ModelCard { model: m, maze: k, unet: unet.clone(), horizon: h, ddpm_timesteps: k.diffusion_steps(), cfm_prediction: cfg.models.cfm_prediction, limits: limits.clone() };
+            crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
+            let obj = m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction);
+            let trained = crate::models::train::train(obj.as_ref(), &unet, &tcfg, &ts, &vs, cfg.models.device, crate::models::train::TrainPath::for_device(cfg.models.device), &mdir, progress)?;
+            crate::util::write_json_atomic(&mdir.join("curve.json"), &trained.curve)?;
+            if let Some(last) = trained.curve.last() {
+                let val = trained.curve.iter().rev().find_map(|p| p.val);
+                println!("train: {} {} final loss {:.4}{} after {:.0} s", k.name(), m.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default(), t0.elapsed().as_secs_f64());
+            }
+            s.add(&format!("{}_{}_steps", k.name(), m.name()), tcfg.steps as u64);
+            s.rows_out += trained.curve.len() as u64;
+        }
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_declared_stages_are_the_listed_ones() {
+        assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
+    }
+}

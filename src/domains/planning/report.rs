@@ -1,0 +1,258 @@
+//! The planning report: the paper's Table IV layout (normalised score at N = 1 and N = T per maze
+//! and task, T-CFM beside the DDPM planner and the expert), the expert's score as the check on
+//! simulator and controller, the sampling-steps study with time per plan, findings computed from
+//! the numbers, pictures of plans and executed paths (and the paper's Fig. 5: plans after two
+//! sampling steps), provenance.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use plotters::prelude::*;
+use serde::Serialize;
+
+use super::evaluate::{MapEpisode, PlanRow};
+use super::maze::{Maze, MazeKind};
+use super::{PlanningConfig, SimSummary, Task};
+use crate::stages::html::{colour, err, line_chart, page};
+use crate::stages::report::git_commit;
+use crate::stages::StageSummary;
+
+#[derive(Serialize)]
+struct Provenance<'a> {
+    run_id: String,
+    created_at: String,
+    commit: Option<String>,
+    simulated: &'a [SimSummary],
+    config: &'a PlanningConfig,
+}
+
+fn find(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
+    rows.iter().find(|r| r.maze == maze && r.task == task && r.model == model && r.sampling_steps == steps && r.study == study && r.metric == metric).map(|r| r.value)
+}
+
+fn cell(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str) -> String {
+    match (find(rows, maze, task, model, steps, study, "score"), find(rows, maze, task, model, steps, study, "score_se")) {
+        (Some(m), Some(se)) => format!("{m:.1} ± {se:.1}"),
+        _ => "–".into(),
+    }
+}
+
+pub fn findings(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+    let mut out = String::from("## Findings\n\n");
+    for &k in mazes {
+        let t = k.diffusion_steps() as i64;
+        for &task in tasks {
+            let get = |m: &str, n: i64| find(rows, k, task, m, n, "main", "score");
+            let (Some(c1), Some(d1), Some(ct), Some(dt)) = (get("tcfm", 1), get("ddpm", 1), get("tcfm", t), get("ddpm", t)) else { continue };
+            let verdict = if c1 >= 100.0 { "**meets** the target of 100".to_string() } else { format!("falls **short** of the target of 100 by {:.1}", 100.0 - c1) };
+            let _ = writeln!(
+                out,
+                "- {} {}: T-CFM with one sampling step scores {c1:.1} ({verdict}); the diffusion planner with one step {d1:.1} ({}); at N = {t}: T-CFM {ct:.1}, DDPM {dt:.1}.",
+                k.name(),
+                task.name(),
+                if c1 > d1 { format!("T-CFM ahead by {:.1}", c1 - d1) } else { format!("DDPM ahead by {:.1}", d1 - c1) }
+            );
+            if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
+                let _ = writeln!(out, "  The paper's N = 1 figures for this maze: T-CFM {pc}, diffusion {pd} (UNVERIFIED in our reference): ours are {:+.1} and {:+.1} from them.", c1 - pc, d1 - pd);
+            }
+        }
+    }
+    out.push('\n');
+    out
+}
+
+fn sim_table(sims: &[SimSummary]) -> String {
+    let mut out = String::from("## The expert data and the expert's score\n\nThe expert is D4RL's Q-iteration waypoint controller (gains 10 / −1) on our point-mass simulator; D4RL's ref_max is that controller's return in MuJoCo, so a correct simulator scores it near 100.\n\n| maze | stream steps | paths (goal departures) | goals reached | expert score (100 episodes, fixed goal) | D4RL ref_min / ref_max |\n|---|---|---|---|---|---|\n");
+    for s in sims {
+        let (lo, hi) = s.maze.reference_returns();
+        let _ = writeln!(out, "| {} | {} | {} | {} | {:.1} ± {:.1} | {lo} / {hi} |", s.maze.name(), s.stream_steps, s.paths, s.goals_reached, s.expert_score, s.expert_score_se);
+    }
+    out.push('\n');
+    out
+}
+
+fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+    let mut out = String::from("## Table IV layout: normalised score (mean ± standard error over episodes)\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | T | expert (same episodes) | paper T-CFM N = 1 | paper diffusion N = 1 |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for &k in mazes {
+        let t = k.diffusion_steps() as i64;
+        for &task in tasks {
+            let paper = match (k.paper_single_step(), task) {
+                (Some((c, d)), Task::Single) => (format!("{c}"), format!("{d}")),
+                _ => ("–".into(), "–".into()),
+            };
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} | {} | {} | {} | {t} | {} | {} | {} |",
+                k.name(),
+                task.name(),
+                cell(rows, k, task, "tcfm", 1, "main"),
+                cell(rows, k, task, "ddpm", 1, "main"),
+                cell(rows, k, task, "tcfm", t, "main"),
+                cell(rows, k, task, "ddpm", t, "main"),
+                cell(rows, k, task, "expert", 0, "main"),
+                paper.0,
+                paper.1
+            );
+        }
+    }
+    out.push_str("\nThe paper's Table IV is in our reference material only as U-Maze's N = 1 pair (T-CFM 106.7, diffusion 50.7; average over the mazes 109.9 vs 34.2, both N = 256 near 116); Diffuser's own Table 1 (N = T): 113.9 / 121.5 / 123.0 single goal, 128.9 / 127.2 / 132.1 Multi2D (UNVERIFIED).\n\n");
+    out
+}
+
+fn steps_table(rows: &[PlanRow], mazes: &[MazeKind]) -> String {
+    let mut out = String::from("## Score against sampling steps (single goal, the first study episodes)\n\n| maze | model | N | score | ms per plan |\n|---|---|---|---|---|\n");
+    for &k in mazes {
+        for m in ["tcfm", "ddpm"] {
+            let mut ns: Vec<i64> = rows.iter().filter(|r| r.maze == k && r.model == m && r.study == "steps_study").map(|r| r.sampling_steps).collect();
+            ns.dedup();
+            for n in ns {
+                let ms = find(rows, k, Task::Single, m, n, "steps_study", "seconds_per_plan").map_or("–".into(), |s| format!("{:.1}", s * 1e3));
+                let _ = writeln!(out, "| {} | {m} | {n} | {} | {ms} |", k.name(), cell(rows, k, Task::Single, m, n, "steps_study"));
+            }
+        }
+    }
+    out.push('\n');
+    out
+}
+
+/// The maze (walls as D4RL places them: 0.2 off the integer points), start, goal, and for each
+/// (model, N) drawn its plan (dashed) and the executed path (solid). x right = column, y down = row.
+fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<String> {
+    let maze = Maze::new(e.maze);
+    let mut svg = String::new();
+    {
+        let side = 380u32;
+        let (w, h) = (maze.cols as f64, maze.rows as f64);
+        let scale = side as f64 / w.max(h);
+        let root = SVGBackend::with_string(&mut svg, ((w * scale) as u32 + 10, (h * scale) as u32 + 34)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 12)).margin(5).build_cartesian_2d(-0.7..(w - 0.7), (h - 0.7)..-0.7).map_err(err)?;
+        let walls: Vec<_> = (0..maze.rows as i64)
+            .flat_map(|i| (0..maze.cols as i64).map(move |j| (i, j)))
+            .filter(|&(i, j)| maze.is_wall(i, j))
+            .map(|(i, j)| Rectangle::new([(j as f64 - 0.7, i as f64 - 0.7), (j as f64 + 0.3, i as f64 + 0.3)], RGBColor(90, 90, 90).filled()))
+            .collect();
+        chart.draw_series(walls).map_err(err)?;
+        for (idx, (model, n)) in which.iter().enumerate() {
+            let Some((_, _, plan, path)) = e.plans.iter().find(|p| p.0 == *model && p.1 == *n) else { continue };
+            let col = colour(idx);
+            chart.draw_series(plan.iter().step_by(2).map(|p| Circle::new((p[1], p[0]), 1, col.filled()))).map_err(err)?.label(format!("{model} N={n} plan (dots), executed (line)")).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            chart.draw_series(LineSeries::new(path.iter().map(|p| (p[1], p[0])), col.mix(0.7).stroke_width(2))).map_err(err)?;
+        }
+        chart.draw_series(std::iter::once(Circle::new((e.start[1], e.start[0]), 5, BLACK.filled()))).map_err(err)?;
+        chart.draw_series(std::iter::once(TriangleMarker::new((e.goal[1], e.goal[0]), 7, RED.filled()))).map_err(err)?;
+        chart.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 10)).draw().map_err(err)?;
+        root.present().map_err(err)?;
+    }
+    Ok(svg)
+}
+
+pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("report");
+    let read = |n: &str| std::fs::read_to_string(ev.join(n)).with_context(|| format!("reading {}", ev.join(n).display()));
+    let rows: Vec<PlanRow> = serde_json::from_str(&read("metrics.json")?)?;
+    let maps: Vec<MapEpisode> = serde_json::from_str(&read("maps.json")?)?;
+    let sims: Vec<SimSummary> = cfg
+        .run
+        .mazes
+        .iter()
+        .map(|m| {
+            let p = sim_dir.join(m.name()).join("summary.json");
+            serde_json::from_str(&std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("parsing {}", p.display()))
+        })
+        .collect::<Result<_>>()?;
+    s.rows_in = rows.len() as u64;
+    let run_id = format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())]);
+    let (mazes, tasks) = (&cfg.run.mazes, &cfg.run.tasks);
+    let mut md = String::new();
+    let _ = writeln!(md, "# Planning report `{run_id}`: Maze2D {} (simulated)\n", mazes.iter().map(|m| m.name()).collect::<Vec<_>>().join(", "));
+    let m = &cfg.models;
+    let _ = writeln!(
+        md,
+        "Data: per maze one continuous stream of D4RL's expert (seed {}) on our point-mass simulator, segmented as Diffuser does (a path ends when the ball leaves the fixed goal's 0.5 disc); \
+         up to {} training windows of H = 128 / 256 / 384 steps of [action | observation] per maze, normalised per dimension to [−1, 1]; the last {} % of the paths are the validation split. \
+         Evaluation: {} fresh episodes per maze and task (reset seeds from {}; none of them is in the data), one plan per episode with the start observation and [goal, 0, 0] pinned at its first and last step \
+         (inpainting at every sampling step), followed open loop for 300 / 600 / 800 steps with action = (plan position − position) + (plan velocity − velocity); \
+         score = 100 × (return − ref_min) / (ref_max − ref_min), mean ± standard error over the episodes.\n",
+        cfg.data.seed,
+        cfg.data.train_windows,
+        (cfg.data.val_share * 100.0).round(),
+        cfg.evaluate.episodes,
+        cfg.evaluate.seed,
+    );
+    let steps: Vec<String> = mazes.iter().map(|&k| format!("{} {}", k.name(), m.train_of(k).steps)).collect();
+    let _ = writeln!(
+        md,
+        "Models: T-CFM and the Diffuser-style DDPM (x0 prediction, clipped; T = 64 / 256 / 256, strided DDIM below T) on the same unconditional U-Net ({:?} profile: dim {}, training steps {} of batch {}, lr {} {:?}); \
+         T-CFM's network predicting {} ({}). Diffuser trains 2 × 10⁶ steps of batch 64 at dim 32: our budget on 2 cores is a small fraction of that, and it shows where the scores fall short.\n",
+        m.profile,
+        m.unet.dim,
+        steps.join(", "),
+        m.train.batch_size * m.train.accumulate,
+        m.train.lr,
+        m.train.lr_schedule,
+        crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
+        if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
+    );
+    md.push_str(&findings(&rows, mazes, tasks));
+    md.push_str(&sim_table(&sims));
+    md.push_str(&table_four(&rows, mazes, tasks));
+    md.push_str(&steps_table(&rows, mazes));
+    let commit = git_commit();
+    let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: stream {}, training {}, evaluation episodes and sampling {}\n", commit.as_deref().unwrap_or("unknown"), m.profile, cfg.data.seed, m.train.seed, cfg.evaluate.seed);
+    crate::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
+
+    let mut body = String::new();
+    for &k in mazes.iter() {
+        let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", k.name());
+        let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
+            .iter()
+            .map(|model| {
+                let pts = rows.iter().filter(|r| r.maze == k && r.model == *model && r.study == "steps_study" && r.metric == "score").map(|r| (r.sampling_steps as f64, r.value)).collect();
+                (model.to_string(), pts)
+            })
+            .collect();
+        body.push_str(&line_chart(&format!("{}: score vs sampling steps", k.name()), "sampling steps (log)", "normalised score", &study, true)?);
+        for (i, e) in maps.iter().filter(|e| e.maze == k).enumerate() {
+            body.push_str(&maze_svg(e, &[("tcfm", 1), ("ddpm", 1)], &format!("{} episode {i}: one sampling step", k.name()))?);
+            body.push_str(&maze_svg(e, &[("tcfm", 2), ("ddpm", 2)], &format!("{} episode {i}: plans after two sampling steps (Fig. 5)", k.name()))?);
+        }
+        body.push_str("</div>\n");
+    }
+    crate::util::write_bytes_atomic(&out.join("report.html"), page("Planning report", &md, &body).as_bytes())?;
+    let prov = Provenance { run_id: run_id.clone(), created_at: crate::util::now_iso(), commit, simulated: &sims, config: cfg };
+    crate::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
+    crate::stages::report::publish(ev, out, &cfg.run.reports_dir.join(&run_id))?;
+    s.rows_out = rows.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(maze: MazeKind, model: &str, n: i64, metric: &str, v: f64) -> PlanRow {
+        PlanRow { maze, task: Task::Single, model: model.into(), sampling_steps: n, seed: 0, episodes: 100, study: "main".into(), metric: metric.into(), value: v }
+    }
+
+    #[test]
+    fn findings_say_whether_one_step_reaches_100_and_by_how_much_it_misses() {
+        let mut rows = Vec::new();
+        for (k, c1) in [(MazeKind::Umaze, 104.0), (MazeKind::Medium, 71.5)] {
+            let t = k.diffusion_steps() as i64;
+            for (m, n, v) in [("tcfm", 1, c1), ("ddpm", 1, 20.0), ("tcfm", t, 110.0), ("ddpm", t, 112.0)] {
+                rows.push(row(k, m, n, "score", v));
+                rows.push(row(k, m, n, "score_se", 2.0));
+            }
+        }
+        let f = findings(&rows, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single]);
+        assert!(f.contains("umaze single: T-CFM with one sampling step scores 104.0 (**meets**"), "{f}");
+        assert!(f.contains("medium single: T-CFM with one sampling step scores 71.5 (falls **short** of the target of 100 by 28.5)"), "{f}");
+        assert!(f.contains("ours are -2.7 and -30.7"), "the paper's U-Maze pair: {f}");
+        let t = table_four(&rows, &[MazeKind::Umaze], &[Task::Single]);
+        assert!(t.contains("| umaze | single | 104.0 ± 2.0 | 20.0 ± 2.0 | 110.0 ± 2.0 | 112.0 ± 2.0 | 64 |"), "{t}");
+    }
+}
