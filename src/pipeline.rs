@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::stages::StageSummary;
@@ -121,4 +121,26 @@ pub fn run_stages<C>(stages: &[Stage<C>], ctx: &C, runner: &StageRunner, until: 
         upstream = (s.run)(ctx, runner, &StageCall { name: s.name, upstream: &upstream })?.fingerprint;
     }
     Ok(())
+}
+
+/// A domain's config: `--config FILE`, else its `pipelines/<domain>.toml` when present (runs
+/// from the repository root), else the built-in defaults. Unknown keys are errors.
+pub fn load_config<T: serde::de::DeserializeOwned + Default>(config: Option<&std::path::Path>, default_path: &str, what: &str) -> Result<T> {
+    let read = |p: &std::path::Path| -> Result<T> {
+        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}: invalid {what} config", p.display()))
+    };
+    let default_path = std::path::Path::new(default_path);
+    match config {
+        Some(p) => read(p),
+        None if default_path.is_file() => read(default_path),
+        None => Ok(T::default()),
+    }
+}
+
+/// Runs a domain's declared stages in its workdir (created first).
+pub fn run_domain<C>(stages: &[Stage<C>], ctx: &C, workdir: &std::path::Path, opts: &crate::domains::RunOptions) -> Result<()> {
+    std::fs::create_dir_all(workdir).with_context(|| format!("creating {}", workdir.display()))?;
+    let runner = StageRunner { workdir: workdir.to_path_buf(), force: opts.force, quiet: opts.quiet };
+    run_stages(stages, ctx, &runner, opts.until.as_deref())
 }

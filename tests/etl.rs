@@ -794,3 +794,59 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     let bad = pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "extreme"]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown dataset"));
 }
+
+/// A planning configuration small enough for tests (U-Maze only, H = 128).
+fn tiny_planning(dir: &Path) -> PathBuf {
+    let text = format!(
+        "[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nmazes = [\"umaze\"]\n[data]\nstream_steps = 30000\ntrain_windows = 200\nval_windows = 16\n\
+         [models.unet]\ndim = 8\ndim_mults = [1, 2, 4]\n[models.train]\nsteps = 4\nbatch_size = 8\naccumulate = 1\nval_every = 2\nval_windows = 8\ncheckpoint_every = 2\nema_start = 1\n\
+         [models.steps]\numaze = 4\n[evaluate]\nepisodes = 4\nsteps_study = [1, 2]\nsteps_study_episodes = 2\nmap_episodes = 1\n",
+        w = s(&dir.join("work")),
+        r = s(&dir.join("reports")),
+    );
+    let p = dir.join("planning.toml");
+    fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
+    let d = tmp();
+    let cfg = tiny_planning(d.path());
+    let out = ok(&pipeline(&["run", "planning", "--config", s(&cfg)]));
+    assert!(out.contains("expert score") && out.contains("report:"), "{out}");
+    let work = d.path().join("work");
+    // The stream inside the maze, path ids in order; every window inside one path of the stream.
+    let got = python(
+        "import duckdb,sys; c=duckdb.connect(); w=sys.argv[1]; \
+         print(*c.execute(f\"select count(*), bool_and(x between 0.3 and 3.4 and y between 0.3 and 3.4), bool_and(abs(ux) <= 1 and abs(uy) <= 1) from read_parquet('{w}/simulate/umaze/stream.parquet')\").fetchone()); \
+         print(c.execute(f\"select count(*) from (select step, path, lag(path) over (order by step) as prev from read_parquet('{w}/simulate/umaze/stream.parquet')) where path < prev\").fetchone()[0]); \
+         print(*c.execute(f\"select count(distinct w.start_step), bool_and(s.path = w.path) from read_parquet('{w}/window/umaze/*.parquet') w join read_parquet('{w}/simulate/umaze/stream.parquet') s on s.step between w.start_step and w.start_step + w.horizon - 1\").fetchone())",
+        &[s(&work)],
+    );
+    let lines: Vec<&str> = got.lines().collect();
+    assert_eq!(lines[0], "30000 True True", "stream: {got}");
+    assert_eq!(lines[1], "0", "path ids never decrease");
+    assert!(lines[2].ends_with("True") && lines[2].split_whitespace().next().unwrap().parse::<u32>().unwrap() >= 100, "windows: {got}");
+    // Flat metric rows: maze, task, model, sampling steps; scores at N = 1 and N = T = 64.
+    let m = python(
+        "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if r['study']=='main' and r['metric']=='score']; \
+         print(sorted({r['model'] for r in main}), sorted({r['task'] for r in main}), sorted({r['sampling_steps'] for r in main if r['model']=='tcfm'}), {r['maze'] for r in t}, len(main), all(r['episodes']==4 for r in main))",
+        &[s(&work.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(m, "['ddpm', 'expert', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 10 True", "metrics: {m}");
+    let md = fs::read_to_string(work.join("report/report.md")).unwrap();
+    assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score"), "{md}");
+    let html = fs::read_to_string(work.join("report/report.html")).unwrap();
+    assert!(html.matches("<svg").count() >= 3, "a chart and the maze pictures");
+    // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.
+    let again = ok(&pipeline(&["run", "planning", "--config", s(&cfg)]));
+    assert_eq!(again.matches("up to date, skipped").count(), 5, "{again}");
+    let text = fs::read_to_string(&cfg).unwrap().replace("episodes = 4\n", "episodes = 3\n");
+    fs::write(&cfg, text).unwrap();
+    let third = ok(&pipeline(&["run", "planning", "--config", s(&cfg), "--multi-task"]));
+    assert!(third.lines().any(|l| l.starts_with("train:") && l.contains("skipped")), "evaluation settings must not retrain: {third}");
+    assert!(third.lines().any(|l| l.starts_with("evaluate: umaze multi")) && !third.contains("evaluate: umaze single"), "--multi-task: {third}");
+    let bad = pipeline(&["run", "planning", "--config", s(&cfg), "--maze", "huge"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown maze"));
+}

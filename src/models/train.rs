@@ -717,6 +717,30 @@ pub fn model_path(dir: &Path) -> PathBuf {
     dir.join("ema.bpk")
 }
 
+/// Trains one generative model of a domain into `dir` (checkpoints and `curve.json`) on the
+/// device's path and prints its final train and validation loss after `label`.
+#[allow(clippy::too_many_arguments)]
+pub fn train_model(obj: &dyn Objective, unet: &UnetConfig, cfg: &TrainConfig, ts: &WindowSet, vs: &WindowSet, device: DeviceKind, dir: &Path, progress: bool, label: &str) -> Result<Trained> {
+    let t0 = std::time::Instant::now();
+    let trained = train(obj, unet, cfg, ts, vs, device, TrainPath::for_device(device), dir, progress)?;
+    crate::util::write_json_atomic(&dir.join("curve.json"), &trained.curve)?;
+    if let Some(last) = trained.curve.last() {
+        let val = trained.curve.iter().rev().find_map(|p| p.val);
+        println!("train: {label} {} final loss {:.4}{} in {:.0} s", obj.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default(), t0.elapsed().as_secs_f64());
+    }
+    Ok(trained)
+}
+
+/// A trained U-Net from its folder (`ema.bpk`) for sampling: burn's network, and the fused CPU
+/// copy when the device is flex.
+pub fn load_trained(dir: &Path, unet: &UnetConfig, device: DeviceKind) -> Result<(ConditionalUnet1d, Option<super::unet::FastUnet>, Device)> {
+    let dev = device.device()?;
+    let mut net = ConditionalUnet1d::new_seeded(unet, &dev, 0);
+    load_module(&mut net, &model_path(dir))?;
+    let fast = device.fused().then(|| super::unet::FastUnet::new(&net));
+    Ok((net, fast, dev))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -266,6 +266,11 @@ pub fn run(
 
 /// Copies the metrics beside the report in `out_dir`, then the whole report to `dest`
 /// (`<reports_dir>/<run-id>/`), and says where it is.
+/// A report's id: its UTC creation time and the start of its stage fingerprint.
+pub fn run_id(fingerprint: &str) -> String {
+    format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())])
+}
+
 pub fn publish(metrics_dir: &Path, out_dir: &Path, dest: &Path) -> Result<()> {
     for f in ["metrics.json", "metrics.parquet"] {
         std::fs::copy(metrics_dir.join(f), out_dir.join(f)).with_context(|| format!("copying {f}"))?;

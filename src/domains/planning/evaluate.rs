@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt64Array};
 use arrow_schema::{DataType, Field, Schema};
 use burn::prelude::*;
@@ -22,7 +22,7 @@ use super::maze::{Maze, MazeKind, State};
 use super::{expert, mean_se, ModelCard, PlanningConfig, Task};
 use crate::models::cfm::{tensor3, Pin};
 use crate::models::tcfm::Sampler;
-use crate::models::train::{load_module, model_path};
+use crate::models::train::load_trained;
 use crate::models::unet::{Cond, ConditionalUnet1d, Denoiser, FastUnet};
 use crate::models::Generative;
 use crate::stages::StageSummary;
@@ -41,11 +41,8 @@ pub struct Planner {
 impl Planner {
     pub fn load(cfg: &PlanningConfig, train_dir: &Path, maze: MazeKind, model: Generative) -> Result<Self> {
         let dir = train_dir.join(maze.name()).join(model.name());
-        let card: ModelCard = serde_json::from_str(&std::fs::read_to_string(dir.join("model.json")).with_context(|| format!("reading {}", dir.join("model.json").display()))?)?;
-        let device = cfg.models.device.device()?;
-        let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
-        load_module(&mut net, &model_path(&dir))?;
-        let fast = cfg.models.device.fused().then(|| FastUnet::new(&net));
+        let card: ModelCard = crate::util::read_json(&dir.join("model.json"))?;
+        let (net, fast, device) = load_trained(&dir, &card.unet, cfg.models.device)?;
         Ok(Self { model, sampler: model.sampler(card.ddpm_timesteps, card.cfm_prediction), card, net, fast, device, batch: cfg.models.eval_batch.max(1) })
     }
 

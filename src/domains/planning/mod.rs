@@ -13,7 +13,7 @@ mod report;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -22,7 +22,7 @@ use super::{Domain, Outcome, RunOptions};
 use crate::models::train::TrainConfig;
 use crate::models::unet::UnetConfig;
 use crate::models::{Generative, Profile};
-use crate::pipeline::{run_stages, Stage, StageCall, StageRunner};
+use crate::pipeline::{run_domain, Stage, StageCall, StageRunner};
 use crate::stages::StageSummary;
 use maze::{Maze, MazeKind};
 
@@ -169,11 +169,6 @@ impl ModelsConfig {
 }
 
 impl PlanningConfig {
-    pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        toml::from_str(&text).with_context(|| format!("{}: invalid planning config", path.display()))
-    }
-
     pub fn validate(&self) -> Result<()> {
         anyhow::ensure!(!self.run.mazes.is_empty(), "run.mazes: name at least one of umaze, medium, large");
         anyhow::ensure!(!self.run.tasks.is_empty(), "run.tasks: name single, multi or both");
@@ -198,12 +193,7 @@ fn section<T: Serialize>(v: &T) -> String {
 }
 
 pub fn resolve_config(opts: &RunOptions) -> Result<PlanningConfig> {
-    let default_path = PathBuf::from("pipelines/planning.toml");
-    let mut cfg = match &opts.config {
-        Some(p) => PlanningConfig::load(p)?,
-        None if default_path.is_file() => PlanningConfig::load(&default_path)?,
-        None => PlanningConfig::default(),
-    };
+    let mut cfg: PlanningConfig = crate::pipeline::load_config(opts.config.as_deref(), "pipelines/planning.toml", "planning")?;
     if let Some(w) = &opts.workdir {
         cfg.run.workdir = w.clone();
     }
@@ -280,9 +270,8 @@ impl Domain for Planning {
     }
     fn run(&self, opts: &RunOptions) -> Result<Outcome> {
         let cfg = resolve_config(opts)?;
-        std::fs::create_dir_all(&cfg.run.workdir).with_context(|| format!("creating {}", cfg.run.workdir.display()))?;
-        let runner = StageRunner { workdir: cfg.run.workdir.clone(), force: opts.force, quiet: opts.quiet };
-        run_stages(&stages(), &Ctx { cfg, opts: opts.clone() }, &runner, opts.until.as_deref())?;
+        let workdir = cfg.run.workdir.clone();
+        run_domain(&stages(), &Ctx { cfg, opts: opts.clone() }, &workdir, opts)?;
         Ok(Outcome::default())
     }
 }
@@ -393,12 +382,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
             let card = ModelCard { model: m, maze: k, unet: unet.clone(), horizon: h, ddpm_timesteps: k.diffusion_steps(), cfm_prediction: cfg.models.cfm_prediction, limits: limits.clone() };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             let obj = m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction);
-            let trained = crate::models::train::train(obj.as_ref(), &unet, &tcfg, &ts, &vs, cfg.models.device, crate::models::train::TrainPath::for_device(cfg.models.device), &mdir, progress)?;
-            crate::util::write_json_atomic(&mdir.join("curve.json"), &trained.curve)?;
-            if let Some(last) = trained.curve.last() {
-                let val = trained.curve.iter().rev().find_map(|p| p.val);
-                println!("train: {} {} final loss {:.4}{} after {:.0} s", k.name(), m.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default(), t0.elapsed().as_secs_f64());
-            }
+            let trained = crate::models::train::train_model(obj.as_ref(), &unet, &tcfg, &ts, &vs, cfg.models.device, &mdir, progress, k.name())?;
             s.add(&format!("{}_{}_steps", k.name(), m.name()), tcfg.steps as u64);
             s.rows_out += trained.curve.len() as u64;
         }

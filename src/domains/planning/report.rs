@@ -158,13 +158,10 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         .run
         .mazes
         .iter()
-        .map(|m| {
-            let p = sim_dir.join(m.name()).join("summary.json");
-            serde_json::from_str(&std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("parsing {}", p.display()))
-        })
+        .map(|m| crate::util::read_json(&sim_dir.join(m.name()).join("summary.json")))
         .collect::<Result<_>>()?;
     s.rows_in = rows.len() as u64;
-    let run_id = format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())]);
+    let run_id = crate::stages::report::run_id(fingerprint);
     let (mazes, tasks) = (&cfg.run.mazes, &cfg.run.tasks);
     let mut md = String::new();
     let _ = writeln!(md, "# Planning report `{run_id}`: Maze2D {} (simulated)\n", mazes.iter().map(|m| m.name()).collect::<Vec<_>>().join(", "));

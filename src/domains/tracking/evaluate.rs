@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use burn::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -17,7 +17,7 @@ use super::dataset::{self, denormalise, Dataset, TrackWindow, HORIZON};
 use super::{ModelCard, TrackingConfig};
 use crate::metrics::{sample_distance_errors, MetricRow};
 use crate::models::tcfm::Sampler;
-use crate::models::train::{load_module, model_path};
+use crate::models::train::load_trained;
 use crate::models::unet::{ConditionalUnet1d, Denoiser, FastUnet};
 use crate::models::Generative;
 use crate::stages::StageSummary;
@@ -44,11 +44,8 @@ pub struct UnetTracker {
 impl UnetTracker {
     pub fn load(cfg: &TrackingConfig, train_dir: &Path, d: Dataset, model: Generative) -> Result<Self> {
         let dir = train_dir.join(d.name()).join(model.name());
-        let card: ModelCard = serde_json::from_str(&std::fs::read_to_string(dir.join("model.json")).with_context(|| format!("reading {}", dir.join("model.json").display()))?)?;
-        let device = cfg.models.device.device()?;
-        let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
-        load_module(&mut net, &model_path(&dir))?;
-        let fast = cfg.models.device.fused().then(|| FastUnet::new(&net));
+        let card: ModelCard = crate::util::read_json(&dir.join("model.json"))?;
+        let (net, fast, device) = load_trained(&dir, &card.unet, cfg.models.device)?;
         Ok(Self { model, net, fast, sampler: model.sampler(card.ddpm_timesteps, card.cfm_prediction), device, batch: cfg.models.eval_batch.max(1), target: card.target })
     }
 

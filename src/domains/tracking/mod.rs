@@ -20,7 +20,7 @@ use super::{Domain, Outcome, RunOptions};
 use crate::models::train::TrainConfig;
 use crate::models::unet::UnetConfig;
 use crate::models::{Generative, Profile};
-use crate::pipeline::{run_stages, Stage, StageCall, StageRunner};
+use crate::pipeline::{run_domain, Stage, StageCall, StageRunner};
 use crate::stages::StageSummary;
 use dataset::Dataset;
 
@@ -167,11 +167,6 @@ impl Default for EvaluateConfig {
 }
 
 impl TrackingConfig {
-    pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        toml::from_str(&text).with_context(|| format!("{}: invalid tracking config", path.display()))
-    }
-
     pub fn validate(&self) -> Result<()> {
         anyhow::ensure!(!self.run.datasets.is_empty(), "run.datasets: name at least one of low, medium, high");
         for (name, [a, b]) in [("train_seeds", self.simulate.train_seeds), ("val_seeds", self.simulate.val_seeds), ("test_seeds", self.simulate.test_seeds)] {
@@ -194,12 +189,7 @@ impl TrackingConfig {
 }
 
 pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
-    let default_path = PathBuf::from("pipelines/tracking.toml");
-    let mut cfg = match &opts.config {
-        Some(p) => TrackingConfig::load(p)?,
-        None if default_path.is_file() => TrackingConfig::load(&default_path)?,
-        None => TrackingConfig::default(),
-    };
+    let mut cfg: TrackingConfig = crate::pipeline::load_config(opts.config.as_deref(), "pipelines/tracking.toml", "tracking")?;
     if let Some(w) = &opts.workdir {
         cfg.run.workdir = w.clone();
     }
@@ -275,9 +265,8 @@ impl Domain for Tracking {
     }
     fn run(&self, opts: &RunOptions) -> Result<Outcome> {
         let cfg = resolve_config(opts)?;
-        std::fs::create_dir_all(&cfg.run.workdir).with_context(|| format!("creating {}", cfg.run.workdir.display()))?;
-        let runner = StageRunner { workdir: cfg.run.workdir.clone(), force: opts.force, quiet: opts.quiet };
-        run_stages(&stages(), &Ctx { cfg, opts: opts.clone() }, &runner, opts.until.as_deref())?;
+        let workdir = cfg.run.workdir.clone();
+        run_domain(&stages(), &Ctx { cfg, opts: opts.clone() }, &workdir, opts)?;
         Ok(Outcome::default())
     }
 }
@@ -397,12 +386,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
             let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, cfm_prediction: cfg.models.cfm_prediction, horizon: dataset::HORIZON, target: target.clone() };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction);
-            let trained = crate::models::train::train(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, cfg.models.device, crate::models::train::TrainPath::for_device(cfg.models.device), &mdir, progress)?;
-            crate::util::write_json_atomic(&mdir.join("curve.json"), &trained.curve)?;
-            if let Some(last) = trained.curve.last() {
-                let val = trained.curve.iter().rev().find_map(|p| p.val);
-                println!("train: {} {} final loss {:.4}{}", d.name(), m.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
-            }
+            let trained = crate::models::train::train_model(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, cfg.models.device, &mdir, progress, d.name())?;
             s.add(&format!("{}_{}_steps", d.name(), m.name()), cfg.models.train.steps as u64);
             s.rows_out += trained.curve.len() as u64;
         }

@@ -198,13 +198,10 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         .run
         .datasets
         .iter()
-        .map(|d| {
-            let p = sim_dir.join(d.name()).join("summary.json");
-            serde_json::from_str(&std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("parsing {}", p.display()))
-        })
+        .map(|d| crate::util::read_json(&sim_dir.join(d.name()).join("summary.json")))
         .collect::<Result<_>>()?;
     s.rows_in = rows.len() as u64;
-    let run_id = format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())]);
+    let run_id = crate::stages::report::run_id(fingerprint);
     let terrain_sha = crate::util::sha256_file(&cfg.run.terrain).unwrap_or_default();
     let ds = &cfg.run.datasets;
     let mut md = String::new();
