@@ -7,7 +7,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use plotters::prelude::*;
 use serde::Serialize;
 
@@ -63,7 +63,7 @@ pub fn findings(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String 
 }
 
 fn sim_table(sims: &[SimSummary]) -> String {
-    let mut out = String::from("## The expert data and the expert's score\n\nThe expert is D4RL's Q-iteration waypoint controller (gains 10 / −1) on our point-mass simulator; D4RL's ref_max is that controller's return in MuJoCo, so a correct simulator scores it near 100.\n\n| maze | stream steps | paths (goal departures) | goals reached | expert score (100 episodes, fixed goal) | D4RL ref_min / ref_max |\n|---|---|---|---|---|---|\n");
+    let mut out = String::from("## The expert data and the expert's score\n\nThe expert is D4RL's Q-iteration waypoint controller (gains 10 / −1) on our point-mass simulator. D4RL's ref_max is that controller's mean return in MuJoCo under its reference protocol (`maze2d_controller.py`: 100 episodes of one controller that, after the first episode, no longer replans), so run the same way on a correct simulator it scores near 100. The Table IV column \"expert\" replans for every episode and scores far higher.\n\n| maze | stream steps | paths (goal departures) | goals reached | expert score (D4RL's protocol, 100 episodes) | D4RL ref_min / ref_max |\n|---|---|---|---|---|---|\n");
     for s in sims {
         let (lo, hi) = s.maze.reference_returns();
         let _ = writeln!(out, "| {} | {} | {} | {} | {:.1} ± {:.1} | {lo} / {hi} |", s.maze.name(), s.stream_steps, s.paths, s.goals_reached, s.expert_score, s.expert_score_se);
@@ -151,15 +151,9 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
 pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("report");
-    let read = |n: &str| std::fs::read_to_string(ev.join(n)).with_context(|| format!("reading {}", ev.join(n).display()));
-    let rows: Vec<PlanRow> = serde_json::from_str(&read("metrics.json")?)?;
-    let maps: Vec<MapEpisode> = serde_json::from_str(&read("maps.json")?)?;
-    let sims: Vec<SimSummary> = cfg
-        .run
-        .mazes
-        .iter()
-        .map(|m| crate::util::read_json(&sim_dir.join(m.name()).join("summary.json")))
-        .collect::<Result<_>>()?;
+    let rows: Vec<PlanRow> = crate::util::read_json(&ev.join("metrics.json"))?;
+    let maps: Vec<MapEpisode> = crate::util::read_json(&ev.join("maps.json"))?;
+    let sims: Vec<SimSummary> = cfg.run.mazes.iter().map(|m| crate::util::read_json(&sim_dir.join(m.name()).join("summary.json"))).collect::<Result<_>>()?;
     s.rows_in = rows.len() as u64;
     let run_id = crate::stages::report::run_id(fingerprint);
     let (mazes, tasks) = (&cfg.run.mazes, &cfg.run.tasks);
