@@ -4,7 +4,7 @@
 //! while a file that is not what it claims (bad gzip, truncated tar, unsafe member) fails whole.
 
 use std::fs::File;
-use std::io::{BufReader, Read};
+use std::io::{BufRead, BufReader, Read};
 use std::path::{Component, Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -159,34 +159,61 @@ struct Columns {
     lastcontact: Option<usize>,
 }
 
+/// OpenSky's state-vector columns with the other names they go by (REST field names, the
+/// traffic library's). Every one is required: a file without one of them is an error, never
+/// stored as nulls.
+const COLUMN_NAMES: [(&str, &[&str]); 16] = [
+    ("time", &["time", "timestamp"]),
+    ("icao24", &["icao24"]),
+    ("lat", &["lat", "latitude"]),
+    ("lon", &["lon", "longitude"]),
+    ("velocity", &["velocity", "groundspeed"]),
+    ("heading", &["heading", "true_track", "track"]),
+    ("vertrate", &["vertrate", "vertical_rate"]),
+    ("callsign", &["callsign"]),
+    ("onground", &["onground", "on_ground"]),
+    ("alert", &["alert"]),
+    ("spi", &["spi"]),
+    ("squawk", &["squawk"]),
+    ("baroaltitude", &["baroaltitude", "baro_altitude"]),
+    ("geoaltitude", &["geoaltitude", "geo_altitude"]),
+    ("lastposupdate", &["lastposupdate", "time_position"]),
+    ("lastcontact", &["lastcontact", "last_contact"]),
+];
+
+/// Extra columns OpenSky's dumps carry that we do not store (no warning for them).
+const KNOWN_EXTRA: [&str; 2] = ["serials", "hour"];
+
 impl Columns {
-    fn from_header(header: &csv::ByteRecord) -> Result<Self> {
-        let find = |names: &[&str]| {
-            header.iter().position(|h| {
-                let h = String::from_utf8_lossy(h);
-                let h = h.trim().trim_start_matches('\u{feff}').to_ascii_lowercase();
-                names.iter().any(|n| *n == h)
-            })
-        };
-        let time = find(&["time", "timestamp"]).ok_or_else(|| anyhow!("header lacks column \"time\""))?;
-        let icao24 = find(&["icao24"]).ok_or_else(|| anyhow!("header lacks column \"icao24\""))?;
+    fn from_header(header: &csv::ByteRecord, member: &str) -> Result<Self> {
+        let names: Vec<String> = header.iter().map(|h| String::from_utf8_lossy(h).trim().trim_start_matches('\u{feff}').to_ascii_lowercase()).collect();
+        let idx: Vec<Option<usize>> = COLUMN_NAMES.iter().map(|(_, aliases)| names.iter().position(|h| aliases.contains(&h.as_str()))).collect();
+        let missing: Vec<String> = COLUMN_NAMES.iter().zip(&idx).filter(|(_, i)| i.is_none()).map(|((n, aliases), _)| if aliases.len() > 1 { format!("\"{n}\" (or {})", aliases[1..].join(", ")) } else { format!("\"{n}\"") }).collect();
+        if !missing.is_empty() {
+            bail!("{member}: header lacks column {}", missing.join(", "));
+        }
+        let unknown: Vec<&str> = names.iter().map(String::as_str).filter(|h| !KNOWN_EXTRA.contains(h) && !COLUMN_NAMES.iter().any(|(_, a)| a.contains(h))).collect();
+        if !unknown.is_empty() {
+            tracing::warn!("{member}: ignoring unknown column(s) {}", unknown.iter().map(|u| format!("{:?}", crate::util::excerpt(u, 40))).collect::<Vec<_>>().join(", "));
+        }
+        let at = |k: usize| idx[k];
         Ok(Self {
-            time,
-            icao24,
-            lat: find(&["lat", "latitude"]),
-            lon: find(&["lon", "longitude"]),
-            velocity: find(&["velocity", "groundspeed"]),
-            heading: find(&["heading", "true_track", "track"]),
-            vertrate: find(&["vertrate", "vertical_rate"]),
-            callsign: find(&["callsign"]),
-            onground: find(&["onground", "on_ground"]),
-            alert: find(&["alert"]),
-            spi: find(&["spi"]),
-            squawk: find(&["squawk"]),
-            baroaltitude: find(&["baroaltitude", "baro_altitude"]),
-            geoaltitude: find(&["geoaltitude", "geo_altitude"]),
-            lastposupdate: find(&["lastposupdate", "time_position"]),
-            lastcontact: find(&["lastcontact", "last_contact"]),
+            time: idx[0].unwrap_or_default(),
+            icao24: idx[1].unwrap_or_default(),
+            lat: at(2),
+            lon: at(3),
+            velocity: at(4),
+            heading: at(5),
+            vertrate: at(6),
+            callsign: at(7),
+            onground: at(8),
+            alert: at(9),
+            spi: at(10),
+            squawk: at(11),
+            baroaltitude: at(12),
+            geoaltitude: at(13),
+            lastposupdate: at(14),
+            lastcontact: at(15),
         })
     }
 }
@@ -218,7 +245,12 @@ fn parse_f64(s: &str, name: &str) -> Result<f64, String> {
     if s.is_empty() {
         return Ok(f64::NAN);
     }
-    s.parse::<f64>().map_err(|_| format!("field {name}: invalid number {s:?}"))
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(v),
+        // "inf", "nan" and overflows such as 1e400 parse, but are no measurement.
+        Ok(_) => Err(format!("field {name}: not a finite number: {:?}", crate::util::excerpt(s, 40))),
+        Err(_) => Err(format!("field {name}: invalid number {:?}", crate::util::excerpt(s, 40))),
+    }
 }
 
 fn parse_bool(s: &str, name: &str) -> Result<Option<bool>, String> {
@@ -241,13 +273,32 @@ fn parse_short(s: &str, name: &str) -> Result<Option<ShortStr>, String> {
     ShortStr::new(s).map(Some).ok_or_else(|| format!("field {name}: longer than 8 characters: {s:?}"))
 }
 
+/// 2000-01-01T00:00:00Z: ADS-B state vectors before it are not real (OpenSky starts in 2013).
+pub const EARLIEST_TIME: i64 = 946_684_800;
+
+/// A state's time: whole Unix seconds (a float form such as `1.6e9` is accepted when whole)
+/// from 2000 up to a day after now; anything else is a reject, never cut or stored.
 pub fn parse_time(s: &str) -> Result<i64, String> {
-    if let Ok(t) = s.parse::<i64>() {
-        return Ok(t);
-    }
-    match s.parse::<f64>() {
-        Ok(f) if f.is_finite() && f.abs() < 1e12 => Ok(f.floor() as i64),
-        _ => Err(format!("field time: invalid time {s:?}")),
+    let t = match s.parse::<i64>() {
+        Ok(t) => t,
+        Err(_) => match s.parse::<f64>() {
+            Ok(f) if f.is_finite() && f.fract() == 0.0 && f.abs() < 1e12 => f as i64,
+            Ok(f) if f.is_finite() && f.abs() < 1e12 => return Err(format!("field time: not whole seconds: {:?}", crate::util::excerpt(s, 40))),
+            _ => return Err(format!("field time: invalid time {:?}", crate::util::excerpt(s, 40))),
+        },
+    };
+    check_time(t)
+}
+
+/// `t` (Unix seconds) when it lies between 2000 and a day after now.
+pub fn check_time(t: i64) -> Result<i64, String> {
+    let latest = chrono::Utc::now().timestamp() + 86_400;
+    if t < EARLIEST_TIME {
+        Err(format!("field time: {t} is before 2000"))
+    } else if t > latest {
+        Err(format!("field time: {t} is in the future"))
+    } else {
+        Ok(t)
     }
 }
 
@@ -278,39 +329,97 @@ fn parse_csv_row(rec: &csv::ByteRecord, c: &Columns) -> Result<StateRow, String>
     Ok(r)
 }
 
-fn raw_text(rec: &csv::ByteRecord) -> String {
-    let parts: Vec<String> = rec.iter().map(|f| String::from_utf8_lossy(f).into_owned()).collect();
-    let mut s = parts.join(",");
-    s.truncate(s.char_indices().nth(500).map(|(i, _)| i).unwrap_or(s.len()));
-    s
+fn raw_text(line: &[u8]) -> String {
+    crate::util::excerpt(&String::from_utf8_lossy(line), 500)
+}
+
+/// Longest record kept (OpenSky's rows are ~200 bytes; `serials` lists can be a few KB).
+pub const MAX_RECORD_BYTES: usize = 64 * 1024;
+
+/// Splits one CSV line into `rec`. OpenSky's CSV has no quoted field that spans lines, so a
+/// record is a line: a stray quote can spoil its own line only. Lines without a quote (nearly
+/// all) are split on commas; the others go through the csv parser.
+fn split_line(line: &[u8], rec: &mut csv::ByteRecord) -> Result<(), String> {
+    rec.clear();
+    if !line.contains(&b'"') {
+        for f in line.split(|&b| b == b',') {
+            rec.push_field(f);
+        }
+        return Ok(());
+    }
+    let mut rdr = csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(line);
+    match rdr.read_byte_record(rec) {
+        Ok(true) if rdr.read_byte_record(&mut csv::ByteRecord::new()).map_or(true, |more| !more) => Ok(()),
+        Ok(true) => Err("unbalanced quote".into()),
+        Ok(false) => Ok(()),
+        Err(e) => Err(format!("unreadable CSV: {e}")),
+    }
+}
+
+/// Reads one line into `buf` (without its line ending) and returns whether there was one; a
+/// line over [`MAX_RECORD_BYTES`] is consumed without being kept and reported as `Err(length)`.
+fn read_line<R: BufRead>(reader: &mut R, buf: &mut Vec<u8>) -> std::io::Result<Option<Result<(), usize>>> {
+    buf.clear();
+    let n = reader.by_ref().take(MAX_RECORD_BYTES as u64 + 1).read_until(b'\n', buf)?;
+    if n == 0 {
+        return Ok(None);
+    }
+    if buf.last() != Some(&b'\n') && buf.len() > MAX_RECORD_BYTES {
+        // Too long: skip to the end of the line in bounded chunks.
+        let mut total = buf.len();
+        loop {
+            buf.clear();
+            let m = reader.by_ref().take(1 << 16).read_until(b'\n', buf)?;
+            total += m;
+            if m == 0 || buf.last() == Some(&b'\n') {
+                break;
+            }
+        }
+        buf.clear();
+        return Ok(Some(Err(total)));
+    }
+    while matches!(buf.last(), Some(b'\n' | b'\r')) {
+        buf.pop();
+    }
+    Ok(Some(Ok(())))
 }
 
 fn read_csv<R: Read>(reader: R, member: &str, on_row: &mut dyn FnMut(StateRow), rejects: &mut Vec<Reject>) -> Result<()> {
-    let mut rdr = csv::ReaderBuilder::new().has_headers(true).flexible(true).from_reader(reader);
-    let header = rdr.byte_headers().context("reading CSV header")?.clone();
-    let cols = Columns::from_header(&header)?;
-    let width = header.len();
-    let mut rec = csv::ByteRecord::new();
-    loop {
-        match rdr.read_byte_record(&mut rec) {
-            Ok(true) => {}
-            Ok(false) => break,
-            // Unequal lengths cannot happen with `flexible`; what is left is I/O (a broken gzip stream).
-            Err(e) => return Err(anyhow!(e).context("reading CSV")),
+    let mut reader = BufReader::with_capacity(1 << 16, reader);
+    let (mut buf, mut rec) = (Vec::new(), csv::ByteRecord::new());
+    let header = match read_line(&mut reader, &mut buf).with_context(|| format!("{member}: reading the CSV header"))? {
+        None => bail!("{member}: empty file (no CSV header)"),
+        Some(Err(n)) => bail!("{member}: the header line is {n} bytes long, not a CSV header"),
+        Some(Ok(())) => {
+            split_line(&buf, &mut rec).map_err(|e| anyhow!("{member}: CSV header: {e}"))?;
+            rec.clone()
         }
-        let line = rec.position().map(|p| p.line()).unwrap_or(0);
+    };
+    let cols = Columns::from_header(&header, member)?;
+    let width = header.len();
+    let mut line = 1u64;
+    // I/O errors (a broken gzip stream) fail the file; everything else costs one row.
+    while let Some(got) = read_line(&mut reader, &mut buf).with_context(|| format!("{member}: reading CSV line {}", line + 1))? {
+        line += 1;
+        let reject = |reason: String, raw: String| Reject { member: member.to_string(), line, reason, raw };
+        if let Err(n) = got {
+            rejects.push(reject(format!("record longer than {MAX_RECORD_BYTES} bytes ({n} bytes)"), String::new()));
+            continue;
+        }
+        if buf.is_empty() {
+            continue;
+        }
+        if let Err(reason) = split_line(&buf, &mut rec) {
+            rejects.push(reject(reason, raw_text(&buf)));
+            continue;
+        }
         if rec.len() != width {
-            rejects.push(Reject {
-                member: member.to_string(),
-                line,
-                reason: format!("expected {width} fields, found {}", rec.len()),
-                raw: raw_text(&rec),
-            });
+            rejects.push(reject(format!("expected {width} fields, found {}", rec.len()), raw_text(&buf)));
             continue;
         }
         match parse_csv_row(&rec, &cols) {
             Ok(r) => on_row(r),
-            Err(reason) => rejects.push(Reject { member: member.to_string(), line, reason, raw: raw_text(&rec) }),
+            Err(reason) => rejects.push(reject(reason, raw_text(&buf))),
         }
     }
     Ok(())
@@ -327,6 +436,7 @@ pub fn read_api_json(bytes: &[u8], member: &str, on_row: &mut dyn FnMut(StateRow
         Some(Value::Array(a)) => a,
         Some(_) => bail!("\"states\" is not an array"),
     };
+    check_time(time).map_err(|e| anyhow!("snapshot {e}"))?;
     for (i, s) in states.iter().enumerate() {
         match parse_api_state(time, s) {
             Ok(r) => on_row(r),
@@ -437,6 +547,68 @@ mod tests {
         assert!(got[2].1.contains("expected 16 fields, found 3"), "{got:?}");
         assert!(got[3].1.contains("onground"), "{got:?}");
         assert!(rejects[0].raw.starts_with("1647421387,39b415,abc"));
+    }
+
+    const HEADER: &str = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
+    const GOOD: &str = "1647421385,39b415,43.21407,6.774968,84.369,100.555,7.8029,SAVAN17 ,False,,,4720,3535.68,3733.8,1647421383.84,1647421385.0";
+
+    #[test]
+    fn a_missing_column_is_an_error_and_aliases_are_mapped() {
+        for drop in ["lat", "baroaltitude", "lastcontact", "callsign"] {
+            let header: Vec<&str> = HEADER.split(',').filter(|h| *h != drop).collect();
+            let err = read_csv(format!("{}\n", header.join(",")).as_bytes(), "f.csv", &mut |_| {}, &mut Vec::new()).unwrap_err();
+            assert!(format!("{err:#}").contains(&format!("lacks column \"{drop}\"")) && format!("{err:#}").contains("f.csv"), "{err:#}");
+        }
+        let aliased = HEADER.replace("lat,lon", "latitude,longitude").replace("heading", "true_track");
+        let (rows, rejects) = parse(&format!("{aliased},extra\n{GOOD},x\n"));
+        assert!(rejects.is_empty() && rows.len() == 1 && rows[0].lat == 43.21407 && rows[0].lon == 6.774968 && rows[0].heading == 100.555, "{rejects:?}");
+    }
+
+    #[test]
+    fn a_stray_quote_costs_its_own_row_only() {
+        let mut text = format!("{HEADER}\n");
+        for i in 0..10 {
+            let row = GOOD.replacen("1647421385", &(1647421385 + i).to_string(), 1);
+            text.push_str(&if i == 5 { format!("\"{row}") } else { row });
+            text.push('\n');
+        }
+        let (rows, rejects) = parse(&text);
+        assert_eq!(rows.len(), 9, "every good row survives: {rejects:?}");
+        assert_eq!(rejects.len(), 1);
+        assert_eq!(rejects[0].line, 7);
+        // Quoted fields with commas (OpenSky's `serials`) still parse.
+        let (rows, rejects) = parse(REAL);
+        assert!(rejects.is_empty() && rows.len() == 2);
+    }
+
+    #[test]
+    fn infinities_overflows_and_impossible_times_are_rejected_with_a_reason() {
+        let cases = [
+            (GOOD.replace("43.21407", "inf"), "field lat: not a finite number"),
+            (GOOD.replace("100.555", "-inf"), "field heading: not a finite number"),
+            (GOOD.replace("3535.68", "1e400"), "field baroaltitude: not a finite number"),
+            (GOOD.replace("84.369", "NaN"), "field velocity: not a finite number"),
+            (GOOD.replacen("1647421385", "-5", 1), "before 2000"),
+            (GOOD.replacen("1647421385", "32503680000", 1), "in the future"),
+            (GOOD.replacen("1647421385", "1500000000.5", 1), "not whole seconds"),
+        ];
+        let text = format!("{HEADER}\n{}\n{GOOD}\n", cases.iter().map(|c| c.0.as_str()).collect::<Vec<_>>().join("\n"));
+        let (rows, rejects) = parse(&text);
+        assert_eq!(rows.len(), 1, "{rejects:?}");
+        for (r, (_, want)) in rejects.iter().zip(&cases) {
+            assert!(r.reason.contains(want), "{} vs {want}", r.reason);
+        }
+        assert_eq!(rejects.len(), cases.len());
+        assert_eq!(parse_time("1.6e9"), Ok(1_600_000_000));
+    }
+
+    #[test]
+    fn an_overlong_record_is_rejected_without_being_kept_and_reading_goes_on() {
+        let long = "9".repeat(3 * MAX_RECORD_BYTES);
+        let (rows, rejects) = parse(&format!("{HEADER}\n{long}\n{GOOD}\n"));
+        assert_eq!(rows.len(), 1);
+        assert_eq!(rejects.len(), 1);
+        assert!(rejects[0].reason.contains("record longer than") && rejects[0].raw.is_empty() && rejects[0].line == 2, "{:?}", rejects[0].reason);
     }
 
     #[test]

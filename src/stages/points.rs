@@ -25,7 +25,8 @@ pub struct Point {
     pub vertrate: f64,
     pub onground: Option<bool>,
     /// Longest silence (no row at all from this aircraft) since the previous kept point, in
-    /// seconds (`i64::MAX` after a position discontinuity). Segment splits on it, so positions
+    /// seconds (`i64::MAX` after a position discontinuity: a run's first point, which has no
+    /// previous kept point; parquet stores that as null). Segment splits on it, so positions
     /// dropped by cleaning never split a flight.
     pub contact_gap_s: i64,
 }
@@ -46,7 +47,7 @@ pub fn points_schema(with_flight_id: bool) -> SchemaRef {
         Field::new("heading", DataType::Float64, true),
         Field::new("vertrate", DataType::Float64, true),
         Field::new("onground", DataType::Boolean, true),
-        Field::new("contact_gap_s", DataType::Int64, false),
+        Field::new("contact_gap_s", DataType::Int64, true),
     ]);
     Arc::new(Schema::new(fields))
 }
@@ -81,7 +82,7 @@ pub fn points_to_batch(points: &[Point], flight_ids: Option<&[&str]>) -> RecordB
     cols.push(opt_floats(points, |p| p.heading));
     cols.push(opt_floats(points, |p| p.vertrate));
     cols.push(Arc::new(og.finish()));
-    cols.push(Arc::new(Int64Array::from_iter_values(points.iter().map(|p| p.contact_gap_s))));
+    cols.push(Arc::new(points.iter().map(|p| (p.contact_gap_s != i64::MAX).then_some(p.contact_gap_s)).collect::<Int64Array>()));
     RecordBatch::try_new(points_schema(flight_ids.is_some()), cols).expect("columns match the points schema")
 }
 
@@ -116,7 +117,7 @@ pub fn for_each_point(b: &RecordBatch, f: &mut dyn FnMut(&str, Point) -> Result<
             heading: fl(hdg, i),
             vertrate: fl(vr, i),
             onground: if og.is_null(i) { None } else { Some(og.value(i)) },
-            contact_gap_s: gap.value(i),
+            contact_gap_s: if gap.is_null(i) { i64::MAX } else { gap.value(i) },
         };
         f(fid.map_or("", |a| a.value(i)), p)?;
     }
@@ -132,4 +133,24 @@ pub fn read_batches(path: &Path) -> Result<impl Iterator<Item = Result<RecordBat
         .build()?;
     let p = path.display().to_string();
     Ok(reader.map(move |b| b.with_context(|| format!("reading {p}"))))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_start_has_a_null_contact_gap_not_a_huge_number() {
+        let p = |t: i64, gap: i64| Point { icao24: 0x39b415, callsign: None, time: t, lat: 43.0, lon: 6.0, alt_m: 1000.0, velocity: f64::NAN, heading: 90.0, vertrate: 0.0, onground: None, contact_gap_s: gap };
+        let b = points_to_batch(&[p(1, i64::MAX), p(2, 1)], None);
+        let gap = column::<Int64Array>(&b, "contact_gap_s").unwrap();
+        assert!(gap.is_null(0) && gap.value(1) == 1, "an average over the column must not see i64::MAX");
+        let mut back = Vec::new();
+        for_each_point(&b, &mut |_, q| {
+            back.push(q.contact_gap_s);
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(back, vec![i64::MAX, 1], "segment still splits on a run start");
+    }
 }

@@ -152,7 +152,7 @@ impl ModelsConfig {
                 eval_batch: 50,
                 unet: UnetConfig { dim: 16, ..unet },
                 train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
-                steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 4000), (MazeKind::Large, 4000)]),
+                steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 2500), (MazeKind::Large, 2000)]),
             },
         }
     }
