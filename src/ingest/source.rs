@@ -50,33 +50,43 @@ pub struct Reject {
     pub raw: String,
 }
 
-/// Expands files and folders (recursively, sorted) into ingestible sources.
+/// Expands files and folders (recursively, sorted) into ingestible sources. Each folder is
+/// listed once however it is reached (a symlink cycle ends there), and only regular files are
+/// taken: a named pipe or a device would block the reader, so it is named in a warning.
 pub fn collect_sources(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
+    let mut seen = std::collections::HashSet::new();
     for p in paths {
-        if p.is_dir() {
+        let md = std::fs::metadata(p).with_context(|| format!("{}: no such file or folder", p.display()))?;
+        if md.is_dir() {
             let mut stack = vec![p.clone()];
             while let Some(dir) = stack.pop() {
+                let canon = std::fs::canonicalize(&dir).with_context(|| format!("resolving {}", dir.display()))?;
+                if !seen.insert(canon) {
+                    continue;
+                }
                 let mut entries: Vec<PathBuf> = std::fs::read_dir(&dir)
                     .with_context(|| format!("listing {}", dir.display()))?
                     .filter_map(|e| e.ok().map(|e| e.path()))
                     .collect();
                 entries.sort();
                 for e in entries {
-                    if e.is_dir() {
-                        stack.push(e);
-                    } else if SourceKind::of(&e).is_some() {
-                        out.push(e);
+                    match std::fs::metadata(&e) {
+                        Ok(m) if m.is_dir() => stack.push(e),
+                        Ok(m) if m.is_file() && SourceKind::of(&e).is_some() => out.push(e),
+                        Ok(m) if !m.is_file() && SourceKind::of(&e).is_some() => tracing::warn!("{}: not a regular file (a named pipe or device), skipped", e.display()),
+                        Ok(_) => {}
+                        Err(err) => tracing::warn!("{}: {err}, skipped", e.display()),
                     }
                 }
             }
-        } else if p.is_file() {
+        } else if md.is_file() {
             if SourceKind::of(p).is_none() {
                 bail!("{}: not an OpenSky file (expected .csv.tar, .csv.gz, .csv or .json)", p.display());
             }
             out.push(p.clone());
         } else {
-            bail!("{}: no such file or folder", p.display());
+            bail!("{}: not a regular file (a named pipe or device?)", p.display());
         }
     }
     out.sort();
@@ -609,6 +619,21 @@ mod tests {
         assert_eq!(rows.len(), 1);
         assert_eq!(rejects.len(), 1);
         assert!(rejects[0].reason.contains("record longer than") && rejects[0].raw.is_empty() && rejects[0].line == 2, "{:?}", rejects[0].reason);
+    }
+
+    #[test]
+    fn folder_walks_end_at_symlink_cycles_and_skip_named_pipes() {
+        let d = tempfile::tempdir().unwrap();
+        let sub = d.path().join("a");
+        std::fs::create_dir(&sub).unwrap();
+        std::fs::write(sub.join("x.csv"), format!("{HEADER}\n{GOOD}\n")).unwrap();
+        std::os::unix::fs::symlink(d.path(), sub.join("loop")).unwrap();
+        let fifo = d.path().join("p.csv");
+        assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+        let got = collect_sources(&[d.path().to_path_buf()]).unwrap();
+        assert_eq!(got, vec![sub.join("x.csv")], "the cycle is walked once, the pipe is not opened");
+        let err = collect_sources(std::slice::from_ref(&fifo)).unwrap_err();
+        assert!(format!("{err:#}").contains("not a regular file"), "{err:#}");
     }
 
     #[test]
