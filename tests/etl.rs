@@ -326,12 +326,11 @@ fn every_shared_set_runs_through_window_without_panic() {
         // Every row that went in is either out or counted under a rule.
         let rows_in = clean.split(' ').nth(1).unwrap().parse::<u64>().unwrap();
         let rows_out = clean.split(" out").next().unwrap().rsplit(' ').next().unwrap().parse::<u64>().unwrap();
-        let dropped: u64 = ["stale_contact", "no_position", "repeated_position", "onground", "no_altitude", "impossible_value", "position_jump"]
-            .iter()
-            .filter(|k| clean.contains(&format!("{k} ")))
-            .map(|k| count_in(clean, k))
-            .sum();
+        // The per-rule counts in (…) add up to the rows removed; changed values stay apart in […].
+        let removed = clean.split(" (").nth(1).map_or("", |r| r.split(')').next().unwrap_or(""));
+        let dropped: u64 = removed.split(", ").filter(|p| !p.is_empty()).map(|p| p.rsplit(' ').next().unwrap().parse::<u64>().unwrap()).sum();
         assert_eq!(rows_in, rows_out + dropped, "{set}: {clean}");
+        assert!(!removed.contains("altitude") || !removed.contains("replaced"), "{set}: {clean}");
         assert!(d.path().join("window/metadata.json").is_file(), "{set}");
     }
 }

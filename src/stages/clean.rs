@@ -118,7 +118,7 @@ impl<'a> Cleaner<'a> {
                 }
                 // The new positions keep disagreeing with the anchor: believe them, and make
                 // segment cut the flight here (a discontinuity counts as an endless gap).
-                self.summary.add("position_discontinuity", 1);
+                self.summary.add_changed("discontinuity_cut", 1);
                 let run = std::mem::take(&mut ac.run);
                 ac.pos_times.clear();
                 emit_run(cfg, run, &mut self.out, &mut self.summary);
@@ -178,7 +178,7 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
         if n > 0 && n < run.len() {
             // Like traffic, the altitude value is replaced, not the row dropped: the position is
             // good. We interpolate in time between the nearest good altitudes (traffic: bfill/ffill).
-            summary.add("altitude_outlier", n as u64);
+            summary.add_changed("altitude_replaced", n as u64);
             fill_altitudes(&mut run, &outlier);
         }
     }
@@ -470,7 +470,7 @@ mod tests {
         let truth = rows[17].baroaltitude;
         rows[17].baroaltitude += 900.0; // a 3,000 ft glitch, physically possible on its own
         let (out, s) = clean(&rows, &CleanConfig::default());
-        assert!(s.counts.get("altitude_outlier").copied().unwrap_or(0) >= 1, "{:?}", s.counts);
+        assert!(s.changed.get("altitude_replaced").copied().unwrap_or(0) >= 1 && !s.counts.contains_key("altitude_replaced"), "{:?}", s.changed);
         assert_eq!(out.len(), rows.len(), "the row (and its good position) stays");
         let fixed = out.iter().find(|p| p.time == rows[17].time).unwrap().alt_m;
         assert!((fixed - truth).abs() < 20.0, "interpolated from its neighbours: {fixed} vs {truth}");

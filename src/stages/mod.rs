@@ -20,8 +20,12 @@ pub struct StageSummary {
     pub stage: String,
     pub rows_in: u64,
     pub rows_out: u64,
-    /// Rows removed (or changed) by each rule, or other per-reason counts.
+    /// Rows removed by each rule, or other per-reason counts. For a filtering stage these add up
+    /// to `rows_in − rows_out`.
     pub counts: BTreeMap<String, u64>,
+    /// Values changed (or rows marked) with the row kept, per rule: never part of `counts`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub changed: BTreeMap<String, u64>,
     pub seconds: f64,
 }
 
@@ -34,12 +38,20 @@ impl StageSummary {
         *self.counts.entry(key.to_string()).or_default() += n;
     }
 
+    /// Counts `n` values changed by `key` in rows that stay.
+    pub fn add_changed(&mut self, key: &str, n: u64) {
+        *self.changed.entry(key.to_string()).or_default() += n;
+    }
+
     /// Adds another part's counts (a shard of the same stage).
     pub fn merge(&mut self, o: &StageSummary) {
         self.rows_in += o.rows_in;
         self.rows_out += o.rows_out;
         for (k, v) in &o.counts {
             self.add(k, *v);
+        }
+        for (k, v) in &o.changed {
+            self.add_changed(k, *v);
         }
     }
 
@@ -48,6 +60,10 @@ impl StageSummary {
         let parts: Vec<String> = self.counts.iter().map(|(k, v)| format!("{k} {v}")).collect();
         if !parts.is_empty() {
             s.push_str(&format!(" ({})", parts.join(", ")));
+        }
+        let changed: Vec<String> = self.changed.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        if !changed.is_empty() {
+            s.push_str(&format!(" [kept, changed: {}]", changed.join(", ")));
         }
         s.push_str(&format!(" in {:.3} s", self.seconds));
         s
