@@ -235,12 +235,36 @@ impl Store {
     }
 
     /// Ingests files (each its own batch), in parallel; a file that fails is reported and skipped.
+    /// Files are hashed first: a content met twice in one run (one file under two names) is
+    /// stored once and counted once as new, the other as already stored.
     pub fn ingest_files(&self, files: &[PathBuf], show_progress: bool) -> Result<IngestSummary> {
-        let pb = if show_progress { Some(util::progress(files.len() as u64, "ingest")) } else { None };
-        let results: Vec<Result<IngestSummary>> = files
+        let hashed: Vec<(&PathBuf, std::io::Result<String>)> = files.par_iter().map(|p| (p, util::sha256_file(p))).collect();
+        let mut total = IngestSummary::default();
+        let mut seen = std::collections::HashMap::new();
+        let mut todo = Vec::new();
+        for (path, sha) in hashed {
+            match sha {
+                Err(e) => {
+                    tracing::warn!("skipping {}: {e}", path.display());
+                    total.merge(IngestSummary { files_seen: 1, files_failed: vec![(path.display().to_string(), e.to_string())], ..Default::default() });
+                }
+                Ok(sha) => match seen.get(&sha) {
+                    Some(first) => {
+                        tracing::info!("{}: same content as {first}, stored once", path.display());
+                        total.merge(IngestSummary { files_seen: 1, files_already_stored: 1, ..Default::default() });
+                    }
+                    None => {
+                        seen.insert(sha.clone(), path.display().to_string());
+                        todo.push((path, sha));
+                    }
+                },
+            }
+        }
+        let pb = if show_progress { Some(util::progress(todo.len() as u64, "ingest")) } else { None };
+        let results: Vec<Result<IngestSummary>> = todo
             .par_iter()
-            .map(|path| {
-                let r = self.ingest_file(path);
+            .map(|(path, sha)| {
+                let r = self.ingest_file(path, sha);
                 if let Some(pb) = &pb {
                     pb.inc(1);
                 }
@@ -250,28 +274,20 @@ impl Store {
         if let Some(pb) = pb {
             pb.finish_and_clear();
         }
-        let mut total = IngestSummary::default();
         for r in results {
             total.merge(r?);
         }
         Ok(total)
     }
 
-    fn ingest_file(&self, path: &Path) -> Result<IngestSummary> {
+    fn ingest_file(&self, path: &Path, sha: &str) -> Result<IngestSummary> {
         let mut s = IngestSummary { files_seen: 1, ..Default::default() };
         let name = path.display().to_string();
-        let sha = match util::sha256_file(path) {
-            Ok(h) => h,
-            Err(e) => {
-                tracing::warn!("skipping {name}: {e}");
-                s.files_failed.push((name, e.to_string()));
-                return Ok(s);
-            }
-        };
-        if self.has_source(&sha) {
+        if self.has_source(sha) {
             s.files_already_stored = 1;
             return Ok(s);
         }
+        let sha = sha.to_string();
         let mut rows = Vec::new();
         let rejects = match read_source(path, &mut |r| rows.push(r)) {
             Ok(r) => r,

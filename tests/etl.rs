@@ -209,6 +209,14 @@ fn ingest_is_idempotent_and_rows_stay_unique_across_overlapping_sources() {
     let third = ok(&pipeline(&["ingest", "dump", s(&csv), "--store", s(&store)]));
     assert!(third.contains("1 new") && third.contains(" 0 stored"), "{third}");
     assert_eq!(store_counts(&store), (rows, keys));
+
+    // One file under two names in one run: stored once, and the summary says so.
+    let twin = d.path().join("twin.csv");
+    fs::copy(&csv, &twin).unwrap();
+    let store2 = d.path().join("store2");
+    let both = ok(&pipeline(&["ingest", "dump", s(&csv), s(&twin), "--store", s(&store2)]));
+    let (rows2, _) = store_counts(&store2);
+    assert!(both.contains("2 files (1 new, 1 already stored") && both.contains(&format!(" {rows2} rows read, {rows2} stored")), "rows counted once: {both}");
 }
 
 #[test]
