@@ -252,6 +252,7 @@ fn bad_files_are_named_and_skipped_and_malformed_rows_kept_aside() {
     }
     assert!(stderr.contains("unsafe path"), "{stderr}");
     assert!(stdout.contains("3 failed") && stdout.contains("2 rejected"), "{stdout}");
+    assert!(!stderr.contains('\u{1b}'), "no colour codes when stderr is not a terminal:\n{stderr:?}");
     // The good tar and the good CSV row are stored (the CSV row repeats the tar's first row: stored once).
     let expected = rows_in_files(&{
         let one = d.path().join("one");
