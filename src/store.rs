@@ -244,8 +244,8 @@ impl Store {
         let mut todo = Vec::new();
         for (path, sha) in hashed {
             match sha {
+                // Named once, by the caller, with the other skipped files.
                 Err(e) => {
-                    tracing::warn!("skipping {}: {e}", path.display());
                     total.merge(IngestSummary { files_seen: 1, files_failed: vec![(path.display().to_string(), e.to_string())], ..Default::default() });
                 }
                 Ok(sha) => match seen.get(&sha) {
@@ -292,9 +292,7 @@ impl Store {
         let rejects = match read_source(path, &mut |r| rows.push(r)) {
             Ok(r) => r,
             Err(e) => {
-                let msg = format!("{e:#}");
-                tracing::warn!("skipping {name}: {msg}");
-                s.files_failed.push((name, msg));
+                s.files_failed.push((name, format!("{e:#}")));
                 return Ok(s);
             }
         };

@@ -248,6 +248,7 @@ fn bad_files_are_named_and_skipped_and_malformed_rows_kept_aside() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(out.status.code(), Some(2), "partial success exits 2\n{stdout}\n{stderr}");
     for name in ["states_truncated.csv.tar", "states_badgzip.csv.gz", "states_evil.csv.tar"] {
+        assert_eq!(stderr.lines().filter(|l| l.contains(name)).count(), 1, "{name} reported once:\n{stderr}");
         assert!(stderr.lines().any(|l| l.contains("skipped") && l.contains(name)), "{name} not reported:\n{stderr}");
     }
     assert!(stderr.contains("unsafe path"), "{stderr}");
