@@ -107,7 +107,7 @@ struct ApiArgs {
     /// First retry delay in milliseconds (doubles per failure, capped at 120 s).
     #[arg(long, default_value_t = 1000)]
     backoff_ms: u64,
-    /// Failed attempts of one snapshot before giving up.
+    /// Retries of a failed snapshot request before giving up (so at most N + 1 attempts).
     #[arg(long, default_value_t = 8)]
     max_retries: u32,
 }
@@ -263,7 +263,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
             }
             let mut poller = Poller::new(&store, opts)?;
-            let s = poller.run().context("polling the OpenSky REST API")?;
+            let result = poller.run();
+            if result.is_err() {
+                // What was stored and the credits spent, also when the poller gave up.
+                println!("{}", poller.summary.line());
+            }
+            let s = result.context("polling the OpenSky REST API")?;
             println!("{}", s.line());
             Ok(ExitCode::SUCCESS)
         }

@@ -456,6 +456,26 @@ fn api_rows_expected() -> u64 {
 }
 
 #[test]
+fn api_poll_that_gives_up_stores_what_it_fetched_and_says_what_it_spent() {
+    let (url, state) = serve(vec!["ok", "ok", "500", "500", "500", "500", "500"], true);
+    let d = tmp();
+    let store = d.path().join("store");
+    let out = Command::new(exe())
+        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--bbox", "48.0,1.5,49.5,3.5", "--every", "0", "--count", "10", "--max-retries", "2"])
+        .args(["--api-url", &format!("{url}/api"), "--token-url", &format!("{url}/token"), "--backoff-ms", "10", "--flush-every", "50"])
+        .env("OPENSKY_CLIENT_ID", "tester")
+        .env("OPENSKY_CLIENT_SECRET", "s3cr3t-value")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.status.code(), Some(1), "{stdout}\n{stderr}");
+    assert!(stdout.contains("2 snapshots") && stdout.contains("2 retries") && stdout.contains("credits spent"), "the summary is printed: {stdout}");
+    assert!(stderr.contains("after 3 failed attempts (2 retries)"), "--max-retries 2 means two retries: {stderr}");
+    assert_eq!(state.lock().unwrap().request, 2 + 3, "two good requests, then one attempt and two retries");
+    assert_eq!(fs::read_dir(store.join("_manifest")).unwrap().count(), 2, "the fetched snapshots are stored");
+}
+
+#[test]
 fn api_poll_survives_faults_and_stores_every_snapshot_once() {
     let faults = vec!["ok", "500", "ok", "429", "ok", "slow", "ok", "truncated", "ok", "401", "ok", "500", "500", "ok"];
     let (url, state) = serve(faults, true);

@@ -193,7 +193,17 @@ impl<'a> Poller<'a> {
             if let Some(wait) = due.checked_duration_since(Instant::now()) {
                 sleep(wait);
             }
-            match self.fetch_snapshot()? {
+            let fetched = match self.fetch_snapshot() {
+                Ok(f) => f,
+                Err(e) => {
+                    // Giving up: what was fetched still goes in before the error is reported.
+                    if let Err(e2) = self.ingest_spool() {
+                        tracing::warn!("storing the spooled snapshots failed too: {e2:#}");
+                    }
+                    return Err(e);
+                }
+            };
+            match fetched {
                 Fetch::Stop(reason) => {
                     tracing::warn!("stopping: {reason}");
                     self.summary.stopped_early = Some(reason);
@@ -413,10 +423,10 @@ impl<'a> Poller<'a> {
                 }
             };
             failures += 1;
-            self.summary.retries += 1;
             if failures > self.opts.max_retries {
-                bail!("giving up on a snapshot after {failures} failed attempts");
+                bail!("giving up on a snapshot after {failures} failed attempts ({} retries)", self.opts.max_retries);
             }
+            self.summary.retries += 1;
             match retry_wait {
                 Some(w) => sleep(w),
                 None => {
