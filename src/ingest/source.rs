@@ -106,7 +106,8 @@ pub fn read_source(path: &Path, on_row: &mut dyn FnMut(StateRow)) -> Result<Vec<
             let gz = MultiGzDecoder::new(BufReader::with_capacity(1 << 16, file));
             read_csv(BufReader::with_capacity(1 << 16, gz), &name, on_row, &mut rejects)?
         }
-        SourceKind::CsvTar => read_tar(file, on_row, &mut rejects)?,
+        // The tar reader's errors can quote header bytes of a file that is no tar: bounded, escaped.
+        SourceKind::CsvTar => read_tar(file, on_row, &mut rejects).map_err(|e| anyhow!("{}", crate::util::excerpt(&format!("{e:#}"), 300)))?,
         SourceKind::ApiJson => {
             let mut bytes = Vec::new();
             BufReader::new(file).read_to_end(&mut bytes)?;
@@ -122,7 +123,7 @@ fn read_tar(file: File, on_row: &mut dyn FnMut(StateRow), rejects: &mut Vec<Reje
     for entry in archive.entries().context("reading tar")? {
         let entry = entry.context("reading tar header (truncated or not a tar?)")?;
         let path = entry.path().context("tar member name")?.into_owned();
-        let member = path.to_string_lossy().into_owned();
+        let member = crate::util::excerpt(&path.to_string_lossy(), 120);
         // We never extract to disk, but a member escaping its folder means the archive is not an OpenSky dump.
         if path.components().any(|c| matches!(c, Component::ParentDir | Component::RootDir | Component::Prefix(_))) {
             bail!("tar member {member:?} has an unsafe path");
@@ -634,6 +635,16 @@ mod tests {
         assert_eq!(got, vec![sub.join("x.csv")], "the cycle is walked once, the pipe is not opened");
         let err = collect_sources(std::slice::from_ref(&fifo)).unwrap_err();
         assert!(format!("{err:#}").contains("not a regular file"), "{err:#}");
+    }
+
+    #[test]
+    fn a_file_that_is_no_tar_is_named_in_a_short_escaped_message() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("states_x.csv.tar");
+        let junk: Vec<u8> = (0..20_000u32).map(|i| (i * 7919 % 256) as u8).collect();
+        std::fs::write(&p, &junk).unwrap();
+        let err = format!("{:#}", read_source(&p, &mut |_| {}).unwrap_err());
+        assert!(err.chars().count() <= 301 && !err.chars().any(|c| c.is_control()), "{err:?}");
     }
 
     #[test]
