@@ -451,11 +451,7 @@ pub fn read_api_json(bytes: &[u8], member: &str, on_row: &mut dyn FnMut(StateRow
     for (i, s) in states.iter().enumerate() {
         match parse_api_state(time, s) {
             Ok(r) => on_row(r),
-            Err(reason) => {
-                let mut raw = s.to_string();
-                raw.truncate(raw.char_indices().nth(500).map(|(i, _)| i).unwrap_or(raw.len()));
-                rejects.push(Reject { member: member.to_string(), line: i as u64 + 1, reason, raw })
-            }
+            Err(reason) => rejects.push(Reject { member: member.to_string(), line: i as u64 + 1, reason, raw: crate::util::excerpt(&s.to_string(), 500) }),
         }
     }
     Ok(())

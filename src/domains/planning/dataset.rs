@@ -5,11 +5,12 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use arrow_array::{Array, ArrayRef, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow_array::{ArrayRef, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
 use super::expert::Stream;
+use crate::stages::points::{column, read_batches};
 use super::maze::{Maze, MazeKind, GOAL_RADIUS};
 
 /// Features per plan step: [ux, uy, x, y, vx, vy] (Diffuser: actions first).
@@ -153,16 +154,12 @@ pub fn stream_batch(maze: MazeKind, s: &Stream, paths: &[i32]) -> Result<RecordB
 }
 
 pub fn read_stream(path: &Path) -> Result<(Stream, Vec<i32>)> {
-    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
     let (mut s, mut paths) = (Stream::default(), Vec::new());
-    for b in reader {
-        let b = b.with_context(|| format!("reading {}", path.display()))?;
-        let col = |n: &str| -> Result<Float64Array> {
-            Ok(b.column_by_name(n).with_context(|| format!("{}: no column {n}", path.display()))?.as_any().downcast_ref::<Float64Array>().with_context(|| format!("{}: {n} is not a double", path.display()))?.clone())
-        };
-        let c: Vec<Float64Array> = ["x", "y", "vx", "vy", "ux", "uy", "goal_x", "goal_y"].iter().map(|n| col(n)).collect::<Result<_>>()?;
-        let p = b.column_by_name("path").and_then(|a| a.as_any().downcast_ref::<Int32Array>().cloned()).with_context(|| format!("{}: no int column path", path.display()))?;
+    for b in read_batches(path)? {
+        let b = b?;
+        let at = || format!("{}", path.display());
+        let c: Vec<&Float64Array> = ["x", "y", "vx", "vy", "ux", "uy", "goal_x", "goal_y"].iter().map(|n| column::<Float64Array>(&b, n).with_context(at)).collect::<Result<_>>()?;
+        let p = column::<Int32Array>(&b, "path").with_context(at)?;
         for i in 0..b.num_rows() {
             s.obs.push([c[0].value(i), c[1].value(i), c[2].value(i), c[3].value(i)]);
             s.act.push([c[4].value(i), c[5].value(i)]);
@@ -196,13 +193,11 @@ pub fn windows_batch(maze: MazeKind, split: &str, w: &[PlanWindow], horizon: usi
 }
 
 pub fn read_windows(path: &Path) -> Result<Vec<PlanWindow>> {
-    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
     let mut out = Vec::new();
-    for b in reader {
-        let b = b.with_context(|| format!("reading {}", path.display()))?;
-        let p = b.column_by_name("path").and_then(|a| a.as_any().downcast_ref::<Int32Array>().cloned()).with_context(|| format!("{}: no int column path", path.display()))?;
-        let s = b.column_by_name("start_step").and_then(|a| a.as_any().downcast_ref::<Int64Array>().cloned()).with_context(|| format!("{}: no int64 column start_step", path.display()))?;
+    for b in read_batches(path)? {
+        let b = b?;
+        let at = || format!("{}", path.display());
+        let (p, s) = (column::<Int32Array>(&b, "path").with_context(at)?, column::<Int64Array>(&b, "start_step").with_context(at)?);
         for i in 0..b.num_rows() {
             out.push(PlanWindow { path: p.value(i), start: s.value(i) as usize });
         }

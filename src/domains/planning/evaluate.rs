@@ -208,7 +208,7 @@ fn push_rows(rows: &mut Vec<PlanRow>, maze: MazeKind, task: Task, model: &str, s
     }
 }
 
-pub fn run(cfg: &PlanningConfig, _sim_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
+pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
     let (mut rows, mut maps) = (Vec::new(), Vec::new());

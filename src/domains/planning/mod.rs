@@ -246,10 +246,10 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| train_stage(&c.cfg, &sim_dir, &win_dir, dir, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let (sim_dir, train_dir) = (r.dir("simulate"), r.dir("train"));
+            let train_dir = r.dir("train");
             let dir = r.dir(s.name);
             let part = (&c.cfg.evaluate, &c.cfg.run.tasks, c.cfg.models.eval_batch);
-            r.run(s.name, &[s.upstream, &section(&part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| evaluate::run(&c.cfg, &sim_dir, &train_dir, dir))
+            r.run(s.name, &[s.upstream, &section(&part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| evaluate::run(&c.cfg, &train_dir, dir))
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");

@@ -266,19 +266,17 @@ pub fn windows_batch(dataset: Dataset, windows: &[TrackWindow]) -> Result<Record
 }
 
 pub fn read_windows(path: &Path) -> Result<Vec<TrackWindow>> {
-    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
     let mut out = Vec::new();
-    for b in reader {
-        let b = b.with_context(|| format!("reading {}", path.display()))?;
-        let col = |n: &str| b.column_by_name(n).with_context(|| format!("{}: no column {n}", path.display()));
-        let s = |n: &str| -> Result<StringArray> { Ok(col(n)?.as_any().downcast_ref::<StringArray>().with_context(|| format!("{}: {n} is not a string", path.display()))?.clone()) };
-        let (ids, split) = (s("window_id")?, s("split")?);
-        let seed = col("seed")?.as_any().downcast_ref::<UInt64Array>().context("seed")?.clone();
-        let start = col("start_min")?.as_any().downcast_ref::<Int64Array>().context("start_min")?.clone();
-        let lists: Vec<ListArray> = ["future_x", "future_y", "detection_dt", "detection_x", "detection_y", "global"]
+    for b in crate::stages::points::read_batches(path)? {
+        let b = b?;
+        let at = || format!("{}", path.display());
+        let col = |n: &str| crate::stages::points::column::<StringArray>(&b, n).with_context(at);
+        let (ids, split) = (col("window_id")?, col("split")?);
+        let seed = crate::stages::points::column::<UInt64Array>(&b, "seed").with_context(at)?;
+        let start = crate::stages::points::column::<Int64Array>(&b, "start_min").with_context(at)?;
+        let lists: Vec<&ListArray> = ["future_x", "future_y", "detection_dt", "detection_x", "detection_y", "global"]
             .iter()
-            .map(|n| Ok(col(n)?.as_any().downcast_ref::<ListArray>().with_context(|| format!("{}: {n} is not a list", path.display()))?.clone()))
+            .map(|n| crate::stages::points::column::<ListArray>(&b, n).with_context(at))
             .collect::<Result<_>>()?;
         for i in 0..b.num_rows() {
             let get = |k: usize| -> Vec<f32> { lists[k].value(i).as_any().downcast_ref::<Float32Array>().map(|a| a.values().to_vec()).unwrap_or_default() };
