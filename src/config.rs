@@ -46,11 +46,55 @@ pub struct CleanConfig {
     pub max_implied_speed_ms: f64,
     /// After this many consecutive jumps the new positions are believed and the old anchor is dropped.
     pub jump_reset_after: usize,
-    /// traffic's `FilterAboveSigmaMedian` cascade on altitude (in feet, as traffic does); empty disables it.
+    /// Which test flags altitude spikes (flagged values are interpolated, the rows kept).
+    pub altitude_filter: AltitudeFilter,
+    /// `hampel`'s parameters.
+    pub hampel: HampelConfig,
+    /// `traffic`'s `FilterAboveSigmaMedian` cascade (in feet, as traffic does).
     pub altitude_filter_kernels: Vec<usize>,
     pub remove_onground: bool,
-    /// "baro" (barometric, OpenSky `baroaltitude`) or "geo" (`geoaltitude`); the other is never mixed in.
-    pub altitude_source: String,
+    /// Barometric (OpenSky `baroaltitude`) or geometric (`geoaltitude`); the other is never mixed in.
+    pub altitude_source: AltitudeSource,
+}
+
+/// The altitude spike test of the clean stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AltitudeFilter {
+    /// A Hampel test on the running median's residual with a robust (MAD) scale and a floor in
+    /// feet: flags 0.0x % of clean traffic and catches spikes of 1,000 ft (ARCHITECTURE.md).
+    #[default]
+    Hampel,
+    /// traffic's literal rule (e² > √medfilt(e²) in feet): flags a fifth of ordinary traffic.
+    Traffic,
+    /// No altitude test.
+    None,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AltitudeSource {
+    #[default]
+    Baro,
+    Geo,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct HampelConfig {
+    /// Points in the running median and in the MAD window (odd).
+    pub window: usize,
+    /// A point is a spike when its residual exceeds this many robust standard deviations
+    /// (1.4826 × the MAD of the residuals around it)…
+    pub n_sigma: f64,
+    /// …and this floor in feet (level flight has a MAD of zero; barometric altitude is quantised to 25 ft).
+    pub floor_ft: f64,
+}
+
+impl Default for HampelConfig {
+    fn default() -> Self {
+        Self { window: 15, n_sigma: 5.0, floor_ft: 300.0 }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -134,9 +178,11 @@ impl Default for CleanConfig {
             max_vertrate_ms: 120.0,
             max_implied_speed_ms: 400.0,
             jump_reset_after: 5,
+            altitude_filter: AltitudeFilter::default(),
+            hampel: HampelConfig::default(),
             altitude_filter_kernels: vec![17, 53],
             remove_onground: false,
-            altitude_source: "baro".into(),
+            altitude_source: AltitudeSource::default(),
         }
     }
 }
@@ -180,11 +226,9 @@ impl ForecastConfig {
         );
         anyhow::ensure!(self.evaluate.seeds >= 1 && self.evaluate.k >= 1, "evaluate.seeds and evaluate.k must be >= 1");
         anyhow::ensure!(self.segment.max_gap_s > 0, "segment.max_gap_s must be > 0");
-        anyhow::ensure!(
-            matches!(self.clean.altitude_source.as_str(), "baro" | "geo"),
-            "clean.altitude_source must be \"baro\" or \"geo\", got {:?}",
-            self.clean.altitude_source
-        );
+        let h = &self.clean.hampel;
+        anyhow::ensure!(h.window >= 3 && h.window % 2 == 1, "clean.hampel.window must be odd and at least 3, got {}", h.window);
+        anyhow::ensure!(h.n_sigma > 0.0 && h.floor_ft >= 0.0, "clean.hampel: n_sigma must be > 0 and floor_ft >= 0");
         anyhow::ensure!(
             self.clean.altitude_filter_kernels.iter().all(|k| k % 2 == 1),
             "clean.altitude_filter_kernels must be odd"

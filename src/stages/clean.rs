@@ -15,7 +15,7 @@ use geo::{Distance, Haversine, Point as GeoPoint};
 
 use super::points::{points_schema, points_to_batch, Point};
 use super::StageSummary;
-use crate::config::{CleanConfig, SegmentConfig};
+use crate::config::{AltitudeFilter, AltitudeSource, CleanConfig, HampelConfig, SegmentConfig};
 use crate::ingest::record::StateRow;
 use crate::store::{StreamingParquet, Store};
 
@@ -71,7 +71,10 @@ impl<'a> Cleaner<'a> {
             ac.gap_since_kept = ac.gap_since_kept.max(gap);
             ac.last_contact = Some(r.time);
         }
-        let alt = if cfg.altitude_source == "geo" { r.geoaltitude } else { r.baroaltitude };
+        let alt = match cfg.altitude_source {
+            AltitudeSource::Geo => r.geoaltitude,
+            AltitudeSource::Baro => r.baroaltitude,
+        };
         let rule = if stale {
             Some("stale_contact")
         } else if r.lat.is_nan() || r.lon.is_nan() {
@@ -171,9 +174,9 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
     if run.is_empty() {
         return;
     }
-    if !cfg.altitude_filter_kernels.is_empty() {
+    if cfg.altitude_filter != AltitudeFilter::None {
         let alt_ft: Vec<f64> = run.iter().map(|p| p.alt_m * FT_PER_M).collect();
-        let outlier = altitude_outliers(&alt_ft, &cfg.altitude_filter_kernels);
+        let outlier = altitude_flags(cfg, &alt_ft);
         let n = outlier.iter().filter(|o| **o).count();
         if n > 0 && n < run.len() {
             // Like traffic, the altitude value is replaced, not the row dropped: the position is
@@ -184,6 +187,57 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
     }
     summary.rows_out += run.len() as u64;
     out.extend(run);
+}
+
+/// What an altitude test does on real runs: the share of points it flags as they are, and the
+/// share of injected spikes it catches (see [`altitude_study`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AltitudeStudy {
+    pub points: u64,
+    pub flagged: u64,
+    pub injected: u64,
+    pub caught: u64,
+}
+
+impl AltitudeStudy {
+    pub fn flag_rate(&self) -> f64 {
+        self.flagged as f64 / self.points.max(1) as f64
+    }
+    pub fn recall(&self) -> f64 {
+        self.caught as f64 / self.injected.max(1) as f64
+    }
+}
+
+/// Runs the configured altitude test on each run (altitudes in feet) as it is, then again with
+/// spikes injected every 40–80 points: single points (half of them) and bursts of 2–3, each
+/// offset by ±1,000–5,000 ft (one draw per burst, seeded). Runs shorter than 60 points get none.
+pub fn altitude_study(cfg: &CleanConfig, runs: &[Vec<f64>], seed: u64) -> AltitudeStudy {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut s = AltitudeStudy::default();
+    for run in runs {
+        s.points += run.len() as u64;
+        s.flagged += altitude_flags(cfg, run).iter().filter(|f| **f).count() as u64;
+        if run.len() < 60 {
+            continue;
+        }
+        let mut y = run.clone();
+        let mut spiked = vec![false; y.len()];
+        let mut i = rng.random_range(20..60);
+        while i + 20 < y.len() {
+            let len = if rng.random_bool(0.5) { 1 } else { rng.random_range(2..=3) };
+            let off = rng.random_range(1000.0..5000.0) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            for j in i..i + len {
+                y[j] += off;
+                spiked[j] = true;
+            }
+            i += rng.random_range(40..80);
+        }
+        let flags = altitude_flags(cfg, &y);
+        s.injected += spiked.iter().filter(|b| **b).count() as u64;
+        s.caught += spiked.iter().zip(&flags).filter(|(a, b)| **a && **b).count() as u64;
+    }
+    s
 }
 
 /// Replaces the flagged altitudes by linear interpolation in time between the nearest
@@ -206,6 +260,49 @@ fn fill_altitudes(run: &mut [Point], bad: &[bool]) {
         let w = if tb > ta { (run[i].time - ta) as f64 / (tb - ta) as f64 } else { 0.0 };
         run[i].alt_m = run[a].alt_m + (run[b].alt_m - run[a].alt_m) * w;
     }
+}
+
+/// The configured altitude test over one run's altitudes in feet (all false for `none`).
+pub fn altitude_flags(cfg: &CleanConfig, alt_ft: &[f64]) -> Vec<bool> {
+    match cfg.altitude_filter {
+        AltitudeFilter::Hampel => hampel_outliers(alt_ft, &cfg.hampel),
+        AltitudeFilter::Traffic => altitude_outliers(alt_ft, &cfg.altitude_filter_kernels),
+        AltitudeFilter::None => vec![false; alt_ft.len()],
+    }
+}
+
+/// A Hampel-type test on the running median's residual: with m = medfilt(y, w) and r = y − m, a
+/// point is a spike when |r| > max(n_sigma · σ̂, floor_ft), σ̂ = 1.4826/√2 · median(|Δy|) over its
+/// window (the MAD scale of white noise, taken on the steps). The median filter removes any
+/// monotonic climb or descent exactly (the median of a monotonic window is its centre), so r is
+/// noise, spikes, and the bottom of a V (a touch-and-go: r ≈ w/3 steps there); a scale from the
+/// steps grows with the climb rate and so keeps V's, where the MAD of r (classic Hampel) grows with
+/// the V itself and hides the spikes in it (measured on ga: 97 % recall against 99.8 %). A burst of
+/// up to w/2 points moves neither the median nor the scale (it adds only two large steps).
+/// Series shorter than the window are judged as a whole.
+pub fn hampel_outliers(y: &[f64], cfg: &HampelConfig) -> Vec<bool> {
+    let n = y.len();
+    let w = cfg.window.min(if n % 2 == 1 { n } else { n.saturating_sub(1) });
+    if w < 3 {
+        return vec![false; n];
+    }
+    let m = median_filter(y, w);
+    let r: Vec<f64> = y.iter().zip(&m).map(|(a, b)| (a - b).abs()).collect();
+    let dy: Vec<f64> = y.windows(2).map(|p| (p[1] - p[0]).abs()).collect();
+    let h = w / 2;
+    let mut scratch = Vec::with_capacity(w);
+    (0..n)
+        .map(|i| {
+            if r[i] <= cfg.floor_ft {
+                return false; // the common case: no need for the scale
+            }
+            // The window slides inside the run at its ends, so every point is judged on w − 1 steps.
+            let lo = i.saturating_sub(h).min(n - w);
+            scratch.clear();
+            scratch.extend_from_slice(&dy[lo..lo + w - 1]);
+            r[i] > cfg.n_sigma * std::f64::consts::FRAC_1_SQRT_2 * 1.4826 * median_of(&mut scratch)
+        })
+        .collect()
 }
 
 /// traffic's `FilterAboveSigmaMedian` test, literally: with m = medfilt(y, k), e² = (y − m)²,
@@ -401,7 +498,7 @@ mod tests {
     }
 
     fn no_filter() -> CleanConfig {
-        CleanConfig { altitude_filter_kernels: vec![], ..CleanConfig::default() }
+        CleanConfig { altitude_filter: AltitudeFilter::None, ..CleanConfig::default() }
     }
 
     #[test]
@@ -490,6 +587,62 @@ mod tests {
         let gaps: Vec<i64> = out.iter().map(|p| p.contact_gap_s).collect();
         assert!(gaps[20] > 600 && gaps[20] <= 701, "{gaps:?}");
         assert!(gaps[21..].iter().all(|g| *g <= 4));
+    }
+
+    /// The runs (altitudes in feet) the clean stage would hand the altitude test, for one
+    /// shared recording set: every other rule applied, the altitude test off.
+    fn real_runs(set: &str) -> Vec<Vec<f64>> {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky").join(set);
+        let files = crate::ingest::source::collect_sources(&[dir.clone()]).unwrap();
+        assert!(!files.is_empty(), "no recordings in {}", dir.display());
+        let mut rows = Vec::new();
+        for f in &files {
+            crate::ingest::source::read_source(f, &mut |r| rows.push(r)).unwrap();
+        }
+        rows.sort_by_key(|r| r.time);
+        let (points, _) = clean(&rows, &no_filter());
+        let mut runs: Vec<Vec<f64>> = Vec::new();
+        for (k, p) in points.iter().enumerate() {
+            if k == 0 || p.contact_gap_s > SegmentConfig::default().max_gap_s || p.icao24 != points[k - 1].icao24 {
+                runs.push(Vec::new());
+            }
+            runs.last_mut().unwrap().push(p.alt_m * FT_PER_M);
+        }
+        runs
+    }
+
+    /// Issue 10's bar for the default rule, measured on real flights: under 1 % of the points of
+    /// clean traffic flagged, at least 99 % of injected 1,000+ ft spikes caught. Runs whose own
+    /// altitudes are broken (more than 1 % of their steps jump 1,000 ft or more: ga's
+    /// transponders that alternate between two levels) are measured apart: a spike hidden among
+    /// real ones cannot be told from them. traffic's literal rule is printed beside it (run with
+    /// --nocapture for the table in ARCHITECTURE.md).
+    #[test]
+    fn hampel_rule_keeps_real_altitudes_and_catches_injected_spikes() {
+        let hampel = CleanConfig::default();
+        let traffic = CleanConfig { altitude_filter: AltitudeFilter::Traffic, ..CleanConfig::default() };
+        let pct = |x: f64| 100.0 * x;
+        for set in ["paris", "savan", "ga", "noisy"] {
+            let runs = real_runs(set);
+            let (ok, broken): (Vec<_>, Vec<_>) = runs.into_iter().partition(|r| {
+                let jumps = r.windows(2).filter(|p| (p[1] - p[0]).abs() >= 1000.0).count();
+                jumps as f64 <= 0.01 * r.len() as f64
+            });
+            let (h, t, hb) = (altitude_study(&hampel, &ok, 7), altitude_study(&traffic, &ok, 7), altitude_study(&hampel, &broken, 7));
+            println!(
+                "{set}: {} runs, {} points: hampel flags {:.3} %, catches {:.2} % of {} injected; traffic flags {:.2} %, catches {:.2} % | {} broken runs, {} points: hampel flags {:.2} %, catches {:.2} %",
+                ok.len(), h.points, pct(h.flag_rate()), pct(h.recall()), h.injected, pct(t.flag_rate()), pct(t.recall()),
+                broken.len(), hb.points, pct(hb.flag_rate()), pct(hb.recall())
+            );
+            assert!(h.injected > 300, "{set}: too few spikes injected to measure ({})", h.injected);
+            assert!(h.recall() >= 0.99, "{set}: hampel caught {:.2} % of the injected spikes", pct(h.recall()));
+            if set != "noisy" {
+                // noisy is chosen for its faults; the others are traffic as recorded.
+                let all = h.points + hb.points;
+                assert!(((h.flagged + hb.flagged) as f64) < 0.01 * all as f64, "{set}: hampel flags {:.2} % of real altitudes", pct((h.flagged + hb.flagged) as f64 / all as f64));
+                assert!(t.flagged > 2 * h.flagged, "{set}: traffic's rule should flag far more than hampel");
+            }
+        }
     }
 
     #[test]
