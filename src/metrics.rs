@@ -116,6 +116,146 @@ pub fn evaluate(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Po
     rows
 }
 
+/// The flight envelope of the training flights: the 99.9th percentiles of the ground speed
+/// (m/s), vertical rate (m/s) and turn rate (deg/s) of their grid steps. A sampled step beyond
+/// any of them is implausible (see [`implausible_share`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Envelope {
+    pub speed_ms: f64,
+    pub vertical_ms: f64,
+    pub turn_deg_s: f64,
+}
+
+/// Below this ground speed (m/s) a step's track is noise: turn rates are not judged there.
+const TURN_MIN_SPEED_MS: f64 = 5.0;
+
+/// Per step of a trajectory (its first point the last history point): ground speed, |vertical
+/// rate| and, from the second step on where both steps move, |turn rate|.
+fn step_kinematics(points: impl Iterator<Item = Pos>, step_s: f64) -> Vec<(f64, f64, Option<f64>)> {
+    use geo::Bearing;
+    let pts: Vec<Pos> = points.collect();
+    let mut out = Vec::with_capacity(pts.len().saturating_sub(1));
+    let mut prev_track: Option<f64> = None;
+    for w in pts.windows(2) {
+        let speed = geodesic_km(&w[0], &w[1]) * 1000.0 / step_s;
+        let vertical = (w[1][2] - w[0][2]).abs() / step_s;
+        let track = (speed >= TURN_MIN_SPEED_MS).then(|| Geodesic.bearing(Point::new(w[0][0], w[0][1]), Point::new(w[1][0], w[1][1])));
+        let turn = match (prev_track, track) {
+            (Some(a), Some(b)) => Some(((b - a + 540.0).rem_euclid(360.0) - 180.0).abs() / step_s),
+            _ => None,
+        };
+        out.push((speed, vertical, turn));
+        prev_track = track;
+    }
+    out
+}
+
+impl Envelope {
+    /// From trajectories on the grid (each starting at its last history point).
+    pub fn fit<'a>(trajectories: impl Iterator<Item = &'a [Pos]>, step_s: f64) -> Self {
+        let (mut sp, mut vr, mut tr) = (Vec::new(), Vec::new(), Vec::new());
+        for t in trajectories {
+            for (s, v, turn) in step_kinematics(t.iter().copied(), step_s) {
+                sp.push(s);
+                vr.push(v);
+                tr.extend(turn);
+            }
+        }
+        let q = |v: &mut Vec<f64>| quantile(v, 0.999);
+        Self { speed_ms: q(&mut sp), vertical_ms: q(&mut vr), turn_deg_s: q(&mut tr) }
+    }
+
+    /// Implausible steps and all steps of one trajectory.
+    fn count(&self, last: &Pos, traj: &[Pos], step_s: f64) -> (u64, u64) {
+        let k = step_kinematics(std::iter::once(*last).chain(traj.iter().copied()), step_s);
+        let bad = k.iter().filter(|(s, v, t)| *s > self.speed_ms || *v > self.vertical_ms || t.is_some_and(|t| t > self.turn_deg_s)).count();
+        (bad as u64, k.len() as u64)
+    }
+}
+
+/// The q-quantile (linear between order statistics) of a non-empty sample; 0 when empty.
+pub fn quantile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    let x = q * (v.len() - 1) as f64;
+    let (i, f) = (x.floor() as usize, x - x.floor());
+    v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f
+}
+
+/// The share of individual sampled grid steps (from the last history point on) outside the envelope.
+pub fn implausible_share(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope, step_s: f64) -> f64 {
+    let (mut bad, mut all) = (0, 0);
+    for (samples, last) in preds.iter().zip(lasts) {
+        for s in samples {
+            let (b, a) = env.count(last, s, step_s);
+            bad += b;
+            all += a;
+        }
+    }
+    bad as f64 / all.max(1) as f64
+}
+
+/// The ensemble CRPS of K samples x against the truth y: E|X − y| − ½ E|X − X'| (the sample
+/// estimator; equals the absolute error when every sample is the same).
+pub fn crps(x: &mut [f64], y: f64) -> f64 {
+    let k = x.len() as f64;
+    x.sort_by(f64::total_cmp);
+    let e1 = x.iter().map(|v| (v - y).abs()).sum::<f64>() / k;
+    // Σ_i Σ_j |x_i − x_j| = 2 Σ_i (2i − k + 1) x_(i) over the sorted samples.
+    let e2 = 2.0 * x.iter().enumerate().map(|(i, v)| (2.0 * i as f64 - k + 1.0) * v).sum::<f64>() / (k * k);
+    e1 - 0.5 * e2
+}
+
+/// The distribution rows of one model and seed (aggregate `ensemble`): `crps` per feature and
+/// horizon, `coverage_80` (share of true values inside the samples' central 80 %, 10th–90th
+/// percentile) for models that sample, and `implausible_share` when an envelope is given.
+#[allow(clippy::too_many_arguments)]
+pub fn distribution_rows(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Pos>>], truths: &[Vec<Pos>], lasts: &[Pos], step_s: i64, env: Option<&Envelope>, samples: bool) -> Vec<MetricRow> {
+    let mut rows = Vec::new();
+    if truths.is_empty() {
+        return rows;
+    }
+    let future = truths[0].len();
+    let row = |metric: &str, feature: &str, horizon_min: f64, value: f64| MetricRow {
+        dataset: None,
+        model: model.to_string(),
+        sampling_steps,
+        seed,
+        aggregate: "ensemble".into(),
+        k: preds[0].len() as i64,
+        metric: metric.into(),
+        feature: feature.into(),
+        horizon_min,
+        value,
+    };
+    let mut x = Vec::new();
+    for (idx, minutes) in horizons(step_s, future) {
+        for (f, name, scale) in [(0, "lon", 1.0), (1, "lat", 1.0), (2, "alt_ft", FT_PER_M)] {
+            let (mut c, mut inside) = (0.0, 0usize);
+            for (p, t) in preds.iter().zip(truths) {
+                x.clear();
+                x.extend(p.iter().map(|s| s[idx][f] * scale));
+                let y = t[idx][f] * scale;
+                c += crps(&mut x, y);
+                if samples && (quantile(&mut x, 0.1)..=quantile(&mut x, 0.9)).contains(&y) {
+                    inside += 1;
+                }
+            }
+            let n = truths.len() as f64;
+            rows.push(row("crps", name, minutes, c / n));
+            if samples {
+                rows.push(row("coverage_80", name, minutes, inside as f64 / n));
+            }
+        }
+    }
+    if let Some(env) = env.filter(|_| samples) {
+        rows.push(row("implausible_share", "pos", (future as i64 * step_s) as f64 / 60.0, implausible_share(preds, lasts, env, step_s as f64)));
+    }
+    rows
+}
+
 pub fn mae(e: &[f64]) -> f64 {
     e.iter().map(|x| x.abs()).sum::<f64>() / e.len() as f64
 }
@@ -180,6 +320,35 @@ pub struct SampleErrors {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn crps_matches_its_definition_and_is_the_error_for_a_point_forecast() {
+        let mut x = vec![1.0, 4.0, 2.0];
+        let y = 2.5;
+        let e1 = (1.5 + 1.5 + 0.5) / 3.0;
+        let e2 = (3.0 + 1.0 + 2.0) * 2.0 / 9.0;
+        assert!((crps(&mut x, y) - (e1 - 0.5 * e2)).abs() < 1e-12);
+        assert!((crps(&mut [3.0; 5], 1.0) - 2.0).abs() < 1e-12);
+        // A spread that brackets the truth scores better than the same mean error with none.
+        assert!(crps(&mut [0.0, 2.0], 1.0) < crps(&mut [1.5, 1.5], 1.0) + 0.5);
+    }
+
+    #[test]
+    fn envelope_flags_a_zigzag_but_not_the_flights_it_came_from() {
+        // A straight flight east at ~130 m/s on a 30-s grid, climbing 5 m/s, with a gentle turn.
+        let flight: Vec<Pos> = (0..200).map(|i| {
+            let t = i as f64;
+            [7.0 + 0.0528 * t + 1e-5 * t * t, 47.0 + 1e-4 * t * t / 50.0, 1000.0 + 150.0 * t]
+        }).collect();
+        let env = Envelope::fit(std::iter::once(&flight[..]), 30.0);
+        assert!((env.speed_ms - 130.0).abs() < 25.0 && (env.vertical_ms - 5.0).abs() < 0.01, "{env:?}");
+        let last = flight[99];
+        let truth = flight[100..160].to_vec();
+        assert!(implausible_share(&[vec![truth.clone()]], &[last], &env, 30.0) < 0.05);
+        // The same path with every other point thrown 3 km north: 300+ m/s steps and U-turns.
+        let zig: Vec<Pos> = truth.iter().enumerate().map(|(j, p)| [p[0], p[1] + if j % 2 == 0 { 0.027 } else { 0.0 }, p[2]]).collect();
+        assert!(implausible_share(&[vec![zig]], &[last], &env, 30.0) > 0.9);
+    }
 
     #[test]
     fn mae_rmse_mean_std_by_hand() {

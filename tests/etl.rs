@@ -173,13 +173,23 @@ fn report_holds_the_models_table_and_flat_metrics() {
     let got = python(
         "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pylist()\nprint(len(t), sorted(t[0].keys()))\n\
          m={(r['model'],r['seed'],r['aggregate'],r['metric'],r['feature'],r['horizon_min']):r['value'] for r in t}\n\
-         cv=[m[('constant_velocity',0,'mean_of_k','mae','lat',h)] for h in (0.0,15.0,30.0)]\nprint(cv[0] < cv[1] < cv[2], m[('kalman_cv',2,'best_of_k','fde_km','pos',30.0)] > 0)",
+         cv=[m[('constant_velocity',0,'mean_of_k','mae','lat',h)] for h in (0.0,15.0,30.0)]\nprint(cv[0] < cv[1] < cv[2], m[('kalman_cv',2,'best_of_k','fde_km','pos',30.0)] > 0)\n\
+         print(all(abs(m[(d,1,'ensemble','crps',f,15.0)] - m[(d,1,'mean_of_k','mae',f,15.0)]) < 1e-9 for d in ('kalman_cv','flightbert') for f in ('lon','alt_ft')),\n\
+               all(m[(g,0,'ensemble','crps','lat',30.0)] > 0 for g in ('tcfm','ddpm')),\n\
+               all(0 <= m[(g,s,'ensemble',x,f,30.0)] <= 1 for g in ('tcfm','ddpm') for s in (0,1,2) for x in ('coverage_80',) for f in ('lon','lat','alt_ft')),\n\
+               all(0 <= m[(g,s,'ensemble','implausible_share','pos',30.0)] <= 1 for g in ('tcfm','ddpm','tcfm_steps_study') for s in (0,1,2)),\n\
+               not any(r['metric'] in ('coverage_80','implausible_share') for r in t if r['model'] in ('constant_velocity','kalman_cv','flightbert')))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     let mut lines = got.lines();
-    // + the sampling-steps studies: 2 models × 2 step counts × 3 seeds × 2 aggregates × 20.
-    assert_eq!(lines.next().unwrap(), "1080 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
+    // + the sampling-steps studies: 2 models × 2 step counts × 3 seeds × 2 aggregates × 20;
+    // + the distribution rows: 5 models × 3 seeds × 9 CRPS, the 2 samplers × 3 seeds × (9 coverage
+    // + 1 implausible share), the studies × 19 (CRPS, coverage, implausible share).
+    assert_eq!(lines.next().unwrap(), "1503 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
     assert_eq!(lines.next().unwrap(), "True True", "constant-velocity error must grow with the horizon");
+    // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for samplers.
+    assert_eq!(lines.next().unwrap(), "True True True True True");
+    assert!(md.contains("The distribution, not only its mean") && md.contains("implausible steps"), "distribution table missing:\n{md}");
 }
 
 #[test]

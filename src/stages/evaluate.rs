@@ -10,7 +10,7 @@ use arrow_schema::{DataType, Field, Schema};
 use super::window::read_windows;
 use super::StageSummary;
 use crate::config::ForecastConfig;
-use crate::metrics::{evaluate, MetricRow};
+use crate::metrics::{distribution_rows, evaluate, implausible_share, Envelope, MetricRow};
 use crate::models::baselines::{ConstantVelocity, KalmanCv};
 use crate::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::models::train::{load_module, model_path, TargetTransform};
@@ -82,6 +82,8 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let mut s = StageSummary::new("evaluate");
     let test = subset(&read_windows(&window_dir.join("test.parquet"))?, fcfg.models.eval_windows);
     s.rows_in = test.len() as u64;
+    let lasts: Vec<[f64; 3]> = test.iter().map(|w| *w.history.last().unwrap_or(&[0.0; 3])).collect();
+    let plaus = plausibility(window_dir, &test, &lasts, step_s)?;
     let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
     let meta = super::train::metadata(window_dir)?;
     let mut study = Vec::new();
@@ -90,7 +92,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         for model in Generative::ALL {
             let n = fcfg.models.sampling_steps_of(model);
             models.push(Box::new(load_model(train_dir, model, &fcfg.models, norm, n)?));
-            study.extend(steps_study(&test, train_dir, model, fcfg, norm)?);
+            study.extend(steps_study(&test, train_dir, model, fcfg, norm, &plaus.envelope)?);
         }
     }
     let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
@@ -115,7 +117,8 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
             }
             let future = truths.first().map_or(0, |t| t.len());
             let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed);
-            let r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
+            let mut r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
+            r.extend(distribution_rows(&m.name(), m.sampling_steps(), seed, &preds, &truths, &lasts, step_s, Some(&plaus.envelope), !m.deterministic()));
             if seed == 0 {
                 curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
                 for (e, &i) in examples.iter_mut().zip(&example_idx) {
@@ -137,6 +140,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         rows.extend(r);
     }
     crate::util::write_json_atomic(&out_dir.join("steps_study.json"), &timings)?;
+    crate::util::write_json_atomic(&out_dir.join("plausibility.json"), &plaus)?;
     crate::util::write_json_atomic(&out_dir.join("curves.json"), &curves)?;
     crate::util::write_json_atomic(&out_dir.join("examples.json"), &examples)?;
     s.rows_out = rows.len() as u64;
@@ -144,6 +148,22 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     crate::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// The training flights' envelope and how much of the test truth itself lies outside it (the
+/// floor a model's `implausible_share` is read against: about 0.1 % by construction).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Plausibility {
+    pub envelope: Envelope,
+    pub test_truth_share: f64,
+}
+
+fn plausibility(window_dir: &Path, test: &[super::window::Window], lasts: &[[f64; 3]], step_s: i64) -> Result<Plausibility> {
+    let train = read_windows(&window_dir.join("train.parquet"))?;
+    let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
+    let envelope = Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64);
+    let truths: Vec<Vec<Vec<[f64; 3]>>> = test.iter().map(|w| vec![w.future.clone()]).collect();
+    Ok(Plausibility { envelope, test_truth_share: implausible_share(&truths, lasts, &envelope, step_s as f64) })
 }
 
 /// Wall time of T-CFM sampling at one number of Euler steps.
@@ -157,9 +177,10 @@ pub struct StepTiming {
 }
 
 /// Accuracy and time per window of T-CFM at each N of `models.steps_study`, over all seeds.
-fn steps_study(test: &[super::window::Window], train_dir: &Path, model: Generative, fcfg: &ForecastConfig, norm: &Normalisation) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
+fn steps_study(test: &[super::window::Window], train_dir: &Path, model: Generative, fcfg: &ForecastConfig, norm: &Normalisation, env: &Envelope) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
     let windows = subset(test, fcfg.models.steps_study_windows);
     let histories: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.history.clone()).collect();
+    let lasts: Vec<[f64; 3]> = histories.iter().map(|h| *h.last().unwrap_or(&[0.0; 3])).collect();
     let truths: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.future.clone()).collect();
     let future = truths.first().map_or(0, |t| t.len());
     let k = fcfg.evaluate.k;
@@ -175,7 +196,9 @@ fn steps_study(test: &[super::window::Window], train_dir: &Path, model: Generati
             let t0 = std::time::Instant::now();
             let preds = m.forecast_batch(&histories, future, fcfg.resample.step_s as f64, k, seed);
             secs += t0.elapsed().as_secs_f64();
-            rows.extend(evaluate(&format!("{name}_steps_study"), n as i64, seed, &preds, &truths, fcfg.resample.step_s));
+            let study = format!("{name}_steps_study");
+            rows.extend(evaluate(&study, n as i64, seed, &preds, &truths, fcfg.resample.step_s));
+            rows.extend(distribution_rows(&study, n as i64, seed, &preds, &truths, &lasts, fcfg.resample.step_s, Some(env), true));
         }
         let per_window = secs / (fcfg.evaluate.seeds as f64 * windows.len().max(1) as f64);
         out.push((StepTiming { model: name.into(), sampling_steps: n, windows: windows.len(), k, seconds_per_window: per_window }, rows));

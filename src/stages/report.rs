@@ -93,6 +93,45 @@ pub fn tables(rows: &[MetricRow]) -> String {
     md
 }
 
+/// CRPS, the central-80 % coverage and the implausible share per model (aggregate `ensemble`).
+pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::stages::evaluate::Plausibility>) -> String {
+    let mut models: Vec<String> = rows.iter().filter(|r| r.aggregate == "ensemble").map(|r| r.model.clone()).collect();
+    models.sort();
+    models.dedup();
+    if models.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from(
+        "\n## The distribution, not only its mean\n\nCRPS (ensemble estimator over the K samples; equals the MAE for a deterministic model), coverage of the samples' central 80 % \
+         (10th–90th percentile; 0.80 is calibrated) and the implausible share: individual sampled 30-s steps, from the last history point on, whose ground speed, vertical rate or turn rate \
+         lies beyond the training flights' 99.9th percentile.",
+    );
+    if let Some(p) = plaus {
+        let e = &p.envelope;
+        let _ = write!(
+            md,
+            " Envelope: {:.0} m/s, {:.1} m/s vertical, {:.2} °/s; the test flights themselves exceed it on {:.2} % of their steps.",
+            e.speed_ms,
+            e.vertical_ms,
+            e.turn_deg_s,
+            100.0 * p.test_truth_share
+        );
+    }
+    md.push_str("\n\n| model | CRPS lon 15 / 30 min (deg) | CRPS lat 15 / 30 min (deg) | CRPS alt 15 / 30 min (ft) | coverage 80 % lon / lat / alt at 30 min | implausible steps |\n|---|---|---|---|---|---|\n");
+    for m in &models {
+        let pick = |metric: &str, f: &str, h: Option<f64>| -> Vec<&MetricRow> {
+            rows.iter().filter(|r| &r.model == m && r.aggregate == "ensemble" && r.metric == metric && r.feature == f && h.is_none_or(|h| r.horizon_min == h)).collect()
+        };
+        let two = |f: &str| format!("{} / {}", cell(&pick("crps", f, Some(15.0))), cell(&pick("crps", f, Some(30.0))));
+        let cov: Vec<String> = ["lon", "lat", "alt_ft"].iter().map(|f| cell(&pick("coverage_80", f, Some(30.0)))).collect();
+        let imp = pick("implausible_share", "pos", None);
+        let imp = if imp.is_empty() { "–".to_string() } else { format!("{:.2} %", 100.0 * imp.iter().map(|r| r.value).sum::<f64>() / imp.len() as f64) };
+        let cov = if cov.iter().all(|c| c == "–") { "–".to_string() } else { cov.join(" / ") };
+        let _ = writeln!(md, "| {m} | {} | {} | {} | {cov} | {imp} |", two("lon"), two("lat"), two("alt_ft"));
+    }
+    md
+}
+
 /// Accuracy and time per window against the number of sampling steps.
 fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
     let timings: Vec<crate::stages::evaluate::StepTiming> = std::fs::read_to_string(metrics_dir.join("steps_study.json"))
@@ -103,7 +142,7 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
         return String::new();
     }
     let mut md = format!(
-        "\n## Accuracy and time vs sampling steps (T-CFM: Euler steps; DDPM: strided DDIM steps, ancestral at N = T)\n\n{} test windows, K = {}; mean ± std over seeds.\n\n| model | steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | ms per window (K samples) |\n|---|---|---|---|---|---|\n",
+        "\n## Accuracy and time vs sampling steps (T-CFM: Euler steps; DDPM: strided DDIM steps, ancestral at N = T)\n\n{} test windows, K = {}; mean ± std over seeds.\n\n| model | steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | implausible steps | ms per window (K samples) |\n|---|---|---|---|---|---|---|\n",
         timings[0].windows, timings[0].k
     );
     for t in &timings {
@@ -111,9 +150,11 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
         let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
             rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg).collect()
         };
+        let imp = pick("implausible_share", "ensemble");
+        let imp = if imp.is_empty() { "–".to_string() } else { format!("{:.1} %", 100.0 * imp.iter().map(|r| r.value).sum::<f64>() / imp.len() as f64) };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {:.1} |",
+            "| {} | {} | {} | {} | {} | {imp} | {:.1} |",
             t.model,
             t.sampling_steps,
             cell(&pick("ade_km", "mean_of_k")),
@@ -177,6 +218,14 @@ pub fn findings(rows: &[MetricRow]) -> String {
         };
         let pcts: Vec<String> = wins.iter().chain(&losses).map(|(l, pct)| format!("{l} min {pct:+.0} %")).collect();
         let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", pcts.join("; "));
+    }
+    for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
+        let v: Vec<f64> = rows.iter().filter(|r| r.model == model && r.metric == "implausible_share").map(|r| r.value).collect();
+        if !v.is_empty() {
+            let share = 100.0 * mean_std(&v).0;
+            let verdict = if share < 1.0 { "under the 1 % target" } else { "**above** the 1 % target" };
+            let _ = writeln!(md, "- {label}'s individual samples: {share:.2} % of their 30-s steps lie outside the training flights' envelope ({verdict}).");
+        }
     }
     let study: Vec<i64> = {
         let mut v: Vec<i64> = rows.iter().filter(|r| r.model == "tcfm_steps_study").map(|r| r.sampling_steps).collect();
@@ -245,6 +294,8 @@ pub fn run(
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
     md.push_str(&findings(&rows));
     md.push_str(&tables(&main));
+    let plaus: Option<crate::stages::evaluate::Plausibility> = crate::util::read_json(&metrics_dir.join("plausibility.json")).ok();
+    md.push_str(&distribution_table(&main, plaus.as_ref()));
     md.push_str(&steps_table(&rows, metrics_dir));
     let _ = writeln!(
         md,
