@@ -124,6 +124,11 @@ pub struct WindowConfig {
     /// Leave out windows holding a point interpolated across a longer gap between raw positions
     /// (a flight keeps its lost-position stretches, training data does not get straight lines).
     pub max_position_gap_s: i64,
+    /// A committed split instead of the seeded one: a CSV with columns `segment`, `icao24`,
+    /// `start_time`, `end_time` (Unix s, inclusive) and `split` (`train`, `val` or `test`), such
+    /// as the T-CFM authors' `n202ga/segments.csv`. Flights are cut to those spans (one piece
+    /// per span, id `segment_<n>`); points outside every span are left out and counted.
+    pub split_file: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -201,7 +206,7 @@ impl Default for ResampleConfig {
 
 impl Default for WindowConfig {
     fn default() -> Self {
-        Self { history: 10, future: 60, stride: 1, split: [0.8, 0.1, 0.1], seed: 42, max_position_gap_s: 120 }
+        Self { history: 10, future: 60, stride: 1, split: [0.8, 0.1, 0.1], seed: 42, max_position_gap_s: 120, split_file: None }
     }
 }
 

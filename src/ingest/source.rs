@@ -56,7 +56,7 @@ pub struct Reject {
 pub fn collect_sources(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let mut seen = std::collections::HashSet::new();
-    for p in paths {
+    for p in &expand_patterns(paths)? {
         let md = std::fs::metadata(p).with_context(|| format!("{}: no such file or folder", p.display()))?;
         if md.is_dir() {
             let mut stack = vec![p.clone()];
@@ -91,6 +91,26 @@ pub fn collect_sources(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     }
     out.sort();
     out.dedup();
+    Ok(out)
+}
+
+/// Expands glob patterns (`*`, `?`, `[…]`) among the inputs, sorted; a path that exists as
+/// written is taken as is, and a pattern that matches nothing is an error naming it.
+fn expand_patterns(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        let text = p.to_string_lossy();
+        if p.exists() || !text.contains(['*', '?', '[']) {
+            out.push(p.clone());
+            continue;
+        }
+        let mut hits: Vec<PathBuf> = glob::glob(&text).with_context(|| format!("{text}: not a valid pattern"))?.filter_map(|e| e.ok()).collect();
+        if hits.is_empty() {
+            bail!("{text}: the pattern matches no file");
+        }
+        hits.sort();
+        out.extend(hits);
+    }
     Ok(out)
 }
 

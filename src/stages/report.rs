@@ -276,13 +276,14 @@ pub fn run(
     let _ = writeln!(
         md,
         "Test split: {} windows (history {} × {} s, future {} steps); every model is scored on the same {} of them. Errors un-normalised: lon/lat in degrees, altitude in feet; \
-         horizons 0/15/30 min are future indices 0, 29 and 59 (30 s, 15 min and 30 min after the last history point). \
+         horizons {} (index 0 is the first forecast step, one grid step after the last history point). \
          Each cell: mean ± std over {} seeds.\n",
         counts.get("test").map(|c| c["windows"].to_string()).unwrap_or_default(),
         cfg.window.history,
         cfg.resample.step_s,
         cfg.window.future,
         rows.first().map(|_| if cfg.models.eval_windows == 0 { "all".to_string() } else { format!("{} (evenly spaced)", cfg.models.eval_windows) }).unwrap_or_else(|| "0".into()),
+        horizon_text(cfg.resample.step_s, cfg.window.future),
         cfg.evaluate.seeds
     );
     let _ = writeln!(
@@ -291,6 +292,16 @@ pub fn run(
          target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} test windows).\n",
         cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.target, cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
     );
+    if let Some(f) = &cfg.window.split_file {
+        let _ = writeln!(
+            md,
+            "Split: the committed split file `{}` (sha256 `{}`), not the seeded split by flight; its spans are the flights. \
+             For the T-CFM authors' n202ga data this is their train/test split: the paper's Table II figures are not in our reference material, \
+             so they are not printed here (see README, \"The authors' data\").\n",
+            f.display(),
+            crate::util::sha256_file(f).map(|h| h[..12].to_string()).unwrap_or_else(|_| "unreadable".into())
+        );
+    }
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
     md.push_str(&findings(&rows));
     md.push_str(&tables(&main));
@@ -313,6 +324,15 @@ pub fn run(
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// "0/15/30 min are future indices 0, 29 and 59 (30 s, 15 min and 30 min ahead)" for the grid.
+pub fn horizon_text(step_s: i64, future: usize) -> String {
+    let h = crate::metrics::horizons(step_s, future);
+    let labels: Vec<String> = h.iter().map(|(_, m)| format!("{m:.0}")).collect();
+    let idx: Vec<String> = h.iter().map(|(i, _)| i.to_string()).collect();
+    let ahead: Vec<String> = h.iter().map(|(i, _)| { let s = (*i as i64 + 1) * step_s; if s < 60 { format!("{s} s") } else { format!("{} min", s as f64 / 60.0) } }).collect();
+    format!("{} min are future indices {} ({} ahead)", labels.join("/"), idx.join(", "), ahead.join(", "))
 }
 
 /// Copies the metrics beside the report in `out_dir`, then the whole report to `dest`

@@ -9,7 +9,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder};
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
@@ -101,6 +101,67 @@ pub fn windows_schema() -> SchemaRef {
         }
     }
     Arc::new(Schema::new(fields))
+}
+
+/// One span of a committed split file (see `WindowConfig::split_file`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Span {
+    pub id: String,
+    pub icao24: u32,
+    pub start: i64,
+    pub end: i64,
+    /// Index into [`SPLITS`].
+    pub split: usize,
+}
+
+/// Reads a committed split file; an error names the file, line and field.
+pub fn read_split_file(path: &Path) -> Result<Vec<Span>> {
+    let mut rdr = csv::Reader::from_path(path).with_context(|| format!("reading split file {}", path.display()))?;
+    let head = rdr.headers().with_context(|| format!("{}: no header", path.display()))?.clone();
+    let col = |name: &str| head.iter().position(|h| h == name).with_context(|| format!("{}: no column {name:?} (need segment, icao24, start_time, end_time, split)", path.display()));
+    let (cs, ci, ca, cb, cp) = (col("segment")?, col("icao24")?, col("start_time")?, col("end_time")?, col("split")?);
+    let mut out = Vec::new();
+    for (i, rec) in rdr.records().enumerate() {
+        let line = i + 2;
+        let rec = rec.with_context(|| format!("{}:{line}: unreadable row", path.display()))?;
+        let field = |c: usize, name: &str| rec.get(c).map(str::trim).filter(|v| !v.is_empty()).with_context(|| format!("{}:{line}: empty {name}", path.display()));
+        let int = |c: usize, name: &str| -> Result<i64> {
+            let v = field(c, name)?;
+            v.parse().with_context(|| format!("{}:{line}: {name} {} is not an integer", path.display(), crate::util::excerpt(v, 40)))
+        };
+        let icao = field(ci, "icao24")?;
+        let icao24 = crate::ingest::record::parse_icao(icao).with_context(|| format!("{}:{line}: icao24 {} is not 6 hex digits", path.display(), crate::util::excerpt(icao, 40)))?;
+        let split = field(cp, "split")?;
+        let split = SPLITS.iter().position(|s| *s == split).with_context(|| format!("{}:{line}: split {} is not train, val or test", path.display(), crate::util::excerpt(split, 40)))?;
+        let (start, end) = (int(ca, "start_time")?, int(cb, "end_time")?);
+        anyhow::ensure!(start <= end, "{}:{line}: start_time {start} after end_time {end}", path.display());
+        out.push(Span { id: format!("segment_{}", field(cs, "segment")?), icao24, start, end, split });
+    }
+    anyhow::ensure!(!out.is_empty(), "{}: no spans", path.display());
+    Ok(out)
+}
+
+/// Normalisation ranges of the points inside train spans (a pass over the resampled points).
+fn span_ranges(resample_dir: &Path, spans: &[Span], icao_of: &HashMap<&str, u32>) -> Result<Option<Normalisation>> {
+    let mut r = [(f64::INFINITY, f64::NEG_INFINITY); 3];
+    let mut any = false;
+    for b in read_batches(&resample_dir.join("points.parquet"))? {
+        let b = b?;
+        let ids = column::<StringArray>(&b, "flight_id")?;
+        let t = column::<Int64Array>(&b, "time")?;
+        let cols = [column::<Float64Array>(&b, "lon")?, column::<Float64Array>(&b, "lat")?, column::<Float64Array>(&b, "alt_m")?];
+        for i in 0..b.num_rows() {
+            let icao = icao_of.get(ids.value(i)).copied();
+            if spans.iter().any(|x| x.split == 0 && Some(x.icao24) == icao && (x.start..=x.end).contains(&t.value(i))) {
+                any = true;
+                for (k, c) in cols.iter().enumerate() {
+                    r[k] = (r[k].0.min(c.value(i)), r[k].1.max(c.value(i)));
+                }
+            }
+        }
+    }
+    let range = |k: usize| Range { min: r[k].0, max: r[k].1 };
+    Ok(any.then(|| Normalisation { lon: range(0), lat: range(1), alt_m: range(2) }))
 }
 
 /// Assigns flights to splits: sort by id, shuffle with the seed, cut by the fractions.
@@ -240,19 +301,28 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
     let wcfg = &cfg.window;
     let mut s = StageSummary::new("window");
     let flights: Vec<FlightSummary> = read_flights(&resample_dir.join("flights.parquet"))?;
-    let splits = assign_splits(flights.iter().map(|f| f.flight_id.clone()).collect(), wcfg.split, wcfg.seed);
+    let spans = wcfg.split_file.as_deref().map(read_split_file).transpose()?;
+    let icao_of: HashMap<&str, u32> = flights.iter().map(|f| (f.flight_id.as_str(), f.icao24)).collect();
+    let splits: [Vec<String>; 3] = match &spans {
+        Some(sp) => std::array::from_fn(|k| sp.iter().filter(|x| x.split == k).map(|x| x.id.clone()).collect()),
+        None => assign_splits(flights.iter().map(|f| f.flight_id.clone()).collect(), wcfg.split, wcfg.seed),
+    };
     let split_of: HashMap<&str, usize> =
         splits.iter().enumerate().flat_map(|(i, ids)| ids.iter().map(move |id| (id.as_str(), i))).collect();
-    let train: Vec<&FlightSummary> = flights.iter().filter(|f| split_of.get(f.flight_id.as_str()) == Some(&0)).collect();
-    if train.is_empty() {
-        tracing::warn!("no flight long enough for one window ({} flights in all): the splits are empty", flights.len());
-    }
-    let range = |get: fn(&FlightSummary) -> (f64, f64)| {
-        let (lo, hi) = train.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), f| (lo.min(get(f).0), hi.max(get(f).1)));
-        Range { min: lo, max: hi }
+    let normalisation = match &spans {
+        Some(sp) => span_ranges(resample_dir, sp, &icao_of)?,
+        None => {
+            let train: Vec<&FlightSummary> = flights.iter().filter(|f| split_of.get(f.flight_id.as_str()) == Some(&0)).collect();
+            let range = |get: fn(&FlightSummary) -> (f64, f64)| {
+                let (lo, hi) = train.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), f| (lo.min(get(f).0), hi.max(get(f).1)));
+                Range { min: lo, max: hi }
+            };
+            (!train.is_empty()).then(|| Normalisation { lon: range(|f| f.lon), lat: range(|f| f.lat), alt_m: range(|f| f.alt_m) })
+        }
     };
-    let normalisation =
-        (!train.is_empty()).then(|| Normalisation { lon: range(|f| f.lon), lat: range(|f| f.lat), alt_m: range(|f| f.alt_m) });
+    if normalisation.is_none() {
+        tracing::warn!("no train flight ({} flights in all): the splits are empty", flights.len());
+    }
     // Only train flights exist when normalisation is None, and there are none; any value works.
     let norm = normalisation.clone().unwrap_or(Normalisation {
         lon: Range { min: -180.0, max: 180.0 },
@@ -271,13 +341,31 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
 
     let mut cur = FlightBuf::default();
     let mut flush_flight = |f: &mut FlightBuf, s: &mut StageSummary| -> Result<()> {
-        let id = f.id.as_str();
-        if let Some(&k) = split_of.get(id) {
-            let n = cut_windows(id, &f.time, &f.gap, [&f.lon, &f.lat, &f.alt], wcfg, &norm, &mut next_id[k], &mut bufs[k], s);
-            counts[k].windows += n;
-            s.rows_out += n as u64;
-            if bufs[k].ids.len() >= 4096 {
-                writers[k].write(&bufs[k].batch())?;
+        // The pieces of this flight to cut windows from: the whole flight, or its parts inside spans.
+        let pieces: Vec<(&str, std::ops::Range<usize>)> = match &spans {
+            None => vec![(f.id.as_str(), 0..f.time.len())],
+            Some(sp) => {
+                let icao = icao_of.get(f.id.as_str()).copied();
+                let p: Vec<_> = sp
+                    .iter()
+                    .filter(|x| Some(x.icao24) == icao)
+                    .map(|x| (x.id.as_str(), f.time.partition_point(|t| *t < x.start)..f.time.partition_point(|t| *t <= x.end)))
+                    .filter(|(_, r)| !r.is_empty())
+                    .collect();
+                let inside: usize = p.iter().map(|(_, r)| r.len()).sum();
+                s.add("points_outside_split_file", f.time.len().saturating_sub(inside) as u64);
+                p
+            }
+        };
+        for (id, r) in pieces {
+            if let Some(&k) = split_of.get(id) {
+                let cols = [&f.lon[r.clone()], &f.lat[r.clone()], &f.alt[r.clone()]];
+                let n = cut_windows(id, &f.time[r.clone()], &f.gap[r.clone()], cols, wcfg, &norm, &mut next_id[k], &mut bufs[k], s);
+                counts[k].windows += n;
+                s.rows_out += n as u64;
+                if bufs[k].ids.len() >= 4096 {
+                    writers[k].write(&bufs[k].batch())?;
+                }
             }
         }
         f.clear();

@@ -135,7 +135,12 @@ fn run_etl_into(cfg: &ForecastConfig, until: usize, opts: &RunOptions, outcome: 
     let win_dir = runner.dir("window");
     let mut outs: Vec<PathBuf> = SPLITS.iter().map(|s| win_dir.join(format!("{s}.parquet"))).collect();
     outs.push(win_dir.join("metadata.json"));
-    let window = runner.run("window", &[&resample.fingerprint, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample)], &outs, |d| {
+    // A committed split file counts by its content, not its name.
+    let split_sha = match &cfg.window.split_file {
+        Some(p) => crate::util::sha256_file(p).map_err(|e| anyhow::anyhow!("window.split_file {}: {e}", p.display()))?,
+        None => String::new(),
+    };
+    let window = runner.run("window", &[&resample.fingerprint, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample), &split_sha], &outs, |d| {
         stages::window::run(&rs_dir, cfg, &store_fp, d)
     })?;
     if until == 4 {
