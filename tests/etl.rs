@@ -122,6 +122,58 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     assert!(!line(&third, "window:").ends_with("skipped)") && w5 * 4 < w1, "stride 5 must cut the windows ~5×: {w1} → {w5}");
 }
 
+/// The T-CFM authors' data with their committed split (`pipelines/forecast-n202ga.toml`, the
+/// inputs given as a pattern that leaves `segments.csv` out): windows come only from their
+/// segments, their test segments are exactly our test split, and an edit of the split file
+/// re-runs the window stage.
+#[test]
+fn n202ga_runs_on_the_authors_segments_and_split() {
+    let d = tmp();
+    let n202 = shared().join("n202ga");
+    let split = d.path().join("segments.csv");
+    fs::copy(n202.join("segments.csv"), &split).unwrap();
+    let base = fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/forecast-n202ga.toml")).unwrap();
+    let cfg_text = base
+        .replace("\"../shared/data/opensky/n202ga/states_*.csv.tar\"", &format!("{:?}", format!("{}/states_*.csv.tar", s(&n202))))
+        .replace("\"../shared/data/opensky/n202ga/segments.csv\"", &format!("{:?}", s(&split)));
+    assert!(cfg_text.contains(s(&split)) && cfg_text.contains("states_*"), "the shipped config's paths changed:\n{base}");
+    let cfg = d.path().join("n2.toml");
+    fs::write(&cfg, &cfg_text).unwrap();
+    let work = d.path().join("work");
+    let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work), "--until", "window"]));
+    assert!(line(&out, "ingest:").starts_with("ingest: 71 files (71 new, 0 already stored, 0 failed)"), "{out}");
+    let got = python(
+        "import duckdb,sys\nw=sys.argv[1]\nfor sp in ('train','test'):\n    print(sp, duckdb.sql(f\"select count(*), string_agg(distinct flight_id, ',' order by flight_id) from read_parquet('{w}/window/{sp}.parquet')\").fetchall()[0])",
+        &[s(&work)],
+    );
+    let authors_test = [9, 13, 15, 17, 21, 29, 34, 36];
+    let test_line = got.lines().find(|l| l.starts_with("test")).unwrap();
+    for seg in 0..37 {
+        let id = format!("segment_{seg}");
+        let in_test = test_line.split(['\'', ',']).any(|x| x == id);
+        // segment_21 (70 rows) and segment_29 (34 rows) are too short for one 10 + 60 window.
+        assert_eq!(in_test, authors_test.contains(&seg) && seg != 21 && seg != 29, "segment {seg}: {got}");
+    }
+    assert_eq!(count_in(line(&out, "window:"), "train_windows"), 456, "{out}");
+    assert_eq!(count_in(line(&out, "window:"), "test_windows"), 142, "{out}");
+    // Moving segment 0 to test changes the split: window re-runs, the earlier stages do not.
+    let edited = fs::read_to_string(&split).unwrap().replacen("N202GA,1646163720,1646167560,65,train", "N202GA,1646163720,1646167560,65,test", 1);
+    fs::write(&split, edited).unwrap();
+    let again = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work), "--until", "window"]));
+    assert!(line(&again, "resample:").ends_with("(up to date, skipped)") && !line(&again, "window:").ends_with("skipped)"), "{again}");
+    // A bad split file is named with its line.
+    fs::write(&split, "segment,icao24,callsign,start_time,end_time,rows,split\n0,a19a08,N202GA,1646163720,1646167560,65,holdout\n").unwrap();
+    let bad = pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work), "--until", "window"]);
+    assert_eq!(bad.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("segments.csv:2: split holdout is not train, val or test"), "{err}");
+    // An input pattern that matches nothing is an error naming it, not an empty run.
+    let pat = format!("{}/states_1999-*.csv.tar", s(&n202));
+    let none = pipeline(&["ingest", "dump", &pat, "--store", s(&d.path().join("st"))]);
+    assert_eq!(none.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&none.stderr).contains(&format!("{pat}: the pattern matches no file")), "{}", String::from_utf8_lossy(&none.stderr));
+}
+
 #[test]
 fn report_holds_the_models_table_and_flat_metrics() {
     let d = tmp();
@@ -802,7 +854,7 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
         "import duckdb,sys; c=duckdb.connect(); w=sys.argv[1]; \
          print(*c.execute(f\"select min(len(future_x)), max(len(future_y)), min(n_detections), max(n_detections), bool_and(len(detection_dt)=n_detections), bool_and(len(global)=3) from read_parquet('{w}/window/low/*.parquet')\").fetchone()); \
          print(c.execute(f\"select count(*) from (select seed from read_parquet('{w}/window/low/train.parquet') intersect select seed from read_parquet('{w}/window/low/test.parquet'))\").fetchone()[0]); \
-         print(*c.execute(f\"select count(distinct seed), bool_and(x between 0 and 2427 and y between 0 and 2427), bool_and(detected = (detected_by is not null)), bool_and(detected = (reported_x is not null)) from read_parquet('{w}/simulate/low/episodes.parquet')\").fetchone())",
+         print(*c.execute(f\"select count(distinct seed), bool_and(x between 0 and 2427 and y between 0 and 2427), bool_and(detected = (detected_by is not null)), bool_and(detected = (reported_x is not null)) from read_parquet('{w}/simulate/low/episodes.parquet')\").fetchall()[0])",
         &[s(&work)],
     );
     let lines: Vec<&str> = got.lines().collect();
