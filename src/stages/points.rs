@@ -4,7 +4,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{anyhow, Context, Result};
-use arrow_array::builder::{BooleanBuilder, Int64Builder, StringBuilder};
+use arrow_array::builder::{BooleanBuilder, StringBuilder};
 use arrow_array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -31,6 +31,29 @@ pub struct Point {
     pub contact_gap_s: i64,
 }
 
+/// Time columns of the stage artefacts: parquet TIMESTAMP (UTC), so DuckDB, polars and pandas
+/// read them as instants (the raw store keeps OpenSky's integer `time`). Milliseconds because
+/// parquet has no seconds unit (arrow's seconds are written as a bare INT64); the values stay
+/// whole seconds, read back with [`secs`].
+pub type TimeArray = arrow_array::TimestampMillisecondArray;
+
+pub fn time_type() -> DataType {
+    DataType::Timestamp(arrow_schema::TimeUnit::Millisecond, Some("UTC".into()))
+}
+
+/// Seconds since the epoch of row i of a time column.
+pub fn secs(a: &TimeArray, i: usize) -> i64 {
+    a.value(i).div_euclid(1000)
+}
+
+pub fn time_field(name: &str) -> Field {
+    Field::new(name, time_type(), false)
+}
+
+pub fn time_array(values: impl IntoIterator<Item = i64>) -> ArrayRef {
+    Arc::new(TimeArray::from_iter_values(values.into_iter().map(|t| t * 1000)).with_timezone("UTC"))
+}
+
 pub fn points_schema(with_flight_id: bool) -> SchemaRef {
     let mut fields = Vec::new();
     if with_flight_id {
@@ -39,7 +62,7 @@ pub fn points_schema(with_flight_id: bool) -> SchemaRef {
     fields.extend([
         Field::new("icao24", DataType::Utf8, false),
         Field::new("callsign", DataType::Utf8, true),
-        Field::new("time", DataType::Int64, false),
+        time_field("time"),
         Field::new("lat", DataType::Float64, false),
         Field::new("lon", DataType::Float64, false),
         Field::new("alt_m", DataType::Float64, false),
@@ -64,17 +87,15 @@ pub fn points_to_batch(points: &[Point], flight_ids: Option<&[&str]>) -> RecordB
     }
     let mut icao = StringBuilder::with_capacity(points.len(), points.len() * 6);
     let mut cs = StringBuilder::with_capacity(points.len(), points.len() * 8);
-    let mut time = Int64Builder::with_capacity(points.len());
     let mut og = BooleanBuilder::with_capacity(points.len());
     for p in points {
         icao.append_value(std::str::from_utf8(&icao_hex_bytes(p.icao24)).unwrap_or_default());
         cs.append_option(p.callsign.as_ref().map(|c| c.as_str()));
-        time.append_value(p.time);
         og.append_option(p.onground);
     }
     cols.push(Arc::new(icao.finish()));
     cols.push(Arc::new(cs.finish()));
-    cols.push(Arc::new(time.finish()));
+    cols.push(time_array(points.iter().map(|p| p.time)));
     cols.push(Arc::new(Float64Array::from_iter_values(points.iter().map(|p| p.lat))));
     cols.push(Arc::new(Float64Array::from_iter_values(points.iter().map(|p| p.lon))));
     cols.push(Arc::new(Float64Array::from_iter_values(points.iter().map(|p| p.alt_m))));
@@ -99,7 +120,7 @@ pub fn for_each_point(b: &RecordBatch, f: &mut dyn FnMut(&str, Point) -> Result<
     let fid = b.column_by_name("flight_id").and_then(|c| c.as_any().downcast_ref::<StringArray>());
     let icao = column::<StringArray>(b, "icao24")?;
     let cs = column::<StringArray>(b, "callsign")?;
-    let time = column::<Int64Array>(b, "time")?;
+    let time = column::<TimeArray>(b, "time")?;
     let (lat, lon, alt) = (column::<Float64Array>(b, "lat")?, column::<Float64Array>(b, "lon")?, column::<Float64Array>(b, "alt_m")?);
     let (vel, hdg, vr) = (column::<Float64Array>(b, "velocity")?, column::<Float64Array>(b, "heading")?, column::<Float64Array>(b, "vertrate")?);
     let og = column::<BooleanArray>(b, "onground")?;
@@ -109,7 +130,7 @@ pub fn for_each_point(b: &RecordBatch, f: &mut dyn FnMut(&str, Point) -> Result<
         let p = Point {
             icao24: parse_icao(icao.value(i)).ok_or_else(|| anyhow!("bad icao24 {:?}", icao.value(i)))?,
             callsign: if cs.is_null(i) { None } else { ShortStr::new(cs.value(i)) },
-            time: time.value(i),
+            time: secs(time, i),
             lat: lat.value(i),
             lon: lon.value(i),
             alt_m: alt.value(i),

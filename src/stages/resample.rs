@@ -39,7 +39,7 @@ pub struct Resampled {
 pub fn resampled_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         Field::new("flight_id", DataType::Utf8, false),
-        Field::new("time", DataType::Int64, false),
+        super::points::time_field("time"),
         Field::new("lon", DataType::Float64, false),
         Field::new("lat", DataType::Float64, false),
         Field::new("alt_m", DataType::Float64, false),
@@ -56,8 +56,8 @@ pub fn flights_schema() -> SchemaRef {
         f("flight_id", DataType::Utf8, false),
         f("icao24", DataType::Utf8, false),
         f("callsign", DataType::Utf8, true),
-        f("start_time", DataType::Int64, false),
-        f("end_time", DataType::Int64, false),
+        super::points::time_field("start_time"),
+        super::points::time_field("end_time"),
         f("n_raw", DataType::Int64, false),
         f("n_points", DataType::Int64, false),
         f("lon_min", DataType::Float64, false),
@@ -168,7 +168,7 @@ pub fn resampled_to_batch(flights: &[Resampled]) -> RecordBatch {
     let cat = |get: fn(&Resampled) -> &Vec<f64>| -> Vec<f64> { flights.iter().flat_map(|f| get(f).iter().copied()).collect() };
     let cols: Vec<ArrayRef> = vec![
         Arc::new(ids),
-        Arc::new(Int64Array::from_iter_values(flights.iter().flat_map(|f| f.time.iter().copied()))),
+        super::points::time_array(flights.iter().flat_map(|f| f.time.iter().copied())),
         Arc::new(Float64Array::from(cat(|f| &f.lon))),
         Arc::new(Float64Array::from(cat(|f| &f.lat))),
         Arc::new(Float64Array::from(cat(|f| &f.alt_m))),
@@ -223,8 +223,8 @@ pub fn flights_to_batch(flights: &[FlightSummary]) -> RecordBatch {
         Arc::new(StringArray::from_iter_values(flights.iter().map(|f| f.flight_id.as_str()))),
         Arc::new(StringArray::from_iter_values(flights.iter().map(|f| icao_hex(f.icao24)))),
         Arc::new(StringArray::from_iter(flights.iter().map(|f| f.callsign.as_deref()))),
-        Arc::new(Int64Array::from_iter_values(flights.iter().map(|f| f.start_time))),
-        Arc::new(Int64Array::from_iter_values(flights.iter().map(|f| f.end_time))),
+        super::points::time_array(flights.iter().map(|f| f.start_time)),
+        super::points::time_array(flights.iter().map(|f| f.end_time)),
         Arc::new(Int64Array::from_iter_values(flights.iter().map(|f| f.n_raw as i64))),
         Arc::new(Int64Array::from_iter_values(flights.iter().map(|f| f.n_points as i64))),
         f64col(|f| f.lon.0),
@@ -246,7 +246,8 @@ pub fn read_flights(path: &Path) -> Result<Vec<FlightSummary>> {
         let icao = column::<StringArray>(&b, "icao24")?;
         let cs = column::<StringArray>(&b, "callsign")?;
         let i64c = |n| column::<Int64Array>(&b, n);
-        let (st, en, nr, np) = (i64c("start_time")?, i64c("end_time")?, i64c("n_raw")?, i64c("n_points")?);
+        let tc = |n| column::<super::points::TimeArray>(&b, n);
+        let (st, en, nr, np) = (tc("start_time")?, tc("end_time")?, i64c("n_raw")?, i64c("n_points")?);
         let f = |n| column::<Float64Array>(&b, n);
         let (a, bb, c, d, e, g) = (f("lon_min")?, f("lon_max")?, f("lat_min")?, f("lat_max")?, f("alt_m_min")?, f("alt_m_max")?);
         for i in 0..b.num_rows() {
@@ -255,8 +256,8 @@ pub fn read_flights(path: &Path) -> Result<Vec<FlightSummary>> {
                 flight_id: id.value(i).to_string(),
                 icao24: crate::ingest::record::parse_icao(icao.value(i)).unwrap_or(0),
                 callsign: (!cs.is_null(i)).then(|| cs.value(i).to_string()),
-                start_time: st.value(i),
-                end_time: en.value(i),
+                start_time: super::points::secs(st, i),
+                end_time: super::points::secs(en, i),
                 n_raw: nr.value(i) as usize,
                 n_points: np.value(i) as usize,
                 lon: (a.value(i), bb.value(i)),

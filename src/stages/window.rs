@@ -87,8 +87,8 @@ pub fn windows_schema() -> SchemaRef {
     let mut fields = vec![
         Field::new("window_id", DataType::Int64, false),
         Field::new("flight_id", DataType::Utf8, false),
-        Field::new("start_time", DataType::Int64, false),
-        Field::new("forecast_time", DataType::Int64, false),
+        super::points::time_field("start_time"),
+        super::points::time_field("forecast_time"),
     ];
     for part in ["history", "future"] {
         for f in FEATURES {
@@ -148,11 +148,11 @@ fn span_ranges(resample_dir: &Path, spans: &[Span], icao_of: &HashMap<&str, u32>
     for b in read_batches(&resample_dir.join("points.parquet"))? {
         let b = b?;
         let ids = column::<StringArray>(&b, "flight_id")?;
-        let t = column::<Int64Array>(&b, "time")?;
+        let t = column::<super::points::TimeArray>(&b, "time")?;
         let cols = [column::<Float64Array>(&b, "lon")?, column::<Float64Array>(&b, "lat")?, column::<Float64Array>(&b, "alt_m")?];
         for i in 0..b.num_rows() {
             let icao = icao_of.get(ids.value(i)).copied();
-            if spans.iter().any(|x| x.split == 0 && Some(x.icao24) == icao && (x.start..=x.end).contains(&t.value(i))) {
+            if spans.iter().any(|x| x.split == 0 && Some(x.icao24) == icao && (x.start..=x.end).contains(&super::points::secs(t, i))) {
                 any = true;
                 for (k, c) in cols.iter().enumerate() {
                     r[k] = (r[k].0.min(c.value(i)), r[k].1.max(c.value(i)));
@@ -215,8 +215,8 @@ impl Buffers {
         let mut cols: Vec<ArrayRef> = vec![
             Arc::new(Int64Array::from(std::mem::take(&mut self.ids))),
             Arc::new(StringArray::from(std::mem::take(&mut self.flight))),
-            Arc::new(Int64Array::from(std::mem::take(&mut self.start))),
-            Arc::new(Int64Array::from(std::mem::take(&mut self.forecast))),
+            super::points::time_array(std::mem::take(&mut self.start)),
+            super::points::time_array(std::mem::take(&mut self.forecast)),
         ];
         for b in &mut self.raw {
             cols.push(Arc::new(b.finish()));
@@ -374,7 +374,7 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
     for b in read_batches(&resample_dir.join("points.parquet"))? {
         let b = b?;
         let ids = column::<StringArray>(&b, "flight_id")?;
-        let t = column::<Int64Array>(&b, "time")?;
+        let t = column::<super::points::TimeArray>(&b, "time")?;
         let (lo, la, al) = (column::<Float64Array>(&b, "lon")?, column::<Float64Array>(&b, "lat")?, column::<Float64Array>(&b, "alt_m")?);
         let gap = column::<Int64Array>(&b, "source_gap_s")?;
         for i in 0..b.num_rows() {
@@ -385,7 +385,7 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
                 }
                 cur.id = ids.value(i).to_string();
             }
-            cur.time.push(t.value(i));
+            cur.time.push(super::points::secs(t, i));
             cur.gap.push(gap.value(i));
             cur.lon.push(lo.value(i));
             cur.lat.push(la.value(i));
@@ -468,7 +468,7 @@ pub fn read_windows(path: &Path) -> Result<Vec<Window>> {
     for b in read_batches(path)? {
         let b = b?;
         let ids = column::<StringArray>(&b, "flight_id")?;
-        let start = column::<Int64Array>(&b, "start_time")?;
+        let start = column::<super::points::TimeArray>(&b, "start_time")?;
         let lists: Vec<&ListArray> =
             ["history_lon", "history_lat", "history_alt_m", "future_lon", "future_lat", "future_alt_m"].iter().map(|n| column::<ListArray>(&b, n)).collect::<Result<_>>()?;
         for i in 0..b.num_rows() {
@@ -479,7 +479,7 @@ pub fn read_windows(path: &Path) -> Result<Vec<Window>> {
             let zip3 = |a: Vec<f64>, b: Vec<f64>, c: Vec<f64>| a.into_iter().zip(b).zip(c).map(|((x, y), z)| [x, y, z]).collect::<Vec<_>>();
             out.push(Window {
                 flight_id: ids.value(i).to_string(),
-                start_time: start.value(i),
+                start_time: super::points::secs(start, i),
                 history: zip3(get(0), get(1), get(2)),
                 future: zip3(get(3), get(4), get(5)),
             });

@@ -8,6 +8,7 @@ import json
 import sys
 
 import duckdb
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 work, store = sys.argv[1], sys.argv[2]
@@ -36,13 +37,19 @@ for k, v in by_icao.items():
     times[k] = [r[0] for r in v]
 
 # Cleaned points that survived into flights, to know which raw rows the grid was built from.
-seg = con.execute(f"select flight_id, time, lat, lon, alt_m from read_parquet('{work}/segment/points.parquet')").fetchall()
+# Stage artefacts carry time as TIMESTAMP (UTC); epoch() gives the raw store's seconds back.
+seg = con.execute(f"select flight_id, epoch(time)::bigint, lat, lon, alt_m from read_parquet('{work}/segment/points.parquet')").fetchall()
+seg_type = con.execute(f"select typeof(time) from read_parquet('{work}/segment/points.parquet') limit 1").fetchall()[0][0]
+assert seg_type == "TIMESTAMP WITH TIME ZONE", f"segment/points.parquet time is {seg_type}"
 kept = {(fid, t): (lat, lon, alt) for fid, t, lat, lon, alt in seg}
 
 flights_by_split = {}
 checked_points = exact_points = 0
 for split in ("train", "val", "test"):
     t = pq.read_table(f"{work}/window/{split}.parquet")
+    for c in ("start_time", "forecast_time"):
+        ty = t.schema.field(c).type
+        assert pa.types.is_timestamp(ty) and ty.unit == "ms" and ty.tz == "UTC", f"{split}: {c} is {ty}"
     assert t.num_rows == meta["counts"][split]["windows"], f"{split}: {t.num_rows} rows vs metadata {meta['counts'][split]}"
     cols = t.to_pydict()
     flights_by_split[split] = set(cols["flight_id"])
@@ -50,8 +57,8 @@ for split in ("train", "val", "test"):
     for i in range(0, t.num_rows, max(1, t.num_rows // 60)):
         fid = cols["flight_id"][i]
         icao = fid.split("_")[0]
-        start = cols["start_time"][i]
-        assert cols["forecast_time"][i] == start + (meta["history"] - 1) * step
+        start = int(cols["start_time"][i].timestamp())
+        assert int(cols["forecast_time"][i].timestamp()) == start + (meta["history"] - 1) * step
         for part, n, t0 in (("history", meta["history"], start), ("future", meta["future"], start + meta["history"] * step)):
             lon, lat, alt = cols[f"{part}_lon"][i], cols[f"{part}_lat"][i], cols[f"{part}_alt_m"][i]
             assert len(lon) == len(lat) == len(alt) == n, f"{part} length"
