@@ -103,7 +103,7 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::stages::eval
     }
     let mut md = String::from(
         "\n## The distribution, not only its mean\n\nCRPS (ensemble estimator over the K samples; equals the MAE for a deterministic model), coverage of the samples' central 80 % \
-         (10th–90th percentile; 0.80 is calibrated) and the implausible share: individual sampled 30-s steps, from the last history point on, whose ground speed, vertical rate or turn rate \
+         (10th–90th percentile; 0.80 is calibrated) and the implausible share: individual sampled grid steps, from the last history point on, whose ground speed, vertical rate or turn rate \
          lies beyond the training flights' 99.9th percentile.",
     );
     if let Some(p) = plaus {
@@ -224,7 +224,7 @@ pub fn findings(rows: &[MetricRow]) -> String {
         if !v.is_empty() {
             let share = 100.0 * mean_std(&v).0;
             let verdict = if share < 1.0 { "under the 1 % target" } else { "**above** the 1 % target" };
-            let _ = writeln!(md, "- {label}'s individual samples: {share:.2} % of their 30-s steps lie outside the training flights' envelope ({verdict}).");
+            let _ = writeln!(md, "- {label}'s individual samples: {share:.2} % of their grid steps lie outside the training flights' envelope ({verdict}).");
         }
     }
     let study: Vec<i64> = {
