@@ -155,6 +155,15 @@ fn n202ga_runs_on_the_authors_segments_and_split() {
         assert_eq!(in_test, authors_test.contains(&seg) && seg != 21 && seg != 29, "segment {seg}: {got}");
     }
     assert_eq!(count_in(line(&out, "window:"), "train_windows"), 456, "{out}");
+    // The README's readers of the raw store: an integer hour in DuckDB (hive_types) and pyarrow,
+    // every stored row, `_manifest/` in the folder notwithstanding.
+    let hive = python(
+        "import duckdb,sys,pyarrow.dataset as ds\ns=sys.argv[1]\n\
+         print(*duckdb.sql(f\"select typeof(hour), count(*) from read_parquet('{s}/*/*/*.parquet', hive_partitioning = true, hive_types = {{'date': DATE, 'hour': INTEGER}}) group by all\").fetchall())\n\
+         t=ds.dataset(s, format='parquet', partitioning='hive', exclude_invalid_files=True).to_table()\nprint(t.schema.field('hour').type, t.num_rows)",
+        &[s(&work.join("store"))],
+    );
+    assert_eq!(hive, "('INTEGER', 2875)\nint32 2875", "{hive}");
     assert_eq!(count_in(line(&out, "window:"), "test_windows"), 142, "{out}");
     // Moving segment 0 to test changes the split: window re-runs, the earlier stages do not.
     let edited = fs::read_to_string(&split).unwrap().replacen("N202GA,1646163720,1646167560,65,train", "N202GA,1646163720,1646167560,65,test", 1);
