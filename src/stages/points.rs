@@ -54,6 +54,47 @@ pub fn time_array(values: impl IntoIterator<Item = i64>) -> ArrayRef {
     Arc::new(TimeArray::from_iter_values(values.into_iter().map(|t| t * 1000)).with_timezone("UTC"))
 }
 
+/// The data dictionary of the stage artefacts: (column, unit, meaning). Attached to every
+/// schema's fields as parquet field metadata (`unit`, `description`; pyarrow and polars show it).
+pub const DICTIONARY: &[(&str, &str, &str)] = &[
+    ("flight_id", "", "<icao24>_<callsign>_<first point UTC %Y%m%dT%H%M%SZ>, or segment_<n> from a split file"),
+    ("icao24", "", "24-bit ICAO transponder address, 6 lowercase hex digits"),
+    ("callsign", "", "callsign as broadcast, trailing spaces removed; null when none was heard"),
+    ("time", "UTC", "time of the state vector (OpenSky's `time`; the position is at most 15 s older)"),
+    ("start_time", "UTC", "first point (flights) or first history point (windows)"),
+    ("end_time", "UTC", "last point of the flight"),
+    ("forecast_time", "UTC", "last history point: the forecast is issued here"),
+    ("lat", "deg", "WGS84 latitude"),
+    ("lon", "deg", "WGS84 longitude"),
+    ("alt_m", "m", "barometric altitude (pressure altitude, OpenSky baroaltitude) unless clean.altitude_source = geo (geometric, GNSS height)"),
+    ("velocity", "m/s", "ground speed (not airspeed)"),
+    ("heading", "deg", "true track over ground, clockwise from north (not the nose heading)"),
+    ("track", "deg", "true track over ground, clockwise from north"),
+    ("vertrate", "m/s", "vertical rate, positive climbing"),
+    ("onground", "", "surface position message; null when not sent"),
+    ("contact_gap_s", "s", "longest silence of the aircraft since the previous kept point; null at a run's first point"),
+    ("source_gap_s", "s", "time between the two raw points this grid point was interpolated from (0 when one sits on it)"),
+    ("window_id", "", "window number, unique within its split file"),
+];
+
+/// `schema` with each field's unit and meaning from [`DICTIONARY`] as field metadata.
+pub fn documented(fields: Vec<Field>) -> SchemaRef {
+    let fields: Vec<Field> = fields
+        .into_iter()
+        .map(|f| match DICTIONARY.iter().find(|(n, ..)| *n == f.name()) {
+            Some((_, unit, meaning)) => {
+                let mut md = std::collections::HashMap::from([("description".to_string(), meaning.to_string())]);
+                if !unit.is_empty() {
+                    md.insert("unit".into(), unit.to_string());
+                }
+                f.with_metadata(md)
+            }
+            None => f,
+        })
+        .collect();
+    Arc::new(Schema::new(fields))
+}
+
 pub fn points_schema(with_flight_id: bool) -> SchemaRef {
     let mut fields = Vec::new();
     if with_flight_id {
@@ -72,7 +113,7 @@ pub fn points_schema(with_flight_id: bool) -> SchemaRef {
         Field::new("onground", DataType::Boolean, true),
         Field::new("contact_gap_s", DataType::Int64, true),
     ]);
-    Arc::new(Schema::new(fields))
+    documented(fields)
 }
 
 fn opt_floats(points: &[Point], get: impl Fn(&Point) -> f64) -> ArrayRef {

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use anyhow::Result;
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
-use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use arrow_schema::{DataType, Field, SchemaRef};
 
 use super::points::{for_each_point, read_batches, Point};
 use super::StageSummary;
@@ -37,7 +37,7 @@ pub struct Resampled {
 }
 
 pub fn resampled_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
+    super::points::documented(vec![
         Field::new("flight_id", DataType::Utf8, false),
         super::points::time_field("time"),
         Field::new("lon", DataType::Float64, false),
@@ -47,12 +47,12 @@ pub fn resampled_schema() -> SchemaRef {
         Field::new("track", DataType::Float64, true),
         Field::new("vertrate", DataType::Float64, true),
         Field::new("source_gap_s", DataType::Int64, false),
-    ]))
+    ])
 }
 
 pub fn flights_schema() -> SchemaRef {
     let f = |n: &str, t: DataType, null: bool| Field::new(n, t, null);
-    Arc::new(Schema::new(vec![
+    super::points::documented(vec![
         f("flight_id", DataType::Utf8, false),
         f("icao24", DataType::Utf8, false),
         f("callsign", DataType::Utf8, true),
@@ -66,7 +66,7 @@ pub fn flights_schema() -> SchemaRef {
         f("lat_max", DataType::Float64, false),
         f("alt_m_min", DataType::Float64, false),
         f("alt_m_max", DataType::Float64, false),
-    ]))
+    ])
 }
 
 /// Unwraps an angle series in degrees (numpy.unwrap with period 360).

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder};
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
-use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use arrow_schema::{DataType, Field, SchemaRef};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -100,7 +100,7 @@ pub fn windows_schema() -> SchemaRef {
             fields.push(list32(&format!("{part}_{f}_n")));
         }
     }
-    Arc::new(Schema::new(fields))
+    super::points::documented(fields)
 }
 
 /// One span of a committed split file (see `WindowConfig::split_file`).

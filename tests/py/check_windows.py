@@ -41,6 +41,11 @@ for k, v in by_icao.items():
 seg = con.execute(f"select flight_id, epoch(time)::bigint, lat, lon, alt_m from read_parquet('{work}/segment/points.parquet')").fetchall()
 seg_type = con.execute(f"select typeof(time) from read_parquet('{work}/segment/points.parquet') limit 1").fetchall()[0][0]
 assert seg_type == "TIMESTAMP WITH TIME ZONE", f"segment/points.parquet time is {seg_type}"
+# Units and meanings travel with the files as field metadata.
+md = pq.read_schema(f"{work}/segment/points.parquet").field("alt_m").metadata or {}
+assert md.get(b"unit") == b"m" and b"barometric" in md.get(b"description", b""), f"alt_m metadata: {md}"
+md = pq.read_schema(f"{work}/resample/points.parquet").field("velocity").metadata or {}
+assert md.get(b"unit") == b"m/s" and b"ground speed" in md.get(b"description", b""), f"velocity metadata: {md}"
 kept = {(fid, t): (lat, lon, alt) for fid, t, lat, lon, alt in seg}
 
 flights_by_split = {}
