@@ -34,6 +34,9 @@ pub struct MetricRow {
     pub value: f64,
 }
 
+/// The reported features: (index in a position, metric feature name, factor from SI units).
+const FEATURES: [(usize, &str, f64); 3] = [(0, "lon", 1.0), (1, "lat", 1.0), (2, "alt_ft", FT_PER_M)];
+
 /// (future index, label in minutes) of the reported horizons for a grid step.
 pub fn horizons(step_s: i64, future: usize) -> Vec<(usize, f64)> {
     [0.0, 15.0, 30.0]
@@ -100,7 +103,7 @@ pub fn evaluate(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Po
             value,
         };
         for (idx, minutes) in horizons(step_s, future) {
-            for (f, name, scale) in [(0, "lon", 1.0), (1, "lat", 1.0), (2, "alt_ft", FT_PER_M)] {
+            for (f, name, scale) in FEATURES {
                 let errs: Vec<f64> = chosen.iter().zip(truths).map(|(p, t)| (p[idx][f] - t[idx][f]) * scale).collect();
                 rows.push(row("mae", name, minutes, mae(&errs)));
                 rows.push(row("rmse", name, minutes, rmse(&errs)));
@@ -173,12 +176,17 @@ impl Envelope {
     }
 }
 
-/// The q-quantile (linear between order statistics) of a non-empty sample; 0 when empty.
+/// The q-quantile (linear between order statistics) of a non-empty sample; 0 when empty. Sorts `v`.
 pub fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    quantile_sorted(v, q)
+}
+
+/// [`quantile`] of an already sorted sample.
+fn quantile_sorted(v: &[f64], q: f64) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
-    v.sort_by(f64::total_cmp);
     let x = q * (v.len() - 1) as f64;
     let (i, f) = (x.floor() as usize, x - x.floor());
     v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f
@@ -198,7 +206,7 @@ pub fn implausible_share(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope,
 }
 
 /// The ensemble CRPS of K samples x against the truth y: E|X − y| − ½ E|X − X'| (the sample
-/// estimator; equals the absolute error when every sample is the same).
+/// estimator; equals the absolute error when every sample is the same). Leaves `x` sorted.
 pub fn crps(x: &mut [f64], y: f64) -> f64 {
     let k = x.len() as f64;
     x.sort_by(f64::total_cmp);
@@ -232,14 +240,14 @@ pub fn distribution_rows(model: &str, sampling_steps: i64, seed: u64, preds: &[V
     };
     let mut x = Vec::new();
     for (idx, minutes) in horizons(step_s, future) {
-        for (f, name, scale) in [(0, "lon", 1.0), (1, "lat", 1.0), (2, "alt_ft", FT_PER_M)] {
+        for (f, name, scale) in FEATURES {
             let (mut c, mut inside) = (0.0, 0usize);
             for (p, t) in preds.iter().zip(truths) {
                 x.clear();
                 x.extend(p.iter().map(|s| s[idx][f] * scale));
                 let y = t[idx][f] * scale;
-                c += crps(&mut x, y);
-                if samples && (quantile(&mut x, 0.1)..=quantile(&mut x, 0.9)).contains(&y) {
+                c += crps(&mut x, y); // sorts x for the quantiles below
+                if samples && (quantile_sorted(&x, 0.1)..=quantile_sorted(&x, 0.9)).contains(&y) {
                     inside += 1;
                 }
             }

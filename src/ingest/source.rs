@@ -227,24 +227,23 @@ impl Columns {
         if !unknown.is_empty() {
             tracing::warn!("{member}: ignoring unknown column(s) {}", unknown.iter().map(|u| format!("{:?}", crate::util::excerpt(u, 40))).collect::<Vec<_>>().join(", "));
         }
-        let at = |k: usize| idx[k];
         Ok(Self {
             time: idx[0].unwrap_or_default(),
             icao24: idx[1].unwrap_or_default(),
-            lat: at(2),
-            lon: at(3),
-            velocity: at(4),
-            heading: at(5),
-            vertrate: at(6),
-            callsign: at(7),
-            onground: at(8),
-            alert: at(9),
-            spi: at(10),
-            squawk: at(11),
-            baroaltitude: at(12),
-            geoaltitude: at(13),
-            lastposupdate: at(14),
-            lastcontact: at(15),
+            lat: idx[2],
+            lon: idx[3],
+            velocity: idx[4],
+            heading: idx[5],
+            vertrate: idx[6],
+            callsign: idx[7],
+            onground: idx[8],
+            alert: idx[9],
+            spi: idx[10],
+            squawk: idx[11],
+            baroaltitude: idx[12],
+            geoaltitude: idx[13],
+            lastposupdate: idx[14],
+            lastcontact: idx[15],
         })
     }
 }

@@ -77,7 +77,7 @@ pub const DICTIONARY: &[(&str, &str, &str)] = &[
     ("window_id", "", "window number, unique within its split file"),
 ];
 
-/// `schema` with each field's unit and meaning from [`DICTIONARY`] as field metadata.
+/// A schema of `fields`, each with its unit and meaning from [`DICTIONARY`] as field metadata.
 pub fn documented(fields: Vec<Field>) -> SchemaRef {
     let fields: Vec<Field> = fields
         .into_iter()

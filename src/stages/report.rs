@@ -49,6 +49,14 @@ pub fn cell(rows: &[&MetricRow]) -> String {
     format!("{m:.digits$} ± {s:.digits$}")
 }
 
+/// The mean over seeds of a share, as a percentage with `digits` decimals ("–" when absent).
+fn share_cell(rows: &[&MetricRow], digits: usize) -> String {
+    if rows.is_empty() {
+        return "–".into();
+    }
+    format!("{:.digits$} %", 100.0 * rows.iter().map(|r| r.value).sum::<f64>() / rows.len() as f64)
+}
+
 /// Markdown tables: models as rows, feature × horizon as columns, mean ± std over seeds.
 pub fn tables(rows: &[MetricRow]) -> String {
     let mut models: Vec<String> = rows.iter().map(|r| r.model.clone()).collect();
@@ -124,8 +132,7 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::stages::eval
         };
         let two = |f: &str| format!("{} / {}", cell(&pick("crps", f, Some(15.0))), cell(&pick("crps", f, Some(30.0))));
         let cov: Vec<String> = ["lon", "lat", "alt_ft"].iter().map(|f| cell(&pick("coverage_80", f, Some(30.0)))).collect();
-        let imp = pick("implausible_share", "pos", None);
-        let imp = if imp.is_empty() { "–".to_string() } else { format!("{:.2} %", 100.0 * imp.iter().map(|r| r.value).sum::<f64>() / imp.len() as f64) };
+        let imp = share_cell(&pick("implausible_share", "pos", None), 2);
         let cov = if cov.iter().all(|c| c == "–") { "–".to_string() } else { cov.join(" / ") };
         let _ = writeln!(md, "| {m} | {} | {} | {} | {cov} | {imp} |", two("lon"), two("lat"), two("alt_ft"));
     }
@@ -150,8 +157,7 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
         let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
             rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg).collect()
         };
-        let imp = pick("implausible_share", "ensemble");
-        let imp = if imp.is_empty() { "–".to_string() } else { format!("{:.1} %", 100.0 * imp.iter().map(|r| r.value).sum::<f64>() / imp.len() as f64) };
+        let imp = share_cell(&pick("implausible_share", "ensemble"), 1);
         let _ = writeln!(
             md,
             "| {} | {} | {} | {} | {} | {imp} | {:.1} |",
