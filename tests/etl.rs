@@ -690,7 +690,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     }
 
     // Samples of the trained model stay in (a margin around) the data range.
-    let (cond, _) = set.batch(&[0, 1, 2, 3], &device);
+    let (cond, _, _) = set.batch(&[0, 1, 2, 3], &device);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
     let x = cfm_sample(&full.net, Default::default(), &cond, 4, set.h, 5, 20, &mut rng, None, &device);
     let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
@@ -712,7 +712,7 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let set = WindowSet::new(&windows[..2], meta.normalisation.as_ref().unwrap());
     let device = burn::prelude::Device::flex();
     let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&tiny_unet(), &device, 0);
-    let (cond, future) = set.batch(&[0, 1], &device);
+    let (cond, future, _) = set.batch(&[0, 1], &device);
     // Pin the first and the last state (planning's start and goal) to per-window values.
     let (h, f) = (set.h, 3);
     let mut mask = vec![0f32; h * f];
@@ -737,14 +737,37 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
             assert!(v[(s * h + 30) * f] != want, "{name}: an unpinned state was pinned");
         }
     }
+    // Per-row masks (tracking: only the windows detected at their start pin it): row 0 pins
+    // its first state, row 1 nothing.
+    let mut rows = vec![0f32; 2 * h * f];
+    rows[..f].fill(1.0);
+    let values: Vec<f32> = (0..2 * h * f).map(|i| if i < h * f { 0.25 } else { -0.5 }).collect();
+    let per_row = Pin { mask: Tensor::from_data(TensorData::new(rows, [2, h, f]), &device), values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device) };
+    for (name, x) in [
+        ("cfm", cfm_sample(&net, Default::default(), &cond, 2, h, 3, 4, &mut rng, Some(&per_row), &device)),
+        ("ddpm", tcfm_pipeline::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&per_row), &device)),
+    ] {
+        let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
+        for s in 0..3 {
+            assert!((0..f).all(|ff| v[s * h * f + ff] == 0.25), "{name}: row 0's sample {s} lost its pin");
+            assert!(v[(s * h + h - 1) * f] != 0.25, "{name}: row 0's unpinned last state was pinned");
+            assert!(v[(3 + s) * h * f] != -0.5, "{name}: row 1 (nothing pinned) was pinned");
+        }
+    }
     // The loss skips pinned entries (start and goal): it differs from the unmasked loss on the
     // same draws and stays finite.
-    let m = Tensor::from_data(TensorData::new(mask, [1, h, f]), &device);
+    let m = Tensor::from_data(TensorData::new(mask.clone(), [1, h, f]), &device);
     let mut r1 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
     let mut r2 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
     let with = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future.clone(), &cond, Some(&m), &mut r1).into_scalar::<f32>();
     let without = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future, &cond, None, &mut r2).into_scalar::<f32>();
     assert!(with.is_finite() && with > 0.0 && (with - without).abs() > 1e-7, "masked {with} vs unmasked {without}");
+    // The same mask given per row is the same loss (each free entry counted once).
+    let both = Tensor::from_data(TensorData::new([mask.clone(), mask].concat(), [2, h, f]), &device);
+    let mut r3 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+    let (_, future, _) = set.batch(&[0, 1], &device);
+    let per = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future, &cond, Some(&both), &mut r3).into_scalar::<f32>();
+    assert!((per - with).abs() <= 1e-6 * with.abs(), "per-row mask {per} vs shared {with}");
 }
 
 #[test]

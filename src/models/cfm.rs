@@ -37,7 +37,8 @@ pub fn tensor3(data: Vec<f32>, shape: [usize; 3], device: &Device) -> Tensor<3> 
 }
 
 /// Inpainting: some entries of the generated trajectory are known (planning: the start and goal
-/// states). `mask` (1, H, F) is 1 where an entry is pinned, `values` (B, H, F) hold them.
+/// states; tracking: the position at the start when a detection reports it). `mask` (1, H, F)
+/// (every row) or (B, H, F) (one per row) is 1 where an entry is pinned, `values` (B, H, F) hold them.
 #[derive(Clone, Debug)]
 pub struct Pin {
     pub mask: Tensor<3>,
@@ -54,7 +55,9 @@ impl Pin {
     /// The same pin for K samples per window (rows repeated in place, as [`Cond::repeat_each`]).
     pub fn repeat_each(&self, k: usize) -> Self {
         let [b, h, f] = self.values.dims();
-        Self { mask: self.mask.clone(), values: self.values.clone().unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, h, f]) }
+        let each = |t: &Tensor<3>| t.clone().unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, h, f]);
+        let mask = if self.mask.dims()[0] == b && b > 1 { each(&self.mask) } else { self.mask.clone() };
+        Self { mask, values: each(&self.values) }
     }
 }
 
@@ -64,9 +67,10 @@ pub fn masked_mse(pred: Tensor<3>, target: Tensor<3>, pin_mask: Option<&Tensor<3
     match pin_mask {
         None => (pred - target).powi_scalar(2).mean(),
         Some(m) => {
-            let [b, _, _] = pred.dims();
+            let (b, rows) = (pred.dims()[0], m.dims()[0].max(1));
             let free = m.clone().neg() + 1.0;
-            let n = (free.clone().sum().into_scalar::<f32>() as f64 * b as f64).max(1.0);
+            // A shared mask (1, H, F) counts once per row; a per-row one already counts them all.
+            let n = (free.clone().sum().into_scalar::<f32>() as f64 * (b / rows) as f64).max(1.0);
             ((pred - target) * free).powi_scalar(2).sum() / n
         }
     }

@@ -40,7 +40,9 @@ pub struct WindowSet {
     pub lengths: Vec<usize>,
     pub global: Vec<f32>,
     pub future: Vec<f32>,
-    /// (H·F) 1 where the trajectory is pinned (inpainting), for every window; `None`: nothing pinned.
+    /// 1 where the trajectory is pinned (inpainting): (H·F), the same entries for every window
+    /// (planning's start and goal), or (n·H·F), each window its own (tracking: the position at
+    /// the start when a detection reports it); `None`: nothing pinned.
     pub pin_mask: Option<Vec<f32>>,
 }
 
@@ -50,6 +52,8 @@ pub struct HostBatch {
     pub lengths: Option<Vec<usize>>,
     pub global: Vec<f32>,
     pub future: Vec<f32>,
+    /// The batch's pin mask: (H·F) shared by every row or (B·H·F) one per row, as the set's.
+    pub pin: Option<Vec<f32>>,
 }
 
 /// What the generative models learn to produce from the normalised future.
@@ -207,7 +211,14 @@ impl WindowSet {
         for l in &self.lengths {
             h.update((*l as u64).to_le_bytes());
         }
-        h.update(format!("{} {} {} {} {} {} {:?}", self.n, self.t, self.h, self.hf, self.f, self.g, self.pin_mask).as_bytes());
+        match &self.pin_mask {
+            // Per-window masks are hashed; a shared one keeps the text earlier fingerprints used.
+            Some(m) if m.len() > self.h * self.f => {
+                m.iter().for_each(|x| h.update(x.to_le_bytes()));
+                h.update(format!("{} {} {} {} {} {} per-window pins", self.n, self.t, self.h, self.hf, self.f, self.g).as_bytes());
+            }
+            _ => h.update(format!("{} {} {} {} {} {} {:?}", self.n, self.t, self.h, self.hf, self.f, self.g, self.pin_mask).as_bytes()),
+        }
         hex::encode(h.finalize())
     }
 
@@ -243,30 +254,31 @@ impl WindowSet {
     /// The given windows' conditioning and trajectories, host-side.
     pub fn batch_host(&self, idx: &[usize]) -> HostBatch {
         let (tk, hf, g) = (self.t * self.hf, self.h * self.f, self.g);
-        let mut b = HostBatch { tokens: Vec::with_capacity(idx.len() * tk), lengths: None, global: Vec::with_capacity(idx.len() * g), future: Vec::with_capacity(idx.len() * hf) };
+        let mut b = HostBatch { tokens: Vec::with_capacity(idx.len() * tk), lengths: None, global: Vec::with_capacity(idx.len() * g), future: Vec::with_capacity(idx.len() * hf), pin: None };
         for &i in idx {
             b.tokens.extend_from_slice(&self.history[i * tk..(i + 1) * tk]);
             b.global.extend_from_slice(&self.global[i * g..(i + 1) * g]);
             b.future.extend_from_slice(&self.future[i * hf..(i + 1) * hf]);
         }
         b.lengths = (!self.lengths.is_empty()).then(|| idx.iter().map(|&i| self.lengths[i]).collect());
+        b.pin = self.pin_mask.as_ref().map(|m| if m.len() == hf { m.clone() } else { idx.iter().flat_map(|&i| m[i * hf..(i + 1) * hf].iter().copied()).collect() });
         b
     }
 
-    /// The conditioning and trajectory tensors of the given windows.
-    pub fn batch(&self, idx: &[usize], device: &Device) -> (Cond, Tensor<3>) {
-        let HostBatch { tokens, lengths, global, future } = self.batch_host(idx);
+    /// The conditioning and trajectory tensors of the given windows, with their pin mask
+    /// ((1, H, F) or (B, H, F), see [`WindowSet::pin_mask`]).
+    pub fn batch(&self, idx: &[usize], device: &Device) -> (Cond, Tensor<3>, Option<Tensor<3>>) {
+        let HostBatch { tokens, lengths, global, future, pin } = self.batch_host(idx);
+        let pin = pin.map(|m| {
+            let rows = m.len() / (self.h * self.f).max(1);
+            Tensor::from_data(TensorData::new(m, [rows, self.h, self.f]), device)
+        });
         let cond = Cond {
             tokens: (self.t * self.hf > 0).then(|| Tensor::from_data(TensorData::new(tokens, [idx.len(), self.t, self.hf]), device)),
             lengths,
             global: (self.g > 0).then(|| Tensor::from_data(TensorData::new(global, [idx.len(), self.g]), device)),
         };
-        (cond, Tensor::from_data(TensorData::new(future, [idx.len(), self.h, self.f]), device))
-    }
-
-    /// The pin mask as a (1, H, F) tensor.
-    pub fn pin_tensor(&self, device: &Device) -> Option<Tensor<3>> {
-        self.pin_mask.as_ref().map(|m| Tensor::from_data(TensorData::new(m.clone(), [1, self.h, self.f]), device))
+        (cond, Tensor::from_data(TensorData::new(future, [idx.len(), self.h, self.f]), device), pin)
     }
 }
 
@@ -332,7 +344,7 @@ pub struct Draw {
 }
 
 /// A training objective: how a batch of clean trajectories becomes the network's input and
-/// target (`pin_mask` (H·F), see [`WindowSet::pin_mask`]: pinned entries of x_t hold the data).
+/// target (`pin_mask` (H·F) or (B·H·F), see [`WindowSet::pin_mask`]: pinned entries of x_t hold the data).
 /// The loss is the MSE over the entries that are not pinned.
 pub trait Objective: Sync {
     fn name(&self) -> &'static str;
@@ -350,7 +362,7 @@ pub trait Objective: Sync {
     }
 }
 
-/// x_t with the pinned entries replaced by the data (`mask` (H·F) repeats over the batch).
+/// x_t with the pinned entries replaced by the data (`mask` (H·F) repeats over the batch, (B·H·F) is per row).
 pub fn pin_host(xt: &mut [f32], x1: &[f32], mask: Option<&[f32]>) {
     if let Some(m) = mask {
         for (i, (v, d)) in xt.iter_mut().zip(x1).enumerate() {
@@ -491,9 +503,8 @@ pub fn validation_loss(obj: &dyn Objective, net: &ConditionalUnet1d, val: &Windo
     let idx: Vec<usize> = (0..n).map(|i| i * val.n / n).collect();
     let mut total = 0.0;
     let mut count = 0.0;
-    let pin = val.pin_tensor(device);
     for chunk in idx.chunks(cfg.batch_size.max(1)) {
-        let (c, f) = val.batch(chunk, device);
+        let (c, f, pin) = val.batch(chunk, device);
         let l = obj.loss(net, f, &c, pin.as_ref(), &mut rng).into_scalar::<f32>() as f64;
         total += l * chunk.len() as f64;
         count += chunk.len() as f64;
@@ -610,14 +621,13 @@ impl Run<'_> {
             std::fs::rename(&tmp, dir.join("optim.bpk"))?;
             self.save_state(step, curve)
         };
-        let pin = self.train_set.pin_tensor(&ad);
         for step in start..cfg.steps {
             let mut acc = GradientsAccumulator::new();
             let mut step_loss = 0.0;
             for micro in 0..cfg.accumulate.max(1) {
                 let mut rng = self.rng(step, micro);
                 let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..self.train_set.n)).collect();
-                let (c, f) = self.train_set.batch(&idx, &ad);
+                let (c, f, pin) = self.train_set.batch(&idx, &ad);
                 let loss = obj.loss(&net, f, &c, pin.as_ref(), &mut rng) / cfg.accumulate.max(1) as f64;
                 let value = loss.clone().into_scalar::<f32>() as f64;
                 self.finite(value, step)?;
@@ -678,12 +688,12 @@ impl Run<'_> {
                 let mut rng = self.rng(step, micro);
                 let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..ws.n)).collect();
                 let hb = ws.batch_host(&idx);
-                let d = obj.draw(&hb.future, [idx.len(), shape_h, shape_f], ws.pin_mask.as_deref(), &mut rng);
+                let d = obj.draw(&hb.future, [idx.len(), shape_h, shape_f], hb.pin.as_deref(), &mut rng);
                 let batch = Batch { t: &d.t, x: &d.xt, h: shape_h, tokens: &hb.tokens, n_tokens: ws.t, lengths: hb.lengths.as_deref(), global: &hb.global };
                 let scale = 1.0 / micro_n as f32;
                 let value = std::cell::Cell::new(0.0);
                 let (_, g) = fused.forward_backward(&batch, |out| {
-                    let (loss, dout) = masked_mse_host(out, &d.target, ws.pin_mask.as_deref(), scale);
+                    let (loss, dout) = masked_mse_host(out, &d.target, hb.pin.as_deref(), scale);
                     value.set(loss);
                     dout
                 });

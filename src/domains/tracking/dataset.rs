@@ -322,13 +322,18 @@ pub enum Target {
 pub struct FittedTarget {
     pub target: Target,
     pub scale: Vec<[f32; 2]>,
+    /// Pin the start position (future index 0) by inpainting, in training and sampling, in the
+    /// windows whose last detection is at the start: a detection reports the exact location
+    /// (B2), so the model is not asked to regenerate what is observed.
+    #[serde(default)]
+    pub pin_start: bool,
 }
 
 impl FittedTarget {
     /// Fits the per-step scale on the train windows.
     pub fn fit(target: Target, windows: &[TrackWindow]) -> Self {
         if target == Target::Absolute || windows.is_empty() {
-            return Self { target, scale: vec![] };
+            return Self { target, scale: vec![], pin_start: false };
         }
         let scale = (0..HORIZON)
             .map(|j| {
@@ -338,7 +343,19 @@ impl FittedTarget {
                 })
             })
             .collect();
-        Self { target, scale }
+        Self { target, scale, pin_start: false }
+    }
+
+    /// The window's pinned entries (H·2, 1 = pinned) and their values in model space, from its
+    /// detections alone; `None` where nothing is pinned.
+    pub fn pin(&self, w: &TrackWindow) -> Option<(Vec<f32>, Vec<f32>)> {
+        let d = w.detections.last().filter(|d| self.pin_start && d[0] == 0.0)?;
+        let (mut mask, mut values) = (vec![0f32; HORIZON * 2], vec![0f32; HORIZON * 2]);
+        for a in 0..2 {
+            mask[a] = 1.0;
+            values[a] = self.forward(w, 0, a, d[1 + a]);
+        }
+        Some((mask, values))
     }
 
     /// Model space of step j, axis a, from a normalised position.
@@ -390,6 +407,9 @@ pub fn window_set(windows: &[TrackWindow], target: &FittedTarget) -> crate::mode
         ws.global.extend_from_slice(&w.global);
         ws.future.extend(w.future.iter().enumerate().flat_map(|(j, p)| [target.forward(w, j, 0, p[0]), target.forward(w, j, 1, p[1])]));
     }
+    if target.pin_start {
+        ws.pin_mask = Some(windows.iter().flat_map(|w| target.pin(w).map_or_else(|| vec![0f32; HORIZON * 2], |(m, _)| m)).collect());
+    }
     ws
 }
 
@@ -438,6 +458,34 @@ mod tests {
         }
         assert_eq!(ws.history.len(), 49 * 32 * 3);
         assert_eq!(ws.future.len(), 49 * 120 * 2);
+        assert!(ws.pin_mask.is_none() && rel.pin_mask.is_none(), "nothing pinned unless asked");
+    }
+
+    #[test]
+    fn the_start_is_pinned_only_where_a_detection_reports_it() {
+        let w = windows_of(&episode(), Dataset::Medium, "train", 1);
+        let fitted = FittedTarget { pin_start: true, ..FittedTarget::fit(Target::Relative, &w) };
+        let ws = window_set(&w, &fitted);
+        let mask = ws.pin_mask.as_ref().expect("per-window pins");
+        assert_eq!(mask.len(), 49 * HORIZON * 2);
+        // Detected at minutes 5, 15, 25, …; the start (minute 0) is the forced first detection.
+        for (i, win) in w.iter().enumerate() {
+            let pinned = i % 10 == 5 || i == 0;
+            let row = &mask[i * HORIZON * 2..(i + 1) * HORIZON * 2];
+            assert_eq!((row[0], row[1]), if pinned { (1.0, 1.0) } else { (0.0, 0.0) }, "window {i}");
+            assert!(row[2..].iter().all(|&m| m == 0.0), "only index 0 is pinned");
+            if pinned {
+                // The value comes from the detection and is the truth, in model space.
+                let (_, values) = fitted.pin(win).unwrap();
+                assert!((values[0] - ws.future[i * HORIZON * 2]).abs() < 1e-6 && (values[1] - ws.future[i * HORIZON * 2 + 1]).abs() < 1e-6);
+            } else {
+                assert!(fitted.pin(win).is_none());
+            }
+        }
+        // A batch gathers its rows' masks.
+        let hb = ws.batch_host(&[15, 20]);
+        let pin = hb.pin.unwrap();
+        assert_eq!((pin.len(), pin[0], pin[HORIZON * 2]), (2 * HORIZON * 2, 1.0, 0.0));
     }
 
     #[test]

@@ -16,6 +16,7 @@ use super::baselines::{constant_velocity, particle_filter};
 use super::dataset::{self, denormalise, Dataset, TrackWindow, HORIZON};
 use super::{ModelCard, TrackingConfig};
 use crate::metrics::{sample_distance_errors, MetricRow};
+use crate::models::cfm::Pin;
 use crate::models::tcfm::Sampler;
 use crate::models::train::load_trained;
 use crate::models::unet::{ConditionalUnet1d, Denoiser, FastUnet};
@@ -59,10 +60,15 @@ impl UnetTracker {
         for (c, chunk) in windows.chunks(self.batch).enumerate() {
             let ws = dataset::window_set(chunk, &self.target);
             let idx: Vec<usize> = (0..chunk.len()).collect();
-            let (cond, _) = ws.batch(&idx, &self.device);
+            let (cond, _, mask) = ws.batch(&idx, &self.device);
+            // The pinned values come from the detections, never from the truth in `ws.future`.
+            let pin = mask.map(|mask| {
+                let values: Vec<f32> = chunk.iter().flat_map(|w| self.target.pin(w).map_or_else(|| vec![0f32; HORIZON * 2], |(_, v)| v)).collect();
+                Pin { mask, values: crate::models::cfm::tensor3(values, [chunk.len(), HORIZON, 2], &self.device) }
+            });
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
-            let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, None, &self.device);
+            let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, pin.as_ref(), &self.device);
             let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading samples back from the device: {e:?}"))?;
             for (w, win) in chunk.iter().enumerate() {
                 let back = |j: usize, a: usize, y: f32| denormalise(self.target.inverse(win, j, a, y) as f64);

@@ -82,6 +82,8 @@ pub struct ModelsConfig {
     pub eval_batch: usize,
     /// "absolute" (the reference's normalised positions) or "relative" (from the last detection).
     pub target: dataset::Target,
+    /// Pin the start position where a detection reports it (see [`dataset::FittedTarget::pin_start`]).
+    pub pin_detected_start: bool,
     pub unet: UnetConfig,
     pub train: TrainConfig,
 }
@@ -100,6 +102,7 @@ impl ModelsConfig {
                 cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 eval_batch: 8,
                 target: dataset::Target::Absolute,
+                pin_detected_start: false,
                 unet,
                 train: TrainConfig { steps: 500_000, batch_size: 32, accumulate: 1, lr: 2e-4, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
             },
@@ -113,6 +116,7 @@ impl ModelsConfig {
                 cfm_prediction: crate::models::cfm::CfmPrediction::Data,
                 eval_batch: 8,
                 target: dataset::Target::Relative,
+                pin_detected_start: true,
                 unet: UnetConfig { dim: 16, ..unet },
                 train: TrainConfig { steps: 1000, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
             },
@@ -377,7 +381,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
-        let target = dataset::FittedTarget::fit(cfg.models.target, &train_w);
+        let target = dataset::FittedTarget { pin_start: cfg.models.pin_detected_start, ..dataset::FittedTarget::fit(cfg.models.target, &train_w) };
         let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
         s.rows_in += ts.n as u64;
         for m in Generative::ALL {
