@@ -164,3 +164,9 @@ pub fn excerpt(s: &str, max: usize) -> String {
     }
     out
 }
+
+/// For `skip_serializing_if`: a zero option left out keeps files (and fingerprints) written
+/// before the option existed unchanged.
+pub fn is_zero(v: &usize) -> bool {
+    *v == 0
+}

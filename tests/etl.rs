@@ -660,7 +660,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let device = burn::prelude::Device::flex();
     let flex = tcfm_pipeline::models::DeviceKind::Flex;
     let fused = tcfm_pipeline::models::train::TrainPath::Fused;
-    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: Default::default(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7 };
+    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: Default::default(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7, patience: 0 };
     let obj = Cfm { sigma: 0.0, prediction: Default::default() };
     let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, fused, &d.path().join("full"), false).unwrap();
     let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;
@@ -680,6 +680,18 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     for (a, b) in resumed.curve.iter().zip(&full.curve) {
         assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
     }
+
+    // With patience, training stops once validation (on other windows: it overfits these 8)
+    // stops improving, and a re-run resumes into the stop instead of training on.
+    let stop = TrainConfig { val_every: 10, patience: 3, ..cfg.clone() };
+    let stopped = train(&obj, &tiny_unet(), &stop, &set, &other, flex, fused, &d.path().join("stop"), false).unwrap();
+    let at = stopped.curve.last().unwrap().step;
+    assert!(at < cfg.steps && stop.plateaued(&stopped.curve), "stopped at {at} of {}", cfg.steps);
+    let vals: Vec<f64> = stopped.curve.iter().filter_map(|p| p.val).collect();
+    let best = vals.iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(vals[vals.len() - 3..].iter().all(|&v| v >= best * (1.0 - 1e-3)), "the last three validations did not improve: {vals:?}");
+    let again = train(&obj, &tiny_unet(), &stop, &set, &other, flex, fused, &d.path().join("stop"), false).unwrap();
+    assert_eq!((again.resumed_from, again.curve.len()), (Some(at), stopped.curve.len()), "a re-run after the stop trains nothing more");
 
     // The fused CPU path (above) and burn's autodiff train the same model: same draws, losses
     // equal to float rounding at first, and still within a few per cent after 30 steps.

@@ -313,15 +313,35 @@ pub struct TrainConfig {
     pub val_windows: usize,
     pub checkpoint_every: usize,
     pub seed: u64,
+    /// Stop when this many validations in a row have not lowered the best validation loss by
+    /// 0.1 % (`steps` is then the most it trains); 0: train all `steps`. The weights kept are
+    /// the EMA's at the stop.
+    #[serde(default, skip_serializing_if = "crate::util::is_zero")]
+    pub patience: usize,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, lr_schedule: LrSchedule::Constant, ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0 }
+        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, lr_schedule: LrSchedule::Constant, ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0, patience: 0 }
     }
 }
 
 impl TrainConfig {
+    /// Whether the validation losses so far say to stop (see [`TrainConfig::patience`]).
+    pub fn plateaued(&self, curve: &[LossPoint]) -> bool {
+        let vals: Vec<f64> = curve.iter().filter_map(|p| p.val).collect();
+        if self.patience == 0 || vals.len() <= self.patience {
+            return false;
+        }
+        let mut best = (0, vals[0]);
+        for (i, &v) in vals.iter().enumerate().skip(1) {
+            if v < best.1 * (1.0 - 1e-3) {
+                best = (i, v);
+            }
+        }
+        vals.len() - 1 - best.0 >= self.patience
+    }
+
     /// The learning rate of optimiser step `step` (0-based).
     pub fn lr_at(&self, step: usize) -> f64 {
         match self.lr_schedule {
@@ -439,6 +459,13 @@ pub struct Trained {
     pub net: ConditionalUnet1d,
     pub curve: Vec<LossPoint>,
     pub resumed_from: Option<usize>,
+}
+
+impl Trained {
+    /// Optimiser steps the weights have had (fewer than configured after an early stop).
+    pub fn steps(&self) -> usize {
+        self.curve.last().map_or(0, |p| p.step)
+    }
 }
 
 fn stream_rng(seed: u64, stream: u64) -> ChaCha8Rng {
@@ -622,6 +649,9 @@ impl Run<'_> {
             self.save_state(step, curve)
         };
         for step in start..cfg.steps {
+            if cfg.plateaued(&curve) {
+                break;
+            }
             let mut acc = GradientsAccumulator::new();
             let mut step_loss = 0.0;
             for micro in 0..cfg.accumulate.max(1) {
@@ -640,7 +670,7 @@ impl Run<'_> {
             let done = step + 1;
             let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &ema, self.val_set, cfg, self.device)).flatten();
             self.record(&mut curve, done, step_loss, val, pb);
-            if Self::due(cfg.checkpoint_every, done, cfg.steps) {
+            if Self::due(cfg.checkpoint_every, done, cfg.steps) || cfg.plateaued(&curve) {
                 checkpoint(&net, &ema, &optim, done, &curve)?;
             }
         }
@@ -680,6 +710,9 @@ impl Run<'_> {
         };
         let (shape_h, shape_f) = (ws.h, ws.f);
         for step in start..cfg.steps {
+            if cfg.plateaued(&curve) {
+                break;
+            }
             fused.load(&params);
             let mut grads = vec![0f32; params.len()];
             let mut step_loss = 0.0;
@@ -712,7 +745,7 @@ impl Run<'_> {
             let done = step + 1;
             let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &to_net(&ema), self.val_set, cfg, self.device)).flatten();
             self.record(&mut curve, done, step_loss, val, pb);
-            if Self::due(cfg.checkpoint_every, done, cfg.steps) {
+            if Self::due(cfg.checkpoint_every, done, cfg.steps) || cfg.plateaued(&curve) {
                 checkpoint(&params, &ema, &adam, done, &curve)?;
             }
         }
@@ -754,6 +787,15 @@ pub fn load_trained(dir: &Path, unet: &UnetConfig, device: DeviceKind) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn patience_counts_validations_since_the_last_real_improvement() {
+        let curve: Vec<LossPoint> = [1.0, 0.9, 0.8995, 0.9, 0.91].iter().enumerate().flat_map(|(i, &v)| [LossPoint { step: 2 * i + 1, train: v, val: None }, LossPoint { step: 2 * i + 2, train: v, val: Some(v) }]).collect();
+        let cfg = |patience| TrainConfig { patience, ..TrainConfig::default() };
+        // 0.8995 is not 0.1 % below 0.9: the best stays three validations back.
+        assert!(cfg(3).plateaued(&curve) && !cfg(4).plateaued(&curve) && !cfg(0).plateaued(&curve));
+        assert!(!cfg(3).plateaued(&curve[..6]), "still improving");
+    }
 
     #[test]
     fn cosine_schedule_runs_from_lr_down_to_a_tenth_and_unknown_ones_are_refused() {

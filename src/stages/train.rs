@@ -83,7 +83,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         };
         crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
         let trained = train(obj.as_ref(), &unet, &cfg.train, &ts, &vs, cfg.device, crate::models::train::TrainPath::for_device(cfg.device), &dir, show_progress)?;
-        s.add(&format!("{name}_steps"), cfg.train.steps as u64);
+        s.add(&format!("{name}_steps"), trained.steps() as u64);
         if let Some(from) = trained.resumed_from {
             s.add(&format!("{name}_resumed_from_step"), from as u64);
         }

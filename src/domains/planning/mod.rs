@@ -383,7 +383,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             let obj = m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction);
             let trained = crate::models::train::train_model(obj.as_ref(), &unet, &tcfg, &ts, &vs, cfg.models.device, &mdir, progress, k.name())?;
-            s.add(&format!("{}_{}_steps", k.name(), m.name()), tcfg.steps as u64);
+            s.add(&format!("{}_{}_steps", k.name(), m.name()), trained.steps() as u64);
             s.rows_out += trained.curve.len() as u64;
         }
     }

@@ -391,7 +391,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction);
             let trained = crate::models::train::train_model(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, cfg.models.device, &mdir, progress, d.name())?;
-            s.add(&format!("{}_{}_steps", d.name(), m.name()), cfg.models.train.steps as u64);
+            s.add(&format!("{}_{}_steps", d.name(), m.name()), trained.steps() as u64);
             s.rows_out += trained.curve.len() as u64;
         }
     }
