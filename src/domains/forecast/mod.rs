@@ -7,7 +7,8 @@ use anyhow::{bail, Result};
 use super::{Domain, Outcome, RunOptions};
 use crate::config::ForecastConfig;
 use crate::ingest::source::collect_sources;
-use crate::pipeline::StageRunner;
+use crate::pipeline::{Stage, StageCall, StageResult, StageRunner};
+use crate::stages::StageSummary;
 use crate::stages::{self, window::SPLITS};
 use crate::store::Store;
 
@@ -58,34 +59,36 @@ impl Domain for Forecast {
 
     fn run(&self, opts: &RunOptions) -> Result<Outcome> {
         let cfg = resolve_config(opts)?;
-        let until = match &opts.until {
-            None => STAGES.len() - 1,
-            Some(u) => match STAGES.iter().position(|s| s == u) {
-                Some(i) => i,
-                None => bail!("unknown stage {u:?} for --until; stages: {}", STAGES.join(", ")),
-            },
-        };
-        run_etl(&cfg, until, opts)
+        let ctx = Ctx { cfg, opts: opts.clone(), store: std::cell::OnceCell::new(), outcome: std::cell::Cell::new(Outcome::default()) };
+        crate::pipeline::run_domain(&stages(), &ctx, &ctx.cfg.run.workdir, opts)?;
+        Ok(ctx.outcome.get())
     }
 }
 
-/// Runs the ETL stages up to index `until` of [`STAGES`].
-pub fn run_etl(cfg: &ForecastConfig, until: usize, opts: &RunOptions) -> Result<Outcome> {
-    let mut outcome = Outcome::default();
-    run_etl_into(cfg, until, opts, &mut outcome)?;
-    Ok(outcome)
+/// What every stage reads: the resolved config, the command line, the raw store once ingest
+/// has opened it, and how the run ended so far (skipped input files).
+struct Ctx {
+    cfg: ForecastConfig,
+    opts: RunOptions,
+    store: std::cell::OnceCell<(Store, String)>,
+    outcome: std::cell::Cell<Outcome>,
 }
 
-fn run_etl_into(cfg: &ForecastConfig, until: usize, opts: &RunOptions, outcome: &mut Outcome) -> Result<()> {
-    let workdir = cfg.run.workdir.clone();
-    std::fs::create_dir_all(&workdir)?;
-    let runner = StageRunner { workdir: workdir.clone(), force: opts.force, quiet: opts.quiet };
+impl Ctx {
+    /// The raw store and its fingerprint (ingest runs first, so it is there).
+    fn store(&self) -> Result<&(Store, String)> {
+        self.store.get().ok_or_else(|| anyhow::anyhow!("the ingest stage did not run"))
+    }
+}
 
-    // ingest: either the given store, or the inputs into <workdir>/store (idempotent by content hash).
+/// Ingest: either the given store, or the inputs into <workdir>/store (idempotent by content
+/// hash). Its fingerprint is the store's.
+fn ingest_stage(c: &Ctx) -> Result<StageResult> {
+    let (cfg, opts) = (&c.cfg, &c.opts);
     let store = match &cfg.run.store {
         Some(s) => Store::open_existing(s)?,
         None => {
-            let store = Store::open(&workdir.join("store"))?;
+            let store = Store::open(&cfg.run.workdir.join("store"))?;
             let files = collect_sources(&cfg.run.input)?;
             if files.is_empty() {
                 bail!("no OpenSky files found under {:?}", cfg.run.input);
@@ -98,76 +101,70 @@ fn run_etl_into(cfg: &ForecastConfig, until: usize, opts: &RunOptions, outcome: 
             for (f, why) in &s.files_failed {
                 eprintln!("warning: skipped {f}: {why}");
             }
-            outcome.skipped_inputs += s.files_failed.len();
+            c.outcome.set(Outcome { skipped_inputs: c.outcome.get().skipped_inputs + s.files_failed.len() });
             store
         }
     };
-    if until == 0 {
-        return Ok(());
-    }
-    let store_fp = store.fingerprint()?;
-
-    let clean_out = runner.dir("clean").join("states.parquet");
-    let clean = runner.run("clean", &[&store_fp, &ForecastConfig::section_json(&cfg.clean), &cfg.segment.max_gap_s.to_string()], &[clean_out.clone()], |_| {
-        stages::clean::run(&store, &cfg.clean, &cfg.segment, &clean_out, opts.progress)
-    })?;
-    if until == 1 {
-        return Ok(());
-    }
-    let seg_out = runner.dir("segment").join("points.parquet");
-    let min_dur = cfg.min_flight_duration_s();
-    let segment = runner.run("segment", &[&clean.fingerprint, &ForecastConfig::section_json(&cfg.segment), &min_dur.to_string()], &[seg_out.clone()], |_| {
-        stages::segment::run(&clean_out, &cfg.segment, min_dur, &seg_out)
-    })?;
-    if until == 2 {
-        return Ok(());
-    }
-    let rs_dir = runner.dir("resample");
-    let resample = runner.run(
-        "resample",
-        &[&segment.fingerprint, &ForecastConfig::section_json(&cfg.resample)],
-        &[rs_dir.join("points.parquet"), rs_dir.join("flights.parquet")],
-        |d| stages::resample::run(&seg_out, &cfg.resample, d),
-    )?;
-    if until == 3 {
-        return Ok(());
-    }
-    let win_dir = runner.dir("window");
-    let mut outs: Vec<PathBuf> = SPLITS.iter().map(|s| win_dir.join(format!("{s}.parquet"))).collect();
-    outs.push(win_dir.join("metadata.json"));
-    // A committed split file counts by its content, not its name.
-    let split_sha = match &cfg.window.split_file {
-        Some(p) => crate::util::sha256_file(p).map_err(|e| anyhow::anyhow!("window.split_file {}: {e}", p.display()))?,
-        None => String::new(),
-    };
-    let window = runner.run("window", &[&resample.fingerprint, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample), &split_sha], &outs, |d| {
-        stages::window::run(&rs_dir, cfg, &store_fp, d)
-    })?;
-    if until == 4 {
-        return Ok(());
-    }
-    let train_dir = runner.dir("train");
-    let train = runner.run("train", &[&window.fingerprint, &ForecastConfig::section_json(&cfg.models.training_part())], &[crate::models::train::model_path(&train_dir.join("tcfm")), crate::models::train::model_path(&train_dir.join("ddpm")), train_dir.join("flightbert/model.bpk")], |d| {
-        stages::train::run(&win_dir, &cfg.models, d, opts.progress)
-    })?;
-    if until == 5 {
-        return Ok(());
-    }
-    let ev_dir = runner.dir("evaluate");
-    let evaluate = runner.run(
-        "evaluate",
-        &[&train.fingerprint, &ForecastConfig::section_json(&cfg.evaluate)],
-        &[ev_dir.join("metrics.parquet"), ev_dir.join("metrics.json")],
-        |d| stages::evaluate::run(&win_dir, &train_dir, cfg, d),
-    )?;
-    if until == 6 {
-        return Ok(());
-    }
-    let rep_dir = runner.dir("report");
-    let fp = evaluate.fingerprint.clone();
-    runner.run("report", &[&evaluate.fingerprint, &cfg.run.reports_dir.to_string_lossy()], &[rep_dir.join("report.md")], |d| {
-        stages::report::run(&ev_dir, &win_dir, cfg, &store_fp, &fp, &cfg.run.reports_dir, d)
-    })?;
-    Ok(())
+    let fingerprint = store.fingerprint()?;
+    let _ = c.store.set((store, fingerprint.clone()));
+    Ok(StageResult { fingerprint, summary: StageSummary::new("ingest"), skipped: false })
 }
 
+/// The aircraft stages in run order ([`STAGES`]), each fingerprinted by its upstream's
+/// fingerprint and its own config section.
+fn stages() -> Vec<Stage<'static, Ctx>> {
+    vec![
+        Stage::new("ingest", |c: &Ctx, _: &StageRunner, _: &StageCall| ingest_stage(c)),
+        Stage::new("clean", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let out = r.dir(s.name).join("states.parquet");
+            let (cfg, store) = (&c.cfg, &c.store()?.0);
+            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&cfg.clean), &cfg.segment.max_gap_s.to_string()], std::slice::from_ref(&out), |_| stages::clean::run(store, &cfg.clean, &cfg.segment, &out, c.opts.progress))
+        }),
+        Stage::new("segment", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let (input, out) = (r.dir("clean").join("states.parquet"), r.dir(s.name).join("points.parquet"));
+            let min_dur = c.cfg.min_flight_duration_s();
+            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.segment), &min_dur.to_string()], std::slice::from_ref(&out), |_| stages::segment::run(&input, &c.cfg.segment, min_dur, &out))
+        }),
+        Stage::new("resample", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let (input, dir) = (r.dir("segment").join("points.parquet"), r.dir(s.name));
+            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.resample)], &[dir.join("points.parquet"), dir.join("flights.parquet")], |d| stages::resample::run(&input, &c.cfg.resample, d))
+        }),
+        Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let (cfg, rs_dir, dir) = (&c.cfg, r.dir("resample"), r.dir(s.name));
+            let mut outs: Vec<PathBuf> = SPLITS.iter().map(|sp| dir.join(format!("{sp}.parquet"))).collect();
+            outs.push(dir.join("metadata.json"));
+            // A committed split file counts by its content, not its name.
+            let split_sha = match &cfg.window.split_file {
+                Some(p) => crate::util::sha256_file(p).map_err(|e| anyhow::anyhow!("window.split_file {}: {e}", p.display()))?,
+                None => String::new(),
+            };
+            let store_fp = &c.store()?.1;
+            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample), &split_sha], &outs, |d| stages::window::run(&rs_dir, cfg, store_fp, d))
+        }),
+        Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let (win_dir, dir) = (r.dir("window"), r.dir(s.name));
+            let outs = [crate::models::train::model_path(&dir.join("tcfm")), crate::models::train::model_path(&dir.join("ddpm")), dir.join("flightbert/model.bpk")];
+            // Evaluation settings are not part of training: changing them retrains nothing.
+            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.models.training_part())], &outs, |d| stages::train::run(&win_dir, &c.cfg.models, d, c.opts.progress))
+        }),
+        Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let (win_dir, train_dir, dir) = (r.dir("window"), r.dir("train"), r.dir(s.name));
+            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.evaluate)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |d| stages::evaluate::run(&win_dir, &train_dir, &c.cfg, d))
+        }),
+        Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
+            let (ev_dir, win_dir) = (r.dir("evaluate"), r.dir("window"));
+            let store_fp = &c.store()?.1;
+            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir(s.name).join("report.md")], |d| {
+                stages::report::run(&ev_dir, &win_dir, &c.cfg, store_fp, s.upstream, &c.cfg.run.reports_dir, d)
+            })
+        }),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_declared_stages_are_the_listed_ones() {
+        assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
+    }
+}
