@@ -327,13 +327,20 @@ pub struct FittedTarget {
     /// (B2), so the model is not asked to regenerate what is observed.
     #[serde(default)]
     pub pin_start: bool,
+    /// When set, each detection token also carries its motion to the last detection in units
+    /// the encoder can read: [Δt in hours, (x − x_last)/s, (y − y_last)/s] with s this scale
+    /// (the 99th percentile of |x − x_last| over the train tokens). In the reference's token
+    /// alone a minute is 1/4320 and 100 cells 0.08, so the velocity constant velocity reads
+    /// off the last two detections is a faint signal. `None`: the reference's three features.
+    #[serde(default)]
+    pub token_motion: Option<f32>,
 }
 
 impl FittedTarget {
     /// Fits the per-step scale on the train windows.
     pub fn fit(target: Target, windows: &[TrackWindow]) -> Self {
         if target == Target::Absolute || windows.is_empty() {
-            return Self { target, scale: vec![], pin_start: false };
+            return Self { target, scale: vec![], pin_start: false, token_motion: None };
         }
         let scale = (0..HORIZON)
             .map(|j| {
@@ -343,7 +350,22 @@ impl FittedTarget {
                 })
             })
             .collect();
-        Self { target, scale, pin_start: false }
+        Self { target, scale, pin_start: false, token_motion: None }
+    }
+
+    /// With the motion features of [`FittedTarget::token_motion`], their scale fitted on `windows`.
+    pub fn with_token_motion(self, windows: &[TrackWindow]) -> Self {
+        let mut v: Vec<f64> = windows.iter().flat_map(|w| w.detections.iter().flat_map(move |d| w.detections.last().map(|l| [(d[1] - l[1]).abs() as f64, (d[2] - l[2]).abs() as f64]).unwrap_or_default())).collect();
+        Self { token_motion: Some((crate::models::train::quantile99(&mut v) as f32).max(1e-3)), ..self }
+    }
+
+    /// Features per detection token.
+    pub fn token_features(&self) -> usize {
+        if self.token_motion.is_some() {
+            TOKEN + 3
+        } else {
+            TOKEN
+        }
     }
 
     /// The window's pinned entries (H·2, 1 = pinned) and their values in model space, from its
@@ -398,10 +420,17 @@ impl Target {
 /// The windows as the shared trainer's flat arrays (tokens right-padded to 32).
 pub fn window_set(windows: &[TrackWindow], target: &FittedTarget) -> crate::models::train::WindowSet {
     let t = MAX_DETECTIONS;
-    let mut ws = crate::models::train::WindowSet { n: windows.len(), t, h: HORIZON, hf: TOKEN, f: 2, g: GLOBAL, ..Default::default() };
+    let hf = target.token_features();
+    let mut ws = crate::models::train::WindowSet { n: windows.len(), t, h: HORIZON, hf, f: 2, g: GLOBAL, ..Default::default() };
     for w in windows {
         for k in 0..t {
-            ws.history.extend_from_slice(&w.detections.get(k).copied().unwrap_or([0.0; 3]));
+            let d = w.detections.get(k).copied().unwrap_or([0.0; 3]);
+            ws.history.extend_from_slice(&d);
+            if let (Some(s), Some(last)) = (target.token_motion, w.detections.last()) {
+                // Padding tokens stay zero.
+                let motion = if k < w.detections.len() { [d[0] * MAX_STEPS as f32 / 60.0, (d[1] - last[1]) / s, (d[2] - last[2]) / s] } else { [0.0; 3] };
+                ws.history.extend_from_slice(&motion);
+            }
         }
         ws.lengths.push(w.detections.len().max(1));
         ws.global.extend_from_slice(&w.global);
@@ -482,6 +511,17 @@ mod tests {
                 assert!(fitted.pin(win).is_none());
             }
         }
+        // Motion tokens: [Δt h, dx/s, dy/s] beside the reference's three; padding stays zero.
+        let moving = fitted.clone().with_token_motion(&w);
+        let s = moving.token_motion.unwrap();
+        let mt = window_set(&w, &moving);
+        assert_eq!((mt.hf, mt.history.len()), (6, 49 * 32 * 6));
+        let tok = |k: usize| &mt.history[(20 * 32 + k) * 6..(20 * 32 + k + 1) * 6];
+        let (w20, last) = (&w[20], w[20].detections[2]);
+        assert_eq!(&tok(0)[..3], &w20.detections[0][..], "the reference's features first");
+        assert!((tok(0)[3] - 20.0 / 60.0).abs() < 1e-5 && (tok(0)[4] - (w20.detections[0][1] - last[1]) / s).abs() < 1e-6, "{:?}", tok(0));
+        assert!((tok(2)[3] - 5.0 / 60.0).abs() < 1e-5 && tok(2)[4] == 0.0 && tok(2)[5] == 0.0, "the last detection is its own origin");
+        assert!(tok(3).iter().all(|&v| v == 0.0), "padding");
         // A batch gathers its rows' masks.
         let hb = ws.batch_host(&[15, 20]);
         let pin = hb.pin.unwrap();

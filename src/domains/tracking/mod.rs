@@ -84,6 +84,9 @@ pub struct ModelsConfig {
     pub target: dataset::Target,
     /// Pin the start position where a detection reports it (see [`dataset::FittedTarget::pin_start`]).
     pub pin_detected_start: bool,
+    /// Detection tokens also carry their motion to the last detection in readable units
+    /// (see [`dataset::FittedTarget::token_motion`]); `unet.history_dim` is then 6, not 3.
+    pub token_motion: bool,
     pub unet: UnetConfig,
     pub train: TrainConfig,
 }
@@ -103,6 +106,7 @@ impl ModelsConfig {
                 eval_batch: 8,
                 target: dataset::Target::Absolute,
                 pin_detected_start: false,
+                token_motion: false,
                 unet,
                 train: TrainConfig { steps: 500_000, batch_size: 32, accumulate: 1, lr: 2e-4, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
             },
@@ -117,6 +121,7 @@ impl ModelsConfig {
                 eval_batch: 8,
                 target: dataset::Target::Relative,
                 pin_detected_start: true,
+                token_motion: false,
                 unet: UnetConfig { dim: 16, ..unet },
                 train: TrainConfig { steps: 1000, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
             },
@@ -241,7 +246,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))).collect();
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
-            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target, c.cfg.models.cfm_prediction);
+            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target, c.cfg.models.cfm_prediction, (c.cfg.models.pin_detected_start, c.cfg.models.token_motion));
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&train_part)], &outs, |dir| train_stage(&c.cfg, &win_dir, dir, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
@@ -381,7 +386,16 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
-        let target = dataset::FittedTarget { pin_start: cfg.models.pin_detected_start, ..dataset::FittedTarget::fit(cfg.models.target, &train_w) };
+        let mut target = dataset::FittedTarget { pin_start: cfg.models.pin_detected_start, ..dataset::FittedTarget::fit(cfg.models.target, &train_w) };
+        if cfg.models.token_motion {
+            target = target.with_token_motion(&train_w);
+        }
+        anyhow::ensure!(
+            cfg.models.unet.history_dim == target.token_features(),
+            "models.unet.history_dim is {} but a detection token has {} features (3, or 6 with models.token_motion)",
+            cfg.models.unet.history_dim,
+            target.token_features()
+        );
         let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
         s.rows_in += ts.n as u64;
         for m in Generative::ALL {
