@@ -121,8 +121,8 @@ impl ModelsConfig {
                 eval_batch: 8,
                 target: dataset::Target::Relative,
                 pin_detected_start: true,
-                token_motion: false,
-                unet: UnetConfig { dim: 16, ..unet },
+                token_motion: true,
+                unet: UnetConfig { dim: 16, history_dim: dataset::TOKEN + 3, ..unet },
                 train: TrainConfig { steps: 1000, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
             },
         }
