@@ -131,9 +131,34 @@ pub struct WindowConfig {
     pub split_file: Option<std::path::PathBuf>,
 }
 
+/// The split the evaluate stage scores (serde names as in the config files).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalSplit {
+    #[default]
+    Test,
+    Val,
+}
+
+impl EvalSplit {
+    pub fn name(self) -> &'static str {
+        match self {
+            EvalSplit::Test => "test",
+            EvalSplit::Val => "val",
+        }
+    }
+    /// Left out of saved configs when it is the default, so earlier fingerprints stand.
+    fn is_test(&self) -> bool {
+        *self == EvalSplit::Test
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvaluateConfig {
+    /// Which windows are scored: `test` (the report's) or `val` (where model choices are judged).
+    #[serde(skip_serializing_if = "EvalSplit::is_test")]
+    pub split: EvalSplit,
     /// Evaluation seeds 0..seeds; results are reported as mean ± std over them.
     pub seeds: u64,
     /// Samples drawn per window by the generative models.
@@ -143,7 +168,7 @@ pub struct EvaluateConfig {
 
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { seeds: 3, k: 10, kalman: Default::default() }
+        Self { split: EvalSplit::Test, seeds: 3, k: 10, kalman: Default::default() }
     }
 }
 

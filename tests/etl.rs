@@ -251,6 +251,17 @@ fn report_holds_the_models_table_and_flat_metrics() {
     // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for samplers.
     assert_eq!(lines.next().unwrap(), "True True True True True");
     assert!(md.contains("The distribution, not only its mean") && md.contains("implausible steps"), "distribution table missing:\n{md}");
+    // Judging on validation windows re-runs evaluate only (evaluation settings retrain
+    // nothing), says so in the report, and an unknown split name is an error.
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 1\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
+    let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
+    assert!(line(&out, "train:").contains("up to date, skipped") && !line(&out, "evaluate:").contains("skipped"), "{out}");
+    let md = fs::read_to_string(work.join("report/report.md")).unwrap();
+    let val_windows = read_windows(&work.join("window/val.parquet")).unwrap().len();
+    assert!(md.contains(&format!("Validation (evaluate.split = \"val\": for judging model choices, not a result) split: {val_windows} windows")), "{}", &md[..400.min(md.len())]);
+    fs::write(&cfg, "[evaluate]\nsplit = \"holdout\"\n").unwrap();
+    let bad = pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work)]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("holdout"), "{}", String::from_utf8_lossy(&bad.stderr));
 }
 
 #[test]

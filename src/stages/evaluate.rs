@@ -80,7 +80,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let cfg = &fcfg.evaluate;
     let step_s = fcfg.resample.step_s;
     let mut s = StageSummary::new("evaluate");
-    let test = subset(&read_windows(&window_dir.join("test.parquet"))?, fcfg.models.eval_windows);
+    let test = subset(&read_windows(&window_dir.join(format!("{}.parquet", cfg.split.name())))?, fcfg.models.eval_windows);
     s.rows_in = test.len() as u64;
     let lasts: Vec<[f64; 3]> = test.iter().map(|w| *w.history.last().unwrap_or(&[0.0; 3])).collect();
     let plaus = plausibility(window_dir, &test, &lasts, step_s)?;

@@ -281,10 +281,11 @@ pub fn run(
     let _ = writeln!(md, "# Forecast report `{run_id}`\n");
     let _ = writeln!(
         md,
-        "Test split: {} windows (history {} × {} s, future {} steps); every model is scored on the same {} of them. Errors un-normalised: lon/lat in degrees, altitude in feet; \
+        "{} split: {} windows (history {} × {} s, future {} steps); every model is scored on the same {} of them. Errors un-normalised: lon/lat in degrees, altitude in feet; \
          horizons {} (index 0 is the first forecast step, one grid step after the last history point). \
          Each cell: mean ± std over {} seeds.\n",
-        counts.get("test").map(|c| c["windows"].to_string()).unwrap_or_default(),
+        if cfg.evaluate.split == crate::config::EvalSplit::Test { "Test" } else { "Validation (evaluate.split = \"val\": for judging model choices, not a result)" },
+        counts.get(cfg.evaluate.split.name()).map(|c| c["windows"].to_string()).unwrap_or_default(),
         cfg.window.history,
         cfg.resample.step_s,
         cfg.window.future,
@@ -295,8 +296,8 @@ pub fn run(
     let _ = writeln!(
         md,
         "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, {} training steps each, \
-         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} test windows).\n",
-        cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.target, cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows
+         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} {} windows).\n",
+        cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.target, cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
     );
     if let Some(f) = &cfg.window.split_file {
         let _ = writeln!(
