@@ -140,7 +140,7 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::stages::eval
 }
 
 /// Accuracy and time per window against the number of sampling steps.
-fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
+fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::config::EvalSplit) -> String {
     let timings: Vec<crate::stages::evaluate::StepTiming> = std::fs::read_to_string(metrics_dir.join("steps_study.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
@@ -149,8 +149,10 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path) -> String {
         return String::new();
     }
     let mut md = format!(
-        "\n## Accuracy and time vs sampling steps (T-CFM: Euler steps; DDPM: strided DDIM steps, ancestral at N = T)\n\n{} test windows, K = {}; mean ± std over seeds.\n\n| model | steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | implausible steps | ms per window (K samples) |\n|---|---|---|---|---|---|---|\n",
-        timings[0].windows, timings[0].k
+        "\n## Accuracy and time vs sampling steps (T-CFM: Euler steps; DDPM: strided DDIM steps, ancestral at N = T)\n\n{} {} windows, K = {}; mean ± std over seeds.\n\n| model | steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | implausible steps | ms per window (K samples) |\n|---|---|---|---|---|---|---|\n",
+        timings[0].windows,
+        split.name(),
+        timings[0].k
     );
     for t in &timings {
         let study = format!("{}_steps_study", t.model);
@@ -314,7 +316,7 @@ pub fn run(
     md.push_str(&tables(&main));
     let plaus: Option<crate::stages::evaluate::Plausibility> = crate::util::read_json(&metrics_dir.join("plausibility.json")).ok();
     md.push_str(&distribution_table(&main, plaus.as_ref()));
-    md.push_str(&steps_table(&rows, metrics_dir));
+    md.push_str(&steps_table(&rows, metrics_dir, cfg.evaluate.split));
     let _ = writeln!(
         md,
         "\n## Provenance\n\n- commit: `{}`\n- store fingerprint: `{}`\n- split seed: {}; evaluation seeds: 0..{}\n- windows: {}\n- config: see `provenance.json`\n",
