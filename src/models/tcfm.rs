@@ -90,7 +90,8 @@ impl ModelsConfig {
                 steps_study_windows: 20,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 10,
-                cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
+                // Judged on the savan + ga validation flights: ADE 30.9 → 28.5 km, implausible steps 43 → 14 %.
+                cfm_prediction: crate::models::cfm::CfmPrediction::Data,
                 target: "relative".into(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 train: TrainConfig { steps: 1600, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
