@@ -99,6 +99,14 @@ pub fn from_serde_name<T: serde::de::DeserializeOwned>(name: &str) -> Option<T> 
     serde_json::from_value(serde_json::Value::String(name.to_string())).ok()
 }
 
+/// An enum's serde name (as in the config files), for reports and messages.
+pub fn serde_name<T: serde::Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(s)) => s,
+        _ => String::new(),
+    }
+}
+
 /// Stable fingerprint of a sequence of strings (order matters).
 pub fn fingerprint<I, S>(parts: I) -> String
 where

@@ -17,7 +17,7 @@ use crate::stages::window::Normalisation;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelsConfig {
-    pub profile: String,
+    pub profile: super::Profile,
     pub device: super::DeviceKind,
     pub sigma: f64,
     /// Euler steps used for the main evaluation.
@@ -39,7 +39,7 @@ pub struct ModelsConfig {
     /// "absolute" (the reference: normalised positions), "residual" (displacement from the
     /// constant-velocity extrapolation of the last history point) or "relative" (displacement from the
     /// last history point, see `TargetTransform`).
-    pub target: String,
+    pub target: super::train::TargetKind,
     pub unet: UnetConfig,
     pub train: TrainConfig,
     pub flightbert: super::flightbert::FlightBertConfig,
@@ -47,7 +47,7 @@ pub struct ModelsConfig {
 
 impl Default for ModelsConfig {
     fn default() -> Self {
-        Self::profile("quick")
+        Self::profile(super::Profile::Quick)
     }
 }
 
@@ -59,10 +59,10 @@ impl ModelsConfig {
         (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert)
     }
 
-    pub fn profile(name: &str) -> Self {
-        match name {
-            "paper" => Self {
-                profile: "paper".into(),
+    pub fn profile(p: super::Profile) -> Self {
+        match p {
+            super::Profile::Paper => Self {
+                profile: p,
                 device: super::DeviceKind::Flex,
                 sigma: 0.0,
                 sampling_steps: 100,
@@ -73,14 +73,14 @@ impl ModelsConfig {
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 100,
                 cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
-                target: "absolute".into(),
+                target: super::train::TargetKind::Absolute,
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
                 // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
                 flightbert: super::flightbert::FlightBertConfig { d_model: 768, n_heads: 4, n_layers: 4, d_ff: 768, steps: 20_000, batch_size: 64, lr: 1e-4, seed: 0 },
             },
-            _ => Self {
-                profile: "quick".into(),
+            super::Profile::Quick => Self {
+                profile: p,
                 device: super::DeviceKind::Flex,
                 sigma: 0.0,
                 sampling_steps: 10,
@@ -92,7 +92,7 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 10,
                 // Judged on the savan + ga validation flights: ADE 30.9 → 28.5 km, implausible steps 43 → 14 %.
                 cfm_prediction: crate::models::cfm::CfmPrediction::Data,
-                target: "relative".into(),
+                target: super::train::TargetKind::Relative,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 train: TrainConfig { steps: 1600, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
                 flightbert: Default::default(),

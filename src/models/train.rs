@@ -56,6 +56,20 @@ pub struct HostBatch {
     pub pin: Option<Vec<f32>>,
 }
 
+/// `models.target` of the aircraft pipeline (serde names as in the config files; an unknown
+/// name is an error): see [`TargetTransform`].
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetKind {
+    /// The reference: normalised positions.
+    Absolute,
+    /// Displacement from the last history point, scaled per step.
+    #[default]
+    Relative,
+    /// Displacement from the constant-velocity extrapolation of the last history points.
+    Residual,
+}
+
 /// What the generative models learn to produce from the normalised future.
 /// `absolute` is the reference (normalised positions); `relative` is the displacement from the
 /// last history point, divided per future step and feature by `scale` (the 99th percentile of
@@ -86,14 +100,19 @@ impl TargetTransform {
         Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0 }
     }
 
-    /// The target of `models.target`: "absolute", "relative" or "residual" (fitted on `windows`).
-    pub fn from_name(name: &str, windows: &[Window], norm: &Normalisation) -> Result<Self> {
-        match name {
-            "absolute" => Ok(Self::absolute()),
-            "relative" => Ok(Self::fit(windows, norm, true, 0)),
-            "residual" => Ok(Self::fit(windows, norm, true, 2)),
-            other => bail!("models.target must be \"absolute\", \"relative\" or \"residual\", not {other:?}"),
+    /// The target of `models.target`, fitted on `windows`.
+    pub fn of(kind: TargetKind, windows: &[Window], norm: &Normalisation) -> Self {
+        match kind {
+            TargetKind::Absolute => Self::absolute(),
+            TargetKind::Relative => Self::fit(windows, norm, true, 0),
+            TargetKind::Residual => Self::fit(windows, norm, true, 2),
         }
+    }
+
+    /// [`TargetTransform::of`] from a name; an unknown one is an error naming the known ones.
+    pub fn from_name(name: &str, windows: &[Window], norm: &Normalisation) -> Result<Self> {
+        let kind = crate::util::from_serde_name::<TargetKind>(name).ok_or_else(|| anyhow::anyhow!("models.target must be \"absolute\", \"relative\" or \"residual\", not {name:?}"))?;
+        Ok(Self::of(kind, windows, norm))
     }
 
     /// Where step j's target is measured from (normalised), given the normalised history.

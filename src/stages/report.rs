@@ -299,7 +299,7 @@ pub fn run(
         md,
         "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, {} training steps each, \
          target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} {} windows).\n",
-        cfg.models.profile, cfg.models.unet.dim, cfg.models.train.steps, cfg.models.target, cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
+        crate::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, crate::util::serde_name(&cfg.models.target), cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
     );
     if let Some(f) = &cfg.window.split_file {
         let _ = writeln!(

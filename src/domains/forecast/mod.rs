@@ -36,8 +36,7 @@ pub fn resolve_config(opts: &RunOptions) -> Result<ForecastConfig> {
         cfg.run.workdir = w.clone();
     }
     if let Some(p) = &opts.profile {
-        anyhow::ensure!(matches!(p.as_str(), "quick" | "paper"), "unknown profile {p:?} (quick or paper)");
-        cfg.models = crate::models::tcfm::ModelsConfig::profile(p);
+        cfg.models = crate::models::tcfm::ModelsConfig::profile(crate::models::Profile::from_name(p)?);
     }
     if let Some(n) = opts.seeds {
         cfg.evaluate.seeds = n;
