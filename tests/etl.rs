@@ -885,7 +885,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
 fn tiny_tracking(dir: &Path) -> PathBuf {
     let text = format!(
         "[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nterrain = \"{t}\"\n[simulate]\ntrain_seeds = [0, 12]\nval_seeds = [400, 403]\ntest_seeds = [500, 504]\n\
-         [window]\ntrain_stride = 10\neval_stride = 20\n[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\ntransition_dim = 2\nglobal_dim = 3\n\
+         [window]\ntrain_stride = 10\neval_stride = 20\n[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\ntransition_dim = 2\nglobal_dim = 3\nhistory_dim = 6\n\
          [models.train]\nsteps = 4\nbatch_size = 8\naccumulate = 1\nval_every = 2\nval_windows = 8\ncheckpoint_every = 2\nema_start = 1\n\
          [evaluate]\nseeds = 2\nk = 4\neval_windows = 6\nsteps_study = [1, 3]\nsteps_study_windows = 2\nmap_windows = 1\n[evaluate.particle_filter]\nparticles = 40\n",
         w = s(&dir.join("work")),
