@@ -348,8 +348,11 @@ impl Default for TrainConfig {
 impl TrainConfig {
     /// Whether the validation losses so far say to stop (see [`TrainConfig::patience`]).
     pub fn plateaued(&self, curve: &[LossPoint]) -> bool {
+        if self.patience == 0 {
+            return false;
+        }
         let vals: Vec<f64> = curve.iter().filter_map(|p| p.val).collect();
-        if self.patience == 0 || vals.len() <= self.patience {
+        if vals.len() <= self.patience {
             return false;
         }
         let mut best = (0, vals[0]);
@@ -667,10 +670,9 @@ impl Run<'_> {
             std::fs::rename(&tmp, dir.join("optim.bpk"))?;
             self.save_state(step, curve)
         };
-        for step in start..cfg.steps {
-            if cfg.plateaued(&curve) {
-                break;
-            }
+        // A run resumed after its early stop trains no further.
+        let last = if cfg.plateaued(&curve) { start } else { cfg.steps };
+        for step in start..last {
             let mut acc = GradientsAccumulator::new();
             let mut step_loss = 0.0;
             for micro in 0..cfg.accumulate.max(1) {
@@ -689,8 +691,13 @@ impl Run<'_> {
             let done = step + 1;
             let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &ema, self.val_set, cfg, self.device)).flatten();
             self.record(&mut curve, done, step_loss, val, pb);
-            if Self::due(cfg.checkpoint_every, done, cfg.steps) || cfg.plateaued(&curve) {
+            // Only a new validation can change the verdict.
+            let stop = val.is_some() && cfg.plateaued(&curve);
+            if Self::due(cfg.checkpoint_every, done, cfg.steps) || stop {
                 checkpoint(&net, &ema, &optim, done, &curve)?;
+            }
+            if stop {
+                break;
             }
         }
         if cfg.steps == start && resumed_from.is_none() {
@@ -728,10 +735,9 @@ impl Run<'_> {
             self.save_state(step, curve)
         };
         let (shape_h, shape_f) = (ws.h, ws.f);
-        for step in start..cfg.steps {
-            if cfg.plateaued(&curve) {
-                break;
-            }
+        // A run resumed after its early stop trains no further.
+        let last = if cfg.plateaued(&curve) { start } else { cfg.steps };
+        for step in start..last {
             fused.load(&params);
             let mut grads = vec![0f32; params.len()];
             let mut step_loss = 0.0;
@@ -764,8 +770,13 @@ impl Run<'_> {
             let done = step + 1;
             let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &to_net(&ema), self.val_set, cfg, self.device)).flatten();
             self.record(&mut curve, done, step_loss, val, pb);
-            if Self::due(cfg.checkpoint_every, done, cfg.steps) || cfg.plateaued(&curve) {
+            // Only a new validation can change the verdict.
+            let stop = val.is_some() && cfg.plateaued(&curve);
+            if Self::due(cfg.checkpoint_every, done, cfg.steps) || stop {
                 checkpoint(&params, &ema, &adam, done, &curve)?;
+            }
+            if stop {
+                break;
             }
         }
         if cfg.steps == start && resumed_from.is_none() {
