@@ -355,7 +355,12 @@ impl FittedTarget {
 
     /// With the motion features of [`FittedTarget::token_motion`], their scale fitted on `windows`.
     pub fn with_token_motion(self, windows: &[TrackWindow]) -> Self {
-        let mut v: Vec<f64> = windows.iter().flat_map(|w| w.detections.iter().flat_map(move |d| w.detections.last().map(|l| [(d[1] - l[1]).abs() as f64, (d[2] - l[2]).abs() as f64]).unwrap_or_default())).collect();
+        let mut v = Vec::new();
+        for w in windows {
+            if let Some(l) = w.detections.last() {
+                v.extend(w.detections.iter().flat_map(|d| [(d[1] - l[1]).abs() as f64, (d[2] - l[2]).abs() as f64]));
+            }
+        }
         Self { token_motion: Some((crate::models::train::quantile99(&mut v) as f32).max(1e-3)), ..self }
     }
 
@@ -368,16 +373,22 @@ impl FittedTarget {
         }
     }
 
-    /// The window's pinned entries (H·2, 1 = pinned) and their values in model space, from its
+    /// The window's pinned start (future index 0, both axes) in model space, from its
     /// detections alone; `None` where nothing is pinned.
-    pub fn pin(&self, w: &TrackWindow) -> Option<(Vec<f32>, Vec<f32>)> {
+    pub fn pin(&self, w: &TrackWindow) -> Option<[f32; 2]> {
         let d = w.detections.last().filter(|d| self.pin_start && d[0] == 0.0)?;
-        let (mut mask, mut values) = (vec![0f32; HORIZON * 2], vec![0f32; HORIZON * 2]);
-        for a in 0..2 {
-            mask[a] = 1.0;
-            values[a] = self.forward(w, 0, a, d[1 + a]);
+        Some([0, 1].map(|a| self.forward(w, 0, a, d[1 + a])))
+    }
+
+    /// Per window (H·2 each): 1 at the pinned start where [`FittedTarget::pin`] pins it, else 0.
+    pub fn pin_mask(&self, windows: &[TrackWindow]) -> Vec<f32> {
+        let mut mask = vec![0f32; windows.len() * HORIZON * 2];
+        for (i, w) in windows.iter().enumerate() {
+            if self.pin(w).is_some() {
+                mask[i * HORIZON * 2..i * HORIZON * 2 + 2].fill(1.0);
+            }
         }
-        Some((mask, values))
+        mask
     }
 
     /// Model space of step j, axis a, from a normalised position.
@@ -437,7 +448,7 @@ pub fn window_set(windows: &[TrackWindow], target: &FittedTarget) -> crate::mode
         ws.future.extend(w.future.iter().enumerate().flat_map(|(j, p)| [target.forward(w, j, 0, p[0]), target.forward(w, j, 1, p[1])]));
     }
     if target.pin_start {
-        ws.pin_mask = Some(windows.iter().flat_map(|w| target.pin(w).map_or_else(|| vec![0f32; HORIZON * 2], |(m, _)| m)).collect());
+        ws.pin_mask = Some(target.pin_mask(windows));
     }
     ws
 }
@@ -505,7 +516,7 @@ mod tests {
             assert!(row[2..].iter().all(|&m| m == 0.0), "only index 0 is pinned");
             if pinned {
                 // The value comes from the detection and is the truth, in model space.
-                let (_, values) = fitted.pin(win).unwrap();
+                let values = fitted.pin(win).unwrap();
                 assert!((values[0] - ws.future[i * HORIZON * 2]).abs() < 1e-6 && (values[1] - ws.future[i * HORIZON * 2 + 1]).abs() < 1e-6);
             } else {
                 assert!(fitted.pin(win).is_none());

@@ -63,7 +63,12 @@ impl UnetTracker {
             let (cond, _, mask) = ws.batch(&idx, &self.device);
             // The pinned values come from the detections, never from the truth in `ws.future`.
             let pin = mask.map(|mask| {
-                let values: Vec<f32> = chunk.iter().flat_map(|w| self.target.pin(w).map_or_else(|| vec![0f32; HORIZON * 2], |(_, v)| v)).collect();
+                let mut values = vec![0f32; chunk.len() * HORIZON * 2];
+                for (i, w) in chunk.iter().enumerate() {
+                    if let Some(v) = self.target.pin(w) {
+                        values[i * HORIZON * 2..i * HORIZON * 2 + 2].copy_from_slice(&v);
+                    }
+                }
                 Pin { mask, values: crate::models::cfm::tensor3(values, [chunk.len(), HORIZON, 2], &self.device) }
             });
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
