@@ -225,15 +225,16 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
         // The sampling-steps study (seed 0): accuracy and time per window at each N.
         let study = crate::stages::evaluate::subset(&test, cfg.evaluate.steps_study_windows);
         let study_truths: Vec<Vec<[f64; 2]>> = study.iter().map(|w| w.truth()).collect();
+        let study_k = if cfg.evaluate.steps_study_k == 0 { k } else { cfg.evaluate.steps_study_k };
         for m in &models {
             let Model::Unet(u, _) = m else { continue };
             for &n in &cfg.evaluate.steps_study {
                 let t1 = std::time::Instant::now();
-                let preds = u.predict(&study, k, n, 0)?;
+                let preds = u.predict(&study, study_k, n, 0)?;
                 let secs = t1.elapsed().as_secs_f64();
-                let (r, _) = rows_of(d, &format!("{}_steps_study", u.model.name()), n as i64, 0, k, &preds, &study_truths);
+                let (r, _) = rows_of(d, &format!("{}_steps_study", u.model.name()), n as i64, 0, study_k, &preds, &study_truths);
                 rows.extend(r);
-                timings.push(Timing { dataset: d, model: u.model.name().into(), sampling_steps: n, windows: study.len(), k, seconds_per_window: secs / study.len().max(1) as f64 });
+                timings.push(Timing { dataset: d, model: u.model.name().into(), sampling_steps: n, windows: study.len(), k: study_k, seconds_per_window: secs / study.len().max(1) as f64 });
             }
         }
         maps.extend(dmaps);

@@ -144,6 +144,9 @@ pub struct EvaluateConfig {
     pub eval_windows: usize,
     pub steps_study: Vec<usize>,
     pub steps_study_windows: usize,
+    /// Samples per window in the steps study (0: `k`). Mean-of-K ADE is an average over samples,
+    /// so fewer samples on more windows estimate it with less noise for the same time.
+    pub steps_study_k: usize,
     /// Windows drawn on the report's maps.
     pub map_windows: usize,
     pub particle_filter: baselines::ParticleFilterConfig,
@@ -171,7 +174,7 @@ impl Default for ModelsConfig {
 }
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 10, map_windows: 3, particle_filter: Default::default() }
+        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 10, steps_study_k: 0, map_windows: 3, particle_filter: Default::default() }
     }
 }
 

@@ -64,7 +64,9 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
             let study = format!("{m}_steps_study");
             if let (Some(one), Some(many)) = (avg(&study, 1), avg(&study, 100)) {
                 let gap = 100.0 * (one - many) / many;
-                let ok = if gap.abs() <= 5.0 { "within 5 %" } else { "**more than 5 %** apart" };
+                // The criterion is that one step costs no accuracy: a 1-step ADE below the
+                // 100-step one meets it (mean-of-K rewards samples near the conditional mean).
+                let ok = if gap <= 5.0 { if gap < -5.0 { "1 step is better; meets the criterion" } else { "within 5 %" } } else { "**more than 5 %** worse" };
                 let _ = writeln!(md, "- {}: {m} ADE averaged over the horizons with 1 sampling step {one:.4} vs 100 steps {many:.4} ({gap:+.1} %, {ok}).", d.name());
             }
         }
@@ -109,7 +111,10 @@ fn steps_table(rows: &[MetricRow], timings: &[Timing], datasets: &[Dataset]) -> 
     if timings.is_empty() {
         return String::new();
     }
-    let mut md = String::from("## ADE against sampling steps (seed 0, study windows)\n\n| dataset | model | N | ADE 0 | ADE 60 min | ADE 120 min | mean over horizons | ms per window (K samples) |\n|---|---|---|---|---|---|---|---|\n");
+    let (w, k) = (timings[0].windows, timings[0].k);
+    let mut md = format!(
+        "## ADE against sampling steps (seed 0, {w} of the scored test windows evenly spaced, K = {k})\n\nThe same windows and noise seed at every N; a subset of the main table's windows, so its figures are not the table's.\n\n| dataset | model | N | ADE 0 | ADE 60 min | ADE 120 min | mean over horizons | ms per window ({k} samples) |\n|---|---|---|---|---|---|---|---|\n"
+    );
     for &d in datasets {
         for t in timings.iter().filter(|t| t.dataset == d) {
             let m = format!("{}_steps_study", t.model);

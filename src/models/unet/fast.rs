@@ -16,6 +16,10 @@ use rayon::prelude::*;
 
 use super::{sinusoid_freqs, Conv1dBlock, ConditionalUnet1d, Denoiser, ResBlock};
 
+/// Sample positions (rows × horizon) per piece of a sampling call: a piece's activations stay
+/// in cache (one piece per core was 15–25 % slower at 240 samples of H = 120, measured).
+const CHUNK_POSITIONS: usize = 1920;
+
 /// A tensor's values on the host. The fused path runs only on burn-flex, whose tensors always
 /// read back; a failure there is a broken invariant, never an input error, so it stops loudly
 /// instead of sampling from an empty buffer.
@@ -41,10 +45,13 @@ impl Lin {
         // The unsafe gemm below reads m×k values of x: a real check, not a debug one.
         assert_eq!(x.len(), m * k, "fused U-Net: input of {} values for a {m}×{k} product", x.len());
         assert_eq!(self.w.len(), k * n, "fused U-Net: weight of {} values for {k}×{n}", self.w.len());
-        let mut out = vec![0f32; m * n];
-        if !self.b.is_empty() {
-            for row in out.chunks_exact_mut(n) {
-                row.copy_from_slice(&self.b);
+        // Rows start as the bias (no zeroing pass first: the memset was ~8 % of a sampling step).
+        let mut out = Vec::with_capacity(m * n);
+        if self.b.is_empty() {
+            out.resize(m * n, 0.0);
+        } else {
+            for _ in 0..m {
+                out.extend_from_slice(&self.b);
             }
         }
         if m == 0 {
@@ -152,8 +159,11 @@ pub(super) fn unfold(x: &[f32], b: usize, l: usize, c: usize, k: usize, stride: 
 pub(super) fn exp_small(x: f32) -> f32 {
     let x = x.clamp(-87.0, 20.0);
     let z = x * std::f32::consts::LOG2_E;
-    // Round to nearest by the 1.5·2²³ trick (no libm call, vectorisable).
-    let n = (z + 12_582_912.0) - 12_582_912.0;
+    // Round to nearest by the 1.5·2²³ trick (no libm call, vectorisable): the sum's low mantissa
+    // bits hold n itself, so 2ⁿ is built with integer ops only. (`n as i32` is a saturating cast
+    // that compiles to a scalar compare-and-move per lane and kept the loop from vectorising.)
+    let shifted = z + 12_582_912.0;
+    let n = shifted - 12_582_912.0;
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let mut p = 1.987_569_2e-4f32;
     p = p * r + 1.398_199_9e-3;
@@ -162,7 +172,7 @@ pub(super) fn exp_small(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 5.000_000_1e-1;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    e * f32::from_bits(shifted.to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127) << 23)
 }
 
 #[inline(always)]
@@ -348,7 +358,8 @@ impl FastUnet {
         let f = self.final_conv.n;
         let e = if b == 0 { 0 } else { enc.len() / b };
         let parts = rayon::current_num_threads().clamp(1, b.max(1));
-        let per = b.div_ceil(parts.max(1)).max(1);
+        let cap: usize = std::env::var("TCFM_CHUNK_POS").ok().and_then(|v| v.parse().ok()).unwrap_or(CHUNK_POSITIONS);
+        let per = b.div_ceil(parts.max(1)).max(1).min((cap / h.max(1)).max(1));
         let chunks: Vec<Vec<f32>> = (0..b.div_ceil(per))
             .into_par_iter()
             .map(|i| {
@@ -488,6 +499,24 @@ mod tests {
         let (worst, _) = super::super::worst_and_scale(&a, &b);
         assert!(worst < 1e-6, "padding after the last token moved the encoding by {worst}");
         assert_eq!(&a[32..], &[0.1, -0.2, 0.3], "the global vector follows the LSTM state");
+    }
+
+    #[test]
+    #[ignore]
+    fn time_chunks() {
+        let device = Device::flex();
+        let cfg = UnetConfig { dim: 16, dim_mults: vec![1, 4, 8], transition_dim: 2, history_dim: 6, global_dim: 3, ..UnetConfig::default() };
+        let net = ConditionalUnet1d::new_seeded(&cfg, &device, 3);
+        let fast = FastUnet::new(&net);
+        let (b, h) = (240usize, 120usize);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let x = crate::models::cfm::randn(&mut rng, b * h * 2);
+        let enc = crate::models::cfm::randn(&mut rng, b * cfg.cond_dim());
+        let t = vec![0.3f32; b];
+        for _ in 0..2 { fast.forward_values(&t, &x, &enc, h); }
+        let t0 = std::time::Instant::now();
+        for _ in 0..10 { fast.forward_values(&t, &x, &enc, h); }
+        println!("CHUNK {:?}: {:.2} ms per sample-eval", std::env::var("TCFM_CHUNK_POS").ok(), t0.elapsed().as_secs_f64() * 1e3 / (10.0 * b as f64));
     }
 
     #[test]
