@@ -358,8 +358,7 @@ impl FastUnet {
         let f = self.final_conv.n;
         let e = if b == 0 { 0 } else { enc.len() / b };
         let parts = rayon::current_num_threads().clamp(1, b.max(1));
-        let cap: usize = std::env::var("TCFM_CHUNK_POS").ok().and_then(|v| v.parse().ok()).unwrap_or(CHUNK_POSITIONS);
-        let per = b.div_ceil(parts.max(1)).max(1).min((cap / h.max(1)).max(1));
+        let per = b.div_ceil(parts.max(1)).max(1).min((CHUNK_POSITIONS / h.max(1)).max(1));
         let chunks: Vec<Vec<f32>> = (0..b.div_ceil(per))
             .into_par_iter()
             .map(|i| {
@@ -499,24 +498,6 @@ mod tests {
         let (worst, _) = super::super::worst_and_scale(&a, &b);
         assert!(worst < 1e-6, "padding after the last token moved the encoding by {worst}");
         assert_eq!(&a[32..], &[0.1, -0.2, 0.3], "the global vector follows the LSTM state");
-    }
-
-    #[test]
-    #[ignore]
-    fn time_chunks() {
-        let device = Device::flex();
-        let cfg = UnetConfig { dim: 16, dim_mults: vec![1, 4, 8], transition_dim: 2, history_dim: 6, global_dim: 3, ..UnetConfig::default() };
-        let net = ConditionalUnet1d::new_seeded(&cfg, &device, 3);
-        let fast = FastUnet::new(&net);
-        let (b, h) = (240usize, 120usize);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        let x = crate::models::cfm::randn(&mut rng, b * h * 2);
-        let enc = crate::models::cfm::randn(&mut rng, b * cfg.cond_dim());
-        let t = vec![0.3f32; b];
-        for _ in 0..2 { fast.forward_values(&t, &x, &enc, h); }
-        let t0 = std::time::Instant::now();
-        for _ in 0..10 { fast.forward_values(&t, &x, &enc, h); }
-        println!("CHUNK {:?}: {:.2} ms per sample-eval", std::env::var("TCFM_CHUNK_POS").ok(), t0.elapsed().as_secs_f64() * 1e3 / (10.0 * b as f64));
     }
 
     #[test]
