@@ -19,7 +19,7 @@ use crate::config::{AltitudeFilter, AltitudeSource, CleanConfig, HampelConfig, S
 use crate::ingest::record::StateRow;
 use crate::store::{StreamingParquet, Store};
 
-const FT_PER_M: f64 = 1.0 / 0.3048;
+use crate::metrics::FT_PER_M;
 /// Position quantisation and latency slack added to the implied-speed test, in metres.
 const JUMP_SLACK_M: f64 = 250.0;
 

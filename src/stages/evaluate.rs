@@ -108,6 +108,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let example_idx: Vec<usize> = (0..n_examples).map(|i| i * test.len() / n_examples.max(1)).collect();
     let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
     let mut rows = Vec::new();
+    let mut per_window = Vec::new();
     for m in models {
         let mut once: Option<Vec<MetricRow>> = None;
         for seed in 0..cfg.seeds {
@@ -121,6 +122,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
             r.extend(distribution_rows(&m.name(), m.sampling_steps(), seed, &preds, &truths, &lasts, step_s, Some(&plaus.envelope), !m.deterministic()));
             if seed == 0 {
                 curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
+                per_window.push(WindowErrors::of(&m.name(), &test, &preds, step_s));
                 for (e, &i) in examples.iter_mut().zip(&example_idx) {
                     e.forecasts.insert(m.name(), preds[i].clone());
                 }
@@ -143,6 +145,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     crate::util::write_json_atomic(&out_dir.join("plausibility.json"), &plaus)?;
     crate::util::write_json_atomic(&out_dir.join("curves.json"), &curves)?;
     crate::util::write_json_atomic(&out_dir.join("examples.json"), &examples)?;
+    crate::store::write_parquet_atomic(&out_dir.join("window_errors.parquet"), &WindowErrors::batch(&per_window))?;
     s.rows_out = rows.len() as u64;
     crate::store::write_parquet_atomic(&out_dir.join("metrics.parquet"), &metrics_to_batch(&rows))?;
     crate::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
@@ -220,6 +223,52 @@ pub struct Example {
     pub history: Vec<[f64; 3]>,
     pub truth: Vec<[f64; 3]>,
     pub forecasts: std::collections::BTreeMap<String, Vec<Vec<[f64; 3]>>>,
+}
+
+/// One model's errors per test window at the report's horizons (seed 0, the mean of K as in
+/// the tables): `evaluate/window_errors.parquet`, for per-flight analysis.
+struct WindowErrors {
+    model: String,
+    /// (window_id, flight_id, forecast_time, horizon_min, error_km, alt_error_ft)
+    rows: Vec<(i64, String, i64, f64, f64, f64)>,
+}
+
+impl WindowErrors {
+    fn of(model: &str, test: &[super::window::Window], preds: &[Vec<Vec<[f64; 3]>>], step_s: i64) -> Self {
+        let mut rows = Vec::new();
+        for (w, p) in test.iter().zip(preds) {
+            let m = crate::metrics::mean_sample(p);
+            let forecast_time = w.start_time + (w.history.len() as i64 - 1) * step_s;
+            for (j, minutes) in crate::metrics::horizons(step_s, w.future.len()) {
+                let alt_ft = (m[j][2] - w.future[j][2]) * crate::metrics::FT_PER_M;
+                rows.push((w.window_id, w.flight_id.clone(), forecast_time, minutes, crate::metrics::geodesic_km(&m[j], &w.future[j]), alt_ft));
+            }
+        }
+        Self { model: model.into(), rows }
+    }
+
+    fn batch(all: &[WindowErrors]) -> RecordBatch {
+        let rows = || all.iter().flat_map(|e| e.rows.iter().map(move |r| (e.model.as_str(), r)));
+        let schema = super::points::documented(vec![
+            Field::new("model", DataType::Utf8, false),
+            Field::new("window_id", DataType::Int64, false),
+            Field::new("flight_id", DataType::Utf8, false),
+            super::points::time_field("forecast_time"),
+            Field::new("horizon_min", DataType::Float64, false),
+            Field::new("error_km", DataType::Float64, false),
+            Field::new("alt_error_ft", DataType::Float64, false),
+        ]);
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(rows().map(|(m, _)| m))),
+            Arc::new(Int64Array::from_iter_values(rows().map(|(_, r)| r.0))),
+            Arc::new(StringArray::from_iter_values(rows().map(|(_, r)| r.1.as_str()))),
+            super::points::time_array(rows().map(|(_, r)| r.2)),
+            Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.3))),
+            Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.4))),
+            Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.5))),
+        ];
+        RecordBatch::try_new(schema, cols).expect("window error columns match their schema")
+    }
 }
 
 fn per_step_error(preds: &[Vec<Vec<[f64; 3]>>], truths: &[Vec<[f64; 3]>]) -> Vec<f64> {

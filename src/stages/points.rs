@@ -74,7 +74,10 @@ pub const DICTIONARY: &[(&str, &str, &str)] = &[
     ("onground", "", "surface position message; null when not sent"),
     ("contact_gap_s", "s", "longest silence of the aircraft since the previous kept point; null at a run's first point"),
     ("source_gap_s", "s", "time between the two raw points this grid point was interpolated from (0 when one sits on it)"),
-    ("window_id", "", "window number, unique within its split file"),
+    ("window_id", "", "window number, unique across the train, val and test files of a run"),
+    ("horizon_min", "min", "the tables' horizon label: 0 is the first future point, 15 and 30 the points at future index 15·60/step − 1 and 30·60/step − 1"),
+    ("error_km", "km", "geodesic distance from the mean of the K samples (seed 0) to the true position"),
+    ("alt_error_ft", "ft", "altitude of the mean of the K samples minus the true altitude"),
 ];
 
 /// A schema of `fields`, each with its unit and meaning from [`DICTIONARY`] as field metadata.

@@ -333,7 +333,8 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
     let mut writers: Vec<StreamingParquet> =
         SPLITS.iter().map(|name| StreamingParquet::create(&out_dir.join(format!("{name}.parquet")), windows_schema())).collect::<Result<_>>()?;
     let mut bufs: Vec<Buffers> = (0..3).map(|_| Buffers::new()).collect();
-    let mut next_id = [0i64; 3];
+    // One counter over the three splits: a window_id names one window of the run (a global key).
+    let mut next_id = 0i64;
     let mut counts: Vec<SplitCounts> = (0..3).map(|_| SplitCounts::default()).collect();
     for (i, ids) in splits.iter().enumerate() {
         counts[i].flights = ids.len();
@@ -360,7 +361,7 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
         for (id, r) in pieces {
             if let Some(&k) = split_of.get(id) {
                 let cols = [&f.lon[r.clone()], &f.lat[r.clone()], &f.alt[r.clone()]];
-                let n = cut_windows(id, &f.time[r.clone()], &f.gap[r.clone()], cols, wcfg, &norm, &mut next_id[k], &mut bufs[k], s);
+                let n = cut_windows(id, &f.time[r.clone()], &f.gap[r.clone()], cols, wcfg, &norm, &mut next_id, &mut bufs[k], s);
                 counts[k].windows += n;
                 s.rows_out += n as u64;
                 if bufs[k].ids.len() >= 4096 {
@@ -455,6 +456,7 @@ mod tests {
 /// One window read back: raw positions [lon, lat, alt_m].
 #[derive(Debug, Clone)]
 pub struct Window {
+    pub window_id: i64,
     pub flight_id: String,
     pub start_time: i64,
     pub history: Vec<[f64; 3]>,
@@ -468,6 +470,7 @@ pub fn read_windows(path: &Path) -> Result<Vec<Window>> {
     for b in read_batches(path)? {
         let b = b?;
         let ids = column::<StringArray>(&b, "flight_id")?;
+        let wids = column::<Int64Array>(&b, "window_id")?;
         let start = column::<super::points::TimeArray>(&b, "start_time")?;
         let lists: Vec<&ListArray> =
             ["history_lon", "history_lat", "history_alt_m", "future_lon", "future_lat", "future_alt_m"].iter().map(|n| column::<ListArray>(&b, n)).collect::<Result<_>>()?;
@@ -478,6 +481,7 @@ pub fn read_windows(path: &Path) -> Result<Vec<Window>> {
             };
             let zip3 = |a: Vec<f64>, b: Vec<f64>, c: Vec<f64>| a.into_iter().zip(b).zip(c).map(|((x, y), z)| [x, y, z]).collect::<Vec<_>>();
             out.push(Window {
+                window_id: wids.value(i),
                 flight_id: ids.value(i).to_string(),
                 start_time: super::points::secs(start, i),
                 history: zip3(get(0), get(1), get(2)),

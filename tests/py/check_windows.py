@@ -49,6 +49,7 @@ assert md.get(b"unit") == b"m/s" and b"ground speed" in md.get(b"description", b
 kept = {(fid, t): (lat, lon, alt) for fid, t, lat, lon, alt in seg}
 
 flights_by_split = {}
+window_ids = []
 checked_points = exact_points = 0
 for split in ("train", "val", "test"):
     t = pq.read_table(f"{work}/window/{split}.parquet")
@@ -57,6 +58,7 @@ for split in ("train", "val", "test"):
         assert pa.types.is_timestamp(ty) and ty.unit == "ms" and ty.tz == "UTC", f"{split}: {c} is {ty}"
     assert t.num_rows == meta["counts"][split]["windows"], f"{split}: {t.num_rows} rows vs metadata {meta['counts'][split]}"
     cols = t.to_pydict()
+    window_ids += cols["window_id"]
     flights_by_split[split] = set(cols["flight_id"])
     assert flights_by_split[split] <= set(meta["flights"][split]), f"{split}: window of a flight not in its split"
     for i in range(0, t.num_rows, max(1, t.num_rows // 60)):
@@ -95,6 +97,8 @@ for split in ("train", "val", "test"):
                     near = rows[bisect.bisect_left(ts, tj - g) : bisect.bisect_right(ts, tj + g)]
                     assert min(r[1] for r in near) - 1e-9 <= lat[j] <= max(r[1] for r in near) + 1e-9, f"{fid} t={tj}: lat off the raw track"
 
+# window_id is a key over the whole run, so rows of the three files can be joined and tracked.
+assert len(set(window_ids)) == len(window_ids), f"window_id repeats across splits: {len(window_ids) - len(set(window_ids))} duplicates"
 a, b, c = flights_by_split["train"], flights_by_split["val"], flights_by_split["test"]
 assert not (a & b or a & c or b & c), "a flight is in two splits"
 # Normalisation ranges come from train flights only.
