@@ -16,22 +16,78 @@ pub fn colour(i: usize) -> RGBColor {
     COLOURS[i % COLOURS.len()]
 }
 
+/// One colour per model across every chart of a report: a domain lists its models once, and a
+/// series named after a model (or `<model>_…`) takes that model's colour.
+pub struct Palette(Vec<String>);
+
+impl Palette {
+    pub fn new(models: &[&str]) -> Self {
+        Self(models.iter().map(|m| m.to_string()).collect())
+    }
+
+    pub fn of(&self, series: &str) -> RGBColor {
+        let hit = self.0.iter().enumerate().filter(|(_, m)| series == m.as_str() || series.starts_with(&format!("{m}_"))).max_by_key(|(_, m)| m.len());
+        colour(hit.map_or(self.0.len(), |(i, _)| i))
+    }
+}
+
+/// Room a chart leaves on its right for the legend, which sits there instead of over curves.
+pub const LEGEND_W: u32 = 180;
+
+/// A legend entry's mark.
+#[derive(Clone, Copy)]
+pub enum Mark {
+    Line(RGBColor),
+    Dot(RGBColor),
+    Cross(RGBColor),
+    Triangle(RGBColor),
+}
+
+/// The legend in its own column right of the chart (`root.split_horizontally(width − LEGEND_W)`),
+/// so it never covers a curve; plotters' own series labels are confined to the plotting area.
+pub fn side_legend(area: &DrawingArea<SVGBackend, plotters::coord::Shift>, entries: &[(String, Mark)], font: u32) -> Result<()> {
+    if entries.is_empty() {
+        return Ok(());
+    }
+    let (w, _) = area.dim_in_pixel();
+    let (x0, y0, row) = (4i32, 40i32, font as i32 + 7);
+    let frame = [(x0, y0), (w as i32 - 6, y0 + 8 + row * entries.len() as i32)];
+    area.draw(&Rectangle::new(frame, WHITE.mix(0.8).filled())).map_err(err)?;
+    area.draw(&Rectangle::new(frame, BLACK)).map_err(err)?;
+    for (i, (name, mark)) in entries.iter().enumerate() {
+        let y = y0 + 4 + row * i as i32 + row / 2;
+        match *mark {
+            Mark::Line(c) => area.draw(&PathElement::new(vec![(x0 + 6, y), (x0 + 24, y)], c.stroke_width(2))),
+            Mark::Dot(c) => area.draw(&Circle::new((x0 + 15, y), 3, c.filled())),
+            Mark::Cross(c) => area.draw(&Cross::new((x0 + 15, y), 4, c.stroke_width(2))),
+            Mark::Triangle(c) => area.draw(&TriangleMarker::new((x0 + 15, y), 5, c.filled())),
+        }
+        .map_err(err)?;
+        area.draw(&Text::new(name.clone(), (x0 + 30, y - font as i32 / 2 - 1), ("sans-serif", font))).map_err(err)?;
+    }
+    Ok(())
+}
+
+/// The forecast domain's models in their report order.
+const FORECAST_MODELS: [&str; 5] = ["constant_velocity", "kalman_cv", "flightbert", "tcfm", "ddpm"];
+
 pub fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("drawing a chart: {e}")
 }
 
 /// A line chart of named series (x, y), one colour per series in the order given.
-pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Vec<(f64, f64)>)], log_x: bool) -> Result<String> {
+pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Vec<(f64, f64)>)], log_x: bool, palette: &Palette) -> Result<String> {
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (560, 380)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (560 + LEGEND_W, 380)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
+        let (plot, side) = root.split_horizontally(560);
         let pts = || series.iter().flat_map(|(_, p)| p.iter().copied());
         let (xmin, xmax) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| (a.min(x), b.max(x)));
         let ymax = pts().fold(1e-9_f64, |a, (_, y)| a.max(y)) * 1.1;
         let (xmin, xmax) = if xmin.is_finite() { (xmin, xmax.max(xmin + 1e-9)) } else { (0.0, 1.0) };
         let tx = |x: f64| if log_x { x.max(1e-9).log10() } else { x };
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(&plot)
             .caption(title, ("sans-serif", 16))
             .margin(12)
             .x_label_area_size(36)
@@ -40,8 +96,8 @@ pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Ve
             .map_err(err)?;
         let fmt = |v: &f64| if log_x { format!("{:.0}", 10f64.powf(*v)) } else { format!("{v:.0}") };
         chart.configure_mesh().x_desc(x_desc).y_desc(y_desc).x_label_formatter(&fmt).draw().map_err(err)?;
-        for (i, (name, p)) in series.iter().enumerate() {
-            let col = colour(i);
+        for (name, p) in series {
+            let col = palette.of(name);
             let p: Vec<(f64, f64)> = p.iter().map(|&(x, y)| (tx(x), y)).collect();
             chart
                 .draw_series(LineSeries::new(p.clone(), col.stroke_width(2)))
@@ -50,7 +106,8 @@ pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Ve
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
             chart.draw_series(p.iter().map(|&q| Circle::new(q, 3, col.filled()))).map_err(err)?;
         }
-        chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        let entries: Vec<(String, Mark)> = series.iter().map(|(n, _)| (n.clone(), Mark::Line(palette.of(n)))).collect();
+        side_legend(&side, &entries, 12)?;
         root.present().map_err(err)?;
     }
     Ok(svg)
@@ -59,12 +116,13 @@ pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Ve
 fn error_vs_horizon(curves: &[ErrorCurve], step_s: i64) -> Result<String> {
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (720, 420)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (720 + LEGEND_W, 420)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
+        let (plot, side) = root.split_horizontally(720);
         let h = curves.iter().map(|c| c.km.len()).max().unwrap_or(1);
         let ymax = curves.iter().flat_map(|c| c.km.iter().copied()).fold(1e-9, f64::max) * 1.05;
         let xmax = h as f64 * step_s as f64 / 60.0;
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(&plot)
             .caption("Geodesic error of the mean forecast vs horizon", ("sans-serif", 18))
             .margin(12)
             .x_label_area_size(36)
@@ -72,8 +130,9 @@ fn error_vs_horizon(curves: &[ErrorCurve], step_s: i64) -> Result<String> {
             .build_cartesian_2d(0.0..xmax, 0.0..ymax)
             .map_err(err)?;
         chart.configure_mesh().x_desc("minutes ahead").y_desc("km").draw().map_err(err)?;
-        for (i, c) in curves.iter().enumerate() {
-            let col = colour(i);
+        let palette = Palette::new(&FORECAST_MODELS);
+        for c in curves {
+            let col = palette.of(&c.model);
             let pts: Vec<(f64, f64)> = c.km.iter().enumerate().map(|(j, v)| ((j + 1) as f64 * step_s as f64 / 60.0, *v)).collect();
             chart
                 .draw_series(LineSeries::new(pts, col.stroke_width(2)))
@@ -81,7 +140,7 @@ fn error_vs_horizon(curves: &[ErrorCurve], step_s: i64) -> Result<String> {
                 .label(c.model.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
         }
-        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        side_legend(&side, &curves.iter().map(|c| (c.model.clone(), Mark::Line(palette.of(&c.model)))).collect::<Vec<_>>(), 12)?;
         root.present().map_err(err)?;
     }
     Ok(svg)
@@ -95,20 +154,22 @@ pub fn bounds<'a, const N: usize>(points: impl Iterator<Item = &'a [f64; N]>) ->
 fn example_map(ex: &Example) -> Result<String> {
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (520, 460)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (520 + LEGEND_W, 460)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
+        let (plot, side) = root.split_horizontally(520);
         let (x0, x1, y0, y1) = bounds(ex.history.iter().chain(&ex.truth).chain(ex.forecasts.values().flatten().flatten()));
         let pad = ((x1 - x0).max(y1 - y0) * 0.05).max(1e-3);
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(&plot)
             .caption(format!("{}: history, truth and forecasts", ex.flight_id), ("sans-serif", 14))
             .margin(10)
             .x_label_area_size(32)
-            .y_label_area_size(52)
+            .y_label_area_size(68)
             .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
             .map_err(err)?;
         chart.configure_mesh().x_desc("lon (deg)").y_desc("lat (deg)").draw().map_err(err)?;
-        for (i, (name, samples)) in ex.forecasts.iter().enumerate() {
-            let col = colour(i + 1);
+        let palette = Palette::new(&FORECAST_MODELS);
+        for (name, samples) in &ex.forecasts {
+            let col = palette.of(name);
             for (s, sample) in samples.iter().enumerate() {
                 let series = chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.5).stroke_width(1))).map_err(err)?;
                 if s == 0 {
@@ -126,7 +187,11 @@ fn example_map(ex: &Example) -> Result<String> {
             .map_err(err)?
             .label("history")
             .legend(|(x, y)| Circle::new((x + 9, y), 3, BLACK.filled()));
-        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        let palette = Palette::new(&FORECAST_MODELS);
+        let mut entries: Vec<(String, Mark)> = ex.forecasts.keys().map(|m| (m.clone(), Mark::Line(palette.of(m)))).collect();
+        entries.push(("truth".into(), Mark::Line(BLACK)));
+        entries.push(("history".into(), Mark::Dot(BLACK)));
+        side_legend(&side, &entries, 12)?;
         root.present().map_err(err)?;
     }
     Ok(svg)
@@ -135,9 +200,10 @@ fn example_map(ex: &Example) -> Result<String> {
 fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (900, 380)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (900 + LEGEND_W, 380)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
-        let (left, right) = root.split_horizontally(450);
+        let (charts, side) = root.split_horizontally(900);
+        let (left, right) = charts.split_horizontally(450);
         let mut models: Vec<String> = timings.iter().map(|t| t.model.clone()).collect();
         models.dedup();
         let nmax = timings.iter().map(|t| t.sampling_steps).max().unwrap_or(1) as f64;
@@ -167,16 +233,17 @@ fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
             .build_cartesian_2d((1.0..nmax.max(2.0)).log_scale(), 0.0..tmax)
             .map_err(err)?;
         t.configure_mesh().x_desc("steps").y_desc("ms").draw().map_err(err)?;
-        for (i, m) in models.iter().enumerate() {
-            let col = colour(i + 2);
+        let palette = Palette::new(&FORECAST_MODELS);
+        for m in &models {
+            let col = palette.of(m);
             let ts: Vec<&StepTiming> = timings.iter().filter(|x| &x.model == m).collect();
-            a.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, ade(m, x.sampling_steps))), col.stroke_width(2)))
+            a.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, ade(m, x.sampling_steps))), col.stroke_width(2))).map_err(err)?;
+            t.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, x.seconds_per_window * 1e3)), col.stroke_width(2)))
                 .map_err(err)?
                 .label(m.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
-            t.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, x.seconds_per_window * 1e3)), col.stroke_width(2))).map_err(err)?;
         }
-        a.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        side_legend(&side, &models.iter().map(|m| (m.clone(), Mark::Line(palette.of(m)))).collect::<Vec<_>>(), 12)?;
         root.present().map_err(err)?;
     }
     Ok(svg)
@@ -261,8 +328,11 @@ pub fn write(md: &str, metrics_dir: &Path, rows: &[MetricRow], step_s: i64, dest
     crate::util::write_bytes_atomic(dest, page("Forecast report", md, &body).as_bytes())
 }
 
-/// A whole report page: the markdown report as HTML, then the charts' `body`.
-pub fn page(title: &str, md: &str, body: &str) -> String {
+/// A whole report page: the markdown report as HTML, then the charts' `body`. The window title
+/// is the report's first heading (run id and data), `kind` when it has none.
+pub fn page(kind: &str, md: &str, body: &str) -> String {
+    let title = md.lines().next().and_then(|l| l.strip_prefix("# ")).map_or(kind.to_string(), |h| h.replace('`', ""));
+    let title = title.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
     format!(
         "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>\n<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;margin:1em 0;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}th{{background:#f4f4f4}}.maps svg{{margin:4px}}</style></head>\n<body>\n{}\n{body}\n</body></html>\n",
         md_to_html(md)

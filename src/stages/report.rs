@@ -280,7 +280,7 @@ pub fn run(
     };
     let counts: BTreeMap<String, serde_json::Value> = serde_json::from_value(meta["counts"].clone()).unwrap_or_default();
     let mut md = String::new();
-    let _ = writeln!(md, "# Forecast report `{run_id}`\n");
+    let _ = writeln!(md, "# Forecast report `{run_id}`: OpenSky {}\n", data_label(&cfg.run));
     let _ = writeln!(
         md,
         "{} split: {} windows (history {} × {} s, future {} steps); every model is scored on the same {} of them. Errors un-normalised: lon/lat in degrees, altitude in feet; \
@@ -347,6 +347,22 @@ pub fn horizon_text(step_s: i64, future: usize) -> String {
 /// Copies the metrics beside the report in `out_dir`, then the whole report to `dest`
 /// (`<reports_dir>/<run-id>/`), and says where it is.
 /// A report's id: its UTC creation time and the start of its stage fingerprint.
+/// What data a report is about, for its title: the store or the inputs, each by its last two
+/// path components (`opensky/savan`), as the config names them.
+fn data_label(run: &crate::config::RunConfig) -> String {
+    let short = |p: &Path| {
+        let parts: Vec<String> = p.components().filter_map(|c| match c {
+            std::path::Component::Normal(s) => Some(s.to_string_lossy().into_owned()),
+            _ => None,
+        }).collect();
+        parts[parts.len().saturating_sub(2)..].join("/")
+    };
+    match &run.store {
+        Some(store) => format!("store {}", short(store)),
+        None => run.input.iter().map(|p| short(p)).collect::<Vec<_>>().join(", "),
+    }
+}
+
 pub fn run_id(fingerprint: &str) -> String {
     format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())])
 }

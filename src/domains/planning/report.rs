@@ -14,7 +14,7 @@ use serde::Serialize;
 use super::evaluate::{MapEpisode, PlanRow};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
-use crate::stages::html::{colour, err, line_chart, page};
+use crate::stages::html::{err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
 use crate::stages::report::git_commit;
 use crate::stages::StageSummary;
 
@@ -117,7 +117,7 @@ fn steps_table(rows: &[PlanRow], mazes: &[MazeKind]) -> String {
 }
 
 /// The maze (walls as D4RL places them: 0.2 off the integer points), start, goal, and for each
-/// (model, N) drawn its plan (dashed) and the executed path (solid). x right = column, y down = row.
+/// (model, N) drawn its plan (dots) and the executed path (line). x right = column, y down = row.
 fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<String> {
     let maze = Maze::new(e.maze);
     let mut svg = String::new();
@@ -125,24 +125,28 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
         let side = 380u32;
         let (w, h) = (maze.cols as f64, maze.rows as f64);
         let scale = side as f64 / w.max(h);
-        let root = SVGBackend::with_string(&mut svg, ((w * scale) as u32 + 10, (h * scale) as u32 + 34)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, ((w * scale) as u32 + 10 + LEGEND_W, (h * scale) as u32 + 34)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
-        let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 12)).margin(5).build_cartesian_2d(-0.7..(w - 0.7), (h - 0.7)..-0.7).map_err(err)?;
+        let (plot, side) = root.split_horizontally((w * scale) as u32 + 10);
+        let mut chart = ChartBuilder::on(&plot).caption(title, ("sans-serif", 12)).margin(5).build_cartesian_2d(-0.7..(w - 0.7), (h - 0.7)..-0.7).map_err(err)?;
         let walls: Vec<_> = (0..maze.rows as i64)
             .flat_map(|i| (0..maze.cols as i64).map(move |j| (i, j)))
             .filter(|&(i, j)| maze.is_wall(i, j))
             .map(|(i, j)| Rectangle::new([(j as f64 - 0.7, i as f64 - 0.7), (j as f64 + 0.3, i as f64 + 0.3)], RGBColor(90, 90, 90).filled()))
             .collect();
         chart.draw_series(walls).map_err(err)?;
-        for (idx, (model, n)) in which.iter().enumerate() {
+        let palette = Palette::new(&["tcfm", "ddpm"]);
+        for (model, n) in which {
             let Some((_, _, plan, path)) = e.plans.iter().find(|p| p.0 == *model && p.1 == *n) else { continue };
-            let col = colour(idx);
-            chart.draw_series(plan.iter().step_by(2).map(|p| Circle::new((p[1], p[0]), 1, col.filled()))).map_err(err)?.label(format!("{model} N={n} plan (dots), executed (line)")).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            let col = palette.of(model);
+            chart.draw_series(plan.iter().step_by(2).map(|p| Circle::new((p[1], p[0]), 1, col.filled()))).map_err(err)?.label(format!("{model} N={n}")).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
             chart.draw_series(LineSeries::new(path.iter().map(|p| (p[1], p[0])), col.mix(0.7).stroke_width(2))).map_err(err)?;
         }
         chart.draw_series(std::iter::once(Circle::new((e.start[1], e.start[0]), 5, BLACK.filled()))).map_err(err)?;
         chart.draw_series(std::iter::once(TriangleMarker::new((e.goal[1], e.goal[0]), 7, RED.filled()))).map_err(err)?;
-        chart.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 10)).draw().map_err(err)?;
+        let mut entries: Vec<(String, Mark)> = which.iter().filter(|(m, n)| e.plans.iter().any(|p| p.0 == *m && p.1 == *n)).map(|(m, n)| (format!("{m} N={n}"), Mark::Line(palette.of(m)))).collect();
+        entries.extend([("start".to_string(), Mark::Dot(BLACK)), ("goal".to_string(), Mark::Triangle(RED))]);
+        side_legend(&side, &entries, 11)?;
         root.present().map_err(err)?;
     }
     Ok(svg)
@@ -205,7 +209,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
                 (model.to_string(), pts)
             })
             .collect();
-        body.push_str(&line_chart(&format!("{}: score vs sampling steps", k.name()), "sampling steps (log)", "normalised score", &study, true)?);
+        body.push_str(&line_chart(&format!("{}: score vs sampling steps", k.name()), "sampling steps (log)", "normalised score", &study, true, &Palette::new(&["tcfm", "ddpm"]))?);
         for (i, e) in maps.iter().filter(|e| e.maze == k).enumerate() {
             body.push_str(&maze_svg(e, &[("tcfm", 1), ("ddpm", 1)], &format!("{} episode {i}: one sampling step", k.name()))?);
             body.push_str(&maze_svg(e, &[("tcfm", 2), ("ddpm", 2)], &format!("{} episode {i}: plans after two sampling steps (Fig. 5)", k.name()))?);

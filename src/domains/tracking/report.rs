@@ -13,7 +13,7 @@ use super::dataset::Dataset;
 use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
 use super::{SimSummary, TrackingConfig};
 use crate::metrics::{mean_std, MetricRow};
-use crate::stages::html::{bounds, colour, err, line_chart, page};
+use crate::stages::html::{bounds, err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
 use crate::stages::report::{cell, git_commit};
 use crate::stages::StageSummary;
 
@@ -155,26 +155,28 @@ fn detection_table(sims: &[SimSummary]) -> String {
 fn map_svg(w: &MapWindow) -> Result<String> {
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (460, 460)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (460 + LEGEND_W, 460)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
+        let (plot, side) = root.split_horizontally(460);
         let (x0, x1, y0, y1) = bounds(w.truth.iter().chain(&w.detections).chain(w.samples.values().flatten().flatten()));
         // Equal scales on both axes: a square view around everything drawn.
         let half = ((x1 - x0).max(y1 - y0) / 2.0 + 40.0).max(100.0);
         let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(&plot)
             .caption(format!("{} window {}", w.dataset.name(), w.window_id), ("sans-serif", 13))
             .margin(8)
             .x_label_area_size(28)
-            .y_label_area_size(44)
+            .y_label_area_size(56)
             .build_cartesian_2d((cx - half)..(cx + half), (cy - half)..(cy + half))
             .map_err(err)?;
         chart.configure_mesh().x_desc("x (cells)").y_desc("y (cells)").draw().map_err(err)?;
         let (mx, my) = (super::world::MOUNTAIN.0 as f64, super::world::MOUNTAIN.1 as f64);
         let (a, b) = (super::world::MOUNTAIN_ARM as f64, super::world::MOUNTAIN_HALF_WIDTH as f64);
         chart.draw_series([Rectangle::new([(mx - a, my - b), (mx + a, my + b)], RGBColor(150, 150, 150).filled()), Rectangle::new([(mx - b, my - a), (mx + b, my + a)], RGBColor(150, 150, 150).filled())]).map_err(err)?;
-        for (i, m) in ["tcfm", "ddpm", "particle_filter", "constant_velocity"].iter().enumerate() {
+        let palette = Palette::new(&MODELS);
+        for m in MODELS.iter() {
             let Some(samples) = w.samples.get(*m) else { continue };
-            let col = colour(i);
+            let col = palette.of(m);
             for (s, sample) in samples.iter().enumerate() {
                 let series = chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.45).stroke_width(1))).map_err(err)?;
                 if s == 0 {
@@ -185,7 +187,9 @@ fn map_svg(w: &MapWindow) -> Result<String> {
         chart.draw_series(LineSeries::new(w.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2))).map_err(err)?.label("truth").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
         chart.draw_series(w.detections.iter().map(|p| Cross::new((p[0], p[1]), 4, RED.stroke_width(2)))).map_err(err)?.label("detections").legend(|(x, y)| Cross::new((x + 9, y), 4, RED.stroke_width(2)));
         chart.draw_series(std::iter::once(TriangleMarker::new((w.known_hideout[0], w.known_hideout[1]), 6, BLUE.filled()))).map_err(err)?.label("known hideout").legend(|(x, y)| TriangleMarker::new((x + 9, y), 5, BLUE.filled()));
-        chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 11)).draw().map_err(err)?;
+        let mut entries: Vec<(String, Mark)> = MODELS.iter().filter(|m| w.samples.contains_key(**m)).map(|m| (m.to_string(), Mark::Line(palette.of(m)))).collect();
+        entries.extend([("truth".to_string(), Mark::Line(BLACK)), ("detections".to_string(), Mark::Cross(RED)), ("known hideout".to_string(), Mark::Triangle(BLUE))]);
+        side_legend(&side, &entries, 11)?;
         root.present().map_err(err)?;
     }
     Ok(svg)
@@ -235,15 +239,18 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let m = &cfg.models;
     let _ = writeln!(
         md,
-        "Models: T-CFM and DDPM (the CADENCE-style baseline, T = {}) on the same U-Net ({:?} profile: dim {}, an LSTM over the last ≤ 32 detections + the global vector \
-         [known hideout, start time], {} training steps of batch {}, lr {}), T-CFM's network predicting {} ({}) with {} Euler steps and DDPM with {} sampling steps in the main table; a particle filter \
+        "Models: T-CFM and DDPM (the CADENCE-style baseline, T = {}) on the same U-Net ({:?} profile: dim {}, an LSTM over the last ≤ 32 detections{} + the global vector \
+         [known hideout, start time], {} training steps of batch {}, lr {}), target {}{}, T-CFM's network predicting {} ({}) with {} Euler steps and DDPM with {} sampling steps in the main table; a particle filter \
          ({} particles, the same detections, the mountain, {} % of particles heading for the known hideout); constant velocity from the last two detections.\n",
         m.ddpm_timesteps,
         m.profile,
         m.unet.dim,
+        if m.token_motion { " (each token with its motion: Δt and displacement to the last detection; the reference's token is [Δt, x, y] alone)" } else { "" },
         m.train.steps,
         m.train.batch_size * m.train.accumulate,
         m.train.lr,
+        crate::util::serde_name(&m.target),
+        if m.pin_detected_start { ", the start position pinned by inpainting where the last detection is at the window's start (the reference does not pin)" } else { "" },
         crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
         if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
         m.sampling_steps,
@@ -267,7 +274,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
             .map(|c| (c.model.clone(), c.per_step.iter().enumerate().map(|(j, v)| (j as f64, *v)).collect()))
             .collect();
         let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", d.name());
-        body.push_str(&line_chart(&format!("{}: ADE (mean of K) vs minutes ahead", d.name()), "minutes ahead", "ADE (map fraction)", &series, false)?);
+        body.push_str(&line_chart(&format!("{}: ADE (mean of K) vs minutes ahead", d.name()), "minutes ahead", "ADE (map fraction)", &series, false, &Palette::new(&MODELS))?);
         let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
             .iter()
             .map(|m| {
@@ -275,7 +282,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
                 (m.to_string(), pts)
             })
             .collect();
-        body.push_str(&line_chart(&format!("{}: ADE vs sampling steps", d.name()), "sampling steps (log)", "ADE (map fraction)", &study, true)?);
+        body.push_str(&line_chart(&format!("{}: ADE vs sampling steps", d.name()), "sampling steps (log)", "ADE (map fraction)", &study, true, &Palette::new(&MODELS))?);
         for w in maps.iter().filter(|w| w.dataset == d) {
             body.push_str(&map_svg(w)?);
         }
