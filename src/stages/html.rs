@@ -342,6 +342,23 @@ pub fn page(kind: &str, md: &str, body: &str) -> String {
 #[cfg(test)]
 mod tests {
     #[test]
+    fn a_model_keeps_its_colour_whatever_the_series_order() {
+        let p = super::Palette::new(&["constant_velocity", "tcfm", "tcfm_x", "ddpm"]);
+        assert_eq!(p.of("ddpm"), super::colour(3));
+        assert_eq!(p.of("tcfm_steps_study"), p.of("tcfm"), "a model's study series takes the model's colour");
+        assert_eq!(p.of("tcfm_x_steps_study"), super::colour(2), "the longest model name that prefixes the series wins");
+        assert_eq!(p.of("truth"), super::colour(4), "an unknown series takes the next free colour");
+        assert_ne!(p.of("constant_velocity"), p.of("tcfm"));
+    }
+
+    #[test]
+    fn the_window_title_is_the_reports_heading() {
+        let html = super::page("Forecast report", "# Forecast report `id`: OpenSky a&b <c>\n\ntext\n", "");
+        assert!(html.contains("<title>Forecast report id: OpenSky a&amp;b &lt;c&gt;</title>"), "{html}");
+        assert!(super::page("Planning report", "no heading\n", "").contains("<title>Planning report</title>"));
+    }
+
+    #[test]
     fn report_markdown_keeps_emphasis_and_code() {
         let html = super::md_to_html("## Findings\n\n- T-CFM **beats** it, **not** on `alt` <x>\n");
         assert!(html.contains("<strong>beats</strong>") && html.contains("<strong>not</strong>"), "{html}");
