@@ -99,11 +99,7 @@ pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Ve
         for (name, p) in series {
             let col = palette.of(name);
             let p: Vec<(f64, f64)> = p.iter().map(|&(x, y)| (tx(x), y)).collect();
-            chart
-                .draw_series(LineSeries::new(p.clone(), col.stroke_width(2)))
-                .map_err(err)?
-                .label(name.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            chart.draw_series(LineSeries::new(p.clone(), col.stroke_width(2))).map_err(err)?;
             chart.draw_series(p.iter().map(|&q| Circle::new(q, 3, col.filled()))).map_err(err)?;
         }
         let entries: Vec<(String, Mark)> = series.iter().map(|(n, _)| (n.clone(), Mark::Line(palette.of(n)))).collect();
@@ -134,11 +130,7 @@ fn error_vs_horizon(curves: &[ErrorCurve], step_s: i64) -> Result<String> {
         for c in curves {
             let col = palette.of(&c.model);
             let pts: Vec<(f64, f64)> = c.km.iter().enumerate().map(|(j, v)| ((j + 1) as f64 * step_s as f64 / 60.0, *v)).collect();
-            chart
-                .draw_series(LineSeries::new(pts, col.stroke_width(2)))
-                .map_err(err)?
-                .label(c.model.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            chart.draw_series(LineSeries::new(pts, col.stroke_width(2))).map_err(err)?;
         }
         side_legend(&side, &curves.iter().map(|c| (c.model.clone(), Mark::Line(palette.of(&c.model)))).collect::<Vec<_>>(), 12)?;
         root.present().map_err(err)?;
@@ -170,24 +162,12 @@ fn example_map(ex: &Example) -> Result<String> {
         let palette = Palette::new(&FORECAST_MODELS);
         for (name, samples) in &ex.forecasts {
             let col = palette.of(name);
-            for (s, sample) in samples.iter().enumerate() {
-                let series = chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.5).stroke_width(1))).map_err(err)?;
-                if s == 0 {
-                    series.label(name.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
-                }
+            for sample in samples {
+                chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.5).stroke_width(1))).map_err(err)?;
             }
         }
-        chart
-            .draw_series(LineSeries::new(ex.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2)))
-            .map_err(err)?
-            .label("truth")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
-        chart
-            .draw_series(ex.history.iter().map(|p| Circle::new((p[0], p[1]), 3, BLACK.filled())))
-            .map_err(err)?
-            .label("history")
-            .legend(|(x, y)| Circle::new((x + 9, y), 3, BLACK.filled()));
-        let palette = Palette::new(&FORECAST_MODELS);
+        chart.draw_series(LineSeries::new(ex.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2))).map_err(err)?;
+        chart.draw_series(ex.history.iter().map(|p| Circle::new((p[0], p[1]), 3, BLACK.filled()))).map_err(err)?;
         let mut entries: Vec<(String, Mark)> = ex.forecasts.keys().map(|m| (m.clone(), Mark::Line(palette.of(m)))).collect();
         entries.push(("truth".into(), Mark::Line(BLACK)));
         entries.push(("history".into(), Mark::Dot(BLACK)));
@@ -238,10 +218,7 @@ fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
             let col = palette.of(m);
             let ts: Vec<&StepTiming> = timings.iter().filter(|x| &x.model == m).collect();
             a.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, ade(m, x.sampling_steps))), col.stroke_width(2))).map_err(err)?;
-            t.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, x.seconds_per_window * 1e3)), col.stroke_width(2)))
-                .map_err(err)?
-                .label(m.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            t.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, x.seconds_per_window * 1e3)), col.stroke_width(2))).map_err(err)?;
         }
         side_legend(&side, &models.iter().map(|m| (m.clone(), Mark::Line(palette.of(m)))).collect::<Vec<_>>(), 12)?;
         root.present().map_err(err)?;

@@ -344,17 +344,11 @@ pub fn horizon_text(step_s: i64, future: usize) -> String {
     format!("{} min are future indices {} ({} ahead)", labels.join("/"), idx.join(", "), ahead.join(", "))
 }
 
-/// Copies the metrics beside the report in `out_dir`, then the whole report to `dest`
-/// (`<reports_dir>/<run-id>/`), and says where it is.
-/// A report's id: its UTC creation time and the start of its stage fingerprint.
 /// What data a report is about, for its title: the store or the inputs, each by its last two
 /// path components (`opensky/savan`), as the config names them.
 fn data_label(run: &crate::config::RunConfig) -> String {
     let short = |p: &Path| {
-        let parts: Vec<String> = p.components().filter_map(|c| match c {
-            std::path::Component::Normal(s) => Some(s.to_string_lossy().into_owned()),
-            _ => None,
-        }).collect();
+        let parts: Vec<String> = p.components().filter_map(|c| if let std::path::Component::Normal(s) = c { Some(s.to_string_lossy().into_owned()) } else { None }).collect();
         parts[parts.len().saturating_sub(2)..].join("/")
     };
     match &run.store {
@@ -363,10 +357,13 @@ fn data_label(run: &crate::config::RunConfig) -> String {
     }
 }
 
+/// A report's id: its UTC creation time and the start of its stage fingerprint.
 pub fn run_id(fingerprint: &str) -> String {
     format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())])
 }
 
+/// Copies the metrics beside the report in `out_dir`, then the whole report to `dest`
+/// (`<reports_dir>/<run-id>/`), and says where it is.
 pub fn publish(metrics_dir: &Path, out_dir: &Path, dest: &Path) -> Result<()> {
     for f in ["metrics.json", "metrics.parquet"] {
         std::fs::copy(metrics_dir.join(f), out_dir.join(f)).with_context(|| format!("copying {f}"))?;

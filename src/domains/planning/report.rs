@@ -139,7 +139,7 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
         for (model, n) in which {
             let Some((_, _, plan, path)) = e.plans.iter().find(|p| p.0 == *model && p.1 == *n) else { continue };
             let col = palette.of(model);
-            chart.draw_series(plan.iter().step_by(2).map(|p| Circle::new((p[1], p[0]), 1, col.filled()))).map_err(err)?.label(format!("{model} N={n}")).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            chart.draw_series(plan.iter().step_by(2).map(|p| Circle::new((p[1], p[0]), 1, col.filled()))).map_err(err)?;
             chart.draw_series(LineSeries::new(path.iter().map(|p| (p[1], p[0])), col.mix(0.7).stroke_width(2))).map_err(err)?;
         }
         chart.draw_series(std::iter::once(Circle::new((e.start[1], e.start[0]), 5, BLACK.filled()))).map_err(err)?;

@@ -382,13 +382,23 @@ impl FittedTarget {
 
     /// Per window (H·2 each): 1 at the pinned start where [`FittedTarget::pin`] pins it, else 0.
     pub fn pin_mask(&self, windows: &[TrackWindow]) -> Vec<f32> {
-        let mut mask = vec![0f32; windows.len() * HORIZON * 2];
+        self.at_pinned_starts(windows, |_| [1.0; 2])
+    }
+
+    /// Per window (H·2 each): the pinned start's values in model space, else 0.
+    pub fn pin_values(&self, windows: &[TrackWindow]) -> Vec<f32> {
+        self.at_pinned_starts(windows, |v| v)
+    }
+
+    /// The (n·H·2) layout of the pins: `f` of each window's pinned start at its future index 0.
+    fn at_pinned_starts(&self, windows: &[TrackWindow], f: impl Fn([f32; 2]) -> [f32; 2]) -> Vec<f32> {
+        let mut out = vec![0f32; windows.len() * HORIZON * 2];
         for (i, w) in windows.iter().enumerate() {
-            if self.pin(w).is_some() {
-                mask[i * HORIZON * 2..i * HORIZON * 2 + 2].fill(1.0);
+            if let Some(v) = self.pin(w) {
+                out[i * HORIZON * 2..i * HORIZON * 2 + 2].copy_from_slice(&f(v));
             }
         }
-        mask
+        out
     }
 
     /// Model space of step j, axis a, from a normalised position.

@@ -62,15 +62,7 @@ impl UnetTracker {
             let idx: Vec<usize> = (0..chunk.len()).collect();
             let (cond, _, mask) = ws.batch(&idx, &self.device);
             // The pinned values come from the detections, never from the truth in `ws.future`.
-            let pin = mask.map(|mask| {
-                let mut values = vec![0f32; chunk.len() * HORIZON * 2];
-                for (i, w) in chunk.iter().enumerate() {
-                    if let Some(v) = self.target.pin(w) {
-                        values[i * HORIZON * 2..i * HORIZON * 2 + 2].copy_from_slice(&v);
-                    }
-                }
-                Pin { mask, values: crate::models::cfm::tensor3(values, [chunk.len(), HORIZON, 2], &self.device) }
-            });
+            let pin = mask.map(|mask| Pin { mask, values: crate::models::cfm::tensor3(self.target.pin_values(chunk), [chunk.len(), HORIZON, 2], &self.device) });
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
             let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, pin.as_ref(), &self.device);

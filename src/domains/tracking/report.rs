@@ -66,7 +66,13 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
                 let gap = 100.0 * (one - many) / many;
                 // The criterion is that one step costs no accuracy: a 1-step ADE below the
                 // 100-step one meets it (mean-of-K rewards samples near the conditional mean).
-                let ok = if gap <= 5.0 { if gap < -5.0 { "1 step is better; meets the criterion" } else { "within 5 %" } } else { "**more than 5 %** worse" };
+                let ok = if gap > 5.0 {
+                    "**more than 5 %** worse"
+                } else if gap < -5.0 {
+                    "1 step is better; meets the criterion"
+                } else {
+                    "within 5 %"
+                };
                 let _ = writeln!(md, "- {}: {m} ADE averaged over the horizons with 1 sampling step {one:.4} vs 100 steps {many:.4} ({gap:+.1} %, {ok}).", d.name());
             }
         }
@@ -177,16 +183,13 @@ fn map_svg(w: &MapWindow) -> Result<String> {
         for m in MODELS.iter() {
             let Some(samples) = w.samples.get(*m) else { continue };
             let col = palette.of(m);
-            for (s, sample) in samples.iter().enumerate() {
-                let series = chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.45).stroke_width(1))).map_err(err)?;
-                if s == 0 {
-                    series.label(m.to_string()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
-                }
+            for sample in samples {
+                chart.draw_series(LineSeries::new(sample.iter().map(|p| (p[0], p[1])), col.mix(0.45).stroke_width(1))).map_err(err)?;
             }
         }
-        chart.draw_series(LineSeries::new(w.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2))).map_err(err)?.label("truth").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
-        chart.draw_series(w.detections.iter().map(|p| Cross::new((p[0], p[1]), 4, RED.stroke_width(2)))).map_err(err)?.label("detections").legend(|(x, y)| Cross::new((x + 9, y), 4, RED.stroke_width(2)));
-        chart.draw_series(std::iter::once(TriangleMarker::new((w.known_hideout[0], w.known_hideout[1]), 6, BLUE.filled()))).map_err(err)?.label("known hideout").legend(|(x, y)| TriangleMarker::new((x + 9, y), 5, BLUE.filled()));
+        chart.draw_series(LineSeries::new(w.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2))).map_err(err)?;
+        chart.draw_series(w.detections.iter().map(|p| Cross::new((p[0], p[1]), 4, RED.stroke_width(2)))).map_err(err)?;
+        chart.draw_series(std::iter::once(TriangleMarker::new((w.known_hideout[0], w.known_hideout[1]), 6, BLUE.filled()))).map_err(err)?;
         let mut entries: Vec<(String, Mark)> = MODELS.iter().filter(|m| w.samples.contains_key(**m)).map(|m| (m.to_string(), Mark::Line(palette.of(m)))).collect();
         entries.extend([("truth".to_string(), Mark::Line(BLACK)), ("detections".to_string(), Mark::Cross(RED)), ("known hideout".to_string(), Mark::Triangle(BLUE))]);
         side_legend(&side, &entries, 11)?;
