@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use flate2::write::GzEncoder;
 
 use crate::ingest::record::{icao_hex, StateRow};
-use crate::ingest::source::{collect_sources, read_source};
+use crate::ingest::source::{collect_sources, for_each_csv, read_source, SourceKind};
 
 const HEADER: &str = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
 
@@ -124,9 +124,17 @@ pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
         peaks.push(std::fs::read_to_string(&peak).ok().and_then(|s| s.trim().parse::<u64>().ok()).unwrap_or(0));
         let _ = std::fs::remove_dir_all(&work);
     }
+    let run_files = collect_sources(&inputs)?;
+    let mut floors = Vec::new();
+    for _ in 0..repeat.max(1) {
+        floors.push(floor(&run_files)?);
+    }
+    let traffic = if scale == 1 { traffic_etl(input) } else { None };
     let _ = std::fs::remove_dir_all(&tmp);
     walls.sort_by(f64::total_cmp);
+    floors.sort_by(f64::total_cmp);
     let median = walls[walls.len() / 2];
+    let floor_median = floors[floors.len() / 2];
     let peak = peaks.iter().copied().max().unwrap_or(0);
     print!("{last_out}");
     println!(
@@ -137,7 +145,71 @@ pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
         rows as f64 / median,
         peak as f64 / (1024.0 * 1024.0)
     );
+    println!("bench etl: floor (the same files decompressed and split into CSV records, nothing else, one core) {floor_median:.3} s median: ours is {:.2}× the floor", median / floor_median);
+    match traffic {
+        Some(Ok((secs, line))) => println!("bench etl: {line}\nbench etl: traffic {secs:.3} s: ours is {:.1}× faster", secs / median),
+        Some(Err(why)) => println!("bench etl: traffic's run failed: {why}"),
+        None if scale == 1 => println!("bench etl: {} cannot import the traffic library (not installed, or traffic 2.13 beside pandas 3; set TCFM_TRAFFIC_PYTHON): no comparison", traffic_python()),
+        None => println!("bench etl: traffic is compared at --scale 1 only"),
+    }
     Ok(())
+}
+
+/// Decompression and CSV record splitting alone, over the files the run reads: what no ETL of
+/// these files can beat on one core.
+fn floor(files: &[PathBuf]) -> Result<f64> {
+    let t0 = Instant::now();
+    let mut records = 0u64;
+    for f in files {
+        if SourceKind::of(f) == Some(SourceKind::ApiJson) {
+            let v: serde_json::Value = serde_json::from_slice(&std::fs::read(f)?)?;
+            records += v["states"].as_array().map_or(0, |a| a.len() as u64);
+            continue;
+        }
+        for_each_csv(f, &mut |_, r| {
+            let mut rd = csv::ReaderBuilder::new().flexible(true).buffer_capacity(1 << 16).from_reader(r);
+            let mut rec = csv::ByteRecord::new();
+            while rd.read_byte_record(&mut rec)? {
+                records += 1;
+            }
+            Ok(())
+        })
+        .with_context(|| format!("floor: reading {}", f.display()))?;
+    }
+    std::hint::black_box(records);
+    Ok(t0.elapsed().as_secs_f64())
+}
+
+fn traffic_python() -> String {
+    std::env::var("TCFM_TRAFFIC_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// The same ETL done with the traffic library (`benches/traffic_etl.py`, embedded), when a
+/// python that imports traffic is found: its wall time and its own summary line.
+fn traffic_etl(input: &[PathBuf]) -> Option<Result<(f64, String)>> {
+    let py = traffic_python();
+    // The import the script makes: traffic 2.13 installs beside pandas 3 but cannot import with it.
+    let ok = Command::new(&py).args(["-c", "from traffic.core import Traffic"]).output().is_ok_and(|o| o.status.success());
+    if !ok {
+        return None;
+    }
+    Some((|| {
+        let [dir] = input else { bail!("the traffic script reads one folder of hourly dumps, not {} inputs", input.len()) };
+        let script = std::env::temp_dir().join(format!("tcfm-traffic-etl-{}.py", std::process::id()));
+        std::fs::write(&script, include_str!("../benches/traffic_etl.py"))?;
+        let t0 = Instant::now();
+        let out = Command::new(&py).arg(&script).arg(dir).output();
+        let secs = t0.elapsed().as_secs_f64();
+        let _ = std::fs::remove_file(&script);
+        let out = out?;
+        if !out.status.success() {
+            bail!("{}", crate::util::excerpt(&String::from_utf8_lossy(&out.stderr), 400));
+        }
+        let line = String::from_utf8_lossy(&out.stdout).lines().last().unwrap_or_default().to_string();
+        // Its own total leaves out python's start and traffic's import (seconds of their own).
+        let total = line.rsplit("total ").next().and_then(|t| t.trim_end_matches(" s").trim().parse::<f64>().ok());
+        Ok((total.unwrap_or(secs), line))
+    })())
 }
 
 /// `pipeline bench models`: one training step (2 × 32 windows, Adam) and sampling at the

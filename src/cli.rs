@@ -41,6 +41,24 @@ enum Command {
     Bench(BenchCmd),
     /// List pipelines and their stages.
     List,
+    /// SQL (polars) over a workdir's parquet artefacts and the raw store; `--tables` lists them.
+    Query {
+        /// The SQL, e.g. "select model, avg(value) from metrics group by model".
+        #[arg(required_unless_present = "tables")]
+        sql: Option<String>,
+        /// A pipeline's work folder (default: the forecast job's); its store/ is the `store` table.
+        #[arg(long, default_value = "work/forecast")]
+        workdir: PathBuf,
+        /// A raw store to query as `store` (default: <workdir>/store when there is one).
+        #[arg(long)]
+        store: Option<PathBuf>,
+        /// Write the result to FILE (.csv or .parquet) instead of printing it.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// List the tables and the files behind them, then stop.
+        #[arg(long)]
+        tables: bool,
+    },
     /// Forecast from a history with a trained model (JSON on stdout).
     Predict {
         /// A trained model folder, e.g. work/forecast/train/tcfm.
@@ -312,6 +330,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("{}", serde_json::to_string_pretty(&out)?);
             Ok(ExitCode::SUCCESS)
         }
+        Command::Query { sql, workdir, store, out, tables } => query(sql, workdir, store, out, tables),
         Command::List => {
             for d in domains::registry() {
                 println!("{:<10} {} (stages: {})", d.name(), d.about(), d.stages().join(" → "));
@@ -319,4 +338,33 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+#[cfg(feature = "query")]
+fn query(sql: Option<String>, workdir: PathBuf, store: Option<PathBuf>, out: Option<PathBuf>, tables: bool) -> Result<ExitCode> {
+    let store = store.or_else(|| Some(workdir.join("store")).filter(|s| s.is_dir()));
+    // The stage order of the pipeline whose stages are the workdir's folders.
+    let dirs: Vec<String> = std::fs::read_dir(&workdir).map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default();
+    let order = domains::registry().into_iter().map(|d| d.stages()).find(|st| dirs.iter().all(|d| d == "store" || st.contains(&d.as_str()))).unwrap_or(&[]);
+    let ts = crate::query::tables(Some(&workdir), store.as_deref(), order)?;
+    if tables {
+        for t in &ts {
+            println!("{:<24} {}", t.name, t.source.describe());
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut df = crate::query::run(&ts, sql.as_deref().unwrap_or_default())?;
+    match out {
+        Some(path) => {
+            crate::query::write(&mut df, &path)?;
+            println!("query: {} rows × {} columns → {}", df.height(), df.width(), path.display());
+        }
+        None => println!("{df}"),
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "query"))]
+fn query(_: Option<String>, _: PathBuf, _: Option<PathBuf>, _: Option<PathBuf>, _: bool) -> Result<ExitCode> {
+    anyhow::bail!("this pipeline was built without polars: `cargo build --release --features query` adds `pipeline query` (it costs about half an hour of clean build on 2 cores, so it is opt-in)")
 }

@@ -10,6 +10,8 @@ pub mod metrics;
 pub mod models;
 pub mod pipeline;
 pub mod predict;
+#[cfg(feature = "query")]
+pub mod query;
 pub mod stages;
 pub mod store;
 pub mod util;

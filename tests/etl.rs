@@ -112,6 +112,9 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     for st in ["clean:", "segment:", "resample:", "window:", "train:", "evaluate:", "report:"] {
         assert!(line(&again, st).ends_with("(up to date, skipped)"), "{again}");
     }
+    #[cfg(feature = "query")]
+    query_reads_the_store_and_every_artefact(&store, &work, expected_rows);
+
     let cfg = d.path().join("stride.toml");
     fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
     let third = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--store", s(&store), "--workdir", s(&work)]));
@@ -120,6 +123,54 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     assert!(again.contains("evaluate:") && again.contains("report:"), "{again}");
     let w5 = count_in(line(&third, "window:"), "train_windows");
     assert!(!line(&third, "window:").ends_with("skipped)") && w5 * 4 < w1, "stride 5 must cut the windows ~5×: {w1} → {w5}");
+}
+
+/// `pipeline query` (feature `query`) on a full forecast workdir: its answers are DuckDB's and pyarrow's on the
+/// same files; the store's `hour=` partition is an integer that prunes; bad SQL and a bad
+/// `--out` are clear errors that leave an existing file alone.
+#[cfg(feature = "query")]
+fn query_reads_the_store_and_every_artefact(store: &Path, work: &Path, raw_rows: u64) {
+    let q = |sql: &str| ok(&pipeline(&["query", "--workdir", s(work), "--store", s(store), sql]));
+    let listed = ok(&pipeline(&["query", "--workdir", s(work), "--store", s(store), "--tables"]));
+    for t in ["store ", "states ", "flights ", "resample_points ", "segment_points ", "windows ", "metrics ", "window_errors "] {
+        assert!(listed.lines().any(|l| l.starts_with(t)), "table {t:?} missing:\n{listed}");
+    }
+    // A name two stages wrote is the later stage's file.
+    assert!(listed.lines().any(|l| l.starts_with("points ") && l.ends_with("resample/points.parquet")), "{listed}");
+    let n: u64 = q("select count(*) as n from store").lines().filter_map(|l| l.trim_matches(|c| c == '│' || c == ' ').parse().ok()).next().expect("a count");
+    assert_eq!(n, raw_rows, "the store table must hold every stored row");
+    // hour is an integer partition: arithmetic on it works and a filter on it prunes to that hour.
+    let d = tempfile::tempdir().unwrap();
+    let hours = d.path().join("hours.csv");
+    ok(&pipeline(&["query", "--workdir", s(work), "--store", s(store), "--out", s(&hours), "select hour + 0 as h, count(*) as n from store group by hour order by h"]));
+    let ours = fs::read_to_string(&hours).unwrap();
+    let theirs = python(
+        "import sys,glob,re,collections,pyarrow.parquet as pq\nc=collections.Counter()\nfor f in glob.glob(sys.argv[1]+'/date=*/hour=*/*.parquet'):\n  c[int(re.search('hour=([0-9]+)',f).group(1))]+=pq.read_metadata(f).num_rows\nprint('h,n'); [print(f'{h},{c[h]}') for h in sorted(c)]",
+        &[s(store)],
+    );
+    assert_eq!(ours.trim(), theirs.trim());
+    // An artefact's answer is DuckDB's on the same file, written as parquet that pyarrow reads.
+    let per_flight = d.path().join("per_flight.parquet");
+    ok(&pipeline(&["query", "--workdir", s(work), "--out", s(&per_flight), "select flight_id, count(*) as n, max(alt_m) as top from resample_points group by flight_id order by flight_id"]));
+    let a = python("import sys,pyarrow.parquet as pq; t=pq.read_table(sys.argv[1]).to_pylist(); print([(r['flight_id'],r['n'],round(r['top'],3)) for r in t])", &[s(&per_flight)]);
+    let b = python(
+        "import sys,duckdb; print([(f,n,round(t,3)) for f,n,t in duckdb.sql(f\"select flight_id, count(*), max(alt_m) from read_parquet('{sys.argv[1]}/resample/points.parquet') group by 1 order by 1\").fetchall()])",
+        &[s(work)],
+    );
+    assert_eq!(a, b);
+    let by_split = d.path().join("splits.csv");
+    ok(&pipeline(&["query", "--workdir", s(work), "--out", s(&by_split), "select split, count(*) as n, count(distinct window_id) as ids from windows group by split order by split"]));
+    let theirs = python("import sys,pyarrow.parquet as pq\nprint('split,n,ids')\nfor sp in ['test','train','val']:\n  n=pq.read_metadata(f'{sys.argv[1]}/window/{sp}.parquet').num_rows; print(f'{sp},{n},{n}')", &[s(work)]);
+    assert_eq!(fs::read_to_string(&by_split).unwrap().trim(), theirs.trim());
+    // Errors: an unknown table is named with the ones there are; a bad --out keeps the old file.
+    let bad = pipeline(&["query", "--workdir", s(work), "select * from no_such_table"]);
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("no_such_table") && err.contains("flights"), "{err}");
+    let bad = pipeline(&["query", "--workdir", s(work), "--out", s(&per_flight), "select nonsense("]);
+    assert!(!bad.status.success());
+    assert_eq!(a, python("import sys,pyarrow.parquet as pq; t=pq.read_table(sys.argv[1]).to_pylist(); print([(r['flight_id'],r['n'],round(r['top'],3)) for r in t])", &[s(&per_flight)]));
+    let bad = pipeline(&["query", "--workdir", s(work), "--out", s(&d.path().join("x.txt")), "select 1 as one"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains(".csv or .parquet"));
 }
 
 /// The T-CFM authors' data with their committed split (`pipelines/forecast-n202ga.toml`, the

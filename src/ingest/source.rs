@@ -116,32 +116,40 @@ fn expand_patterns(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 
 /// Reads one source, handing each good row to `on_row`. Returns the rejects.
 pub fn read_source(path: &Path, on_row: &mut dyn FnMut(StateRow)) -> Result<Vec<Reject>> {
-    let kind = SourceKind::of(path).ok_or_else(|| anyhow!("unknown file type"))?;
-    let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let mut rejects = Vec::new();
-    match kind {
-        SourceKind::Csv => read_csv(BufReader::with_capacity(1 << 16, file), &name, on_row, &mut rejects)?,
-        SourceKind::CsvGz => {
-            let gz = MultiGzDecoder::new(BufReader::with_capacity(1 << 16, file));
-            read_csv(BufReader::with_capacity(1 << 16, gz), &name, on_row, &mut rejects)?
-        }
-        // The tar reader's errors can quote header bytes of a file that is no tar: bounded, escaped.
-        SourceKind::CsvTar => read_tar(file, on_row, &mut rejects).map_err(|e| anyhow!("{}", crate::util::excerpt(&format!("{e:#}"), 300)))?,
-        SourceKind::ApiJson => {
-            let mut bytes = Vec::new();
-            BufReader::new(file).read_to_end(&mut bytes)?;
-            read_api_json(&bytes, &name, on_row, &mut rejects)?
-        }
+    if SourceKind::of(path) == Some(SourceKind::ApiJson) {
+        let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let mut bytes = Vec::new();
+        BufReader::new(file).read_to_end(&mut bytes)?;
+        read_api_json(&bytes, &name, on_row, &mut rejects)?;
+    } else {
+        for_each_csv(path, &mut |member, r| read_csv(BufReader::with_capacity(1 << 16, r), member, on_row, &mut rejects))?;
     }
     Ok(rejects)
 }
 
-fn read_tar(file: File, on_row: &mut dyn FnMut(StateRow), rejects: &mut Vec<Reject>) -> Result<()> {
+/// Hands every CSV of a CSV source (a plain or gzipped file, or each member of a dump's tar)
+/// decompressed to `f` with its name. The reader and `pipeline bench etl`'s floor (decompress +
+/// CSV parse alone) share this walk, so the floor reads exactly what ingest reads.
+pub fn for_each_csv(path: &Path, f: &mut dyn FnMut(&str, &mut dyn Read) -> Result<()>) -> Result<()> {
+    let kind = SourceKind::of(path).ok_or_else(|| anyhow!("unknown file type"))?;
+    let mut file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    match kind {
+        SourceKind::Csv => f(&name, &mut file),
+        SourceKind::CsvGz => f(&name, &mut MultiGzDecoder::new(BufReader::with_capacity(1 << 16, file))),
+        // The tar reader's errors can quote header bytes of a file that is no tar: bounded, escaped.
+        SourceKind::CsvTar => for_each_tar_csv(file, f).map_err(|e| anyhow!("{}", crate::util::excerpt(&format!("{e:#}"), 300))),
+        SourceKind::ApiJson => bail!("{} is a REST snapshot, not a CSV", path.display()),
+    }
+}
+
+fn for_each_tar_csv(file: File, f: &mut dyn FnMut(&str, &mut dyn Read) -> Result<()>) -> Result<()> {
     let mut archive = tar::Archive::new(BufReader::with_capacity(1 << 16, file));
     let mut csv_members = 0usize;
     for entry in archive.entries().context("reading tar")? {
-        let entry = entry.context("reading tar header (truncated or not a tar?)")?;
+        let mut entry = entry.context("reading tar header (truncated or not a tar?)")?;
         let path = entry.path().context("tar member name")?.into_owned();
         let member = crate::util::excerpt(&path.to_string_lossy(), 120);
         // We never extract to disk, but a member escaping its folder means the archive is not an OpenSky dump.
@@ -152,16 +160,15 @@ fn read_tar(file: File, on_row: &mut dyn FnMut(StateRow), rejects: &mut Vec<Reje
             continue;
         }
         let lower = member.to_ascii_lowercase();
-        if lower.ends_with(".csv.gz") {
-            let gz = MultiGzDecoder::new(entry);
-            read_csv(BufReader::with_capacity(1 << 16, gz), &member, on_row, rejects)
-                .with_context(|| format!("tar member {member:?}"))?;
-            csv_members += 1;
+        let done = if lower.ends_with(".csv.gz") {
+            f(&member, &mut MultiGzDecoder::new(entry))
         } else if lower.ends_with(".csv") {
-            read_csv(BufReader::with_capacity(1 << 16, entry), &member, on_row, rejects)
-                .with_context(|| format!("tar member {member:?}"))?;
-            csv_members += 1;
-        }
+            f(&member, &mut entry)
+        } else {
+            continue;
+        };
+        done.with_context(|| format!("tar member {member:?}"))?;
+        csv_members += 1;
     }
     if csv_members == 0 {
         bail!("tar holds no .csv.gz or .csv member");

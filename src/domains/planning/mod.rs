@@ -174,7 +174,13 @@ impl PlanningConfig {
         anyhow::ensure!(!self.run.tasks.is_empty(), "run.tasks: name single, multi or both");
         anyhow::ensure!((0.0..0.5).contains(&self.data.val_share), "data.val_share must lie in [0, 0.5)");
         anyhow::ensure!(self.evaluate.episodes >= 2, "evaluate.episodes must be at least 2 (a standard error needs two)");
-        anyhow::ensure!(self.models.unet.dim_mults.len() == 3, "models.unet.dim_mults: the planning horizons (128 / 256 / 384) need three levels");
+        // Each level but the last halves the length and each up level doubles it back.
+        let levels = self.models.unet.dim_mults.len();
+        anyhow::ensure!((1..=8).contains(&levels), "models.unet.dim_mults: 1 to 8 levels, not {levels}");
+        for m in &self.run.mazes {
+            let h = m.horizon();
+            anyhow::ensure!(h % (1 << (levels - 1)) == 0, "models.unet.dim_mults: {levels} levels need a horizon divisible by {}, and {}'s is {h}", 1 << (levels - 1), m.name());
+        }
         Ok(())
     }
 

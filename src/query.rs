@@ -1,0 +1,206 @@
+//! `pipeline query "SQL"`: polars SQL over a workdir's parquet artefacts and the raw store.
+//!
+//! Every table is a lazy scan, so a query reads only the columns and row groups it needs and
+//! the store's Hive partitions (`date=`, `hour=`) are pruned by a `where` on them. Nothing here
+//! names a domain: the tables are whatever parquet files the workdir's stages wrote.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use polars::prelude::*;
+use polars::sql::SQLContext;
+
+/// What `--out` writes, by the file's extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutFormat {
+    Csv,
+    Parquet,
+}
+
+impl OutFormat {
+    pub fn of(path: &Path) -> Result<Self> {
+        match path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
+            Some("csv") => Ok(Self::Csv),
+            Some("parquet") => Ok(Self::Parquet),
+            _ => bail!("--out {}: the file must end in .csv or .parquet", path.display()),
+        }
+    }
+}
+
+/// One queryable table: its name and what it scans.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Table {
+    pub name: String,
+    pub source: Source,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Source {
+    File(PathBuf),
+    /// A Hive-partitioned folder (the raw store), scanned with its `key=value` columns.
+    Hive(PathBuf),
+    /// Window splits read as one table, each file's stem as column `split` where it has none.
+    Splits(Vec<PathBuf>),
+}
+
+/// Parquet files under `dir` (sorted), skipping hidden and `_`-prefixed entries (the store's
+/// `_manifest/`, stage records, temp files) and the folders in `skip`.
+impl Source {
+    pub fn describe(&self) -> String {
+        match self {
+            Source::File(f) => f.display().to_string(),
+            Source::Hive(root) => format!("{}/**/*.parquet (Hive partitions)", root.display()),
+            Source::Splits(fs) => fs.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(" + "),
+        }
+    }
+}
+
+fn parquet_files(dir: &Path, skip: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries = std::fs::read_dir(&d).with_context(|| format!("listing {}", d.display()))?;
+        for e in entries {
+            let e = e?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') || name.starts_with('_') {
+                continue;
+            }
+            let p = e.path();
+            // file_type does not follow symlinks: a link cycle cannot loop the walk.
+            let ft = e.file_type()?;
+            if ft.is_dir() {
+                if !skip.iter().any(|s| s == &p) {
+                    stack.push(p);
+                }
+            } else if ft.is_file() && name.ends_with(".parquet") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+fn table_name(rel: &Path) -> String {
+    let s = rel.with_extension("").to_string_lossy().into_owned();
+    s.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '_' }).collect()
+}
+
+/// The tables of a workdir and a store. Each artefact is a table named by its path
+/// (`resample/points.parquet` → `resample_points`) and by its file name alone, which names
+/// the latest stage's file where several stages wrote one (`points` = resample's, `metrics` =
+/// report's copy of evaluate's); `windows` is every split under `window/` together; `store`
+/// is the raw store. `stage_order` is the pipeline's stage list.
+pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]) -> Result<Vec<Table>> {
+    let mut out = Vec::new();
+    if let Some(s) = store {
+        if !s.is_dir() {
+            bail!("--store {}: no such folder", s.display());
+        }
+        if parquet_files(s, &[])?.is_empty() {
+            bail!("--store {}: no parquet files (is it a store written by `pipeline ingest`?)", s.display());
+        }
+        out.push(Table { name: "store".into(), source: Source::Hive(s.to_path_buf()) });
+    }
+    let Some(w) = workdir else { return Ok(out) };
+    if !w.is_dir() {
+        bail!("--workdir {}: no such folder", w.display());
+    }
+    let skip: Vec<PathBuf> = store.map(|s| s.to_path_buf()).into_iter().chain([w.join("store")]).collect();
+    let files = parquet_files(w, &skip)?;
+    // A file name held by several stages names the latest stage's file (stage order as given;
+    // unknown folders after the known ones): resample's points, not segment's.
+    let rank = |f: &PathBuf| {
+        let top = f.strip_prefix(w).ok().and_then(|r| r.components().next()).map(|c| c.as_os_str().to_string_lossy().into_owned()).unwrap_or_default();
+        stage_order.iter().position(|s| *s == top).unwrap_or(stage_order.len())
+    };
+    let mut latest: BTreeMap<String, &PathBuf> = BTreeMap::new();
+    for f in &files {
+        let stem = table_name(Path::new(f.file_name().unwrap_or_default()));
+        let e = latest.entry(stem).or_insert(f);
+        if rank(f) >= rank(e) {
+            *e = f;
+        }
+    }
+    let mut windows = Vec::new();
+    for f in &files {
+        let rel = f.strip_prefix(w).unwrap_or(f);
+        out.push(Table { name: table_name(rel), source: Source::File(f.clone()) });
+        let stem = table_name(Path::new(f.file_name().unwrap_or_default()));
+        if rel.starts_with("window") && matches!(stem.as_str(), "train" | "val" | "test") {
+            windows.push(f.clone());
+        }
+    }
+    let mut taken: Vec<String> = out.iter().map(|t| t.name.clone()).collect();
+    taken.push("windows".into());
+    for (stem, f) in latest {
+        if !taken.contains(&stem) {
+            out.push(Table { name: stem, source: Source::File(f.clone()) });
+        }
+    }
+    if !windows.is_empty() {
+        out.push(Table { name: "windows".into(), source: Source::Splits(windows) });
+    }
+    if out.is_empty() {
+        bail!("no tables: give --workdir (a pipeline's work folder) or --store");
+    }
+    Ok(out)
+}
+
+fn scan(path: &Path, hive: bool) -> Result<LazyFrame> {
+    let p = path.to_str().with_context(|| format!("{}: the path is not UTF-8", path.display()))?;
+    let mut args = ScanArgsParquet::default();
+    if hive {
+        // `hour=07` must read as the integer 7, as DuckDB and pyarrow read it with our schema.
+        args.hive_options = HiveOptions { enabled: Some(true), try_parse_dates: true, ..HiveOptions::new_enabled() };
+        // Only the part files: the store's manifest and lock are not data.
+        let glob = format!("{}/**/*.parquet", p.trim_end_matches('/'));
+        return LazyFrame::scan_parquet(PlRefPath::from(glob.as_str()), args).map_err(|e| anyhow::anyhow!("scanning {}: {e}", path.display()));
+    }
+    LazyFrame::scan_parquet(PlRefPath::from(p), args).map_err(|e| anyhow::anyhow!("scanning {}: {e}", path.display()))
+}
+
+fn frame(source: &Source) -> Result<LazyFrame> {
+    match source {
+        Source::File(f) => scan(f, false),
+        Source::Hive(root) => scan(root, true),
+        Source::Splits(files) => {
+            let mut parts = Vec::new();
+            for f in files {
+                let lf = scan(f, false)?;
+                let schema = lf.clone().collect_schema().map_err(|e| anyhow::anyhow!("reading the schema of {}: {e}", f.display()))?;
+                let split = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                parts.push(if schema.contains("split") { lf } else { lf.with_column(lit(split).alias("split")) });
+            }
+            Ok(concat_lf_diagonal(parts, UnionArgs::default())?)
+        }
+    }
+}
+
+/// Runs `sql` over the tables; the error names the tables there are when the query fails.
+pub fn run(tables: &[Table], sql: &str) -> Result<DataFrame> {
+    let mut ctx = SQLContext::new();
+    for t in tables {
+        ctx.register(&t.name, frame(&t.source)?);
+    }
+    let names: Vec<&str> = tables.iter().map(|t| t.name.as_str()).collect();
+    let lf = ctx.execute(sql).map_err(|e| anyhow::anyhow!("{e} (tables: {})", names.join(", ")))?;
+    lf.collect().map_err(|e| anyhow::anyhow!("running the query: {e} (tables: {})", names.join(", ")))
+}
+
+/// Writes the result atomically (a temp file renamed into place): a failed write leaves what
+/// was at `path` before.
+pub fn write(df: &mut DataFrame, path: &Path) -> Result<()> {
+    let format = OutFormat::of(path)?;
+    crate::util::write_atomic(path, |f| {
+        match format {
+            OutFormat::Csv => CsvWriter::new(f).include_header(true).finish(df)?,
+            OutFormat::Parquet => {
+                ParquetWriter::new(f).with_compression(ParquetCompression::Zstd(None)).finish(df)?;
+            }
+        }
+        Ok(())
+    })
+}
