@@ -116,12 +116,16 @@ pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]
         let top = f.strip_prefix(w).ok().and_then(|r| r.components().next()).map(|c| c.as_os_str().to_string_lossy().into_owned()).unwrap_or_default();
         stage_order.iter().position(|s| *s == top).unwrap_or(stage_order.len())
     };
-    let mut latest: BTreeMap<String, &PathBuf> = BTreeMap::new();
+    // Several files of one name in the latest stage (window/<maze>/train) leave the name out:
+    // it would silently mean one of them.
+    let mut latest: BTreeMap<String, (usize, Vec<&PathBuf>)> = BTreeMap::new();
     for f in &files {
         let stem = table_name(Path::new(f.file_name().unwrap_or_default()));
-        let e = latest.entry(stem).or_insert(f);
-        if rank(f) >= rank(e) {
-            *e = f;
+        let e = latest.entry(stem).or_insert((rank(f), Vec::new()));
+        match rank(f).cmp(&e.0) {
+            std::cmp::Ordering::Greater => *e = (rank(f), vec![f]),
+            std::cmp::Ordering::Equal => e.1.push(f),
+            std::cmp::Ordering::Less => {}
         }
     }
     let mut windows = Vec::new();
@@ -135,9 +139,9 @@ pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]
     }
     let mut taken: Vec<String> = out.iter().map(|t| t.name.clone()).collect();
     taken.push("windows".into());
-    for (stem, f) in latest {
-        if !taken.contains(&stem) {
-            out.push(Table { name: stem, source: Source::File(f.clone()) });
+    for (stem, (_, fs)) in latest {
+        if let ([f], false) = (fs.as_slice(), taken.contains(&stem)) {
+            out.push(Table { name: stem, source: Source::File((*f).clone()) });
         }
     }
     if !windows.is_empty() {
@@ -203,4 +207,35 @@ pub fn write(df: &mut DataFrame, path: &Path) -> Result<()> {
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(ts: &[Table]) -> Vec<&str> {
+        ts.iter().map(|t| t.name.as_str()).collect()
+    }
+
+    #[test]
+    fn a_name_two_stages_wrote_is_the_later_ones_and_one_several_files_share_is_left_out() {
+        let d = tempfile::tempdir().unwrap();
+        for f in ["segment/points.parquet", "resample/points.parquet", "window/umaze/train.parquet", "window/large/train.parquet", "evaluate/metrics.parquet", "evaluate/_stage.parquet", "evaluate/.x.parquet.tmp-1"] {
+            let p = d.path().join(f);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, b"").unwrap();
+        }
+        let ts = tables(Some(d.path()), None, &["segment", "resample", "window", "evaluate"]).unwrap();
+        let n = names(&ts);
+        let points = ts.iter().find(|t| t.name == "points").unwrap();
+        assert_eq!(points.source, Source::File(d.path().join("resample/points.parquet")));
+        assert!(!n.contains(&"train"), "train would mean one maze's windows: {n:?}");
+        for want in ["segment_points", "resample_points", "window_umaze_train", "window_large_train", "metrics", "windows"] {
+            assert!(n.contains(&want), "{want} missing: {n:?}");
+        }
+        assert!(!n.iter().any(|t| t.contains("stage") || t.contains("tmp")), "{n:?}");
+        let windows = ts.iter().find(|t| t.name == "windows").unwrap();
+        assert!(matches!(&windows.source, Source::Splits(fs) if fs.len() == 2));
+        assert!(tables(Some(&d.path().join("none")), None, &[]).is_err());
+    }
 }
