@@ -403,4 +403,13 @@ mod tests {
     fn the_declared_stages_are_the_listed_ones() {
         assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
     }
+
+    #[test]
+    fn a_deeper_unet_is_accepted_while_its_downsamplings_divide_the_horizons() {
+        let mut cfg = super::PlanningConfig::default();
+        for (mults, ok) in [(vec![1, 4, 8], true), (vec![1, 4, 8, 8], true), (vec![1; 8], true), (vec![1; 9], false), (vec![], false)] {
+            cfg.models.unet.dim_mults = mults.clone();
+            assert_eq!(cfg.validate().is_ok(), ok, "dim_mults {mults:?}");
+        }
+    }
 }
