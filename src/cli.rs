@@ -346,7 +346,7 @@ fn query(sql: Option<String>, workdir: PathBuf, store: Option<PathBuf>, out: Opt
     // The stage order of the pipeline whose stages are the workdir's folders.
     let dirs: Vec<String> = std::fs::read_dir(&workdir).map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default();
     let order = domains::registry().into_iter().map(|d| d.stages()).find(|st| dirs.iter().all(|d| d == "store" || st.contains(&d.as_str()))).unwrap_or(&[]);
-    let ts = crate::query::tables(Some(&workdir), store.as_deref(), order)?;
+    let ts = crate::query::tables(&workdir, store.as_deref(), order)?;
     if tables {
         for t in &ts {
             println!("{:<24} {}", t.name, t.source.describe());

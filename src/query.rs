@@ -44,8 +44,6 @@ pub enum Source {
     Splits(Vec<PathBuf>),
 }
 
-/// Parquet files under `dir` (sorted), skipping hidden and `_`-prefixed entries (the store's
-/// `_manifest/`, stage records, temp files) and the folders in `skip`.
 impl Source {
     pub fn describe(&self) -> String {
         match self {
@@ -56,6 +54,8 @@ impl Source {
     }
 }
 
+/// Parquet files under `dir` (sorted), skipping hidden and `_`-prefixed entries (the store's
+/// `_manifest/`, stage records, temp files) and the folders in `skip`.
 fn parquet_files(dir: &Path, skip: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
@@ -93,7 +93,7 @@ fn table_name(rel: &Path) -> String {
 /// the latest stage's file where several stages wrote one (`points` = resample's, `metrics` =
 /// report's copy of evaluate's); `windows` is every split under `window/` together; `store`
 /// is the raw store. `stage_order` is the pipeline's stage list.
-pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]) -> Result<Vec<Table>> {
+pub fn tables(w: &Path, store: Option<&Path>, stage_order: &[&str]) -> Result<Vec<Table>> {
     let mut out = Vec::new();
     if let Some(s) = store {
         if !s.is_dir() {
@@ -104,7 +104,6 @@ pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]
         }
         out.push(Table { name: "store".into(), source: Source::Hive(s.to_path_buf()) });
     }
-    let Some(w) = workdir else { return Ok(out) };
     if !w.is_dir() {
         bail!("--workdir {}: no such folder", w.display());
     }
@@ -119,15 +118,6 @@ pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]
     // Several files of one name in the latest stage (window/<maze>/train) leave the name out:
     // it would silently mean one of them.
     let mut latest: BTreeMap<String, (usize, Vec<&PathBuf>)> = BTreeMap::new();
-    for f in &files {
-        let stem = table_name(Path::new(f.file_name().unwrap_or_default()));
-        let e = latest.entry(stem).or_insert((rank(f), Vec::new()));
-        match rank(f).cmp(&e.0) {
-            std::cmp::Ordering::Greater => *e = (rank(f), vec![f]),
-            std::cmp::Ordering::Equal => e.1.push(f),
-            std::cmp::Ordering::Less => {}
-        }
-    }
     let mut windows = Vec::new();
     for f in &files {
         let rel = f.strip_prefix(w).unwrap_or(f);
@@ -135,6 +125,13 @@ pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]
         let stem = table_name(Path::new(f.file_name().unwrap_or_default()));
         if rel.starts_with("window") && matches!(stem.as_str(), "train" | "val" | "test") {
             windows.push(f.clone());
+        }
+        let r = rank(f);
+        let e = latest.entry(stem).or_insert((r, Vec::new()));
+        match r.cmp(&e.0) {
+            std::cmp::Ordering::Greater => *e = (r, vec![f]),
+            std::cmp::Ordering::Equal => e.1.push(f),
+            std::cmp::Ordering::Less => {}
         }
     }
     let mut taken: Vec<String> = out.iter().map(|t| t.name.clone()).collect();
@@ -148,32 +145,29 @@ pub fn tables(workdir: Option<&Path>, store: Option<&Path>, stage_order: &[&str]
         out.push(Table { name: "windows".into(), source: Source::Splits(windows) });
     }
     if out.is_empty() {
-        bail!("no tables: give --workdir (a pipeline's work folder) or --store");
+        bail!("no tables under {}: give --workdir (a pipeline's work folder) or --store", w.display());
     }
     Ok(out)
 }
 
-fn scan(path: &Path, hive: bool) -> Result<LazyFrame> {
+fn scan(path: &Path, args: ScanArgsParquet) -> Result<LazyFrame> {
     let p = path.to_str().with_context(|| format!("{}: the path is not UTF-8", path.display()))?;
-    let mut args = ScanArgsParquet::default();
-    if hive {
-        // `hour=07` must read as the integer 7, as DuckDB and pyarrow read it with our schema.
-        args.hive_options = HiveOptions { enabled: Some(true), try_parse_dates: true, ..HiveOptions::new_enabled() };
-        // Only the part files: the store's manifest and lock are not data.
-        let glob = format!("{}/**/*.parquet", p.trim_end_matches('/'));
-        return LazyFrame::scan_parquet(PlRefPath::from(glob.as_str()), args).map_err(|e| anyhow::anyhow!("scanning {}: {e}", path.display()));
-    }
     LazyFrame::scan_parquet(PlRefPath::from(p), args).map_err(|e| anyhow::anyhow!("scanning {}: {e}", path.display()))
 }
 
 fn frame(source: &Source) -> Result<LazyFrame> {
     match source {
-        Source::File(f) => scan(f, false),
-        Source::Hive(root) => scan(root, true),
+        Source::File(f) => scan(f, ScanArgsParquet::default()),
+        Source::Hive(root) => {
+            // `hour=07` must read as the integer 7, as DuckDB and pyarrow read it with our schema;
+            // only the part files: the store's manifest and lock are not data.
+            let hive_options = HiveOptions { enabled: Some(true), try_parse_dates: true, ..HiveOptions::new_enabled() };
+            scan(&root.join("**/*.parquet"), ScanArgsParquet { hive_options, ..Default::default() })
+        }
         Source::Splits(files) => {
             let mut parts = Vec::new();
             for f in files {
-                let lf = scan(f, false)?;
+                let lf = scan(f, ScanArgsParquet::default())?;
                 let schema = lf.clone().collect_schema().map_err(|e| anyhow::anyhow!("reading the schema of {}: {e}", f.display()))?;
                 let split = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
                 parts.push(if schema.contains("split") { lf } else { lf.with_column(lit(split).alias("split")) });
@@ -225,7 +219,7 @@ mod tests {
             std::fs::create_dir_all(p.parent().unwrap()).unwrap();
             std::fs::write(p, b"").unwrap();
         }
-        let ts = tables(Some(d.path()), None, &["segment", "resample", "window", "evaluate"]).unwrap();
+        let ts = tables(d.path(), None, &["segment", "resample", "window", "evaluate"]).unwrap();
         let n = names(&ts);
         let points = ts.iter().find(|t| t.name == "points").unwrap();
         assert_eq!(points.source, Source::File(d.path().join("resample/points.parquet")));
@@ -236,6 +230,6 @@ mod tests {
         assert!(!n.iter().any(|t| t.contains("stage") || t.contains("tmp")), "{n:?}");
         let windows = ts.iter().find(|t| t.name == "windows").unwrap();
         assert!(matches!(&windows.source, Source::Splits(fs) if fs.len() == 2));
-        assert!(tables(Some(&d.path().join("none")), None, &[]).is_err());
+        assert!(tables(&d.path().join("none"), None, &[]).is_err());
     }
 }

@@ -124,7 +124,8 @@ pub fn read_source(path: &Path, on_row: &mut dyn FnMut(StateRow)) -> Result<Vec<
         BufReader::new(file).read_to_end(&mut bytes)?;
         read_api_json(&bytes, &name, on_row, &mut rejects)?;
     } else {
-        for_each_csv(path, &mut |member, r| read_csv(BufReader::with_capacity(1 << 16, r), member, on_row, &mut rejects))?;
+        // read_csv buffers its reader itself.
+        for_each_csv(path, &mut |member, r| read_csv(r, member, on_row, &mut rejects))?;
     }
     Ok(rejects)
 }
