@@ -59,6 +59,29 @@ enum Command {
         #[arg(long)]
         tables: bool,
     },
+    /// Score a trained forecast run's models on another store's windows (all of them), e.g.
+    /// models trained on one month judged on the next; the ETL runs on that store first.
+    Evaluate {
+        /// The trained run: a forecast workdir (or its train/ folder), e.g. work/forecast.
+        #[arg(long)]
+        model: PathBuf,
+        /// The raw store whose windows are scored.
+        #[arg(long, conflicts_with = "input", required_unless_present = "input")]
+        store: Option<PathBuf>,
+        /// Or files/folders of OpenSky data, ingested into <workdir>/store first.
+        #[arg(long, num_args = 1..)]
+        input: Vec<PathBuf>,
+        /// Where this evaluation's stages and report go (not the models' workdir).
+        #[arg(long, default_value = "work/forecast-evaluate")]
+        workdir: PathBuf,
+        /// The config the models were trained with (default: pipelines/forecast.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        seeds: Option<u64>,
+        #[arg(long)]
+        force: bool,
+    },
     /// Forecast from a history with a trained model (JSON on stdout).
     Predict {
         /// A trained model folder, e.g. work/forecast/train/tcfm.
@@ -305,6 +328,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 seeds: r.seeds,
                 dataset: r.dataset.or(r.maze),
                 multi_task: r.multi_task,
+                models: None,
             };
             let outcome = domain.run(&opts)?;
             // 2: done, but some input files were skipped (each named on stderr), as the README says.
@@ -329,6 +353,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let out = crate::predict::predict(&model, &history, k, steps, seed, &device)?;
             println!("{}", serde_json::to_string_pretty(&out)?);
             Ok(ExitCode::SUCCESS)
+        }
+        Command::Evaluate { model, store, input, workdir, config, seeds, force } => {
+            let opts = RunOptions { config, store, input, workdir: Some(workdir), force, quiet: cli.quiet, progress, seeds, models: Some(model), ..RunOptions::default() };
+            let outcome = domains::Domain::run(&domains::forecast::Forecast, &opts)?;
+            Ok(if outcome.skipped_inputs == 0 { ExitCode::SUCCESS } else { ExitCode::from(2) })
         }
         Command::Query { sql, workdir, store, out, tables } => query(sql, workdir, store, out, tables),
         Command::List => {

@@ -28,6 +28,10 @@ pub struct RunConfig {
     pub workdir: PathBuf,
     /// Each report is also copied to `<reports_dir>/<run-id>/`.
     pub reports_dir: PathBuf,
+    /// A trained forecast run's workdir: its models are scored on this run's windows instead
+    /// of training new ones (`pipeline evaluate --model`); every window is then scored.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub models: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -138,6 +142,9 @@ pub enum EvalSplit {
     #[default]
     Test,
     Val,
+    /// Every window of the three splits: for models trained on another store (`run.models`),
+    /// none of whose flights they saw.
+    All,
 }
 
 impl EvalSplit {
@@ -145,6 +152,7 @@ impl EvalSplit {
         match self {
             EvalSplit::Test => "test",
             EvalSplit::Val => "val",
+            EvalSplit::All => "all",
         }
     }
     /// Left out of saved configs when it is the default, so earlier fingerprints stand.
@@ -193,6 +201,7 @@ impl Default for RunConfig {
             store: None,
             workdir: PathBuf::from("work/forecast"),
             reports_dir: PathBuf::from("reports/forecast"),
+            models: None,
         }
     }
 }
@@ -254,6 +263,10 @@ impl ForecastConfig {
             "window.split must be three non-negative fractions summing to 1, got {:?}",
             self.window.split
         );
+        anyhow::ensure!(
+            self.evaluate.split != EvalSplit::All || self.run.models.is_some(),
+            "evaluate.split = \"all\" scores the training windows too: it is only for models trained on another store (run.models, `pipeline evaluate --model`)"
+        );
         anyhow::ensure!(self.evaluate.seeds >= 1 && self.evaluate.k >= 1, "evaluate.seeds and evaluate.k must be >= 1");
         anyhow::ensure!(self.segment.max_gap_s > 0, "segment.max_gap_s must be > 0");
         let h = &self.clean.hampel;
@@ -274,5 +287,20 @@ impl ForecastConfig {
     /// Canonical text of one section, used in stage fingerprints.
     pub fn section_json<T: Serialize>(section: &T) -> String {
         serde_json::to_string(section).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_window_is_scored_only_for_models_trained_elsewhere() {
+        let mut cfg: ForecastConfig = toml::from_str("[evaluate]\nsplit = \"all\"\n").unwrap();
+        assert_eq!(cfg.evaluate.split, EvalSplit::All);
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("run.models"), "{err}");
+        cfg.run.models = Some("work/forecast".into());
+        cfg.validate().unwrap();
     }
 }

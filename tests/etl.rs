@@ -313,6 +313,49 @@ fn report_holds_the_models_table_and_flat_metrics() {
     fs::write(&cfg, "[evaluate]\nsplit = \"holdout\"\n").unwrap();
     let bad = pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work)]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("holdout"), "{}", String::from_utf8_lossy(&bad.stderr));
+
+    evaluate_scores_trained_models_on_another_store(d.path(), &work);
+}
+
+/// `pipeline evaluate`: models trained on savan (`work`) scored on every window of a store they
+/// never saw (the committed ga sample), with their own normalisation and nothing retrained.
+fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
+    let cfg = d.join("e.toml");
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n{TINY_MODELS}", s(&d.join("reports")))).unwrap();
+    let ga = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/opensky/ga");
+    let ework = d.join("eval-ga");
+    let weights = fs::read(work.join("train/tcfm/ema.bpk")).unwrap();
+    let out = ok(&pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(&ework), "--config", s(&cfg)]));
+    assert!(line(&out, "train:").contains("files_copied") && !out.contains("final loss"), "nothing is trained:\n{out}");
+    assert_eq!(fs::read(ework.join("train/tcfm/ema.bpk")).unwrap(), weights);
+    let all: usize = ["train", "val", "test"].iter().map(|sp| read_windows(&ework.join(format!("window/{sp}.parquet"))).unwrap().len()).sum();
+    assert!(all > 12, "ga gives windows in every split: {all}");
+    let md = fs::read_to_string(ework.join("report/report.md")).unwrap();
+    assert!(md.contains(&format!("Every split: {all} windows")) && md.contains(&format!("those of `{}`", work.display())), "{}", &md[..900.min(md.len())]);
+    let models = python(
+        "import pyarrow.parquet as pq,sys\nprint(sorted({r['model'] for r in pq.read_table(sys.argv[1]).to_pylist()}))",
+        &[s(&ework.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(models, "['constant_velocity', 'ddpm', 'ddpm_steps_study', 'flightbert', 'kalman_cv', 'tcfm', 'tcfm_steps_study']");
+    // The scored forecast is the trained model's own: `pipeline predict` with the same model,
+    // seed and steps on the first scored window gives the same samples (a normalisation fitted
+    // on ga, not savan, would move every point).
+    let examples: serde_json::Value = serde_json::from_str(&fs::read_to_string(ework.join("evaluate/examples.json")).unwrap()).unwrap();
+    let hist = d.join("ga-h.json");
+    fs::write(&hist, serde_json::json!({"history": examples[0]["history"]}).to_string()).unwrap();
+    let pred: serde_json::Value = serde_json::from_str(&ok(&pipeline(&["predict", "--model", s(&work.join("train/tcfm")), "--history", s(&hist), "--k", "10", "--seed", "0", "--steps", "2"]))).unwrap();
+    let flat = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|s| s.as_array().unwrap().iter().flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))).collect() };
+    let (a, b) = (flat(&pred["samples"]), flat(&examples[0]["forecasts"]["tcfm"]));
+    assert_eq!(a.len(), b.len());
+    assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-6 * x.abs().max(1.0)), "evaluate's T-CFM samples differ from predict's");
+    // Another config than the models': refused before any stage, naming the key; and the
+    // models' own workdir is refused with its windows untouched.
+    let bad = pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(&d.join("eval-bad"))]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("models.unet") && !d.join("eval-bad").exists(), "{}", String::from_utf8_lossy(&bad.stderr));
+    let before = fs::read(work.join("window/train.parquet")).unwrap();
+    let bad = pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(work), "--config", s(&cfg)]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("own workdir"), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert_eq!(fs::read(work.join("window/train.parquet")).unwrap(), before);
 }
 
 #[test]

@@ -28,6 +28,8 @@ pub struct RunOptions {
     pub dataset: Option<String>,
     /// Planning: Multi2D (random goals) only.
     pub multi_task: bool,
+    /// Forecast: score the models of this trained run instead of training (`pipeline evaluate`).
+    pub models: Option<PathBuf>,
 }
 
 /// How a run ended when it did not fail.

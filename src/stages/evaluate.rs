@@ -67,6 +67,19 @@ pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, no
     Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, models.device, device))
 }
 
+/// The windows of one split, or of all three in split order.
+pub fn scored_windows(window_dir: &Path, split: crate::config::EvalSplit) -> Result<Vec<super::window::Window>> {
+    let names: &[&str] = match split {
+        crate::config::EvalSplit::All => &super::window::SPLITS,
+        one => &[one.name()],
+    };
+    let mut out = Vec::new();
+    for n in names {
+        out.extend(read_windows(&window_dir.join(format!("{n}.parquet")))?);
+    }
+    Ok(out)
+}
+
 /// Evenly spaced windows, at most `n` (0 = all): the same subset for every model.
 pub fn subset<T: Clone>(v: &[T], n: usize) -> Vec<T> {
     if n == 0 || v.len() <= n {
@@ -80,14 +93,20 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let cfg = &fcfg.evaluate;
     let step_s = fcfg.resample.step_s;
     let mut s = StageSummary::new("evaluate");
-    let test = subset(&read_windows(&window_dir.join(format!("{}.parquet", cfg.split.name())))?, fcfg.models.eval_windows);
+    let test = subset(&scored_windows(window_dir, cfg.split)?, fcfg.models.eval_windows);
     s.rows_in = test.len() as u64;
     let lasts: Vec<[f64; 3]> = test.iter().map(|w| *w.history.last().unwrap_or(&[0.0; 3])).collect();
-    let plaus = plausibility(window_dir, &test, &lasts, step_s)?;
+    let plaus = plausibility(window_dir, train_dir, &test, &lasts, step_s)?;
     let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
-    let meta = super::train::metadata(window_dir)?;
+    // The models' own normalisation (their card's): for models adopted from another store it is
+    // not this store's.
+    let card: Option<super::train::ModelCard> = crate::util::read_json(&train_dir.join(Generative::Tcfm.name()).join("model.json")).ok();
+    let norm = match card {
+        Some(c) => Some(c.normalisation),
+        None => super::train::metadata(window_dir)?.normalisation,
+    };
     let mut study = Vec::new();
-    if let (Some(norm), false) = (meta.normalisation.as_ref(), test.is_empty()) {
+    if let (Some(norm), false) = (norm.as_ref(), test.is_empty()) {
         models.push(Box::new(load_flightbert(train_dir, fcfg, &test)?));
         for model in Generative::ALL {
             let n = fcfg.models.sampling_steps_of(model);
@@ -141,6 +160,13 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     for (_, r) in study {
         rows.extend(r);
     }
+    // Which models these are, for the report, when they were trained on another store.
+    match crate::util::read_json::<super::train::Adopted>(&train_dir.join("adopted.json")) {
+        Ok(a) => crate::util::write_json_atomic(&out_dir.join("adopted.json"), &a)?,
+        Err(_) => {
+            let _ = std::fs::remove_file(out_dir.join("adopted.json"));
+        }
+    }
     crate::util::write_json_atomic(&out_dir.join("steps_study.json"), &timings)?;
     crate::util::write_json_atomic(&out_dir.join("plausibility.json"), &plaus)?;
     crate::util::write_json_atomic(&out_dir.join("curves.json"), &curves)?;
@@ -161,10 +187,16 @@ pub struct Plausibility {
     pub test_truth_share: f64,
 }
 
-fn plausibility(window_dir: &Path, test: &[super::window::Window], lasts: &[[f64; 3]], step_s: i64) -> Result<Plausibility> {
-    let train = read_windows(&window_dir.join("train.parquet"))?;
-    let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
-    let envelope = Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64);
+fn plausibility(window_dir: &Path, train_dir: &Path, test: &[super::window::Window], lasts: &[[f64; 3]], step_s: i64) -> Result<Plausibility> {
+    // Adopted models bring their training flights' envelope (see `train::adopt`).
+    let envelope = match crate::util::read_json::<Envelope>(&train_dir.join("envelope.json")) {
+        Ok(e) => e,
+        Err(_) => {
+            let train = read_windows(&window_dir.join("train.parquet"))?;
+            let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
+            Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64)
+        }
+    };
     let truths: Vec<Vec<Vec<[f64; 3]>>> = test.iter().map(|w| vec![w.future.clone()]).collect();
     Ok(Plausibility { envelope, test_truth_share: implausible_share(&truths, lasts, &envelope, step_s as f64) })
 }

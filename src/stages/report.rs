@@ -279,6 +279,11 @@ pub fn run(
         config: cfg.clone(),
     };
     let counts: BTreeMap<String, serde_json::Value> = serde_json::from_value(meta["counts"].clone()).unwrap_or_default();
+    let adopted: Option<crate::stages::train::Adopted> = crate::util::read_json(&metrics_dir.join("adopted.json")).ok();
+    let scored = match cfg.evaluate.split {
+        crate::config::EvalSplit::All => counts.values().filter_map(|c| c["windows"].as_u64()).sum::<u64>().to_string(),
+        one => counts.get(one.name()).map(|c| c["windows"].to_string()).unwrap_or_default(),
+    };
     let mut md = String::new();
     let _ = writeln!(md, "# Forecast report `{run_id}`: OpenSky {}\n", data_label(&cfg.run));
     let _ = writeln!(
@@ -286,8 +291,12 @@ pub fn run(
         "{} split: {} windows (history {} × {} s, future {} steps); every model is scored on the same {} of them. Errors un-normalised: lon/lat in degrees, altitude in feet; \
          horizons {} (index 0 is the first forecast step, one grid step after the last history point). \
          Each cell: mean ± std over {} seeds.\n",
-        if cfg.evaluate.split == crate::config::EvalSplit::Test { "Test" } else { "Validation (evaluate.split = \"val\": for judging model choices, not a result)" },
-        counts.get(cfg.evaluate.split.name()).map(|c| c["windows"].to_string()).unwrap_or_default(),
+        match cfg.evaluate.split {
+            crate::config::EvalSplit::Test => "Test",
+            crate::config::EvalSplit::Val => "Validation (evaluate.split = \"val\": for judging model choices, not a result)",
+            crate::config::EvalSplit::All => "Every",
+        },
+        scored,
         cfg.window.history,
         cfg.resample.step_s,
         cfg.window.future,
@@ -298,9 +307,20 @@ pub fn run(
     let _ = writeln!(
         md,
         "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, {} training steps each, \
-         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} {} windows).\n",
+         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} windows of the {} split).\n",
         crate::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, crate::util::serde_name(&cfg.models.target), cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
     );
+    if let Some(a) = &adopted {
+        let steps: Vec<String> = a.steps.iter().map(|(m, n)| format!("{m} {n}")).collect();
+        let _ = writeln!(
+            md,
+            "Models not trained here: they are those of `{}` (trained on store `{}`, optimiser steps {}), scored on every window of this store, \
+             with their own normalisation and the plausibility envelope of their own training flights. The training-step count above is this config's, not theirs.\n",
+            a.source.display(),
+            &a.source_store_fingerprint[..12.min(a.source_store_fingerprint.len())],
+            steps.join(", ")
+        );
+    }
     if let Some(f) = &cfg.window.split_file {
         let _ = writeln!(
             md,

@@ -97,3 +97,102 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }
+
+/// Where a trained forecast run keeps what `adopt` takes: `<workdir>/train` (the models) and
+/// `<workdir>/window` (the windows they were trained on). `dir` may be the workdir or its train/.
+pub fn trained_run(dir: &Path) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
+    let train = if dir.join("tcfm").is_dir() { dir.to_path_buf() } else { dir.join("train") };
+    let window = train.parent().map(|p| p.join("window")).unwrap_or_default();
+    for need in [train.join("tcfm/model.json"), train.join("ddpm/model.json"), train.join("flightbert/model.bpk"), window.join("train.parquet")] {
+        anyhow::ensure!(need.is_file(), "{}: not a trained forecast run (no {}); pass the workdir of a `pipeline run forecast` that got past its train stage", dir.display(), need.display());
+    }
+    Ok((train, window))
+}
+
+/// The files whose content decides an adopted model's scores: weights, cards, target, and the
+/// windows the envelope is fitted on (what the adopt stage's fingerprint hashes).
+pub fn trained_files(train: &Path, window: &Path) -> Vec<std::path::PathBuf> {
+    let mut v = Vec::new();
+    for model in Generative::ALL {
+        let d = train.join(model.name());
+        v.extend([crate::models::train::model_path(&d), d.join("model.json"), d.join("target.json")]);
+    }
+    v.push(train.join("flightbert/model.bpk"));
+    v.push(window.join("train.parquet"));
+    v
+}
+
+/// What `pipeline evaluate` records about the models it scored.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Adopted {
+    pub source: std::path::PathBuf,
+    /// The raw store the models were trained on.
+    pub source_store_fingerprint: String,
+    /// Optimiser steps each U-Net model was trained for (its loss curve's last step).
+    pub steps: std::collections::BTreeMap<String, usize>,
+}
+
+/// Instead of training: checks that the models of a trained run (`source`, see [`trained_run`])
+/// fit this run's windows and config, and copies them into `out_dir` with the envelope of
+/// their training flights (`envelope.json`, for the plausibility check) and `adopted.json`.
+pub fn adopt(source: &Path, cfg: &crate::config::ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("train");
+    let (train, window) = check_adoptable(source, cfg)?;
+    let mut steps = std::collections::BTreeMap::new();
+    for model in Generative::ALL {
+        let curve: Vec<crate::models::train::LossPoint> = crate::util::read_json(&train.join(model.name()).join("curve.json")).unwrap_or_default();
+        steps.insert(model.name().to_string(), curve.last().map_or(0, |p| p.step));
+    }
+    for sub in Generative::ALL.iter().map(|m| m.name()).chain(["flightbert"]) {
+        let (from, to) = (train.join(sub), out_dir.join(sub));
+        std::fs::create_dir_all(&to)?;
+        for e in std::fs::read_dir(&from).with_context(|| format!("reading {}", from.display()))? {
+            let e = e?;
+            if e.file_type()?.is_file() {
+                let bytes = std::fs::read(e.path()).with_context(|| format!("reading {}", e.path().display()))?;
+                crate::util::write_bytes_atomic(&to.join(e.file_name()), &bytes)?;
+                s.add("files_copied", 1);
+            }
+        }
+    }
+    let trained = read_windows(&window.join("train.parquet"))?;
+    let trajs: Vec<Vec<[f64; 3]>> = trained.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
+    let envelope = crate::metrics::Envelope::fit(trajs.iter().map(|t| t.as_slice()), cfg.resample.step_s as f64);
+    crate::util::write_json_atomic(&out_dir.join("envelope.json"), &envelope)?;
+    let source_store_fingerprint = metadata(&window).map(|m| m.store_fingerprint).unwrap_or_default();
+    crate::util::write_json_atomic(&out_dir.join("adopted.json"), &Adopted { source: source.to_path_buf(), source_store_fingerprint, steps })?;
+    s.rows_in = trained.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// Before any stage runs: `source` is a trained run (see [`trained_run`]) whose models fit this
+/// config (window shape, grid, U-Net, DDPM steps), and this run's workdir is not its own (the
+/// ETL would overwrite the windows the models were trained on).
+pub fn check_adoptable(source: &Path, cfg: &crate::config::ForecastConfig) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
+    let (train, window) = trained_run(source)?;
+    if let (Some(Ok(theirs)), Ok(ours)) = (train.parent().map(|p| p.canonicalize()), cfg.run.workdir.canonicalize()) {
+        anyhow::ensure!(theirs != ours, "{}: the models' own workdir; evaluate into another --workdir", cfg.run.workdir.display());
+    }
+    for model in Generative::ALL {
+        let card_path = train.join(model.name()).join("model.json");
+        let card: ModelCard = crate::util::read_json(&card_path)?;
+        let want = [
+            ("window.history", card.history.to_string(), cfg.window.history.to_string()),
+            ("window.future", card.future.to_string(), cfg.window.future.to_string()),
+            ("resample.step_s", card.step_s.to_string(), cfg.resample.step_s.to_string()),
+            ("models.unet", format!("{:?}", card.unet), format!("{:?}", unet_for(&cfg.models.unet, &card.target))),
+            ("models.ddpm_timesteps", card.ddpm_timesteps.to_string(), cfg.models.ddpm_timesteps.to_string()),
+            ("models.cfm_prediction", crate::util::serde_name(&card.cfm_prediction), crate::util::serde_name(&cfg.models.cfm_prediction)),
+        ];
+        for (key, theirs, ours) in want {
+            anyhow::ensure!(
+                theirs == ours,
+                "{}: the model was trained with {key} = {theirs}, this config has {ours}; pass the config it was trained with (--config)",
+                card_path.display()
+            );
+        }
+    }
+    Ok((train, window))
+}

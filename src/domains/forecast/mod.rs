@@ -38,6 +38,11 @@ pub fn resolve_config(opts: &RunOptions) -> Result<ForecastConfig> {
     if let Some(p) = &opts.profile {
         cfg.models = crate::models::tcfm::ModelsConfig::profile(crate::models::Profile::from_name(p)?);
     }
+    if let Some(m) = &opts.models {
+        // Models trained elsewhere: none of this store's flights were trained on, so all count.
+        cfg.run.models = Some(m.clone());
+        cfg.evaluate.split = crate::config::EvalSplit::All;
+    }
     if let Some(n) = opts.seeds {
         cfg.evaluate.seeds = n;
     }
@@ -58,6 +63,10 @@ impl Domain for Forecast {
 
     fn run(&self, opts: &RunOptions) -> Result<Outcome> {
         let cfg = resolve_config(opts)?;
+        if let Some(src) = &cfg.run.models {
+            // Fail before the ETL, and never into the models' own workdir.
+            stages::train::check_adoptable(src, &cfg)?;
+        }
         let ctx = Ctx { cfg, opts: opts.clone(), store: std::cell::OnceCell::new(), outcome: std::cell::Cell::new(Outcome::default()) };
         crate::pipeline::run_domain(&stages(), &ctx, &ctx.cfg.run.workdir, opts)?;
         Ok(ctx.outcome.get())
@@ -143,6 +152,20 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, dir) = (r.dir("window"), r.dir(s.name));
             let outs = [crate::models::train::model_path(&dir.join("tcfm")), crate::models::train::model_path(&dir.join("ddpm")), dir.join("flightbert/model.bpk")];
+            if let Some(src) = &c.cfg.run.models {
+                // `pipeline evaluate`: the models of another run, fingerprinted by their content.
+                let (train, window) = stages::train::trained_run(src)?;
+                let store_fp = &c.store()?.1;
+                if stages::train::metadata(&window).is_ok_and(|m| &m.store_fingerprint == store_fp) {
+                    tracing::warn!("{}: this is the store those models were trained on, so every-window scores include their training flights", src.display());
+                }
+                let mut hashes = Vec::new();
+                for f in stages::train::trained_files(&train, &window) {
+                    hashes.push(crate::util::sha256_file(&f).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?);
+                }
+                let config = ForecastConfig::section_json(&c.cfg.models.training_part());
+                return r.run(s.name, &[s.upstream, "adopt", &hashes.join(","), &config], &outs, |d| stages::train::adopt(src, &c.cfg, d));
+            }
             // Evaluation settings are not part of training: changing them retrains nothing.
             r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.models.training_part())], &outs, |d| stages::train::run(&win_dir, &c.cfg.models, d, c.opts.progress))
         }),
