@@ -122,9 +122,12 @@ where
     hex::encode(h.finalize())
 }
 
-/// Progress bar on stderr; indicatif hides it when stderr is not a terminal (cron, CI).
+/// Progress bar on stderr; indicatif hides it when stderr is not a terminal (cron, CI). Every
+/// bar joins one process-wide `MultiProgress`, so models training side by side draw one line
+/// each instead of over each other.
 pub fn progress(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
+    static BARS: std::sync::OnceLock<indicatif::MultiProgress> = std::sync::OnceLock::new();
+    let pb = BARS.get_or_init(indicatif::MultiProgress::new).add(ProgressBar::new(len));
     pb.set_style(
         ProgressStyle::with_template("{spinner} {prefix:>9} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
             .unwrap_or_else(|_| ProgressStyle::default_bar())

@@ -756,6 +756,33 @@ fn tiny_unet() -> UnetConfig {
 }
 
 #[test]
+fn models_trained_side_by_side_equal_those_trained_one_after_the_other() {
+    use tcfm_pipeline::models::train::{train_jobs, TrainJob};
+    use tcfm_pipeline::models::unet::FlatParams;
+    let (d, windows, meta) = savan_windows();
+    let norm = meta.normalisation.clone().unwrap();
+    let (ts, vs) = (WindowSet::new(&windows[..64], &norm), WindowSet::new(&windows[64..96], &norm));
+    let cfg = TrainConfig { steps: 12, batch_size: 8, accumulate: 2, val_every: 4, val_windows: 16, ema_start: 2, checkpoint_every: 6, ..TrainConfig::default() };
+    let objs = [tcfm_pipeline::models::Generative::Tcfm, tcfm_pipeline::models::Generative::Ddpm].map(|m| m.objective(0.0, 20, Default::default()));
+    let unet = tiny_unet();
+    let run = |side_by_side: bool, folder: &str| {
+        let jobs: Vec<TrainJob> = objs
+            .iter()
+            .map(|o| TrainJob { obj: o.as_ref(), unet: &unet, cfg: &cfg, train_set: &ts, val_set: &vs, dir: d.path().join(folder).join(o.name()), label: String::new() })
+            .collect();
+        train_jobs(&jobs, tcfm_pipeline::models::DeviceKind::Flex, false, side_by_side).unwrap()
+    };
+    let (one_by_one, side) = (run(false, "sequential"), run(true, "side"));
+    for (a, b) in one_by_one.iter().zip(&side) {
+        let curve = |t: &tcfm_pipeline::models::train::Trained| t.curve.iter().map(|p| (p.step, p.train, p.val)).collect::<Vec<_>>();
+        assert_eq!(curve(a), curve(b), "the loss curves differ");
+        assert!(FlatParams::of(&a.net).values == FlatParams::of(&b.net).values, "the trained weights differ");
+    }
+    // The two models are not one model twice (the comparison could not pass by accident).
+    assert!(FlatParams::of(&one_by_one[0].net).values != FlatParams::of(&one_by_one[1].net).values);
+}
+
+#[test]
 fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let (d, windows, meta) = savan_windows();
     let norm = meta.normalisation.clone().unwrap();

@@ -148,10 +148,21 @@ pub fn fused_sampling(device_name: &str) -> bool {
 }
 
 /// Builds a module with weights drawn from `seed`. burn seeds a process-wide generator, so
-/// every seeded initialisation shares this one lock: two cannot interleave their draws.
-pub fn seeded_init<T>(device: &burn::prelude::Device, seed: u64, init: impl FnOnce() -> T) -> T {
+/// every seeded initialisation shares this one lock: two cannot interleave their draws. burn
+/// draws a parameter lazily, at its first use, so every parameter is drawn here, inside the
+/// lock, in visit order (the order a first `clone` or visit would draw them in): otherwise two
+/// models built on two threads would draw from each other's seed.
+pub fn seeded_init<T: burn::module::Module>(device: &burn::prelude::Device, seed: u64, init: impl FnOnce() -> T) -> T {
+    struct Draw;
+    impl burn::module::ModuleVisitor for Draw {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<burn::prelude::Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
     device.seed(seed);
-    init()
+    let m = init();
+    m.visit(&mut Draw);
+    m
 }

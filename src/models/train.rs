@@ -790,18 +790,73 @@ pub fn model_path(dir: &Path) -> PathBuf {
     dir.join("ema.bpk")
 }
 
-/// Trains one generative model of a domain into `dir` (checkpoints and `curve.json`) on the
-/// device's path and prints its final train and validation loss after `label`.
-#[allow(clippy::too_many_arguments)]
-pub fn train_model(obj: &dyn Objective, unet: &UnetConfig, cfg: &TrainConfig, ts: &WindowSet, vs: &WindowSet, device: DeviceKind, dir: &Path, progress: bool, label: &str) -> Result<Trained> {
-    let t0 = std::time::Instant::now();
-    let trained = train(obj, unet, cfg, ts, vs, device, TrainPath::for_device(device), dir, progress)?;
-    crate::util::write_json_atomic(&dir.join("curve.json"), &trained.curve)?;
-    if let Some(last) = trained.curve.last() {
-        let val = trained.curve.iter().rev().find_map(|p| p.val);
-        println!("train: {label} {} final loss {:.4}{} in {:.0} s", obj.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default(), t0.elapsed().as_secs_f64());
+/// One model for [`train_models`]: its objective, network, schedule, data and folder.
+pub struct TrainJob<'a> {
+    pub obj: &'a dyn Objective,
+    pub unet: &'a UnetConfig,
+    pub cfg: &'a TrainConfig,
+    pub train_set: &'a WindowSet,
+    pub val_set: &'a WindowSet,
+    pub dir: PathBuf,
+    /// Printed before the model's name in its summary line (a dataset or maze; may be empty).
+    pub label: String,
+}
+
+/// Trains independent models (checkpoints and `curve.json` in each `dir`) on the device's
+/// path and prints each one's final train and validation loss, in job order. On the fused CPU
+/// path with two or more cores they train side by side, each on its share of the cores (the
+/// fused step splits its batch into a fixed number of parts, so this is faster but not
+/// different: the weights equal those of training one after the other, tested); burn's path
+/// trains them one after the other.
+pub fn train_models(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool) -> Result<Vec<Trained>> {
+    let side_by_side = device.fused() && jobs.len() > 1 && rayon::current_num_threads() >= 2;
+    train_jobs(jobs, device, progress, side_by_side)
+}
+
+/// [`train_models`] with the choice made by the caller (`side_by_side` needs the fused path).
+pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, side_by_side: bool) -> Result<Vec<Trained>> {
+    let one = |j: &TrainJob<'_>| -> Result<(Trained, f64)> {
+        let t0 = std::time::Instant::now();
+        std::fs::create_dir_all(&j.dir)?;
+        let trained = train(j.obj, j.unet, j.cfg, j.train_set, j.val_set, device, TrainPath::for_device(device), &j.dir, progress)?;
+        crate::util::write_json_atomic(&j.dir.join("curve.json"), &trained.curve)?;
+        Ok((trained, t0.elapsed().as_secs_f64()))
+    };
+    let say = |j: &TrainJob<'_>, (trained, secs): &(Trained, f64)| {
+        if let Some(last) = trained.curve.last() {
+            let val = trained.curve.iter().rev().find_map(|p| p.val);
+            let label = if j.label.is_empty() { String::new() } else { format!("{} ", j.label) };
+            println!("train: {label}{} final loss {:.4}{} in {secs:.0} s", j.obj.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
+        }
+    };
+    let mut out = Vec::with_capacity(jobs.len());
+    if !side_by_side {
+        for j in jobs {
+            let r = one(j)?;
+            say(j, &r);
+            out.push(r.0);
+        }
+        return Ok(out);
     }
-    Ok(trained)
+    let threads = (rayon::current_num_threads() / jobs.len()).max(1);
+    let results: Vec<Result<(Trained, f64)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = jobs
+            .iter()
+            .map(|j| {
+                scope.spawn(move || {
+                    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("a thread pool for side-by-side training")?;
+                    pool.install(|| one(j))
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training thread panicked")))).collect()
+    });
+    for (j, r) in jobs.iter().zip(results) {
+        let r = r?;
+        say(j, &r);
+        out.push(r.0);
+    }
+    Ok(out)
 }
 
 /// A trained U-Net from its folder (`ema.bpk`) for sampling: burn's network, and the fused CPU

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use super::window::{read_windows, WindowMetadata};
 use super::StageSummary;
 use crate::models::tcfm::ModelsConfig;
-use crate::models::train::{train, unet_for, TargetTransform, WindowSet};
+use crate::models::train::{train_models, unet_for, TargetTransform, TrainJob, WindowSet};
 use crate::models::Generative;
 
 pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
@@ -62,10 +62,10 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         }
         s.add("flightbert_steps", cfg.flightbert.steps as u64);
     }
-    for model in Generative::ALL {
-        let name = model.name();
-        let obj = model.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction);
-        let dir = out_dir.join(name);
+    let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction)).collect();
+    let mut jobs = Vec::new();
+    for (model, obj) in Generative::ALL.into_iter().zip(&objs) {
+        let dir = out_dir.join(model.name());
         std::fs::create_dir_all(&dir)?;
         crate::util::write_json_atomic(&dir.join("target.json"), &target)?;
         // Everything `pipeline predict --model <dir>` needs besides the weights.
@@ -82,16 +82,14 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
             step_s: meta.step_s,
         };
         crate::util::write_json_atomic(&dir.join("model.json"), &card)?;
-        let trained = train(obj.as_ref(), &unet, &cfg.train, &ts, &vs, cfg.device, crate::models::train::TrainPath::for_device(cfg.device), &dir, show_progress)?;
+        jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &cfg.train, train_set: &ts, val_set: &vs, dir, label: String::new() });
+    }
+    for (model, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.device, show_progress)?) {
+        let name = model.name();
         s.add(&format!("{name}_steps"), trained.steps() as u64);
         if let Some(from) = trained.resumed_from {
             s.add(&format!("{name}_resumed_from_step"), from as u64);
         }
-        if let Some(last) = trained.curve.last() {
-            let val = trained.curve.iter().rev().find_map(|p| p.val);
-            println!("train: {name} final loss {:.4}{}", last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
-        }
-        crate::util::write_json_atomic(&dir.join("curve.json"), &trained.curve)?;
         s.rows_out += trained.curve.len() as u64;
     }
     s.seconds = t0.elapsed().as_secs_f64();

@@ -19,6 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::{Domain, Outcome, RunOptions};
+use crate::models::train::{train_models, TrainJob};
 use crate::models::train::TrainConfig;
 use crate::models::unet::UnetConfig;
 use crate::models::{Generative, Profile};
@@ -382,13 +383,16 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
         let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h), dataset::window_set(&stream, &limits, &vw, h));
         s.rows_in += ts.n as u64;
         let tcfg = cfg.models.train_of(k);
-        for m in Generative::ALL {
+        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction)).collect();
+        let mut jobs = Vec::new();
+        for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
             let mdir = dir.join(k.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
             let card = ModelCard { model: m, maze: k, unet: unet.clone(), horizon: h, ddpm_timesteps: k.diffusion_steps(), cfm_prediction: cfg.models.cfm_prediction, limits: limits.clone() };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
-            let obj = m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction);
-            let trained = crate::models::train::train_model(obj.as_ref(), &unet, &tcfg, &ts, &vs, cfg.models.device, &mdir, progress, k.name())?;
+            jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &tcfg, train_set: &ts, val_set: &vs, dir: mdir, label: k.name().to_string() });
+        }
+        for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
             s.add(&format!("{}_{}_steps", k.name(), m.name()), trained.steps() as u64);
             s.rows_out += trained.curve.len() as u64;
         }

@@ -17,6 +17,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{Domain, Outcome, RunOptions};
+use crate::models::train::{train_models, TrainJob};
 use crate::models::train::TrainConfig;
 use crate::models::unet::UnetConfig;
 use crate::models::{Generative, Profile};
@@ -401,13 +402,16 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
         );
         let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
         s.rows_in += ts.n as u64;
-        for m in Generative::ALL {
+        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction)).collect();
+        let mut jobs = Vec::new();
+        for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
             let mdir = dir.join(d.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
             let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, cfm_prediction: cfg.models.cfm_prediction, horizon: dataset::HORIZON, target: target.clone() };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
-            let obj = m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction);
-            let trained = crate::models::train::train_model(obj.as_ref(), &cfg.models.unet, &cfg.models.train, &ts, &vs, cfg.models.device, &mdir, progress, d.name())?;
+            jobs.push(TrainJob { obj: obj.as_ref(), unet: &cfg.models.unet, cfg: &cfg.models.train, train_set: &ts, val_set: &vs, dir: mdir, label: d.name().to_string() });
+        }
+        for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
             s.add(&format!("{}_{}_steps", d.name(), m.name()), trained.steps() as u64);
             s.rows_out += trained.curve.len() as u64;
         }

@@ -656,6 +656,13 @@ pub struct Batch<'a> {
 }
 
 /// The U-Net for fused training: layers that read the flat parameters.
+/// How many parts a training batch is cut into, each on its own core when there are that many.
+/// Fixed, not the core count: the gradient's float sums (over a part's windows, then over the
+/// parts) then do not depend on the machine or on how many models train side by side, so a
+/// seed gives the same weights everywhere. Two is this project's 2-core machine; more parts
+/// would use more cores and change every trained weight in its last bits.
+const PARTS: usize = 2;
+
 pub struct FusedUnet {
     freqs: Vec<f32>,
     time_scale: f32,
@@ -792,7 +799,7 @@ impl FusedUnet {
         let b = batch.t.len();
         let f = self.transition_dim;
         let hf = batch.h * f;
-        let parts = rayon::current_num_threads().clamp(1, b.max(1));
+        let parts = PARTS.clamp(1, b.max(1));
         let per = b.div_ceil(parts).max(1);
         let ranges: Vec<(usize, usize)> = (0..b.div_ceil(per)).map(|i| (i * per, ((i + 1) * per).min(b))).collect();
         let d_in = if batch.n_tokens > 0 && b > 0 { batch.tokens.len() / (b * batch.n_tokens) } else { 0 };
@@ -814,7 +821,10 @@ impl FusedUnet {
             .into_par_iter()
             .zip(ranges.par_iter())
             .map(|((_, tape), &(s0, s1))| self.backward(&sub(s0, s1), tape, &dout[s0 * hf..s1 * hf]))
-            .reduce_with(|mut a, b| {
+            .collect::<Vec<_>>()
+            .into_iter()
+            // Summed in part order, on one thread: the same floats however the parts ran.
+            .reduce(|mut a, b| {
                 a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
                 a
             })
