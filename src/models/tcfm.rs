@@ -94,7 +94,9 @@ impl ModelsConfig {
                 cfm_prediction: crate::models::cfm::CfmPrediction::Data,
                 target: super::train::TargetKind::Relative,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
-                train: TrainConfig { steps: 1600, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, ..TrainConfig::default() },
+                // Until validation stops improving, within what 2 cores train in the main job's
+                // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
+                train: TrainConfig { steps: 2400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, patience: 4, ..TrainConfig::default() },
                 flightbert: Default::default(),
             },
         }
