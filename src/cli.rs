@@ -173,7 +173,8 @@ struct RunArgs {
     /// Re-run every stage even when up to date.
     #[arg(long)]
     force: bool,
-    /// Model sizes and steps: "quick" (default; minutes on 2 cores) or "paper" (the reference's).
+    /// Model sizes and steps: "quick" (default; minutes on 2 cores), "standard" (quick's networks
+    /// trained until validation stops improving: about an hour for forecast) or "paper" (the reference's).
     #[arg(long)]
     profile: Option<String>,
     /// Evaluation seeds (results are mean ± std over them).

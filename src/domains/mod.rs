@@ -20,7 +20,7 @@ pub struct RunOptions {
     pub force: bool,
     pub quiet: bool,
     pub progress: bool,
-    /// "quick" or "paper": replaces the config's `[models]` with that profile's defaults.
+    /// "quick", "standard" or "paper": replaces the config's `[models]` with that profile's defaults.
     pub profile: Option<String>,
     /// Overrides `evaluate.seeds`.
     pub seeds: Option<u64>,

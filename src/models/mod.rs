@@ -9,19 +9,22 @@ pub mod tcfm;
 pub mod train;
 pub mod unet;
 
-/// Model sizes and training budgets: `quick` (minutes on 2 cores) or `paper` (the reference's).
+/// Model sizes and training budgets: `quick` (minutes on 2 cores), `standard` (quick's
+/// networks trained until validation stops improving, within about an hour per forecast run)
+/// or `paper` (the reference's).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Profile {
     #[default]
     Quick,
+    Standard,
     Paper,
 }
 
 impl Profile {
     /// From a command-line name; an unknown one is an error, never a default.
     pub fn from_name(name: &str) -> anyhow::Result<Self> {
-        crate::util::from_serde_name(name).ok_or_else(|| anyhow::anyhow!("unknown profile {name:?} (quick or paper)"))
+        crate::util::from_serde_name(name).ok_or_else(|| anyhow::anyhow!("unknown profile {name:?} (quick, standard or paper)"))
     }
 }
 

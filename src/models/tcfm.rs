@@ -13,7 +13,8 @@ use super::{Forecaster, Pos};
 use crate::stages::window::Normalisation;
 
 /// Everything that defines a T-CFM run. `profile` picks the defaults: "quick" (a small network
-/// and few steps, minutes on 2 cores) or "paper" (the reference's sizes and steps).
+/// and few steps, minutes on 2 cores), "standard" (quick's network trained until validation
+/// stops improving, at most 20,000 steps) or "paper" (the reference's sizes and steps).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelsConfig {
@@ -61,6 +62,12 @@ impl ModelsConfig {
 
     pub fn profile(p: super::Profile) -> Self {
         match p {
+            // At 1,600 steps the quick models' validation loss still fell 1.4 % per 100 steps
+            // (savan + ga): the budget binds, not the network, so this trains quick's longer.
+            super::Profile::Standard => {
+                let q = Self::profile(super::Profile::Quick);
+                Self { profile: p, train: TrainConfig { steps: 20_000, val_every: 100, checkpoint_every: 500, patience: 5, ..q.train }, ..q }
+            }
             super::Profile::Paper => Self {
                 profile: p,
                 device: super::DeviceKind::Flex,
@@ -215,5 +222,20 @@ impl Forecaster for TcfmForecaster {
     }
     fn sampling_steps(&self) -> i64 {
         self.steps as i64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::Profile;
+
+    #[test]
+    fn the_standard_profile_trains_quicks_network_longer_and_stops_on_validation() {
+        let (q, st) = (ModelsConfig::profile(Profile::Quick), ModelsConfig::profile(Profile::Standard));
+        assert_eq!(Profile::from_name("standard").unwrap(), Profile::Standard);
+        assert!(Profile::from_name("normal").unwrap_err().to_string().contains("quick, standard or paper"));
+        assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
+        assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
     }
 }

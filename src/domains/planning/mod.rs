@@ -134,6 +134,13 @@ impl ModelsConfig {
     pub fn profile(p: Profile) -> Self {
         let unet = UnetConfig { transition_dim: dataset::TRANSITION, history_dim: 0, global_dim: 0, ..UnetConfig::default() };
         match p {
+            // Quick's networks trained four times longer (several hours for the three mazes on
+            // 2 cores): Medium and Large are bound by training, not by the network (README).
+            Profile::Standard => {
+                let q = Self::profile(Profile::Quick);
+                let steps = q.steps.iter().map(|(&m, &n)| (m, 4 * n)).collect();
+                Self { profile: p, train: TrainConfig { steps: 4 * q.train.steps, val_every: 500, checkpoint_every: 500, ..q.train }, steps, ..q }
+            }
             // Diffuser's Maze2D settings (DIFF-cfg): dim 32, 2e6 steps, batch 32 × 2, lr 2e-4.
             Profile::Paper => Self {
                 profile: p,
@@ -403,6 +410,16 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_standard_profile_trains_quicks_network_four_times_longer() {
+        use crate::models::Profile;
+        let (q, st) = (super::ModelsConfig::profile(Profile::Quick), super::ModelsConfig::profile(Profile::Standard));
+        for m in [super::MazeKind::Umaze, super::MazeKind::Medium, super::MazeKind::Large] {
+            assert_eq!(st.train_of(m).steps, 4 * q.train_of(m).steps);
+        }
+        assert!(st.unet == q.unet && st.cfm_prediction == q.cfm_prediction);
+    }
+
     #[test]
     fn the_declared_stages_are_the_listed_ones() {
         assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);

@@ -96,6 +96,11 @@ impl ModelsConfig {
     pub fn profile(p: Profile) -> Self {
         let unet = UnetConfig { transition_dim: 2, history_dim: dataset::TOKEN, global_dim: dataset::GLOBAL, ..UnetConfig::default() };
         match p {
+            // Quick's networks trained five times longer, stopping when validation does.
+            Profile::Standard => {
+                let q = Self::profile(Profile::Quick);
+                Self { profile: p, train: TrainConfig { steps: 5000, checkpoint_every: 500, patience: 5, ..q.train }, ..q }
+            }
             Profile::Paper => Self {
                 profile: p,
                 device: Default::default(),
@@ -443,6 +448,13 @@ pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64) -> Result<()>
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_standard_profile_trains_quicks_network_longer() {
+        use crate::models::Profile;
+        let (q, st) = (super::ModelsConfig::profile(Profile::Quick), super::ModelsConfig::profile(Profile::Standard));
+        assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.unet == q.unet && st.target == q.target);
+    }
+
     #[test]
     fn the_declared_stages_are_the_listed_ones() {
         // `pipeline list` and `--until` read STAGES; the run loop reads the declared list.
