@@ -356,6 +356,13 @@ fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
     let bad = pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(work), "--config", s(&cfg)]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("own workdir"), "{}", String::from_utf8_lossy(&bad.stderr));
     assert_eq!(fs::read(work.join("window/train.parquet")).unwrap(), before);
+    // A plain run into the evaluation's workdir trains its own models there, and its report no
+    // longer speaks of adopted ones.
+    let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&ga), "--workdir", s(&ework)]));
+    assert!(out.contains("final loss"), "{out}");
+    let md = fs::read_to_string(ework.join("report/report.md")).unwrap();
+    assert!(!md.contains("Models not trained here") && md.contains("Test split:"), "{}", &md[..600.min(md.len())]);
+    assert!(!ework.join("train/envelope.json").exists() && !ework.join("evaluate/adopted.json").exists());
 }
 
 #[test]

@@ -187,15 +187,17 @@ pub struct Plausibility {
     pub test_truth_share: f64,
 }
 
+/// The envelope of the training flights' grid steps (each window's last history point and future).
+pub fn training_envelope(train: &[super::window::Window], step_s: i64) -> Envelope {
+    let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
+    Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64)
+}
+
 fn plausibility(window_dir: &Path, train_dir: &Path, test: &[super::window::Window], lasts: &[[f64; 3]], step_s: i64) -> Result<Plausibility> {
     // Adopted models bring their training flights' envelope (see `train::adopt`).
     let envelope = match crate::util::read_json::<Envelope>(&train_dir.join("envelope.json")) {
         Ok(e) => e,
-        Err(_) => {
-            let train = read_windows(&window_dir.join("train.parquet"))?;
-            let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
-            Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64)
-        }
+        Err(_) => training_envelope(&read_windows(&window_dir.join("train.parquet"))?, step_s),
     };
     let truths: Vec<Vec<Vec<[f64; 3]>>> = test.iter().map(|w| vec![w.future.clone()]).collect();
     Ok(Plausibility { envelope, test_truth_share: implausible_share(&truths, lasts, &envelope, step_s as f64) })

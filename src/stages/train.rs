@@ -37,6 +37,10 @@ pub struct ModelCard {
 pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
+    // Left by an earlier `pipeline evaluate` into this workdir: these models are trained here.
+    for stale in ["envelope.json", "adopted.json"] {
+        let _ = std::fs::remove_file(out_dir.join(stale));
+    }
     let meta = metadata(window_dir)?;
     let norm = meta.normalisation.context("no normalisation: the train split is empty, nothing to train on")?;
     let train_w = read_windows(&window_dir.join("train.parquet"))?;
@@ -155,8 +159,7 @@ pub fn adopt(source: &Path, cfg: &crate::config::ForecastConfig, out_dir: &Path)
         }
     }
     let trained = read_windows(&window.join("train.parquet"))?;
-    let trajs: Vec<Vec<[f64; 3]>> = trained.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
-    let envelope = crate::metrics::Envelope::fit(trajs.iter().map(|t| t.as_slice()), cfg.resample.step_s as f64);
+    let envelope = super::evaluate::training_envelope(&trained, cfg.resample.step_s);
     crate::util::write_json_atomic(&out_dir.join("envelope.json"), &envelope)?;
     let source_store_fingerprint = metadata(&window).map(|m| m.store_fingerprint).unwrap_or_default();
     crate::util::write_json_atomic(&out_dir.join("adopted.json"), &Adopted { source: source.to_path_buf(), source_store_fingerprint, steps })?;
