@@ -240,29 +240,49 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
     if kind.fused() {
         use crate::models::train::masked_mse_host;
         use crate::models::unet::{Adam, Batch, FlatParams, FusedUnet};
-        let template = ConditionalUnet1d::new_seeded(&cfg, &device, 0);
-        let flat = FlatParams::of(&template);
-        let mut fused = FusedUnet::new(&template, &flat);
-        let mut params = flat.values;
-        let mut adam = Adam::new(params.len(), 1e-8);
-        let mut times = Vec::new();
-        for _ in 0..repeat.max(1) + 1 {
-            let t0 = Instant::now();
-            fused.load(&params);
-            let mut grads = vec![0f32; params.len()];
-            for _ in 0..2 {
-                let hist = crate::models::cfm::randn(&mut rng, 32 * 10 * 3);
-                let x1 = crate::models::cfm::randn(&mut rng, 32 * 60 * 3);
-                let d = obj.draw(&x1, [32, 60, 3], None, &mut rng);
-                let batch = Batch { t: &d.t, x: &d.xt, h: 60, tokens: &hist, n_tokens: 10, lengths: None, global: &[] };
-                let (_, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, None, 0.5).1);
-                grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
+        // `steps` fused training steps of one model from `seed`, each step's wall time.
+        let run = |steps: usize, seed: u64| -> Vec<f64> {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let template = ConditionalUnet1d::new_seeded(&cfg, &device, seed);
+            let flat = FlatParams::of(&template);
+            let mut fused = FusedUnet::new(&template, &flat);
+            let mut params = flat.values;
+            let mut adam = Adam::new(params.len(), 1e-8);
+            let mut times = Vec::new();
+            for _ in 0..steps {
+                let t0 = Instant::now();
+                fused.load(&params);
+                let mut grads = vec![0f32; params.len()];
+                for _ in 0..2 {
+                    let hist = crate::models::cfm::randn(&mut rng, 32 * 10 * 3);
+                    let x1 = crate::models::cfm::randn(&mut rng, 32 * 60 * 3);
+                    let d = obj.draw(&x1, [32, 60, 3], None, &mut rng);
+                    let batch = Batch { t: &d.t, x: &d.xt, h: 60, tokens: &hist, n_tokens: 10, lengths: None, global: &[] };
+                    let (_, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, None, 0.5).1);
+                    grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
+                }
+                adam.update(&mut params, &grads, 2e-4);
+                times.push(t0.elapsed().as_secs_f64());
             }
-            adam.update(&mut params, &grads, 2e-4);
-            times.push(t0.elapsed().as_secs_f64());
-        }
-        let ms = median(times) * 1e3;
+            times
+        };
+        let n = repeat.max(1) + 1;
+        let ms = median(run(n, 0)) * 1e3;
         println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
+        // Two independent models (T-CFM and DDPM): one after the other on every core, then side
+        // by side, each on its share (what `models::train::train_models` does).
+        let t0 = Instant::now();
+        run(n, 1);
+        run(n, 2);
+        let one_by_one = t0.elapsed().as_secs_f64();
+        let threads = (rayon::current_num_threads() / 2).max(1);
+        let t1 = Instant::now();
+        std::thread::scope(|scope| {
+            let runs: Vec<_> = [1, 2].map(|seed| scope.spawn(move || rayon::ThreadPoolBuilder::new().num_threads(threads).build().map(|p| p.install(|| run(n, seed))))).into();
+            runs.into_iter().for_each(|h| drop(h.join()));
+        });
+        let side = t1.elapsed().as_secs_f64();
+        println!("bench models [{device_name}, dim {dim}, fused training]: two models × {n} steps: one after the other {one_by_one:.2} s, side by side {side:.2} s ({:.2}× faster)", one_by_one / side);
         ours.push(("train_step_2x32", ms));
     }
     if fused_training_only {
