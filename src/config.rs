@@ -97,7 +97,7 @@ pub struct HampelConfig {
 
 impl Default for HampelConfig {
     fn default() -> Self {
-        Self { window: 15, n_sigma: 5.0, floor_ft: 300.0 }
+        Self { window: 11, n_sigma: 5.0, floor_ft: 300.0 }
     }
 }
 
@@ -293,6 +293,15 @@ impl ForecastConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_committed_config_lists_the_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/forecast.toml");
+        let file = ForecastConfig::load(&path).unwrap();
+        let d = ForecastConfig::default();
+        assert_eq!(file.models, d.models, "[models] of {} differs from the quick profile", path.display());
+        assert_eq!((&file.clean, &file.segment, &file.resample, &file.window, &file.evaluate), (&d.clean, &d.segment, &d.resample, &d.window, &d.evaluate));
+    }
 
     #[test]
     fn every_window_is_scored_only_for_models_trained_elsewhere() {

@@ -421,6 +421,13 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_config_lists_the_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/planning.toml");
+        let file: super::PlanningConfig = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(file, super::PlanningConfig::default(), "{} differs from the code's defaults", path.display());
+    }
+
+    #[test]
     fn the_declared_stages_are_the_listed_ones() {
         assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
     }

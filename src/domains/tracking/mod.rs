@@ -180,7 +180,7 @@ impl Default for ModelsConfig {
 }
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 10, steps_study_k: 0, map_windows: 3, particle_filter: Default::default() }
+        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 40, steps_study_k: 10, map_windows: 3, particle_filter: Default::default() }
     }
 }
 
@@ -453,6 +453,13 @@ mod tests {
         use crate::models::Profile;
         let (q, st) = (super::ModelsConfig::profile(Profile::Quick), super::ModelsConfig::profile(Profile::Standard));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.unet == q.unet && st.target == q.target);
+    }
+
+    #[test]
+    fn the_committed_config_lists_the_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/tracking.toml");
+        let file: super::TrackingConfig = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(file, super::TrackingConfig::default(), "{} differs from the code's defaults", path.display());
     }
 
     #[test]
