@@ -300,7 +300,13 @@ pub fn run(
         cfg.window.history,
         cfg.resample.step_s,
         cfg.window.future,
-        rows.first().map(|_| if cfg.models.eval_windows == 0 { "all".to_string() } else { format!("{} (evenly spaced)", cfg.models.eval_windows) }).unwrap_or_else(|| "0".into()),
+        rows.first()
+            .map(|_| match scored.parse::<usize>() {
+                // Fewer windows than `eval_windows`: every one of them is scored.
+                Ok(n) if cfg.models.eval_windows == 0 || n <= cfg.models.eval_windows => "all".to_string(),
+                _ => format!("{} (evenly spaced)", cfg.models.eval_windows),
+            })
+            .unwrap_or_else(|| "0".into()),
         horizon_text(cfg.resample.step_s, cfg.window.future),
         cfg.evaluate.seeds
     );
