@@ -288,7 +288,7 @@ pub fn run(
     let _ = writeln!(md, "# Forecast report `{run_id}`: OpenSky {}\n", data_label(&cfg.run));
     let _ = writeln!(
         md,
-        "{} split: {} windows (history {} × {} s, future {} steps); every model is scored on the same {} of them. Errors un-normalised: lon/lat in degrees, altitude in feet; \
+        "{} split: {} windows (history {} × {} s, future {} steps); every model is scored on {}. Errors un-normalised: lon/lat in degrees, altitude in feet; \
          horizons {} (index 0 is the first forecast step, one grid step after the last history point). \
          Each cell: mean ± std over {} seeds.\n",
         match cfg.evaluate.split {
@@ -303,10 +303,10 @@ pub fn run(
         rows.first()
             .map(|_| match scored.parse::<usize>() {
                 // Fewer windows than `eval_windows`: every one of them is scored.
-                Ok(n) if cfg.models.eval_windows == 0 || n <= cfg.models.eval_windows => "all".to_string(),
-                _ => format!("{} (evenly spaced)", cfg.models.eval_windows),
+                Ok(n) if cfg.models.eval_windows == 0 || n <= cfg.models.eval_windows => "all of them".to_string(),
+                _ => format!("the same {} of them (evenly spaced)", cfg.models.eval_windows),
             })
-            .unwrap_or_else(|| "0".into()),
+            .unwrap_or_else(|| "none of them".into()),
         horizon_text(cfg.resample.step_s, cfg.window.future),
         cfg.evaluate.seeds
     );
