@@ -166,6 +166,16 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
+/// A JSON file read back into `T` when it exists (`None` when it does not); a file that is
+/// there but unreadable is an error naming it, never taken for a missing one.
+pub fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Option<T>> {
+    if path.exists() {
+        read_json(path).map(Some)
+    } else {
+        Ok(None)
+    }
+}
+
 /// At most `max` characters of `s`, control characters escaped, "…" when cut: what an error
 /// message may quote from input.
 pub fn excerpt(s: &str, max: usize) -> String {

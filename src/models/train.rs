@@ -817,7 +817,6 @@ pub fn train_models(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool) -
 pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, side_by_side: bool) -> Result<Vec<Trained>> {
     let one = |j: &TrainJob<'_>| -> Result<(Trained, f64)> {
         let t0 = std::time::Instant::now();
-        std::fs::create_dir_all(&j.dir)?;
         let trained = train(j.obj, j.unet, j.cfg, j.train_set, j.val_set, device, TrainPath::for_device(device), &j.dir, progress)?;
         crate::util::write_json_atomic(&j.dir.join("curve.json"), &trained.curve)?;
         Ok((trained, t0.elapsed().as_secs_f64()))

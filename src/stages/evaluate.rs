@@ -100,7 +100,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
     // The models' own normalisation (their card's): for models adopted from another store it is
     // not this store's.
-    let card: Option<super::train::ModelCard> = crate::util::read_json(&train_dir.join(Generative::Tcfm.name()).join("model.json")).ok();
+    let card: Option<super::train::ModelCard> = crate::util::read_json_if_present(&train_dir.join(Generative::Tcfm.name()).join("model.json"))?;
     let norm = match card {
         Some(c) => Some(c.normalisation),
         None => super::train::metadata(window_dir)?.normalisation,
@@ -161,9 +161,9 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         rows.extend(r);
     }
     // Which models these are, for the report, when they were trained on another store.
-    match crate::util::read_json::<super::train::Adopted>(&train_dir.join("adopted.json")) {
-        Ok(a) => crate::util::write_json_atomic(&out_dir.join("adopted.json"), &a)?,
-        Err(_) => {
+    match crate::util::read_json_if_present::<super::train::Adopted>(&train_dir.join("adopted.json"))? {
+        Some(a) => crate::util::write_json_atomic(&out_dir.join("adopted.json"), &a)?,
+        None => {
             let _ = std::fs::remove_file(out_dir.join("adopted.json"));
         }
     }
@@ -195,9 +195,9 @@ pub fn training_envelope(train: &[super::window::Window], step_s: i64) -> Envelo
 
 fn plausibility(window_dir: &Path, train_dir: &Path, test: &[super::window::Window], lasts: &[[f64; 3]], step_s: i64) -> Result<Plausibility> {
     // Adopted models bring their training flights' envelope (see `train::adopt`).
-    let envelope = match crate::util::read_json::<Envelope>(&train_dir.join("envelope.json")) {
-        Ok(e) => e,
-        Err(_) => training_envelope(&read_windows(&window_dir.join("train.parquet"))?, step_s),
+    let envelope = match crate::util::read_json_if_present::<Envelope>(&train_dir.join("envelope.json"))? {
+        Some(e) => e,
+        None => training_envelope(&read_windows(&window_dir.join("train.parquet"))?, step_s),
     };
     let truths: Vec<Vec<Vec<[f64; 3]>>> = test.iter().map(|w| vec![w.future.clone()]).collect();
     Ok(Plausibility { envelope, test_truth_share: implausible_share(&truths, lasts, &envelope, step_s as f64) })

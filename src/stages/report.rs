@@ -279,10 +279,10 @@ pub fn run(
         config: cfg.clone(),
     };
     let counts: BTreeMap<String, serde_json::Value> = serde_json::from_value(meta["counts"].clone()).unwrap_or_default();
-    let adopted: Option<crate::stages::train::Adopted> = crate::util::read_json(&metrics_dir.join("adopted.json")).ok();
-    let scored = match cfg.evaluate.split {
-        crate::config::EvalSplit::All => counts.values().filter_map(|c| c["windows"].as_u64()).sum::<u64>().to_string(),
-        one => counts.get(one.name()).map(|c| c["windows"].to_string()).unwrap_or_default(),
+    let adopted: Option<crate::stages::train::Adopted> = crate::util::read_json_if_present(&metrics_dir.join("adopted.json"))?;
+    let scored: Option<u64> = match cfg.evaluate.split {
+        crate::config::EvalSplit::All => Some(counts.values().filter_map(|c| c["windows"].as_u64()).sum()),
+        one => counts.get(one.name()).and_then(|c| c["windows"].as_u64()),
     };
     let mut md = String::new();
     let _ = writeln!(md, "# Forecast report `{run_id}`: OpenSky {}\n", data_label(&cfg.run));
@@ -296,14 +296,14 @@ pub fn run(
             crate::config::EvalSplit::Val => "Validation (evaluate.split = \"val\": for judging model choices, not a result)",
             crate::config::EvalSplit::All => "Every",
         },
-        scored,
+        scored.map(|n| n.to_string()).unwrap_or_default(),
         cfg.window.history,
         cfg.resample.step_s,
         cfg.window.future,
         rows.first()
-            .map(|_| match scored.parse::<usize>() {
+            .map(|_| match scored {
                 // Fewer windows than `eval_windows`: every one of them is scored.
-                Ok(n) if cfg.models.eval_windows == 0 || n <= cfg.models.eval_windows => "all of them".to_string(),
+                Some(n) if cfg.models.eval_windows == 0 || n <= cfg.models.eval_windows as u64 => "all of them".to_string(),
                 _ => format!("the same {} of them (evenly spaced)", cfg.models.eval_windows),
             })
             .unwrap_or_else(|| "none of them".into()),
@@ -340,7 +340,7 @@ pub fn run(
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
     md.push_str(&findings(&rows));
     md.push_str(&tables(&main));
-    let plaus: Option<crate::stages::evaluate::Plausibility> = crate::util::read_json(&metrics_dir.join("plausibility.json")).ok();
+    let plaus: Option<crate::stages::evaluate::Plausibility> = crate::util::read_json_if_present(&metrics_dir.join("plausibility.json"))?;
     md.push_str(&distribution_table(&main, plaus.as_ref()));
     md.push_str(&steps_table(&rows, metrics_dir, cfg.evaluate.split));
     let _ = writeln!(

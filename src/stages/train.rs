@@ -143,7 +143,7 @@ pub fn adopt(source: &Path, cfg: &crate::config::ForecastConfig, out_dir: &Path)
     let (train, window) = check_adoptable(source, cfg)?;
     let mut steps = std::collections::BTreeMap::new();
     for model in Generative::ALL {
-        let curve: Vec<crate::models::train::LossPoint> = crate::util::read_json(&train.join(model.name()).join("curve.json")).unwrap_or_default();
+        let curve: Vec<crate::models::train::LossPoint> = crate::util::read_json_if_present(&train.join(model.name()).join("curve.json"))?.unwrap_or_default();
         steps.insert(model.name().to_string(), curve.last().map_or(0, |p| p.step));
     }
     for sub in Generative::ALL.iter().map(|m| m.name()).chain(["flightbert"]) {

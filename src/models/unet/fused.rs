@@ -655,7 +655,6 @@ pub struct Batch<'a> {
     pub global: &'a [f32],
 }
 
-/// The U-Net for fused training: layers that read the flat parameters.
 /// How many parts a training batch is cut into, each on its own core when there are that many.
 /// Fixed, not the core count: the gradient's float sums (over a part's windows, then over the
 /// parts) then do not depend on the machine or on how many models train side by side, so a
@@ -663,6 +662,7 @@ pub struct Batch<'a> {
 /// would use more cores and change every trained weight in its last bits.
 const PARTS: usize = 2;
 
+/// The U-Net for fused training: layers that read the flat parameters.
 pub struct FusedUnet {
     freqs: Vec<f32>,
     time_scale: f32,
