@@ -66,7 +66,14 @@ impl ModelsConfig {
             // (savan + ga): the budget binds, not the network, so this trains quick's longer.
             super::Profile::Standard => {
                 let q = Self::profile(super::Profile::Quick);
-                Self { profile: p, train: TrainConfig { steps: 20_000, val_every: 100, checkpoint_every: 500, patience: 5, ..q.train }, ..q }
+                // The FlightBERT-style baseline gets a longer budget too (5× quick's), so the
+                // comparison is not a long-trained T-CFM against a short-trained baseline.
+                Self {
+                    profile: p,
+                    train: TrainConfig { steps: 20_000, val_every: 100, checkpoint_every: 500, patience: 5, ..q.train },
+                    flightbert: super::flightbert::FlightBertConfig { steps: 5 * q.flightbert.steps, ..q.flightbert },
+                    ..q
+                }
             }
             super::Profile::Paper => Self {
                 profile: p,
@@ -237,5 +244,7 @@ mod tests {
         assert!(Profile::from_name("normal").unwrap_err().to_string().contains("quick, standard or paper"));
         assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
+        assert!(st.flightbert.steps >= 5 * q.flightbert.steps, "the baseline is trained longer too");
+        assert_eq!((st.flightbert.d_model, st.flightbert.n_layers), (q.flightbert.d_model, q.flightbert.n_layers));
     }
 }
