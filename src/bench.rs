@@ -270,17 +270,16 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
         let ms = median(run(n, 0)) * 1e3;
         println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
         // Two independent models (T-CFM and DDPM): one after the other on every core, then side
-        // by side, each on its share (what `models::train::train_models` does).
+        // by side in one shared pool (what `models::train::train_models` does).
         let t0 = Instant::now();
         run(n, 1);
         run(n, 2);
         let one_by_one = t0.elapsed().as_secs_f64();
-        let threads = (rayon::current_num_threads() / 2).max(1);
         let t1 = Instant::now();
-        std::thread::scope(|scope| {
-            let runs: Vec<_> = [1, 2].map(|seed| scope.spawn(move || rayon::ThreadPoolBuilder::new().num_threads(threads).build().map(|p| p.install(|| run(n, seed))))).into();
-            runs.into_iter().for_each(|h| drop(h.join()));
-        });
+        {
+            use rayon::prelude::*;
+            [1u64, 2].par_iter().with_max_len(1).for_each(|&seed| drop(run(n, seed)));
+        }
         let side = t1.elapsed().as_secs_f64();
         println!("bench models [{device_name}, dim {dim}, fused training]: two models × {n} steps: one after the other {one_by_one:.2} s, side by side {side:.2} s ({:.2}× faster)", one_by_one / side);
         ours.push(("train_step_2x32", ms));

@@ -763,6 +763,40 @@ fn tiny_unet() -> UnetConfig {
 }
 
 #[test]
+fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
+    use tcfm_pipeline::models::flightbert::{bce_logits, encode_future, encode_history, train_flightbert, FlightBertConfig, IN_BITS, OUT_BITS};
+    let (_d, windows, meta) = savan_windows();
+    let step_s = meta.step_s as f64;
+    let split = |w: &[tcfm_pipeline::stages::window::Window]| (w.iter().map(|w| w.history.clone()).collect::<Vec<_>>(), w.iter().map(|w| w.future.clone()).collect::<Vec<_>>());
+    // Train on the first windows, validate on the last ones (other flights).
+    let n = windows.len();
+    let ((th, tf), (vh, vf)) = (split(&windows[..n / 2]), split(&windows[n - 64..]));
+    let device = burn::prelude::Device::flex();
+    // A rate this high overfits and oscillates quickly, so the best validation is not the last.
+    let cfg = FlightBertConfig { d_model: 16, n_heads: 2, n_layers: 1, d_ff: 32, steps: 120, batch_size: 16, lr: 1e-2, seed: 3, val_every: 0, patience: 0 };
+    let (_, plain) = train_flightbert(&cfg, &th, &tf, (&vh, &vf), step_s, &device).unwrap();
+    assert!(plain.validation.is_empty() && plain.kept_step == 120, "without validation the last weights are kept");
+    let with_val = FlightBertConfig { val_every: 10, patience: 3, ..cfg.clone() };
+    let (fb, fit) = train_flightbert(&with_val, &th, &tf, (&vh, &vf), step_s, &device).unwrap();
+    // Validation draws nothing: the training curve is the plain one up to where it stopped.
+    assert_eq!(&plain.curve[..fit.curve.len()], &fit.curve[..]);
+    let (best_step, best) = fit.validation.iter().cloned().fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
+    assert_eq!(fit.kept_step, best_step);
+    if fit.curve.len() < cfg.steps {
+        // Stopped by patience: the last three validations did not beat the best by 0.1 %.
+        assert!(fit.validation.iter().rev().take(3).all(|&(_, v)| v >= best * (1.0 - 1e-3)), "{:?}", fit.validation);
+    }
+    // The weights returned are the best validation's: their loss on the same windows is it.
+    let x: Vec<f32> = vh.iter().flat_map(|h| encode_history(h, step_s)).collect();
+    let y: Vec<f32> = vh.iter().zip(&vf).flat_map(|(h, f)| encode_future(&h[h.len() - 1], f)).collect();
+    let (t, h) = (vh[0].len(), vf[0].len());
+    let x = burn::tensor::Tensor::<3>::from_data(burn::tensor::TensorData::new(x, [vh.len(), t, IN_BITS]), &device);
+    let y = burn::tensor::Tensor::<2>::from_data(burn::tensor::TensorData::new(y, [vh.len(), h * OUT_BITS]), &device);
+    let again = bce_logits(fb.net.forward(x), y).into_scalar::<f32>() as f64;
+    assert!((again - best).abs() <= 1e-5 * best, "kept weights score {again}, the best validation was {best}");
+}
+
+#[test]
 fn models_trained_side_by_side_equal_those_trained_one_after_the_other() {
     use tcfm_pipeline::models::train::{train_jobs, TrainJob};
     use tcfm_pipeline::models::unet::FlatParams;

@@ -37,11 +37,17 @@ pub struct FlightBertConfig {
     pub batch_size: usize,
     pub lr: f64,
     pub seed: u64,
+    /// Validation loss (BCE on up to 256 validation windows) every this many steps; 0: none,
+    /// the last weights are kept.
+    pub val_every: usize,
+    /// With validation: stop once this many validations in a row have not lowered the best by
+    /// 0.1 %, and keep the best validation's weights (0: train every step, still keep the best).
+    pub patience: usize,
 }
 
 impl Default for FlightBertConfig {
     fn default() -> Self {
-        Self { d_model: 64, n_heads: 4, n_layers: 2, d_ff: 128, steps: 400, batch_size: 64, lr: 1e-3, seed: 0 }
+        Self { d_model: 64, n_heads: 4, n_layers: 2, d_ff: 128, steps: 400, batch_size: 64, lr: 1e-3, seed: 0, val_every: 0, patience: 0 }
     }
 }
 
@@ -169,16 +175,36 @@ pub struct FlightBertForecaster {
     pub device: Device,
 }
 
-/// Trains on raw windows; returns the model and the loss per step.
-pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Pos>], step_s: f64, device: &Device) -> anyhow::Result<(FlightBertForecaster, Vec<f64>)> {
+/// What a FlightBERT-style training did: the loss per step, the validation losses, and the
+/// step whose weights were kept.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct FlightBertFit {
+    pub curve: Vec<f64>,
+    /// (step, validation BCE), when validation ran.
+    pub validation: Vec<(usize, f64)>,
+    /// Steps trained to the kept weights (the best validation's, or the last).
+    pub kept_step: usize,
+}
+
+/// Trains on raw windows; with `cfg.val_every > 0` the validation windows choose the weights
+/// kept (the best validation loss) and, with `cfg.patience`, when to stop.
+pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Pos>], val: (&[Vec<Pos>], &[Vec<Pos>]), step_s: f64, device: &Device) -> anyhow::Result<(FlightBertForecaster, FlightBertFit)> {
     anyhow::ensure!(!hist.is_empty(), "no training windows");
     let ad = device.clone().autodiff();
     let (t, h) = (hist[0].len(), fut[0].len());
     let xs: Vec<Vec<f32>> = hist.iter().map(|x| encode_history(x, step_s)).collect();
     let ys: Vec<Vec<f32>> = hist.iter().zip(fut).map(|(x, f)| encode_future(&x[x.len() - 1], f)).collect();
+    // The validation windows, evenly spaced over the split, as one batch.
+    let validate = cfg.val_every > 0 && !val.0.is_empty();
+    let n_val = val.0.len().min(256);
+    let pick: Vec<usize> = (0..n_val).map(|i| i * val.0.len() / n_val.max(1)).collect();
+    let vx: Vec<f32> = pick.iter().flat_map(|&i| encode_history(&val.0[i], step_s)).collect();
+    let vy: Vec<f32> = pick.iter().flat_map(|&i| encode_future(&val.0[i][val.0[i].len() - 1], &val.1[i])).collect();
     let mut net = super::seeded_init(&ad, cfg.seed, || FlightBert::new(cfg, t, h, &ad));
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
-    let mut curve = Vec::with_capacity(cfg.steps);
+    let mut fit = FlightBertFit { curve: Vec::with_capacity(cfg.steps), ..Default::default() };
+    let mut best: Option<(f64, FlightBert)> = None;
+    let mut since_best = 0usize;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     for step in 0..cfg.steps {
         let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..xs.len())).collect();
@@ -189,11 +215,38 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
         let loss = bce_logits(net.forward(x), y);
         let v = loss.clone().into_scalar::<f32>() as f64;
         anyhow::ensure!(v.is_finite(), "flightbert training loss became {v} at step {step}");
-        curve.push(v);
+        fit.curve.push(v);
         let g = GradientsParams::from_grads(loss.backward(), &net);
         net = optim.step(cfg.lr, net, g);
+        let done = step + 1;
+        if validate && (done % cfg.val_every == 0 || done == cfg.steps) {
+            let valid = net.valid();
+            let x = Tensor::<3>::from_data(TensorData::new(vx.clone(), [n_val, t, IN_BITS]), device);
+            let y = Tensor::<2>::from_data(TensorData::new(vy.clone(), [n_val, h * OUT_BITS]), device);
+            let vl = bce_logits(valid.forward(x), y).into_scalar::<f32>() as f64;
+            anyhow::ensure!(vl.is_finite(), "flightbert validation loss became {vl} at step {done}");
+            fit.validation.push((done, vl));
+            match &best {
+                Some((b, _)) if vl >= b * (1.0 - 1e-3) => since_best += 1,
+                _ => {
+                    best = Some((vl, valid));
+                    fit.kept_step = done;
+                    since_best = 0;
+                }
+            }
+            if cfg.patience > 0 && since_best >= cfg.patience {
+                break;
+            }
+        }
     }
-    Ok((FlightBertForecaster { net: net.valid(), device: device.clone() }, curve))
+    let net = match best {
+        Some((_, b)) => b,
+        None => {
+            fit.kept_step = fit.curve.len();
+            net.valid()
+        }
+    };
+    Ok((FlightBertForecaster { net, device: device.clone() }, fit))
 }
 
 impl Forecaster for FlightBertForecaster {

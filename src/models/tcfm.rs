@@ -64,14 +64,18 @@ impl ModelsConfig {
         match p {
             // At 1,600 steps the quick models' validation loss still fell 1.4 % per 100 steps
             // (savan + ga): the budget binds, not the network, so this trains quick's longer.
+            // Measured (savan + ga, session 11): with quick's constant rate and patience 5 × 100
+            // steps, T-CFM stopped at 4,900 steps on a noisy plateau while its validation loss
+            // had fallen 2 % per 300 steps just before; so the rate decays (cosine, to a tenth)
+            // and patience is 10 × 200 steps. FlightBERT-style at 5× quick's steps without
+            // validation got worse on the test flights (ADE 34.7 → 49.6 km): its steps are
+            // chosen on the validation flights too (the best validation's weights are kept).
             super::Profile::Standard => {
                 let q = Self::profile(super::Profile::Quick);
-                // The FlightBERT-style baseline gets a longer budget too (5× quick's), so the
-                // comparison is not a long-trained T-CFM against a short-trained baseline.
                 Self {
                     profile: p,
-                    train: TrainConfig { steps: 20_000, val_every: 100, checkpoint_every: 500, patience: 5, ..q.train },
-                    flightbert: super::flightbert::FlightBertConfig { steps: 5 * q.flightbert.steps, ..q.flightbert },
+                    train: TrainConfig { steps: 16_000, lr_schedule: super::train::LrSchedule::Cosine, val_every: 200, checkpoint_every: 500, patience: 10, ..q.train },
+                    flightbert: super::flightbert::FlightBertConfig { steps: 10 * q.flightbert.steps, val_every: 100, patience: 5, ..q.flightbert },
                     ..q
                 }
             }
@@ -91,7 +95,7 @@ impl ModelsConfig {
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
                 // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
-                flightbert: super::flightbert::FlightBertConfig { d_model: 768, n_heads: 4, n_layers: 4, d_ff: 768, steps: 20_000, batch_size: 64, lr: 1e-4, seed: 0 },
+                flightbert: super::flightbert::FlightBertConfig { d_model: 768, n_heads: 4, n_layers: 4, d_ff: 768, steps: 20_000, batch_size: 64, lr: 1e-4, seed: 0, val_every: 0, patience: 0 },
             },
             super::Profile::Quick => Self {
                 profile: p,
@@ -244,7 +248,7 @@ mod tests {
         assert!(Profile::from_name("normal").unwrap_err().to_string().contains("quick, standard or paper"));
         assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
-        assert!(st.flightbert.steps >= 5 * q.flightbert.steps, "the baseline is trained longer too");
+        assert!(st.flightbert.steps >= 5 * q.flightbert.steps && st.flightbert.val_every > 0 && st.flightbert.patience > 0, "the baseline is trained longer too, its steps chosen on validation");
         assert_eq!((st.flightbert.d_model, st.flightbert.n_layers), (q.flightbert.d_model, q.flightbert.n_layers));
     }
 }

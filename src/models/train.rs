@@ -804,10 +804,10 @@ pub struct TrainJob<'a> {
 
 /// Trains independent models (checkpoints and `curve.json` in each `dir`) on the device's
 /// path and prints each one's final train and validation loss, in job order. On the fused CPU
-/// path with two or more cores they train side by side, each on its share of the cores (the
-/// fused step splits its batch into a fixed number of parts, so this is faster but not
-/// different: the weights equal those of training one after the other, tested); burn's path
-/// trains them one after the other.
+/// path with two or more cores they train side by side in one shared pool (the fused step
+/// splits its batch into a fixed number of parts, so this is faster but not different: the
+/// weights equal those of training one after the other, tested); burn's path trains them one
+/// after the other.
 pub fn train_models(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool) -> Result<Vec<Trained>> {
     let side_by_side = device.fused() && jobs.len() > 1 && rayon::current_num_threads() >= 2;
     train_jobs(jobs, device, progress, side_by_side)
@@ -837,19 +837,15 @@ pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, sid
         }
         return Ok(out);
     }
-    let threads = (rayon::current_num_threads() / jobs.len()).max(1);
-    let results: Vec<Result<(Trained, f64)>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = jobs
-            .iter()
-            .map(|j| {
-                scope.spawn(move || {
-                    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("a thread pool for side-by-side training")?;
-                    pool.install(|| one(j))
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training thread panicked")))).collect()
-    });
+    // One pool for all jobs, not a pool per job: rayon's work stealing keeps each job's parts
+    // mostly on its own thread while they all run, and hands a finished job's cores to the
+    // others (with patience, one model often stops thousands of steps before the other).
+    use rayon::prelude::*;
+    let results: Vec<Result<(Trained, f64)>> = jobs
+        .par_iter()
+        .with_max_len(1)
+        .map(|j| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| one(j))).unwrap_or_else(|_| Err(anyhow::anyhow!("training {} panicked", j.obj.name()))))
+        .collect();
     for (j, r) in jobs.iter().zip(results) {
         let r = r?;
         say(j, &r);

@@ -56,15 +56,19 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         std::fs::create_dir_all(&fb_dir)?;
         let hist: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.history.clone()).collect();
         let fut: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.future.clone()).collect();
-        let (fb, curve) = crate::models::flightbert::train_flightbert(&cfg.flightbert, &hist, &fut, meta.step_s as f64, &device)?;
+        let val_hist: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.history.clone()).collect();
+        let val_fut: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.future.clone()).collect();
+        let (fb, fit) = crate::models::flightbert::train_flightbert(&cfg.flightbert, &hist, &fut, (&val_hist, &val_fut), meta.step_s as f64, &device)?;
         let mut store = burn::store::BurnpackStore::from_file(fb_dir.join("model.bpk")).auto_extension(false).overwrite(true);
         use burn::store::ModuleSnapshot;
         fb.net.save_into(&mut store).map_err(|e| anyhow::anyhow!("saving flightbert: {e:?}"))?;
-        crate::util::write_json_atomic(&fb_dir.join("curve.json"), &curve)?;
-        if let Some(l) = curve.last() {
-            println!("train: flightbert final loss {l:.4}");
+        crate::util::write_json_atomic(&fb_dir.join("curve.json"), &fit.curve)?;
+        crate::util::write_json_atomic(&fb_dir.join("validation.json"), &fit.validation)?;
+        if let Some(l) = fit.curve.last() {
+            let val = fit.validation.iter().find(|(st, _)| *st == fit.kept_step).map(|(_, v)| format!(", validation loss {v:.4}")).unwrap_or_default();
+            println!("train: flightbert final loss {l:.4}, kept the weights of step {} of {}{val}", fit.kept_step, fit.curve.len());
         }
-        s.add("flightbert_steps", cfg.flightbert.steps as u64);
+        s.add("flightbert_steps", fit.kept_step as u64);
     }
     let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction)).collect();
     let mut jobs = Vec::new();
