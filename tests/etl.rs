@@ -782,10 +782,10 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
     assert_eq!(&plain.curve[..fit.curve.len()], &fit.curve[..]);
     let (best_step, best) = fit.validation.iter().cloned().fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
     assert_eq!(fit.kept_step, best_step);
-    if fit.curve.len() < cfg.steps {
-        // Stopped by patience: the last three validations did not beat the best by 0.1 %.
-        assert!(fit.validation.iter().rev().take(3).all(|&(_, v)| v >= best * (1.0 - 1e-3)), "{:?}", fit.validation);
-    }
+    // Stopped by patience, before the last step: the last three validations did not beat the
+    // best by 0.1 %, and the weights kept are older than the last ones.
+    assert!(fit.curve.len() < cfg.steps && fit.kept_step < fit.curve.len(), "{:?}", fit.validation);
+    assert!(fit.validation.iter().rev().take(3).all(|&(_, v)| v >= best * (1.0 - 1e-3)), "{:?}", fit.validation);
     // The weights returned are the best validation's: their loss on the same windows is it.
     let x: Vec<f32> = vh.iter().flat_map(|h| encode_history(h, step_s)).collect();
     let y: Vec<f32> = vh.iter().zip(&vf).flat_map(|(h, f)| encode_future(&h[h.len() - 1], f)).collect();
