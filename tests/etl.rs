@@ -764,7 +764,7 @@ fn tiny_unet() -> UnetConfig {
 
 #[test]
 fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
-    use tcfm_pipeline::models::flightbert::{bce_logits, encode_future, encode_history, train_flightbert, FlightBertConfig, IN_BITS, OUT_BITS};
+    use tcfm_pipeline::models::flightbert::{train_flightbert, validation_ade_km, FlightBertConfig};
     let (_d, windows, meta) = savan_windows();
     let step_s = meta.step_s as f64;
     let split = |w: &[tcfm_pipeline::stages::window::Window]| (w.iter().map(|w| w.history.clone()).collect::<Vec<_>>(), w.iter().map(|w| w.future.clone()).collect::<Vec<_>>());
@@ -786,14 +786,9 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
     // best by 0.1 %, and the weights kept are older than the last ones.
     assert!(fit.curve.len() < cfg.steps && fit.kept_step < fit.curve.len(), "{:?}", fit.validation);
     assert!(fit.validation.iter().rev().take(3).all(|&(_, v)| v >= best * (1.0 - 1e-3)), "{:?}", fit.validation);
-    // The weights returned are the best validation's: their loss on the same windows is it.
-    let x: Vec<f32> = vh.iter().flat_map(|h| encode_history(h, step_s)).collect();
-    let y: Vec<f32> = vh.iter().zip(&vf).flat_map(|(h, f)| encode_future(&h[h.len() - 1], f)).collect();
-    let (t, h) = (vh[0].len(), vf[0].len());
-    let x = burn::tensor::Tensor::<3>::from_data(burn::tensor::TensorData::new(x, [vh.len(), t, IN_BITS]), &device);
-    let y = burn::tensor::Tensor::<2>::from_data(burn::tensor::TensorData::new(y, [vh.len(), h * OUT_BITS]), &device);
-    let again = bce_logits(fb.net.forward(x), y).into_scalar::<f32>() as f64;
-    assert!((again - best).abs() <= 1e-5 * best, "kept weights score {again}, the best validation was {best}");
+    // The weights returned are the best validation's: their ADE on the same windows is it.
+    let again = validation_ade_km(&fb, &vh, &vf.iter().collect::<Vec<_>>(), step_s);
+    assert!((again - best).abs() <= 1e-9 * best, "kept weights score {again} km, the best validation was {best} km");
 }
 
 #[test]

@@ -37,8 +37,9 @@ pub struct FlightBertConfig {
     pub batch_size: usize,
     pub lr: f64,
     pub seed: u64,
-    /// Validation loss (BCE on up to 256 validation windows) every this many steps; 0: none,
-    /// the last weights are kept.
+    /// Validation ADE (km, on up to 256 validation windows) every this many steps; 0: none,
+    /// the last weights are kept. ADE, not the training BCE: a lower BCE on the validation
+    /// windows went with a worse ADE on the test flights (savan + ga, 1,000 vs 400 steps).
     pub val_every: usize,
     /// With validation: stop once this many validations in a row have not lowered the best by
     /// 0.1 %, and keep the best validation's weights (0: train every step, still keep the best).
@@ -180,7 +181,7 @@ pub struct FlightBertForecaster {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct FlightBertFit {
     pub curve: Vec<f64>,
-    /// (step, validation BCE), when validation ran.
+    /// (step, validation ADE in km), when validation ran.
     pub validation: Vec<(usize, f64)>,
     /// Steps trained to the kept weights (the best validation's, or the last).
     pub kept_step: usize,
@@ -194,12 +195,11 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
     let (t, h) = (hist[0].len(), fut[0].len());
     let xs: Vec<Vec<f32>> = hist.iter().map(|x| encode_history(x, step_s)).collect();
     let ys: Vec<Vec<f32>> = hist.iter().zip(fut).map(|(x, f)| encode_future(&x[x.len() - 1], f)).collect();
-    // The validation windows, evenly spaced over the split, as one batch.
+    // The validation windows, evenly spaced over the split.
     let validate = cfg.val_every > 0 && !val.0.is_empty();
     let n_val = val.0.len().min(256);
     let pick: Vec<usize> = (0..n_val).map(|i| i * val.0.len() / n_val.max(1)).collect();
-    let vx: Vec<f32> = pick.iter().flat_map(|&i| encode_history(&val.0[i], step_s)).collect();
-    let vy: Vec<f32> = pick.iter().flat_map(|&i| encode_future(&val.0[i][val.0[i].len() - 1], &val.1[i])).collect();
+    let (vh, vf): (Vec<Vec<Pos>>, Vec<&Vec<Pos>>) = pick.iter().map(|&i| (val.0[i].clone(), &val.1[i])).unzip();
     let mut net = super::seeded_init(&ad, cfg.seed, || FlightBert::new(cfg, t, h, &ad));
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut fit = FlightBertFit { curve: Vec::with_capacity(cfg.steps), ..Default::default() };
@@ -220,16 +220,14 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
         net = optim.step(cfg.lr, net, g);
         let done = step + 1;
         if validate && (done % cfg.val_every == 0 || done == cfg.steps) {
-            let valid = net.valid();
-            let x = Tensor::<3>::from_data(TensorData::new(vx.clone(), [n_val, t, IN_BITS]), device);
-            let y = Tensor::<2>::from_data(TensorData::new(vy.clone(), [n_val, h * OUT_BITS]), device);
-            let vl = bce_logits(valid.forward(x), y).into_scalar::<f32>() as f64;
-            anyhow::ensure!(vl.is_finite(), "flightbert validation loss became {vl} at step {done}");
+            let fc = FlightBertForecaster { net: net.valid(), device: device.clone() };
+            let vl = validation_ade_km(&fc, &vh, &vf, step_s);
+            anyhow::ensure!(vl.is_finite(), "flightbert validation ADE became {vl} at step {done}");
             fit.validation.push((done, vl));
             match &best {
                 Some((b, _)) if vl >= b * (1.0 - 1e-3) => since_best += 1,
                 _ => {
-                    best = Some((vl, valid));
+                    best = Some((vl, fc.net));
                     fit.kept_step = done;
                     since_best = 0;
                 }
@@ -247,6 +245,20 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
         }
     };
     Ok((FlightBertForecaster { net, device: device.clone() }, fit))
+}
+
+/// Mean geodesic distance (km) between forecast and truth over every step of every window.
+pub fn validation_ade_km(fc: &FlightBertForecaster, hist: &[Vec<Pos>], fut: &[&Vec<Pos>], step_s: f64) -> f64 {
+    let h = fut.first().map_or(0, |f| f.len());
+    let preds = fc.forecast_batch(hist, h, step_s, 1, 0);
+    let (mut sum, mut n) = (0.0, 0usize);
+    for (p, f) in preds.iter().zip(fut) {
+        for (a, b) in p[0].iter().zip(f.iter()) {
+            sum += crate::metrics::geodesic_km(a, b);
+            n += 1;
+        }
+    }
+    sum / n.max(1) as f64
 }
 
 impl Forecaster for FlightBertForecaster {

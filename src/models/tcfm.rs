@@ -68,8 +68,9 @@ impl ModelsConfig {
             // steps, T-CFM stopped at 4,900 steps on a noisy plateau while its validation loss
             // had fallen 2 % per 300 steps just before; so the rate decays (cosine, to a tenth)
             // and patience is 10 × 200 steps. FlightBERT-style at 5× quick's steps without
-            // validation got worse on the test flights (ADE 34.7 → 49.6 km): its steps are
-            // chosen on the validation flights too (the best validation's weights are kept).
+            // validation got worse on the test flights (ADE 34.7 → 49.6 km), and chosen by its
+            // validation BCE (1,000 steps) still worse (43.7): its weights are chosen by the
+            // validation flights' ADE.
             super::Profile::Standard => {
                 let q = Self::profile(super::Profile::Quick);
                 Self {
