@@ -65,7 +65,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         crate::util::write_json_atomic(&fb_dir.join("curve.json"), &fit.curve)?;
         crate::util::write_json_atomic(&fb_dir.join("validation.json"), &fit.validation)?;
         if let Some(l) = fit.curve.last() {
-            let val = fit.validation.iter().find(|(st, _)| *st == fit.kept_step).map(|(_, v)| format!(", validation loss {v:.4}")).unwrap_or_default();
+            let val = fit.validation.iter().find(|(st, _)| *st == fit.kept_step).map(|(_, v)| format!(", validation ADE {v:.2} km")).unwrap_or_default();
             println!("train: flightbert final loss {l:.4}, kept the weights of step {} of {}{val}", fit.kept_step, fit.curve.len());
         }
         s.add("flightbert_steps", fit.kept_step as u64);
