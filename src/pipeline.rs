@@ -47,6 +47,12 @@ impl StageRunner {
         self.workdir.join(stage)
     }
 
+    /// The summary a stage left when it last finished (None if it never did or its record is unreadable).
+    pub fn summary(&self, stage: &str) -> Option<StageSummary> {
+        let text = std::fs::read_to_string(self.dir(stage).join("_stage.json")).ok()?;
+        serde_json::from_str::<StageRecord>(&text).ok().map(|r| r.summary)
+    }
+
     /// Runs `f` unless a previous run with the same fingerprint left all `outputs` in place.
     pub fn run(
         &self,

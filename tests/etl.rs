@@ -249,6 +249,10 @@ fn report_holds_the_models_table_and_flat_metrics() {
     for needle in ["| constant_velocity |", "| kalman_cv |", "| tcfm |", "| ddpm |", "| flightbert |", "Accuracy and time vs sampling steps", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
         assert!(md.contains(needle), "{needle} missing from report:\n{md}");
     }
+    // The steps each U-Net was actually trained for (its checkpoint's), not only the config's cap.
+    let step = |m: &str| serde_json::from_str::<serde_json::Value>(&fs::read_to_string(work.join("train").join(m).join("state.json")).unwrap()).unwrap()["step"].as_u64().unwrap();
+    let trained = format!("(trained: T-CFM {}, DDPM {} steps; FlightBERT-style: the weights of step", step("tcfm"), step("ddpm"));
+    assert!(md.contains(&trained), "{trained} missing from report:\n{}", &md[..800.min(md.len())]);
     // The HTML report: the same tables plus the charts (error vs horizon, 3 maps, steps study).
     let html = fs::read_to_string(copied.with_file_name("report.html")).unwrap();
     assert!(html.starts_with("<!doctype html>") && html.contains("<table>") && html.contains("| tcfm |") == false, "tables rendered as HTML");

@@ -249,11 +249,20 @@ pub fn findings(rows: &[MetricRow]) -> String {
     md
 }
 
+/// What the train stage did, as " (trained: T-CFM 8800, DDPM 7600 steps; FlightBERT-style: the
+/// weights of step 300 of up to 4000)"; empty when the models were not trained here.
+fn trained_text(steps: &BTreeMap<String, u64>, flightbert_cap: usize) -> String {
+    let (Some(t), Some(d)) = (steps.get("tcfm_steps"), steps.get("ddpm_steps")) else { return String::new() };
+    let fb = steps.get("flightbert_steps").map(|f| format!("; FlightBERT-style: the weights of step {f} of up to {flightbert_cap}")).unwrap_or_default();
+    format!(" (trained: T-CFM {t}, DDPM {d} steps{fb})")
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     metrics_dir: &Path,
     window_dir: &Path,
     cfg: &ForecastConfig,
+    trained_steps: &BTreeMap<String, u64>,
     store_fingerprint: &str,
     fingerprint: &str,
     reports_dir: &Path,
@@ -312,9 +321,9 @@ pub fn run(
     );
     let _ = writeln!(
         md,
-        "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, {} training steps each, \
+        "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, up to {} training steps each{}, \
          target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} windows of the {} split).\n",
-        crate::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, crate::util::serde_name(&cfg.models.target), cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
+        crate::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, trained_text(trained_steps, cfg.models.flightbert.steps), crate::util::serde_name(&cfg.models.target), cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
     );
     if let Some(a) = &adopted {
         let steps: Vec<String> = a.steps.iter().map(|(m, n)| format!("{m} {n}")).collect();

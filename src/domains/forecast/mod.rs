@@ -176,8 +176,10 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (ev_dir, win_dir) = (r.dir("evaluate"), r.dir("window"));
             let store_fp = &c.store()?.1;
+            // The steps each model was trained for (patience may stop it before `steps`).
+            let trained = r.summary("train").map(|t| t.counts).unwrap_or_default();
             r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir(s.name).join("report.md")], |d| {
-                stages::report::run(&ev_dir, &win_dir, &c.cfg, store_fp, s.upstream, &c.cfg.run.reports_dir, d)
+                stages::report::run(&ev_dir, &win_dir, &c.cfg, &trained, store_fp, s.upstream, &c.cfg.run.reports_dir, d)
             })
         }),
     ]
