@@ -75,6 +75,13 @@ pub fn best_sample<'a>(samples: &'a [Vec<Pos>], truth: &[Pos]) -> &'a Vec<Pos> {
     samples.iter().min_by(|a, b| err(a).total_cmp(&err(b))).expect("at least one sample")
 }
 
+/// Average displacement error: each window's mean geodesic error (km) over its steps, averaged
+/// over the windows.
+pub fn ade_km(preds: &[Vec<Pos>], truths: &[Vec<Pos>]) -> f64 {
+    let per_window = |(p, t): (&Vec<Pos>, &Vec<Pos>)| p.iter().zip(t).map(|(a, b)| geodesic_km(a, b)).sum::<f64>() / t.len().max(1) as f64;
+    preds.iter().zip(truths).map(per_window).sum::<f64>() / preds.len().max(1) as f64
+}
+
 /// All metric rows of one model and seed. `preds[w]` holds the K samples of window `w`.
 pub fn evaluate(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Pos>>], truths: &[Vec<Pos>], step_s: i64) -> Vec<MetricRow> {
     assert_eq!(preds.len(), truths.len());
@@ -110,7 +117,7 @@ pub fn evaluate(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Po
             }
         }
         let n = chosen.len() as f64;
-        let ade = chosen.iter().zip(truths).map(|(p, t)| p.iter().zip(t).map(|(a, b)| geodesic_km(a, b)).sum::<f64>() / future as f64).sum::<f64>() / n;
+        let ade = ade_km(&chosen, truths);
         let fde = chosen.iter().zip(truths).map(|(p, t)| geodesic_km(&p[future - 1], &t[future - 1])).sum::<f64>() / n;
         let horizon = (future as i64 * step_s) as f64 / 60.0;
         rows.push(row("ade_km", "pos", horizon, ade));

@@ -47,10 +47,14 @@ impl StageRunner {
         self.workdir.join(stage)
     }
 
+    /// The record a stage left when it last finished (None if it never did or it is unreadable).
+    fn record(&self, stage: &str) -> Option<StageRecord> {
+        serde_json::from_str(&std::fs::read_to_string(self.dir(stage).join("_stage.json")).ok()?).ok()
+    }
+
     /// The summary a stage left when it last finished (None if it never did or its record is unreadable).
     pub fn summary(&self, stage: &str) -> Option<StageSummary> {
-        let text = std::fs::read_to_string(self.dir(stage).join("_stage.json")).ok()?;
-        serde_json::from_str::<StageRecord>(&text).ok().map(|r| r.summary)
+        self.record(stage).map(|r| r.summary)
     }
 
     /// Runs `f` unless a previous run with the same fingerprint left all `outputs` in place.
@@ -68,14 +72,12 @@ impl StageRunner {
         let dir = self.dir(stage);
         let record_path = dir.join("_stage.json");
         if !self.force {
-            if let Ok(text) = std::fs::read_to_string(&record_path) {
-                if let Ok(rec) = serde_json::from_str::<StageRecord>(&text) {
-                    if rec.fingerprint == fingerprint && outputs.iter().all(|o| o.exists()) {
-                        if !self.quiet {
-                            println!("{} (up to date, skipped)", rec.summary.line());
-                        }
-                        return Ok(StageResult { fingerprint, summary: rec.summary, skipped: true });
+            if let Some(rec) = self.record(stage) {
+                if rec.fingerprint == fingerprint && outputs.iter().all(|o| o.exists()) {
+                    if !self.quiet {
+                        println!("{} (up to date, skipped)", rec.summary.line());
                     }
+                    return Ok(StageResult { fingerprint, summary: rec.summary, skipped: true });
                 }
             }
         }

@@ -791,7 +791,7 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
     assert!(fit.curve.len() < cfg.steps && fit.kept_step < fit.curve.len(), "{:?}", fit.validation);
     assert!(fit.validation.iter().rev().take(3).all(|&(_, v)| v >= best * (1.0 - 1e-3)), "{:?}", fit.validation);
     // The weights returned are the best validation's: their ADE on the same windows is it.
-    let again = validation_ade_km(&fb, &vh, &vf.iter().collect::<Vec<_>>(), step_s);
+    let again = validation_ade_km(&fb, &vh, &vf, step_s);
     assert!((again - best).abs() <= 1e-9 * best, "kept weights score {again} km, the best validation was {best} km");
 }
 

@@ -199,12 +199,12 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
     let validate = cfg.val_every > 0 && !val.0.is_empty();
     let n_val = val.0.len().min(256);
     let pick: Vec<usize> = (0..n_val).map(|i| i * val.0.len() / n_val.max(1)).collect();
-    let (vh, vf): (Vec<Vec<Pos>>, Vec<&Vec<Pos>>) = pick.iter().map(|&i| (val.0[i].clone(), &val.1[i])).unzip();
+    let (vh, vf): (Vec<Vec<Pos>>, Vec<Vec<Pos>>) = pick.iter().map(|&i| (val.0[i].clone(), val.1[i].clone())).unzip();
     let mut net = super::seeded_init(&ad, cfg.seed, || FlightBert::new(cfg, t, h, &ad));
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut fit = FlightBertFit { curve: Vec::with_capacity(cfg.steps), ..Default::default() };
-    let mut best: Option<(f64, FlightBert)> = None;
-    let mut since_best = 0usize;
+    let mut best: Option<FlightBert> = None;
+    let mut vals = Vec::new();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     for step in 0..cfg.steps {
         let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..xs.len())).collect();
@@ -224,13 +224,12 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
             let vl = validation_ade_km(&fc, &vh, &vf, step_s);
             anyhow::ensure!(vl.is_finite(), "flightbert validation ADE became {vl} at step {done}");
             fit.validation.push((done, vl));
-            match &best {
-                Some((b, _)) if vl >= b * (1.0 - 1e-3) => since_best += 1,
-                _ => {
-                    best = Some((vl, fc.net));
-                    fit.kept_step = done;
-                    since_best = 0;
-                }
+            vals.push(vl);
+            // The U-Nets' rule (see `TrainConfig::plateaued`): a best must be 0.1 % better.
+            let since_best = super::train::since_best_validation(&vals).unwrap_or(0);
+            if since_best == 0 {
+                best = Some(fc.net);
+                fit.kept_step = done;
             }
             if cfg.patience > 0 && since_best >= cfg.patience {
                 break;
@@ -238,7 +237,7 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
         }
     }
     let net = match best {
-        Some((_, b)) => b,
+        Some(b) => b,
         None => {
             fit.kept_step = fit.curve.len();
             net.valid()
@@ -247,18 +246,11 @@ pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Po
     Ok((FlightBertForecaster { net, device: device.clone() }, fit))
 }
 
-/// Mean geodesic distance (km) between forecast and truth over every step of every window.
-pub fn validation_ade_km(fc: &FlightBertForecaster, hist: &[Vec<Pos>], fut: &[&Vec<Pos>], step_s: f64) -> f64 {
+/// The forecasts' ADE (km) on the given windows, as the evaluation scores it.
+pub fn validation_ade_km(fc: &FlightBertForecaster, hist: &[Vec<Pos>], fut: &[Vec<Pos>], step_s: f64) -> f64 {
     let h = fut.first().map_or(0, |f| f.len());
-    let preds = fc.forecast_batch(hist, h, step_s, 1, 0);
-    let (mut sum, mut n) = (0.0, 0usize);
-    for (p, f) in preds.iter().zip(fut) {
-        for (a, b) in p[0].iter().zip(f.iter()) {
-            sum += crate::metrics::geodesic_km(a, b);
-            n += 1;
-        }
-    }
-    sum / n.max(1) as f64
+    let preds: Vec<Vec<Pos>> = fc.forecast_batch(hist, h, step_s, 1, 0).into_iter().map(|mut k| k.swap_remove(0)).collect();
+    crate::metrics::ade_km(&preds, fut)
 }
 
 impl Forecaster for FlightBertForecaster {

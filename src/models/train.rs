@@ -345,6 +345,23 @@ impl Default for TrainConfig {
     }
 }
 
+/// The index of the best of a series of validation losses: the last one that lowered the best
+/// before it by at least 0.1 % (the first counts as such); None for an empty series.
+pub fn best_validation(vals: &[f64]) -> Option<usize> {
+    let mut best = (0, *vals.first()?);
+    for (i, &v) in vals.iter().enumerate().skip(1) {
+        if v < best.1 * (1.0 - 1e-3) {
+            best = (i, v);
+        }
+    }
+    Some(best.0)
+}
+
+/// How many validations have come since the best one ([`best_validation`]): what patience counts.
+pub fn since_best_validation(vals: &[f64]) -> Option<usize> {
+    best_validation(vals).map(|b| vals.len() - 1 - b)
+}
+
 impl TrainConfig {
     /// Whether the validation losses so far say to stop (see [`TrainConfig::patience`]).
     pub fn plateaued(&self, curve: &[LossPoint]) -> bool {
@@ -352,16 +369,7 @@ impl TrainConfig {
             return false;
         }
         let vals: Vec<f64> = curve.iter().filter_map(|p| p.val).collect();
-        if vals.len() <= self.patience {
-            return false;
-        }
-        let mut best = (0, vals[0]);
-        for (i, &v) in vals.iter().enumerate().skip(1) {
-            if v < best.1 * (1.0 - 1e-3) {
-                best = (i, v);
-            }
-        }
-        vals.len() - 1 - best.0 >= self.patience
+        since_best_validation(&vals).is_some_and(|n| n >= self.patience)
     }
 
     /// The learning rate of optimiser step `step` (0-based).
