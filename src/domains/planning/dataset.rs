@@ -92,25 +92,74 @@ pub fn windows(paths: &[i32], horizon: usize, max_windows: usize) -> Vec<PlanWin
     crate::stages::evaluate::subset(&all, max_windows)
 }
 
-/// Windows as the shared trainer's arrays: no tokens, no global vector; the observation part of
-/// the first and last step pinned (Diffuser's conditions {0: start, H−1: end}).
-pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize) -> crate::models::train::WindowSet {
-    let mut ws = crate::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f: TRANSITION, g: 0, pin_mask: Some(pin_mask(horizon)), ..Default::default() };
-    ws.future.reserve(w.len() * horizon * TRANSITION);
-    for win in w {
-        for t in win.start..win.start + horizon {
-            ws.future.extend(step_of(s, t).into_iter().enumerate().map(|(d, v)| lim.normalise(d, v) as f32));
+/// What the network sees beside Diffuser's [action | observation] (serde names in the config).
+/// The extra channels are known, so they are pinned at every step and the loss skips them:
+/// the network stays unconditional and the pin stays the only way in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanContext {
+    /// A5 as written: 6 channels, start and goal only at steps 0 and H − 1. At t = 0 of the
+    /// flow (pure noise) a translation-invariant network cannot tell a pinned entry from the
+    /// noise beside it except through the zero padding at the window's edges: it learns to use
+    /// the pins very slowly (Diffuser trains 2 × 10⁶ steps; ours ignored them, measured).
+    #[serde(alias = "none")]
+    Diffuser,
+    /// + the plan clock τ = 2k/(H − 1) − 1 and the start and goal positions at every step
+    /// (11 channels): every step knows where in the plan it is and where the plan must go,
+    /// whatever the receptive field.
+    #[default]
+    ClockAndEnds,
+}
+
+impl PlanContext {
+    /// Channels per plan step (the U-Net's transition dim).
+    pub fn channels(self) -> usize {
+        match self {
+            PlanContext::Diffuser => TRANSITION,
+            PlanContext::ClockAndEnds => TRANSITION + 5,
         }
+    }
+}
+
+/// One plan's channels, normalised: `steps` [action | observation] rows (the observation rows
+/// are only read at the ends when sampling: pass zeros elsewhere), the start observation and
+/// goal position, extended by `ctx`'s context.
+pub fn plan_rows(lim: &Limits, ctx: PlanContext, steps: &[[f64; TRANSITION]], start: [f64; 2], goal: [f64; 2], out: &mut Vec<f32>) {
+    let h = steps.len();
+    for (k, row) in steps.iter().enumerate() {
+        out.extend(row.iter().enumerate().map(|(d, &v)| lim.normalise(d, v) as f32));
+        if ctx == PlanContext::ClockAndEnds {
+            out.push((2.0 * k as f64 / (h - 1).max(1) as f64 - 1.0) as f32);
+            out.extend([start[0], start[1], goal[0], goal[1]].iter().enumerate().map(|(d, &v)| lim.normalise(2 + d % 2, v) as f32));
+        }
+    }
+}
+
+/// Windows as the shared trainer's arrays: no tokens, no global vector; the observation part of
+/// the first and last step pinned (Diffuser's conditions {0: start, H−1: end}), and `ctx`'s
+/// context channels at every step.
+pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ctx: PlanContext) -> crate::models::train::WindowSet {
+    let f = ctx.channels();
+    let mut ws = crate::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f, g: 0, pin_mask: Some(pin_mask(horizon, ctx)), ..Default::default() };
+    ws.future.reserve(w.len() * horizon * f);
+    for win in w {
+        let steps: Vec<[f64; TRANSITION]> = (win.start..win.start + horizon).map(|t| step_of(s, t)).collect();
+        let (a, b) = (s.obs[win.start], s.obs[win.start + horizon - 1]);
+        plan_rows(lim, ctx, &steps, [a[0], a[1]], [b[0], b[1]], &mut ws.future);
     }
     ws
 }
 
-/// (H·F) 1 at the observation entries of steps 0 and H − 1.
-pub fn pin_mask(horizon: usize) -> Vec<f32> {
-    let mut m = vec![0.0; horizon * TRANSITION];
-    for t in [0, horizon - 1] {
-        for d in 2..TRANSITION {
-            m[t * TRANSITION + d] = 1.0;
+/// (H·F) 1 at the observation entries of steps 0 and H − 1 and at every context entry.
+pub fn pin_mask(horizon: usize, ctx: PlanContext) -> Vec<f32> {
+    let f = ctx.channels();
+    let mut m = vec![0.0; horizon * f];
+    for t in 0..horizon {
+        let ends = t == 0 || t == horizon - 1;
+        for d in 2..f {
+            if ends || d >= TRANSITION {
+                m[t * f + d] = 1.0;
+            }
         }
     }
     m
@@ -230,10 +279,25 @@ mod tests {
             assert!(paths[x.start..x.start + 65].iter().all(|&p| p == x.path), "a window and the step after it lie in one path");
         }
         let lim = Limits::fit(&s);
-        let ws = window_set(&s, &lim, &w[..10], 64);
+        let ws = window_set(&s, &lim, &w[..10], 64, PlanContext::Diffuser);
         assert!(ws.future.iter().all(|v| (-1.0..=1.0).contains(v)));
         assert!((lim.denormalise(2, lim.normalise(2, 2.5)) - 2.5).abs() < 1e-9);
         assert_eq!(ws.pin_mask.as_ref().unwrap().iter().sum::<f32>(), 8.0, "4 observation entries at 2 steps");
+        // The context: the same six channels first, then the clock and both ends, pinned throughout.
+        let wc = window_set(&s, &lim, &w[..10], 64, PlanContext::ClockAndEnds);
+        assert_eq!((wc.f, wc.future.len()), (11, 10 * 64 * 11));
+        assert_eq!(wc.pin_mask.as_ref().unwrap().iter().sum::<f32>(), 8.0 + 5.0 * 64.0);
+        for (i, x) in w[..10].iter().enumerate() {
+            let row = |k: usize| &wc.future[(i * 64 + k) * 11..(i * 64 + k + 1) * 11];
+            for k in [0, 17, 63] {
+                assert_eq!(&row(k)[..6], &ws.future[(i * 64 + k) * 6..(i * 64 + k + 1) * 6]);
+                assert!((row(k)[6] - (2.0 * k as f32 / 63.0 - 1.0)).abs() < 1e-6, "the clock runs from -1 to 1");
+                let (a, b) = (s.obs[x.start], s.obs[x.start + 63]);
+                for (d, v) in [a[0], a[1], b[0], b[1]].into_iter().enumerate() {
+                    assert!((lim.denormalise(2 + d % 2, row(k)[7 + d] as f64) - v).abs() < 1e-5, "start and end at every step");
+                }
+            }
+        }
     }
 
     #[test]

@@ -57,27 +57,27 @@ impl Planner {
             Some(f) => f,
             None => &self.net,
         };
-        let (h, lim) = (self.card.horizon, &self.card.limits);
-        let mask = tensor3(dataset::pin_mask(h), [1, h, TRANSITION], &self.device);
+        let (h, lim, ctx) = (self.card.horizon, &self.card.limits, self.card.context);
+        let f = ctx.channels();
+        let mask = tensor3(dataset::pin_mask(h, ctx), [1, h, f], &self.device);
         let mut out = Vec::with_capacity(starts.len());
         for (c, (sc, gc)) in starts.chunks(self.batch).zip(goals.chunks(self.batch)).enumerate() {
             let b = sc.len();
-            let mut values = vec![0.0f32; b * h * TRANSITION];
-            for (i, (s, g)) in sc.iter().zip(gc).enumerate() {
-                let first = i * h * TRANSITION;
-                let last = first + (h - 1) * TRANSITION;
-                for d in 0..4 {
-                    values[first + 2 + d] = lim.normalise(2 + d, s[d]) as f32;
-                    values[last + 2 + d] = lim.normalise(2 + d, if d < 2 { g[d] } else { 0.0 }) as f32;
-                }
+            let mut values = Vec::with_capacity(b * h * f);
+            for (s, g) in sc.iter().zip(gc) {
+                // Only the pinned entries are read: the start observation, [goal, 0, 0] and the context.
+                let mut steps = vec![[0.0; TRANSITION]; h];
+                steps[0][2..].copy_from_slice(s);
+                steps[h - 1][2..].copy_from_slice(&[g[0], g[1], 0.0, 0.0]);
+                dataset::plan_rows(lim, ctx, &steps, [s[0], s[1]], *g, &mut values);
             }
-            let pin = Pin { mask: mask.clone(), values: tensor3(values, [b, h, TRANSITION], &self.device) };
+            let pin = Pin { mask: mask.clone(), values: tensor3(values, [b, h, f], &self.device) };
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
             let x = self.sampler.sample(den, &Cond::default(), b, h, 1, steps, &mut rng, Some(&pin), &self.device);
             let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading plans back from the device: {e:?}"))?;
             for i in 0..b {
-                out.push((0..h).map(|t| std::array::from_fn(|d| lim.denormalise(d, v[(i * h + t) * TRANSITION + d] as f64))).collect());
+                out.push((0..h).map(|t| std::array::from_fn(|d| lim.denormalise(d, v[(i * h + t) * f + d] as f64))).collect());
             }
         }
         Ok(out)
@@ -271,6 +271,9 @@ pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSu
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::models::cfm::{Cfm, CfmPrediction};
+    use crate::models::unet::UnetConfig;
+    use std::collections::BTreeMap;
 
     #[test]
     fn following_the_experts_own_path_scores_like_the_expert() {
@@ -295,6 +298,50 @@ mod tests {
         // Standing still (a plan that stays at the start) scores far less.
         let still: Vec<f64> = eps.iter().map(|e| maze.score(follow(&maze, &vec![[0.0, 0.0, e.start.pos[0], e.start.pos[1], 0.0, 0.0]; 128], e).0)).collect();
         assert!(mean_se(&still).0 < m - 40.0);
+    }
+
+    #[test]
+    fn with_the_plan_context_a_one_step_plan_uses_its_pins_and_without_it_does_not() {
+        // The finding behind `PlanContext`: trained alike, Diffuser's six channels give one-step
+        // plans at the maze's centre whatever the pins say, while the clock and the ends give
+        // plans along the expert's path between them. Planned through `Planner`, as evaluation does.
+        use crate::models::train::{train, TrainConfig, TrainPath};
+        let maze = Maze::new(MazeKind::Umaze);
+        let s = expert::generate(&maze, 30_000, &mut ChaCha8Rng::seed_from_u64(1));
+        let paths = dataset::segment(&maze, &s);
+        let h = 32;
+        let w = dataset::windows(&paths, h, 2000);
+        let lim = dataset::Limits::fit(&s);
+        let held = &w[w.len() - 64..];
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = PlanningConfig::default();
+        cfg.models.eval_batch = 64;
+        let mut err = BTreeMap::new();
+        for ctx in [dataset::PlanContext::Diffuser, dataset::PlanContext::ClockAndEnds] {
+            let unet = UnetConfig { dim: 8, dim_mults: vec![1, 2], n_groups: 4, lstm_dim: 8, transition_dim: ctx.channels(), history_dim: 0, global_dim: 0, ..UnetConfig::default() };
+            let tc = TrainConfig { steps: 600, batch_size: 32, lr: 1e-3, val_every: 0, checkpoint_every: 600, ..TrainConfig::default() };
+            let (ws, vs) = (dataset::window_set(&s, &lim, &w, h, ctx), dataset::window_set(&s, &lim, &w[..16], h, ctx));
+            let mdir = dir.path().join(format!("{ctx:?}")).join(maze.kind.name()).join(Generative::Tcfm.name());
+            train(&Cfm { sigma: 0.0, prediction: CfmPrediction::Data }, &unet, &tc, &ws, &vs, crate::models::DeviceKind::Flex, TrainPath::Fused, &mdir, false).unwrap();
+            let card = ModelCard { model: Generative::Tcfm, maze: maze.kind, unet, horizon: h, ddpm_timesteps: 8, cfm_prediction: CfmPrediction::Data, limits: lim.clone(), context: ctx };
+            crate::util::write_json_atomic(&mdir.join("model.json"), &card).unwrap();
+            let p = Planner::load(&cfg, &dir.path().join(format!("{ctx:?}")), maze.kind, Generative::Tcfm).unwrap();
+            let starts: Vec<[f64; 4]> = held.iter().map(|x| s.obs[x.start]).collect();
+            let goals: Vec<[f64; 2]> = held.iter().map(|x| [s.obs[x.start + h - 1][0], s.obs[x.start + h - 1][1]]).collect();
+            let plans = p.plan(&starts, &goals, 1, 0).unwrap();
+            let mut e = 0.0;
+            for (x, plan) in held.iter().zip(&plans) {
+                let a = s.obs[x.start];
+                assert!((plan[0][2] - a[0]).abs() < 1e-4 && (plan[0][3] - a[1]).abs() < 1e-4, "the plan starts at its pin");
+                for k in 1..h - 1 {
+                    let o = s.obs[x.start + k];
+                    e += ((plan[k][2] - o[0]).powi(2) + (plan[k][3] - o[1]).powi(2)).sqrt() / (held.len() * (h - 2)) as f64;
+                }
+            }
+            err.insert(ctx, e);
+        }
+        let (diffuser, context) = (err[&dataset::PlanContext::Diffuser], err[&dataset::PlanContext::ClockAndEnds]);
+        assert!(context < 0.5 && context < 0.5 * diffuser, "mean distance of one-step plans from the expert's path: {context:.3} cells with the context, {diffuser:.3} without");
     }
 
     #[test]
