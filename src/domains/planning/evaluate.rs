@@ -63,14 +63,7 @@ impl Planner {
         let mut out = Vec::with_capacity(starts.len());
         for (c, (sc, gc)) in starts.chunks(self.batch).zip(goals.chunks(self.batch)).enumerate() {
             let b = sc.len();
-            let mut values = Vec::with_capacity(b * h * f);
-            for (s, g) in sc.iter().zip(gc) {
-                // Only the pinned entries are read: the start observation, [goal, 0, 0] and the context.
-                let mut steps = vec![[0.0; TRANSITION]; h];
-                steps[0][2..].copy_from_slice(s);
-                steps[h - 1][2..].copy_from_slice(&[g[0], g[1], 0.0, 0.0]);
-                dataset::plan_rows(lim, ctx, &steps, [s[0], s[1]], *g, &mut values);
-            }
+            let values = pin_values(lim, ctx, h, sc, gc);
             let pin = Pin { mask: mask.clone(), values: tensor3(values, [b, h, f], &self.device) };
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
@@ -82,6 +75,20 @@ impl Planner {
         }
         Ok(out)
     }
+}
+
+/// The pinned entries of plans from `starts` to `goals` (normalised, (B, H, F)): the start
+/// observation at step 0, [goal, 0, 0] at step H − 1 and the context at every step (the other
+/// entries are placeholders: the mask leaves them to the network).
+pub fn pin_values(lim: &dataset::Limits, ctx: dataset::PlanContext, h: usize, starts: &[[f64; 4]], goals: &[[f64; 2]]) -> Vec<f32> {
+    let mut values = Vec::with_capacity(starts.len() * h * ctx.channels());
+    for (s, g) in starts.iter().zip(goals) {
+        let mut steps = vec![[0.0; TRANSITION]; h];
+        steps[0][2..].copy_from_slice(s);
+        steps[h - 1][2..].copy_from_slice(&[g[0], g[1], 0.0, 0.0]);
+        dataset::plan_rows(lim, ctx, &steps, [s[0], s[1]], *g, &mut values);
+    }
+    values
 }
 
 /// An evaluation episode: the reset state and the goal (reward target).
@@ -328,6 +335,18 @@ mod tests {
             let p = Planner::load(&cfg, &dir.path().join(format!("{ctx:?}")), maze.kind, Generative::Tcfm).unwrap();
             let starts: Vec<[f64; 4]> = held.iter().map(|x| s.obs[x.start]).collect();
             let goals: Vec<[f64; 2]> = held.iter().map(|x| [s.obs[x.start + h - 1][0], s.obs[x.start + h - 1][1]]).collect();
+            // Planning pins what training pinned: the held windows' own entries, but for the
+            // goal's velocity (0 when planning).
+            let (f, mask) = (ctx.channels(), dataset::pin_mask(h, ctx));
+            let (pv, hw) = (pin_values(&lim, ctx, h, &starts, &goals), dataset::window_set(&s, &lim, held, h, ctx));
+            for (i, (a, b)) in pv.iter().zip(&hw.future).enumerate() {
+                let (k, d) = ((i / f) % h, i % f);
+                match (mask[i % (h * f)] > 0.5, k == h - 1 && (4..6).contains(&d)) {
+                    (true, false) => assert!((a - b).abs() < 1e-6, "entry {d} of step {k}: planning pins {a}, training pinned {b}"),
+                    (true, true) => assert!((lim.denormalise(d, *a as f64)).abs() < 1e-6, "the goal is pinned at rest"),
+                    _ => {}
+                }
+            }
             let plans = p.plan(&starts, &goals, 1, 0).unwrap();
             let mut e = 0.0;
             for (x, plan) in held.iter().zip(&plans) {
