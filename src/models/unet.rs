@@ -74,8 +74,8 @@ fn domain_shapes() -> Vec<(&'static str, UnetConfig, usize, usize, Option<Vec<us
         ("aircraft", UnetConfig { dim: 16, ..UnetConfig::default() }, 3, 60, None),
         // Prisoner: F = 2, H = 120, an LSTM over 1..32 detections of different counts + a global vector.
         ("prisoner", UnetConfig { dim: 16, transition_dim: 2, global_dim: 3, ..UnetConfig::default() }, 4, 120, Some(vec![1, 32, 7, 19])),
-        // Planning: F = 6, H = 384, unconditional (time embedding only).
-        ("planning", UnetConfig { dim: 8, transition_dim: 6, history_dim: 0, ..UnetConfig::default() }, 2, 384, None),
+        // Planning: F = 11 (action, observation and the pinned context), H = 384, unconditional (time embedding only).
+        ("planning", UnetConfig { dim: 8, transition_dim: 11, history_dim: 0, ..UnetConfig::default() }, 2, 384, None),
     ]
 }
 

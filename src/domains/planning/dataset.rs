@@ -112,6 +112,14 @@ pub enum PlanContext {
 }
 
 impl PlanContext {
+    /// For the report.
+    pub fn describe(self) -> &'static str {
+        match self {
+            PlanContext::Diffuser => "[action | observation] only (Diffuser's six channels)",
+            PlanContext::ClockAndEnds => "[action | observation | plan clock | start x, y | goal x, y], the last five pinned at every step (ARCHITECTURE.md, \"Planning\")",
+        }
+    }
+
     /// Channels per plan step (the U-Net's transition dim).
     pub fn channels(self) -> usize {
         match self {
