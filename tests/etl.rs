@@ -1040,6 +1040,43 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
             }
         }
     }
+
+    // A clock channel beside the future (`models.clock = "step"`): the same three features, then
+    // τ pinned at every step; the U-Net grows to 4 channels and forecasts come back in raw units
+    // on both paths.
+    let clocked = target.clone().with_clock(tcfm_pipeline::models::train::FutureClock::Step);
+    let cs = WindowSet::with_target(&windows, &norm, &clocked);
+    assert_eq!((cs.f, cs.future.len()), (4, rel.future.len() / 3 * 4));
+    let mask = cs.pin_mask.as_ref().expect("the clock is pinned");
+    assert_eq!(mask.len(), h * 4);
+    for j in 0..h {
+        assert_eq!(&mask[j * 4..j * 4 + 4], &[0.0, 0.0, 0.0, 1.0], "only the clock is pinned");
+        for i in [0, rel.n - 1] {
+            assert_eq!(&cs.future[(i * h + j) * 4..(i * h + j) * 4 + 3], &rel.future[(i * h + j) * 3..(i * h + j + 1) * 3]);
+            assert!((cs.future[(i * h + j) * 4 + 3] - (2.0 * j as f32 / (h - 1) as f32 - 1.0)).abs() < 1e-6);
+        }
+    }
+    let unet = tcfm_pipeline::models::train::unet_for(&tiny_unet(), &clocked);
+    assert_eq!(unet.transition_dim, 4);
+    let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
+    use tcfm_pipeline::models::DeviceKind;
+    let mk = |kind: DeviceKind| TcfmForecaster::new(Sampler::Cfm(Default::default()), net.clone(), norm.clone(), clocked.clone(), 3, 2, kind, device.clone());
+    let (a, b) = (mk(DeviceKind::Flex).forecast_batch(&hist, h, 30.0, 4, 9), mk(DeviceKind::Wgpu).forecast_batch(&hist, h, 30.0, 4, 9));
+    assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
+    for (pa, pb) in a.iter().flatten().flatten().zip(b.iter().flatten().flatten()) {
+        assert!(pa.iter().all(|v| v.is_finite()) && (pa[0] - pb[0]).abs() < 1e-3 && (pa[1] - pb[1]).abs() < 1e-3, "clock: fused {pa:?} vs burn {pb:?}");
+    }
+    // Decoded around the clock: a network that outputs 0 forecasts the relative target's
+    // origin (the last history point) at every step; reading the clock as a feature would not.
+    use tcfm_pipeline::models::unet::FlatParams;
+    let zero = FlatParams::write_into(&vec![0.0; FlatParams::of(&net).values.len()], net.clone());
+    let still = TcfmForecaster::new(Sampler::Cfm(tcfm_pipeline::models::cfm::CfmPrediction::Data), zero, norm.clone(), clocked.clone(), 1, 2, DeviceKind::Flex, device.clone());
+    for (hw, samples) in hist.iter().zip(still.forecast_batch(&hist, h, 30.0, 2, 9)) {
+        let last = hw[hw.len() - 1];
+        for p in samples.iter().flatten() {
+            assert!((p[0] - last[0]).abs() < 1e-6 && (p[1] - last[1]).abs() < 1e-6 && (p[2] - last[2]).abs() < 1e-2, "{p:?} vs the last point {last:?}");
+        }
+    }
 }
 
 /// A tracking configuration small enough for tests.

@@ -41,6 +41,8 @@ pub struct ModelsConfig {
     /// constant-velocity extrapolation of the last history point) or "relative" (displacement from the
     /// last history point, see `TargetTransform`).
     pub target: super::train::TargetKind,
+    /// "none" (the reference) or "step": a pinned clock channel beside the future (see [`super::train::FutureClock`]).
+    pub clock: super::train::FutureClock,
     pub unet: UnetConfig,
     pub train: TrainConfig,
     pub flightbert: super::flightbert::FlightBertConfig,
@@ -57,7 +59,7 @@ impl ModelsConfig {
     /// evaluation settings (eval windows, steps study, sampling steps) are left out, so changing
     /// them never retrains.
     pub fn training_part(&self) -> impl Serialize + '_ {
-        (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert)
+        (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock)
     }
 
     pub fn profile(p: super::Profile) -> Self {
@@ -93,6 +95,7 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 100,
                 cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 target: super::train::TargetKind::Absolute,
+                clock: super::train::FutureClock::None,
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
                 // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
@@ -112,6 +115,7 @@ impl ModelsConfig {
                 // Judged on the savan + ga validation flights: ADE 30.9 → 28.5 km, implausible steps 43 → 14 %.
                 cfm_prediction: crate::models::cfm::CfmPrediction::Data,
                 target: super::train::TargetKind::Relative,
+                clock: super::train::FutureClock::None,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
@@ -199,16 +203,21 @@ impl TcfmForecaster {
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
-            let x = self.sampler.sample(self.denoiser(), &Cond::tokens(hist), chunk.len(), future, k, self.steps, &mut rng, None, &self.device);
+            let f = self.target.channels();
+            let pin = self.target.clock_pin(future).map(|(mask, one)| super::cfm::Pin {
+                mask: super::cfm::tensor3(mask, [1, future, f], &self.device),
+                values: super::cfm::tensor3(one.repeat(chunk.len()), [chunk.len(), future, f], &self.device),
+            });
+            let x = self.sampler.sample(self.denoiser(), &Cond::tokens(hist), chunk.len(), future, k, self.steps, &mut rng, pin.as_ref(), &self.device);
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for (w, hist_n) in hists_n.iter().enumerate() {
                 let origins: Vec<[f64; 3]> = (0..future).map(|j| [0, 1, 2].map(|f| self.target.origin(hist_n, j, f))).collect();
                 let samples = (0..k)
                     .map(|s| {
-                        let base = (w * k + s) * future * 3;
+                        let base = (w * k + s) * future * f;
                         (0..future)
                             .map(|j| {
-                                let o = base + j * 3;
+                                let o = base + j * f;
                                 let p = |f: usize| r[f].denormalise(self.target.inverse(v[o + f] as f64, origins[j][f], j, f));
                                 [p(0), p(1), p(2)]
                             })

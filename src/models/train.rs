@@ -70,6 +70,20 @@ pub enum TargetKind {
     Residual,
 }
 
+/// A known channel beside the future's features, pinned at every step (`models.clock`): with
+/// `step`, each future step carries τ = 2j/(H − 1) − 1. At t = 0 the U-Net's input is pure noise
+/// and its conditioning (FiLM) is the same at every step, so without it the network tells step
+/// j from step j′ only through the zero padding at the window's edges (planning measured what
+/// that costs, ARCHITECTURE.md).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FutureClock {
+    /// The reference: the future's features only.
+    #[default]
+    None,
+    Step,
+}
+
 /// What the generative models learn to produce from the normalised future.
 /// `absolute` is the reference (normalised positions); `relative` is the displacement from the
 /// last history point, divided per future step and feature by `scale` (the 99th percentile of
@@ -93,11 +107,14 @@ pub struct TargetTransform {
     /// network learns only how the flight departs from straight, steady motion.
     #[serde(default)]
     pub velocity_steps: usize,
+    /// Targets written before the clock existed have none.
+    #[serde(default)]
+    pub clock: FutureClock,
 }
 
 impl TargetTransform {
     pub fn absolute() -> Self {
-        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0 }
+        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None }
     }
 
     /// The target of `models.target`, fitted on `windows`.
@@ -155,7 +172,42 @@ impl TargetTransform {
             .map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4)))
             .collect();
         let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
-        Self { relative: true, scale, history_scale, velocity_steps }
+        Self { relative: true, scale, history_scale, velocity_steps, clock: FutureClock::None }
+    }
+
+    /// With `clock` beside the target.
+    pub fn with_clock(self, clock: FutureClock) -> Self {
+        Self { clock, ..self }
+    }
+
+    /// Channels per future step the U-Net generates: the 3 features, and the clock.
+    pub fn channels(&self) -> usize {
+        3 + usize::from(self.clock == FutureClock::Step)
+    }
+
+    /// Appends the clock of step `j` of `h` (nothing without one).
+    pub fn push_clock(&self, j: usize, h: usize, out: &mut Vec<f32>) {
+        if self.clock == FutureClock::Step {
+            out.push((2.0 * j as f64 / (h.max(2) - 1) as f64 - 1.0) as f32);
+        }
+    }
+
+    /// The pin of the known channels over `h` steps, (H·F) mask and the values of one window
+    /// (the same for every window); `None` without a clock.
+    pub fn clock_pin(&self, h: usize) -> Option<(Vec<f32>, Vec<f32>)> {
+        (self.clock == FutureClock::Step).then(|| {
+            let f = self.channels();
+            let mut mask = vec![0f32; h * f];
+            let mut values = vec![0f32; h * f];
+            let mut clock = Vec::with_capacity(1);
+            for j in 0..h {
+                mask[j * f + 3] = 1.0;
+                clock.clear();
+                self.push_clock(j, h, &mut clock);
+                values[j * f + 3] = clock[0];
+            }
+            (mask, values)
+        })
     }
 
     /// Features per history step the encoder sees: 3 (positions) or 6 (displacement | position).
@@ -214,7 +266,7 @@ pub fn quantile99(v: &mut [f64]) -> f64 {
 /// The U-Net configuration a model with this target is built with: the history encoder's input
 /// width follows the target's history features.
 pub fn unet_for(base: &UnetConfig, target: &TargetTransform) -> UnetConfig {
-    UnetConfig { history_dim: target.history_features(), ..base.clone() }
+    UnetConfig { history_dim: target.history_features(), transition_dim: target.channels(), ..base.clone() }
 }
 
 impl WindowSet {
@@ -256,16 +308,19 @@ impl WindowSet {
                 for f in 0..3 {
                     future.push(target.forward(r[f].normalise(p[f]), target.origin(&hist_n, j, f), j, f) as f32);
                 }
+                target.push_clock(j, w.future.len(), &mut future);
             }
         }
+        let h = windows.first().map_or(0, |w| w.future.len());
         Self {
             n: windows.len(),
             t: windows.first().map_or(0, |w| w.history.len()),
             h: windows.first().map_or(0, |w| w.future.len()),
             hf: target.history_features(),
-            f: 3,
+            f: target.channels(),
             history,
             future,
+            pin_mask: target.clock_pin(h).map(|(mask, _)| mask),
             ..Self::default()
         }
     }

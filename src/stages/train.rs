@@ -46,7 +46,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let train_w = read_windows(&window_dir.join("train.parquet"))?;
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
     let device = cfg.device.device()?;
-    let target = TargetTransform::of(cfg.target, &train_w, &norm);
+    let target = TargetTransform::of(cfg.target, &train_w, &norm).with_clock(cfg.clock);
     let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
     s.rows_in = ts.n as u64;

@@ -136,8 +136,9 @@ impl ModelsConfig {
     pub fn profile(p: Profile) -> Self {
         let unet = UnetConfig { transition_dim: dataset::TRANSITION, history_dim: 0, global_dim: 0, ..UnetConfig::default() };
         match p {
-            // Quick's networks trained four times longer (several hours for the three mazes on
-            // 2 cores): Medium and Large are bound by training, not by the network (README).
+            // Quick's networks trained four times longer (about 2.5 hours of training for the three
+            // mazes on 2 cores): with the plan context the budget binds (Medium single, T-CFM
+            // N = 1: 51.6 → 106.7, README).
             Profile::Standard => {
                 let q = Self::profile(Profile::Quick);
                 let steps = q.steps.iter().map(|(&m, &n)| (m, 4 * n)).collect();
