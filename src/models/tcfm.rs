@@ -192,6 +192,9 @@ impl TcfmForecaster {
     pub fn forecast_many(&self, histories: &[Vec<Pos>], future: usize, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
         let r = self.norm.ranges();
         let mut out = Vec::with_capacity(histories.len());
+        // The clock's pin is the same for every window: built once, its values repeated per chunk.
+        let f = self.target.channels();
+        let clock = self.target.clock_pin(future);
         for (c, chunk) in histories.chunks(self.batch.max(1)).enumerate() {
             let t = chunk[0].len();
             let hf = self.target.history_features();
@@ -203,9 +206,8 @@ impl TcfmForecaster {
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), &self.device);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
-            let f = self.target.channels();
-            let pin = self.target.clock_pin(future).map(|(mask, one)| super::cfm::Pin {
-                mask: super::cfm::tensor3(mask, [1, future, f], &self.device),
+            let pin = clock.as_ref().map(|(mask, one)| super::cfm::Pin {
+                mask: super::cfm::tensor3(mask.clone(), [1, future, f], &self.device),
                 values: super::cfm::tensor3(one.repeat(chunk.len()), [chunk.len(), future, f], &self.device),
             });
             let x = self.sampler.sample(self.denoiser(), &Cond::tokens(hist), chunk.len(), future, k, self.steps, &mut rng, pin.as_ref(), &self.device);

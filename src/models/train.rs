@@ -84,6 +84,12 @@ pub enum FutureClock {
     Step,
 }
 
+/// A pinned clock channel's value at step `j` of `h`: τ = 2j/(H − 1) − 1, from −1 to 1 (the
+/// forecast's `FutureClock` and planning's plan context).
+pub fn clock_value(j: usize, h: usize) -> f32 {
+    (2.0 * j as f64 / (h.max(2) - 1) as f64 - 1.0) as f32
+}
+
 /// What the generative models learn to produce from the normalised future.
 /// `absolute` is the reference (normalised positions); `relative` is the displacement from the
 /// last history point, divided per future step and feature by `scale` (the 99th percentile of
@@ -188,7 +194,7 @@ impl TargetTransform {
     /// Appends the clock of step `j` of `h` (nothing without one).
     pub fn push_clock(&self, j: usize, h: usize, out: &mut Vec<f32>) {
         if self.clock == FutureClock::Step {
-            out.push((2.0 * j as f64 / (h.max(2) - 1) as f64 - 1.0) as f32);
+            out.push(clock_value(j, h));
         }
     }
 
@@ -197,14 +203,10 @@ impl TargetTransform {
     pub fn clock_pin(&self, h: usize) -> Option<(Vec<f32>, Vec<f32>)> {
         (self.clock == FutureClock::Step).then(|| {
             let f = self.channels();
-            let mut mask = vec![0f32; h * f];
-            let mut values = vec![0f32; h * f];
-            let mut clock = Vec::with_capacity(1);
+            let (mut mask, mut values) = (vec![0f32; h * f], vec![0f32; h * f]);
             for j in 0..h {
                 mask[j * f + 3] = 1.0;
-                clock.clear();
-                self.push_clock(j, h, &mut clock);
-                values[j * f + 3] = clock[0];
+                values[j * f + 3] = clock_value(j, h);
             }
             (mask, values)
         })
@@ -315,7 +317,7 @@ impl WindowSet {
         Self {
             n: windows.len(),
             t: windows.first().map_or(0, |w| w.history.len()),
-            h: windows.first().map_or(0, |w| w.future.len()),
+            h,
             hf: target.history_features(),
             f: target.channels(),
             history,

@@ -95,7 +95,7 @@ pub fn windows(paths: &[i32], horizon: usize, max_windows: usize) -> Vec<PlanWin
 /// What the network sees beside Diffuser's [action | observation] (serde names in the config).
 /// The extra channels are known, so they are pinned at every step and the loss skips them:
 /// the network stays unconditional and the pin stays the only way in.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PlanContext {
     /// A5 as written: 6 channels, start and goal only at steps 0 and H − 1. At t = 0 of the
@@ -137,7 +137,7 @@ pub fn plan_rows(lim: &Limits, ctx: PlanContext, steps: &[[f64; TRANSITION]], st
     for (k, row) in steps.iter().enumerate() {
         out.extend(row.iter().enumerate().map(|(d, &v)| lim.normalise(d, v) as f32));
         if ctx == PlanContext::ClockAndEnds {
-            out.push((2.0 * k as f64 / (h - 1).max(1) as f64 - 1.0) as f32);
+            out.push(crate::models::train::clock_value(k, h));
             out.extend([start[0], start[1], goal[0], goal[1]].iter().enumerate().map(|(d, &v)| lim.normalise(2 + d % 2, v) as f32));
         }
     }

@@ -280,7 +280,6 @@ mod tests {
     use super::*;
     use crate::models::cfm::{Cfm, CfmPrediction};
     use crate::models::unet::UnetConfig;
-    use std::collections::BTreeMap;
 
     #[test]
     fn following_the_experts_own_path_scores_like_the_expert() {
@@ -323,7 +322,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut cfg = PlanningConfig::default();
         cfg.models.eval_batch = 64;
-        let mut err = BTreeMap::new();
+        let mut err = Vec::new();
         for ctx in [dataset::PlanContext::Diffuser, dataset::PlanContext::ClockAndEnds] {
             let unet = UnetConfig { dim: 8, dim_mults: vec![1, 2], n_groups: 4, lstm_dim: 8, transition_dim: ctx.channels(), history_dim: 0, global_dim: 0, ..UnetConfig::default() };
             let tc = TrainConfig { steps: 600, batch_size: 32, lr: 1e-3, val_every: 0, checkpoint_every: 600, ..TrainConfig::default() };
@@ -357,9 +356,9 @@ mod tests {
                     e += ((plan[k][2] - o[0]).powi(2) + (plan[k][3] - o[1]).powi(2)).sqrt() / (held.len() * (h - 2)) as f64;
                 }
             }
-            err.insert(ctx, e);
+            err.push(e);
         }
-        let (diffuser, context) = (err[&dataset::PlanContext::Diffuser], err[&dataset::PlanContext::ClockAndEnds]);
+        let (diffuser, context) = (err[0], err[1]);
         assert!(context < 0.5 && context < 0.5 * diffuser, "mean distance of one-step plans from the expert's path: {context:.3} cells with the context, {diffuser:.3} without");
     }
 
