@@ -320,13 +320,12 @@ impl Store {
             rows.extend(src.rows);
             rejects.extend(src.rejects.into_iter().map(|r| (src.source.clone(), r)));
         }
-        // Dumps arrive sorted by time: then a stable sort on (hour, icao24) alone gives (hour, icao24, time).
+        // (hour, icao24, time), ties in input order (so dedup keeps a key's first row). The keys
+        // are sorted, not the rows: moving 136-byte rows in the sort cost more than the sort.
         let group = |r: &StateRow| ((r.time.div_euclid(3600) as u64) << 24) | r.icao24 as u64;
-        if rows.is_sorted_by_key(|r| r.time) {
-            rows.sort_by_key(group);
-        } else {
-            rows.sort_unstable_by_key(|r| (group(r), r.time));
-        }
+        let mut order: Vec<(u64, i64, usize)> = rows.iter().enumerate().map(|(i, r)| (group(r), r.time, i)).collect();
+        order.sort_unstable();
+        let mut rows: Vec<StateRow> = order.into_iter().map(|(_, _, i)| rows[i].clone()).collect();
         let before = rows.len();
         rows.dedup_by_key(|r| (r.icao24, r.time));
         let mut duplicates = (before - rows.len()) as u64;
@@ -394,10 +393,10 @@ impl Store {
         fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let file_name = format!("part-{batch}.parquet");
         let existing = existing_keys(&dir, &file_name)?;
-        let kept: Vec<StateRow> = if existing.is_empty() {
-            rows.to_vec()
+        let kept: std::borrow::Cow<[StateRow]> = if existing.is_empty() {
+            rows.into()
         } else {
-            rows.iter().filter(|r| !existing.contains(&(r.icao24, r.time))).cloned().collect()
+            rows.iter().filter(|r| !existing.contains(&(r.icao24, r.time))).cloned().collect::<Vec<_>>().into()
         };
         let dups = (rows.len() - kept.len()) as u64;
         let dest = dir.join(&file_name);
@@ -576,5 +575,33 @@ impl Drop for StreamingParquet {
         if self.writer.is_some() {
             let _ = fs::remove_file(&self.tmp);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(time: i64, icao24: u32, lat: f64) -> StateRow {
+        StateRow { lat, ..StateRow::new(time, icao24) }
+    }
+
+    /// Snapshots of a live poll can arrive out of time order and overlap: the store must hold
+    /// each hour sorted by (icao24, time), each key once, and keep the row that came first.
+    #[test]
+    fn a_batch_is_stored_sorted_by_aircraft_and_time_with_each_key_once_the_first_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let h = 1_633_608_000; // 2021-10-07 12:00 UTC
+        let rows = vec![row(h + 20, 2, 1.0), row(h + 10, 2, 2.0), row(h + 3605, 1, 3.0), row(h + 10, 1, 4.0), row(h + 10, 2, 5.0), row(h + 5, 1, 6.0)];
+        let src = ParsedSource { sha256: "ab".repeat(32), source: "t.json".into(), kind: SourceKind::ApiJson, bytes: 0, rows, rejects: vec![] };
+        let s = store.commit_batch("test", vec![src]).unwrap();
+        assert_eq!((s.rows_stored, s.duplicates), (5, 1));
+        let parts = store.partitions().unwrap();
+        assert_eq!(parts.iter().map(|p| p.hour).collect::<Vec<_>>(), vec![h / 3600, h / 3600 + 1]);
+        let first = store.read_partition(&parts[0]).unwrap();
+        let got: Vec<(u32, i64, f64)> = first.iter().map(|r| (r.icao24, r.time, r.lat)).collect();
+        assert_eq!(got, vec![(1, h + 5, 6.0), (1, h + 10, 4.0), (2, h + 10, 2.0), (2, h + 20, 1.0)]);
+        assert_eq!(store.read_partition(&parts[1]).unwrap().len(), 1);
     }
 }

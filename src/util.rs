@@ -176,6 +176,17 @@ pub fn read_json_if_present<T: serde::de::DeserializeOwned>(path: &Path) -> anyh
     }
 }
 
+/// `str::trim`, without its Unicode tables for the ASCII fields that nearly every input row
+/// holds (it showed at 6 % of ingest in a profile); the same result for any string.
+pub fn trim(s: &str) -> &str {
+    let t = s.trim_ascii();
+    match (t.as_bytes().first(), t.as_bytes().last()) {
+        // Vertical tab is Unicode whitespace but not ASCII's.
+        (Some(&a), Some(&b)) if !a.is_ascii() || !b.is_ascii() || a == 0x0b || b == 0x0b => t.trim(),
+        _ => t,
+    }
+}
+
 /// At most `max` characters of `s`, control characters escaped, "…" when cut: what an error
 /// message may quote from input.
 pub fn excerpt(s: &str, max: usize) -> String {
@@ -190,4 +201,14 @@ pub fn excerpt(s: &str, max: usize) -> String {
 /// before the option existed unchanged.
 pub fn is_zero(v: &usize) -> bool {
     *v == 0
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn trim_is_str_trim() {
+        for s in ["", " ", " AFR123  ", "\t7700\r", "\u{a0}x\u{3000}", "\x0bx", "x \x0b", " \x0b x", "é", " é ", "x\u{85}", "\u{2028}"] {
+            assert_eq!(super::trim(s), s.trim(), "{s:?}");
+        }
+    }
 }

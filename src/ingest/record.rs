@@ -97,7 +97,7 @@ pub fn icao_hex_bytes(icao: u32) -> [u8; 6] {
 }
 
 pub fn parse_icao(s: &str) -> Option<u32> {
-    let s = s.trim();
+    let s = crate::util::trim(s);
     if s.is_empty() || s.len() > 6 {
         return None;
     }

@@ -5,6 +5,7 @@
 
 use std::fs::File;
 use std::io::{BufRead, BufReader, Read};
+use std::ops::Range;
 use std::path::{Component, Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -259,24 +260,20 @@ impl Columns {
 /// A record whose bytes were checked as UTF-8 once, so fields are sliced, not re-validated.
 struct Fields<'a> {
     text: &'a str,
-    rec: &'a csv::ByteRecord,
+    ranges: &'a [Range<usize>],
 }
 
 impl<'a> Fields<'a> {
-    fn new(rec: &'a csv::ByteRecord) -> Result<Self, String> {
-        let text = std::str::from_utf8(rec.as_slice()).map_err(|e| format!("not UTF-8 at byte {}", e.valid_up_to()))?;
-        Ok(Self { text, rec })
+    fn new(text: &'a [u8], ranges: &'a [Range<usize>]) -> Result<Self, String> {
+        let text = std::str::from_utf8(text).map_err(|e| format!("not UTF-8 at byte {}", e.valid_up_to()))?;
+        Ok(Self { text, ranges })
     }
     fn get(&self, idx: Option<usize>) -> &'a str {
-        match idx.and_then(|i| self.rec.range(i)) {
-            Some(r) => self.text[r].trim(),
+        match idx.and_then(|i| self.ranges.get(i)) {
+            Some(r) => crate::util::trim(&self.text[r.clone()]),
             None => "",
         }
     }
-}
-
-fn field<'a>(rec: &Fields<'a>, idx: Option<usize>, _name: &str) -> Result<&'a str, String> {
-    Ok(rec.get(idx))
 }
 
 fn parse_f64(s: &str, name: &str) -> Result<f64, String> {
@@ -317,6 +314,11 @@ pub const EARLIEST_TIME: i64 = 946_684_800;
 /// A state's time: whole Unix seconds (a float form such as `1.6e9` is accepted when whole)
 /// from 2000 up to a day after now; anything else is a reject, never cut or stored.
 pub fn parse_time(s: &str) -> Result<i64, String> {
+    parse_time_until(s, latest_time())
+}
+
+/// [`parse_time`] against a bound taken once per file (the clock read showed in profiles).
+fn parse_time_until(s: &str, latest: i64) -> Result<i64, String> {
     let t = match s.parse::<i64>() {
         Ok(t) => t,
         Err(_) => match s.parse::<f64>() {
@@ -325,12 +327,20 @@ pub fn parse_time(s: &str) -> Result<i64, String> {
             _ => return Err(format!("field time: invalid time {:?}", crate::util::excerpt(s, 40))),
         },
     };
-    check_time(t)
+    check_time_until(t, latest)
+}
+
+/// The latest time a state may carry: a day after now.
+fn latest_time() -> i64 {
+    chrono::Utc::now().timestamp() + 86_400
 }
 
 /// `t` (Unix seconds) when it lies between 2000 and a day after now.
 pub fn check_time(t: i64) -> Result<i64, String> {
-    let latest = chrono::Utc::now().timestamp() + 86_400;
+    check_time_until(t, latest_time())
+}
+
+fn check_time_until(t: i64, latest: i64) -> Result<i64, String> {
     if t < EARLIEST_TIME {
         Err(format!("field time: {t} is before 2000"))
     } else if t > latest {
@@ -340,30 +350,29 @@ pub fn check_time(t: i64) -> Result<i64, String> {
     }
 }
 
-fn parse_csv_row(rec: &csv::ByteRecord, c: &Columns) -> Result<StateRow, String> {
-    let rec = &Fields::new(rec)?;
-    let time_s = field(rec, Some(c.time), "time")?;
+fn parse_csv_row(rec: &Fields, c: &Columns, latest: i64) -> Result<StateRow, String> {
+    let time_s = rec.get(Some(c.time));
     if time_s.is_empty() {
         return Err("field time: empty".into());
     }
-    let time = parse_time(time_s)?;
-    let icao_s = field(rec, Some(c.icao24), "icao24")?;
+    let time = parse_time_until(time_s, latest)?;
+    let icao_s = rec.get(Some(c.icao24));
     let icao24 = parse_icao(icao_s).ok_or_else(|| format!("field icao24: not a 24-bit hex address: {icao_s:?}"))?;
     let mut r = StateRow::new(time, icao24);
-    r.lat = parse_f64(field(rec, c.lat, "lat")?, "lat")?;
-    r.lon = parse_f64(field(rec, c.lon, "lon")?, "lon")?;
-    r.velocity = parse_f64(field(rec, c.velocity, "velocity")?, "velocity")?;
-    r.heading = parse_f64(field(rec, c.heading, "heading")?, "heading")?;
-    r.vertrate = parse_f64(field(rec, c.vertrate, "vertrate")?, "vertrate")?;
-    r.callsign = parse_short(field(rec, c.callsign, "callsign")?, "callsign")?;
-    r.onground = parse_bool(field(rec, c.onground, "onground")?, "onground")?;
-    r.alert = parse_bool(field(rec, c.alert, "alert")?, "alert")?;
-    r.spi = parse_bool(field(rec, c.spi, "spi")?, "spi")?;
-    r.squawk = parse_short(field(rec, c.squawk, "squawk")?, "squawk")?;
-    r.baroaltitude = parse_f64(field(rec, c.baroaltitude, "baroaltitude")?, "baroaltitude")?;
-    r.geoaltitude = parse_f64(field(rec, c.geoaltitude, "geoaltitude")?, "geoaltitude")?;
-    r.lastposupdate = parse_f64(field(rec, c.lastposupdate, "lastposupdate")?, "lastposupdate")?;
-    r.lastcontact = parse_f64(field(rec, c.lastcontact, "lastcontact")?, "lastcontact")?;
+    r.lat = parse_f64(rec.get(c.lat), "lat")?;
+    r.lon = parse_f64(rec.get(c.lon), "lon")?;
+    r.velocity = parse_f64(rec.get(c.velocity), "velocity")?;
+    r.heading = parse_f64(rec.get(c.heading), "heading")?;
+    r.vertrate = parse_f64(rec.get(c.vertrate), "vertrate")?;
+    r.callsign = parse_short(rec.get(c.callsign), "callsign")?;
+    r.onground = parse_bool(rec.get(c.onground), "onground")?;
+    r.alert = parse_bool(rec.get(c.alert), "alert")?;
+    r.spi = parse_bool(rec.get(c.spi), "spi")?;
+    r.squawk = parse_short(rec.get(c.squawk), "squawk")?;
+    r.baroaltitude = parse_f64(rec.get(c.baroaltitude), "baroaltitude")?;
+    r.geoaltitude = parse_f64(rec.get(c.geoaltitude), "geoaltitude")?;
+    r.lastposupdate = parse_f64(rec.get(c.lastposupdate), "lastposupdate")?;
+    r.lastcontact = parse_f64(rec.get(c.lastcontact), "lastcontact")?;
     Ok(r)
 }
 
@@ -374,24 +383,32 @@ fn raw_text(line: &[u8]) -> String {
 /// Longest record kept (OpenSky's rows are ~200 bytes; `serials` lists can be a few KB).
 pub const MAX_RECORD_BYTES: usize = 64 * 1024;
 
-/// Splits one CSV line into `rec`. OpenSky's CSV has no quoted field that spans lines, so a
-/// record is a line: a stray quote can spoil its own line only. Lines without a quote (nearly
-/// all) are split on commas; the others go through the csv parser.
-fn split_line(line: &[u8], rec: &mut csv::ByteRecord) -> Result<(), String> {
-    rec.clear();
-    if !line.contains(&b'"') {
-        for f in line.split(|&b| b == b',') {
-            rec.push_field(f);
+/// Splits one CSV line: returns the bytes its fields lie in and puts each field's range in
+/// `ranges`. OpenSky's CSV has no quoted field that spans lines, so a record is a line: a stray
+/// quote can spoil its own line only. Lines without a quote (nearly all) are cut at their commas
+/// in place (copying each field into a `csv::ByteRecord` cost a tenth of ingest); the others go
+/// through the csv parser into `rec`.
+fn split_line<'a>(line: &'a [u8], rec: &'a mut csv::ByteRecord, ranges: &mut Vec<Range<usize>>) -> Result<&'a [u8], String> {
+    ranges.clear();
+    if memchr::memchr(b'"', line).is_none() {
+        let mut start = 0;
+        for end in memchr::memchr_iter(b',', line) {
+            ranges.push(start..end);
+            start = end + 1;
         }
-        return Ok(());
+        ranges.push(start..line.len());
+        return Ok(line);
     }
+    rec.clear();
     let mut rdr = csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(line);
     match rdr.read_byte_record(rec) {
-        Ok(true) if rdr.read_byte_record(&mut csv::ByteRecord::new()).map_or(true, |more| !more) => Ok(()),
-        Ok(true) => Err("unbalanced quote".into()),
-        Ok(false) => Ok(()),
-        Err(e) => Err(format!("unreadable CSV: {e}")),
+        Ok(true) if rdr.read_byte_record(&mut csv::ByteRecord::new()).map_or(true, |more| !more) => {}
+        Ok(true) => return Err("unbalanced quote".into()),
+        Ok(false) => {}
+        Err(e) => return Err(format!("unreadable CSV: {e}")),
     }
+    ranges.extend((0..rec.len()).filter_map(|i| rec.range(i)));
+    Ok(rec.as_slice())
 }
 
 /// Reads one line into `buf` (without its line ending) and returns whether there was one; a
@@ -424,15 +441,16 @@ fn read_line<R: BufRead>(reader: &mut R, buf: &mut Vec<u8>) -> std::io::Result<O
 
 fn read_csv<R: Read>(reader: R, member: &str, on_row: &mut dyn FnMut(StateRow), rejects: &mut Vec<Reject>) -> Result<()> {
     let mut reader = BufReader::with_capacity(1 << 16, reader);
-    let (mut buf, mut rec) = (Vec::new(), csv::ByteRecord::new());
+    let (mut buf, mut rec, mut ranges) = (Vec::new(), csv::ByteRecord::new(), Vec::new());
     let header = match read_line(&mut reader, &mut buf).with_context(|| format!("{member}: reading the CSV header"))? {
         None => bail!("{member}: empty file (no CSV header)"),
         Some(Err(n)) => bail!("{member}: the header line is {n} bytes long, not a CSV header"),
         Some(Ok(())) => {
-            split_line(&buf, &mut rec).map_err(|e| anyhow!("{member}: CSV header: {e}"))?;
-            rec.clone()
+            let text = split_line(&buf, &mut rec, &mut ranges).map_err(|e| anyhow!("{member}: CSV header: {e}"))?;
+            csv::ByteRecord::from(ranges.iter().map(|r| &text[r.clone()]).collect::<Vec<_>>())
         }
     };
+    let latest = latest_time();
     let cols = Columns::from_header(&header, member)?;
     let width = header.len();
     let mut line = 1u64;
@@ -447,15 +465,18 @@ fn read_csv<R: Read>(reader: R, member: &str, on_row: &mut dyn FnMut(StateRow), 
         if buf.is_empty() {
             continue;
         }
-        if let Err(reason) = split_line(&buf, &mut rec) {
-            rejects.push(reject(reason, raw_text(&buf)));
+        let text = match split_line(&buf, &mut rec, &mut ranges) {
+            Ok(text) => text,
+            Err(reason) => {
+                rejects.push(reject(reason, raw_text(&buf)));
+                continue;
+            }
+        };
+        if ranges.len() != width {
+            rejects.push(reject(format!("expected {width} fields, found {}", ranges.len()), raw_text(&buf)));
             continue;
         }
-        if rec.len() != width {
-            rejects.push(reject(format!("expected {width} fields, found {}", rec.len()), raw_text(&buf)));
-            continue;
-        }
-        match parse_csv_row(&rec, &cols) {
+        match Fields::new(text, &ranges).and_then(|f| parse_csv_row(&f, &cols, latest)) {
             Ok(r) => on_row(r),
             Err(reason) => rejects.push(reject(reason, raw_text(&buf))),
         }
