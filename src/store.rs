@@ -325,7 +325,10 @@ impl Store {
         let group = |r: &StateRow| ((r.time.div_euclid(3600) as u64) << 24) | r.icao24 as u64;
         let mut order: Vec<(u64, i64, usize)> = rows.iter().enumerate().map(|(i, r)| (group(r), r.time, i)).collect();
         order.sort_unstable();
-        let mut rows: Vec<StateRow> = order.into_iter().map(|(_, _, i)| rows[i].clone()).collect();
+        let sorted: Vec<StateRow> = order.into_iter().map(|(_, _, i)| rows[i].clone()).collect();
+        // Free the unsorted batch now rather than hold two copies through the writes.
+        drop(rows);
+        let mut rows = sorted;
         let before = rows.len();
         rows.dedup_by_key(|r| (r.icao24, r.time));
         let mut duplicates = (before - rows.len()) as u64;

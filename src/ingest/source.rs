@@ -312,13 +312,9 @@ fn parse_short(s: &str, name: &str) -> Result<Option<ShortStr>, String> {
 pub const EARLIEST_TIME: i64 = 946_684_800;
 
 /// A state's time: whole Unix seconds (a float form such as `1.6e9` is accepted when whole)
-/// from 2000 up to a day after now; anything else is a reject, never cut or stored.
-pub fn parse_time(s: &str) -> Result<i64, String> {
-    parse_time_until(s, latest_time())
-}
-
-/// [`parse_time`] against a bound taken once per file (the clock read showed in profiles).
-fn parse_time_until(s: &str, latest: i64) -> Result<i64, String> {
+/// from 2000 up to `latest` ([`latest_time`], taken once per file: the clock read showed in
+/// profiles); anything else is a reject, never cut or stored.
+pub fn parse_time(s: &str, latest: i64) -> Result<i64, String> {
     let t = match s.parse::<i64>() {
         Ok(t) => t,
         Err(_) => match s.parse::<f64>() {
@@ -327,20 +323,16 @@ fn parse_time_until(s: &str, latest: i64) -> Result<i64, String> {
             _ => return Err(format!("field time: invalid time {:?}", crate::util::excerpt(s, 40))),
         },
     };
-    check_time_until(t, latest)
+    check_time(t, latest)
 }
 
 /// The latest time a state may carry: a day after now.
-fn latest_time() -> i64 {
+pub fn latest_time() -> i64 {
     chrono::Utc::now().timestamp() + 86_400
 }
 
-/// `t` (Unix seconds) when it lies between 2000 and a day after now.
-pub fn check_time(t: i64) -> Result<i64, String> {
-    check_time_until(t, latest_time())
-}
-
-fn check_time_until(t: i64, latest: i64) -> Result<i64, String> {
+/// `t` (Unix seconds) when it lies between 2000 and `latest`.
+pub fn check_time(t: i64, latest: i64) -> Result<i64, String> {
     if t < EARLIEST_TIME {
         Err(format!("field time: {t} is before 2000"))
     } else if t > latest {
@@ -355,7 +347,7 @@ fn parse_csv_row(rec: &Fields, c: &Columns, latest: i64) -> Result<StateRow, Str
     if time_s.is_empty() {
         return Err("field time: empty".into());
     }
-    let time = parse_time_until(time_s, latest)?;
+    let time = parse_time(time_s, latest)?;
     let icao_s = rec.get(Some(c.icao24));
     let icao24 = parse_icao(icao_s).ok_or_else(|| format!("field icao24: not a 24-bit hex address: {icao_s:?}"))?;
     let mut r = StateRow::new(time, icao24);
@@ -495,7 +487,7 @@ pub fn read_api_json(bytes: &[u8], member: &str, on_row: &mut dyn FnMut(StateRow
         Some(Value::Array(a)) => a,
         Some(_) => bail!("\"states\" is not an array"),
     };
-    check_time(time).map_err(|e| anyhow!("snapshot {e}"))?;
+    check_time(time, latest_time()).map_err(|e| anyhow!("snapshot {e}"))?;
     for (i, s) in states.iter().enumerate() {
         match parse_api_state(time, s) {
             Ok(r) => on_row(r),
@@ -654,7 +646,7 @@ mod tests {
             assert!(r.reason.contains(want), "{} vs {want}", r.reason);
         }
         assert_eq!(rejects.len(), cases.len());
-        assert_eq!(parse_time("1.6e9"), Ok(1_600_000_000));
+        assert_eq!(parse_time("1.6e9", latest_time()), Ok(1_600_000_000));
     }
 
     #[test]
