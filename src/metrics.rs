@@ -175,13 +175,23 @@ impl Envelope {
         Self { speed_ms: q(&mut sp), vertical_ms: q(&mut vr), turn_deg_s: q(&mut tr) }
     }
 
-    /// Implausible steps and all steps of one trajectory.
-    fn count(&self, last: &Pos, traj: &[Pos], step_s: f64) -> (u64, u64) {
+    /// Implausible steps of one trajectory, as [`IMPLAUSIBLE`] counts them, and all its steps.
+    fn count(&self, last: &Pos, traj: &[Pos], step_s: f64) -> ([u64; 4], u64) {
         let k = step_kinematics(std::iter::once(*last).chain(traj.iter().copied()), step_s);
-        let bad = k.iter().filter(|(s, v, t)| *s > self.speed_ms || *v > self.vertical_ms || t.is_some_and(|t| t > self.turn_deg_s)).count();
-        (bad as u64, k.len() as u64)
+        let mut bad = [0u64; 4];
+        for (s, v, t) in &k {
+            let out = [*s > self.speed_ms, *v > self.vertical_ms, t.is_some_and(|t| t > self.turn_deg_s)];
+            bad[0] += out.iter().any(|&o| o) as u64;
+            for (b, o) in bad[1..].iter_mut().zip(out) {
+                *b += o as u64;
+            }
+        }
+        (bad, k.len() as u64)
     }
 }
+
+/// The `feature` of each `implausible_share` row: beyond any limit (`pos`), and beyond each one.
+pub const IMPLAUSIBLE: [&str; 4] = ["pos", "ground_speed", "vertical_rate", "turn_rate"];
 
 /// The q-quantile (linear between order statistics) of a non-empty sample; 0 when empty. Sorts `v`.
 pub fn quantile(v: &mut [f64], q: f64) -> f64 {
@@ -201,15 +211,21 @@ fn quantile_sorted(v: &[f64], q: f64) -> f64 {
 
 /// The share of individual sampled grid steps (from the last history point on) outside the envelope.
 pub fn implausible_share(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope, step_s: f64) -> f64 {
-    let (mut bad, mut all) = (0, 0);
+    implausible_shares(preds, lasts, env, step_s)[0]
+}
+
+/// [`implausible_share`] and the shares beyond each limit alone, in [`IMPLAUSIBLE`]'s order
+/// (a step can break several, so the three need not add up to the first).
+pub fn implausible_shares(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope, step_s: f64) -> [f64; 4] {
+    let (mut bad, mut all) = ([0u64; 4], 0);
     for (samples, last) in preds.iter().zip(lasts) {
         for s in samples {
             let (b, a) = env.count(last, s, step_s);
-            bad += b;
+            bad.iter_mut().zip(b).for_each(|(x, y)| *x += y);
             all += a;
         }
     }
-    bad as f64 / all.max(1) as f64
+    bad.map(|b| b as f64 / all.max(1) as f64)
 }
 
 /// The ensemble CRPS of K samples x against the truth y: E|X − y| − ½ E|X − X'| (the sample
@@ -266,7 +282,9 @@ pub fn distribution_rows(model: &str, sampling_steps: i64, seed: u64, preds: &[V
         }
     }
     if let Some(env) = env.filter(|_| samples) {
-        rows.push(row("implausible_share", "pos", (future as i64 * step_s) as f64 / 60.0, implausible_share(preds, lasts, env, step_s as f64)));
+        for (feature, share) in IMPLAUSIBLE.into_iter().zip(implausible_shares(preds, lasts, env, step_s as f64)) {
+            rows.push(row("implausible_share", feature, (future as i64 * step_s) as f64 / 60.0, share));
+        }
     }
     rows
 }
@@ -362,7 +380,14 @@ mod tests {
         assert!(implausible_share(&[vec![truth.clone()]], &[last], &env, 30.0) < 0.05);
         // The same path with every other point thrown 3 km north: 300+ m/s steps and U-turns.
         let zig: Vec<Pos> = truth.iter().enumerate().map(|(j, p)| [p[0], p[1] + if j % 2 == 0 { 0.027 } else { 0.0 }, p[2]]).collect();
-        assert!(implausible_share(&[vec![zig]], &[last], &env, 30.0) > 0.9);
+        assert!(implausible_share(&[vec![zig.clone()]], &[last], &env, 30.0) > 0.9);
+        // Thrown north and back, the zigzag breaks the speed limit and turns, but never climbs.
+        let [any, speed, vertical, turn] = implausible_shares(&[vec![zig]], &[last], &env, 30.0);
+        assert!(speed > 0.9 && turn > 0.9 && vertical == 0.0 && any >= speed.max(turn), "{any} {speed} {vertical} {turn}");
+        // A climb five times the envelope's on the true path breaks the vertical limit only.
+        let steep: Vec<Pos> = truth.iter().enumerate().map(|(j, p)| [p[0], p[1], p[2] + 750.0 * (j + 1) as f64]).collect();
+        let [any, speed, vertical, turn] = implausible_shares(&[vec![steep]], &[last], &env, 30.0);
+        assert!(vertical > 0.95 && speed < 0.05 && turn < 0.05 && any >= vertical, "{any} {speed} {vertical} {turn}");
     }
 
     #[test]

@@ -294,18 +294,20 @@ fn report_holds_the_models_table_and_flat_metrics() {
                all(m[(g,0,'ensemble','crps','lat',30.0)] > 0 for g in ('tcfm','ddpm')),\n\
                all(0 <= m[(g,s,'ensemble',x,f,30.0)] <= 1 for g in ('tcfm','ddpm') for s in (0,1,2) for x in ('coverage_80',) for f in ('lon','lat','alt_ft')),\n\
                all(0 <= m[(g,s,'ensemble','implausible_share','pos',30.0)] <= 1 for g in ('tcfm','ddpm','tcfm_steps_study') for s in (0,1,2)),\n\
+               all(max(e) <= m[(g,s,'ensemble','implausible_share','pos',30.0)] <= sum(e) + 1e-12 for g in ('tcfm','ddpm') for s in (0,1,2) for e in [[m[(g,s,'ensemble','implausible_share',f,30.0)] for f in ('ground_speed','vertical_rate','turn_rate')]]),\n\
                not any(r['metric'] in ('coverage_80','implausible_share') for r in t if r['model'] in ('constant_velocity','kalman_cv','flightbert')))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     let mut lines = got.lines();
     // + the sampling-steps studies: 2 models × 2 step counts × 3 seeds × 2 aggregates × 20;
     // + the distribution rows: 5 models × 3 seeds × 9 CRPS, the 2 samplers × 3 seeds × (9 coverage
-    // + 1 implausible share), the studies × 19 (CRPS, coverage, implausible share).
-    assert_eq!(lines.next().unwrap(), "1503 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
+    // + 4 implausible shares: beyond any limit and beyond each), the studies × 22 (CRPS,
+    // coverage, implausible shares).
+    assert_eq!(lines.next().unwrap(), "1557 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
     assert_eq!(lines.next().unwrap(), "True True", "constant-velocity error must grow with the horizon");
     // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for samplers.
-    assert_eq!(lines.next().unwrap(), "True True True True True");
-    assert!(md.contains("The distribution, not only its mean") && md.contains("implausible steps"), "distribution table missing:\n{md}");
+    assert_eq!(lines.next().unwrap(), "True True True True True True");
+    assert!(md.contains("The distribution, not only its mean") && md.contains("implausible steps") && md.contains("beyond speed / vertical / turn"), "distribution table missing:\n{md}");
     // Judging on validation windows re-runs evaluate only (evaluation settings retrain
     // nothing), says so in the report, and an unknown split name is an error.
     fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 1\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
@@ -981,11 +983,12 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         within += oldest.iter().all(|v| v.abs() <= 1.0) as usize;
         // Model space → positions: the future comes back exactly.
         let r = norm.ranges();
+        let hist_n = tcfm_pipeline::models::train::normalised(&windows[i].history, &norm);
+        let back = target.decode_future(&hist_n, h, |j, f| rel.future[(i * h + j) * 3 + f] as f64);
         for (jj, p) in windows[i].future.iter().enumerate().step_by(7) {
             for f in 0..3 {
-                let y = rel.future[(i * h + jj) * 3 + f] as f64;
-                let back = r[f].denormalise(target.inverse(y, target.origin(&tcfm_pipeline::models::train::normalised(&windows[i].history, &norm), jj, f), jj, f));
-                assert!((back - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "window {i} step {jj} feature {f}: {back} vs {}", p[f]);
+                let b = r[f].denormalise(back[jj][f]);
+                assert!((b - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "window {i} step {jj} feature {f}: {b} vs {}", p[f]);
             }
         }
     }
@@ -1001,17 +1004,52 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     for (i, w) in windows.iter().enumerate() {
         let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
         let n = hist_n.len();
+        let back = res.decode_future(&hist_n, h, |j, f| res_set.future[(i * h + j) * 3 + f] as f64);
         for f in 0..2 {
             let o = res.origin(&hist_n, 29, f);
             assert!((o - (hist_n[n - 1][f] + 30.0 * (hist_n[n - 1][f] - hist_n[n - 3][f]) / 2.0)).abs() < 1e-12);
-            let y = res_set.future[(i * h + 29) * 3 + f] as f64;
-            let back = r[f].denormalise(res.inverse(y, o, 29, f));
-            assert!((back - w.future[29][f]).abs() < 1e-4, "residual round trip {back} vs {}", w.future[29][f]);
+            let b = r[f].denormalise(back[29][f]);
+            assert!((b - w.future[29][f]).abs() < 1e-4, "residual round trip {b} vs {}", w.future[29][f]);
         }
         let d = |o: [f64; 2]| ((r[0].normalise(w.future[29][0]) - o[0]).powi(2) + (r[1].normalise(w.future[29][1]) - o[1]).powi(2)).sqrt();
         smaller += (d([res.origin(&hist_n, 29, 0), res.origin(&hist_n, 29, 1)]) < d([hist_n[n - 1][0], hist_n[n - 1][1]])) as usize;
     }
     assert!(smaller * 2 > windows.len(), "constant velocity should beat standing still at 15 min: {smaller} of {}", windows.len());
+
+    // The increments target measures each step from the one before: real futures come back
+    // exactly through the running sum, and the same model-space error (±0.05 at every step, signs
+    // drawn per step) moves a step's position relative to its neighbour less than with `relative`,
+    // whose scale grows with the horizon: what makes sampled steps imply impossible speeds.
+    let inc = TargetTransform::from_name("increments", &windows, &norm).unwrap();
+    let inc_set = WindowSet::with_target(&windows, &norm, &inc);
+    assert_eq!(inc.history_features(), 6);
+    let (mut jump_rel, mut jump_inc) = (0.0, 0.0);
+    let mut sign = 0x2545f491u32;
+    for (i, w) in windows.iter().enumerate() {
+        let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
+        let back = inc.decode_future(&hist_n, h, |j, f| inc_set.future[(i * h + j) * 3 + f] as f64);
+        for (j, p) in w.future.iter().enumerate() {
+            for f in 0..3 {
+                let b = r[f].denormalise(back[j][f]);
+                assert!((b - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "increments round trip, window {i} step {j} feature {f}: {b} vs {}", p[f]);
+            }
+        }
+        let noise: Vec<f64> = (0..h * 3)
+            .map(|_| {
+                sign ^= sign << 13;
+                sign ^= sign >> 17;
+                sign ^= sign << 5;
+                if sign & 1 == 0 { 0.05 } else { -0.05 }
+            })
+            .collect();
+        for (t, set, jump) in [(&target, &rel, &mut jump_rel), (&inc, &inc_set, &mut jump_inc)] {
+            let clean = t.decode_future(&hist_n, h, |j, f| set.future[(i * h + j) * 3 + f] as f64);
+            let noisy = t.decode_future(&hist_n, h, |j, f| set.future[(i * h + j) * 3 + f] as f64 + noise[j * 3 + f]);
+            let err: Vec<f64> = (0..h).map(|j| noisy[j][0] - clean[j][0]).collect();
+            *jump += err.windows(2).map(|e| (e[1] - e[0]).abs()).sum::<f64>();
+        }
+    }
+    assert!(jump_inc < 0.5 * jump_rel, "step-to-step error: increments {jump_inc} vs relative {jump_rel}");
 
     // A model of this target forecasts in raw units with either sampler, on burn and on the
     // fused CPU path alike (they compute the same function).

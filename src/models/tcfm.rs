@@ -213,17 +213,11 @@ impl TcfmForecaster {
             let x = self.sampler.sample(self.denoiser(), &Cond::tokens(hist), chunk.len(), future, k, self.steps, &mut rng, pin.as_ref(), &self.device);
             let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap_or_default();
             for (w, hist_n) in hists_n.iter().enumerate() {
-                let origins: Vec<[f64; 3]> = (0..future).map(|j| [0, 1, 2].map(|f| self.target.origin(hist_n, j, f))).collect();
                 let samples = (0..k)
                     .map(|s| {
                         let base = (w * k + s) * future * f;
-                        (0..future)
-                            .map(|j| {
-                                let o = base + j * f;
-                                let p = |f: usize| r[f].denormalise(self.target.inverse(v[o + f] as f64, origins[j][f], j, f));
-                                [p(0), p(1), p(2)]
-                            })
-                            .collect()
+                        let fut_n = self.target.decode_future(hist_n, future, |j, c| v[base + j * f + c] as f64);
+                        fut_n.into_iter().map(|p| [0, 1, 2].map(|c| r[c].denormalise(p[c]))).collect()
                     })
                     .collect();
                 out.push(samples);

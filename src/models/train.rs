@@ -68,6 +68,10 @@ pub enum TargetKind {
     Relative,
     /// Displacement from the constant-velocity extrapolation of the last history points.
     Residual,
+    /// Each step's displacement from the step before (the first from the last history point),
+    /// scaled per step: a sample's positions are the running sum, so the network's per-step
+    /// error lands on the velocity instead of on the position.
+    Increments,
 }
 
 /// A known channel beside the future's features, pinned at every step (`models.clock`): with
@@ -116,11 +120,14 @@ pub struct TargetTransform {
     /// Targets written before the clock existed have none.
     #[serde(default)]
     pub clock: FutureClock,
+    /// `increments`: step j is measured from step j − 1 (from the last history point for j = 0).
+    #[serde(default)]
+    pub increments: bool,
 }
 
 impl TargetTransform {
     pub fn absolute() -> Self {
-        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None }
+        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None, increments: false }
     }
 
     /// The target of `models.target`, fitted on `windows`.
@@ -129,12 +136,13 @@ impl TargetTransform {
             TargetKind::Absolute => Self::absolute(),
             TargetKind::Relative => Self::fit(windows, norm, true, 0),
             TargetKind::Residual => Self::fit(windows, norm, true, 2),
+            TargetKind::Increments => Self { increments: true, ..Self::absolute() }.fitted(windows, norm),
         }
     }
 
     /// [`TargetTransform::of`] from a name; an unknown one is an error naming the known ones.
     pub fn from_name(name: &str, windows: &[Window], norm: &Normalisation) -> Result<Self> {
-        let kind = crate::util::from_serde_name::<TargetKind>(name).ok_or_else(|| anyhow::anyhow!("models.target must be \"absolute\", \"relative\" or \"residual\", not {name:?}"))?;
+        let kind = crate::util::from_serde_name::<TargetKind>(name).ok_or_else(|| anyhow::anyhow!("models.target must be \"absolute\", \"relative\", \"residual\" or \"increments\", not {name:?}"))?;
         Ok(Self::of(kind, windows, norm))
     }
 
@@ -154,8 +162,12 @@ impl TargetTransform {
         if !relative {
             return Self::absolute();
         }
-        let probe = Self { velocity_steps, ..Self::absolute() };
-        let r = norm.ranges();
+        Self { velocity_steps, ..Self::absolute() }.fitted(windows, norm)
+    }
+
+    /// This kind of relative target (`velocity_steps`, `increments`) with its scales fitted on
+    /// the train windows.
+    fn fitted(self, windows: &[Window], norm: &Normalisation) -> Self {
         let h = windows.first().map_or(0, |w| w.future.len());
         // A high quantile, not the maximum: one glitchy window must not shrink every other
         // window's targets (a maximum made T-CFM's near-term altitude noisy).
@@ -167,9 +179,9 @@ impl TargetTransform {
             for f in 0..3 {
                 oldest[f].push((first[f] - last[f]).abs());
             }
-            for (j, p) in w.future.iter().enumerate() {
+            for (j, d) in self.displacements(&hist_n, &normalised(&w.future, norm)).into_iter().enumerate() {
                 for f in 0..3 {
-                    abs[j][f].push((r[f].normalise(p[f]) - probe.origin(&hist_n, j, f)).abs());
+                    abs[j][f].push(d[f].abs());
                 }
             }
         }
@@ -178,7 +190,54 @@ impl TargetTransform {
             .map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4)))
             .collect();
         let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
-        Self { relative: true, scale, history_scale, velocity_steps, clock: FutureClock::None }
+        Self { relative: true, scale, history_scale, clock: FutureClock::None, ..self }
+    }
+
+    /// The unscaled targets of one window: each normalised future step minus where it is
+    /// measured from.
+    fn displacements(&self, hist_n: &[[f64; 3]], fut_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        (0..fut_n.len())
+            .map(|j| {
+                [0, 1, 2].map(|f| {
+                    let from = if self.increments && j > 0 { fut_n[j - 1][f] } else { self.origin(hist_n, j, f) };
+                    fut_n[j][f] - from
+                })
+            })
+            .collect()
+    }
+
+    /// One window's normalised future → model space (per step, the 3 features).
+    pub fn encode_future(&self, hist_n: &[[f64; 3]], fut_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        if !self.relative {
+            return fut_n.to_vec();
+        }
+        let mut d = self.displacements(hist_n, fut_n);
+        for (j, v) in d.iter_mut().enumerate() {
+            for f in 0..3 {
+                v[f] /= self.scale[j][f];
+            }
+        }
+        d
+    }
+
+    /// Model space → the normalised future; `y(j, f)` is step j's feature f. With
+    /// `increments` the positions are the running sum of the decoded steps.
+    pub fn decode_future(&self, hist_n: &[[f64; 3]], h: usize, y: impl Fn(usize, usize) -> f64) -> Vec<[f64; 3]> {
+        let mut out: Vec<[f64; 3]> = Vec::with_capacity(h);
+        for j in 0..h {
+            let step = [0, 1, 2].map(|f| {
+                if !self.relative {
+                    return y(j, f);
+                }
+                let from = match out.last() {
+                    Some(prev) if self.increments => prev[f],
+                    _ => self.origin(hist_n, j, f),
+                };
+                from + y(j, f) * self.scale[j][f]
+            });
+            out.push(step);
+        }
+        out
     }
 
     /// With `clock` beside the target.
@@ -229,23 +288,6 @@ impl TargetTransform {
                 out.extend((0..3).map(|f| ((p[f] - last[f]) / self.history_scale[f]) as f32));
             }
             out.extend(p.iter().map(|&v| v as f32));
-        }
-    }
-
-    /// Normalised future value at step j → model space, given [`Self::origin`] of that step.
-    pub fn forward(&self, x_n: f64, origin: f64, j: usize, f: usize) -> f64 {
-        if self.relative {
-            (x_n - origin) / self.scale[j][f]
-        } else {
-            x_n
-        }
-    }
-
-    pub fn inverse(&self, y: f64, origin: f64, j: usize, f: usize) -> f64 {
-        if self.relative {
-            origin + y * self.scale[j][f]
-        } else {
-            y
         }
     }
 }
@@ -300,16 +342,13 @@ impl WindowSet {
     }
 
     pub fn with_target(windows: &[Window], norm: &Normalisation, target: &TargetTransform) -> Self {
-        let r = norm.ranges();
         let mut history = Vec::new();
         let mut future = Vec::new();
         for w in windows {
             let hist_n = normalised(&w.history, norm);
             target.encode_history(&hist_n, &mut history);
-            for (j, p) in w.future.iter().enumerate() {
-                for f in 0..3 {
-                    future.push(target.forward(r[f].normalise(p[f]), target.origin(&hist_n, j, f), j, f) as f32);
-                }
+            for (j, y) in target.encode_future(&hist_n, &normalised(&w.future, norm)).into_iter().enumerate() {
+                future.extend(y.map(|v| v as f32));
                 target.push_clock(j, w.future.len(), &mut future);
             }
         }

@@ -125,7 +125,7 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::stages::eval
             100.0 * p.test_truth_share
         );
     }
-    md.push_str("\n\n| model | CRPS lon 15 / 30 min (deg) | CRPS lat 15 / 30 min (deg) | CRPS alt 15 / 30 min (ft) | coverage 80 % lon / lat / alt at 30 min | implausible steps |\n|---|---|---|---|---|---|\n");
+    md.push_str("\n\n| model | CRPS lon 15 / 30 min (deg) | CRPS lat 15 / 30 min (deg) | CRPS alt 15 / 30 min (ft) | coverage 80 % lon / lat / alt at 30 min | implausible steps | beyond speed / vertical / turn |\n|---|---|---|---|---|---|---|\n");
     for m in &models {
         let pick = |metric: &str, f: &str, h: Option<f64>| -> Vec<&MetricRow> {
             rows.iter().filter(|r| &r.model == m && r.aggregate == "ensemble" && r.metric == metric && r.feature == f && h.is_none_or(|h| r.horizon_min == h)).collect()
@@ -133,8 +133,10 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::stages::eval
         let two = |f: &str| format!("{} / {}", cell(&pick("crps", f, Some(15.0))), cell(&pick("crps", f, Some(30.0))));
         let cov: Vec<String> = ["lon", "lat", "alt_ft"].iter().map(|f| cell(&pick("coverage_80", f, Some(30.0)))).collect();
         let imp = share_cell(&pick("implausible_share", "pos", None), 2);
+        let each: Vec<String> = crate::metrics::IMPLAUSIBLE[1..].iter().map(|f| share_cell(&pick("implausible_share", f, None), 2)).collect();
+        let each = if each.iter().all(|c| c == "–") { "–".to_string() } else { each.join(" / ") };
         let cov = if cov.iter().all(|c| c == "–") { "–".to_string() } else { cov.join(" / ") };
-        let _ = writeln!(md, "| {m} | {} | {} | {} | {cov} | {imp} |", two("lon"), two("lat"), two("alt_ft"));
+        let _ = writeln!(md, "| {m} | {} | {} | {} | {cov} | {imp} | {each} |", two("lon"), two("lat"), two("alt_ft"));
     }
     md
 }
@@ -157,7 +159,7 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::config::Eva
     for t in &timings {
         let study = format!("{}_steps_study", t.model);
         let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
-            rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg).collect()
+            rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg && (metric != "implausible_share" || r.feature == "pos")).collect()
         };
         let imp = share_cell(&pick("implausible_share", "ensemble"), 1);
         let _ = writeln!(
@@ -228,7 +230,7 @@ pub fn findings(rows: &[MetricRow]) -> String {
         let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", pcts.join("; "));
     }
     for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
-        let v: Vec<f64> = rows.iter().filter(|r| r.model == model && r.metric == "implausible_share").map(|r| r.value).collect();
+        let v: Vec<f64> = rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
         if !v.is_empty() {
             let share = 100.0 * mean_std(&v).0;
             let verdict = if share < 1.0 { "under the 1 % target" } else { "**above** the 1 % target" };
