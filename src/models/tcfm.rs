@@ -38,8 +38,8 @@ pub struct ModelsConfig {
     /// What T-CFM's network outputs: `velocity` (the reference) or `data` (see [`super::cfm::CfmPrediction`]).
     pub cfm_prediction: super::cfm::CfmPrediction,
     /// "absolute" (the reference: normalised positions), "residual" (displacement from the
-    /// constant-velocity extrapolation of the last history point) or "relative" (displacement from the
-    /// last history point, see `TargetTransform`).
+    /// constant-velocity extrapolation of the last history point), "relative" (displacement from the
+    /// last history point) or "increments" (from the step before), see `TargetTransform`.
     pub target: super::train::TargetKind,
     /// "none" (the reference) or "step": a pinned clock channel beside the future (see [`super::train::FutureClock`]).
     pub clock: super::train::FutureClock,
@@ -114,7 +114,11 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 10,
                 // Judged on the savan + ga validation flights: ADE 30.9 → 28.5 km, implausible steps 43 → 14 %.
                 cfm_prediction: crate::models::cfm::CfmPrediction::Data,
-                target: super::train::TargetKind::Relative,
+                // Judged on the same validation flights (session 15, seeds 0–2, 10 steps): the
+                // samples' implausible steps 11.2 → 0.5 % (they came from turns and speeds in
+                // `relative`'s per-step noise), ADE 29.19 → 29.81 km (+2 %), the paper's average
+                // vs FlightBERT-style −11.7 → −8.5 % (near-term and altitude cells lose).
+                target: super::train::TargetKind::Increments,
                 clock: super::train::FutureClock::None,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's

@@ -64,13 +64,13 @@ pub enum TargetKind {
     /// The reference: normalised positions.
     Absolute,
     /// Displacement from the last history point, scaled per step.
-    #[default]
     Relative,
     /// Displacement from the constant-velocity extrapolation of the last history points.
     Residual,
     /// Each step's displacement from the step before (the first from the last history point),
     /// scaled per step: a sample's positions are the running sum, so the network's per-step
-    /// error lands on the velocity instead of on the position.
+    /// error lands on the velocity instead of on the position (the quick profile's, README).
+    #[default]
     Increments,
 }
 
