@@ -96,6 +96,14 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
             );
         }
     }
+    out.push_str("\nPlans whose path enters a wall square (the controller then pushes against the wall; share of the same episodes' plans):\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T |\n|---|---|---|---|---|---|\n");
+    for &k in mazes {
+        let t = k.diffusion_steps() as i64;
+        for &task in tasks {
+            let share = |m: &str, n: i64| find(rows, k, task, m, n, "main", "through_wall_share").map_or("–".into(), |v| format!("{:.0} %", 100.0 * v));
+            let _ = writeln!(out, "| {} | {} | {} | {} | {} | {} |", k.name(), task.name(), share("tcfm", 1), share("ddpm", 1), share("tcfm", t), share("ddpm", t));
+        }
+    }
     out.push_str("\nThe paper's Table IV is in our reference material only as U-Maze's N = 1 pair (T-CFM 106.7, diffusion 50.7; average over the mazes 109.9 vs 34.2, both N = 256 near 116); Diffuser's own Table 1 (N = T): 113.9 / 121.5 / 123.0 single goal, 128.9 / 127.2 / 132.1 Multi2D (UNVERIFIED).\n\n");
     out
 }
