@@ -134,8 +134,8 @@ impl TargetTransform {
     pub fn of(kind: TargetKind, windows: &[Window], norm: &Normalisation) -> Self {
         match kind {
             TargetKind::Absolute => Self::absolute(),
-            TargetKind::Relative => Self::fit(windows, norm, true, 0),
-            TargetKind::Residual => Self::fit(windows, norm, true, 2),
+            TargetKind::Relative => Self::absolute().fitted(windows, norm),
+            TargetKind::Residual => Self { velocity_steps: 2, ..Self::absolute() }.fitted(windows, norm),
             TargetKind::Increments => Self { increments: true, ..Self::absolute() }.fitted(windows, norm),
         }
     }
@@ -155,14 +155,6 @@ impl TargetTransform {
             return last;
         }
         last + (j + 1) as f64 * (last - hist_n[n - 1 - k][f]) / k as f64
-    }
-
-    /// Fits the relative scale on the train windows.
-    pub fn fit(windows: &[Window], norm: &Normalisation, relative: bool, velocity_steps: usize) -> Self {
-        if !relative {
-            return Self::absolute();
-        }
-        Self { velocity_steps, ..Self::absolute() }.fitted(windows, norm)
     }
 
     /// This kind of relative target (`velocity_steps`, `increments`) with its scales fitted on
