@@ -1214,13 +1214,13 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     let m = python(
         "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if r['study']=='main' and r['metric']=='score']; \
          print(sorted({r['model'] for r in main}), sorted({r['task'] for r in main}), sorted({r['sampling_steps'] for r in main if r['model']=='tcfm'}), {r['maze'] for r in t}, len(main), all(r['episodes']==4 for r in main)); \
-         w=[r for r in t if r['metric']=='through_wall_share']; print(len(w), sorted({r['model'] for r in w}), all(0 <= r['value'] <= 1 for r in w))",
+         w=[r for r in t if r['metric'] in ('through_wall_share','in_wall_step_share')]; print(len(w), sorted({r['model'] for r in w}), all(0 <= r['value'] <= 1 for r in w))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     // Beside each planner's score, the share of its plans that pass through a wall.
-    assert_eq!(m, "['ddpm', 'expert', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 10 True\n8 ['ddpm', 'tcfm'] True", "metrics: {m}");
+    assert_eq!(m, "['ddpm', 'expert', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 10 True\n16 ['ddpm', 'tcfm'] True", "metrics: {m}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
-    assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score") && md.contains("Plans whose path enters a wall square"), "{md}");
+    assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score") && md.contains("Plans inside walls"), "{md}");
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
     assert!(html.matches("<svg").count() >= 3, "a chart and the maze pictures");
     // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.

@@ -132,15 +132,17 @@ pub fn follow(maze: &Maze, plan: &[[f64; TRANSITION]], ep: &Episode) -> (f64, Ve
     (ret, path)
 }
 
-/// Whether a plan's ball centre enters a wall square at any step: a plan the controller cannot
-/// follow, what a blurred (mean) plan does where routes part.
-pub fn through_wall(maze: &Maze, plan: &[[f64; TRANSITION]]) -> bool {
-    plan.iter().any(|s| maze.clearance([s[2], s[3]]) < 0.0)
+/// The steps at which a plan's ball centre lies inside a wall square: where the controller
+/// pushes against a wall, what a blurred (mean) plan does where routes part.
+pub fn steps_in_wall(maze: &Maze, plan: &[[f64; TRANSITION]]) -> usize {
+    plan.iter().filter(|s| maze.clearance([s[2], s[3]]) < 0.0).count()
 }
 
+
 /// One metric row: `metric` is `score` (mean of 100 × the normalised return over `episodes`),
-/// `score_se` (its standard error), `seconds_per_plan` or `through_wall_share` (the share of
-/// plans whose path enters a wall square, see [`through_wall`]).
+/// `score_se` (its standard error), `seconds_per_plan`, `through_wall_share` (the share of
+/// plans whose path enters a wall square, see [`steps_in_wall`]) or `in_wall_step_share` (the
+/// mean share of a plan's steps inside one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanRow {
     pub maze: MazeKind,
@@ -248,8 +250,13 @@ pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSu
                 for n in [1, p.max_steps()] {
                     let sc = score(&maze, p, &eps, n, seed)?;
                     push_rows(&mut rows, k, task, p.model.name(), n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
-                    let through = sc.plans.iter().filter(|pl| through_wall(&maze, pl)).count() as f64 / sc.plans.len().max(1) as f64;
-                    rows.push(PlanRow { maze: k, task, model: p.model.name().into(), sampling_steps: n as i64, seed, episodes: eps.len() as u64, study: "main".into(), metric: "through_wall_share".into(), value: through });
+                    let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(&maze, pl)).collect();
+                    let plans = sc.plans.len().max(1) as f64;
+                    let through = inside.iter().filter(|&&c| c > 0).count() as f64 / plans;
+                    let step_share = inside.iter().zip(&sc.plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / plans;
+                    for (metric, value) in [("through_wall_share", through), ("in_wall_step_share", step_share)] {
+                        rows.push(PlanRow { maze: k, task, model: p.model.name().into(), sampling_steps: n as i64, seed, episodes: eps.len() as u64, study: "main".into(), metric: metric.into(), value });
+                    }
                     let (m, se) = mean_se(&sc.scores);
                     println!("evaluate: {} {} {} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s", k.name(), task.name(), p.model.name(), sc.seconds_per_plan * 1e3, t0.elapsed().as_secs_f64());
                 }
@@ -306,14 +313,14 @@ mod tests {
                 plan.push([a[0], a[1], st.pos[0], st.pos[1], st.vel[0], st.vel[1]]);
                 maze.step(&mut st, a);
             }
-            assert!(!through_wall(&maze, &plan), "episode {i}: the expert's own path never enters a wall");
+            assert_eq!(steps_in_wall(&maze, &plan), 0, "episode {i}: the expert's own path never enters a wall");
             // The straight line from the start to the goal (the blur of routes around a wall)
             // does wherever a wall stands between them.
             let line: Vec<[f64; TRANSITION]> = (0..=50).map(|t| {
                 let f = t as f64 / 50.0;
                 [0.0, 0.0, e.start.pos[0] + f * (e.goal[0] - e.start.pos[0]), e.start.pos[1] + f * (e.goal[1] - e.start.pos[1]), 0.0, 0.0]
             }).collect();
-            crossing += through_wall(&maze, &line) as usize;
+            crossing += (steps_in_wall(&maze, &line) > 0) as usize;
             got.push(maze.score(follow(&maze, &plan, e).0));
         }
         // U-Maze's goal lies behind the middle wall from most of its cells.

@@ -96,11 +96,14 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
             );
         }
     }
-    out.push_str("\nPlans whose path enters a wall square (the controller then pushes against the wall; share of the same episodes' plans):\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T |\n|---|---|---|---|---|---|\n");
+    out.push_str("\nPlans inside walls: the share of the same episodes' plans whose path enters a wall square at some step, and the mean share of a plan's steps inside one (there the controller pushes against the wall):\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T |\n|---|---|---|---|---|---|\n");
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
-            let share = |m: &str, n: i64| find(rows, k, task, m, n, "main", "through_wall_share").map_or("–".into(), |v| format!("{:.0} %", 100.0 * v));
+            let share = |m: &str, n: i64| match (find(rows, k, task, m, n, "main", "through_wall_share"), find(rows, k, task, m, n, "main", "in_wall_step_share")) {
+                (Some(a), Some(b)) => format!("{:.0} % of plans, {:.1} % of steps", 100.0 * a, 100.0 * b),
+                _ => "–".into(),
+            };
             let _ = writeln!(out, "| {} | {} | {} | {} | {} | {} |", k.name(), task.name(), share("tcfm", 1), share("ddpm", 1), share("tcfm", t), share("ddpm", t));
         }
     }
