@@ -1050,6 +1050,25 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         }
     }
     assert!(jump_inc < 0.5 * jump_rel, "step-to-step error: increments {jump_inc} vs relative {jump_rel}");
+    // `increments_position`: longitude and latitude as `increments`, the altitude as `relative`,
+    // and the futures still come back exactly.
+    let mix = TargetTransform::from_name("increments_position", &windows, &norm).unwrap();
+    let mix_set = WindowSet::with_target(&windows, &norm, &mix);
+    for i in (0..windows.len()).step_by(11) {
+        for j in 0..h {
+            let at = (i * h + j) * 3;
+            assert_eq!(&mix_set.future[at..at + 2], &inc_set.future[at..at + 2], "window {i} step {j}: lon/lat as increments");
+            assert_eq!(mix_set.future[at + 2], rel.future[at + 2], "window {i} step {j}: altitude as relative");
+        }
+        let hist_n = tcfm_pipeline::models::train::normalised(&windows[i].history, &norm);
+        let back = mix.decode_future(&hist_n, h, |j, f| mix_set.future[(i * h + j) * 3 + f] as f64);
+        for (j, p) in windows[i].future.iter().enumerate() {
+            for f in 0..3 {
+                let b = r[f].denormalise(back[j][f]);
+                assert!((b - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "increments_position round trip, window {i} step {j} feature {f}");
+            }
+        }
+    }
 
     // A model of this target forecasts in raw units with either sampler, on burn and on the
     // fused CPU path alike (they compute the same function).

@@ -72,6 +72,9 @@ pub enum TargetKind {
     /// error lands on the velocity instead of on the position (the quick profile's, README).
     #[default]
     Increments,
+    /// `increments` for longitude and latitude, `relative` for the altitude (where the
+    /// samples' steps never left the envelope and increments cost accuracy).
+    IncrementsPosition,
 }
 
 /// A known channel beside the future's features, pinned at every step (`models.clock`): with
@@ -123,11 +126,14 @@ pub struct TargetTransform {
     /// `increments`: step j is measured from step j − 1 (from the last history point for j = 0).
     #[serde(default)]
     pub increments: bool,
+    /// With `increments`: the altitude is measured from the last history point (`increments_position`).
+    #[serde(default)]
+    pub altitude_relative: bool,
 }
 
 impl TargetTransform {
     pub fn absolute() -> Self {
-        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None, increments: false }
+        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None, increments: false, altitude_relative: false }
     }
 
     /// The target of `models.target`, fitted on `windows`.
@@ -137,12 +143,13 @@ impl TargetTransform {
             TargetKind::Relative => Self::absolute().fitted(windows, norm),
             TargetKind::Residual => Self { velocity_steps: 2, ..Self::absolute() }.fitted(windows, norm),
             TargetKind::Increments => Self { increments: true, ..Self::absolute() }.fitted(windows, norm),
+            TargetKind::IncrementsPosition => Self { increments: true, altitude_relative: true, ..Self::absolute() }.fitted(windows, norm),
         }
     }
 
     /// [`TargetTransform::of`] from a name; an unknown one is an error naming the known ones.
     pub fn from_name(name: &str, windows: &[Window], norm: &Normalisation) -> Result<Self> {
-        let kind = crate::util::from_serde_name::<TargetKind>(name).ok_or_else(|| anyhow::anyhow!("models.target must be \"absolute\", \"relative\", \"residual\" or \"increments\", not {name:?}"))?;
+        let kind = crate::util::from_serde_name::<TargetKind>(name).ok_or_else(|| anyhow::anyhow!("models.target must be \"absolute\", \"relative\", \"residual\", \"increments\" or \"increments_position\", not {name:?}"))?;
         Ok(Self::of(kind, windows, norm))
     }
 
@@ -191,11 +198,16 @@ impl TargetTransform {
         (0..fut_n.len())
             .map(|j| {
                 [0, 1, 2].map(|f| {
-                    let from = if self.increments && j > 0 { fut_n[j - 1][f] } else { self.origin(hist_n, j, f) };
+                    let from = if self.steps_from_previous(f) && j > 0 { fut_n[j - 1][f] } else { self.origin(hist_n, j, f) };
                     fut_n[j][f] - from
                 })
             })
             .collect()
+    }
+
+    /// Whether feature f's step j is measured from step j − 1.
+    fn steps_from_previous(&self, f: usize) -> bool {
+        self.increments && !(f == 2 && self.altitude_relative)
     }
 
     /// One window's normalised future → model space (per step, the 3 features).
@@ -222,7 +234,7 @@ impl TargetTransform {
                     return y(j, f);
                 }
                 let from = match out.last() {
-                    Some(prev) if self.increments => prev[f],
+                    Some(prev) if self.steps_from_previous(f) => prev[f],
                     _ => self.origin(hist_n, j, f),
                 };
                 from + y(j, f) * self.scale[j][f]
