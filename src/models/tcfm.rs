@@ -114,11 +114,12 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 10,
                 // Judged on the savan + ga validation flights: ADE 30.9 → 28.5 km, implausible steps 43 → 14 %.
                 cfm_prediction: crate::models::cfm::CfmPrediction::Data,
-                // Judged on the same validation flights (session 15, seeds 0–2, 10 steps): the
-                // samples' implausible steps 11.2 → 0.5 % (they came from turns and speeds in
-                // `relative`'s per-step noise), ADE 29.19 → 29.81 km (+2 %), the paper's average
-                // vs FlightBERT-style −11.7 → −8.5 % (near-term and altitude cells lose).
-                target: super::train::TargetKind::Increments,
+                // Judged on the same validation flights (session 15, seeds 0–2, 10 steps), against
+                // `relative`: implausible sampled steps 11.2 → 0.34 % (they were turns and speeds
+                // from `relative`'s per-step noise), ADE 29.19 → 29.15 km, the paper's average vs
+                // FlightBERT-style −11.7 → −12.5 %; `increments` on all three features: 0.52 %,
+                // 29.81 km, −8.5 % (its altitude and near-term cells lose).
+                target: super::train::TargetKind::IncrementsPosition,
                 clock: super::train::FutureClock::None,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's

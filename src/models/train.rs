@@ -69,11 +69,12 @@ pub enum TargetKind {
     Residual,
     /// Each step's displacement from the step before (the first from the last history point),
     /// scaled per step: a sample's positions are the running sum, so the network's per-step
-    /// error lands on the velocity instead of on the position (the quick profile's, README).
-    #[default]
+    /// error lands on the velocity instead of on the position.
     Increments,
     /// `increments` for longitude and latitude, `relative` for the altitude (where the
-    /// samples' steps never left the envelope and increments cost accuracy).
+    /// samples' steps never left the envelope and increments cost accuracy): the quick and
+    /// standard profiles' (README).
+    #[default]
     IncrementsPosition,
 }
 
