@@ -1024,7 +1024,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     let inc_set = WindowSet::with_target(&windows, &norm, &inc);
     assert_eq!(inc.history_features(), 6);
     let (mut jump_rel, mut jump_inc) = (0.0, 0.0);
-    let mut sign = 0x2545f491u32;
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(3);
     for (i, w) in windows.iter().enumerate() {
         let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
         let back = inc.decode_future(&hist_n, h, |j, f| inc_set.future[(i * h + j) * 3 + f] as f64);
@@ -1034,14 +1034,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
                 assert!((b - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "increments round trip, window {i} step {j} feature {f}: {b} vs {}", p[f]);
             }
         }
-        let noise: Vec<f64> = (0..h * 3)
-            .map(|_| {
-                sign ^= sign << 13;
-                sign ^= sign >> 17;
-                sign ^= sign << 5;
-                if sign & 1 == 0 { 0.05 } else { -0.05 }
-            })
-            .collect();
+        let noise: Vec<f64> = (0..h * 3).map(|_| if rand::Rng::random_bool(&mut rng, 0.5) { 0.05 } else { -0.05 }).collect();
         for (t, set, jump) in [(&target, &rel, &mut jump_rel), (&inc, &inc_set, &mut jump_inc)] {
             let clean = t.decode_future(&hist_n, h, |j, f| set.future[(i * h + j) * 3 + f] as f64);
             let noisy = t.decode_future(&hist_n, h, |j, f| set.future[(i * h + j) * 3 + f] as f64 + noise[j * 3 + f]);

@@ -158,8 +158,9 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::config::Eva
     );
     for t in &timings {
         let study = format!("{}_steps_study", t.model);
+        // Every column here is a whole-trajectory figure (feature `pos`).
         let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
-            rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg && (metric != "implausible_share" || r.feature == "pos")).collect()
+            rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg && r.feature == "pos").collect()
         };
         let imp = share_cell(&pick("implausible_share", "ensemble"), 1);
         let _ = writeln!(
