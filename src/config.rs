@@ -54,6 +54,8 @@ pub struct CleanConfig {
     pub altitude_filter: AltitudeFilter,
     /// `hampel`'s parameters.
     pub hampel: HampelConfig,
+    /// The second altitude test: altitude moving faster than the reported vertical rate says.
+    pub vertrate_check: VertrateCheckConfig,
     /// `traffic`'s `FilterAboveSigmaMedian` cascade (in feet, as traffic does).
     pub altitude_filter_kernels: Vec<usize>,
     pub remove_onground: bool,
@@ -98,6 +100,42 @@ pub struct HampelConfig {
 impl Default for HampelConfig {
     fn default() -> Self {
         Self { window: 11, n_sigma: 5.0, floor_ft: 300.0 }
+    }
+}
+
+/// Altitude against the reported vertical rate (a separate message of the transponder): the
+/// residual r = altitude − ∫ vertical rate dt stays nearly constant on real flights (savan: 99.9 %
+/// of 60-s stretches within 86 m) and jumps or ramps where the altitude glitches (traffic's `ga`
+/// sample holds minutes-long linear ramps back from glitched values at 15 m/s while the aircraft
+/// reports level flight, which no spike test can see). See `clean::vertrate_outliers`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct VertrateCheckConfig {
+    pub enabled: bool,
+    /// Residual allowed around its running level, in feet (25-ft quantisation, the lag between
+    /// the altitude and the velocity message at the start of a climb).
+    pub slack_ft: f64,
+    /// Further residual allowed per second of the last step between points (the trapezoid of
+    /// the rate over a coarse cadence, a rate change between two messages), m/s.
+    pub step_ms: f64,
+    /// Further residual allowed per second since the last accepted point (the rate's rounding to
+    /// 64 ft/min, barometric against GNSS rate), m/s.
+    pub drift_ms: f64,
+    /// Time constant of the residual's running level, seconds: the level follows real drift and
+    /// not a ramp (a ramp at v m/s leaves it v · tau behind).
+    pub tau_s: f64,
+    /// A climb or descent rate (2 m/s or more) unchanged for longer than this has stopped updating (a climb reported at
+    /// one value for minutes while the altitude does otherwise): points under a stale or missing
+    /// rate are not judged, seconds.
+    pub stale_after_s: f64,
+    /// Flagged points that agree among themselves for this long are believed (a real level
+    /// change the rate did not report, a rate that stopped updating), seconds.
+    pub believe_after_s: f64,
+}
+
+impl Default for VertrateCheckConfig {
+    fn default() -> Self {
+        Self { enabled: true, slack_ft: 200.0, step_ms: 3.0, drift_ms: 0.5, tau_s: 60.0, stale_after_s: 60.0, believe_after_s: 120.0 }
     }
 }
 
@@ -219,6 +257,7 @@ impl Default for CleanConfig {
             jump_reset_after: 5,
             altitude_filter: AltitudeFilter::default(),
             hampel: HampelConfig::default(),
+            vertrate_check: VertrateCheckConfig::default(),
             altitude_filter_kernels: vec![17, 53],
             remove_onground: false,
             altitude_source: AltitudeSource::default(),
@@ -272,6 +311,11 @@ impl ForecastConfig {
         let h = &self.clean.hampel;
         anyhow::ensure!(h.window >= 3 && h.window % 2 == 1, "clean.hampel.window must be odd and at least 3, got {}", h.window);
         anyhow::ensure!(h.n_sigma > 0.0 && h.floor_ft >= 0.0, "clean.hampel: n_sigma must be > 0 and floor_ft >= 0");
+        let v = &self.clean.vertrate_check;
+        anyhow::ensure!(
+            v.slack_ft >= 0.0 && v.step_ms >= 0.0 && v.drift_ms >= 0.0 && v.tau_s > 0.0 && v.stale_after_s > 0.0 && v.believe_after_s > 0.0,
+            "clean.vertrate_check: slack_ft, step_ms and drift_ms must be >= 0, tau_s, stale_after_s and believe_after_s > 0"
+        );
         anyhow::ensure!(
             self.clean.altitude_filter_kernels.iter().all(|k| k % 2 == 1),
             "clean.altitude_filter_kernels must be odd"

@@ -15,7 +15,7 @@ use geo::{Distance, Haversine, Point as GeoPoint};
 
 use super::points::{points_schema, points_to_batch, Point};
 use super::StageSummary;
-use crate::config::{AltitudeFilter, AltitudeSource, CleanConfig, HampelConfig, SegmentConfig};
+use crate::config::{AltitudeFilter, AltitudeSource, CleanConfig, HampelConfig, SegmentConfig, VertrateCheckConfig};
 use crate::ingest::record::StateRow;
 use crate::store::{StreamingParquet, Store};
 
@@ -174,23 +174,27 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
     if run.is_empty() {
         return;
     }
-    if cfg.altitude_filter != AltitudeFilter::None {
-        let alt_ft: Vec<f64> = run.iter().map(|p| p.alt_m * FT_PER_M).collect();
-        let outlier = altitude_flags(cfg, &alt_ft);
-        let n = outlier.iter().filter(|o| **o).count();
-        if n > 0 && n < run.len() {
-            // Like traffic, the altitude value is replaced, not the row dropped: the position is
-            // good. We interpolate in time between the nearest good altitudes (traffic: bfill/ffill).
-            summary.add_changed("altitude_replaced", n as u64);
-            fill_altitudes(&mut run, &outlier);
+    let alt_ft: Vec<f64> = run.iter().map(|p| p.alt_m * FT_PER_M).collect();
+    let (t, vr): (Vec<i64>, Vec<f64>) = run.iter().map(|p| (p.time, p.vertrate)).unzip();
+    let (bad, n_spikes) = run_altitude_flags(cfg, &t, &alt_ft, &vr);
+    let n = bad.iter().filter(|o| **o).count();
+    if n > 0 && n < run.len() {
+        // Like traffic, the altitude value is replaced, not the row dropped: the position is
+        // good. We interpolate in time between the nearest good altitudes (traffic: bfill/ffill).
+        if n_spikes > 0 {
+            summary.add_changed("altitude_replaced", n_spikes as u64);
         }
+        if n > n_spikes {
+            summary.add_changed("altitude_vertrate_replaced", (n - n_spikes) as u64);
+        }
+        fill_altitudes(&mut run, &bad);
     }
     summary.rows_out += run.len() as u64;
     out.extend(run);
 }
 
 /// What an altitude test does on real runs: the share of points it flags as they are, and the
-/// share of injected spikes it catches (see [`altitude_study`]).
+/// share of injected faults it catches (see [`altitude_study`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct AltitudeStudy {
     pub points: u64,
@@ -208,34 +212,75 @@ impl AltitudeStudy {
     }
 }
 
-/// Runs the configured altitude test on each run (altitudes in feet) as it is, then again with
-/// spikes injected every 40–80 points: single points (half of them) and bursts of 2–3, each
-/// offset by ±1,000–5,000 ft (one draw per burst, seeded). Runs shorter than 60 points get none.
-pub fn altitude_study(cfg: &CleanConfig, runs: &[Vec<f64>], seed: u64) -> AltitudeStudy {
+/// One run as the altitude tests see it: times (s), altitudes (ft), reported vertical rate (m/s).
+#[derive(Debug, Clone, Default)]
+pub struct AltitudeRun {
+    pub t: Vec<i64>,
+    pub alt_ft: Vec<f64>,
+    pub vr_ms: Vec<f64>,
+}
+
+/// The faults [`altitude_study`] injects into real runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AltitudeFault {
+    /// Every 40–80 points, a single point (half of them) or a burst of 2–3, offset by
+    /// ±1,000–5,000 ft (one draw per burst).
+    Spikes,
+    /// Every 300–600 s, a jump of ±1,000–5,000 ft that returns to the track linearly over
+    /// 60–240 s while the reported rate stays as it was (the ramps of traffic's `ga` sample).
+    /// Points still off by 1,000 ft or more are the ones counted.
+    Ramps,
+}
+
+/// Runs the configured altitude tests ([`run_altitude_flags`]) on each run as it is, then again
+/// with `fault`s injected (seeded). Runs shorter than 60 points get none.
+pub fn altitude_study(cfg: &CleanConfig, runs: &[AltitudeRun], fault: AltitudeFault, seed: u64) -> AltitudeStudy {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut s = AltitudeStudy::default();
+    let sign = |rng: &mut rand_chacha::ChaCha8Rng| if rng.random_bool(0.5) { 1.0 } else { -1.0 };
     for run in runs {
-        s.points += run.len() as u64;
-        s.flagged += altitude_flags(cfg, run).iter().filter(|f| **f).count() as u64;
-        if run.len() < 60 {
+        let flags = |y: &[f64]| run_altitude_flags(cfg, &run.t, y, &run.vr_ms).0;
+        s.points += run.alt_ft.len() as u64;
+        s.flagged += flags(&run.alt_ft).iter().filter(|f| **f).count() as u64;
+        let n = run.alt_ft.len();
+        if n < 60 {
             continue;
         }
-        let mut y = run.clone();
-        let mut spiked = vec![false; y.len()];
+        let mut y = run.alt_ft.clone();
+        let mut counted = vec![false; n];
         let mut i = rng.random_range(20..60);
-        while i + 20 < y.len() {
-            let len = if rng.random_bool(0.5) { 1 } else { rng.random_range(2..=3) };
-            let off = rng.random_range(1000.0..5000.0) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-            for j in i..i + len {
-                y[j] += off;
-                spiked[j] = true;
+        while i + 20 < n {
+            let off = rng.random_range(1000.0..5000.0) * sign(&mut rng);
+            match fault {
+                AltitudeFault::Spikes => {
+                    let len = if rng.random_bool(0.5) { 1 } else { rng.random_range(2..=3) };
+                    for j in i..i + len {
+                        y[j] += off;
+                        counted[j] = true;
+                    }
+                    i += rng.random_range(40..80);
+                }
+                AltitudeFault::Ramps => {
+                    let dur = rng.random_range(60.0..240.0);
+                    let mut j = i;
+                    while j < n && ((run.t[j] - run.t[i]) as f64) < dur {
+                        let d = off * (1.0 - (run.t[j] - run.t[i]) as f64 / dur);
+                        y[j] += d;
+                        counted[j] = d.abs() >= 1000.0;
+                        j += 1;
+                    }
+                    let gap = rng.random_range(300..600);
+                    while j < n && run.t[j] - run.t[i] < gap {
+                        j += 1;
+                    }
+                    i = j;
+                }
             }
-            i += rng.random_range(40..80);
         }
-        let flags = altitude_flags(cfg, &y);
-        s.injected += spiked.iter().filter(|b| **b).count() as u64;
-        s.caught += spiked.iter().zip(&flags).filter(|(a, b)| **a && **b).count() as u64;
+        let f = flags(&y);
+        s.injected += counted.iter().filter(|b| **b).count() as u64;
+        s.caught += counted.iter().zip(&f).filter(|(a, b)| **a && **b).count() as u64;
     }
     s
 }
@@ -269,6 +314,87 @@ pub fn altitude_flags(cfg: &CleanConfig, alt_ft: &[f64]) -> Vec<bool> {
         AltitudeFilter::Traffic => altitude_outliers(alt_ft, &cfg.altitude_filter_kernels),
         AltitudeFilter::None => vec![false; alt_ft.len()],
     }
+}
+
+/// The altitude flags of one run as the clean stage sets them: the spike test, then the
+/// vertical-rate check (times in seconds, altitudes in feet, reported vertical rate in m/s),
+/// and how many of them the spike test set.
+pub fn run_altitude_flags(cfg: &CleanConfig, t: &[i64], alt_ft: &[f64], vr: &[f64]) -> (Vec<bool>, usize) {
+    let mut bad = altitude_flags(cfg, alt_ft);
+    let spikes = bad.iter().filter(|b| **b).count();
+    if cfg.vertrate_check.enabled {
+        for (b, v) in bad.iter_mut().zip(vertrate_outliers(t, alt_ft, vr, &cfg.vertrate_check)) {
+            *b |= v;
+        }
+    }
+    (bad, spikes)
+}
+
+/// A held rate below this is level flight (rounded to 64 ft/min, a cruise reports ±0.33 or
+/// ±0.65 m/s for many minutes), not a rate that stopped updating, m/s.
+const STALE_MIN_RATE_MS: f64 = 2.0;
+
+/// Altitudes that move faster than the reported vertical rate allows. With C the running
+/// integral of the reported rate (trapezoids), the residual r = alt − C of a real flight drifts
+/// slowly. Walking the run in time order, a point is accepted when r lies within
+/// `slack_ft + step_ms · (last step) + drift_ms · (time since the last accepted point)` of a
+/// running level (an exponential mean of accepted residuals, time constant `tau_s`); other
+/// points are flagged. Flagged points that agree with the first of them (their residuals, or
+/// their altitudes: a frozen altitude under a stale rate after landing) within the slack and
+/// the step term for `believe_after_s` are believed, and the level restarts there. Points whose
+/// rate (or the previous point's) is missing or stale (a climb or descent rate unchanged for
+/// `stale_after_s`) are not judged: they
+/// are accepted and the level restarts on them. A run where under half the rows carry a rate is
+/// not judged at all.
+pub fn vertrate_outliers(t: &[i64], alt_ft: &[f64], vr_ms: &[f64], cfg: &VertrateCheckConfig) -> Vec<bool> {
+    let n = t.len();
+    let mut flags = vec![false; n];
+    if n < 2 || vr_ms.iter().filter(|v| v.is_finite()).count() * 2 < n {
+        return flags;
+    }
+    let mut known: Vec<bool> = vr_ms.iter().map(|v| v.is_finite()).collect();
+    let mut changed_at = t[0];
+    for i in 1..n {
+        if vr_ms[i] != vr_ms[i - 1] {
+            changed_at = t[i];
+        }
+        if vr_ms[i].abs() >= STALE_MIN_RATE_MS && (t[i] - changed_at) as f64 > cfg.stale_after_s {
+            known[i] = false;
+        }
+    }
+    let vr: Vec<f64> = vr_ms.iter().map(|v| if v.is_finite() { v * FT_PER_M } else { 0.0 }).collect();
+    let mut c = vec![0.0; n];
+    for i in 1..n {
+        c[i] = c[i - 1] + 0.5 * (vr[i - 1] + vr[i]) * (t[i] - t[i - 1]) as f64;
+    }
+    let r: Vec<f64> = alt_ft.iter().zip(&c).map(|(a, c)| a - c).collect();
+    let (step, drift) = (cfg.step_ms * FT_PER_M, cfg.drift_ms * FT_PER_M);
+    let (mut level, mut acc) = (r[0], 0usize);
+    let mut chain: Option<usize> = None;
+    for i in 1..n {
+        let since = (t[i] - t[acc]) as f64;
+        let near = cfg.slack_ft + step * (t[i] - t[i - 1]) as f64;
+        if !(known[i] && known[i - 1]) {
+            (level, acc, chain) = (r[i], i, None);
+            continue;
+        }
+        if (r[i] - level).abs() <= near + drift * since {
+            level += (r[i] - level) * (1.0 - (-since / cfg.tau_s).exp());
+            (acc, chain) = (i, None);
+            continue;
+        }
+        flags[i] = true;
+        match chain {
+            Some(k) if (r[i] - r[k]).abs() <= near || (alt_ft[i] - alt_ft[k]).abs() <= near => {
+                if (t[i] - t[k]) as f64 >= cfg.believe_after_s {
+                    flags[k..=i].iter_mut().for_each(|f| *f = false);
+                    (level, acc, chain) = (r[i], i, None);
+                }
+            }
+            _ => chain = Some(i),
+        }
+    }
+    flags
 }
 
 /// A Hampel-type test on the running median's residual: with m = medfilt(y, w) and r = y − m, a
@@ -498,7 +624,8 @@ mod tests {
     }
 
     fn no_filter() -> CleanConfig {
-        CleanConfig { altitude_filter: AltitudeFilter::None, ..CleanConfig::default() }
+        let vertrate_check = VertrateCheckConfig { enabled: false, ..Default::default() };
+        CleanConfig { altitude_filter: AltitudeFilter::None, vertrate_check, ..CleanConfig::default() }
     }
 
     #[test]
@@ -589,9 +716,9 @@ mod tests {
         assert!(gaps[21..].iter().all(|g| *g <= 4));
     }
 
-    /// The runs (altitudes in feet) the clean stage would hand the altitude test, for one
-    /// shared recording set: every other rule applied, the altitude test off.
-    fn real_runs(set: &str) -> Vec<Vec<f64>> {
+    /// The runs the clean stage would hand the altitude tests, for one shared recording set:
+    /// every other rule applied, the altitude tests off.
+    fn real_runs(set: &str) -> Vec<AltitudeRun> {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky").join(set);
         let files = crate::ingest::source::collect_sources(&[dir.clone()]).unwrap();
         assert!(!files.is_empty(), "no recordings in {}", dir.display());
@@ -601,12 +728,15 @@ mod tests {
         }
         rows.sort_by_key(|r| r.time);
         let (points, _) = clean(&rows, &no_filter());
-        let mut runs: Vec<Vec<f64>> = Vec::new();
+        let mut runs: Vec<AltitudeRun> = Vec::new();
         for (k, p) in points.iter().enumerate() {
             if k == 0 || p.contact_gap_s > SegmentConfig::default().max_gap_s || p.icao24 != points[k - 1].icao24 {
-                runs.push(Vec::new());
+                runs.push(AltitudeRun::default());
             }
-            runs.last_mut().unwrap().push(p.alt_m * FT_PER_M);
+            let r = runs.last_mut().unwrap();
+            r.t.push(p.time);
+            r.alt_ft.push(p.alt_m * FT_PER_M);
+            r.vr_ms.push(p.vertrate);
         }
         runs
     }
@@ -619,16 +749,19 @@ mod tests {
     /// --nocapture for the table in ARCHITECTURE.md).
     #[test]
     fn hampel_rule_keeps_real_altitudes_and_catches_injected_spikes() {
-        let hampel = CleanConfig::default();
-        let traffic = CleanConfig { altitude_filter: AltitudeFilter::Traffic, ..CleanConfig::default() };
+        // The spike test alone (the vertical-rate check has its own test below).
+        let off = VertrateCheckConfig { enabled: false, ..Default::default() };
+        let hampel = CleanConfig { vertrate_check: off.clone(), ..CleanConfig::default() };
+        let traffic = CleanConfig { altitude_filter: AltitudeFilter::Traffic, vertrate_check: off, ..CleanConfig::default() };
         let pct = |x: f64| 100.0 * x;
         for set in ["paris", "savan", "ga", "noisy"] {
             let runs = real_runs(set);
             let (ok, broken): (Vec<_>, Vec<_>) = runs.into_iter().partition(|r| {
-                let jumps = r.windows(2).filter(|p| (p[1] - p[0]).abs() >= 1000.0).count();
-                jumps as f64 <= 0.01 * r.len() as f64
+                let jumps = r.alt_ft.windows(2).filter(|p| (p[1] - p[0]).abs() >= 1000.0).count();
+                jumps as f64 <= 0.01 * r.alt_ft.len() as f64
             });
-            let (h, t, hb) = (altitude_study(&hampel, &ok, 7), altitude_study(&traffic, &ok, 7), altitude_study(&hampel, &broken, 7));
+            let spikes = AltitudeFault::Spikes;
+            let (h, t, hb) = (altitude_study(&hampel, &ok, spikes, 7), altitude_study(&traffic, &ok, spikes, 7), altitude_study(&hampel, &broken, spikes, 7));
             println!(
                 "{set}: {} runs, {} points: hampel flags {:.3} %, catches {:.2} % of {} injected; traffic flags {:.2} %, catches {:.2} % | {} broken runs, {} points: hampel flags {:.2} %, catches {:.2} %",
                 ok.len(), h.points, pct(h.flag_rate()), pct(h.recall()), h.injected, pct(t.flag_rate()), pct(t.recall()),
@@ -643,6 +776,63 @@ mod tests {
                 assert!(t.flagged > 2 * h.flagged, "{set}: traffic's rule should flag far more than hampel");
             }
         }
+    }
+
+    /// The default altitude tests (spikes and the vertical-rate check) on real flights: under
+    /// 1 % of the points of recorded traffic flagged (savan, paris; ga's own ramps are real
+    /// faults), and the points of injected glitch-and-ramp faults still 1,000 ft off caught
+    /// (99 % on savan, which reports a fresh rate nearly everywhere; less where rates are
+    /// missing or stale and the check cannot judge), which the spike test alone misses. Run with --nocapture for the table in ARCHITECTURE.md.
+    #[test]
+    fn vertrate_check_catches_ramps_the_spike_test_misses() {
+        let all = CleanConfig::default();
+        let spikes_only = CleanConfig { vertrate_check: VertrateCheckConfig { enabled: false, ..Default::default() }, ..CleanConfig::default() };
+        let pct = |x: f64| 100.0 * x;
+        for set in ["paris", "savan", "ga"] {
+            let runs = real_runs(set);
+            let (with, without) = (altitude_study(&all, &runs, AltitudeFault::Ramps, 11), altitude_study(&spikes_only, &runs, AltitudeFault::Ramps, 11));
+            println!(
+                "{set}: {} runs, {} points: spike test + vertical-rate check flag {:.3} % (spike test alone {:.3} %), catch {:.2} % of {} ramp points (spike test alone {:.2} %)",
+                runs.len(), with.points, pct(with.flag_rate()), pct(without.flag_rate()), pct(with.recall()), with.injected, pct(without.recall())
+            );
+            assert!(with.injected > 1000, "{set}: too few ramp points to measure ({})", with.injected);
+            // savan reports a fresh rate nearly everywhere; paris holds aircraft without rates
+            // and ga stale ones, where the check cannot judge.
+            let bar = match set {
+                "savan" => 0.99,
+                "paris" => 0.90,
+                _ => 0.80,
+            };
+            assert!(with.recall() >= bar, "{set}: caught {:.2} % of the ramp points", pct(with.recall()));
+            assert!(without.recall() < 0.5, "{set}: the spike test alone should miss ramps ({:.2} %)", pct(without.recall()));
+            if set != "ga" {
+                assert!(with.flag_rate() < 0.01, "{set}: flags {:.2} % of real altitudes", pct(with.flag_rate()));
+            }
+        }
+    }
+
+    /// traffic's `ga` sample, 3924a4 on 2020-08-29: at 08:55:45 the altitude falls from
+    /// 7,323 m to 2,697 m in 10 s and climbs back linearly at 15 m/s for four minutes while the
+    /// aircraft reports level flight. Cleaned, the altitude there stays near the level.
+    #[test]
+    fn real_glitch_ramp_is_replaced() {
+        let f = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky/ga/states_2020-08-29-08.csv.tar");
+        let mut rows = Vec::new();
+        crate::ingest::source::read_source(&f, &mut |r| rows.push(r)).unwrap();
+        let icao = parse_icao("3924a4").unwrap();
+        rows.retain(|r| r.icao24 == icao);
+        rows.sort_by_key(|r| r.time);
+        let at = |out: &[Point], t: i64| out.iter().filter(|p| (p.time - t).abs() <= 5).map(|p| p.alt_m).next().unwrap();
+        let glitch_start = 1598691345; // 2020-08-29 08:55:45 UTC
+        let (raw, _) = clean(&rows, &no_filter());
+        let (out, s) = clean(&rows, &CleanConfig::default());
+        for dt in [15, 60, 120, 200] {
+            let (before, after) = (at(&raw, glitch_start + dt), at(&out, glitch_start + dt));
+            assert!(before < 6800.0, "the recording has the ramp at +{dt} s: {before}");
+            assert!((after - 7320.0).abs() < 150.0, "+{dt} s: cleaned {after} m, raw {before} m");
+        }
+        assert!(s.changed.get("altitude_vertrate_replaced").copied().unwrap_or(0) > 40, "{:?}", s.changed);
+        assert_eq!(out.len(), raw.len(), "values are replaced, rows stay");
     }
 
     #[test]
