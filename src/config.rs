@@ -124,6 +124,9 @@ pub struct VertrateCheckConfig {
     /// Time constant of the residual's running level, seconds: the level follows real drift and
     /// not a ramp (a ramp at v m/s leaves it v · tau behind).
     pub tau_s: f64,
+    /// Steps longer than this are not judged: the reported rate is instantaneous, and over a
+    /// minute a climb's rate moves by 10 m/s (the authors' 1-min n202ga segments), seconds.
+    pub max_step_s: f64,
     /// A climb or descent rate (2 m/s or more) unchanged for longer than this has stopped updating (a climb reported at
     /// one value for minutes while the altitude does otherwise): points under a stale or missing
     /// rate are not judged, seconds.
@@ -135,7 +138,7 @@ pub struct VertrateCheckConfig {
 
 impl Default for VertrateCheckConfig {
     fn default() -> Self {
-        Self { enabled: true, slack_ft: 200.0, step_ms: 3.0, drift_ms: 0.5, tau_s: 60.0, stale_after_s: 60.0, believe_after_s: 120.0 }
+        Self { enabled: true, slack_ft: 200.0, step_ms: 3.0, drift_ms: 0.5, tau_s: 60.0, max_step_s: 20.0, stale_after_s: 60.0, believe_after_s: 120.0 }
     }
 }
 
@@ -313,8 +316,8 @@ impl ForecastConfig {
         anyhow::ensure!(h.n_sigma > 0.0 && h.floor_ft >= 0.0, "clean.hampel: n_sigma must be > 0 and floor_ft >= 0");
         let v = &self.clean.vertrate_check;
         anyhow::ensure!(
-            v.slack_ft >= 0.0 && v.step_ms >= 0.0 && v.drift_ms >= 0.0 && v.tau_s > 0.0 && v.stale_after_s > 0.0 && v.believe_after_s > 0.0,
-            "clean.vertrate_check: slack_ft, step_ms and drift_ms must be >= 0, tau_s, stale_after_s and believe_after_s > 0"
+            v.slack_ft >= 0.0 && v.step_ms >= 0.0 && v.drift_ms >= 0.0 && v.tau_s > 0.0 && v.max_step_s > 0.0 && v.stale_after_s > 0.0 && v.believe_after_s > 0.0,
+            "clean.vertrate_check: slack_ft, step_ms and drift_ms must be >= 0, tau_s, max_step_s, stale_after_s and believe_after_s > 0"
         );
         anyhow::ensure!(
             self.clean.altitude_filter_kernels.iter().all(|k| k % 2 == 1),

@@ -341,8 +341,9 @@ const STALE_MIN_RATE_MS: f64 = 2.0;
 /// running level (an exponential mean of accepted residuals, time constant `tau_s`); other
 /// points are flagged. Flagged points that agree with the first of them (their residuals, or
 /// their altitudes: a frozen altitude under a stale rate after landing) within the slack and
-/// the step term for `believe_after_s` are believed, and the level restarts there. Points whose
-/// rate (or the previous point's) is missing or stale (a climb or descent rate unchanged for
+/// the step term for `believe_after_s` are believed, and the level restarts there. Points after a
+/// step longer than `max_step_s` (the rate is instantaneous), or whose rate (or the previous
+/// point's) is missing or stale (a climb or descent rate unchanged for
 /// `stale_after_s`) are not judged: they
 /// are accepted and the level restarts on them. A run where under half the rows carry a rate is
 /// not judged at all.
@@ -374,7 +375,7 @@ pub fn vertrate_outliers(t: &[i64], alt_ft: &[f64], vr_ms: &[f64], cfg: &Vertrat
     for i in 1..n {
         let since = (t[i] - t[acc]) as f64;
         let near = cfg.slack_ft + step * (t[i] - t[i - 1]) as f64;
-        if !(known[i] && known[i - 1]) {
+        if !(known[i] && known[i - 1]) || (t[i] - t[i - 1]) as f64 > cfg.max_step_s {
             (level, acc, chain) = (r[i], i, None);
             continue;
         }
@@ -720,7 +721,8 @@ mod tests {
     /// every other rule applied, the altitude tests off.
     fn real_runs(set: &str) -> Vec<AltitudeRun> {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky").join(set);
-        let files = crate::ingest::source::collect_sources(&[dir.clone()]).unwrap();
+        let mut files = crate::ingest::source::collect_sources(&[dir.clone()]).unwrap();
+        files.retain(|f| !f.ends_with("segments.csv")); // n202ga's segment list, not states
         assert!(!files.is_empty(), "no recordings in {}", dir.display());
         let mut rows = Vec::new();
         for f in &files {
@@ -809,6 +811,11 @@ mod tests {
                 assert!(with.flag_rate() < 0.01, "{set}: flags {:.2} % of real altitudes", pct(with.flag_rate()));
             }
         }
+        // The authors' 1-min segments: an instantaneous rate says little over a minute, so the
+        // check leaves them alone (before max_step_s it moved 41 of their climb altitudes).
+        let check = &all.vertrate_check;
+        let moved: usize = real_runs("n202ga").iter().map(|r| vertrate_outliers(&r.t, &r.alt_ft, &r.vr_ms, check).iter().filter(|f| **f).count()).sum();
+        assert_eq!(moved, 0, "n202ga: the check flagged {moved} altitudes of 1-min steps");
     }
 
     /// traffic's `ga` sample, 3924a4 on 2020-08-29: at 08:55:45 the altitude falls from
