@@ -26,6 +26,20 @@ impl Profile {
     pub fn from_name(name: &str) -> anyhow::Result<Self> {
         crate::util::from_serde_name(name).ok_or_else(|| anyhow::anyhow!("unknown profile {name:?} (quick, standard or paper)"))
     }
+
+    /// `--profile NAME` over a loaded `[models]` section: the profile's models replace it. When
+    /// the section was edited away from its own profile, say so: an edit that a command-line
+    /// profile throws away silently is a result the user did not ask for. Returns whether an
+    /// edit was replaced.
+    pub fn apply<M: PartialEq>(name: &str, models: &mut M, own: Profile, of: impl Fn(Profile) -> M) -> anyhow::Result<bool> {
+        let p = Self::from_name(name)?;
+        let edited = *models != of(own);
+        if edited {
+            eprintln!("note: --profile {name} replaces the config's [models], which differs from its own profile's; leave --profile out to train what the config says");
+        }
+        *models = of(p);
+        Ok(edited)
+    }
 }
 
 /// The compute device (serde names as in the config files). GPU kinds exist in every build so

@@ -252,6 +252,18 @@ mod tests {
     use super::*;
     use crate::models::Profile;
 
+    /// `--profile` over a config whose [models] was edited (session 16 lost a validation run to
+    /// it: the edited target was replaced without a word): the profile wins, and the edit is reported.
+    #[test]
+    fn a_command_line_profile_reports_the_edit_it_replaces() {
+        let mut edited = ModelsConfig { target: super::super::train::TargetKind::Increments, ..ModelsConfig::profile(Profile::Quick) };
+        assert!(Profile::apply("standard", &mut edited, Profile::Quick, ModelsConfig::profile).unwrap());
+        assert_eq!(edited, ModelsConfig::profile(Profile::Standard));
+        let mut plain = ModelsConfig::profile(Profile::Quick);
+        assert!(!Profile::apply("quick", &mut plain, Profile::Quick, ModelsConfig::profile).unwrap());
+        assert!(Profile::apply("normal", &mut plain, Profile::Quick, ModelsConfig::profile).is_err());
+    }
+
     #[test]
     fn the_standard_profile_trains_quicks_network_longer_and_stops_on_validation() {
         let (q, st) = (ModelsConfig::profile(Profile::Quick), ModelsConfig::profile(Profile::Standard));

@@ -36,7 +36,8 @@ pub fn resolve_config(opts: &RunOptions) -> Result<ForecastConfig> {
         cfg.run.workdir = w.clone();
     }
     if let Some(p) = &opts.profile {
-        cfg.models = crate::models::tcfm::ModelsConfig::profile(crate::models::Profile::from_name(p)?);
+        let own = cfg.models.profile;
+        crate::models::Profile::apply(p, &mut cfg.models, own, crate::models::tcfm::ModelsConfig::profile)?;
     }
     if let Some(m) = &opts.models {
         // Models trained elsewhere: none of this store's flights were trained on, so all count.

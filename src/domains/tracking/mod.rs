@@ -212,7 +212,8 @@ pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
         cfg.run.workdir = w.clone();
     }
     if let Some(p) = &opts.profile {
-        cfg.models = ModelsConfig::profile(Profile::from_name(p)?);
+        let own = cfg.models.profile;
+        Profile::apply(p, &mut cfg.models, own, ModelsConfig::profile)?;
     }
     if let Some(n) = opts.seeds {
         cfg.evaluate.seeds = n;
