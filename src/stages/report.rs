@@ -230,6 +230,9 @@ pub fn findings(rows: &[MetricRow]) -> String {
         let pcts: Vec<String> = wins.iter().chain(&losses).map(|(l, pct)| format!("{l} min {pct:+.0} %")).collect();
         let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", pcts.join("; "));
     }
+    if let Some(line) = paper_average_finding(rows) {
+        md.push_str(&line);
+    }
     for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
         let v: Vec<f64> = rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
         if !v.is_empty() {
@@ -250,6 +253,47 @@ pub fn findings(rows: &[MetricRow]) -> String {
         }
     }
     md
+}
+
+/// Issue 9's accuracy bar: T-CFM at least 35 % better than the FlightBERT-style model on the
+/// paper's average.
+const PAPER_AVERAGE_TARGET: f64 = 0.35;
+
+/// The paper's average against the FlightBERT-style model, 1 − model / FlightBERT-style over
+/// every MAE and RMSE cell (lon/lat/alt at 0/15/30 min, mean of K), for T-CFM (and DDPM beside
+/// it), with the target's verdict and T-CFM's three weakest cells; None without both models.
+fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
+    let cells = |model: &str| -> Vec<(String, f64)> {
+        let mut v = Vec::new();
+        for metric in ["mae", "rmse"] {
+            for (f, fl) in [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")] {
+                for h in [0.0, 15.0, 30.0] {
+                    if let (Some(a), Some(b)) = (mean_of(rows, model, None, metric, f, Some(h)), mean_of(rows, "flightbert", None, metric, f, Some(h))) {
+                        v.push((format!("{fl} {} {h:.0} min", metric.to_uppercase()), 1.0 - a / b.abs().max(1e-12)));
+                    }
+                }
+            }
+        }
+        v
+    };
+    let avg = |c: &[(String, f64)]| c.iter().map(|(_, x)| x).sum::<f64>() / c.len() as f64;
+    let mut t = cells("tcfm");
+    if t.is_empty() {
+        return None;
+    }
+    let a = avg(&t);
+    let verdict = if a >= PAPER_AVERAGE_TARGET { "met" } else { "**not met**" };
+    let d = cells("ddpm");
+    let ddpm = if d.is_empty() { String::new() } else { format!("; DDPM {:.1} %", 100.0 * avg(&d)) };
+    t.sort_by(|x, y| x.1.total_cmp(&y.1));
+    let weakest: Vec<String> = t.iter().take(3).map(|(l, x)| format!("{l} {:+.0} %", 100.0 * x)).collect();
+    Some(format!(
+        "- T-CFM against the FlightBERT-style model on the paper's average (1 − T-CFM / FlightBERT-style over the {} MAE and RMSE cells, lon/lat/alt at 0/15/30 min, mean of K): {:.1} % better (target {:.0} %: {verdict}{ddpm}); its weakest cells: {}.\n",
+        t.len(),
+        100.0 * a,
+        100.0 * PAPER_AVERAGE_TARGET,
+        weakest.join(", ")
+    ))
 }
 
 /// What the train stage did, as " (trained: T-CFM 8800, DDPM 7600 steps; FlightBERT-style: the
@@ -445,5 +489,8 @@ mod tests {
         assert!(fb.contains("beats it on 4 of 6") && fb.contains("**not** on alt 15, alt 30 min") && fb.contains("alt 15 min +25 %"), "{fb}");
         assert!(!md.contains("Kalman"), "absent baselines are not judged");
         assert!(line("1-step").contains("+5.0 %"), "{md}");
+        // 6 position cells 20 % better, 3 altitude cells 25 % worse: (1.2 − 0.75) / 9 = 5 %.
+        let avg = line("paper's average");
+        assert!(avg.contains("over the 9 MAE and RMSE cells") && avg.contains(": 5.0 % better") && avg.contains("**not met**") && avg.contains("alt MAE 0 min -25 %"), "{avg}");
     }
 }
