@@ -127,9 +127,9 @@ pub struct VertrateCheckConfig {
     /// Steps longer than this are not judged: the reported rate is instantaneous, and over a
     /// minute a climb's rate moves by 10 m/s (the authors' 1-min n202ga segments), seconds.
     pub max_step_s: f64,
-    /// A climb or descent rate (2 m/s or more) unchanged for longer than this has stopped updating (a climb reported at
-    /// one value for minutes while the altitude does otherwise): points under a stale or missing
-    /// rate are not judged, seconds.
+    /// A climb or descent rate (2 m/s or more) unchanged for longer than this has stopped
+    /// updating (a climb reported at one value for minutes while the altitude does otherwise):
+    /// points under a stale or missing rate are not judged, seconds.
     pub stale_after_s: f64,
     /// Flagged points that agree among themselves for this long are believed (a real level
     /// change the rate did not report, a rate that stopped updating), seconds.

@@ -174,6 +174,11 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
     if run.is_empty() {
         return;
     }
+    if cfg.altitude_filter == AltitudeFilter::None && !cfg.vertrate_check.enabled {
+        summary.rows_out += run.len() as u64;
+        out.extend(run);
+        return;
+    }
     let alt_ft: Vec<f64> = run.iter().map(|p| p.alt_m * FT_PER_M).collect();
     let (t, vr): (Vec<i64>, Vec<f64>) = run.iter().map(|p| (p.time, p.vertrate)).unzip();
     let (bad, n_spikes) = run_altitude_flags(cfg, &t, &alt_ft, &vr);
@@ -341,12 +346,11 @@ const STALE_MIN_RATE_MS: f64 = 2.0;
 /// running level (an exponential mean of accepted residuals, time constant `tau_s`); other
 /// points are flagged. Flagged points that agree with the first of them (their residuals, or
 /// their altitudes: a frozen altitude under a stale rate after landing) within the slack and
-/// the step term for `believe_after_s` are believed, and the level restarts there. Points after a
-/// step longer than `max_step_s` (the rate is instantaneous), or whose rate (or the previous
-/// point's) is missing or stale (a climb or descent rate unchanged for
-/// `stale_after_s`) are not judged: they
-/// are accepted and the level restarts on them. A run where under half the rows carry a rate is
-/// not judged at all.
+/// the step term for `believe_after_s` are believed, and the level restarts there. Points after
+/// a step longer than `max_step_s` (the rate is instantaneous), or whose rate (or the previous
+/// point's) is missing or stale (a climb or descent rate unchanged for `stale_after_s`), are not
+/// judged: they are accepted and the level restarts on them. A run where under half the rows
+/// carry a rate is not judged at all.
 pub fn vertrate_outliers(t: &[i64], alt_ft: &[f64], vr_ms: &[f64], cfg: &VertrateCheckConfig) -> Vec<bool> {
     let n = t.len();
     let mut flags = vec![false; n];
@@ -720,9 +724,9 @@ mod tests {
     /// The runs the clean stage would hand the altitude tests, for one shared recording set:
     /// every other rule applied, the altitude tests off.
     fn real_runs(set: &str) -> Vec<AltitudeRun> {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky").join(set);
-        let mut files = crate::ingest::source::collect_sources(&[dir.clone()]).unwrap();
-        files.retain(|f| !f.ends_with("segments.csv")); // n202ga's segment list, not states
+        // The state files only, as the pipelines' configs name them (n202ga also holds its segment list).
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky").join(set).join("states_*");
+        let files = crate::ingest::source::collect_sources(&[dir.clone()]).unwrap();
         assert!(!files.is_empty(), "no recordings in {}", dir.display());
         let mut rows = Vec::new();
         for f in &files {
@@ -784,7 +788,8 @@ mod tests {
     /// 1 % of the points of recorded traffic flagged (savan, paris; ga's own ramps are real
     /// faults), and the points of injected glitch-and-ramp faults still 1,000 ft off caught
     /// (99 % on savan, which reports a fresh rate nearly everywhere; less where rates are
-    /// missing or stale and the check cannot judge), which the spike test alone misses. Run with --nocapture for the table in ARCHITECTURE.md.
+    /// missing or stale and the check cannot judge), which the spike test alone misses. Run with
+    /// --nocapture for the table in ARCHITECTURE.md.
     #[test]
     fn vertrate_check_catches_ramps_the_spike_test_misses() {
         let all = CleanConfig::default();

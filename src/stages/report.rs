@@ -203,12 +203,11 @@ pub fn findings(rows: &[MetricRow]) -> String {
         return md;
     }
     let names = [("constant_velocity", "constant velocity"), ("kalman_cv", "the CV Kalman filter"), ("flightbert", "the FlightBERT-style model"), ("ddpm", "DDPM")];
-    let features = [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")];
     for (model, label) in names {
         let mut wins = Vec::new();
         let mut losses = Vec::new();
         for h in [15.0, 30.0] {
-            for (f, fl) in features {
+            for (f, fl) in FEATURES {
                 if let (Some(a), Some(b)) = (mean_of(rows, "tcfm", None, "mae", f, Some(h)), mean_of(rows, model, None, "mae", f, Some(h))) {
                     let item = (format!("{fl} {h:.0}"), 100.0 * (a - b) / b.abs().max(1e-12));
                     if a < b {
@@ -255,6 +254,9 @@ pub fn findings(rows: &[MetricRow]) -> String {
     md
 }
 
+/// The forecast features of the findings: metric-row name and label.
+const FEATURES: [(&str, &str); 3] = [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")];
+
 /// Issue 9's accuracy bar: T-CFM at least 35 % better than the FlightBERT-style model on the
 /// paper's average.
 const PAPER_AVERAGE_TARGET: f64 = 0.35;
@@ -266,7 +268,7 @@ fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
     let cells = |model: &str| -> Vec<(String, f64)> {
         let mut v = Vec::new();
         for metric in ["mae", "rmse"] {
-            for (f, fl) in [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")] {
+            for (f, fl) in FEATURES {
                 for h in [0.0, 15.0, 30.0] {
                     if let (Some(a), Some(b)) = (mean_of(rows, model, None, metric, f, Some(h)), mean_of(rows, "flightbert", None, metric, f, Some(h))) {
                         v.push((format!("{fl} {} {h:.0} min", metric.to_uppercase()), 1.0 - a / b.abs().max(1e-12)));
