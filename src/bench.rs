@@ -222,7 +222,7 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
     use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams};
     use burn::prelude::*;
     use rand::SeedableRng;
-    let kind = crate::util::from_serde_name::<crate::models::DeviceKind>(device_name).ok_or_else(|| anyhow::anyhow!("unknown device {device_name:?}"))?;
+    let kind = crate::util::parse_serde_name::<crate::models::DeviceKind>("device", device_name)?;
     let device = kind.device()?;
     let ad = device.clone().autodiff();
     let cfg = UnetConfig { dim, ..UnetConfig::default() };

@@ -55,7 +55,7 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     if h.len() != card.history {
         bail!("{}: the model takes {} history points ({} s apart), the file has {}", history.display(), card.history, card.step_s, h.len());
     }
-    let kind = crate::util::from_serde_name::<crate::models::DeviceKind>(device).ok_or_else(|| anyhow::anyhow!("unknown device {device:?} (expected flex, ndarray, wgpu)"))?;
+    let kind = crate::util::parse_serde_name::<crate::models::DeviceKind>("device", device)?;
     let device = kind.device()?;
     let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
     load_module(&mut net, &model_path(model_dir))?;

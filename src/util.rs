@@ -99,6 +99,16 @@ pub fn from_serde_name<T: serde::de::DeserializeOwned>(name: &str) -> Option<T> 
     serde_json::from_value(serde_json::Value::String(name.to_string())).ok()
 }
 
+/// [`from_serde_name`] for user input: an unknown name is an error naming `what` and every
+/// known name, in serde's own list of the variants (so it never goes stale).
+pub fn parse_serde_name<T: serde::de::DeserializeOwned>(what: &str, name: &str) -> anyhow::Result<T> {
+    serde_json::from_value(serde_json::Value::String(name.to_string())).map_err(|e| {
+        let e = e.to_string();
+        let known = e.split_once("expected ").map_or(e.as_str(), |(_, k)| k);
+        anyhow::anyhow!("unknown {what} {name:?}: expected {known}")
+    })
+}
+
 /// An enum's serde name (as in the config files), for reports and messages.
 pub fn serde_name<T: serde::Serialize>(v: &T) -> String {
     match serde_json::to_value(v) {
@@ -205,6 +215,15 @@ pub fn is_zero(v: &usize) -> bool {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn an_unknown_enum_name_lists_the_known_ones() {
+        let e = super::parse_serde_name::<crate::models::train::TargetKind>("models.target", "incremental").unwrap_err().to_string();
+        for known in ["`absolute`", "`increments`", "`increments_position`", "\"incremental\"", "models.target"] {
+            assert!(e.contains(known), "{e}");
+        }
+        assert_eq!(super::parse_serde_name::<crate::models::Profile>("profile", "standard").unwrap(), crate::models::Profile::Standard);
+    }
+
     #[test]
     fn trim_is_str_trim() {
         for s in ["", " ", " AFR123  ", "\t7700\r", "\u{a0}x\u{3000}", "\x0bx", "x \x0b", " \x0b x", "é", " é ", "x\u{85}", "\u{2028}"] {

@@ -1186,7 +1186,8 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     assert!(third.lines().any(|l| l.starts_with("evaluate:") && !l.contains("skipped")), "{third}");
     // Unknown names are errors, not defaults.
     let bad = pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "extreme"]);
-    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown dataset"));
+    let why = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && why.contains("unknown dataset \"extreme\"") && why.contains("`high`") && why.contains("`all`"), "{why}");
 }
 
 /// A planning configuration small enough for tests (U-Maze only, H = 128).
@@ -1244,5 +1245,6 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     assert!(third.lines().any(|l| l.starts_with("train:") && l.contains("skipped")), "evaluation settings must not retrain: {third}");
     assert!(third.lines().any(|l| l.starts_with("evaluate: umaze multi")) && !third.contains("evaluate: umaze single"), "--multi-task: {third}");
     let bad = pipeline(&["run", "planning", "--config", s(&cfg), "--maze", "huge"]);
-    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown maze"));
+    let why = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && why.contains("unknown maze \"huge\"") && why.contains("`large`") && why.contains("`all`"), "{why}");
 }

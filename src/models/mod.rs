@@ -24,7 +24,7 @@ pub enum Profile {
 impl Profile {
     /// From a command-line name; an unknown one is an error, never a default.
     pub fn from_name(name: &str) -> anyhow::Result<Self> {
-        crate::util::from_serde_name(name).ok_or_else(|| anyhow::anyhow!("unknown profile {name:?} (quick, standard or paper)"))
+        crate::util::parse_serde_name("profile", name)
     }
 
     /// `--profile NAME` over a loaded `[models]` section: the profile's models replace it. When
@@ -154,9 +154,7 @@ pub trait Forecaster {
 
 /// The compute device by its config name ([`DeviceKind`]'s serde names); unknown names are errors.
 pub fn device(name: &str) -> anyhow::Result<burn::prelude::Device> {
-    crate::util::from_serde_name::<DeviceKind>(name)
-        .ok_or_else(|| anyhow::anyhow!("unknown device {name:?} (expected flex, ndarray, wgpu)"))?
-        .device()
+    crate::util::parse_serde_name::<DeviceKind>("device", name)?.device()
 }
 
 /// Whether sampling on this device runs the fused CPU path ([`unet::FastUnet`]).

@@ -43,6 +43,11 @@ pub struct ModelsConfig {
     pub target: super::train::TargetKind,
     /// "none" (the reference) or "step": a pinned clock channel beside the future (see [`super::train::FutureClock`]).
     pub clock: super::train::FutureClock,
+    /// "none" (the reference) or "rotations": the learnt models (T-CFM, DDPM, FlightBERT-style)
+    /// train on the windows and `augment_copies` turned copies of each (see
+    /// [`crate::stages::window::turned_copies`]).
+    pub augment: crate::stages::window::Augment,
+    pub augment_copies: usize,
     pub unet: UnetConfig,
     pub train: TrainConfig,
     pub flightbert: super::flightbert::FlightBertConfig,
@@ -59,7 +64,7 @@ impl ModelsConfig {
     /// evaluation settings (eval windows, steps study, sampling steps) are left out, so changing
     /// them never retrains.
     pub fn training_part(&self) -> impl Serialize + '_ {
-        (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock)
+        (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock, self.augment, self.augment_copies)
     }
 
     pub fn profile(p: super::Profile) -> Self {
@@ -96,6 +101,8 @@ impl ModelsConfig {
                 cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 target: super::train::TargetKind::Absolute,
                 clock: super::train::FutureClock::None,
+                augment: Default::default(),
+                augment_copies: 3,
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
                 // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
@@ -121,6 +128,8 @@ impl ModelsConfig {
                 // 29.81 km, −8.5 % (its altitude and near-term cells lose).
                 target: super::train::TargetKind::IncrementsPosition,
                 clock: super::train::FutureClock::None,
+                augment: Default::default(),
+                augment_copies: 3,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
@@ -268,7 +277,7 @@ mod tests {
     fn the_standard_profile_trains_quicks_network_longer_and_stops_on_validation() {
         let (q, st) = (ModelsConfig::profile(Profile::Quick), ModelsConfig::profile(Profile::Standard));
         assert_eq!(Profile::from_name("standard").unwrap(), Profile::Standard);
-        assert!(Profile::from_name("normal").unwrap_err().to_string().contains("quick, standard or paper"));
+        assert!(Profile::from_name("normal").unwrap_err().to_string().contains("`quick`, `standard`, `paper`"));
         assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
         assert!(st.flightbert.steps >= 5 * q.flightbert.steps && st.flightbert.val_every > 0 && st.flightbert.patience > 0, "the baseline is trained longer too, its steps chosen on validation");

@@ -150,7 +150,7 @@ impl TargetTransform {
 
     /// [`TargetTransform::of`] from a name; an unknown one is an error naming the known ones.
     pub fn from_name(name: &str, windows: &[Window], norm: &Normalisation) -> Result<Self> {
-        let kind = crate::util::from_serde_name::<TargetKind>(name).ok_or_else(|| anyhow::anyhow!("models.target must be \"absolute\", \"relative\", \"residual\", \"increments\" or \"increments_position\", not {name:?}"))?;
+        let kind = crate::util::parse_serde_name::<TargetKind>("models.target", name)?;
         Ok(Self::of(kind, windows, norm))
     }
 

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use super::window::{read_windows, WindowMetadata};
+use super::window::{read_windows, turned_copies, Augment, WindowMetadata};
 use super::StageSummary;
 use crate::models::tcfm::ModelsConfig;
 use crate::models::train::{train_models, unet_for, TargetTransform, TrainJob, WindowSet};
@@ -43,7 +43,11 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     }
     let meta = metadata(window_dir)?;
     let norm = meta.normalisation.context("no normalisation: the train split is empty, nothing to train on")?;
-    let train_w = read_windows(&window_dir.join("train.parquet"))?;
+    let mut train_w = read_windows(&window_dir.join("train.parquet"))?;
+    if cfg.augment == Augment::Rotations {
+        let turned = turned_copies(&train_w, cfg.augment_copies, cfg.train.seed);
+        train_w.extend(turned);
+    }
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
     let device = cfg.device.device()?;
     let target = TargetTransform::of(cfg.target, &train_w, &norm).with_clock(cfg.clock);

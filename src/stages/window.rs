@@ -429,6 +429,49 @@ mod tests {
     use super::*;
 
     #[test]
+    fn turned_copies_keep_every_step_and_turn_the_heading() {
+        use geo::{Bearing, Distance, Haversine, Point};
+        // A climbing left turn at ~130 m/s, 30-s steps (history 10, future 60) near Toulon.
+        let track: Vec<[f64; 3]> = (0..70)
+            .map(|i| {
+                let a = i as f64 * 0.02;
+                [6.0 + 0.25 * a.sin(), 43.0 + 0.18 * (1.0 - a.cos()), 3000.0 + 10.0 * i as f64]
+            })
+            .collect();
+        let w = Window { window_id: 7, flight_id: "f".into(), start_time: 0, history: track[..10].to_vec(), future: track[10..].to_vec() };
+        let copies = turned_copies(std::slice::from_ref(&w), 8, 0);
+        assert_eq!(copies.len(), 8);
+        let steps = |w: &Window| -> Vec<f64> {
+            let all: Vec<Point> = w.history.iter().chain(&w.future).map(|p| Point::new(p[0], p[1])).collect();
+            all.windows(2).map(|p| Haversine.distance(p[0], p[1])).collect()
+        };
+        let (orig, heading) = (steps(&w), |w: &Window| Haversine.bearing(Point::new(w.history[9][0], w.history[9][1]), Point::new(w.future[59][0], w.future[59][1])));
+        let mut headings = Vec::new();
+        for c in &copies {
+            assert_eq!(c.history[9], w.history[9], "the pivot stays");
+            for (a, b) in steps(c).iter().zip(&orig) {
+                assert!((a - b).abs() < 1e-6 * b, "a step changed length: {a} m against {b} m");
+            }
+            for (p, q) in c.history.iter().chain(&c.future).zip(w.history.iter().chain(&w.future)) {
+                assert_eq!(p[2], q[2], "altitude kept");
+            }
+            headings.push(heading(c));
+        }
+        // Mirrored copies turn the other way.
+        let turn = |w: &Window| {
+            let b = |p: &[f64; 3], q: &[f64; 3]| Haversine.bearing(Point::new(p[0], p[1]), Point::new(q[0], q[1]));
+            let d = b(&w.future[58], &w.future[59]) - b(&w.history[0], &w.history[1]);
+            (d + 540.0).rem_euclid(360.0) - 180.0
+        };
+        let signs: Vec<bool> = copies.iter().map(|c| turn(c) * turn(&w) > 0.0).collect();
+        assert!(signs.contains(&true) && signs.contains(&false), "{signs:?}");
+        headings.sort_by(f64::total_cmp);
+        assert!(headings[7] - headings[0] > 90.0, "the copies face other ways: {headings:?}");
+        assert_eq!(turned_copies(std::slice::from_ref(&w), 8, 0)[3].future, copies[3].future, "seeded");
+        assert_ne!(turned_copies(std::slice::from_ref(&w), 8, 1)[3].future, copies[3].future);
+    }
+
+    #[test]
     fn splits_are_disjoint_complete_seeded() {
         let ids: Vec<String> = (0..18).map(|i| format!("f{i:02}")).collect();
         let a = assign_splits(ids.clone(), [0.8, 0.1, 0.1], 42);
@@ -461,6 +504,56 @@ pub struct Window {
     pub start_time: i64,
     pub history: Vec<[f64; 3]>,
     pub future: Vec<[f64; 3]>,
+}
+
+/// How the train stage widens the training windows (`models.augment`); the windows on disk,
+/// the validation windows and the envelope are never changed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Augment {
+    /// The reference: the windows as cut.
+    #[default]
+    None,
+    /// `models.augment_copies` more of every window, see [`turned_copies`].
+    Rotations,
+}
+
+/// `copies` more of each window, copy by copy: each turned about its last history point by its
+/// own uniform angle and mirrored east–west with probability ½, on the sphere (every point
+/// keeps its distance from the pivot, and the bearing turns), the altitude kept. A flight's
+/// physics is the same in every heading and in its mirror image, and the training flights
+/// (a few dozen) cover few headings.
+pub fn turned_copies(windows: &[Window], copies: usize, seed: u64) -> Vec<Window> {
+    use geo::{Bearing, Destination, Distance, Haversine, Point};
+    use rand::Rng;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(windows.len() * copies);
+    for _ in 0..copies {
+        for w in windows {
+            let turn_deg = rng.random::<f64>() * 360.0;
+            let mirror = rng.random::<bool>();
+            let Some(&[lon0, lat0, _]) = w.history.last() else { continue };
+            let pivot = Point::new(lon0, lat0);
+            let turn = |p: &[f64; 3]| -> [f64; 3] {
+                let q = Point::new(p[0], p[1]);
+                let d = Haversine.distance(pivot, q);
+                if d == 0.0 {
+                    return *p;
+                }
+                let b = Haversine.bearing(pivot, q);
+                let moved = Haversine.destination(pivot, if mirror { -b } else { b } + turn_deg, d);
+                [moved.x(), moved.y(), p[2]]
+            };
+            out.push(Window {
+                window_id: w.window_id,
+                flight_id: w.flight_id.clone(),
+                start_time: w.start_time,
+                history: w.history.iter().map(turn).collect(),
+                future: w.future.iter().map(turn).collect(),
+            });
+        }
+    }
+    out
 }
 
 /// Reads a split's windows (raw values) from its parquet file.

@@ -223,7 +223,7 @@ pub fn resolve_config(opts: &RunOptions) -> Result<PlanningConfig> {
     if let Some(d) = &opts.dataset {
         cfg.run.mazes = match d.as_str() {
             "all" => MazeKind::ALL.to_vec(),
-            other => vec![crate::util::from_serde_name(other).ok_or_else(|| anyhow::anyhow!("unknown maze {other:?} (umaze, medium, large or all)"))?],
+            other => vec![crate::util::parse_serde_name("maze", other).map_err(|e| anyhow::anyhow!("{e}, or `all`"))?],
         };
     }
     if opts.multi_task {

@@ -221,7 +221,7 @@ pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
     if let Some(d) = &opts.dataset {
         cfg.run.datasets = match d.as_str() {
             "all" => Dataset::ALL.to_vec(),
-            other => vec![crate::util::from_serde_name(other).ok_or_else(|| anyhow::anyhow!("unknown dataset {other:?} (low, medium, high or all)"))?],
+            other => vec![crate::util::parse_serde_name("dataset", other).map_err(|e| anyhow::anyhow!("{e}, or `all`"))?],
         };
     }
     cfg.validate()?;
