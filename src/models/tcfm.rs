@@ -63,8 +63,20 @@ impl ModelsConfig {
     /// The settings that decide the trained weights (the train stage's fingerprint): the
     /// evaluation settings (eval windows, steps study, sampling steps) are left out, so changing
     /// them never retrains.
+    /// Without augmentation it is what it was before the option existed (trained models stay
+    /// current).
     pub fn training_part(&self) -> impl Serialize + '_ {
-        (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock, self.augment, self.augment_copies)
+        #[derive(Serialize)]
+        #[serde(untagged)]
+        enum Part<A, B> {
+            Plain(A),
+            Augmented(A, B),
+        }
+        let base = (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock);
+        match self.augment {
+            crate::stages::window::Augment::None => Part::Plain(base),
+            crate::stages::window::Augment::Rotations => Part::Augmented(base, (self.augment, self.augment_copies)),
+        }
     }
 
     pub fn profile(p: super::Profile) -> Self {
@@ -271,6 +283,21 @@ mod tests {
         let mut plain = ModelsConfig::profile(Profile::Quick);
         assert!(!Profile::apply("quick", &mut plain, Profile::Quick, ModelsConfig::profile).unwrap());
         assert!(Profile::apply("normal", &mut plain, Profile::Quick, ModelsConfig::profile).is_err());
+    }
+
+    #[test]
+    fn augmentation_off_leaves_the_training_fingerprint_as_it_was() {
+        let q = ModelsConfig::profile(Profile::Quick);
+        let before_the_option = (q.device, q.sigma, q.ddpm_timesteps, q.cfm_prediction, &q.target, &q.unet, &q.train, &q.flightbert, q.clock);
+        fn text<T: Serialize>(v: &T) -> String {
+            serde_json::to_string(v).unwrap()
+        }
+        assert_eq!(text(&q.training_part()), serde_json::to_string(&before_the_option).unwrap());
+        let more = ModelsConfig { augment_copies: 5, ..q.clone() };
+        assert_eq!(text(&more.training_part()), text(&q.training_part()), "copies do not matter while augmentation is off");
+        let on = ModelsConfig { augment: crate::stages::window::Augment::Rotations, ..q.clone() };
+        let on5 = ModelsConfig { augment_copies: 5, ..on.clone() };
+        assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));
     }
 
     #[test]
