@@ -89,11 +89,16 @@ impl ModelsConfig {
             // and patience is 10 × 200 steps. FlightBERT-style at 5× quick's steps without
             // validation got worse on the test flights (ADE 34.7 → 49.6 km), and chosen by its
             // validation BCE (1,000 steps) still worse (43.7): its weights are chosen by the
-            // validation flights' ADE.
+            // validation flights' ADE. Trained this long, the models overfit the few training
+            // flights (on the validation flights standard scored worse than quick: T-CFM ADE
+            // 31.06 against 29.37 km); with three turned copies of every window (session 17)
+            // 28.54 km, and 17.2 % better than FlightBERT-style on the paper's average against
+            // 11.3 % (quick gains nothing from them: 29.50 km).
             super::Profile::Standard => {
                 let q = Self::profile(super::Profile::Quick);
                 Self {
                     profile: p,
+                    augment: crate::stages::window::Augment::Rotations,
                     train: TrainConfig { steps: 16_000, lr_schedule: super::train::LrSchedule::Cosine, val_every: 200, checkpoint_every: 500, patience: 10, ..q.train },
                     flightbert: super::flightbert::FlightBertConfig { steps: 10 * q.flightbert.steps, val_every: 100, patience: 5, ..q.flightbert },
                     ..q
@@ -307,6 +312,7 @@ mod tests {
         assert!(Profile::from_name("normal").unwrap_err().to_string().contains("`quick`, `standard`, `paper`"));
         assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
+        assert_eq!((q.augment, st.augment), (crate::stages::window::Augment::None, crate::stages::window::Augment::Rotations), "standard trains on turned copies too");
         assert!(st.flightbert.steps >= 5 * q.flightbert.steps && st.flightbert.val_every > 0 && st.flightbert.patience > 0, "the baseline is trained longer too, its steps chosen on validation");
         assert_eq!((st.flightbert.d_model, st.flightbert.n_layers), (q.flightbert.d_model, q.flightbert.n_layers));
     }
