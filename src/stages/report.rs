@@ -371,8 +371,13 @@ pub fn run(
     let _ = writeln!(
         md,
         "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, up to {} training steps each{}, \
-         target {}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} windows of the {} split).\n",
-        crate::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, trained_text(trained_steps, cfg.models.flightbert.steps), crate::util::serde_name(&cfg.models.target), cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
+         target {}{}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} windows of the {} split).\n",
+        crate::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, trained_text(trained_steps, cfg.models.flightbert.steps), crate::util::serde_name(&cfg.models.target),
+        match cfg.models.augment {
+            crate::stages::window::Augment::None => String::new(),
+            crate::stages::window::Augment::Rotations => format!("; the learnt models trained on the train windows and {} turned and mirrored copies of each", cfg.models.augment_copies),
+        },
+        cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
     );
     if let Some(a) = &adopted {
         let steps: Vec<String> = a.steps.iter().map(|(m, n)| format!("{m} {n}")).collect();
