@@ -92,8 +92,9 @@ impl ModelsConfig {
             // validation flights' ADE. Trained this long, the models overfit the few training
             // flights (on the validation flights standard scored worse than quick: T-CFM ADE
             // 31.06 against 29.37 km); with three turned copies of every window (session 17)
-            // 28.54 km, and 17.2 % better than FlightBERT-style on the paper's average against
-            // 11.3 % (quick gains nothing from them: 29.50 km).
+            // 28.29 km, and 16.8 % better than FlightBERT-style on the paper's average against
+            // 11.3 % (quick gains nothing from them: 29.50 km). On the test flights it went the
+            // other way (README, "Measured").
             super::Profile::Standard => {
                 let q = Self::profile(super::Profile::Quick);
                 Self {
