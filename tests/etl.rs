@@ -123,6 +123,18 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     assert!(again.contains("evaluate:") && again.contains("report:"), "{again}");
     let w5 = count_in(line(&third, "window:"), "train_windows");
     assert!(!line(&third, "window:").ends_with("skipped)") && w5 * 4 < w1, "stride 5 must cut the windows ~5×: {w1} → {w5}");
+
+    // Turned copies retrain the models (and only they change), on the windows and 2 copies of each.
+    let aug = d.path().join("augment.toml");
+    let models = TINY_MODELS.replacen("[models]\n", "[models]\naugment = \"rotations\"\naugment_copies = 2\n", 1);
+    fs::write(&aug, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{models}", s(&d.path().join("reports")))).unwrap();
+    let fourth = ok(&pipeline(&["run", "forecast", "--config", s(&aug), "--store", s(&store), "--workdir", s(&work)]));
+    assert!(line(&fourth, "window:").ends_with("(up to date, skipped)"), "{fourth}");
+    let train = fourth.lines().find(|l| l.starts_with("train:") && l.contains(" rows in")).unwrap_or_default();
+    let trained_on: u64 = train.split_whitespace().nth(1).and_then(|n| n.parse().ok()).unwrap_or(0);
+    assert!(count_in(train, "turned_copies") == 2 * w5 && trained_on == 3 * w5, "{train}");
+    let md = fs::read_to_string(work.join("report/report.md")).unwrap();
+    assert!(md.contains("trained on the train windows and 2 turned and mirrored copies of each"), "the report must say what the models learnt from");
 }
 
 /// `pipeline query` (feature `query`) on a full forecast workdir: its answers are DuckDB's and pyarrow's on the

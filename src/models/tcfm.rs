@@ -63,6 +63,7 @@ impl ModelsConfig {
     /// The settings that decide the trained weights (the train stage's fingerprint): the
     /// evaluation settings (eval windows, steps study, sampling steps) are left out, so changing
     /// them never retrains.
+    ///
     /// Without augmentation it is what it was before the option existed (trained models stay
     /// current).
     pub fn training_part(&self) -> impl Serialize + '_ {

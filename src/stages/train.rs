@@ -46,6 +46,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let mut train_w = read_windows(&window_dir.join("train.parquet"))?;
     if cfg.augment == Augment::Rotations {
         let turned = turned_copies(&train_w, cfg.augment_copies, cfg.train.seed);
+        s.add("turned_copies", turned.len() as u64);
         train_w.extend(turned);
     }
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
