@@ -185,6 +185,68 @@ pub fn rows_to_batch(rows: &[PlanRow]) -> Result<RecordBatch> {
     Ok(RecordBatch::try_new(schema, cols)?)
 }
 
+/// One episode of the main study (`evaluate/episodes.{parquet,json}`): where its score came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRow {
+    pub maze: MazeKind,
+    pub task: Task,
+    /// `tcfm`, `ddpm` or `expert`.
+    pub model: String,
+    pub sampling_steps: i64,
+    pub seed: u64,
+    /// The episode's index (its reset seed is derived from it and `seed`).
+    pub episode: u64,
+    pub start_x: f64,
+    pub start_y: f64,
+    pub goal_x: f64,
+    pub goal_y: f64,
+    /// Moves on the expert's grid path from the start's cell to the goal's (0: the same cell).
+    pub maze_moves: i64,
+    pub score: f64,
+    /// The first control step after which the ball lay within the goal's 0.5 disc; None: never.
+    pub steps_to_goal: Option<i64>,
+    /// Steps of the plan whose position lies inside a wall square; None for the expert (no plan).
+    pub plan_steps_in_wall: Option<i64>,
+}
+
+pub fn episodes_to_batch(rows: &[EpisodeRow]) -> Result<RecordBatch> {
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("maze", DataType::Utf8, false),
+        Field::new("task", DataType::Utf8, false),
+        Field::new("model", DataType::Utf8, false),
+        Field::new("sampling_steps", DataType::Int64, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("episode", DataType::UInt64, false),
+        Field::new("start_x", DataType::Float64, false),
+        Field::new("start_y", DataType::Float64, false),
+        Field::new("goal_x", DataType::Float64, false),
+        Field::new("goal_y", DataType::Float64, false),
+        Field::new("maze_moves", DataType::Int64, false),
+        Field::new("score", DataType::Float64, false),
+        Field::new("steps_to_goal", DataType::Int64, true),
+        Field::new("plan_steps_in_wall", DataType::Int64, true),
+    ]));
+    let s = |f: &dyn Fn(&EpisodeRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
+    let f = |f: &dyn Fn(&EpisodeRow) -> f64| -> ArrayRef { Arc::new(Float64Array::from_iter_values(rows.iter().map(f))) };
+    let cols: Vec<ArrayRef> = vec![
+        s(&|r| r.maze.name()),
+        s(&|r| r.task.name()),
+        s(&|r| &r.model),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.sampling_steps))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.episode))),
+        f(&|r| r.start_x),
+        f(&|r| r.start_y),
+        f(&|r| r.goal_x),
+        f(&|r| r.goal_y),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.maze_moves))),
+        f(&|r| r.score),
+        Arc::new(Int64Array::from_iter(rows.iter().map(|r| r.steps_to_goal))),
+        Arc::new(Int64Array::from_iter(rows.iter().map(|r| r.plan_steps_in_wall))),
+    ];
+    Ok(RecordBatch::try_new(schema, cols)?)
+}
+
 /// Plans and executed paths of a few episodes, for the pictures.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct MapEpisode {
@@ -201,6 +263,11 @@ struct Scored {
     seconds_per_plan: f64,
     plans: Vec<Vec<[f64; TRANSITION]>>,
     paths: Vec<Vec<[f64; 2]>>,
+}
+
+/// The first step after which a followed path lay within the goal's disc.
+fn arrival(path: &[[f64; 2]], goal: [f64; 2]) -> Option<usize> {
+    path.iter().skip(1).position(|&p| Maze::reward(p, goal) > 0.0).map(|i| i + 1)
 }
 
 fn score(maze: &Maze, p: &Planner, eps: &[Episode], steps: usize, seed: u64) -> Result<Scored> {
@@ -227,7 +294,7 @@ fn push_rows(rows: &mut Vec<PlanRow>, maze: MazeKind, task: Task, model: &str, s
 pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
-    let (mut rows, mut maps) = (Vec::new(), Vec::new());
+    let (mut rows, mut maps, mut per_episode) = (Vec::new(), Vec::new(), Vec::new());
     let seed = cfg.evaluate.seed;
     for &k in &cfg.run.mazes {
         let maze = Maze::new(k);
@@ -237,20 +304,31 @@ pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSu
             s.rows_in += eps.len() as u64;
             // The expert on the same episodes, replanning for each (a fresh controller): the
             // ceiling the plans are measured against (D4RL's ref_max protocol does not replan).
-            let expert: Vec<f64> = eps
+            let moves: Vec<i64> = eps.iter().map(|e| expert::maze_moves(&maze, e.start.pos, e.goal) as i64).collect();
+            let episode_row = |i: usize, model: &str, n: usize, score: f64, arrived: Option<usize>, in_wall: Option<usize>| {
+                let e = &eps[i];
+                let [start_x, start_y] = e.start.pos;
+                let [goal_x, goal_y] = e.goal;
+                EpisodeRow { maze: k, task, model: model.into(), sampling_steps: n as i64, seed, episode: i as u64, start_x, start_y, goal_x, goal_y, maze_moves: moves[i], score, steps_to_goal: arrived.map(|t| t as i64), plan_steps_in_wall: in_wall.map(|c| c as i64) }
+            };
+            let expert: Vec<(f64, Option<usize>)> = eps
                 .par_iter()
                 .enumerate()
                 .map(|(i, e)| {
                     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ i as u64);
-                    maze.score(expert::run_episode(&maze, &mut expert::WaypointController::default(), e.start, e.goal, &mut rng))
+                    let (ret, first) = expert::run_episode(&maze, &mut expert::WaypointController::default(), e.start, e.goal, &mut rng);
+                    (maze.score(ret), first)
                 })
                 .collect();
+            per_episode.extend(expert.iter().enumerate().map(|(i, &(sc, first))| episode_row(i, "expert", 0, sc, first, None)));
+            let expert: Vec<f64> = expert.into_iter().map(|(sc, _)| sc).collect();
             push_rows(&mut rows, k, task, "expert", 0, seed, "main", &expert, None);
             for p in &planners {
                 for n in [1, p.max_steps()] {
                     let sc = score(&maze, p, &eps, n, seed)?;
                     push_rows(&mut rows, k, task, p.model.name(), n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
                     let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(&maze, pl)).collect();
+                    per_episode.extend((0..eps.len()).map(|i| episode_row(i, p.model.name(), n, sc.scores[i], arrival(&sc.paths[i], eps[i].goal), Some(inside[i]))));
                     let plans = sc.plans.len().max(1) as f64;
                     let through = inside.iter().filter(|&&c| c > 0).count() as f64 / plans;
                     let step_share = inside.iter().zip(&sc.plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / plans;
@@ -287,6 +365,9 @@ pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSu
     crate::util::write_json_atomic(&out.join("maps.json"), &maps)?;
     crate::store::write_parquet_atomic(&out.join("metrics.parquet"), &rows_to_batch(&rows)?)?;
     crate::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    crate::store::write_parquet_atomic(&out.join("episodes.parquet"), &episodes_to_batch(&per_episode)?)?;
+    crate::util::write_json_atomic(&out.join("episodes.json"), &per_episode)?;
+    s.add("episode_rows", per_episode.len() as u64);
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }

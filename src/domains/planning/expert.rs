@@ -63,6 +63,17 @@ pub fn grid_path(maze: &Maze, start: (i64, i64), target: (i64, i64)) -> Vec<(i64
     path
 }
 
+/// Moves on the expert's grid path from the cell of `from` to the cell of `to` (0 in the same
+/// cell): how far apart a start and a goal are through the maze.
+pub fn maze_moves(maze: &Maze, from: [f64; 2], to: [f64; 2]) -> usize {
+    let (a, b) = (gridify(from), gridify(to));
+    if a == b {
+        0
+    } else {
+        grid_path(maze, a, b).len()
+    }
+}
+
 /// D4RL's `WaypointController`.
 pub struct WaypointController {
     target: Option<(i64, i64)>,
@@ -148,16 +159,21 @@ pub fn generate(maze: &Maze, steps: usize, rng: &mut ChaCha8Rng) -> Stream {
     out
 }
 
-/// The return of one episode of `ctl` from `start` towards `goal` for the maze's full length.
-pub fn run_episode(maze: &Maze, ctl: &mut WaypointController, start: State, goal: [f64; 2], rng: &mut ChaCha8Rng) -> f64 {
+/// The return of one episode of `ctl` from `start` towards `goal` for the maze's full length,
+/// and the first step after which the ball lay within the goal's disc (None: never).
+pub fn run_episode(maze: &Maze, ctl: &mut WaypointController, start: State, goal: [f64; 2], rng: &mut ChaCha8Rng) -> (f64, Option<usize>) {
     let mut s = start;
-    let mut ret = 0.0;
-    for _ in 0..maze.kind.episode_steps() {
+    let (mut ret, mut first) = (0.0, None);
+    for t in 0..maze.kind.episode_steps() {
         let (a, _) = ctl.action(maze, &s, goal, rng);
         maze.step(&mut s, a);
-        ret += Maze::reward(s.pos, goal);
+        let r = Maze::reward(s.pos, goal);
+        if r > 0.0 && first.is_none() {
+            first = Some(t + 1);
+        }
+        ret += r;
     }
-    ret
+    (ret, first)
 }
 
 /// D4RL's reference-score protocol (`maze2d_controller.py`, how ref_max was measured): `n`
@@ -171,7 +187,7 @@ pub fn reference_returns(maze: &Maze, n: usize, rng: &mut ChaCha8Rng) -> Vec<f64
     (0..n)
         .map(|_| {
             let start = maze.reset(rng);
-            run_episode(maze, &mut ctl, start, maze.goal_point(), rng)
+            run_episode(maze, &mut ctl, start, maze.goal_point(), rng).0
         })
         .collect()
 }
@@ -193,6 +209,28 @@ mod tests {
         assert_eq!(far.last(), Some(&(7, 9)));
         for w in far.windows(2) {
             assert_eq!((w[0].0 - w[1].0).abs() + (w[0].1 - w[1].1).abs(), 1, "one cell per move");
+        }
+    }
+
+    #[test]
+    fn maze_moves_are_the_documented_distances_and_episodes_say_when_the_goal_was_reached() {
+        // The reference's longest BFS distance to the goal: 6 / 10 / 18 moves.
+        for (k, longest) in [(MazeKind::Umaze, 6), (MazeKind::Medium, 10), (MazeKind::Large, 18)] {
+            let m = Maze::new(k);
+            let g = m.goal_point();
+            let far = m.free.iter().map(|&(i, j)| maze_moves(&m, [i as f64 + 0.09, j as f64 - 0.09], g)).max();
+            assert_eq!(far, Some(longest), "{k:?}");
+            assert_eq!(maze_moves(&m, [g[0] + 0.1, g[1]], g), 0, "{k:?}: the goal's own cell");
+        }
+        // The replanning expert on U-Maze: it arrives, and once there it stays (the return
+        // counts every step from its arrival on).
+        let m = Maze::new(MazeKind::Umaze);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for _ in 0..10 {
+            let start = m.reset(&mut rng);
+            let (ret, first) = run_episode(&m, &mut WaypointController::default(), start, m.goal_point(), &mut rng);
+            let first = first.expect("the expert reaches U-Maze's goal");
+            assert!(first >= 1 && (ret - (m.kind.episode_steps() - first + 1) as f64).abs() < 0.5, "arrived after {first} steps, return {ret}");
         }
     }
 

@@ -269,7 +269,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let train_dir = r.dir("train");
             let dir = r.dir(s.name);
             let part = (&c.cfg.evaluate, &c.cfg.run.tasks, c.cfg.models.eval_batch);
-            r.run(s.name, &[s.upstream, &section(&part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| evaluate::run(&c.cfg, &train_dir, dir))
+            r.run(s.name, &[s.upstream, &section(&part)], &["metrics.parquet", "metrics.json", "episodes.parquet", "episodes.json"].map(|f| dir.join(f)), |dir| evaluate::run(&c.cfg, &train_dir, dir))
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");

@@ -11,7 +11,7 @@ use anyhow::Result;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use super::evaluate::{MapEpisode, PlanRow};
+use super::evaluate::{EpisodeRow, MapEpisode, PlanRow};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
 use crate::stages::html::{err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
@@ -111,6 +111,43 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     out
 }
 
+/// The distance bands of [`distance_table`]: moves through the maze from the start's cell to the goal's.
+const BANDS: [(i64, i64); 5] = [(0, 3), (4, 7), (8, 11), (12, 15), (16, i64::MAX)];
+
+/// Score by how far the goal lies from the start through the maze (one-step plans and the
+/// expert, the main study's episodes): where a shortfall comes from.
+fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+    let mut out = String::from(
+        "## Score by the start's distance from the goal
+
+Moves on the expert's grid path from the start's cell to the goal's cell; mean score over the main study's episodes in each band (their count in brackets).          A plan of H steps covers at most 0.05 H cells (the speed limit of 5 cells per second).
+
+| maze | task | moves | episodes | expert | T-CFM N = 1 | DDPM N = 1 | T-CFM N = 1: steps to the goal (median of arrivals; arrived) |
+|---|---|---|---|---|---|---|---|
+",
+    );
+    for &k in mazes {
+        for &task in tasks {
+            for (lo, hi) in BANDS {
+                let band = |model: &str, n: i64| -> Vec<&EpisodeRow> { eps.iter().filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n && (lo..=hi).contains(&e.maze_moves)).collect() };
+                let expert = band("expert", 0);
+                if expert.is_empty() {
+                    continue;
+                }
+                let mean = |v: &[&EpisodeRow]| if v.is_empty() { "–".to_string() } else { format!("{:.1}", v.iter().map(|e| e.score).sum::<f64>() / v.len() as f64) };
+                let tcfm = band("tcfm", 1);
+                let mut arrivals: Vec<i64> = tcfm.iter().filter_map(|e| e.steps_to_goal).collect();
+                arrivals.sort_unstable();
+                let arrived = if arrivals.is_empty() { format!("– (0 of {})", tcfm.len()) } else { format!("{} ({} of {})", arrivals[arrivals.len() / 2], arrivals.len(), tcfm.len()) };
+                let moves = if hi == i64::MAX { format!("{lo}+") } else { format!("{lo}–{hi}") };
+                let _ = writeln!(out, "| {} | {} | {moves} | {} | {} | {} | {} | {arrived} |", k.name(), task.name(), expert.len(), mean(&expert), mean(&tcfm), mean(&band("ddpm", 1)));
+            }
+        }
+    }
+    out.push('\n');
+    out
+}
+
 fn steps_table(rows: &[PlanRow], mazes: &[MazeKind]) -> String {
     let mut out = String::from("## Score against sampling steps (single goal, the first study episodes)\n\n| maze | model | N | score | ms per plan |\n|---|---|---|---|---|\n");
     for &k in mazes {
@@ -168,6 +205,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let mut s = StageSummary::new("report");
     let rows: Vec<PlanRow> = crate::util::read_json(&ev.join("metrics.json"))?;
     let maps: Vec<MapEpisode> = crate::util::read_json(&ev.join("maps.json"))?;
+    let eps: Vec<EpisodeRow> = crate::util::read_json(&ev.join("episodes.json"))?;
     let sims: Vec<SimSummary> = cfg.run.mazes.iter().map(|m| crate::util::read_json(&sim_dir.join(m.name()).join("summary.json"))).collect::<Result<_>>()?;
     s.rows_in = rows.len() as u64;
     let run_id = crate::stages::report::run_id(fingerprint);
@@ -206,6 +244,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&findings(&rows, mazes, tasks));
     md.push_str(&sim_table(&sims));
     md.push_str(&table_four(&rows, mazes, tasks));
+    md.push_str(&distance_table(&eps, mazes, tasks));
     md.push_str(&steps_table(&rows, mazes));
     let commit = git_commit();
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: stream {}, training {}, evaluation episodes and sampling {}\n", commit.as_deref().unwrap_or("unknown"), m.profile, cfg.data.seed, m.train.seed, cfg.evaluate.seed);
