@@ -118,13 +118,9 @@ const BANDS: [(i64, i64); 5] = [(0, 3), (4, 7), (8, 11), (12, 15), (16, i64::MAX
 /// expert, the main study's episodes): where a shortfall comes from.
 fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     let mut out = String::from(
-        "## Score by the start's distance from the goal
-
-Moves on the expert's grid path from the start's cell to the goal's cell; mean score over the main study's episodes in each band (their count in brackets).          A plan of H steps covers at most 0.05 H cells (the speed limit of 5 cells per second).
-
-| maze | task | moves | episodes | expert | T-CFM N = 1 | DDPM N = 1 | T-CFM N = 1: steps to the goal (median of arrivals; arrived) |
-|---|---|---|---|---|---|---|---|
-",
+        "## Score by the start's distance from the goal\n\nThe main study's episodes by how many moves the expert's grid path takes from the start's cell to the goal's cell: their mean score, and when the ball reached the goal's disc after following a one-step T-CFM plan. \
+         A plan of H steps covers at most 0.05 H cells (the speed limit of 5 cells per second).\n\n\
+         | maze | task | moves | episodes | expert | T-CFM N = 1 | DDPM N = 1 | T-CFM N = 1: steps to the goal (median of arrivals; arrived) |\n|---|---|---|---|---|---|---|---|\n",
     );
     for &k in mazes {
         for &task in tasks {
@@ -282,6 +278,41 @@ mod tests {
 
     fn row(maze: MazeKind, model: &str, n: i64, metric: &str, v: f64) -> PlanRow {
         PlanRow { maze, task: Task::Single, model: model.into(), sampling_steps: n, seed: 0, episodes: 100, study: "main".into(), metric: metric.into(), value: v }
+    }
+
+    #[test]
+    fn the_distance_table_averages_each_band_and_counts_arrivals() {
+        let ep = |model: &str, n: i64, moves: i64, score: f64, arrived: Option<i64>| EpisodeRow {
+            maze: MazeKind::Large,
+            task: Task::Single,
+            model: model.into(),
+            sampling_steps: n,
+            seed: 0,
+            episode: 0,
+            start_x: 1.0,
+            start_y: 1.0,
+            goal_x: 7.0,
+            goal_y: 9.0,
+            maze_moves: moves,
+            score,
+            steps_to_goal: arrived,
+            plan_steps_in_wall: None,
+        };
+        let eps = vec![
+            ep("expert", 0, 2, 200.0, Some(50)),
+            ep("expert", 0, 9, 150.0, Some(300)),
+            ep("expert", 0, 10, 130.0, Some(350)),
+            ep("tcfm", 1, 2, 100.0, Some(400)),
+            ep("tcfm", 1, 9, 80.0, Some(420)),
+            ep("tcfm", 1, 10, -2.5, None),
+            ep("tcfm", 256, 9, 1000.0, Some(1)),
+            ep("ddpm", 1, 9, 60.0, Some(500)),
+        ];
+        let t = distance_table(&eps, &[MazeKind::Large], &[Task::Single]);
+        assert!(t.contains("| large | single | 0–3 | 1 | 200.0 | 100.0 | – | 400 (1 of 1) |"), "{t}");
+        // N = 256 rows stay out of the one-step columns; a plan that never arrives is counted.
+        assert!(t.contains("| large | single | 8–11 | 2 | 140.0 | 38.8 | 60.0 | 420 (1 of 2) |"), "{t}");
+        assert!(!t.contains("| 4–7 |") && !t.contains("| 16+ |"), "empty bands are left out: {t}");
     }
 
     #[test]
