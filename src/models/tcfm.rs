@@ -100,6 +100,10 @@ impl ModelsConfig {
                 let q = Self::profile(super::Profile::Quick);
                 Self {
                     profile: p,
+                    // 100 windows (the reference's count) over 16 test flights moved the paper's
+                    // average by 4 points against 1,000 (session 18: test 25.0 against 20.7 %,
+                    // validation 16.8 against 13.3 %); 1,000 of the ~4,000 cost minutes here.
+                    eval_windows: 1000,
                     augment: crate::stages::window::Augment::Rotations,
                     train: TrainConfig { steps: 16_000, lr_schedule: super::train::LrSchedule::Cosine, val_every: 200, checkpoint_every: 500, patience: 10, ..q.train },
                     flightbert: super::flightbert::FlightBertConfig { steps: 10 * q.flightbert.steps, val_every: 100, patience: 5, ..q.flightbert },
@@ -315,6 +319,7 @@ mod tests {
         assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
         assert_eq!((q.augment, st.augment), (crate::stages::window::Augment::None, crate::stages::window::Augment::Rotations), "standard trains on turned copies too");
+        assert!(st.eval_windows >= 10 * q.eval_windows, "the reference report is scored on enough windows to tell models apart");
         assert!(st.flightbert.steps >= 5 * q.flightbert.steps && st.flightbert.val_every > 0 && st.flightbert.patience > 0, "the baseline is trained longer too, its steps chosen on validation");
         assert_eq!((st.flightbert.d_model, st.flightbert.n_layers), (q.flightbert.d_model, q.flightbert.n_layers));
     }
