@@ -158,31 +158,41 @@ pub struct PlanRow {
     pub value: f64,
 }
 
-pub fn rows_to_batch(rows: &[PlanRow]) -> Result<RecordBatch> {
-    let schema = Arc::new(Schema::new(vec![
+/// The columns both kinds of planning rows start with: maze, task, model, sampling steps, seed.
+fn key_columns<R>(rows: &[R], key: fn(&R) -> (MazeKind, Task, &str, i64, u64)) -> (Vec<Field>, Vec<ArrayRef>) {
+    let fields = vec![
         Field::new("maze", DataType::Utf8, false),
         Field::new("task", DataType::Utf8, false),
         Field::new("model", DataType::Utf8, false),
         Field::new("sampling_steps", DataType::Int64, false),
         Field::new("seed", DataType::UInt64, false),
+    ];
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| key(r).0.name()))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| key(r).1.name()))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| key(r).2))),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| key(r).3))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| key(r).4))),
+    ];
+    (fields, cols)
+}
+
+pub fn rows_to_batch(rows: &[PlanRow]) -> Result<RecordBatch> {
+    let (mut fields, mut cols) = key_columns(rows, |r| (r.maze, r.task, &r.model, r.sampling_steps, r.seed));
+    fields.extend([
         Field::new("episodes", DataType::UInt64, false),
         Field::new("study", DataType::Utf8, false),
         Field::new("metric", DataType::Utf8, false),
         Field::new("value", DataType::Float64, false),
-    ]));
+    ]);
     let s = |f: &dyn Fn(&PlanRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
-    let cols: Vec<ArrayRef> = vec![
-        s(&|r| r.maze.name()),
-        s(&|r| r.task.name()),
-        s(&|r| &r.model),
-        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.sampling_steps))),
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
+    cols.extend::<Vec<ArrayRef>>(vec![
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.episodes))),
         s(&|r| &r.study),
         s(&|r| &r.metric),
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.value))),
-    ];
-    Ok(RecordBatch::try_new(schema, cols)?)
+    ]);
+    Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)?)
 }
 
 /// One episode of the main study (`evaluate/episodes.{parquet,json}`): where its score came from.
@@ -210,12 +220,8 @@ pub struct EpisodeRow {
 }
 
 pub fn episodes_to_batch(rows: &[EpisodeRow]) -> Result<RecordBatch> {
-    let schema = Arc::new(Schema::new(vec![
-        Field::new("maze", DataType::Utf8, false),
-        Field::new("task", DataType::Utf8, false),
-        Field::new("model", DataType::Utf8, false),
-        Field::new("sampling_steps", DataType::Int64, false),
-        Field::new("seed", DataType::UInt64, false),
+    let (mut fields, mut cols) = key_columns(rows, |r| (r.maze, r.task, &r.model, r.sampling_steps, r.seed));
+    fields.extend([
         Field::new("episode", DataType::UInt64, false),
         Field::new("start_x", DataType::Float64, false),
         Field::new("start_y", DataType::Float64, false),
@@ -225,15 +231,9 @@ pub fn episodes_to_batch(rows: &[EpisodeRow]) -> Result<RecordBatch> {
         Field::new("score", DataType::Float64, false),
         Field::new("steps_to_goal", DataType::Int64, true),
         Field::new("plan_steps_in_wall", DataType::Int64, true),
-    ]));
-    let s = |f: &dyn Fn(&EpisodeRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
+    ]);
     let f = |f: &dyn Fn(&EpisodeRow) -> f64| -> ArrayRef { Arc::new(Float64Array::from_iter_values(rows.iter().map(f))) };
-    let cols: Vec<ArrayRef> = vec![
-        s(&|r| r.maze.name()),
-        s(&|r| r.task.name()),
-        s(&|r| &r.model),
-        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.sampling_steps))),
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
+    cols.extend::<Vec<ArrayRef>>(vec![
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.episode))),
         f(&|r| r.start_x),
         f(&|r| r.start_y),
@@ -243,8 +243,8 @@ pub fn episodes_to_batch(rows: &[EpisodeRow]) -> Result<RecordBatch> {
         f(&|r| r.score),
         Arc::new(Int64Array::from_iter(rows.iter().map(|r| r.steps_to_goal))),
         Arc::new(Int64Array::from_iter(rows.iter().map(|r| r.plan_steps_in_wall))),
-    ];
-    Ok(RecordBatch::try_new(schema, cols)?)
+    ]);
+    Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)?)
 }
 
 /// Plans and executed paths of a few episodes, for the pictures.
