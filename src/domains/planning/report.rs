@@ -38,7 +38,7 @@ fn cell(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, s
     }
 }
 
-pub fn findings(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     let mut out = String::from("## Findings\n\n");
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
@@ -53,6 +53,15 @@ pub fn findings(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String 
                 task.name(),
                 if c1 > d1 { format!("T-CFM ahead by {:.1}", c1 - d1) } else { format!("DDPM ahead by {:.1}", d1 - c1) }
             );
+            // Whether the one-step score is lost to episodes that never arrive or to late arrivals.
+            let one: Vec<&EpisodeRow> = eps.iter().filter(|e| e.maze == k && e.task == task && e.model == "tcfm" && e.sampling_steps == 1).collect();
+            let (arrived, missed): (Vec<&EpisodeRow>, Vec<&EpisodeRow>) = one.iter().partition(|e| e.steps_to_goal.is_some());
+            let mean = |v: &[&EpisodeRow]| v.iter().map(|e| e.score).sum::<f64>() / v.len().max(1) as f64;
+            if !one.is_empty() && missed.is_empty() {
+                let _ = writeln!(out, "  The ball reached the goal in all {} episodes with one-step T-CFM plans.", one.len());
+            } else if !one.is_empty() {
+                let _ = writeln!(out, "  With one-step T-CFM plans the ball reached the goal in {} of {} episodes; those scored {:.1} on average, the remaining {} scored {:.1}.", arrived.len(), one.len(), mean(&arrived), missed.len(), mean(&missed));
+            }
             if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
                 let _ = writeln!(out, "  The paper's N = 1 figures for this maze: T-CFM {pc}, diffusion {pd} (UNVERIFIED in our reference): ours are {:+.1} and {:+.1} from them.", c1 - pc, d1 - pd);
             }
@@ -237,7 +246,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
         if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
     );
-    md.push_str(&findings(&rows, mazes, tasks));
+    md.push_str(&findings(&rows, &eps, mazes, tasks));
     md.push_str(&sim_table(&sims));
     md.push_str(&table_four(&rows, mazes, tasks));
     md.push_str(&distance_table(&eps, mazes, tasks));
@@ -325,7 +334,26 @@ mod tests {
                 rows.push(row(k, m, n, "score_se", 2.0));
             }
         }
-        let f = findings(&rows, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single]);
+        let ep = |maze: MazeKind, score: f64, arrived: Option<i64>| EpisodeRow {
+            maze,
+            task: Task::Single,
+            model: "tcfm".into(),
+            sampling_steps: 1,
+            seed: 0,
+            episode: 0,
+            start_x: 1.0,
+            start_y: 1.0,
+            goal_x: 1.0,
+            goal_y: 2.0,
+            maze_moves: 1,
+            score,
+            steps_to_goal: arrived,
+            plan_steps_in_wall: Some(0),
+        };
+        let eps = vec![ep(MazeKind::Umaze, 110.0, Some(90)), ep(MazeKind::Medium, 120.0, Some(240)), ep(MazeKind::Medium, 100.0, Some(250)), ep(MazeKind::Medium, -5.0, None)];
+        let f = findings(&rows, &eps, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single]);
+        assert!(f.contains("reached the goal in all 1 episodes"), "{f}");
+        assert!(f.contains("reached the goal in 2 of 3 episodes; those scored 110.0 on average, the remaining 1 scored -5.0."), "{f}");
         assert!(f.contains("umaze single: T-CFM with one sampling step scores 104.0 (**meets**"), "{f}");
         assert!(f.contains("medium single: T-CFM with one sampling step scores 71.5 (falls **short** of the target of 100 by 28.5)"), "{f}");
         assert!(f.contains("ours are -2.7 and -30.7"), "the paper's U-Maze pair: {f}");
