@@ -56,11 +56,17 @@ pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
             // Whether the one-step score is lost to episodes that never arrive or to late arrivals.
             let one: Vec<&EpisodeRow> = eps.iter().filter(|e| e.maze == k && e.task == task && e.model == "tcfm" && e.sampling_steps == 1).collect();
             let (arrived, missed): (Vec<&EpisodeRow>, Vec<&EpisodeRow>) = one.iter().partition(|e| e.steps_to_goal.is_some());
-            let mean = |v: &[&EpisodeRow]| v.iter().map(|e| e.score).sum::<f64>() / v.len().max(1) as f64;
-            if !one.is_empty() && missed.is_empty() {
-                let _ = writeln!(out, "  The ball reached the goal in all {} episodes with one-step T-CFM plans.", one.len());
-            } else if !one.is_empty() {
-                let _ = writeln!(out, "  With one-step T-CFM plans the ball reached the goal in {} of {} episodes; those scored {:.1} on average, the remaining {} scored {:.1}.", arrived.len(), one.len(), mean(&arrived), missed.len(), mean(&missed));
+            match (mean_score(&arrived), mean_score(&missed)) {
+                (Some(_), None) => {
+                    let _ = writeln!(out, "  The ball reached the goal in all {} episodes with one-step T-CFM plans.", one.len());
+                }
+                (None, Some(m)) => {
+                    let _ = writeln!(out, "  With one-step T-CFM plans the ball reached the goal in none of the {} episodes (mean score {m:.1}).", one.len());
+                }
+                (Some(a), Some(m)) => {
+                    let _ = writeln!(out, "  With one-step T-CFM plans the ball reached the goal in {} of {} episodes; those scored {a:.1} on average, the remaining {} scored {m:.1}.", arrived.len(), one.len(), missed.len());
+                }
+                (None, None) => {}
             }
             if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
                 let _ = writeln!(out, "  The paper's N = 1 figures for this maze: T-CFM {pc}, diffusion {pd} (UNVERIFIED in our reference): ours are {:+.1} and {:+.1} from them.", c1 - pc, d1 - pd);
@@ -120,6 +126,11 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     out
 }
 
+/// The mean score of some episodes (None for none).
+fn mean_score(v: &[&EpisodeRow]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().map(|e| e.score).sum::<f64>() / v.len() as f64)
+}
+
 /// The distance bands of [`distance_table`]: moves through the maze from the start's cell to the goal's.
 const BANDS: [(i64, i64); 5] = [(0, 3), (4, 7), (8, 11), (12, 15), (16, i64::MAX)];
 
@@ -139,7 +150,7 @@ fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> Str
                 if expert.is_empty() {
                     continue;
                 }
-                let mean = |v: &[&EpisodeRow]| if v.is_empty() { "–".to_string() } else { format!("{:.1}", v.iter().map(|e| e.score).sum::<f64>() / v.len() as f64) };
+                let mean = |v: &[&EpisodeRow]| mean_score(v).map_or("–".to_string(), |m| format!("{m:.1}"));
                 let tcfm = band("tcfm", 1);
                 let mut arrivals: Vec<i64> = tcfm.iter().filter_map(|e| e.steps_to_goal).collect();
                 arrivals.sort_unstable();
@@ -351,6 +362,8 @@ mod tests {
             plan_steps_in_wall: Some(0),
         };
         let eps = vec![ep(MazeKind::Umaze, 110.0, Some(90)), ep(MazeKind::Medium, 120.0, Some(240)), ep(MazeKind::Medium, 100.0, Some(250)), ep(MazeKind::Medium, -5.0, None)];
+        let never = findings(&rows, &[ep(MazeKind::Medium, -5.0, None)], &[MazeKind::Medium], &[Task::Single]);
+        assert!(never.contains("reached the goal in none of the 1 episodes (mean score -5.0)."), "no arrivals are not a mean of 0: {never}");
         let f = findings(&rows, &eps, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single]);
         assert!(f.contains("reached the goal in all 1 episodes"), "{f}");
         assert!(f.contains("reached the goal in 2 of 3 episodes; those scored 110.0 on average, the remaining 1 scored -5.0."), "{f}");
