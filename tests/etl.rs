@@ -1075,6 +1075,31 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         }
     }
 
+    // An altitude knee (1,000 ft): real futures still come back exactly, and the same
+    // model-space error (±0.03 at 30 min) costs a level window's altitude far fewer feet than the
+    // linear scale does, while the samples cannot leave the train windows' range.
+    let knee = TargetTransform::from_name("increments_position", &windows, &norm).unwrap().with_altitude_knee(1000.0 * 0.3048, &windows, &norm);
+    let knee_set = WindowSet::with_target(&windows, &norm, &knee);
+    let (mut level, mut ft_linear, mut ft_knee) = (0usize, 0.0, 0.0);
+    for (i, w) in windows.iter().enumerate() {
+        let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
+        let back = knee.decode_future(&hist_n, h, |j, f| knee_set.future[(i * h + j) * 3 + f] as f64);
+        for (j, p) in w.future.iter().enumerate().step_by(5) {
+            let b = r[2].denormalise(back[j][2]);
+            assert!((b - p[2]).abs() <= 1e-4 * p[2].abs().max(1.0), "knee round trip, window {i} step {j}: {b} vs {}", p[2]);
+        }
+        if w.future.iter().all(|p| (p[2] - w.history[w.history.len() - 1][2]).abs() < 1.0) {
+            level += 1;
+            for (t, set, ft) in [(&mix, &mix_set, &mut ft_linear), (&knee, &knee_set, &mut ft_knee)] {
+                let off = t.decode_future(&hist_n, h, |j, f| set.future[(i * h + j) * 3 + f] as f64 + if f == 2 { 0.03 } else { 0.0 });
+                *ft += (r[2].denormalise(off[h - 1][2]) - w.future[h - 1][2]).abs() / 0.3048;
+            }
+        }
+        let wild = knee.decode_future(&hist_n, h, |_, f| if f == 2 { 50.0 } else { 0.0 });
+        assert!(r[2].denormalise(wild[h - 1][2]) < 30_000.0, "a wild sample is clamped to the train range");
+    }
+    assert!(level > 0 && ft_knee < 0.5 * ft_linear, "{level} level windows: knee {ft_knee} ft vs linear {ft_linear} ft");
+
     // A model of this target forecasts in raw units with either sampler, on burn and on the
     // fused CPU path alike (they compute the same function).
     use tcfm_pipeline::models::tcfm::{Sampler, TcfmForecaster};

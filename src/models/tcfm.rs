@@ -43,6 +43,9 @@ pub struct ModelsConfig {
     pub target: super::train::TargetKind,
     /// "none" (the reference) or "step": a pinned clock channel beside the future (see [`super::train::FutureClock`]).
     pub clock: super::train::FutureClock,
+    /// Relative targets: the altitude's displacement is linear within ± this many feet and
+    /// logarithmic beyond (0: linear, as before), see `TargetTransform::altitude_knee`.
+    pub altitude_knee_ft: f64,
     /// "none" (the reference) or "rotations": the learnt models (T-CFM, DDPM, FlightBERT-style)
     /// train on the windows and `augment_copies` turned copies of each (see
     /// [`crate::stages::window::turned_copies`]).
@@ -73,10 +76,22 @@ impl ModelsConfig {
             Plain(A),
             Augmented(A, B),
         }
+        #[derive(Serialize)]
+        #[serde(untagged)]
+        enum Knee<P> {
+            Linear(P),
+            Knee(P, f64),
+        }
         let base = (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock);
-        match self.augment {
+        let part = match self.augment {
             crate::stages::window::Augment::None => Part::Plain(base),
             crate::stages::window::Augment::Rotations => Part::Augmented(base, (self.augment, self.augment_copies)),
+        };
+        // Added later, like the augmentation: without a knee, what it was before.
+        if self.altitude_knee_ft > 0.0 {
+            Knee::Knee(part, self.altitude_knee_ft)
+        } else {
+            Knee::Linear(part)
         }
     }
 
@@ -124,6 +139,7 @@ impl ModelsConfig {
                 cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 target: super::train::TargetKind::Absolute,
                 clock: super::train::FutureClock::None,
+                altitude_knee_ft: 0.0,
                 augment: Default::default(),
                 augment_copies: 3,
                 unet: UnetConfig::default(),
@@ -151,6 +167,7 @@ impl ModelsConfig {
                 // 29.81 km, −8.5 % (its altitude and near-term cells lose).
                 target: super::train::TargetKind::IncrementsPosition,
                 clock: super::train::FutureClock::None,
+                altitude_knee_ft: 0.0,
                 augment: Default::default(),
                 augment_copies: 3,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
@@ -308,7 +325,8 @@ mod tests {
         assert_eq!(text(&more.training_part()), text(&q.training_part()), "copies do not matter while augmentation is off");
         let on = ModelsConfig { augment: crate::stages::window::Augment::Rotations, ..q.clone() };
         let on5 = ModelsConfig { augment_copies: 5, ..on.clone() };
-        assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));
+        assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));        let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
+        assert!(text(&knee.training_part()) != text(&q.training_part()), "a knee retrains");
     }
 
     #[test]

@@ -130,11 +130,63 @@ pub struct TargetTransform {
     /// With `increments`: the altitude is measured from the last history point (`increments_position`).
     #[serde(default)]
     pub altitude_relative: bool,
+    /// `models.altitude_knee_ft` in normalised units (0: linear). With a knee c the altitude's
+    /// displacement d is stored as asinh(d/c)/asinh(s/c) (s its per-step scale): linear within
+    /// ±c, logarithmic beyond, so the network's error in model space costs feet in proportion
+    /// to how far the aircraft climbs: level flight (d = 0) gets the finest resolution.
+    #[serde(default)]
+    pub altitude_knee: f64,
+    /// With a knee: the largest |model-space altitude| of the train windows; samples are
+    /// clamped to it (sinh grows fast, so an out-of-range sample must not fly to space).
+    #[serde(default)]
+    pub altitude_knee_max: f64,
 }
 
 impl TargetTransform {
     pub fn absolute() -> Self {
-        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None, increments: false, altitude_relative: false }
+        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None, increments: false, altitude_relative: false, altitude_knee: 0.0, altitude_knee_max: 0.0 }
+    }
+
+    /// With the altitude's displacements compressed above `knee_m` metres (0: unchanged; only
+    /// relative targets have displacements). Call after fitting: the scales must be known.
+    pub fn with_altitude_knee(self, knee_m: f64, windows: &[Window], norm: &Normalisation) -> Self {
+        if knee_m <= 0.0 || !self.relative {
+            return self;
+        }
+        let r = norm.alt_m;
+        let span = if r.max > r.min { r.max - r.min } else { 1.0 };
+        let mut t = Self { altitude_knee: 2.0 * knee_m / span, altitude_knee_max: f64::INFINITY, ..self };
+        let mut max = 0f64;
+        for w in windows {
+            for v in t.encode_future(&normalised(&w.history, norm), &normalised(&w.future, norm)) {
+                max = max.max(v[2].abs());
+            }
+        }
+        t.altitude_knee_max = max.max(1.0);
+        t
+    }
+
+    /// Scaled displacement → model space (feature f of step j).
+    fn compress(&self, j: usize, f: usize, d: f64) -> f64 {
+        let s = self.scale[j][f];
+        if f == 2 && self.altitude_knee > 0.0 {
+            let c = self.altitude_knee;
+            (d / c).asinh() / (s / c).asinh()
+        } else {
+            d / s
+        }
+    }
+
+    /// Model space → displacement; the inverse of [`Self::compress`].
+    fn expand(&self, j: usize, f: usize, y: f64) -> f64 {
+        let s = self.scale[j][f];
+        if f == 2 && self.altitude_knee > 0.0 {
+            let c = self.altitude_knee;
+            let y = y.clamp(-self.altitude_knee_max, self.altitude_knee_max);
+            c * (y * (s / c).asinh()).sinh()
+        } else {
+            y * s
+        }
     }
 
     /// The target of `models.target`, fitted on `windows`.
@@ -219,7 +271,7 @@ impl TargetTransform {
         let mut d = self.displacements(hist_n, fut_n);
         for (j, v) in d.iter_mut().enumerate() {
             for f in 0..3 {
-                v[f] /= self.scale[j][f];
+                v[f] = self.compress(j, f, v[f]);
             }
         }
         d
@@ -238,7 +290,7 @@ impl TargetTransform {
                     Some(prev) if self.steps_from_previous(f) => prev[f],
                     _ => self.origin(hist_n, j, f),
                 };
-                from + y(j, f) * self.scale[j][f]
+                from + self.expand(j, f, y(j, f))
             });
             out.push(step);
         }

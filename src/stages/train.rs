@@ -51,7 +51,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     }
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
     let device = cfg.device.device()?;
-    let target = TargetTransform::of(cfg.target, &train_w, &norm).with_clock(cfg.clock);
+    let target = TargetTransform::of(cfg.target, &train_w, &norm).with_altitude_knee(cfg.altitude_knee_ft / crate::metrics::FT_PER_M, &train_w, &norm).with_clock(cfg.clock);
     let (ts, vs) = (WindowSet::with_target(&train_w, &norm, &target), WindowSet::with_target(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
     s.rows_in = ts.n as u64;
