@@ -115,21 +115,18 @@ pub fn episodes(maze: &Maze, task: Task, n: usize, seed: u64) -> Vec<Episode> {
         .collect()
 }
 
-/// Follows a plan for the maze's whole episode (A5 step 4): the return and the executed positions.
-pub fn follow(maze: &Maze, plan: &[[f64; TRANSITION]], ep: &Episode) -> (f64, Vec<[f64; 2]>) {
-    let mut s = ep.start;
+/// Follows a plan for the maze's whole episode (A5 step 4): the return, the first step in the
+/// goal's disc and the executed positions.
+pub fn follow(maze: &Maze, plan: &[[f64; TRANSITION]], ep: &Episode) -> (f64, Option<usize>, Vec<[f64; 2]>) {
     let h = plan.len();
-    let mut ret = 0.0;
     let mut path = Vec::with_capacity(maze.kind.episode_steps() + 1);
-    path.push(s.pos);
-    for t in 0..maze.kind.episode_steps() {
+    path.push(ep.start.pos);
+    let action = |t: usize, s: &State| {
         let wp = if t + 1 < h { plan[t + 1] } else { [0.0, 0.0, plan[h - 1][2], plan[h - 1][3], 0.0, 0.0] };
-        let a = [0, 1].map(|k| (wp[2 + k] - s.pos[k]) + (wp[4 + k] - s.vel[k]));
-        maze.step(&mut s, a);
-        ret += Maze::reward(s.pos, ep.goal);
-        path.push(s.pos);
-    }
-    (ret, path)
+        [0, 1].map(|k| (wp[2 + k] - s.pos[k]) + (wp[4 + k] - s.vel[k]))
+    };
+    let (ret, first) = maze.rollout(ep.start, ep.goal, action, |s| path.push(s.pos));
+    (ret, first, path)
 }
 
 /// The steps at which a plan's ball centre lies inside a wall square: where the controller
@@ -263,11 +260,7 @@ struct Scored {
     seconds_per_plan: f64,
     plans: Vec<Vec<[f64; TRANSITION]>>,
     paths: Vec<Vec<[f64; 2]>>,
-}
-
-/// The first step after which a followed path lay within the goal's disc.
-fn arrival(path: &[[f64; 2]], goal: [f64; 2]) -> Option<usize> {
-    path.iter().skip(1).position(|&p| Maze::reward(p, goal) > 0.0).map(|i| i + 1)
+    arrivals: Vec<Option<usize>>,
 }
 
 fn score(maze: &Maze, p: &Planner, eps: &[Episode], steps: usize, seed: u64) -> Result<Scored> {
@@ -276,8 +269,11 @@ fn score(maze: &Maze, p: &Planner, eps: &[Episode], steps: usize, seed: u64) -> 
     let t0 = std::time::Instant::now();
     let plans = p.plan(&starts, &goals, steps, seed)?;
     let seconds_per_plan = t0.elapsed().as_secs_f64() / eps.len().max(1) as f64;
-    let (rets, paths): (Vec<f64>, Vec<Vec<[f64; 2]>>) = plans.par_iter().zip(eps).map(|(pl, e)| follow(maze, pl, e)).unzip();
-    Ok(Scored { scores: rets.iter().map(|&r| maze.score(r)).collect(), seconds_per_plan, plans, paths })
+    let followed: Vec<(f64, Option<usize>, Vec<[f64; 2]>)> = plans.par_iter().zip(eps).map(|(pl, e)| follow(maze, pl, e)).collect();
+    let scores = followed.iter().map(|f| maze.score(f.0)).collect();
+    let arrivals = followed.iter().map(|f| f.1).collect();
+    let paths = followed.into_iter().map(|f| f.2).collect();
+    Ok(Scored { scores, seconds_per_plan, plans, paths, arrivals })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -328,7 +324,7 @@ pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSu
                     let sc = score(&maze, p, &eps, n, seed)?;
                     push_rows(&mut rows, k, task, p.model.name(), n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
                     let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(&maze, pl)).collect();
-                    per_episode.extend((0..eps.len()).map(|i| episode_row(i, p.model.name(), n, sc.scores[i], arrival(&sc.paths[i], eps[i].goal), Some(inside[i]))));
+                    per_episode.extend((0..eps.len()).map(|i| episode_row(i, p.model.name(), n, sc.scores[i], sc.arrivals[i], Some(inside[i]))));
                     let plans = sc.plans.len().max(1) as f64;
                     let through = inside.iter().filter(|&&c| c > 0).count() as f64 / plans;
                     let step_share = inside.iter().zip(&sc.plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / plans;

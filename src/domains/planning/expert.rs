@@ -162,18 +162,7 @@ pub fn generate(maze: &Maze, steps: usize, rng: &mut ChaCha8Rng) -> Stream {
 /// The return of one episode of `ctl` from `start` towards `goal` for the maze's full length,
 /// and the first step after which the ball lay within the goal's disc (None: never).
 pub fn run_episode(maze: &Maze, ctl: &mut WaypointController, start: State, goal: [f64; 2], rng: &mut ChaCha8Rng) -> (f64, Option<usize>) {
-    let mut s = start;
-    let (mut ret, mut first) = (0.0, None);
-    for t in 0..maze.kind.episode_steps() {
-        let (a, _) = ctl.action(maze, &s, goal, rng);
-        maze.step(&mut s, a);
-        let r = Maze::reward(s.pos, goal);
-        if r > 0.0 && first.is_none() {
-            first = Some(t + 1);
-        }
-        ret += r;
-    }
-    (ret, first)
+    maze.rollout(start, goal, |_, s| ctl.action(maze, s, goal, rng).0, |_| {})
 }
 
 /// D4RL's reference-score protocol (`maze2d_controller.py`, how ref_max was measured): `n`

@@ -222,6 +222,25 @@ impl Maze {
         }
     }
 
+    /// One episode of this maze's length from `start` under `action(t, state)`: the return
+    /// against `goal` and the first step after which the ball lay in the goal's disc;
+    /// `on_step` sees every post-step state (the expert and a followed plan share this loop).
+    pub fn rollout(&self, start: State, goal: [f64; 2], mut action: impl FnMut(usize, &State) -> [f64; 2], mut on_step: impl FnMut(&State)) -> (f64, Option<usize>) {
+        let mut s = start;
+        let (mut ret, mut first) = (0.0, None);
+        for t in 0..self.kind.episode_steps() {
+            let a = action(t, &s);
+            self.step(&mut s, a);
+            on_step(&s);
+            let r = Self::reward(s.pos, goal);
+            if r > 0.0 && first.is_none() {
+                first = Some(t + 1);
+            }
+            ret += r;
+        }
+        (ret, first)
+    }
+
     /// Sparse reward of a post-step position.
     pub fn reward(pos: [f64; 2], target: [f64; 2]) -> f64 {
         if ((pos[0] - target[0]).powi(2) + (pos[1] - target[1]).powi(2)).sqrt() <= GOAL_RADIUS {
