@@ -323,6 +323,12 @@ impl ForecastConfig {
             self.clean.altitude_filter_kernels.iter().all(|k| k % 2 == 1),
             "clean.altitude_filter_kernels must be odd"
         );
+        let knee = self.models.altitude_knee_ft;
+        anyhow::ensure!(knee.is_finite() && knee >= 0.0, "models.altitude_knee_ft must be >= 0 feet (0: linear), got {knee}");
+        anyhow::ensure!(
+            knee == 0.0 || self.models.target != crate::models::train::TargetKind::Absolute,
+            "models.altitude_knee_ft compresses displacements: it needs a relative target, not models.target = \"absolute\""
+        );
         Ok(())
     }
 
@@ -358,5 +364,12 @@ mod tests {
         assert!(err.contains("run.models"), "{err}");
         cfg.run.models = Some("work/forecast".into());
         cfg.validate().unwrap();
+        for (knee, target, says) in [("-5.0", "increments_position", ">= 0 feet"), ("1000.0", "absolute", "relative target"), ("1000.0", "increments_position", "")] {
+            let cfg: ForecastConfig = toml::from_str(&format!("[models]\naltitude_knee_ft = {knee}\ntarget = \"{target}\"\n")).unwrap();
+            match cfg.validate() {
+                Err(e) => assert!(!says.is_empty() && e.to_string().contains("models.altitude_knee_ft") && e.to_string().contains(says), "{e}"),
+                Ok(()) => assert!(says.is_empty(), "knee {knee} with {target} passed"),
+            }
+        }
     }
 }
