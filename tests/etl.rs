@@ -1078,7 +1078,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // An altitude knee (1,000 ft): real futures still come back exactly, and the same
     // model-space error (±0.03 at 30 min) costs a level window's altitude far fewer feet than the
     // linear scale does, while the samples cannot leave the train windows' range.
-    let knee = TargetTransform::from_name("increments_position", &windows, &norm).unwrap().with_altitude_knee(1000.0 * 0.3048, &windows, &norm);
+    let knee = TargetTransform::from_name("increments_position", &windows, &norm).unwrap().with_altitude_knee(1000.0 / tcfm_pipeline::metrics::FT_PER_M, &windows, &norm);
     let knee_set = WindowSet::with_target(&windows, &norm, &knee);
     let (mut level, mut ft_linear, mut ft_knee) = (0usize, 0.0, 0.0);
     for (i, w) in windows.iter().enumerate() {
@@ -1092,7 +1092,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
             level += 1;
             for (t, set, ft) in [(&mix, &mix_set, &mut ft_linear), (&knee, &knee_set, &mut ft_knee)] {
                 let off = t.decode_future(&hist_n, h, |j, f| set.future[(i * h + j) * 3 + f] as f64 + if f == 2 { 0.03 } else { 0.0 });
-                *ft += (r[2].denormalise(off[h - 1][2]) - w.future[h - 1][2]).abs() / 0.3048;
+                *ft += (r[2].denormalise(off[h - 1][2]) - w.future[h - 1][2]).abs() * tcfm_pipeline::metrics::FT_PER_M;
             }
         }
         let wild = knee.decode_future(&hist_n, h, |_, f| if f == 2 { 50.0 } else { 0.0 });

@@ -325,7 +325,8 @@ mod tests {
         assert_eq!(text(&more.training_part()), text(&q.training_part()), "copies do not matter while augmentation is off");
         let on = ModelsConfig { augment: crate::stages::window::Augment::Rotations, ..q.clone() };
         let on5 = ModelsConfig { augment_copies: 5, ..on.clone() };
-        assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));        let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
+        assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));
+        let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
         assert!(text(&knee.training_part()) != text(&q.training_part()), "a knee retrains");
     }
 
