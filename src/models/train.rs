@@ -153,9 +153,7 @@ impl TargetTransform {
         if knee_m <= 0.0 || !self.relative {
             return self;
         }
-        let r = norm.alt_m;
-        let span = if r.max > r.min { r.max - r.min } else { 1.0 };
-        let mut t = Self { altitude_knee: 2.0 * knee_m / span, altitude_knee_max: f64::INFINITY, ..self };
+        let mut t = Self { altitude_knee: norm.alt_m.normalise_length(knee_m), altitude_knee_max: f64::INFINITY, ..self };
         let mut max = 0f64;
         for w in windows {
             for v in t.encode_future(&normalised(&w.history, norm), &normalised(&w.future, norm)) {

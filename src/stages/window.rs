@@ -34,13 +34,23 @@ pub struct Range {
 }
 
 impl Range {
+    /// max − min, or 1 for an empty range (a single value maps to −1 and back).
+    fn span(&self) -> f64 {
+        if self.max > self.min {
+            self.max - self.min
+        } else {
+            1.0
+        }
+    }
     pub fn normalise(&self, x: f64) -> f64 {
-        let span = if self.max > self.min { self.max - self.min } else { 1.0 };
-        2.0 * (x - self.min) / span - 1.0
+        2.0 * (x - self.min) / self.span() - 1.0
     }
     pub fn denormalise(&self, x: f64) -> f64 {
-        let span = if self.max > self.min { self.max - self.min } else { 1.0 };
-        (x + 1.0) / 2.0 * span + self.min
+        (x + 1.0) / 2.0 * self.span() + self.min
+    }
+    /// A length (a difference of two values) in normalised units.
+    pub fn normalise_length(&self, d: f64) -> f64 {
+        2.0 * d / self.span()
     }
 }
 
