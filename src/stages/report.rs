@@ -288,7 +288,9 @@ fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
     let d = cells("ddpm");
     let ddpm = if d.is_empty() { String::new() } else { format!("; DDPM {:.1} %", 100.0 * avg(&d)) };
     t.sort_by(|x, y| x.1.total_cmp(&y.1));
-    let weakest: Vec<String> = t.iter().take(3).map(|(l, x)| format!("{l} {:+.0} %", 100.0 * x)).collect();
+    // Worded, not signed: the line before prints T-CFM's relative error, where + means worse.
+    let weakest: Vec<String> =
+        t.iter().take(3).map(|(l, x)| format!("{l} {:.0} % {}", 100.0 * x.abs(), if *x < 0.0 { "worse" } else { "better" })).collect();
     Some(format!(
         "- T-CFM against the FlightBERT-style model on the paper's average (1 − T-CFM / FlightBERT-style over the {} MAE and RMSE cells, lon/lat/alt at 0/15/30 min, mean of K): {:.1} % better (target {:.0} %: {verdict}{ddpm}); its weakest cells: {}.\n",
         t.len(),
@@ -498,6 +500,6 @@ mod tests {
         assert!(line("1-step").contains("+5.0 %"), "{md}");
         // 6 position cells 20 % better, 3 altitude cells 25 % worse: (1.2 − 0.75) / 9 = 5 %.
         let avg = line("paper's average");
-        assert!(avg.contains("over the 9 MAE and RMSE cells") && avg.contains(": 5.0 % better") && avg.contains("**not met**") && avg.contains("alt MAE 0 min -25 %"), "{avg}");
+        assert!(avg.contains("over the 9 MAE and RMSE cells") && avg.contains(": 5.0 % better") && avg.contains("**not met**") && avg.contains("alt MAE 0 min 25 % worse"), "{avg}");
     }
 }
