@@ -1268,7 +1268,7 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     // Beside each planner's score, the share of its plans that pass through a wall.
-    assert_eq!(m, "['ddpm', 'expert', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 10 True\n16 ['ddpm', 'tcfm'] True", "metrics: {m}");
+    assert_eq!(m, "['ddpm', 'expert', 'retrieval', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 12 True\n20 ['ddpm', 'retrieval', 'tcfm'] True", "metrics: {m}");
     // One row per main-study episode: its distance through the maze, score and arrival, which
     // average to the metric rows' scores.
     let e = python(
@@ -1277,9 +1277,9 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
          print(c.execute(f\"select count(*) from (select task, model, sampling_steps, avg(score) s from read_parquet('{e}') group by all) a join read_parquet('{m}') b using (task, model, sampling_steps) where b.metric = 'score' and b.study = 'main' and abs(a.s - b.value) < 1e-9\").fetchone()[0])",
         &[s(&work.join("evaluate/episodes.parquet")), s(&work.join("evaluate/metrics.parquet"))],
     );
-    assert_eq!(e, "40 True True True 4\n10", "episodes: {e}");
+    assert_eq!(e, "48 True True True 4\n12", "episodes: {e}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
-    assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score") && md.contains("Plans inside walls"), "{md}");
+    assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score") && md.contains("Plans inside walls") && md.contains("| expert (same episodes) | retrieval |"), "{md}");
     assert!(md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"), "{md}");
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
     assert!(html.matches("<svg").count() >= 3, "a chart and the maze pictures");

@@ -65,6 +65,14 @@ impl Limits {
     }
 }
 
+/// The stream rows of the train split: the validation split is the stream's last paths (split
+/// by path, never inside one), `val_share` of them but never all.
+pub fn train_rows(paths: &[i32], val_share: f64) -> usize {
+    let n_paths = paths.last().map_or(0, |&p| p + 1);
+    let first_val = n_paths - ((n_paths as f64 * val_share).ceil() as i32).min(n_paths - 1).max(0);
+    paths.iter().take_while(|&&p| p < first_val).count()
+}
+
 /// A window: `horizon` stream rows from `start`, all inside one path (no padding).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PlanWindow {

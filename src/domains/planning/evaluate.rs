@@ -77,6 +77,57 @@ impl Planner {
     }
 }
 
+/// The retrieval baseline: no network, a plan is looked up in the expert's data. It is the mean
+/// of the `k` windows (every start of the train paths, not only the training subset) whose
+/// first and last positions lie nearest the pinned start and goal, by the larger of the two
+/// distances, with the start and [goal, 0, 0] pinned as a planner's are. With k = 1 a plan is a
+/// stretch of the expert's own path: what a one-step planner that had learnt its data exactly
+/// could at best return, and what a larger k blurs where routes part.
+pub struct Retrieval {
+    stream: expert::Stream,
+    starts: Vec<usize>,
+    horizon: usize,
+    k: usize,
+}
+
+impl Retrieval {
+    pub fn new(stream: expert::Stream, paths: &[i32], val_share: f64, horizon: usize, k: usize) -> Self {
+        let starts = dataset::windows(&paths[..dataset::train_rows(paths, val_share)], horizon, 0).into_iter().map(|w| w.start).collect();
+        Self { stream, starts, horizon, k: k.max(1) }
+    }
+
+    /// The stream rows where the chosen windows start (nearest first).
+    pub fn nearest(&self, start: [f64; 2], goal: [f64; 2]) -> Vec<usize> {
+        let dist = |a: [f64; 4], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        let h = self.horizon;
+        let mut best: Vec<(f64, usize)> = Vec::with_capacity(self.k + 1);
+        for &t in &self.starts {
+            let d = dist(self.stream.obs[t], start).max(dist(self.stream.obs[t + h - 1], goal));
+            if best.len() < self.k || d < best[best.len() - 1].0 {
+                let at = best.partition_point(|&(e, _)| e <= d);
+                best.insert(at, (d, t));
+                best.truncate(self.k);
+            }
+        }
+        best.into_iter().map(|(_, t)| t).collect()
+    }
+
+    pub fn plan(&self, start: [f64; 4], goal: [f64; 2]) -> Vec<[f64; TRANSITION]> {
+        let (h, chosen) = (self.horizon, self.nearest([start[0], start[1]], goal));
+        let mut plan = vec![[0.0; TRANSITION]; h];
+        for &t in &chosen {
+            for (j, step) in plan.iter_mut().enumerate() {
+                for (a, b) in step.iter_mut().zip(dataset::step_of(&self.stream, t + j)) {
+                    *a += b / chosen.len() as f64;
+                }
+            }
+        }
+        plan[0][2..].copy_from_slice(&start);
+        plan[h - 1][2..].copy_from_slice(&[goal[0], goal[1], 0.0, 0.0]);
+        plan
+    }
+}
+
 /// The pinned entries of plans from `starts` to `goals` (normalised, (B, H, F)): the start
 /// observation at step 0, [goal, 0, 0] at step H − 1 and the context at every step (the other
 /// entries are placeholders: the mask leaves them to the network).
@@ -144,7 +195,8 @@ pub fn steps_in_wall(maze: &Maze, plan: &[[f64; TRANSITION]]) -> usize {
 pub struct PlanRow {
     pub maze: MazeKind,
     pub task: Task,
-    /// `tcfm`, `ddpm` or `expert` (D4RL's controller on the true maze: no plan).
+    /// `tcfm`, `ddpm`, `retrieval` (the expert's nearest windows) or `expert` (D4RL's
+    /// controller on the true maze: no plan).
     pub model: String,
     pub sampling_steps: i64,
     pub seed: u64,
@@ -197,7 +249,7 @@ pub fn rows_to_batch(rows: &[PlanRow]) -> Result<RecordBatch> {
 pub struct EpisodeRow {
     pub maze: MazeKind,
     pub task: Task,
-    /// `tcfm`, `ddpm` or `expert`.
+    /// `tcfm`, `ddpm`, `retrieval` or `expert`.
     pub model: String,
     pub sampling_steps: i64,
     pub seed: u64,
@@ -254,6 +306,9 @@ pub struct MapEpisode {
     pub plans: Vec<(String, usize, Vec<[f64; 2]>, Vec<[f64; 2]>)>,
 }
 
+/// The retrieval baseline's `model` name in the rows (sampling steps 0: it samples nothing).
+pub const RETRIEVAL: &str = "retrieval";
+
 /// Scores of one model at N steps over the episodes, with the time per plan.
 struct Scored {
     scores: Vec<f64>,
@@ -268,12 +323,17 @@ fn score(maze: &Maze, p: &Planner, eps: &[Episode], steps: usize, seed: u64) -> 
     let goals: Vec<[f64; 2]> = eps.iter().map(|e| e.goal).collect();
     let t0 = std::time::Instant::now();
     let plans = p.plan(&starts, &goals, steps, seed)?;
+    Ok(follow_all(maze, plans, eps, t0))
+}
+
+/// Follows each episode's plan; the time per plan is counted from `t0` (planning started).
+fn follow_all(maze: &Maze, plans: Vec<Vec<[f64; TRANSITION]>>, eps: &[Episode], t0: std::time::Instant) -> Scored {
     let seconds_per_plan = t0.elapsed().as_secs_f64() / eps.len().max(1) as f64;
     let followed: Vec<(f64, Option<usize>, Vec<[f64; 2]>)> = plans.par_iter().zip(eps).map(|(pl, e)| follow(maze, pl, e)).collect();
     let scores = followed.iter().map(|f| maze.score(f.0)).collect();
     let arrivals = followed.iter().map(|f| f.1).collect();
     let paths = followed.into_iter().map(|f| f.2).collect();
-    Ok(Scored { scores, seconds_per_plan, plans, paths, arrivals })
+    Scored { scores, seconds_per_plan, plans, paths, arrivals }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -287,7 +347,7 @@ fn push_rows(rows: &mut Vec<PlanRow>, maze: MazeKind, task: Task, model: &str, s
     }
 }
 
-pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSummary> {
+pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
     let (mut rows, mut maps, mut per_episode) = (Vec::new(), Vec::new(), Vec::new());
@@ -295,6 +355,13 @@ pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSu
     for &k in &cfg.run.mazes {
         let maze = Maze::new(k);
         let planners: Vec<Planner> = Generative::ALL.iter().map(|&g| Planner::load(cfg, train_dir, k, g)).collect::<Result<_>>()?;
+        let retrieval = match cfg.evaluate.retrieval_k {
+            0 => None,
+            n => {
+                let (stream, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
+                Some(Retrieval::new(stream, &paths, cfg.data.val_share, k.horizon(), n))
+            }
+        };
         for &task in &cfg.run.tasks {
             let eps = episodes(&maze, task, cfg.evaluate.episodes, seed);
             s.rows_in += eps.len() as u64;
@@ -319,21 +386,28 @@ pub fn run(cfg: &PlanningConfig, train_dir: &Path, out: &Path) -> Result<StageSu
             per_episode.extend(expert.iter().enumerate().map(|(i, &(sc, first))| episode_row(i, "expert", 0, sc, first, None)));
             let expert: Vec<f64> = expert.into_iter().map(|(sc, _)| sc).collect();
             push_rows(&mut rows, k, task, "expert", 0, seed, "main", &expert, None);
+            let mut record = |model: &str, n: usize, sc: &Scored| {
+                push_rows(&mut rows, k, task, model, n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
+                let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(&maze, pl)).collect();
+                per_episode.extend((0..eps.len()).map(|i| episode_row(i, model, n, sc.scores[i], sc.arrivals[i], Some(inside[i]))));
+                let plans = sc.plans.len().max(1) as f64;
+                let through = inside.iter().filter(|&&c| c > 0).count() as f64 / plans;
+                let step_share = inside.iter().zip(&sc.plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / plans;
+                for (metric, value) in [("through_wall_share", through), ("in_wall_step_share", step_share)] {
+                    rows.push(PlanRow { maze: k, task, model: model.into(), sampling_steps: n as i64, seed, episodes: eps.len() as u64, study: "main".into(), metric: metric.into(), value });
+                }
+                let (m, se) = mean_se(&sc.scores);
+                println!("evaluate: {} {} {model} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s", k.name(), task.name(), sc.seconds_per_plan * 1e3, t0.elapsed().as_secs_f64());
+            };
             for p in &planners {
                 for n in [1, p.max_steps()] {
-                    let sc = score(&maze, p, &eps, n, seed)?;
-                    push_rows(&mut rows, k, task, p.model.name(), n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
-                    let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(&maze, pl)).collect();
-                    per_episode.extend((0..eps.len()).map(|i| episode_row(i, p.model.name(), n, sc.scores[i], sc.arrivals[i], Some(inside[i]))));
-                    let plans = sc.plans.len().max(1) as f64;
-                    let through = inside.iter().filter(|&&c| c > 0).count() as f64 / plans;
-                    let step_share = inside.iter().zip(&sc.plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / plans;
-                    for (metric, value) in [("through_wall_share", through), ("in_wall_step_share", step_share)] {
-                        rows.push(PlanRow { maze: k, task, model: p.model.name().into(), sampling_steps: n as i64, seed, episodes: eps.len() as u64, study: "main".into(), metric: metric.into(), value });
-                    }
-                    let (m, se) = mean_se(&sc.scores);
-                    println!("evaluate: {} {} {} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s", k.name(), task.name(), p.model.name(), sc.seconds_per_plan * 1e3, t0.elapsed().as_secs_f64());
+                    record(p.model.name(), n, &score(&maze, p, &eps, n, seed)?);
                 }
+            }
+            if let Some(r) = &retrieval {
+                let t1 = std::time::Instant::now();
+                let plans = eps.par_iter().map(|e| r.plan(e.start.obs(), e.goal)).collect();
+                record(RETRIEVAL, 0, &follow_all(&maze, plans, &eps, t1));
             }
         }
         // The sampling-steps study (single goal, the first episodes) and the pictures.
@@ -463,6 +537,44 @@ mod tests {
         }
         let (diffuser, context) = (err[0], err[1]);
         assert!(context < 0.5 && context < 0.5 * diffuser, "mean distance of one-step plans from the expert's path: {context:.3} cells with the context, {diffuser:.3} without");
+    }
+
+    #[test]
+    fn retrieval_plans_are_the_experts_own_train_windows_and_reach_the_goal() {
+        let maze = Maze::new(MazeKind::Umaze);
+        let stream = expert::generate(&maze, 60_000, &mut ChaCha8Rng::seed_from_u64(5));
+        let paths = dataset::segment(&maze, &stream);
+        let h = maze.kind.horizon();
+        let train_rows = dataset::train_rows(&paths, 0.2);
+        assert!(train_rows < paths.len(), "the test needs validation paths");
+        let one = Retrieval::new(stream.clone(), &paths, 0.2, h, 1);
+        let eps = episodes(&maze, Task::Multi, 30, 2);
+        let mut scores = Vec::new();
+        for e in &eps {
+            let t = one.nearest(e.start.pos, e.goal)[0];
+            assert!(t + h <= train_rows && paths[t] == paths[t + h - 1], "window {t} lies in one train path");
+            let plan = one.plan(e.start.obs(), e.goal);
+            // Between its pins, the plan is that stretch of the expert's stream, step for step.
+            assert!((1..h - 1).all(|j| plan[j] == dataset::step_of(&stream, t + j)));
+            assert_eq!((plan[0][2], plan[h - 1][2..].to_vec()), (e.start.pos[0], vec![e.goal[0], e.goal[1], 0.0, 0.0]));
+            // No window starts and ends nearer the pins than the chosen one.
+            let d = |t: usize| {
+                let (a, b) = (stream.obs[t], stream.obs[t + h - 1]);
+                ((a[0] - e.start.pos[0]).hypot(a[1] - e.start.pos[1])).max((b[0] - e.goal[0]).hypot(b[1] - e.goal[1]))
+            };
+            assert!(dataset::windows(&paths[..train_rows], h, 0).iter().all(|w| d(w.start) >= d(t)));
+            scores.push(maze.score(follow(&maze, &plan, e).0));
+        }
+        // Stretches of the expert's path between nearby pins are followed to the goal.
+        let (m, _) = mean_se(&scores);
+        assert!(m > 80.0, "retrieval scores {m:.1}");
+        // With k windows the plan is their mean.
+        let four = Retrieval::new(stream.clone(), &paths, 0.2, h, 4);
+        let (e, j) = (&eps[0], h / 2);
+        let ts = four.nearest(e.start.pos, e.goal);
+        assert_eq!(ts.len(), 4);
+        let mean = ts.iter().map(|&t| stream.obs[t + j][0]).sum::<f64>() / 4.0;
+        assert!((four.plan(e.start.obs(), e.goal)[j][2] - mean).abs() < 1e-12);
     }
 
     #[test]

@@ -109,6 +109,10 @@ pub struct EvaluateConfig {
     pub steps_study_episodes: usize,
     /// Episodes drawn on each maze's picture.
     pub map_episodes: usize,
+    /// The retrieval baseline (no network): a plan is the mean of the `retrieval_k` expert
+    /// windows of the train paths whose first and last positions lie nearest the pinned start
+    /// and goal; 0 leaves it out.
+    pub retrieval_k: usize,
 }
 
 impl Default for RunConfig {
@@ -128,7 +132,7 @@ impl Default for ModelsConfig {
 }
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { episodes: 100, seed: 0, steps_study: vec![1, 2, 5, 10, 20, 50, 100, 256], steps_study_episodes: 20, map_episodes: 3 }
+        Self { episodes: 100, seed: 0, steps_study: vec![1, 2, 5, 10, 20, 50, 100, 256], steps_study_episodes: 20, map_episodes: 3, retrieval_k: 1 }
     }
 }
 
@@ -269,7 +273,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let train_dir = r.dir("train");
             let dir = r.dir(s.name);
             let part = (&c.cfg.evaluate, &c.cfg.run.tasks, c.cfg.models.eval_batch);
-            r.run(s.name, &[s.upstream, &section(&part)], &["metrics.parquet", "metrics.json", "episodes.parquet", "episodes.json"].map(|f| dir.join(f)), |dir| evaluate::run(&c.cfg, &train_dir, dir))
+            r.run(s.name, &[s.upstream, &section(&part)], &["metrics.parquet", "metrics.json", "episodes.parquet", "episodes.json"].map(|f| dir.join(f)), |dir| evaluate::run(&c.cfg, &r.dir("simulate"), &train_dir, dir))
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");
@@ -352,10 +356,7 @@ fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
         let (_, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
         s.rows_in += paths.len() as u64;
         let h = k.horizon();
-        // Validation: the last paths of the stream (split by path, never inside one).
-        let n_paths = paths.last().map_or(0, |&p| p + 1);
-        let first_val = n_paths - ((n_paths as f64 * cfg.data.val_share).ceil() as i32).min(n_paths - 1).max(0);
-        let train_rows = paths.iter().take_while(|&&p| p < first_val).count();
+        let train_rows = dataset::train_rows(&paths, cfg.data.val_share);
         let train = dataset::windows(&paths[..train_rows], h, cfg.data.train_windows);
         let val: Vec<dataset::PlanWindow> = dataset::windows(&paths[train_rows..], h, cfg.data.val_windows).into_iter().map(|w| dataset::PlanWindow { start: w.start + train_rows, ..w }).collect();
         anyhow::ensure!(!train.is_empty(), "{}: no path of the stream is {h} steps long; generate a longer stream (data.stream_steps)", k.name());

@@ -11,7 +11,7 @@ use anyhow::Result;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use super::evaluate::{EpisodeRow, MapEpisode, PlanRow};
+use super::evaluate::{EpisodeRow, MapEpisode, PlanRow, RETRIEVAL};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
 use crate::stages::html::{err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
@@ -68,6 +68,10 @@ pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
                 }
                 (None, None) => {}
             }
+            if let Some(r) = get(RETRIEVAL, 0) {
+                let than = if r > c1 { format!("{:.1} more than one-step T-CFM, so its data supports more than the network learnt", r - c1) } else { "no more than one-step T-CFM".to_string() };
+                let _ = writeln!(out, "  Retrieval (no network: the plan is looked up among the expert's windows of the train paths) scores {r:.1}: {than}.");
+            }
             if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
                 let _ = writeln!(out, "  The paper's N = 1 figures for this maze: T-CFM {pc}, diffusion {pd} (UNVERIFIED in our reference): ours are {:+.1} and {:+.1} from them.", c1 - pc, d1 - pd);
             }
@@ -88,7 +92,7 @@ fn sim_table(sims: &[SimSummary]) -> String {
 }
 
 fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
-    let mut out = String::from("## Table IV layout: normalised score (mean ± standard error over episodes)\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | T | expert (same episodes) | paper T-CFM N = 1 | paper diffusion N = 1 |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut out = String::from("## Table IV layout: normalised score (mean ± standard error over episodes)\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | T | expert (same episodes) | retrieval | paper T-CFM N = 1 | paper diffusion N = 1 |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
@@ -98,7 +102,7 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
             };
             let _ = writeln!(
                 out,
-                "| {} | {} | {} | {} | {} | {} | {t} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {t} | {} | {} | {} | {} |",
                 k.name(),
                 task.name(),
                 cell(rows, k, task, "tcfm", 1, "main"),
@@ -106,12 +110,13 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
                 cell(rows, k, task, "tcfm", t, "main"),
                 cell(rows, k, task, "ddpm", t, "main"),
                 cell(rows, k, task, "expert", 0, "main"),
+                cell(rows, k, task, RETRIEVAL, 0, "main"),
                 paper.0,
                 paper.1
             );
         }
     }
-    out.push_str("\nPlans inside walls: the share of the same episodes' plans whose path enters a wall square at some step, and the mean share of a plan's steps inside one (there the controller pushes against the wall):\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T |\n|---|---|---|---|---|---|\n");
+    out.push_str("\nPlans inside walls: the share of the same episodes' plans whose path enters a wall square at some step, and the mean share of a plan's steps inside one (there the controller pushes against the wall):\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | retrieval |\n|---|---|---|---|---|---|---|\n");
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
@@ -119,7 +124,7 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
                 (Some(a), Some(b)) => format!("{:.0} % of plans, {:.1} % of steps", 100.0 * a, 100.0 * b),
                 _ => "–".into(),
             };
-            let _ = writeln!(out, "| {} | {} | {} | {} | {} | {} |", k.name(), task.name(), share("tcfm", 1), share("ddpm", 1), share("tcfm", t), share("ddpm", t));
+            let _ = writeln!(out, "| {} | {} | {} | {} | {} | {} | {} |", k.name(), task.name(), share("tcfm", 1), share("ddpm", 1), share("tcfm", t), share("ddpm", t), share(RETRIEVAL, 0));
         }
     }
     out.push_str("\nThe paper's Table IV is in our reference material only as U-Maze's N = 1 pair (T-CFM 106.7, diffusion 50.7; average over the mazes 109.9 vs 34.2, both N = 256 near 116); Diffuser's own Table 1 (N = T): 113.9 / 121.5 / 123.0 single goal, 128.9 / 127.2 / 132.1 Multi2D (UNVERIFIED).\n\n");
@@ -257,6 +262,14 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
         if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
     );
+    if cfg.evaluate.retrieval_k > 0 {
+        let k = cfg.evaluate.retrieval_k;
+        let _ = writeln!(
+            md,
+            "Baseline without a network (\"retrieval\"): each plan is {} of the train paths' H-step windows (every start, the validation paths excluded) whose first and last positions lie nearest the pinned start and goal (the larger of the two distances), pinned and followed as the planners' plans are. It shows what the expert's data already holds for these pins, with nothing learnt.\n",
+            if k == 1 { "the one".to_string() } else { format!("the mean of the {k}") }
+        );
+    }
     md.push_str(&findings(&rows, &eps, mazes, tasks));
     md.push_str(&sim_table(&sims));
     md.push_str(&table_four(&rows, mazes, tasks));
