@@ -81,8 +81,8 @@ impl Planner {
 /// of the `k` windows (every start of the train paths, not only the training subset) whose
 /// first and last positions lie nearest the pinned start and goal, by the larger of the two
 /// distances, with the start and [goal, 0, 0] pinned as a planner's are. With k = 1 a plan is a
-/// stretch of the expert's own path: what a one-step planner that had learnt its data exactly
-/// could at best return, and what a larger k blurs where routes part.
+/// stretch of the expert's own path (never inside a wall); a larger k averages routes where they
+/// part, as the conditional mean that a one-step planner learns does.
 pub struct Retrieval {
     stream: expert::Stream,
     starts: Vec<usize>,
