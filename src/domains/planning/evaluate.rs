@@ -122,10 +122,17 @@ impl Retrieval {
                 }
             }
         }
-        plan[0][2..].copy_from_slice(&start);
-        plan[h - 1][2..].copy_from_slice(&[goal[0], goal[1], 0.0, 0.0]);
+        pin_ends(&mut plan, &start, goal);
         plan
     }
+}
+
+/// What every plan pins, in the environment's units: the start observation at step 0 and
+/// [goal, 0, 0] at step H − 1.
+fn pin_ends(steps: &mut [[f64; TRANSITION]], start: &[f64; 4], goal: [f64; 2]) {
+    let h = steps.len();
+    steps[0][2..].copy_from_slice(start);
+    steps[h - 1][2..].copy_from_slice(&[goal[0], goal[1], 0.0, 0.0]);
 }
 
 /// The pinned entries of plans from `starts` to `goals` (normalised, (B, H, F)): the start
@@ -135,8 +142,7 @@ pub fn pin_values(lim: &dataset::Limits, ctx: dataset::PlanContext, h: usize, st
     let mut values = Vec::with_capacity(starts.len() * h * ctx.channels());
     for (s, g) in starts.iter().zip(goals) {
         let mut steps = vec![[0.0; TRANSITION]; h];
-        steps[0][2..].copy_from_slice(s);
-        steps[h - 1][2..].copy_from_slice(&[g[0], g[1], 0.0, 0.0]);
+        pin_ends(&mut steps, s, *g);
         dataset::plan_rows(lim, ctx, &steps, [s[0], s[1]], *g, &mut values);
     }
     values
@@ -549,6 +555,7 @@ mod tests {
         assert!(train_rows < paths.len(), "the test needs validation paths");
         let one = Retrieval::new(stream.clone(), &paths, 0.2, h, 1);
         let eps = episodes(&maze, Task::Multi, 30, 2);
+        let train_windows = dataset::windows(&paths[..train_rows], h, 0);
         let mut scores = Vec::new();
         for e in &eps {
             let t = one.nearest(e.start.pos, e.goal)[0];
@@ -562,7 +569,7 @@ mod tests {
                 let (a, b) = (stream.obs[t], stream.obs[t + h - 1]);
                 ((a[0] - e.start.pos[0]).hypot(a[1] - e.start.pos[1])).max((b[0] - e.goal[0]).hypot(b[1] - e.goal[1]))
             };
-            assert!(dataset::windows(&paths[..train_rows], h, 0).iter().all(|w| d(w.start) >= d(t)));
+            assert!(train_windows.iter().all(|w| d(w.start) >= d(t)));
             scores.push(maze.score(follow(&maze, &plan, e).0));
         }
         // Stretches of the expert's path between nearby pins are followed to the goal.
