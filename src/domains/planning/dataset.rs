@@ -137,6 +137,41 @@ impl PlanContext {
     }
 }
 
+/// Which observation entries the plan's ends pin, in training (the window's own) and in planning
+/// (the start observation and the goal) alike (serde names in the config).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanPins {
+    /// A5 as written: the whole start observation and [goal, 0, 0]. A goal at rest is in the
+    /// data's tail: 0.17 % of Large's train windows end slower than 0.3 cells/s.
+    #[default]
+    Observations,
+    /// The start observation and the goal's position; the plan's end velocity is the network's.
+    GoalPosition,
+    /// Both ends' positions only.
+    Positions,
+}
+
+impl PlanPins {
+    /// Whether observation entry `d` (0..4: x, y, vx, vy) is pinned at the first or last step.
+    pub fn pins(self, last: bool, d: usize) -> bool {
+        match self {
+            PlanPins::Observations => true,
+            PlanPins::GoalPosition => !last || d < 2,
+            PlanPins::Positions => d < 2,
+        }
+    }
+
+    /// For the report.
+    pub fn describe(self) -> &'static str {
+        match self {
+            PlanPins::Observations => "the start observation at step 0 and [goal, 0, 0] at step H − 1 (A5)",
+            PlanPins::GoalPosition => "the start observation at step 0 and the goal's position at step H − 1 (its velocity left to the network)",
+            PlanPins::Positions => "the start's and the goal's positions only",
+        }
+    }
+}
+
 /// One plan's channels, normalised: `steps` [action | observation] rows (the observation rows
 /// are only read at the ends when sampling: pass zeros elsewhere), the start observation and
 /// goal position, extended by `ctx`'s context.
@@ -154,9 +189,9 @@ pub fn plan_rows(lim: &Limits, ctx: PlanContext, steps: &[[f64; TRANSITION]], st
 /// Windows as the shared trainer's arrays: no tokens, no global vector; the observation part of
 /// the first and last step pinned (Diffuser's conditions {0: start, H−1: end}), and `ctx`'s
 /// context channels at every step.
-pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ctx: PlanContext) -> crate::models::train::WindowSet {
+pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ctx: PlanContext, pins: PlanPins) -> crate::models::train::WindowSet {
     let f = ctx.channels();
-    let mut ws = crate::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f, g: 0, pin_mask: Some(pin_mask(horizon, ctx)), ..Default::default() };
+    let mut ws = crate::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f, g: 0, pin_mask: Some(pin_mask(horizon, ctx, pins)), ..Default::default() };
     ws.future.reserve(w.len() * horizon * f);
     for win in w {
         let steps: Vec<[f64; TRANSITION]> = (win.start..win.start + horizon).map(|t| step_of(s, t)).collect();
@@ -166,14 +201,14 @@ pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ct
     ws
 }
 
-/// (H·F) 1 at the observation entries of steps 0 and H − 1 and at every context entry.
-pub fn pin_mask(horizon: usize, ctx: PlanContext) -> Vec<f32> {
+/// (H·F) 1 at the observation entries `pins` names at steps 0 and H − 1 and at every context entry.
+pub fn pin_mask(horizon: usize, ctx: PlanContext, pins: PlanPins) -> Vec<f32> {
     let f = ctx.channels();
     let mut m = vec![0.0; horizon * f];
     for t in 0..horizon {
         let ends = t == 0 || t == horizon - 1;
         for d in 2..f {
-            if ends || d >= TRANSITION {
+            if (ends && d < TRANSITION && pins.pins(t == horizon - 1, d - 2)) || d >= TRANSITION {
                 m[t * f + d] = 1.0;
             }
         }
@@ -295,14 +330,21 @@ mod tests {
             assert!(paths[x.start..x.start + 65].iter().all(|&p| p == x.path), "a window and the step after it lie in one path");
         }
         let lim = Limits::fit(&s);
-        let ws = window_set(&s, &lim, &w[..10], 64, PlanContext::Diffuser);
+        let ws = window_set(&s, &lim, &w[..10], 64, PlanContext::Diffuser, PlanPins::Observations);
         assert!(ws.future.iter().all(|v| (-1.0..=1.0).contains(v)));
         assert!((lim.denormalise(2, lim.normalise(2, 2.5)) - 2.5).abs() < 1e-9);
         assert_eq!(ws.pin_mask.as_ref().unwrap().iter().sum::<f32>(), 8.0, "4 observation entries at 2 steps");
         // The context: the same six channels first, then the clock and both ends, pinned throughout.
-        let wc = window_set(&s, &lim, &w[..10], 64, PlanContext::ClockAndEnds);
+        let wc = window_set(&s, &lim, &w[..10], 64, PlanContext::ClockAndEnds, PlanPins::Observations);
         assert_eq!((wc.f, wc.future.len()), (11, 10 * 64 * 11));
         assert_eq!(wc.pin_mask.as_ref().unwrap().iter().sum::<f32>(), 8.0 + 5.0 * 64.0);
+        // Fewer end pins leave exactly those velocity entries to the network.
+        for (pins, free) in [(PlanPins::GoalPosition, vec![(63, 4), (63, 5)]), (PlanPins::Positions, vec![(0, 4), (0, 5), (63, 4), (63, 5)])] {
+            let m = pin_mask(64, PlanContext::ClockAndEnds, pins);
+            let full = wc.pin_mask.as_ref().unwrap();
+            let differ: Vec<(usize, usize)> = (0..m.len()).filter(|&i| m[i] != full[i]).map(|i| (i / 11, i % 11)).collect();
+            assert_eq!(differ, free, "{pins:?}");
+        }
         for (i, x) in w[..10].iter().enumerate() {
             let row = |k: usize| &wc.future[(i * 64 + k) * 11..(i * 64 + k + 1) * 11];
             for k in [0, 17, 63] {

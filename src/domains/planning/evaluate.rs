@@ -57,13 +57,13 @@ impl Planner {
             Some(f) => f,
             None => &self.net,
         };
-        let (h, lim, ctx) = (self.card.horizon, &self.card.limits, self.card.context);
+        let (h, lim, ctx, pins) = (self.card.horizon, &self.card.limits, self.card.context, self.card.pins);
         let f = ctx.channels();
-        let mask = tensor3(dataset::pin_mask(h, ctx), [1, h, f], &self.device);
+        let mask = tensor3(dataset::pin_mask(h, ctx, pins), [1, h, f], &self.device);
         let mut out = Vec::with_capacity(starts.len());
         for (c, (sc, gc)) in starts.chunks(self.batch).zip(goals.chunks(self.batch)).enumerate() {
             let b = sc.len();
-            let values = pin_values(lim, ctx, h, sc, gc);
+            let values = pin_values(lim, ctx, pins, h, sc, gc);
             let pin = Pin { mask: mask.clone(), values: tensor3(values, [b, h, f], &self.device) };
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(c as u64);
@@ -80,7 +80,7 @@ impl Planner {
 /// The retrieval baseline: no network, a plan is looked up in the expert's data. It is the mean
 /// of the `k` windows (every start of the train paths, not only the training subset) whose
 /// first and last positions lie nearest the pinned start and goal, by the larger of the two
-/// distances, with the start and [goal, 0, 0] pinned as a planner's are. With k = 1 a plan is a
+/// distances, with its ends pinned as a planner's are. With k = 1 a plan is a
 /// stretch of the expert's own path (never inside a wall); a larger k averages routes where they
 /// part, as the conditional mean that a one-step planner learns does.
 pub struct Retrieval {
@@ -88,12 +88,13 @@ pub struct Retrieval {
     starts: Vec<usize>,
     horizon: usize,
     k: usize,
+    pins: dataset::PlanPins,
 }
 
 impl Retrieval {
-    pub fn new(stream: expert::Stream, paths: &[i32], val_share: f64, horizon: usize, k: usize) -> Self {
+    pub fn new(stream: expert::Stream, paths: &[i32], val_share: f64, horizon: usize, k: usize, pins: dataset::PlanPins) -> Self {
         let starts = dataset::windows(&paths[..dataset::train_rows(paths, val_share)], horizon, 0).into_iter().map(|w| w.start).collect();
-        Self { stream, starts, horizon, k: k.max(1) }
+        Self { stream, starts, horizon, k: k.max(1), pins }
     }
 
     /// The stream rows where the chosen windows start (nearest first).
@@ -122,27 +123,30 @@ impl Retrieval {
                 }
             }
         }
-        pin_ends(&mut plan, &start, goal);
+        pin_ends(&mut plan, &start, goal, self.pins);
         plan
     }
 }
 
-/// What every plan pins, in the environment's units: the start observation at step 0 and
-/// [goal, 0, 0] at step H − 1.
-fn pin_ends(steps: &mut [[f64; TRANSITION]], start: &[f64; 4], goal: [f64; 2]) {
+/// What every plan pins, in the environment's units: of the start observation at step 0 and of
+/// [goal, 0, 0] at step H − 1, the entries `pins` names.
+fn pin_ends(steps: &mut [[f64; TRANSITION]], start: &[f64; 4], goal: [f64; 2], pins: dataset::PlanPins) {
     let h = steps.len();
-    steps[0][2..].copy_from_slice(start);
-    steps[h - 1][2..].copy_from_slice(&[goal[0], goal[1], 0.0, 0.0]);
+    for (last, k, v) in [(false, 0, *start), (true, h - 1, [goal[0], goal[1], 0.0, 0.0])] {
+        for d in (0..4).filter(|&d| pins.pins(last, d)) {
+            steps[k][2 + d] = v[d];
+        }
+    }
 }
 
-/// The pinned entries of plans from `starts` to `goals` (normalised, (B, H, F)): the start
-/// observation at step 0, [goal, 0, 0] at step H − 1 and the context at every step (the other
-/// entries are placeholders: the mask leaves them to the network).
-pub fn pin_values(lim: &dataset::Limits, ctx: dataset::PlanContext, h: usize, starts: &[[f64; 4]], goals: &[[f64; 2]]) -> Vec<f32> {
+/// The pinned entries of plans from `starts` to `goals` (normalised, (B, H, F)): the ends as
+/// [`pin_ends`] and the context at every step (the other entries are placeholders: the mask
+/// leaves them to the network).
+pub fn pin_values(lim: &dataset::Limits, ctx: dataset::PlanContext, pins: dataset::PlanPins, h: usize, starts: &[[f64; 4]], goals: &[[f64; 2]]) -> Vec<f32> {
     let mut values = Vec::with_capacity(starts.len() * h * ctx.channels());
     for (s, g) in starts.iter().zip(goals) {
         let mut steps = vec![[0.0; TRANSITION]; h];
-        pin_ends(&mut steps, s, *g);
+        pin_ends(&mut steps, s, *g, pins);
         dataset::plan_rows(lim, ctx, &steps, [s[0], s[1]], *g, &mut values);
     }
     values
@@ -365,7 +369,7 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
             0 => None,
             n => {
                 let (stream, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
-                Some(Retrieval::new(stream, &paths, cfg.data.val_share, k.horizon(), n))
+                Some(Retrieval::new(stream, &paths, cfg.data.val_share, k.horizon(), n, cfg.models.pins))
             }
         };
         for &task in &cfg.run.tasks {
@@ -509,24 +513,28 @@ mod tests {
         for ctx in [dataset::PlanContext::Diffuser, dataset::PlanContext::ClockAndEnds] {
             let unet = UnetConfig { dim: 8, dim_mults: vec![1, 2], n_groups: 4, lstm_dim: 8, transition_dim: ctx.channels(), history_dim: 0, global_dim: 0, ..UnetConfig::default() };
             let tc = TrainConfig { steps: 600, batch_size: 32, lr: 1e-3, val_every: 0, checkpoint_every: 600, ..TrainConfig::default() };
-            let (ws, vs) = (dataset::window_set(&s, &lim, &w, h, ctx), dataset::window_set(&s, &lim, &w[..16], h, ctx));
+            let pins = dataset::PlanPins::Observations;
+            let (ws, vs) = (dataset::window_set(&s, &lim, &w, h, ctx, pins), dataset::window_set(&s, &lim, &w[..16], h, ctx, pins));
             let mdir = dir.path().join(format!("{ctx:?}")).join(maze.kind.name()).join(Generative::Tcfm.name());
             train(&Cfm { sigma: 0.0, prediction: CfmPrediction::Data }, &unet, &tc, &ws, &vs, crate::models::DeviceKind::Flex, TrainPath::Fused, &mdir, false).unwrap();
-            let card = ModelCard { model: Generative::Tcfm, maze: maze.kind, unet, horizon: h, ddpm_timesteps: 8, cfm_prediction: CfmPrediction::Data, limits: lim.clone(), context: ctx };
+            let card = ModelCard { model: Generative::Tcfm, maze: maze.kind, unet, horizon: h, ddpm_timesteps: 8, cfm_prediction: CfmPrediction::Data, limits: lim.clone(), context: ctx, pins };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card).unwrap();
             let p = Planner::load(&cfg, &dir.path().join(format!("{ctx:?}")), maze.kind, Generative::Tcfm).unwrap();
             let starts: Vec<[f64; 4]> = held.iter().map(|x| s.obs[x.start]).collect();
             let goals: Vec<[f64; 2]> = held.iter().map(|x| [s.obs[x.start + h - 1][0], s.obs[x.start + h - 1][1]]).collect();
             // Planning pins what training pinned: the held windows' own entries, but for the
-            // goal's velocity (0 when planning).
-            let (f, mask) = (ctx.channels(), dataset::pin_mask(h, ctx));
-            let (pv, hw) = (pin_values(&lim, ctx, h, &starts, &goals), dataset::window_set(&s, &lim, held, h, ctx));
-            for (i, (a, b)) in pv.iter().zip(&hw.future).enumerate() {
-                let (k, d) = ((i / f) % h, i % f);
-                match (mask[i % (h * f)] > 0.5, k == h - 1 && (4..6).contains(&d)) {
-                    (true, false) => assert!((a - b).abs() < 1e-6, "entry {d} of step {k}: planning pins {a}, training pinned {b}"),
-                    (true, true) => assert!((lim.denormalise(d, *a as f64)).abs() < 1e-6, "the goal is pinned at rest"),
-                    _ => {}
+            // goal's velocity (0 when planning, where it is pinned).
+            for pins in [dataset::PlanPins::Observations, dataset::PlanPins::GoalPosition, dataset::PlanPins::Positions] {
+                let (f, mask) = (ctx.channels(), dataset::pin_mask(h, ctx, pins));
+                let (pv, hw) = (pin_values(&lim, ctx, pins, h, &starts, &goals), dataset::window_set(&s, &lim, held, h, ctx, pins));
+                assert_eq!(hw.pin_mask.as_deref(), Some(&mask[..]), "training pins what planning pins");
+                for (i, (a, b)) in pv.iter().zip(&hw.future).enumerate() {
+                    let (k, d) = ((i / f) % h, i % f);
+                    match (mask[i % (h * f)] > 0.5, k == h - 1 && (4..6).contains(&d)) {
+                        (true, false) => assert!((a - b).abs() < 1e-6, "entry {d} of step {k}: planning pins {a}, training pinned {b}"),
+                        (true, true) => assert!((lim.denormalise(d, *a as f64)).abs() < 1e-6, "the goal is pinned at rest"),
+                        _ => {}
+                    }
                 }
             }
             let plans = p.plan(&starts, &goals, 1, 0).unwrap();
@@ -553,7 +561,7 @@ mod tests {
         let h = maze.kind.horizon();
         let train_rows = dataset::train_rows(&paths, 0.2);
         assert!(train_rows < paths.len(), "the test needs validation paths");
-        let one = Retrieval::new(stream.clone(), &paths, 0.2, h, 1);
+        let one = Retrieval::new(stream.clone(), &paths, 0.2, h, 1, dataset::PlanPins::Observations);
         let eps = episodes(&maze, Task::Multi, 30, 2);
         let train_windows = dataset::windows(&paths[..train_rows], h, 0);
         let mut scores = Vec::new();
@@ -576,7 +584,7 @@ mod tests {
         let (m, _) = mean_se(&scores);
         assert!(m > 80.0, "retrieval scores {m:.1}");
         // With k windows the plan is their mean.
-        let four = Retrieval::new(stream.clone(), &paths, 0.2, h, 4);
+        let four = Retrieval::new(stream.clone(), &paths, 0.2, h, 4, dataset::PlanPins::Observations);
         let (e, j) = (&eps[0], h / 2);
         let ts = four.nearest(e.start.pos, e.goal);
         assert_eq!(ts.len(), 4);

@@ -91,6 +91,8 @@ pub struct ModelsConfig {
     pub eval_batch: usize,
     /// The channels beside [action | observation] (see [`dataset::PlanContext`]).
     pub context: dataset::PlanContext,
+    /// Which observation entries the plan's ends pin (see [`dataset::PlanPins`]).
+    pub pins: dataset::PlanPins,
     /// The U-Net; `transition_dim` is the context's channels, no LSTM, no global vector (set by the domain).
     pub unet: UnetConfig,
     pub train: TrainConfig,
@@ -156,6 +158,7 @@ impl ModelsConfig {
                 cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
                 eval_batch: 50,
                 context: Default::default(),
+                pins: Default::default(),
                 unet,
                 train: TrainConfig { steps: 2_000_000, batch_size: 32, accumulate: 2, lr: 2e-4, ema_start: 2000, val_every: 5000, checkpoint_every: 5000, ..TrainConfig::default() },
                 steps: BTreeMap::new(),
@@ -167,6 +170,7 @@ impl ModelsConfig {
                 cfm_prediction: crate::models::cfm::CfmPrediction::Data,
                 eval_batch: 50,
                 context: Default::default(),
+                pins: Default::default(),
                 unet: UnetConfig { dim: 16, ..unet },
                 train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
                 steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 2500), (MazeKind::Large, 2000)]),
@@ -266,7 +270,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let (sim_dir, win_dir) = (r.dir("simulate"), r.dir("window"));
             // Evaluation settings are not part of training: changing them retrains nothing.
             let m = &c.cfg.models;
-            let part = (&m.unet, &m.train, &m.steps, m.sigma, &m.device, m.cfm_prediction, m.context);
+            let part = (&m.unet, &m.train, &m.steps, m.sigma, &m.device, m.cfm_prediction, m.context, m.pins);
             r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| train_stage(&c.cfg, &sim_dir, &win_dir, dir, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
@@ -385,6 +389,9 @@ pub struct ModelCard {
     /// Cards written before the context existed describe Diffuser's six channels.
     #[serde(default = "diffuser_context")]
     pub context: dataset::PlanContext,
+    /// Cards written before this existed pinned whole observations.
+    #[serde(default)]
+    pub pins: dataset::PlanPins,
 }
 
 fn diffuser_context() -> dataset::PlanContext {
@@ -401,7 +408,8 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
         let h = k.horizon();
         let tw = dataset::read_windows(&win_dir.join(k.name()).join("train.parquet"))?;
         let vw = dataset::read_windows(&win_dir.join(k.name()).join("val.parquet"))?;
-        let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h, cfg.models.context), dataset::window_set(&stream, &limits, &vw, h, cfg.models.context));
+        let (ctx, pins) = (cfg.models.context, cfg.models.pins);
+        let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h, ctx, pins), dataset::window_set(&stream, &limits, &vw, h, ctx, pins));
         s.rows_in += ts.n as u64;
         let tcfg = cfg.models.train_of(k);
         let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction)).collect();
@@ -409,7 +417,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
         for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
             let mdir = dir.join(k.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard { model: m, maze: k, unet: unet.clone(), horizon: h, ddpm_timesteps: k.diffusion_steps(), cfm_prediction: cfg.models.cfm_prediction, limits: limits.clone(), context: cfg.models.context };
+            let card = ModelCard { model: m, maze: k, unet: unet.clone(), horizon: h, ddpm_timesteps: k.diffusion_steps(), cfm_prediction: cfg.models.cfm_prediction, limits: limits.clone(), context: ctx, pins };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &tcfg, train_set: &ts, val_set: &vs, dir: mdir, label: k.name().to_string() });
         }

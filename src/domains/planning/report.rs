@@ -251,7 +251,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let _ = writeln!(
         md,
         "Models: T-CFM and the Diffuser-style DDPM (x0 prediction, clipped; T = 64 / 256 / 256, strided DDIM below T) on the same unconditional U-Net ({:?} profile: dim {}, training steps {} of batch {}, lr {} {:?}); \
-         each plan step's channels: {}; T-CFM's network predicting {} ({}). Diffuser trains 2 × 10⁶ steps of batch 64 at dim 32: our budget on 2 cores is a small fraction of that, and it shows where the scores fall short.\n",
+         each plan step's channels: {}; pinned at the ends: {}; T-CFM's network predicting {} ({}). Diffuser trains 2 × 10⁶ steps of batch 64 at dim 32: our budget on 2 cores is a small fraction of that, and it shows where the scores fall short.\n",
         m.profile,
         m.unet.dim,
         steps.join(", "),
@@ -259,6 +259,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         m.train.lr,
         m.train.lr_schedule,
         m.context.describe(),
+        m.pins.describe(),
         crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
         if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
     );
