@@ -229,7 +229,7 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
     let mut net = ConditionalUnet1d::new_seeded(&cfg, &ad, 0);
     let mut optim = AdamConfig::new().init();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let obj = Cfm { sigma: 0.0, prediction: Default::default() };
+    let obj = Cfm::default();
     let rand3 = |rng: &mut rand_chacha::ChaCha8Rng, s: [usize; 3], d: &Device| crate::models::cfm::tensor3(crate::models::cfm::randn(rng, s[0] * s[1] * s[2]), s, d);
     let median = |mut t: Vec<f64>| -> f64 {
         t.remove(0); // warm-up

@@ -817,7 +817,7 @@ fn models_trained_side_by_side_equal_those_trained_one_after_the_other() {
     let norm = meta.normalisation.clone().unwrap();
     let (ts, vs) = (WindowSet::new(&windows[..64], &norm), WindowSet::new(&windows[64..96], &norm));
     let cfg = TrainConfig { steps: 12, batch_size: 8, accumulate: 2, val_every: 4, val_windows: 16, ema_start: 2, checkpoint_every: 6, ..TrainConfig::default() };
-    let objs = [tcfm_pipeline::models::Generative::Tcfm, tcfm_pipeline::models::Generative::Ddpm].map(|m| m.objective(0.0, 20, Default::default()));
+    let objs = [tcfm_pipeline::models::Generative::Tcfm, tcfm_pipeline::models::Generative::Ddpm].map(|m| m.objective(0.0, 20, Default::default(), 0.0));
     let unet = tiny_unet();
     let run = |side_by_side: bool, folder: &str| {
         let jobs: Vec<TrainJob> = objs
@@ -847,7 +847,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let flex = tcfm_pipeline::models::DeviceKind::Flex;
     let fused = tcfm_pipeline::models::train::TrainPath::Fused;
     let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: Default::default(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7, patience: 0 };
-    let obj = Cfm { sigma: 0.0, prediction: Default::default() };
+    let obj = Cfm::default();
     let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, fused, &d.path().join("full"), false).unwrap();
     let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;
     let last: f64 = full.curve[390..].iter().map(|p| p.train).sum::<f64>() / 10.0;
@@ -957,14 +957,14 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let m = Tensor::from_data(TensorData::new(mask.clone(), [1, h, f]), &device);
     let mut r1 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
     let mut r2 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
-    let with = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future.clone(), &cond, Some(&m), &mut r1).into_scalar::<f32>();
-    let without = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future, &cond, None, &mut r2).into_scalar::<f32>();
+    let with = Cfm::default().loss(&net, future.clone(), &cond, Some(&m), &mut r1).into_scalar::<f32>();
+    let without = Cfm::default().loss(&net, future, &cond, None, &mut r2).into_scalar::<f32>();
     assert!(with.is_finite() && with > 0.0 && (with - without).abs() > 1e-7, "masked {with} vs unmasked {without}");
     // The same mask given per row is the same loss (each free entry counted once).
     let both = Tensor::from_data(TensorData::new([mask.clone(), mask].concat(), [2, h, f]), &device);
     let mut r3 = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
     let (_, future, _) = set.batch(&[0, 1], &device);
-    let per = Cfm { sigma: 0.0, prediction: Default::default() }.loss(&net, future, &cond, Some(&both), &mut r3).into_scalar::<f32>();
+    let per = Cfm::default().loss(&net, future, &cond, Some(&both), &mut r3).into_scalar::<f32>();
     assert!((per - with).abs() <= 1e-6 * with.abs(), "per-row mask {per} vs shared {with}");
 }
 

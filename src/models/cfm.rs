@@ -106,9 +106,12 @@ impl CfmPrediction {
 /// T-CFM's training objective: x1 = data, x0 ~ N(0, I), t ~ U[0, 1) per window,
 /// x_t = t·x1 + (1 − t)·x0 (+ σ·ε), target x1 − x0 (or x1, see [`CfmPrediction`]). With a pin
 /// mask, x_t holds the data at the pinned entries (as sampling will) and the loss skips them.
+#[derive(Debug, Clone, Default)]
 pub struct Cfm {
     pub sigma: f64,
     pub prediction: CfmPrediction,
+    /// Share of the windows drawn at t = 0 instead (see [`one_step_times`]); 0: the reference.
+    pub one_step_share: f64,
 }
 
 impl super::train::Objective for Cfm {
@@ -117,7 +120,8 @@ impl super::train::Objective for Cfm {
     }
     fn draw(&self, x1: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
         let x0 = randn(rng, b * h * f);
-        let t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+        let mut t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+        one_step_times(&mut t, self.one_step_share, 0.0, rng);
         let eps = (self.sigma > 0.0).then(|| randn(rng, b * h * f));
         let per = h * f;
         let mut xt: Vec<f32> = (0..b * per).map(|i| t[i / per] * x1[i] + (1.0 - t[i / per]) * x0[i]).collect();
@@ -130,6 +134,20 @@ impl super::train::Objective for Cfm {
             CfmPrediction::Data => x1.to_vec(),
         };
         super::train::Draw { t, xt, target }
+    }
+}
+
+/// Moves a `share` of the drawn times to `start`, the time a one-step sample starts from (T-CFM's
+/// t = 0, DDPM's T − 1): there the input is pure noise and the network's output is the whole
+/// plan, a regression on the pins alone that uniform times visit rarely. Draws nothing when
+/// `share` is 0, so the reference's random stream is kept.
+pub fn one_step_times(t: &mut [f32], share: f64, start: f32, rng: &mut ChaCha8Rng) {
+    if share > 0.0 {
+        for v in t.iter_mut() {
+            if rng.random::<f64>() < share {
+                *v = start;
+            }
+        }
     }
 }
 
@@ -181,7 +199,7 @@ mod tests {
         use crate::models::train::Objective;
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(3);
         let x1 = randn(&mut rng, 64 * 4 * 3);
-        let d = Cfm { sigma: 0.0, prediction: CfmPrediction::Velocity }.draw(&x1, [64, 4, 3], None, &mut rng);
+        let d = Cfm { prediction: CfmPrediction::Velocity, ..Cfm::default() }.draw(&x1, [64, 4, 3], None, &mut rng);
         assert!(d.t.iter().all(|t| (0.0..1.0).contains(t)) && d.t.iter().any(|&t| t < 0.2) && d.t.iter().any(|&t| t > 0.8));
         for (i, (&xt, &u)) in d.xt.iter().zip(&d.target).enumerate() {
             let (t, x0) = (d.t[i / 12], x1[i] - u);
@@ -189,9 +207,37 @@ mod tests {
         }
         // A pin holds the data in x_t.
         let mask: Vec<f32> = (0..12).map(|i| (i < 3) as u8 as f32).collect();
-        let d = Cfm { sigma: 0.0, prediction: CfmPrediction::Data }.draw(&x1, [64, 4, 3], Some(&mask), &mut rng);
+        let d = Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }.draw(&x1, [64, 4, 3], Some(&mask), &mut rng);
         assert!((0..64).all(|s| (0..3).all(|j| d.xt[s * 12 + j] == x1[s * 12 + j])) && d.xt[3] != x1[3]);
         assert_eq!(d.target, x1, "data prediction regresses x1 itself");
+    }
+
+    #[test]
+    fn a_one_step_share_moves_that_share_of_windows_to_pure_noise_and_none_draws_as_the_reference() {
+        use crate::models::train::Objective;
+        let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4);
+        let x1 = randn(&mut rng, 2000 * 4 * 3);
+        let (mut a, mut b) = (rng.clone(), rng.clone());
+        let plain = Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }.draw(&x1, [2000, 4, 3], None, &mut a);
+        let shared = Cfm { prediction: CfmPrediction::Data, one_step_share: 0.3, ..Cfm::default() }.draw(&x1, [2000, 4, 3], None, &mut b);
+        let zeros = shared.t.iter().filter(|&&t| t == 0.0).count();
+        assert!((500..700).contains(&zeros), "{zeros} of 2000 windows at t = 0 for a share of 0.3");
+        for (i, (&p, &s)) in plain.t.iter().zip(&shared.t).enumerate() {
+            assert!(s == 0.0 || s == p, "window {i}: a time either kept or moved to 0");
+            if s == 0.0 && p != 0.0 {
+                // At t = 0 the input is the noise alone: the same noise the plain draw mixed in.
+                let x0 = |j: usize| (plain.xt[j] - p * x1[j]) / (1.0 - p);
+                assert!((0..12).all(|j| (shared.xt[i * 12 + j] - x0(i * 12 + j)).abs() < 1e-3));
+            }
+        }
+        // A share of 0 draws nothing more: the reference's stream, draw for draw.
+        let mut c = rng.clone();
+        let zero = Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }.draw(&x1, [2000, 4, 3], None, &mut c);
+        assert_eq!((zero.t, zero.xt), (plain.t, plain.xt));
+        let mut d = rng.clone();
+        let dd = crate::models::ddpm::Ddpm { schedule: crate::models::ddpm::Schedule::cosine(64), one_step_share: 0.5 }.draw(&x1, [2000, 4, 3], None, &mut d);
+        let last = dd.t.iter().filter(|&&t| t == 63.0).count();
+        assert!((900..1100).contains(&last), "DDPM: {last} of 2000 windows at T − 1 for a share of 0.5");
     }
 
     #[test]

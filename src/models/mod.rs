@@ -121,11 +121,12 @@ impl Generative {
         }
     }
 
-    /// Its training objective.
-    pub fn objective(self, sigma: f64, ddpm_timesteps: usize, prediction: cfm::CfmPrediction) -> Box<dyn train::Objective> {
+    /// Its training objective; `one_step_share`: the share of windows drawn where a one-step
+    /// sample starts (0: the reference's uniform times).
+    pub fn objective(self, sigma: f64, ddpm_timesteps: usize, prediction: cfm::CfmPrediction, one_step_share: f64) -> Box<dyn train::Objective> {
         match self {
-            Generative::Tcfm => Box::new(cfm::Cfm { sigma, prediction }),
-            Generative::Ddpm => Box::new(ddpm::Ddpm { schedule: ddpm::Schedule::cosine(ddpm_timesteps) }),
+            Generative::Tcfm => Box::new(cfm::Cfm { sigma, prediction, one_step_share }),
+            Generative::Ddpm => Box::new(ddpm::Ddpm { schedule: ddpm::Schedule::cosine(ddpm_timesteps), one_step_share }),
         }
     }
 }

@@ -75,7 +75,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         }
         s.add("flightbert_steps", fit.kept_step as u64);
     }
-    let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction)).collect();
+    let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction, 0.0)).collect();
     let mut jobs = Vec::new();
     for (model, obj) in Generative::ALL.into_iter().zip(&objs) {
         let dir = out_dir.join(model.name());

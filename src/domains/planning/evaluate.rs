@@ -516,7 +516,7 @@ mod tests {
             let pins = dataset::PlanPins::Observations;
             let (ws, vs) = (dataset::window_set(&s, &lim, &w, h, ctx, pins), dataset::window_set(&s, &lim, &w[..16], h, ctx, pins));
             let mdir = dir.path().join(format!("{ctx:?}")).join(maze.kind.name()).join(Generative::Tcfm.name());
-            train(&Cfm { sigma: 0.0, prediction: CfmPrediction::Data }, &unet, &tc, &ws, &vs, crate::models::DeviceKind::Flex, TrainPath::Fused, &mdir, false).unwrap();
+            train(&Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }, &unet, &tc, &ws, &vs, crate::models::DeviceKind::Flex, TrainPath::Fused, &mdir, false).unwrap();
             let card = ModelCard { model: Generative::Tcfm, maze: maze.kind, unet, horizon: h, ddpm_timesteps: 8, cfm_prediction: CfmPrediction::Data, limits: lim.clone(), context: ctx, pins };
             crate::util::write_json_atomic(&mdir.join("model.json"), &card).unwrap();
             let p = Planner::load(&cfg, &dir.path().join(format!("{ctx:?}")), maze.kind, Generative::Tcfm).unwrap();

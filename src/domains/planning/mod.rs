@@ -93,6 +93,9 @@ pub struct ModelsConfig {
     pub context: dataset::PlanContext,
     /// Which observation entries the plan's ends pin (see [`dataset::PlanPins`]).
     pub pins: dataset::PlanPins,
+    /// Share of training windows drawn at the time a one-step plan starts from, for both
+    /// models (T-CFM t = 0, DDPM T − 1; see [`crate::models::cfm::one_step_times`]); 0: uniform.
+    pub one_step_share: f64,
     /// The U-Net; `transition_dim` is the context's channels, no LSTM, no global vector (set by the domain).
     pub unet: UnetConfig,
     pub train: TrainConfig,
@@ -159,6 +162,7 @@ impl ModelsConfig {
                 eval_batch: 50,
                 context: Default::default(),
                 pins: Default::default(),
+                one_step_share: 0.0,
                 unet,
                 train: TrainConfig { steps: 2_000_000, batch_size: 32, accumulate: 2, lr: 2e-4, ema_start: 2000, val_every: 5000, checkpoint_every: 5000, ..TrainConfig::default() },
                 steps: BTreeMap::new(),
@@ -171,6 +175,7 @@ impl ModelsConfig {
                 eval_batch: 50,
                 context: Default::default(),
                 pins: Default::default(),
+                one_step_share: 0.0,
                 unet: UnetConfig { dim: 16, ..unet },
                 train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
                 steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 2500), (MazeKind::Large, 2000)]),
@@ -270,7 +275,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let (sim_dir, win_dir) = (r.dir("simulate"), r.dir("window"));
             // Evaluation settings are not part of training: changing them retrains nothing.
             let m = &c.cfg.models;
-            let part = (&m.unet, &m.train, &m.steps, m.sigma, &m.device, m.cfm_prediction, m.context, m.pins);
+            let part = (&m.unet, &m.train, &m.steps, m.sigma, &m.device, m.cfm_prediction, m.context, m.pins, m.one_step_share);
             r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| train_stage(&c.cfg, &sim_dir, &win_dir, dir, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
@@ -412,7 +417,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
         let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h, ctx, pins), dataset::window_set(&stream, &limits, &vw, h, ctx, pins));
         s.rows_in += ts.n as u64;
         let tcfg = cfg.models.train_of(k);
-        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction)).collect();
+        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction, cfg.models.one_step_share)).collect();
         let mut jobs = Vec::new();
         for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
             let mdir = dir.join(k.name()).join(m.name());

@@ -408,7 +408,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
         );
         let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
         s.rows_in += ts.n as u64;
-        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction)).collect();
+        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction, 0.0)).collect();
         let mut jobs = Vec::new();
         for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
             let mdir = dir.join(d.name()).join(m.name());
