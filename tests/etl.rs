@@ -1283,6 +1283,18 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     assert!(md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"), "{md}");
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
     assert!(html.matches("<svg").count() >= 3, "a chart and the maze pictures");
+    // The pictures draw the retrieval baseline's plan beside the planners': it runs from the
+    // start to the goal, and its executed path starts at the start too.
+    let maps: serde_json::Value = serde_json::from_str(&fs::read_to_string(work.join("evaluate/maps.json")).unwrap()).unwrap();
+    let maps = maps.as_array().unwrap();
+    assert!(!maps.is_empty());
+    for m in maps {
+        let near = |p: &serde_json::Value, q: &serde_json::Value| (0..2).all(|d| (p[d].as_f64().unwrap() - q[d].as_f64().unwrap()).abs() < 1e-6);
+        let r = m["plans"].as_array().unwrap().iter().find(|p| p[0] == "retrieval" && p[1] == 0).expect("a retrieval plan on every picture");
+        let (plan, path) = (r[2].as_array().unwrap(), r[3].as_array().unwrap());
+        assert!(near(&plan[0], &m["start"]) && near(plan.last().unwrap(), &m["goal"]) && near(&path[0], &m["start"]), "{r}");
+    }
+    assert!(html.contains(">retrieval<"), "the pictures' legend names retrieval");
     // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.
     let again = ok(&pipeline(&["run", "planning", "--config", s(&cfg)]));
     assert_eq!(again.matches("up to date, skipped").count(), 5, "{again}");

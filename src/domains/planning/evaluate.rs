@@ -312,7 +312,7 @@ pub struct MapEpisode {
     pub maze: MazeKind,
     pub start: [f64; 2],
     pub goal: [f64; 2],
-    /// (model, sampling steps, plan positions, executed positions).
+    /// (model, sampling steps (retrieval: 0), plan positions, executed positions).
     pub plans: Vec<(String, usize, Vec<[f64; 2]>, Vec<[f64; 2]>)>,
 }
 
@@ -436,6 +436,10 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
                     let sc = score(&maze, p, std::slice::from_ref(e), n, seed)?;
                     plans.push((p.model.name().to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()));
                 }
+            }
+            if let Some(r) = &retrieval {
+                let sc = follow_all(&maze, vec![r.plan(e.start.obs(), e.goal)], std::slice::from_ref(e), std::time::Instant::now());
+                plans.push((RETRIEVAL.to_string(), 0, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()));
             }
             maps.push(MapEpisode { maze: k, start: e.start.pos, goal: e.goal, plans });
         }

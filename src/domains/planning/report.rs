@@ -204,7 +204,7 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
             .map(|(i, j)| Rectangle::new([(j as f64 - 0.7, i as f64 - 0.7), (j as f64 + 0.3, i as f64 + 0.3)], RGBColor(90, 90, 90).filled()))
             .collect();
         chart.draw_series(walls).map_err(err)?;
-        let palette = Palette::new(&["tcfm", "ddpm"]);
+        let palette = Palette::new(&["tcfm", "ddpm", RETRIEVAL]);
         for (model, n) in which {
             let Some((_, _, plan, path)) = e.plans.iter().find(|p| p.0 == *model && p.1 == *n) else { continue };
             let col = palette.of(model);
@@ -213,7 +213,7 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
         }
         chart.draw_series(std::iter::once(Circle::new((e.start[1], e.start[0]), 5, BLACK.filled()))).map_err(err)?;
         chart.draw_series(std::iter::once(TriangleMarker::new((e.goal[1], e.goal[0]), 7, RED.filled()))).map_err(err)?;
-        let mut entries: Vec<(String, Mark)> = which.iter().filter(|(m, n)| e.plans.iter().any(|p| p.0 == *m && p.1 == *n)).map(|(m, n)| (format!("{m} N={n}"), Mark::Line(palette.of(m)))).collect();
+        let mut entries: Vec<(String, Mark)> = which.iter().filter(|(m, n)| e.plans.iter().any(|p| p.0 == *m && p.1 == *n)).map(|(m, n)| (if *n == 0 { m.to_string() } else { format!("{m} N={n}") }, Mark::Line(palette.of(m)))).collect();
         entries.extend([("start".to_string(), Mark::Dot(BLACK)), ("goal".to_string(), Mark::Triangle(RED))]);
         side_legend(&side, &entries, 11)?;
         root.present().map_err(err)?;
@@ -292,7 +292,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
             .collect();
         body.push_str(&line_chart(&format!("{}: score vs sampling steps", k.name()), "sampling steps (log)", "normalised score", &study, true, &Palette::new(&["tcfm", "ddpm"]))?);
         for (i, e) in maps.iter().filter(|e| e.maze == k).enumerate() {
-            body.push_str(&maze_svg(e, &[("tcfm", 1), ("ddpm", 1)], &format!("{} episode {i}: one sampling step", k.name()))?);
+            body.push_str(&maze_svg(e, &[("tcfm", 1), ("ddpm", 1), (RETRIEVAL, 0)], &format!("{} episode {i}: one sampling step (and retrieval)", k.name()))?);
             body.push_str(&maze_svg(e, &[("tcfm", 2), ("ddpm", 2)], &format!("{} episode {i}: plans after two sampling steps (Fig. 5)", k.name()))?);
         }
         body.push_str("</div>\n");
