@@ -251,7 +251,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let _ = writeln!(
         md,
         "Models: T-CFM and the Diffuser-style DDPM (x0 prediction, clipped; T = 64 / 256 / 256, strided DDIM below T) on the same unconditional U-Net ({:?} profile: dim {}, training steps {} of batch {}, lr {} {:?}); \
-         each plan step's channels: {}; pinned at the ends: {}; T-CFM's network predicting {} ({}). Diffuser trains 2 × 10⁶ steps of batch 64 at dim 32: our budget on 2 cores is a small fraction of that, and it shows where the scores fall short.\n",
+         each plan step's channels: {}; pinned at the ends: {}; T-CFM's network predicting {} ({}); {}. Diffuser trains 2 × 10⁶ steps of batch 64 at dim 32: our budget on 2 cores is a small fraction of that, and it shows where the scores fall short.\n",
         m.profile,
         m.unet.dim,
         steps.join(", "),
@@ -262,6 +262,11 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         m.pins.describe(),
         crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
         if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
+        if m.one_step_share > 0.0 {
+            format!("{:.0} % of the training draws at the time a one-step plan starts from (T-CFM t = 0, DDPM t = T − 1; the reference draws times uniformly, ARCHITECTURE.md)", 100.0 * m.one_step_share)
+        } else {
+            "training times drawn uniformly, as the reference".to_string()
+        },
     );
     if cfg.evaluate.retrieval_k > 0 {
         let k = cfg.evaluate.retrieval_k;
