@@ -141,7 +141,7 @@ impl super::train::Objective for Cfm {
 /// t = 0, DDPM's T − 1): there the input is pure noise and the network's output is the whole
 /// plan, a regression on the pins alone that uniform times visit rarely. Draws nothing when
 /// `share` is 0, so the reference's random stream is kept.
-pub fn one_step_times(t: &mut [f32], share: f64, start: f32, rng: &mut ChaCha8Rng) {
+pub fn one_step_times<T: Copy>(t: &mut [T], share: f64, start: T, rng: &mut ChaCha8Rng) {
     if share > 0.0 {
         for v in t.iter_mut() {
             if rng.random::<f64>() < share {

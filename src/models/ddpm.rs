@@ -48,11 +48,7 @@ impl super::train::Objective for Ddpm {
     fn draw(&self, x0: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
         let mut ts: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.schedule.t)).collect();
         let noise = randn(rng, b * h * f);
-        if self.one_step_share > 0.0 {
-            let mut tf: Vec<f32> = ts.iter().map(|&t| t as f32).collect();
-            super::cfm::one_step_times(&mut tf, self.one_step_share, (self.schedule.t - 1) as f32, rng);
-            ts = tf.iter().map(|&t| t as usize).collect();
-        }
+        super::cfm::one_step_times(&mut ts, self.one_step_share, self.schedule.t - 1, rng);
         let sa: Vec<f32> = ts.iter().map(|&t| self.schedule.alphas_cumprod[t].sqrt() as f32).collect();
         let sb: Vec<f32> = ts.iter().map(|&t| (1.0 - self.schedule.alphas_cumprod[t]).sqrt() as f32).collect();
         let per = h * f;

@@ -431,15 +431,14 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
         }
         for e in eps.iter().take(cfg.evaluate.map_episodes) {
             let mut plans = Vec::new();
+            let mut drawn = |model: &str, n: usize, sc: Scored| plans.push((model.to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()));
             for p in &planners {
                 for n in [1, 2] {
-                    let sc = score(&maze, p, std::slice::from_ref(e), n, seed)?;
-                    plans.push((p.model.name().to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()));
+                    drawn(p.model.name(), n, score(&maze, p, std::slice::from_ref(e), n, seed)?);
                 }
             }
             if let Some(r) = &retrieval {
-                let sc = follow_all(&maze, vec![r.plan(e.start.obs(), e.goal)], std::slice::from_ref(e), std::time::Instant::now());
-                plans.push((RETRIEVAL.to_string(), 0, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()));
+                drawn(RETRIEVAL, 0, follow_all(&maze, vec![r.plan(e.start.obs(), e.goal)], std::slice::from_ref(e), std::time::Instant::now()));
             }
             maps.push(MapEpisode { maze: k, start: e.start.pos, goal: e.goal, plans });
         }
