@@ -863,6 +863,18 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let other = WindowSet::new(&windows[..8], &norm);
     let fresh = train(&obj, &tiny_unet(), &TrainConfig { steps: 60, ..cfg.clone() }, &other, &other, flex, fused, &part, false).unwrap();
     assert_eq!(fresh.resumed_from, None, "resumed a checkpoint trained on other windows");
+    // And a finished checkpoint of the same objective with other settings is trained afresh;
+    // the very same one is reused, with its validation loss at the one-step start beside the other.
+    let settings = d.path().join("settings");
+    let short = TrainConfig { steps: 20, val_every: 10, ..cfg.clone() };
+    let plain = train(&obj, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap();
+    let end = plain.curve.last().unwrap();
+    assert!(end.val.is_some() && end.val_start.is_some() && end.val != end.val_start, "{end:?}");
+    let shared = Cfm { one_step_share: 0.5, ..Cfm::default() };
+    assert_eq!(train(&shared, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, None, "resumed a checkpoint of another one-step share");
+    let data = Cfm { prediction: tcfm_pipeline::models::cfm::CfmPrediction::Data, ..Cfm::default() };
+    assert_eq!(train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, None, "resumed a checkpoint of another prediction");
+    assert_eq!(train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, Some(20));
     for (a, b) in resumed.curve.iter().zip(&full.curve) {
         assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
     }

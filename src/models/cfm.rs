@@ -118,6 +118,12 @@ impl super::train::Objective for Cfm {
     fn name(&self) -> &'static str {
         "tcfm"
     }
+    fn settings(&self) -> String {
+        format!("sigma {} prediction {:?} one_step_share {}", self.sigma, self.prediction, self.one_step_share)
+    }
+    fn at_start(&self) -> Box<dyn super::train::Objective> {
+        Box::new(Cfm { one_step_share: 1.0, ..self.clone() })
+    }
     fn draw(&self, x1: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
         let x0 = randn(rng, b * h * f);
         let mut t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
@@ -238,6 +244,30 @@ mod tests {
         let dd = crate::models::ddpm::Ddpm { schedule: crate::models::ddpm::Schedule::cosine(64), one_step_share: 0.5 }.draw(&x1, [2000, 4, 3], None, &mut d);
         let last = dd.t.iter().filter(|&&t| t == 63.0).count();
         assert!((900..1100).contains(&last), "DDPM: {last} of 2000 windows at T − 1 for a share of 0.5");
+    }
+
+    #[test]
+    fn at_start_draws_every_window_where_one_step_sampling_starts_and_settings_tell_objectives_apart() {
+        use crate::models::ddpm::{Ddpm, Schedule};
+        use crate::models::train::Objective;
+        let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+        let x1 = randn(&mut rng, 300 * 4 * 3);
+        let cfm = Cfm { prediction: CfmPrediction::Data, one_step_share: 0.5, ..Cfm::default() };
+        assert!(cfm.at_start().draw(&x1, [300, 4, 3], None, &mut rng.clone()).t.iter().all(|&t| t == 0.0));
+        let ddpm = Ddpm { schedule: Schedule::cosine(64), one_step_share: 0.0 };
+        assert!(ddpm.at_start().draw(&x1, [300, 4, 3], None, &mut rng.clone()).t.iter().all(|&t| t == 63.0));
+        // A checkpoint keeps these: any setting that changes training must change them.
+        let variants = [
+            cfm.settings(),
+            Cfm { one_step_share: 0.0, ..cfm.clone() }.settings(),
+            Cfm { prediction: CfmPrediction::Velocity, ..cfm.clone() }.settings(),
+            Cfm { sigma: 0.1, ..cfm.clone() }.settings(),
+            ddpm.settings(),
+            Ddpm { schedule: Schedule::cosine(256), one_step_share: 0.0 }.settings(),
+            Ddpm { schedule: Schedule::cosine(64), one_step_share: 0.5 }.settings(),
+        ];
+        let distinct: std::collections::BTreeSet<&String> = variants.iter().collect();
+        assert_eq!(distinct.len(), variants.len(), "{variants:?}");
     }
 
     #[test]

@@ -45,6 +45,13 @@ impl super::train::Objective for Ddpm {
     fn name(&self) -> &'static str {
         "ddpm"
     }
+    fn settings(&self) -> String {
+        let ab = &self.schedule.alphas_cumprod;
+        format!("T {} alphas_cumprod {:?}..{:?} one_step_share {}", self.schedule.t, ab.first(), ab.last(), self.one_step_share)
+    }
+    fn at_start(&self) -> Box<dyn super::train::Objective> {
+        Box::new(Ddpm { schedule: self.schedule.clone(), one_step_share: 1.0 })
+    }
     fn draw(&self, x0: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
         let mut ts: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.schedule.t)).collect();
         let noise = randn(rng, b * h * f);

@@ -549,6 +549,12 @@ pub struct Draw {
 /// The loss is the MSE over the entries that are not pinned.
 pub trait Objective: Sync {
     fn name(&self) -> &'static str;
+    /// Every setting that changes what it trains (kept in a checkpoint: one of other settings is
+    /// never resumed, whatever the objective's name).
+    fn settings(&self) -> String;
+    /// The same objective with every window drawn at the time one-step sampling starts from
+    /// (pure noise beside the pins): its validation loss is what a one-step sampler depends on.
+    fn at_start(&self) -> Box<dyn Objective>;
     fn draw(&self, x1: &[f32], shape: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> Draw;
 
     /// The loss through burn (autodiff when `net` is an autodiff module).
@@ -596,6 +602,9 @@ pub struct LossPoint {
     pub step: usize,
     pub train: f64,
     pub val: Option<f64>,
+    /// The validation loss with every window at the one-step start time ([`Objective::at_start`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_start: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -605,6 +614,10 @@ struct TrainState {
     config: TrainConfig,
     unet: UnetConfig,
     objective: String,
+    /// [`Objective::settings`]; empty in states written before it was kept, which are never
+    /// resumed (what they were trained with is unknown).
+    #[serde(default)]
+    objective_settings: String,
     /// Hash of the training windows as the network sees them: a checkpoint of other data (or
     /// of another target transform) is never resumed.
     #[serde(default)]
@@ -775,12 +788,18 @@ impl Run<'_> {
         let cfg = self.cfg;
         // More steps may continue a constant-rate run; a cosine schedule depends on the total.
         let steps_ok = st.config.steps == cfg.steps || cfg.lr_schedule == LrSchedule::Constant;
-        let same = steps_ok && st.unet == *self.unet && st.objective == self.obj.name() && st.data == self.data && st.path == self.path && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
+        let same = steps_ok && st.unet == *self.unet && st.objective == self.obj.name() && st.objective_settings == self.obj.settings() && st.data == self.data && st.path == self.path && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
         Ok((same && st.step <= cfg.steps).then_some(st))
     }
 
+    /// The validation loss, and the same at the one-step start time.
+    fn validation(&self, net: &ConditionalUnet1d) -> Option<(f64, f64)> {
+        let at = validation_loss(self.obj, net, self.val_set, self.cfg, self.device)?;
+        Some((at, validation_loss(self.obj.at_start().as_ref(), net, self.val_set, self.cfg, self.device)?))
+    }
+
     fn save_state(&self, step: usize, curve: &[LossPoint]) -> Result<()> {
-        let st = TrainState { step, curve: curve.to_vec(), config: self.cfg.clone(), unet: self.unet.clone(), objective: self.obj.name().into(), data: self.data.clone(), path: self.path };
+        let st = TrainState { step, curve: curve.to_vec(), config: self.cfg.clone(), unet: self.unet.clone(), objective: self.obj.name().into(), objective_settings: self.obj.settings(), data: self.data.clone(), path: self.path };
         crate::util::write_json_atomic(&self.dir.join("state.json"), &st)
     }
 
@@ -792,8 +811,9 @@ impl Run<'_> {
         every > 0 && (done % every == 0 || done == last)
     }
 
-    fn record(&self, curve: &mut Vec<LossPoint>, done: usize, loss: f64, val: Option<f64>, pb: Option<&indicatif::ProgressBar>) {
-        curve.push(LossPoint { step: done, train: loss, val });
+    fn record(&self, curve: &mut Vec<LossPoint>, done: usize, loss: f64, val: Option<(f64, f64)>, pb: Option<&indicatif::ProgressBar>) {
+        let (val, val_start) = (val.map(|v| v.0), val.map(|v| v.1));
+        curve.push(LossPoint { step: done, train: loss, val, val_start });
         if let Some(pb) = pb {
             pb.inc(1);
             pb.set_message(format!("loss {loss:.4}{}", val.map(|v| format!(" val {v:.4}")).unwrap_or_default()));
@@ -848,7 +868,7 @@ impl Run<'_> {
             net = optim.step(cfg.lr_at(step), net, acc.grads());
             ema = if cfg.ema_decay > 0.0 && step + 1 > cfg.ema_start { ema_update(ema, &net, cfg.ema_decay) } else { net.valid() };
             let done = step + 1;
-            let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &ema, self.val_set, cfg, self.device)).flatten();
+            let val = Self::due(cfg.val_every, done, cfg.steps).then(|| self.validation(&ema)).flatten();
             self.record(&mut curve, done, step_loss, val, pb);
             // Only a new validation can change the verdict.
             let stop = val.is_some() && cfg.plateaued(&curve);
@@ -927,7 +947,7 @@ impl Run<'_> {
                 ema.copy_from_slice(&params);
             }
             let done = step + 1;
-            let val = Self::due(cfg.val_every, done, cfg.steps).then(|| validation_loss(obj, &to_net(&ema), self.val_set, cfg, self.device)).flatten();
+            let val = Self::due(cfg.val_every, done, cfg.steps).then(|| self.validation(&to_net(&ema))).flatten();
             self.record(&mut curve, done, step_loss, val, pb);
             // Only a new validation can change the verdict.
             let stop = val.is_some() && cfg.plateaued(&curve);
@@ -982,9 +1002,10 @@ pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, sid
     };
     let say = |j: &TrainJob<'_>, (trained, secs): &(Trained, f64)| {
         if let Some(last) = trained.curve.last() {
-            let val = trained.curve.iter().rev().find_map(|p| p.val);
+            let val = trained.curve.iter().rev().find(|p| p.val.is_some());
             let label = if j.label.is_empty() { String::new() } else { format!("{} ", j.label) };
-            println!("train: {label}{} final loss {:.4}{} in {secs:.0} s", j.obj.name(), last.train, val.map(|v| format!(", validation loss {v:.4}")).unwrap_or_default());
+            let val = val.map(|p| format!(", validation loss {:.4}{}", p.val.unwrap_or_default(), p.val_start.map(|v| format!(" ({v:.4} at the one-step start)")).unwrap_or_default()));
+            println!("train: {label}{} final loss {:.4}{} in {secs:.0} s", j.obj.name(), last.train, val.unwrap_or_default());
         }
     };
     let mut out = Vec::with_capacity(jobs.len());
@@ -1029,7 +1050,7 @@ mod tests {
 
     #[test]
     fn patience_counts_validations_since_the_last_real_improvement() {
-        let curve: Vec<LossPoint> = [1.0, 0.9, 0.8995, 0.9, 0.91].iter().enumerate().flat_map(|(i, &v)| [LossPoint { step: 2 * i + 1, train: v, val: None }, LossPoint { step: 2 * i + 2, train: v, val: Some(v) }]).collect();
+        let curve: Vec<LossPoint> = [1.0, 0.9, 0.8995, 0.9, 0.91].iter().enumerate().flat_map(|(i, &v)| [LossPoint { step: 2 * i + 1, train: v, val: None, val_start: None }, LossPoint { step: 2 * i + 2, train: v, val: Some(v), val_start: None }]).collect();
         let cfg = |patience| TrainConfig { patience, ..TrainConfig::default() };
         // 0.8995 is not 0.1 % below 0.9: the best stays three validations back.
         assert!(cfg(3).plateaued(&curve) && !cfg(4).plateaued(&curve) && !cfg(0).plateaued(&curve));
