@@ -145,13 +145,14 @@ impl ModelsConfig {
     pub fn profile(p: Profile) -> Self {
         let unet = UnetConfig { transition_dim: dataset::TRANSITION, history_dim: 0, global_dim: 0, ..UnetConfig::default() };
         match p {
-            // Quick's networks trained four times longer, Large's eight times: with the plan
-            // context the budget binds (Medium single, T-CFM N = 1: 51.6 → 106.7, README), and
-            // at 8,000 steps Large's validation loss was still falling (0.1624 → 0.1613 over its
-            // last 1,000 steps, session 21) with its multi-goal N = 1 score short of 100.
+            // Quick's networks trained four times longer (about 1 h 40 min of training for the
+            // three mazes on 2 cores): with the plan context the budget binds (Medium single,
+            // T-CFM N = 1: 51.6 → 106.7, README). Large trained eight times longer (16,000
+            // steps) lowered its validation loss (0.1613 → 0.1559) but not its one-step scores
+            // on the validation episodes (session 22, README), so it stays at four.
             Profile::Standard => {
                 let q = Self::profile(Profile::Quick);
-                let steps = q.steps.iter().map(|(&m, &n)| (m, if m == MazeKind::Large { 8 * n } else { 4 * n })).collect();
+                let steps = q.steps.iter().map(|(&m, &n)| (m, 4 * n)).collect();
                 Self { profile: p, train: TrainConfig { steps: 4 * q.train.steps, val_every: 500, checkpoint_every: 500, ..q.train }, steps, ..q }
             }
             // Diffuser's Maze2D settings (DIFF-cfg): dim 32, 2e6 steps, batch 32 × 2, lr 2e-4.
@@ -445,11 +446,11 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
 #[cfg(test)]
 mod tests {
     #[test]
-    fn the_standard_profile_trains_quicks_network_four_times_longer_and_large_eight() {
+    fn the_standard_profile_trains_quicks_network_four_times_longer() {
         use crate::models::Profile;
         let (q, st) = (super::ModelsConfig::profile(Profile::Quick), super::ModelsConfig::profile(Profile::Standard));
-        for (m, times) in [(super::MazeKind::Umaze, 4), (super::MazeKind::Medium, 4), (super::MazeKind::Large, 8)] {
-            assert_eq!(st.train_of(m).steps, times * q.train_of(m).steps, "{m:?}");
+        for m in [super::MazeKind::Umaze, super::MazeKind::Medium, super::MazeKind::Large] {
+            assert_eq!(st.train_of(m).steps, 4 * q.train_of(m).steps, "{m:?}");
         }
         assert!(st.unet == q.unet && st.cfm_prediction == q.cfm_prediction);
     }
