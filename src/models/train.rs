@@ -812,7 +812,7 @@ impl Run<'_> {
     }
 
     fn record(&self, curve: &mut Vec<LossPoint>, done: usize, loss: f64, val: Option<(f64, f64)>, pb: Option<&indicatif::ProgressBar>) {
-        let (val, val_start) = (val.map(|v| v.0), val.map(|v| v.1));
+        let (val, val_start) = val.unzip();
         curve.push(LossPoint { step: done, train: loss, val, val_start });
         if let Some(pb) = pb {
             pb.inc(1);
@@ -1002,9 +1002,9 @@ pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, sid
     };
     let say = |j: &TrainJob<'_>, (trained, secs): &(Trained, f64)| {
         if let Some(last) = trained.curve.last() {
-            let val = trained.curve.iter().rev().find(|p| p.val.is_some());
+            let val = trained.curve.iter().rev().find_map(|p| Some((p.val?, p.val_start)));
             let label = if j.label.is_empty() { String::new() } else { format!("{} ", j.label) };
-            let val = val.map(|p| format!(", validation loss {:.4}{}", p.val.unwrap_or_default(), p.val_start.map(|v| format!(" ({v:.4} at the one-step start)")).unwrap_or_default()));
+            let val = val.map(|(v, start)| format!(", validation loss {v:.4}{}", start.map(|v| format!(" ({v:.4} at the one-step start)")).unwrap_or_default()));
             println!("train: {label}{} final loss {:.4}{} in {secs:.0} s", j.obj.name(), last.train, val.unwrap_or_default());
         }
     };

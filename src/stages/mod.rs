@@ -38,6 +38,16 @@ impl StageSummary {
         *self.counts.entry(key.to_string()).or_default() += n;
     }
 
+    /// A trained model's counts under `name`: its optimiser steps, the step a finished or
+    /// interrupted checkpoint was resumed from (when one was), and its loss-curve rows.
+    pub fn add_trained(&mut self, name: &str, trained: &crate::models::train::Trained) {
+        self.add(&format!("{name}_steps"), trained.steps() as u64);
+        if let Some(from) = trained.resumed_from {
+            self.add(&format!("{name}_resumed_from_step"), from as u64);
+        }
+        self.rows_out += trained.curve.len() as u64;
+    }
+
     /// Counts `n` values changed by `key` in rows that stay.
     pub fn add_changed(&mut self, key: &str, n: u64) {
         *self.changed.entry(key.to_string()).or_default() += n;

@@ -98,12 +98,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &cfg.train, train_set: &ts, val_set: &vs, dir, label: String::new() });
     }
     for (model, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.device, show_progress)?) {
-        let name = model.name();
-        s.add(&format!("{name}_steps"), trained.steps() as u64);
-        if let Some(from) = trained.resumed_from {
-            s.add(&format!("{name}_resumed_from_step"), from as u64);
-        }
-        s.rows_out += trained.curve.len() as u64;
+        s.add_trained(model.name(), &trained);
     }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

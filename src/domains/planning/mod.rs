@@ -431,12 +431,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
             jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &tcfg, train_set: &ts, val_set: &vs, dir: mdir, label: k.name().to_string() });
         }
         for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
-            s.add(&format!("{}_{}_steps", k.name(), m.name()), trained.steps() as u64);
-            // A finished checkpoint of the very same run is reused (the trainer resumes exactly); say so.
-            if let Some(from) = trained.resumed_from {
-                s.add(&format!("{}_{}_resumed_from_step", k.name(), m.name()), from as u64);
-            }
-            s.rows_out += trained.curve.len() as u64;
+            s.add_trained(&format!("{}_{}", k.name(), m.name()), &trained);
         }
     }
     s.seconds = t0.elapsed().as_secs_f64();

@@ -418,8 +418,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
             jobs.push(TrainJob { obj: obj.as_ref(), unet: &cfg.models.unet, cfg: &cfg.models.train, train_set: &ts, val_set: &vs, dir: mdir, label: d.name().to_string() });
         }
         for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
-            s.add(&format!("{}_{}_steps", d.name(), m.name()), trained.steps() as u64);
-            s.rows_out += trained.curve.len() as u64;
+            s.add_trained(&format!("{}_{}", d.name(), m.name()), &trained);
         }
     }
     s.seconds = t0.elapsed().as_secs_f64();
