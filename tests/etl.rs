@@ -1239,15 +1239,11 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     assert!(!bad.status.success() && why.contains("unknown dataset \"extreme\"") && why.contains("`high`") && why.contains("`all`"), "{why}");
 }
 
-/// A planning configuration small enough for tests (U-Maze only, H = 128).
+/// A planning configuration small enough for tests (U-Maze only, H = 128): the one `.ci/run`
+/// also runs, under a [run] section of this test's own directories.
 fn tiny_planning(dir: &Path) -> PathBuf {
-    let text = format!(
-        "[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nmazes = [\"umaze\"]\n[data]\nstream_steps = 30000\ntrain_windows = 200\nval_windows = 16\n\
-         [models.unet]\ndim = 8\ndim_mults = [1, 2, 4]\n[models.train]\nsteps = 4\nbatch_size = 8\naccumulate = 1\nval_every = 2\nval_windows = 8\ncheckpoint_every = 2\nema_start = 1\n\
-         [models.steps]\numaze = 4\n[evaluate]\nepisodes = 4\nsteps_study = [1, 2]\nsteps_study_episodes = 2\nmap_episodes = 1\n",
-        w = s(&dir.join("work")),
-        r = s(&dir.join("reports")),
-    );
+    let tiny = fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/planning_tiny.toml")).unwrap();
+    let text = format!("[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nmazes = [\"umaze\"]\n{tiny}", w = s(&dir.join("work")), r = s(&dir.join("reports")));
     let p = dir.join("planning.toml");
     fs::write(&p, text).unwrap();
     p
@@ -1293,8 +1289,8 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score") && md.contains("Plans inside walls") && md.contains("| expert (same episodes) | retrieval |"), "{md}");
     assert!(md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"), "{md}");
-    // The report says how training drew its times (the default moves half to the one-step start).
-    assert!(md.contains("50 % of the training draws at the time a one-step plan starts from") && md.contains("pinned at the ends: the start observation at step 0 and [goal, 0, 0]"), "{md}");
+    // The report says how training drew its times (the default moves three quarters to the one-step start).
+    assert!(md.contains("75 % of the training draws at the time a one-step plan starts from") && md.contains("pinned at the ends: the start observation at step 0 and [goal, 0, 0]"), "{md}");
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
     assert!(html.matches("<svg").count() >= 3, "a chart and the maze pictures");
     // The pictures draw the retrieval baseline's plan beside the planners': it runs from the

@@ -1,7 +1,8 @@
-"""Executes the notebooks against a forecast workdir, as an analyst would open them.
+"""Executes the notebooks against a workdir, as an analyst would open them.
 
-Usage: run_notebooks.py WORKDIR [NOTEBOOK ...] (default: every notebook in notebooks/).
-Each notebook's cell tagged `parameters` is replaced by `work = WORKDIR`; any cell that raises
+Usage: run_notebooks.py WORKDIR [NOTEBOOK ...]. By default, every notebook in notebooks/ whose
+`parameters` cell names a workdir of the same last name (`work = '../work/planning'` runs
+against `.../planning`); at least one must. That cell is replaced by `work = WORKDIR`; any cell that raises
 fails the run, naming the notebook and cell. The executed copies go to WORKDIR/notebooks/. Checks what a reader needs from each notebook's
 outputs (tables with rows, the figures drawn). Prints one JSON line of what ran.
 """
@@ -16,16 +17,32 @@ from nbclient import NotebookClient
 here = os.path.dirname(os.path.abspath(__file__))
 root = os.path.dirname(os.path.dirname(here))
 work = os.path.abspath(sys.argv[1])
-names = sys.argv[2:] or sorted(f for f in os.listdir(os.path.join(root, "notebooks")) if f.endswith(".ipynb"))
+
+
+def parameters(nb, name):
+    cells = [c for c in nb.cells if "parameters" in c.get("metadata", {}).get("tags", [])]
+    assert len(cells) == 1, f"{name}: {len(cells)} cells tagged 'parameters' (want one)"
+    return cells[0]
+
+
+def default_domain(name):
+    nb = nbformat.read(os.path.join(root, "notebooks", name), as_version=4)
+    m = re.fullmatch(r"\s*work\s*=\s*['\"]([^'\"]+)['\"]\s*", parameters(nb, name).source)
+    assert m, f"{name}: the parameters cell must be one line `work = '...'`"
+    return os.path.basename(m.group(1).rstrip("/"))
+
+
+names = sys.argv[2:] or sorted(
+    f for f in os.listdir(os.path.join(root, "notebooks")) if f.endswith(".ipynb") and default_domain(f) == os.path.basename(work)
+)
+assert names, f"no notebook in notebooks/ reads a workdir named {os.path.basename(work)!r}"
 
 ran = {}
 for name in names:
     path = os.path.join(root, "notebooks", name)
     nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
-    params = [c for c in nb.cells if "parameters" in c.get("metadata", {}).get("tags", [])]
-    assert len(params) == 1, f"{name}: {len(params)} cells tagged 'parameters' (want one)"
-    params[0].source = f"work = {work!r}"
+    parameters(nb, name).source = f"work = {work!r}"
     client = NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": os.path.dirname(path)}})
     try:
         client.execute()
@@ -40,6 +57,8 @@ for name in names:
     assert tables and all("<td" in t for t in tables), f"{name}: a table came out empty"
     ran[name] = {"cells": len(nb.cells), "figures": images, "tables": len(tables)}
 
+if "planning.ipynb" in ran:
+    assert ran["planning.ipynb"]["figures"] >= 3, "planning.ipynb: score by distance, the steps study and the maps must all be drawn"
 if "metrics.ipynb" in ran:
     assert ran["metrics.ipynb"]["figures"] >= 2, "metrics.ipynb: the horizon boxes and the sample map must both be drawn"
 print(json.dumps(ran))
