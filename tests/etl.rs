@@ -1289,8 +1289,8 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score") && md.contains("Plans inside walls") && md.contains("| expert (same episodes) | retrieval |"), "{md}");
     assert!(md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"), "{md}");
-    // The report says how training drew its times (the default moves three quarters to the one-step start).
-    assert!(md.contains("75 % of the training draws at the time a one-step plan starts from") && md.contains("pinned at the ends: the start observation at step 0 and [goal, 0, 0]"), "{md}");
+    // The report says how training drew its times (the default moves half to the one-step start).
+    assert!(md.contains("50 % of the training draws at the time a one-step plan starts from") && md.contains("pinned at the ends: the start observation at step 0 and [goal, 0, 0]"), "{md}");
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
     assert!(html.matches("<svg").count() >= 3, "a chart and the maze pictures");
     // The pictures draw the retrieval baseline's plan beside the planners': it runs from the

@@ -177,10 +177,10 @@ impl ModelsConfig {
                 eval_batch: 50,
                 context: Default::default(),
                 pins: Default::default(),
-                // Three quarters of the draws where a one-step plan starts: Large, quick budget,
-                // T-CFM N = 1 57.0 → 74.4 single, 50.5 → 75.8 multi at a half (session 21), and
-                // paired by episode +7.1 / +6.6 more at three quarters (session 22, README).
-                one_step_share: 0.75,
+                // Half the draws where a one-step plan starts: Large, quick budget, T-CFM N = 1
+                // 57.0 → 74.4 single, 50.5 → 75.8 multi (session 21, README). Three quarters
+                // gained more at the quick budget but not at the standard one (session 23, README).
+                one_step_share: 0.5,
                 unet: UnetConfig { dim: 16, ..unet },
                 train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
                 steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 2500), (MazeKind::Large, 2000)]),
