@@ -25,23 +25,23 @@ def parameters(nb, name):
     return cells[0]
 
 
-def default_domain(name):
-    nb = nbformat.read(os.path.join(root, "notebooks", name), as_version=4)
+def default_domain(nb, name):
     m = re.fullmatch(r"\s*work\s*=\s*['\"]([^'\"]+)['\"]\s*", parameters(nb, name).source)
     assert m, f"{name}: the parameters cell must be one line `work = '...'`"
     return os.path.basename(m.group(1).rstrip("/"))
 
 
-names = sys.argv[2:] or sorted(
-    f for f in os.listdir(os.path.join(root, "notebooks")) if f.endswith(".ipynb") and default_domain(f) == os.path.basename(work)
-)
-assert names, f"no notebook in notebooks/ reads a workdir named {os.path.basename(work)!r}"
+notebooks = {}
+for name in sys.argv[2:] or sorted(f for f in os.listdir(os.path.join(root, "notebooks")) if f.endswith(".ipynb")):
+    nb = nbformat.read(os.path.join(root, "notebooks", name), as_version=4)
+    nbformat.validate(nb)
+    if sys.argv[2:] or default_domain(nb, name) == os.path.basename(work):
+        notebooks[name] = nb
+assert notebooks, f"no notebook in notebooks/ reads a workdir named {os.path.basename(work)!r}"
 
 ran = {}
-for name in names:
+for name, nb in notebooks.items():
     path = os.path.join(root, "notebooks", name)
-    nb = nbformat.read(path, as_version=4)
-    nbformat.validate(nb)
     parameters(nb, name).source = f"work = {work!r}"
     client = NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": os.path.dirname(path)}})
     try:
