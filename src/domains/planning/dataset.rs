@@ -46,10 +46,14 @@ pub struct Limits {
 }
 
 impl Limits {
+    /// Over the stream's steps and the goals it pursues (trip windows end at rest on them, and
+    /// a goal's noise can put it beyond every position the ball visited).
     pub fn fit(s: &Stream) -> Self {
         let mut l = Limits { min: [f64::INFINITY; TRANSITION], max: [f64::NEG_INFINITY; TRANSITION] };
         for t in 0..s.obs.len() {
-            for (d, v) in step_of(s, t).into_iter().enumerate() {
+            let g = s.goal[t];
+            for (d, v) in step_of(s, t).into_iter().chain([g[0], g[1]]).enumerate() {
+                let d = if d < TRANSITION { d } else { d - 4 };
                 l.min[d] = l.min[d].min(v);
                 l.max[d] = l.max[d].max(v);
             }
@@ -73,11 +77,39 @@ pub fn train_rows(paths: &[i32], val_share: f64) -> usize {
     paths.iter().take_while(|&&p| p < first_val).count()
 }
 
-/// A window: `horizon` stream rows from `start`, all inside one path (no padding).
+/// A window: `rows` stream rows from `start`, all inside one path or trip; when `rows` is
+/// short of the horizon, the plan's remaining steps hold the ball at rest on the goal the last
+/// of them pursued ([`PlanWindows::Trips`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PlanWindow {
     pub path: i32,
     pub start: usize,
+    pub rows: usize,
+}
+
+/// How the stream is cut into training windows (serde names in the config).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanWindows {
+    /// Diffuser's (A5): every H-step stretch inside one of its paths, no padding. A window's end
+    /// is wherever the ball is after H steps: moving (0.17 % of Large's windows end slower than
+    /// 0.3 cells/s), and where it lies a few moves from the start the stretch is a detour.
+    Paths,
+    /// The expert's trips (the rows that pursue one goal, up to the arrival): a window from
+    /// every row of a trip, its steps past the arrival the ball at rest on that goal, as an
+    /// episode's plan must end (A5 pins [goal, 0, 0]): the way there, then staying.
+    #[default]
+    Trips,
+}
+
+impl PlanWindows {
+    /// For the report.
+    pub fn describe(self) -> &'static str {
+        match self {
+            PlanWindows::Paths => "H-step stretches inside Diffuser's paths, no padding (A5)",
+            PlanWindows::Trips => "from every step of an expert trip towards one goal, the steps after its arrival the ball at rest on that goal ([0, 0, goal, 0, 0]; ARCHITECTURE.md, \"Planning\")",
+        }
+    }
 }
 
 /// Every window start that stays inside its path (Diffuser's `use_padding = False`; the last
@@ -93,11 +125,51 @@ pub fn windows(paths: &[i32], horizon: usize, max_windows: usize) -> Vec<PlanWin
         }
         let len = (b - a).saturating_sub(1);
         for start in 0..len.saturating_sub(horizon) {
-            all.push(PlanWindow { path: paths[a], start: a + start });
+            all.push(PlanWindow { path: paths[a], start: a + start, rows: horizon });
         }
         a = b;
     }
     crate::stages::evaluate::subset(&all, max_windows)
+}
+
+/// The expert's trips inside rows `lo..hi` that end by arriving, as (first row, rows): a trip
+/// ends where the pursued goal changes. One that ends by the expert's time-out (the ball is then
+/// elsewhere) or runs past `lo..hi` is left out.
+pub fn trips(s: &Stream, lo: usize, hi: usize) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut a = lo;
+    while a < hi {
+        let mut b = a + 1;
+        while b < s.goal.len() && s.goal[b] == s.goal[a] {
+            b += 1;
+        }
+        let last = s.obs[b - 1];
+        let started = a == 0 || s.goal[a - 1] != s.goal[a];
+        if started && b <= hi && b < s.goal.len() && super::expert::reached([last[0], last[1]], s.goal[a]) {
+            out.push((a, b - a));
+        }
+        a = b;
+    }
+    out
+}
+
+/// A window from every row of every arriving trip in rows `lo..hi` (`paths` names the path of
+/// its first row), then `max_windows` of them evenly spaced (0 = all).
+pub fn trip_windows(s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: usize, max_windows: usize) -> Vec<PlanWindow> {
+    let mut all = Vec::new();
+    for (a, len) in trips(s, lo, hi) {
+        for start in a..a + len {
+            all.push(PlanWindow { path: paths[start], start, rows: (a + len - start).min(horizon) });
+        }
+    }
+    crate::stages::evaluate::subset(&all, max_windows)
+}
+
+/// A window's plan steps: its stream rows, then the ball at rest on the goal of the last one.
+pub fn window_steps(s: &Stream, w: &PlanWindow, horizon: usize) -> Vec<[f64; TRANSITION]> {
+    let last = w.start + w.rows - 1;
+    let g = s.goal[last];
+    (0..horizon).map(|k| if k < w.rows { step_of(s, w.start + k) } else { [0.0, 0.0, g[0], g[1], 0.0, 0.0] }).collect()
 }
 
 /// What the network sees beside Diffuser's [action | observation] (serde names in the config).
@@ -194,9 +266,9 @@ pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ct
     let mut ws = crate::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f, g: 0, pin_mask: Some(pin_mask(horizon, ctx, pins)), ..Default::default() };
     ws.future.reserve(w.len() * horizon * f);
     for win in w {
-        let steps: Vec<[f64; TRANSITION]> = (win.start..win.start + horizon).map(|t| step_of(s, t)).collect();
-        let (a, b) = (s.obs[win.start], s.obs[win.start + horizon - 1]);
-        plan_rows(lim, ctx, &steps, [a[0], a[1]], [b[0], b[1]], &mut ws.future);
+        let steps = window_steps(s, win, horizon);
+        let (a, b) = (steps[0], steps[horizon - 1]);
+        plan_rows(lim, ctx, &steps, [a[2], a[3]], [b[2], b[3]], &mut ws.future);
     }
     ws
 }
@@ -276,17 +348,20 @@ fn windows_schema() -> Arc<Schema> {
         Field::new("split", DataType::Utf8, false),
         Field::new("path", DataType::Int32, false),
         Field::new("start_step", DataType::Int64, false),
+        Field::new("stream_rows", DataType::Int32, false),
         Field::new("horizon", DataType::Int32, false),
     ]))
 }
 
-/// Windows as an index into the stream (rows `start_step` .. `start_step + horizon`).
+/// Windows as an index into the stream (rows `start_step` .. `start_step + stream_rows`; the
+/// plan's other `horizon − stream_rows` steps hold the ball at rest on the last row's goal).
 pub fn windows_batch(maze: MazeKind, split: &str, w: &[PlanWindow], horizon: usize) -> Result<RecordBatch> {
     let cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(w.iter().map(|_| maze.name()))),
         Arc::new(StringArray::from_iter_values(w.iter().map(|_| split))),
         Arc::new(Int32Array::from_iter_values(w.iter().map(|x| x.path))),
         Arc::new(Int64Array::from_iter_values(w.iter().map(|x| x.start as i64))),
+        Arc::new(Int32Array::from_iter_values(w.iter().map(|x| x.rows as i32))),
         Arc::new(Int32Array::from_iter_values(w.iter().map(|_| horizon as i32))),
     ];
     Ok(RecordBatch::try_new(windows_schema(), cols)?)
@@ -298,8 +373,10 @@ pub fn read_windows(path: &Path) -> Result<Vec<PlanWindow>> {
         let b = b?;
         let at = || format!("{}", path.display());
         let (p, s) = (column::<Int32Array>(&b, "path").with_context(at)?, column::<Int64Array>(&b, "start_step").with_context(at)?);
+        let (r, h) = (column::<Int32Array>(&b, "stream_rows").with_context(at)?, column::<Int32Array>(&b, "horizon").with_context(at)?);
         for i in 0..b.num_rows() {
-            out.push(PlanWindow { path: p.value(i), start: s.value(i) as usize });
+            anyhow::ensure!((1..=h.value(i)).contains(&r.value(i)), "{}: row {i}: stream_rows {} outside 1..={}", path.display(), r.value(i), h.value(i));
+            out.push(PlanWindow { path: p.value(i), start: s.value(i) as usize, rows: r.value(i) as usize });
         }
     }
     Ok(out)
@@ -359,6 +436,54 @@ mod tests {
     }
 
     #[test]
+    fn trip_windows_follow_one_goal_to_its_arrival_and_then_rest_there() {
+        let m = Maze::new(MazeKind::Umaze);
+        let s = generate(&m, 20_000, &mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
+        let paths = segment(&m, &s);
+        let (lo, hi, h) = (1000, 15_000, 128);
+        let trips = trips(&s, lo, hi);
+        assert!(trips.len() >= 20, "{} trips", trips.len());
+        for &(a, len) in &trips {
+            assert!(a >= lo && a + len <= hi && s.goal[a - 1] != s.goal[a] && s.goal[a + len] != s.goal[a], "a whole trip inside the rows");
+            assert!(s.goal[a..a + len].iter().all(|g| *g == s.goal[a]), "one goal");
+            let last = s.obs[a + len - 1];
+            let gc = [s.goal[a][0].round(), s.goal[a][1].round()];
+            assert!((last[0] - gc[0]).hypot(last[1] - gc[1]) < 0.1 + 1e-9, "it ends at its goal's cell centre");
+        }
+        // Every arrival inside the rows (a goal change while the ball is at its goal) ends a trip.
+        let arrivals = (lo + 1..hi - 1).filter(|&t| s.goal[t] != s.goal[t + 1] && super::super::expert::reached([s.obs[t][0], s.obs[t][1]], s.goal[t])).count();
+        assert!(arrivals - trips.len() <= 1, "{arrivals} arrivals, {} trips (the first may start before the rows)", trips.len());
+        let w = trip_windows(&s, &paths, lo, hi, h, 0);
+        assert_eq!(w.len(), trips.iter().map(|t| t.1).sum::<usize>(), "a window from every row of every trip");
+        assert!(w.iter().any(|x| x.rows == h) && w.iter().any(|x| x.rows == 1));
+        let lim = Limits::fit(&s);
+        let sub: Vec<PlanWindow> = w.iter().copied().step_by(97).collect();
+        let ws = window_set(&s, &lim, &sub, h, PlanContext::ClockAndEnds, PlanPins::Observations);
+        for (i, x) in sub.iter().enumerate() {
+            let steps = window_steps(&s, x, h);
+            let g = s.goal[x.start + x.rows - 1];
+            for (k, st) in steps.iter().enumerate() {
+                if k < x.rows {
+                    assert_eq!(*st, step_of(&s, x.start + k));
+                    assert_eq!(s.goal[x.start + k], g, "the stream rows pursue one goal");
+                } else {
+                    assert_eq!(*st, [0.0, 0.0, g[0], g[1], 0.0, 0.0], "at rest on the goal, no action");
+                }
+            }
+            // A padded window's pinned end is A5's planning pin: [goal, 0, 0].
+            let end = &ws.future[(i * h + h - 1) * 11..(i * h + h) * 11];
+            if x.rows < h {
+                for (d, v) in [g[0], g[1], 0.0, 0.0].into_iter().enumerate() {
+                    assert!((lim.denormalise(2 + d, end[2 + d] as f64) - v).abs() < 1e-5);
+                    assert!((lim.denormalise(2 + d % 2, end[9 + d % 2] as f64) - [g[0], g[1]][d % 2]).abs() < 1e-5, "the goal channels");
+                }
+            }
+        }
+        // The rows before `lo` hold the first trip's start: no window starts mid-trip.
+        assert!(trip_windows(&s, &paths, trips[0].0 + 1, hi, h, 0).iter().all(|x| x.start >= trips[1].0));
+    }
+
+    #[test]
     fn stream_and_windows_round_trip_through_parquet() {
         let m = Maze::new(MazeKind::Medium);
         let s = generate(&m, 3000, &mut rand_chacha::ChaCha8Rng::seed_from_u64(2));
@@ -370,7 +495,9 @@ mod tests {
         assert_eq!(back.obs, s.obs);
         assert_eq!(back.act, s.act);
         assert_eq!(bp, paths);
-        let w = windows(&paths, 32, 50);
+        let mut w = windows(&paths, 32, 50);
+        w.extend(trip_windows(&s, &paths, 0, paths.len(), 32, 50));
+        assert!(w.iter().any(|x| x.rows < 32));
         let q = dir.path().join("w.parquet");
         crate::store::write_parquet_atomic(&q, &windows_batch(MazeKind::Medium, "train", &w, 32).unwrap()).unwrap();
         assert_eq!(read_windows(&q).unwrap(), w);

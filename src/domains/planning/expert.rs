@@ -21,6 +21,13 @@ fn gridify(p: [f64; 2]) -> (i64, i64) {
     (p[0].round() as i64, p[1].round() as i64)
 }
 
+/// The controller's test that the ball at `pos` has reached `goal` (its speed test always holds
+/// at the speed limit).
+pub fn reached(pos: [f64; 2], goal: [f64; 2]) -> bool {
+    let g = gridify(goal);
+    ((pos[0] - g.0 as f64).powi(2) + (pos[1] - g.1 as f64).powi(2)).sqrt() < SOLVE_THRESH
+}
+
 /// Hard-max Q-iteration towards `target` (reward 1 for being in it), then the greedy rollout from
 /// `start` (≤ 100 moves): the cells visited after `start`, the target's last.
 pub fn grid_path(maze: &Maze, start: (i64, i64), target: (i64, i64)) -> Vec<(i64, i64)> {
@@ -110,7 +117,7 @@ impl WaypointController {
         let tp = [t.0 as f64, t.1 as f64];
         let dist = |a: [f64; 2], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
         let vel_norm = dist(self.prev, s.pos);
-        let not_solved = dist(s.pos, tp) >= SOLVE_THRESH || vel_norm >= VEL_THRESH;
+        let not_solved = !reached(s.pos, target) || vel_norm >= VEL_THRESH;
         let wp = if not_solved { self.waypoints.get(self.idx).copied().unwrap_or(tp) } else { tp };
         let a = [0, 1].map(|k| (P_GAIN * (wp[k] - s.pos[k]) + D_GAIN * s.vel[k]).clamp(-1.0, 1.0));
         if not_solved && dist(s.pos, wp) < SOLVE_THRESH && vel_norm < VEL_THRESH && self.idx + 1 < self.waypoints.len() {

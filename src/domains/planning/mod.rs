@@ -77,6 +77,8 @@ pub struct DataConfig {
     /// Share of the stream's paths (the last ones) held out for the validation loss.
     pub val_share: f64,
     pub val_windows: usize,
+    /// How the stream is cut into windows (see [`dataset::PlanWindows`]).
+    pub windows: dataset::PlanWindows,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -127,7 +129,7 @@ impl Default for RunConfig {
 }
 impl Default for DataConfig {
     fn default() -> Self {
-        Self { stream_steps: 0, seed: 0, train_windows: 20_000, val_share: 0.05, val_windows: 256 }
+        Self { stream_steps: 0, seed: 0, train_windows: 20_000, val_share: 0.05, val_windows: 256, windows: Default::default() }
     }
 }
 impl Default for ModelsConfig {
@@ -272,7 +274,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().flat_map(|m| ["train", "val"].map(|sp| r.dir(s.name).join(m.name()).join(format!("{sp}.parquet")))).collect();
             let sim_dir = r.dir("simulate");
-            let part = (c.cfg.data.train_windows, c.cfg.data.val_share, c.cfg.data.val_windows);
+            let part = (c.cfg.data.train_windows, c.cfg.data.val_share, c.cfg.data.val_windows, c.cfg.data.windows);
             r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
@@ -367,13 +369,21 @@ fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("window");
     for &k in &cfg.run.mazes {
-        let (_, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
+        let (stream, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
         s.rows_in += paths.len() as u64;
         let h = k.horizon();
         let train_rows = dataset::train_rows(&paths, cfg.data.val_share);
-        let train = dataset::windows(&paths[..train_rows], h, cfg.data.train_windows);
-        let val: Vec<dataset::PlanWindow> = dataset::windows(&paths[train_rows..], h, cfg.data.val_windows).into_iter().map(|w| dataset::PlanWindow { start: w.start + train_rows, ..w }).collect();
-        anyhow::ensure!(!train.is_empty(), "{}: no path of the stream is {h} steps long; generate a longer stream (data.stream_steps)", k.name());
+        let (train, val) = match cfg.data.windows {
+            dataset::PlanWindows::Paths => (
+                dataset::windows(&paths[..train_rows], h, cfg.data.train_windows),
+                dataset::windows(&paths[train_rows..], h, cfg.data.val_windows).into_iter().map(|w| dataset::PlanWindow { start: w.start + train_rows, ..w }).collect(),
+            ),
+            dataset::PlanWindows::Trips => (
+                dataset::trip_windows(&stream, &paths, 0, train_rows, h, cfg.data.train_windows),
+                dataset::trip_windows(&stream, &paths, train_rows, paths.len(), h, cfg.data.val_windows),
+            ),
+        };
+        anyhow::ensure!(!train.is_empty(), "{}: the train rows hold no window (no path of {h} steps for windows = \"paths\", no finished trip for \"trips\"); generate a longer stream (data.stream_steps)", k.name());
         let out = dir.join(k.name());
         std::fs::create_dir_all(&out)?;
         for (split, w) in [("train", &train), ("val", &val)] {

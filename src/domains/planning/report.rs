@@ -237,12 +237,13 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let _ = writeln!(
         md,
         "Data: per maze one continuous stream of D4RL's expert (seed {}) on our point-mass simulator, segmented as Diffuser does (a path ends when the ball leaves the fixed goal's 0.5 disc); \
-         up to {} training windows of H = 128 / 256 / 384 steps of [action | observation] per maze, normalised per dimension to [−1, 1]; the last {} % of the paths are the validation split. \
+         up to {} training windows of H = 128 / 256 / 384 steps of [action | observation] per maze ({}), normalised per dimension to [−1, 1]; the last {} % of the paths are the validation split. \
          Evaluation: {} fresh episodes per maze and task (reset seeds from {}; none of them is in the data), one plan per episode with the start observation and [goal, 0, 0] pinned at its first and last step \
          (inpainting at every sampling step), followed open loop for 300 / 600 / 800 steps with action = (plan position − position) + (plan velocity − velocity); \
          score = 100 × (return − ref_min) / (ref_max − ref_min), mean ± standard error over the episodes.\n",
         cfg.data.seed,
         cfg.data.train_windows,
+        cfg.data.windows.describe(),
         (cfg.data.val_share * 100.0).round(),
         cfg.evaluate.episodes,
         cfg.evaluate.seed,
