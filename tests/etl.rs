@@ -1256,18 +1256,19 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     let out = ok(&pipeline(&["run", "planning", "--config", s(&cfg)]));
     assert!(out.contains("expert score") && out.contains("report:"), "{out}");
     let work = d.path().join("work");
-    // The stream inside the maze, path ids in order; every window inside one path of the stream.
+    // The stream inside the maze, path ids in order; every window's stream rows pursue one goal
+    // (trip windows), some of them padded at rest past the arrival.
     let got = python(
         "import duckdb,sys; c=duckdb.connect(); w=sys.argv[1]; \
          print(*c.execute(f\"select count(*), bool_and(x between 0.3 and 3.4 and y between 0.3 and 3.4), bool_and(abs(ux) <= 1 and abs(uy) <= 1) from read_parquet('{w}/simulate/umaze/stream.parquet')\").fetchone()); \
          print(c.execute(f\"select count(*) from (select step, path, lag(path) over (order by step) as prev from read_parquet('{w}/simulate/umaze/stream.parquet')) where path < prev\").fetchone()[0]); \
-         print(*c.execute(f\"select count(distinct w.start_step), bool_and(s.path = w.path) from read_parquet('{w}/window/umaze/*.parquet') w join read_parquet('{w}/simulate/umaze/stream.parquet') s on s.step between w.start_step and w.start_step + w.horizon - 1\").fetchone())",
+         print(*c.execute(f\"select count(*), bool_and(stream_rows between 1 and horizon), bool_or(stream_rows < horizon), bool_and(goals = 1) from (select w.start_step, w.stream_rows, w.horizon, count(distinct (s.goal_x, s.goal_y)) as goals from read_parquet('{w}/window/umaze/*.parquet') w join read_parquet('{w}/simulate/umaze/stream.parquet') s on s.step between w.start_step and w.start_step + w.stream_rows - 1 group by all)\").fetchone())",
         &[s(&work)],
     );
     let lines: Vec<&str> = got.lines().collect();
     assert_eq!(lines[0], "30000 True True", "stream: {got}");
     assert_eq!(lines[1], "0", "path ids never decrease");
-    assert!(lines[2].ends_with("True") && lines[2].split_whitespace().next().unwrap().parse::<u32>().unwrap() >= 100, "windows: {got}");
+    assert!(lines[2].ends_with("True True True") && lines[2].split_whitespace().next().unwrap().parse::<u32>().unwrap() >= 100, "windows: {got}");
     // Flat metric rows: maze, task, model, sampling steps; scores at N = 1 and N = T = 64.
     let m = python(
         "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if r['study']=='main' and r['metric']=='score']; \
