@@ -100,6 +100,10 @@ pub enum PlanWindows {
     /// episode's plan must end (A5 pins [goal, 0, 0]): the way there, then staying.
     #[default]
     Trips,
+    /// As `trips`, but where the rest of a trip is longer than H the window takes all of it,
+    /// resampled to H steps (velocities scaled to the faster clock), and ends at rest on the goal:
+    /// every window joins its start to its goal, also where the expert's pace would take longer.
+    TripsStretched,
 }
 
 impl PlanWindows {
@@ -108,6 +112,7 @@ impl PlanWindows {
         match self {
             PlanWindows::Paths => "H-step stretches inside Diffuser's paths, no padding (A5)",
             PlanWindows::Trips => "from every step of an expert trip towards one goal, the steps after its arrival the ball at rest on that goal ([0, 0, goal, 0, 0]; ARCHITECTURE.md, \"Planning\")",
+            PlanWindows::TripsStretched => "from every step of an expert trip towards one goal to its arrival, resampled to H steps where longer, then the ball at rest on that goal ([0, 0, goal, 0, 0]; ARCHITECTURE.md, \"Planning\")",
         }
     }
 }
@@ -154,22 +159,42 @@ pub fn trips(s: &Stream, lo: usize, hi: usize) -> Vec<(usize, usize)> {
 }
 
 /// A window from every row of every arriving trip in rows `lo..hi` (`paths` names the path of
-/// its first row), then `max_windows` of them evenly spaced (0 = all).
-pub fn trip_windows(s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: usize, max_windows: usize) -> Vec<PlanWindow> {
+/// its first row), then `max_windows` of them evenly spaced (0 = all). `stretch`: a window takes
+/// the whole rest of its trip, more than `horizon` rows where it is longer ([`window_steps`]).
+pub fn trip_windows(s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: usize, max_windows: usize, stretch: bool) -> Vec<PlanWindow> {
     let mut all = Vec::new();
     for (a, len) in trips(s, lo, hi) {
         for start in a..a + len {
-            all.push(PlanWindow { path: paths[start], start, rows: (a + len - start).min(horizon) });
+            let rest = a + len - start;
+            all.push(PlanWindow { path: paths[start], start, rows: if stretch { rest } else { rest.min(horizon) } });
         }
     }
     crate::stages::evaluate::subset(&all, max_windows)
 }
 
 /// A window's plan steps: its stream rows, then the ball at rest on the goal of the last one.
+/// More rows than steps (stretched trips): the rows and the rest after them resampled to the
+/// horizon, the nearest row for each step, its velocity scaled to the faster clock.
 pub fn window_steps(s: &Stream, w: &PlanWindow, horizon: usize) -> Vec<[f64; TRANSITION]> {
     let last = w.start + w.rows - 1;
     let g = s.goal[last];
-    (0..horizon).map(|k| if k < w.rows { step_of(s, w.start + k) } else { [0.0, 0.0, g[0], g[1], 0.0, 0.0] }).collect()
+    let rest = [0.0, 0.0, g[0], g[1], 0.0, 0.0];
+    if w.rows <= horizon {
+        return (0..horizon).map(|k| if k < w.rows { step_of(s, w.start + k) } else { rest }).collect();
+    }
+    let speedup = w.rows as f64 / (horizon - 1) as f64;
+    (0..horizon)
+        .map(|k| {
+            let j = (k as f64 * speedup).round() as usize;
+            if j >= w.rows {
+                return rest;
+            }
+            let mut st = step_of(s, w.start + j);
+            st[4] *= speedup;
+            st[5] *= speedup;
+            st
+        })
+        .collect()
 }
 
 /// What the network sees beside Diffuser's [action | observation] (serde names in the config).
@@ -375,7 +400,7 @@ pub fn read_windows(path: &Path) -> Result<Vec<PlanWindow>> {
         let (p, s) = (column::<Int32Array>(&b, "path").with_context(at)?, column::<Int64Array>(&b, "start_step").with_context(at)?);
         let (r, h) = (column::<Int32Array>(&b, "stream_rows").with_context(at)?, column::<Int32Array>(&b, "horizon").with_context(at)?);
         for i in 0..b.num_rows() {
-            anyhow::ensure!((1..=h.value(i)).contains(&r.value(i)), "{}: row {i}: stream_rows {} outside 1..={}", path.display(), r.value(i), h.value(i));
+            anyhow::ensure!(r.value(i) >= 1 && h.value(i) >= 2, "{}: row {i}: stream_rows {} (at least 1) or horizon {} (at least 2)", path.display(), r.value(i), h.value(i));
             out.push(PlanWindow { path: p.value(i), start: s.value(i) as usize, rows: r.value(i) as usize });
         }
     }
@@ -453,7 +478,7 @@ mod tests {
         // Every arrival inside the rows (a goal change while the ball is at its goal) ends a trip.
         let arrivals = (lo + 1..hi - 1).filter(|&t| s.goal[t] != s.goal[t + 1] && super::super::expert::reached([s.obs[t][0], s.obs[t][1]], s.goal[t])).count();
         assert!(arrivals - trips.len() <= 1, "{arrivals} arrivals, {} trips (the first may start before the rows)", trips.len());
-        let w = trip_windows(&s, &paths, lo, hi, h, 0);
+        let w = trip_windows(&s, &paths, lo, hi, h, 0, false);
         assert_eq!(w.len(), trips.iter().map(|t| t.1).sum::<usize>(), "a window from every row of every trip");
         assert!(w.iter().any(|x| x.rows == h) && w.iter().any(|x| x.rows == 1));
         let lim = Limits::fit(&s);
@@ -479,8 +504,27 @@ mod tests {
                 }
             }
         }
+        // Stretched: every window runs to its trip's arrival and ends at rest; a longer rest of
+        // the trip is resampled to the horizon, its velocities scaled to the faster clock.
+        let st = trip_windows(&s, &paths, lo, hi, 32, 0, true);
+        assert_eq!(st.len(), w.len());
+        assert!(st.iter().all(|x| x.rows >= 1 && s.goal[x.start + x.rows] != s.goal[x.start]), "each window ends at its trip's arrival");
+        let long: Vec<&PlanWindow> = st.iter().filter(|x| x.rows > 32).collect();
+        assert!(long.len() > 100);
+        for x in long.iter().step_by(37) {
+            let steps = window_steps(&s, x, 32);
+            let g = s.goal[x.start];
+            assert_eq!(steps[31], [0.0, 0.0, g[0], g[1], 0.0, 0.0]);
+            let f = x.rows as f64 / 31.0;
+            for k in [0, 15, 30] {
+                let j = (k as f64 * f).round() as usize;
+                let o = s.obs[x.start + j];
+                assert_eq!(steps[k][2..4], o[..2], "step {k} is row {j} of the trip");
+                assert!((steps[k][4] - o[2] * f).abs() < 1e-12 && (steps[k][5] - o[3] * f).abs() < 1e-12);
+            }
+        }
         // The rows before `lo` hold the first trip's start: no window starts mid-trip.
-        assert!(trip_windows(&s, &paths, trips[0].0 + 1, hi, h, 0).iter().all(|x| x.start >= trips[1].0));
+        assert!(trip_windows(&s, &paths, trips[0].0 + 1, hi, h, 0, false).iter().all(|x| x.start >= trips[1].0));
     }
 
     #[test]
@@ -496,7 +540,7 @@ mod tests {
         assert_eq!(back.act, s.act);
         assert_eq!(bp, paths);
         let mut w = windows(&paths, 32, 50);
-        w.extend(trip_windows(&s, &paths, 0, paths.len(), 32, 50));
+        w.extend(trip_windows(&s, &paths, 0, paths.len(), 32, 50, true));
         assert!(w.iter().any(|x| x.rows < 32));
         let q = dir.path().join("w.parquet");
         crate::store::write_parquet_atomic(&q, &windows_batch(MazeKind::Medium, "train", &w, 32).unwrap()).unwrap();
