@@ -79,7 +79,8 @@ pub fn train_rows(paths: &[i32], val_share: f64) -> usize {
 
 /// A window: `rows` stream rows from `start`, all inside one path or trip; when `rows` is
 /// short of the horizon, the plan's remaining steps hold the ball at rest on the goal the last
-/// of them pursued ([`PlanWindows::Trips`]).
+/// of them pursued ([`PlanWindows::Trips`]); more rows than the horizon are resampled to it
+/// ([`PlanWindows::TripsStretched`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PlanWindow {
     pub path: i32,
@@ -98,11 +99,11 @@ pub enum PlanWindows {
     /// The expert's trips (the rows that pursue one goal, up to the arrival): a window from
     /// every row of a trip, its steps past the arrival the ball at rest on that goal, as an
     /// episode's plan must end (A5 pins [goal, 0, 0]): the way there, then staying.
-    #[default]
     Trips,
     /// As `trips`, but where the rest of a trip is longer than H the window takes all of it,
     /// resampled to H steps (velocities scaled to the faster clock), and ends at rest on the goal:
     /// every window joins its start to its goal, also where the expert's pace would take longer.
+    #[default]
     TripsStretched,
 }
 
