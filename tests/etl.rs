@@ -1257,12 +1257,12 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     assert!(out.contains("expert score") && out.contains("report:"), "{out}");
     let work = d.path().join("work");
     // The stream inside the maze, path ids in order; every window's stream rows pursue one goal
-    // (trip windows), some of them padded at rest past the arrival.
+    // (trip windows), some padded at rest past the arrival, some longer trips resampled to H.
     let got = python(
         "import duckdb,sys; c=duckdb.connect(); w=sys.argv[1]; \
          print(*c.execute(f\"select count(*), bool_and(x between 0.3 and 3.4 and y between 0.3 and 3.4), bool_and(abs(ux) <= 1 and abs(uy) <= 1) from read_parquet('{w}/simulate/umaze/stream.parquet')\").fetchone()); \
          print(c.execute(f\"select count(*) from (select step, path, lag(path) over (order by step) as prev from read_parquet('{w}/simulate/umaze/stream.parquet')) where path < prev\").fetchone()[0]); \
-         print(*c.execute(f\"select count(*), bool_and(stream_rows between 1 and horizon), bool_or(stream_rows < horizon), bool_and(goals = 1) from (select w.start_step, w.stream_rows, w.horizon, count(distinct (s.goal_x, s.goal_y)) as goals from read_parquet('{w}/window/umaze/*.parquet') w join read_parquet('{w}/simulate/umaze/stream.parquet') s on s.step between w.start_step and w.start_step + w.stream_rows - 1 group by all)\").fetchone())",
+         print(*c.execute(f\"select count(*), bool_and(stream_rows >= 1), bool_or(stream_rows < horizon) and bool_or(stream_rows > horizon), bool_and(goals = 1) from (select w.start_step, w.stream_rows, w.horizon, count(distinct (s.goal_x, s.goal_y)) as goals from read_parquet('{w}/window/umaze/*.parquet') w join read_parquet('{w}/simulate/umaze/stream.parquet') s on s.step between w.start_step and w.start_step + w.stream_rows - 1 group by all)\").fetchone())",
         &[s(&work)],
     );
     let lines: Vec<&str> = got.lines().collect();
