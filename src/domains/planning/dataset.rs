@@ -173,6 +173,26 @@ pub fn trip_windows(s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: us
     crate::stages::evaluate::subset(&all, max_windows)
 }
 
+/// The windows that `kind` cuts from rows `lo..hi` of the stream (`max_windows` of them evenly
+/// spaced, 0 = all): the train split is `0..train_rows`, the validation split the rest. One
+/// function for the window stage and the retrieval baseline, so both see the same windows.
+pub fn windows_in(kind: PlanWindows, s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: usize, max_windows: usize) -> Vec<PlanWindow> {
+    match kind {
+        PlanWindows::Paths => windows(&paths[lo..hi], horizon, max_windows).into_iter().map(|w| PlanWindow { start: w.start + lo, ..w }).collect(),
+        PlanWindows::Trips | PlanWindows::TripsStretched => trip_windows(s, paths, lo, hi, horizon, max_windows, kind == PlanWindows::TripsStretched),
+    }
+}
+
+/// The position of a window's last plan step, as [`window_steps`] gives it, without building them.
+pub fn window_end(s: &Stream, w: &PlanWindow, horizon: usize) -> [f64; 2] {
+    if w.rows == horizon {
+        let o = s.obs[w.start + horizon - 1];
+        [o[0], o[1]]
+    } else {
+        s.goal[w.start + w.rows - 1]
+    }
+}
+
 /// A window's plan steps: its stream rows, then the ball at rest on the goal of the last one.
 /// More rows than steps (stretched trips): the rows and the rest after them resampled to the
 /// horizon, the nearest row for each step, its velocity scaled to the faster clock.

@@ -78,47 +78,48 @@ impl Planner {
 }
 
 /// The retrieval baseline: no network, a plan is looked up in the expert's data. It is the mean
-/// of the `k` windows (every start of the train paths, not only the training subset) whose
-/// first and last positions lie nearest the pinned start and goal, by the larger of the two
-/// distances, with its ends pinned as a planner's are. With k = 1 a plan is a
-/// stretch of the expert's own path (never inside a wall); a larger k averages routes where they
+/// of the `k` train windows (cut as `data.windows` cuts them for training, every one, not only
+/// the training subset) whose first and last plan positions lie nearest the pinned start and
+/// goal, by the larger of the two distances, with its ends pinned as a planner's are. With k = 1
+/// a plan is the expert's own way (never inside a wall); a larger k averages routes where they
 /// part, as the conditional mean that a one-step planner learns does.
 pub struct Retrieval {
     stream: expert::Stream,
-    starts: Vec<usize>,
+    windows: Vec<dataset::PlanWindow>,
+    ends: Vec<[f64; 2]>,
     horizon: usize,
     k: usize,
     pins: dataset::PlanPins,
 }
 
 impl Retrieval {
-    pub fn new(stream: expert::Stream, paths: &[i32], val_share: f64, horizon: usize, k: usize, pins: dataset::PlanPins) -> Self {
-        let starts = dataset::windows(&paths[..dataset::train_rows(paths, val_share)], horizon, 0).into_iter().map(|w| w.start).collect();
-        Self { stream, starts, horizon, k: k.max(1), pins }
+    pub fn new(stream: expert::Stream, windows: Vec<dataset::PlanWindow>, horizon: usize, k: usize, pins: dataset::PlanPins) -> Self {
+        let ends = windows.iter().map(|w| dataset::window_end(&stream, w, horizon)).collect();
+        Self { stream, windows, ends, horizon, k: k.max(1), pins }
     }
 
-    /// The stream rows where the chosen windows start (nearest first).
-    pub fn nearest(&self, start: [f64; 2], goal: [f64; 2]) -> Vec<usize> {
-        let dist = |a: [f64; 4], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
-        let h = self.horizon;
+    /// The chosen windows (nearest first).
+    pub fn nearest(&self, start: [f64; 2], goal: [f64; 2]) -> Vec<dataset::PlanWindow> {
+        let dist = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
         let mut best: Vec<(f64, usize)> = Vec::with_capacity(self.k + 1);
-        for &t in &self.starts {
-            let d = dist(self.stream.obs[t], start).max(dist(self.stream.obs[t + h - 1], goal));
+        for (i, (w, end)) in self.windows.iter().zip(&self.ends).enumerate() {
+            let o = self.stream.obs[w.start];
+            let d = dist([o[0], o[1]], start).max(dist(*end, goal));
             if best.len() < self.k || d < best[best.len() - 1].0 {
                 let at = best.partition_point(|&(e, _)| e <= d);
-                best.insert(at, (d, t));
+                best.insert(at, (d, i));
                 best.truncate(self.k);
             }
         }
-        best.into_iter().map(|(_, t)| t).collect()
+        best.into_iter().map(|(_, i)| self.windows[i]).collect()
     }
 
     pub fn plan(&self, start: [f64; 4], goal: [f64; 2]) -> Vec<[f64; TRANSITION]> {
         let (h, chosen) = (self.horizon, self.nearest([start[0], start[1]], goal));
         let mut plan = vec![[0.0; TRANSITION]; h];
-        for &t in &chosen {
-            for (j, step) in plan.iter_mut().enumerate() {
-                for (a, b) in step.iter_mut().zip(dataset::step_of(&self.stream, t + j)) {
+        for w in &chosen {
+            for (step, x) in plan.iter_mut().zip(dataset::window_steps(&self.stream, w, h)) {
+                for (a, b) in step.iter_mut().zip(x) {
                     *a += b / chosen.len() as f64;
                 }
             }
@@ -369,7 +370,8 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
             0 => None,
             n => {
                 let (stream, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
-                Some(Retrieval::new(stream, &paths, cfg.data.val_share, k.horizon(), n, cfg.models.pins))
+                let train = dataset::windows_in(cfg.data.windows, &stream, &paths, 0, dataset::train_rows(&paths, cfg.data.val_share), k.horizon(), 0);
+                Some(Retrieval::new(stream, train, k.horizon(), n, cfg.models.pins))
             }
         };
         for &task in &cfg.run.tasks {
@@ -564,35 +566,43 @@ mod tests {
         let h = maze.kind.horizon();
         let train_rows = dataset::train_rows(&paths, 0.2);
         assert!(train_rows < paths.len(), "the test needs validation paths");
-        let one = Retrieval::new(stream.clone(), &paths, 0.2, h, 1, dataset::PlanPins::Observations);
         let eps = episodes(&maze, Task::Multi, 30, 2);
-        let train_windows = dataset::windows(&paths[..train_rows], h, 0);
-        let mut scores = Vec::new();
-        for e in &eps {
-            let t = one.nearest(e.start.pos, e.goal)[0];
-            assert!(t + h <= train_rows && paths[t] == paths[t + h - 1], "window {t} lies in one train path");
-            let plan = one.plan(e.start.obs(), e.goal);
-            // Between its pins, the plan is that stretch of the expert's stream, step for step.
-            assert!((1..h - 1).all(|j| plan[j] == dataset::step_of(&stream, t + j)));
-            assert_eq!((plan[0][2], plan[h - 1][2..].to_vec()), (e.start.pos[0], vec![e.goal[0], e.goal[1], 0.0, 0.0]));
-            // No window starts and ends nearer the pins than the chosen one.
-            let d = |t: usize| {
-                let (a, b) = (stream.obs[t], stream.obs[t + h - 1]);
-                ((a[0] - e.start.pos[0]).hypot(a[1] - e.start.pos[1])).max((b[0] - e.goal[0]).hypot(b[1] - e.goal[1]))
-            };
-            assert!(train_windows.iter().all(|w| d(w.start) >= d(t)));
-            scores.push(maze.score(follow(&maze, &plan, e).0));
+        let mut means = Vec::new();
+        for kind in [dataset::PlanWindows::Paths, dataset::PlanWindows::TripsStretched] {
+            let train = dataset::windows_in(kind, &stream, &paths, 0, train_rows, h, 0);
+            let one = Retrieval::new(stream.clone(), train.clone(), h, 1, dataset::PlanPins::Observations);
+            let mut scores = Vec::new();
+            for e in &eps {
+                let w = one.nearest(e.start.pos, e.goal)[0];
+                assert!(w.start + w.rows <= train_rows && train.contains(&w), "{kind:?}: window {w:?} is a train window");
+                let plan = one.plan(e.start.obs(), e.goal);
+                // Between its pins, the plan is that window of the expert's stream, step for step.
+                let steps = dataset::window_steps(&stream, &w, h);
+                assert!((1..h - 1).all(|j| plan[j] == steps[j]));
+                assert_eq!(steps[h - 1][2..4], dataset::window_end(&stream, &w, h));
+                assert_eq!((plan[0][2], plan[h - 1][2..].to_vec()), (e.start.pos[0], vec![e.goal[0], e.goal[1], 0.0, 0.0]));
+                // No window starts and ends nearer the pins than the chosen one.
+                let d = |w: &dataset::PlanWindow| {
+                    let (a, b) = (stream.obs[w.start], dataset::window_end(&stream, w, h));
+                    ((a[0] - e.start.pos[0]).hypot(a[1] - e.start.pos[1])).max((b[0] - e.goal[0]).hypot(b[1] - e.goal[1]))
+                };
+                assert!(train.iter().all(|x| d(x) >= d(&w)));
+                scores.push(maze.score(follow(&maze, &plan, e).0));
+            }
+            // Expert ways between nearby pins are followed to the goal.
+            let (m, _) = mean_se(&scores);
+            assert!(m > 80.0, "{kind:?}: retrieval scores {m:.1}");
+            means.push(m);
+            // With k windows the plan is their mean.
+            let four = Retrieval::new(stream.clone(), train, h, 4, dataset::PlanPins::Observations);
+            let (e, j) = (&eps[0], h / 2);
+            let ws = four.nearest(e.start.pos, e.goal);
+            assert_eq!(ws.len(), 4);
+            let mean = ws.iter().map(|w| dataset::window_steps(&stream, w, h)[j][2]).sum::<f64>() / 4.0;
+            assert!((four.plan(e.start.obs(), e.goal)[j][2] - mean).abs() < 1e-12);
         }
-        // Stretches of the expert's path between nearby pins are followed to the goal.
-        let (m, _) = mean_se(&scores);
-        assert!(m > 80.0, "retrieval scores {m:.1}");
-        // With k windows the plan is their mean.
-        let four = Retrieval::new(stream.clone(), &paths, 0.2, h, 4, dataset::PlanPins::Observations);
-        let (e, j) = (&eps[0], h / 2);
-        let ts = four.nearest(e.start.pos, e.goal);
-        assert_eq!(ts.len(), 4);
-        let mean = ts.iter().map(|&t| stream.obs[t + j][0]).sum::<f64>() / 4.0;
-        assert!((four.plan(e.start.obs(), e.goal)[j][2] - mean).abs() < 1e-12);
+        // A trip window ends at rest on a goal, as a plan must: looked up, it does no worse.
+        assert!(means[1] >= means[0] - 5.0, "retrieval over paths {:.1}, over stretched trips {:.1}", means[0], means[1]);
     }
 
     #[test]

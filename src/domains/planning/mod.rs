@@ -373,16 +373,10 @@ fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
         s.rows_in += paths.len() as u64;
         let h = k.horizon();
         let train_rows = dataset::train_rows(&paths, cfg.data.val_share);
-        let (train, val) = match cfg.data.windows {
-            dataset::PlanWindows::Paths => (
-                dataset::windows(&paths[..train_rows], h, cfg.data.train_windows),
-                dataset::windows(&paths[train_rows..], h, cfg.data.val_windows).into_iter().map(|w| dataset::PlanWindow { start: w.start + train_rows, ..w }).collect(),
-            ),
-            kind @ (dataset::PlanWindows::Trips | dataset::PlanWindows::TripsStretched) => {
-                let stretch = kind == dataset::PlanWindows::TripsStretched;
-                (dataset::trip_windows(&stream, &paths, 0, train_rows, h, cfg.data.train_windows, stretch), dataset::trip_windows(&stream, &paths, train_rows, paths.len(), h, cfg.data.val_windows, stretch))
-            }
-        };
+        let (train, val) = (
+            dataset::windows_in(cfg.data.windows, &stream, &paths, 0, train_rows, h, cfg.data.train_windows),
+            dataset::windows_in(cfg.data.windows, &stream, &paths, train_rows, paths.len(), h, cfg.data.val_windows),
+        );
         anyhow::ensure!(!train.is_empty(), "{}: the train rows hold no window (no path of {h} steps for windows = \"paths\", no finished trip for \"trips\"); generate a longer stream (data.stream_steps)", k.name());
         let out = dir.join(k.name());
         std::fs::create_dir_all(&out)?;

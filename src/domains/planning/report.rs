@@ -70,7 +70,7 @@ pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
             }
             if let Some(r) = get(RETRIEVAL, 0) {
                 let than = if r > c1 { format!("{:.1} more than one-step T-CFM, so its data supports more than the network learnt", r - c1) } else { "no more than one-step T-CFM".to_string() };
-                let _ = writeln!(out, "  Retrieval (no network: the plan is looked up among the expert's windows of the train paths) scores {r:.1}: {than}.");
+                let _ = writeln!(out, "  Retrieval (no network: the plan is looked up among the expert's train windows) scores {r:.1}: {than}.");
             }
             if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
                 let _ = writeln!(out, "  The paper's N = 1 figures for this maze: T-CFM {pc}, diffusion {pd} (UNVERIFIED in our reference): ours are {:+.1} and {:+.1} from them.", c1 - pc, d1 - pd);
@@ -273,8 +273,9 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         let k = cfg.evaluate.retrieval_k;
         let _ = writeln!(
             md,
-            "Baseline without a network (\"retrieval\"): each plan is {} of the train paths' H-step windows (every start, the validation paths excluded) whose first and last positions lie nearest the pinned start and goal (the larger of the two distances), pinned and followed as the planners' plans are. It shows what the expert's data already holds for these pins, with nothing learnt.\n",
-            if k == 1 { "the one".to_string() } else { format!("the mean of the {k}") }
+            "Baseline without a network (\"retrieval\"): each plan is {} of the train windows (cut as for training: {}; every one, not only the training subset, the validation paths excluded) whose first and last plan positions lie nearest the pinned start and goal (the larger of the two distances), pinned and followed as the planners' plans are. It shows what the expert's data already holds for these pins, with nothing learnt.\n",
+            if k == 1 { "the one".to_string() } else { format!("the mean of the {k}") },
+            cfg.data.windows.describe()
         );
     }
     md.push_str(&findings(&rows, &eps, mazes, tasks));
