@@ -38,6 +38,18 @@ fn cell(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, s
     }
 }
 
+/// The mean and standard error of `a − b` episode by episode (the same episodes), where both
+/// models have rows for every one of them.
+fn paired_difference(eps: &[EpisodeRow], maze: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
+    let scores = |(m, n): (&str, i64)| -> std::collections::BTreeMap<u64, f64> { eps.iter().filter(|e| e.maze == maze && e.task == task && e.model == m && e.sampling_steps == n).map(|e| (e.episode, e.score)).collect() };
+    let (x, y) = (scores(a), scores(b));
+    if x.is_empty() || x.len() != y.len() {
+        return None;
+    }
+    let d: Vec<f64> = x.iter().map(|(e, v)| y.get(e).map(|w| v - w)).collect::<Option<_>>()?;
+    Some(super::mean_se(&d))
+}
+
 pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     let mut out = String::from("## Findings\n\n");
     for &k in mazes {
@@ -69,7 +81,12 @@ pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
                 (None, None) => {}
             }
             if let Some(r) = get(RETRIEVAL, 0) {
-                let than = if r > c1 { format!("{:.1} more than one-step T-CFM, so its data supports more than the network learnt", r - c1) } else { "no more than one-step T-CFM".to_string() };
+                let than = match paired_difference(eps, k, task, (RETRIEVAL, 0), ("tcfm", 1)) {
+                    Some((d, se)) if d > 2.0 * se => format!("{d:.1} ± {se:.1} more than one-step T-CFM on the same episodes, so its data supports more than the network learnt"),
+                    Some((d, se)) if d < -2.0 * se => format!("{:.1} ± {se:.1} less than one-step T-CFM on the same episodes: the network does better than looking up", -d),
+                    Some((d, se)) => format!("level with one-step T-CFM ({d:+.1} ± {se:.1} on the same episodes, within two standard errors)"),
+                    None => format!("{:+.1} against one-step T-CFM", r - c1),
+                };
                 let _ = writeln!(out, "  Retrieval (no network: the plan is looked up among the expert's train windows) scores {r:.1}: {than}.");
             }
             if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
@@ -386,6 +403,25 @@ mod tests {
         let never = findings(&rows, &[ep(MazeKind::Medium, -5.0, None)], &[MazeKind::Medium], &[Task::Single]);
         assert!(never.contains("reached the goal in none of the 1 episodes (mean score -5.0)."), "no arrivals are not a mean of 0: {never}");
         let f = findings(&rows, &eps, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single]);
+        // Retrieval against one-step T-CFM is judged episode by episode.
+        let mut with_r = rows.clone();
+        with_r.push(row(MazeKind::Medium, RETRIEVAL, 0, "score", 80.0));
+        let on = |scores: [f64; 3]| {
+            let mut e = eps.clone();
+            for (i, sc) in scores.into_iter().enumerate() {
+                e.push(EpisodeRow { model: RETRIEVAL.into(), sampling_steps: 0, score: sc, episode: i as u64, ..ep(MazeKind::Medium, 0.0, None) });
+            }
+            for (i, x) in e.iter_mut().filter(|x| x.maze == MazeKind::Medium && x.model == "tcfm").enumerate() {
+                x.episode = i as u64;
+            }
+            findings(&with_r, &e, &[MazeKind::Medium], &[Task::Single])
+        };
+        let ahead = on([130.0, 111.0, 6.0]);
+        assert!(ahead.contains("scores 80.0: 10.7 ± 0.3 more than one-step T-CFM on the same episodes"), "{ahead}");
+        let level = on([110.0, 115.0, -5.0]);
+        assert!(level.contains("level with one-step T-CFM (+1.7 ± "), "{level}");
+        let behind = on([100.0, 90.0, -15.0]);
+        assert!(behind.contains("less than one-step T-CFM on the same episodes: the network does better"), "{behind}");
         assert!(f.contains("reached the goal in all 1 episodes"), "{f}");
         assert!(f.contains("reached the goal in 2 of 3 episodes; those scored 110.0 on average, the remaining 1 scored -5.0."), "{f}");
         assert!(f.contains("umaze single: T-CFM with one sampling step scores 104.0 (**meets**"), "{f}");
