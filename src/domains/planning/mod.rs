@@ -116,9 +116,9 @@ pub struct EvaluateConfig {
     pub steps_study_episodes: usize,
     /// Episodes drawn on each maze's picture.
     pub map_episodes: usize,
-    /// The retrieval baseline (no network): a plan is the mean of the `retrieval_k` expert
-    /// windows of the train paths whose first and last positions lie nearest the pinned start
-    /// and goal; 0 leaves it out.
+    /// The retrieval baseline (no network): a plan is the mean of the `retrieval_k` train
+    /// windows (cut as `data.windows` cuts them) whose first and last plan positions lie nearest
+    /// the pinned start and goal; 0 leaves it out.
     pub retrieval_k: usize,
 }
 
