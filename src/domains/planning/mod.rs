@@ -377,7 +377,7 @@ fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
             dataset::windows_in(cfg.data.windows, &stream, &paths, 0, train_rows, h, cfg.data.train_windows),
             dataset::windows_in(cfg.data.windows, &stream, &paths, train_rows, paths.len(), h, cfg.data.val_windows),
         );
-        anyhow::ensure!(!train.is_empty(), "{}: the train rows hold no window (no path of {h} steps for windows = \"paths\", no finished trip for \"trips\"); generate a longer stream (data.stream_steps)", k.name());
+        anyhow::ensure!(!train.is_empty(), "{}: the train rows hold no window (no path of {h} steps for windows = \"paths\", no finished trip for \"trips\" or \"trips_stretched\"); generate a longer stream (data.stream_steps)", k.name());
         let out = dir.join(k.name());
         std::fs::create_dir_all(&out)?;
         for (split, w) in [("train", &train), ("val", &val)] {
