@@ -221,6 +221,12 @@ impl Default for EvaluateConfig {
     }
 }
 
+impl crate::pipeline::ConfigDefaults for ForecastConfig {
+    fn with_profile(p: crate::models::Profile) -> Self {
+        Self { models: crate::models::tcfm::ModelsConfig::profile(p), ..Self::default() }
+    }
+}
+
 impl Default for ForecastConfig {
     fn default() -> Self {
         Self {
@@ -288,8 +294,7 @@ impl Default for WindowConfig {
 
 impl ForecastConfig {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
-        let cfg: Self = toml::from_str(&text).with_context(|| format!("parsing config {}", path.display()))?;
+        let cfg: Self = crate::pipeline::read_config(path, "forecast")?;
         cfg.validate().with_context(|| format!("invalid config {}", path.display()))?;
         Ok(cfg)
     }

@@ -133,16 +133,50 @@ pub fn run_stages<C>(stages: &[Stage<C>], ctx: &C, runner: &StageRunner, until: 
 
 /// A domain's config: `--config FILE`, else its `pipelines/<domain>.toml` when present (runs
 /// from the repository root), else the built-in defaults. Unknown keys are errors.
-pub fn load_config<T: serde::de::DeserializeOwned + Default>(config: Option<&std::path::Path>, default_path: &str, what: &str) -> Result<T> {
-    let read = |p: &std::path::Path| -> Result<T> {
-        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        toml::from_str(&text).with_context(|| format!("{}: invalid {what} config", p.display()))
-    };
-    let default_path = std::path::Path::new(default_path);
+pub fn load_config<T: ConfigDefaults>(config: Option<&Path>, default_path: &str, what: &str) -> Result<T> {
+    let default_path = Path::new(default_path);
     match config {
-        Some(p) => read(p),
-        None if default_path.is_file() => read(default_path),
+        Some(p) => read_config(p, what),
+        None if default_path.is_file() => read_config(default_path, what),
         None => Ok(T::default()),
+    }
+}
+
+/// A domain config whose `[models]` names a profile (`quick`, `standard`, `paper`).
+pub trait ConfigDefaults: Serialize + serde::de::DeserializeOwned + Default {
+    /// The defaults, `[models]` those of profile `p`.
+    fn with_profile(p: crate::models::Profile) -> Self;
+}
+
+/// Reads a config file over its defaults: every key it leaves out, at any depth, is the one the
+/// committed file lists (the defaults of the profile that `[models] profile` names). Serde's
+/// `default` alone fills a partly written table from that table type's own `Default`, so
+/// `[models.train] steps = 8000` silently trained with the engine's accumulate and lr rather
+/// than the profile's.
+pub fn read_config<T: ConfigDefaults>(path: &Path, what: &str) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    parse_config(&text).with_context(|| format!("{}: invalid {what} config", path.display()))
+}
+
+pub fn parse_config<T: ConfigDefaults>(text: &str) -> Result<T> {
+    // Parsed as written first: its errors name the line and the key.
+    let _: T = toml::from_str(text)?;
+    let file: toml::Table = toml::from_str(text)?;
+    let profile = file.get("models").and_then(|m| m.get("profile")).and_then(|p| p.as_str()).map(crate::models::Profile::from_name).transpose()?;
+    let mut merged = toml::Table::try_from(profile.map_or_else(T::default, T::with_profile)).context("writing out the defaults")?;
+    overlay(&mut merged, file);
+    Ok(merged.try_into()?)
+}
+
+/// Tables merge key by key; any other value (arrays included) replaces the default.
+fn overlay(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => overlay(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
     }
 }
 
@@ -151,4 +185,65 @@ pub fn run_domain<C>(stages: &[Stage<C>], ctx: &C, workdir: &std::path::Path, op
     std::fs::create_dir_all(workdir).with_context(|| format!("creating {}", workdir.display()))?;
     let runner = StageRunner { workdir: workdir.to_path_buf(), force: opts.force, quiet: opts.quiet };
     run_stages(stages, ctx, &runner, opts.until.as_deref())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::train::TrainConfig;
+    use crate::models::Profile;
+
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Cfg {
+        name: String,
+        models: Models,
+    }
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Models {
+        profile: Profile,
+        layers: Vec<usize>,
+        train: TrainConfig,
+    }
+    impl Default for Models {
+        fn default() -> Self {
+            Self::of(Profile::Quick)
+        }
+    }
+    impl Models {
+        // Unlike TrainConfig::default(): accumulate 1, lr 1e-3.
+        fn of(p: Profile) -> Self {
+            let steps = if p == Profile::Quick { 100 } else { 400 };
+            Self { profile: p, layers: vec![1, 2, 4], train: TrainConfig { steps, accumulate: 1, lr: 1e-3, ..TrainConfig::default() } }
+        }
+    }
+    impl Default for Cfg {
+        fn default() -> Self {
+            Self { name: "x".into(), models: Models::default() }
+        }
+    }
+    impl ConfigDefaults for Cfg {
+        fn with_profile(p: Profile) -> Self {
+            Self { models: Models::of(p), ..Self::default() }
+        }
+    }
+
+    #[test]
+    fn a_key_left_out_at_any_depth_is_the_profiles_default() {
+        let c: Cfg = parse_config("[models.train]\nsteps = 8\n").unwrap();
+        assert_eq!(c, Cfg { models: Models { train: TrainConfig { steps: 8, ..Models::of(Profile::Quick).train }, ..Models::default() }, ..Cfg::default() });
+        assert_ne!(c.models.train.accumulate, TrainConfig::default().accumulate, "the table's own Default leaked in");
+        let s: Cfg = parse_config("name = \"y\"\n[models]\nprofile = \"standard\"\nlayers = [3]\n").unwrap();
+        assert_eq!(s, Cfg { name: "y".into(), models: Models { layers: vec![3], ..Models::of(Profile::Standard) } });
+        assert_eq!(parse_config::<Cfg>("").unwrap(), Cfg::default());
+    }
+
+    #[test]
+    fn a_bad_key_is_named_with_its_line() {
+        let err = format!("{:#}", parse_config::<Cfg>("name = \"y\"\n[models.train]\nsteps = 8\nstep = 9\n").unwrap_err());
+        assert!(err.contains("line 4") && err.contains("step"), "{err}");
+        let err = format!("{:#}", parse_config::<Cfg>("[models]\nprofile = \"fast\"\n").unwrap_err());
+        assert!(err.contains("line 2") && err.contains("fast"), "{err}");
+    }
 }

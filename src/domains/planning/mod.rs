@@ -137,6 +137,11 @@ impl Default for ModelsConfig {
         Self::profile(Profile::Quick)
     }
 }
+impl crate::pipeline::ConfigDefaults for PlanningConfig {
+    fn with_profile(p: Profile) -> Self {
+        Self { models: ModelsConfig::profile(p), ..Self::default() }
+    }
+}
 impl Default for EvaluateConfig {
     fn default() -> Self {
         Self { episodes: 100, seed: 0, steps_study: vec![1, 2, 5, 10, 20, 50, 100, 256], steps_study_episodes: 20, map_episodes: 3, retrieval_k: 1 }
@@ -453,6 +458,17 @@ mod tests {
             assert_eq!(st.train_of(m).steps, 4 * q.train_of(m).steps, "{m:?}");
         }
         assert!(st.unet == q.unet && st.cfm_prediction == q.cfm_prediction);
+    }
+
+    #[test]
+    fn a_partly_written_models_section_keeps_its_profiles_other_settings() {
+        let text = "[models]\nprofile = \"standard\"\n[models.unet]\ndim = 32\n[models.train]\nsteps = 8000\n[models.steps]\nlarge = 4000\n";
+        let cfg: super::PlanningConfig = crate::pipeline::parse_config(text).unwrap();
+        let mut want = super::ModelsConfig::profile(crate::models::Profile::Standard);
+        (want.unet.dim, want.train.steps) = (32, 8000);
+        want.steps.insert(super::MazeKind::Large, 4000);
+        assert_eq!(cfg.models, want);
+        assert_eq!((cfg.models.train_of(super::MazeKind::Large).steps, cfg.models.train_of(super::MazeKind::Umaze).steps), (4000, 12000));
     }
 
     #[test]

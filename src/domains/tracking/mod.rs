@@ -178,6 +178,11 @@ impl Default for ModelsConfig {
         Self::profile(Profile::Quick)
     }
 }
+impl crate::pipeline::ConfigDefaults for TrackingConfig {
+    fn with_profile(p: Profile) -> Self {
+        Self { models: ModelsConfig::profile(p), ..Self::default() }
+    }
+}
 impl Default for EvaluateConfig {
     fn default() -> Self {
         Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 40, steps_study_k: 10, map_windows: 3, particle_filter: Default::default() }
