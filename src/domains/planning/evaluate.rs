@@ -86,6 +86,9 @@ impl Planner {
 pub struct Retrieval {
     stream: expert::Stream,
     windows: Vec<dataset::PlanWindow>,
+    // Looked up once: `nearest` scans every window per plan (Large: 3.8 M; computing each end in
+    // the scan cost 48.5–49.5 ms per plan against 39.5–45.9 stored, session 26).
+    ends: Vec<[f64; 2]>,
     horizon: usize,
     k: usize,
     pins: dataset::PlanPins,
@@ -93,16 +96,17 @@ pub struct Retrieval {
 
 impl Retrieval {
     pub fn new(stream: expert::Stream, windows: Vec<dataset::PlanWindow>, horizon: usize, k: usize, pins: dataset::PlanPins) -> Self {
-        Self { stream, windows, horizon, k: k.max(1), pins }
+        let ends = windows.iter().map(|w| dataset::window_end(&stream, w, horizon)).collect();
+        Self { stream, windows, ends, horizon, k: k.max(1), pins }
     }
 
     /// The chosen windows (nearest first).
     pub fn nearest(&self, start: [f64; 2], goal: [f64; 2]) -> Vec<dataset::PlanWindow> {
         let dist = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
         let mut best: Vec<(f64, usize)> = Vec::with_capacity(self.k + 1);
-        for (i, w) in self.windows.iter().enumerate() {
+        for (i, (w, end)) in self.windows.iter().zip(&self.ends).enumerate() {
             let o = self.stream.obs[w.start];
-            let d = dist([o[0], o[1]], start).max(dist(dataset::window_end(&self.stream, w, self.horizon), goal));
+            let d = dist([o[0], o[1]], start).max(dist(*end, goal));
             if best.len() < self.k || d < best[best.len() - 1].0 {
                 let at = best.partition_point(|&(e, _)| e <= d);
                 best.insert(at, (d, i));
