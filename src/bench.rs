@@ -9,8 +9,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use flate2::write::GzEncoder;
 
-use crate::ingest::record::{icao_hex, StateRow};
-use crate::ingest::source::{collect_sources, for_each_csv, read_source, SourceKind};
+use crate::opensky::record::{icao_hex, StateRow};
+use crate::opensky::source::{collect_sources, for_each_csv, read_source, SourceKind};
 
 const HEADER: &str = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
 
@@ -203,7 +203,7 @@ fn traffic_etl(input: &[PathBuf]) -> Option<Result<(f64, String)>> {
         let _ = std::fs::remove_file(&script);
         let out = out?;
         if !out.status.success() {
-            bail!("{}", crate::util::excerpt(&String::from_utf8_lossy(&out.stderr), 400));
+            bail!("{}", crate::engine::util::excerpt(&String::from_utf8_lossy(&out.stderr), 400));
         }
         let line = String::from_utf8_lossy(&out.stdout).lines().last().unwrap_or_default().to_string();
         // Its own total leaves out python's start and traffic's import (seconds of their own).
@@ -212,110 +212,141 @@ fn traffic_etl(input: &[PathBuf]) -> Option<Result<(f64, String)>> {
     })())
 }
 
+/// The median of timed runs after dropping the first (warm-up).
+fn median_after_warmup(mut t: Vec<f64>) -> f64 {
+    t.remove(0);
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
 /// `pipeline bench models`: one training step (2 × 32 windows, Adam) and sampling at the
 /// paper's size on the given device, on random windows (speed does not depend on values).
 pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only: bool) -> Result<Vec<(&'static str, f64)>> {
+    use crate::engine::models::unet::UnetConfig;
     let mut ours = Vec::new();
-    use crate::models::cfm::{cfm_sample, Cfm};
-    use crate::models::train::Objective;
-    use crate::models::unet::{ConditionalUnet1d, UnetConfig};
-    use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams};
-    use burn::prelude::*;
-    use rand::SeedableRng;
-    let kind = crate::util::parse_serde_name::<crate::models::DeviceKind>("device", device_name)?;
+    let kind = crate::engine::util::parse_serde_name::<crate::engine::models::DeviceKind>("device", device_name)?;
     let device = kind.device()?;
-    let ad = device.clone().autodiff();
     let cfg = UnetConfig { dim, ..UnetConfig::default() };
-    let mut net = ConditionalUnet1d::new_seeded(&cfg, &ad, 0);
-    let mut optim = AdamConfig::new().init();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let obj = Cfm::default();
-    let rand3 = |rng: &mut rand_chacha::ChaCha8Rng, s: [usize; 3], d: &Device| crate::models::cfm::tensor3(crate::models::cfm::randn(rng, s[0] * s[1] * s[2]), s, d);
-    let median = |mut t: Vec<f64>| -> f64 {
-        t.remove(0); // warm-up
-        t.sort_by(f64::total_cmp);
-        t[t.len() / 2]
-    };
     // The fused CPU training path (what `pipeline run` trains with on flex).
     if kind.fused() {
-        use crate::models::train::masked_mse_host;
-        use crate::models::unet::{Adam, Batch, FlatParams, FusedUnet};
-        // `steps` fused training steps of one model from `seed`, each step's wall time.
-        let run = |steps: usize, seed: u64| -> Vec<f64> {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let template = ConditionalUnet1d::new_seeded(&cfg, &device, seed);
-            let flat = FlatParams::of(&template);
-            let mut fused = FusedUnet::new(&template, &flat);
-            let mut params = flat.values;
-            let mut adam = Adam::new(params.len(), 1e-8);
-            let mut times = Vec::new();
-            for _ in 0..steps {
-                let t0 = Instant::now();
-                fused.load(&params);
-                let mut grads = vec![0f32; params.len()];
-                for _ in 0..2 {
-                    let hist = crate::models::cfm::randn(&mut rng, 32 * 10 * 3);
-                    let x1 = crate::models::cfm::randn(&mut rng, 32 * 60 * 3);
-                    let d = obj.draw(&x1, [32, 60, 3], None, &mut rng);
-                    let batch = Batch { t: &d.t, x: &d.xt, h: 60, tokens: &hist, n_tokens: 10, lengths: None, global: &[] };
-                    let (_, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, None, 0.5).1);
-                    grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
-                }
-                adam.update(&mut params, &grads, 2e-4);
-                times.push(t0.elapsed().as_secs_f64());
-            }
-            times
-        };
-        let n = repeat.max(1) + 1;
-        let ms = median(run(n, 0)) * 1e3;
-        println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
-        // Two independent models (T-CFM and DDPM): one after the other on every core, then side
-        // by side in one shared pool (what `models::train::train_models` does).
-        let t0 = Instant::now();
-        run(n, 1);
-        run(n, 2);
-        let one_by_one = t0.elapsed().as_secs_f64();
-        let t1 = Instant::now();
-        {
-            use rayon::prelude::*;
-            [1u64, 2].par_iter().with_max_len(1).for_each(|&seed| drop(run(n, seed)));
-        }
-        let side = t1.elapsed().as_secs_f64();
-        println!("bench models [{device_name}, dim {dim}, fused training]: two models × {n} steps: one after the other {one_by_one:.2} s, side by side {side:.2} s ({:.2}× faster)", one_by_one / side);
-        ours.push(("train_step_2x32", ms));
+        ours.push(("train_step_2x32", fused_training(&cfg, &device, device_name, repeat)));
     }
     if fused_training_only {
         return Ok(ours);
     }
+    let (net, ms) = burn_training(&cfg, &device, device_name, repeat);
+    if !kind.fused() {
+        ours.push(("train_step_2x32", ms));
+    }
+    ours.extend(sampling(&net, kind.fused(), &device, device_name, repeat));
+    Ok(ours)
+}
+
+/// The fused training step's median (ms), and two models trained one after the other against
+/// side by side in one shared pool (what `models::train::train_models` does).
+fn fused_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::prelude::Device, device_name: &str, repeat: usize) -> f64 {
+    use crate::engine::models::cfm::Cfm;
+    use crate::engine::models::train::{masked_mse_host, Objective};
+    use crate::engine::models::unet::{Adam, Batch, ConditionalUnet1d, FlatParams, FusedUnet};
+    use rand::SeedableRng;
+    let obj = Cfm::default();
+    // `steps` fused training steps of one model from `seed`, each step's wall time.
+    let run = |steps: usize, seed: u64| -> Vec<f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let template = ConditionalUnet1d::new_seeded(cfg, device, seed);
+        let flat = FlatParams::of(&template);
+        let mut fused = FusedUnet::new(&template, &flat);
+        let mut params = flat.values;
+        let mut adam = Adam::new(params.len(), 1e-8);
+        let mut times = Vec::new();
+        for _ in 0..steps {
+            let t0 = Instant::now();
+            fused.load(&params);
+            let mut grads = vec![0f32; params.len()];
+            for _ in 0..2 {
+                let hist = crate::engine::models::cfm::randn(&mut rng, 32 * 10 * 3);
+                let x1 = crate::engine::models::cfm::randn(&mut rng, 32 * 60 * 3);
+                let d = obj.draw(&x1, [32, 60, 3], None, &mut rng);
+                let batch = Batch { t: &d.t, x: &d.xt, h: 60, tokens: &hist, n_tokens: 10, lengths: None, global: &[] };
+                let (_, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, None, 0.5).1);
+                grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
+            }
+            adam.update(&mut params, &grads, 2e-4);
+            times.push(t0.elapsed().as_secs_f64());
+        }
+        times
+    };
+    let dim = cfg.dim;
+    let n = repeat.max(1) + 1;
+    let ms = median_after_warmup(run(n, 0)) * 1e3;
+    println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
+    let t0 = Instant::now();
+    run(n, 1);
+    run(n, 2);
+    let one_by_one = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    {
+        use rayon::prelude::*;
+        [1u64, 2].par_iter().with_max_len(1).for_each(|&seed| drop(run(n, seed)));
+    }
+    let side = t1.elapsed().as_secs_f64();
+    println!("bench models [{device_name}, dim {dim}, fused training]: two models × {n} steps: one after the other {one_by_one:.2} s, side by side {side:.2} s ({:.2}× faster)", one_by_one / side);
+    ms
+}
+
+/// burn's autodiff training step: the trained network (for the sampling timings) and the
+/// step's median in ms.
+fn burn_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::prelude::Device, device_name: &str, repeat: usize) -> (crate::engine::models::unet::ConditionalUnet1d, f64) {
+    use crate::engine::models::cfm::Cfm;
+    use crate::engine::models::train::Objective;
+    use crate::engine::models::unet::ConditionalUnet1d;
+    use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams};
+    use burn::prelude::*;
+    use rand::SeedableRng;
+    let ad = device.clone().autodiff();
+    let mut net = ConditionalUnet1d::new_seeded(cfg, &ad, 0);
+    let mut optim = AdamConfig::new().init();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let obj = Cfm::default();
     let mut times = Vec::new();
     for _ in 0..repeat.max(1) + 1 {
         let t0 = Instant::now();
         let mut acc = GradientsAccumulator::new();
         for _ in 0..2 {
             let (h, f) = (rand3(&mut rng, [32, 10, 3], &ad), rand3(&mut rng, [32, 60, 3], &ad));
-            let loss = obj.loss(&net, f, &crate::models::unet::Cond::tokens(h), None, &mut rng) / 2.0;
+            let loss = obj.loss(&net, f, &crate::engine::models::unet::Cond::tokens(h), None, &mut rng) / 2.0;
             let g = GradientsParams::from_grads(loss.backward(), &net);
             acc.accumulate(&net, g);
         }
         net = optim.step(2e-4, net, acc.grads());
         times.push(t0.elapsed().as_secs_f64());
     }
-    let ms = median(times) * 1e3;
-    println!("bench models [{device_name}, dim {dim}, burn training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
-    if !kind.fused() {
-        ours.push(("train_step_2x32", ms));
-    }
-    let inf = net.valid();
-    let fast = crate::models::unet::FastUnet::new(&inf);
-    let paths: Vec<(&str, &dyn crate::models::unet::Denoiser)> = if kind.fused() { vec![("fused", &fast), ("burn", &inf)] } else { vec![("burn", &inf)] };
+    let ms = median_after_warmup(times) * 1e3;
+    println!("bench models [{device_name}, dim {}, burn training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", cfg.dim, repeat.max(1));
+    (net.valid(), ms)
+}
+
+/// A random (a × b × c) tensor.
+fn rand3(rng: &mut rand_chacha::ChaCha8Rng, s: [usize; 3], d: &burn::prelude::Device) -> burn::prelude::Tensor<3> {
+    crate::engine::models::cfm::tensor3(crate::engine::models::cfm::randn(rng, s[0] * s[1] * s[2]), s, d)
+}
+
+/// 1- and 100-step sampling of one window on the fused path (on the CPU) and burn's; the first
+/// path's timings are this build's figures.
+fn sampling(inf: &crate::engine::models::unet::ConditionalUnet1d, fused: bool, device: &burn::prelude::Device, device_name: &str, repeat: usize) -> Vec<(&'static str, f64)> {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut ours = Vec::new();
+    let fast = crate::engine::models::unet::FastUnet::new(inf);
+    let paths: Vec<(&str, &dyn crate::engine::models::unet::Denoiser)> = if fused { vec![("fused", &fast), ("burn", inf)] } else { vec![("burn", inf)] };
     let paths_first = paths[0].0;
     for (path, denoiser) in paths {
         for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
             let mut t = Vec::new();
             for _ in 0..(if steps > 1 { 2 } else { 5 * repeat.max(1) + 1 }) {
-                let h = rand3(&mut rng, [1, 10, 3], &device);
+                let h = rand3(&mut rng, [1, 10, 3], device);
                 let t0 = Instant::now();
-                let x = cfm_sample(denoiser, Default::default(), &crate::models::unet::Cond::tokens(h), 1, 60, k, steps, &mut rng, None, &device);
+                let x = crate::engine::models::cfm::cfm_sample(denoiser, Default::default(), &crate::engine::models::unet::Cond::tokens(h), 1, 60, k, steps, &mut rng, None, device);
                 let _ = x.into_data();
                 t.push(t0.elapsed().as_secs_f64());
             }
@@ -329,7 +360,7 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
             }
         }
     }
-    Ok(ours)
+    ours
 }
 
 /// A python that imports torch: $TCFM_TORCH_PYTHON, the tools README's venv, or python3.

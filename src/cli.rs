@@ -8,10 +8,10 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 
-use crate::domains::{self, RunOptions};
-use crate::ingest::api::{self, ApiOptions, Credentials, Poller};
-use crate::ingest::source::collect_sources;
-use crate::store::Store;
+use crate::{domains, engine::domain::RunOptions};
+use crate::opensky::api::{self, ApiOptions, Credentials, Poller};
+use crate::opensky::source::collect_sources;
+use crate::opensky::store::Store;
 
 #[derive(Parser, Debug)]
 #[command(name = "pipeline", version, about = "OpenSky ADS-B → T-CFM trajectory forecasting pipeline")]
@@ -46,9 +46,10 @@ enum Command {
         /// The SQL, e.g. "select model, avg(value) from metrics group by model".
         #[arg(required_unless_present = "tables")]
         sql: Option<String>,
-        /// A pipeline's work folder (default: the forecast job's); its store/ is the `store` table.
-        #[arg(long, default_value = "work/forecast")]
-        workdir: PathBuf,
+        /// A pipeline's work folder (default: work/forecast when it exists); its store/ is the
+        /// `store` table. A `--store` alone will do.
+        #[arg(long)]
+        workdir: Option<PathBuf>,
         /// A raw store to query as `store` (default: <workdir>/store when there is one).
         #[arg(long)]
         store: Option<PathBuf>,
@@ -77,8 +78,10 @@ enum Command {
         /// The config the models were trained with (default: pipelines/forecast.toml).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Evaluation seeds (results are mean ± std over them; default: the config's).
         #[arg(long)]
         seeds: Option<u64>,
+        /// Re-run every stage even when up to date.
         #[arg(long)]
         force: bool,
     },
@@ -91,15 +94,21 @@ enum Command {
         /// {"history": [[lon, lat, alt_m], ...]}.
         #[arg(long)]
         history: PathBuf,
+        /// Sampled futures to draw (at least 1).
         #[arg(long, default_value_t = 10)]
         k: usize,
         /// Sampling steps (default: the model's evaluation setting).
         #[arg(long)]
         steps: Option<usize>,
+        /// Seed of the sampler's noise (the same seed gives the same futures).
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Compute device: flex (the CPU), or wgpu in a `--features wgpu` build.
         #[arg(long, default_value = "flex")]
         device: String,
+        /// Output: json (named fields, one object) or csv (one row per sample and step).
+        #[arg(long, value_enum, default_value_t = crate::domains::forecast::predict::Format::Json)]
+        format: crate::domains::forecast::predict::Format,
     },
 }
 
@@ -107,8 +116,10 @@ enum Command {
 enum IngestCmd {
     /// Historical dumps: files or folders of states_*.csv.tar, *.csv.gz, *.csv (and saved REST *.json).
     Dump {
+        /// Files, folders or quoted patterns ('dir/states_*.csv.tar').
         #[arg(required = true)]
         paths: Vec<PathBuf>,
+        /// The raw store to add to (created when missing).
         #[arg(long)]
         store: PathBuf,
     },
@@ -118,6 +129,7 @@ enum IngestCmd {
 
 #[derive(Args, Debug)]
 struct ApiArgs {
+    /// The raw store to add to (created when missing).
     #[arg(long)]
     store: PathBuf,
     /// Bounding box LAMIN,LOMIN,LAMAX,LOMAX in degrees.
@@ -132,8 +144,10 @@ struct ApiArgs {
     /// Number of snapshots; 0 polls until stopped.
     #[arg(long, default_value_t = 1)]
     count: u64,
+    /// The REST API's base address.
     #[arg(long, default_value = api::DEFAULT_API_URL)]
     api_url: String,
+    /// The OAuth2 token endpoint (client credentials from OPENSKY_CLIENT_ID/_SECRET).
     #[arg(long, default_value = api::DEFAULT_TOKEN_URL, env = "OPENSKY_TOKEN_URL")]
     token_url: String,
     /// Never spend more than this many API credits in this job.
@@ -157,6 +171,8 @@ struct ApiArgs {
 struct RunArgs {
     /// Pipeline name (see `pipeline list`).
     domain: String,
+    /// A TOML config (default: pipelines/<domain>.toml when present, else the defaults); keys
+    /// left out take their defaults.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Read this existing raw store instead of ingesting inputs.
@@ -165,6 +181,7 @@ struct RunArgs {
     /// Files or folders to ingest into <workdir>/store first.
     #[arg(long, num_args = 1..)]
     input: Vec<PathBuf>,
+    /// Where the stages' artefacts and the report go (default: work/<domain>).
     #[arg(long)]
     workdir: Option<PathBuf>,
     /// Stop after this stage.
@@ -195,18 +212,22 @@ struct RunArgs {
 enum BenchCmd {
     /// ingest → window on a data set; prints wall time, rows/s and peak memory.
     Etl {
+        /// OpenSky files or folders to run through the ETL.
         #[arg(long, num_args = 1.., default_value = "../shared/data/opensky/paris")]
         input: Vec<PathBuf>,
         /// Replicate the input N times (shifted by whole weeks) to see how memory scales.
         #[arg(long, default_value_t = 1)]
         scale: usize,
+        /// Timed runs (the figures are their minimum, median and maximum).
         #[arg(long, default_value_t = 3)]
         repeat: usize,
     },
     /// One training step and 1-/100-step sampling of T-CFM at the paper's size.
     Models {
+        /// Compute device: flex (the CPU), or wgpu in a `--features wgpu` build.
         #[arg(long, default_value = "flex")]
         device: String,
+        /// Timed repetitions of each measurement.
         #[arg(long, default_value_t = 5)]
         repeat: usize,
         /// U-Net width (32: the paper's size; the quick profile uses 16).
@@ -222,11 +243,13 @@ enum BenchCmd {
     },
     /// Prisoner Escape episodes simulated per second (one dataset's 300 train + 100 test episodes).
     Tracking {
+        /// The terrain picture (forest density from its green channel).
         #[arg(long, default_value = "data/prisoner/forest.png")]
         terrain: PathBuf,
         /// Detection factor (3, 4 or 7 for Low, Medium, High).
         #[arg(long, default_value_t = 4.0)]
         detection_factor: f64,
+        /// Episodes to simulate.
         #[arg(long, default_value_t = 400)]
         episodes: u64,
     },
@@ -263,7 +286,7 @@ pub fn main() -> ExitCode {
         }
     };
     if let Some(p) = peak_file {
-        let _ = std::fs::write(p, crate::util::peak_rss_bytes().unwrap_or(0).to_string());
+        let _ = std::fs::write(p, crate::engine::util::peak_rss_bytes().unwrap_or(0).to_string());
     }
     code
 }
@@ -271,94 +294,22 @@ pub fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<ExitCode> {
     let progress = !cli.no_progress && !cli.quiet;
     match cli.command {
-        Command::Ingest(IngestCmd::Dump { paths, store }) => {
-            let files = collect_sources(&paths)?;
-            let store = Store::open(&store)?;
-            let _lock = store.lock()?;
-            let s = store.ingest_files(&files, progress)?;
-            println!("{}", s.line());
-            for (f, why) in &s.files_failed {
-                eprintln!("warning: skipped {f}: {why}");
+        Command::Ingest(IngestCmd::Dump { paths, store }) => ingest_dump(&paths, &store, progress),
+        Command::Ingest(IngestCmd::Api(a)) => ingest_api(a, progress),
+        Command::Run(r) => run_domain(r, cli.quiet, progress),
+        Command::Bench(b) => bench(b),
+        Command::Predict { model, history, k, steps, seed, device, format } => {
+            let out = crate::domains::forecast::predict::predict(&model, &history, k, steps, seed, &device)?;
+            // A closed pipe (`| head`) ends the output quietly, as other tools do.
+            match crate::domains::forecast::predict::write(&out, format, &mut std::io::stdout().lock()) {
+                Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) => Ok(ExitCode::SUCCESS),
+                r => r.map(|_| ExitCode::SUCCESS),
             }
-            Ok(if s.files_failed.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(2) })
-        }
-        Command::Ingest(IngestCmd::Api(a)) => {
-            let store = Store::open(&a.store)?;
-            let _lock = store.lock()?;
-            let opts = ApiOptions {
-                api_url: a.api_url,
-                token_url: a.token_url,
-                bbox: a.bbox,
-                icao24: a.icao24,
-                every: Duration::from_secs_f64(a.every.max(0.0)),
-                count: (a.count > 0).then_some(a.count),
-                credits: a.credits,
-                flush_every: a.flush_every,
-                timeout: Duration::from_secs_f64(a.timeout.max(0.001)),
-                backoff: Duration::from_millis(a.backoff_ms),
-                max_backoff: Duration::from_secs(120),
-                max_retries: a.max_retries,
-                credentials: Credentials::from_env(),
-                show_progress: progress,
-            };
-            if opts.credentials.is_none() {
-                tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
-            }
-            let mut poller = Poller::new(&store, opts)?;
-            let result = poller.run();
-            if result.is_err() {
-                // What was stored and the credits spent, also when the poller gave up.
-                println!("{}", poller.summary.line());
-            }
-            let s = result.context("polling the OpenSky REST API")?;
-            println!("{}", s.line());
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Run(r) => {
-            let domain = domains::find(&r.domain)?;
-            let opts = RunOptions {
-                config: r.config,
-                store: r.store,
-                input: r.input,
-                workdir: r.workdir,
-                until: r.until,
-                force: r.force,
-                quiet: cli.quiet,
-                progress,
-                profile: r.profile,
-                seeds: r.seeds,
-                dataset: r.dataset.or(r.maze),
-                multi_task: r.multi_task,
-                models: None,
-            };
-            let outcome = domain.run(&opts)?;
-            // 2: done, but some input files were skipped (each named on stderr), as the README says.
-            Ok(if outcome.skipped_inputs == 0 { ExitCode::SUCCESS } else { ExitCode::from(2) })
-        }
-        Command::Bench(BenchCmd::Etl { input, scale, repeat }) => {
-            crate::bench::etl(&input, scale, repeat)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Bench(BenchCmd::Tracking { terrain, detection_factor, episodes }) => {
-            crate::domains::tracking::bench(&terrain, detection_factor, episodes)?;
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Bench(BenchCmd::Models { device, repeat, dim, fused_training_only, torch_ref }) => {
-            let ours = crate::bench::models(&device, repeat, dim, fused_training_only)?;
-            if !fused_training_only {
-                crate::bench::beside_torch(&ours, &torch_ref, dim, repeat);
-            }
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Predict { model, history, k, steps, seed, device } => {
-            let out = crate::predict::predict(&model, &history, k, steps, seed, &device)?;
-            println!("{}", serde_json::to_string_pretty(&out)?);
-            Ok(ExitCode::SUCCESS)
         }
         Command::Evaluate { model, store, input, workdir, config, seeds, force } => {
             let opts = RunOptions { config, store, input, workdir: Some(workdir), force, quiet: cli.quiet, progress, seeds, models: Some(model), ..RunOptions::default() };
-            let outcome = domains::Domain::run(&domains::forecast::Forecast, &opts)?;
-            Ok(if outcome.skipped_inputs == 0 { ExitCode::SUCCESS } else { ExitCode::from(2) })
+            let outcome = crate::engine::domain::Domain::run(&domains::forecast::Forecast, &opts)?;
+            Ok(exit_code(outcome.skipped_inputs))
         }
         Command::Query { sql, workdir, store, out, tables } => query(sql, workdir, store, out, tables),
         Command::List => {
@@ -370,13 +321,103 @@ fn run(cli: Cli) -> Result<ExitCode> {
     }
 }
 
+/// 2: done, but some input files were skipped (each named on stderr), as the README says.
+fn exit_code(skipped: usize) -> ExitCode {
+    if skipped == 0 {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(2)
+    }
+}
+
+fn ingest_dump(paths: &[PathBuf], store: &std::path::Path, progress: bool) -> Result<ExitCode> {
+    let files = collect_sources(paths)?;
+    let store = Store::open(store)?;
+    let _lock = store.lock()?;
+    let s = store.ingest_files(&files, progress)?;
+    println!("{}", s.line());
+    for (f, why) in &s.files_failed {
+        eprintln!("warning: skipped {f}: {why}");
+    }
+    Ok(exit_code(s.files_failed.len()))
+}
+
+fn ingest_api(a: ApiArgs, progress: bool) -> Result<ExitCode> {
+    let store = Store::open(&a.store)?;
+    let _lock = store.lock()?;
+    let opts = ApiOptions {
+        api_url: a.api_url,
+        token_url: a.token_url,
+        bbox: a.bbox,
+        icao24: a.icao24,
+        every: Duration::from_secs_f64(a.every.max(0.0)),
+        count: (a.count > 0).then_some(a.count),
+        credits: a.credits,
+        flush_every: a.flush_every,
+        timeout: Duration::from_secs_f64(a.timeout.max(0.001)),
+        backoff: Duration::from_millis(a.backoff_ms),
+        max_backoff: Duration::from_secs(120),
+        max_retries: a.max_retries,
+        credentials: Credentials::from_env(),
+        show_progress: progress,
+    };
+    if opts.credentials.is_none() {
+        tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
+    }
+    let mut poller = Poller::new(&store, opts)?;
+    let result = poller.run();
+    if result.is_err() {
+        // What was stored and the credits spent, also when the poller gave up.
+        println!("{}", poller.summary.line());
+    }
+    let s = result.context("polling the OpenSky REST API")?;
+    println!("{}", s.line());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_domain(r: RunArgs, quiet: bool, progress: bool) -> Result<ExitCode> {
+    let domain = domains::find(&r.domain)?;
+    let opts = RunOptions {
+        config: r.config,
+        store: r.store,
+        input: r.input,
+        workdir: r.workdir,
+        until: r.until,
+        force: r.force,
+        quiet,
+        progress,
+        profile: r.profile,
+        seeds: r.seeds,
+        dataset: r.dataset.or(r.maze),
+        multi_task: r.multi_task,
+        models: None,
+    };
+    Ok(exit_code(domain.run(&opts)?.skipped_inputs))
+}
+
+fn bench(b: BenchCmd) -> Result<ExitCode> {
+    match b {
+        BenchCmd::Etl { input, scale, repeat } => crate::bench::etl(&input, scale, repeat)?,
+        BenchCmd::Tracking { terrain, detection_factor, episodes } => crate::domains::tracking::bench(&terrain, detection_factor, episodes)?,
+        BenchCmd::Models { device, repeat, dim, fused_training_only, torch_ref } => {
+            let ours = crate::bench::models(&device, repeat, dim, fused_training_only)?;
+            if !fused_training_only {
+                crate::bench::beside_torch(&ours, &torch_ref, dim, repeat);
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 #[cfg(feature = "query")]
-fn query(sql: Option<String>, workdir: PathBuf, store: Option<PathBuf>, out: Option<PathBuf>, tables: bool) -> Result<ExitCode> {
-    let store = store.or_else(|| Some(workdir.join("store")).filter(|s| s.is_dir()));
+fn query(sql: Option<String>, workdir: Option<PathBuf>, store: Option<PathBuf>, out: Option<PathBuf>, tables: bool) -> Result<ExitCode> {
+    // The default workdir only where it exists: a store alone must do.
+    let workdir = workdir.or_else(|| Some(PathBuf::from("work/forecast")).filter(|w| w.is_dir() || store.is_none()));
+    let store = store.or_else(|| workdir.as_ref().map(|w| w.join("store")).filter(|s| s.is_dir()));
     // The stage order of the pipeline whose stages are the workdir's folders.
-    let dirs: Vec<String> = std::fs::read_dir(&workdir).map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default();
+    let dirs: Vec<String> = workdir.as_ref().and_then(|w| std::fs::read_dir(w).ok()).map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default();
     let order = domains::registry().into_iter().map(|d| d.stages()).find(|st| dirs.iter().all(|d| d == "store" || st.contains(&d.as_str()))).unwrap_or(&[]);
-    let ts = crate::query::tables(&workdir, store.as_deref(), order)?;
+    let ts = crate::query::tables(workdir.as_deref(), store.as_deref(), order)?;
     if tables {
         for t in &ts {
             println!("{:<24} {}", t.name, t.source.describe());
@@ -395,6 +436,6 @@ fn query(sql: Option<String>, workdir: PathBuf, store: Option<PathBuf>, out: Opt
 }
 
 #[cfg(not(feature = "query"))]
-fn query(_: Option<String>, _: PathBuf, _: Option<PathBuf>, _: Option<PathBuf>, _: bool) -> Result<ExitCode> {
+fn query(_: Option<String>, _: Option<PathBuf>, _: Option<PathBuf>, _: Option<PathBuf>, _: bool) -> Result<ExitCode> {
     anyhow::bail!("this pipeline was built without polars: `cargo build --release --features query` adds `pipeline query` (it costs about half an hour of clean build on 2 cores, so it is opt-in)")
 }

@@ -1,17 +1,16 @@
-//! tcfm-pipeline: OpenSky ADS-B state vectors in, analyst-ready parquet windows out, for
-//! trajectory forecasting with Trajectory Conditional Flow Matching. See ARCHITECTURE.md.
+//! tcfm-pipeline: trajectory forecasting and generation with Trajectory Conditional Flow
+//! Matching, as staged pipelines on one engine. See ARCHITECTURE.md.
+//!
+//! Layers, each importing only from those below it: `cli` (and the `bench`/`query` commands)
+//! on top; `domains` (forecast, tracking, planning: each its own config, data, baselines,
+//! evaluation and report); `opensky` (the raw-data layer forecast reads); `engine` (stage
+//! runner, U-Net, samplers, trainer, metric rows, report helpers, parquet I/O), which names no
+//! domain.
 
 pub mod bench;
 pub mod cli;
-pub mod config;
 pub mod domains;
-pub mod ingest;
-pub mod metrics;
-pub mod models;
-pub mod pipeline;
-pub mod predict;
+pub mod engine;
+pub mod opensky;
 #[cfg(feature = "query")]
 pub mod query;
-pub mod stages;
-pub mod store;
-pub mod util;

@@ -93,7 +93,8 @@ fn table_name(rel: &Path) -> String {
 /// the latest stage's file where several stages wrote one (`points` = resample's, `metrics` =
 /// report's copy of evaluate's); `windows` is every split under `window/` together; `store`
 /// is the raw store. `stage_order` is the pipeline's stage list.
-pub fn tables(w: &Path, store: Option<&Path>, stage_order: &[&str]) -> Result<Vec<Table>> {
+/// The tables of a store (`store`) and of a workdir; either alone will do.
+pub fn tables(w: Option<&Path>, store: Option<&Path>, stage_order: &[&str]) -> Result<Vec<Table>> {
     let mut out = Vec::new();
     if let Some(s) = store {
         if !s.is_dir() {
@@ -104,6 +105,17 @@ pub fn tables(w: &Path, store: Option<&Path>, stage_order: &[&str]) -> Result<Ve
         }
         out.push(Table { name: "store".into(), source: Source::Hive(s.to_path_buf()) });
     }
+    if let Some(w) = w {
+        workdir_tables(w, store, stage_order, &mut out)?;
+    }
+    if out.is_empty() {
+        bail!("no tables{}: give --workdir (a pipeline's work folder) or --store", w.map(|w| format!(" under {}", w.display())).unwrap_or_default());
+    }
+    Ok(out)
+}
+
+/// A workdir's tables: every parquet artefact by its path and by its file name, `windows`.
+fn workdir_tables(w: &Path, store: Option<&Path>, stage_order: &[&str], out: &mut Vec<Table>) -> Result<()> {
     if !w.is_dir() {
         bail!("--workdir {}: no such folder", w.display());
     }
@@ -144,10 +156,7 @@ pub fn tables(w: &Path, store: Option<&Path>, stage_order: &[&str]) -> Result<Ve
     if !windows.is_empty() {
         out.push(Table { name: "windows".into(), source: Source::Splits(windows) });
     }
-    if out.is_empty() {
-        bail!("no tables under {}: give --workdir (a pipeline's work folder) or --store", w.display());
-    }
-    Ok(out)
+    Ok(())
 }
 
 fn scan(path: &Path, args: ScanArgsParquet) -> Result<LazyFrame> {
@@ -192,7 +201,7 @@ pub fn run(tables: &[Table], sql: &str) -> Result<DataFrame> {
 /// was at `path` before.
 pub fn write(df: &mut DataFrame, path: &Path) -> Result<()> {
     let format = OutFormat::of(path)?;
-    crate::util::write_atomic(path, |f| {
+    crate::engine::util::write_atomic(path, |f| {
         match format {
             OutFormat::Csv => CsvWriter::new(f).include_header(true).finish(df)?,
             OutFormat::Parquet => {
@@ -219,7 +228,7 @@ mod tests {
             std::fs::create_dir_all(p.parent().unwrap()).unwrap();
             std::fs::write(p, b"").unwrap();
         }
-        let ts = tables(d.path(), None, &["segment", "resample", "window", "evaluate"]).unwrap();
+        let ts = tables(Some(d.path()), None, &["segment", "resample", "window", "evaluate"]).unwrap();
         let n = names(&ts);
         let points = ts.iter().find(|t| t.name == "points").unwrap();
         assert_eq!(points.source, Source::File(d.path().join("resample/points.parquet")));
@@ -230,6 +239,6 @@ mod tests {
         assert!(!n.iter().any(|t| t.contains("stage") || t.contains("tmp")), "{n:?}");
         let windows = ts.iter().find(|t| t.name == "windows").unwrap();
         assert!(matches!(&windows.source, Source::Splits(fs) if fs.len() == 2));
-        assert!(tables(&d.path().join("none"), None, &[]).is_err());
+        assert!(tables(Some(&d.path().join("none")), None, &[]).is_err());
     }
 }

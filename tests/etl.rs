@@ -114,6 +114,10 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     }
     #[cfg(feature = "query")]
     query_reads_the_store_and_every_artefact(&store, &work, expected_rows);
+    // Every column's unit and meaning travel with the files, read back by pyarrow, DuckDB and polars.
+    let check = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/check_metadata.py");
+    let out = Command::new("python3").arg(&check).arg(&work).arg(&store).output().unwrap();
+    assert!(out.status.success(), "metadata check failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 
     let cfg = d.path().join("stride.toml");
     fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
@@ -253,8 +257,10 @@ fn report_holds_the_models_table_and_flat_metrics() {
     let cfg = d.path().join("c.toml");
     fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
-    let report_line = out.lines().find(|l| l.starts_with("report: ") && l.ends_with("report.md")).expect("report path printed");
-    let copied = PathBuf::from(&report_line["report: ".len()..]);
+    // The report's own place is printed; the copy under reports_dir was asked for by the config.
+    assert!(out.lines().any(|l| l == format!("report: {}", s(&work.join("report/report.html")))), "{out}");
+    let copied_line = out.lines().find(|l| l.starts_with("report copied to ")).expect("copy printed");
+    let copied = PathBuf::from(&copied_line["report copied to ".len()..]).join("report.md");
     assert!(copied.starts_with(d.path().join("reports")), "{copied:?}");
     let md = fs::read_to_string(&copied).unwrap();
     assert_eq!(md, fs::read_to_string(work.join("report/report.md")).unwrap());
@@ -285,18 +291,62 @@ fn report_holds_the_models_table_and_flat_metrics() {
         assert_eq!(v["model"], model);
         let samples = v["samples"].as_array().unwrap();
         assert_eq!(samples.len(), 4);
+        assert_eq!(v["k"], 4);
         for smp in samples {
             let pts = smp.as_array().unwrap();
             assert_eq!(pts.len(), 60);
-            let p0 = pts[0].as_array().unwrap();
-            let (lon, lat) = (p0[0].as_f64().unwrap(), p0[1].as_f64().unwrap());
+            let (lon, lat) = (pts[0]["lon"].as_f64().unwrap(), pts[0]["lat"].as_f64().unwrap());
+            assert_eq!((pts[0]["offset_s"].as_i64(), pts[59]["offset_s"].as_i64()), (Some(30), Some(1800)), "time offsets after the last history point");
             let last = w.history[9];
-            assert!((lon - last[0]).abs() < 2.0 && (lat - last[1]).abs() < 2.0, "{model}: first step far from the history: {p0:?} vs {last:?}");
+            assert!((lon - last[0]).abs() < 2.0 && (lat - last[1]).abs() < 2.0, "{model}: first step far from the history: {lon}, {lat} vs {last:?}");
         }
+        // The per-step summary is the samples' own mean, inside nested bands.
+        let st = &v["steps"][29];
+        let mean_lat = samples.iter().map(|smp| smp[29]["lat"].as_f64().unwrap()).sum::<f64>() / 4.0;
+        assert!((st["lat"].as_f64().unwrap() - mean_lat).abs() < 1e-9, "{st}");
+        let band = |b: &str, i: usize| st[b]["lat"][i].as_f64().unwrap();
+        assert!(band("band_95", 0) <= band("band_80", 0) && band("band_80", 0) <= band("band_50", 0) && band("band_50", 1) <= band("band_80", 1) && band("band_80", 1) <= band("band_95", 1), "{st}");
     }
-    let bad = pipeline(&["predict", "--model", s(&work.join("train/tcfm")), "--history", s(&cfg)]);
-    assert_eq!(bad.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("no column \"lon\""), "{}", String::from_utf8_lossy(&bad.stderr));
+    let tcfm = work.join("train/tcfm");
+    let summary = ok(&pipeline(&["predict", "--model", s(&tcfm), "--history", s(&hist_csv), "--k", "3", "--format", "csv"]));
+    assert_eq!(summary.lines().count(), 61, "a header and one row per future step");
+    assert!(summary.starts_with("offset_s,lon,lat,alt_m,") && summary.lines().nth(1).unwrap().starts_with("30,"), "{summary}");
+    let long = ok(&pipeline(&["predict", "--model", s(&tcfm), "--history", s(&hist_csv), "--k", "3", "--format", "samples-csv"]));
+    assert_eq!(long.lines().count(), 1 + 3 * 60);
+    // What a user gets wrong is named, never forecast silently or with a backtrace.
+    let predict_err = |args: &[&str], needle: &str| {
+        let out = pipeline(&[&["predict"][..], args].concat());
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
+    };
+    predict_err(&["--model", s(&tcfm), "--history", s(&cfg)], "no column \"lon\"");
+    predict_err(&["--model", s(&tcfm), "--history", s(&hist_csv), "--k", "0"], "--k must be at least 1");
+    predict_err(&["--model", s(&work.join("train/flightbert")), "--history", s(&hist_csv)], "FlightBERT-style");
+    predict_err(&["--model", s(&work.join("window")), "--history", s(&hist_csv)], "not a trained U-Net model folder");
+    let feet: String = std::iter::once("lon,lat,alt_m".to_string()).chain(w.history.iter().map(|p| format!("{},{},{}", p[0], p[1], p[2] / 0.3048 + 30_000.0))).collect::<Vec<_>>().join("\n");
+    let hist_ft = d.path().join("h-ft.csv");
+    fs::write(&hist_ft, feet).unwrap();
+    predict_err(&["--model", s(&tcfm), "--history", s(&hist_ft)], "feet?");
+    // A history far from the training flights is forecast, with a warning on stderr and in the JSON.
+    let east: String = std::iter::once("lon,lat,alt_m".to_string()).chain(w.history.iter().map(|p| format!("{},{},{}", p[0] + 100.0, p[1], p[2]))).collect::<Vec<_>>().join("\n");
+    let hist_east = d.path().join("h-east.csv");
+    fs::write(&hist_east, east).unwrap();
+    let out = pipeline(&["predict", "--model", s(&tcfm), "--history", s(&hist_east), "--k", "2"]);
+    assert_eq!(out.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("warning: lon of the history"), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["warnings"][0].as_str().unwrap().contains("outside the training flights"), "{v}");
+    // A reader that stops early (`| head -1`) ends the output without a panic.
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_pipeline"))
+        .args(["predict", "--model", s(&tcfm), "--history", s(&hist_csv), "--k", "50", "--format", "samples-csv"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"), "{}", String::from_utf8_lossy(&out.stderr));
     // Flat metrics rows, read by pyarrow: 5 models × 3 seeds × 2 aggregates × (3 features × 3 horizons × 2 + ADE + FDE).
     let got = python(
         "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pylist()\nprint(len(t), sorted(t[0].keys()))\n\
@@ -362,8 +412,9 @@ fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
     let hist = d.join("ga-h.json");
     fs::write(&hist, serde_json::json!({"history": examples[0]["history"]}).to_string()).unwrap();
     let pred: serde_json::Value = serde_json::from_str(&ok(&pipeline(&["predict", "--model", s(&work.join("train/tcfm")), "--history", s(&hist), "--k", "10", "--seed", "0", "--steps", "2"]))).unwrap();
+    let named = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|s| s.as_array().unwrap().iter().flat_map(|p| ["lon", "lat", "alt_m"].map(|f| p[f].as_f64().unwrap()))).collect() };
     let flat = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|s| s.as_array().unwrap().iter().flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))).collect() };
-    let (a, b) = (flat(&pred["samples"]), flat(&examples[0]["forecasts"]["tcfm"]));
+    let (a, b) = (named(&pred["samples"]), flat(&examples[0]["forecasts"]["tcfm"]));
     assert_eq!(a.len(), b.len());
     assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-6 * x.abs().max(1.0)), "evaluate's T-CFM samples differ from predict's");
     // Another config than the models': refused before any stage, naming the key; and the
@@ -762,12 +813,13 @@ fn a_second_writer_is_refused_while_the_store_is_locked() {
 // ---------------------------------------------------------------------------------------------
 // T-CFM on real windows, through the library.
 
-use tcfm_pipeline::models::cfm::{cfm_sample, Cfm};
-use tcfm_pipeline::models::train::{train, TrainConfig, WindowSet};
-use tcfm_pipeline::models::unet::UnetConfig;
-use tcfm_pipeline::stages::window::{read_windows, WindowMetadata};
+use tcfm_pipeline::engine::models::cfm::{cfm_sample, Cfm};
+use tcfm_pipeline::engine::models::train::{train, TrainConfig, WindowSet};
+use tcfm_pipeline::engine::models::unet::UnetConfig;
+use tcfm_pipeline::domains::forecast::models::target::{absolute_window_set, window_set};
+use tcfm_pipeline::domains::forecast::stages::window::{read_windows, WindowMetadata};
 
-fn savan_windows() -> (tempfile::TempDir, Vec<tcfm_pipeline::stages::window::Window>, WindowMetadata) {
+fn savan_windows() -> (tempfile::TempDir, Vec<tcfm_pipeline::domains::forecast::stages::window::Window>, WindowMetadata) {
     let d = tmp();
     let work = d.path().join("w");
     ok(&pipeline(&["run", "forecast", "--input", s(&shared().join("savan")), "--workdir", s(&work), "--until", "window"]));
@@ -782,10 +834,10 @@ fn tiny_unet() -> UnetConfig {
 
 #[test]
 fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
-    use tcfm_pipeline::models::flightbert::{train_flightbert, validation_ade_km, FlightBertConfig};
+    use tcfm_pipeline::domains::forecast::models::flightbert::{train_flightbert, validation_ade_km, FlightBertConfig};
     let (_d, windows, meta) = savan_windows();
     let step_s = meta.step_s as f64;
-    let split = |w: &[tcfm_pipeline::stages::window::Window]| (w.iter().map(|w| w.history.clone()).collect::<Vec<_>>(), w.iter().map(|w| w.future.clone()).collect::<Vec<_>>());
+    let split = |w: &[tcfm_pipeline::domains::forecast::stages::window::Window]| (w.iter().map(|w| w.history.clone()).collect::<Vec<_>>(), w.iter().map(|w| w.future.clone()).collect::<Vec<_>>());
     // Train on the first windows, validate on the last ones (other flights).
     let n = windows.len();
     let ((th, tf), (vh, vf)) = (split(&windows[..n / 2]), split(&windows[n - 64..]));
@@ -811,24 +863,24 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
 
 #[test]
 fn models_trained_side_by_side_equal_those_trained_one_after_the_other() {
-    use tcfm_pipeline::models::train::{train_jobs, TrainJob};
-    use tcfm_pipeline::models::unet::FlatParams;
+    use tcfm_pipeline::engine::models::train::{train_jobs, TrainJob};
+    use tcfm_pipeline::engine::models::unet::FlatParams;
     let (d, windows, meta) = savan_windows();
     let norm = meta.normalisation.clone().unwrap();
-    let (ts, vs) = (WindowSet::new(&windows[..64], &norm), WindowSet::new(&windows[64..96], &norm));
+    let (ts, vs) = (absolute_window_set(&windows[..64], &norm), absolute_window_set(&windows[64..96], &norm));
     let cfg = TrainConfig { steps: 12, batch_size: 8, accumulate: 2, val_every: 4, val_windows: 16, ema_start: 2, checkpoint_every: 6, ..TrainConfig::default() };
-    let objs = [tcfm_pipeline::models::Generative::Tcfm, tcfm_pipeline::models::Generative::Ddpm].map(|m| m.objective(0.0, 20, Default::default(), 0.0));
+    let objs = [tcfm_pipeline::engine::models::Generative::Tcfm, tcfm_pipeline::engine::models::Generative::Ddpm].map(|m| m.objective(0.0, 20, Default::default(), 0.0));
     let unet = tiny_unet();
     let run = |side_by_side: bool, folder: &str| {
         let jobs: Vec<TrainJob> = objs
             .iter()
             .map(|o| TrainJob { obj: o.as_ref(), unet: &unet, cfg: &cfg, train_set: &ts, val_set: &vs, dir: d.path().join(folder).join(o.name()), label: String::new() })
             .collect();
-        train_jobs(&jobs, tcfm_pipeline::models::DeviceKind::Flex, false, side_by_side).unwrap()
+        train_jobs(&jobs, tcfm_pipeline::engine::models::DeviceKind::Flex, false, side_by_side).unwrap()
     };
     let (one_by_one, side) = (run(false, "sequential"), run(true, "side"));
     for (a, b) in one_by_one.iter().zip(&side) {
-        let curve = |t: &tcfm_pipeline::models::train::Trained| t.curve.iter().map(|p| (p.step, p.train, p.val)).collect::<Vec<_>>();
+        let curve = |t: &tcfm_pipeline::engine::models::train::Trained| t.curve.iter().map(|p| (p.step, p.train, p.val)).collect::<Vec<_>>();
         assert_eq!(curve(a), curve(b), "the loss curves differ");
         assert!(FlatParams::of(&a.net).values == FlatParams::of(&b.net).values, "the trained weights differ");
     }
@@ -842,10 +894,10 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let norm = meta.normalisation.clone().unwrap();
     // A handful of real windows, spread over the flights.
     let few: Vec<_> = (0..8).map(|i| windows[i * windows.len() / 8].clone()).collect();
-    let set = WindowSet::new(&few, &norm);
+    let set = absolute_window_set(&few, &norm);
     let device = burn::prelude::Device::flex();
-    let flex = tcfm_pipeline::models::DeviceKind::Flex;
-    let fused = tcfm_pipeline::models::train::TrainPath::Fused;
+    let flex = tcfm_pipeline::engine::models::DeviceKind::Flex;
+    let fused = tcfm_pipeline::engine::models::train::TrainPath::Fused;
     let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: Default::default(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7, patience: 0 };
     let obj = Cfm::default();
     let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, fused, &d.path().join("full"), false).unwrap();
@@ -860,7 +912,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     assert_eq!(resumed.resumed_from, Some(50));
     assert_eq!(resumed.curve.len(), full.curve.len());
     // Other windows in the same folder start afresh: a checkpoint of other data is never resumed.
-    let other = WindowSet::new(&windows[..8], &norm);
+    let other = absolute_window_set(&windows[..8], &norm);
     let fresh = train(&obj, &tiny_unet(), &TrainConfig { steps: 60, ..cfg.clone() }, &other, &other, flex, fused, &part, false).unwrap();
     assert_eq!(fresh.resumed_from, None, "resumed a checkpoint trained on other windows");
     // And a finished checkpoint of the same objective with other settings is trained afresh;
@@ -872,7 +924,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     assert!(end.val.is_some() && end.val_start.is_some() && end.val != end.val_start, "{end:?}");
     let shared = Cfm { one_step_share: 0.5, ..Cfm::default() };
     assert_eq!(train(&shared, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, None, "resumed a checkpoint of another one-step share");
-    let data = Cfm { prediction: tcfm_pipeline::models::cfm::CfmPrediction::Data, ..Cfm::default() };
+    let data = Cfm { prediction: tcfm_pipeline::engine::models::cfm::CfmPrediction::Data, ..Cfm::default() };
     assert_eq!(train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, None, "resumed a checkpoint of another prediction");
     assert_eq!(train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, Some(20));
     for (a, b) in resumed.curve.iter().zip(&full.curve) {
@@ -893,7 +945,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
 
     // The fused CPU path (above) and burn's autodiff train the same model: same draws, losses
     // equal to float rounding at first, and still within a few per cent after 30 steps.
-    let burn = train(&obj, &tiny_unet(), &TrainConfig { steps: 30, ..cfg.clone() }, &set, &set, flex, tcfm_pipeline::models::train::TrainPath::Burn, &d.path().join("burn"), false).unwrap();
+    let burn = train(&obj, &tiny_unet(), &TrainConfig { steps: 30, ..cfg.clone() }, &set, &set, flex, tcfm_pipeline::engine::models::train::TrainPath::Burn, &d.path().join("burn"), false).unwrap();
     for (a, b) in burn.curve.iter().zip(&full.curve) {
         let tol = if a.step <= 3 { 1e-4 } else { 3e-2 };
         assert!((a.train - b.train).abs() <= tol * b.train, "step {}: burn's loss {} vs the fused path's {}", a.step, a.train, b.train);
@@ -916,12 +968,12 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
 #[test]
 fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them() {
     use burn::prelude::{Tensor, TensorData};
-    use tcfm_pipeline::models::cfm::{Cfm, Pin};
-    use tcfm_pipeline::models::train::Objective;
+    use tcfm_pipeline::engine::models::cfm::{Cfm, Pin};
+    use tcfm_pipeline::engine::models::train::Objective;
     let (_d, windows, meta) = savan_windows();
-    let set = WindowSet::new(&windows[..2], meta.normalisation.as_ref().unwrap());
+    let set = absolute_window_set(&windows[..2], meta.normalisation.as_ref().unwrap());
     let device = burn::prelude::Device::flex();
-    let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&tiny_unet(), &device, 0);
+    let net = tcfm_pipeline::engine::models::unet::ConditionalUnet1d::new_seeded(&tiny_unet(), &device, 0);
     let (cond, future, _) = set.batch(&[0, 1], &device);
     // Pin the first and the last state (planning's start and goal) to per-window values.
     let (h, f) = (set.h, 3);
@@ -933,10 +985,10 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let values: Vec<f32> = (0..2 * h * f).map(|i| if i < h * f { 0.25 } else { -0.5 }).collect();
     let pin = Pin { mask: Tensor::from_data(TensorData::new(mask.clone(), [1, h, f]), &device), values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device) };
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
-    let sched = tcfm_pipeline::models::ddpm::Schedule::cosine(20);
+    let sched = tcfm_pipeline::engine::models::ddpm::Schedule::cosine(20);
     for (name, x) in [
         ("cfm", cfm_sample(&net, Default::default(), &cond, 2, h, 3, 4, &mut rng, Some(&pin), &device)),
-        ("ddpm", tcfm_pipeline::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&pin), &device)),
+        ("ddpm", tcfm_pipeline::engine::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&pin), &device)),
     ] {
         let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
         for s in 0..6 {
@@ -955,7 +1007,7 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let per_row = Pin { mask: Tensor::from_data(TensorData::new(rows, [2, h, f]), &device), values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device) };
     for (name, x) in [
         ("cfm", cfm_sample(&net, Default::default(), &cond, 2, h, 3, 4, &mut rng, Some(&per_row), &device)),
-        ("ddpm", tcfm_pipeline::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&per_row), &device)),
+        ("ddpm", tcfm_pipeline::engine::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&per_row), &device)),
     ] {
         let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
         for s in 0..3 {
@@ -982,14 +1034,14 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
 
 #[test]
 fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
-    use tcfm_pipeline::models::train::TargetTransform;
+    use tcfm_pipeline::domains::forecast::models::target::TargetTransform;
     let (_d, windows, meta) = savan_windows();
     let norm = meta.normalisation.clone().unwrap();
     let target = TargetTransform::from_name("relative", &windows, &norm).unwrap();
     assert!(TargetTransform::from_name("sideways", &windows, &norm).unwrap_err().to_string().contains("models.target"));
     assert_eq!(target.history_features(), 6);
-    let rel = WindowSet::with_target(&windows, &norm, &target);
-    let abs = WindowSet::new(&windows, &norm);
+    let rel = window_set(&windows, &norm, &target);
+    let abs = absolute_window_set(&windows, &norm);
     assert_eq!((rel.hf, abs.hf), (6, 3));
     let (t, h) = (rel.t, rel.h);
     let mut within = 0usize;
@@ -1007,7 +1059,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         within += oldest.iter().all(|v| v.abs() <= 1.0) as usize;
         // Model space → positions: the future comes back exactly.
         let r = norm.ranges();
-        let hist_n = tcfm_pipeline::models::train::normalised(&windows[i].history, &norm);
+        let hist_n = tcfm_pipeline::domains::forecast::models::target::normalised(&windows[i].history, &norm);
         let back = target.decode_future(&hist_n, h, |j, f| rel.future[(i * h + j) * 3 + f] as f64);
         for (jj, p) in windows[i].future.iter().enumerate().step_by(7) {
             for f in 0..3 {
@@ -1023,10 +1075,10 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // real futures still come back exactly, and on these flights the residual at 15 min is
     // smaller than the plain displacement for most windows (aircraft mostly fly straight).
     let res = TargetTransform::from_name("residual", &windows, &norm).unwrap();
-    let res_set = WindowSet::with_target(&windows, &norm, &res);
+    let res_set = window_set(&windows, &norm, &res);
     let (mut smaller, r) = (0usize, norm.ranges());
     for (i, w) in windows.iter().enumerate() {
-        let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
+        let hist_n = tcfm_pipeline::domains::forecast::models::target::normalised(&w.history, &norm);
         let n = hist_n.len();
         let back = res.decode_future(&hist_n, h, |j, f| res_set.future[(i * h + j) * 3 + f] as f64);
         for f in 0..2 {
@@ -1045,12 +1097,12 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // drawn per step) moves a step's position relative to its neighbour less than with `relative`,
     // whose scale grows with the horizon: what makes sampled steps imply impossible speeds.
     let inc = TargetTransform::from_name("increments", &windows, &norm).unwrap();
-    let inc_set = WindowSet::with_target(&windows, &norm, &inc);
+    let inc_set = window_set(&windows, &norm, &inc);
     assert_eq!(inc.history_features(), 6);
     let (mut jump_rel, mut jump_inc) = (0.0, 0.0);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(3);
     for (i, w) in windows.iter().enumerate() {
-        let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
+        let hist_n = tcfm_pipeline::domains::forecast::models::target::normalised(&w.history, &norm);
         let back = inc.decode_future(&hist_n, h, |j, f| inc_set.future[(i * h + j) * 3 + f] as f64);
         for (j, p) in w.future.iter().enumerate() {
             for f in 0..3 {
@@ -1070,14 +1122,14 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // `increments_position`: longitude and latitude as `increments`, the altitude as `relative`,
     // and the futures still come back exactly.
     let mix = TargetTransform::from_name("increments_position", &windows, &norm).unwrap();
-    let mix_set = WindowSet::with_target(&windows, &norm, &mix);
+    let mix_set = window_set(&windows, &norm, &mix);
     for i in (0..windows.len()).step_by(11) {
         for j in 0..h {
             let at = (i * h + j) * 3;
             assert_eq!(&mix_set.future[at..at + 2], &inc_set.future[at..at + 2], "window {i} step {j}: lon/lat as increments");
             assert_eq!(mix_set.future[at + 2], rel.future[at + 2], "window {i} step {j}: altitude as relative");
         }
-        let hist_n = tcfm_pipeline::models::train::normalised(&windows[i].history, &norm);
+        let hist_n = tcfm_pipeline::domains::forecast::models::target::normalised(&windows[i].history, &norm);
         let back = mix.decode_future(&hist_n, h, |j, f| mix_set.future[(i * h + j) * 3 + f] as f64);
         for (j, p) in windows[i].future.iter().enumerate() {
             for f in 0..3 {
@@ -1090,11 +1142,11 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // An altitude knee (1,000 ft): real futures still come back exactly, and the same
     // model-space error (±0.03 at 30 min) costs a level window's altitude far fewer feet than the
     // linear scale does, while the samples cannot leave the train windows' range.
-    let knee = TargetTransform::from_name("increments_position", &windows, &norm).unwrap().with_altitude_knee(1000.0 / tcfm_pipeline::metrics::FT_PER_M, &windows, &norm);
-    let knee_set = WindowSet::with_target(&windows, &norm, &knee);
+    let knee = TargetTransform::from_name("increments_position", &windows, &norm).unwrap().with_altitude_knee(1000.0 / tcfm_pipeline::domains::forecast::metrics::FT_PER_M, &windows, &norm);
+    let knee_set = window_set(&windows, &norm, &knee);
     let (mut level, mut ft_linear, mut ft_knee) = (0usize, 0.0, 0.0);
     for (i, w) in windows.iter().enumerate() {
-        let hist_n = tcfm_pipeline::models::train::normalised(&w.history, &norm);
+        let hist_n = tcfm_pipeline::domains::forecast::models::target::normalised(&w.history, &norm);
         let back = knee.decode_future(&hist_n, h, |j, f| knee_set.future[(i * h + j) * 3 + f] as f64);
         for (j, p) in w.future.iter().enumerate().step_by(5) {
             let b = r[2].denormalise(back[j][2]);
@@ -1104,7 +1156,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
             level += 1;
             for (t, set, ft) in [(&mix, &mix_set, &mut ft_linear), (&knee, &knee_set, &mut ft_knee)] {
                 let off = t.decode_future(&hist_n, h, |j, f| set.future[(i * h + j) * 3 + f] as f64 + if f == 2 { 0.03 } else { 0.0 });
-                *ft += (r[2].denormalise(off[h - 1][2]) - w.future[h - 1][2]).abs() * tcfm_pipeline::metrics::FT_PER_M;
+                *ft += (r[2].denormalise(off[h - 1][2]) - w.future[h - 1][2]).abs() * tcfm_pipeline::domains::forecast::metrics::FT_PER_M;
             }
         }
         let wild = knee.decode_future(&hist_n, h, |_, f| if f == 2 { 50.0 } else { 0.0 });
@@ -1114,20 +1166,21 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
 
     // A model of this target forecasts in raw units with either sampler, on burn and on the
     // fused CPU path alike (they compute the same function).
-    use tcfm_pipeline::models::tcfm::{Sampler, TcfmForecaster};
-    use tcfm_pipeline::models::Forecaster;
+    use tcfm_pipeline::domains::forecast::models::tcfm::TcfmForecaster;
+    use tcfm_pipeline::engine::models::Sampler;
+    use tcfm_pipeline::domains::forecast::models::Forecaster;
     let device = burn::prelude::Device::flex();
-    let unet = tcfm_pipeline::models::train::unet_for(&tiny_unet(), &target);
+    let unet = tcfm_pipeline::domains::forecast::models::target::unet_for(&tiny_unet(), &target);
     assert_eq!(unet.history_dim, 6);
-    let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
+    let net = tcfm_pipeline::engine::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
     let hist: Vec<Vec<[f64; 3]>> = windows.iter().step_by(windows.len() / 3).take(3).map(|w| w.history.clone()).collect();
-    for sampler in [Sampler::Cfm(Default::default()), Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100))] {
+    for sampler in [Sampler::Cfm(Default::default()), Sampler::Ddpm(tcfm_pipeline::engine::models::ddpm::Schedule::cosine(100))] {
         let ddpm = matches!(sampler, Sampler::Ddpm(_));
         // A kind that is not the CPU's makes the forecaster sample through burn (on the same device).
-        use tcfm_pipeline::models::DeviceKind;
+        use tcfm_pipeline::engine::models::DeviceKind;
         let mk = |sampler, kind: DeviceKind| TcfmForecaster::new(sampler, net.clone(), norm.clone(), target.clone(), 3, 2, kind, device.clone());
-        let (fused, plain) = (mk(sampler, DeviceKind::Flex), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm(Default::default()) }, DeviceKind::Wgpu));
-        assert!(fused.fast.is_some() && plain.fast.is_none());
+        let (fused, plain) = (mk(sampler, DeviceKind::Flex), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::engine::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm(Default::default()) }, DeviceKind::Wgpu));
+        assert!(fused.unet.fast.is_some() && plain.unet.fast.is_none());
         let (a, b) = (fused.forecast_batch(&hist, h, 30.0, 4, 9), plain.forecast_batch(&hist, h, 30.0, 4, 9));
         assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
         for (wa, wb) in a.iter().zip(&b) {
@@ -1143,8 +1196,8 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // A clock channel beside the future (`models.clock = "step"`): the same three features, then
     // τ pinned at every step; the U-Net grows to 4 channels and forecasts come back in raw units
     // on both paths.
-    let clocked = target.clone().with_clock(tcfm_pipeline::models::train::FutureClock::Step);
-    let cs = WindowSet::with_target(&windows, &norm, &clocked);
+    let clocked = target.clone().with_clock(tcfm_pipeline::domains::forecast::models::target::FutureClock::Step);
+    let cs = window_set(&windows, &norm, &clocked);
     assert_eq!((cs.f, cs.future.len()), (4, rel.future.len() / 3 * 4));
     let mask = cs.pin_mask.as_ref().expect("the clock is pinned");
     assert_eq!(mask.len(), h * 4);
@@ -1155,10 +1208,10 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
             assert!((cs.future[(i * h + j) * 4 + 3] - (2.0 * j as f32 / (h - 1) as f32 - 1.0)).abs() < 1e-6);
         }
     }
-    let unet = tcfm_pipeline::models::train::unet_for(&tiny_unet(), &clocked);
+    let unet = tcfm_pipeline::domains::forecast::models::target::unet_for(&tiny_unet(), &clocked);
     assert_eq!(unet.transition_dim, 4);
-    let net = tcfm_pipeline::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
-    use tcfm_pipeline::models::DeviceKind;
+    let net = tcfm_pipeline::engine::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
+    use tcfm_pipeline::engine::models::DeviceKind;
     let mk = |kind: DeviceKind| TcfmForecaster::new(Sampler::Cfm(Default::default()), net.clone(), norm.clone(), clocked.clone(), 3, 2, kind, device.clone());
     let (a, b) = (mk(DeviceKind::Flex).forecast_batch(&hist, h, 30.0, 4, 9), mk(DeviceKind::Wgpu).forecast_batch(&hist, h, 30.0, 4, 9));
     assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
@@ -1167,9 +1220,9 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     }
     // Decoded around the clock: a network that outputs 0 forecasts the relative target's
     // origin (the last history point) at every step; reading the clock as a feature would not.
-    use tcfm_pipeline::models::unet::FlatParams;
+    use tcfm_pipeline::engine::models::unet::FlatParams;
     let zero = FlatParams::write_into(&vec![0.0; FlatParams::of(&net).values.len()], net.clone());
-    let still = TcfmForecaster::new(Sampler::Cfm(tcfm_pipeline::models::cfm::CfmPrediction::Data), zero, norm.clone(), clocked.clone(), 1, 2, DeviceKind::Flex, device.clone());
+    let still = TcfmForecaster::new(Sampler::Cfm(tcfm_pipeline::engine::models::cfm::CfmPrediction::Data), zero, norm.clone(), clocked.clone(), 1, 2, DeviceKind::Flex, device.clone());
     for (hw, samples) in hist.iter().zip(still.forecast_batch(&hist, h, 30.0, 2, 9)) {
         let last = hw[hw.len() - 1];
         for p in samples.iter().flatten() {

@@ -1,16 +1,23 @@
-//! Aircraft trajectory forecasting on OpenSky data: ingest → clean → segment → resample → window.
+//! Aircraft trajectory forecasting on OpenSky data: ingest → clean → segment → resample → window
+//! → train → evaluate → report.
+
+pub mod config;
+pub mod metrics;
+pub mod models;
+pub mod predict;
+pub mod stages;
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 
-use super::{Domain, Outcome, RunOptions};
-use crate::config::ForecastConfig;
-use crate::ingest::source::collect_sources;
-use crate::pipeline::{Stage, StageCall, StageResult, StageRunner};
-use crate::stages::StageSummary;
-use crate::stages::{self, window::SPLITS};
-use crate::store::Store;
+use config::ForecastConfig;
+use crate::engine::domain::{Domain, Outcome, RunOptions};
+use crate::opensky::source::collect_sources;
+use crate::engine::pipeline::{Stage, StageCall, StageResult, StageRunner};
+use crate::engine::stage::StageSummary;
+use stages::window::SPLITS;
+use crate::opensky::store::Store;
 
 pub struct Forecast;
 
@@ -37,12 +44,12 @@ pub fn resolve_config(opts: &RunOptions) -> Result<ForecastConfig> {
     }
     if let Some(p) = &opts.profile {
         let own = cfg.models.profile;
-        crate::models::Profile::apply(p, &mut cfg.models, own, crate::models::tcfm::ModelsConfig::profile)?;
+        crate::engine::models::Profile::apply(p, &mut cfg.models, own, crate::domains::forecast::models::tcfm::ModelsConfig::profile)?;
     }
     if let Some(m) = &opts.models {
         // Models trained elsewhere: none of this store's flights were trained on, so all count.
         cfg.run.models = Some(m.clone());
-        cfg.evaluate.split = crate::config::EvalSplit::All;
+        cfg.evaluate.split = crate::domains::forecast::config::EvalSplit::All;
     }
     if let Some(n) = opts.seeds {
         cfg.evaluate.seeds = n;
@@ -69,7 +76,7 @@ impl Domain for Forecast {
             stages::train::check_adoptable(src, &cfg)?;
         }
         let ctx = Ctx { cfg, opts: opts.clone(), store: std::cell::OnceCell::new(), outcome: std::cell::Cell::new(Outcome::default()) };
-        crate::pipeline::run_domain(&stages(), &ctx, &ctx.cfg.run.workdir, opts)?;
+        crate::engine::pipeline::run_domain(&stages(), &ctx, &ctx.cfg.run.workdir, opts)?;
         Ok(ctx.outcome.get())
     }
 }
@@ -144,7 +151,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             outs.push(dir.join("metadata.json"));
             // A committed split file counts by its content, not its name.
             let split_sha = match &cfg.window.split_file {
-                Some(p) => crate::util::sha256_file(p).map_err(|e| anyhow::anyhow!("window.split_file {}: {e}", p.display()))?,
+                Some(p) => crate::engine::util::sha256_file(p).map_err(|e| anyhow::anyhow!("window.split_file {}: {e}", p.display()))?,
                 None => String::new(),
             };
             let store_fp = &c.store()?.1;
@@ -152,7 +159,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, dir) = (r.dir("window"), r.dir(s.name));
-            let outs = [crate::models::train::model_path(&dir.join("tcfm")), crate::models::train::model_path(&dir.join("ddpm")), dir.join("flightbert/model.bpk")];
+            let outs = [crate::engine::models::train::model_path(&dir.join("tcfm")), crate::engine::models::train::model_path(&dir.join("ddpm")), dir.join("flightbert/model.bpk")];
             if let Some(src) = &c.cfg.run.models {
                 // `pipeline evaluate`: the models of another run, fingerprinted by their content.
                 let (train, window) = stages::train::trained_run(src)?;
@@ -162,7 +169,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 }
                 let mut hashes = Vec::new();
                 for f in stages::train::trained_files(&train, &window) {
-                    hashes.push(crate::util::sha256_file(&f).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?);
+                    hashes.push(crate::engine::util::sha256_file(&f).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?);
                 }
                 let config = ForecastConfig::section_json(&c.cfg.models.training_part());
                 return r.run(s.name, &[s.upstream, "adopt", &hashes.join(","), &config], &outs, |d| stages::train::adopt(src, &c.cfg, d));
@@ -179,8 +186,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let store_fp = &c.store()?.1;
             // The steps each model was trained for (patience may stop it before `steps`).
             let trained = r.summary("train").map(|t| t.counts).unwrap_or_default();
-            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir(s.name).join("report.md")], |d| {
-                stages::report::run(&ev_dir, &win_dir, &c.cfg, &trained, store_fp, s.upstream, &c.cfg.run.reports_dir, d)
+            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()], &[r.dir(s.name).join("report.md")], |d| {
+                stages::report::run(&ev_dir, &win_dir, &c.cfg, &trained, store_fp, s.upstream, c.cfg.run.reports_dir.as_deref(), d)
             })
         }),
     ]

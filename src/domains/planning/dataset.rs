@@ -10,7 +10,7 @@ use arrow_schema::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
 use super::expert::Stream;
-use crate::stages::points::{column, read_batches};
+use crate::engine::parquet::{column, read_batches};
 use super::maze::{Maze, MazeKind, GOAL_RADIUS};
 
 /// Features per plan step: [ux, uy, x, y, vx, vy] (Diffuser: actions first).
@@ -135,7 +135,7 @@ pub fn windows(paths: &[i32], horizon: usize, max_windows: usize) -> Vec<PlanWin
         }
         a = b;
     }
-    crate::stages::evaluate::subset(&all, max_windows)
+    crate::engine::metrics::subset(&all, max_windows)
 }
 
 /// The expert's trips inside rows `lo..hi` that end by arriving, as (first row, rows): a trip
@@ -170,7 +170,7 @@ pub fn trip_windows(s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: us
             all.push(PlanWindow { path: paths[start], start, rows: if stretch { rest } else { rest.min(horizon) } });
         }
     }
-    crate::stages::evaluate::subset(&all, max_windows)
+    crate::engine::metrics::subset(&all, max_windows)
 }
 
 /// The windows that `kind` cuts from rows `lo..hi` of the stream (`max_windows` of them evenly
@@ -298,7 +298,7 @@ pub fn plan_rows(lim: &Limits, ctx: PlanContext, steps: &[[f64; TRANSITION]], st
     for (k, row) in steps.iter().enumerate() {
         out.extend(row.iter().enumerate().map(|(d, &v)| lim.normalise(d, v) as f32));
         if ctx == PlanContext::ClockAndEnds {
-            out.push(crate::models::train::clock_value(k, h));
+            out.push(crate::engine::models::train::clock_value(k, h));
             out.extend([start[0], start[1], goal[0], goal[1]].iter().enumerate().map(|(d, &v)| lim.normalise(2 + d % 2, v) as f32));
         }
     }
@@ -307,9 +307,9 @@ pub fn plan_rows(lim: &Limits, ctx: PlanContext, steps: &[[f64; TRANSITION]], st
 /// Windows as the shared trainer's arrays: no tokens, no global vector; the observation part of
 /// the first and last step pinned (Diffuser's conditions {0: start, H−1: end}), and `ctx`'s
 /// context channels at every step.
-pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ctx: PlanContext, pins: PlanPins) -> crate::models::train::WindowSet {
+pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ctx: PlanContext, pins: PlanPins) -> crate::engine::models::train::WindowSet {
     let f = ctx.channels();
-    let mut ws = crate::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f, g: 0, pin_mask: Some(pin_mask(horizon, ctx, pins)), ..Default::default() };
+    let mut ws = crate::engine::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f, g: 0, pin_mask: Some(pin_mask(horizon, ctx, pins)), ..Default::default() };
     ws.future.reserve(w.len() * horizon * f);
     for win in w {
         let steps = window_steps(s, win, horizon);
@@ -555,7 +555,7 @@ mod tests {
         let paths = segment(&m, &s);
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("s.parquet");
-        crate::store::write_parquet_atomic(&p, &stream_batch(MazeKind::Medium, &s, &paths).unwrap()).unwrap();
+        crate::engine::parquet::write_parquet_atomic(&p, &stream_batch(MazeKind::Medium, &s, &paths).unwrap()).unwrap();
         let (back, bp) = read_stream(&p).unwrap();
         assert_eq!(back.obs, s.obs);
         assert_eq!(back.act, s.act);
@@ -564,7 +564,7 @@ mod tests {
         w.extend(trip_windows(&s, &paths, 0, paths.len(), 32, 50, true));
         assert!(w.iter().any(|x| x.rows < 32));
         let q = dir.path().join("w.parquet");
-        crate::store::write_parquet_atomic(&q, &windows_batch(MazeKind::Medium, "train", &w, 32).unwrap()).unwrap();
+        crate::engine::parquet::write_parquet_atomic(&q, &windows_batch(MazeKind::Medium, "train", &w, 32).unwrap()).unwrap();
         assert_eq!(read_windows(&q).unwrap(), w);
     }
 }

@@ -11,7 +11,6 @@ use std::sync::Arc;
 use anyhow::Result;
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt64Array};
 use arrow_schema::{DataType, Field, Schema};
-use burn::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -20,30 +19,24 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{self, TRANSITION};
 use super::maze::{Maze, MazeKind, State};
 use super::{expert, mean_se, ModelCard, PlanningConfig, Task};
-use crate::models::cfm::{tensor3, Pin};
-use crate::models::tcfm::Sampler;
-use crate::models::train::load_trained;
-use crate::models::unet::{Cond, ConditionalUnet1d, Denoiser, FastUnet};
-use crate::models::Generative;
-use crate::stages::StageSummary;
+use crate::engine::models::cfm::{tensor3, Pin};
+use crate::engine::models::unet::Cond;
+use crate::engine::models::{Generative, TrainedUnet};
+use crate::engine::stage::StageSummary;
 
 /// A trained planning U-Net (fused CPU path on flex).
 pub struct Planner {
     pub model: Generative,
     pub card: ModelCard,
-    net: ConditionalUnet1d,
-    fast: Option<FastUnet>,
-    sampler: Sampler,
-    device: Device,
-    batch: usize,
+    unet: TrainedUnet,
 }
 
 impl Planner {
     pub fn load(cfg: &PlanningConfig, train_dir: &Path, maze: MazeKind, model: Generative) -> Result<Self> {
         let dir = train_dir.join(maze.name()).join(model.name());
-        let card: ModelCard = crate::util::read_json(&dir.join("model.json"))?;
-        let (net, fast, device) = load_trained(&dir, &card.unet, cfg.models.device)?;
-        Ok(Self { model, sampler: model.sampler(card.ddpm_timesteps, card.cfm_prediction), card, net, fast, device, batch: cfg.models.eval_batch.max(1) })
+        let card: ModelCard = crate::engine::util::read_json(&dir.join("model.json"))?;
+        let unet = TrainedUnet::load(&dir, &card.unet, cfg.models.device, model.sampler(card.ddpm_timesteps, card.cfm_prediction), cfg.models.eval_batch)?;
+        Ok(Self { model, card, unet })
     }
 
     /// The most sampling steps this model takes (DDPM: its T; T-CFM: the same, for the comparison).
@@ -53,22 +46,16 @@ impl Planner {
 
     /// One plan per (start observation, goal), in the environment's units: H × [ux, uy, x, y, vx, vy].
     pub fn plan(&self, starts: &[[f64; 4]], goals: &[[f64; 2]], steps: usize, seed: u64) -> Result<Vec<Vec<[f64; TRANSITION]>>> {
-        let den: &dyn Denoiser = match &self.fast {
-            Some(f) => f,
-            None => &self.net,
-        };
+        let device = &self.unet.device;
         let (h, lim, ctx, pins) = (self.card.horizon, &self.card.limits, self.card.context, self.card.pins);
         let f = ctx.channels();
-        let mask = tensor3(dataset::pin_mask(h, ctx, pins), [1, h, f], &self.device);
+        let mask = tensor3(dataset::pin_mask(h, ctx, pins), [1, h, f], device);
         let mut out = Vec::with_capacity(starts.len());
-        for (c, (sc, gc)) in starts.chunks(self.batch).zip(goals.chunks(self.batch)).enumerate() {
+        for (c, (sc, gc)) in starts.chunks(self.unet.batch).zip(goals.chunks(self.unet.batch)).enumerate() {
             let b = sc.len();
             let values = pin_values(lim, ctx, pins, h, sc, gc);
-            let pin = Pin { mask: mask.clone(), values: tensor3(values, [b, h, f], &self.device) };
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            rng.set_stream(c as u64);
-            let x = self.sampler.sample(den, &Cond::default(), b, h, 1, steps, &mut rng, Some(&pin), &self.device);
-            let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading plans back from the device: {e:?}"))?;
+            let pin = Pin { mask: mask.clone(), values: tensor3(values, [b, h, f], device) };
+            let v = self.unet.sample(&Cond::default(), b, h, 1, steps, seed, c, Some(&pin))?;
             for i in 0..b {
                 out.push((0..h).map(|t| std::array::from_fn(|d| lim.denormalise(d, v[(i * h + t) * f + d] as f64))).collect());
             }
@@ -87,7 +74,7 @@ pub struct Retrieval {
     stream: expert::Stream,
     windows: Vec<dataset::PlanWindow>,
     // Looked up once: `nearest` scans every window per plan (Large: 3.8 M; computing each end in
-    // the scan cost 48.5–49.5 ms per plan against 39.5–45.9 stored, session 26).
+    // the scan cost 48.5–49.5 ms per plan against 39.5–45.9 stored, 2026-12-20).
     ends: Vec<[f64; 2]>,
     horizon: usize,
     k: usize,
@@ -449,11 +436,11 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
         s.add("mazes", 1);
     }
     s.rows_out = rows.len() as u64;
-    crate::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::store::write_parquet_atomic(&out.join("metrics.parquet"), &rows_to_batch(&rows)?)?;
-    crate::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
-    crate::store::write_parquet_atomic(&out.join("episodes.parquet"), &episodes_to_batch(&per_episode)?)?;
-    crate::util::write_json_atomic(&out.join("episodes.json"), &per_episode)?;
+    crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
+    crate::engine::parquet::write_parquet_atomic(&out.join("metrics.parquet"), &rows_to_batch(&rows)?)?;
+    crate::engine::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    crate::engine::parquet::write_parquet_atomic(&out.join("episodes.parquet"), &episodes_to_batch(&per_episode)?)?;
+    crate::engine::util::write_json_atomic(&out.join("episodes.json"), &per_episode)?;
     s.add("episode_rows", per_episode.len() as u64);
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
@@ -462,8 +449,8 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::models::cfm::{Cfm, CfmPrediction};
-    use crate::models::unet::UnetConfig;
+    use crate::engine::models::cfm::{Cfm, CfmPrediction};
+    use crate::engine::models::unet::UnetConfig;
 
     #[test]
     fn following_the_experts_own_path_scores_like_the_expert() {
@@ -505,7 +492,7 @@ mod tests {
         // The finding behind `PlanContext`: trained alike, Diffuser's six channels give one-step
         // plans at the maze's centre whatever the pins say, while the clock and the ends give
         // plans along the expert's path between them. Planned through `Planner`, as evaluation does.
-        use crate::models::train::{train, TrainConfig, TrainPath};
+        use crate::engine::models::train::{train, TrainConfig, TrainPath};
         let maze = Maze::new(MazeKind::Umaze);
         let s = expert::generate(&maze, 30_000, &mut ChaCha8Rng::seed_from_u64(1));
         let paths = dataset::segment(&maze, &s);
@@ -523,9 +510,9 @@ mod tests {
             let pins = dataset::PlanPins::Observations;
             let (ws, vs) = (dataset::window_set(&s, &lim, &w, h, ctx, pins), dataset::window_set(&s, &lim, &w[..16], h, ctx, pins));
             let mdir = dir.path().join(format!("{ctx:?}")).join(maze.kind.name()).join(Generative::Tcfm.name());
-            train(&Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }, &unet, &tc, &ws, &vs, crate::models::DeviceKind::Flex, TrainPath::Fused, &mdir, false).unwrap();
+            train(&Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }, &unet, &tc, &ws, &vs, crate::engine::models::DeviceKind::Flex, TrainPath::Fused, &mdir, false).unwrap();
             let card = ModelCard { model: Generative::Tcfm, maze: maze.kind, unet, horizon: h, ddpm_timesteps: 8, cfm_prediction: CfmPrediction::Data, limits: lim.clone(), context: ctx, pins };
-            crate::util::write_json_atomic(&mdir.join("model.json"), &card).unwrap();
+            crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card).unwrap();
             let p = Planner::load(&cfg, &dir.path().join(format!("{ctx:?}")), maze.kind, Generative::Tcfm).unwrap();
             let starts: Vec<[f64; 4]> = held.iter().map(|x| s.obs[x.start]).collect();
             let goals: Vec<[f64; 2]> = held.iter().map(|x| [s.obs[x.start + h - 1][0], s.obs[x.start + h - 1][1]]).collect();

@@ -158,7 +158,7 @@ impl Maze {
     /// D4RL's `reset_model`: a uniform free cell + U(−0.1, 0.1) per axis, velocity N(0, 0.1²).
     pub fn reset(&self, rng: &mut ChaCha8Rng) -> State {
         let (i, j) = self.free[rng.random_range(0..self.free.len())];
-        let n = crate::models::cfm::randn(rng, 2);
+        let n = crate::engine::models::cfm::randn(rng, 2);
         State { pos: [i as f64 + rng.random_range(-0.1..0.1), j as f64 + rng.random_range(-0.1..0.1)], vel: [0.1 * n[0] as f64, 0.1 * n[1] as f64] }
     }
 

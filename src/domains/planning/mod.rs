@@ -18,13 +18,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{Domain, Outcome, RunOptions};
-use crate::models::train::{train_models, TrainJob};
-use crate::models::train::TrainConfig;
-use crate::models::unet::UnetConfig;
-use crate::models::{Generative, Profile};
-use crate::pipeline::{run_domain, Stage, StageCall, StageRunner};
-use crate::stages::StageSummary;
+use crate::engine::domain::{Domain, Outcome, RunOptions};
+use crate::engine::models::train::{train_models, TrainJob};
+use crate::engine::models::train::TrainConfig;
+use crate::engine::models::unet::UnetConfig;
+use crate::engine::models::{Generative, Profile};
+use crate::engine::pipeline::{run_domain, Stage, StageCall, StageRunner};
+use crate::engine::stage::StageSummary;
 use maze::{Maze, MazeKind};
 
 pub struct Planning;
@@ -61,7 +61,9 @@ pub struct PlanningConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct RunConfig {
     pub workdir: PathBuf,
-    pub reports_dir: PathBuf,
+    /// Where each report is also copied, as `<reports_dir>/<run-id>/` (none: nothing is
+    /// written outside the workdir).
+    pub reports_dir: Option<PathBuf>,
     pub mazes: Vec<MazeKind>,
     pub tasks: Vec<Task>,
 }
@@ -85,10 +87,10 @@ pub struct DataConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct ModelsConfig {
     pub profile: Profile,
-    pub device: crate::models::DeviceKind,
+    pub device: crate::engine::models::DeviceKind,
     pub sigma: f64,
-    /// What T-CFM's network outputs (see [`crate::models::cfm::CfmPrediction`]).
-    pub cfm_prediction: crate::models::cfm::CfmPrediction,
+    /// What T-CFM's network outputs (see [`crate::engine::models::cfm::CfmPrediction`]).
+    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
     /// Plans per network call when sampling.
     pub eval_batch: usize,
     /// The channels beside [action | observation] (see [`dataset::PlanContext`]).
@@ -96,7 +98,7 @@ pub struct ModelsConfig {
     /// Which observation entries the plan's ends pin (see [`dataset::PlanPins`]).
     pub pins: dataset::PlanPins,
     /// Share of training windows drawn at the time a one-step plan starts from, for both
-    /// models (T-CFM t = 0, DDPM T − 1; see [`crate::models::cfm::one_step_times`]); 0: uniform.
+    /// models (T-CFM t = 0, DDPM T − 1; see [`crate::engine::models::cfm::one_step_times`]); 0: uniform.
     pub one_step_share: f64,
     /// The U-Net; `transition_dim` is the context's channels, no LSTM, no global vector (set by the domain).
     pub unet: UnetConfig,
@@ -124,7 +126,7 @@ pub struct EvaluateConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { workdir: "work/planning".into(), reports_dir: "reports/planning".into(), mazes: MazeKind::ALL.to_vec(), tasks: vec![Task::Single, Task::Multi] }
+        Self { workdir: "work/planning".into(), reports_dir: None, mazes: MazeKind::ALL.to_vec(), tasks: vec![Task::Single, Task::Multi] }
     }
 }
 impl Default for DataConfig {
@@ -137,7 +139,7 @@ impl Default for ModelsConfig {
         Self::profile(Profile::Quick)
     }
 }
-impl crate::pipeline::ConfigDefaults for PlanningConfig {
+impl crate::engine::pipeline::ConfigDefaults for PlanningConfig {
     fn with_profile(p: Profile) -> Self {
         Self { models: ModelsConfig::profile(p), ..Self::default() }
     }
@@ -156,7 +158,7 @@ impl ModelsConfig {
             // three mazes on 2 cores): with the plan context the budget binds (Medium single,
             // T-CFM N = 1: 51.6 → 106.7, README). Large trained eight times longer (16,000
             // steps) lowered its validation loss (0.1613 → 0.1559) but not its one-step scores
-            // on the validation episodes (session 22, README), so it stays at four.
+            // on the validation episodes (2026-12-20, README), so it stays at four.
             Profile::Standard => {
                 let q = Self::profile(Profile::Quick);
                 let steps = q.steps.iter().map(|(&m, &n)| (m, 4 * n)).collect();
@@ -167,7 +169,7 @@ impl ModelsConfig {
                 profile: p,
                 device: Default::default(),
                 sigma: 0.0,
-                cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
+                cfm_prediction: crate::engine::models::cfm::CfmPrediction::Velocity,
                 eval_batch: 50,
                 context: Default::default(),
                 pins: Default::default(),
@@ -180,16 +182,16 @@ impl ModelsConfig {
                 profile: p,
                 device: Default::default(),
                 sigma: 0.0,
-                cfm_prediction: crate::models::cfm::CfmPrediction::Data,
+                cfm_prediction: crate::engine::models::cfm::CfmPrediction::Data,
                 eval_batch: 50,
                 context: Default::default(),
                 pins: Default::default(),
                 // Half the draws where a one-step plan starts: Large, quick budget, T-CFM N = 1
-                // 57.0 → 74.4 single, 50.5 → 75.8 multi (session 21, README). Three quarters
-                // gained more at the quick budget but not at the standard one (session 23, README).
+                // 57.0 → 74.4 single, 50.5 → 75.8 multi (2026-12-20, README). Three quarters
+                // gained more at the quick budget but not at the standard one (2026-12-20, README).
                 one_step_share: 0.5,
                 unet: UnetConfig { dim: 16, ..unet },
-                train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
+                train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::engine::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
                 steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 2500), (MazeKind::Large, 2000)]),
             },
         }
@@ -237,7 +239,7 @@ fn section<T: Serialize>(v: &T) -> String {
 }
 
 pub fn resolve_config(opts: &RunOptions) -> Result<PlanningConfig> {
-    let mut cfg: PlanningConfig = crate::pipeline::load_config(opts.config.as_deref(), "pipelines/planning.toml", "planning")?;
+    let mut cfg: PlanningConfig = crate::engine::pipeline::load_config(opts.config.as_deref(), "pipelines/planning.toml", "planning")?;
     if let Some(w) = &opts.workdir {
         cfg.run.workdir = w.clone();
     }
@@ -248,7 +250,7 @@ pub fn resolve_config(opts: &RunOptions) -> Result<PlanningConfig> {
     if let Some(d) = &opts.dataset {
         cfg.run.mazes = match d.as_str() {
             "all" => MazeKind::ALL.to_vec(),
-            other => vec![crate::util::parse_serde_name("maze", other).map_err(|e| anyhow::anyhow!("{e}, or `all`"))?],
+            other => vec![crate::engine::util::parse_serde_name("maze", other).map_err(|e| anyhow::anyhow!("{e}, or `all`"))?],
         };
     }
     if opts.multi_task {
@@ -283,7 +285,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().flat_map(|m| Generative::ALL.map(|g| crate::models::train::model_path(&r.dir(s.name).join(m.name()).join(g.name())))).collect();
+            let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().flat_map(|m| Generative::ALL.map(|g| crate::engine::models::train::model_path(&r.dir(s.name).join(m.name()).join(g.name())))).collect();
             let (sim_dir, win_dir) = (r.dir("simulate"), r.dir("window"));
             // Evaluation settings are not part of training: changing them retrains nothing.
             let m = &c.cfg.models;
@@ -298,7 +300,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");
-            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
+            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
         }),
     ]
 }
@@ -338,7 +340,7 @@ pub struct SimSummary {
 
 /// Mean and standard error (std / √n, Diffuser's `read_results.py`).
 pub fn mean_se(v: &[f64]) -> (f64, f64) {
-    let (m, sd) = crate::metrics::mean_std(v);
+    let (m, sd) = crate::engine::metrics::mean_std(v);
     (m, sd / (v.len().max(1) as f64).sqrt())
 }
 
@@ -353,7 +355,7 @@ fn simulate_stage(cfg: &PlanningConfig, dir: &Path) -> Result<StageSummary> {
         let paths = dataset::segment(&maze, &stream);
         let out = dir.join(k.name());
         std::fs::create_dir_all(&out)?;
-        crate::store::write_parquet_atomic(&out.join("stream.parquet"), &dataset::stream_batch(k, &stream, &paths)?)?;
+        crate::engine::parquet::write_parquet_atomic(&out.join("stream.parquet"), &dataset::stream_batch(k, &stream, &paths)?)?;
         // D4RL's reference-score protocol: 100 episodes of one controller, the fixed goal.
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.data.seed);
         rng.set_stream(1);
@@ -362,7 +364,7 @@ fn simulate_stage(cfg: &PlanningConfig, dir: &Path) -> Result<StageSummary> {
         let goals = stream.goal.windows(2).filter(|w| w[0] != w[1]).count();
         let summary = SimSummary { maze: k, stream_steps: n, paths: paths.last().map_or(0, |&p| p as usize + 1), goals_reached: goals, expert_score: m, expert_score_se: se, expert_episodes: scores.len(), seconds: t1.elapsed().as_secs_f64() };
         println!("simulate: {}: {} steps, {} paths, expert score {:.1} ± {:.1} by D4RL's reference protocol (its ref_max: 100)", k.name(), n, summary.paths, m, se);
-        crate::util::write_json_atomic(&out.join("summary.json"), &summary)?;
+        crate::engine::util::write_json_atomic(&out.join("summary.json"), &summary)?;
         s.rows_out += n as u64;
         s.add(&format!("{}_paths", k.name()), summary.paths as u64);
     }
@@ -386,7 +388,7 @@ fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
         let out = dir.join(k.name());
         std::fs::create_dir_all(&out)?;
         for (split, w) in [("train", &train), ("val", &val)] {
-            crate::store::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(k, split, w, h)?)?;
+            crate::engine::parquet::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(k, split, w, h)?)?;
             s.add(&format!("{}_{split}", k.name()), w.len() as u64);
             s.rows_out += w.len() as u64;
         }
@@ -403,7 +405,7 @@ pub struct ModelCard {
     pub unet: UnetConfig,
     pub horizon: usize,
     pub ddpm_timesteps: usize,
-    pub cfm_prediction: crate::models::cfm::CfmPrediction,
+    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
     pub limits: dataset::Limits,
     /// Cards written before the context existed describe Diffuser's six channels.
     #[serde(default = "diffuser_context")]
@@ -437,7 +439,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
             let mdir = dir.join(k.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
             let card = ModelCard { model: m, maze: k, unet: unet.clone(), horizon: h, ddpm_timesteps: k.diffusion_steps(), cfm_prediction: cfg.models.cfm_prediction, limits: limits.clone(), context: ctx, pins };
-            crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
+            crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &tcfg, train_set: &ts, val_set: &vs, dir: mdir, label: k.name().to_string() });
         }
         for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
@@ -452,7 +454,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
 mod tests {
     #[test]
     fn the_standard_profile_trains_quicks_network_four_times_longer() {
-        use crate::models::Profile;
+        use crate::engine::models::Profile;
         let (q, st) = (super::ModelsConfig::profile(Profile::Quick), super::ModelsConfig::profile(Profile::Standard));
         for m in [super::MazeKind::Umaze, super::MazeKind::Medium, super::MazeKind::Large] {
             assert_eq!(st.train_of(m).steps, 4 * q.train_of(m).steps, "{m:?}");
@@ -463,8 +465,8 @@ mod tests {
     #[test]
     fn a_partly_written_models_section_keeps_its_profiles_other_settings() {
         let text = "[models]\nprofile = \"standard\"\n[models.unet]\ndim = 32\n[models.train]\nsteps = 8000\n[models.steps]\nlarge = 4000\n";
-        let cfg: super::PlanningConfig = crate::pipeline::parse_config(text).unwrap();
-        let mut want = super::ModelsConfig::profile(crate::models::Profile::Standard);
+        let cfg: super::PlanningConfig = crate::engine::pipeline::parse_config(text).unwrap();
+        let mut want = super::ModelsConfig::profile(crate::engine::models::Profile::Standard);
         (want.unet.dim, want.train.steps) = (32, 8000);
         want.steps.insert(super::MazeKind::Large, 4000);
         assert_eq!(cfg.models, want);

@@ -14,9 +14,9 @@ use serde::Serialize;
 use super::evaluate::{EpisodeRow, MapEpisode, PlanRow, RETRIEVAL};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
-use crate::stages::html::{err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
-use crate::stages::report::git_commit;
-use crate::stages::StageSummary;
+use crate::engine::html::{err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
+use crate::engine::report::git_commit;
+use crate::engine::stage::StageSummary;
 
 #[derive(Serialize)]
 struct Provenance<'a> {
@@ -241,12 +241,12 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
 pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("report");
-    let rows: Vec<PlanRow> = crate::util::read_json(&ev.join("metrics.json"))?;
-    let maps: Vec<MapEpisode> = crate::util::read_json(&ev.join("maps.json"))?;
-    let eps: Vec<EpisodeRow> = crate::util::read_json(&ev.join("episodes.json"))?;
-    let sims: Vec<SimSummary> = cfg.run.mazes.iter().map(|m| crate::util::read_json(&sim_dir.join(m.name()).join("summary.json"))).collect::<Result<_>>()?;
+    let rows: Vec<PlanRow> = crate::engine::util::read_json(&ev.join("metrics.json"))?;
+    let maps: Vec<MapEpisode> = crate::engine::util::read_json(&ev.join("maps.json"))?;
+    let eps: Vec<EpisodeRow> = crate::engine::util::read_json(&ev.join("episodes.json"))?;
+    let sims: Vec<SimSummary> = cfg.run.mazes.iter().map(|m| crate::engine::util::read_json(&sim_dir.join(m.name()).join("summary.json"))).collect::<Result<_>>()?;
     s.rows_in = rows.len() as u64;
-    let run_id = crate::stages::report::run_id(fingerprint);
+    let run_id = crate::engine::report::run_id(fingerprint);
     let (mazes, tasks) = (&cfg.run.mazes, &cfg.run.tasks);
     let mut md = String::new();
     let _ = writeln!(md, "# Planning report `{run_id}`: Maze2D {} (simulated)\n", mazes.iter().map(|m| m.name()).collect::<Vec<_>>().join(", "));
@@ -278,8 +278,8 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         m.train.lr_schedule,
         m.context.describe(),
         m.pins.describe(),
-        crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
-        if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
+        crate::engine::models::cfm::CfmPrediction::describe(m.cfm_prediction),
+        if m.cfm_prediction == crate::engine::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
         if m.one_step_share > 0.0 {
             format!("{:.0} % of the training draws at the time a one-step plan starts from (T-CFM t = 0, DDPM t = T − 1; the reference draws times uniformly, ARCHITECTURE.md)", 100.0 * m.one_step_share)
         } else {
@@ -302,7 +302,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&steps_table(&rows, mazes));
     let commit = git_commit();
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: stream {}, training {}, evaluation episodes and sampling {}\n", commit.as_deref().unwrap_or("unknown"), m.profile, cfg.data.seed, m.train.seed, cfg.evaluate.seed);
-    crate::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
+    crate::engine::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
 
     let mut body = String::new();
     for &k in mazes.iter() {
@@ -321,10 +321,10 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         }
         body.push_str("</div>\n");
     }
-    crate::util::write_bytes_atomic(&out.join("report.html"), page("Planning report", &md, &body).as_bytes())?;
-    let prov = Provenance { run_id: run_id.clone(), created_at: crate::util::now_iso(), commit, simulated: &sims, config: cfg };
-    crate::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
-    crate::stages::report::publish(ev, out, &cfg.run.reports_dir.join(&run_id))?;
+    crate::engine::util::write_bytes_atomic(&out.join("report.html"), page("Planning report", &md, &body).as_bytes())?;
+    let prov = Provenance { run_id: run_id.clone(), created_at: crate::engine::util::now_iso(), commit, simulated: &sims, config: cfg };
+    crate::engine::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
+    crate::engine::report::publish(ev, out, cfg.run.reports_dir.as_ref().map(|d| d.join(&run_id)).as_deref())?;
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

@@ -267,16 +267,16 @@ pub fn windows_batch(dataset: Dataset, windows: &[TrackWindow]) -> Result<Record
 
 pub fn read_windows(path: &Path) -> Result<Vec<TrackWindow>> {
     let mut out = Vec::new();
-    for b in crate::stages::points::read_batches(path)? {
+    for b in crate::engine::parquet::read_batches(path)? {
         let b = b?;
         let at = || format!("{}", path.display());
-        let col = |n: &str| crate::stages::points::column::<StringArray>(&b, n).with_context(at);
+        let col = |n: &str| crate::engine::parquet::column::<StringArray>(&b, n).with_context(at);
         let (ids, split) = (col("window_id")?, col("split")?);
-        let seed = crate::stages::points::column::<UInt64Array>(&b, "seed").with_context(at)?;
-        let start = crate::stages::points::column::<Int64Array>(&b, "start_min").with_context(at)?;
+        let seed = crate::engine::parquet::column::<UInt64Array>(&b, "seed").with_context(at)?;
+        let start = crate::engine::parquet::column::<Int64Array>(&b, "start_min").with_context(at)?;
         let lists: Vec<&ListArray> = ["future_x", "future_y", "detection_dt", "detection_x", "detection_y", "global"]
             .iter()
-            .map(|n| crate::stages::points::column::<ListArray>(&b, n).with_context(at))
+            .map(|n| crate::engine::parquet::column::<ListArray>(&b, n).with_context(at))
             .collect::<Result<_>>()?;
         for i in 0..b.num_rows() {
             let get = |k: usize| -> Vec<f32> { lists[k].value(i).as_any().downcast_ref::<Float32Array>().map(|a| a.values().to_vec()).unwrap_or_default() };
@@ -346,7 +346,7 @@ impl FittedTarget {
             .map(|j| {
                 [0, 1].map(|a| {
                     let mut v: Vec<f64> = windows.iter().map(|w| (w.future[j][a] - target.origin(w, j)[a]).abs() as f64).collect();
-                    (crate::models::train::quantile99(&mut v) as f32).max(1e-3)
+                    (crate::engine::models::train::quantile99(&mut v) as f32).max(1e-3)
                 })
             })
             .collect();
@@ -361,7 +361,7 @@ impl FittedTarget {
                 v.extend(w.detections.iter().flat_map(|d| [(d[1] - l[1]).abs() as f64, (d[2] - l[2]).abs() as f64]));
             }
         }
-        Self { token_motion: Some((crate::models::train::quantile99(&mut v) as f32).max(1e-3)), ..self }
+        Self { token_motion: Some((crate::engine::models::train::quantile99(&mut v) as f32).max(1e-3)), ..self }
     }
 
     /// Features per detection token.
@@ -439,10 +439,10 @@ impl Target {
 }
 
 /// The windows as the shared trainer's flat arrays (tokens right-padded to 32).
-pub fn window_set(windows: &[TrackWindow], target: &FittedTarget) -> crate::models::train::WindowSet {
+pub fn window_set(windows: &[TrackWindow], target: &FittedTarget) -> crate::engine::models::train::WindowSet {
     let t = MAX_DETECTIONS;
     let hf = target.token_features();
-    let mut ws = crate::models::train::WindowSet { n: windows.len(), t, h: HORIZON, hf, f: 2, g: GLOBAL, ..Default::default() };
+    let mut ws = crate::engine::models::train::WindowSet { n: windows.len(), t, h: HORIZON, hf, f: 2, g: GLOBAL, ..Default::default() };
     for w in windows {
         for k in 0..t {
             let d = w.detections.get(k).copied().unwrap_or([0.0; 3]);
@@ -554,7 +554,7 @@ mod tests {
         let e = episode();
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("e.parquet");
-        crate::store::write_parquet_atomic(&p, &episodes_batch(Dataset::Medium, "val", std::slice::from_ref(&e)).unwrap()).unwrap();
+        crate::engine::parquet::write_parquet_atomic(&p, &episodes_batch(Dataset::Medium, "val", std::slice::from_ref(&e)).unwrap()).unwrap();
         let back = read_episodes(&p, Dataset::Medium).unwrap();
         assert_eq!(back.len(), 1);
         assert_eq!(back[0].0, "val");
@@ -568,7 +568,7 @@ mod tests {
         let w = windows_of(&episode(), Dataset::Low, "test", 7);
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("w.parquet");
-        crate::store::write_parquet_atomic(&p, &windows_batch(Dataset::Low, &w).unwrap()).unwrap();
+        crate::engine::parquet::write_parquet_atomic(&p, &windows_batch(Dataset::Low, &w).unwrap()).unwrap();
         assert_eq!(read_windows(&p).unwrap(), w);
     }
 }

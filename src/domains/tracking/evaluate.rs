@@ -6,22 +6,16 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Result;
-use burn::prelude::*;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::baselines::{constant_velocity, particle_filter};
 use super::dataset::{self, denormalise, Dataset, TrackWindow, HORIZON};
 use super::{ModelCard, TrackingConfig};
-use crate::metrics::{sample_distance_errors, MetricRow};
-use crate::models::cfm::Pin;
-use crate::models::tcfm::Sampler;
-use crate::models::train::load_trained;
-use crate::models::unet::{ConditionalUnet1d, Denoiser, FastUnet};
-use crate::models::Generative;
-use crate::stages::StageSummary;
+use crate::engine::metrics::{sample_distance_errors, MetricRow};
+use crate::engine::models::cfm::Pin;
+use crate::engine::models::{Generative, TrainedUnet};
+use crate::engine::stage::StageSummary;
 
 /// Reported horizons: future indices 0, 29, 59, 89, 119 as 0/30/60/90/120 min (the reference's).
 pub const HORIZONS: [(usize, f64); 5] = [(0, 0.0), (29, 30.0), (59, 60.0), (89, 90.0), (119, 120.0)];
@@ -34,39 +28,29 @@ fn map_distance(a: &[f64; 2], b: &[f64; 2]) -> f64 {
 /// A trained U-Net of one dataset, ready to sample (fused CPU path on flex).
 pub struct UnetTracker {
     pub model: Generative,
-    net: ConditionalUnet1d,
-    fast: Option<FastUnet>,
-    sampler: Sampler,
-    device: Device,
-    batch: usize,
+    unet: TrainedUnet,
     target: dataset::FittedTarget,
 }
 
 impl UnetTracker {
     pub fn load(cfg: &TrackingConfig, train_dir: &Path, d: Dataset, model: Generative) -> Result<Self> {
         let dir = train_dir.join(d.name()).join(model.name());
-        let card: ModelCard = crate::util::read_json(&dir.join("model.json"))?;
-        let (net, fast, device) = load_trained(&dir, &card.unet, cfg.models.device)?;
-        Ok(Self { model, net, fast, sampler: model.sampler(card.ddpm_timesteps, card.cfm_prediction), device, batch: cfg.models.eval_batch.max(1), target: card.target })
+        let card: ModelCard = crate::engine::util::read_json(&dir.join("model.json"))?;
+        let unet = TrainedUnet::load(&dir, &card.unet, cfg.models.device, model.sampler(card.ddpm_timesteps, card.cfm_prediction), cfg.models.eval_batch)?;
+        Ok(Self { model, unet, target: card.target })
     }
 
     /// K samples per window in map cells.
     pub fn predict(&self, windows: &[TrackWindow], k: usize, steps: usize, seed: u64) -> Result<Vec<Vec<Vec<[f64; 2]>>>> {
-        let den: &dyn Denoiser = match &self.fast {
-            Some(f) => f,
-            None => &self.net,
-        };
+        let device = &self.unet.device;
         let mut out = Vec::with_capacity(windows.len());
-        for (c, chunk) in windows.chunks(self.batch).enumerate() {
+        for (c, chunk) in windows.chunks(self.unet.batch).enumerate() {
             let ws = dataset::window_set(chunk, &self.target);
             let idx: Vec<usize> = (0..chunk.len()).collect();
-            let (cond, _, mask) = ws.batch(&idx, &self.device);
+            let (cond, _, mask) = ws.batch(&idx, device);
             // The pinned values come from the detections, never from the truth in `ws.future`.
-            let pin = mask.map(|mask| Pin { mask, values: crate::models::cfm::tensor3(self.target.pin_values(chunk), [chunk.len(), HORIZON, 2], &self.device) });
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            rng.set_stream(c as u64);
-            let x = self.sampler.sample(den, &cond, chunk.len(), HORIZON, k, steps, &mut rng, pin.as_ref(), &self.device);
-            let v: Vec<f32> = x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading samples back from the device: {e:?}"))?;
+            let pin = mask.map(|mask| Pin { mask, values: crate::engine::models::cfm::tensor3(self.target.pin_values(chunk), [chunk.len(), HORIZON, 2], device) });
+            let v = self.unet.sample(&cond, chunk.len(), HORIZON, k, steps, seed, c, pin.as_ref())?;
             for (w, win) in chunk.iter().enumerate() {
                 let back = |j: usize, a: usize, y: f32| denormalise(self.target.inverse(win, j, a, y) as f64);
                 out.push(
@@ -170,7 +154,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
     let (mut rows, mut curves, mut timings, mut maps) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let k = cfg.evaluate.k;
     for &d in &cfg.run.datasets {
-        let test = crate::stages::evaluate::subset(&dataset::read_windows(&win_dir.join(d.name()).join("test.parquet"))?, cfg.evaluate.eval_windows);
+        let test = crate::engine::metrics::subset(&dataset::read_windows(&win_dir.join(d.name()).join("test.parquet"))?, cfg.evaluate.eval_windows);
         anyhow::ensure!(!test.is_empty(), "{}: no test windows", d.name());
         s.rows_in += test.len() as u64;
         let truths: Vec<Vec<[f64; 2]>> = test.iter().map(|w| w.truth()).collect();
@@ -215,7 +199,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
             s.add("models", 1);
         }
         // The sampling-steps study (seed 0): accuracy and time per window at each N.
-        let study = crate::stages::evaluate::subset(&test, cfg.evaluate.steps_study_windows);
+        let study = crate::engine::metrics::subset(&test, cfg.evaluate.steps_study_windows);
         let study_truths: Vec<Vec<[f64; 2]>> = study.iter().map(|w| w.truth()).collect();
         let study_k = if cfg.evaluate.steps_study_k == 0 { k } else { cfg.evaluate.steps_study_k };
         for m in &models {
@@ -233,11 +217,11 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
         println!("evaluate: {} done ({} test windows) after {:.0} s", d.name(), test.len(), t0.elapsed().as_secs_f64());
     }
     s.rows_out = rows.len() as u64;
-    crate::util::write_json_atomic(&out.join("curves.json"), &curves)?;
-    crate::util::write_json_atomic(&out.join("steps_study.json"), &timings)?;
-    crate::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::store::write_parquet_atomic(&out.join("metrics.parquet"), &crate::stages::evaluate::metrics_to_batch(&rows))?;
-    crate::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    crate::engine::util::write_json_atomic(&out.join("curves.json"), &curves)?;
+    crate::engine::util::write_json_atomic(&out.join("steps_study.json"), &timings)?;
+    crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
+    crate::engine::parquet::write_parquet_atomic(&out.join("metrics.parquet"), &crate::engine::metrics::metrics_to_batch(&rows, &|_| "map_side"))?;
+    crate::engine::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }

@@ -16,13 +16,13 @@ use anyhow::{Context, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{Domain, Outcome, RunOptions};
-use crate::models::train::{train_models, TrainJob};
-use crate::models::train::TrainConfig;
-use crate::models::unet::UnetConfig;
-use crate::models::{Generative, Profile};
-use crate::pipeline::{run_domain, Stage, StageCall, StageRunner};
-use crate::stages::StageSummary;
+use crate::engine::domain::{Domain, Outcome, RunOptions};
+use crate::engine::models::train::{train_models, TrainJob};
+use crate::engine::models::train::TrainConfig;
+use crate::engine::models::unet::UnetConfig;
+use crate::engine::models::{Generative, Profile};
+use crate::engine::pipeline::{run_domain, Stage, StageCall, StageRunner};
+use crate::engine::stage::StageSummary;
 use dataset::Dataset;
 
 pub struct Tracking;
@@ -41,7 +41,9 @@ pub struct TrackingConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct RunConfig {
     pub workdir: PathBuf,
-    pub reports_dir: PathBuf,
+    /// Where each report is also copied, as `<reports_dir>/<run-id>/` (none: nothing is
+    /// written outside the workdir).
+    pub reports_dir: Option<PathBuf>,
     /// The forest-visibility picture (see `data/prisoner/README.md`).
     pub terrain: PathBuf,
     pub datasets: Vec<Dataset>,
@@ -71,14 +73,14 @@ pub struct WindowConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct ModelsConfig {
     pub profile: Profile,
-    pub device: crate::models::DeviceKind,
+    pub device: crate::engine::models::DeviceKind,
     pub sigma: f64,
     /// T-CFM Euler steps of the main evaluation.
     pub sampling_steps: usize,
     pub ddpm_timesteps: usize,
     pub ddpm_sampling_steps: usize,
-    /// What T-CFM's network outputs: `velocity` (the reference) or `data` (see [`crate::models::cfm::CfmPrediction`]).
-    pub cfm_prediction: crate::models::cfm::CfmPrediction,
+    /// What T-CFM's network outputs: `velocity` (the reference) or `data` (see [`crate::engine::models::cfm::CfmPrediction`]).
+    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
     /// Windows per network call when sampling.
     pub eval_batch: usize,
     /// "absolute" (the reference's normalised positions) or "relative" (from the last detection).
@@ -108,7 +110,7 @@ impl ModelsConfig {
                 sampling_steps: 100,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 100,
-                cfm_prediction: crate::models::cfm::CfmPrediction::Velocity,
+                cfm_prediction: crate::engine::models::cfm::CfmPrediction::Velocity,
                 eval_batch: 8,
                 target: dataset::Target::Absolute,
                 pin_detected_start: false,
@@ -123,7 +125,7 @@ impl ModelsConfig {
                 sampling_steps: 10,
                 ddpm_timesteps: 100,
                 ddpm_sampling_steps: 10,
-                cfm_prediction: crate::models::cfm::CfmPrediction::Data,
+                cfm_prediction: crate::engine::models::cfm::CfmPrediction::Data,
                 eval_batch: 8,
                 target: dataset::Target::Relative,
                 pin_detected_start: true,
@@ -160,7 +162,7 @@ pub struct EvaluateConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { workdir: "work/tracking".into(), reports_dir: "reports/tracking".into(), terrain: "data/prisoner/forest.png".into(), datasets: Dataset::ALL.to_vec() }
+        Self { workdir: "work/tracking".into(), reports_dir: None, terrain: "data/prisoner/forest.png".into(), datasets: Dataset::ALL.to_vec() }
     }
 }
 impl Default for SimulateConfig {
@@ -178,7 +180,7 @@ impl Default for ModelsConfig {
         Self::profile(Profile::Quick)
     }
 }
-impl crate::pipeline::ConfigDefaults for TrackingConfig {
+impl crate::engine::pipeline::ConfigDefaults for TrackingConfig {
     fn with_profile(p: Profile) -> Self {
         Self { models: ModelsConfig::profile(p), ..Self::default() }
     }
@@ -212,7 +214,7 @@ impl TrackingConfig {
 }
 
 pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
-    let mut cfg: TrackingConfig = crate::pipeline::load_config(opts.config.as_deref(), "pipelines/tracking.toml", "tracking")?;
+    let mut cfg: TrackingConfig = crate::engine::pipeline::load_config(opts.config.as_deref(), "pipelines/tracking.toml", "tracking")?;
     if let Some(w) = &opts.workdir {
         cfg.run.workdir = w.clone();
     }
@@ -226,7 +228,7 @@ pub fn resolve_config(opts: &RunOptions) -> Result<TrackingConfig> {
     if let Some(d) = &opts.dataset {
         cfg.run.datasets = match d.as_str() {
             "all" => Dataset::ALL.to_vec(),
-            other => vec![crate::util::parse_serde_name("dataset", other).map_err(|e| anyhow::anyhow!("{e}, or `all`"))?],
+            other => vec![crate::engine::util::parse_serde_name("dataset", other).map_err(|e| anyhow::anyhow!("{e}, or `all`"))?],
         };
     }
     cfg.validate()?;
@@ -248,7 +250,7 @@ fn datasets_key(cfg: &TrackingConfig) -> String {
 fn stages() -> Vec<Stage<'static, Ctx>> {
     vec![
         Stage::new("simulate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let terrain_fp = crate::util::sha256_file(&c.cfg.run.terrain).with_context(|| format!("reading the terrain {}", c.cfg.run.terrain.display()))?;
+            let terrain_fp = crate::engine::util::sha256_file(&c.cfg.run.terrain).with_context(|| format!("reading the terrain {}", c.cfg.run.terrain.display()))?;
             let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().map(|d| r.dir(s.name).join(d.name()).join("episodes.parquet")).collect();
             r.run(s.name, &[&terrain_fp, &TrackingConfig::section(&c.cfg.simulate), &datasets_key(&c.cfg)], &outs, |dir| simulate_stage(&c.cfg, dir))
         }),
@@ -258,7 +260,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))).collect();
+            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::engine::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))).collect();
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
             let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target, c.cfg.models.cfm_prediction, (c.cfg.models.pin_detected_start, c.cfg.models.token_motion));
@@ -272,7 +274,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");
-            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.to_string_lossy()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
+            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
         }),
     ]
 }
@@ -341,7 +343,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
         let out = dir.join(d.name());
         std::fs::create_dir_all(&out)?;
         let schema = batches[0].schema();
-        crate::store::write_parquet_batches_atomic(&out.join("episodes.parquet"), schema, &batches, crate::store::Codec::Fast)?;
+        crate::engine::parquet::write_parquet_batches_atomic(&out.join("episodes.parquet"), schema, &batches, crate::engine::parquet::Codec::Fast)?;
         let summary = SimSummary {
             dataset: d,
             episodes: all.len() as u64,
@@ -352,7 +354,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
             detection_rate_train: train_rate,
             seconds: t1.elapsed().as_secs_f64(),
         };
-        crate::util::write_json_atomic(&out.join("summary.json"), &summary)?;
+        crate::engine::util::write_json_atomic(&out.join("summary.json"), &summary)?;
         s.rows_out += all.iter().map(|e| e.steps.len() as u64).sum::<u64>();
         s.add(&format!("{}_episodes", d.name()), summary.episodes);
         s.add(&format!("{}_discarded_long", d.name()), dropped);
@@ -375,7 +377,7 @@ fn window_stage(cfg: &TrackingConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
             let w: Vec<dataset::TrackWindow> = eps.iter().filter(|(sp, _)| sp == split).flat_map(|(_, e)| dataset::windows_of(e, d, split, stride)).collect();
             s.add(&format!("{}_{split}", d.name()), w.len() as u64);
             s.rows_out += w.len() as u64;
-            crate::store::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(d, &w)?)?;
+            crate::engine::parquet::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(d, &w)?)?;
         }
     }
     s.seconds = t0.elapsed().as_secs_f64();
@@ -390,7 +392,7 @@ pub struct ModelCard {
     pub unet: UnetConfig,
     pub ddpm_timesteps: usize,
     #[serde(default)]
-    pub cfm_prediction: crate::models::cfm::CfmPrediction,
+    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
     pub horizon: usize,
     pub target: dataset::FittedTarget,
 }
@@ -419,7 +421,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
             let mdir = dir.join(d.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
             let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, cfm_prediction: cfg.models.cfm_prediction, horizon: dataset::HORIZON, target: target.clone() };
-            crate::util::write_json_atomic(&mdir.join("model.json"), &card)?;
+            crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card)?;
             jobs.push(TrainJob { obj: obj.as_ref(), unet: &cfg.models.unet, cfg: &cfg.models.train, train_set: &ts, val_set: &vs, dir: mdir, label: d.name().to_string() });
         }
         for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
@@ -455,7 +457,7 @@ pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64) -> Result<()>
 mod tests {
     #[test]
     fn the_standard_profile_trains_quicks_network_longer() {
-        use crate::models::Profile;
+        use crate::engine::models::Profile;
         let (q, st) = (super::ModelsConfig::profile(Profile::Quick), super::ModelsConfig::profile(Profile::Standard));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.unet == q.unet && st.target == q.target);
     }

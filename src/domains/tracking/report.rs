@@ -12,10 +12,10 @@ use serde::Serialize;
 use super::dataset::Dataset;
 use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
 use super::{SimSummary, TrackingConfig};
-use crate::metrics::{mean_std, MetricRow};
-use crate::stages::html::{bounds, err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
-use crate::stages::report::{cell, git_commit};
-use crate::stages::StageSummary;
+use crate::engine::metrics::{mean_std, MetricRow};
+use crate::engine::html::{bounds, err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
+use crate::engine::report::{cell, git_commit};
+use crate::engine::stage::StageSummary;
 
 const MODELS: [&str; 4] = ["tcfm", "ddpm", "particle_filter", "constant_velocity"];
 
@@ -210,11 +210,11 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         .run
         .datasets
         .iter()
-        .map(|d| crate::util::read_json(&sim_dir.join(d.name()).join("summary.json")))
+        .map(|d| crate::engine::util::read_json(&sim_dir.join(d.name()).join("summary.json")))
         .collect::<Result<_>>()?;
     s.rows_in = rows.len() as u64;
-    let run_id = crate::stages::report::run_id(fingerprint);
-    let terrain_sha = crate::util::sha256_file(&cfg.run.terrain).unwrap_or_default();
+    let run_id = crate::engine::report::run_id(fingerprint);
+    let terrain_sha = crate::engine::util::sha256_file(&cfg.run.terrain).unwrap_or_default();
     let ds = &cfg.run.datasets;
     let mut md = String::new();
     let _ = writeln!(md, "# Tracking report `{run_id}`: Prisoner Escape, {} (simulated)\n", ds.iter().map(|d| d.name()).collect::<Vec<_>>().join(", "));
@@ -252,10 +252,10 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         m.train.steps,
         m.train.batch_size * m.train.accumulate,
         m.train.lr,
-        crate::util::serde_name(&m.target),
+        crate::engine::util::serde_name(&m.target),
         if m.pin_detected_start { ", the start position pinned by inpainting where the last detection is at the window's start (the reference does not pin)" } else { "" },
-        crate::models::cfm::CfmPrediction::describe(m.cfm_prediction),
-        if m.cfm_prediction == crate::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
+        crate::engine::models::cfm::CfmPrediction::describe(m.cfm_prediction),
+        if m.cfm_prediction == crate::engine::models::cfm::CfmPrediction::Velocity { "the reference" } else { "x1; the reference predicts the velocity, see ARCHITECTURE.md" },
         m.sampling_steps,
         m.ddpm_sampling_steps,
         cfg.evaluate.particle_filter.particles,
@@ -267,7 +267,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&steps_table(&rows, &timings, ds));
     let commit = git_commit();
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: episodes as above; training seed {}; evaluation seeds 0..{}\n", commit.as_deref().unwrap_or("unknown"), m.profile, m.train.seed, cfg.evaluate.seeds);
-    crate::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
+    crate::engine::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
 
     let mut body = String::new();
     for &d in ds {
@@ -291,10 +291,10 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         }
         body.push_str("</div>\n");
     }
-    crate::util::write_bytes_atomic(&out.join("report.html"), page("Tracking report", &md, &body).as_bytes())?;
-    let prov = Provenance { run_id: run_id.clone(), created_at: crate::util::now_iso(), commit, terrain_sha256: terrain_sha, detection_rates: &sims, config: cfg };
-    crate::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
-    crate::stages::report::publish(ev, out, &cfg.run.reports_dir.join(&run_id))?;
+    crate::engine::util::write_bytes_atomic(&out.join("report.html"), page("Tracking report", &md, &body).as_bytes())?;
+    let prov = Provenance { run_id: run_id.clone(), created_at: crate::engine::util::now_iso(), commit, terrain_sha256: terrain_sha, detection_rates: &sims, config: cfg };
+    crate::engine::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
+    crate::engine::report::publish(ev, out, cfg.run.reports_dir.as_ref().map(|d| d.join(&run_id)).as_deref())?;
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

@@ -1,0 +1,339 @@
+//! What the forecast U-Net generates and is conditioned on: the target transform (positions,
+//! displacements or increments, scaled per step; the altitude's knee), the history channels,
+//! the optional pinned clock, and the aircraft windows as the trainer's [`WindowSet`].
+
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+use crate::domains::forecast::stages::window::{Normalisation, Window};
+use crate::engine::models::train::{clock_value, quantile99, WindowSet};
+use crate::engine::models::unet::UnetConfig;
+
+/// `models.target` of the aircraft pipeline (serde names as in the config files; an unknown
+/// name is an error): see [`TargetTransform`].
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetKind {
+    /// The reference: normalised positions.
+    Absolute,
+    /// Displacement from the last history point, scaled per step.
+    Relative,
+    /// Displacement from the constant-velocity extrapolation of the last history points.
+    Residual,
+    /// Each step's displacement from the step before (the first from the last history point),
+    /// scaled per step: a sample's positions are the running sum, so the network's per-step
+    /// error lands on the velocity instead of on the position.
+    Increments,
+    /// `increments` for longitude and latitude, `relative` for the altitude (where the
+    /// samples' steps never left the envelope and increments cost accuracy): the quick and
+    /// standard profiles' (README).
+    #[default]
+    IncrementsPosition,
+}
+
+/// A known channel beside the future's features, pinned at every step (`models.clock`): with
+/// `step`, each future step carries τ = 2j/(H − 1) − 1. At t = 0 the U-Net's input is pure noise
+/// and its conditioning (FiLM) is the same at every step, so without it the network tells step
+/// j from step j′ only through the zero padding at the window's edges (planning measured what
+/// that costs, ARCHITECTURE.md).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FutureClock {
+    /// The reference: the future's features only.
+    #[default]
+    None,
+    Step,
+}
+
+
+/// What the generative models learn to produce from the normalised future.
+/// `absolute` is the reference (normalised positions); `relative` is the displacement from the
+/// last history point, divided per future step and feature by `scale` (the 99th percentile of
+/// the displacement seen in train at that step), which leaves the network only the motion to learn
+/// and gives the near steps the same resolution as the far ones.
+///
+/// With `relative`, the history encoder also sees each history point's displacement from the
+/// last one (divided by `history_scale`, the 99th percentile of the oldest point's) beside its
+/// normalised position: in positions normalised over the whole region, 30 s of flight is
+/// ~0.01, so the speed and heading the forecast hinges on would otherwise be a faint signal.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TargetTransform {
+    pub relative: bool,
+    /// scale[j][f]; empty for `absolute`.
+    pub scale: Vec<[f64; 3]>,
+    /// Per feature; empty: the history is given as normalised positions only (the reference).
+    #[serde(default)]
+    pub history_scale: Vec<f64>,
+    /// 0: displacements are from the last history point. n > 0 (`residual`): from its
+    /// constant-velocity extrapolation, the velocity taken over the last n history steps, so the
+    /// network learns only how the flight departs from straight, steady motion.
+    #[serde(default)]
+    pub velocity_steps: usize,
+    /// Targets written before the clock existed have none.
+    #[serde(default)]
+    pub clock: FutureClock,
+    /// `increments`: step j is measured from step j − 1 (from the last history point for j = 0).
+    #[serde(default)]
+    pub increments: bool,
+    /// With `increments`: the altitude is measured from the last history point (`increments_position`).
+    #[serde(default)]
+    pub altitude_relative: bool,
+    /// `models.altitude_knee_ft` in normalised units (0: linear). With a knee c the altitude's
+    /// displacement d is stored as asinh(d/c)/asinh(s/c) (s its per-step scale): linear within
+    /// ±c, logarithmic beyond, so the network's error in model space costs feet in proportion
+    /// to how far the aircraft climbs: level flight (d = 0) gets the finest resolution.
+    #[serde(default)]
+    pub altitude_knee: f64,
+    /// With a knee: the largest |model-space altitude| of the train windows; samples are
+    /// clamped to it (sinh grows fast, so an out-of-range sample must not fly to space).
+    #[serde(default)]
+    pub altitude_knee_max: f64,
+}
+
+impl TargetTransform {
+    pub fn absolute() -> Self {
+        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None, increments: false, altitude_relative: false, altitude_knee: 0.0, altitude_knee_max: 0.0 }
+    }
+
+    /// With the altitude's displacements compressed above `knee_m` metres (0: unchanged; only
+    /// relative targets have displacements). Call after fitting: the scales must be known.
+    pub fn with_altitude_knee(self, knee_m: f64, windows: &[Window], norm: &Normalisation) -> Self {
+        if knee_m <= 0.0 || !self.relative {
+            return self;
+        }
+        let mut t = Self { altitude_knee: norm.alt_m.normalise_length(knee_m), altitude_knee_max: f64::INFINITY, ..self };
+        let mut max = 0f64;
+        for w in windows {
+            for v in t.encode_future(&normalised(&w.history, norm), &normalised(&w.future, norm)) {
+                max = max.max(v[2].abs());
+            }
+        }
+        t.altitude_knee_max = max.max(1.0);
+        t
+    }
+
+    /// Scaled displacement → model space (feature f of step j).
+    fn compress(&self, j: usize, f: usize, d: f64) -> f64 {
+        let s = self.scale[j][f];
+        if f == 2 && self.altitude_knee > 0.0 {
+            let c = self.altitude_knee;
+            (d / c).asinh() / (s / c).asinh()
+        } else {
+            d / s
+        }
+    }
+
+    /// Model space → displacement; the inverse of [`Self::compress`].
+    fn expand(&self, j: usize, f: usize, y: f64) -> f64 {
+        let s = self.scale[j][f];
+        if f == 2 && self.altitude_knee > 0.0 {
+            let c = self.altitude_knee;
+            let y = y.clamp(-self.altitude_knee_max, self.altitude_knee_max);
+            c * (y * (s / c).asinh()).sinh()
+        } else {
+            y * s
+        }
+    }
+
+    /// The target of `models.target`, fitted on `windows`.
+    pub fn of(kind: TargetKind, windows: &[Window], norm: &Normalisation) -> Self {
+        match kind {
+            TargetKind::Absolute => Self::absolute(),
+            TargetKind::Relative => Self::absolute().fitted(windows, norm),
+            TargetKind::Residual => Self { velocity_steps: 2, ..Self::absolute() }.fitted(windows, norm),
+            TargetKind::Increments => Self { increments: true, ..Self::absolute() }.fitted(windows, norm),
+            TargetKind::IncrementsPosition => Self { increments: true, altitude_relative: true, ..Self::absolute() }.fitted(windows, norm),
+        }
+    }
+
+    /// [`TargetTransform::of`] from a name; an unknown one is an error naming the known ones.
+    pub fn from_name(name: &str, windows: &[Window], norm: &Normalisation) -> Result<Self> {
+        let kind = crate::engine::util::parse_serde_name::<TargetKind>("models.target", name)?;
+        Ok(Self::of(kind, windows, norm))
+    }
+
+    /// Where step j's target is measured from (normalised), given the normalised history.
+    pub fn origin(&self, hist_n: &[[f64; 3]], j: usize, f: usize) -> f64 {
+        let n = hist_n.len();
+        let last = hist_n[n - 1][f];
+        let k = self.velocity_steps;
+        if k == 0 || n <= k {
+            return last;
+        }
+        last + (j + 1) as f64 * (last - hist_n[n - 1 - k][f]) / k as f64
+    }
+
+    /// This kind of relative target (`velocity_steps`, `increments`) with its scales fitted on
+    /// the train windows.
+    fn fitted(self, windows: &[Window], norm: &Normalisation) -> Self {
+        let h = windows.first().map_or(0, |w| w.future.len());
+        // A high quantile, not the maximum: one glitchy window must not shrink every other
+        // window's targets (a maximum made T-CFM's near-term altitude noisy).
+        let mut abs: Vec<Vec<Vec<f64>>> = vec![vec![Vec::with_capacity(windows.len()); 3]; h];
+        let mut oldest: Vec<Vec<f64>> = vec![Vec::with_capacity(windows.len()); 3];
+        for w in windows {
+            let hist_n = normalised(&w.history, norm);
+            let (first, last) = (hist_n[0], hist_n[hist_n.len() - 1]);
+            for f in 0..3 {
+                oldest[f].push((first[f] - last[f]).abs());
+            }
+            for (j, d) in self.displacements(&hist_n, &normalised(&w.future, norm)).into_iter().enumerate() {
+                for f in 0..3 {
+                    abs[j][f].push(d[f].abs());
+                }
+            }
+        }
+        let scale: Vec<[f64; 3]> = abs
+            .into_iter()
+            .map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4)))
+            .collect();
+        let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
+        Self { relative: true, scale, history_scale, clock: FutureClock::None, ..self }
+    }
+
+    /// The unscaled targets of one window: each normalised future step minus where it is
+    /// measured from.
+    fn displacements(&self, hist_n: &[[f64; 3]], fut_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        (0..fut_n.len())
+            .map(|j| {
+                [0, 1, 2].map(|f| {
+                    let from = if self.steps_from_previous(f) && j > 0 { fut_n[j - 1][f] } else { self.origin(hist_n, j, f) };
+                    fut_n[j][f] - from
+                })
+            })
+            .collect()
+    }
+
+    /// Whether feature f's step j is measured from step j − 1.
+    fn steps_from_previous(&self, f: usize) -> bool {
+        self.increments && !(f == 2 && self.altitude_relative)
+    }
+
+    /// One window's normalised future → model space (per step, the 3 features).
+    pub fn encode_future(&self, hist_n: &[[f64; 3]], fut_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        if !self.relative {
+            return fut_n.to_vec();
+        }
+        let mut d = self.displacements(hist_n, fut_n);
+        for (j, v) in d.iter_mut().enumerate() {
+            for f in 0..3 {
+                v[f] = self.compress(j, f, v[f]);
+            }
+        }
+        d
+    }
+
+    /// Model space → the normalised future; `y(j, f)` is step j's feature f. With
+    /// `increments` the positions are the running sum of the decoded steps.
+    pub fn decode_future(&self, hist_n: &[[f64; 3]], h: usize, y: impl Fn(usize, usize) -> f64) -> Vec<[f64; 3]> {
+        let mut out: Vec<[f64; 3]> = Vec::with_capacity(h);
+        for j in 0..h {
+            let step = [0, 1, 2].map(|f| {
+                if !self.relative {
+                    return y(j, f);
+                }
+                let from = match out.last() {
+                    Some(prev) if self.steps_from_previous(f) => prev[f],
+                    _ => self.origin(hist_n, j, f),
+                };
+                from + self.expand(j, f, y(j, f))
+            });
+            out.push(step);
+        }
+        out
+    }
+
+    /// With `clock` beside the target.
+    pub fn with_clock(self, clock: FutureClock) -> Self {
+        Self { clock, ..self }
+    }
+
+    /// Channels per future step the U-Net generates: the 3 features, and the clock.
+    pub fn channels(&self) -> usize {
+        3 + usize::from(self.clock == FutureClock::Step)
+    }
+
+    /// Appends the clock of step `j` of `h` (nothing without one).
+    pub fn push_clock(&self, j: usize, h: usize, out: &mut Vec<f32>) {
+        if self.clock == FutureClock::Step {
+            out.push(clock_value(j, h));
+        }
+    }
+
+    /// The pin of the known channels over `h` steps, (H·F) mask and the values of one window
+    /// (the same for every window); `None` without a clock.
+    pub fn clock_pin(&self, h: usize) -> Option<(Vec<f32>, Vec<f32>)> {
+        (self.clock == FutureClock::Step).then(|| {
+            let f = self.channels();
+            let (mut mask, mut values) = (vec![0f32; h * f], vec![0f32; h * f]);
+            for j in 0..h {
+                mask[j * f + 3] = 1.0;
+                values[j * f + 3] = clock_value(j, h);
+            }
+            (mask, values)
+        })
+    }
+
+    /// Features per history step the encoder sees: 3 (positions) or 6 (displacement | position).
+    pub fn history_features(&self) -> usize {
+        if self.history_scale.is_empty() {
+            3
+        } else {
+            6
+        }
+    }
+
+    /// Appends one window's encoder input: `hist_n` normalised positions, oldest first.
+    pub fn encode_history(&self, hist_n: &[[f64; 3]], out: &mut Vec<f32>) {
+        let Some(last) = hist_n.last() else { return };
+        for p in hist_n {
+            if !self.history_scale.is_empty() {
+                out.extend((0..3).map(|f| ((p[f] - last[f]) / self.history_scale[f]) as f32));
+            }
+            out.extend(p.iter().map(|&v| v as f32));
+        }
+    }
+}
+
+/// Positions → normalised positions.
+pub fn normalised(points: &[[f64; 3]], norm: &Normalisation) -> Vec<[f64; 3]> {
+    let r = norm.ranges();
+    points.iter().map(|p| [r[0].normalise(p[0]), r[1].normalise(p[1]), r[2].normalise(p[2])]).collect()
+}
+
+/// The U-Net configuration a model with this target is built with: the history encoder's input
+/// width follows the target's history features.
+pub fn unet_for(base: &UnetConfig, target: &TargetTransform) -> UnetConfig {
+    UnetConfig { history_dim: target.history_features(), transition_dim: target.channels(), ..base.clone() }
+}
+
+/// The train stage's windows as the trainer's [`WindowSet`], through `target`.
+pub fn window_set(windows: &[Window], norm: &Normalisation, target: &TargetTransform) -> WindowSet {
+    let mut history = Vec::new();
+    let mut future = Vec::new();
+    for w in windows {
+        let hist_n = normalised(&w.history, norm);
+        target.encode_history(&hist_n, &mut history);
+        for (j, y) in target.encode_future(&hist_n, &normalised(&w.future, norm)).into_iter().enumerate() {
+            future.extend(y.map(|v| v as f32));
+            target.push_clock(j, w.future.len(), &mut future);
+        }
+    }
+    let h = windows.first().map_or(0, |w| w.future.len());
+    WindowSet {
+        n: windows.len(),
+        t: windows.first().map_or(0, |w| w.history.len()),
+        h,
+        hf: target.history_features(),
+        f: target.channels(),
+        history,
+        future,
+        pin_mask: target.clock_pin(h).map(|(mask, _)| mask),
+        ..WindowSet::default()
+    }
+}
+
+/// The reference's target: normalised positions, nothing else.
+pub fn absolute_window_set(windows: &[Window], norm: &Normalisation) -> WindowSet {
+    window_set(windows, norm, &TargetTransform::absolute())
+}

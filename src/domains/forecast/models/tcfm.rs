@@ -1,0 +1,302 @@
+//! T-CFM as a [`Forecaster`]: normalise the history, draw K samples with N Euler steps, and
+//! un-normalise. Windows are sampled in batches (one network call covers many windows).
+
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::target::TargetTransform;
+use super::{Forecaster, Pos};
+use crate::domains::forecast::stages::window::Normalisation;
+use crate::engine::models::train::TrainConfig;
+use crate::engine::models::unet::{Cond, ConditionalUnet1d, UnetConfig};
+use crate::engine::models::{Sampler, TrainedUnet};
+
+/// Everything that defines a T-CFM run. `profile` picks the defaults: "quick" (a small network
+/// and few steps, minutes on 2 cores), "standard" (quick's network trained until validation
+/// stops improving, at most 20,000 steps) or "paper" (the reference's sizes and steps).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelsConfig {
+    pub profile: crate::engine::models::Profile,
+    pub device: crate::engine::models::DeviceKind,
+    pub sigma: f64,
+    /// Euler steps used for the main evaluation.
+    pub sampling_steps: usize,
+    /// Test windows evaluated (evenly spaced over the split; 0 = all). The reference uses 100.
+    pub eval_windows: usize,
+    /// Windows sampled per network call.
+    pub eval_batch: usize,
+    /// The sampling-steps study: T-CFM's accuracy and time per window at each N ...
+    pub steps_study: Vec<usize>,
+    /// ... on this many test windows (0 = all).
+    pub steps_study_windows: usize,
+    /// Diffusion steps T of the DDPM baseline (the reference: 100).
+    pub ddpm_timesteps: usize,
+    /// Steps of the DDPM main evaluation (= T: the reference's ancestral chain; fewer: DDIM).
+    pub ddpm_sampling_steps: usize,
+    /// What T-CFM's network outputs: `velocity` (the reference) or `data` (see [`crate::engine::models::cfm::CfmPrediction`]).
+    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
+    /// "absolute" (the reference: normalised positions), "residual" (displacement from the
+    /// constant-velocity extrapolation of the last history point), "relative" (displacement from the
+    /// last history point) or "increments" (from the step before), see `TargetTransform`.
+    pub target: super::target::TargetKind,
+    /// "none" (the reference) or "step": a pinned clock channel beside the future (see [`super::target::FutureClock`]).
+    pub clock: super::target::FutureClock,
+    /// Relative targets: the altitude's displacement is linear within ± this many feet and
+    /// logarithmic beyond (0: linear, as before), see `TargetTransform::altitude_knee`.
+    pub altitude_knee_ft: f64,
+    /// "none" (the reference) or "rotations": the learnt models (T-CFM, DDPM, FlightBERT-style)
+    /// train on the windows and `augment_copies` turned copies of each (see
+    /// [`crate::domains::forecast::stages::window::turned_copies`]).
+    pub augment: crate::domains::forecast::stages::window::Augment,
+    pub augment_copies: usize,
+    pub unet: UnetConfig,
+    pub train: TrainConfig,
+    pub flightbert: super::flightbert::FlightBertConfig,
+}
+
+impl Default for ModelsConfig {
+    fn default() -> Self {
+        Self::profile(crate::engine::models::Profile::Quick)
+    }
+}
+
+impl ModelsConfig {
+    /// The settings that decide the trained weights (the train stage's fingerprint): the
+    /// evaluation settings (eval windows, steps study, sampling steps) are left out, so changing
+    /// them never retrains.
+    ///
+    /// Without augmentation it is what it was before the option existed (trained models stay
+    /// current).
+    pub fn training_part(&self) -> impl Serialize + '_ {
+        #[derive(Serialize)]
+        #[serde(untagged)]
+        enum Part<A, B> {
+            Plain(A),
+            Augmented(A, B),
+        }
+        #[derive(Serialize)]
+        #[serde(untagged)]
+        enum Knee<P> {
+            Linear(P),
+            Knee(P, f64),
+        }
+        let base = (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock);
+        let part = match self.augment {
+            crate::domains::forecast::stages::window::Augment::None => Part::Plain(base),
+            crate::domains::forecast::stages::window::Augment::Rotations => Part::Augmented(base, (self.augment, self.augment_copies)),
+        };
+        // Added later, like the augmentation: without a knee, what it was before.
+        if self.altitude_knee_ft > 0.0 {
+            Knee::Knee(part, self.altitude_knee_ft)
+        } else {
+            Knee::Linear(part)
+        }
+    }
+
+    pub fn profile(p: crate::engine::models::Profile) -> Self {
+        match p {
+            // At 1,600 steps the quick models' validation loss still fell 1.4 % per 100 steps
+            // (savan + ga): the budget binds, not the network, so this trains quick's longer.
+            // Measured (savan + ga, 2026-12-17): with quick's constant rate and patience 5 × 100
+            // steps, T-CFM stopped at 4,900 steps on a noisy plateau while its validation loss
+            // had fallen 2 % per 300 steps just before; so the rate decays (cosine, to a tenth)
+            // and patience is 10 × 200 steps. FlightBERT-style at 5× quick's steps without
+            // validation got worse on the test flights (ADE 34.7 → 49.6 km), and chosen by its
+            // validation BCE (1,000 steps) still worse (43.7): its weights are chosen by the
+            // validation flights' ADE. Trained this long, the models overfit the few training
+            // flights (on the validation flights standard scored worse than quick: T-CFM ADE
+            // 31.06 against 29.37 km); with three turned copies of every window (2026-12-18)
+            // 28.29 km, and 16.8 % better than FlightBERT-style on the paper's average against
+            // 11.3 % (quick gains nothing from them: 29.50 km). On the test flights it went the
+            // other way (README, "Measured").
+            crate::engine::models::Profile::Standard => {
+                let q = Self::profile(crate::engine::models::Profile::Quick);
+                Self {
+                    profile: p,
+                    // 100 windows (the reference's count) over 16 test flights moved the paper's
+                    // average by 4 points against 1,000 (2026-12-18: test 25.0 against 20.7 %,
+                    // validation 16.8 against 13.3 %); 1,000 of the ~4,000 cost minutes here.
+                    eval_windows: 1000,
+                    augment: crate::domains::forecast::stages::window::Augment::Rotations,
+                    train: TrainConfig { steps: 16_000, lr_schedule: crate::engine::models::train::LrSchedule::Cosine, val_every: 200, checkpoint_every: 500, patience: 10, ..q.train },
+                    flightbert: super::flightbert::FlightBertConfig { steps: 10 * q.flightbert.steps, val_every: 100, patience: 5, ..q.flightbert },
+                    ..q
+                }
+            }
+            crate::engine::models::Profile::Paper => Self {
+                profile: p,
+                device: crate::engine::models::DeviceKind::Flex,
+                sigma: 0.0,
+                sampling_steps: 100,
+                eval_windows: 100,
+                eval_batch: 16,
+                steps_study: vec![1, 2, 5, 10, 20, 50, 100],
+                steps_study_windows: 100,
+                ddpm_timesteps: 100,
+                ddpm_sampling_steps: 100,
+                cfm_prediction: crate::engine::models::cfm::CfmPrediction::Velocity,
+                target: super::target::TargetKind::Absolute,
+                clock: super::target::FutureClock::None,
+                altitude_knee_ft: 0.0,
+                augment: Default::default(),
+                augment_copies: 3,
+                unet: UnetConfig::default(),
+                train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
+                // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
+                flightbert: super::flightbert::FlightBertConfig { d_model: 768, n_heads: 4, n_layers: 4, d_ff: 768, steps: 20_000, batch_size: 64, lr: 1e-4, seed: 0, val_every: 0, patience: 0 },
+            },
+            crate::engine::models::Profile::Quick => Self {
+                profile: p,
+                device: crate::engine::models::DeviceKind::Flex,
+                sigma: 0.0,
+                sampling_steps: 10,
+                eval_windows: 100,
+                eval_batch: 32,
+                steps_study: vec![1, 2, 5, 10, 20, 50, 100],
+                steps_study_windows: 20,
+                ddpm_timesteps: 100,
+                ddpm_sampling_steps: 10,
+                // Judged on the savan + ga validation flights: ADE 30.9 → 28.5 km, implausible steps 43 → 14 %.
+                cfm_prediction: crate::engine::models::cfm::CfmPrediction::Data,
+                // Judged on the same validation flights (2026-12-17, seeds 0–2, 10 steps), against
+                // `relative`: implausible sampled steps 11.2 → 0.34 % (they were turns and speeds
+                // from `relative`'s per-step noise), ADE 29.19 → 29.15 km, the paper's average vs
+                // FlightBERT-style −11.7 → −12.5 %; `increments` on all three features: 0.52 %,
+                // 29.81 km, −8.5 % (its altitude and near-term cells lose).
+                target: super::target::TargetKind::IncrementsPosition,
+                clock: super::target::FutureClock::None,
+                altitude_knee_ft: 0.0,
+                augment: Default::default(),
+                augment_copies: 3,
+                unet: UnetConfig { dim: 16, ..UnetConfig::default() },
+                // Until validation stops improving, within what 2 cores train in the main job's
+                // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
+                train: TrainConfig { steps: 2400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, patience: 4, ..TrainConfig::default() },
+                flightbert: Default::default(),
+            },
+        }
+    }
+}
+
+impl ModelsConfig {
+    /// Sampling steps of a model's main evaluation.
+    pub fn sampling_steps_of(&self, model: crate::engine::models::Generative) -> usize {
+        model.pick(self.sampling_steps, self.ddpm_sampling_steps)
+    }
+}
+
+/// A trained U-Net model (T-CFM or DDPM) as a forecaster.
+pub struct TcfmForecaster {
+    pub unet: TrainedUnet,
+    pub norm: Normalisation,
+    pub target: TargetTransform,
+    pub steps: usize,
+}
+
+impl TcfmForecaster {
+    /// On the CPU ("flex"), sampling runs the fused path (see [`TrainedUnet::new`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(sampler: Sampler, net: ConditionalUnet1d, norm: Normalisation, target: TargetTransform, steps: usize, batch: usize, device_kind: crate::engine::models::DeviceKind, device: Device) -> Self {
+        Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps }
+    }
+
+    /// Samples for many windows: `k` per window, windows in chunks of the model's batch.
+    pub fn forecast_many(&self, histories: &[Vec<Pos>], future: usize, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
+        let r = self.norm.ranges();
+        let device = &self.unet.device;
+        let mut out = Vec::with_capacity(histories.len());
+        // The clock's pin is the same for every window: built once, its values repeated per chunk.
+        let f = self.target.channels();
+        let clock = self.target.clock_pin(future);
+        for (c, chunk) in histories.chunks(self.unet.batch).enumerate() {
+            let t = chunk[0].len();
+            let hf = self.target.history_features();
+            let hists_n: Vec<Vec<[f64; 3]>> = chunk.iter().map(|h| super::target::normalised(h, &self.norm)).collect();
+            let mut flat = Vec::with_capacity(chunk.len() * t * hf);
+            for hist_n in &hists_n {
+                self.target.encode_history(hist_n, &mut flat);
+            }
+            let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), device);
+            let pin = clock.as_ref().map(|(mask, one)| crate::engine::models::cfm::Pin {
+                mask: crate::engine::models::cfm::tensor3(mask.clone(), [1, future, f], device),
+                values: crate::engine::models::cfm::tensor3(one.repeat(chunk.len()), [chunk.len(), future, f], device),
+            });
+            let v = self.unet.sample(&Cond::tokens(hist), chunk.len(), future, k, self.steps, seed, c, pin.as_ref()).unwrap_or_default();
+            for (w, hist_n) in hists_n.iter().enumerate() {
+                let samples = (0..k)
+                    .map(|s| {
+                        let base = (w * k + s) * future * f;
+                        let fut_n = self.target.decode_future(hist_n, future, |j, c| v[base + j * f + c] as f64);
+                        fut_n.into_iter().map(|p| [0, 1, 2].map(|c| r[c].denormalise(p[c]))).collect()
+                    })
+                    .collect();
+                out.push(samples);
+            }
+        }
+        out
+    }
+}
+
+impl Forecaster for TcfmForecaster {
+    fn name(&self) -> String {
+        self.unet.sampler.generative().name().into()
+    }
+    fn forecast(&self, history: &[Pos], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>> {
+        self.forecast_many(&[history.to_vec()], future, k, seed).pop().unwrap_or_default()
+    }
+    fn forecast_batch(&self, histories: &[Vec<Pos>], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
+        self.forecast_many(histories, future, k, seed)
+    }
+    fn sampling_steps(&self) -> i64 {
+        self.steps as i64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::models::Profile;
+
+    /// `--profile` over a config whose [models] was edited (2026-12-17 lost a validation run to
+    /// it: the edited target was replaced without a word): the profile wins, and the edit is reported.
+    #[test]
+    fn a_command_line_profile_reports_the_edit_it_replaces() {
+        let mut edited = ModelsConfig { target: crate::domains::forecast::models::target::TargetKind::Increments, ..ModelsConfig::profile(Profile::Quick) };
+        assert!(Profile::apply("standard", &mut edited, Profile::Quick, ModelsConfig::profile).unwrap());
+        assert_eq!(edited, ModelsConfig::profile(Profile::Standard));
+        let mut plain = ModelsConfig::profile(Profile::Quick);
+        assert!(!Profile::apply("quick", &mut plain, Profile::Quick, ModelsConfig::profile).unwrap());
+        assert!(Profile::apply("normal", &mut plain, Profile::Quick, ModelsConfig::profile).is_err());
+    }
+
+    #[test]
+    fn augmentation_off_leaves_the_training_fingerprint_as_it_was() {
+        let q = ModelsConfig::profile(Profile::Quick);
+        let before_the_option = (q.device, q.sigma, q.ddpm_timesteps, q.cfm_prediction, &q.target, &q.unet, &q.train, &q.flightbert, q.clock);
+        fn text<T: Serialize>(v: &T) -> String {
+            serde_json::to_string(v).unwrap()
+        }
+        assert_eq!(text(&q.training_part()), serde_json::to_string(&before_the_option).unwrap());
+        let more = ModelsConfig { augment_copies: 5, ..q.clone() };
+        assert_eq!(text(&more.training_part()), text(&q.training_part()), "copies do not matter while augmentation is off");
+        let on = ModelsConfig { augment: crate::domains::forecast::stages::window::Augment::Rotations, ..q.clone() };
+        let on5 = ModelsConfig { augment_copies: 5, ..on.clone() };
+        assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));
+        let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
+        assert!(text(&knee.training_part()) != text(&q.training_part()), "a knee retrains");
+    }
+
+    #[test]
+    fn the_standard_profile_trains_quicks_network_longer_and_stops_on_validation() {
+        let (q, st) = (ModelsConfig::profile(Profile::Quick), ModelsConfig::profile(Profile::Standard));
+        assert_eq!(Profile::from_name("standard").unwrap(), Profile::Standard);
+        assert!(Profile::from_name("normal").unwrap_err().to_string().contains("`quick`, `standard`, `paper`"));
+        assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
+        assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
+        assert_eq!((q.augment, st.augment), (crate::domains::forecast::stages::window::Augment::None, crate::domains::forecast::stages::window::Augment::Rotations), "standard trains on turned copies too");
+        assert!(st.eval_windows >= 10 * q.eval_windows, "the reference report is scored on enough windows to tell models apart");
+        assert!(st.flightbert.steps >= 5 * q.flightbert.steps && st.flightbert.val_every > 0 && st.flightbert.patience > 0, "the baseline is trained longer too, its steps chosen on validation");
+        assert_eq!((st.flightbert.d_model, st.flightbert.n_layers), (q.flightbert.d_model, q.flightbert.n_layers));
+    }
+}

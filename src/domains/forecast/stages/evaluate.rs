@@ -1,0 +1,289 @@
+//! Evaluate: test windows → `evaluate/metrics.{parquet,json}` (flat rows, see [`MetricRow`]).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field};
+
+use super::window::read_windows;
+use crate::engine::stage::StageSummary;
+use crate::domains::forecast::config::ForecastConfig;
+use crate::domains::forecast::metrics::{distribution_rows, evaluate, implausible_share, Envelope};
+use crate::engine::metrics::MetricRow;
+use crate::domains::forecast::models::baselines::{ConstantVelocity, KalmanCv};
+use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
+use crate::domains::forecast::models::target::TargetTransform;
+use crate::engine::metrics::{metrics_to_batch, subset};
+use crate::engine::models::train::{load_module, model_path};
+use crate::engine::models::unet::ConditionalUnet1d;
+use crate::domains::forecast::models::Forecaster;
+use crate::engine::models::Generative;
+use crate::domains::forecast::stages::window::Normalisation;
+
+
+/// A trained U-Net model of a workdir's train stage, ready to sample.
+pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
+    let device = models.device.device()?;
+    let dir = train_dir.join(model.name());
+    let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
+    let mut net = ConditionalUnet1d::new_seeded(&crate::domains::forecast::models::target::unet_for(&models.unet, &target), &device, 0);
+    let sampler = model.sampler(models.ddpm_timesteps, models.cfm_prediction);
+    load_module(&mut net, &model_path(&dir))?;
+    Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, models.device, device))
+}
+
+/// The windows of one split, or of all three in split order.
+pub fn scored_windows(window_dir: &Path, split: crate::domains::forecast::config::EvalSplit) -> Result<Vec<super::window::Window>> {
+    let names: &[&str] = match split {
+        crate::domains::forecast::config::EvalSplit::All => &super::window::SPLITS,
+        one => &[one.name()],
+    };
+    let mut out = Vec::new();
+    for n in names {
+        out.extend(read_windows(&window_dir.join(format!("{n}.parquet")))?);
+    }
+    Ok(out)
+}
+
+
+pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let cfg = &fcfg.evaluate;
+    let step_s = fcfg.resample.step_s;
+    let mut s = StageSummary::new("evaluate");
+    let test = subset(&scored_windows(window_dir, cfg.split)?, fcfg.models.eval_windows);
+    s.rows_in = test.len() as u64;
+    let lasts: Vec<[f64; 3]> = test.iter().map(|w| *w.history.last().unwrap_or(&[0.0; 3])).collect();
+    let plaus = plausibility(window_dir, train_dir, &test, &lasts, step_s)?;
+    let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
+    // The models' own normalisation (their card's): for models adopted from another store it is
+    // not this store's.
+    let card: Option<super::train::ModelCard> = crate::engine::util::read_json_if_present(&train_dir.join(Generative::Tcfm.name()).join("model.json"))?;
+    let norm = match card {
+        Some(c) => Some(c.normalisation),
+        None => super::train::metadata(window_dir)?.normalisation,
+    };
+    let mut study = Vec::new();
+    if let (Some(norm), false) = (norm.as_ref(), test.is_empty()) {
+        models.push(Box::new(load_flightbert(train_dir, fcfg, &test)?));
+        for model in Generative::ALL {
+            let n = fcfg.models.sampling_steps_of(model);
+            models.push(Box::new(load_model(train_dir, model, &fcfg.models, norm, n)?));
+            study.extend(steps_study(&test, train_dir, model, fcfg, norm, &plaus.envelope)?);
+        }
+    }
+    let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
+    // For the report's plots: per-step error curves (mean of K, seed 0) and a few examples.
+    let mut curves: Vec<ErrorCurve> = Vec::new();
+    let n_examples = test.len().min(3);
+    let mut examples: Vec<Example> = (0..n_examples)
+        .map(|i| {
+            let w = &test[i * test.len() / n_examples.max(1)];
+            Example { flight_id: w.flight_id.clone(), history: w.history.clone(), truth: w.future.clone(), forecasts: Default::default() }
+        })
+        .collect();
+    let example_idx: Vec<usize> = (0..n_examples).map(|i| i * test.len() / n_examples.max(1)).collect();
+    let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
+    let mut rows = Vec::new();
+    let mut per_window = Vec::new();
+    for m in models {
+        let mut once: Option<Vec<MetricRow>> = None;
+        for seed in 0..cfg.seeds {
+            if let Some(first) = &once {
+                rows.extend(first.iter().cloned().map(|r| MetricRow { seed, ..r }));
+                continue;
+            }
+            let future = truths.first().map_or(0, |t| t.len());
+            let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed);
+            let mut r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
+            r.extend(distribution_rows(&m.name(), m.sampling_steps(), seed, &preds, &truths, &lasts, step_s, Some(&plaus.envelope), !m.deterministic()));
+            if seed == 0 {
+                curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
+                per_window.push(WindowErrors::of(&m.name(), &test, &preds, step_s));
+                for (e, &i) in examples.iter_mut().zip(&example_idx) {
+                    e.forecasts.insert(m.name(), preds[i].clone());
+                }
+            }
+            if m.deterministic() {
+                once = Some(r.clone());
+            }
+            rows.extend(r);
+        }
+        s.add("models", 1);
+    }
+    if test.is_empty() {
+        tracing::warn!("the test split holds no window: no metrics");
+    }
+    let timings: Vec<StepTiming> = study.iter().map(|(t, _)| t.clone()).collect();
+    for (_, r) in study {
+        rows.extend(r);
+    }
+    // Which models these are, for the report, when they were trained on another store.
+    match crate::engine::util::read_json_if_present::<super::train::Adopted>(&train_dir.join("adopted.json"))? {
+        Some(a) => crate::engine::util::write_json_atomic(&out_dir.join("adopted.json"), &a)?,
+        None => {
+            let _ = std::fs::remove_file(out_dir.join("adopted.json"));
+        }
+    }
+    crate::engine::util::write_json_atomic(&out_dir.join("steps_study.json"), &timings)?;
+    crate::engine::util::write_json_atomic(&out_dir.join("plausibility.json"), &plaus)?;
+    crate::engine::util::write_json_atomic(&out_dir.join("curves.json"), &curves)?;
+    crate::engine::util::write_json_atomic(&out_dir.join("examples.json"), &examples)?;
+    crate::engine::parquet::write_parquet_atomic(&out_dir.join("window_errors.parquet"), &WindowErrors::batch(&per_window))?;
+    s.rows_out = rows.len() as u64;
+    crate::engine::parquet::write_parquet_atomic(&out_dir.join("metrics.parquet"), &metrics_to_batch(&rows, &crate::domains::forecast::metrics::unit))?;
+    crate::engine::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// The training flights' envelope and how much of the test truth itself lies outside it (the
+/// floor a model's `implausible_share` is read against: about 0.1 % by construction).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Plausibility {
+    pub envelope: Envelope,
+    pub test_truth_share: f64,
+}
+
+/// The envelope of the training flights' grid steps (each window's last history point and future).
+pub fn training_envelope(train: &[super::window::Window], step_s: i64) -> Envelope {
+    let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
+    Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64)
+}
+
+fn plausibility(window_dir: &Path, train_dir: &Path, test: &[super::window::Window], lasts: &[[f64; 3]], step_s: i64) -> Result<Plausibility> {
+    // Adopted models bring their training flights' envelope (see `train::adopt`).
+    let envelope = match crate::engine::util::read_json_if_present::<Envelope>(&train_dir.join("envelope.json"))? {
+        Some(e) => e,
+        None => training_envelope(&read_windows(&window_dir.join("train.parquet"))?, step_s),
+    };
+    let truths: Vec<Vec<Vec<[f64; 3]>>> = test.iter().map(|w| vec![w.future.clone()]).collect();
+    Ok(Plausibility { envelope, test_truth_share: implausible_share(&truths, lasts, &envelope, step_s as f64) })
+}
+
+/// Wall time of T-CFM sampling at one number of Euler steps.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct StepTiming {
+    pub model: String,
+    pub sampling_steps: usize,
+    pub windows: usize,
+    pub k: usize,
+    pub seconds_per_window: f64,
+}
+
+/// Accuracy and time per window of T-CFM at each N of `models.steps_study`, over all seeds.
+fn steps_study(test: &[super::window::Window], train_dir: &Path, model: Generative, fcfg: &ForecastConfig, norm: &Normalisation, env: &Envelope) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
+    let windows = subset(test, fcfg.models.steps_study_windows);
+    let histories: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.history.clone()).collect();
+    let lasts: Vec<[f64; 3]> = histories.iter().map(|h| *h.last().unwrap_or(&[0.0; 3])).collect();
+    let truths: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.future.clone()).collect();
+    let future = truths.first().map_or(0, |t| t.len());
+    let k = fcfg.evaluate.k;
+    let mut out = Vec::new();
+    // One load of the weights; only the number of steps changes between runs.
+    let mut m = load_model(train_dir, model, &fcfg.models, norm, 1)?;
+    let name = model.name();
+    for &n in &fcfg.models.steps_study {
+        m.steps = n;
+        let mut rows = Vec::new();
+        let mut secs = 0.0;
+        for seed in 0..fcfg.evaluate.seeds {
+            let t0 = std::time::Instant::now();
+            let preds = m.forecast_batch(&histories, future, fcfg.resample.step_s as f64, k, seed);
+            secs += t0.elapsed().as_secs_f64();
+            let study = format!("{name}_steps_study");
+            rows.extend(evaluate(&study, n as i64, seed, &preds, &truths, fcfg.resample.step_s));
+            rows.extend(distribution_rows(&study, n as i64, seed, &preds, &truths, &lasts, fcfg.resample.step_s, Some(env), true));
+        }
+        let per_window = secs / (fcfg.evaluate.seeds as f64 * windows.len().max(1) as f64);
+        out.push((StepTiming { model: name.into(), sampling_steps: n, windows: windows.len(), k, seconds_per_window: per_window }, rows));
+    }
+    Ok(out)
+}
+
+/// Mean geodesic error (km) of the mean-of-K forecast at every future step.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ErrorCurve {
+    pub model: String,
+    pub km: Vec<f64>,
+}
+
+/// One test window with every model's samples, for the map plot.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Example {
+    pub flight_id: String,
+    pub history: Vec<[f64; 3]>,
+    pub truth: Vec<[f64; 3]>,
+    pub forecasts: std::collections::BTreeMap<String, Vec<Vec<[f64; 3]>>>,
+}
+
+/// One model's errors per test window at the report's horizons (seed 0, the mean of K as in
+/// the tables): `evaluate/window_errors.parquet`, for per-flight analysis.
+struct WindowErrors {
+    model: String,
+    /// (window_id, flight_id, forecast_time, horizon_min, error_km, alt_error_ft)
+    rows: Vec<(i64, String, i64, f64, f64, f64)>,
+}
+
+impl WindowErrors {
+    fn of(model: &str, test: &[super::window::Window], preds: &[Vec<Vec<[f64; 3]>>], step_s: i64) -> Self {
+        let mut rows = Vec::new();
+        for (w, p) in test.iter().zip(preds) {
+            let m = crate::domains::forecast::metrics::mean_sample(p);
+            let forecast_time = w.start_time + (w.history.len() as i64 - 1) * step_s;
+            for (j, minutes) in crate::domains::forecast::metrics::horizons(step_s, w.future.len()) {
+                let alt_ft = (m[j][2] - w.future[j][2]) * crate::domains::forecast::metrics::FT_PER_M;
+                rows.push((w.window_id, w.flight_id.clone(), forecast_time, minutes, crate::domains::forecast::metrics::geodesic_km(&m[j], &w.future[j]), alt_ft));
+            }
+        }
+        Self { model: model.into(), rows }
+    }
+
+    fn batch(all: &[WindowErrors]) -> RecordBatch {
+        let rows = || all.iter().flat_map(|e| e.rows.iter().map(move |r| (e.model.as_str(), r)));
+        let schema = super::points::documented(vec![
+            Field::new("model", DataType::Utf8, false),
+            Field::new("window_id", DataType::Int64, false),
+            Field::new("flight_id", DataType::Utf8, false),
+            super::points::time_field("forecast_time"),
+            Field::new("horizon_min", DataType::Float64, false),
+            Field::new("error_km", DataType::Float64, false),
+            Field::new("alt_error_ft", DataType::Float64, false),
+        ]);
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(rows().map(|(m, _)| m))),
+            Arc::new(Int64Array::from_iter_values(rows().map(|(_, r)| r.0))),
+            Arc::new(StringArray::from_iter_values(rows().map(|(_, r)| r.1.as_str()))),
+            super::points::time_array(rows().map(|(_, r)| r.2)),
+            Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.3))),
+            Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.4))),
+            Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.5))),
+        ];
+        RecordBatch::try_new(schema, cols).expect("window error columns match their schema")
+    }
+}
+
+fn per_step_error(preds: &[Vec<Vec<[f64; 3]>>], truths: &[Vec<[f64; 3]>]) -> Vec<f64> {
+    let h = truths.first().map_or(0, |t| t.len());
+    let mut km = vec![0.0; h];
+    for (p, t) in preds.iter().zip(truths) {
+        let m = crate::domains::forecast::metrics::mean_sample(p);
+        for j in 0..h {
+            km[j] += crate::domains::forecast::metrics::geodesic_km(&m[j], &t[j]) / truths.len() as f64;
+        }
+    }
+    km
+}
+
+fn load_flightbert(train_dir: &Path, fcfg: &ForecastConfig, test: &[super::window::Window]) -> Result<crate::domains::forecast::models::flightbert::FlightBertForecaster> {
+    use burn::store::{BurnpackStore, ModuleSnapshot};
+    let device = fcfg.models.device.device()?;
+    let (t, h) = (test[0].history.len(), test[0].future.len());
+    let mut net = crate::domains::forecast::models::flightbert::FlightBert::new(&fcfg.models.flightbert, t, h, &device);
+    let path = train_dir.join("flightbert/model.bpk");
+    let mut store = BurnpackStore::from_file(&path).auto_extension(false);
+    net.load_from(&mut store).map_err(|e| anyhow::anyhow!("loading {}: {e:?}", path.display()))?;
+    Ok(crate::domains::forecast::models::flightbert::FlightBertForecaster { net, device })
+}

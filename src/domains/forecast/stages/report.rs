@@ -1,0 +1,473 @@
+//! Report: metrics → `<workdir>/report/report.md` (the paper-style table), `report.html`
+//! (the same with SVG charts), `metrics.json`,
+//! `metrics.parquet`, `provenance.json`; copied to `<reports_dir>/<run-id>/`.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::engine::stage::StageSummary;
+use crate::domains::forecast::config::ForecastConfig;
+use crate::engine::metrics::{mean_std, MetricRow};
+use crate::engine::report::{cell, git_commit, publish, run_id};
+
+#[derive(Serialize)]
+pub struct Provenance {
+    pub run_id: String,
+    pub created_at: String,
+    pub commit: Option<String>,
+    pub store_fingerprint: String,
+    pub windows: serde_json::Value,
+    pub seeds: u64,
+    pub split_seed: u64,
+    pub config: ForecastConfig,
+}
+
+
+
+/// The mean over seeds of a share, as a percentage with `digits` decimals ("–" when absent).
+fn share_cell(rows: &[&MetricRow], digits: usize) -> String {
+    if rows.is_empty() {
+        return "–".into();
+    }
+    format!("{:.digits$} %", 100.0 * rows.iter().map(|r| r.value).sum::<f64>() / rows.len() as f64)
+}
+
+/// Markdown tables: models as rows, feature × horizon as columns, mean ± std over seeds.
+pub fn tables(rows: &[MetricRow]) -> String {
+    let mut models: Vec<String> = rows.iter().map(|r| r.model.clone()).collect();
+    models.sort();
+    models.dedup();
+    let mut horizons: Vec<f64> = rows.iter().filter(|r| r.feature != "pos").map(|r| r.horizon_min).collect();
+    horizons.sort_by(f64::total_cmp);
+    horizons.dedup();
+    let mut md = String::new();
+    for aggregate in ["mean_of_k", "best_of_k"] {
+        for metric in ["mae", "rmse"] {
+            let _ = writeln!(md, "\n### {} ({})\n", metric.to_uppercase(), aggregate.replace('_', " "));
+            let mut head = "| model |".to_string();
+            let mut rule = "|---|".to_string();
+            for f in ["lon (deg)", "lat (deg)", "alt (ft)"] {
+                for h in &horizons {
+                    let _ = write!(head, " {f} {h} min |");
+                    rule.push_str("---|");
+                }
+            }
+            let _ = writeln!(md, "{head}\n{rule}");
+            for m in &models {
+                let mut line = format!("| {m} |");
+                for f in ["lon", "lat", "alt_ft"] {
+                    for h in &horizons {
+                        let sel: Vec<&MetricRow> = rows
+                            .iter()
+                            .filter(|r| &r.model == m && r.aggregate == aggregate && r.metric == metric && r.feature == f && r.horizon_min == *h)
+                            .collect();
+                        let _ = write!(line, " {} |", cell(&sel));
+                    }
+                }
+                let _ = writeln!(md, "{line}");
+            }
+        }
+        let _ = writeln!(md, "\n### ADE / FDE, km ({})\n\n| model | ADE | FDE |\n|---|---|---|", aggregate.replace('_', " "));
+        for m in &models {
+            let pick = |metric: &str| -> Vec<&MetricRow> { rows.iter().filter(|r| &r.model == m && r.aggregate == aggregate && r.metric == metric).collect() };
+            let _ = writeln!(md, "| {m} | {} | {} |", cell(&pick("ade_km")), cell(&pick("fde_km")));
+        }
+    }
+    md
+}
+
+/// CRPS, the central-80 % coverage and the implausible share per model (aggregate `ensemble`).
+pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::domains::forecast::stages::evaluate::Plausibility>) -> String {
+    let mut models: Vec<String> = rows.iter().filter(|r| r.aggregate == "ensemble").map(|r| r.model.clone()).collect();
+    models.sort();
+    models.dedup();
+    if models.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from(
+        "\n## The distribution, not only its mean\n\nCRPS (ensemble estimator over the K samples; equals the MAE for a deterministic model), coverage of the samples' central 80 % \
+         (10th–90th percentile; 0.80 is calibrated) and the implausible share: individual sampled grid steps, from the last history point on, whose ground speed, vertical rate or turn rate \
+         lies beyond the training flights' 99.9th percentile.",
+    );
+    if let Some(p) = plaus {
+        let e = &p.envelope;
+        let _ = write!(
+            md,
+            " Envelope: {:.0} m/s, {:.1} m/s vertical, {:.2} °/s; the test flights themselves exceed it on {:.2} % of their steps.",
+            e.speed_ms,
+            e.vertical_ms,
+            e.turn_deg_s,
+            100.0 * p.test_truth_share
+        );
+    }
+    md.push_str("\n\n| model | CRPS lon 15 / 30 min (deg) | CRPS lat 15 / 30 min (deg) | CRPS alt 15 / 30 min (ft) | coverage 80 % lon / lat / alt at 30 min | implausible steps | beyond speed / vertical / turn |\n|---|---|---|---|---|---|---|\n");
+    for m in &models {
+        let pick = |metric: &str, f: &str, h: Option<f64>| -> Vec<&MetricRow> {
+            rows.iter().filter(|r| &r.model == m && r.aggregate == "ensemble" && r.metric == metric && r.feature == f && h.is_none_or(|h| r.horizon_min == h)).collect()
+        };
+        let two = |f: &str| format!("{} / {}", cell(&pick("crps", f, Some(15.0))), cell(&pick("crps", f, Some(30.0))));
+        let cov: Vec<String> = ["lon", "lat", "alt_ft"].iter().map(|f| cell(&pick("coverage_80", f, Some(30.0)))).collect();
+        let imp = share_cell(&pick("implausible_share", "pos", None), 2);
+        let each: Vec<String> = crate::domains::forecast::metrics::IMPLAUSIBLE[1..].iter().map(|f| share_cell(&pick("implausible_share", f, None), 2)).collect();
+        let each = if each.iter().all(|c| c == "–") { "–".to_string() } else { each.join(" / ") };
+        let cov = if cov.iter().all(|c| c == "–") { "–".to_string() } else { cov.join(" / ") };
+        let _ = writeln!(md, "| {m} | {} | {} | {} | {cov} | {imp} | {each} |", two("lon"), two("lat"), two("alt_ft"));
+    }
+    md
+}
+
+/// Accuracy and time per window against the number of sampling steps.
+fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::domains::forecast::config::EvalSplit) -> String {
+    let timings: Vec<crate::domains::forecast::stages::evaluate::StepTiming> = std::fs::read_to_string(metrics_dir.join("steps_study.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    if timings.is_empty() {
+        return String::new();
+    }
+    let mut md = format!(
+        "\n## Accuracy and time vs sampling steps (T-CFM: Euler steps; DDPM: strided DDIM steps, ancestral at N = T)\n\n{} {} windows, K = {}; mean ± std over seeds.\n\n| model | steps | ADE km (mean of K) | FDE km (mean of K) | ADE km (best of K) | implausible steps | ms per window (K samples) |\n|---|---|---|---|---|---|---|\n",
+        timings[0].windows,
+        split.name(),
+        timings[0].k
+    );
+    for t in &timings {
+        let study = format!("{}_steps_study", t.model);
+        // Every column here is a whole-trajectory figure (feature `pos`).
+        let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
+            rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg && r.feature == "pos").collect()
+        };
+        let imp = share_cell(&pick("implausible_share", "ensemble"), 1);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {imp} | {:.1} |",
+            t.model,
+            t.sampling_steps,
+            cell(&pick("ade_km", "mean_of_k")),
+            cell(&pick("fde_km", "mean_of_k")),
+            cell(&pick("ade_km", "best_of_k")),
+            t.seconds_per_window * 1e3
+        );
+    }
+    md
+}
+
+/// Mean over seeds of one metric cell (None when absent).
+fn mean_of(rows: &[MetricRow], model: &str, steps: Option<i64>, metric: &str, feature: &str, horizon: Option<f64>) -> Option<f64> {
+    let v: Vec<f64> = rows
+        .iter()
+        .filter(|r| {
+            r.model == model
+                && r.aggregate == "mean_of_k"
+                && r.metric == metric
+                && r.feature == feature
+                && steps.is_none_or(|s| r.sampling_steps == s)
+                && horizon.is_none_or(|h| (r.horizon_min - h).abs() < 1e-9)
+        })
+        .map(|r| r.value)
+        .collect();
+    (!v.is_empty()).then(|| mean_std(&v).0)
+}
+
+/// The paper's question answered from the numbers: T-CFM's mean-of-K MAE against each
+/// baseline at 15 and 30 min, and 1-step against many-step sampling.
+pub fn findings(rows: &[MetricRow]) -> String {
+    let mut md = String::from("\n## Findings (computed from the tables below)\n\n");
+    if !rows.iter().any(|r| r.model == "tcfm") {
+        md.push_str("No T-CFM results in this run.\n");
+        return md;
+    }
+    let names = [("constant_velocity", "constant velocity"), ("kalman_cv", "the CV Kalman filter"), ("flightbert", "the FlightBERT-style model"), ("ddpm", "DDPM")];
+    for (model, label) in names {
+        let mut wins = Vec::new();
+        let mut losses = Vec::new();
+        for h in [15.0, 30.0] {
+            for (f, fl) in FEATURES {
+                if let (Some(a), Some(b)) = (mean_of(rows, "tcfm", None, "mae", f, Some(h)), mean_of(rows, model, None, "mae", f, Some(h))) {
+                    let item = (format!("{fl} {h:.0}"), 100.0 * (a - b) / b.abs().max(1e-12));
+                    if a < b {
+                        wins.push(item)
+                    } else {
+                        losses.push(item)
+                    }
+                }
+            }
+        }
+        if wins.is_empty() && losses.is_empty() {
+            continue;
+        }
+        let verdict = match (wins.is_empty(), losses.is_empty()) {
+            (false, true) => "**beats** it on every feature at 15 and 30 min".to_string(),
+            (true, _) => "**does not beat** it on any feature at 15 or 30 min".to_string(),
+            (false, false) => format!("beats it on {} of {}, **not** on {} min", wins.len(), wins.len() + losses.len(), losses.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>().join(", ")),
+        };
+        let pcts: Vec<String> = wins.iter().chain(&losses).map(|(l, pct)| format!("{l} min {pct:+.0} %")).collect();
+        let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", pcts.join("; "));
+    }
+    if let Some(line) = paper_average_finding(rows) {
+        md.push_str(&line);
+    }
+    for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
+        let v: Vec<f64> = rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
+        if !v.is_empty() {
+            let share = 100.0 * mean_std(&v).0;
+            let verdict = if share < 1.0 { "under the 1 % target" } else { "**above** the 1 % target" };
+            let _ = writeln!(md, "- {label}'s individual samples: {share:.2} % of their grid steps lie outside the training flights' envelope ({verdict}).");
+        }
+    }
+    let study: Vec<i64> = {
+        let mut v: Vec<i64> = rows.iter().filter(|r| r.model == "tcfm_steps_study").map(|r| r.sampling_steps).collect();
+        v.sort();
+        v.dedup();
+        v
+    };
+    if let (Some(&lo), Some(&hi)) = (study.first(), study.last()) {
+        if let (Some(a), Some(b)) = (mean_of(rows, "tcfm_steps_study", Some(lo), "ade_km", "pos", None), mean_of(rows, "tcfm_steps_study", Some(hi), "ade_km", "pos", None)) {
+            let _ = writeln!(md, "- {lo}-step T-CFM: ADE {a:.2} km against {b:.2} km with {hi} steps ({:+.1} %, steps study windows).", 100.0 * (a - b) / b.max(1e-12));
+        }
+    }
+    md
+}
+
+/// The forecast features of the findings: metric-row name and label.
+const FEATURES: [(&str, &str); 3] = [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")];
+
+/// Issue 9's accuracy bar: T-CFM at least 35 % better than the FlightBERT-style model on the
+/// paper's average.
+const PAPER_AVERAGE_TARGET: f64 = 0.35;
+
+/// The paper's average against the FlightBERT-style model, 1 − model / FlightBERT-style over
+/// every MAE and RMSE cell (lon/lat/alt at 0/15/30 min, mean of K), for T-CFM (and DDPM beside
+/// it), with the target's verdict and T-CFM's three weakest cells; None without both models.
+fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
+    let cells = |model: &str| -> Vec<(String, f64)> {
+        let mut v = Vec::new();
+        for metric in ["mae", "rmse"] {
+            for (f, fl) in FEATURES {
+                for h in [0.0, 15.0, 30.0] {
+                    if let (Some(a), Some(b)) = (mean_of(rows, model, None, metric, f, Some(h)), mean_of(rows, "flightbert", None, metric, f, Some(h))) {
+                        v.push((format!("{fl} {} {h:.0} min", metric.to_uppercase()), 1.0 - a / b.abs().max(1e-12)));
+                    }
+                }
+            }
+        }
+        v
+    };
+    let avg = |c: &[(String, f64)]| c.iter().map(|(_, x)| x).sum::<f64>() / c.len() as f64;
+    let mut t = cells("tcfm");
+    if t.is_empty() {
+        return None;
+    }
+    let a = avg(&t);
+    let verdict = if a >= PAPER_AVERAGE_TARGET { "met" } else { "**not met**" };
+    let d = cells("ddpm");
+    let ddpm = if d.is_empty() { String::new() } else { format!("; DDPM {:.1} %", 100.0 * avg(&d)) };
+    t.sort_by(|x, y| x.1.total_cmp(&y.1));
+    // Worded, not signed: the line before prints T-CFM's relative error, where + means worse.
+    let weakest: Vec<String> =
+        t.iter().take(3).map(|(l, x)| format!("{l} {:.0} % {}", 100.0 * x.abs(), if *x < 0.0 { "worse" } else { "better" })).collect();
+    Some(format!(
+        "- T-CFM against the FlightBERT-style model on the paper's average (1 − T-CFM / FlightBERT-style over the {} MAE and RMSE cells, lon/lat/alt at 0/15/30 min, mean of K): {:.1} % better (target {:.0} %: {verdict}{ddpm}); its weakest cells: {}.\n",
+        t.len(),
+        100.0 * a,
+        100.0 * PAPER_AVERAGE_TARGET,
+        weakest.join(", ")
+    ))
+}
+
+/// What the train stage did, as " (trained: T-CFM 8800, DDPM 7600 steps; FlightBERT-style: the
+/// weights of step 300 of up to 4000)"; empty when the models were not trained here.
+fn trained_text(steps: &BTreeMap<String, u64>, flightbert_cap: usize) -> String {
+    let (Some(t), Some(d)) = (steps.get("tcfm_steps"), steps.get("ddpm_steps")) else { return String::new() };
+    let fb = steps.get("flightbert_steps").map(|f| format!("; FlightBERT-style: the weights of step {f} of up to {flightbert_cap}")).unwrap_or_default();
+    format!(" (trained: T-CFM {t}, DDPM {d} steps{fb})")
+}
+
+/// The report's title and the paragraphs before its findings: what was scored, the models and
+/// their training, adopted models, the split file.
+fn opening(cfg: &ForecastConfig, meta: &serde_json::Value, rows: &[MetricRow], run_id: &str, trained_steps: &BTreeMap<String, u64>, adopted: Option<&crate::domains::forecast::stages::train::Adopted>) -> String {
+    let counts: BTreeMap<String, serde_json::Value> = serde_json::from_value(meta["counts"].clone()).unwrap_or_default();
+    let scored: Option<u64> = match cfg.evaluate.split {
+        crate::domains::forecast::config::EvalSplit::All => Some(counts.values().filter_map(|c| c["windows"].as_u64()).sum()),
+        one => counts.get(one.name()).and_then(|c| c["windows"].as_u64()),
+    };
+    let mut md = String::new();
+    let _ = writeln!(md, "# Forecast report `{run_id}`: OpenSky {}\n", data_label(&cfg.run));
+    let _ = writeln!(
+        md,
+        "{} split: {} windows (history {} × {} s, future {} steps); every model is scored on {}. Errors un-normalised: lon/lat in degrees, altitude in feet; \
+         horizons {} (index 0 is the first forecast step, one grid step after the last history point). \
+         Each cell: mean ± std over {} seeds.\n",
+        match cfg.evaluate.split {
+            crate::domains::forecast::config::EvalSplit::Test => "Test",
+            crate::domains::forecast::config::EvalSplit::Val => "Validation (evaluate.split = \"val\": for judging model choices, not a result)",
+            crate::domains::forecast::config::EvalSplit::All => "Every",
+        },
+        scored.map(|n| n.to_string()).unwrap_or_default(),
+        cfg.window.history,
+        cfg.resample.step_s,
+        cfg.window.future,
+        rows.first()
+            .map(|_| match scored {
+                // Fewer windows than `eval_windows`: every one of them is scored.
+                Some(n) if cfg.models.eval_windows == 0 || n <= cfg.models.eval_windows as u64 => "all of them".to_string(),
+                _ => format!("the same {} of them (evenly spaced)", cfg.models.eval_windows),
+            })
+            .unwrap_or_else(|| "none of them".into()),
+        horizon_text(cfg.resample.step_s, cfg.window.future),
+        cfg.evaluate.seeds
+    );
+    let _ = writeln!(
+        md,
+        "Models: constant velocity, constant-velocity Kalman, a FlightBERT-style transformer, and T-CFM and DDPM on the same U-Net ({} profile: U-Net dim {}, up to {} training steps each{}, \
+         target {}{}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} windows of the {} split).\n",
+        crate::engine::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, trained_text(trained_steps, cfg.models.flightbert.steps), crate::engine::util::serde_name(&cfg.models.target),
+        match cfg.models.augment {
+            crate::domains::forecast::stages::window::Augment::None => String::new(),
+            crate::domains::forecast::stages::window::Augment::Rotations => format!("; the learnt models trained on the train windows and {} turned and mirrored copies of each", cfg.models.augment_copies),
+        },
+        cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
+    );
+    if let Some(a) = adopted {
+        let steps: Vec<String> = a.steps.iter().map(|(m, n)| format!("{m} {n}")).collect();
+        let _ = writeln!(
+            md,
+            "Models not trained here: they are those of `{}` (trained on store `{}`, optimiser steps {}), scored on every window of this store, \
+             with their own normalisation and the plausibility envelope of their own training flights. The training-step count above is this config's, not theirs.\n",
+            a.source.display(),
+            &a.source_store_fingerprint[..12.min(a.source_store_fingerprint.len())],
+            steps.join(", ")
+        );
+    }
+    if let Some(f) = &cfg.window.split_file {
+        let _ = writeln!(
+            md,
+            "Split: the committed split file `{}` (sha256 `{}`), not the seeded split by flight; its spans are the flights. \
+             For the T-CFM authors' n202ga data this is their train/test split: the paper's Table II figures are not in our reference material, \
+             so they are not printed here (see README, \"The authors' data\").\n",
+            f.display(),
+            crate::engine::util::sha256_file(f).map(|h| h[..12].to_string()).unwrap_or_else(|_| "unreadable".into())
+        );
+    }
+    md
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    metrics_dir: &Path,
+    window_dir: &Path,
+    cfg: &ForecastConfig,
+    trained_steps: &BTreeMap<String, u64>,
+    store_fingerprint: &str,
+    fingerprint: &str,
+    reports_dir: Option<&Path>,
+    out_dir: &Path,
+) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("report");
+    let text = std::fs::read_to_string(metrics_dir.join("metrics.json")).context("reading metrics.json")?;
+    let rows: Vec<MetricRow> = serde_json::from_str(&text).context("parsing metrics.json")?;
+    s.rows_in = rows.len() as u64;
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(window_dir.join("metadata.json")).context("reading window metadata")?)?;
+    let run_id = run_id(fingerprint);
+    let prov = Provenance {
+        run_id: run_id.clone(),
+        created_at: crate::engine::util::now_iso(),
+        commit: git_commit(),
+        store_fingerprint: store_fingerprint.to_string(),
+        windows: meta["counts"].clone(),
+        seeds: cfg.evaluate.seeds,
+        split_seed: cfg.window.seed,
+        config: cfg.clone(),
+    };
+    let adopted: Option<crate::domains::forecast::stages::train::Adopted> = crate::engine::util::read_json_if_present(&metrics_dir.join("adopted.json"))?;
+    let mut md = opening(cfg, &meta, &rows, &run_id, trained_steps, adopted.as_ref());
+    let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
+    md.push_str(&findings(&rows));
+    md.push_str(&tables(&main));
+    let plaus: Option<crate::domains::forecast::stages::evaluate::Plausibility> = crate::engine::util::read_json_if_present(&metrics_dir.join("plausibility.json"))?;
+    md.push_str(&distribution_table(&main, plaus.as_ref()));
+    md.push_str(&steps_table(&rows, metrics_dir, cfg.evaluate.split));
+    let _ = writeln!(
+        md,
+        "\n## Provenance\n\n- commit: `{}`\n- store fingerprint: `{}`\n- split seed: {}; evaluation seeds: 0..{}\n- windows: {}\n- config: see `provenance.json`\n",
+        prov.commit.as_deref().unwrap_or("unknown"),
+        store_fingerprint,
+        cfg.window.seed,
+        cfg.evaluate.seeds,
+        meta["counts"]
+    );
+    crate::engine::util::write_bytes_atomic(&out_dir.join("report.md"), md.as_bytes())?;
+    super::html::write(&md, metrics_dir, &rows, cfg.resample.step_s, &out_dir.join("report.html"))?;
+    crate::engine::util::write_json_atomic(&out_dir.join("provenance.json"), &prov)?;
+    publish(metrics_dir, out_dir, reports_dir.map(|d| d.join(&run_id)).as_deref())?;
+    s.rows_out = rows.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// "0/15/30 min are future indices 0, 29 and 59 (30 s, 15 min and 30 min ahead)" for the grid.
+pub fn horizon_text(step_s: i64, future: usize) -> String {
+    let h = crate::domains::forecast::metrics::horizons(step_s, future);
+    let labels: Vec<String> = h.iter().map(|(_, m)| format!("{m:.0}")).collect();
+    let idx: Vec<String> = h.iter().map(|(i, _)| i.to_string()).collect();
+    let ahead: Vec<String> = h.iter().map(|(i, _)| { let s = (*i as i64 + 1) * step_s; if s < 60 { format!("{s} s") } else { format!("{} min", s as f64 / 60.0) } }).collect();
+    format!("{} min are future indices {} ({} ahead)", labels.join("/"), idx.join(", "), ahead.join(", "))
+}
+
+/// What data a report is about, for its title: the store or the inputs, each by its last two
+/// path components (`opensky/savan`), as the config names them.
+fn data_label(run: &crate::domains::forecast::config::RunConfig) -> String {
+    let short = |p: &Path| {
+        let parts: Vec<String> = p.components().filter_map(|c| if let std::path::Component::Normal(s) = c { Some(s.to_string_lossy().into_owned()) } else { None }).collect();
+        parts[parts.len().saturating_sub(2)..].join("/")
+    };
+    match &run.store {
+        Some(store) => format!("store {}", short(store)),
+        None => run.input.iter().map(|p| short(p)).collect::<Vec<_>>().join(", "),
+    }
+}
+
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(model: &str, steps: i64, seed: u64, metric: &str, feature: &str, horizon: f64, value: f64) -> MetricRow {
+        MetricRow { dataset: None, model: model.into(), sampling_steps: steps, seed, aggregate: "mean_of_k".into(), k: 10, metric: metric.into(), feature: feature.into(), horizon_min: horizon, value }
+    }
+
+    #[test]
+    fn findings_state_wins_and_losses_from_the_numbers() {
+        let mut rows = Vec::new();
+        for seed in 0..2 {
+            for h in [0.0, 15.0, 30.0] {
+                for f in ["lon", "lat", "alt_ft"] {
+                    // T-CFM: better than CV everywhere; better than FlightBERT except altitude.
+                    let t = if f == "alt_ft" { 700.0 } else { 0.2 } * (1.0 + h / 30.0) + seed as f64 * 0.001;
+                    rows.push(row("tcfm", 10, seed, "mae", f, h, t));
+                    rows.push(row("constant_velocity", 0, seed, "mae", f, h, t * 2.0));
+                    rows.push(row("flightbert", 0, seed, "mae", f, h, if f == "alt_ft" { t * 0.8 } else { t * 1.25 }));
+                }
+            }
+            rows.push(row("tcfm_steps_study", 1, seed, "ade_km", "pos", f64::NAN, 21.0));
+            rows.push(row("tcfm_steps_study", 100, seed, "ade_km", "pos", f64::NAN, 20.0));
+        }
+        let md = findings(&rows);
+        let line = |who: &str| md.lines().find(|l| l.contains(who)).unwrap_or_else(|| panic!("no line for {who}:\n{md}")).to_string();
+        assert!(line("constant velocity").contains("**beats** it on every feature"), "{md}");
+        let fb = line("FlightBERT");
+        assert!(fb.contains("beats it on 4 of 6") && fb.contains("**not** on alt 15, alt 30 min") && fb.contains("alt 15 min +25 %"), "{fb}");
+        assert!(!md.contains("Kalman"), "absent baselines are not judged");
+        assert!(line("1-step").contains("+5.0 %"), "{md}");
+        // 6 position cells 20 % better, 3 altitude cells 25 % worse: (1.2 − 0.75) / 9 = 5 %.
+        let avg = line("paper's average");
+        assert!(avg.contains("over the 9 MAE and RMSE cells") && avg.contains(": 5.0 % better") && avg.contains("**not met**") && avg.contains("alt MAE 0 min 25 % worse"), "{avg}");
+    }
+}

@@ -1,0 +1,204 @@
+//! Train: `window/train.parquet` (+ val) → `train/{tcfm,ddpm}/{model,ema,optim}.bpk`, `state.json`
+//! (step, loss curve, configs). An interrupted training resumes from its last checkpoint.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use super::window::{read_windows, turned_copies, Augment, WindowMetadata};
+use crate::engine::stage::StageSummary;
+use crate::domains::forecast::models::tcfm::ModelsConfig;
+use crate::domains::forecast::models::target::{unet_for, window_set, TargetTransform};
+use crate::engine::models::train::{train_models, TrainJob};
+use crate::engine::models::Generative;
+
+pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
+    let p = window_dir.join("metadata.json");
+    serde_json::from_str(&std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?)
+        .with_context(|| format!("parsing {}", p.display()))
+}
+
+/// A trained model's description, beside its weights.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ModelCard {
+    pub model: Generative,
+    pub unet: crate::engine::models::unet::UnetConfig,
+    pub normalisation: crate::domains::forecast::stages::window::Normalisation,
+    pub target: TargetTransform,
+    pub ddpm_timesteps: usize,
+    /// Absent in cards written before the option existed: those models predict velocity.
+    #[serde(default)]
+    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
+    pub sampling_steps: usize,
+    pub history: usize,
+    pub future: usize,
+    pub step_s: i64,
+}
+
+pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("train");
+    // Left by an earlier `pipeline evaluate` into this workdir: these models are trained here.
+    for stale in ["envelope.json", "adopted.json"] {
+        let _ = std::fs::remove_file(out_dir.join(stale));
+    }
+    let meta = metadata(window_dir)?;
+    let norm = meta.normalisation.context("no normalisation: the train split is empty, nothing to train on")?;
+    let mut train_w = read_windows(&window_dir.join("train.parquet"))?;
+    if cfg.augment == Augment::Rotations {
+        let turned = turned_copies(&train_w, cfg.augment_copies, cfg.train.seed);
+        s.add("turned_copies", turned.len() as u64);
+        train_w.extend(turned);
+    }
+    let val_w = read_windows(&window_dir.join("val.parquet"))?;
+    let device = cfg.device.device()?;
+    let target = TargetTransform::of(cfg.target, &train_w, &norm).with_altitude_knee(cfg.altitude_knee_ft / crate::domains::forecast::metrics::FT_PER_M, &train_w, &norm).with_clock(cfg.clock);
+    let (ts, vs) = (window_set(&train_w, &norm, &target), window_set(&val_w, &norm, &target));
+    let unet = unet_for(&cfg.unet, &target);
+    s.rows_in = ts.n as u64;
+    // The FlightBERT-style baseline learns from the raw windows (its own binary encoding).
+    {
+        let fb_dir = out_dir.join("flightbert");
+        std::fs::create_dir_all(&fb_dir)?;
+        let hist: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.history.clone()).collect();
+        let fut: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.future.clone()).collect();
+        let val_hist: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.history.clone()).collect();
+        let val_fut: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.future.clone()).collect();
+        let (fb, fit) = crate::domains::forecast::models::flightbert::train_flightbert(&cfg.flightbert, &hist, &fut, (&val_hist, &val_fut), meta.step_s as f64, &device)?;
+        let mut store = burn::store::BurnpackStore::from_file(fb_dir.join("model.bpk")).auto_extension(false).overwrite(true);
+        use burn::store::ModuleSnapshot;
+        fb.net.save_into(&mut store).map_err(|e| anyhow::anyhow!("saving flightbert: {e:?}"))?;
+        crate::engine::util::write_json_atomic(&fb_dir.join("curve.json"), &fit.curve)?;
+        crate::engine::util::write_json_atomic(&fb_dir.join("validation.json"), &fit.validation)?;
+        if let Some(l) = fit.curve.last() {
+            let val = fit.validation.iter().find(|(st, _)| *st == fit.kept_step).map(|(_, v)| format!(", validation ADE {v:.2} km")).unwrap_or_default();
+            println!("train: flightbert final loss {l:.4}, kept the weights of step {} of {}{val}", fit.kept_step, fit.curve.len());
+        }
+        s.add("flightbert_steps", fit.kept_step as u64);
+    }
+    let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction, 0.0)).collect();
+    let mut jobs = Vec::new();
+    for (model, obj) in Generative::ALL.into_iter().zip(&objs) {
+        let dir = out_dir.join(model.name());
+        std::fs::create_dir_all(&dir)?;
+        crate::engine::util::write_json_atomic(&dir.join("target.json"), &target)?;
+        // Everything `pipeline predict --model <dir>` needs besides the weights.
+        let card = ModelCard {
+            model,
+            unet: unet.clone(),
+            normalisation: norm.clone(),
+            target: target.clone(),
+            ddpm_timesteps: cfg.ddpm_timesteps,
+            cfm_prediction: cfg.cfm_prediction,
+            sampling_steps: cfg.sampling_steps_of(model),
+            history: meta.history,
+            future: meta.future,
+            step_s: meta.step_s,
+        };
+        crate::engine::util::write_json_atomic(&dir.join("model.json"), &card)?;
+        jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &cfg.train, train_set: &ts, val_set: &vs, dir, label: String::new() });
+    }
+    for (model, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.device, show_progress)?) {
+        s.add_trained(model.name(), &trained);
+    }
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// Where a trained forecast run keeps what `adopt` takes: `<workdir>/train` (the models) and
+/// `<workdir>/window` (the windows they were trained on). `dir` may be the workdir or its train/.
+pub fn trained_run(dir: &Path) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
+    let train = if dir.join("tcfm").is_dir() { dir.to_path_buf() } else { dir.join("train") };
+    let window = train.parent().map(|p| p.join("window")).unwrap_or_default();
+    for need in [train.join("tcfm/model.json"), train.join("ddpm/model.json"), train.join("flightbert/model.bpk"), window.join("train.parquet")] {
+        anyhow::ensure!(need.is_file(), "{}: not a trained forecast run (no {}); pass the workdir of a `pipeline run forecast` that got past its train stage", dir.display(), need.display());
+    }
+    Ok((train, window))
+}
+
+/// The files whose content decides an adopted model's scores: weights, cards, target, and the
+/// windows the envelope is fitted on (what the adopt stage's fingerprint hashes).
+pub fn trained_files(train: &Path, window: &Path) -> Vec<std::path::PathBuf> {
+    let mut v = Vec::new();
+    for model in Generative::ALL {
+        let d = train.join(model.name());
+        v.extend([crate::engine::models::train::model_path(&d), d.join("model.json"), d.join("target.json")]);
+    }
+    v.push(train.join("flightbert/model.bpk"));
+    v.push(window.join("train.parquet"));
+    v
+}
+
+/// What `pipeline evaluate` records about the models it scored.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Adopted {
+    pub source: std::path::PathBuf,
+    /// The raw store the models were trained on.
+    pub source_store_fingerprint: String,
+    /// Optimiser steps each U-Net model was trained for (its loss curve's last step).
+    pub steps: std::collections::BTreeMap<String, usize>,
+}
+
+/// Instead of training: checks that the models of a trained run (`source`, see [`trained_run`])
+/// fit this run's windows and config, and copies them into `out_dir` with the envelope of
+/// their training flights (`envelope.json`, for the plausibility check) and `adopted.json`.
+pub fn adopt(source: &Path, cfg: &crate::domains::forecast::config::ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("train");
+    let (train, window) = check_adoptable(source, cfg)?;
+    let mut steps = std::collections::BTreeMap::new();
+    for model in Generative::ALL {
+        let curve: Vec<crate::engine::models::train::LossPoint> = crate::engine::util::read_json_if_present(&train.join(model.name()).join("curve.json"))?.unwrap_or_default();
+        steps.insert(model.name().to_string(), curve.last().map_or(0, |p| p.step));
+    }
+    for sub in Generative::ALL.iter().map(|m| m.name()).chain(["flightbert"]) {
+        let (from, to) = (train.join(sub), out_dir.join(sub));
+        std::fs::create_dir_all(&to)?;
+        for e in std::fs::read_dir(&from).with_context(|| format!("reading {}", from.display()))? {
+            let e = e?;
+            if e.file_type()?.is_file() {
+                let bytes = std::fs::read(e.path()).with_context(|| format!("reading {}", e.path().display()))?;
+                crate::engine::util::write_bytes_atomic(&to.join(e.file_name()), &bytes)?;
+                s.add("files_copied", 1);
+            }
+        }
+    }
+    let trained = read_windows(&window.join("train.parquet"))?;
+    let envelope = super::evaluate::training_envelope(&trained, cfg.resample.step_s);
+    crate::engine::util::write_json_atomic(&out_dir.join("envelope.json"), &envelope)?;
+    let source_store_fingerprint = metadata(&window).map(|m| m.store_fingerprint).unwrap_or_default();
+    crate::engine::util::write_json_atomic(&out_dir.join("adopted.json"), &Adopted { source: source.to_path_buf(), source_store_fingerprint, steps })?;
+    s.rows_in = trained.len() as u64;
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// Before any stage runs: `source` is a trained run (see [`trained_run`]) whose models fit this
+/// config (window shape, grid, U-Net, DDPM steps), and this run's workdir is not its own (the
+/// ETL would overwrite the windows the models were trained on).
+pub fn check_adoptable(source: &Path, cfg: &crate::domains::forecast::config::ForecastConfig) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
+    let (train, window) = trained_run(source)?;
+    if let (Some(Ok(theirs)), Ok(ours)) = (train.parent().map(|p| p.canonicalize()), cfg.run.workdir.canonicalize()) {
+        anyhow::ensure!(theirs != ours, "{}: the models' own workdir; evaluate into another --workdir", cfg.run.workdir.display());
+    }
+    for model in Generative::ALL {
+        let card_path = train.join(model.name()).join("model.json");
+        let card: ModelCard = crate::engine::util::read_json(&card_path)?;
+        let want = [
+            ("window.history", card.history.to_string(), cfg.window.history.to_string()),
+            ("window.future", card.future.to_string(), cfg.window.future.to_string()),
+            ("resample.step_s", card.step_s.to_string(), cfg.resample.step_s.to_string()),
+            ("models.unet", format!("{:?}", card.unet), format!("{:?}", unet_for(&cfg.models.unet, &card.target))),
+            ("models.ddpm_timesteps", card.ddpm_timesteps.to_string(), cfg.models.ddpm_timesteps.to_string()),
+            ("models.cfm_prediction", crate::engine::util::serde_name(&card.cfm_prediction), crate::engine::util::serde_name(&cfg.models.cfm_prediction)),
+        ];
+        for (key, theirs, ours) in want {
+            anyhow::ensure!(
+                theirs == ours,
+                "{}: the model was trained with {key} = {theirs}, this config has {ours}; pass the config it was trained with (--config)",
+                card_path.display()
+            );
+        }
+    }
+    Ok((train, window))
+}

@@ -1,0 +1,249 @@
+//! Stage bookkeeping shared by every domain: a stage re-runs only when its fingerprint
+//! (code version, its config, its upstream's fingerprint) changed or its outputs are gone.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::engine::stage::StageSummary;
+use crate::engine::util;
+
+/// Identity of the code that computes a stage: the package version plus the executable's size
+/// and modification time, so a rebuilt binary never trusts artefacts of an older one.
+pub fn code_identity() -> String {
+    let exe = std::env::current_exe().ok().and_then(|p| std::fs::metadata(p).ok());
+    let stamp = exe
+        .map(|m| {
+            let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos());
+            format!("{}-{mtime}", m.len())
+        })
+        .unwrap_or_default();
+    format!("{}+{stamp}", env!("CARGO_PKG_VERSION"))
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct StageRecord {
+    stage: String,
+    fingerprint: String,
+    summary: StageSummary,
+    finished_at: String,
+}
+
+pub struct StageRunner {
+    pub workdir: PathBuf,
+    pub force: bool,
+    pub quiet: bool,
+}
+
+pub struct StageResult {
+    pub fingerprint: String,
+    pub summary: StageSummary,
+    pub skipped: bool,
+}
+
+impl StageRunner {
+    pub fn dir(&self, stage: &str) -> PathBuf {
+        self.workdir.join(stage)
+    }
+
+    /// The record a stage left when it last finished (None if it never did or it is unreadable).
+    fn record(&self, stage: &str) -> Option<StageRecord> {
+        serde_json::from_str(&std::fs::read_to_string(self.dir(stage).join("_stage.json")).ok()?).ok()
+    }
+
+    /// The summary a stage left when it last finished (None if it never did or its record is unreadable).
+    pub fn summary(&self, stage: &str) -> Option<StageSummary> {
+        self.record(stage).map(|r| r.summary)
+    }
+
+    /// Runs `f` unless a previous run with the same fingerprint left all `outputs` in place.
+    pub fn run(
+        &self,
+        stage: &str,
+        inputs: &[&str],
+        outputs: &[PathBuf],
+        f: impl FnOnce(&Path) -> Result<StageSummary>,
+    ) -> Result<StageResult> {
+        let code = code_identity();
+        let mut parts = vec![stage, code.as_str()];
+        parts.extend_from_slice(inputs);
+        let fingerprint = util::fingerprint(parts);
+        let dir = self.dir(stage);
+        let record_path = dir.join("_stage.json");
+        if !self.force {
+            if let Some(rec) = self.record(stage) {
+                if rec.fingerprint == fingerprint && outputs.iter().all(|o| o.exists()) {
+                    if !self.quiet {
+                        println!("{} (up to date, skipped)", rec.summary.line());
+                    }
+                    return Ok(StageResult { fingerprint, summary: rec.summary, skipped: true });
+                }
+            }
+        }
+        std::fs::create_dir_all(&dir)?;
+        // A stale record must not vouch for half-replaced outputs if this run dies.
+        let _ = std::fs::remove_file(&record_path);
+        let summary = f(&dir)?;
+        if !self.quiet {
+            println!("{}", summary.line());
+        }
+        let rec = StageRecord { stage: stage.into(), fingerprint: fingerprint.clone(), summary: summary.clone(), finished_at: util::now_iso() };
+        util::write_json_atomic(&record_path, &rec)?;
+        Ok(StageResult { fingerprint, summary, skipped: false })
+    }
+}
+
+/// What a declared stage is called with: its name and its upstream stage's fingerprint (empty
+/// for the first), to pass on to [`StageRunner::run`].
+pub struct StageCall<'a> {
+    pub name: &'static str,
+    pub upstream: &'a str,
+}
+
+/// One stage of a domain's declared list: a name (what `--until` accepts) and what it does
+/// with the run's context (typically one [`StageRunner::run`]).
+pub struct Stage<'a, C> {
+    pub name: &'static str,
+    #[allow(clippy::type_complexity)]
+    run: Box<dyn Fn(&C, &StageRunner, &StageCall) -> Result<StageResult> + 'a>,
+}
+
+impl<'a, C> Stage<'a, C> {
+    pub fn new(name: &'static str, run: impl Fn(&C, &StageRunner, &StageCall) -> Result<StageResult> + 'a) -> Self {
+        Self { name, run: Box::new(run) }
+    }
+}
+
+/// Runs the declared stages in order, up to and including `until` (all when `None`), each
+/// with its upstream's fingerprint.
+pub fn run_stages<C>(stages: &[Stage<C>], ctx: &C, runner: &StageRunner, until: Option<&str>) -> Result<()> {
+    let last = match until {
+        None => stages.len().saturating_sub(1),
+        Some(u) => stages.iter().position(|s| s.name == u).ok_or_else(|| {
+            anyhow::anyhow!("unknown stage {u:?} for --until; stages: {}", stages.iter().map(|s| s.name).collect::<Vec<_>>().join(", "))
+        })?,
+    };
+    let mut upstream = String::new();
+    for s in &stages[..=last.min(stages.len().saturating_sub(1))] {
+        upstream = (s.run)(ctx, runner, &StageCall { name: s.name, upstream: &upstream })?.fingerprint;
+    }
+    Ok(())
+}
+
+/// A domain's config: `--config FILE`, else its `pipelines/<domain>.toml` when present (runs
+/// from the repository root), else the built-in defaults. Unknown keys are errors.
+pub fn load_config<T: ConfigDefaults>(config: Option<&Path>, default_path: &str, what: &str) -> Result<T> {
+    let default_path = Path::new(default_path);
+    match config {
+        Some(p) => read_config(p, what),
+        None if default_path.is_file() => read_config(default_path, what),
+        None => Ok(T::default()),
+    }
+}
+
+/// A domain config whose `[models]` names a profile (`quick`, `standard`, `paper`).
+pub trait ConfigDefaults: Serialize + serde::de::DeserializeOwned + Default {
+    /// The defaults, `[models]` those of profile `p`.
+    fn with_profile(p: crate::engine::models::Profile) -> Self;
+}
+
+/// Reads a config file over its defaults: every key it leaves out, at any depth, is the one the
+/// committed file lists (the defaults of the profile that `[models] profile` names). Serde's
+/// `default` alone fills a partly written table from that table type's own `Default`, so
+/// `[models.train] steps = 8000` silently trained with the engine's accumulate and lr rather
+/// than the profile's.
+pub fn read_config<T: ConfigDefaults>(path: &Path, what: &str) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    parse_config(&text).with_context(|| format!("{}: invalid {what} config", path.display()))
+}
+
+pub fn parse_config<T: ConfigDefaults>(text: &str) -> Result<T> {
+    // Parsed as written first: its errors name the line and the key.
+    let _: T = toml::from_str(text)?;
+    let file: toml::Table = toml::from_str(text)?;
+    let profile = file.get("models").and_then(|m| m.get("profile")).and_then(|p| p.as_str()).map(crate::engine::models::Profile::from_name).transpose()?;
+    let mut merged = toml::Table::try_from(profile.map_or_else(T::default, T::with_profile)).context("writing out the defaults")?;
+    overlay(&mut merged, file);
+    Ok(merged.try_into()?)
+}
+
+/// Tables merge key by key; any other value (arrays included) replaces the default.
+fn overlay(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => overlay(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Runs a domain's declared stages in its workdir (created first).
+pub fn run_domain<C>(stages: &[Stage<C>], ctx: &C, workdir: &std::path::Path, opts: &crate::engine::domain::RunOptions) -> Result<()> {
+    std::fs::create_dir_all(workdir).with_context(|| format!("creating {}", workdir.display()))?;
+    let runner = StageRunner { workdir: workdir.to_path_buf(), force: opts.force, quiet: opts.quiet };
+    run_stages(stages, ctx, &runner, opts.until.as_deref())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::models::train::TrainConfig;
+    use crate::engine::models::Profile;
+
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Cfg {
+        name: String,
+        models: Models,
+    }
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Models {
+        profile: Profile,
+        layers: Vec<usize>,
+        train: TrainConfig,
+    }
+    impl Default for Models {
+        fn default() -> Self {
+            Self::of(Profile::Quick)
+        }
+    }
+    impl Models {
+        // Unlike TrainConfig::default(): accumulate 1, lr 1e-3.
+        fn of(p: Profile) -> Self {
+            let steps = if p == Profile::Quick { 100 } else { 400 };
+            Self { profile: p, layers: vec![1, 2, 4], train: TrainConfig { steps, accumulate: 1, lr: 1e-3, ..TrainConfig::default() } }
+        }
+    }
+    impl Default for Cfg {
+        fn default() -> Self {
+            Self { name: "x".into(), models: Models::default() }
+        }
+    }
+    impl ConfigDefaults for Cfg {
+        fn with_profile(p: Profile) -> Self {
+            Self { models: Models::of(p), ..Self::default() }
+        }
+    }
+
+    #[test]
+    fn a_key_left_out_at_any_depth_is_the_profiles_default() {
+        let c: Cfg = parse_config("[models.train]\nsteps = 8\n").unwrap();
+        assert_eq!(c, Cfg { models: Models { train: TrainConfig { steps: 8, ..Models::of(Profile::Quick).train }, ..Models::default() }, ..Cfg::default() });
+        assert_ne!(c.models.train.accumulate, TrainConfig::default().accumulate, "the table's own Default leaked in");
+        let s: Cfg = parse_config("name = \"y\"\n[models]\nprofile = \"standard\"\nlayers = [3]\n").unwrap();
+        assert_eq!(s, Cfg { name: "y".into(), models: Models { layers: vec![3], ..Models::of(Profile::Standard) } });
+        assert_eq!(parse_config::<Cfg>("").unwrap(), Cfg::default());
+    }
+
+    #[test]
+    fn a_bad_key_is_named_with_its_line() {
+        let err = format!("{:#}", parse_config::<Cfg>("name = \"y\"\n[models.train]\nsteps = 8\nstep = 9\n").unwrap_err());
+        assert!(err.contains("line 4") && err.contains("step"), "{err}");
+        let err = format!("{:#}", parse_config::<Cfg>("[models]\nprofile = \"fast\"\n").unwrap_err());
+        assert!(err.contains("line 2") && err.contains("fast"), "{err}");
+    }
+}

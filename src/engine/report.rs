@@ -1,0 +1,55 @@
+//! What every domain's report shares: the commit it was made at, its run id, the mean ± std
+//! cell of a table, and publishing the report folder under `reports/`.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use super::metrics::{mean_std, MetricRow};
+
+/// The git commit of the working directory, if it is a checkout (with "-dirty" when modified).
+pub fn git_commit() -> Option<String> {
+    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
+    if !out.status.success() {
+        return None;
+    }
+    let mut c = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    let dirty = std::process::Command::new("git").args(["status", "--porcelain", "--untracked-files=no"]).output().ok();
+    if dirty.is_some_and(|d| !d.stdout.is_empty()) {
+        c.push_str("-dirty");
+    }
+    Some(c)
+}
+
+/// Mean ± std over seeds of one table cell ("–" when absent), with digits by magnitude.
+pub fn cell(rows: &[&MetricRow]) -> String {
+    if rows.is_empty() {
+        return "–".into();
+    }
+    let v: Vec<f64> = rows.iter().map(|r| r.value).collect();
+    let (m, s) = mean_std(&v);
+    let digits = if m.abs() >= 100.0 { 0 } else if m.abs() >= 1.0 { 2 } else { 4 };
+    format!("{m:.digits$} ± {s:.digits$}")
+}
+
+/// A report's id: its UTC creation time and the start of its stage fingerprint.
+pub fn run_id(fingerprint: &str) -> String {
+    format!("{}-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"), &fingerprint[..8.min(fingerprint.len())])
+}
+
+/// Copies the metrics beside the report in `out_dir`, says where the report is, and copies
+/// the whole report to `dest` (`<reports_dir>/<run-id>/`) when one is asked for.
+pub fn publish(metrics_dir: &Path, out_dir: &Path, dest: Option<&Path>) -> Result<()> {
+    for f in ["metrics.json", "metrics.parquet"] {
+        std::fs::copy(metrics_dir.join(f), out_dir.join(f)).with_context(|| format!("copying {f}"))?;
+    }
+    println!("report: {}", out_dir.join("report.html").display());
+    if let Some(dest) = dest {
+        std::fs::create_dir_all(dest).with_context(|| format!("creating {}", dest.display()))?;
+        for f in ["report.md", "report.html", "provenance.json", "metrics.json", "metrics.parquet"] {
+            std::fs::copy(out_dir.join(f), dest.join(f)).with_context(|| format!("copying {f} to {}", dest.display()))?;
+        }
+        println!("report copied to {}", dest.display());
+    }
+    Ok(())
+}
