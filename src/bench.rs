@@ -12,7 +12,8 @@ use flate2::write::GzEncoder;
 use crate::opensky::record::{icao_hex, StateRow};
 use crate::opensky::source::{collect_sources, for_each_csv, read_source, SourceKind};
 
-const HEADER: &str = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
+const HEADER: &str =
+    "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
 
 fn fmt_f(v: f64) -> String {
     if v.is_nan() {
@@ -246,7 +247,7 @@ pub fn models(device_name: &str, repeat: usize, dim: usize, fused_training_only:
 /// side by side in one shared pool (what `models::train::train_models` does).
 fn fused_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::prelude::Device, device_name: &str, repeat: usize) -> f64 {
     use crate::engine::models::cfm::Cfm;
-    use crate::engine::models::train::{masked_mse_host, Objective};
+    use crate::engine::models::objective::{masked_mse_host, Objective};
     use crate::engine::models::unet::{Adam, Batch, ConditionalUnet1d, FlatParams, FusedUnet};
     use rand::SeedableRng;
     let obj = Cfm::default();
@@ -264,8 +265,8 @@ fn fused_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::
             fused.load(&params);
             let mut grads = vec![0f32; params.len()];
             for _ in 0..2 {
-                let hist = crate::engine::models::cfm::randn(&mut rng, 32 * 10 * 3);
-                let x1 = crate::engine::models::cfm::randn(&mut rng, 32 * 60 * 3);
+                let hist = crate::engine::models::noise::randn(&mut rng, 32 * 10 * 3);
+                let x1 = crate::engine::models::noise::randn(&mut rng, 32 * 60 * 3);
                 let d = obj.draw(&x1, [32, 60, 3], None, &mut rng);
                 let batch = Batch { t: &d.t, x: &d.xt, h: 60, tokens: &hist, n_tokens: 10, lengths: None, global: &[] };
                 let (_, g) = fused.forward_backward(&batch, |out| masked_mse_host(out, &d.target, None, 0.5).1);
@@ -279,7 +280,10 @@ fn fused_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::
     let dim = cfg.dim;
     let n = repeat.max(1) + 1;
     let ms = median_after_warmup(run(n, 0)) * 1e3;
-    println!("bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", repeat.max(1));
+    println!(
+        "bench models [{device_name}, dim {dim}, fused training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})",
+        repeat.max(1)
+    );
     let t0 = Instant::now();
     run(n, 1);
     run(n, 2);
@@ -296,9 +300,14 @@ fn fused_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::
 
 /// burn's autodiff training step: the trained network (for the sampling timings) and the
 /// step's median in ms.
-fn burn_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::prelude::Device, device_name: &str, repeat: usize) -> (crate::engine::models::unet::ConditionalUnet1d, f64) {
+fn burn_training(
+    cfg: &crate::engine::models::unet::UnetConfig,
+    device: &burn::prelude::Device,
+    device_name: &str,
+    repeat: usize,
+) -> (crate::engine::models::unet::ConditionalUnet1d, f64) {
     use crate::engine::models::cfm::Cfm;
-    use crate::engine::models::train::Objective;
+    use crate::engine::models::objective::Objective;
     use crate::engine::models::unet::ConditionalUnet1d;
     use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams};
     use burn::prelude::*;
@@ -322,23 +331,34 @@ fn burn_training(cfg: &crate::engine::models::unet::UnetConfig, device: &burn::p
         times.push(t0.elapsed().as_secs_f64());
     }
     let ms = median_after_warmup(times) * 1e3;
-    println!("bench models [{device_name}, dim {}, burn training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})", cfg.dim, repeat.max(1));
+    println!(
+        "bench models [{device_name}, dim {}, burn training]: training step (2 × 32 windows, Adam): {ms:.1} ms (median of {})",
+        cfg.dim,
+        repeat.max(1)
+    );
     (net.valid(), ms)
 }
 
 /// A random (a × b × c) tensor.
 fn rand3(rng: &mut rand_chacha::ChaCha8Rng, s: [usize; 3], d: &burn::prelude::Device) -> burn::prelude::Tensor<3> {
-    crate::engine::models::cfm::tensor3(crate::engine::models::cfm::randn(rng, s[0] * s[1] * s[2]), s, d)
+    crate::engine::models::noise::tensor3(crate::engine::models::noise::randn(rng, s[0] * s[1] * s[2]), s, d)
 }
 
 /// 1- and 100-step sampling of one window on the fused path (on the CPU) and burn's; the first
 /// path's timings are this build's figures.
-fn sampling(inf: &crate::engine::models::unet::ConditionalUnet1d, fused: bool, device: &burn::prelude::Device, device_name: &str, repeat: usize) -> Vec<(&'static str, f64)> {
+fn sampling(
+    inf: &crate::engine::models::unet::ConditionalUnet1d,
+    fused: bool,
+    device: &burn::prelude::Device,
+    device_name: &str,
+    repeat: usize,
+) -> Vec<(&'static str, f64)> {
     use rand::SeedableRng;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut ours = Vec::new();
     let fast = crate::engine::models::unet::FastUnet::new(inf);
-    let paths: Vec<(&str, &dyn crate::engine::models::unet::Denoiser)> = if fused { vec![("fused", &fast), ("burn", inf)] } else { vec![("burn", inf)] };
+    let paths: Vec<(&str, &dyn crate::engine::models::unet::Denoiser)> =
+        if fused { vec![("fused", &fast), ("burn", inf)] } else { vec![("burn", inf)] };
     let paths_first = paths[0].0;
     for (path, denoiser) in paths {
         for (k, steps) in [(10usize, 1usize), (1, 1), (10, 100)] {
@@ -346,7 +366,18 @@ fn sampling(inf: &crate::engine::models::unet::ConditionalUnet1d, fused: bool, d
             for _ in 0..(if steps > 1 { 2 } else { 5 * repeat.max(1) + 1 }) {
                 let h = rand3(&mut rng, [1, 10, 3], device);
                 let t0 = Instant::now();
-                let x = crate::engine::models::cfm::cfm_sample(denoiser, Default::default(), &crate::engine::models::unet::Cond::tokens(h), 1, 60, k, steps, &mut rng, None, device);
+                let x = crate::engine::models::cfm::cfm_sample(
+                    denoiser,
+                    Default::default(),
+                    &crate::engine::models::unet::Cond::tokens(h),
+                    1,
+                    60,
+                    k,
+                    steps,
+                    &mut rng,
+                    None,
+                    device,
+                );
                 let _ = x.into_data();
                 t.push(t0.elapsed().as_secs_f64());
             }
@@ -354,9 +385,20 @@ fn sampling(inf: &crate::engine::models::unet::ConditionalUnet1d, fused: bool, d
                 t.remove(0);
             }
             t.sort_by(f64::total_cmp);
-            println!("bench models [{device_name}, {path} sampling]: {k} samples, {steps} Euler steps, one window: {:.1} ms (median of {})", t[t.len() / 2] * 1e3, t.len());
+            println!(
+                "bench models [{device_name}, {path} sampling]: {k} samples, {steps} Euler steps, one window: {:.1} ms (median of {})",
+                t[t.len() / 2] * 1e3,
+                t.len()
+            );
             if path == paths_first {
-                ours.push((match (k, steps) { (10, 1) => "forecast_euler1_10samples", (1, 1) => "forecast_euler1_1sample", _ => "forecast_euler100_10samples" }, t[t.len() / 2] * 1e3));
+                ours.push((
+                    match (k, steps) {
+                        (10, 1) => "forecast_euler1_10samples",
+                        (1, 1) => "forecast_euler1_1sample",
+                        _ => "forecast_euler100_10samples",
+                    },
+                    t[t.len() / 2] * 1e3,
+                ));
             }
         }
     }
@@ -367,7 +409,12 @@ fn sampling(inf: &crate::engine::models::unet::ConditionalUnet1d, fused: bool, d
 fn torch_python() -> Option<PathBuf> {
     let home = std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/torchenv/bin/python"));
     std::env::var_os("TCFM_TORCH_PYTHON").map(PathBuf::from).into_iter().chain(home).chain([PathBuf::from("python3")]).find(|p| {
-        Command::new(p).args(["-c", "import torch"]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status().is_ok_and(|s| s.success())
+        Command::new(p)
+            .args(["-c", "import torch"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
     })
 }
 
@@ -380,7 +427,19 @@ pub fn beside_torch(ours: &[(&'static str, f64)], script: &Path, dim: usize, rep
     };
     let mut best: std::collections::HashMap<String, f64> = std::collections::HashMap::new();
     for threads in [1, 2] {
-        let out = Command::new(&python).arg(script).args(["--threads", &threads.to_string(), "--dim", &dim.to_string(), "--reps", &(2 * repeat.max(1)).to_string(), "--reps100", "2"]).output();
+        let out = Command::new(&python)
+            .arg(script)
+            .args([
+                "--threads",
+                &threads.to_string(),
+                "--dim",
+                &dim.to_string(),
+                "--reps",
+                &(2 * repeat.max(1)).to_string(),
+                "--reps100",
+                "2",
+            ])
+            .output();
         let Ok(out) = out.map(|o| String::from_utf8_lossy(&o.stdout).into_owned()) else { continue };
         for line in out.lines() {
             let f: Vec<&str> = line.split_whitespace().collect();

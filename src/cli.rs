@@ -8,10 +8,10 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 
-use crate::{domains, engine::domain::RunOptions};
 use crate::opensky::api::{self, ApiOptions, Credentials, Poller};
 use crate::opensky::source::collect_sources;
 use crate::opensky::store::Store;
+use crate::{domains, engine::domain::RunOptions};
 
 #[derive(Parser, Debug)]
 #[command(name = "pipeline", version, about = "OpenSky ADS-B → T-CFM trajectory forecasting pipeline")]
@@ -302,12 +302,25 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let out = crate::domains::forecast::predict::predict(&model, &history, k, steps, seed, &device)?;
             // A closed pipe (`| head`) ends the output quietly, as other tools do.
             match crate::domains::forecast::predict::write(&out, format, &mut std::io::stdout().lock()) {
-                Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) => Ok(ExitCode::SUCCESS),
+                Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) => {
+                    Ok(ExitCode::SUCCESS)
+                }
                 r => r.map(|_| ExitCode::SUCCESS),
             }
         }
         Command::Evaluate { model, store, input, workdir, config, seeds, force } => {
-            let opts = RunOptions { config, store, input, workdir: Some(workdir), force, quiet: cli.quiet, progress, seeds, models: Some(model), ..RunOptions::default() };
+            let opts = RunOptions {
+                config,
+                store,
+                input,
+                workdir: Some(workdir),
+                force,
+                quiet: cli.quiet,
+                progress,
+                seeds,
+                models: Some(model),
+                ..RunOptions::default()
+            };
             let outcome = crate::engine::domain::Domain::run(&domains::forecast::Forecast, &opts)?;
             Ok(exit_code(outcome.skipped_inputs))
         }
@@ -398,7 +411,9 @@ fn run_domain(r: RunArgs, quiet: bool, progress: bool) -> Result<ExitCode> {
 fn bench(b: BenchCmd) -> Result<ExitCode> {
     match b {
         BenchCmd::Etl { input, scale, repeat } => crate::bench::etl(&input, scale, repeat)?,
-        BenchCmd::Tracking { terrain, detection_factor, episodes } => crate::domains::tracking::bench(&terrain, detection_factor, episodes)?,
+        BenchCmd::Tracking { terrain, detection_factor, episodes } => {
+            crate::domains::tracking::bench(&terrain, detection_factor, episodes)?
+        }
         BenchCmd::Models { device, repeat, dim, fused_training_only, torch_ref } => {
             let ours = crate::bench::models(&device, repeat, dim, fused_training_only)?;
             if !fused_training_only {
@@ -415,8 +430,16 @@ fn query(sql: Option<String>, workdir: Option<PathBuf>, store: Option<PathBuf>, 
     let workdir = workdir.or_else(|| Some(PathBuf::from("work/forecast")).filter(|w| w.is_dir() || store.is_none()));
     let store = store.or_else(|| workdir.as_ref().map(|w| w.join("store")).filter(|s| s.is_dir()));
     // The stage order of the pipeline whose stages are the workdir's folders.
-    let dirs: Vec<String> = workdir.as_ref().and_then(|w| std::fs::read_dir(w).ok()).map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default();
-    let order = domains::registry().into_iter().map(|d| d.stages()).find(|st| dirs.iter().all(|d| d == "store" || st.contains(&d.as_str()))).unwrap_or(&[]);
+    let dirs: Vec<String> = workdir
+        .as_ref()
+        .and_then(|w| std::fs::read_dir(w).ok())
+        .map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().into_owned()).collect())
+        .unwrap_or_default();
+    let order = domains::registry()
+        .into_iter()
+        .map(|d| d.stages())
+        .find(|st| dirs.iter().all(|d| d == "store" || st.contains(&d.as_str())))
+        .unwrap_or(&[]);
     let ts = crate::query::tables(workdir.as_deref(), store.as_deref(), order)?;
     if tables {
         for t in &ts {

@@ -109,7 +109,10 @@ pub fn tables(w: Option<&Path>, store: Option<&Path>, stage_order: &[&str]) -> R
         workdir_tables(w, store, stage_order, &mut out)?;
     }
     if out.is_empty() {
-        bail!("no tables{}: give --workdir (a pipeline's work folder) or --store", w.map(|w| format!(" under {}", w.display())).unwrap_or_default());
+        bail!(
+            "no tables{}: give --workdir (a pipeline's work folder) or --store",
+            w.map(|w| format!(" under {}", w.display())).unwrap_or_default()
+        );
     }
     Ok(out)
 }
@@ -124,7 +127,12 @@ fn workdir_tables(w: &Path, store: Option<&Path>, stage_order: &[&str], out: &mu
     // A file name held by several stages names the latest stage's file (stage order as given;
     // unknown folders after the known ones): resample's points, not segment's.
     let rank = |f: &PathBuf| {
-        let top = f.strip_prefix(w).ok().and_then(|r| r.components().next()).map(|c| c.as_os_str().to_string_lossy().into_owned()).unwrap_or_default();
+        let top = f
+            .strip_prefix(w)
+            .ok()
+            .and_then(|r| r.components().next())
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .unwrap_or_default();
         stage_order.iter().position(|s| *s == top).unwrap_or(stage_order.len())
     };
     // Several files of one name in the latest stage (window/<maze>/train) leave the name out:
@@ -223,7 +231,15 @@ mod tests {
     #[test]
     fn a_name_two_stages_wrote_is_the_later_ones_and_one_several_files_share_is_left_out() {
         let d = tempfile::tempdir().unwrap();
-        for f in ["segment/points.parquet", "resample/points.parquet", "window/umaze/train.parquet", "window/large/train.parquet", "evaluate/metrics.parquet", "evaluate/_stage.parquet", "evaluate/.x.parquet.tmp-1"] {
+        for f in [
+            "segment/points.parquet",
+            "resample/points.parquet",
+            "window/umaze/train.parquet",
+            "window/large/train.parquet",
+            "evaluate/metrics.parquet",
+            "evaluate/_stage.parquet",
+            "evaluate/.x.parquet.tmp-1",
+        ] {
             let p = d.path().join(f);
             std::fs::create_dir_all(p.parent().unwrap()).unwrap();
             std::fs::write(p, b"").unwrap();

@@ -36,7 +36,12 @@ fn pipeline(args: &[&str]) -> Output {
 
 fn ok(out: &Output) -> String {
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(out.status.success(), "pipeline failed ({:?})\nstdout:\n{stdout}\nstderr:\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "pipeline failed ({:?})\nstdout:\n{stdout}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
     stdout
 }
 
@@ -117,7 +122,12 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     // Every column's unit and meaning travel with the files, read back by pyarrow, DuckDB and polars.
     let check = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/check_metadata.py");
     let out = Command::new("python3").arg(&check).arg(&work).arg(&store).output().unwrap();
-    assert!(out.status.success(), "metadata check failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "metadata check failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     let cfg = d.path().join("stride.toml");
     fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
@@ -138,7 +148,10 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     let trained_on: u64 = train.split_whitespace().nth(1).and_then(|n| n.parse().ok()).unwrap_or(0);
     assert!(count_in(train, "turned_copies") == 2 * w5 && trained_on == 3 * w5, "{train}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
-    assert!(md.contains("trained on the train windows and 2 turned and mirrored copies of each"), "the report must say what the models learnt from");
+    assert!(
+        md.contains("trained on the train windows and 2 turned and mirrored copies of each"),
+        "the report must say what the models learnt from"
+    );
 }
 
 /// `pipeline query` (feature `query`) on a full forecast workdir: its answers are DuckDB's and pyarrow's on the
@@ -153,12 +166,25 @@ fn query_reads_the_store_and_every_artefact(store: &Path, work: &Path, raw_rows:
     }
     // A name two stages wrote is the later stage's file.
     assert!(listed.lines().any(|l| l.starts_with("points ") && l.ends_with("resample/points.parquet")), "{listed}");
-    let n: u64 = q("select count(*) as n from store").lines().filter_map(|l| l.trim_matches(|c| c == '│' || c == ' ').parse().ok()).next().expect("a count");
+    let n: u64 = q("select count(*) as n from store")
+        .lines()
+        .filter_map(|l| l.trim_matches(|c| c == '│' || c == ' ').parse().ok())
+        .next()
+        .expect("a count");
     assert_eq!(n, raw_rows, "the store table must hold every stored row");
     // hour is an integer partition: arithmetic on it works and a filter on it prunes to that hour.
     let d = tempfile::tempdir().unwrap();
     let hours = d.path().join("hours.csv");
-    ok(&pipeline(&["query", "--workdir", s(work), "--store", s(store), "--out", s(&hours), "select hour + 0 as h, count(*) as n from store group by hour order by h"]));
+    ok(&pipeline(&[
+        "query",
+        "--workdir",
+        s(work),
+        "--store",
+        s(store),
+        "--out",
+        s(&hours),
+        "select hour + 0 as h, count(*) as n from store group by hour order by h",
+    ]));
     let ours = fs::read_to_string(&hours).unwrap();
     let theirs = python(
         "import sys,glob,re,collections,pyarrow.parquet as pq\nc=collections.Counter()\nfor f in glob.glob(sys.argv[1]+'/date=*/hour=*/*.parquet'):\n  c[int(re.search('hour=([0-9]+)',f).group(1))]+=pq.read_metadata(f).num_rows\nprint('h,n'); [print(f'{h},{c[h]}') for h in sorted(c)]",
@@ -167,7 +193,14 @@ fn query_reads_the_store_and_every_artefact(store: &Path, work: &Path, raw_rows:
     assert_eq!(ours.trim(), theirs.trim());
     // An artefact's answer is DuckDB's on the same file, written as parquet that pyarrow reads.
     let per_flight = d.path().join("per_flight.parquet");
-    ok(&pipeline(&["query", "--workdir", s(work), "--out", s(&per_flight), "select flight_id, count(*) as n, max(alt_m) as top from resample_points group by flight_id order by flight_id"]));
+    ok(&pipeline(&[
+        "query",
+        "--workdir",
+        s(work),
+        "--out",
+        s(&per_flight),
+        "select flight_id, count(*) as n, max(alt_m) as top from resample_points group by flight_id order by flight_id",
+    ]));
     let a = python("import sys,pyarrow.parquet as pq; t=pq.read_table(sys.argv[1]).to_pylist(); print([(r['flight_id'],r['n'],round(r['top'],3)) for r in t])", &[s(&per_flight)]);
     let b = python(
         "import sys,duckdb; print([(f,n,round(t,3)) for f,n,t in duckdb.sql(f\"select flight_id, count(*), max(alt_m) from read_parquet('{sys.argv[1]}/resample/points.parquet') group by 1 order by 1\").fetchall()])",
@@ -175,7 +208,14 @@ fn query_reads_the_store_and_every_artefact(store: &Path, work: &Path, raw_rows:
     );
     assert_eq!(a, b);
     let by_split = d.path().join("splits.csv");
-    ok(&pipeline(&["query", "--workdir", s(work), "--out", s(&by_split), "select split, count(*) as n, count(distinct window_id) as ids from windows group by split order by split"]));
+    ok(&pipeline(&[
+        "query",
+        "--workdir",
+        s(work),
+        "--out",
+        s(&by_split),
+        "select split, count(*) as n, count(distinct window_id) as ids from windows group by split order by split",
+    ]));
     let theirs = python("import sys,pyarrow.parquet as pq\nprint('split,n,ids')\nfor sp in ['test','train','val']:\n  n=pq.read_metadata(f'{sys.argv[1]}/window/{sp}.parquet').num_rows; print(f'{sp},{n},{n}')", &[s(work)]);
     assert_eq!(fs::read_to_string(&by_split).unwrap().trim(), theirs.trim());
     // Errors: an unknown table is named with the ones there are; a bad --out keeps the old file.
@@ -233,12 +273,14 @@ fn n202ga_runs_on_the_authors_segments_and_split() {
     assert_eq!(hive, "('INTEGER', 2875)\nint32 2875", "{hive}");
     assert_eq!(count_in(line(&out, "window:"), "test_windows"), 142, "{out}");
     // Moving segment 0 to test changes the split: window re-runs, the earlier stages do not.
-    let edited = fs::read_to_string(&split).unwrap().replacen("N202GA,1646163720,1646167560,65,train", "N202GA,1646163720,1646167560,65,test", 1);
+    let edited =
+        fs::read_to_string(&split).unwrap().replacen("N202GA,1646163720,1646167560,65,train", "N202GA,1646163720,1646167560,65,test", 1);
     fs::write(&split, edited).unwrap();
     let again = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work), "--until", "window"]));
     assert!(line(&again, "resample:").ends_with("(up to date, skipped)") && !line(&again, "window:").ends_with("skipped)"), "{again}");
     // A bad split file is named with its line.
-    fs::write(&split, "segment,icao24,callsign,start_time,end_time,rows,split\n0,a19a08,N202GA,1646163720,1646167560,65,holdout\n").unwrap();
+    fs::write(&split, "segment,icao24,callsign,start_time,end_time,rows,split\n0,a19a08,N202GA,1646163720,1646167560,65,holdout\n")
+        .unwrap();
     let bad = pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work), "--until", "window"]);
     assert_eq!(bad.status.code(), Some(1));
     let err = String::from_utf8_lossy(&bad.stderr);
@@ -247,7 +289,11 @@ fn n202ga_runs_on_the_authors_segments_and_split() {
     let pat = format!("{}/states_1999-*.csv.tar", s(&n202));
     let none = pipeline(&["ingest", "dump", &pat, "--store", s(&d.path().join("st"))]);
     assert_eq!(none.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&none.stderr).contains(&format!("{pat}: the pattern matches no file")), "{}", String::from_utf8_lossy(&none.stderr));
+    assert!(
+        String::from_utf8_lossy(&none.stderr).contains(&format!("{pat}: the pattern matches no file")),
+        "{}",
+        String::from_utf8_lossy(&none.stderr)
+    );
 }
 
 #[test]
@@ -264,23 +310,50 @@ fn report_holds_the_models_table_and_flat_metrics() {
     assert!(copied.starts_with(d.path().join("reports")), "{copied:?}");
     let md = fs::read_to_string(&copied).unwrap();
     assert_eq!(md, fs::read_to_string(work.join("report/report.md")).unwrap());
-    for needle in ["| constant_velocity |", "| kalman_cv |", "| tcfm |", "| ddpm |", "| flightbert |", "Accuracy and time vs sampling steps", "lon (deg) 15 min", "alt (ft) 30 min", "commit:", "store fingerprint"] {
+    for needle in [
+        "| constant_velocity |",
+        "| kalman_cv |",
+        "| tcfm |",
+        "| ddpm |",
+        "| flightbert |",
+        "Accuracy and time vs sampling steps",
+        "lon (deg) 15 min",
+        "alt (ft) 30 min",
+        "commit:",
+        "store fingerprint",
+    ] {
         assert!(md.contains(needle), "{needle} missing from report:\n{md}");
     }
     // The steps each U-Net was actually trained for (its checkpoint's), not only the config's cap.
-    let step = |m: &str| serde_json::from_str::<serde_json::Value>(&fs::read_to_string(work.join("train").join(m).join("state.json")).unwrap()).unwrap()["step"].as_u64().unwrap();
+    let step = |m: &str| {
+        serde_json::from_str::<serde_json::Value>(&fs::read_to_string(work.join("train").join(m).join("state.json")).unwrap()).unwrap()
+            ["step"]
+            .as_u64()
+            .unwrap()
+    };
     let trained = format!("(trained: T-CFM {}, DDPM {} steps; FlightBERT-style: the weights of step", step("tcfm"), step("ddpm"));
     assert!(md.contains(&trained), "{trained} missing from report:\n{}", &md[..800.min(md.len())]);
     // The HTML report: the same tables plus the charts (error vs horizon, 3 maps, steps study).
     let html = fs::read_to_string(copied.with_file_name("report.html")).unwrap();
-    assert!(html.starts_with("<!doctype html>") && html.contains("<table>") && html.contains("| tcfm |") == false, "tables rendered as HTML");
+    assert!(
+        html.starts_with("<!doctype html>") && html.contains("<table>") && html.contains("| tcfm |") == false,
+        "tables rendered as HTML"
+    );
     assert_eq!(html.matches("<svg").count(), 5, "error-vs-horizon, three maps and the steps charts");
-    for needle in ["Geodesic error of the mean forecast vs horizon", "history, truth and forecasts", "ADE (mean of K) vs sampling steps", "<td>tcfm</td>"] {
+    for needle in [
+        "Geodesic error of the mean forecast vs horizon",
+        "history, truth and forecasts",
+        "ADE (mean of K) vs sampling steps",
+        "<td>tcfm</td>",
+    ] {
         assert!(html.contains(needle), "{needle} missing from report.html");
     }
     // `pipeline predict` on a real test history, as CSV and as JSON.
     let w = &read_windows(&work.join("window/test.parquet")).unwrap()[0];
-    let csv: String = std::iter::once("lon,lat,alt_m".to_string()).chain(w.history.iter().map(|p| format!("{},{},{}", p[0], p[1], p[2]))).collect::<Vec<_>>().join("\n");
+    let csv: String = std::iter::once("lon,lat,alt_m".to_string())
+        .chain(w.history.iter().map(|p| format!("{},{},{}", p[0], p[1], p[2])))
+        .collect::<Vec<_>>()
+        .join("\n");
     let hist_csv = d.path().join("h.csv");
     fs::write(&hist_csv, csv).unwrap();
     let hist_json = d.path().join("h.json");
@@ -296,16 +369,29 @@ fn report_holds_the_models_table_and_flat_metrics() {
             let pts = smp.as_array().unwrap();
             assert_eq!(pts.len(), 60);
             let (lon, lat) = (pts[0]["lon"].as_f64().unwrap(), pts[0]["lat"].as_f64().unwrap());
-            assert_eq!((pts[0]["offset_s"].as_i64(), pts[59]["offset_s"].as_i64()), (Some(30), Some(1800)), "time offsets after the last history point");
+            assert_eq!(
+                (pts[0]["offset_s"].as_i64(), pts[59]["offset_s"].as_i64()),
+                (Some(30), Some(1800)),
+                "time offsets after the last history point"
+            );
             let last = w.history[9];
-            assert!((lon - last[0]).abs() < 2.0 && (lat - last[1]).abs() < 2.0, "{model}: first step far from the history: {lon}, {lat} vs {last:?}");
+            assert!(
+                (lon - last[0]).abs() < 2.0 && (lat - last[1]).abs() < 2.0,
+                "{model}: first step far from the history: {lon}, {lat} vs {last:?}"
+            );
         }
         // The per-step summary is the samples' own mean, inside nested bands.
         let st = &v["steps"][29];
         let mean_lat = samples.iter().map(|smp| smp[29]["lat"].as_f64().unwrap()).sum::<f64>() / 4.0;
         assert!((st["lat"].as_f64().unwrap() - mean_lat).abs() < 1e-9, "{st}");
         let band = |b: &str, i: usize| st[b]["lat"][i].as_f64().unwrap();
-        assert!(band("band_95", 0) <= band("band_80", 0) && band("band_80", 0) <= band("band_50", 0) && band("band_50", 1) <= band("band_80", 1) && band("band_80", 1) <= band("band_95", 1), "{st}");
+        assert!(
+            band("band_95", 0) <= band("band_80", 0)
+                && band("band_80", 0) <= band("band_50", 0)
+                && band("band_50", 1) <= band("band_80", 1)
+                && band("band_80", 1) <= band("band_95", 1),
+            "{st}"
+        );
     }
     let tcfm = work.join("train/tcfm");
     let summary = ok(&pipeline(&["predict", "--model", s(&tcfm), "--history", s(&hist_csv), "--k", "3", "--format", "csv"]));
@@ -324,12 +410,18 @@ fn report_holds_the_models_table_and_flat_metrics() {
     predict_err(&["--model", s(&tcfm), "--history", s(&hist_csv), "--k", "0"], "--k must be at least 1");
     predict_err(&["--model", s(&work.join("train/flightbert")), "--history", s(&hist_csv)], "FlightBERT-style");
     predict_err(&["--model", s(&work.join("window")), "--history", s(&hist_csv)], "not a trained U-Net model folder");
-    let feet: String = std::iter::once("lon,lat,alt_m".to_string()).chain(w.history.iter().map(|p| format!("{},{},{}", p[0], p[1], p[2] / 0.3048 + 30_000.0))).collect::<Vec<_>>().join("\n");
+    let feet: String = std::iter::once("lon,lat,alt_m".to_string())
+        .chain(w.history.iter().map(|p| format!("{},{},{}", p[0], p[1], p[2] / 0.3048 + 30_000.0)))
+        .collect::<Vec<_>>()
+        .join("\n");
     let hist_ft = d.path().join("h-ft.csv");
     fs::write(&hist_ft, feet).unwrap();
     predict_err(&["--model", s(&tcfm), "--history", s(&hist_ft)], "feet?");
     // A history far from the training flights is forecast, with a warning on stderr and in the JSON.
-    let east: String = std::iter::once("lon,lat,alt_m".to_string()).chain(w.history.iter().map(|p| format!("{},{},{}", p[0] + 100.0, p[1], p[2]))).collect::<Vec<_>>().join("\n");
+    let east: String = std::iter::once("lon,lat,alt_m".to_string())
+        .chain(w.history.iter().map(|p| format!("{},{},{}", p[0] + 100.0, p[1], p[2])))
+        .collect::<Vec<_>>()
+        .join("\n");
     let hist_east = d.path().join("h-east.csv");
     fs::write(&hist_east, east).unwrap();
     let out = pipeline(&["predict", "--model", s(&tcfm), "--history", s(&hist_east), "--k", "2"]);
@@ -365,19 +457,37 @@ fn report_holds_the_models_table_and_flat_metrics() {
     // + the distribution rows: 5 models × 3 seeds × 9 CRPS, the 2 samplers × 3 seeds × (9 coverage
     // + 4 implausible shares: beyond any limit and beyond each), the studies × 22 (CRPS,
     // coverage, implausible shares).
-    assert_eq!(lines.next().unwrap(), "1557 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'value']");
+    assert_eq!(
+        lines.next().unwrap(),
+        "1557 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'unit', 'value']"
+    );
     assert_eq!(lines.next().unwrap(), "True True", "constant-velocity error must grow with the horizon");
     // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for samplers.
     assert_eq!(lines.next().unwrap(), "True True True True True True");
-    assert!(md.contains("The distribution, not only its mean") && md.contains("implausible steps") && md.contains("beyond speed / vertical / turn"), "distribution table missing:\n{md}");
+    assert!(
+        md.contains("The distribution, not only its mean")
+            && md.contains("implausible steps")
+            && md.contains("beyond speed / vertical / turn"),
+        "distribution table missing:\n{md}"
+    );
     // Judging on validation windows re-runs evaluate only (evaluation settings retrain
     // nothing), says so in the report, and an unknown split name is an error.
-    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 1\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
+    fs::write(
+        &cfg,
+        format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 1\n{TINY_MODELS}", s(&d.path().join("reports"))),
+    )
+    .unwrap();
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
     assert!(line(&out, "train:").contains("up to date, skipped") && !line(&out, "evaluate:").contains("skipped"), "{out}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     let val_windows = read_windows(&work.join("window/val.parquet")).unwrap().len();
-    assert!(md.contains(&format!("Validation (evaluate.split = \"val\": for judging model choices, not a result) split: {val_windows} windows")), "{}", &md[..400.min(md.len())]);
+    assert!(
+        md.contains(&format!(
+            "Validation (evaluate.split = \"val\": for judging model choices, not a result) split: {val_windows} windows"
+        )),
+        "{}",
+        &md[..400.min(md.len())]
+    );
     fs::write(&cfg, "[evaluate]\nsplit = \"holdout\"\n").unwrap();
     let bad = pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work)]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("holdout"), "{}", String::from_utf8_lossy(&bad.stderr));
@@ -396,10 +506,15 @@ fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
     let out = ok(&pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(&ework), "--config", s(&cfg)]));
     assert!(line(&out, "train:").contains("files_copied") && !out.contains("final loss"), "nothing is trained:\n{out}");
     assert_eq!(fs::read(ework.join("train/tcfm/ema.bpk")).unwrap(), weights);
-    let all: usize = ["train", "val", "test"].iter().map(|sp| read_windows(&ework.join(format!("window/{sp}.parquet"))).unwrap().len()).sum();
+    let all: usize =
+        ["train", "val", "test"].iter().map(|sp| read_windows(&ework.join(format!("window/{sp}.parquet"))).unwrap().len()).sum();
     assert!(all > 12, "ga gives windows in every split: {all}");
     let md = fs::read_to_string(ework.join("report/report.md")).unwrap();
-    assert!(md.contains(&format!("Every split: {all} windows")) && md.contains(&format!("those of `{}`", work.display())), "{}", &md[..900.min(md.len())]);
+    assert!(
+        md.contains(&format!("Every split: {all} windows")) && md.contains(&format!("those of `{}`", work.display())),
+        "{}",
+        &md[..900.min(md.len())]
+    );
     let models = python(
         "import pyarrow.parquet as pq,sys\nprint(sorted({r['model'] for r in pq.read_table(sys.argv[1]).to_pylist()}))",
         &[s(&ework.join("evaluate/metrics.parquet"))],
@@ -411,19 +526,52 @@ fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
     let examples: serde_json::Value = serde_json::from_str(&fs::read_to_string(ework.join("evaluate/examples.json")).unwrap()).unwrap();
     let hist = d.join("ga-h.json");
     fs::write(&hist, serde_json::json!({"history": examples[0]["history"]}).to_string()).unwrap();
-    let pred: serde_json::Value = serde_json::from_str(&ok(&pipeline(&["predict", "--model", s(&work.join("train/tcfm")), "--history", s(&hist), "--k", "10", "--seed", "0", "--steps", "2"]))).unwrap();
-    let named = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|s| s.as_array().unwrap().iter().flat_map(|p| ["lon", "lat", "alt_m"].map(|f| p[f].as_f64().unwrap()))).collect() };
-    let flat = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|s| s.as_array().unwrap().iter().flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))).collect() };
+    let pred: serde_json::Value = serde_json::from_str(&ok(&pipeline(&[
+        "predict",
+        "--model",
+        s(&work.join("train/tcfm")),
+        "--history",
+        s(&hist),
+        "--k",
+        "10",
+        "--seed",
+        "0",
+        "--steps",
+        "2",
+    ])))
+    .unwrap();
+    let named = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|s| s.as_array().unwrap().iter().flat_map(|p| ["lon", "lat", "alt_m"].map(|f| p[f].as_f64().unwrap())))
+            .collect()
+    };
+    let flat = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|s| s.as_array().unwrap().iter().flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())))
+            .collect()
+    };
     let (a, b) = (named(&pred["samples"]), flat(&examples[0]["forecasts"]["tcfm"]));
     assert_eq!(a.len(), b.len());
     assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-6 * x.abs().max(1.0)), "evaluate's T-CFM samples differ from predict's");
     // Another config than the models': refused before any stage, naming the key; and the
     // models' own workdir is refused with its windows untouched.
     let bad = pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(&d.join("eval-bad"))]);
-    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("models.unet") && !d.join("eval-bad").exists(), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(
+        !bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("models.unet") && !d.join("eval-bad").exists(),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
     let before = fs::read(work.join("window/train.parquet")).unwrap();
     let bad = pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(work), "--config", s(&cfg)]);
-    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("own workdir"), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(
+        !bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("own workdir"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
     assert_eq!(fs::read(work.join("window/train.parquet")).unwrap(), before);
     // A plain run into the evaluation's workdir trains its own models there, and its report no
     // longer speaks of adopted ones.
@@ -439,7 +587,8 @@ fn ingest_is_idempotent_and_rows_stay_unique_across_overlapping_sources() {
     let d = tmp();
     let store = d.path().join("store");
     let ga = shared().join("ga");
-    let files: Vec<PathBuf> = fs::read_dir(&ga).unwrap().map(|e| e.unwrap().path()).filter(|p| p.to_string_lossy().contains("2017-12-01")).collect();
+    let files: Vec<PathBuf> =
+        fs::read_dir(&ga).unwrap().map(|e| e.unwrap().path()).filter(|p| p.to_string_lossy().contains("2017-12-01")).collect();
     assert!(files.len() >= 3);
     let mut args = vec!["ingest", "dump"];
     args.extend(files.iter().map(|p| s(p)));
@@ -468,7 +617,10 @@ fn ingest_is_idempotent_and_rows_stay_unique_across_overlapping_sources() {
     let store2 = d.path().join("store2");
     let both = ok(&pipeline(&["ingest", "dump", s(&csv), s(&twin), "--store", s(&store2)]));
     let (rows2, _) = store_counts(&store2);
-    assert!(both.contains("2 files (1 new, 1 already stored") && both.contains(&format!(" {rows2} rows read, {rows2} stored")), "rows counted once: {both}");
+    assert!(
+        both.contains("2 files (1 new, 1 already stored") && both.contains(&format!(" {rows2} rows read, {rows2} stored")),
+        "rows counted once: {both}"
+    );
 }
 
 #[test]
@@ -590,7 +742,8 @@ fn every_shared_set_runs_through_window_without_panic() {
         let rows_out = clean.split(" out").next().unwrap().rsplit(' ').next().unwrap().parse::<u64>().unwrap();
         // The per-rule counts in (…) add up to the rows removed; changed values stay apart in […].
         let removed = clean.split(" (").nth(1).map_or("", |r| r.split(')').next().unwrap_or(""));
-        let dropped: u64 = removed.split(", ").filter(|p| !p.is_empty()).map(|p| p.rsplit(' ').next().unwrap().parse::<u64>().unwrap()).sum();
+        let dropped: u64 =
+            removed.split(", ").filter(|p| !p.is_empty()).map(|p| p.rsplit(' ').next().unwrap().parse::<u64>().unwrap()).sum();
         assert_eq!(rows_in, rows_out + dropped, "{set}: {clean}");
         assert!(!removed.contains("altitude") || !removed.contains("replaced"), "{set}: {clean}");
         assert!(d.path().join("window/metadata.json").is_file(), "{set}");
@@ -621,7 +774,15 @@ fn snapshots() -> Vec<Vec<u8>> {
 fn serve(faults: Vec<&'static str>, auth: bool) -> (String, Arc<Mutex<Replay>>) {
     let server = Arc::new(tiny_http::Server::http("127.0.0.1:0").unwrap());
     let url = format!("http://{}", server.server_addr().to_ip().unwrap());
-    let state = Arc::new(Mutex::new(Replay { snapshots: snapshots(), next: 0, request: 0, token_gen: 0, tokens_issued: 0, faults, seen_secret_in_query: false }));
+    let state = Arc::new(Mutex::new(Replay {
+        snapshots: snapshots(),
+        next: 0,
+        request: 0,
+        token_gen: 0,
+        tokens_issued: 0,
+        faults,
+        seen_secret_in_query: false,
+    }));
     let st = state.clone();
     std::thread::spawn(move || {
         for mut req in server.incoming_requests() {
@@ -635,7 +796,10 @@ fn serve(faults: Vec<&'static str>, auth: bool) -> (String, Arc<Mutex<Replay>>) 
                     let mut body = String::new();
                     req.as_reader().read_to_string(&mut body).unwrap();
                     let mut g = st.lock().unwrap();
-                    if !(body.contains("client_id=tester") && body.contains("client_secret=s3cr3t-value") && body.contains("grant_type=client_credentials")) {
+                    if !(body.contains("client_id=tester")
+                        && body.contains("client_secret=s3cr3t-value")
+                        && body.contains("grant_type=client_credentials"))
+                    {
                         drop(g);
                         let _ = req.respond(tiny_http::Response::from_string("{}").with_status_code(401));
                         return;
@@ -713,7 +877,21 @@ fn api_poll_that_gives_up_stores_what_it_fetched_and_says_what_it_spent() {
     let d = tmp();
     let store = d.path().join("store");
     let out = Command::new(exe())
-        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--bbox", "48.0,1.5,49.5,3.5", "--every", "0", "--count", "10", "--max-retries", "2"])
+        .args([
+            "--no-progress",
+            "ingest",
+            "api",
+            "--store",
+            s(&store),
+            "--bbox",
+            "48.0,1.5,49.5,3.5",
+            "--every",
+            "0",
+            "--count",
+            "10",
+            "--max-retries",
+            "2",
+        ])
         .args(["--api-url", &format!("{url}/api"), "--token-url", &format!("{url}/token"), "--backoff-ms", "10", "--flush-every", "50"])
         .env("OPENSKY_CLIENT_ID", "tester")
         .env("OPENSKY_CLIENT_SECRET", "s3cr3t-value")
@@ -721,7 +899,10 @@ fn api_poll_that_gives_up_stores_what_it_fetched_and_says_what_it_spent() {
         .unwrap();
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert_eq!(out.status.code(), Some(1), "{stdout}\n{stderr}");
-    assert!(stdout.contains("2 snapshots") && stdout.contains("2 retries") && stdout.contains("credits spent"), "the summary is printed: {stdout}");
+    assert!(
+        stdout.contains("2 snapshots") && stdout.contains("2 retries") && stdout.contains("credits spent"),
+        "the summary is printed: {stdout}"
+    );
     assert!(stderr.contains("after 3 failed attempts (2 retries)"), "--max-retries 2 means two retries: {stderr}");
     assert_eq!(state.lock().unwrap().request, 2 + 3, "two good requests, then one attempt and two retries");
     assert_eq!(fs::read_dir(store.join("_manifest")).unwrap().count(), 2, "the fetched snapshots are stored");
@@ -736,7 +917,18 @@ fn api_poll_survives_faults_and_stores_every_snapshot_once() {
     let t0 = Instant::now();
     let out = Command::new(exe())
         .args(["--no-progress", "ingest", "api", "--store", s(&store), "--bbox", "48.0,1.5,49.5,3.5", "--every", "0", "--count", "30"])
-        .args(["--api-url", &format!("{url}/api"), "--token-url", &format!("{url}/token"), "--timeout", "0.5", "--backoff-ms", "50", "--flush-every", "7"])
+        .args([
+            "--api-url",
+            &format!("{url}/api"),
+            "--token-url",
+            &format!("{url}/token"),
+            "--timeout",
+            "0.5",
+            "--backoff-ms",
+            "50",
+            "--flush-every",
+            "7",
+        ])
         .env("OPENSKY_CLIENT_ID", "tester")
         .env("OPENSKY_CLIENT_SECRET", "s3cr3t-value")
         .output()
@@ -745,7 +937,10 @@ fn api_poll_survives_faults_and_stores_every_snapshot_once() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(t0.elapsed() < Duration::from_secs(60));
     assert!(stdout.contains("30 snapshots"), "{stdout}");
-    assert!(stdout.contains("429: 1") && stdout.contains("5xx: 3") && stdout.contains("timeouts: 1") && stdout.contains("bad bodies: 1"), "{stdout}");
+    assert!(
+        stdout.contains("429: 1") && stdout.contains("5xx: 3") && stdout.contains("timeouts: 1") && stdout.contains("bad bodies: 1"),
+        "{stdout}"
+    );
     let manifests = fs::read_dir(store.join("_manifest")).unwrap().count();
     assert_eq!(manifests, 30, "one manifest entry per snapshot");
     let expected = api_rows_expected();
@@ -758,11 +953,28 @@ fn api_poll_survives_faults_and_stores_every_snapshot_once() {
         let bytes = fs::read(&f).unwrap();
         assert!(!bytes.windows(12).any(|w| w == b"s3cr3t-value"), "secret written to {f}");
     }
-    assert!(!store.join("_spool").exists() || fs::read_dir(store.join("_spool")).unwrap().filter(|e| e.as_ref().unwrap().path().is_file()).count() == 0);
+    assert!(
+        !store.join("_spool").exists()
+            || fs::read_dir(store.join("_spool")).unwrap().filter(|e| e.as_ref().unwrap().path().is_file()).count() == 0
+    );
 
     // A second run repeats the last snapshot (the server has no newer one): nothing is added.
     let again = ok(&Command::new(exe())
-        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--every", "0", "--count", "2", "--api-url", &format!("{url}/api"), "--token-url", &format!("{url}/token")])
+        .args([
+            "--no-progress",
+            "ingest",
+            "api",
+            "--store",
+            s(&store),
+            "--every",
+            "0",
+            "--count",
+            "2",
+            "--api-url",
+            &format!("{url}/api"),
+            "--token-url",
+            &format!("{url}/token"),
+        ])
         .env("OPENSKY_CLIENT_ID", "tester")
         .env("OPENSKY_CLIENT_SECRET", "s3cr3t-value")
         .output()
@@ -778,7 +990,21 @@ fn api_poll_never_spends_more_than_its_credit_budget() {
     let store = d.path().join("store");
     // A 4°×4° box costs 1 credit per call; a budget of 5 allows five calls out of ten asked for.
     let stdout = ok(&Command::new(exe())
-        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--bbox", "47,0,51,4", "--every", "0", "--count", "10", "--credits", "5"])
+        .args([
+            "--no-progress",
+            "ingest",
+            "api",
+            "--store",
+            s(&store),
+            "--bbox",
+            "47,0,51,4",
+            "--every",
+            "0",
+            "--count",
+            "10",
+            "--credits",
+            "5",
+        ])
         .args(["--api-url", &format!("{url}/api")])
         .env_remove("OPENSKY_CLIENT_ID")
         .output()
@@ -794,7 +1020,21 @@ fn a_second_writer_is_refused_while_the_store_is_locked() {
     let d = tmp();
     let store = d.path().join("store");
     let mut poller = Command::new(exe())
-        .args(["--no-progress", "ingest", "api", "--store", s(&store), "--every", "0", "--count", "1", "--timeout", "5", "--api-url", &format!("{url}/api")])
+        .args([
+            "--no-progress",
+            "ingest",
+            "api",
+            "--store",
+            s(&store),
+            "--every",
+            "0",
+            "--count",
+            "1",
+            "--timeout",
+            "5",
+            "--api-url",
+            &format!("{url}/api"),
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -813,13 +1053,13 @@ fn a_second_writer_is_refused_while_the_store_is_locked() {
 // ---------------------------------------------------------------------------------------------
 // T-CFM on real windows, through the library.
 
-use tcfm_pipeline::engine::models::cfm::{cfm_sample, Cfm};
-use tcfm_pipeline::engine::models::train::{train, TrainConfig, WindowSet};
-use tcfm_pipeline::engine::models::unet::UnetConfig;
 use tcfm_pipeline::domains::forecast::models::target::{absolute_window_set, window_set};
 use tcfm_pipeline::domains::forecast::stages::window::{read_windows, WindowMetadata};
+use tcfm_pipeline::engine::models::cfm::{cfm_sample, Cfm};
+use tcfm_pipeline::engine::models::train::{train, TrainConfig};
+use tcfm_pipeline::engine::models::unet::UnetConfig;
 
-fn savan_windows() -> (tempfile::TempDir, Vec<tcfm_pipeline::domains::forecast::stages::window::Window>, WindowMetadata) {
+fn savan_windows() -> (tempfile::TempDir, Vec<tcfm_pipeline::domains::forecast::data::Window>, WindowMetadata) {
     let d = tmp();
     let work = d.path().join("w");
     ok(&pipeline(&["run", "forecast", "--input", s(&shared().join("savan")), "--workdir", s(&work), "--until", "window"]));
@@ -837,13 +1077,26 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
     use tcfm_pipeline::domains::forecast::models::flightbert::{train_flightbert, validation_ade_km, FlightBertConfig};
     let (_d, windows, meta) = savan_windows();
     let step_s = meta.step_s as f64;
-    let split = |w: &[tcfm_pipeline::domains::forecast::stages::window::Window]| (w.iter().map(|w| w.history.clone()).collect::<Vec<_>>(), w.iter().map(|w| w.future.clone()).collect::<Vec<_>>());
+    let split = |w: &[tcfm_pipeline::domains::forecast::data::Window]| {
+        (w.iter().map(|w| w.history.clone()).collect::<Vec<_>>(), w.iter().map(|w| w.future.clone()).collect::<Vec<_>>())
+    };
     // Train on the first windows, validate on the last ones (other flights).
     let n = windows.len();
     let ((th, tf), (vh, vf)) = (split(&windows[..n / 2]), split(&windows[n - 64..]));
     let device = burn::prelude::Device::flex();
     // A rate this high overfits and oscillates quickly, so the best validation is not the last.
-    let cfg = FlightBertConfig { d_model: 16, n_heads: 2, n_layers: 1, d_ff: 32, steps: 120, batch_size: 16, lr: 1e-2, seed: 3, val_every: 0, patience: 0 };
+    let cfg = FlightBertConfig {
+        d_model: 16,
+        n_heads: 2,
+        n_layers: 1,
+        d_ff: 32,
+        steps: 120,
+        batch_size: 16,
+        lr: 1e-2,
+        seed: 3,
+        val_every: 0,
+        patience: 0,
+    };
     let (_, plain) = train_flightbert(&cfg, &th, &tf, (&vh, &vf), step_s, &device).unwrap();
     assert!(plain.validation.is_empty() && plain.kept_step == 120, "without validation the last weights are kept");
     let with_val = FlightBertConfig { val_every: 10, patience: 3, ..cfg.clone() };
@@ -868,19 +1121,38 @@ fn models_trained_side_by_side_equal_those_trained_one_after_the_other() {
     let (d, windows, meta) = savan_windows();
     let norm = meta.normalisation.clone().unwrap();
     let (ts, vs) = (absolute_window_set(&windows[..64], &norm), absolute_window_set(&windows[64..96], &norm));
-    let cfg = TrainConfig { steps: 12, batch_size: 8, accumulate: 2, val_every: 4, val_windows: 16, ema_start: 2, checkpoint_every: 6, ..TrainConfig::default() };
-    let objs = [tcfm_pipeline::engine::models::Generative::Tcfm, tcfm_pipeline::engine::models::Generative::Ddpm].map(|m| m.objective(0.0, 20, Default::default(), 0.0));
+    let cfg = TrainConfig {
+        steps: 12,
+        batch_size: 8,
+        accumulate: 2,
+        val_every: 4,
+        val_windows: 16,
+        ema_start: 2,
+        checkpoint_every: 6,
+        ..TrainConfig::default()
+    };
+    let objs = [tcfm_pipeline::engine::models::Generative::Tcfm, tcfm_pipeline::engine::models::Generative::Ddpm]
+        .map(|m| m.objective(0.0, 20, Default::default(), 0.0));
     let unet = tiny_unet();
     let run = |side_by_side: bool, folder: &str| {
         let jobs: Vec<TrainJob> = objs
             .iter()
-            .map(|o| TrainJob { obj: o.as_ref(), unet: &unet, cfg: &cfg, train_set: &ts, val_set: &vs, dir: d.path().join(folder).join(o.name()), label: String::new() })
+            .map(|o| TrainJob {
+                obj: o.as_ref(),
+                unet: &unet,
+                cfg: &cfg,
+                train_set: &ts,
+                val_set: &vs,
+                dir: d.path().join(folder).join(o.name()),
+                label: String::new(),
+            })
             .collect();
         train_jobs(&jobs, tcfm_pipeline::engine::models::DeviceKind::Flex, false, side_by_side).unwrap()
     };
     let (one_by_one, side) = (run(false, "sequential"), run(true, "side"));
     for (a, b) in one_by_one.iter().zip(&side) {
-        let curve = |t: &tcfm_pipeline::engine::models::train::Trained| t.curve.iter().map(|p| (p.step, p.train, p.val)).collect::<Vec<_>>();
+        let curve =
+            |t: &tcfm_pipeline::engine::models::train::Trained| t.curve.iter().map(|p| (p.step, p.train, p.val)).collect::<Vec<_>>();
         assert_eq!(curve(a), curve(b), "the loss curves differ");
         assert!(FlatParams::of(&a.net).values == FlatParams::of(&b.net).values, "the trained weights differ");
     }
@@ -898,7 +1170,20 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let device = burn::prelude::Device::flex();
     let flex = tcfm_pipeline::engine::models::DeviceKind::Flex;
     let fused = tcfm_pipeline::engine::models::train::TrainPath::Fused;
-    let cfg = TrainConfig { steps: 400, batch_size: 8, accumulate: 2, lr: 3e-3, lr_schedule: Default::default(), ema_decay: 0.0, ema_start: 0, val_every: 0, val_windows: 8, checkpoint_every: 50, seed: 7, patience: 0 };
+    let cfg = TrainConfig {
+        steps: 400,
+        batch_size: 8,
+        accumulate: 2,
+        lr: 3e-3,
+        lr_schedule: Default::default(),
+        ema_decay: 0.0,
+        ema_start: 0,
+        val_every: 0,
+        val_windows: 8,
+        checkpoint_every: 50,
+        seed: 7,
+        patience: 0,
+    };
     let obj = Cfm::default();
     let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, fused, &d.path().join("full"), false).unwrap();
     let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;
@@ -923,9 +1208,17 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let end = plain.curve.last().unwrap();
     assert!(end.val.is_some() && end.val_start.is_some() && end.val != end.val_start, "{end:?}");
     let shared = Cfm { one_step_share: 0.5, ..Cfm::default() };
-    assert_eq!(train(&shared, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, None, "resumed a checkpoint of another one-step share");
+    assert_eq!(
+        train(&shared, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from,
+        None,
+        "resumed a checkpoint of another one-step share"
+    );
     let data = Cfm { prediction: tcfm_pipeline::engine::models::cfm::CfmPrediction::Data, ..Cfm::default() };
-    assert_eq!(train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, None, "resumed a checkpoint of another prediction");
+    assert_eq!(
+        train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from,
+        None,
+        "resumed a checkpoint of another prediction"
+    );
     assert_eq!(train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, Some(20));
     for (a, b) in resumed.curve.iter().zip(&full.curve) {
         assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
@@ -945,7 +1238,18 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
 
     // The fused CPU path (above) and burn's autodiff train the same model: same draws, losses
     // equal to float rounding at first, and still within a few per cent after 30 steps.
-    let burn = train(&obj, &tiny_unet(), &TrainConfig { steps: 30, ..cfg.clone() }, &set, &set, flex, tcfm_pipeline::engine::models::train::TrainPath::Burn, &d.path().join("burn"), false).unwrap();
+    let burn = train(
+        &obj,
+        &tiny_unet(),
+        &TrainConfig { steps: 30, ..cfg.clone() },
+        &set,
+        &set,
+        flex,
+        tcfm_pipeline::engine::models::train::TrainPath::Burn,
+        &d.path().join("burn"),
+        false,
+    )
+    .unwrap();
     for (a, b) in burn.curve.iter().zip(&full.curve) {
         let tol = if a.step <= 3 { 1e-4 } else { 3e-2 };
         assert!((a.train - b.train).abs() <= tol * b.train, "step {}: burn's loss {} vs the fused path's {}", a.step, a.train, b.train);
@@ -960,16 +1264,20 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     eprintln!("first {first:.4} last {last:.4} inside {inside:.4} max {}", v.iter().fold(0f32, |m, x| m.max(x.abs())));
     assert!(inside >= 0.99, "samples outside the normalised data range: {:.1} % inside [-1.2, 1.2]", inside * 100.0);
     // And a NaN learning rate is refused with a clear error, not trained through.
-    let err = train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, flex, fused, &d.path().join("nan"), false);
+    let err =
+        train(&obj, &tiny_unet(), &TrainConfig { steps: 3, lr: f64::NAN, ..cfg }, &set, &set, flex, fused, &d.path().join("nan"), false);
     let msg = err.err().map(|e| e.to_string()).unwrap_or_default();
-    assert!(msg.contains("training loss became NaN") && msg.contains("refusing"), "a NaN learning rate must stop training with a clear error, got {msg:?}");
+    assert!(
+        msg.contains("training loss became NaN") && msg.contains("refusing"),
+        "a NaN learning rate must stop training with a clear error, got {msg:?}"
+    );
 }
 
 #[test]
 fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them() {
     use burn::prelude::{Tensor, TensorData};
     use tcfm_pipeline::engine::models::cfm::{Cfm, Pin};
-    use tcfm_pipeline::engine::models::train::Objective;
+    use tcfm_pipeline::engine::models::objective::Objective;
     let (_d, windows, meta) = savan_windows();
     let set = absolute_window_set(&windows[..2], meta.normalisation.as_ref().unwrap());
     let device = burn::prelude::Device::flex();
@@ -983,7 +1291,10 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
         mask[(h - 1) * f + ff] = 1.0;
     }
     let values: Vec<f32> = (0..2 * h * f).map(|i| if i < h * f { 0.25 } else { -0.5 }).collect();
-    let pin = Pin { mask: Tensor::from_data(TensorData::new(mask.clone(), [1, h, f]), &device), values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device) };
+    let pin = Pin {
+        mask: Tensor::from_data(TensorData::new(mask.clone(), [1, h, f]), &device),
+        values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device),
+    };
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
     let sched = tcfm_pipeline::engine::models::ddpm::Schedule::cosine(20);
     for (name, x) in [
@@ -1004,7 +1315,10 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let mut rows = vec![0f32; 2 * h * f];
     rows[..f].fill(1.0);
     let values: Vec<f32> = (0..2 * h * f).map(|i| if i < h * f { 0.25 } else { -0.5 }).collect();
-    let per_row = Pin { mask: Tensor::from_data(TensorData::new(rows, [2, h, f]), &device), values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device) };
+    let per_row = Pin {
+        mask: Tensor::from_data(TensorData::new(rows, [2, h, f]), &device),
+        values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device),
+    };
     for (name, x) in [
         ("cfm", cfm_sample(&net, Default::default(), &cond, 2, h, 3, 4, &mut rng, Some(&per_row), &device)),
         ("ddpm", tcfm_pipeline::engine::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&per_row), &device)),
@@ -1107,7 +1421,11 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         for (j, p) in w.future.iter().enumerate() {
             for f in 0..3 {
                 let b = r[f].denormalise(back[j][f]);
-                assert!((b - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0), "increments round trip, window {i} step {j} feature {f}: {b} vs {}", p[f]);
+                assert!(
+                    (b - p[f]).abs() <= 1e-4 * p[f].abs().max(1.0),
+                    "increments round trip, window {i} step {j} feature {f}: {b} vs {}",
+                    p[f]
+                );
             }
         }
         let noise: Vec<f64> = (0..h * 3).map(|_| if rand::Rng::random_bool(&mut rng, 0.5) { 0.05 } else { -0.05 }).collect();
@@ -1142,7 +1460,11 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // An altitude knee (1,000 ft): real futures still come back exactly, and the same
     // model-space error (±0.03 at 30 min) costs a level window's altitude far fewer feet than the
     // linear scale does, while the samples cannot leave the train windows' range.
-    let knee = TargetTransform::from_name("increments_position", &windows, &norm).unwrap().with_altitude_knee(1000.0 / tcfm_pipeline::domains::forecast::metrics::FT_PER_M, &windows, &norm);
+    let knee = TargetTransform::from_name("increments_position", &windows, &norm).unwrap().with_altitude_knee(
+        1000.0 / tcfm_pipeline::domains::forecast::metrics::FT_PER_M,
+        &windows,
+        &norm,
+    );
     let knee_set = window_set(&windows, &norm, &knee);
     let (mut level, mut ft_linear, mut ft_knee) = (0usize, 0.0, 0.0);
     for (i, w) in windows.iter().enumerate() {
@@ -1167,8 +1489,8 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     // A model of this target forecasts in raw units with either sampler, on burn and on the
     // fused CPU path alike (they compute the same function).
     use tcfm_pipeline::domains::forecast::models::tcfm::TcfmForecaster;
-    use tcfm_pipeline::engine::models::Sampler;
     use tcfm_pipeline::domains::forecast::models::Forecaster;
+    use tcfm_pipeline::engine::models::Sampler;
     let device = burn::prelude::Device::flex();
     let unet = tcfm_pipeline::domains::forecast::models::target::unet_for(&tiny_unet(), &target);
     assert_eq!(unet.history_dim, 6);
@@ -1178,8 +1500,19 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         let ddpm = matches!(sampler, Sampler::Ddpm(_));
         // A kind that is not the CPU's makes the forecaster sample through burn (on the same device).
         use tcfm_pipeline::engine::models::DeviceKind;
-        let mk = |sampler, kind: DeviceKind| TcfmForecaster::new(sampler, net.clone(), norm.clone(), target.clone(), 3, 2, kind, device.clone());
-        let (fused, plain) = (mk(sampler, DeviceKind::Flex), mk(if ddpm { Sampler::Ddpm(tcfm_pipeline::engine::models::ddpm::Schedule::cosine(100)) } else { Sampler::Cfm(Default::default()) }, DeviceKind::Wgpu));
+        let mk =
+            |sampler, kind: DeviceKind| TcfmForecaster::new(sampler, net.clone(), norm.clone(), target.clone(), 3, 2, kind, device.clone());
+        let (fused, plain) = (
+            mk(sampler, DeviceKind::Flex),
+            mk(
+                if ddpm {
+                    Sampler::Ddpm(tcfm_pipeline::engine::models::ddpm::Schedule::cosine(100))
+                } else {
+                    Sampler::Cfm(Default::default())
+                },
+                DeviceKind::Wgpu,
+            ),
+        );
         assert!(fused.unet.fast.is_some() && plain.unet.fast.is_none());
         let (a, b) = (fused.forecast_batch(&hist, h, 30.0, 4, 9), plain.forecast_batch(&hist, h, 30.0, 4, 9));
         assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
@@ -1187,7 +1520,10 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
             for (sa, sb) in wa.iter().zip(wb) {
                 for (pa, pb) in sa.iter().zip(sb) {
                     assert!(pa.iter().all(|v| v.is_finite()));
-                    assert!((pa[0] - pb[0]).abs() < 1e-3 && (pa[1] - pb[1]).abs() < 1e-3 && (pa[2] - pb[2]).abs() < 1.0, "ddpm {ddpm}: fused {pa:?} vs burn {pb:?}");
+                    assert!(
+                        (pa[0] - pb[0]).abs() < 1e-3 && (pa[1] - pb[1]).abs() < 1e-3 && (pa[2] - pb[2]).abs() < 1.0,
+                        "ddpm {ddpm}: fused {pa:?} vs burn {pb:?}"
+                    );
                 }
             }
         }
@@ -1212,21 +1548,38 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     assert_eq!(unet.transition_dim, 4);
     let net = tcfm_pipeline::engine::models::unet::ConditionalUnet1d::new_seeded(&unet, &device, 3);
     use tcfm_pipeline::engine::models::DeviceKind;
-    let mk = |kind: DeviceKind| TcfmForecaster::new(Sampler::Cfm(Default::default()), net.clone(), norm.clone(), clocked.clone(), 3, 2, kind, device.clone());
+    let mk = |kind: DeviceKind| {
+        TcfmForecaster::new(Sampler::Cfm(Default::default()), net.clone(), norm.clone(), clocked.clone(), 3, 2, kind, device.clone())
+    };
     let (a, b) = (mk(DeviceKind::Flex).forecast_batch(&hist, h, 30.0, 4, 9), mk(DeviceKind::Wgpu).forecast_batch(&hist, h, 30.0, 4, 9));
     assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
     for (pa, pb) in a.iter().flatten().flatten().zip(b.iter().flatten().flatten()) {
-        assert!(pa.iter().all(|v| v.is_finite()) && (pa[0] - pb[0]).abs() < 1e-3 && (pa[1] - pb[1]).abs() < 1e-3, "clock: fused {pa:?} vs burn {pb:?}");
+        assert!(
+            pa.iter().all(|v| v.is_finite()) && (pa[0] - pb[0]).abs() < 1e-3 && (pa[1] - pb[1]).abs() < 1e-3,
+            "clock: fused {pa:?} vs burn {pb:?}"
+        );
     }
     // Decoded around the clock: a network that outputs 0 forecasts the relative target's
     // origin (the last history point) at every step; reading the clock as a feature would not.
     use tcfm_pipeline::engine::models::unet::FlatParams;
     let zero = FlatParams::write_into(&vec![0.0; FlatParams::of(&net).values.len()], net.clone());
-    let still = TcfmForecaster::new(Sampler::Cfm(tcfm_pipeline::engine::models::cfm::CfmPrediction::Data), zero, norm.clone(), clocked.clone(), 1, 2, DeviceKind::Flex, device.clone());
+    let still = TcfmForecaster::new(
+        Sampler::Cfm(tcfm_pipeline::engine::models::cfm::CfmPrediction::Data),
+        zero,
+        norm.clone(),
+        clocked.clone(),
+        1,
+        2,
+        DeviceKind::Flex,
+        device.clone(),
+    );
     for (hw, samples) in hist.iter().zip(still.forecast_batch(&hist, h, 30.0, 2, 9)) {
         let last = hw[hw.len() - 1];
         for p in samples.iter().flatten() {
-            assert!((p[0] - last[0]).abs() < 1e-6 && (p[1] - last[1]).abs() < 1e-6 && (p[2] - last[2]).abs() < 1e-2, "{p:?} vs the last point {last:?}");
+            assert!(
+                (p[0] - last[0]).abs() < 1e-6 && (p[1] - last[1]).abs() < 1e-6 && (p[2] - last[2]).abs() < 1e-2,
+                "{p:?} vs the last point {last:?}"
+            );
         }
     }
 }
@@ -1273,7 +1626,10 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
          print(sorted({r['model'] for r in main}), sorted({r['horizon_min'] for r in main}), {r['dataset'] for r in t}, len(main), all(r['value'] >= 0 for r in t))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
-    assert_eq!(m, "['constant_velocity', 'ddpm', 'particle_filter', 'tcfm'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 80 True", "metrics: {m}");
+    assert_eq!(
+        m, "['constant_velocity', 'ddpm', 'particle_filter', 'tcfm'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 80 True",
+        "metrics: {m}"
+    );
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(md.contains("## Table I layout") && md.contains("| low | tcfm |") && md.contains("detection rate"), "{md}");
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
@@ -1289,14 +1645,21 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     // Unknown names are errors, not defaults.
     let bad = pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "extreme"]);
     let why = String::from_utf8_lossy(&bad.stderr);
-    assert!(!bad.status.success() && why.contains("unknown dataset \"extreme\"") && why.contains("`high`") && why.contains("`all`"), "{why}");
+    assert!(
+        !bad.status.success() && why.contains("unknown dataset \"extreme\"") && why.contains("`high`") && why.contains("`all`"),
+        "{why}"
+    );
 }
 
 /// A planning configuration small enough for tests (U-Maze only, H = 128): the one `.ci/run`
 /// also runs, under a [run] section of this test's own directories.
 fn tiny_planning(dir: &Path) -> PathBuf {
     let tiny = fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/planning_tiny.toml")).unwrap();
-    let text = format!("[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nmazes = [\"umaze\"]\n{tiny}", w = s(&dir.join("work")), r = s(&dir.join("reports")));
+    let text = format!(
+        "[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nmazes = [\"umaze\"]\n{tiny}",
+        w = s(&dir.join("work")),
+        r = s(&dir.join("reports"))
+    );
     let p = dir.join("planning.toml");
     fs::write(&p, text).unwrap();
     p
@@ -1321,7 +1684,10 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     let lines: Vec<&str> = got.lines().collect();
     assert_eq!(lines[0], "30000 True True", "stream: {got}");
     assert_eq!(lines[1], "0", "path ids never decrease");
-    assert!(lines[2].ends_with("True True True") && lines[2].split_whitespace().next().unwrap().parse::<u32>().unwrap() >= 100, "windows: {got}");
+    assert!(
+        lines[2].ends_with("True True True") && lines[2].split_whitespace().next().unwrap().parse::<u32>().unwrap() >= 100,
+        "windows: {got}"
+    );
     // Flat metric rows: maze, task, model, sampling steps; scores at N = 1 and N = T = 64.
     let m = python(
         "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if r['study']=='main' and r['metric']=='score']; \
@@ -1330,7 +1696,10 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     // Beside each planner's score, the share of its plans that pass through a wall.
-    assert_eq!(m, "['ddpm', 'expert', 'retrieval', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 12 True\n20 ['ddpm', 'retrieval', 'tcfm'] True", "metrics: {m}");
+    assert_eq!(
+        m, "['ddpm', 'expert', 'retrieval', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 12 True\n20 ['ddpm', 'retrieval', 'tcfm'] True",
+        "metrics: {m}"
+    );
     // One row per main-study episode: its distance through the maze, score and arrival, which
     // average to the metric rows' scores.
     let e = python(
@@ -1341,10 +1710,24 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     );
     assert_eq!(e, "48 True True True 4\n12", "episodes: {e}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
-    assert!(md.contains("## Table IV layout") && md.contains("| umaze | single |") && md.contains("expert score") && md.contains("Plans inside walls") && md.contains("| expert (same episodes) | retrieval |"), "{md}");
-    assert!(md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"), "{md}");
+    assert!(
+        md.contains("## Table IV layout")
+            && md.contains("| umaze | single |")
+            && md.contains("expert score")
+            && md.contains("Plans inside walls")
+            && md.contains("| expert (same episodes) | retrieval |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"),
+        "{md}"
+    );
     // The report says how training drew its times (the default moves half to the one-step start).
-    assert!(md.contains("50 % of the training draws at the time a one-step plan starts from") && md.contains("pinned at the ends: the start observation at step 0 and [goal, 0, 0]"), "{md}");
+    assert!(
+        md.contains("50 % of the training draws at the time a one-step plan starts from")
+            && md.contains("pinned at the ends: the start observation at step 0 and [goal, 0, 0]"),
+        "{md}"
+    );
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
     assert!(html.matches("<svg").count() >= 3, "a chart and the maze pictures");
     // The pictures draw the retrieval baseline's plan beside the planners': it runs from the
@@ -1353,8 +1736,10 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     let maps = maps.as_array().unwrap();
     assert!(!maps.is_empty());
     for m in maps {
-        let near = |p: &serde_json::Value, q: &serde_json::Value| (0..2).all(|d| (p[d].as_f64().unwrap() - q[d].as_f64().unwrap()).abs() < 1e-6);
-        let r = m["plans"].as_array().unwrap().iter().find(|p| p[0] == "retrieval" && p[1] == 0).expect("a retrieval plan on every picture");
+        let near =
+            |p: &serde_json::Value, q: &serde_json::Value| (0..2).all(|d| (p[d].as_f64().unwrap() - q[d].as_f64().unwrap()).abs() < 1e-6);
+        let r =
+            m["plans"].as_array().unwrap().iter().find(|p| p[0] == "retrieval" && p[1] == 0).expect("a retrieval plan on every picture");
         let (plan, path) = (r[2].as_array().unwrap(), r[3].as_array().unwrap());
         assert!(near(&plan[0], &m["start"]) && near(plan.last().unwrap(), &m["goal"]) && near(&path[0], &m["start"]), "{r}");
     }
@@ -1366,8 +1751,46 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     fs::write(&cfg, text).unwrap();
     let third = ok(&pipeline(&["run", "planning", "--config", s(&cfg), "--multi-task"]));
     assert!(third.lines().any(|l| l.starts_with("train:") && l.contains("skipped")), "evaluation settings must not retrain: {third}");
-    assert!(third.lines().any(|l| l.starts_with("evaluate: umaze multi")) && !third.contains("evaluate: umaze single"), "--multi-task: {third}");
+    assert!(
+        third.lines().any(|l| l.starts_with("evaluate: umaze multi")) && !third.contains("evaluate: umaze single"),
+        "--multi-task: {third}"
+    );
     let bad = pipeline(&["run", "planning", "--config", s(&cfg), "--maze", "huge"]);
     let why = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && why.contains("unknown maze \"huge\"") && why.contains("`large`") && why.contains("`all`"), "{why}");
+}
+
+/// Every flag and argument of every command says what it is for in `--help`.
+#[test]
+fn every_flag_has_help_text() {
+    let commands: &[&[&str]] = &[
+        &["ingest", "dump"],
+        &["ingest", "api"],
+        &["run"],
+        &["evaluate"],
+        &["predict"],
+        &["query"],
+        &["list"],
+        &["bench", "etl"],
+        &["bench", "models"],
+        &["bench", "tracking"],
+    ];
+    for cmd in commands {
+        let help = ok(&pipeline(&[&cmd[..], &["--help"]].concat()));
+        // An entry without help is a line holding only the flag (and its value name) that the
+        // next line does not describe either (clap's long form puts the text on the next line).
+        let is_flag = |l: &str| {
+            let t = l.trim();
+            (t.starts_with('-') || t.starts_with('<') || t.starts_with('['))
+                && t.split_whitespace().all(|w| w.starts_with('-') || w.starts_with('<') || w.starts_with('[') || w.ends_with(','))
+        };
+        let lines: Vec<&str> = help.lines().collect();
+        let bare: Vec<&str> = lines
+            .iter()
+            .enumerate()
+            .filter(|(i, l)| is_flag(l) && lines.get(i + 1).is_none_or(|n| n.trim().is_empty() || is_flag(n)))
+            .map(|(_, l)| *l)
+            .collect();
+        assert!(bare.is_empty(), "`pipeline {}` has flags without help: {bare:?}\n{help}", cmd.join(" "));
+    }
 }

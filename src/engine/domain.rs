@@ -42,4 +42,3 @@ pub trait Domain: Sync {
     fn stages(&self) -> &'static [&'static str];
     fn run(&self, opts: &RunOptions) -> Result<Outcome>;
 }
-

@@ -1,12 +1,17 @@
 //! Report pages every domain shares: one colour per model across a report (`Palette`), the
 //! legend in its own column, line charts, minimal markdown → HTML, and the page around them.
 
-
 use anyhow::Result;
 use plotters::prelude::*;
 
-
-const COLOURS: [RGBColor; 6] = [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(148, 103, 189), RGBColor(140, 86, 75)];
+const COLOURS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
 
 pub fn colour(i: usize) -> RGBColor {
     COLOURS[i % COLOURS.len()]
@@ -22,7 +27,12 @@ impl Palette {
     }
 
     pub fn of(&self, series: &str) -> RGBColor {
-        let hit = self.0.iter().enumerate().filter(|(_, m)| series == m.as_str() || series.starts_with(&format!("{m}_"))).max_by_key(|(_, m)| m.len());
+        let hit = self
+            .0
+            .iter()
+            .enumerate()
+            .filter(|(_, m)| series == m.as_str() || series.starts_with(&format!("{m}_")))
+            .max_by_key(|(_, m)| m.len());
         colour(hit.map_or(self.0.len(), |(i, _)| i))
     }
 }
@@ -64,13 +74,19 @@ pub fn side_legend(area: &DrawingArea<SVGBackend, plotters::coord::Shift>, entri
     Ok(())
 }
 
-
 pub fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("drawing a chart: {e}")
 }
 
 /// A line chart of named series (x, y), one colour per series in the order given.
-pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Vec<(f64, f64)>)], log_x: bool, palette: &Palette) -> Result<String> {
+pub fn line_chart(
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+    log_x: bool,
+    palette: &Palette,
+) -> Result<String> {
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (560 + LEGEND_W, 380)).into_drawing_area();
@@ -103,21 +119,29 @@ pub fn line_chart(title: &str, x_desc: &str, y_desc: &str, series: &[(String, Ve
     Ok(svg)
 }
 
-
 /// (x min, x max, y min, y max) of the first two coordinates of points.
 pub fn bounds<'a, const N: usize>(points: impl Iterator<Item = &'a [f64; N]>) -> (f64, f64, f64, f64) {
-    points.fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |(x0, x1, y0, y1), p| (x0.min(p[0]), x1.max(p[0]), y0.min(p[1]), y1.max(p[1])))
+    points.fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |(x0, x1, y0, y1), p| {
+        (x0.min(p[0]), x1.max(p[0]), y0.min(p[1]), y1.max(p[1]))
+    })
 }
-
-
 
 /// Minimal markdown → HTML for the report's own text: headings, tables, paragraphs, lists.
 pub fn md_to_html(md: &str) -> String {
     let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
     let code = |s: &str| {
         let parts: Vec<&str> = s.split('`').collect();
-        let strong = |t: String| t.split("**").enumerate().map(|(i, p)| if i % 2 == 1 { format!("<strong>{p}</strong>") } else { p.to_string() }).collect::<String>();
-        parts.iter().enumerate().map(|(i, p)| if i % 2 == 1 { format!("<code>{}</code>", esc(p)) } else { strong(esc(p)) }).collect::<String>()
+        let strong = |t: String| {
+            t.split("**")
+                .enumerate()
+                .map(|(i, p)| if i % 2 == 1 { format!("<strong>{p}</strong>") } else { p.to_string() })
+                .collect::<String>()
+        };
+        parts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| if i % 2 == 1 { format!("<code>{}</code>", esc(p)) } else { strong(esc(p)) })
+            .collect::<String>()
     };
     let mut out = String::new();
     let mut in_table = false;
@@ -166,7 +190,6 @@ pub fn md_to_html(md: &str) -> String {
     out
 }
 
-
 /// A whole report page: the markdown report as HTML, then the charts' `body`. The window title
 /// is the report's first heading (run id and data), `kind` when it has none.
 pub fn page(kind: &str, md: &str, body: &str) -> String {
@@ -178,7 +201,15 @@ pub fn page(kind: &str, md: &str, body: &str) -> String {
 pub fn page_with_charts_before(kind: &str, md: &str, body: &str, heading: &str) -> String {
     let title = md.lines().next().and_then(|l| l.strip_prefix("# ")).map_or(kind.to_string(), |h| h.replace('`', ""));
     let title = title.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
-    let cut = md.lines().scan(0, |at, l| { let s = *at; *at += l.len() + 1; Some((s, l)) }).find(|(_, l)| l.starts_with(heading)).map_or(md.len(), |(s, _)| s);
+    let cut = md
+        .lines()
+        .scan(0, |at, l| {
+            let s = *at;
+            *at += l.len() + 1;
+            Some((s, l))
+        })
+        .find(|(_, l)| l.starts_with(heading))
+        .map_or(md.len(), |(s, _)| s);
     let (before, after) = md.split_at(cut);
     format!(
         "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>\n<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;margin:1em 0;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}th{{background:#f4f4f4}}.maps svg{{margin:4px}}</style></head>\n<body>\n{}\n{body}\n{}\n</body></html>\n",

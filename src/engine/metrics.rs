@@ -74,9 +74,14 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
 
 /// Distance errors of K samples per window at the given (future index, horizon label) pairs,
 /// for any trajectory type and distance: the mean over samples and windows (`mean_of_k`, the
-/// tracking papers' ADE), and the sample with the smallest summed distance over the whole
+/// ADE of the trajectory-prediction papers), and the sample with the smallest summed distance over the whole
 /// horizon (`best_of_k`), each averaged over windows. Also the mean-of-K error at every step.
-pub fn sample_distance_errors<P>(preds: &[Vec<Vec<P>>], truths: &[Vec<P>], dist: impl Fn(&P, &P) -> f64 + Sync, horizons: &[(usize, f64)]) -> SampleErrors
+pub fn sample_distance_errors<P>(
+    preds: &[Vec<Vec<P>>],
+    truths: &[Vec<P>],
+    dist: impl Fn(&P, &P) -> f64 + Sync,
+    horizons: &[(usize, f64)],
+) -> SampleErrors
 where
     P: Sync,
 {
@@ -90,7 +95,8 @@ where
             let d: Vec<Vec<f64>> = samples.iter().map(|s| s.iter().zip(truth).map(|(p, t)| dist(p, t)).collect()).collect();
             let k = d.len().max(1) as f64;
             let mean: Vec<f64> = (0..h).map(|j| d.iter().map(|row| row[j]).sum::<f64>() / k).collect();
-            let best = d.iter().min_by(|a, b| a.iter().sum::<f64>().total_cmp(&b.iter().sum::<f64>())).cloned().unwrap_or_else(|| vec![0.0; h]);
+            let best =
+                d.iter().min_by(|a, b| a.iter().sum::<f64>().total_cmp(&b.iter().sum::<f64>())).cloned().unwrap_or_else(|| vec![0.0; h]);
             (mean, best)
         })
         .collect();

@@ -7,11 +7,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, Context, Result};
 use arrow_array::RecordBatch;
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
-use std::sync::Arc;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
+use std::sync::Arc;
 
 use super::util;
 
@@ -32,10 +32,8 @@ fn writer_props(codec: Codec, schema: &Schema) -> WriterProperties {
         Codec::Fast => Compression::SNAPPY,
     };
     // Row groups of 128k rows bound the writer's buffer (memory stays flat as inputs grow).
-    let mut b = WriterProperties::builder()
-        .set_compression(compression)
-        .set_dictionary_enabled(false)
-        .set_max_row_group_row_count(Some(131_072));
+    let mut b =
+        WriterProperties::builder().set_compression(compression).set_dictionary_enabled(false).set_max_row_group_row_count(Some(131_072));
     for f in schema.fields().iter().filter(|f| f.data_type() == &DataType::Utf8) {
         b = b.set_column_dictionary_enabled(f.name().as_str().into(), true);
     }

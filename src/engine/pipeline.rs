@@ -88,7 +88,8 @@ impl StageRunner {
         if !self.quiet {
             println!("{}", summary.line());
         }
-        let rec = StageRecord { stage: stage.into(), fingerprint: fingerprint.clone(), summary: summary.clone(), finished_at: util::now_iso() };
+        let rec =
+            StageRecord { stage: stage.into(), fingerprint: fingerprint.clone(), summary: summary.clone(), finished_at: util::now_iso() };
         util::write_json_atomic(&record_path, &rec)?;
         Ok(StageResult { fingerprint, summary, skipped: false })
     }
@@ -162,7 +163,12 @@ pub fn parse_config<T: ConfigDefaults>(text: &str) -> Result<T> {
     // Parsed as written first: its errors name the line and the key.
     let _: T = toml::from_str(text)?;
     let file: toml::Table = toml::from_str(text)?;
-    let profile = file.get("models").and_then(|m| m.get("profile")).and_then(|p| p.as_str()).map(crate::engine::models::Profile::from_name).transpose()?;
+    let profile = file
+        .get("models")
+        .and_then(|m| m.get("profile"))
+        .and_then(|p| p.as_str())
+        .map(crate::engine::models::Profile::from_name)
+        .transpose()?;
     let mut merged = toml::Table::try_from(profile.map_or_else(T::default, T::with_profile)).context("writing out the defaults")?;
     overlay(&mut merged, file);
     Ok(merged.try_into()?)
@@ -232,7 +238,13 @@ mod tests {
     #[test]
     fn a_key_left_out_at_any_depth_is_the_profiles_default() {
         let c: Cfg = parse_config("[models.train]\nsteps = 8\n").unwrap();
-        assert_eq!(c, Cfg { models: Models { train: TrainConfig { steps: 8, ..Models::of(Profile::Quick).train }, ..Models::default() }, ..Cfg::default() });
+        assert_eq!(
+            c,
+            Cfg {
+                models: Models { train: TrainConfig { steps: 8, ..Models::of(Profile::Quick).train }, ..Models::default() },
+                ..Cfg::default()
+            }
+        );
         assert_ne!(c.models.train.accumulate, TrainConfig::default().accumulate, "the table's own Default leaked in");
         let s: Cfg = parse_config("name = \"y\"\n[models]\nprofile = \"standard\"\nlayers = [3]\n").unwrap();
         assert_eq!(s, Cfg { name: "y".into(), models: Models { layers: vec![3], ..Models::of(Profile::Standard) } });

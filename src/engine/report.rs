@@ -28,7 +28,13 @@ pub fn cell(rows: &[&MetricRow]) -> String {
     }
     let v: Vec<f64> = rows.iter().map(|r| r.value).collect();
     let (m, s) = mean_std(&v);
-    let digits = if m.abs() >= 100.0 { 0 } else if m.abs() >= 1.0 { 2 } else { 4 };
+    let digits = if m.abs() >= 100.0 {
+        0
+    } else if m.abs() >= 1.0 {
+        2
+    } else {
+        4
+    };
     format!("{m:.digits$} ± {s:.digits$}")
 }
 

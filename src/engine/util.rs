@@ -160,9 +160,7 @@ pub fn peak_rss_bytes() -> Option<u64> {
 
 /// Seconds since the Unix epoch rendered as an ISO-8601 UTC string.
 pub fn iso_utc(t: i64) -> String {
-    chrono::DateTime::from_timestamp(t, 0)
-        .map(|d| d.format("%Y-%m-%dT%H:%M:%SZ").to_string())
-        .unwrap_or_else(|| t.to_string())
+    chrono::DateTime::from_timestamp(t, 0).map(|d| d.format("%Y-%m-%dT%H:%M:%SZ").to_string()).unwrap_or_else(|| t.to_string())
 }
 
 pub fn now_iso() -> String {
@@ -200,7 +198,8 @@ pub fn trim(s: &str) -> &str {
 /// At most `max` characters of `s`, control characters escaped, "…" when cut: what an error
 /// message may quote from input.
 pub fn excerpt(s: &str, max: usize) -> String {
-    let mut out: String = s.chars().take(max).flat_map(|c| if c.is_control() { c.escape_default().collect::<Vec<_>>() } else { vec![c] }).collect();
+    let mut out: String =
+        s.chars().take(max).flat_map(|c| if c.is_control() { c.escape_default().collect::<Vec<_>>() } else { vec![c] }).collect();
     if s.chars().nth(max).is_some() {
         out.push('…');
     }
@@ -217,11 +216,16 @@ pub fn is_zero(v: &usize) -> bool {
 mod tests {
     #[test]
     fn an_unknown_enum_name_lists_the_known_ones() {
-        let e = super::parse_serde_name::<crate::engine::models::train::LrSchedule>("models.train.lr_schedule", "cosin").unwrap_err().to_string();
+        let e = super::parse_serde_name::<crate::engine::models::train::LrSchedule>("models.train.lr_schedule", "cosin")
+            .unwrap_err()
+            .to_string();
         for known in ["`constant`", "`cosine`", "\"cosin\"", "models.train.lr_schedule"] {
             assert!(e.contains(known), "{e}");
         }
-        assert_eq!(super::parse_serde_name::<crate::engine::models::Profile>("profile", "standard").unwrap(), crate::engine::models::Profile::Standard);
+        assert_eq!(
+            super::parse_serde_name::<crate::engine::models::Profile>("profile", "standard").unwrap(),
+            crate::engine::models::Profile::Standard
+        );
     }
 
     #[test]

@@ -16,8 +16,8 @@ use reqwest::StatusCode;
 use serde::Serialize;
 
 use super::source::{read_api_json, SourceKind};
-use crate::opensky::store::{IngestSummary, ParsedSource, Store};
 use crate::engine::util;
+use crate::opensky::store::{IngestSummary, ParsedSource, Store};
 
 pub const DEFAULT_API_URL: &str = "https://opensky-network.org/api";
 pub const DEFAULT_TOKEN_URL: &str = "https://auth.opensky-network.org/auth/realms/opensky-network/protocol/openid-connect/token";
@@ -234,10 +234,7 @@ impl<'a> Poller<'a> {
     /// Writes a body to the spool; false when the same snapshot is already stored or spooled.
     fn spool(&mut self, body: &[u8]) -> Result<bool> {
         let sha = util::sha256_bytes(body);
-        let time = serde_json::from_slice::<serde_json::Value>(body)
-            .ok()
-            .and_then(|v| v.get("time").and_then(|t| t.as_i64()))
-            .unwrap_or(0);
+        let time = serde_json::from_slice::<serde_json::Value>(body).ok().and_then(|v| v.get("time").and_then(|t| t.as_i64())).unwrap_or(0);
         let path = self.spool_dir().join(format!("states_all_{time}_{}.json", &sha[..16]));
         if self.store.has_source(&sha) || path.exists() {
             self.summary.snapshots_repeated += 1;
@@ -321,7 +318,10 @@ impl<'a> Poller<'a> {
                     return Ok(Some(access));
                 }
                 Ok(r) if r.status() == StatusCode::UNAUTHORIZED || r.status() == StatusCode::BAD_REQUEST => {
-                    bail!("token endpoint refused the client credentials (HTTP {}); check OPENSKY_CLIENT_ID / OPENSKY_CLIENT_SECRET", r.status().as_u16())
+                    bail!(
+                        "token endpoint refused the client credentials (HTTP {}); check OPENSKY_CLIENT_ID / OPENSKY_CLIENT_SECRET",
+                        r.status().as_u16()
+                    )
                 }
                 Ok(r) => tracing::warn!("token endpoint answered HTTP {} (attempt {})", r.status().as_u16(), attempt + 1),
                 Err(e) => tracing::warn!("token request failed (attempt {}): {}", attempt + 1, e.without_url()),
@@ -411,7 +411,11 @@ impl<'a> Poller<'a> {
                         tracing::warn!("server error HTTP {}", status.as_u16());
                         None
                     } else {
-                        bail!("OpenSky refused the request with HTTP {}: {}", status.as_u16(), String::from_utf8_lossy(&body[..body.len().min(300)]));
+                        bail!(
+                            "OpenSky refused the request with HTTP {}: {}",
+                            status.as_u16(),
+                            String::from_utf8_lossy(&body[..body.len().min(300)])
+                        );
                     }
                 }
                 Err(e) => {
@@ -437,7 +441,6 @@ impl<'a> Poller<'a> {
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {

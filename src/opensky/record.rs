@@ -128,24 +128,27 @@ pub const STORE_DICTIONARY: &[(&str, &str, &str)] = &[
 /// The raw store's columns, named as in OpenSky's historical dumps.
 pub fn store_schema() -> SchemaRef {
     let f = |n: &str, t: DataType, null: bool| Field::new(n, t, null);
-    crate::engine::parquet::documented(vec![
-        f("time", DataType::Int64, false),
-        f("icao24", DataType::Utf8, false),
-        f("lat", DataType::Float64, true),
-        f("lon", DataType::Float64, true),
-        f("velocity", DataType::Float64, true),
-        f("heading", DataType::Float64, true),
-        f("vertrate", DataType::Float64, true),
-        f("callsign", DataType::Utf8, true),
-        f("onground", DataType::Boolean, true),
-        f("alert", DataType::Boolean, true),
-        f("spi", DataType::Boolean, true),
-        f("squawk", DataType::Utf8, true),
-        f("baroaltitude", DataType::Float64, true),
-        f("geoaltitude", DataType::Float64, true),
-        f("lastposupdate", DataType::Float64, true),
-        f("lastcontact", DataType::Float64, true),
-    ], STORE_DICTIONARY)
+    crate::engine::parquet::documented(
+        vec![
+            f("time", DataType::Int64, false),
+            f("icao24", DataType::Utf8, false),
+            f("lat", DataType::Float64, true),
+            f("lon", DataType::Float64, true),
+            f("velocity", DataType::Float64, true),
+            f("heading", DataType::Float64, true),
+            f("vertrate", DataType::Float64, true),
+            f("callsign", DataType::Utf8, true),
+            f("onground", DataType::Boolean, true),
+            f("alert", DataType::Boolean, true),
+            f("spi", DataType::Boolean, true),
+            f("squawk", DataType::Utf8, true),
+            f("baroaltitude", DataType::Float64, true),
+            f("geoaltitude", DataType::Float64, true),
+            f("lastposupdate", DataType::Float64, true),
+            f("lastcontact", DataType::Float64, true),
+        ],
+        STORE_DICTIONARY,
+    )
 }
 
 /// A Float64 column where NaN (our in-memory "no value") becomes a parquet null.
@@ -231,8 +234,10 @@ pub fn batch_to_rows(batch: &RecordBatch, out: &mut Vec<StateRow>) -> anyhow::Re
             Some(nulls) => a.values().iter().enumerate().map(|(i, v)| if nulls.is_null(i) { f64::NAN } else { *v }).collect(),
         })
     }
-    let (lat, lon, vel, hdg, vr) = (floats(batch, "lat")?, floats(batch, "lon")?, floats(batch, "velocity")?, floats(batch, "heading")?, floats(batch, "vertrate")?);
-    let (baro, geo, lpu, lc) = (floats(batch, "baroaltitude")?, floats(batch, "geoaltitude")?, floats(batch, "lastposupdate")?, floats(batch, "lastcontact")?);
+    let (lat, lon, vel, hdg, vr) =
+        (floats(batch, "lat")?, floats(batch, "lon")?, floats(batch, "velocity")?, floats(batch, "heading")?, floats(batch, "vertrate")?);
+    let (baro, geo, lpu, lc) =
+        (floats(batch, "baroaltitude")?, floats(batch, "geoaltitude")?, floats(batch, "lastposupdate")?, floats(batch, "lastcontact")?);
     let cs = col::<StringArray>(batch, "callsign")?;
     let sq = col::<StringArray>(batch, "squawk")?;
     let bo = |n| col::<BooleanArray>(batch, n);

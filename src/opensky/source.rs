@@ -75,7 +75,9 @@ pub fn collect_sources(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
                     match std::fs::metadata(&e) {
                         Ok(m) if m.is_dir() => stack.push(e),
                         Ok(m) if m.is_file() && SourceKind::of(&e).is_some() => out.push(e),
-                        Ok(m) if !m.is_file() && SourceKind::of(&e).is_some() => tracing::warn!("{}: not a regular file (a named pipe or device), skipped", e.display()),
+                        Ok(m) if !m.is_file() && SourceKind::of(&e).is_some() => {
+                            tracing::warn!("{}: not a regular file (a named pipe or device), skipped", e.display())
+                        }
                         Ok(_) => {}
                         Err(err) => tracing::warn!("{}: {err}, skipped", e.display()),
                     }
@@ -105,7 +107,8 @@ fn expand_patterns(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
             out.push(p.clone());
             continue;
         }
-        let mut hits: Vec<PathBuf> = glob::glob(&text).with_context(|| format!("{text}: not a valid pattern"))?.filter_map(|e| e.ok()).collect();
+        let mut hits: Vec<PathBuf> =
+            glob::glob(&text).with_context(|| format!("{text}: not a valid pattern"))?.filter_map(|e| e.ok()).collect();
         if hits.is_empty() {
             bail!("{text}: the pattern matches no file");
         }
@@ -226,15 +229,37 @@ const KNOWN_EXTRA: [&str; 2] = ["serials", "hour"];
 
 impl Columns {
     fn from_header(header: &csv::ByteRecord, member: &str) -> Result<Self> {
-        let names: Vec<String> = header.iter().map(|h| String::from_utf8_lossy(h).trim().trim_start_matches('\u{feff}').to_ascii_lowercase()).collect();
-        let idx: Vec<Option<usize>> = COLUMN_NAMES.iter().map(|(_, aliases)| names.iter().position(|h| aliases.contains(&h.as_str()))).collect();
-        let missing: Vec<String> = COLUMN_NAMES.iter().zip(&idx).filter(|(_, i)| i.is_none()).map(|((n, aliases), _)| if aliases.len() > 1 { format!("\"{n}\" (or {})", aliases[1..].join(", ")) } else { format!("\"{n}\"") }).collect();
+        let names: Vec<String> =
+            header.iter().map(|h| String::from_utf8_lossy(h).trim().trim_start_matches('\u{feff}').to_ascii_lowercase()).collect();
+        let idx: Vec<Option<usize>> =
+            COLUMN_NAMES.iter().map(|(_, aliases)| names.iter().position(|h| aliases.contains(&h.as_str()))).collect();
+        let missing: Vec<String> = COLUMN_NAMES
+            .iter()
+            .zip(&idx)
+            .filter(|(_, i)| i.is_none())
+            .map(
+                |((n, aliases), _)| {
+                    if aliases.len() > 1 {
+                        format!("\"{n}\" (or {})", aliases[1..].join(", "))
+                    } else {
+                        format!("\"{n}\"")
+                    }
+                },
+            )
+            .collect();
         if !missing.is_empty() {
             bail!("{member}: header lacks column {}", missing.join(", "));
         }
-        let unknown: Vec<&str> = names.iter().map(String::as_str).filter(|h| !KNOWN_EXTRA.contains(h) && !COLUMN_NAMES.iter().any(|(_, a)| a.contains(h))).collect();
+        let unknown: Vec<&str> = names
+            .iter()
+            .map(String::as_str)
+            .filter(|h| !KNOWN_EXTRA.contains(h) && !COLUMN_NAMES.iter().any(|(_, a)| a.contains(h)))
+            .collect();
         if !unknown.is_empty() {
-            tracing::warn!("{member}: ignoring unknown column(s) {}", unknown.iter().map(|u| format!("{:?}", crate::engine::util::excerpt(u, 40))).collect::<Vec<_>>().join(", "));
+            tracing::warn!(
+                "{member}: ignoring unknown column(s) {}",
+                unknown.iter().map(|u| format!("{:?}", crate::engine::util::excerpt(u, 40))).collect::<Vec<_>>().join(", ")
+            );
         }
         Ok(Self {
             time: idx[0].unwrap_or_default(),
@@ -319,7 +344,9 @@ pub fn parse_time(s: &str, latest: i64) -> Result<i64, String> {
         Ok(t) => t,
         Err(_) => match s.parse::<f64>() {
             Ok(f) if f.is_finite() && f.fract() == 0.0 && f.abs() < 1e12 => f as i64,
-            Ok(f) if f.is_finite() && f.abs() < 1e12 => return Err(format!("field time: not whole seconds: {:?}", crate::engine::util::excerpt(s, 40))),
+            Ok(f) if f.is_finite() && f.abs() < 1e12 => {
+                return Err(format!("field time: not whole seconds: {:?}", crate::engine::util::excerpt(s, 40)))
+            }
             _ => return Err(format!("field time: invalid time {:?}", crate::engine::util::excerpt(s, 40))),
         },
     };
@@ -491,7 +518,12 @@ pub fn read_api_json(bytes: &[u8], member: &str, on_row: &mut dyn FnMut(StateRow
     for (i, s) in states.iter().enumerate() {
         match parse_api_state(time, s) {
             Ok(r) => on_row(r),
-            Err(reason) => rejects.push(Reject { member: member.to_string(), line: i as u64 + 1, reason, raw: crate::engine::util::excerpt(&s.to_string(), 500) }),
+            Err(reason) => rejects.push(Reject {
+                member: member.to_string(),
+                line: i as u64 + 1,
+                reason,
+                raw: crate::engine::util::excerpt(&s.to_string(), 500),
+            }),
         }
     }
     Ok(())
@@ -597,7 +629,8 @@ mod tests {
     }
 
     const HEADER: &str = "time,icao24,lat,lon,velocity,heading,vertrate,callsign,onground,alert,spi,squawk,baroaltitude,geoaltitude,lastposupdate,lastcontact";
-    const GOOD: &str = "1647421385,39b415,43.21407,6.774968,84.369,100.555,7.8029,SAVAN17 ,False,,,4720,3535.68,3733.8,1647421383.84,1647421385.0";
+    const GOOD: &str =
+        "1647421385,39b415,43.21407,6.774968,84.369,100.555,7.8029,SAVAN17 ,False,,,4720,3535.68,3733.8,1647421383.84,1647421385.0";
 
     #[test]
     fn a_missing_column_is_an_error_and_aliases_are_mapped() {
@@ -608,7 +641,10 @@ mod tests {
         }
         let aliased = HEADER.replace("lat,lon", "latitude,longitude").replace("heading", "true_track");
         let (rows, rejects) = parse(&format!("{aliased},extra\n{GOOD},x\n"));
-        assert!(rejects.is_empty() && rows.len() == 1 && rows[0].lat == 43.21407 && rows[0].lon == 6.774968 && rows[0].heading == 100.555, "{rejects:?}");
+        assert!(
+            rejects.is_empty() && rows.len() == 1 && rows[0].lat == 43.21407 && rows[0].lon == 6.774968 && rows[0].heading == 100.555,
+            "{rejects:?}"
+        );
     }
 
     #[test]
@@ -655,7 +691,11 @@ mod tests {
         let (rows, rejects) = parse(&format!("{HEADER}\n{long}\n{GOOD}\n"));
         assert_eq!(rows.len(), 1);
         assert_eq!(rejects.len(), 1);
-        assert!(rejects[0].reason.contains("record longer than") && rejects[0].raw.is_empty() && rejects[0].line == 2, "{:?}", rejects[0].reason);
+        assert!(
+            rejects[0].reason.contains("record longer than") && rejects[0].raw.is_empty() && rejects[0].line == 2,
+            "{:?}",
+            rejects[0].reason
+        );
     }
 
     #[test]

@@ -25,10 +25,10 @@ use parquet::arrow::ProjectionMask;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::opensky::record::{batch_to_rows, parse_icao, rows_to_batch, StateRow};
-use crate::opensky::source::{read_source, Reject, SourceKind};
 use crate::engine::parquet::{write_parquet_batches_atomic, Codec};
 use crate::engine::util;
+use crate::opensky::record::{batch_to_rows, parse_icao, rows_to_batch, StateRow};
+use crate::opensky::source::{read_source, Reject, SourceKind};
 
 pub struct Store {
     pub root: PathBuf,
@@ -218,7 +218,11 @@ impl Store {
             match sha {
                 // Named once, by the caller, with the other skipped files.
                 Err(e) => {
-                    total.merge(IngestSummary { files_seen: 1, files_failed: vec![(path.display().to_string(), e.to_string())], ..Default::default() });
+                    total.merge(IngestSummary {
+                        files_seen: 1,
+                        files_failed: vec![(path.display().to_string(), e.to_string())],
+                        ..Default::default()
+                    });
                 }
                 Ok(sha) => match seen.get(&sha) {
                     Some(first) => {
@@ -510,8 +514,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
         let h = 1_633_608_000; // 2021-10-07 12:00 UTC
-        let rows = vec![row(h + 20, 2, 1.0), row(h + 10, 2, 2.0), row(h + 3605, 1, 3.0), row(h + 10, 1, 4.0), row(h + 10, 2, 5.0), row(h + 5, 1, 6.0)];
-        let src = ParsedSource { sha256: "ab".repeat(32), source: "t.json".into(), kind: SourceKind::ApiJson, bytes: 0, rows, rejects: vec![] };
+        let rows = vec![
+            row(h + 20, 2, 1.0),
+            row(h + 10, 2, 2.0),
+            row(h + 3605, 1, 3.0),
+            row(h + 10, 1, 4.0),
+            row(h + 10, 2, 5.0),
+            row(h + 5, 1, 6.0),
+        ];
+        let src =
+            ParsedSource { sha256: "ab".repeat(32), source: "t.json".into(), kind: SourceKind::ApiJson, bytes: 0, rows, rejects: vec![] };
         let s = store.commit_batch("test", vec![src]).unwrap();
         assert_eq!((s.rows_stored, s.duplicates), (5, 1));
         let parts = store.partitions().unwrap();

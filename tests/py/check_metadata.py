@@ -55,5 +55,5 @@ for metric, feature, unit, n in rows:
 assert {(m, f) for m, f, _, _ in rows} >= {k for k in want if k[0] != "coverage_80"}, rows
 pdf = pl.read_parquet(metrics)
 assert pdf["unit"].null_count() == 0 and (pdf["unit"] != "").all(), "polars: empty units"
-assert pdf.height == duckdb.sql(f"select count(*) from read_parquet('{metrics}')").fetchone()[0]
+assert pdf.height == duckdb.sql(f"select count(*) from read_parquet('{metrics}')").fetchall()[0][0]
 print(json.dumps({"files": checked, "metric_units": len(rows)}))

@@ -139,7 +139,16 @@ pub struct VertrateCheckConfig {
 
 impl Default for VertrateCheckConfig {
     fn default() -> Self {
-        Self { enabled: true, slack_ft: 200.0, step_ms: 3.0, drift_ms: 0.5, tau_s: 60.0, max_step_s: 20.0, stale_after_s: 60.0, believe_after_s: 120.0 }
+        Self {
+            enabled: true,
+            slack_ft: 200.0,
+            step_ms: 3.0,
+            drift_ms: 0.5,
+            tau_s: 60.0,
+            max_step_s: 20.0,
+            stale_after_s: 60.0,
+            believe_after_s: 120.0,
+        }
     }
 }
 
@@ -322,13 +331,16 @@ impl ForecastConfig {
         anyhow::ensure!(h.n_sigma > 0.0 && h.floor_ft >= 0.0, "clean.hampel: n_sigma must be > 0 and floor_ft >= 0");
         let v = &self.clean.vertrate_check;
         anyhow::ensure!(
-            v.slack_ft >= 0.0 && v.step_ms >= 0.0 && v.drift_ms >= 0.0 && v.tau_s > 0.0 && v.max_step_s > 0.0 && v.stale_after_s > 0.0 && v.believe_after_s > 0.0,
+            v.slack_ft >= 0.0
+                && v.step_ms >= 0.0
+                && v.drift_ms >= 0.0
+                && v.tau_s > 0.0
+                && v.max_step_s > 0.0
+                && v.stale_after_s > 0.0
+                && v.believe_after_s > 0.0,
             "clean.vertrate_check: slack_ft, step_ms and drift_ms must be >= 0, tau_s, max_step_s, stale_after_s and believe_after_s > 0"
         );
-        anyhow::ensure!(
-            self.clean.altitude_filter_kernels.iter().all(|k| k % 2 == 1),
-            "clean.altitude_filter_kernels must be odd"
-        );
+        anyhow::ensure!(self.clean.altitude_filter_kernels.iter().all(|k| k % 2 == 1), "clean.altitude_filter_kernels must be odd");
         let knee = self.models.altitude_knee_ft;
         anyhow::ensure!(knee.is_finite() && knee >= 0.0, "models.altitude_knee_ft must be >= 0 feet (0: linear), got {knee}");
         anyhow::ensure!(
@@ -359,7 +371,10 @@ mod tests {
         let file = ForecastConfig::load(&path).unwrap();
         let d = ForecastConfig::default();
         assert_eq!(file.models, d.models, "[models] of {} differs from the quick profile", path.display());
-        assert_eq!((&file.clean, &file.segment, &file.resample, &file.window, &file.evaluate), (&d.clean, &d.segment, &d.resample, &d.window, &d.evaluate));
+        assert_eq!(
+            (&file.clean, &file.segment, &file.resample, &file.window, &file.evaluate),
+            (&d.clean, &d.segment, &d.resample, &d.window, &d.evaluate)
+        );
     }
 
     #[test]
@@ -370,10 +385,14 @@ mod tests {
         assert!(err.contains("run.models"), "{err}");
         cfg.run.models = Some("work/forecast".into());
         cfg.validate().unwrap();
-        for (knee, target, says) in [("-5.0", "increments_position", ">= 0 feet"), ("1000.0", "absolute", "relative target"), ("1000.0", "increments_position", "")] {
+        for (knee, target, says) in
+            [("-5.0", "increments_position", ">= 0 feet"), ("1000.0", "absolute", "relative target"), ("1000.0", "increments_position", "")]
+        {
             let cfg: ForecastConfig = toml::from_str(&format!("[models]\naltitude_knee_ft = {knee}\ntarget = \"{target}\"\n")).unwrap();
             match cfg.validate() {
-                Err(e) => assert!(!says.is_empty() && e.to_string().contains("models.altitude_knee_ft") && e.to_string().contains(says), "{e}"),
+                Err(e) => {
+                    assert!(!says.is_empty() && e.to_string().contains("models.altitude_knee_ft") && e.to_string().contains(says), "{e}")
+                }
                 Ok(()) => assert!(says.is_empty(), "knee {knee} with {target} passed"),
             }
         }

@@ -13,7 +13,6 @@ use crate::engine::metrics::{crps, mae, quantile, quantile_sorted, rmse, MetricR
 
 pub const FT_PER_M: f64 = 1.0 / 0.3048;
 
-
 /// The reported features: (index in a position, metric feature name, factor from SI units).
 const FEATURES: [(usize, &str, f64); 3] = [(0, "lon", 1.0), (1, "lat", 1.0), (2, "alt_ft", FT_PER_M)];
 
@@ -173,8 +172,6 @@ impl Envelope {
 /// The `feature` of each `implausible_share` row: beyond any limit (`pos`), and beyond each one.
 pub const IMPLAUSIBLE: [&str; 4] = ["pos", "ground_speed", "vertical_rate", "turn_rate"];
 
-
-
 /// The share of individual sampled grid steps (from the last history point on) outside the envelope.
 pub fn implausible_share(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope, step_s: f64) -> f64 {
     implausible_shares(preds, lasts, env, step_s)[0]
@@ -194,12 +191,21 @@ pub fn implausible_shares(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope
     bad.map(|b| b as f64 / all.max(1) as f64)
 }
 
-
 /// The distribution rows of one model and seed (aggregate `ensemble`): `crps` per feature and
 /// horizon, `coverage_80` (share of true values inside the samples' central 80 %, 10th–90th
 /// percentile) for models that sample, and `implausible_share` when an envelope is given.
 #[allow(clippy::too_many_arguments)]
-pub fn distribution_rows(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Pos>>], truths: &[Vec<Pos>], lasts: &[Pos], step_s: i64, env: Option<&Envelope>, samples: bool) -> Vec<MetricRow> {
+pub fn distribution_rows(
+    model: &str,
+    sampling_steps: i64,
+    seed: u64,
+    preds: &[Vec<Vec<Pos>>],
+    truths: &[Vec<Pos>],
+    lasts: &[Pos],
+    step_s: i64,
+    env: Option<&Envelope>,
+    samples: bool,
+) -> Vec<MetricRow> {
     let mut rows = Vec::new();
     if truths.is_empty() {
         return rows;
@@ -245,10 +251,11 @@ pub fn distribution_rows(model: &str, sampling_steps: i64, seed: u64, preds: &[V
     rows
 }
 
-
-
-
-
+/// The envelope of the training flights' grid steps (each window's last history point and future).
+pub fn training_envelope(train: &[crate::domains::forecast::data::Window], step_s: i64) -> Envelope {
+    let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
+    Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64)
+}
 
 /// The unit of a forecast metric row's value (`metrics.parquet`'s `unit` column).
 pub fn unit(r: &MetricRow) -> &'static str {
@@ -267,6 +274,7 @@ pub fn unit(r: &MetricRow) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::metrics::mean_std;
 
     #[test]
     fn crps_matches_its_definition_and_is_the_error_for_a_point_forecast() {
@@ -283,10 +291,12 @@ mod tests {
     #[test]
     fn envelope_flags_a_zigzag_but_not_the_flights_it_came_from() {
         // A straight flight east at ~130 m/s on a 30-s grid, climbing 5 m/s, with a gentle turn.
-        let flight: Vec<Pos> = (0..200).map(|i| {
-            let t = i as f64;
-            [7.0 + 0.0528 * t + 1e-5 * t * t, 47.0 + 1e-4 * t * t / 50.0, 1000.0 + 150.0 * t]
-        }).collect();
+        let flight: Vec<Pos> = (0..200)
+            .map(|i| {
+                let t = i as f64;
+                [7.0 + 0.0528 * t + 1e-5 * t * t, 47.0 + 1e-4 * t * t / 50.0, 1000.0 + 150.0 * t]
+            })
+            .collect();
         let env = Envelope::fit(std::iter::once(&flight[..]), 30.0);
         assert!((env.speed_ms - 130.0).abs() < 25.0 && (env.vertical_ms - 5.0).abs() < 0.01, "{env:?}");
         let last = flight[99];
@@ -330,10 +340,8 @@ mod tests {
     fn evaluate_hand_computed_case() {
         // Two windows, two samples each, three future steps on a 300-s grid (horizons 0 and 15 min).
         let truth = vec![vec![[0.0, 0.0, 0.0]; 3], vec![[1.0, 1.0, 304.8]; 3]];
-        let preds = vec![
-            vec![vec![[0.1, 0.0, 0.0]; 3], vec![[0.3, 0.0, 0.0]; 3]],
-            vec![vec![[1.0, 1.2, 304.8]; 3], vec![[1.0, 1.0, 0.0]; 3]],
-        ];
+        let preds =
+            vec![vec![vec![[0.1, 0.0, 0.0]; 3], vec![[0.3, 0.0, 0.0]; 3]], vec![vec![[1.0, 1.2, 304.8]; 3], vec![[1.0, 1.0, 0.0]; 3]]];
         let rows = evaluate("m", 0, 1, &preds, &truth, 300);
         let get = |agg: &str, metric: &str, feature: &str, h: f64| {
             rows.iter().find(|r| r.aggregate == agg && r.metric == metric && r.feature == feature && r.horizon_min == h).unwrap().value

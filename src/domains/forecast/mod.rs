@@ -2,6 +2,7 @@
 //! → train → evaluate → report.
 
 pub mod config;
+pub mod data;
 pub mod metrics;
 pub mod models;
 pub mod predict;
@@ -11,13 +12,13 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 
-use config::ForecastConfig;
 use crate::engine::domain::{Domain, Outcome, RunOptions};
-use crate::opensky::source::collect_sources;
 use crate::engine::pipeline::{Stage, StageCall, StageResult, StageRunner};
 use crate::engine::stage::StageSummary;
-use stages::window::SPLITS;
+use crate::opensky::source::collect_sources;
 use crate::opensky::store::Store;
+use config::ForecastConfig;
+use stages::window::SPLITS;
 
 pub struct Forecast;
 
@@ -134,16 +135,31 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         Stage::new("clean", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let out = r.dir(s.name).join("states.parquet");
             let (cfg, store) = (&c.cfg, &c.store()?.0);
-            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&cfg.clean), &cfg.segment.max_gap_s.to_string()], std::slice::from_ref(&out), |_| stages::clean::run(store, &cfg.clean, &cfg.segment, &out, c.opts.progress))
+            r.run(
+                s.name,
+                &[s.upstream, &ForecastConfig::section_json(&cfg.clean), &cfg.segment.max_gap_s.to_string()],
+                std::slice::from_ref(&out),
+                |_| stages::clean::run(store, &cfg.clean, &cfg.segment, &out, c.opts.progress),
+            )
         }),
         Stage::new("segment", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (input, out) = (r.dir("clean").join("states.parquet"), r.dir(s.name).join("points.parquet"));
             let min_dur = c.cfg.min_flight_duration_s();
-            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.segment), &min_dur.to_string()], std::slice::from_ref(&out), |_| stages::segment::run(&input, &c.cfg.segment, min_dur, &out))
+            r.run(
+                s.name,
+                &[s.upstream, &ForecastConfig::section_json(&c.cfg.segment), &min_dur.to_string()],
+                std::slice::from_ref(&out),
+                |_| stages::segment::run(&input, &c.cfg.segment, min_dur, &out),
+            )
         }),
         Stage::new("resample", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (input, dir) = (r.dir("segment").join("points.parquet"), r.dir(s.name));
-            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.resample)], &[dir.join("points.parquet"), dir.join("flights.parquet")], |d| stages::resample::run(&input, &c.cfg.resample, d))
+            r.run(
+                s.name,
+                &[s.upstream, &ForecastConfig::section_json(&c.cfg.resample)],
+                &[dir.join("points.parquet"), dir.join("flights.parquet")],
+                |d| stages::resample::run(&input, &c.cfg.resample, d),
+            )
         }),
         Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (cfg, rs_dir, dir) = (&c.cfg, r.dir("resample"), r.dir(s.name));
@@ -155,17 +171,29 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 None => String::new(),
             };
             let store_fp = &c.store()?.1;
-            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample), &split_sha], &outs, |d| stages::window::run(&rs_dir, cfg, store_fp, d))
+            r.run(
+                s.name,
+                &[s.upstream, &ForecastConfig::section_json(&cfg.window), &ForecastConfig::section_json(&cfg.resample), &split_sha],
+                &outs,
+                |d| stages::window::run(&rs_dir, cfg, store_fp, d),
+            )
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, dir) = (r.dir("window"), r.dir(s.name));
-            let outs = [crate::engine::models::train::model_path(&dir.join("tcfm")), crate::engine::models::train::model_path(&dir.join("ddpm")), dir.join("flightbert/model.bpk")];
+            let outs = [
+                crate::engine::models::train::model_path(&dir.join("tcfm")),
+                crate::engine::models::train::model_path(&dir.join("ddpm")),
+                dir.join("flightbert/model.bpk"),
+            ];
             if let Some(src) = &c.cfg.run.models {
                 // `pipeline evaluate`: the models of another run, fingerprinted by their content.
                 let (train, window) = stages::train::trained_run(src)?;
                 let store_fp = &c.store()?.1;
                 if stages::train::metadata(&window).is_ok_and(|m| &m.store_fingerprint == store_fp) {
-                    tracing::warn!("{}: this is the store those models were trained on, so every-window scores include their training flights", src.display());
+                    tracing::warn!(
+                        "{}: this is the store those models were trained on, so every-window scores include their training flights",
+                        src.display()
+                    );
                 }
                 let mut hashes = Vec::new();
                 for f in stages::train::trained_files(&train, &window) {
@@ -175,20 +203,30 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 return r.run(s.name, &[s.upstream, "adopt", &hashes.join(","), &config], &outs, |d| stages::train::adopt(src, &c.cfg, d));
             }
             // Evaluation settings are not part of training: changing them retrains nothing.
-            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.models.training_part())], &outs, |d| stages::train::run(&win_dir, &c.cfg.models, d, c.opts.progress))
+            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.models.training_part())], &outs, |d| {
+                stages::train::run(&win_dir, &c.cfg.models, d, c.opts.progress)
+            })
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, train_dir, dir) = (r.dir("window"), r.dir("train"), r.dir(s.name));
-            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.evaluate)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |d| stages::evaluate::run(&win_dir, &train_dir, &c.cfg, d))
+            r.run(
+                s.name,
+                &[s.upstream, &ForecastConfig::section_json(&c.cfg.evaluate)],
+                &[dir.join("metrics.parquet"), dir.join("metrics.json")],
+                |d| stages::evaluate::run(&win_dir, &train_dir, &c.cfg, d),
+            )
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (ev_dir, win_dir) = (r.dir("evaluate"), r.dir("window"));
             let store_fp = &c.store()?.1;
             // The steps each model was trained for (patience may stop it before `steps`).
             let trained = r.summary("train").map(|t| t.counts).unwrap_or_default();
-            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()], &[r.dir(s.name).join("report.md")], |d| {
-                stages::report::run(&ev_dir, &win_dir, &c.cfg, &trained, store_fp, s.upstream, c.cfg.run.reports_dir.as_deref(), d)
-            })
+            r.run(
+                s.name,
+                &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()],
+                &[r.dir(s.name).join("report.md")],
+                |d| stages::report::run(&ev_dir, &win_dir, &c.cfg, &trained, store_fp, s.upstream, c.cfg.run.reports_dir.as_deref(), d),
+            )
         }),
     ]
 }

@@ -6,10 +6,10 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::domains::forecast::models::tcfm::TcfmForecaster;
-use crate::engine::models::train::{load_module, model_path};
-use crate::engine::models::unet::ConditionalUnet1d;
 use crate::domains::forecast::models::{Forecaster, Pos};
 use crate::domains::forecast::stages::train::ModelCard;
+use crate::engine::models::train::{load_module, model_path};
+use crate::engine::models::unet::ConditionalUnet1d;
 
 /// How `pipeline predict` prints its forecast.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -71,7 +71,10 @@ pub struct Prediction {
 impl Prediction {
     fn new(model: String, sampling_steps: usize, step_s: i64, seed: u64, warnings: Vec<String>, raw: &[Vec<Pos>]) -> Self {
         let offset = |j: usize| (j as i64 + 1) * step_s;
-        let samples: Vec<Vec<Point>> = raw.iter().map(|s| s.iter().enumerate().map(|(j, p)| Point { offset_s: offset(j), lon: p[0], lat: p[1], alt_m: p[2] }).collect()).collect();
+        let samples: Vec<Vec<Point>> = raw
+            .iter()
+            .map(|s| s.iter().enumerate().map(|(j, p)| Point { offset_s: offset(j), lon: p[0], lat: p[1], alt_m: p[2] }).collect())
+            .collect();
         let future = raw.first().map_or(0, |s| s.len());
         let steps = (0..future)
             .map(|j| {
@@ -83,7 +86,15 @@ impl Prediction {
                     let lh = |f: usize| [q(f, (1.0 - level) / 2.0), q(f, (1.0 + level) / 2.0)];
                     Band { lon: lh(0), lat: lh(1), alt_m: lh(2) }
                 };
-                Step { offset_s: offset(j), lon: mean(0), lat: mean(1), alt_m: mean(2), band_50: band(0.5), band_80: band(0.8), band_95: band(0.95) }
+                Step {
+                    offset_s: offset(j),
+                    lon: mean(0),
+                    lat: mean(1),
+                    alt_m: mean(2),
+                    band_50: band(0.5),
+                    band_80: band(0.8),
+                    band_95: band(0.95),
+                }
             })
             .collect();
         Self { model, sampling_steps, step_s, k: raw.len(), seed, warnings, steps, samples }
@@ -116,19 +127,33 @@ pub fn write(p: &Prediction, format: Format, out: &mut dyn std::io::Write) -> Re
 
 /// Impossible positions are errors (a unit mix-up: feet for metres); positions outside the
 /// training flights' range are forecast with a warning.
-fn check_history(h: &[Pos], norm: &crate::domains::forecast::stages::window::Normalisation, path: &Path) -> Result<Vec<String>> {
+fn check_history(h: &[Pos], norm: &crate::domains::forecast::data::Normalisation, path: &Path) -> Result<Vec<String>> {
     for (i, p) in h.iter().enumerate() {
         let at = || format!("{}: history point {}", path.display(), i + 1);
         anyhow::ensure!(p.iter().all(|v| v.is_finite()), "{}: not a finite number", at());
-        anyhow::ensure!((-180.0..=180.0).contains(&p[0]) && (-90.0..=90.0).contains(&p[1]), "{}: lon {} / lat {} are not WGS84 degrees", at(), p[0], p[1]);
-        anyhow::ensure!((-1_000.0..=25_000.0).contains(&p[2]), "{}: alt_m {} is not an aircraft altitude in metres (feet? divide by 3.28084)", at(), p[2]);
+        anyhow::ensure!(
+            (-180.0..=180.0).contains(&p[0]) && (-90.0..=90.0).contains(&p[1]),
+            "{}: lon {} / lat {} are not WGS84 degrees",
+            at(),
+            p[0],
+            p[1]
+        );
+        anyhow::ensure!(
+            (-1_000.0..=25_000.0).contains(&p[2]),
+            "{}: alt_m {} is not an aircraft altitude in metres (feet? divide by 3.28084)",
+            at(),
+            p[2]
+        );
     }
     let mut warnings = Vec::new();
     for (f, (name, r)) in ["lon", "lat", "alt_m"].iter().zip(norm.ranges()).enumerate() {
         let slack = 0.1 * (r.max - r.min).abs();
         let (lo, hi) = h.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[f]), b.max(p[f])));
         if lo < r.min - slack || hi > r.max + slack {
-            warnings.push(format!("{name} of the history spans {lo:.4} to {hi:.4}, outside the training flights' {:.4} to {:.4}: the forecast extrapolates", r.min, r.max));
+            warnings.push(format!(
+                "{name} of the history spans {lo:.4} to {hi:.4}, outside the training flights' {:.4} to {:.4}: the forecast extrapolates",
+                r.min, r.max
+            ));
         }
     }
     for w in &warnings {
@@ -145,7 +170,8 @@ pub fn read_history(path: &Path) -> Result<Vec<Pos>> {
         struct H {
             history: Vec<Pos>,
         }
-        let h: H = serde_json::from_str(&text).with_context(|| format!("{}: expected {{\"history\": [[lon, lat, alt_m], ...]}}", path.display()))?;
+        let h: H = serde_json::from_str(&text)
+            .with_context(|| format!("{}: expected {{\"history\": [[lon, lat, alt_m], ...]}}", path.display()))?;
         return Ok(h.history);
     }
     let mut rdr = csv::Reader::from_reader(text.as_bytes());
@@ -156,7 +182,11 @@ pub fn read_history(path: &Path) -> Result<Vec<Pos>> {
     for (i, rec) in rdr.records().enumerate() {
         let rec = rec.with_context(|| format!("{}: line {}", path.display(), i + 2))?;
         let num = |c: usize, n: &str| -> Result<f64> {
-            rec.get(c).unwrap_or("").trim().parse::<f64>().with_context(|| format!("{}: line {}, field {n}: not a number", path.display(), i + 2))
+            rec.get(c)
+                .unwrap_or("")
+                .trim()
+                .parse::<f64>()
+                .with_context(|| format!("{}: line {}, field {n}: not a number", path.display(), i + 2))
         };
         out.push([num(lo, "lon")?, num(la, "lat")?, num(al, "alt_m")?]);
     }
@@ -167,11 +197,16 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     anyhow::ensure!(k >= 1, "--k must be at least 1 (the number of sampled futures)");
     let card_path = model_dir.join("model.json");
     if !card_path.is_file() {
-        let what = if model_dir.join("model.bpk").is_file() && model_dir.file_name().is_some_and(|n| n == "flightbert") { "a FlightBERT-style model, which predict does not serve" } else { "not a trained U-Net model folder" };
+        let what = if model_dir.join("model.bpk").is_file() && model_dir.file_name().is_some_and(|n| n == "flightbert") {
+            "a FlightBERT-style model, which predict does not serve"
+        } else {
+            "not a trained U-Net model folder"
+        };
         bail!("{}: {what} (no model.json); give a T-CFM or DDPM folder such as work/forecast/train/tcfm", model_dir.display());
     }
-    let card: ModelCard = serde_json::from_str(&std::fs::read_to_string(&card_path).with_context(|| format!("reading {}", card_path.display()))?)
-        .with_context(|| format!("parsing {}", card_path.display()))?;
+    let card: ModelCard =
+        serde_json::from_str(&std::fs::read_to_string(&card_path).with_context(|| format!("reading {}", card_path.display()))?)
+            .with_context(|| format!("parsing {}", card_path.display()))?;
     let h = read_history(history)?;
     if h.len() != card.history {
         bail!("{}: the model takes {} history points ({} s apart), the file has {}", history.display(), card.history, card.step_s, h.len());

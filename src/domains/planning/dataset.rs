@@ -10,8 +10,8 @@ use arrow_schema::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
 use super::expert::Stream;
-use crate::engine::parquet::{column, read_batches};
 use super::maze::{Maze, MazeKind, GOAL_RADIUS};
+use crate::engine::parquet::{column, read_batches};
 
 /// Features per plan step: [ux, uy, x, y, vx, vy] (Diffuser: actions first).
 pub const TRANSITION: usize = 6;
@@ -176,10 +176,22 @@ pub fn trip_windows(s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: us
 /// The windows that `kind` cuts from rows `lo..hi` of the stream (`max_windows` of them evenly
 /// spaced, 0 = all): the train split is `0..train_rows`, the validation split the rest. One
 /// function for the window stage and the retrieval baseline, so both see the same windows.
-pub fn windows_in(kind: PlanWindows, s: &Stream, paths: &[i32], lo: usize, hi: usize, horizon: usize, max_windows: usize) -> Vec<PlanWindow> {
+pub fn windows_in(
+    kind: PlanWindows,
+    s: &Stream,
+    paths: &[i32],
+    lo: usize,
+    hi: usize,
+    horizon: usize,
+    max_windows: usize,
+) -> Vec<PlanWindow> {
     match kind {
-        PlanWindows::Paths => windows(&paths[lo..hi], horizon, max_windows).into_iter().map(|w| PlanWindow { start: w.start + lo, ..w }).collect(),
-        PlanWindows::Trips | PlanWindows::TripsStretched => trip_windows(s, paths, lo, hi, horizon, max_windows, kind == PlanWindows::TripsStretched),
+        PlanWindows::Paths => {
+            windows(&paths[lo..hi], horizon, max_windows).into_iter().map(|w| PlanWindow { start: w.start + lo, ..w }).collect()
+        }
+        PlanWindows::Trips | PlanWindows::TripsStretched => {
+            trip_windows(s, paths, lo, hi, horizon, max_windows, kind == PlanWindows::TripsStretched)
+        }
     }
 }
 
@@ -284,7 +296,9 @@ impl PlanPins {
     pub fn describe(self) -> &'static str {
         match self {
             PlanPins::Observations => "the start observation at step 0 and [goal, 0, 0] at step H − 1 (A5)",
-            PlanPins::GoalPosition => "the start observation at step 0 and the goal's position at step H − 1 (its velocity left to the network)",
+            PlanPins::GoalPosition => {
+                "the start observation at step 0 and the goal's position at step H − 1 (its velocity left to the network)"
+            }
             PlanPins::Positions => "the start's and the goal's positions only",
         }
     }
@@ -307,9 +321,25 @@ pub fn plan_rows(lim: &Limits, ctx: PlanContext, steps: &[[f64; TRANSITION]], st
 /// Windows as the shared trainer's arrays: no tokens, no global vector; the observation part of
 /// the first and last step pinned (Diffuser's conditions {0: start, H−1: end}), and `ctx`'s
 /// context channels at every step.
-pub fn window_set(s: &Stream, lim: &Limits, w: &[PlanWindow], horizon: usize, ctx: PlanContext, pins: PlanPins) -> crate::engine::models::train::WindowSet {
+pub fn window_set(
+    s: &Stream,
+    lim: &Limits,
+    w: &[PlanWindow],
+    horizon: usize,
+    ctx: PlanContext,
+    pins: PlanPins,
+) -> crate::engine::models::train::WindowSet {
     let f = ctx.channels();
-    let mut ws = crate::engine::models::train::WindowSet { n: w.len(), t: 0, h: horizon, hf: 0, f, g: 0, pin_mask: Some(pin_mask(horizon, ctx, pins)), ..Default::default() };
+    let mut ws = crate::engine::models::train::WindowSet {
+        n: w.len(),
+        t: 0,
+        h: horizon,
+        hf: 0,
+        f,
+        g: 0,
+        pin_mask: Some(pin_mask(horizon, ctx, pins)),
+        ..Default::default()
+    };
     ws.future.reserve(w.len() * horizon * f);
     for win in w {
         let steps = window_steps(s, win, horizon);
@@ -376,7 +406,10 @@ pub fn read_stream(path: &Path) -> Result<(Stream, Vec<i32>)> {
     for b in read_batches(path)? {
         let b = b?;
         let at = || format!("{}", path.display());
-        let c: Vec<&Float64Array> = ["x", "y", "vx", "vy", "ux", "uy", "goal_x", "goal_y"].iter().map(|n| column::<Float64Array>(&b, n).with_context(at)).collect::<Result<_>>()?;
+        let c: Vec<&Float64Array> = ["x", "y", "vx", "vy", "ux", "uy", "goal_x", "goal_y"]
+            .iter()
+            .map(|n| column::<Float64Array>(&b, n).with_context(at))
+            .collect::<Result<_>>()?;
         let p = column::<Int32Array>(&b, "path").with_context(at)?;
         for i in 0..b.num_rows() {
             s.obs.push([c[0].value(i), c[1].value(i), c[2].value(i), c[3].value(i)]);
@@ -421,7 +454,13 @@ pub fn read_windows(path: &Path) -> Result<Vec<PlanWindow>> {
         let (p, s) = (column::<Int32Array>(&b, "path").with_context(at)?, column::<Int64Array>(&b, "start_step").with_context(at)?);
         let (r, h) = (column::<Int32Array>(&b, "stream_rows").with_context(at)?, column::<Int32Array>(&b, "horizon").with_context(at)?);
         for i in 0..b.num_rows() {
-            anyhow::ensure!(r.value(i) >= 1 && h.value(i) >= 2, "{}: row {i}: stream_rows {} (at least 1) or horizon {} (at least 2)", path.display(), r.value(i), h.value(i));
+            anyhow::ensure!(
+                r.value(i) >= 1 && h.value(i) >= 2,
+                "{}: row {i}: stream_rows {} (at least 1) or horizon {} (at least 2)",
+                path.display(),
+                r.value(i),
+                h.value(i)
+            );
             out.push(PlanWindow { path: p.value(i), start: s.value(i) as usize, rows: r.value(i) as usize });
         }
     }
@@ -462,7 +501,9 @@ mod tests {
         assert_eq!((wc.f, wc.future.len()), (11, 10 * 64 * 11));
         assert_eq!(wc.pin_mask.as_ref().unwrap().iter().sum::<f32>(), 8.0 + 5.0 * 64.0);
         // Fewer end pins leave exactly those velocity entries to the network.
-        for (pins, free) in [(PlanPins::GoalPosition, vec![(63, 4), (63, 5)]), (PlanPins::Positions, vec![(0, 4), (0, 5), (63, 4), (63, 5)])] {
+        for (pins, free) in
+            [(PlanPins::GoalPosition, vec![(63, 4), (63, 5)]), (PlanPins::Positions, vec![(0, 4), (0, 5), (63, 4), (63, 5)])]
+        {
             let m = pin_mask(64, PlanContext::ClockAndEnds, pins);
             let full = wc.pin_mask.as_ref().unwrap();
             let differ: Vec<(usize, usize)> = (0..m.len()).filter(|&i| m[i] != full[i]).map(|i| (i / 11, i % 11)).collect();
@@ -497,7 +538,9 @@ mod tests {
             assert!((last[0] - gc[0]).hypot(last[1] - gc[1]) < 0.1 + 1e-9, "it ends at its goal's cell centre");
         }
         // Every arrival inside the rows (a goal change while the ball is at its goal) ends a trip.
-        let arrivals = (lo + 1..hi - 1).filter(|&t| s.goal[t] != s.goal[t + 1] && super::super::expert::reached([s.obs[t][0], s.obs[t][1]], s.goal[t])).count();
+        let arrivals = (lo + 1..hi - 1)
+            .filter(|&t| s.goal[t] != s.goal[t + 1] && super::super::expert::reached([s.obs[t][0], s.obs[t][1]], s.goal[t]))
+            .count();
         assert!(arrivals - trips.len() <= 1, "{arrivals} arrivals, {} trips (the first may start before the rows)", trips.len());
         let w = trip_windows(&s, &paths, lo, hi, h, 0, false);
         assert_eq!(w.len(), trips.iter().map(|t| t.1).sum::<usize>(), "a window from every row of every trip");

@@ -19,7 +19,8 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{self, TRANSITION};
 use super::maze::{Maze, MazeKind, State};
 use super::{expert, mean_se, ModelCard, PlanningConfig, Task};
-use crate::engine::models::cfm::{tensor3, Pin};
+use crate::engine::models::cfm::Pin;
+use crate::engine::models::noise::tensor3;
 use crate::engine::models::unet::Cond;
 use crate::engine::models::{Generative, TrainedUnet};
 use crate::engine::stage::StageSummary;
@@ -35,7 +36,13 @@ impl Planner {
     pub fn load(cfg: &PlanningConfig, train_dir: &Path, maze: MazeKind, model: Generative) -> Result<Self> {
         let dir = train_dir.join(maze.name()).join(model.name());
         let card: ModelCard = crate::engine::util::read_json(&dir.join("model.json"))?;
-        let unet = TrainedUnet::load(&dir, &card.unet, cfg.models.device, model.sampler(card.ddpm_timesteps, card.cfm_prediction), cfg.models.eval_batch)?;
+        let unet = TrainedUnet::load(
+            &dir,
+            &card.unet,
+            cfg.models.device,
+            model.sampler(card.ddpm_timesteps, card.cfm_prediction),
+            cfg.models.eval_batch,
+        )?;
         Ok(Self { model, card, unet })
     }
 
@@ -132,7 +139,14 @@ fn pin_ends(steps: &mut [[f64; TRANSITION]], start: &[f64; 4], goal: [f64; 2], p
 /// The pinned entries of plans from `starts` to `goals` (normalised, (B, H, F)): the ends as
 /// [`pin_ends`] and the context at every step (the other entries are placeholders: the mask
 /// leaves them to the network).
-pub fn pin_values(lim: &dataset::Limits, ctx: dataset::PlanContext, pins: dataset::PlanPins, h: usize, starts: &[[f64; 4]], goals: &[[f64; 2]]) -> Vec<f32> {
+pub fn pin_values(
+    lim: &dataset::Limits,
+    ctx: dataset::PlanContext,
+    pins: dataset::PlanPins,
+    h: usize,
+    starts: &[[f64; 4]],
+    goals: &[[f64; 2]],
+) -> Vec<f32> {
     let mut values = Vec::with_capacity(starts.len() * h * ctx.channels());
     for (s, g) in starts.iter().zip(goals) {
         let mut steps = vec![[0.0; TRANSITION]; h];
@@ -185,7 +199,6 @@ pub fn follow(maze: &Maze, plan: &[[f64; TRANSITION]], ep: &Episode) -> (f64, Op
 pub fn steps_in_wall(maze: &Maze, plan: &[[f64; TRANSITION]]) -> usize {
     plan.iter().filter(|s| maze.clearance([s[2], s[3]]) < 0.0).count()
 }
-
 
 /// One metric row: `metric` is `score` (mean of 100 × the normalised return over `episodes`),
 /// `score_se` (its standard error), `seconds_per_plan`, `through_wall_share` (the share of
@@ -337,9 +350,29 @@ fn follow_all(maze: &Maze, plans: Vec<Vec<[f64; TRANSITION]>>, eps: &[Episode], 
 }
 
 #[allow(clippy::too_many_arguments)]
-fn push_rows(rows: &mut Vec<PlanRow>, maze: MazeKind, task: Task, model: &str, steps: usize, seed: u64, study: &str, scores: &[f64], seconds: Option<f64>) {
+fn push_rows(
+    rows: &mut Vec<PlanRow>,
+    maze: MazeKind,
+    task: Task,
+    model: &str,
+    steps: usize,
+    seed: u64,
+    study: &str,
+    scores: &[f64],
+    seconds: Option<f64>,
+) {
     let (m, se) = mean_se(scores);
-    let base = PlanRow { maze, task, model: model.into(), sampling_steps: steps as i64, seed, episodes: scores.len() as u64, study: study.into(), metric: String::new(), value: 0.0 };
+    let base = PlanRow {
+        maze,
+        task,
+        model: model.into(),
+        sampling_steps: steps as i64,
+        seed,
+        episodes: scores.len() as u64,
+        study: study.into(),
+        metric: String::new(),
+        value: 0.0,
+    };
     rows.push(PlanRow { metric: "score".into(), value: m, ..base.clone() });
     rows.push(PlanRow { metric: "score_se".into(), value: se, ..base.clone() });
     if let Some(s) = seconds {
@@ -359,7 +392,15 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
             0 => None,
             n => {
                 let (stream, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
-                let train = dataset::windows_in(cfg.data.windows, &stream, &paths, 0, dataset::train_rows(&paths, cfg.data.val_share), k.horizon(), 0);
+                let train = dataset::windows_in(
+                    cfg.data.windows,
+                    &stream,
+                    &paths,
+                    0,
+                    dataset::train_rows(&paths, cfg.data.val_share),
+                    k.horizon(),
+                    0,
+                );
                 Some(Retrieval::new(stream, train, k.horizon(), n, cfg.models.pins))
             }
         };
@@ -373,7 +414,22 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
                 let e = &eps[i];
                 let [start_x, start_y] = e.start.pos;
                 let [goal_x, goal_y] = e.goal;
-                EpisodeRow { maze: k, task, model: model.into(), sampling_steps: n as i64, seed, episode: i as u64, start_x, start_y, goal_x, goal_y, maze_moves: moves[i], score, steps_to_goal: arrived.map(|t| t as i64), plan_steps_in_wall: in_wall.map(|c| c as i64) }
+                EpisodeRow {
+                    maze: k,
+                    task,
+                    model: model.into(),
+                    sampling_steps: n as i64,
+                    seed,
+                    episode: i as u64,
+                    start_x,
+                    start_y,
+                    goal_x,
+                    goal_y,
+                    maze_moves: moves[i],
+                    score,
+                    steps_to_goal: arrived.map(|t| t as i64),
+                    plan_steps_in_wall: in_wall.map(|c| c as i64),
+                }
             };
             let expert: Vec<(f64, Option<usize>)> = eps
                 .par_iter()
@@ -395,10 +451,26 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
                 let through = inside.iter().filter(|&&c| c > 0).count() as f64 / plans;
                 let step_share = inside.iter().zip(&sc.plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / plans;
                 for (metric, value) in [("through_wall_share", through), ("in_wall_step_share", step_share)] {
-                    rows.push(PlanRow { maze: k, task, model: model.into(), sampling_steps: n as i64, seed, episodes: eps.len() as u64, study: "main".into(), metric: metric.into(), value });
+                    rows.push(PlanRow {
+                        maze: k,
+                        task,
+                        model: model.into(),
+                        sampling_steps: n as i64,
+                        seed,
+                        episodes: eps.len() as u64,
+                        study: "main".into(),
+                        metric: metric.into(),
+                        value,
+                    });
                 }
                 let (m, se) = mean_se(&sc.scores);
-                println!("evaluate: {} {} {model} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s", k.name(), task.name(), sc.seconds_per_plan * 1e3, t0.elapsed().as_secs_f64());
+                println!(
+                    "evaluate: {} {} {model} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s",
+                    k.name(),
+                    task.name(),
+                    sc.seconds_per_plan * 1e3,
+                    t0.elapsed().as_secs_f64()
+                );
             };
             for p in &planners {
                 for n in [1, p.max_steps()] {
@@ -422,14 +494,20 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
         }
         for e in eps.iter().take(cfg.evaluate.map_episodes) {
             let mut plans = Vec::new();
-            let mut drawn = |model: &str, n: usize, sc: Scored| plans.push((model.to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()));
+            let mut drawn = |model: &str, n: usize, sc: Scored| {
+                plans.push((model.to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()))
+            };
             for p in &planners {
                 for n in [1, 2] {
                     drawn(p.model.name(), n, score(&maze, p, std::slice::from_ref(e), n, seed)?);
                 }
             }
             if let Some(r) = &retrieval {
-                drawn(RETRIEVAL, 0, follow_all(&maze, vec![r.plan(e.start.obs(), e.goal)], std::slice::from_ref(e), std::time::Instant::now()));
+                drawn(
+                    RETRIEVAL,
+                    0,
+                    follow_all(&maze, vec![r.plan(e.start.obs(), e.goal)], std::slice::from_ref(e), std::time::Instant::now()),
+                );
             }
             maps.push(MapEpisode { maze: k, start: e.start.pos, goal: e.goal, plans });
         }
@@ -471,10 +549,19 @@ mod tests {
             assert_eq!(steps_in_wall(&maze, &plan), 0, "episode {i}: the expert's own path never enters a wall");
             // The straight line from the start to the goal (the blur of routes around a wall)
             // does wherever a wall stands between them.
-            let line: Vec<[f64; TRANSITION]> = (0..=50).map(|t| {
-                let f = t as f64 / 50.0;
-                [0.0, 0.0, e.start.pos[0] + f * (e.goal[0] - e.start.pos[0]), e.start.pos[1] + f * (e.goal[1] - e.start.pos[1]), 0.0, 0.0]
-            }).collect();
+            let line: Vec<[f64; TRANSITION]> = (0..=50)
+                .map(|t| {
+                    let f = t as f64 / 50.0;
+                    [
+                        0.0,
+                        0.0,
+                        e.start.pos[0] + f * (e.goal[0] - e.start.pos[0]),
+                        e.start.pos[1] + f * (e.goal[1] - e.start.pos[1]),
+                        0.0,
+                        0.0,
+                    ]
+                })
+                .collect();
             crossing += (steps_in_wall(&maze, &line) > 0) as usize;
             got.push(maze.score(follow(&maze, &plan, e).0));
         }
@@ -483,7 +570,8 @@ mod tests {
         let (m, _) = mean_se(&got);
         assert!(m > 80.0, "following the expert's plan scores {m:.1}");
         // Standing still (a plan that stays at the start) scores far less.
-        let still: Vec<f64> = eps.iter().map(|e| maze.score(follow(&maze, &vec![[0.0, 0.0, e.start.pos[0], e.start.pos[1], 0.0, 0.0]; 128], e).0)).collect();
+        let still: Vec<f64> =
+            eps.iter().map(|e| maze.score(follow(&maze, &vec![[0.0, 0.0, e.start.pos[0], e.start.pos[1], 0.0, 0.0]; 128], e).0)).collect();
         assert!(mean_se(&still).0 < m - 40.0);
     }
 
@@ -505,13 +593,43 @@ mod tests {
         cfg.models.eval_batch = 64;
         let mut err = Vec::new();
         for ctx in [dataset::PlanContext::Diffuser, dataset::PlanContext::ClockAndEnds] {
-            let unet = UnetConfig { dim: 8, dim_mults: vec![1, 2], n_groups: 4, lstm_dim: 8, transition_dim: ctx.channels(), history_dim: 0, global_dim: 0, ..UnetConfig::default() };
+            let unet = UnetConfig {
+                dim: 8,
+                dim_mults: vec![1, 2],
+                n_groups: 4,
+                lstm_dim: 8,
+                transition_dim: ctx.channels(),
+                history_dim: 0,
+                global_dim: 0,
+                ..UnetConfig::default()
+            };
             let tc = TrainConfig { steps: 600, batch_size: 32, lr: 1e-3, val_every: 0, checkpoint_every: 600, ..TrainConfig::default() };
             let pins = dataset::PlanPins::Observations;
             let (ws, vs) = (dataset::window_set(&s, &lim, &w, h, ctx, pins), dataset::window_set(&s, &lim, &w[..16], h, ctx, pins));
             let mdir = dir.path().join(format!("{ctx:?}")).join(maze.kind.name()).join(Generative::Tcfm.name());
-            train(&Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }, &unet, &tc, &ws, &vs, crate::engine::models::DeviceKind::Flex, TrainPath::Fused, &mdir, false).unwrap();
-            let card = ModelCard { model: Generative::Tcfm, maze: maze.kind, unet, horizon: h, ddpm_timesteps: 8, cfm_prediction: CfmPrediction::Data, limits: lim.clone(), context: ctx, pins };
+            train(
+                &Cfm { prediction: CfmPrediction::Data, ..Cfm::default() },
+                &unet,
+                &tc,
+                &ws,
+                &vs,
+                crate::engine::models::DeviceKind::Flex,
+                TrainPath::Fused,
+                &mdir,
+                false,
+            )
+            .unwrap();
+            let card = ModelCard {
+                model: Generative::Tcfm,
+                maze: maze.kind,
+                unet,
+                horizon: h,
+                ddpm_timesteps: 8,
+                cfm_prediction: CfmPrediction::Data,
+                limits: lim.clone(),
+                context: ctx,
+                pins,
+            };
             crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card).unwrap();
             let p = Planner::load(&cfg, &dir.path().join(format!("{ctx:?}")), maze.kind, Generative::Tcfm).unwrap();
             let starts: Vec<[f64; 4]> = held.iter().map(|x| s.obs[x.start]).collect();
@@ -544,7 +662,10 @@ mod tests {
             err.push(e);
         }
         let (diffuser, context) = (err[0], err[1]);
-        assert!(context < 0.5 && context < 0.5 * diffuser, "mean distance of one-step plans from the expert's path: {context:.3} cells with the context, {diffuser:.3} without");
+        assert!(
+            context < 0.5 && context < 0.5 * diffuser,
+            "mean distance of one-step plans from the expert's path: {context:.3} cells with the context, {diffuser:.3} without"
+        );
     }
 
     #[test]
@@ -600,7 +721,8 @@ mod tests {
         let a = episodes(&maze, Task::Multi, 30, 1);
         let b = episodes(&maze, Task::Multi, 40, 1);
         assert!(a.iter().zip(&b).all(|(x, y)| x.start == y.start && x.goal == y.goal), "more episodes leave the first ones unchanged");
-        let goals: std::collections::BTreeSet<(i64, i64)> = a.iter().map(|e| (e.goal[0].round() as i64, e.goal[1].round() as i64)).collect();
+        let goals: std::collections::BTreeSet<(i64, i64)> =
+            a.iter().map(|e| (e.goal[0].round() as i64, e.goal[1].round() as i64)).collect();
         assert!(goals.len() > 5);
         assert!(episodes(&maze, Task::Single, 5, 1).iter().all(|e| e.goal == maze.goal_point()));
     }

@@ -100,7 +100,13 @@ impl WaypointController {
         let path = grid_path(maze, gridify(pos), target);
         self.waypoints = path
             .iter()
-            .map(|&(i, j)| if (i, j) == target { [i as f64, j as f64] } else { [i as f64 - 0.2 * rng.random::<f64>(), j as f64 - 0.2 * rng.random::<f64>()] })
+            .map(|&(i, j)| {
+                if (i, j) == target {
+                    [i as f64, j as f64]
+                } else {
+                    [i as f64 - 0.2 * rng.random::<f64>(), j as f64 - 0.2 * rng.random::<f64>()]
+                }
+            })
             .collect();
         self.idx = 0;
         self.target = Some(target);
@@ -226,7 +232,10 @@ mod tests {
             let start = m.reset(&mut rng);
             let (ret, first) = run_episode(&m, &mut WaypointController::default(), start, m.goal_point(), &mut rng);
             let first = first.expect("the expert reaches U-Maze's goal");
-            assert!(first >= 1 && (ret - (m.kind.episode_steps() - first + 1) as f64).abs() < 0.5, "arrived after {first} steps, return {ret}");
+            assert!(
+                first >= 1 && (ret - (m.kind.episode_steps() - first + 1) as f64).abs() < 0.5,
+                "arrived after {first} steps, return {ret}"
+            );
         }
     }
 

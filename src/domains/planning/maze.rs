@@ -158,8 +158,11 @@ impl Maze {
     /// D4RL's `reset_model`: a uniform free cell + U(−0.1, 0.1) per axis, velocity N(0, 0.1²).
     pub fn reset(&self, rng: &mut ChaCha8Rng) -> State {
         let (i, j) = self.free[rng.random_range(0..self.free.len())];
-        let n = crate::engine::models::cfm::randn(rng, 2);
-        State { pos: [i as f64 + rng.random_range(-0.1..0.1), j as f64 + rng.random_range(-0.1..0.1)], vel: [0.1 * n[0] as f64, 0.1 * n[1] as f64] }
+        let n = crate::engine::models::noise::randn(rng, 2);
+        State {
+            pos: [i as f64 + rng.random_range(-0.1..0.1), j as f64 + rng.random_range(-0.1..0.1)],
+            vel: [0.1 * n[0] as f64, 0.1 * n[1] as f64],
+        }
     }
 
     /// D4RL's `set_target()`: a uniform free cell + U(−0.1, 0.1) per axis.
@@ -225,7 +228,13 @@ impl Maze {
     /// One episode of this maze's length from `start` under `action(t, state)`: the return
     /// against `goal` and the first step after which the ball lay in the goal's disc;
     /// `on_step` sees every post-step state (the expert and a followed plan share this loop).
-    pub fn rollout(&self, start: State, goal: [f64; 2], mut action: impl FnMut(usize, &State) -> [f64; 2], mut on_step: impl FnMut(&State)) -> (f64, Option<usize>) {
+    pub fn rollout(
+        &self,
+        start: State,
+        goal: [f64; 2],
+        mut action: impl FnMut(usize, &State) -> [f64; 2],
+        mut on_step: impl FnMut(&State),
+    ) -> (f64, Option<usize>) {
         let mut s = start;
         let (mut ret, mut first) = (0.0, None);
         for t in 0..self.kind.episode_steps() {
@@ -262,7 +271,11 @@ impl Maze {
                 let dx = (lo[0] - p[0]).max(p[0] - lo[0] - 1.0).max(0.0);
                 let dy = (lo[1] - p[1]).max(p[1] - lo[1] - 1.0).max(0.0);
                 let inside = dx == 0.0 && dy == 0.0;
-                let d = if inside { -(p[0] - lo[0]).min(lo[0] + 1.0 - p[0]).min(p[1] - lo[1]).min(lo[1] + 1.0 - p[1]) } else { (dx * dx + dy * dy).sqrt() };
+                let d = if inside {
+                    -(p[0] - lo[0]).min(lo[0] + 1.0 - p[0]).min(p[1] - lo[1]).min(lo[1] + 1.0 - p[1])
+                } else {
+                    (dx * dx + dy * dy).sqrt()
+                };
                 best = best.min(d);
             }
         }
@@ -283,7 +296,9 @@ mod tests {
 
     #[test]
     fn layouts_have_the_documented_sizes_and_goals() {
-        for (k, free, goal, dims) in [(MazeKind::Umaze, 7, (1, 1), (5, 5)), (MazeKind::Medium, 26, (6, 6), (8, 8)), (MazeKind::Large, 46, (7, 9), (9, 12))] {
+        for (k, free, goal, dims) in
+            [(MazeKind::Umaze, 7, (1, 1), (5, 5)), (MazeKind::Medium, 26, (6, 6), (8, 8)), (MazeKind::Large, 46, (7, 9), (9, 12))]
+        {
             let m = Maze::new(k);
             assert_eq!(m.free.len(), free, "{k:?}");
             assert_eq!(m.goal, goal);
@@ -306,7 +321,14 @@ mod tests {
     fn walls_stop_the_ball_in_every_direction_and_at_corners_without_adding_energy() {
         let m = Maze::new(MazeKind::Umaze);
         // Free cell (1, 2): walls above (row 0), below (row 2, col 2) — and free to the sides.
-        for (u, name) in [([-1.0, 0.0], "up"), ([1.0, 0.0], "down"), ([0.0, -1.0], "left (along row 1 to the wall at col 0)"), ([0.0, 1.0], "right (to the wall at col 4)"), ([-1.0, -1.0], "corner"), ([1.0, 1.0], "corner")] {
+        for (u, name) in [
+            ([-1.0, 0.0], "up"),
+            ([1.0, 0.0], "down"),
+            ([0.0, -1.0], "left (along row 1 to the wall at col 0)"),
+            ([0.0, 1.0], "right (to the wall at col 4)"),
+            ([-1.0, -1.0], "corner"),
+            ([1.0, 1.0], "corner"),
+        ] {
             let states = push(&m, [1.0, 2.0], [0.0, 0.0], u, 3000);
             let mut speed_before = 0.0f64;
             for s in &states {
@@ -316,7 +338,11 @@ mod tests {
                 speed_before = speed;
             }
             let last = states.last().unwrap();
-            assert!(last.vel[0].abs() < 0.5 && last.vel[1].abs() < 0.5, "{name}: pressed against a wall it must be at rest, got {:?}", last.vel);
+            assert!(
+                last.vel[0].abs() < 0.5 && last.vel[1].abs() < 0.5,
+                "{name}: pressed against a wall it must be at rest, got {:?}",
+                last.vel
+            );
         }
     }
 

@@ -19,8 +19,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::domain::{Domain, Outcome, RunOptions};
-use crate::engine::models::train::{train_models, TrainJob};
 use crate::engine::models::train::TrainConfig;
+use crate::engine::models::train::{train_models, TrainJob};
 use crate::engine::models::unet::UnetConfig;
 use crate::engine::models::{Generative, Profile};
 use crate::engine::pipeline::{run_domain, Stage, StageCall, StageRunner};
@@ -146,7 +146,14 @@ impl crate::engine::pipeline::ConfigDefaults for PlanningConfig {
 }
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { episodes: 100, seed: 0, steps_study: vec![1, 2, 5, 10, 20, 50, 100, 256], steps_study_episodes: 20, map_episodes: 3, retrieval_k: 1 }
+        Self {
+            episodes: 100,
+            seed: 0,
+            steps_study: vec![1, 2, 5, 10, 20, 50, 100, 256],
+            steps_study_episodes: 20,
+            map_episodes: 3,
+            retrieval_k: 1,
+        }
     }
 }
 
@@ -162,7 +169,12 @@ impl ModelsConfig {
             Profile::Standard => {
                 let q = Self::profile(Profile::Quick);
                 let steps = q.steps.iter().map(|(&m, &n)| (m, 4 * n)).collect();
-                Self { profile: p, train: TrainConfig { steps: 4 * q.train.steps, val_every: 500, checkpoint_every: 500, ..q.train }, steps, ..q }
+                Self {
+                    profile: p,
+                    train: TrainConfig { steps: 4 * q.train.steps, val_every: 500, checkpoint_every: 500, ..q.train },
+                    steps,
+                    ..q
+                }
             }
             // Diffuser's Maze2D settings (DIFF-cfg): dim 32, 2e6 steps, batch 32 × 2, lr 2e-4.
             Profile::Paper => Self {
@@ -175,7 +187,16 @@ impl ModelsConfig {
                 pins: Default::default(),
                 one_step_share: 0.0,
                 unet,
-                train: TrainConfig { steps: 2_000_000, batch_size: 32, accumulate: 2, lr: 2e-4, ema_start: 2000, val_every: 5000, checkpoint_every: 5000, ..TrainConfig::default() },
+                train: TrainConfig {
+                    steps: 2_000_000,
+                    batch_size: 32,
+                    accumulate: 2,
+                    lr: 2e-4,
+                    ema_start: 2000,
+                    val_every: 5000,
+                    checkpoint_every: 5000,
+                    ..TrainConfig::default()
+                },
                 steps: BTreeMap::new(),
             },
             Profile::Quick => Self {
@@ -191,7 +212,18 @@ impl ModelsConfig {
                 // gained more at the quick budget but not at the standard one (2026-12-20, README).
                 one_step_share: 0.5,
                 unet: UnetConfig { dim: 16, ..unet },
-                train: TrainConfig { steps: 2000, batch_size: 32, accumulate: 1, lr: 1e-3, lr_schedule: crate::engine::models::train::LrSchedule::Cosine, ema_start: 100, val_every: 250, val_windows: 256, checkpoint_every: 250, ..TrainConfig::default() },
+                train: TrainConfig {
+                    steps: 2000,
+                    batch_size: 32,
+                    accumulate: 1,
+                    lr: 1e-3,
+                    lr_schedule: crate::engine::models::train::LrSchedule::Cosine,
+                    ema_start: 100,
+                    val_every: 250,
+                    val_windows: 256,
+                    checkpoint_every: 250,
+                    ..TrainConfig::default()
+                },
                 steps: BTreeMap::from([(MazeKind::Umaze, 3000), (MazeKind::Medium, 2500), (MazeKind::Large, 2000)]),
             },
         }
@@ -219,7 +251,12 @@ impl PlanningConfig {
         anyhow::ensure!((1..=8).contains(&levels), "models.unet.dim_mults: 1 to 8 levels, not {levels}");
         for m in &self.run.mazes {
             let h = m.horizon();
-            anyhow::ensure!(h % (1 << (levels - 1)) == 0, "models.unet.dim_mults: {levels} levels need a horizon divisible by {}, and {}'s is {h}", 1 << (levels - 1), m.name());
+            anyhow::ensure!(
+                h % (1 << (levels - 1)) == 0,
+                "models.unet.dim_mults: {levels} levels need a horizon divisible by {}, and {}'s is {h}",
+                1 << (levels - 1),
+                m.name()
+            );
         }
         Ok(())
     }
@@ -279,13 +316,27 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[&section(&(&c.cfg.data.seed, &steps)), &mazes_key(&c.cfg)], &outs, |dir| simulate_stage(&c.cfg, dir))
         }),
         Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().flat_map(|m| ["train", "val"].map(|sp| r.dir(s.name).join(m.name()).join(format!("{sp}.parquet")))).collect();
+            let outs: Vec<PathBuf> = c
+                .cfg
+                .run
+                .mazes
+                .iter()
+                .flat_map(|m| ["train", "val"].map(|sp| r.dir(s.name).join(m.name()).join(format!("{sp}.parquet"))))
+                .collect();
             let sim_dir = r.dir("simulate");
             let part = (c.cfg.data.train_windows, c.cfg.data.val_share, c.cfg.data.val_windows, c.cfg.data.windows);
             r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c.cfg.run.mazes.iter().flat_map(|m| Generative::ALL.map(|g| crate::engine::models::train::model_path(&r.dir(s.name).join(m.name()).join(g.name())))).collect();
+            let outs: Vec<PathBuf> = c
+                .cfg
+                .run
+                .mazes
+                .iter()
+                .flat_map(|m| {
+                    Generative::ALL.map(|g| crate::engine::models::train::model_path(&r.dir(s.name).join(m.name()).join(g.name())))
+                })
+                .collect();
             let (sim_dir, win_dir) = (r.dir("simulate"), r.dir("window"));
             // Evaluation settings are not part of training: changing them retrains nothing.
             let m = &c.cfg.models;
@@ -296,11 +347,21 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let train_dir = r.dir("train");
             let dir = r.dir(s.name);
             let part = (&c.cfg.evaluate, &c.cfg.run.tasks, c.cfg.models.eval_batch);
-            r.run(s.name, &[s.upstream, &section(&part)], &["metrics.parquet", "metrics.json", "episodes.parquet", "episodes.json"].map(|f| dir.join(f)), |dir| evaluate::run(&c.cfg, &r.dir("simulate"), &train_dir, dir))
+            r.run(
+                s.name,
+                &[s.upstream, &section(&part)],
+                &["metrics.parquet", "metrics.json", "episodes.parquet", "episodes.json"].map(|f| dir.join(f)),
+                |dir| evaluate::run(&c.cfg, &r.dir("simulate"), &train_dir, dir),
+            )
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");
-            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
+            r.run(
+                s.name,
+                &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()],
+                &[r.dir(s.name).join("report.md")],
+                |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir),
+            )
         }),
     ]
 }
@@ -362,8 +423,24 @@ fn simulate_stage(cfg: &PlanningConfig, dir: &Path) -> Result<StageSummary> {
         let scores: Vec<f64> = expert::reference_returns(&maze, 100, &mut rng).iter().map(|&r| maze.score(r)).collect();
         let (m, se) = mean_se(&scores);
         let goals = stream.goal.windows(2).filter(|w| w[0] != w[1]).count();
-        let summary = SimSummary { maze: k, stream_steps: n, paths: paths.last().map_or(0, |&p| p as usize + 1), goals_reached: goals, expert_score: m, expert_score_se: se, expert_episodes: scores.len(), seconds: t1.elapsed().as_secs_f64() };
-        println!("simulate: {}: {} steps, {} paths, expert score {:.1} ± {:.1} by D4RL's reference protocol (its ref_max: 100)", k.name(), n, summary.paths, m, se);
+        let summary = SimSummary {
+            maze: k,
+            stream_steps: n,
+            paths: paths.last().map_or(0, |&p| p as usize + 1),
+            goals_reached: goals,
+            expert_score: m,
+            expert_score_se: se,
+            expert_episodes: scores.len(),
+            seconds: t1.elapsed().as_secs_f64(),
+        };
+        println!(
+            "simulate: {}: {} steps, {} paths, expert score {:.1} ± {:.1} by D4RL's reference protocol (its ref_max: 100)",
+            k.name(),
+            n,
+            summary.paths,
+            m,
+            se
+        );
         crate::engine::util::write_json_atomic(&out.join("summary.json"), &summary)?;
         s.rows_out += n as u64;
         s.add(&format!("{}_paths", k.name()), summary.paths as u64);
@@ -433,14 +510,35 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
         let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h, ctx, pins), dataset::window_set(&stream, &limits, &vw, h, ctx, pins));
         s.rows_in += ts.n as u64;
         let tcfg = cfg.models.train_of(k);
-        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction, cfg.models.one_step_share)).collect();
+        let objs: Vec<_> = Generative::ALL
+            .iter()
+            .map(|m| m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction, cfg.models.one_step_share))
+            .collect();
         let mut jobs = Vec::new();
         for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
             let mdir = dir.join(k.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard { model: m, maze: k, unet: unet.clone(), horizon: h, ddpm_timesteps: k.diffusion_steps(), cfm_prediction: cfg.models.cfm_prediction, limits: limits.clone(), context: ctx, pins };
+            let card = ModelCard {
+                model: m,
+                maze: k,
+                unet: unet.clone(),
+                horizon: h,
+                ddpm_timesteps: k.diffusion_steps(),
+                cfm_prediction: cfg.models.cfm_prediction,
+                limits: limits.clone(),
+                context: ctx,
+                pins,
+            };
             crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card)?;
-            jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &tcfg, train_set: &ts, val_set: &vs, dir: mdir, label: k.name().to_string() });
+            jobs.push(TrainJob {
+                obj: obj.as_ref(),
+                unet: &unet,
+                cfg: &tcfg,
+                train_set: &ts,
+                val_set: &vs,
+                dir: mdir,
+                label: k.name().to_string(),
+            });
         }
         for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
             s.add_trained(&format!("{}_{}", k.name(), m.name()), &trained);
@@ -464,7 +562,8 @@ mod tests {
 
     #[test]
     fn a_partly_written_models_section_keeps_its_profiles_other_settings() {
-        let text = "[models]\nprofile = \"standard\"\n[models.unet]\ndim = 32\n[models.train]\nsteps = 8000\n[models.steps]\nlarge = 4000\n";
+        let text =
+            "[models]\nprofile = \"standard\"\n[models.unet]\ndim = 32\n[models.train]\nsteps = 8000\n[models.steps]\nlarge = 4000\n";
         let cfg: super::PlanningConfig = crate::engine::pipeline::parse_config(text).unwrap();
         let mut want = super::ModelsConfig::profile(crate::engine::models::Profile::Standard);
         (want.unet.dim, want.train.steps) = (32, 8000);

@@ -28,7 +28,11 @@ struct Provenance<'a> {
 }
 
 fn find(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
-    rows.iter().find(|r| r.maze == maze && r.task == task && r.model == model && r.sampling_steps == steps && r.study == study && r.metric == metric).map(|r| r.value)
+    rows.iter()
+        .find(|r| {
+            r.maze == maze && r.task == task && r.model == model && r.sampling_steps == steps && r.study == study && r.metric == metric
+        })
+        .map(|r| r.value)
 }
 
 fn cell(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str) -> String {
@@ -41,7 +45,12 @@ fn cell(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, s
 /// The mean and standard error of `a − b` episode by episode (the same episodes), where both
 /// models have rows for every one of them.
 fn paired_difference(eps: &[EpisodeRow], maze: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
-    let scores = |(m, n): (&str, i64)| -> std::collections::BTreeMap<u64, f64> { eps.iter().filter(|e| e.maze == maze && e.task == task && e.model == m && e.sampling_steps == n).map(|e| (e.episode, e.score)).collect() };
+    let scores = |(m, n): (&str, i64)| -> std::collections::BTreeMap<u64, f64> {
+        eps.iter()
+            .filter(|e| e.maze == maze && e.task == task && e.model == m && e.sampling_steps == n)
+            .map(|e| (e.episode, e.score))
+            .collect()
+    };
     let (x, y) = (scores(a), scores(b));
     if x.is_empty() || x.len() != y.len() {
         return None;
@@ -56,8 +65,14 @@ pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
             let get = |m: &str, n: i64| find(rows, k, task, m, n, "main", "score");
-            let (Some(c1), Some(d1), Some(ct), Some(dt)) = (get("tcfm", 1), get("ddpm", 1), get("tcfm", t), get("ddpm", t)) else { continue };
-            let verdict = if c1 >= 100.0 { "**meets** the target of 100".to_string() } else { format!("falls **short** of the target of 100 by {:.1}", 100.0 - c1) };
+            let (Some(c1), Some(d1), Some(ct), Some(dt)) = (get("tcfm", 1), get("ddpm", 1), get("tcfm", t), get("ddpm", t)) else {
+                continue;
+            };
+            let verdict = if c1 >= 100.0 {
+                "**meets** the target of 100".to_string()
+            } else {
+                format!("falls **short** of the target of 100 by {:.1}", 100.0 - c1)
+            };
             let _ = writeln!(
                 out,
                 "- {} {}: T-CFM with one sampling step scores {c1:.1} ({verdict}); the diffusion planner with one step {d1:.1} ({}); at N = {t}: T-CFM {ct:.1}, DDPM {dt:.1}.",
@@ -66,14 +81,19 @@ pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
                 if c1 > d1 { format!("T-CFM ahead by {:.1}", c1 - d1) } else { format!("DDPM ahead by {:.1}", d1 - c1) }
             );
             // Whether the one-step score is lost to episodes that never arrive or to late arrivals.
-            let one: Vec<&EpisodeRow> = eps.iter().filter(|e| e.maze == k && e.task == task && e.model == "tcfm" && e.sampling_steps == 1).collect();
+            let one: Vec<&EpisodeRow> =
+                eps.iter().filter(|e| e.maze == k && e.task == task && e.model == "tcfm" && e.sampling_steps == 1).collect();
             let (arrived, missed): (Vec<&EpisodeRow>, Vec<&EpisodeRow>) = one.iter().partition(|e| e.steps_to_goal.is_some());
             match (mean_score(&arrived), mean_score(&missed)) {
                 (Some(_), None) => {
                     let _ = writeln!(out, "  The ball reached the goal in all {} episodes with one-step T-CFM plans.", one.len());
                 }
                 (None, Some(m)) => {
-                    let _ = writeln!(out, "  With one-step T-CFM plans the ball reached the goal in none of the {} episodes (mean score {m:.1}).", one.len());
+                    let _ = writeln!(
+                        out,
+                        "  With one-step T-CFM plans the ball reached the goal in none of the {} episodes (mean score {m:.1}).",
+                        one.len()
+                    );
                 }
                 (Some(a), Some(m)) => {
                     let _ = writeln!(out, "  With one-step T-CFM plans the ball reached the goal in {} of {} episodes; those scored {a:.1} on average, the remaining {} scored {m:.1}.", arrived.len(), one.len(), missed.len());
@@ -82,12 +102,22 @@ pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
             }
             if let Some(r) = get(RETRIEVAL, 0) {
                 let than = match paired_difference(eps, k, task, (RETRIEVAL, 0), ("tcfm", 1)) {
-                    Some((d, se)) if d > 2.0 * se => format!("{d:.1} ± {se:.1} more than one-step T-CFM on the same episodes, so its data supports more than the network learnt"),
-                    Some((d, se)) if d < -2.0 * se => format!("{:.1} ± {se:.1} less than one-step T-CFM on the same episodes: the network does better than looking up", -d),
-                    Some((d, se)) => format!("level with one-step T-CFM ({d:+.1} ± {se:.1} on the same episodes, within two standard errors)"),
+                    Some((d, se)) if d > 2.0 * se => format!(
+                        "{d:.1} ± {se:.1} more than one-step T-CFM on the same episodes, so its data supports more than the network learnt"
+                    ),
+                    Some((d, se)) if d < -2.0 * se => format!(
+                        "{:.1} ± {se:.1} less than one-step T-CFM on the same episodes: the network does better than looking up",
+                        -d
+                    ),
+                    Some((d, se)) => {
+                        format!("level with one-step T-CFM ({d:+.1} ± {se:.1} on the same episodes, within two standard errors)")
+                    }
                     None => format!("{:+.1} against one-step T-CFM", r - c1),
                 };
-                let _ = writeln!(out, "  Retrieval (no network: the plan is looked up among the expert's train windows) scores {r:.1}: {than}.");
+                let _ = writeln!(
+                    out,
+                    "  Retrieval (no network: the plan is looked up among the expert's train windows) scores {r:.1}: {than}."
+                );
             }
             if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
                 let _ = writeln!(out, "  The paper's N = 1 figures for this maze: T-CFM {pc}, diffusion {pd} (UNVERIFIED in our reference): ours are {:+.1} and {:+.1} from them.", c1 - pc, d1 - pd);
@@ -102,7 +132,16 @@ fn sim_table(sims: &[SimSummary]) -> String {
     let mut out = String::from("## The expert data and the expert's score\n\nThe expert is D4RL's Q-iteration waypoint controller (gains 10 / −1) on our point-mass simulator. D4RL's ref_max is that controller's mean return in MuJoCo under its reference protocol (`maze2d_controller.py`: 100 episodes of one controller that, after the first episode, no longer replans), so run the same way on a correct simulator it scores near 100. The Table IV column \"expert\" replans for every episode and scores far higher.\n\n| maze | stream steps | paths (goal departures) | goals reached | expert score (D4RL's protocol, 100 episodes) | D4RL ref_min / ref_max |\n|---|---|---|---|---|---|\n");
     for s in sims {
         let (lo, hi) = s.maze.reference_returns();
-        let _ = writeln!(out, "| {} | {} | {} | {} | {:.1} ± {:.1} | {lo} / {hi} |", s.maze.name(), s.stream_steps, s.paths, s.goals_reached, s.expert_score, s.expert_score_se);
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {} | {:.1} ± {:.1} | {lo} / {hi} |",
+            s.maze.name(),
+            s.stream_steps,
+            s.paths,
+            s.goals_reached,
+            s.expert_score,
+            s.expert_score_se
+        );
     }
     out.push('\n');
     out
@@ -137,11 +176,24 @@ fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
-            let share = |m: &str, n: i64| match (find(rows, k, task, m, n, "main", "through_wall_share"), find(rows, k, task, m, n, "main", "in_wall_step_share")) {
+            let share = |m: &str, n: i64| match (
+                find(rows, k, task, m, n, "main", "through_wall_share"),
+                find(rows, k, task, m, n, "main", "in_wall_step_share"),
+            ) {
                 (Some(a), Some(b)) => format!("{:.0} % of plans, {:.1} % of steps", 100.0 * a, 100.0 * b),
                 _ => "–".into(),
             };
-            let _ = writeln!(out, "| {} | {} | {} | {} | {} | {} | {} |", k.name(), task.name(), share("tcfm", 1), share("ddpm", 1), share("tcfm", t), share("ddpm", t), share(RETRIEVAL, 0));
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} | {} | {} | {} | {} |",
+                k.name(),
+                task.name(),
+                share("tcfm", 1),
+                share("ddpm", 1),
+                share("tcfm", t),
+                share("ddpm", t),
+                share(RETRIEVAL, 0)
+            );
         }
     }
     out.push_str("\nThe paper's Table IV is in our reference material only as U-Maze's N = 1 pair (T-CFM 106.7, diffusion 50.7; average over the mazes 109.9 vs 34.2, both N = 256 near 116); Diffuser's own Table 1 (N = T): 113.9 / 121.5 / 123.0 single goal, 128.9 / 127.2 / 132.1 Multi2D (UNVERIFIED).\n\n");
@@ -167,7 +219,13 @@ fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> Str
     for &k in mazes {
         for &task in tasks {
             for (lo, hi) in BANDS {
-                let band = |model: &str, n: i64| -> Vec<&EpisodeRow> { eps.iter().filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n && (lo..=hi).contains(&e.maze_moves)).collect() };
+                let band = |model: &str, n: i64| -> Vec<&EpisodeRow> {
+                    eps.iter()
+                        .filter(|e| {
+                            e.maze == k && e.task == task && e.model == model && e.sampling_steps == n && (lo..=hi).contains(&e.maze_moves)
+                        })
+                        .collect()
+                };
                 let expert = band("expert", 0);
                 if expert.is_empty() {
                     continue;
@@ -176,9 +234,22 @@ fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> Str
                 let tcfm = band("tcfm", 1);
                 let mut arrivals: Vec<i64> = tcfm.iter().filter_map(|e| e.steps_to_goal).collect();
                 arrivals.sort_unstable();
-                let arrived = if arrivals.is_empty() { format!("– (0 of {})", tcfm.len()) } else { format!("{} ({} of {})", arrivals[arrivals.len() / 2], arrivals.len(), tcfm.len()) };
+                let arrived = if arrivals.is_empty() {
+                    format!("– (0 of {})", tcfm.len())
+                } else {
+                    format!("{} ({} of {})", arrivals[arrivals.len() / 2], arrivals.len(), tcfm.len())
+                };
                 let moves = if hi == i64::MAX { format!("{lo}+") } else { format!("{lo}–{hi}") };
-                let _ = writeln!(out, "| {} | {} | {moves} | {} | {} | {} | {} | {arrived} |", k.name(), task.name(), expert.len(), mean(&expert), mean(&tcfm), mean(&band("ddpm", 1)));
+                let _ = writeln!(
+                    out,
+                    "| {} | {} | {moves} | {} | {} | {} | {} | {arrived} |",
+                    k.name(),
+                    task.name(),
+                    expert.len(),
+                    mean(&expert),
+                    mean(&tcfm),
+                    mean(&band("ddpm", 1))
+                );
             }
         }
     }
@@ -190,10 +261,12 @@ fn steps_table(rows: &[PlanRow], mazes: &[MazeKind]) -> String {
     let mut out = String::from("## Score against sampling steps (single goal, the first study episodes)\n\n| maze | model | N | score | ms per plan |\n|---|---|---|---|---|\n");
     for &k in mazes {
         for m in ["tcfm", "ddpm"] {
-            let mut ns: Vec<i64> = rows.iter().filter(|r| r.maze == k && r.model == m && r.study == "steps_study").map(|r| r.sampling_steps).collect();
+            let mut ns: Vec<i64> =
+                rows.iter().filter(|r| r.maze == k && r.model == m && r.study == "steps_study").map(|r| r.sampling_steps).collect();
             ns.dedup();
             for n in ns {
-                let ms = find(rows, k, Task::Single, m, n, "steps_study", "seconds_per_plan").map_or("–".into(), |s| format!("{:.1}", s * 1e3));
+                let ms = find(rows, k, Task::Single, m, n, "steps_study", "seconds_per_plan")
+                    .map_or("–".into(), |s| format!("{:.1}", s * 1e3));
                 let _ = writeln!(out, "| {} | {m} | {n} | {} | {ms} |", k.name(), cell(rows, k, Task::Single, m, n, "steps_study"));
             }
         }
@@ -214,11 +287,17 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
         let root = SVGBackend::with_string(&mut svg, ((w * scale) as u32 + 10 + LEGEND_W, (h * scale) as u32 + 34)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let (plot, side) = root.split_horizontally((w * scale) as u32 + 10);
-        let mut chart = ChartBuilder::on(&plot).caption(title, ("sans-serif", 12)).margin(5).build_cartesian_2d(-0.7..(w - 0.7), (h - 0.7)..-0.7).map_err(err)?;
+        let mut chart = ChartBuilder::on(&plot)
+            .caption(title, ("sans-serif", 12))
+            .margin(5)
+            .build_cartesian_2d(-0.7..(w - 0.7), (h - 0.7)..-0.7)
+            .map_err(err)?;
         let walls: Vec<_> = (0..maze.rows as i64)
             .flat_map(|i| (0..maze.cols as i64).map(move |j| (i, j)))
             .filter(|&(i, j)| maze.is_wall(i, j))
-            .map(|(i, j)| Rectangle::new([(j as f64 - 0.7, i as f64 - 0.7), (j as f64 + 0.3, i as f64 + 0.3)], RGBColor(90, 90, 90).filled()))
+            .map(|(i, j)| {
+                Rectangle::new([(j as f64 - 0.7, i as f64 - 0.7), (j as f64 + 0.3, i as f64 + 0.3)], RGBColor(90, 90, 90).filled())
+            })
             .collect();
         chart.draw_series(walls).map_err(err)?;
         let palette = Palette::new(&["tcfm", "ddpm", RETRIEVAL]);
@@ -230,7 +309,11 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
         }
         chart.draw_series(std::iter::once(Circle::new((e.start[1], e.start[0]), 5, BLACK.filled()))).map_err(err)?;
         chart.draw_series(std::iter::once(TriangleMarker::new((e.goal[1], e.goal[0]), 7, RED.filled()))).map_err(err)?;
-        let mut entries: Vec<(String, Mark)> = which.iter().filter(|(m, n)| e.plans.iter().any(|p| p.0 == *m && p.1 == *n)).map(|(m, n)| (if *n == 0 { m.to_string() } else { format!("{m} N={n}") }, Mark::Line(palette.of(m)))).collect();
+        let mut entries: Vec<(String, Mark)> = which
+            .iter()
+            .filter(|(m, n)| e.plans.iter().any(|p| p.0 == *m && p.1 == *n))
+            .map(|(m, n)| (if *n == 0 { m.to_string() } else { format!("{m} N={n}") }, Mark::Line(palette.of(m))))
+            .collect();
         entries.extend([("start".to_string(), Mark::Dot(BLACK)), ("goal".to_string(), Mark::Triangle(RED))]);
         side_legend(&side, &entries, 11)?;
         root.present().map_err(err)?;
@@ -244,12 +327,21 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let rows: Vec<PlanRow> = crate::engine::util::read_json(&ev.join("metrics.json"))?;
     let maps: Vec<MapEpisode> = crate::engine::util::read_json(&ev.join("maps.json"))?;
     let eps: Vec<EpisodeRow> = crate::engine::util::read_json(&ev.join("episodes.json"))?;
-    let sims: Vec<SimSummary> = cfg.run.mazes.iter().map(|m| crate::engine::util::read_json(&sim_dir.join(m.name()).join("summary.json"))).collect::<Result<_>>()?;
+    let sims: Vec<SimSummary> = cfg
+        .run
+        .mazes
+        .iter()
+        .map(|m| crate::engine::util::read_json(&sim_dir.join(m.name()).join("summary.json")))
+        .collect::<Result<_>>()?;
     s.rows_in = rows.len() as u64;
     let run_id = crate::engine::report::run_id(fingerprint);
     let (mazes, tasks) = (&cfg.run.mazes, &cfg.run.tasks);
     let mut md = String::new();
-    let _ = writeln!(md, "# Planning report `{run_id}`: Maze2D {} (simulated)\n", mazes.iter().map(|m| m.name()).collect::<Vec<_>>().join(", "));
+    let _ = writeln!(
+        md,
+        "# Planning report `{run_id}`: Maze2D {} (simulated)\n",
+        mazes.iter().map(|m| m.name()).collect::<Vec<_>>().join(", ")
+    );
     let m = &cfg.models;
     let _ = writeln!(
         md,
@@ -310,14 +402,33 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
             .iter()
             .map(|model| {
-                let pts = rows.iter().filter(|r| r.maze == k && r.model == *model && r.study == "steps_study" && r.metric == "score").map(|r| (r.sampling_steps as f64, r.value)).collect();
+                let pts = rows
+                    .iter()
+                    .filter(|r| r.maze == k && r.model == *model && r.study == "steps_study" && r.metric == "score")
+                    .map(|r| (r.sampling_steps as f64, r.value))
+                    .collect();
                 (model.to_string(), pts)
             })
             .collect();
-        body.push_str(&line_chart(&format!("{}: score vs sampling steps", k.name()), "sampling steps (log)", "normalised score", &study, true, &Palette::new(&["tcfm", "ddpm"]))?);
+        body.push_str(&line_chart(
+            &format!("{}: score vs sampling steps", k.name()),
+            "sampling steps (log)",
+            "normalised score",
+            &study,
+            true,
+            &Palette::new(&["tcfm", "ddpm"]),
+        )?);
         for (i, e) in maps.iter().filter(|e| e.maze == k).enumerate() {
-            body.push_str(&maze_svg(e, &[("tcfm", 1), ("ddpm", 1), (RETRIEVAL, 0)], &format!("{} episode {i}: one sampling step (and retrieval)", k.name()))?);
-            body.push_str(&maze_svg(e, &[("tcfm", 2), ("ddpm", 2)], &format!("{} episode {i}: plans after two sampling steps (Fig. 5)", k.name()))?);
+            body.push_str(&maze_svg(
+                e,
+                &[("tcfm", 1), ("ddpm", 1), (RETRIEVAL, 0)],
+                &format!("{} episode {i}: one sampling step (and retrieval)", k.name()),
+            )?);
+            body.push_str(&maze_svg(
+                e,
+                &[("tcfm", 2), ("ddpm", 2)],
+                &format!("{} episode {i}: plans after two sampling steps (Fig. 5)", k.name()),
+            )?);
         }
         body.push_str("</div>\n");
     }
@@ -335,7 +446,17 @@ mod tests {
     use super::*;
 
     fn row(maze: MazeKind, model: &str, n: i64, metric: &str, v: f64) -> PlanRow {
-        PlanRow { maze, task: Task::Single, model: model.into(), sampling_steps: n, seed: 0, episodes: 100, study: "main".into(), metric: metric.into(), value: v }
+        PlanRow {
+            maze,
+            task: Task::Single,
+            model: model.into(),
+            sampling_steps: n,
+            seed: 0,
+            episodes: 100,
+            study: "main".into(),
+            metric: metric.into(),
+            value: v,
+        }
     }
 
     #[test]
@@ -399,9 +520,17 @@ mod tests {
             steps_to_goal: arrived,
             plan_steps_in_wall: Some(0),
         };
-        let eps = vec![ep(MazeKind::Umaze, 110.0, Some(90)), ep(MazeKind::Medium, 120.0, Some(240)), ep(MazeKind::Medium, 100.0, Some(250)), ep(MazeKind::Medium, -5.0, None)];
+        let eps = vec![
+            ep(MazeKind::Umaze, 110.0, Some(90)),
+            ep(MazeKind::Medium, 120.0, Some(240)),
+            ep(MazeKind::Medium, 100.0, Some(250)),
+            ep(MazeKind::Medium, -5.0, None),
+        ];
         let never = findings(&rows, &[ep(MazeKind::Medium, -5.0, None)], &[MazeKind::Medium], &[Task::Single]);
-        assert!(never.contains("reached the goal in none of the 1 episodes (mean score -5.0)."), "no arrivals are not a mean of 0: {never}");
+        assert!(
+            never.contains("reached the goal in none of the 1 episodes (mean score -5.0)."),
+            "no arrivals are not a mean of 0: {never}"
+        );
         let f = findings(&rows, &eps, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single]);
         // Retrieval against one-step T-CFM is judged episode by episode.
         let mut with_r = rows.clone();
@@ -409,7 +538,13 @@ mod tests {
         let on = |scores: [f64; 3]| {
             let mut e = eps.clone();
             for (i, sc) in scores.into_iter().enumerate() {
-                e.push(EpisodeRow { model: RETRIEVAL.into(), sampling_steps: 0, score: sc, episode: i as u64, ..ep(MazeKind::Medium, 0.0, None) });
+                e.push(EpisodeRow {
+                    model: RETRIEVAL.into(),
+                    sampling_steps: 0,
+                    score: sc,
+                    episode: i as u64,
+                    ..ep(MazeKind::Medium, 0.0, None)
+                });
             }
             for (i, x) in e.iter_mut().filter(|x| x.maze == MazeKind::Medium && x.model == "tcfm").enumerate() {
                 x.episode = i as u64;
@@ -425,7 +560,10 @@ mod tests {
         assert!(f.contains("reached the goal in all 1 episodes"), "{f}");
         assert!(f.contains("reached the goal in 2 of 3 episodes; those scored 110.0 on average, the remaining 1 scored -5.0."), "{f}");
         assert!(f.contains("umaze single: T-CFM with one sampling step scores 104.0 (**meets**"), "{f}");
-        assert!(f.contains("medium single: T-CFM with one sampling step scores 71.5 (falls **short** of the target of 100 by 28.5)"), "{f}");
+        assert!(
+            f.contains("medium single: T-CFM with one sampling step scores 71.5 (falls **short** of the target of 100 by 28.5)"),
+            "{f}"
+        );
         assert!(f.contains("ours are -2.7 and -30.7"), "the paper's U-Maze pair: {f}");
         let t = table_four(&rows, &[MazeKind::Umaze], &[Task::Single]);
         assert!(t.contains("| umaze | single | 104.0 ± 2.0 | 20.0 ± 2.0 | 110.0 ± 2.0 | 112.0 ± 2.0 | 64 |"), "{t}");

@@ -114,7 +114,10 @@ pub fn particle_filter(w: &TrackWindow, k: usize, cfg: &ParticleFilterConfig, se
         }
         while next < d.len() && d[next].0 >= ago {
             let (_, dx, dy) = d[next];
-            let w: Vec<f64> = ps.iter().map(|p| (-((p.x - dx).powi(2) + (p.y - dy).powi(2)) / (2.0 * cfg.detection_sigma.powi(2))).exp() + 1e-300).collect();
+            let w: Vec<f64> = ps
+                .iter()
+                .map(|p| (-((p.x - dx).powi(2) + (p.y - dy).powi(2)) / (2.0 * cfg.detection_sigma.powi(2))).exp() + 1e-300)
+                .collect();
             ps = resample(&ps, &w, &mut rng);
             for p in ps.iter_mut() {
                 // The detection is exact: particles keep their motion and move onto it.
@@ -170,7 +173,10 @@ mod tests {
             seed: 0,
             start: 100,
             future: vec![[0.0; 2]; HORIZON],
-            detections: dets.iter().map(|&(ago, x, y)| [(ago / MAX_STEPS as f64) as f32, normalise(x) as f32, normalise(y) as f32]).collect(),
+            detections: dets
+                .iter()
+                .map(|&(ago, x, y)| [(ago / MAX_STEPS as f64) as f32, normalise(x) as f32, normalise(y) as f32])
+                .collect(),
             global: [0.1, 0.1, 0.02],
         }
     }

@@ -11,7 +11,9 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use arrow_array::builder::{Float32Builder, ListBuilder};
-use arrow_array::{Array, ArrayRef, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, ListArray, RecordBatch, StringArray, UInt64Array};
+use arrow_array::{
+    Array, ArrayRef, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, ListArray, RecordBatch, StringArray, UInt64Array,
+};
 use arrow_schema::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
@@ -113,7 +115,11 @@ pub fn windows_of(e: &Episode, dataset: Dataset, split: &str, stride: usize) -> 
             start,
             future: (start..start + HORIZON).map(pos).collect(),
             detections,
-            global: [(e.known_hideout.0 as f64 / SIZE as f64) as f32, (e.known_hideout.1 as f64 / SIZE as f64) as f32, (start as f64 / MAX_STEPS as f64) as f32],
+            global: [
+                (e.known_hideout.0 as f64 / SIZE as f64) as f32,
+                (e.known_hideout.1 as f64 / SIZE as f64) as f32,
+                (start as f64 / MAX_STEPS as f64) as f32,
+            ],
         });
     }
     out
@@ -142,8 +148,12 @@ pub fn episodes_batch(dataset: Dataset, split: &str, episodes: &[Episode]) -> Re
         Field::new("helicopter_x", DataType::Int32, false),
         Field::new("helicopter_y", DataType::Int32, false),
     ]));
-    let i32s = |f: &dyn Fn(&Episode, &super::sim::Step) -> i32| -> ArrayRef { Arc::new(Int32Array::from_iter_values(rows.iter().map(|(e, s)| f(e, s)))) };
-    let opt = |f: &dyn Fn(&super::sim::Step) -> i32| -> ArrayRef { Arc::new(Int32Array::from(rows.iter().map(|(_, s)| s.detected_by.map(|_| f(s))).collect::<Vec<_>>())) };
+    let i32s = |f: &dyn Fn(&Episode, &super::sim::Step) -> i32| -> ArrayRef {
+        Arc::new(Int32Array::from_iter_values(rows.iter().map(|(e, s)| f(e, s))))
+    };
+    let opt = |f: &dyn Fn(&super::sim::Step) -> i32| -> ArrayRef {
+        Arc::new(Int32Array::from(rows.iter().map(|(_, s)| s.detected_by.map(|_| f(s))).collect::<Vec<_>>()))
+    };
     let cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(rows.iter().map(|_| dataset.name()))),
         Arc::new(StringArray::from_iter_values(rows.iter().map(|_| split))),
@@ -172,19 +182,34 @@ pub fn episodes_batch(dataset: Dataset, split: &str, episodes: &[Episode]) -> Re
 pub fn read_episodes(path: &Path, dataset: Dataset) -> Result<Vec<(String, Episode)>> {
     use super::sim::{Detector, Step};
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(|| format!("reading {}", path.display()))?.build()?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .with_context(|| format!("reading {}", path.display()))?
+        .build()?;
     let mut out: Vec<(String, Episode)> = Vec::new();
     for b in reader {
         let b = b.with_context(|| format!("reading {}", path.display()))?;
         let col = |n: &str| b.column_by_name(n).with_context(|| format!("{}: no column {n}", path.display()));
-        let i32c = |n: &str| -> Result<Int32Array> { Ok(col(n)?.as_any().downcast_ref::<Int32Array>().with_context(|| format!("{}: {n} is not int32", path.display()))?.clone()) };
+        let i32c = |n: &str| -> Result<Int32Array> {
+            Ok(col(n)?.as_any().downcast_ref::<Int32Array>().with_context(|| format!("{}: {n} is not int32", path.display()))?.clone())
+        };
         let split = col("split")?.as_any().downcast_ref::<StringArray>().context("split")?.clone();
         let by = col("detected_by")?.as_any().downcast_ref::<StringArray>().context("detected_by")?.clone();
         let seed = col("seed")?.as_any().downcast_ref::<UInt64Array>().context("seed")?.clone();
         let t = col("t_min")?.as_any().downcast_ref::<Int64Array>().context("t_min")?.clone();
         let speed = col("speed")?.as_any().downcast_ref::<Float64Array>().context("speed")?.clone();
-        let [x, y, kx, ky, u1x, u1y, u2x, u2y, hx, hy] =
-            ["x", "y", "known_hideout_x", "known_hideout_y", "unknown_hideout_1_x", "unknown_hideout_1_y", "unknown_hideout_2_x", "unknown_hideout_2_y", "helicopter_x", "helicopter_y"].map(i32c);
+        let [x, y, kx, ky, u1x, u1y, u2x, u2y, hx, hy] = [
+            "x",
+            "y",
+            "known_hideout_x",
+            "known_hideout_y",
+            "unknown_hideout_1_x",
+            "unknown_hideout_1_y",
+            "unknown_hideout_2_x",
+            "unknown_hideout_2_y",
+            "helicopter_x",
+            "helicopter_y",
+        ]
+        .map(i32c);
         let (x, y, kx, ky, u1x, u1y, u2x, u2y, hx, hy) = (x?, y?, kx?, ky?, u1x?, u1y?, u2x?, u2y?, hx?, hy?);
         for i in 0..b.num_rows() {
             let detected_by = if by.is_null(i) {
@@ -197,7 +222,14 @@ pub fn read_episodes(path: &Path, dataset: Dataset) -> Result<Vec<(String, Episo
                     other => anyhow::bail!("{}: row {i}: unknown detector {other:?}", path.display()),
                 })
             };
-            let step = Step { t: t.value(i) as usize, x: x.value(i), y: y.value(i), speed: speed.value(i), detected_by, helicopter: (hx.value(i), hy.value(i)) };
+            let step = Step {
+                t: t.value(i) as usize,
+                x: x.value(i),
+                y: y.value(i),
+                speed: speed.value(i),
+                detected_by,
+                helicopter: (hx.value(i), hy.value(i)),
+            };
             let new_episode = out.last().is_none_or(|(sp, e)| sp != split.value(i) || e.seed != seed.value(i));
             if new_episode {
                 anyhow::ensure!(step.t == 0, "{}: row {i}: episode {} does not start at minute 0", path.display(), seed.value(i));
@@ -214,7 +246,14 @@ pub fn read_episodes(path: &Path, dataset: Dataset) -> Result<Vec<(String, Episo
                 ));
             }
             let e = &mut out.last_mut().expect("pushed above").1;
-            anyhow::ensure!(step.t == e.steps.len(), "{}: row {i}: episode {} skips from minute {} to {}", path.display(), e.seed, e.steps.len(), step.t);
+            anyhow::ensure!(
+                step.t == e.steps.len(),
+                "{}: row {i}: episode {} skips from minute {} to {}",
+                path.display(),
+                e.seed,
+                e.steps.len(),
+                step.t
+            );
             e.steps.push(step);
         }
     }
@@ -279,11 +318,18 @@ pub fn read_windows(path: &Path) -> Result<Vec<TrackWindow>> {
             .map(|n| crate::engine::parquet::column::<ListArray>(&b, n).with_context(at))
             .collect::<Result<_>>()?;
         for i in 0..b.num_rows() {
-            let get = |k: usize| -> Vec<f32> { lists[k].value(i).as_any().downcast_ref::<Float32Array>().map(|a| a.values().to_vec()).unwrap_or_default() };
+            let get = |k: usize| -> Vec<f32> {
+                lists[k].value(i).as_any().downcast_ref::<Float32Array>().map(|a| a.values().to_vec()).unwrap_or_default()
+            };
             let (fx, fy) = (get(0), get(1));
             let (dt, dx, dy) = (get(2), get(3), get(4));
             let g = get(5);
-            anyhow::ensure!(fx.len() == HORIZON && fy.len() == HORIZON && g.len() == GLOBAL && dt.len() == dx.len() && dx.len() == dy.len(), "{}: window {} has malformed lists", path.display(), ids.value(i));
+            anyhow::ensure!(
+                fx.len() == HORIZON && fy.len() == HORIZON && g.len() == GLOBAL && dt.len() == dx.len() && dx.len() == dy.len(),
+                "{}: window {} has malformed lists",
+                path.display(),
+                ids.value(i)
+            );
             out.push(TrackWindow {
                 window_id: ids.value(i).to_string(),
                 split: split.value(i).to_string(),
@@ -449,7 +495,11 @@ pub fn window_set(windows: &[TrackWindow], target: &FittedTarget) -> crate::engi
             ws.history.extend_from_slice(&d);
             if let (Some(s), Some(last)) = (target.token_motion, w.detections.last()) {
                 // Padding tokens stay zero.
-                let motion = if k < w.detections.len() { [d[0] * MAX_STEPS as f32 / 60.0, (d[1] - last[1]) / s, (d[2] - last[2]) / s] } else { [0.0; 3] };
+                let motion = if k < w.detections.len() {
+                    [d[0] * MAX_STEPS as f32 / 60.0, (d[1] - last[1]) / s, (d[2] - last[2]) / s]
+                } else {
+                    [0.0; 3]
+                };
                 ws.history.extend_from_slice(&motion);
             }
         }
@@ -470,9 +520,23 @@ mod tests {
 
     fn episode() -> Episode {
         let steps = (0..50)
-            .map(|t| Step { t, x: 2000 - t as i32 * 7, y: 2100, speed: 7.0, detected_by: (t % 10 == 5).then_some(Detector::Camera), helicopter: (0, 0) })
+            .map(|t| Step {
+                t,
+                x: 2000 - t as i32 * 7,
+                y: 2100,
+                speed: 7.0,
+                detected_by: (t % 10 == 5).then_some(Detector::Camera),
+                helicopter: (0, 0),
+            })
             .collect();
-        Episode { seed: 3, detection_factor: 4.0, start: (2000, 2100), known_hideout: (1214, 607), unknown_hideouts: [(1, 2), (3, 4)], steps }
+        Episode {
+            seed: 3,
+            detection_factor: 4.0,
+            start: (2000, 2100),
+            known_hideout: (1214, 607),
+            unknown_hideouts: [(1, 2), (3, 4)],
+            steps,
+        }
     }
 
     #[test]
@@ -493,16 +557,27 @@ mod tests {
         let fitted = FittedTarget::fit(Target::Relative, &w);
         let rel = window_set(&w, &fitted);
         let at = 20 * 120 * 2;
-        assert!((rel.future[at] * fitted.scale[0][0] - (w20.future[0][0] - w20.detections[2][1])).abs() < 1e-6, "relative: from the last detection, scaled");
+        assert!(
+            (rel.future[at] * fitted.scale[0][0] - (w20.future[0][0] - w20.detections[2][1])).abs() < 1e-6,
+            "relative: from the last detection, scaled"
+        );
         assert!((fitted.inverse(w20, 0, 0, rel.future[at]) - w20.future[0][0]).abs() < 1e-6, "and back");
-        assert!(rel.future.iter().filter(|v| v.abs() <= 1.0).count() as f64 >= 0.98 * rel.future.len() as f64, "the 99th percentile scale puts nearly all targets in ±1");
+        assert!(
+            rel.future.iter().filter(|v| v.abs() <= 1.0).count() as f64 >= 0.98 * rel.future.len() as f64,
+            "the 99th percentile scale puts nearly all targets in ±1"
+        );
         assert_eq!(ws.future[at], w20.future[0][0]);
         // Residual: from the constant-velocity baseline's own forecast (in cells), scaled.
         let res = FittedTarget::fit(Target::Residual, &w);
         let cv = super::super::baselines::constant_velocity(w20);
         for j in [0, 59, 119] {
             let origin = res.inverse(w20, j, 0, 0.0) as f64;
-            assert!((denormalise(origin) - cv[j][0]).abs() < 1e-2, "step {j}: origin {} vs the baseline's {}", denormalise(origin), cv[j][0]);
+            assert!(
+                (denormalise(origin) - cv[j][0]).abs() < 1e-2,
+                "step {j}: origin {} vs the baseline's {}",
+                denormalise(origin),
+                cv[j][0]
+            );
             let y = window_set(&w, &res).future[20 * 120 * 2 + j * 2];
             assert!((res.inverse(w20, j, 0, y) - w20.future[j][0]).abs() < 1e-5, "and back");
         }
@@ -554,7 +629,8 @@ mod tests {
         let e = episode();
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("e.parquet");
-        crate::engine::parquet::write_parquet_atomic(&p, &episodes_batch(Dataset::Medium, "val", std::slice::from_ref(&e)).unwrap()).unwrap();
+        crate::engine::parquet::write_parquet_atomic(&p, &episodes_batch(Dataset::Medium, "val", std::slice::from_ref(&e)).unwrap())
+            .unwrap();
         let back = read_episodes(&p, Dataset::Medium).unwrap();
         assert_eq!(back.len(), 1);
         assert_eq!(back[0].0, "val");

@@ -36,7 +36,13 @@ impl UnetTracker {
     pub fn load(cfg: &TrackingConfig, train_dir: &Path, d: Dataset, model: Generative) -> Result<Self> {
         let dir = train_dir.join(d.name()).join(model.name());
         let card: ModelCard = crate::engine::util::read_json(&dir.join("model.json"))?;
-        let unet = TrainedUnet::load(&dir, &card.unet, cfg.models.device, model.sampler(card.ddpm_timesteps, card.cfm_prediction), cfg.models.eval_batch)?;
+        let unet = TrainedUnet::load(
+            &dir,
+            &card.unet,
+            cfg.models.device,
+            model.sampler(card.ddpm_timesteps, card.cfm_prediction),
+            cfg.models.eval_batch,
+        )?;
         Ok(Self { model, unet, target: card.target })
     }
 
@@ -49,7 +55,10 @@ impl UnetTracker {
             let idx: Vec<usize> = (0..chunk.len()).collect();
             let (cond, _, mask) = ws.batch(&idx, device);
             // The pinned values come from the detections, never from the truth in `ws.future`.
-            let pin = mask.map(|mask| Pin { mask, values: crate::engine::models::cfm::tensor3(self.target.pin_values(chunk), [chunk.len(), HORIZON, 2], device) });
+            let pin = mask.map(|mask| Pin {
+                mask,
+                values: crate::engine::models::noise::tensor3(self.target.pin_values(chunk), [chunk.len(), HORIZON, 2], device),
+            });
             let v = self.unet.sample(&cond, chunk.len(), HORIZON, k, steps, seed, c, pin.as_ref())?;
             for (w, win) in chunk.iter().enumerate() {
                 let back = |j: usize, a: usize, y: f32| denormalise(self.target.inverse(win, j, a, y) as f64);
@@ -91,7 +100,11 @@ impl Model {
     fn predict(&self, cfg: &TrackingConfig, w: &[TrackWindow], k: usize, seed: u64) -> Result<Vec<Vec<Vec<[f64; 2]>>>> {
         Ok(match self {
             Model::ConstantVelocity => w.iter().map(|w| vec![constant_velocity(w)]).collect(),
-            Model::ParticleFilter => w.par_iter().enumerate().map(|(i, w)| particle_filter(w, k, &cfg.evaluate.particle_filter, seed * 1_000_003 + i as u64)).collect(),
+            Model::ParticleFilter => w
+                .par_iter()
+                .enumerate()
+                .map(|(i, w)| particle_filter(w, k, &cfg.evaluate.particle_filter, seed * 1_000_003 + i as u64))
+                .collect(),
             Model::Unet(u, n) => u.predict(w, k, *n, seed)?,
         })
     }
@@ -128,7 +141,15 @@ pub struct MapWindow {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn rows_of(d: Dataset, model: &str, steps: i64, seed: u64, k: usize, preds: &[Vec<Vec<[f64; 2]>>], truths: &[Vec<[f64; 2]>]) -> (Vec<MetricRow>, Vec<f64>) {
+fn rows_of(
+    d: Dataset,
+    model: &str,
+    steps: i64,
+    seed: u64,
+    k: usize,
+    preds: &[Vec<Vec<[f64; 2]>>],
+    truths: &[Vec<[f64; 2]>],
+) -> (Vec<MetricRow>, Vec<f64>) {
     let e = sample_distance_errors(preds, truths, map_distance, &HORIZONS);
     let k_eff = preds.first().map_or(k, |p| p.len()) as i64;
     let row = |aggregate: &str, h: f64, v: f64| MetricRow {
@@ -154,7 +175,10 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
     let (mut rows, mut curves, mut timings, mut maps) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let k = cfg.evaluate.k;
     for &d in &cfg.run.datasets {
-        let test = crate::engine::metrics::subset(&dataset::read_windows(&win_dir.join(d.name()).join("test.parquet"))?, cfg.evaluate.eval_windows);
+        let test = crate::engine::metrics::subset(
+            &dataset::read_windows(&win_dir.join(d.name()).join("test.parquet"))?,
+            cfg.evaluate.eval_windows,
+        );
         anyhow::ensure!(!test.is_empty(), "{}: no test windows", d.name());
         s.rows_in += test.len() as u64;
         let truths: Vec<Vec<[f64; 2]>> = test.iter().map(|w| w.truth()).collect();
@@ -162,7 +186,9 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
         for m in Generative::ALL {
             models.push(Model::Unet(Box::new(UnetTracker::load(cfg, train_dir, d, m)?), cfg.models.sampling_steps_of(m)));
         }
-        let map_idx: Vec<usize> = (0..cfg.evaluate.map_windows.min(test.len())).map(|i| (2 * i + 1) * test.len() / (2 * cfg.evaluate.map_windows.max(1))).collect();
+        let map_idx: Vec<usize> = (0..cfg.evaluate.map_windows.min(test.len()))
+            .map(|i| (2 * i + 1) * test.len() / (2 * cfg.evaluate.map_windows.max(1)))
+            .collect();
         let mut dmaps: Vec<MapWindow> = map_idx
             .iter()
             .map(|&i| {
@@ -210,7 +236,14 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
                 let secs = t1.elapsed().as_secs_f64();
                 let (r, _) = rows_of(d, &format!("{}_steps_study", u.model.name()), n as i64, 0, study_k, &preds, &study_truths);
                 rows.extend(r);
-                timings.push(Timing { dataset: d, model: u.model.name().into(), sampling_steps: n, windows: study.len(), k: study_k, seconds_per_window: secs / study.len().max(1) as f64 });
+                timings.push(Timing {
+                    dataset: d,
+                    model: u.model.name().into(),
+                    sampling_steps: n,
+                    windows: study.len(),
+                    k: study_k,
+                    seconds_per_window: secs / study.len().max(1) as f64,
+                });
             }
         }
         maps.extend(dmaps);
@@ -220,7 +253,10 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
     crate::engine::util::write_json_atomic(&out.join("curves.json"), &curves)?;
     crate::engine::util::write_json_atomic(&out.join("steps_study.json"), &timings)?;
     crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::engine::parquet::write_parquet_atomic(&out.join("metrics.parquet"), &crate::engine::metrics::metrics_to_batch(&rows, &|_| "map_side"))?;
+    crate::engine::parquet::write_parquet_atomic(
+        &out.join("metrics.parquet"),
+        &crate::engine::metrics::metrics_to_batch(&rows, &|_| "map_side"),
+    )?;
     crate::engine::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

@@ -17,8 +17,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::domain::{Domain, Outcome, RunOptions};
-use crate::engine::models::train::{train_models, TrainJob};
 use crate::engine::models::train::TrainConfig;
+use crate::engine::models::train::{train_models, TrainJob};
 use crate::engine::models::unet::UnetConfig;
 use crate::engine::models::{Generative, Profile};
 use crate::engine::pipeline::{run_domain, Stage, StageCall, StageRunner};
@@ -116,7 +116,16 @@ impl ModelsConfig {
                 pin_detected_start: false,
                 token_motion: false,
                 unet,
-                train: TrainConfig { steps: 500_000, batch_size: 32, accumulate: 1, lr: 2e-4, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
+                train: TrainConfig {
+                    steps: 500_000,
+                    batch_size: 32,
+                    accumulate: 1,
+                    lr: 2e-4,
+                    ema_start: 2000,
+                    val_every: 2000,
+                    checkpoint_every: 2000,
+                    ..TrainConfig::default()
+                },
             },
             Profile::Quick => Self {
                 profile: p,
@@ -131,7 +140,17 @@ impl ModelsConfig {
                 pin_detected_start: true,
                 token_motion: true,
                 unet: UnetConfig { dim: 16, history_dim: dataset::TOKEN + 3, ..unet },
-                train: TrainConfig { steps: 1000, batch_size: 32, accumulate: 1, lr: 1e-3, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, ..TrainConfig::default() },
+                train: TrainConfig {
+                    steps: 1000,
+                    batch_size: 32,
+                    accumulate: 1,
+                    lr: 1e-3,
+                    ema_start: 50,
+                    val_every: 50,
+                    val_windows: 256,
+                    checkpoint_every: 100,
+                    ..TrainConfig::default()
+                },
             },
         }
     }
@@ -162,7 +181,12 @@ pub struct EvaluateConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { workdir: "work/tracking".into(), reports_dir: None, terrain: "data/prisoner/forest.png".into(), datasets: Dataset::ALL.to_vec() }
+        Self {
+            workdir: "work/tracking".into(),
+            reports_dir: None,
+            terrain: "data/prisoner/forest.png".into(),
+            datasets: Dataset::ALL.to_vec(),
+        }
     }
 }
 impl Default for SimulateConfig {
@@ -187,19 +211,32 @@ impl crate::engine::pipeline::ConfigDefaults for TrackingConfig {
 }
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { seeds: 3, k: 30, eval_windows: 150, steps_study: vec![1, 2, 5, 10, 20, 50, 100], steps_study_windows: 40, steps_study_k: 10, map_windows: 3, particle_filter: Default::default() }
+        Self {
+            seeds: 3,
+            k: 30,
+            eval_windows: 150,
+            steps_study: vec![1, 2, 5, 10, 20, 50, 100],
+            steps_study_windows: 40,
+            steps_study_k: 10,
+            map_windows: 3,
+            particle_filter: Default::default(),
+        }
     }
 }
 
 impl TrackingConfig {
     pub fn validate(&self) -> Result<()> {
         anyhow::ensure!(!self.run.datasets.is_empty(), "run.datasets: name at least one of low, medium, high");
-        for (name, [a, b]) in [("train_seeds", self.simulate.train_seeds), ("val_seeds", self.simulate.val_seeds), ("test_seeds", self.simulate.test_seeds)] {
+        for (name, [a, b]) in
+            [("train_seeds", self.simulate.train_seeds), ("val_seeds", self.simulate.val_seeds), ("test_seeds", self.simulate.test_seeds)]
+        {
             anyhow::ensure!(a < b, "simulate.{name}: [{a}, {b}) is empty");
         }
         let overlap = |x: [u64; 2], y: [u64; 2]| x[0] < y[1] && y[0] < x[1];
         anyhow::ensure!(
-            !overlap(self.simulate.train_seeds, self.simulate.test_seeds) && !overlap(self.simulate.train_seeds, self.simulate.val_seeds) && !overlap(self.simulate.val_seeds, self.simulate.test_seeds),
+            !overlap(self.simulate.train_seeds, self.simulate.test_seeds)
+                && !overlap(self.simulate.train_seeds, self.simulate.val_seeds)
+                && !overlap(self.simulate.val_seeds, self.simulate.test_seeds),
             "simulate: train, validation and test seeds must be disjoint"
         );
         anyhow::ensure!(self.evaluate.k >= 1 && self.evaluate.seeds >= 1, "evaluate.k and evaluate.seeds must be at least 1");
@@ -250,31 +287,69 @@ fn datasets_key(cfg: &TrackingConfig) -> String {
 fn stages() -> Vec<Stage<'static, Ctx>> {
     vec![
         Stage::new("simulate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let terrain_fp = crate::engine::util::sha256_file(&c.cfg.run.terrain).with_context(|| format!("reading the terrain {}", c.cfg.run.terrain.display()))?;
+            let terrain_fp = crate::engine::util::sha256_file(&c.cfg.run.terrain)
+                .with_context(|| format!("reading the terrain {}", c.cfg.run.terrain.display()))?;
             let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().map(|d| r.dir(s.name).join(d.name()).join("episodes.parquet")).collect();
-            r.run(s.name, &[&terrain_fp, &TrackingConfig::section(&c.cfg.simulate), &datasets_key(&c.cfg)], &outs, |dir| simulate_stage(&c.cfg, dir))
+            r.run(s.name, &[&terrain_fp, &TrackingConfig::section(&c.cfg.simulate), &datasets_key(&c.cfg)], &outs, |dir| {
+                simulate_stage(&c.cfg, dir)
+            })
         }),
         Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| ["train", "val", "test"].map(|sp| r.dir(s.name).join(d.name()).join(format!("{sp}.parquet")))).collect();
+            let outs: Vec<PathBuf> = c
+                .cfg
+                .run
+                .datasets
+                .iter()
+                .flat_map(|d| ["train", "val", "test"].map(|sp| r.dir(s.name).join(d.name()).join(format!("{sp}.parquet"))))
+                .collect();
             let sim_dir = r.dir("simulate");
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c.cfg.run.datasets.iter().flat_map(|d| Generative::ALL.map(|m| crate::engine::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))).collect();
+            let outs: Vec<PathBuf> = c
+                .cfg
+                .run
+                .datasets
+                .iter()
+                .flat_map(|d| {
+                    Generative::ALL.map(|m| crate::engine::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))
+                })
+                .collect();
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
-            let train_part = (&c.cfg.models.unet, &c.cfg.models.train, c.cfg.models.sigma, c.cfg.models.ddpm_timesteps, &c.cfg.models.device, c.cfg.models.target, c.cfg.models.cfm_prediction, (c.cfg.models.pin_detected_start, c.cfg.models.token_motion));
-            r.run(s.name, &[s.upstream, &TrackingConfig::section(&train_part)], &outs, |dir| train_stage(&c.cfg, &win_dir, dir, c.opts.progress))
+            let train_part = (
+                &c.cfg.models.unet,
+                &c.cfg.models.train,
+                c.cfg.models.sigma,
+                c.cfg.models.ddpm_timesteps,
+                &c.cfg.models.device,
+                c.cfg.models.target,
+                c.cfg.models.cfm_prediction,
+                (c.cfg.models.pin_detected_start, c.cfg.models.token_motion),
+            );
+            r.run(s.name, &[s.upstream, &TrackingConfig::section(&train_part)], &outs, |dir| {
+                train_stage(&c.cfg, &win_dir, dir, c.opts.progress)
+            })
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, train_dir) = (r.dir("window"), r.dir("train"));
             let eval_part = (&c.cfg.evaluate, c.cfg.models.sampling_steps, c.cfg.models.ddpm_sampling_steps, c.cfg.models.eval_batch);
             let dir = r.dir(s.name);
-            r.run(s.name, &[s.upstream, &TrackingConfig::section(&eval_part)], &[dir.join("metrics.parquet"), dir.join("metrics.json")], |dir| evaluate::run(&c.cfg, &win_dir, &train_dir, dir))
+            r.run(
+                s.name,
+                &[s.upstream, &TrackingConfig::section(&eval_part)],
+                &[dir.join("metrics.parquet"), dir.join("metrics.json")],
+                |dir| evaluate::run(&c.cfg, &win_dir, &train_dir, dir),
+            )
         }),
         Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let ev = r.dir("evaluate");
-            r.run(s.name, &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()], &[r.dir(s.name).join("report.md")], |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir))
+            r.run(
+                s.name,
+                &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()],
+                &[r.dir(s.name).join("report.md")],
+                |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir),
+            )
         }),
     ]
 }
@@ -299,8 +374,15 @@ impl Domain for Tracking {
 
 /// The episodes of one dataset's split, simulated in parallel; those that ran too long are
 /// dropped (counted).
-pub fn simulate_split(terrain: &world::Terrain, grid: &sim::PlanGrid, d: Dataset, seeds: [u64; 2], max_steps: usize) -> (Vec<sim::Episode>, u64) {
-    let all: Vec<sim::Episode> = (seeds[0]..seeds[1]).into_par_iter().map(|s| sim::simulate(terrain, grid, s, d.detection_factor())).collect();
+pub fn simulate_split(
+    terrain: &world::Terrain,
+    grid: &sim::PlanGrid,
+    d: Dataset,
+    seeds: [u64; 2],
+    max_steps: usize,
+) -> (Vec<sim::Episode>, u64) {
+    let all: Vec<sim::Episode> =
+        (seeds[0]..seeds[1]).into_par_iter().map(|s| sim::simulate(terrain, grid, s, d.detection_factor())).collect();
     let n = all.len();
     let kept: Vec<sim::Episode> = all.into_iter().filter(|e| e.steps.len() < max_steps).collect();
     let dropped = (n - kept.len()) as u64;
@@ -343,7 +425,12 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
         let out = dir.join(d.name());
         std::fs::create_dir_all(&out)?;
         let schema = batches[0].schema();
-        crate::engine::parquet::write_parquet_batches_atomic(&out.join("episodes.parquet"), schema, &batches, crate::engine::parquet::Codec::Fast)?;
+        crate::engine::parquet::write_parquet_batches_atomic(
+            &out.join("episodes.parquet"),
+            schema,
+            &batches,
+            crate::engine::parquet::Codec::Fast,
+        )?;
         let summary = SimSummary {
             dataset: d,
             episodes: all.len() as u64,
@@ -374,7 +461,8 @@ fn window_stage(cfg: &TrackingConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
         std::fs::create_dir_all(&out)?;
         for split in ["train", "val", "test"] {
             let stride = if split == "train" { cfg.window.train_stride } else { cfg.window.eval_stride };
-            let w: Vec<dataset::TrackWindow> = eps.iter().filter(|(sp, _)| sp == split).flat_map(|(_, e)| dataset::windows_of(e, d, split, stride)).collect();
+            let w: Vec<dataset::TrackWindow> =
+                eps.iter().filter(|(sp, _)| sp == split).flat_map(|(_, e)| dataset::windows_of(e, d, split, stride)).collect();
             s.add(&format!("{}_{split}", d.name()), w.len() as u64);
             s.rows_out += w.len() as u64;
             crate::engine::parquet::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(d, &w)?)?;
@@ -403,7 +491,8 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
-        let mut target = dataset::FittedTarget { pin_start: cfg.models.pin_detected_start, ..dataset::FittedTarget::fit(cfg.models.target, &train_w) };
+        let mut target =
+            dataset::FittedTarget { pin_start: cfg.models.pin_detected_start, ..dataset::FittedTarget::fit(cfg.models.target, &train_w) };
         if cfg.models.token_motion {
             target = target.with_token_motion(&train_w);
         }
@@ -415,14 +504,33 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
         );
         let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
         s.rows_in += ts.n as u64;
-        let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction, 0.0)).collect();
+        let objs: Vec<_> = Generative::ALL
+            .iter()
+            .map(|m| m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction, 0.0))
+            .collect();
         let mut jobs = Vec::new();
         for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
             let mdir = dir.join(d.name()).join(m.name());
             std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard { model: m, dataset: d, unet: cfg.models.unet.clone(), ddpm_timesteps: cfg.models.ddpm_timesteps, cfm_prediction: cfg.models.cfm_prediction, horizon: dataset::HORIZON, target: target.clone() };
+            let card = ModelCard {
+                model: m,
+                dataset: d,
+                unet: cfg.models.unet.clone(),
+                ddpm_timesteps: cfg.models.ddpm_timesteps,
+                cfm_prediction: cfg.models.cfm_prediction,
+                horizon: dataset::HORIZON,
+                target: target.clone(),
+            };
             crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card)?;
-            jobs.push(TrainJob { obj: obj.as_ref(), unet: &cfg.models.unet, cfg: &cfg.models.train, train_set: &ts, val_set: &vs, dir: mdir, label: d.name().to_string() });
+            jobs.push(TrainJob {
+                obj: obj.as_ref(),
+                unet: &cfg.models.unet,
+                cfg: &cfg.models.train,
+                train_set: &ts,
+                val_set: &vs,
+                dir: mdir,
+                label: d.name().to_string(),
+            });
         }
         for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
             s.add_trained(&format!("{}_{}", d.name(), m.name()), &trained);

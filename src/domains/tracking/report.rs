@@ -12,8 +12,8 @@ use serde::Serialize;
 use super::dataset::Dataset;
 use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
 use super::{SimSummary, TrackingConfig};
-use crate::engine::metrics::{mean_std, MetricRow};
 use crate::engine::html::{bounds, err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
+use crate::engine::metrics::{mean_std, MetricRow};
 use crate::engine::report::{cell, git_commit};
 use crate::engine::stage::StageSummary;
 
@@ -32,7 +32,13 @@ struct Provenance<'a> {
 fn mean(rows: &[MetricRow], d: Dataset, model: &str, agg: &str, h: Option<f64>, steps: Option<i64>) -> Option<f64> {
     let v: Vec<f64> = rows
         .iter()
-        .filter(|r| r.dataset.as_deref() == Some(d.name()) && r.model == model && r.aggregate == agg && h.is_none_or(|h| r.horizon_min == h) && steps.is_none_or(|s| r.sampling_steps == s))
+        .filter(|r| {
+            r.dataset.as_deref() == Some(d.name())
+                && r.model == model
+                && r.aggregate == agg
+                && h.is_none_or(|h| r.horizon_min == h)
+                && steps.is_none_or(|s| r.sampling_steps == s)
+        })
         .map(|r| r.value)
         .collect();
     (!v.is_empty()).then(|| mean_std(&v).0)
@@ -46,7 +52,9 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
             let mut lost = Vec::new();
             let mut gaps = Vec::new();
             for &(_, h) in &HORIZONS {
-                if let (Some(t), Some(b)) = (mean(rows, d, "tcfm", "mean_of_k", Some(h), None), mean(rows, d, base, "mean_of_k", Some(h), None)) {
+                if let (Some(t), Some(b)) =
+                    (mean(rows, d, "tcfm", "mean_of_k", Some(h), None), mean(rows, d, base, "mean_of_k", Some(h), None))
+                {
                     gaps.push(format!("{h:.0} min {:+.0} %", 100.0 * (t - b) / b));
                     if t >= b {
                         lost.push(format!("{h:.0}"));
@@ -56,7 +64,11 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
             if gaps.is_empty() {
                 continue;
             }
-            let verdict = if lost.is_empty() { "**beats** it at every horizon".to_string() } else { format!("does **not** beat it at {} min", lost.join(", ")) };
+            let verdict = if lost.is_empty() {
+                "**beats** it at every horizon".to_string()
+            } else {
+                format!("does **not** beat it at {} min", lost.join(", "))
+            };
             let _ = writeln!(md, "- {}: T-CFM against {base}: {verdict} (ADE, T-CFM relative to it: {}).", d.name(), gaps.join(", "));
         }
         let avg = |m: &str, n: i64| -> Option<f64> { mean(rows, d, m, "mean_of_k", None, Some(n)) };
@@ -73,7 +85,11 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
                 } else {
                     "within 5 %"
                 };
-                let _ = writeln!(md, "- {}: {m} ADE averaged over the horizons with 1 sampling step {one:.4} vs 100 steps {many:.4} ({gap:+.1} %, {ok}).", d.name());
+                let _ = writeln!(
+                    md,
+                    "- {}: {m} ADE averaged over the horizons with 1 sampling step {one:.4} vs 100 steps {many:.4} ({gap:+.1} %, {ok}).",
+                    d.name()
+                );
             }
         }
     }
@@ -95,7 +111,11 @@ fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     md.push('\n');
     for &d in datasets {
         for m in MODELS {
-            let of = |agg: &str, h: f64| -> Vec<&MetricRow> { rows.iter().filter(|r| r.dataset.as_deref() == Some(d.name()) && r.model == m && r.aggregate == agg && r.horizon_min == h).collect() };
+            let of = |agg: &str, h: f64| -> Vec<&MetricRow> {
+                rows.iter()
+                    .filter(|r| r.dataset.as_deref() == Some(d.name()) && r.model == m && r.aggregate == agg && r.horizon_min == h)
+                    .collect()
+            };
             let steps = rows.iter().find(|r| r.dataset.as_deref() == Some(d.name()) && r.model == m).map_or(0, |r| r.sampling_steps);
             let _ = write!(md, "| {} | {m} | {steps} |", d.name());
             for agg in ["mean_of_k", "best_of_k"] {
@@ -126,7 +146,18 @@ fn steps_table(rows: &[MetricRow], timings: &[Timing], datasets: &[Dataset]) -> 
             let m = format!("{}_steps_study", t.model);
             let n = Some(t.sampling_steps as i64);
             let f = |h: Option<f64>| mean(rows, d, &m, "mean_of_k", h, n).map_or("–".into(), |v| format!("{v:.4}"));
-            let _ = writeln!(md, "| {} | {} | {} | {} | {} | {} | {} | {:.1} |", d.name(), t.model, t.sampling_steps, f(Some(0.0)), f(Some(60.0)), f(Some(120.0)), f(None), t.seconds_per_window * 1e3);
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {} | {} | {} | {:.1} |",
+                d.name(),
+                t.model,
+                t.sampling_steps,
+                f(Some(0.0)),
+                f(Some(60.0)),
+                f(Some(120.0)),
+                f(None),
+                t.seconds_per_window * 1e3
+            );
         }
     }
     md.push('\n');
@@ -138,7 +169,16 @@ fn detection_table(sims: &[SimSummary]) -> String {
     let mut notes = Vec::new();
     for s in sims {
         let (ours, paper) = (s.detection_rate * 100.0, s.dataset.paper_detection_rate() * 100.0);
-        let _ = writeln!(md, "| {} | {} | {} | {} | {} | {:.0} | {ours:.1} % | {paper:.1} % |", s.dataset.name(), s.dataset.detection_factor(), s.episodes, s.discarded_long, s.reached_hideout, s.mean_minutes);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {:.0} | {ours:.1} % | {paper:.1} % |",
+            s.dataset.name(),
+            s.dataset.detection_factor(),
+            s.episodes,
+            s.discarded_long,
+            s.reached_hideout,
+            s.mean_minutes
+        );
         if (ours - paper).abs() > 5.0 {
             notes.push(format!("{} ({ours:.1} % vs {paper:.1} %)", s.dataset.name()));
         }
@@ -178,7 +218,12 @@ fn map_svg(w: &MapWindow) -> Result<String> {
         chart.configure_mesh().x_desc("x (cells)").y_desc("y (cells)").draw().map_err(err)?;
         let (mx, my) = (super::world::MOUNTAIN.0 as f64, super::world::MOUNTAIN.1 as f64);
         let (a, b) = (super::world::MOUNTAIN_ARM as f64, super::world::MOUNTAIN_HALF_WIDTH as f64);
-        chart.draw_series([Rectangle::new([(mx - a, my - b), (mx + a, my + b)], RGBColor(150, 150, 150).filled()), Rectangle::new([(mx - b, my - a), (mx + b, my + a)], RGBColor(150, 150, 150).filled())]).map_err(err)?;
+        chart
+            .draw_series([
+                Rectangle::new([(mx - a, my - b), (mx + a, my + b)], RGBColor(150, 150, 150).filled()),
+                Rectangle::new([(mx - b, my - a), (mx + b, my + a)], RGBColor(150, 150, 150).filled()),
+            ])
+            .map_err(err)?;
         let palette = Palette::new(&MODELS);
         for m in MODELS.iter() {
             let Some(samples) = w.samples.get(*m) else { continue };
@@ -190,8 +235,13 @@ fn map_svg(w: &MapWindow) -> Result<String> {
         chart.draw_series(LineSeries::new(w.truth.iter().map(|p| (p[0], p[1])), BLACK.stroke_width(2))).map_err(err)?;
         chart.draw_series(w.detections.iter().map(|p| Cross::new((p[0], p[1]), 4, RED.stroke_width(2)))).map_err(err)?;
         chart.draw_series(std::iter::once(TriangleMarker::new((w.known_hideout[0], w.known_hideout[1]), 6, BLUE.filled()))).map_err(err)?;
-        let mut entries: Vec<(String, Mark)> = MODELS.iter().filter(|m| w.samples.contains_key(**m)).map(|m| (m.to_string(), Mark::Line(palette.of(m)))).collect();
-        entries.extend([("truth".to_string(), Mark::Line(BLACK)), ("detections".to_string(), Mark::Cross(RED)), ("known hideout".to_string(), Mark::Triangle(BLUE))]);
+        let mut entries: Vec<(String, Mark)> =
+            MODELS.iter().filter(|m| w.samples.contains_key(**m)).map(|m| (m.to_string(), Mark::Line(palette.of(m)))).collect();
+        entries.extend([
+            ("truth".to_string(), Mark::Line(BLACK)),
+            ("detections".to_string(), Mark::Cross(RED)),
+            ("known hideout".to_string(), Mark::Triangle(BLUE)),
+        ]);
         side_legend(&side, &entries, 11)?;
         root.present().map_err(err)?;
     }
@@ -217,7 +267,11 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let terrain_sha = crate::engine::util::sha256_file(&cfg.run.terrain).unwrap_or_default();
     let ds = &cfg.run.datasets;
     let mut md = String::new();
-    let _ = writeln!(md, "# Tracking report `{run_id}`: Prisoner Escape, {} (simulated)\n", ds.iter().map(|d| d.name()).collect::<Vec<_>>().join(", "));
+    let _ = writeln!(
+        md,
+        "# Tracking report `{run_id}`: Prisoner Escape, {} (simulated)\n",
+        ds.iter().map(|d| d.name()).collect::<Vec<_>>().join(", ")
+    );
     let sc = &cfg.simulate;
     let _ = writeln!(
         md,
@@ -277,22 +331,50 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
             .map(|c| (c.model.clone(), c.per_step.iter().enumerate().map(|(j, v)| (j as f64, *v)).collect()))
             .collect();
         let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", d.name());
-        body.push_str(&line_chart(&format!("{}: ADE (mean of K) vs minutes ahead", d.name()), "minutes ahead", "ADE (map fraction)", &series, false, &Palette::new(&MODELS))?);
+        body.push_str(&line_chart(
+            &format!("{}: ADE (mean of K) vs minutes ahead", d.name()),
+            "minutes ahead",
+            "ADE (map fraction)",
+            &series,
+            false,
+            &Palette::new(&MODELS),
+        )?);
         let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
             .iter()
             .map(|m| {
-                let pts = timings.iter().filter(|t| t.dataset == d && t.model == *m).filter_map(|t| mean(&rows, d, &format!("{m}_steps_study"), "mean_of_k", None, Some(t.sampling_steps as i64)).map(|v| (t.sampling_steps as f64, v))).collect();
+                let pts = timings
+                    .iter()
+                    .filter(|t| t.dataset == d && t.model == *m)
+                    .filter_map(|t| {
+                        mean(&rows, d, &format!("{m}_steps_study"), "mean_of_k", None, Some(t.sampling_steps as i64))
+                            .map(|v| (t.sampling_steps as f64, v))
+                    })
+                    .collect();
                 (m.to_string(), pts)
             })
             .collect();
-        body.push_str(&line_chart(&format!("{}: ADE vs sampling steps", d.name()), "sampling steps (log)", "ADE (map fraction)", &study, true, &Palette::new(&MODELS))?);
+        body.push_str(&line_chart(
+            &format!("{}: ADE vs sampling steps", d.name()),
+            "sampling steps (log)",
+            "ADE (map fraction)",
+            &study,
+            true,
+            &Palette::new(&MODELS),
+        )?);
         for w in maps.iter().filter(|w| w.dataset == d) {
             body.push_str(&map_svg(w)?);
         }
         body.push_str("</div>\n");
     }
     crate::engine::util::write_bytes_atomic(&out.join("report.html"), page("Tracking report", &md, &body).as_bytes())?;
-    let prov = Provenance { run_id: run_id.clone(), created_at: crate::engine::util::now_iso(), commit, terrain_sha256: terrain_sha, detection_rates: &sims, config: cfg };
+    let prov = Provenance {
+        run_id: run_id.clone(),
+        created_at: crate::engine::util::now_iso(),
+        commit,
+        terrain_sha256: terrain_sha,
+        detection_rates: &sims,
+        config: cfg,
+    };
     crate::engine::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
     crate::engine::report::publish(ev, out, cfg.run.reports_dir.as_ref().map(|d| d.join(&run_id)).as_deref())?;
     s.rows_out = rows.len() as u64;
@@ -305,7 +387,18 @@ mod tests {
     use super::*;
 
     fn row(model: &str, h: f64, v: f64) -> MetricRow {
-        MetricRow { dataset: Some("low".into()), model: model.into(), sampling_steps: 0, seed: 0, aggregate: "mean_of_k".into(), k: 30, metric: "ade".into(), feature: "pos".into(), horizon_min: h, value: v }
+        MetricRow {
+            dataset: Some("low".into()),
+            model: model.into(),
+            sampling_steps: 0,
+            seed: 0,
+            aggregate: "mean_of_k".into(),
+            k: 30,
+            metric: "ade".into(),
+            feature: "pos".into(),
+            horizon_min: h,
+            value: v,
+        }
     }
 
     #[test]

@@ -369,14 +369,29 @@ pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor:
     let mut known_cams = world::listed_known_cameras();
     known_cams.push(start);
     known_cams.push(known);
-    let cameras: Vec<((i32, i32), f64)> = known_cams.iter().chain(world::unknown_cameras().iter()).map(|&p| (p, terrain.density(p.0, p.1))).collect();
+    let cameras: Vec<((i32, i32), f64)> =
+        known_cams.iter().chain(world::unknown_cameras().iter()).map(|&p| (p, terrain.density(p.0, p.1))).collect();
     let mut agents: Vec<Agent> = (0..SEARCH_PARTIES)
-        .map(|_| Agent { kind: Detector::SearchParty, pos: random_free_point(&mut rng), speed: SEARCH_PARTY_SPEED, legs: VecDeque::new(), follow: None })
+        .map(|_| Agent {
+            kind: Detector::SearchParty,
+            pos: random_free_point(&mut rng),
+            speed: SEARCH_PARTY_SPEED,
+            legs: VecDeque::new(),
+            follow: None,
+        })
         .collect();
-    agents.push(Agent { kind: Detector::Helicopter, pos: random_free_point(&mut rng), speed: HELICOPTER_SPEED, legs: VecDeque::new(), follow: None });
+    agents.push(Agent {
+        kind: Detector::Helicopter,
+        pos: random_free_point(&mut rng),
+        speed: HELICOPTER_SPEED,
+        legs: VecDeque::new(),
+        follow: None,
+    });
 
     let f = |p: (i32, i32)| (p.0 as f64, p.1 as f64);
-    let closest = |from: (i32, i32), list: &[(i32, i32)]| *list.iter().min_by(|a, b| dist(f(from), f(**a)).total_cmp(&dist(f(from), f(**b)))).expect("non-empty");
+    let closest = |from: (i32, i32), list: &[(i32, i32)]| {
+        *list.iter().min_by(|a, b| dist(f(from), f(**a)).total_cmp(&dist(f(from), f(**b)))).expect("non-empty")
+    };
     let mut goal = closest(start, &unknown);
     let mut path: VecDeque<(i32, i32)> = grid.plan(start, goal).into_iter().collect();
     path.pop_front();
@@ -392,7 +407,9 @@ pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor:
         let heli_d = dist(f(pos), f(heli.pos));
         let seen_heli = helicopter_flying(t) && rng.random::<f64>() < detection_probability(heli_d, detection_factor * rho * 0.5 * 8.0);
         let sp_d = agents[..SEARCH_PARTIES].iter().map(|a| dist(f(pos), f(a.pos))).fold(f64::INFINITY, f64::min);
-        let seen_sp = agents[..SEARCH_PARTIES].iter().any(|a| rng.random::<f64>() < detection_probability(dist(f(pos), f(a.pos)), detection_factor * rho * 0.75 * 3.0));
+        let seen_sp = agents[..SEARCH_PARTIES]
+            .iter()
+            .any(|a| rng.random::<f64>() < detection_probability(dist(f(pos), f(a.pos)), detection_factor * rho * 0.75 * 3.0));
         let cam_near = known_cams.iter().any(|&c| dist(f(pos), f(c)) <= 4.0 * 7.5 * 3.0 + 5.0);
         if tracked.len() == 200 {
             tracked.pop_front();
@@ -467,7 +484,9 @@ pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor:
         // Detection of the fugitive (B2): cameras, then the helicopter, then the search parties.
         let mut by = None;
         for &(c, rho_c) in &cameras {
-            if rng.random::<f64>() < detection_probability(dist(f(pos), f(c)), detection_radius(detection_factor, rho_c, Detector::Camera, speed)) {
+            if rng.random::<f64>()
+                < detection_probability(dist(f(pos), f(c)), detection_radius(detection_factor, rho_c, Detector::Camera, speed))
+            {
                 by = Some(Detector::Camera);
                 break;
             }
@@ -487,7 +506,9 @@ pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor:
         if by.is_some() {
             let prev = detections.last().copied();
             detections.push((t, pos));
-            let velocity = prev.filter(|&(tp, _)| t > tp).map(|(tp, p)| ((pos.0 - p.0) as f64 / (t - tp) as f64, (pos.1 - p.1) as f64 / (t - tp) as f64));
+            let velocity = prev
+                .filter(|&(tp, _)| t > tp)
+                .map(|(tp, p)| ((pos.0 - p.0) as f64 / (t - tp) as f64, (pos.1 - p.1) as f64 / (t - tp) as f64));
             let velocity = if detections.len() > 2 { velocity } else { None };
             for a in agents.iter_mut() {
                 a.on_detection(pos, velocity, &mut rng);
@@ -558,7 +579,12 @@ mod tests {
         for seed in 0..6 {
             let e = simulate(&terrain, &grid, seed, 4.0);
             assert!(e.steps.iter().all(|s| !in_mountain(s.x, s.y)), "seed {seed} entered the mountain");
-            assert!(e.steps.windows(2).all(|w| dist((w[0].x as f64, w[0].y as f64), (w[1].x as f64, w[1].y as f64)) <= FUGITIVE_MAX_SPEED + 1.0), "seed {seed}: a step longer than the top speed");
+            assert!(
+                e.steps
+                    .windows(2)
+                    .all(|w| dist((w[0].x as f64, w[0].y as f64), (w[1].x as f64, w[1].y as f64)) <= FUGITIVE_MAX_SPEED + 1.0),
+                "seed {seed}: a step longer than the top speed"
+            );
             if e.reached_hideout() {
                 reached += 1;
             } else {

@@ -14,18 +14,63 @@ pub const MOUNTAIN: (i32, i32) = (1600, 1800);
 pub const MOUNTAIN_ARM: i32 = 97;
 pub const MOUNTAIN_HALF_WIDTH: i32 = 48;
 
-pub const KNOWN_HIDEOUTS: [(i32, i32); 10] = [(323, 1623), (1804, 737), (317, 2028), (819, 1615), (1145, 182), (1304, 624), (234, 171), (2398, 434), (633, 2136), (1590, 2)];
-pub const UNKNOWN_HIDEOUTS: [(i32, i32); 10] = [(376, 1190), (909, 510), (397, 798), (2059, 541), (2011, 103), (901, 883), (1077, 1445), (602, 372), (80, 2274), (279, 477)];
+pub const KNOWN_HIDEOUTS: [(i32, i32); 10] =
+    [(323, 1623), (1804, 737), (317, 2028), (819, 1615), (1145, 182), (1304, 624), (234, 171), (2398, 434), (633, 2136), (1590, 2)];
+pub const UNKNOWN_HIDEOUTS: [(i32, i32); 10] =
+    [(376, 1190), (909, 510), (397, 798), (2059, 541), (2011, 103), (901, 883), (1077, 1445), (602, 372), (80, 2274), (279, 477)];
 
 const KNOWN_CAMERAS: [(i32, i32); 16] = [
-    (1000, 800), (1400, 400), (1750, 1800), (1580, 1200), (2200, 2200), (1900, 1632), (1800, 1525), (1700, 1300),
-    (1600, 1415), (1500, 1202), (1432, 200), (1535, 900), (1742, 851), (1805, 765), (1922, 696), (2200, 2200),
+    (1000, 800),
+    (1400, 400),
+    (1750, 1800),
+    (1580, 1200),
+    (2200, 2200),
+    (1900, 1632),
+    (1800, 1525),
+    (1700, 1300),
+    (1600, 1415),
+    (1500, 1202),
+    (1432, 200),
+    (1535, 900),
+    (1742, 851),
+    (1805, 765),
+    (1922, 696),
+    (2200, 2200),
 ];
 const UNKNOWN_CAMERAS: [(i32, i32); 33] = [
-    (2000, 2400), (1800, 200), (1000, 1600), (110, 1200), (1400, 2000), (1876, 1903), (207, 949), (667, 2380), (311, 768),
-    (323, 1334), (77, 1440), (1718, 892), (1596, 628), (659, 1805), (1228, 101), (1111, 1319), (1894, 926), (1778, 2118),
-    (790, 802), (1261, 598), (2183, 2324), (750, 149), (588, 663), (1601, 55), (1499, 1722), (1491, 2294), (39, 804),
-    (2400, 1000), (2300, 1250), (2366, 2148), (2125, 1330), (1028, 2063), (2340, 300),
+    (2000, 2400),
+    (1800, 200),
+    (1000, 1600),
+    (110, 1200),
+    (1400, 2000),
+    (1876, 1903),
+    (207, 949),
+    (667, 2380),
+    (311, 768),
+    (323, 1334),
+    (77, 1440),
+    (1718, 892),
+    (1596, 628),
+    (659, 1805),
+    (1228, 101),
+    (1111, 1319),
+    (1894, 926),
+    (1778, 2118),
+    (790, 802),
+    (1261, 598),
+    (2183, 2324),
+    (750, 149),
+    (588, 663),
+    (1601, 55),
+    (1499, 1722),
+    (1491, 2294),
+    (39, 804),
+    (2400, 1000),
+    (2300, 1250),
+    (2366, 2148),
+    (2125, 1330),
+    (1028, 2063),
+    (2340, 300),
 ];
 
 /// The 43 listed known cameras: 16 single ones and the L-shaped fence around the spawn corner
@@ -63,7 +108,13 @@ impl Terrain {
         let size = reader.output_buffer_size().with_context(|| format!("{}: picture too large", path.display()))?;
         let mut buf = vec![0u8; size];
         let info = reader.next_frame(&mut buf).with_context(|| format!("{}: decoding the PNG", path.display()))?;
-        ensure!(info.width == SIZE as u32 && info.height == SIZE as u32, "{}: the terrain must be {SIZE} × {SIZE}, it is {} × {}", path.display(), info.width, info.height);
+        ensure!(
+            info.width == SIZE as u32 && info.height == SIZE as u32,
+            "{}: the terrain must be {SIZE} × {SIZE}, it is {} × {}",
+            path.display(),
+            info.width,
+            info.height
+        );
         let channels = match info.color_type {
             png::ColorType::Rgb => 3,
             png::ColorType::Rgba => 4,
@@ -126,7 +177,11 @@ mod tests {
     fn the_terrain_picture_decodes_to_the_documented_densities() {
         let t = Terrain::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("data/prisoner/forest.png")).unwrap();
         let dense = t.dense_share();
-        assert!((0.17..0.19).contains(&dense), "dense forest (ρ < 0.4) on {:.1} % of the map, the picture's README says 17.8 %", dense * 100.0);
+        assert!(
+            (0.17..0.19).contains(&dense),
+            "dense forest (ρ < 0.4) on {:.1} % of the map, the picture's README says 17.8 %",
+            dense * 100.0
+        );
         let mean = t.green.iter().map(|&g| g as f64 / 255.0).sum::<f64>() / t.green.len() as f64;
         assert!((0.6..0.66).contains(&mean), "mean density {mean:.3}, documented ≈ 0.63");
         let e = Terrain::load(Path::new("Cargo.toml")).err().expect("Cargo.toml is no picture");

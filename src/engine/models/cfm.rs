@@ -10,34 +10,11 @@ use burn::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
+use super::noise::{randn, tensor3};
 use super::unet::{Cond, Denoiser};
 
-/// Standard normal draws (host-side, so runs are reproducible on every backend).
-pub fn randn(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    use rand::distr::Distribution;
-    let normal = rand_distr_normal();
-    (0..n).map(|_| normal.sample(rng)).collect()
-}
-
-/// Box–Muller standard normal (rand 0.9 without rand_distr).
-fn rand_distr_normal() -> impl rand::distr::Distribution<f32> {
-    struct N;
-    impl rand::distr::Distribution<f32> for N {
-        fn sample<R: Rng + ?Sized>(&self, rng: &mut R) -> f32 {
-            let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
-            let u2: f64 = rng.random();
-            ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
-        }
-    }
-    N
-}
-
-pub fn tensor3(data: Vec<f32>, shape: [usize; 3], device: &Device) -> Tensor<3> {
-    Tensor::from_data(TensorData::new(data, shape), device)
-}
-
-/// Inpainting: some entries of the generated trajectory are known (planning: the start and goal
-/// states; tracking: the position at the start when a detection reports it). `mask` (1, H, F)
+/// Inpainting: some entries of the generated trajectory are known (a plan's start and goal
+/// states; a position reported at the start). `mask` (1, H, F)
 /// (every row) or (B, H, F) (one per row) is 1 where an entry is pinned, `values` (B, H, F) hold them.
 #[derive(Clone, Debug)]
 pub struct Pin {
@@ -61,27 +38,12 @@ impl Pin {
     }
 }
 
-/// Mean squared error over the entries that are not pinned (all of them without a mask): a
-/// pinned entry is given, so the network is not asked to produce it.
-pub fn masked_mse(pred: Tensor<3>, target: Tensor<3>, pin_mask: Option<&Tensor<3>>) -> Tensor<1> {
-    match pin_mask {
-        None => (pred - target).powi_scalar(2).mean(),
-        Some(m) => {
-            let (b, rows) = (pred.dims()[0], m.dims()[0].max(1));
-            let free = m.clone().neg() + 1.0;
-            // A shared mask (1, H, F) counts once per row; a per-row one already counts them all.
-            let n = (free.clone().sum().into_scalar::<f32>() as f64 * (b / rows) as f64).max(1.0);
-            ((pred - target) * free).powi_scalar(2).sum() / n
-        }
-    }
-}
-
 /// What the network outputs for T-CFM (serde names as in the config files).
 ///
 /// `velocity` is the reference: v(t, x_t) regressed on x1 − x0. The network must then carry
 /// −x0, white noise at every position, through its output; the reference U-Net has no skip at
 /// full resolution (its top skip is computed and never used), so with a short training the
-/// noise leaks into the samples (measured on Prisoner Escape: 1-step samples worst at the first
+/// noise leaks into the samples (measured: 1-step samples worst at the first
 /// and last steps, ADE far above DDPM's). `data` regresses x1 itself and samples with the
 /// same straight-path Euler steps through v = (x̂1 − x_t)/(1 − t): the same flow at the optimum,
 /// and every sample is a network output, so no noise is left in it.
@@ -114,17 +76,17 @@ pub struct Cfm {
     pub one_step_share: f64,
 }
 
-impl super::train::Objective for Cfm {
+impl super::objective::Objective for Cfm {
     fn name(&self) -> &'static str {
         "tcfm"
     }
     fn settings(&self) -> String {
         format!("sigma {} prediction {:?} one_step_share {}", self.sigma, self.prediction, self.one_step_share)
     }
-    fn at_start(&self) -> Box<dyn super::train::Objective> {
+    fn at_start(&self) -> Box<dyn super::objective::Objective> {
         Box::new(Cfm { one_step_share: 1.0, ..self.clone() })
     }
-    fn draw(&self, x1: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
+    fn draw(&self, x1: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::objective::Draw {
         let x0 = randn(rng, b * h * f);
         let mut t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
         one_step_times(&mut t, self.one_step_share, 0.0, rng);
@@ -134,12 +96,12 @@ impl super::train::Objective for Cfm {
         if let Some(e) = eps {
             xt.iter_mut().zip(e).for_each(|(v, e)| *v += e * self.sigma as f32);
         }
-        super::train::pin_host(&mut xt, x1, pin_mask);
+        super::objective::pin_host(&mut xt, x1, pin_mask);
         let target = match self.prediction {
             CfmPrediction::Velocity => x1.iter().zip(&x0).map(|(a, z)| a - z).collect(),
             CfmPrediction::Data => x1.to_vec(),
         };
-        super::train::Draw { t, xt, target }
+        super::objective::Draw { t, xt, target }
     }
 }
 
@@ -202,7 +164,7 @@ mod tests {
 
     #[test]
     fn cfm_draw_lies_on_the_straight_path_and_its_target_is_data_minus_noise() {
-        use crate::engine::models::train::Objective;
+        use crate::engine::models::objective::Objective;
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(3);
         let x1 = randn(&mut rng, 64 * 4 * 3);
         let d = Cfm { prediction: CfmPrediction::Velocity, ..Cfm::default() }.draw(&x1, [64, 4, 3], None, &mut rng);
@@ -220,7 +182,7 @@ mod tests {
 
     #[test]
     fn a_one_step_share_moves_that_share_of_windows_to_pure_noise_and_none_draws_as_the_reference() {
-        use crate::engine::models::train::Objective;
+        use crate::engine::models::objective::Objective;
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4);
         let x1 = randn(&mut rng, 2000 * 4 * 3);
         let (mut a, mut b) = (rng.clone(), rng.clone());
@@ -241,7 +203,8 @@ mod tests {
         let zero = Cfm { prediction: CfmPrediction::Data, ..Cfm::default() }.draw(&x1, [2000, 4, 3], None, &mut c);
         assert_eq!((zero.t, zero.xt), (plain.t, plain.xt));
         let mut d = rng.clone();
-        let dd = crate::engine::models::ddpm::Ddpm { schedule: crate::engine::models::ddpm::Schedule::cosine(64), one_step_share: 0.5 }.draw(&x1, [2000, 4, 3], None, &mut d);
+        let dd = crate::engine::models::ddpm::Ddpm { schedule: crate::engine::models::ddpm::Schedule::cosine(64), one_step_share: 0.5 }
+            .draw(&x1, [2000, 4, 3], None, &mut d);
         let last = dd.t.iter().filter(|&&t| t == 63.0).count();
         assert!((900..1100).contains(&last), "DDPM: {last} of 2000 windows at T − 1 for a share of 0.5");
     }
@@ -249,7 +212,7 @@ mod tests {
     #[test]
     fn at_start_draws_every_window_where_one_step_sampling_starts_and_settings_tell_objectives_apart() {
         use crate::engine::models::ddpm::{Ddpm, Schedule};
-        use crate::engine::models::train::Objective;
+        use crate::engine::models::objective::Objective;
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
         let x1 = randn(&mut rng, 300 * 4 * 3);
         let cfm = Cfm { prediction: CfmPrediction::Data, one_step_share: 0.5, ..Cfm::default() };

@@ -8,7 +8,8 @@ use burn::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::cfm::{randn, tensor3, Pin};
+use super::cfm::Pin;
+use super::noise::{randn, tensor3};
 use super::unet::{Cond, Denoiser};
 
 #[derive(Debug, Clone)]
@@ -41,7 +42,7 @@ pub struct Ddpm {
     pub one_step_share: f64,
 }
 
-impl super::train::Objective for Ddpm {
+impl super::objective::Objective for Ddpm {
     fn name(&self) -> &'static str {
         "ddpm"
     }
@@ -49,10 +50,10 @@ impl super::train::Objective for Ddpm {
         let ab = &self.schedule.alphas_cumprod;
         format!("T {} alphas_cumprod {:?}..{:?} one_step_share {}", self.schedule.t, ab.first(), ab.last(), self.one_step_share)
     }
-    fn at_start(&self) -> Box<dyn super::train::Objective> {
+    fn at_start(&self) -> Box<dyn super::objective::Objective> {
         Box::new(Ddpm { schedule: self.schedule.clone(), one_step_share: 1.0 })
     }
-    fn draw(&self, x0: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::train::Draw {
+    fn draw(&self, x0: &[f32], [b, h, f]: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> super::objective::Draw {
         let mut ts: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.schedule.t)).collect();
         let noise = randn(rng, b * h * f);
         super::cfm::one_step_times(&mut ts, self.one_step_share, self.schedule.t - 1, rng);
@@ -61,16 +62,27 @@ impl super::train::Objective for Ddpm {
         let per = h * f;
         let mut xt: Vec<f32> = (0..b * per).map(|i| sa[i / per] * x0[i] + sb[i / per] * noise[i]).collect();
         // Diffuser's apply_conditioning: the noisy plan holds the known states.
-        super::train::pin_host(&mut xt, x0, pin_mask);
+        super::objective::pin_host(&mut xt, x0, pin_mask);
         // The reference feeds the integer step to the sinusoidal embedding; the target is x0.
-        super::train::Draw { t: ts.iter().map(|&t| t as f32).collect(), xt, target: x0.to_vec() }
+        super::objective::Draw { t: ts.iter().map(|&t| t as f32).collect(), xt, target: x0.to_vec() }
     }
 }
 
 /// K samples for each of `b` windows (B·K, H, F) in `steps` steps (see the module doc); a pin
 /// holds its entries at every step, as Diffuser's apply_conditioning.
 #[allow(clippy::too_many_arguments)]
-pub fn ddpm_sample(net: &dyn Denoiser, sched: &Schedule, cond: &Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut ChaCha8Rng, pin: Option<&Pin>, device: &Device) -> Tensor<3> {
+pub fn ddpm_sample(
+    net: &dyn Denoiser,
+    sched: &Schedule,
+    cond: &Cond,
+    b: usize,
+    horizon: usize,
+    k: usize,
+    steps: usize,
+    rng: &mut ChaCha8Rng,
+    pin: Option<&Pin>,
+    device: &Device,
+) -> Tensor<3> {
     let f = net.transition_dim();
     let n_rows = b * k;
     let enc = net.encode(&cond.repeat_each(k));

@@ -2,11 +2,13 @@
 
 pub mod cfm;
 pub mod ddpm;
+pub mod noise;
+pub mod objective;
 pub mod train;
 pub mod unet;
 
 /// Model sizes and training budgets: `quick` (minutes on 2 cores), `standard` (quick's
-/// networks trained until validation stops improving, within about an hour per forecast run)
+/// networks trained until validation stops improving, within about an hour per run on 2 cores)
 /// or `paper` (the reference's).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -119,7 +121,13 @@ impl Generative {
 
     /// Its training objective; `one_step_share`: the share of windows drawn where a one-step
     /// sample starts (0: the reference's uniform times).
-    pub fn objective(self, sigma: f64, ddpm_timesteps: usize, prediction: cfm::CfmPrediction, one_step_share: f64) -> Box<dyn train::Objective> {
+    pub fn objective(
+        self,
+        sigma: f64,
+        ddpm_timesteps: usize,
+        prediction: cfm::CfmPrediction,
+        one_step_share: f64,
+    ) -> Box<dyn objective::Objective> {
         match self {
             Generative::Tcfm => Box::new(cfm::Cfm { sigma, prediction, one_step_share }),
             Generative::Ddpm => Box::new(ddpm::Ddpm { schedule: ddpm::Schedule::cosine(ddpm_timesteps), one_step_share }),
@@ -167,7 +175,18 @@ impl Sampler {
     /// K samples for each of `b` windows (B·K, H, F), see [`cfm::cfm_sample`] / [`ddpm::ddpm_sample`];
     /// a pin (B rows) holds its entries at every step.
     #[allow(clippy::too_many_arguments)]
-    pub fn sample(&self, net: &dyn unet::Denoiser, cond: &unet::Cond, b: usize, horizon: usize, k: usize, steps: usize, rng: &mut rand_chacha::ChaCha8Rng, pin: Option<&cfm::Pin>, device: &burn::prelude::Device) -> burn::prelude::Tensor<3> {
+    pub fn sample(
+        &self,
+        net: &dyn unet::Denoiser,
+        cond: &unet::Cond,
+        b: usize,
+        horizon: usize,
+        k: usize,
+        steps: usize,
+        rng: &mut rand_chacha::ChaCha8Rng,
+        pin: Option<&cfm::Pin>,
+        device: &burn::prelude::Device,
+    ) -> burn::prelude::Tensor<3> {
         match self {
             Sampler::Cfm(p) => cfm::cfm_sample(net, *p, cond, b, horizon, k, steps, rng, pin, device),
             Sampler::Ddpm(s) => ddpm::ddpm_sample(net, s, cond, b, horizon, k, steps, rng, pin, device),
@@ -198,13 +217,25 @@ pub struct TrainedUnet {
 impl TrainedUnet {
     /// On the CPU ("flex"), sampling runs the fused path ([`unet::FastUnet`], the same function,
     /// several times faster than burn there).
-    pub fn new(sampler: Sampler, net: unet::ConditionalUnet1d, device_kind: DeviceKind, device: burn::prelude::Device, batch: usize) -> Self {
+    pub fn new(
+        sampler: Sampler,
+        net: unet::ConditionalUnet1d,
+        device_kind: DeviceKind,
+        device: burn::prelude::Device,
+        batch: usize,
+    ) -> Self {
         let fast = device_kind.fused().then(|| unet::FastUnet::new(&net));
         Self { sampler, net, fast, device, batch: batch.max(1) }
     }
 
     /// The model a train stage left in `dir` (its EMA weights).
-    pub fn load(dir: &std::path::Path, unet: &unet::UnetConfig, device_kind: DeviceKind, sampler: Sampler, batch: usize) -> anyhow::Result<Self> {
+    pub fn load(
+        dir: &std::path::Path,
+        unet: &unet::UnetConfig,
+        device_kind: DeviceKind,
+        sampler: Sampler,
+        batch: usize,
+    ) -> anyhow::Result<Self> {
         let (net, fast, device) = train::load_trained(dir, unet, device_kind)?;
         Ok(Self { sampler, net, fast, device, batch: batch.max(1) })
     }
@@ -220,7 +251,17 @@ impl TrainedUnet {
     /// chunk's noise is stream `chunk` of `seed`, so a window's samples do not depend on how
     /// many windows came before it in other chunks.
     #[allow(clippy::too_many_arguments)]
-    pub fn sample(&self, cond: &unet::Cond, b: usize, horizon: usize, k: usize, steps: usize, seed: u64, chunk: usize, pin: Option<&cfm::Pin>) -> anyhow::Result<Vec<f32>> {
+    pub fn sample(
+        &self,
+        cond: &unet::Cond,
+        b: usize,
+        horizon: usize,
+        k: usize,
+        steps: usize,
+        seed: u64,
+        chunk: usize,
+        pin: Option<&cfm::Pin>,
+    ) -> anyhow::Result<Vec<f32>> {
         use rand::SeedableRng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(chunk as u64);

@@ -16,7 +16,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::cfm::{masked_mse, tensor3};
+use super::objective::{masked_mse_host, Objective};
 use super::unet::{Cond, ConditionalUnet1d, UnetConfig};
 use super::DeviceKind;
 
@@ -40,8 +40,8 @@ pub struct WindowSet {
     pub global: Vec<f32>,
     pub future: Vec<f32>,
     /// 1 where the trajectory is pinned (inpainting): (H·F), the same entries for every window
-    /// (planning's start and goal), or (n·H·F), each window its own (tracking: the position at
-    /// the start when a detection reports it); `None`: nothing pinned.
+    /// (a plan's two ends), or (n·H·F), each window its own (an entry known for some windows
+    /// only); `None`: nothing pinned.
     pub pin_mask: Option<Vec<f32>>,
 }
 
@@ -55,8 +55,8 @@ pub struct HostBatch {
     pub pin: Option<Vec<f32>>,
 }
 
-/// A pinned clock channel's value at step `j` of `h`: τ = 2j/(H − 1) − 1, from −1 to 1 (the
-/// forecast's `FutureClock` and planning's plan context).
+/// A pinned clock channel's value at step `j` of `h`: τ = 2j/(H − 1) − 1, from −1 to 1 (a
+/// domain's known channel beside the trajectory: it tells the U-Net the steps apart at t = 0).
 pub fn clock_value(j: usize, h: usize) -> f32 {
     (2.0 * j as f64 / (h.max(2) - 1) as f64 - 1.0) as f32
 }
@@ -68,7 +68,6 @@ pub fn quantile99(v: &mut [f64]) -> f64 {
     let k = ((v.len() - 1) as f64 * 0.99).round() as usize;
     *v.select_nth_unstable_by(k, f64::total_cmp).1
 }
-
 
 impl WindowSet {
     /// A hash of everything the trainer feeds the network.
@@ -97,14 +96,26 @@ impl WindowSet {
     /// The given windows' conditioning and trajectories, host-side.
     pub fn batch_host(&self, idx: &[usize]) -> HostBatch {
         let (tk, hf, g) = (self.t * self.hf, self.h * self.f, self.g);
-        let mut b = HostBatch { tokens: Vec::with_capacity(idx.len() * tk), lengths: None, global: Vec::with_capacity(idx.len() * g), future: Vec::with_capacity(idx.len() * hf), pin: None };
+        let mut b = HostBatch {
+            tokens: Vec::with_capacity(idx.len() * tk),
+            lengths: None,
+            global: Vec::with_capacity(idx.len() * g),
+            future: Vec::with_capacity(idx.len() * hf),
+            pin: None,
+        };
         for &i in idx {
             b.tokens.extend_from_slice(&self.history[i * tk..(i + 1) * tk]);
             b.global.extend_from_slice(&self.global[i * g..(i + 1) * g]);
             b.future.extend_from_slice(&self.future[i * hf..(i + 1) * hf]);
         }
         b.lengths = (!self.lengths.is_empty()).then(|| idx.iter().map(|&i| self.lengths[i]).collect());
-        b.pin = self.pin_mask.as_ref().map(|m| if m.len() == hf { m.clone() } else { idx.iter().flat_map(|&i| m[i * hf..(i + 1) * hf].iter().copied()).collect() });
+        b.pin = self.pin_mask.as_ref().map(|m| {
+            if m.len() == hf {
+                m.clone()
+            } else {
+                idx.iter().flat_map(|&i| m[i * hf..(i + 1) * hf].iter().copied()).collect()
+            }
+        });
         b
     }
 
@@ -165,7 +176,20 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { steps: 300, batch_size: 32, accumulate: 2, lr: 2e-4, lr_schedule: LrSchedule::Constant, ema_decay: 0.995, ema_start: 50, val_every: 50, val_windows: 256, checkpoint_every: 100, seed: 0, patience: 0 }
+        Self {
+            steps: 300,
+            batch_size: 32,
+            accumulate: 2,
+            lr: 2e-4,
+            lr_schedule: LrSchedule::Constant,
+            ema_decay: 0.995,
+            ema_start: 50,
+            val_every: 50,
+            val_windows: 256,
+            checkpoint_every: 100,
+            seed: 0,
+            patience: 0,
+        }
     }
 }
 
@@ -206,68 +230,6 @@ impl TrainConfig {
             }
         }
     }
-}
-
-/// One batch's network input and regression target, host-side: t (B), x_t and the target
-/// (B × H × F). Both training paths (burn's autodiff and the fused CPU one) start from the same
-/// draw, so they see the same noise and times for the same seed.
-pub struct Draw {
-    pub t: Vec<f32>,
-    pub xt: Vec<f32>,
-    pub target: Vec<f32>,
-}
-
-/// A training objective: how a batch of clean trajectories becomes the network's input and
-/// target (`pin_mask` (H·F) or (B·H·F), see [`WindowSet::pin_mask`]: pinned entries of x_t hold the data).
-/// The loss is the MSE over the entries that are not pinned.
-pub trait Objective: Sync {
-    fn name(&self) -> &'static str;
-    /// Every setting that changes what it trains (kept in a checkpoint: one of other settings is
-    /// never resumed, whatever the objective's name).
-    fn settings(&self) -> String;
-    /// The same objective with every window drawn at the time one-step sampling starts from
-    /// (pure noise beside the pins): its validation loss is what a one-step sampler depends on.
-    fn at_start(&self) -> Box<dyn Objective>;
-    fn draw(&self, x1: &[f32], shape: [usize; 3], pin_mask: Option<&[f32]>, rng: &mut ChaCha8Rng) -> Draw;
-
-    /// The loss through burn (autodiff when `net` is an autodiff module).
-    fn loss(&self, net: &ConditionalUnet1d, future: Tensor<3>, cond: &Cond, pin_mask: Option<&Tensor<3>>, rng: &mut ChaCha8Rng) -> Tensor<1> {
-        let shape = future.dims();
-        let device = future.device();
-        let x1 = crate::engine::models::unet::host_values(future);
-        let mask = pin_mask.map(|m| crate::engine::models::unet::host_values(m.clone()));
-        let d = self.draw(&x1, shape, mask.as_deref(), rng);
-        let pred = net.forward(Tensor::<1>::from_floats(d.t.as_slice(), &device), tensor3(d.xt, shape, &device), net.encode(cond));
-        masked_mse(pred, tensor3(d.target, shape, &device), pin_mask)
-    }
-}
-
-/// x_t with the pinned entries replaced by the data (`mask` (H·F) repeats over the batch, (B·H·F) is per row).
-pub fn pin_host(xt: &mut [f32], x1: &[f32], mask: Option<&[f32]>) {
-    if let Some(m) = mask {
-        for (i, (v, d)) in xt.iter_mut().zip(x1).enumerate() {
-            if m[i % m.len()] > 0.5 {
-                *v = *d;
-            }
-        }
-    }
-}
-
-/// The masked MSE of `pred` against `target` and its gradient d loss / d pred, host-side
-/// (the same normalisation as [`masked_mse`]).
-pub fn masked_mse_host(pred: &[f32], target: &[f32], mask: Option<&[f32]>, scale: f32) -> (f64, Vec<f32>) {
-    let free = |i: usize| mask.is_none_or(|m| m[i % m.len()] < 0.5);
-    let count = (0..pred.len()).filter(|&i| free(i)).count().max(1) as f64;
-    let mut loss = 0f64;
-    let mut grad = vec![0f32; pred.len()];
-    for i in 0..pred.len() {
-        if free(i) {
-            let d = pred[i] - target[i];
-            loss += (d as f64) * (d as f64);
-            grad[i] = scale * 2.0 * d / count as f32;
-        }
-    }
-    (loss / count * scale as f64, grad)
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -422,7 +384,11 @@ pub fn train(
     show_progress: bool,
 ) -> Result<Trained> {
     anyhow::ensure!(train_set.n > 0, "no training windows");
-    anyhow::ensure!(path == TrainPath::Burn || device.fused(), "the fused training path runs on the CPU (flex) only, not on {}", device.name());
+    anyhow::ensure!(
+        path == TrainPath::Burn || device.fused(),
+        "the fused training path runs on the CPU (flex) only, not on {}",
+        device.name()
+    );
     std::fs::create_dir_all(dir)?;
     let device = device.device()?;
     let run = Run { obj, unet, cfg, train_set, val_set, device: &device, dir, data: train_set.fingerprint(), path };
@@ -461,7 +427,13 @@ impl Run<'_> {
         let cfg = self.cfg;
         // More steps may continue a constant-rate run; a cosine schedule depends on the total.
         let steps_ok = st.config.steps == cfg.steps || cfg.lr_schedule == LrSchedule::Constant;
-        let same = steps_ok && st.unet == *self.unet && st.objective == self.obj.name() && st.objective_settings == self.obj.settings() && st.data == self.data && st.path == self.path && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
+        let same = steps_ok
+            && st.unet == *self.unet
+            && st.objective == self.obj.name()
+            && st.objective_settings == self.obj.settings()
+            && st.data == self.data
+            && st.path == self.path
+            && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
         Ok((same && st.step <= cfg.steps).then_some(st))
     }
 
@@ -472,7 +444,16 @@ impl Run<'_> {
     }
 
     fn save_state(&self, step: usize, curve: &[LossPoint]) -> Result<()> {
-        let st = TrainState { step, curve: curve.to_vec(), config: self.cfg.clone(), unet: self.unet.clone(), objective: self.obj.name().into(), objective_settings: self.obj.settings(), data: self.data.clone(), path: self.path };
+        let st = TrainState {
+            step,
+            curve: curve.to_vec(),
+            config: self.cfg.clone(),
+            unet: self.unet.clone(),
+            objective: self.obj.name().into(),
+            objective_settings: self.obj.settings(),
+            data: self.data.clone(),
+            path: self.path,
+        };
         crate::engine::util::write_json_atomic(&self.dir.join("state.json"), &st)
     }
 
@@ -510,18 +491,20 @@ impl Run<'_> {
         if let Some(st) = resume {
             load_module(&mut net, &dir.join("model.bpk"))?;
             load_module(&mut ema, &dir.join("ema.bpk"))?;
-            let rec = burn::optim::OptimizerRecord::load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser state: {e:?}"))?;
+            let rec =
+                burn::optim::OptimizerRecord::load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("loading optimiser state: {e:?}"))?;
             optim = optim.load_record(rec);
             (start, curve, resumed_from) = (st.step, st.curve, Some(st.step));
         }
-        let checkpoint = |net: &ConditionalUnet1d, ema: &ConditionalUnet1d, optim: &ModuleOptimizer, step: usize, curve: &[LossPoint]| -> Result<()> {
-            save_module(net, &dir.join("model.bpk"))?;
-            save_module(ema, &dir.join("ema.bpk"))?;
-            let tmp = dir.join("optim.bpk.tmp");
-            optim.to_record().save(&tmp).map_err(|e| anyhow::anyhow!("saving optimiser state: {e:?}"))?;
-            std::fs::rename(&tmp, dir.join("optim.bpk"))?;
-            self.save_state(step, curve)
-        };
+        let checkpoint =
+            |net: &ConditionalUnet1d, ema: &ConditionalUnet1d, optim: &ModuleOptimizer, step: usize, curve: &[LossPoint]| -> Result<()> {
+                save_module(net, &dir.join("model.bpk"))?;
+                save_module(ema, &dir.join("ema.bpk"))?;
+                let tmp = dir.join("optim.bpk.tmp");
+                optim.to_record().save(&tmp).map_err(|e| anyhow::anyhow!("saving optimiser state: {e:?}"))?;
+                std::fs::rename(&tmp, dir.join("optim.bpk"))?;
+                self.save_state(step, curve)
+            };
         // A run resumed after its early stop trains no further.
         let last = if cfg.plateaued(&curve) { start } else { cfg.steps };
         for step in start..last {
@@ -570,7 +553,10 @@ impl Run<'_> {
             load_module(&mut ema_net, &dir.join("ema.bpk"))?;
             let file = dir.join("adam.bin");
             let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
-            adam = Some(Adam::from_bytes(&bytes).with_context(|| format!("{}: not an optimiser state (truncated or of another version)", file.display()))?);
+            adam = Some(
+                Adam::from_bytes(&bytes)
+                    .with_context(|| format!("{}: not an optimiser state (truncated or of another version)", file.display()))?,
+            );
             (start, curve, resumed_from) = (st.step, st.curve, Some(st.step));
         }
         let flat = FlatParams::of(&template);
@@ -599,7 +585,15 @@ impl Run<'_> {
                 let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..ws.n)).collect();
                 let hb = ws.batch_host(&idx);
                 let d = obj.draw(&hb.future, [idx.len(), shape_h, shape_f], hb.pin.as_deref(), &mut rng);
-                let batch = Batch { t: &d.t, x: &d.xt, h: shape_h, tokens: &hb.tokens, n_tokens: ws.t, lengths: hb.lengths.as_deref(), global: &hb.global };
+                let batch = Batch {
+                    t: &d.t,
+                    x: &d.xt,
+                    h: shape_h,
+                    tokens: &hb.tokens,
+                    n_tokens: ws.t,
+                    lengths: hb.lengths.as_deref(),
+                    global: &hb.global,
+                };
                 let scale = 1.0 / micro_n as f32;
                 let value = std::cell::Cell::new(0.0);
                 let (_, g) = fused.forward_backward(&batch, |out| {
@@ -650,7 +644,7 @@ pub struct TrainJob<'a> {
     pub train_set: &'a WindowSet,
     pub val_set: &'a WindowSet,
     pub dir: PathBuf,
-    /// Printed before the model's name in its summary line (a dataset or maze; may be empty).
+    /// Printed before the model's name in its summary line (the domain's dataset; may be empty).
     pub label: String,
 }
 
@@ -677,7 +671,9 @@ pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, sid
         if let Some(last) = trained.curve.last() {
             let val = trained.curve.iter().rev().find_map(|p| Some((p.val?, p.val_start)));
             let label = if j.label.is_empty() { String::new() } else { format!("{} ", j.label) };
-            let val = val.map(|(v, start)| format!(", validation loss {v:.4}{}", start.map(|v| format!(" ({v:.4} at the one-step start)")).unwrap_or_default()));
+            let val = val.map(|(v, start)| {
+                format!(", validation loss {v:.4}{}", start.map(|v| format!(" ({v:.4} at the one-step start)")).unwrap_or_default())
+            });
             println!("train: {label}{} final loss {:.4}{} in {secs:.0} s", j.obj.name(), last.train, val.unwrap_or_default());
         }
     };
@@ -697,7 +693,10 @@ pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, sid
     let results: Vec<Result<(Trained, f64)>> = jobs
         .par_iter()
         .with_max_len(1)
-        .map(|j| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| one(j))).unwrap_or_else(|_| Err(anyhow::anyhow!("training {} panicked", j.obj.name()))))
+        .map(|j| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| one(j)))
+                .unwrap_or_else(|_| Err(anyhow::anyhow!("training {} panicked", j.obj.name())))
+        })
         .collect();
     for (j, r) in jobs.iter().zip(results) {
         let r = r?;
@@ -709,7 +708,11 @@ pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, sid
 
 /// A trained U-Net from its folder (`ema.bpk`) for sampling: burn's network, and the fused CPU
 /// copy when the device is flex.
-pub fn load_trained(dir: &Path, unet: &UnetConfig, device: DeviceKind) -> Result<(ConditionalUnet1d, Option<super::unet::FastUnet>, Device)> {
+pub fn load_trained(
+    dir: &Path,
+    unet: &UnetConfig,
+    device: DeviceKind,
+) -> Result<(ConditionalUnet1d, Option<super::unet::FastUnet>, Device)> {
     let dev = device.device()?;
     let mut net = ConditionalUnet1d::new_seeded(unet, &dev, 0);
     load_module(&mut net, &model_path(dir))?;
@@ -723,7 +726,16 @@ mod tests {
 
     #[test]
     fn patience_counts_validations_since_the_last_real_improvement() {
-        let curve: Vec<LossPoint> = [1.0, 0.9, 0.8995, 0.9, 0.91].iter().enumerate().flat_map(|(i, &v)| [LossPoint { step: 2 * i + 1, train: v, val: None, val_start: None }, LossPoint { step: 2 * i + 2, train: v, val: Some(v), val_start: None }]).collect();
+        let curve: Vec<LossPoint> = [1.0, 0.9, 0.8995, 0.9, 0.91]
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &v)| {
+                [
+                    LossPoint { step: 2 * i + 1, train: v, val: None, val_start: None },
+                    LossPoint { step: 2 * i + 2, train: v, val: Some(v), val_start: None },
+                ]
+            })
+            .collect();
         let cfg = |patience| TrainConfig { patience, ..TrainConfig::default() };
         // 0.8995 is not 0.1 % below 0.9: the best stays three validations back.
         assert!(cfg(3).plateaued(&curve) && !cfg(4).plateaued(&curve) && !cfg(0).plateaued(&curve));

@@ -40,7 +40,7 @@ impl TestInputs {
     /// Tokens: 10 per row, or up to the longest of `lengths`; t cycles through values inside
     /// and outside [0, 1).
     fn random(cfg: &UnetConfig, b: usize, h: usize, lengths: Option<Vec<usize>>, rng: &mut rand_chacha::ChaCha8Rng) -> Self {
-        use crate::engine::models::cfm::randn;
+        use crate::engine::models::noise::randn;
         let x = randn(rng, b * h * cfg.transition_dim);
         let n_tokens = if cfg.history_dim > 0 { lengths.as_ref().map_or(10, |l| *l.iter().max().unwrap()) } else { 0 };
         let tokens = randn(rng, b * n_tokens * cfg.history_dim);
@@ -52,7 +52,8 @@ impl TestInputs {
     fn cond(&self, cfg: &UnetConfig, device: &Device) -> Cond {
         let b = self.t.len();
         Cond {
-            tokens: (self.n_tokens > 0).then(|| crate::engine::models::cfm::tensor3(self.tokens.clone(), [b, self.n_tokens, cfg.history_dim], device)),
+            tokens: (self.n_tokens > 0)
+                .then(|| crate::engine::models::noise::tensor3(self.tokens.clone(), [b, self.n_tokens, cfg.history_dim], device)),
             lengths: self.lengths.clone(),
             global: (cfg.global_dim > 0).then(|| Tensor::from_data(TensorData::new(self.global.clone(), [b, cfg.global_dim]), device)),
         }
@@ -163,7 +164,17 @@ pub struct UnetConfig {
 
 impl Default for UnetConfig {
     fn default() -> Self {
-        Self { dim: 32, dim_mults: vec![1, 4, 8], kernel_size: 3, n_groups: 8, transition_dim: 3, history_dim: 3, lstm_dim: 32, global_dim: 0, time_scale: 1.0 }
+        Self {
+            dim: 32,
+            dim_mults: vec![1, 4, 8],
+            kernel_size: 3,
+            n_groups: 8,
+            transition_dim: 3,
+            history_dim: 3,
+            lstm_dim: 32,
+            global_dim: 0,
+            time_scale: 1.0,
+        }
     }
 }
 
@@ -262,7 +273,10 @@ mod cl {
     /// W₁ᵀx[m] + W₃ᵀx[m−1] and output 2m+1 is W₂ᵀx[m] + W₀ᵀx[m+1], so one product of the rows
     /// [x[m−1] | x[m] | x[m+1]] with a (3·c_in, 2·c_out) weight gives both, interleaved.
     pub fn conv_transpose(conv: &ConvTranspose1d, x: Tensor<3>) -> Tensor<3> {
-        assert!(conv.kernel_size == 4 && conv.stride == 2 && conv.padding == 1 && conv.groups == 1, "channels-last transposed conv: kernel 4, stride 2, padding 1 only");
+        assert!(
+            conv.kernel_size == 4 && conv.stride == 2 && conv.padding == 1 && conv.groups == 1,
+            "channels-last transposed conv: kernel 4, stride 2, padding 1 only"
+        );
         let [b, l, c] = x.dims();
         let [c_in, c_out, _] = conv.weight.dims();
         let device = x.device();
@@ -389,7 +403,8 @@ impl ConditionalUnet1d {
             .map(|(i, &(a, b))| Down {
                 res1: ResBlock::new(a, b, cond_dim, cfg, device),
                 res2: ResBlock::new(b, b, cond_dim, cfg, device),
-                down: (i + 1 < n).then(|| Conv1dConfig::new(b, b, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(device)),
+                down: (i + 1 < n)
+                    .then(|| Conv1dConfig::new(b, b, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(device)),
             })
             .collect();
         let mid = *dims.last().expect("at least one level");
@@ -409,7 +424,9 @@ impl ConditionalUnet1d {
             time2: LinearConfig::new(cfg.dim * 4, cfg.dim).init(device),
             // PyTorch's LSTM init: every weight and bias ~ U(−1/√hidden, 1/√hidden).
             lstm: (cfg.history_dim > 0).then(|| {
-                LstmConfig::new(cfg.history_dim, cfg.lstm_dim, true).with_initializer(Initializer::Uniform { min: -bound, max: bound }).init(device)
+                LstmConfig::new(cfg.history_dim, cfg.lstm_dim, true)
+                    .with_initializer(Initializer::Uniform { min: -bound, max: bound })
+                    .init(device)
             }),
             downs,
             mid1: ResBlock::new(mid, mid, cond_dim, cfg, device),
@@ -525,17 +542,26 @@ mod tests {
         let device = Device::flex();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         use rand::SeedableRng;
-        let x = crate::engine::models::cfm::tensor3(crate::engine::models::cfm::randn(&mut rng, 3 * 12 * 16), [3, 12, 16], &device);
+        let x = crate::engine::models::noise::tensor3(crate::engine::models::noise::randn(&mut rng, 3 * 12 * 16), [3, 12, 16], &device);
         let ncl = |t: Tensor<3>| t.swap_dims(1, 2);
         for (k, stride, pad) in [(3, 1, 1), (5, 1, 2), (1, 1, 0), (3, 2, 1)] {
-            let conv = super::super::seeded_init(&device, 1, || Conv1dConfig::new(16, 8, k).with_stride(stride).with_padding(PaddingConfig1d::Explicit(pad, pad)).init(&device));
+            let conv = super::super::seeded_init(&device, 1, || {
+                Conv1dConfig::new(16, 8, k).with_stride(stride).with_padding(PaddingConfig1d::Explicit(pad, pad)).init(&device)
+            });
             close(cl::conv(&conv, x.clone()), ncl(conv.forward(ncl(x.clone()))), &format!("conv k{k} s{stride}"));
         }
-        let up = super::super::seeded_init(&device, 2, || ConvTranspose1dConfig::new([16, 8], 4).with_stride(2).with_padding(1).init(&device));
+        let up =
+            super::super::seeded_init(&device, 2, || ConvTranspose1dConfig::new([16, 8], 4).with_stride(2).with_padding(1).init(&device));
         close(cl::conv_transpose(&up, x.clone()), ncl(up.forward(ncl(x.clone()))), "transposed conv");
         let mut norm = GroupNormConfig::new(4, 16).init(&device);
-        norm.gamma = Some(burn::module::Param::from_tensor(Tensor::<1>::from_floats((0..16).map(|i| 0.5 + i as f32 * 0.1).collect::<Vec<_>>().as_slice(), &device)));
-        norm.beta = Some(burn::module::Param::from_tensor(Tensor::<1>::from_floats((0..16).map(|i| i as f32 * -0.05).collect::<Vec<_>>().as_slice(), &device)));
+        norm.gamma = Some(burn::module::Param::from_tensor(Tensor::<1>::from_floats(
+            (0..16).map(|i| 0.5 + i as f32 * 0.1).collect::<Vec<_>>().as_slice(),
+            &device,
+        )));
+        norm.beta = Some(burn::module::Param::from_tensor(Tensor::<1>::from_floats(
+            (0..16).map(|i| i as f32 * -0.05).collect::<Vec<_>>().as_slice(),
+            &device,
+        )));
         close(cl::group_norm(&norm, x.clone() * 3.0 + 1.0), ncl(norm.forward(ncl(x * 3.0 + 1.0))), "group norm");
     }
 

@@ -78,11 +78,7 @@ impl Axis {
     fn predict(&mut self, dt: f64, q: f64) {
         let [pp, pv, vv] = self.p;
         self.x = [self.x[0] + dt * self.x[1], self.x[1]];
-        self.p = [
-            pp + 2.0 * dt * pv + dt * dt * vv + q * dt.powi(3) / 3.0,
-            pv + dt * vv + q * dt * dt / 2.0,
-            vv + q * dt,
-        ];
+        self.p = [pp + 2.0 * dt * pv + dt * dt * vv + q * dt.powi(3) / 3.0, pv + dt * vv + q * dt * dt / 2.0, vv + q * dt];
     }
     fn update(&mut self, z: f64, r: f64) {
         let [pp, pv, vv] = self.p;
@@ -144,10 +140,12 @@ mod tests {
     /// A straight, steady climb sampled every 30 s (east-north-east at 120 m/s, +5 m/s).
     fn straight(n: usize) -> Vec<Pos> {
         let start = Point::new(6.77, 43.21);
-        (0..n).map(|i| {
-            let p = Geodesic.destination(start, 70.0, 120.0 * 30.0 * i as f64);
-            [p.x(), p.y(), 3000.0 + 5.0 * 30.0 * i as f64]
-        }).collect()
+        (0..n)
+            .map(|i| {
+                let p = Geodesic.destination(start, 70.0, 120.0 * 30.0 * i as f64);
+                [p.x(), p.y(), 3000.0 + 5.0 * 30.0 * i as f64]
+            })
+            .collect()
     }
 
     #[test]

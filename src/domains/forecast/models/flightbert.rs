@@ -189,7 +189,14 @@ pub struct FlightBertFit {
 
 /// Trains on raw windows; with `cfg.val_every > 0` the validation windows choose the weights
 /// kept (the best validation loss) and, with `cfg.patience`, when to stop.
-pub fn train_flightbert(cfg: &FlightBertConfig, hist: &[Vec<Pos>], fut: &[Vec<Pos>], val: (&[Vec<Pos>], &[Vec<Pos>]), step_s: f64, device: &Device) -> anyhow::Result<(FlightBertForecaster, FlightBertFit)> {
+pub fn train_flightbert(
+    cfg: &FlightBertConfig,
+    hist: &[Vec<Pos>],
+    fut: &[Vec<Pos>],
+    val: (&[Vec<Pos>], &[Vec<Pos>]),
+    step_s: f64,
+    device: &Device,
+) -> anyhow::Result<(FlightBertForecaster, FlightBertFit)> {
     anyhow::ensure!(!hist.is_empty(), "no training windows");
     let ad = device.clone().autodiff();
     let (t, h) = (hist[0].len(), fut[0].len());

@@ -27,4 +27,3 @@ pub trait Forecaster {
         0
     }
 }
-

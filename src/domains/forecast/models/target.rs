@@ -5,7 +5,7 @@
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
-use crate::domains::forecast::stages::window::{Normalisation, Window};
+use crate::domains::forecast::data::{Normalisation, Window};
 use crate::engine::models::train::{clock_value, quantile99, WindowSet};
 use crate::engine::models::unet::UnetConfig;
 
@@ -44,7 +44,6 @@ pub enum FutureClock {
     None,
     Step,
 }
-
 
 /// What the generative models learn to produce from the normalised future.
 /// `absolute` is the reference (normalised positions); `relative` is the displacement from the
@@ -92,7 +91,17 @@ pub struct TargetTransform {
 
 impl TargetTransform {
     pub fn absolute() -> Self {
-        Self { relative: false, scale: vec![], history_scale: vec![], velocity_steps: 0, clock: FutureClock::None, increments: false, altitude_relative: false, altitude_knee: 0.0, altitude_knee_max: 0.0 }
+        Self {
+            relative: false,
+            scale: vec![],
+            history_scale: vec![],
+            velocity_steps: 0,
+            clock: FutureClock::None,
+            increments: false,
+            altitude_relative: false,
+            altitude_knee: 0.0,
+            altitude_knee_max: 0.0,
+        }
     }
 
     /// With the altitude's displacements compressed above `knee_m` metres (0: unchanged; only
@@ -183,10 +192,7 @@ impl TargetTransform {
                 }
             }
         }
-        let scale: Vec<[f64; 3]> = abs
-            .into_iter()
-            .map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4)))
-            .collect();
+        let scale: Vec<[f64; 3]> = abs.into_iter().map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4))).collect();
         let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
         Self { relative: true, scale, history_scale, clock: FutureClock::None, ..self }
     }

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::target::TargetTransform;
 use super::{Forecaster, Pos};
-use crate::domains::forecast::stages::window::Normalisation;
+use crate::domains::forecast::data::Normalisation;
 use crate::engine::models::train::TrainConfig;
 use crate::engine::models::unet::{Cond, ConditionalUnet1d, UnetConfig};
 use crate::engine::models::{Sampler, TrainedUnet};
@@ -48,7 +48,7 @@ pub struct ModelsConfig {
     /// "none" (the reference) or "rotations": the learnt models (T-CFM, DDPM, FlightBERT-style)
     /// train on the windows and `augment_copies` turned copies of each (see
     /// [`crate::domains::forecast::stages::window::turned_copies`]).
-    pub augment: crate::domains::forecast::stages::window::Augment,
+    pub augment: crate::domains::forecast::data::Augment,
     pub augment_copies: usize,
     pub unet: UnetConfig,
     pub train: TrainConfig,
@@ -81,10 +81,20 @@ impl ModelsConfig {
             Linear(P),
             Knee(P, f64),
         }
-        let base = (self.device, self.sigma, self.ddpm_timesteps, self.cfm_prediction, &self.target, &self.unet, &self.train, &self.flightbert, self.clock);
+        let base = (
+            self.device,
+            self.sigma,
+            self.ddpm_timesteps,
+            self.cfm_prediction,
+            &self.target,
+            &self.unet,
+            &self.train,
+            &self.flightbert,
+            self.clock,
+        );
         let part = match self.augment {
-            crate::domains::forecast::stages::window::Augment::None => Part::Plain(base),
-            crate::domains::forecast::stages::window::Augment::Rotations => Part::Augmented(base, (self.augment, self.augment_copies)),
+            crate::domains::forecast::data::Augment::None => Part::Plain(base),
+            crate::domains::forecast::data::Augment::Rotations => Part::Augmented(base, (self.augment, self.augment_copies)),
         };
         // Added later, like the augmentation: without a knee, what it was before.
         if self.altitude_knee_ft > 0.0 {
@@ -118,9 +128,21 @@ impl ModelsConfig {
                     // average by 4 points against 1,000 (2026-12-18: test 25.0 against 20.7 %,
                     // validation 16.8 against 13.3 %); 1,000 of the ~4,000 cost minutes here.
                     eval_windows: 1000,
-                    augment: crate::domains::forecast::stages::window::Augment::Rotations,
-                    train: TrainConfig { steps: 16_000, lr_schedule: crate::engine::models::train::LrSchedule::Cosine, val_every: 200, checkpoint_every: 500, patience: 10, ..q.train },
-                    flightbert: super::flightbert::FlightBertConfig { steps: 10 * q.flightbert.steps, val_every: 100, patience: 5, ..q.flightbert },
+                    augment: crate::domains::forecast::data::Augment::Rotations,
+                    train: TrainConfig {
+                        steps: 16_000,
+                        lr_schedule: crate::engine::models::train::LrSchedule::Cosine,
+                        val_every: 200,
+                        checkpoint_every: 500,
+                        patience: 10,
+                        ..q.train
+                    },
+                    flightbert: super::flightbert::FlightBertConfig {
+                        steps: 10 * q.flightbert.steps,
+                        val_every: 100,
+                        patience: 5,
+                        ..q.flightbert
+                    },
                     ..q
                 }
             }
@@ -144,7 +166,18 @@ impl ModelsConfig {
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
                 // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
-                flightbert: super::flightbert::FlightBertConfig { d_model: 768, n_heads: 4, n_layers: 4, d_ff: 768, steps: 20_000, batch_size: 64, lr: 1e-4, seed: 0, val_every: 0, patience: 0 },
+                flightbert: super::flightbert::FlightBertConfig {
+                    d_model: 768,
+                    n_heads: 4,
+                    n_layers: 4,
+                    d_ff: 768,
+                    steps: 20_000,
+                    batch_size: 64,
+                    lr: 1e-4,
+                    seed: 0,
+                    val_every: 0,
+                    patience: 0,
+                },
             },
             crate::engine::models::Profile::Quick => Self {
                 profile: p,
@@ -172,7 +205,15 @@ impl ModelsConfig {
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
-                train: TrainConfig { steps: 2400, lr: 1e-3, ema_start: 100, val_every: 50, checkpoint_every: 100, patience: 4, ..TrainConfig::default() },
+                train: TrainConfig {
+                    steps: 2400,
+                    lr: 1e-3,
+                    ema_start: 100,
+                    val_every: 50,
+                    checkpoint_every: 100,
+                    patience: 4,
+                    ..TrainConfig::default()
+                },
                 flightbert: Default::default(),
             },
         }
@@ -197,7 +238,16 @@ pub struct TcfmForecaster {
 impl TcfmForecaster {
     /// On the CPU ("flex"), sampling runs the fused path (see [`TrainedUnet::new`]).
     #[allow(clippy::too_many_arguments)]
-    pub fn new(sampler: Sampler, net: ConditionalUnet1d, norm: Normalisation, target: TargetTransform, steps: usize, batch: usize, device_kind: crate::engine::models::DeviceKind, device: Device) -> Self {
+    pub fn new(
+        sampler: Sampler,
+        net: ConditionalUnet1d,
+        norm: Normalisation,
+        target: TargetTransform,
+        steps: usize,
+        batch: usize,
+        device_kind: crate::engine::models::DeviceKind,
+        device: Device,
+    ) -> Self {
         Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps }
     }
 
@@ -219,8 +269,8 @@ impl TcfmForecaster {
             }
             let hist = Tensor::<3>::from_data(TensorData::new(flat, [chunk.len(), t, hf]), device);
             let pin = clock.as_ref().map(|(mask, one)| crate::engine::models::cfm::Pin {
-                mask: crate::engine::models::cfm::tensor3(mask.clone(), [1, future, f], device),
-                values: crate::engine::models::cfm::tensor3(one.repeat(chunk.len()), [chunk.len(), future, f], device),
+                mask: crate::engine::models::noise::tensor3(mask.clone(), [1, future, f], device),
+                values: crate::engine::models::noise::tensor3(one.repeat(chunk.len()), [chunk.len(), future, f], device),
             });
             let v = self.unet.sample(&Cond::tokens(hist), chunk.len(), future, k, self.steps, seed, c, pin.as_ref()).unwrap_or_default();
             for (w, hist_n) in hists_n.iter().enumerate() {
@@ -262,7 +312,10 @@ mod tests {
     /// it: the edited target was replaced without a word): the profile wins, and the edit is reported.
     #[test]
     fn a_command_line_profile_reports_the_edit_it_replaces() {
-        let mut edited = ModelsConfig { target: crate::domains::forecast::models::target::TargetKind::Increments, ..ModelsConfig::profile(Profile::Quick) };
+        let mut edited = ModelsConfig {
+            target: crate::domains::forecast::models::target::TargetKind::Increments,
+            ..ModelsConfig::profile(Profile::Quick)
+        };
         assert!(Profile::apply("standard", &mut edited, Profile::Quick, ModelsConfig::profile).unwrap());
         assert_eq!(edited, ModelsConfig::profile(Profile::Standard));
         let mut plain = ModelsConfig::profile(Profile::Quick);
@@ -273,14 +326,15 @@ mod tests {
     #[test]
     fn augmentation_off_leaves_the_training_fingerprint_as_it_was() {
         let q = ModelsConfig::profile(Profile::Quick);
-        let before_the_option = (q.device, q.sigma, q.ddpm_timesteps, q.cfm_prediction, &q.target, &q.unet, &q.train, &q.flightbert, q.clock);
+        let before_the_option =
+            (q.device, q.sigma, q.ddpm_timesteps, q.cfm_prediction, &q.target, &q.unet, &q.train, &q.flightbert, q.clock);
         fn text<T: Serialize>(v: &T) -> String {
             serde_json::to_string(v).unwrap()
         }
         assert_eq!(text(&q.training_part()), serde_json::to_string(&before_the_option).unwrap());
         let more = ModelsConfig { augment_copies: 5, ..q.clone() };
         assert_eq!(text(&more.training_part()), text(&q.training_part()), "copies do not matter while augmentation is off");
-        let on = ModelsConfig { augment: crate::domains::forecast::stages::window::Augment::Rotations, ..q.clone() };
+        let on = ModelsConfig { augment: crate::domains::forecast::data::Augment::Rotations, ..q.clone() };
         let on5 = ModelsConfig { augment_copies: 5, ..on.clone() };
         assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));
         let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
@@ -294,9 +348,16 @@ mod tests {
         assert!(Profile::from_name("normal").unwrap_err().to_string().contains("`quick`, `standard`, `paper`"));
         assert_eq!((&st.unet, st.sampling_steps, st.cfm_prediction, &st.target), (&q.unet, q.sampling_steps, q.cfm_prediction, &q.target));
         assert!(st.train.steps >= 5 * q.train.steps && st.train.patience > 0 && st.train.lr == q.train.lr);
-        assert_eq!((q.augment, st.augment), (crate::domains::forecast::stages::window::Augment::None, crate::domains::forecast::stages::window::Augment::Rotations), "standard trains on turned copies too");
+        assert_eq!(
+            (q.augment, st.augment),
+            (crate::domains::forecast::data::Augment::None, crate::domains::forecast::data::Augment::Rotations),
+            "standard trains on turned copies too"
+        );
         assert!(st.eval_windows >= 10 * q.eval_windows, "the reference report is scored on enough windows to tell models apart");
-        assert!(st.flightbert.steps >= 5 * q.flightbert.steps && st.flightbert.val_every > 0 && st.flightbert.patience > 0, "the baseline is trained longer too, its steps chosen on validation");
+        assert!(
+            st.flightbert.steps >= 5 * q.flightbert.steps && st.flightbert.val_every > 0 && st.flightbert.patience > 0,
+            "the baseline is trained longer too, its steps chosen on validation"
+        );
         assert_eq!((st.flightbert.d_model, st.flightbert.n_layers), (q.flightbert.d_model, q.flightbert.n_layers));
     }
 }

@@ -14,10 +14,10 @@ use anyhow::Result;
 use geo::{Distance, Haversine, Point as GeoPoint};
 
 use super::points::{points_schema, points_to_batch, Point};
-use crate::engine::stage::StageSummary;
 use crate::domains::forecast::config::{AltitudeFilter, AltitudeSource, CleanConfig, HampelConfig, SegmentConfig, VertrateCheckConfig};
-use crate::opensky::record::StateRow;
 use crate::engine::parquet::StreamingParquet;
+use crate::engine::stage::StageSummary;
+use crate::opensky::record::StateRow;
 use crate::opensky::store::Store;
 
 use crate::domains::forecast::metrics::FT_PER_M;
@@ -700,7 +700,11 @@ mod tests {
         let truth = rows[17].baroaltitude;
         rows[17].baroaltitude += 900.0; // a 3,000 ft glitch, physically possible on its own
         let (out, s) = clean(&rows, &CleanConfig::default());
-        assert!(s.changed.get("altitude_replaced").copied().unwrap_or(0) >= 1 && !s.counts.contains_key("altitude_replaced"), "{:?}", s.changed);
+        assert!(
+            s.changed.get("altitude_replaced").copied().unwrap_or(0) >= 1 && !s.counts.contains_key("altitude_replaced"),
+            "{:?}",
+            s.changed
+        );
         assert_eq!(out.len(), rows.len(), "the row (and its good position) stays");
         let fixed = out.iter().find(|p| p.time == rows[17].time).unwrap().alt_m;
         assert!((fixed - truth).abs() < 20.0, "interpolated from its neighbours: {fixed} vs {truth}");
@@ -768,7 +772,11 @@ mod tests {
                 jumps as f64 <= 0.01 * r.alt_ft.len() as f64
             });
             let spikes = AltitudeFault::Spikes;
-            let (h, t, hb) = (altitude_study(&hampel, &ok, spikes, 7), altitude_study(&traffic, &ok, spikes, 7), altitude_study(&hampel, &broken, spikes, 7));
+            let (h, t, hb) = (
+                altitude_study(&hampel, &ok, spikes, 7),
+                altitude_study(&traffic, &ok, spikes, 7),
+                altitude_study(&hampel, &broken, spikes, 7),
+            );
             println!(
                 "{set}: {} runs, {} points: hampel flags {:.3} %, catches {:.2} % of {} injected; traffic flags {:.2} %, catches {:.2} % | {} broken runs, {} points: hampel flags {:.2} %, catches {:.2} %",
                 ok.len(), h.points, pct(h.flag_rate()), pct(h.recall()), h.injected, pct(t.flag_rate()), pct(t.recall()),
@@ -779,7 +787,11 @@ mod tests {
             if set != "noisy" {
                 // noisy is chosen for its faults; the others are traffic as recorded.
                 let all = h.points + hb.points;
-                assert!(((h.flagged + hb.flagged) as f64) < 0.01 * all as f64, "{set}: hampel flags {:.2} % of real altitudes", pct((h.flagged + hb.flagged) as f64 / all as f64));
+                assert!(
+                    ((h.flagged + hb.flagged) as f64) < 0.01 * all as f64,
+                    "{set}: hampel flags {:.2} % of real altitudes",
+                    pct((h.flagged + hb.flagged) as f64 / all as f64)
+                );
                 assert!(t.flagged > 2 * h.flagged, "{set}: traffic's rule should flag far more than hampel");
             }
         }
@@ -794,11 +806,13 @@ mod tests {
     #[test]
     fn vertrate_check_catches_ramps_the_spike_test_misses() {
         let all = CleanConfig::default();
-        let spikes_only = CleanConfig { vertrate_check: VertrateCheckConfig { enabled: false, ..Default::default() }, ..CleanConfig::default() };
+        let spikes_only =
+            CleanConfig { vertrate_check: VertrateCheckConfig { enabled: false, ..Default::default() }, ..CleanConfig::default() };
         let pct = |x: f64| 100.0 * x;
         for set in ["paris", "savan", "ga"] {
             let runs = real_runs(set);
-            let (with, without) = (altitude_study(&all, &runs, AltitudeFault::Ramps, 11), altitude_study(&spikes_only, &runs, AltitudeFault::Ramps, 11));
+            let (with, without) =
+                (altitude_study(&all, &runs, AltitudeFault::Ramps, 11), altitude_study(&spikes_only, &runs, AltitudeFault::Ramps, 11));
             println!(
                 "{set}: {} runs, {} points: spike test + vertical-rate check flag {:.3} % (spike test alone {:.3} %), catch {:.2} % of {} ramp points (spike test alone {:.2} %)",
                 runs.len(), with.points, pct(with.flag_rate()), pct(without.flag_rate()), pct(with.recall()), with.injected, pct(without.recall())
@@ -820,7 +834,8 @@ mod tests {
         // The authors' 1-min segments: an instantaneous rate says little over a minute, so the
         // check leaves them alone (before max_step_s it moved 41 of their climb altitudes).
         let check = &all.vertrate_check;
-        let moved: usize = real_runs("n202ga").iter().map(|r| vertrate_outliers(&r.t, &r.alt_ft, &r.vr_ms, check).iter().filter(|f| **f).count()).sum();
+        let moved: usize =
+            real_runs("n202ga").iter().map(|r| vertrate_outliers(&r.t, &r.alt_ft, &r.vr_ms, check).iter().filter(|f| **f).count()).sum();
         assert_eq!(moved, 0, "n202ga: the check flagged {moved} altitudes of 1-min steps");
     }
 

@@ -8,23 +8,28 @@ use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field};
 
 use super::window::read_windows;
-use crate::engine::stage::StageSummary;
 use crate::domains::forecast::config::ForecastConfig;
-use crate::domains::forecast::metrics::{distribution_rows, evaluate, implausible_share, Envelope};
-use crate::engine::metrics::MetricRow;
+use crate::domains::forecast::data::Normalisation;
+use crate::domains::forecast::metrics::{distribution_rows, evaluate, implausible_share, training_envelope, Envelope};
 use crate::domains::forecast::models::baselines::{ConstantVelocity, KalmanCv};
-use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::domains::forecast::models::target::TargetTransform;
+use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
+use crate::domains::forecast::models::Forecaster;
+use crate::engine::metrics::MetricRow;
 use crate::engine::metrics::{metrics_to_batch, subset};
 use crate::engine::models::train::{load_module, model_path};
 use crate::engine::models::unet::ConditionalUnet1d;
-use crate::domains::forecast::models::Forecaster;
 use crate::engine::models::Generative;
-use crate::domains::forecast::stages::window::Normalisation;
-
+use crate::engine::stage::StageSummary;
 
 /// A trained U-Net model of a workdir's train stage, ready to sample.
-pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, norm: &Normalisation, steps: usize) -> Result<TcfmForecaster> {
+pub fn load_model(
+    train_dir: &Path,
+    model: Generative,
+    models: &ModelsConfig,
+    norm: &Normalisation,
+    steps: usize,
+) -> Result<TcfmForecaster> {
     let device = models.device.device()?;
     let dir = train_dir.join(model.name());
     let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
@@ -35,7 +40,10 @@ pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, no
 }
 
 /// The windows of one split, or of all three in split order.
-pub fn scored_windows(window_dir: &Path, split: crate::domains::forecast::config::EvalSplit) -> Result<Vec<super::window::Window>> {
+pub fn scored_windows(
+    window_dir: &Path,
+    split: crate::domains::forecast::config::EvalSplit,
+) -> Result<Vec<crate::domains::forecast::data::Window>> {
     let names: &[&str] = match split {
         crate::domains::forecast::config::EvalSplit::All => &super::window::SPLITS,
         one => &[one.name()],
@@ -46,7 +54,6 @@ pub fn scored_windows(window_dir: &Path, split: crate::domains::forecast::config
     }
     Ok(out)
 }
-
 
 pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
@@ -60,7 +67,8 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
     // The models' own normalisation (their card's): for models adopted from another store it is
     // not this store's.
-    let card: Option<super::train::ModelCard> = crate::engine::util::read_json_if_present(&train_dir.join(Generative::Tcfm.name()).join("model.json"))?;
+    let card: Option<super::train::ModelCard> =
+        crate::engine::util::read_json_if_present(&train_dir.join(Generative::Tcfm.name()).join("model.json"))?;
     let norm = match card {
         Some(c) => Some(c.normalisation),
         None => super::train::metadata(window_dir)?.normalisation,
@@ -98,7 +106,17 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
             let future = truths.first().map_or(0, |t| t.len());
             let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed);
             let mut r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
-            r.extend(distribution_rows(&m.name(), m.sampling_steps(), seed, &preds, &truths, &lasts, step_s, Some(&plaus.envelope), !m.deterministic()));
+            r.extend(distribution_rows(
+                &m.name(),
+                m.sampling_steps(),
+                seed,
+                &preds,
+                &truths,
+                &lasts,
+                step_s,
+                Some(&plaus.envelope),
+                !m.deterministic(),
+            ));
             if seed == 0 {
                 curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
                 per_window.push(WindowErrors::of(&m.name(), &test, &preds, step_s));
@@ -133,7 +151,10 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     crate::engine::util::write_json_atomic(&out_dir.join("examples.json"), &examples)?;
     crate::engine::parquet::write_parquet_atomic(&out_dir.join("window_errors.parquet"), &WindowErrors::batch(&per_window))?;
     s.rows_out = rows.len() as u64;
-    crate::engine::parquet::write_parquet_atomic(&out_dir.join("metrics.parquet"), &metrics_to_batch(&rows, &crate::domains::forecast::metrics::unit))?;
+    crate::engine::parquet::write_parquet_atomic(
+        &out_dir.join("metrics.parquet"),
+        &metrics_to_batch(&rows, &crate::domains::forecast::metrics::unit),
+    )?;
     crate::engine::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
@@ -147,13 +168,13 @@ pub struct Plausibility {
     pub test_truth_share: f64,
 }
 
-/// The envelope of the training flights' grid steps (each window's last history point and future).
-pub fn training_envelope(train: &[super::window::Window], step_s: i64) -> Envelope {
-    let trajs: Vec<Vec<[f64; 3]>> = train.iter().map(|w| w.history.last().into_iter().chain(&w.future).copied().collect()).collect();
-    Envelope::fit(trajs.iter().map(|t| t.as_slice()), step_s as f64)
-}
-
-fn plausibility(window_dir: &Path, train_dir: &Path, test: &[super::window::Window], lasts: &[[f64; 3]], step_s: i64) -> Result<Plausibility> {
+fn plausibility(
+    window_dir: &Path,
+    train_dir: &Path,
+    test: &[crate::domains::forecast::data::Window],
+    lasts: &[[f64; 3]],
+    step_s: i64,
+) -> Result<Plausibility> {
     // Adopted models bring their training flights' envelope (see `train::adopt`).
     let envelope = match crate::engine::util::read_json_if_present::<Envelope>(&train_dir.join("envelope.json"))? {
         Some(e) => e,
@@ -174,7 +195,14 @@ pub struct StepTiming {
 }
 
 /// Accuracy and time per window of T-CFM at each N of `models.steps_study`, over all seeds.
-fn steps_study(test: &[super::window::Window], train_dir: &Path, model: Generative, fcfg: &ForecastConfig, norm: &Normalisation, env: &Envelope) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
+fn steps_study(
+    test: &[crate::domains::forecast::data::Window],
+    train_dir: &Path,
+    model: Generative,
+    fcfg: &ForecastConfig,
+    norm: &Normalisation,
+    env: &Envelope,
+) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
     let windows = subset(test, fcfg.models.steps_study_windows);
     let histories: Vec<Vec<[f64; 3]>> = windows.iter().map(|w| w.history.clone()).collect();
     let lasts: Vec<[f64; 3]> = histories.iter().map(|h| *h.last().unwrap_or(&[0.0; 3])).collect();
@@ -228,14 +256,21 @@ struct WindowErrors {
 }
 
 impl WindowErrors {
-    fn of(model: &str, test: &[super::window::Window], preds: &[Vec<Vec<[f64; 3]>>], step_s: i64) -> Self {
+    fn of(model: &str, test: &[crate::domains::forecast::data::Window], preds: &[Vec<Vec<[f64; 3]>>], step_s: i64) -> Self {
         let mut rows = Vec::new();
         for (w, p) in test.iter().zip(preds) {
             let m = crate::domains::forecast::metrics::mean_sample(p);
             let forecast_time = w.start_time + (w.history.len() as i64 - 1) * step_s;
             for (j, minutes) in crate::domains::forecast::metrics::horizons(step_s, w.future.len()) {
                 let alt_ft = (m[j][2] - w.future[j][2]) * crate::domains::forecast::metrics::FT_PER_M;
-                rows.push((w.window_id, w.flight_id.clone(), forecast_time, minutes, crate::domains::forecast::metrics::geodesic_km(&m[j], &w.future[j]), alt_ft));
+                rows.push((
+                    w.window_id,
+                    w.flight_id.clone(),
+                    forecast_time,
+                    minutes,
+                    crate::domains::forecast::metrics::geodesic_km(&m[j], &w.future[j]),
+                    alt_ft,
+                ));
             }
         }
         Self { model: model.into(), rows }
@@ -277,7 +312,11 @@ fn per_step_error(preds: &[Vec<Vec<[f64; 3]>>], truths: &[Vec<[f64; 3]>]) -> Vec
     km
 }
 
-fn load_flightbert(train_dir: &Path, fcfg: &ForecastConfig, test: &[super::window::Window]) -> Result<crate::domains::forecast::models::flightbert::FlightBertForecaster> {
+fn load_flightbert(
+    train_dir: &Path,
+    fcfg: &ForecastConfig,
+    test: &[crate::domains::forecast::data::Window],
+) -> Result<crate::domains::forecast::models::flightbert::FlightBertForecaster> {
     use burn::store::{BurnpackStore, ModuleSnapshot};
     let device = fcfg.models.device.device()?;
     let (t, h) = (test[0].history.len(), test[0].future.len());

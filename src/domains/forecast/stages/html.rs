@@ -15,7 +15,11 @@ const FORECAST_MODELS: [&str; 5] = ["constant_velocity", "kalman_cv", "flightber
 
 /// A model's name for a reader (legends), from its id in the metric rows.
 pub fn label(model: &str) -> String {
-    let (base, rest) = FORECAST_MODELS.iter().filter(|m| model == **m || model.starts_with(&format!("{m}_"))).max_by_key(|m| m.len()).map_or((model, ""), |m| (*m, &model[m.len()..]));
+    let (base, rest) = FORECAST_MODELS
+        .iter()
+        .filter(|m| model == **m || model.starts_with(&format!("{m}_")))
+        .max_by_key(|m| m.len())
+        .map_or((model, ""), |m| (*m, &model[m.len()..]));
     let name = match base {
         "constant_velocity" => "constant velocity",
         "kalman_cv" => "CV Kalman",
@@ -69,7 +73,11 @@ fn example_map(ex: &Example) -> Result<String> {
         let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
         let (mut dx, mut dy) = (((x1 - x0) * k).max(1e-3), (y1 - y0).max(1e-3));
         let ratio = 432.0 / 388.0;
-        if dx / dy > ratio { dy = dx / ratio } else { dx = dy * ratio }
+        if dx / dy > ratio {
+            dy = dx / ratio
+        } else {
+            dx = dy * ratio
+        }
         let (dx, dy) = (dx * 1.1 / k, dy * 1.1);
         let (x0, x1, y0, y1) = (cx - dx / 2.0, cx + dx / 2.0, cy - dy / 2.0, cy + dy / 2.0);
         let mut chart = ChartBuilder::on(&plot)
@@ -111,7 +119,12 @@ fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
         let ade = |m: &str, n: usize| -> f64 {
             let v: Vec<f64> = rows
                 .iter()
-                .filter(|r| r.model == format!("{m}_steps_study") && r.sampling_steps == n as i64 && r.metric == "ade_km" && r.aggregate == "mean_of_k")
+                .filter(|r| {
+                    r.model == format!("{m}_steps_study")
+                        && r.sampling_steps == n as i64
+                        && r.metric == "ade_km"
+                        && r.aggregate == "mean_of_k"
+                })
                 .map(|r| r.value)
                 .collect();
             v.iter().sum::<f64>() / v.len().max(1) as f64
@@ -138,8 +151,10 @@ fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
         for m in &models {
             let col = palette.of(m);
             let ts: Vec<&StepTiming> = timings.iter().filter(|x| &x.model == m).collect();
-            a.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, ade(m, x.sampling_steps))), col.stroke_width(2))).map_err(err)?;
-            t.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, x.seconds_per_window * 1e3)), col.stroke_width(2))).map_err(err)?;
+            a.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, ade(m, x.sampling_steps))), col.stroke_width(2)))
+                .map_err(err)?;
+            t.draw_series(LineSeries::new(ts.iter().map(|x| (x.sampling_steps as f64, x.seconds_per_window * 1e3)), col.stroke_width(2)))
+                .map_err(err)?;
         }
         side_legend(&side, &models.iter().map(|m| (label(m), Mark::Line(palette.of(m)))).collect::<Vec<_>>(), 12)?;
         root.present().map_err(err)?;

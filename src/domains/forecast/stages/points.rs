@@ -65,7 +65,11 @@ pub const DICTIONARY: &[(&str, &str, &str)] = &[
     ("forecast_time", "UTC", "last history point: the forecast is issued here"),
     ("lat", "deg", "WGS84 latitude"),
     ("lon", "deg", "WGS84 longitude"),
-    ("alt_m", "m", "barometric altitude (pressure altitude, OpenSky baroaltitude) unless clean.altitude_source = geo (geometric, GNSS height)"),
+    (
+        "alt_m",
+        "m",
+        "barometric altitude (pressure altitude, OpenSky baroaltitude) unless clean.altitude_source = geo (geometric, GNSS height)",
+    ),
     ("velocity", "m/s", "ground speed (not airspeed)"),
     ("heading", "deg", "true track over ground, clockwise from north (not the nose heading)"),
     ("track", "deg", "true track over ground, clockwise from north"),
@@ -74,7 +78,11 @@ pub const DICTIONARY: &[(&str, &str, &str)] = &[
     ("contact_gap_s", "s", "longest silence of the aircraft since the previous kept point; null at a run's first point"),
     ("source_gap_s", "s", "time between the two raw points this grid point was interpolated from (0 when one sits on it)"),
     ("window_id", "", "window number, unique across the train, val and test files of a run"),
-    ("horizon_min", "min", "the tables' horizon label: 0 is the first future point, 15 and 30 the points at future index 15·60/step − 1 and 30·60/step − 1"),
+    (
+        "horizon_min",
+        "min",
+        "the tables' horizon label: 0 is the first future point, 15 and 30 the points at future index 15·60/step − 1 and 30·60/step − 1",
+    ),
     ("error_km", "km", "geodesic distance from the mean of the K samples (seed 0) to the true position"),
     ("alt_error_ft", "ft", "altitude of the mean of the K samples minus the true altitude"),
     ("n_raw", "", "raw (cleaned) points of the flight"),
@@ -157,7 +165,6 @@ pub fn points_to_batch(points: &[Point], flight_ids: Option<&[&str]>) -> RecordB
     RecordBatch::try_new(points_schema(flight_ids.is_some()), cols).expect("columns match the points schema")
 }
 
-
 /// Hands each point of a batch to `f`, with its flight id ("" when the batch has none).
 pub fn for_each_point(b: &RecordBatch, f: &mut dyn FnMut(&str, Point) -> Result<()>) -> Result<()> {
     let fid = b.column_by_name("flight_id").and_then(|c| c.as_any().downcast_ref::<StringArray>());
@@ -165,7 +172,8 @@ pub fn for_each_point(b: &RecordBatch, f: &mut dyn FnMut(&str, Point) -> Result<
     let cs = column::<StringArray>(b, "callsign")?;
     let time = column::<TimeArray>(b, "time")?;
     let (lat, lon, alt) = (column::<Float64Array>(b, "lat")?, column::<Float64Array>(b, "lon")?, column::<Float64Array>(b, "alt_m")?);
-    let (vel, hdg, vr) = (column::<Float64Array>(b, "velocity")?, column::<Float64Array>(b, "heading")?, column::<Float64Array>(b, "vertrate")?);
+    let (vel, hdg, vr) =
+        (column::<Float64Array>(b, "velocity")?, column::<Float64Array>(b, "heading")?, column::<Float64Array>(b, "vertrate")?);
     let og = column::<BooleanArray>(b, "onground")?;
     let gap = column::<Int64Array>(b, "contact_gap_s")?;
     let fl = |a: &Float64Array, i: usize| if a.is_null(i) { f64::NAN } else { a.value(i) };
@@ -194,7 +202,19 @@ mod tests {
 
     #[test]
     fn a_run_start_has_a_null_contact_gap_not_a_huge_number() {
-        let p = |t: i64, gap: i64| Point { icao24: 0x39b415, callsign: None, time: t, lat: 43.0, lon: 6.0, alt_m: 1000.0, velocity: f64::NAN, heading: 90.0, vertrate: 0.0, onground: None, contact_gap_s: gap };
+        let p = |t: i64, gap: i64| Point {
+            icao24: 0x39b415,
+            callsign: None,
+            time: t,
+            lat: 43.0,
+            lon: 6.0,
+            alt_m: 1000.0,
+            velocity: f64::NAN,
+            heading: 90.0,
+            vertrate: 0.0,
+            onground: None,
+            contact_gap_s: gap,
+        };
         let b = points_to_batch(&[p(1, i64::MAX), p(2, 1)], None);
         let gap = column::<Int64Array>(&b, "contact_gap_s").unwrap();
         assert!(gap.is_null(0) && gap.value(1) == 1, "an average over the column must not see i64::MAX");

@@ -9,10 +9,10 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::engine::stage::StageSummary;
 use crate::domains::forecast::config::ForecastConfig;
 use crate::engine::metrics::{mean_std, MetricRow};
 use crate::engine::report::{cell, git_commit, publish, run_id};
+use crate::engine::stage::StageSummary;
 
 #[derive(Serialize)]
 pub struct Provenance {
@@ -25,8 +25,6 @@ pub struct Provenance {
     pub split_seed: u64,
     pub config: ForecastConfig,
 }
-
-
 
 /// The mean over seeds of a share, as a percentage with `digits` decimals ("–" when absent).
 fn share_cell(rows: &[&MetricRow], digits: usize) -> String {
@@ -63,7 +61,9 @@ pub fn tables(rows: &[MetricRow]) -> String {
                     for h in &horizons {
                         let sel: Vec<&MetricRow> = rows
                             .iter()
-                            .filter(|r| &r.model == m && r.aggregate == aggregate && r.metric == metric && r.feature == f && r.horizon_min == *h)
+                            .filter(|r| {
+                                &r.model == m && r.aggregate == aggregate && r.metric == metric && r.feature == f && r.horizon_min == *h
+                            })
                             .collect();
                         let _ = write!(line, " {} |", cell(&sel));
                     }
@@ -73,7 +73,9 @@ pub fn tables(rows: &[MetricRow]) -> String {
         }
         let _ = writeln!(md, "\n### ADE / FDE, km ({})\n\n| model | ADE | FDE |\n|---|---|---|", aggregate.replace('_', " "));
         for m in &models {
-            let pick = |metric: &str| -> Vec<&MetricRow> { rows.iter().filter(|r| &r.model == m && r.aggregate == aggregate && r.metric == metric).collect() };
+            let pick = |metric: &str| -> Vec<&MetricRow> {
+                rows.iter().filter(|r| &r.model == m && r.aggregate == aggregate && r.metric == metric).collect()
+            };
             let _ = writeln!(md, "| {m} | {} | {} |", cell(&pick("ade_km")), cell(&pick("fde_km")));
         }
     }
@@ -107,12 +109,23 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::domains::for
     md.push_str("\n\n| model | CRPS lon 15 / 30 min (deg) | CRPS lat 15 / 30 min (deg) | CRPS alt 15 / 30 min (ft) | coverage 80 % lon / lat / alt at 30 min | implausible steps | beyond speed / vertical / turn |\n|---|---|---|---|---|---|---|\n");
     for m in &models {
         let pick = |metric: &str, f: &str, h: Option<f64>| -> Vec<&MetricRow> {
-            rows.iter().filter(|r| &r.model == m && r.aggregate == "ensemble" && r.metric == metric && r.feature == f && h.is_none_or(|h| r.horizon_min == h)).collect()
+            rows.iter()
+                .filter(|r| {
+                    &r.model == m
+                        && r.aggregate == "ensemble"
+                        && r.metric == metric
+                        && r.feature == f
+                        && h.is_none_or(|h| r.horizon_min == h)
+                })
+                .collect()
         };
         let two = |f: &str| format!("{} / {}", cell(&pick("crps", f, Some(15.0))), cell(&pick("crps", f, Some(30.0))));
         let cov: Vec<String> = ["lon", "lat", "alt_ft"].iter().map(|f| cell(&pick("coverage_80", f, Some(30.0)))).collect();
         let imp = share_cell(&pick("implausible_share", "pos", None), 2);
-        let each: Vec<String> = crate::domains::forecast::metrics::IMPLAUSIBLE[1..].iter().map(|f| share_cell(&pick("implausible_share", f, None), 2)).collect();
+        let each: Vec<String> = crate::domains::forecast::metrics::IMPLAUSIBLE[1..]
+            .iter()
+            .map(|f| share_cell(&pick("implausible_share", f, None), 2))
+            .collect();
         let each = if each.iter().all(|c| c == "–") { "–".to_string() } else { each.join(" / ") };
         let cov = if cov.iter().all(|c| c == "–") { "–".to_string() } else { cov.join(" / ") };
         let _ = writeln!(md, "| {m} | {} | {} | {} | {cov} | {imp} | {each} |", two("lon"), two("lat"), two("alt_ft"));
@@ -122,10 +135,8 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::domains::for
 
 /// Accuracy and time per window against the number of sampling steps.
 fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::domains::forecast::config::EvalSplit) -> String {
-    let timings: Vec<crate::domains::forecast::stages::evaluate::StepTiming> = std::fs::read_to_string(metrics_dir.join("steps_study.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or_default();
+    let timings: Vec<crate::domains::forecast::stages::evaluate::StepTiming> =
+        std::fs::read_to_string(metrics_dir.join("steps_study.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default();
     if timings.is_empty() {
         return String::new();
     }
@@ -139,7 +150,15 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::domains::fo
         let study = format!("{}_steps_study", t.model);
         // Every column here is a whole-trajectory figure (feature `pos`).
         let pick = |metric: &str, agg: &str| -> Vec<&MetricRow> {
-            rows.iter().filter(|r| r.model == study && r.sampling_steps == t.sampling_steps as i64 && r.metric == metric && r.aggregate == agg && r.feature == "pos").collect()
+            rows.iter()
+                .filter(|r| {
+                    r.model == study
+                        && r.sampling_steps == t.sampling_steps as i64
+                        && r.metric == metric
+                        && r.aggregate == agg
+                        && r.feature == "pos"
+                })
+                .collect()
         };
         let imp = share_cell(&pick("implausible_share", "ensemble"), 1);
         let _ = writeln!(
@@ -181,13 +200,19 @@ pub fn findings(rows: &[MetricRow]) -> String {
         md.push_str("No T-CFM results in this run.\n");
         return md;
     }
-    let names = [("constant_velocity", "constant velocity"), ("kalman_cv", "the CV Kalman filter"), ("flightbert", "the FlightBERT-style model"), ("ddpm", "DDPM")];
+    let names = [
+        ("constant_velocity", "constant velocity"),
+        ("kalman_cv", "the CV Kalman filter"),
+        ("flightbert", "the FlightBERT-style model"),
+        ("ddpm", "DDPM"),
+    ];
     for (model, label) in names {
         let mut wins = Vec::new();
         let mut losses = Vec::new();
         for h in [15.0, 30.0] {
             for (f, fl) in FEATURES {
-                if let (Some(a), Some(b)) = (mean_of(rows, "tcfm", None, "mae", f, Some(h)), mean_of(rows, model, None, "mae", f, Some(h))) {
+                if let (Some(a), Some(b)) = (mean_of(rows, "tcfm", None, "mae", f, Some(h)), mean_of(rows, model, None, "mae", f, Some(h)))
+                {
                     let item = (format!("{fl} {h:.0}"), 100.0 * (a - b) / b.abs().max(1e-12));
                     if a < b {
                         wins.push(item)
@@ -203,7 +228,12 @@ pub fn findings(rows: &[MetricRow]) -> String {
         let verdict = match (wins.is_empty(), losses.is_empty()) {
             (false, true) => "**beats** it on every feature at 15 and 30 min".to_string(),
             (true, _) => "**does not beat** it on any feature at 15 or 30 min".to_string(),
-            (false, false) => format!("beats it on {} of {}, **not** on {} min", wins.len(), wins.len() + losses.len(), losses.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>().join(", ")),
+            (false, false) => format!(
+                "beats it on {} of {}, **not** on {} min",
+                wins.len(),
+                wins.len() + losses.len(),
+                losses.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>().join(", ")
+            ),
         };
         let pcts: Vec<String> = wins.iter().chain(&losses).map(|(l, pct)| format!("{l} min {pct:+.0} %")).collect();
         let _ = writeln!(md, "- T-CFM against {label}: {verdict} (T-CFM's MAE relative to it: {}).", pcts.join("; "));
@@ -212,11 +242,15 @@ pub fn findings(rows: &[MetricRow]) -> String {
         md.push_str(&line);
     }
     for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
-        let v: Vec<f64> = rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
+        let v: Vec<f64> =
+            rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
         if !v.is_empty() {
             let share = 100.0 * mean_std(&v).0;
             let verdict = if share < 1.0 { "under the 1 % target" } else { "**above** the 1 % target" };
-            let _ = writeln!(md, "- {label}'s individual samples: {share:.2} % of their grid steps lie outside the training flights' envelope ({verdict}).");
+            let _ = writeln!(
+                md,
+                "- {label}'s individual samples: {share:.2} % of their grid steps lie outside the training flights' envelope ({verdict})."
+            );
         }
     }
     let study: Vec<i64> = {
@@ -226,8 +260,15 @@ pub fn findings(rows: &[MetricRow]) -> String {
         v
     };
     if let (Some(&lo), Some(&hi)) = (study.first(), study.last()) {
-        if let (Some(a), Some(b)) = (mean_of(rows, "tcfm_steps_study", Some(lo), "ade_km", "pos", None), mean_of(rows, "tcfm_steps_study", Some(hi), "ade_km", "pos", None)) {
-            let _ = writeln!(md, "- {lo}-step T-CFM: ADE {a:.2} km against {b:.2} km with {hi} steps ({:+.1} %, steps study windows).", 100.0 * (a - b) / b.max(1e-12));
+        if let (Some(a), Some(b)) = (
+            mean_of(rows, "tcfm_steps_study", Some(lo), "ade_km", "pos", None),
+            mean_of(rows, "tcfm_steps_study", Some(hi), "ade_km", "pos", None),
+        ) {
+            let _ = writeln!(
+                md,
+                "- {lo}-step T-CFM: ADE {a:.2} km against {b:.2} km with {hi} steps ({:+.1} %, steps study windows).",
+                100.0 * (a - b) / b.max(1e-12)
+            );
         }
     }
     md
@@ -249,7 +290,9 @@ fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
         for metric in ["mae", "rmse"] {
             for (f, fl) in FEATURES {
                 for h in [0.0, 15.0, 30.0] {
-                    if let (Some(a), Some(b)) = (mean_of(rows, model, None, metric, f, Some(h)), mean_of(rows, "flightbert", None, metric, f, Some(h))) {
+                    if let (Some(a), Some(b)) =
+                        (mean_of(rows, model, None, metric, f, Some(h)), mean_of(rows, "flightbert", None, metric, f, Some(h)))
+                    {
                         v.push((format!("{fl} {} {h:.0} min", metric.to_uppercase()), 1.0 - a / b.abs().max(1e-12)));
                     }
                 }
@@ -283,13 +326,23 @@ fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
 /// weights of step 300 of up to 4000)"; empty when the models were not trained here.
 fn trained_text(steps: &BTreeMap<String, u64>, flightbert_cap: usize) -> String {
     let (Some(t), Some(d)) = (steps.get("tcfm_steps"), steps.get("ddpm_steps")) else { return String::new() };
-    let fb = steps.get("flightbert_steps").map(|f| format!("; FlightBERT-style: the weights of step {f} of up to {flightbert_cap}")).unwrap_or_default();
+    let fb = steps
+        .get("flightbert_steps")
+        .map(|f| format!("; FlightBERT-style: the weights of step {f} of up to {flightbert_cap}"))
+        .unwrap_or_default();
     format!(" (trained: T-CFM {t}, DDPM {d} steps{fb})")
 }
 
 /// The report's title and the paragraphs before its findings: what was scored, the models and
 /// their training, adopted models, the split file.
-fn opening(cfg: &ForecastConfig, meta: &serde_json::Value, rows: &[MetricRow], run_id: &str, trained_steps: &BTreeMap<String, u64>, adopted: Option<&crate::domains::forecast::stages::train::Adopted>) -> String {
+fn opening(
+    cfg: &ForecastConfig,
+    meta: &serde_json::Value,
+    rows: &[MetricRow],
+    run_id: &str,
+    trained_steps: &BTreeMap<String, u64>,
+    adopted: Option<&crate::domains::forecast::stages::train::Adopted>,
+) -> String {
     let counts: BTreeMap<String, serde_json::Value> = serde_json::from_value(meta["counts"].clone()).unwrap_or_default();
     let scored: Option<u64> = match cfg.evaluate.split {
         crate::domains::forecast::config::EvalSplit::All => Some(counts.values().filter_map(|c| c["windows"].as_u64()).sum()),
@@ -327,8 +380,8 @@ fn opening(cfg: &ForecastConfig, meta: &serde_json::Value, rows: &[MetricRow], r
          target {}{}; T-CFM with {} Euler steps, DDPM (T = {}) with {} sampling steps; K = {} samples; {} windows of the {} split).\n",
         crate::engine::util::serde_name(&cfg.models.profile), cfg.models.unet.dim, cfg.models.train.steps, trained_text(trained_steps, cfg.models.flightbert.steps), crate::engine::util::serde_name(&cfg.models.target),
         match cfg.models.augment {
-            crate::domains::forecast::stages::window::Augment::None => String::new(),
-            crate::domains::forecast::stages::window::Augment::Rotations => format!("; the learnt models trained on the train windows and {} turned and mirrored copies of each", cfg.models.augment_copies),
+            crate::domains::forecast::data::Augment::None => String::new(),
+            crate::domains::forecast::data::Augment::Rotations => format!("; the learnt models trained on the train windows and {} turned and mirrored copies of each", cfg.models.augment_copies),
         },
         cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
     );
@@ -385,12 +438,14 @@ pub fn run(
         split_seed: cfg.window.seed,
         config: cfg.clone(),
     };
-    let adopted: Option<crate::domains::forecast::stages::train::Adopted> = crate::engine::util::read_json_if_present(&metrics_dir.join("adopted.json"))?;
+    let adopted: Option<crate::domains::forecast::stages::train::Adopted> =
+        crate::engine::util::read_json_if_present(&metrics_dir.join("adopted.json"))?;
     let mut md = opening(cfg, &meta, &rows, &run_id, trained_steps, adopted.as_ref());
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
     md.push_str(&findings(&rows));
     md.push_str(&tables(&main));
-    let plaus: Option<crate::domains::forecast::stages::evaluate::Plausibility> = crate::engine::util::read_json_if_present(&metrics_dir.join("plausibility.json"))?;
+    let plaus: Option<crate::domains::forecast::stages::evaluate::Plausibility> =
+        crate::engine::util::read_json_if_present(&metrics_dir.join("plausibility.json"))?;
     md.push_str(&distribution_table(&main, plaus.as_ref()));
     md.push_str(&steps_table(&rows, metrics_dir, cfg.evaluate.split));
     let _ = writeln!(
@@ -416,7 +471,17 @@ pub fn horizon_text(step_s: i64, future: usize) -> String {
     let h = crate::domains::forecast::metrics::horizons(step_s, future);
     let labels: Vec<String> = h.iter().map(|(_, m)| format!("{m:.0}")).collect();
     let idx: Vec<String> = h.iter().map(|(i, _)| i.to_string()).collect();
-    let ahead: Vec<String> = h.iter().map(|(i, _)| { let s = (*i as i64 + 1) * step_s; if s < 60 { format!("{s} s") } else { format!("{} min", s as f64 / 60.0) } }).collect();
+    let ahead: Vec<String> = h
+        .iter()
+        .map(|(i, _)| {
+            let s = (*i as i64 + 1) * step_s;
+            if s < 60 {
+                format!("{s} s")
+            } else {
+                format!("{} min", s as f64 / 60.0)
+            }
+        })
+        .collect();
     format!("{} min are future indices {} ({} ahead)", labels.join("/"), idx.join(", "), ahead.join(", "))
 }
 
@@ -424,7 +489,10 @@ pub fn horizon_text(step_s: i64, future: usize) -> String {
 /// path components (`opensky/savan`), as the config names them.
 fn data_label(run: &crate::domains::forecast::config::RunConfig) -> String {
     let short = |p: &Path| {
-        let parts: Vec<String> = p.components().filter_map(|c| if let std::path::Component::Normal(s) = c { Some(s.to_string_lossy().into_owned()) } else { None }).collect();
+        let parts: Vec<String> = p
+            .components()
+            .filter_map(|c| if let std::path::Component::Normal(s) = c { Some(s.to_string_lossy().into_owned()) } else { None })
+            .collect();
         parts[parts.len().saturating_sub(2)..].join("/")
     };
     match &run.store {
@@ -433,14 +501,23 @@ fn data_label(run: &crate::domains::forecast::config::RunConfig) -> String {
     }
 }
 
-
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn row(model: &str, steps: i64, seed: u64, metric: &str, feature: &str, horizon: f64, value: f64) -> MetricRow {
-        MetricRow { dataset: None, model: model.into(), sampling_steps: steps, seed, aggregate: "mean_of_k".into(), k: 10, metric: metric.into(), feature: feature.into(), horizon_min: horizon, value }
+        MetricRow {
+            dataset: None,
+            model: model.into(),
+            sampling_steps: steps,
+            seed,
+            aggregate: "mean_of_k".into(),
+            k: 10,
+            metric: metric.into(),
+            feature: feature.into(),
+            horizon_min: horizon,
+            value,
+        }
     }
 
     #[test]
@@ -463,11 +540,20 @@ mod tests {
         let line = |who: &str| md.lines().find(|l| l.contains(who)).unwrap_or_else(|| panic!("no line for {who}:\n{md}")).to_string();
         assert!(line("constant velocity").contains("**beats** it on every feature"), "{md}");
         let fb = line("FlightBERT");
-        assert!(fb.contains("beats it on 4 of 6") && fb.contains("**not** on alt 15, alt 30 min") && fb.contains("alt 15 min +25 %"), "{fb}");
+        assert!(
+            fb.contains("beats it on 4 of 6") && fb.contains("**not** on alt 15, alt 30 min") && fb.contains("alt 15 min +25 %"),
+            "{fb}"
+        );
         assert!(!md.contains("Kalman"), "absent baselines are not judged");
         assert!(line("1-step").contains("+5.0 %"), "{md}");
         // 6 position cells 20 % better, 3 altitude cells 25 % worse: (1.2 − 0.75) / 9 = 5 %.
         let avg = line("paper's average");
-        assert!(avg.contains("over the 9 MAE and RMSE cells") && avg.contains(": 5.0 % better") && avg.contains("**not met**") && avg.contains("alt MAE 0 min 25 % worse"), "{avg}");
+        assert!(
+            avg.contains("over the 9 MAE and RMSE cells")
+                && avg.contains(": 5.0 % better")
+                && avg.contains("**not met**")
+                && avg.contains("alt MAE 0 min 25 % worse"),
+            "{avg}"
+        );
     }
 }

@@ -13,11 +13,11 @@ use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, SchemaRef};
 
 use super::points::{for_each_point, Point};
-use crate::engine::parquet::read_batches;
-use crate::engine::stage::StageSummary;
 use crate::domains::forecast::config::ResampleConfig;
-use crate::opensky::record::icao_hex;
+use crate::engine::parquet::read_batches;
 use crate::engine::parquet::StreamingParquet;
+use crate::engine::stage::StageSummary;
+use crate::opensky::record::icao_hex;
 
 /// One flight on the regular grid. Altitude in metres, angles in degrees, speeds in m/s.
 #[derive(Debug, Clone, Default)]
@@ -320,13 +320,24 @@ pub fn run(input: &Path, cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSu
     Ok(s)
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn pt(time: i64, lat: f64, lon: f64, alt: f64, heading: f64) -> Point {
-        Point { icao24: 1, callsign: None, time, lat, lon, alt_m: alt, velocity: 100.0, heading, vertrate: 0.0, onground: None, contact_gap_s: 1 }
+        Point {
+            icao24: 1,
+            callsign: None,
+            time,
+            lat,
+            lon,
+            alt_m: alt,
+            velocity: 100.0,
+            heading,
+            vertrate: 0.0,
+            onground: None,
+            contact_gap_s: 1,
+        }
     }
 
     #[test]

@@ -12,11 +12,11 @@ use std::path::Path;
 use anyhow::Result;
 
 use super::points::{for_each_point, points_schema, points_to_batch, Point};
-use crate::engine::parquet::read_batches;
-use crate::engine::stage::StageSummary;
 use crate::domains::forecast::config::SegmentConfig;
-use crate::opensky::record::{icao_hex, ShortStr};
+use crate::engine::parquet::read_batches;
 use crate::engine::parquet::StreamingParquet;
+use crate::engine::stage::StageSummary;
+use crate::opensky::record::{icao_hex, ShortStr};
 
 pub fn flight_id(p: &Point, callsign: Option<&str>) -> String {
     let start = chrono::DateTime::from_timestamp(p.time, 0).unwrap_or_default();
@@ -41,7 +41,8 @@ impl<'a> Segmenter<'a> {
     pub fn push(&mut self, mut p: Point, emit: &mut dyn FnMut(String, Vec<Point>) -> Result<()>) -> Result<()> {
         self.summary.rows_in += 1;
         if let Some(last) = self.current.last() {
-            let callsign_change = self.cfg.split_on_callsign && p.callsign.is_some() && self.callsign.is_some() && p.callsign != self.callsign;
+            let callsign_change =
+                self.cfg.split_on_callsign && p.callsign.is_some() && self.callsign.is_some() && p.callsign != self.callsign;
             if last.icao24 != p.icao24 || p.contact_gap_s > self.cfg.max_gap_s || p.time <= last.time || callsign_change {
                 self.close(emit)?;
             }

@@ -5,12 +5,13 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use super::window::{read_windows, turned_copies, Augment, WindowMetadata};
-use crate::engine::stage::StageSummary;
-use crate::domains::forecast::models::tcfm::ModelsConfig;
+use super::window::{read_windows, turned_copies, WindowMetadata};
+use crate::domains::forecast::data::Augment;
 use crate::domains::forecast::models::target::{unet_for, window_set, TargetTransform};
+use crate::domains::forecast::models::tcfm::ModelsConfig;
 use crate::engine::models::train::{train_models, TrainJob};
 use crate::engine::models::Generative;
+use crate::engine::stage::StageSummary;
 
 pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
     let p = window_dir.join("metadata.json");
@@ -23,7 +24,7 @@ pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
 pub struct ModelCard {
     pub model: Generative,
     pub unet: crate::engine::models::unet::UnetConfig,
-    pub normalisation: crate::domains::forecast::stages::window::Normalisation,
+    pub normalisation: crate::domains::forecast::data::Normalisation,
     pub target: TargetTransform,
     pub ddpm_timesteps: usize,
     /// Absent in cards written before the option existed: those models predict velocity.
@@ -52,7 +53,9 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     }
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
     let device = cfg.device.device()?;
-    let target = TargetTransform::of(cfg.target, &train_w, &norm).with_altitude_knee(cfg.altitude_knee_ft / crate::domains::forecast::metrics::FT_PER_M, &train_w, &norm).with_clock(cfg.clock);
+    let target = TargetTransform::of(cfg.target, &train_w, &norm)
+        .with_altitude_knee(cfg.altitude_knee_ft / crate::domains::forecast::metrics::FT_PER_M, &train_w, &norm)
+        .with_clock(cfg.clock);
     let (ts, vs) = (window_set(&train_w, &norm, &target), window_set(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
     s.rows_in = ts.n as u64;
@@ -64,14 +67,26 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         let fut: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.future.clone()).collect();
         let val_hist: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.history.clone()).collect();
         let val_fut: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.future.clone()).collect();
-        let (fb, fit) = crate::domains::forecast::models::flightbert::train_flightbert(&cfg.flightbert, &hist, &fut, (&val_hist, &val_fut), meta.step_s as f64, &device)?;
+        let (fb, fit) = crate::domains::forecast::models::flightbert::train_flightbert(
+            &cfg.flightbert,
+            &hist,
+            &fut,
+            (&val_hist, &val_fut),
+            meta.step_s as f64,
+            &device,
+        )?;
         let mut store = burn::store::BurnpackStore::from_file(fb_dir.join("model.bpk")).auto_extension(false).overwrite(true);
         use burn::store::ModuleSnapshot;
         fb.net.save_into(&mut store).map_err(|e| anyhow::anyhow!("saving flightbert: {e:?}"))?;
         crate::engine::util::write_json_atomic(&fb_dir.join("curve.json"), &fit.curve)?;
         crate::engine::util::write_json_atomic(&fb_dir.join("validation.json"), &fit.validation)?;
         if let Some(l) = fit.curve.last() {
-            let val = fit.validation.iter().find(|(st, _)| *st == fit.kept_step).map(|(_, v)| format!(", validation ADE {v:.2} km")).unwrap_or_default();
+            let val = fit
+                .validation
+                .iter()
+                .find(|(st, _)| *st == fit.kept_step)
+                .map(|(_, v)| format!(", validation ADE {v:.2} km"))
+                .unwrap_or_default();
             println!("train: flightbert final loss {l:.4}, kept the weights of step {} of {}{val}", fit.kept_step, fit.curve.len());
         }
         s.add("flightbert_steps", fit.kept_step as u64);
@@ -110,8 +125,15 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
 pub fn trained_run(dir: &Path) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
     let train = if dir.join("tcfm").is_dir() { dir.to_path_buf() } else { dir.join("train") };
     let window = train.parent().map(|p| p.join("window")).unwrap_or_default();
-    for need in [train.join("tcfm/model.json"), train.join("ddpm/model.json"), train.join("flightbert/model.bpk"), window.join("train.parquet")] {
-        anyhow::ensure!(need.is_file(), "{}: not a trained forecast run (no {}); pass the workdir of a `pipeline run forecast` that got past its train stage", dir.display(), need.display());
+    for need in
+        [train.join("tcfm/model.json"), train.join("ddpm/model.json"), train.join("flightbert/model.bpk"), window.join("train.parquet")]
+    {
+        anyhow::ensure!(
+            need.is_file(),
+            "{}: not a trained forecast run (no {}); pass the workdir of a `pipeline run forecast` that got past its train stage",
+            dir.display(),
+            need.display()
+        );
     }
     Ok((train, window))
 }
@@ -148,7 +170,8 @@ pub fn adopt(source: &Path, cfg: &crate::domains::forecast::config::ForecastConf
     let (train, window) = check_adoptable(source, cfg)?;
     let mut steps = std::collections::BTreeMap::new();
     for model in Generative::ALL {
-        let curve: Vec<crate::engine::models::train::LossPoint> = crate::engine::util::read_json_if_present(&train.join(model.name()).join("curve.json"))?.unwrap_or_default();
+        let curve: Vec<crate::engine::models::train::LossPoint> =
+            crate::engine::util::read_json_if_present(&train.join(model.name()).join("curve.json"))?.unwrap_or_default();
         steps.insert(model.name().to_string(), curve.last().map_or(0, |p| p.step));
     }
     for sub in Generative::ALL.iter().map(|m| m.name()).chain(["flightbert"]) {
@@ -164,10 +187,13 @@ pub fn adopt(source: &Path, cfg: &crate::domains::forecast::config::ForecastConf
         }
     }
     let trained = read_windows(&window.join("train.parquet"))?;
-    let envelope = super::evaluate::training_envelope(&trained, cfg.resample.step_s);
+    let envelope = crate::domains::forecast::metrics::training_envelope(&trained, cfg.resample.step_s);
     crate::engine::util::write_json_atomic(&out_dir.join("envelope.json"), &envelope)?;
     let source_store_fingerprint = metadata(&window).map(|m| m.store_fingerprint).unwrap_or_default();
-    crate::engine::util::write_json_atomic(&out_dir.join("adopted.json"), &Adopted { source: source.to_path_buf(), source_store_fingerprint, steps })?;
+    crate::engine::util::write_json_atomic(
+        &out_dir.join("adopted.json"),
+        &Adopted { source: source.to_path_buf(), source_store_fingerprint, steps },
+    )?;
     s.rows_in = trained.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
@@ -176,7 +202,10 @@ pub fn adopt(source: &Path, cfg: &crate::domains::forecast::config::ForecastConf
 /// Before any stage runs: `source` is a trained run (see [`trained_run`]) whose models fit this
 /// config (window shape, grid, U-Net, DDPM steps), and this run's workdir is not its own (the
 /// ETL would overwrite the windows the models were trained on).
-pub fn check_adoptable(source: &Path, cfg: &crate::domains::forecast::config::ForecastConfig) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
+pub fn check_adoptable(
+    source: &Path,
+    cfg: &crate::domains::forecast::config::ForecastConfig,
+) -> Result<(std::path::PathBuf, std::path::PathBuf)> {
     let (train, window) = trained_run(source)?;
     if let (Some(Ok(theirs)), Ok(ours)) = (train.parent().map(|p| p.canonicalize()), cfg.run.workdir.canonicalize()) {
         anyhow::ensure!(theirs != ours, "{}: the models' own workdir; evaluate into another --workdir", cfg.run.workdir.display());
@@ -190,7 +219,11 @@ pub fn check_adoptable(source: &Path, cfg: &crate::domains::forecast::config::Fo
             ("resample.step_s", card.step_s.to_string(), cfg.resample.step_s.to_string()),
             ("models.unet", format!("{:?}", card.unet), format!("{:?}", unet_for(&cfg.models.unet, &card.target))),
             ("models.ddpm_timesteps", card.ddpm_timesteps.to_string(), cfg.models.ddpm_timesteps.to_string()),
-            ("models.cfm_prediction", crate::engine::util::serde_name(&card.cfm_prediction), crate::engine::util::serde_name(&cfg.models.cfm_prediction)),
+            (
+                "models.cfm_prediction",
+                crate::engine::util::serde_name(&card.cfm_prediction),
+                crate::engine::util::serde_name(&cfg.models.cfm_prediction),
+            ),
         ];
         for (key, theirs, ours) in want {
             anyhow::ensure!(

@@ -18,54 +18,15 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::engine::parquet::{column, read_batches};
 use super::resample::{read_flights, FlightSummary};
-use crate::engine::stage::StageSummary;
 use crate::domains::forecast::config::{ForecastConfig, WindowConfig};
+use crate::domains::forecast::data::{Normalisation, Range, Window};
 use crate::engine::parquet::StreamingParquet;
+use crate::engine::parquet::{column, read_batches};
+use crate::engine::stage::StageSummary;
 
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 pub const FEATURES: [&str; 3] = ["lon", "lat", "alt_m"];
-
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
-pub struct Range {
-    pub min: f64,
-    pub max: f64,
-}
-
-impl Range {
-    /// max − min, or 1 for an empty range (a single value maps to −1 and back).
-    fn span(&self) -> f64 {
-        if self.max > self.min {
-            self.max - self.min
-        } else {
-            1.0
-        }
-    }
-    pub fn normalise(&self, x: f64) -> f64 {
-        2.0 * (x - self.min) / self.span() - 1.0
-    }
-    pub fn denormalise(&self, x: f64) -> f64 {
-        (x + 1.0) / 2.0 * self.span() + self.min
-    }
-    /// A length (a difference of two values) in normalised units.
-    pub fn normalise_length(&self, d: f64) -> f64 {
-        2.0 * d / self.span()
-    }
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct Normalisation {
-    pub lon: Range,
-    pub lat: Range,
-    pub alt_m: Range,
-}
-
-impl Normalisation {
-    pub fn ranges(&self) -> [Range; 3] {
-        [self.lon, self.lat, self.alt_m]
-    }
-}
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct SplitCounts {
@@ -128,21 +89,31 @@ pub struct Span {
 pub fn read_split_file(path: &Path) -> Result<Vec<Span>> {
     let mut rdr = csv::Reader::from_path(path).with_context(|| format!("reading split file {}", path.display()))?;
     let head = rdr.headers().with_context(|| format!("{}: no header", path.display()))?.clone();
-    let col = |name: &str| head.iter().position(|h| h == name).with_context(|| format!("{}: no column {name:?} (need segment, icao24, start_time, end_time, split)", path.display()));
+    let col = |name: &str| {
+        head.iter()
+            .position(|h| h == name)
+            .with_context(|| format!("{}: no column {name:?} (need segment, icao24, start_time, end_time, split)", path.display()))
+    };
     let (cs, ci, ca, cb, cp) = (col("segment")?, col("icao24")?, col("start_time")?, col("end_time")?, col("split")?);
     let mut out = Vec::new();
     for (i, rec) in rdr.records().enumerate() {
         let line = i + 2;
         let rec = rec.with_context(|| format!("{}:{line}: unreadable row", path.display()))?;
-        let field = |c: usize, name: &str| rec.get(c).map(str::trim).filter(|v| !v.is_empty()).with_context(|| format!("{}:{line}: empty {name}", path.display()));
+        let field = |c: usize, name: &str| {
+            rec.get(c).map(str::trim).filter(|v| !v.is_empty()).with_context(|| format!("{}:{line}: empty {name}", path.display()))
+        };
         let int = |c: usize, name: &str| -> Result<i64> {
             let v = field(c, name)?;
-            v.parse().with_context(|| format!("{}:{line}: {name} {} is not an integer", path.display(), crate::engine::util::excerpt(v, 40)))
+            v.parse()
+                .with_context(|| format!("{}:{line}: {name} {} is not an integer", path.display(), crate::engine::util::excerpt(v, 40)))
         };
         let icao = field(ci, "icao24")?;
-        let icao24 = crate::opensky::record::parse_icao(icao).with_context(|| format!("{}:{line}: icao24 {} is not 6 hex digits", path.display(), crate::engine::util::excerpt(icao, 40)))?;
+        let icao24 = crate::opensky::record::parse_icao(icao)
+            .with_context(|| format!("{}:{line}: icao24 {} is not 6 hex digits", path.display(), crate::engine::util::excerpt(icao, 40)))?;
         let split = field(cp, "split")?;
-        let split = SPLITS.iter().position(|s| *s == split).with_context(|| format!("{}:{line}: split {} is not train, val or test", path.display(), crate::engine::util::excerpt(split, 40)))?;
+        let split = SPLITS.iter().position(|s| *s == split).with_context(|| {
+            format!("{}:{line}: split {} is not train, val or test", path.display(), crate::engine::util::excerpt(split, 40))
+        })?;
         let (start, end) = (int(ca, "start_time")?, int(cb, "end_time")?);
         anyhow::ensure!(start <= end, "{}:{line}: start_time {start} after end_time {end}", path.display());
         out.push(Span { id: format!("segment_{}", field(cs, "segment")?), icao24, start, end, split });
@@ -318,7 +289,12 @@ fn train_ranges(flights: &[FlightSummary], split_of: &HashMap<&str, usize>) -> O
 
 /// The pieces of a flight to cut windows from: the whole flight, or its parts inside the
 /// split file's spans (points outside every span are counted).
-fn pieces_of<'a>(f: &'a FlightBuf, spans: Option<&'a [Span]>, icao_of: &HashMap<&str, u32>, s: &mut StageSummary) -> Vec<(&'a str, std::ops::Range<usize>)> {
+fn pieces_of<'a>(
+    f: &'a FlightBuf,
+    spans: Option<&'a [Span]>,
+    icao_of: &HashMap<&str, u32>,
+    s: &mut StageSummary,
+) -> Vec<(&'a str, std::ops::Range<usize>)> {
     let Some(sp) = spans else { return vec![(f.id.as_str(), 0..f.time.len())] };
     let icao = icao_of.get(f.id.as_str()).copied();
     let p: Vec<_> = sp
@@ -333,7 +309,13 @@ fn pieces_of<'a>(f: &'a FlightBuf, spans: Option<&'a [Span]>, icao_of: &HashMap<
 }
 
 impl WindowMetadata {
-    fn new(cfg: &ForecastConfig, normalisation: Option<Normalisation>, counts: &[SplitCounts], splits: &[Vec<String>; 3], store_fingerprint: &str) -> Self {
+    fn new(
+        cfg: &ForecastConfig,
+        normalisation: Option<Normalisation>,
+        counts: &[SplitCounts],
+        splits: &[Vec<String>; 3],
+        store_fingerprint: &str,
+    ) -> Self {
         let w = &cfg.window;
         Self {
             schema_version: 1,
@@ -380,8 +362,10 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
         alt_m: Range { min: 0.0, max: 20_000.0 },
     });
 
-    let mut writers: Vec<StreamingParquet> =
-        SPLITS.iter().map(|name| StreamingParquet::create(&out_dir.join(format!("{name}.parquet")), windows_schema())).collect::<Result<_>>()?;
+    let mut writers: Vec<StreamingParquet> = SPLITS
+        .iter()
+        .map(|name| StreamingParquet::create(&out_dir.join(format!("{name}.parquet")), windows_schema()))
+        .collect::<Result<_>>()?;
     let mut bufs: Vec<Buffers> = (0..3).map(|_| Buffers::new()).collect();
     // One counter over the three splits: a window_id names one window of the run (a global key).
     let mut next_id = 0i64;
@@ -467,7 +451,9 @@ mod tests {
             let all: Vec<Point> = w.history.iter().chain(&w.future).map(|p| Point::new(p[0], p[1])).collect();
             all.windows(2).map(|p| Haversine.distance(p[0], p[1])).collect()
         };
-        let (orig, heading) = (steps(&w), |w: &Window| Haversine.bearing(Point::new(w.history[9][0], w.history[9][1]), Point::new(w.future[59][0], w.future[59][1])));
+        let (orig, heading) = (steps(&w), |w: &Window| {
+            Haversine.bearing(Point::new(w.history[9][0], w.history[9][1]), Point::new(w.future[59][0], w.future[59][1]))
+        });
         let mut headings = Vec::new();
         for c in &copies {
             assert_eq!(c.history[9], w.history[9], "the pivot stays");
@@ -518,28 +504,6 @@ mod tests {
     }
 }
 
-/// One window read back: raw positions [lon, lat, alt_m].
-#[derive(Debug, Clone)]
-pub struct Window {
-    pub window_id: i64,
-    pub flight_id: String,
-    pub start_time: i64,
-    pub history: Vec<[f64; 3]>,
-    pub future: Vec<[f64; 3]>,
-}
-
-/// How the train stage widens the training windows (`models.augment`); the windows on disk,
-/// the validation windows and the envelope are never changed.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Augment {
-    /// The reference: the windows as cut.
-    #[default]
-    None,
-    /// `models.augment_copies` more of every window, see [`turned_copies`].
-    Rotations,
-}
-
 /// `copies` more of each window, copy by copy: each turned about its last history point by its
 /// own uniform angle and mirrored east–west with probability ½, on the sphere (every point
 /// keeps its distance from the pivot, and the bearing turns), the altitude kept. A flight's
@@ -587,8 +551,10 @@ pub fn read_windows(path: &Path) -> Result<Vec<Window>> {
         let ids = column::<StringArray>(&b, "flight_id")?;
         let wids = column::<Int64Array>(&b, "window_id")?;
         let start = column::<super::points::TimeArray>(&b, "start_time")?;
-        let lists: Vec<&ListArray> =
-            ["history_lon", "history_lat", "history_alt_m", "future_lon", "future_lat", "future_alt_m"].iter().map(|n| column::<ListArray>(&b, n)).collect::<Result<_>>()?;
+        let lists: Vec<&ListArray> = ["history_lon", "history_lat", "history_alt_m", "future_lon", "future_lat", "future_alt_m"]
+            .iter()
+            .map(|n| column::<ListArray>(&b, n))
+            .collect::<Result<_>>()?;
         for i in 0..b.num_rows() {
             let get = |k: usize| -> Vec<f64> {
                 let v = lists[k].value(i);

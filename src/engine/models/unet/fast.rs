@@ -1,7 +1,7 @@
 //! A fused CPU inference path for the trained U-Net: the same function as
 //! [`ConditionalUnet1d::forward`] (unit-tested against it), for sampling on the CPU.
 //!
-//! Why it exists: a 1-step forecast of 10 samples is ~750 MFLOP, a few milliseconds of matrix
+//! Why it exists: 1-step sampling of 10 trajectories is ~750 MFLOP, a few milliseconds of matrix
 //! products, but through burn it is ~800 small tensor ops (slices, concatenations, reductions,
 //! broadcasts), each allocating and walking memory, which cost 30–40 ms on burn-flex. Here the
 //! weights are laid out once as (k·c_in × c_out) matrices, every convolution is one `gemm` of
@@ -14,7 +14,7 @@ use burn::nn::{GroupNorm, Linear};
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::{sinusoid_freqs, Conv1dBlock, ConditionalUnet1d, Denoiser, ResBlock};
+use super::{sinusoid_freqs, ConditionalUnet1d, Conv1dBlock, Denoiser, ResBlock};
 
 /// Sample positions (rows × horizon) per piece of a sampling call: a piece's activations stay
 /// in cache (one piece per core was 15–25 % slower at 240 samples of H = 120, measured).
@@ -300,7 +300,12 @@ struct Res {
 
 impl Res {
     fn new(r: &ResBlock) -> Self {
-        Self { block1: Block::new(&r.block1), block2: Block::new(&r.block2), cond: Lin::linear(&r.cond), residual: r.residual.as_ref().map(Lin::conv) }
+        Self {
+            block1: Block::new(&r.block1),
+            block2: Block::new(&r.block2),
+            cond: Lin::linear(&r.cond),
+            residual: r.residual.as_ref().map(Lin::conv),
+        }
     }
     /// `cond_act` is Mish(cond), (b × cond_dim).
     fn forward(&self, x: &[f32], b: usize, l: usize, c: usize, cond_act: &[f32]) -> Vec<f32> {
@@ -456,7 +461,7 @@ mod tests {
         let net = ConditionalUnet1d::new_seeded(&cfg, &device, 5);
         let fast = FastUnet::new(&net);
         let inp = super::super::TestInputs::random(&cfg, b, h, lengths, &mut rng);
-        let x = crate::engine::models::cfm::tensor3(inp.x.clone(), [b, h, cfg.transition_dim], &device);
+        let x = crate::engine::models::noise::tensor3(inp.x.clone(), [b, h, cfg.transition_dim], &device);
         let cond = inp.cond(&cfg, &device);
         let t = Tensor::<1>::from_floats(inp.t.as_slice(), &device);
         let enc = net.encode(&cond);
@@ -487,12 +492,20 @@ mod tests {
         let cfg = UnetConfig { dim: 8, transition_dim: 2, global_dim: 3, ..UnetConfig::default() };
         let net = ConditionalUnet1d::new_seeded(&cfg, &device, 3);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        let short = crate::engine::models::cfm::randn(&mut rng, 5 * 3);
+        let short = crate::engine::models::noise::randn(&mut rng, 5 * 3);
         let g = vec![0.1f32, -0.2, 0.3];
-        let one = Cond { tokens: Some(crate::engine::models::cfm::tensor3(short.clone(), [1, 5, 3], &device)), lengths: None, global: Some(Tensor::from_data(TensorData::new(g.clone(), [1, 3]), &device)) };
+        let one = Cond {
+            tokens: Some(crate::engine::models::noise::tensor3(short.clone(), [1, 5, 3], &device)),
+            lengths: None,
+            global: Some(Tensor::from_data(TensorData::new(g.clone(), [1, 3]), &device)),
+        };
         let mut padded = short.clone();
-        padded.extend(crate::engine::models::cfm::randn(&mut rng, 27 * 3));
-        let two = Cond { tokens: Some(crate::engine::models::cfm::tensor3(padded, [1, 32, 3], &device)), lengths: Some(vec![5]), global: Some(Tensor::from_data(TensorData::new(g, [1, 3]), &device)) };
+        padded.extend(crate::engine::models::noise::randn(&mut rng, 27 * 3));
+        let two = Cond {
+            tokens: Some(crate::engine::models::noise::tensor3(padded, [1, 32, 3], &device)),
+            lengths: Some(vec![5]),
+            global: Some(Tensor::from_data(TensorData::new(g, [1, 3]), &device)),
+        };
         let (a, b) = (values(net.encode(&one).unwrap()), values(net.encode(&two).unwrap()));
         assert_eq!(a.len(), 35);
         let (worst, _) = super::super::worst_and_scale(&a, &b);

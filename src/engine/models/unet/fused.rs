@@ -25,7 +25,20 @@ use super::{sinusoid_freqs, ConditionalUnet1d};
 
 /// dst (m × n) (+)= a (m × k) · b (k × n); each operand with its own (row, column) strides.
 #[allow(clippy::too_many_arguments)]
-fn mm(m: usize, n: usize, k: usize, dst: &mut [f32], d_rs: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize, accumulate: bool) {
+fn mm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    d_rs: usize,
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[f32],
+    b_rs: usize,
+    b_cs: usize,
+    accumulate: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -501,7 +514,12 @@ struct ResCache {
 impl Res {
     fn new(p: &FlatParams, path: &str, groups: usize, eps: f32) -> Self {
         let residual = p.has(&format!("{path}.residual.weight")).then(|| Mat::conv(p, &format!("{path}.residual")));
-        Self { block1: Block::new(p, &format!("{path}.block1"), groups, eps), block2: Block::new(p, &format!("{path}.block2"), groups, eps), cond: Mat::linear(p, &format!("{path}.cond")), residual }
+        Self {
+            block1: Block::new(p, &format!("{path}.block1"), groups, eps),
+            block2: Block::new(p, &format!("{path}.block2"), groups, eps),
+            cond: Mat::linear(p, &format!("{path}.cond")),
+            residual,
+        }
     }
     fn mats(&mut self) -> Vec<&mut Mat> {
         let mut v = vec![&mut self.block1.conv, &mut self.block2.conv, &mut self.cond];
@@ -524,7 +542,17 @@ impl Res {
         (h, ResCache { x, c1, c2 })
     }
     #[allow(clippy::too_many_arguments)]
-    fn backward(&self, cache: &ResCache, dout: &[f32], b: usize, l: usize, c_in: usize, cond_act: &[f32], dcond: &mut [f32], grads: &mut [f32]) -> Vec<f32> {
+    fn backward(
+        &self,
+        cache: &ResCache,
+        dout: &[f32],
+        b: usize,
+        l: usize,
+        c_in: usize,
+        cond_act: &[f32],
+        dcond: &mut [f32],
+        grads: &mut [f32],
+    ) -> Vec<f32> {
         let c = self.c_out();
         let dh1 = self.block2.backward(&cache.c2, dout, b, l, c, grads);
         let mut dfilm = vec![0f32; b * c];
@@ -687,9 +715,17 @@ impl FusedUnet {
         let (groups, eps) = (net.final_block.norm.num_groups, net.final_block.norm.epsilon as f32);
         let res = |path: String| Res::new(p, &path, groups, eps);
         let downs = (0..net.downs.len())
-            .map(|i| (res(format!("downs.{i}.res1")), res(format!("downs.{i}.res2")), net.downs[i].down.as_ref().map(|_| Mat::conv(p, &format!("downs.{i}.down")))))
+            .map(|i| {
+                (
+                    res(format!("downs.{i}.res1")),
+                    res(format!("downs.{i}.res2")),
+                    net.downs[i].down.as_ref().map(|_| Mat::conv(p, &format!("downs.{i}.down"))),
+                )
+            })
             .collect();
-        let ups = (0..net.ups.len()).map(|i| (res(format!("ups.{i}.res1")), res(format!("ups.{i}.res2")), Mat::conv_transpose(p, &format!("ups.{i}.up")))).collect();
+        let ups = (0..net.ups.len())
+            .map(|i| (res(format!("ups.{i}.res1")), res(format!("ups.{i}.res2")), Mat::conv_transpose(p, &format!("ups.{i}.up"))))
+            .collect();
         let final_conv = Mat::conv(p, "final_conv");
         let mut net = Self {
             freqs: sinusoid_freqs(net.dim),
@@ -908,7 +944,23 @@ impl FusedUnet {
         }
         let (hf, fb) = self.final_block.forward(&h, b, l, c, None);
         let out = self.final_conv.forward(&hf, b * l);
-        (out, Tape { te0, a1, m1, cond, cond_act, lstm: lstm.map(|(_, c)| c), hd, e, down_tapes, mid_tapes, up_tapes, final_in: (fb, hf, c, l) })
+        (
+            out,
+            Tape {
+                te0,
+                a1,
+                m1,
+                cond,
+                cond_act,
+                lstm: lstm.map(|(_, c)| c),
+                hd,
+                e,
+                down_tapes,
+                mid_tapes,
+                up_tapes,
+                final_in: (fb, hf, c, l),
+            },
+        )
     }
 
     /// The gradients in the fused layout ([`Self::scatter`] maps them to the flat parameters).
@@ -1044,15 +1096,20 @@ impl Adam {
         let c1 = 1.0 - b1.powi(self.step as i32);
         let c2 = 1.0 - b2.powi(self.step as i32);
         let eps = self.eps;
-        params.par_chunks_mut(16_384).zip(grads.par_chunks(16_384)).zip(self.m.par_chunks_mut(16_384)).zip(self.v.par_chunks_mut(16_384)).for_each(|(((p, g), m), v)| {
-            for i in 0..p.len() {
-                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                let mh = m[i] / c1;
-                let vh = v[i] / c2;
-                p[i] -= lr * mh / (vh.sqrt() + eps);
-            }
-        });
+        params
+            .par_chunks_mut(16_384)
+            .zip(grads.par_chunks(16_384))
+            .zip(self.m.par_chunks_mut(16_384))
+            .zip(self.v.par_chunks_mut(16_384))
+            .for_each(|(((p, g), m), v)| {
+                for i in 0..p.len() {
+                    m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                    v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                    let mh = m[i] / c1;
+                    let vh = v[i] / c2;
+                    p[i] -= lr * mh / (vh.sqrt() + eps);
+                }
+            });
     }
 }
 
@@ -1060,7 +1117,7 @@ impl Adam {
 mod tests {
     use super::super::UnetConfig;
     use super::*;
-    use crate::engine::models::cfm::{randn, tensor3};
+    use crate::engine::models::noise::{randn, tensor3};
     use burn::optim::GradientsParams;
     use rand::SeedableRng;
 
@@ -1089,7 +1146,11 @@ mod tests {
         let f = cfg.transition_dim;
         let inp = super::super::TestInputs::random(&cfg, b, h, lengths, &mut rng);
         let wout = randn(&mut rng, b * h * f);
-        let out = net.forward(Tensor::<1>::from_floats(inp.t.as_slice(), &ad), tensor3(inp.x.clone(), [b, h, f], &ad), net.encode(&inp.cond(&cfg, &ad)));
+        let out = net.forward(
+            Tensor::<1>::from_floats(inp.t.as_slice(), &ad),
+            tensor3(inp.x.clone(), [b, h, f], &ad),
+            net.encode(&inp.cond(&cfg, &ad)),
+        );
         let loss = (out.clone() * tensor3(wout.clone(), [b, h, f], &ad)).sum();
         let want_out = values(out);
         let want_grads = burn_grads(&GradientsParams::from_grads(loss.backward(), &net), &net);
@@ -1097,7 +1158,15 @@ mod tests {
         let flat = FlatParams::of(&net.valid());
         let mut fused = FusedUnet::new(&net.valid(), &flat);
         fused.load(&flat.values);
-        let batch = Batch { t: &inp.t, x: &inp.x, h, tokens: &inp.tokens, n_tokens: inp.n_tokens, lengths: inp.lengths.as_deref(), global: &inp.global };
+        let batch = Batch {
+            t: &inp.t,
+            x: &inp.x,
+            h,
+            tokens: &inp.tokens,
+            n_tokens: inp.n_tokens,
+            lengths: inp.lengths.as_deref(),
+            global: &inp.global,
+        };
         let (got_out, grads) = fused.forward_backward(&batch, |_| wout.clone());
         let (worst, scale) = super::super::worst_and_scale(&want_out, &got_out);
         assert!(worst <= 1e-4 * scale.max(1.0), "{cfg:?}: fused forward differs by {worst}");
@@ -1111,7 +1180,10 @@ mod tests {
         for (i, want) in want_grads.iter().enumerate() {
             let n = want.len();
             let (worst, scale) = super::super::worst_and_scale(want, &grads[off..off + n]);
-            assert!(worst <= 1e-4 * scale.max(1e-2 * global), "{cfg:?}: parameter #{i} ({n} values): fused gradient differs by {worst} (largest {scale}; of the network {global})");
+            assert!(
+                worst <= 1e-4 * scale.max(1e-2 * global),
+                "{cfg:?}: parameter #{i} ({n} values): fused gradient differs by {worst} (largest {scale}; of the network {global})"
+            );
             off += n;
             checked += (scale > 0.0) as usize;
         }
