@@ -304,7 +304,7 @@ fn report_holds_the_models_table_and_flat_metrics() {
     fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
     // The report's own place is printed; the copy under reports_dir was asked for by the config.
-    assert!(out.lines().any(|l| l == format!("report: {}", s(&work.join("report/report.html")))), "{out}");
+    assert!(out.lines().any(|l| l == format!("report file: {}", s(&work.join("report/report.html")))), "{out}");
     let copied_line = out.lines().find(|l| l.starts_with("report copied to ")).expect("copy printed");
     let copied = PathBuf::from(&copied_line["report copied to ".len()..]).join("report.md");
     assert!(copied.starts_with(d.path().join("reports")), "{copied:?}");

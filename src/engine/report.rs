@@ -49,7 +49,7 @@ pub fn publish(metrics_dir: &Path, out_dir: &Path, dest: Option<&Path>) -> Resul
     for f in ["metrics.json", "metrics.parquet"] {
         std::fs::copy(metrics_dir.join(f), out_dir.join(f)).with_context(|| format!("copying {f}"))?;
     }
-    println!("report: {}", out_dir.join("report.html").display());
+    println!("report file: {}", out_dir.join("report.html").display());
     if let Some(dest) = dest {
         std::fs::create_dir_all(dest).with_context(|| format!("creating {}", dest.display()))?;
         for f in ["report.md", "report.html", "provenance.json", "metrics.json", "metrics.parquet"] {
@@ -58,4 +58,23 @@ pub fn publish(metrics_dir: &Path, out_dir: &Path, dest: Option<&Path>) -> Resul
         println!("report copied to {}", dest.display());
     }
     Ok(())
+}
+
+/// Writes a report folder: `report.md`, `report.html` (the markdown, then the charts' `body`)
+/// and `provenance.json`, then publishes it ([`publish`]; a copy under `reports_dir` when set).
+#[allow(clippy::too_many_arguments)]
+pub fn write_report<P: serde::Serialize>(
+    out: &Path,
+    metrics_dir: &Path,
+    kind: &str,
+    md: &str,
+    body: &str,
+    provenance: &P,
+    reports_dir: Option<&Path>,
+    run_id: &str,
+) -> Result<()> {
+    super::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
+    super::util::write_bytes_atomic(&out.join("report.html"), super::html::page(kind, md, body).as_bytes())?;
+    super::util::write_json_atomic(&out.join("provenance.json"), provenance)?;
+    publish(metrics_dir, out, reports_dir.map(|d| d.join(run_id)).as_deref())
 }

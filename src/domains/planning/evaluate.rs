@@ -380,6 +380,55 @@ fn push_rows(
     }
 }
 
+/// The retrieval baseline over the train windows of maze `k` (none when `retrieval_k` is 0).
+fn load_retrieval(cfg: &PlanningConfig, sim_dir: &Path, k: MazeKind) -> Result<Option<Retrieval>> {
+    Ok(match cfg.evaluate.retrieval_k {
+        0 => None,
+        n => {
+            let (stream, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
+            let train =
+                dataset::windows_in(cfg.data.windows, &stream, &paths, 0, dataset::train_rows(&paths, cfg.data.val_share), k.horizon(), 0);
+            Some(Retrieval::new(stream, train, k.horizon(), n, cfg.models.pins))
+        }
+    })
+}
+
+/// The sampling-steps study (single goal, the first episodes) and the map episodes' plans.
+fn steps_study_and_maps(
+    cfg: &PlanningConfig,
+    maze: &Maze,
+    planners: &[Planner],
+    retrieval: Option<&Retrieval>,
+    rows: &mut Vec<PlanRow>,
+    maps: &mut Vec<MapEpisode>,
+) -> Result<()> {
+    let (seed, k) = (cfg.evaluate.seed, maze.kind);
+    let eps = episodes(maze, Task::Single, cfg.evaluate.steps_study_episodes.max(cfg.evaluate.map_episodes), seed);
+    let study = &eps[..cfg.evaluate.steps_study_episodes.min(eps.len())];
+    for p in planners {
+        for &n in cfg.evaluate.steps_study.iter().filter(|&&n| n <= p.max_steps()) {
+            let sc = score(maze, p, study, n, seed)?;
+            push_rows(rows, k, Task::Single, p.model.name(), n, seed, "steps_study", &sc.scores, Some(sc.seconds_per_plan));
+        }
+    }
+    for e in eps.iter().take(cfg.evaluate.map_episodes) {
+        let mut plans = Vec::new();
+        let mut drawn = |model: &str, n: usize, sc: Scored| {
+            plans.push((model.to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()))
+        };
+        for p in planners {
+            for n in [1, 2] {
+                drawn(p.model.name(), n, score(maze, p, std::slice::from_ref(e), n, seed)?);
+            }
+        }
+        if let Some(r) = retrieval {
+            drawn(RETRIEVAL, 0, follow_all(maze, vec![r.plan(e.start.obs(), e.goal)], std::slice::from_ref(e), std::time::Instant::now()));
+        }
+        maps.push(MapEpisode { maze: k, start: e.start.pos, goal: e.goal, plans });
+    }
+    Ok(())
+}
+
 pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
@@ -388,22 +437,7 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
     for &k in &cfg.run.mazes {
         let maze = Maze::new(k);
         let planners: Vec<Planner> = Generative::ALL.iter().map(|&g| Planner::load(cfg, train_dir, k, g)).collect::<Result<_>>()?;
-        let retrieval = match cfg.evaluate.retrieval_k {
-            0 => None,
-            n => {
-                let (stream, paths) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
-                let train = dataset::windows_in(
-                    cfg.data.windows,
-                    &stream,
-                    &paths,
-                    0,
-                    dataset::train_rows(&paths, cfg.data.val_share),
-                    k.horizon(),
-                    0,
-                );
-                Some(Retrieval::new(stream, train, k.horizon(), n, cfg.models.pins))
-            }
-        };
+        let retrieval = load_retrieval(cfg, sim_dir, k)?;
         for &task in &cfg.run.tasks {
             let eps = episodes(&maze, task, cfg.evaluate.episodes, seed);
             s.rows_in += eps.len() as u64;
@@ -483,34 +517,7 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
                 record(RETRIEVAL, 0, &follow_all(&maze, plans, &eps, t1));
             }
         }
-        // The sampling-steps study (single goal, the first episodes) and the pictures.
-        let eps = episodes(&maze, Task::Single, cfg.evaluate.steps_study_episodes.max(cfg.evaluate.map_episodes), seed);
-        let study = &eps[..cfg.evaluate.steps_study_episodes.min(eps.len())];
-        for p in &planners {
-            for &n in cfg.evaluate.steps_study.iter().filter(|&&n| n <= p.max_steps()) {
-                let sc = score(&maze, p, study, n, seed)?;
-                push_rows(&mut rows, k, Task::Single, p.model.name(), n, seed, "steps_study", &sc.scores, Some(sc.seconds_per_plan));
-            }
-        }
-        for e in eps.iter().take(cfg.evaluate.map_episodes) {
-            let mut plans = Vec::new();
-            let mut drawn = |model: &str, n: usize, sc: Scored| {
-                plans.push((model.to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()))
-            };
-            for p in &planners {
-                for n in [1, 2] {
-                    drawn(p.model.name(), n, score(&maze, p, std::slice::from_ref(e), n, seed)?);
-                }
-            }
-            if let Some(r) = &retrieval {
-                drawn(
-                    RETRIEVAL,
-                    0,
-                    follow_all(&maze, vec![r.plan(e.start.obs(), e.goal)], std::slice::from_ref(e), std::time::Instant::now()),
-                );
-            }
-            maps.push(MapEpisode { maze: k, start: e.start.pos, goal: e.goal, plans });
-        }
+        steps_study_and_maps(cfg, &maze, &planners, retrieval.as_ref(), &mut rows, &mut maps)?;
         s.add("mazes", 1);
     }
     s.rows_out = rows.len() as u64;

@@ -14,7 +14,7 @@ use serde::Serialize;
 use super::evaluate::{EpisodeRow, MapEpisode, PlanRow, RETRIEVAL};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
-use crate::engine::html::{err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
+use crate::engine::html::{err, line_chart, side_legend, Mark, Palette, LEGEND_W};
 use crate::engine::report::git_commit;
 use crate::engine::stage::StageSummary;
 
@@ -321,6 +321,47 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
     Ok(svg)
 }
 
+/// The report's charts per maze: score against sampling steps, and the map episodes' plans.
+fn charts(mazes: &[MazeKind], rows: &[PlanRow], maps: &[MapEpisode]) -> Result<String> {
+    let mut body = String::new();
+    for &k in mazes.iter() {
+        let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", k.name());
+        let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
+            .iter()
+            .map(|model| {
+                let pts = rows
+                    .iter()
+                    .filter(|r| r.maze == k && r.model == *model && r.study == "steps_study" && r.metric == "score")
+                    .map(|r| (r.sampling_steps as f64, r.value))
+                    .collect();
+                (model.to_string(), pts)
+            })
+            .collect();
+        body.push_str(&line_chart(
+            &format!("{}: score vs sampling steps", k.name()),
+            "sampling steps (log)",
+            "normalised score",
+            &study,
+            true,
+            &Palette::new(&["tcfm", "ddpm"]),
+        )?);
+        for (i, e) in maps.iter().filter(|e| e.maze == k).enumerate() {
+            body.push_str(&maze_svg(
+                e,
+                &[("tcfm", 1), ("ddpm", 1), (RETRIEVAL, 0)],
+                &format!("{} episode {i}: one sampling step (and retrieval)", k.name()),
+            )?);
+            body.push_str(&maze_svg(
+                e,
+                &[("tcfm", 2), ("ddpm", 2)],
+                &format!("{} episode {i}: plans after two sampling steps (Fig. 5)", k.name()),
+            )?);
+        }
+        body.push_str("</div>\n");
+    }
+    Ok(body)
+}
+
 pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("report");
@@ -394,48 +435,9 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&steps_table(&rows, mazes));
     let commit = git_commit();
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: stream {}, training {}, evaluation episodes and sampling {}\n", commit.as_deref().unwrap_or("unknown"), m.profile, cfg.data.seed, m.train.seed, cfg.evaluate.seed);
-    crate::engine::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
-
-    let mut body = String::new();
-    for &k in mazes.iter() {
-        let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", k.name());
-        let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
-            .iter()
-            .map(|model| {
-                let pts = rows
-                    .iter()
-                    .filter(|r| r.maze == k && r.model == *model && r.study == "steps_study" && r.metric == "score")
-                    .map(|r| (r.sampling_steps as f64, r.value))
-                    .collect();
-                (model.to_string(), pts)
-            })
-            .collect();
-        body.push_str(&line_chart(
-            &format!("{}: score vs sampling steps", k.name()),
-            "sampling steps (log)",
-            "normalised score",
-            &study,
-            true,
-            &Palette::new(&["tcfm", "ddpm"]),
-        )?);
-        for (i, e) in maps.iter().filter(|e| e.maze == k).enumerate() {
-            body.push_str(&maze_svg(
-                e,
-                &[("tcfm", 1), ("ddpm", 1), (RETRIEVAL, 0)],
-                &format!("{} episode {i}: one sampling step (and retrieval)", k.name()),
-            )?);
-            body.push_str(&maze_svg(
-                e,
-                &[("tcfm", 2), ("ddpm", 2)],
-                &format!("{} episode {i}: plans after two sampling steps (Fig. 5)", k.name()),
-            )?);
-        }
-        body.push_str("</div>\n");
-    }
-    crate::engine::util::write_bytes_atomic(&out.join("report.html"), page("Planning report", &md, &body).as_bytes())?;
+    let body = charts(mazes, &rows, &maps)?;
     let prov = Provenance { run_id: run_id.clone(), created_at: crate::engine::util::now_iso(), commit, simulated: &sims, config: cfg };
-    crate::engine::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
-    crate::engine::report::publish(ev, out, cfg.run.reports_dir.as_ref().map(|d| d.join(&run_id)).as_deref())?;
+    crate::engine::report::write_report(out, ev, "Planning report", &md, &body, &prov, cfg.run.reports_dir.as_deref(), &run_id)?;
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

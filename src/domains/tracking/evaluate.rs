@@ -169,6 +169,59 @@ fn rows_of(
     (rows, e.per_step)
 }
 
+/// The sampling-steps study (seed 0): accuracy and time per window at each N, for the U-Nets.
+fn steps_study(
+    cfg: &TrackingConfig,
+    d: Dataset,
+    test: &[TrackWindow],
+    models: &[Model],
+    rows: &mut Vec<MetricRow>,
+    timings: &mut Vec<Timing>,
+) -> Result<()> {
+    let k = cfg.evaluate.k;
+    // The sampling-steps study (seed 0): accuracy and time per window at each N.
+    let study = crate::engine::metrics::subset(test, cfg.evaluate.steps_study_windows);
+    let study_truths: Vec<Vec<[f64; 2]>> = study.iter().map(|w| w.truth()).collect();
+    let study_k = if cfg.evaluate.steps_study_k == 0 { k } else { cfg.evaluate.steps_study_k };
+    for m in models {
+        let Model::Unet(u, _) = m else { continue };
+        for &n in &cfg.evaluate.steps_study {
+            let t1 = std::time::Instant::now();
+            let preds = u.predict(&study, study_k, n, 0)?;
+            let secs = t1.elapsed().as_secs_f64();
+            let (r, _) = rows_of(d, &format!("{}_steps_study", u.model.name()), n as i64, 0, study_k, &preds, &study_truths);
+            rows.extend(r);
+            timings.push(Timing {
+                dataset: d,
+                model: u.model.name().into(),
+                sampling_steps: n,
+                windows: study.len(),
+                k: study_k,
+                seconds_per_window: secs / study.len().max(1) as f64,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The windows drawn on maps, their samples filled in as the models are scored.
+fn map_windows(d: Dataset, test: &[TrackWindow], truths: &[Vec<[f64; 2]>], map_idx: &[usize]) -> Vec<MapWindow> {
+    map_idx
+        .iter()
+        .map(|&i| {
+            let w = &test[i];
+            MapWindow {
+                dataset: d,
+                window_id: w.window_id.clone(),
+                detections: w.detections.iter().map(|p| [denormalise(p[1] as f64), denormalise(p[2] as f64)]).collect(),
+                truth: truths[i].clone(),
+                known_hideout: w.known_hideout(),
+                samples: BTreeMap::new(),
+            }
+        })
+        .collect()
+}
+
 pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
@@ -189,20 +242,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
         let map_idx: Vec<usize> = (0..cfg.evaluate.map_windows.min(test.len()))
             .map(|i| (2 * i + 1) * test.len() / (2 * cfg.evaluate.map_windows.max(1)))
             .collect();
-        let mut dmaps: Vec<MapWindow> = map_idx
-            .iter()
-            .map(|&i| {
-                let w = &test[i];
-                MapWindow {
-                    dataset: d,
-                    window_id: w.window_id.clone(),
-                    detections: w.detections.iter().map(|p| [denormalise(p[1] as f64), denormalise(p[2] as f64)]).collect(),
-                    truth: truths[i].clone(),
-                    known_hideout: w.known_hideout(),
-                    samples: BTreeMap::new(),
-                }
-            })
-            .collect();
+        let mut dmaps = map_windows(d, &test, &truths, &map_idx);
         for m in &models {
             let deterministic = matches!(m, Model::ConstantVelocity);
             let mut first: Option<Vec<MetricRow>> = None;
@@ -224,28 +264,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
             }
             s.add("models", 1);
         }
-        // The sampling-steps study (seed 0): accuracy and time per window at each N.
-        let study = crate::engine::metrics::subset(&test, cfg.evaluate.steps_study_windows);
-        let study_truths: Vec<Vec<[f64; 2]>> = study.iter().map(|w| w.truth()).collect();
-        let study_k = if cfg.evaluate.steps_study_k == 0 { k } else { cfg.evaluate.steps_study_k };
-        for m in &models {
-            let Model::Unet(u, _) = m else { continue };
-            for &n in &cfg.evaluate.steps_study {
-                let t1 = std::time::Instant::now();
-                let preds = u.predict(&study, study_k, n, 0)?;
-                let secs = t1.elapsed().as_secs_f64();
-                let (r, _) = rows_of(d, &format!("{}_steps_study", u.model.name()), n as i64, 0, study_k, &preds, &study_truths);
-                rows.extend(r);
-                timings.push(Timing {
-                    dataset: d,
-                    model: u.model.name().into(),
-                    sampling_steps: n,
-                    windows: study.len(),
-                    k: study_k,
-                    seconds_per_window: secs / study.len().max(1) as f64,
-                });
-            }
-        }
+        steps_study(cfg, d, &test, &models, &mut rows, &mut timings)?;
         maps.extend(dmaps);
         println!("evaluate: {} done ({} test windows) after {:.0} s", d.name(), test.len(), t0.elapsed().as_secs_f64());
     }

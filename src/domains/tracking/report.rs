@@ -12,7 +12,7 @@ use serde::Serialize;
 use super::dataset::Dataset;
 use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
 use super::{SimSummary, TrackingConfig};
-use crate::engine::html::{bounds, err, line_chart, page, side_legend, Mark, Palette, LEGEND_W};
+use crate::engine::html::{bounds, err, line_chart, side_legend, Mark, Palette, LEGEND_W};
 use crate::engine::metrics::{mean_std, MetricRow};
 use crate::engine::report::{cell, git_commit};
 use crate::engine::stage::StageSummary;
@@ -248,6 +248,54 @@ fn map_svg(w: &MapWindow) -> Result<String> {
     Ok(svg)
 }
 
+/// The report's charts per dataset: ADE against the horizon and against sampling steps, maps.
+fn charts(ds: &[Dataset], curves: &[Curve], timings: &[Timing], rows: &[MetricRow], maps: &[MapWindow]) -> Result<String> {
+    let mut body = String::new();
+    for &d in ds {
+        let series: Vec<(String, Vec<(f64, f64)>)> = MODELS
+            .iter()
+            .filter_map(|m| curves.iter().find(|c| c.dataset == d && c.model == *m))
+            .map(|c| (c.model.clone(), c.per_step.iter().enumerate().map(|(j, v)| (j as f64, *v)).collect()))
+            .collect();
+        let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", d.name());
+        body.push_str(&line_chart(
+            &format!("{}: ADE (mean of K) vs minutes ahead", d.name()),
+            "minutes ahead",
+            "ADE (map fraction)",
+            &series,
+            false,
+            &Palette::new(&MODELS),
+        )?);
+        let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
+            .iter()
+            .map(|m| {
+                let pts = timings
+                    .iter()
+                    .filter(|t| t.dataset == d && t.model == *m)
+                    .filter_map(|t| {
+                        mean(rows, d, &format!("{m}_steps_study"), "mean_of_k", None, Some(t.sampling_steps as i64))
+                            .map(|v| (t.sampling_steps as f64, v))
+                    })
+                    .collect();
+                (m.to_string(), pts)
+            })
+            .collect();
+        body.push_str(&line_chart(
+            &format!("{}: ADE vs sampling steps", d.name()),
+            "sampling steps (log)",
+            "ADE (map fraction)",
+            &study,
+            true,
+            &Palette::new(&MODELS),
+        )?);
+        for w in maps.iter().filter(|w| w.dataset == d) {
+            body.push_str(&map_svg(w)?);
+        }
+        body.push_str("</div>\n");
+    }
+    Ok(body)
+}
+
 pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("report");
@@ -321,52 +369,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&steps_table(&rows, &timings, ds));
     let commit = git_commit();
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: episodes as above; training seed {}; evaluation seeds 0..{}\n", commit.as_deref().unwrap_or("unknown"), m.profile, m.train.seed, cfg.evaluate.seeds);
-    crate::engine::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
-
-    let mut body = String::new();
-    for &d in ds {
-        let series: Vec<(String, Vec<(f64, f64)>)> = MODELS
-            .iter()
-            .filter_map(|m| curves.iter().find(|c| c.dataset == d && c.model == *m))
-            .map(|c| (c.model.clone(), c.per_step.iter().enumerate().map(|(j, v)| (j as f64, *v)).collect()))
-            .collect();
-        let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", d.name());
-        body.push_str(&line_chart(
-            &format!("{}: ADE (mean of K) vs minutes ahead", d.name()),
-            "minutes ahead",
-            "ADE (map fraction)",
-            &series,
-            false,
-            &Palette::new(&MODELS),
-        )?);
-        let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
-            .iter()
-            .map(|m| {
-                let pts = timings
-                    .iter()
-                    .filter(|t| t.dataset == d && t.model == *m)
-                    .filter_map(|t| {
-                        mean(&rows, d, &format!("{m}_steps_study"), "mean_of_k", None, Some(t.sampling_steps as i64))
-                            .map(|v| (t.sampling_steps as f64, v))
-                    })
-                    .collect();
-                (m.to_string(), pts)
-            })
-            .collect();
-        body.push_str(&line_chart(
-            &format!("{}: ADE vs sampling steps", d.name()),
-            "sampling steps (log)",
-            "ADE (map fraction)",
-            &study,
-            true,
-            &Palette::new(&MODELS),
-        )?);
-        for w in maps.iter().filter(|w| w.dataset == d) {
-            body.push_str(&map_svg(w)?);
-        }
-        body.push_str("</div>\n");
-    }
-    crate::engine::util::write_bytes_atomic(&out.join("report.html"), page("Tracking report", &md, &body).as_bytes())?;
+    let body = charts(ds, &curves, &timings, &rows, &maps)?;
     let prov = Provenance {
         run_id: run_id.clone(),
         created_at: crate::engine::util::now_iso(),
@@ -375,8 +378,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         detection_rates: &sims,
         config: cfg,
     };
-    crate::engine::util::write_json_atomic(&out.join("provenance.json"), &prov)?;
-    crate::engine::report::publish(ev, out, cfg.run.reports_dir.as_ref().map(|d| d.join(&run_id)).as_deref())?;
+    crate::engine::report::write_report(out, ev, "Tracking report", &md, &body, &prov, cfg.run.reports_dir.as_deref(), &run_id)?;
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

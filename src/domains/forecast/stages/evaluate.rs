@@ -55,16 +55,17 @@ pub fn scored_windows(
     Ok(out)
 }
 
-pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
-    let t0 = std::time::Instant::now();
-    let cfg = &fcfg.evaluate;
-    let step_s = fcfg.resample.step_s;
-    let mut s = StageSummary::new("evaluate");
-    let test = subset(&scored_windows(window_dir, cfg.split)?, fcfg.models.eval_windows);
-    s.rows_in = test.len() as u64;
-    let lasts: Vec<[f64; 3]> = test.iter().map(|w| *w.history.last().unwrap_or(&[0.0; 3])).collect();
-    let plaus = plausibility(window_dir, train_dir, &test, &lasts, step_s)?;
-    let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(cfg.kalman))];
+/// Every model scored: the baselines, and when there are windows and a normalisation, the
+/// learnt ones with their sampling-steps studies.
+#[allow(clippy::type_complexity)]
+fn load_models(
+    window_dir: &Path,
+    train_dir: &Path,
+    fcfg: &ForecastConfig,
+    test: &[crate::domains::forecast::data::Window],
+    envelope: &Envelope,
+) -> Result<(Vec<Box<dyn Forecaster>>, Vec<(StepTiming, Vec<MetricRow>)>)> {
+    let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(fcfg.evaluate.kalman))];
     // The models' own normalisation (their card's): for models adopted from another store it is
     // not this store's.
     let card: Option<super::train::ModelCard> =
@@ -75,13 +76,52 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     };
     let mut study = Vec::new();
     if let (Some(norm), false) = (norm.as_ref(), test.is_empty()) {
-        models.push(Box::new(load_flightbert(train_dir, fcfg, &test)?));
+        models.push(Box::new(load_flightbert(train_dir, fcfg, test)?));
         for model in Generative::ALL {
             let n = fcfg.models.sampling_steps_of(model);
             models.push(Box::new(load_model(train_dir, model, &fcfg.models, norm, n)?));
-            study.extend(steps_study(&test, train_dir, model, fcfg, norm, &plaus.envelope)?);
+            study.extend(steps_study(test, train_dir, model, fcfg, norm, envelope)?);
         }
     }
+    Ok((models, study))
+}
+
+/// The evaluation's side outputs the report reads: adopted models, the steps study, the
+/// plausibility envelope, error curves, examples and per-window errors.
+fn write_studies(
+    train_dir: &Path,
+    out_dir: &Path,
+    timings: &[StepTiming],
+    plaus: &Plausibility,
+    curves: &[ErrorCurve],
+    examples: &[Example],
+    per_window: &[WindowErrors],
+) -> Result<()> {
+    // Which models these are, for the report, when they were trained on another store.
+    match crate::engine::util::read_json_if_present::<super::train::Adopted>(&train_dir.join("adopted.json"))? {
+        Some(a) => crate::engine::util::write_json_atomic(&out_dir.join("adopted.json"), &a)?,
+        None => {
+            let _ = std::fs::remove_file(out_dir.join("adopted.json"));
+        }
+    }
+    crate::engine::util::write_json_atomic(&out_dir.join("steps_study.json"), &timings)?;
+    crate::engine::util::write_json_atomic(&out_dir.join("plausibility.json"), &plaus)?;
+    crate::engine::util::write_json_atomic(&out_dir.join("curves.json"), &curves)?;
+    crate::engine::util::write_json_atomic(&out_dir.join("examples.json"), &examples)?;
+    crate::engine::parquet::write_parquet_atomic(&out_dir.join("window_errors.parquet"), &WindowErrors::batch(per_window))?;
+    Ok(())
+}
+
+pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let cfg = &fcfg.evaluate;
+    let step_s = fcfg.resample.step_s;
+    let mut s = StageSummary::new("evaluate");
+    let test = subset(&scored_windows(window_dir, cfg.split)?, fcfg.models.eval_windows);
+    s.rows_in = test.len() as u64;
+    let lasts: Vec<[f64; 3]> = test.iter().map(|w| *w.history.last().unwrap_or(&[0.0; 3])).collect();
+    let plaus = plausibility(window_dir, train_dir, &test, &lasts, step_s)?;
+    let (models, study) = load_models(window_dir, train_dir, fcfg, &test, &plaus.envelope)?;
     let histories: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.history.clone()).collect();
     // For the report's plots: per-step error curves (mean of K, seed 0) and a few examples.
     let mut curves: Vec<ErrorCurve> = Vec::new();
@@ -138,18 +178,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     for (_, r) in study {
         rows.extend(r);
     }
-    // Which models these are, for the report, when they were trained on another store.
-    match crate::engine::util::read_json_if_present::<super::train::Adopted>(&train_dir.join("adopted.json"))? {
-        Some(a) => crate::engine::util::write_json_atomic(&out_dir.join("adopted.json"), &a)?,
-        None => {
-            let _ = std::fs::remove_file(out_dir.join("adopted.json"));
-        }
-    }
-    crate::engine::util::write_json_atomic(&out_dir.join("steps_study.json"), &timings)?;
-    crate::engine::util::write_json_atomic(&out_dir.join("plausibility.json"), &plaus)?;
-    crate::engine::util::write_json_atomic(&out_dir.join("curves.json"), &curves)?;
-    crate::engine::util::write_json_atomic(&out_dir.join("examples.json"), &examples)?;
-    crate::engine::parquet::write_parquet_atomic(&out_dir.join("window_errors.parquet"), &WindowErrors::batch(&per_window))?;
+    write_studies(train_dir, out_dir, &timings, &plaus, &curves, &examples, &per_window)?;
     s.rows_out = rows.len() as u64;
     crate::engine::parquet::write_parquet_atomic(
         &out_dir.join("metrics.parquet"),

@@ -335,6 +335,36 @@ impl WindowMetadata {
     }
 }
 
+/// Hands each flight of a resampled points file to `f`, one at a time (the file is sorted by flight).
+fn for_each_flight(path: &Path, s: &mut StageSummary, f: &mut dyn FnMut(&mut FlightBuf, &mut StageSummary) -> Result<()>) -> Result<()> {
+    let mut cur = FlightBuf::default();
+    for b in read_batches(path)? {
+        let b = b?;
+        let ids = column::<StringArray>(&b, "flight_id")?;
+        let t = column::<super::points::TimeArray>(&b, "time")?;
+        let (lo, la, al) = (column::<Float64Array>(&b, "lon")?, column::<Float64Array>(&b, "lat")?, column::<Float64Array>(&b, "alt_m")?);
+        let gap = column::<Int64Array>(&b, "source_gap_s")?;
+        for i in 0..b.num_rows() {
+            s.rows_in += 1;
+            if ids.value(i) != cur.id {
+                if !cur.id.is_empty() {
+                    f(&mut cur, s)?;
+                }
+                cur.id = ids.value(i).to_string();
+            }
+            cur.time.push(super::points::secs(t, i));
+            cur.gap.push(gap.value(i));
+            cur.lon.push(lo.value(i));
+            cur.lat.push(la.value(i));
+            cur.alt.push(al.value(i));
+        }
+    }
+    if !cur.id.is_empty() {
+        f(&mut cur, s)?;
+    }
+    Ok(())
+}
+
 pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, out_dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let wcfg = &cfg.window;
@@ -374,7 +404,6 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
         counts[i].flights = ids.len();
     }
 
-    let mut cur = FlightBuf::default();
     let mut flush_flight = |f: &mut FlightBuf, s: &mut StageSummary| -> Result<()> {
         // The pieces of this flight to cut windows from: the whole flight, or its parts inside spans.
         let pieces = pieces_of(f, spans.as_deref(), &icao_of, s);
@@ -392,30 +421,7 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
         f.clear();
         Ok(())
     };
-    for b in read_batches(&resample_dir.join("points.parquet"))? {
-        let b = b?;
-        let ids = column::<StringArray>(&b, "flight_id")?;
-        let t = column::<super::points::TimeArray>(&b, "time")?;
-        let (lo, la, al) = (column::<Float64Array>(&b, "lon")?, column::<Float64Array>(&b, "lat")?, column::<Float64Array>(&b, "alt_m")?);
-        let gap = column::<Int64Array>(&b, "source_gap_s")?;
-        for i in 0..b.num_rows() {
-            s.rows_in += 1;
-            if ids.value(i) != cur.id {
-                if !cur.id.is_empty() {
-                    flush_flight(&mut cur, &mut s)?;
-                }
-                cur.id = ids.value(i).to_string();
-            }
-            cur.time.push(super::points::secs(t, i));
-            cur.gap.push(gap.value(i));
-            cur.lon.push(lo.value(i));
-            cur.lat.push(la.value(i));
-            cur.alt.push(al.value(i));
-        }
-    }
-    if !cur.id.is_empty() {
-        flush_flight(&mut cur, &mut s)?;
-    }
+    for_each_flight(&resample_dir.join("points.parquet"), &mut s, &mut flush_flight)?;
     for (k, mut w) in writers.into_iter().enumerate() {
         w.write(&bufs[k].batch())?;
         w.finish()?;
