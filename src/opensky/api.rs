@@ -160,6 +160,13 @@ pub struct Poller<'a> {
     pub summary: PollSummary,
 }
 
+/// What one response says to do next (see `Poller::on_response`).
+enum Reply {
+    Body(Vec<u8>),
+    Stop(String),
+    Retry(Option<Duration>),
+}
+
 enum Fetch {
     Body(Vec<u8>),
     /// Stop polling (budget spent, or the server refuses for good).
@@ -348,21 +355,74 @@ impl<'a> Poller<'a> {
         }
     }
 
+    /// Why no request may be sent now: the job's credit budget, or the server's count, would be
+    /// overdrawn by one of `cost`.
+    fn out_of_credits(&self, cost: u64) -> Option<String> {
+        if let Some(budget) = self.opts.credits {
+            if self.summary.credits_spent + cost > budget {
+                return Some(format!("credit budget of {budget} reached ({} spent)", self.summary.credits_spent));
+            }
+        }
+        match self.summary.last_rate_limit_remaining {
+            Some(rem) if rem < cost as i64 => Some(format!("server reports {rem} credits left, a request costs {cost}")),
+            _ => None,
+        }
+    }
+
+    /// What a response means: its body, a stop, or a retry after a wait (none: back off).
+    fn on_response(
+        &mut self,
+        status: StatusCode,
+        headers: &reqwest::header::HeaderMap,
+        body: &[u8],
+        cost: u64,
+        reauth: &mut bool,
+    ) -> Result<Reply> {
+        let header = |n: &str| headers.get(n).and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<i64>().ok());
+        if let Some(rem) = header("X-Rate-Limit-Remaining") {
+            self.summary.last_rate_limit_remaining = Some(rem);
+        }
+        Ok(if status.is_success() {
+            self.summary.credits_spent += cost;
+            let mut n = 0usize;
+            match read_api_json(body, "response", &mut |_| n += 1, &mut Vec::new()) {
+                Ok(()) => Reply::Body(body.to_vec()),
+                Err(e) => {
+                    self.summary.bad_bodies += 1;
+                    tracing::warn!("unusable response body ({} bytes): {e:#}", body.len());
+                    Reply::Retry(None)
+                }
+            }
+        } else if status == StatusCode::TOO_MANY_REQUESTS {
+            self.summary.rate_limited += 1;
+            let secs = header("X-Rate-Limit-Retry-After-Seconds").unwrap_or(60).max(0) as u64;
+            tracing::warn!("rate limited (429); waiting {secs} s as the server asks");
+            if self.opts.count.is_some() && secs > 6 * 3600 {
+                return Ok(Reply::Stop(format!("rate limited for {secs} s")));
+            }
+            Reply::Retry(Some(Duration::from_secs(secs)))
+        } else if status == StatusCode::UNAUTHORIZED && self.opts.credentials.is_some() {
+            // Token expired early or was revoked: fetch a new one and try again.
+            *reauth = true;
+            self.token = None;
+            Reply::Retry(Some(Duration::ZERO))
+        } else if status.is_server_error() {
+            self.summary.server_errors += 1;
+            tracing::warn!("server error HTTP {}", status.as_u16());
+            Reply::Retry(None)
+        } else {
+            bail!("OpenSky refused the request with HTTP {}: {}", status.as_u16(), String::from_utf8_lossy(&body[..body.len().min(300)]));
+        })
+    }
+
     fn fetch_snapshot(&mut self) -> Result<Fetch> {
         let cost = request_cost(self.opts.bbox);
         let mut delay = self.opts.backoff;
         let mut failures = 0u32;
         let mut reauth = false;
         loop {
-            if let Some(budget) = self.opts.credits {
-                if self.summary.credits_spent + cost > budget {
-                    return Ok(Fetch::Stop(format!("credit budget of {budget} reached ({} spent)", self.summary.credits_spent)));
-                }
-            }
-            if let Some(rem) = self.summary.last_rate_limit_remaining {
-                if rem < cost as i64 {
-                    return Ok(Fetch::Stop(format!("server reports {rem} credits left, a request costs {cost}")));
-                }
+            if let Some(why) = self.out_of_credits(cost) {
+                return Ok(Fetch::Stop(why));
             }
             let token = self.ensure_token(reauth)?;
             reauth = false;
@@ -377,47 +437,11 @@ impl<'a> Poller<'a> {
                 r.bytes().map(|b| (status, headers, b))
             });
             let retry_wait = match outcome {
-                Ok((status, headers, body)) => {
-                    let header = |n: &str| headers.get(n).and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<i64>().ok());
-                    if let Some(rem) = header("X-Rate-Limit-Remaining") {
-                        self.summary.last_rate_limit_remaining = Some(rem);
-                    }
-                    if status.is_success() {
-                        self.summary.credits_spent += cost;
-                        let mut n = 0usize;
-                        match read_api_json(&body, "response", &mut |_| n += 1, &mut Vec::new()) {
-                            Ok(()) => return Ok(Fetch::Body(body.to_vec())),
-                            Err(e) => {
-                                self.summary.bad_bodies += 1;
-                                tracing::warn!("unusable response body ({} bytes): {e:#}", body.len());
-                                None
-                            }
-                        }
-                    } else if status == StatusCode::TOO_MANY_REQUESTS {
-                        self.summary.rate_limited += 1;
-                        let secs = header("X-Rate-Limit-Retry-After-Seconds").unwrap_or(60).max(0) as u64;
-                        tracing::warn!("rate limited (429); waiting {secs} s as the server asks");
-                        if self.opts.count.is_some() && secs > 6 * 3600 {
-                            return Ok(Fetch::Stop(format!("rate limited for {secs} s")));
-                        }
-                        Some(Duration::from_secs(secs))
-                    } else if status == StatusCode::UNAUTHORIZED && self.opts.credentials.is_some() {
-                        // Token expired early or was revoked: fetch a new one and try again.
-                        reauth = true;
-                        self.token = None;
-                        Some(Duration::ZERO)
-                    } else if status.is_server_error() {
-                        self.summary.server_errors += 1;
-                        tracing::warn!("server error HTTP {}", status.as_u16());
-                        None
-                    } else {
-                        bail!(
-                            "OpenSky refused the request with HTTP {}: {}",
-                            status.as_u16(),
-                            String::from_utf8_lossy(&body[..body.len().min(300)])
-                        );
-                    }
-                }
+                Ok((status, headers, body)) => match self.on_response(status, &headers, &body, cost, &mut reauth)? {
+                    Reply::Body(b) => return Ok(Fetch::Body(b)),
+                    Reply::Stop(why) => return Ok(Fetch::Stop(why)),
+                    Reply::Retry(wait) => wait,
+                },
                 Err(e) => {
                     if e.is_timeout() {
                         self.summary.timeouts += 1;

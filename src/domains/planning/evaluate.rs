@@ -429,6 +429,48 @@ fn steps_study_and_maps(
     Ok(())
 }
 
+/// How much of the plans lies inside walls: the share of plans whose path enters a wall square,
+/// and the mean share of their steps inside one (`inside`: each plan's steps in walls).
+#[allow(clippy::too_many_arguments)]
+fn push_wall_rows(
+    rows: &mut Vec<PlanRow>,
+    k: MazeKind,
+    task: Task,
+    model: &str,
+    n: usize,
+    seed: u64,
+    episodes: usize,
+    inside: &[usize],
+    plans: &[Vec<[f64; TRANSITION]>],
+) {
+    let count = plans.len().max(1) as f64;
+    let through = inside.iter().filter(|&&c| c > 0).count() as f64 / count;
+    let step_share = inside.iter().zip(plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / count;
+    for (metric, value) in [("through_wall_share", through), ("in_wall_step_share", step_share)] {
+        rows.push(PlanRow {
+            maze: k,
+            task,
+            model: model.into(),
+            sampling_steps: n as i64,
+            seed,
+            episodes: episodes as u64,
+            study: "main".into(),
+            metric: metric.into(),
+            value,
+        });
+    }
+}
+
+/// The evaluation's artefacts: map episodes, metric rows and episode rows (parquet and JSON).
+fn write_outputs(out: &Path, rows: &[PlanRow], maps: &[MapEpisode], per_episode: &[EpisodeRow]) -> Result<()> {
+    crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
+    crate::engine::parquet::write_parquet_atomic(&out.join("metrics.parquet"), &rows_to_batch(rows)?)?;
+    crate::engine::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    crate::engine::parquet::write_parquet_atomic(&out.join("episodes.parquet"), &episodes_to_batch(per_episode)?)?;
+    crate::engine::util::write_json_atomic(&out.join("episodes.json"), &per_episode)?;
+    Ok(())
+}
+
 pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
@@ -481,22 +523,7 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
                 push_rows(&mut rows, k, task, model, n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
                 let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(&maze, pl)).collect();
                 per_episode.extend((0..eps.len()).map(|i| episode_row(i, model, n, sc.scores[i], sc.arrivals[i], Some(inside[i]))));
-                let plans = sc.plans.len().max(1) as f64;
-                let through = inside.iter().filter(|&&c| c > 0).count() as f64 / plans;
-                let step_share = inside.iter().zip(&sc.plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / plans;
-                for (metric, value) in [("through_wall_share", through), ("in_wall_step_share", step_share)] {
-                    rows.push(PlanRow {
-                        maze: k,
-                        task,
-                        model: model.into(),
-                        sampling_steps: n as i64,
-                        seed,
-                        episodes: eps.len() as u64,
-                        study: "main".into(),
-                        metric: metric.into(),
-                        value,
-                    });
-                }
+                push_wall_rows(&mut rows, k, task, model, n, seed, eps.len(), &inside, &sc.plans);
                 let (m, se) = mean_se(&sc.scores);
                 println!(
                     "evaluate: {} {} {model} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s",
@@ -521,11 +548,7 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
         s.add("mazes", 1);
     }
     s.rows_out = rows.len() as u64;
-    crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::engine::parquet::write_parquet_atomic(&out.join("metrics.parquet"), &rows_to_batch(&rows)?)?;
-    crate::engine::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
-    crate::engine::parquet::write_parquet_atomic(&out.join("episodes.parquet"), &episodes_to_batch(&per_episode)?)?;
-    crate::engine::util::write_json_atomic(&out.join("episodes.json"), &per_episode)?;
+    write_outputs(out, &rows, &maps, &per_episode)?;
     s.add("episode_rows", per_episode.len() as u64);
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
