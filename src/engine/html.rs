@@ -193,28 +193,20 @@ pub fn md_to_html(md: &str) -> String {
 /// A whole report page: the markdown report as HTML, then the charts' `body`. The window title
 /// is the report's first heading (run id and data), `kind` when it has none.
 pub fn page(kind: &str, md: &str, body: &str) -> String {
-    page_with_charts_before(kind, md, body, "\u{0}")
+    page_with_charts_before(kind, md, body, None)
 }
 
 /// [`page`] with the charts placed before the first markdown line that starts with `heading`
-/// (after everything when none does).
-pub fn page_with_charts_before(kind: &str, md: &str, body: &str, heading: &str) -> String {
+/// (after everything when there is none, or no such line).
+pub fn page_with_charts_before(kind: &str, md: &str, body: &str, heading: Option<&str>) -> String {
     let title = md.lines().next().and_then(|l| l.strip_prefix("# ")).map_or(kind.to_string(), |h| h.replace('`', ""));
     let title = title.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
-    let cut = md
-        .lines()
-        .scan(0, |at, l| {
-            let s = *at;
-            *at += l.len() + 1;
-            Some((s, l))
-        })
-        .find(|(_, l)| l.starts_with(heading))
-        .map_or(md.len(), |(s, _)| s);
-    let (before, after) = md.split_at(cut);
+    let cut = heading.and_then(|h| if md.starts_with(h) { Some(0) } else { md.find(&format!("\n{h}")).map(|i| i + 1) });
+    let (before, after) = md.split_at(cut.unwrap_or(md.len()));
+    let after = if after.is_empty() { String::new() } else { format!("{}\n", md_to_html(after)) };
     format!(
-        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>\n<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;margin:1em 0;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}th{{background:#f4f4f4}}.maps svg{{margin:4px}}</style></head>\n<body>\n{}\n{body}\n{}\n</body></html>\n",
-        md_to_html(before),
-        md_to_html(after)
+        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>\n<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;margin:1em 0;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}th{{background:#f4f4f4}}.maps svg{{margin:4px}}</style></head>\n<body>\n{}\n{body}\n{after}</body></html>\n",
+        md_to_html(before)
     )
 }
 

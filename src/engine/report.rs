@@ -60,8 +60,9 @@ pub fn publish(metrics_dir: &Path, out_dir: &Path, dest: Option<&Path>) -> Resul
     Ok(())
 }
 
-/// Writes a report folder: `report.md`, `report.html` (the markdown, then the charts' `body`)
-/// and `provenance.json`, then publishes it ([`publish`]; a copy under `reports_dir` when set).
+/// Writes a report folder: `report.md`, `report.html` (the markdown with the charts' `body`
+/// before its first line starting with `charts_before`, or after it all) and
+/// `provenance.json`, then publishes it ([`publish`]; a copy under `reports_dir` when set).
 #[allow(clippy::too_many_arguments)]
 pub fn write_report<P: serde::Serialize>(
     out: &Path,
@@ -69,12 +70,16 @@ pub fn write_report<P: serde::Serialize>(
     kind: &str,
     md: &str,
     body: &str,
+    charts_before: Option<&str>,
     provenance: &P,
     reports_dir: Option<&Path>,
     run_id: &str,
 ) -> Result<()> {
     super::util::write_bytes_atomic(&out.join("report.md"), md.as_bytes())?;
-    super::util::write_bytes_atomic(&out.join("report.html"), super::html::page(kind, md, body).as_bytes())?;
+    super::util::write_bytes_atomic(
+        &out.join("report.html"),
+        super::html::page_with_charts_before(kind, md, body, charts_before).as_bytes(),
+    )?;
     super::util::write_json_atomic(&out.join("provenance.json"), provenance)?;
     publish(metrics_dir, out, reports_dir.map(|d| d.join(run_id)).as_deref())
 }

@@ -8,8 +8,7 @@ use serde::Serialize;
 use crate::domains::forecast::models::tcfm::TcfmForecaster;
 use crate::domains::forecast::models::{Forecaster, Pos};
 use crate::domains::forecast::stages::train::ModelCard;
-use crate::engine::models::train::{load_module, model_path};
-use crate::engine::models::unet::ConditionalUnet1d;
+use crate::engine::models::TrainedUnet;
 
 /// How `pipeline predict` prints its forecast.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -78,11 +77,16 @@ impl Prediction {
         let future = raw.first().map_or(0, |s| s.len());
         let steps = (0..future)
             .map(|j| {
-                let col = |f: usize| -> Vec<f64> { raw.iter().map(|s| s[j][f]).collect() };
+                let col = |f: usize| -> Vec<f64> {
+                    let mut c: Vec<f64> = raw.iter().map(|s| s[j][f]).collect();
+                    c.sort_by(f64::total_cmp);
+                    c
+                };
                 let cols = [col(0), col(1), col(2)];
-                let mean = |f: usize| cols[f].iter().sum::<f64>() / cols[f].len() as f64;
+                // In the samples' order, not the sorted one: the same sum as the samples give.
+                let mean = |f: usize| raw.iter().map(|s| s[j][f]).sum::<f64>() / raw.len() as f64;
                 let band = |level: f64| {
-                    let q = |f: usize, p: f64| crate::engine::metrics::quantile(&mut cols[f].clone(), p);
+                    let q = |f: usize, p: f64| crate::engine::metrics::quantile_sorted(&cols[f], p);
                     let lh = |f: usize| [q(f, (1.0 - level) / 2.0), q(f, (1.0 + level) / 2.0)];
                     Band { lon: lh(0), lat: lh(1), alt_m: lh(2) }
                 };
@@ -213,13 +217,10 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     }
     let warnings = check_history(&h, &card.normalisation, history)?;
     let kind = crate::engine::util::parse_serde_name::<crate::engine::models::DeviceKind>("device", device)?;
-    let device = kind.device()?;
-    let mut net = ConditionalUnet1d::new_seeded(&card.unet, &device, 0);
-    load_module(&mut net, &model_path(model_dir))?;
-    let sampler = card.model.sampler(card.ddpm_timesteps, card.cfm_prediction);
     let steps = steps.unwrap_or(card.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
-    let f = TcfmForecaster::new(sampler, net, card.normalisation.clone(), card.target.clone(), steps, 1, kind, device);
+    let unet = TrainedUnet::load(model_dir, &card.unet, kind, card.model.sampler(card.ddpm_timesteps, card.cfm_prediction), 1)?;
+    let f = TcfmForecaster { unet, norm: card.normalisation.clone(), target: card.target.clone(), steps };
     let samples = f.forecast(&h, card.future, card.step_s as f64, k, seed);
     Ok(Prediction::new(card.model.name().to_string(), steps, card.step_s, seed, warnings, &samples))
 }

@@ -437,7 +437,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: stream {}, training {}, evaluation episodes and sampling {}\n", commit.as_deref().unwrap_or("unknown"), m.profile, cfg.data.seed, m.train.seed, cfg.evaluate.seed);
     let body = charts(mazes, &rows, &maps)?;
     let prov = Provenance { run_id: run_id.clone(), created_at: crate::engine::util::now_iso(), commit, simulated: &sims, config: cfg };
-    crate::engine::report::write_report(out, ev, "Planning report", &md, &body, &prov, cfg.run.reports_dir.as_deref(), &run_id)?;
+    crate::engine::report::write_report(out, ev, "Planning report", &md, &body, None, &prov, cfg.run.reports_dir.as_deref(), &run_id)?;
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

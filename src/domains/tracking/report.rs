@@ -378,7 +378,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         detection_rates: &sims,
         config: cfg,
     };
-    crate::engine::report::write_report(out, ev, "Tracking report", &md, &body, &prov, cfg.run.reports_dir.as_deref(), &run_id)?;
+    crate::engine::report::write_report(out, ev, "Tracking report", &md, &body, None, &prov, cfg.run.reports_dir.as_deref(), &run_id)?;
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

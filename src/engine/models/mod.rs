@@ -236,8 +236,10 @@ impl TrainedUnet {
         sampler: Sampler,
         batch: usize,
     ) -> anyhow::Result<Self> {
-        let (net, fast, device) = train::load_trained(dir, unet, device_kind)?;
-        Ok(Self { sampler, net, fast, device, batch: batch.max(1) })
+        let device = device_kind.device()?;
+        let mut net = unet::ConditionalUnet1d::new_seeded(unet, &device, 0);
+        train::load_module(&mut net, &train::model_path(dir))?;
+        Ok(Self::new(sampler, net, device_kind, device, batch))
     }
 
     pub fn denoiser(&self) -> &dyn unet::Denoiser {

@@ -706,20 +706,6 @@ pub fn train_jobs(jobs: &[TrainJob<'_>], device: DeviceKind, progress: bool, sid
     Ok(out)
 }
 
-/// A trained U-Net from its folder (`ema.bpk`) for sampling: burn's network, and the fused CPU
-/// copy when the device is flex.
-pub fn load_trained(
-    dir: &Path,
-    unet: &UnetConfig,
-    device: DeviceKind,
-) -> Result<(ConditionalUnet1d, Option<super::unet::FastUnet>, Device)> {
-    let dev = device.device()?;
-    let mut net = ConditionalUnet1d::new_seeded(unet, &dev, 0);
-    load_module(&mut net, &model_path(dir))?;
-    let fast = device.fused().then(|| super::unet::FastUnet::new(&net));
-    Ok((net, fast, dev))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -17,9 +17,7 @@ use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::domains::forecast::models::Forecaster;
 use crate::engine::metrics::MetricRow;
 use crate::engine::metrics::{metrics_to_batch, subset};
-use crate::engine::models::train::{load_module, model_path};
-use crate::engine::models::unet::ConditionalUnet1d;
-use crate::engine::models::Generative;
+use crate::engine::models::{Generative, TrainedUnet};
 use crate::engine::stage::StageSummary;
 
 /// A trained U-Net model of a workdir's train stage, ready to sample.
@@ -30,13 +28,12 @@ pub fn load_model(
     norm: &Normalisation,
     steps: usize,
 ) -> Result<TcfmForecaster> {
-    let device = models.device.device()?;
     let dir = train_dir.join(model.name());
     let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
-    let mut net = ConditionalUnet1d::new_seeded(&crate::domains::forecast::models::target::unet_for(&models.unet, &target), &device, 0);
+    let unet_cfg = crate::domains::forecast::models::target::unet_for(&models.unet, &target);
     let sampler = model.sampler(models.ddpm_timesteps, models.cfm_prediction);
-    load_module(&mut net, &model_path(&dir))?;
-    Ok(TcfmForecaster::new(sampler, net, norm.clone(), target, steps, models.eval_batch, models.device, device))
+    let unet = TrainedUnet::load(&dir, &unet_cfg, models.device, sampler, models.eval_batch)?;
+    Ok(TcfmForecaster { unet, norm: norm.clone(), target, steps })
 }
 
 /// The windows of one split, or of all three in split order.

@@ -7,7 +7,7 @@ use anyhow::Result;
 use plotters::prelude::*;
 
 use super::evaluate::{ErrorCurve, Example, StepTiming};
-use crate::engine::html::{bounds, err, page_with_charts_before, side_legend, Mark, Palette, LEGEND_W};
+use crate::engine::html::{bounds, err, side_legend, Mark, Palette, LEGEND_W};
 use crate::engine::metrics::MetricRow;
 
 /// The forecast domain's models in their report order.
@@ -162,7 +162,8 @@ fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
     Ok(svg)
 }
 
-pub fn write(md: &str, metrics_dir: &Path, rows: &[MetricRow], step_s: i64, dest: &Path) -> Result<()> {
+/// The report's charts, from the evaluation's curves, examples and steps study.
+pub fn charts(metrics_dir: &Path, rows: &[MetricRow], step_s: i64) -> Result<String> {
     let read = |name: &str| std::fs::read_to_string(metrics_dir.join(name)).unwrap_or_else(|_| "[]".into());
     let curves: Vec<ErrorCurve> = serde_json::from_str(&read("curves.json"))?;
     let examples: Vec<Example> = serde_json::from_str(&read("examples.json"))?;
@@ -183,8 +184,7 @@ pub fn write(md: &str, metrics_dir: &Path, rows: &[MetricRow], step_s: i64, dest
         body.push_str("<h2>Accuracy and time vs sampling steps</h2>\n");
         body.push_str(&steps_charts(&timings, rows)?);
     }
-    // The charts follow the findings, ahead of the tables they summarise.
-    crate::engine::util::write_bytes_atomic(dest, page_with_charts_before("Forecast report", md, &body, "### ").as_bytes())
+    Ok(body)
 }
 
 #[cfg(test)]

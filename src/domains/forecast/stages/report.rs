@@ -11,7 +11,7 @@ use serde::Serialize;
 
 use crate::domains::forecast::config::ForecastConfig;
 use crate::engine::metrics::{mean_std, MetricRow};
-use crate::engine::report::{cell, git_commit, publish, run_id};
+use crate::engine::report::{cell, git_commit, run_id, write_report};
 use crate::engine::stage::StageSummary;
 
 #[derive(Serialize)]
@@ -457,10 +457,9 @@ pub fn run(
         cfg.evaluate.seeds,
         meta["counts"]
     );
-    crate::engine::util::write_bytes_atomic(&out_dir.join("report.md"), md.as_bytes())?;
-    super::html::write(&md, metrics_dir, &rows, cfg.resample.step_s, &out_dir.join("report.html"))?;
-    crate::engine::util::write_json_atomic(&out_dir.join("provenance.json"), &prov)?;
-    publish(metrics_dir, out_dir, reports_dir.map(|d| d.join(&run_id)).as_deref())?;
+    let body = super::html::charts(metrics_dir, &rows, cfg.resample.step_s)?;
+    // The charts follow the findings, ahead of the tables they summarise.
+    write_report(out_dir, metrics_dir, "Forecast report", &md, &body, Some("### "), &prov, reports_dir, &run_id)?;
     s.rows_out = rows.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
