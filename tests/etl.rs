@@ -1688,16 +1688,20 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
         lines[2].ends_with("True True True") && lines[2].split_whitespace().next().unwrap().parse::<u32>().unwrap() >= 100,
         "windows: {got}"
     );
-    // Flat metric rows: maze, task, model, sampling steps; scores at N = 1 and N = T = 64.
+    // Flat metric rows: planning's keys (maze, task, study, episodes), then the shared columns,
+    // each described, with a unit per row; scores at N = 1 and N = T = 64.
     let m = python(
         "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if r['study']=='main' and r['metric']=='score']; \
          print(sorted({r['model'] for r in main}), sorted({r['task'] for r in main}), sorted({r['sampling_steps'] for r in main if r['model']=='tcfm'}), {r['maze'] for r in t}, len(main), all(r['episodes']==4 for r in main)); \
-         w=[r for r in t if r['metric'] in ('through_wall_share','in_wall_step_share')]; print(len(w), sorted({r['model'] for r in w}), all(0 <= r['value'] <= 1 for r in w))",
+         w=[r for r in t if r['metric'] in ('through_wall_share','in_wall_step_share')]; print(len(w), sorted({r['model'] for r in w}), all(0 <= r['value'] <= 1 for r in w)); \
+         s=pq.read_schema(sys.argv[1]); print(s.names[:5], all((f.metadata or {}).get(b'description') for f in s), sorted({(r['metric'], r['unit']) for r in t if r['metric'] in ('score','seconds_per_plan','through_wall_share')}))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     // Beside each planner's score, the share of its plans that pass through a wall.
     assert_eq!(
-        m, "['ddpm', 'expert', 'retrieval', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 12 True\n20 ['ddpm', 'retrieval', 'tcfm'] True",
+        m,
+        "['ddpm', 'expert', 'retrieval', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 12 True\n20 ['ddpm', 'retrieval', 'tcfm'] True\n\
+         ['maze', 'task', 'study', 'episodes', 'model'] True [('score', 'normalised_score'), ('seconds_per_plan', 's'), ('through_wall_share', 'share')]",
         "metrics: {m}"
     );
     // One row per main-study episode: its distance through the maze, score and arrival, which

@@ -2,18 +2,26 @@
 //! and the statistics behind them: MAE/RMSE, the ensemble CRPS, quantiles, mean ± std over
 //! seeds, and distance errors of K samples for any trajectory type and distance.
 
+use std::collections::BTreeMap;
+use std::path::Path;
 use std::sync::Arc;
 
+use anyhow::Result;
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt64Array};
 use arrow_schema::{DataType, Field};
 use serde::{Deserialize, Serialize};
 
-/// One flat metrics row, as written to `metrics.parquet` / `metrics.json`.
+/// A domain's own key columns of a metric row (say which dataset, task or study a row scores),
+/// by column name: a text or a whole number each. Empty where a domain needs none.
+pub type Keys = BTreeMap<String, serde_json::Value>;
+
+/// One flat metrics row, as written to `metrics.parquet` / `metrics.json`: a domain's key
+/// columns, then the columns every domain shares.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct MetricRow {
-    /// The dataset of a domain that has several; absent where a domain has one.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub dataset: Option<String>,
+    /// Flattened: in `metrics.json` the keys stand beside the shared columns.
+    #[serde(flatten)]
+    pub keys: Keys,
     pub model: String,
     /// Sampling steps of a generative model; 0 for deterministic baselines.
     pub sampling_steps: i64,
@@ -28,6 +36,21 @@ pub struct MetricRow {
     pub horizon_min: f64,
     pub value: f64,
 }
+
+impl MetricRow {
+    /// A text key column's value on this row ("" where the row has no such key).
+    pub fn key(&self, name: &str) -> &str {
+        self.keys.get(name).and_then(|v| v.as_str()).unwrap_or("")
+    }
+
+    /// Keys from (column, value) pairs.
+    pub fn keys_of(pairs: &[(&str, serde_json::Value)]) -> Keys {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
+    }
+}
+
+/// A domain's key column in the metric table: its name and meaning (field metadata).
+pub type KeyColumn = (&'static str, &'static str);
 
 /// The q-quantile (linear between order statistics) of a non-empty sample; 0 when empty. Sorts `v`.
 pub fn quantile(v: &mut [f64], q: f64) -> f64 {
@@ -126,26 +149,36 @@ pub struct SampleErrors {
 /// The metric table's columns: (column, unit, meaning), kept in `metrics.parquet` as field
 /// metadata.
 const METRICS_DICTIONARY: &[(&str, &str, &str)] = &[
-    ("dataset", "", "the domain's dataset the row scores (absent where a domain has one)"),
     ("model", "", "the model scored (a `*_steps_study` model: the same model at other sampling steps)"),
     ("sampling_steps", "", "sampling steps of a generative model; 0 for deterministic baselines"),
     ("seed", "", "evaluation seed (the samples' noise)"),
-    ("aggregate", "", "mean_of_k (the mean over K samples), best_of_k (the best sample), ensemble (the K samples as a distribution)"),
+    ("aggregate", "", "mean_of_k (the mean over K samples), best_of_k (the best sample), ensemble (the K samples as a distribution), episodes (over evaluation episodes, one sample each)"),
     ("k", "", "samples drawn per window"),
     ("metric", "", "what is measured (mae, rmse, crps, coverage_80, ade_km, ...); the row's unit column gives its unit"),
     ("feature", "", "the feature it is measured on"),
-    ("horizon_min", "min", "the horizon label, minutes ahead of the last history point"),
+    ("horizon_min", "min", "the horizon label, minutes ahead of the last history point (0 where a metric has no horizon)"),
     ("value", "", "the metric's value, in the row's unit"),
     ("unit", "", "the unit of value on this row"),
 ];
 
-/// Metric rows as a flat table (a `dataset` column first when the rows carry one), with each
+/// Metric rows as a flat table: the domain's key columns first (`keys`, in that order; a text
+/// or an unsigned whole number, as the first row holds it), then the shared ones, with each
 /// row's unit from the domain's `unit_of` and every column's meaning as field metadata.
-pub fn metrics_to_batch(rows: &[MetricRow], unit_of: &dyn Fn(&MetricRow) -> &'static str) -> RecordBatch {
-    let with_dataset = rows.iter().any(|r| r.dataset.is_some());
+pub fn metrics_to_batch(rows: &[MetricRow], keys: &[KeyColumn], unit_of: &dyn Fn(&MetricRow) -> &'static str) -> Result<RecordBatch> {
     let mut fields = Vec::new();
-    if with_dataset {
-        fields.push(Field::new("dataset", DataType::Utf8, false));
+    let mut cols: Vec<ArrayRef> = Vec::new();
+    for &(name, _) in keys {
+        let missing = || anyhow::anyhow!("a metric row lacks the key column `{name}`");
+        let values: Vec<&serde_json::Value> = rows.iter().map(|r| r.keys.get(name).ok_or_else(missing)).collect::<Result<_>>()?;
+        if values.first().is_some_and(|v| v.is_u64()) {
+            let ints = values.iter().map(|v| v.as_u64().ok_or_else(|| anyhow::anyhow!("key `{name}`: {v} is not a whole number")));
+            cols.push(Arc::new(UInt64Array::from_iter_values(ints.collect::<Result<Vec<_>>>()?)));
+            fields.push(Field::new(name, DataType::UInt64, false));
+        } else {
+            let texts = values.iter().map(|v| v.as_str().ok_or_else(|| anyhow::anyhow!("key `{name}`: {v} is not a text")));
+            cols.push(Arc::new(StringArray::from_iter_values(texts.collect::<Result<Vec<_>>>()?)));
+            fields.push(Field::new(name, DataType::Utf8, false));
+        }
     }
     fields.extend([
         Field::new("model", DataType::Utf8, false),
@@ -159,12 +192,9 @@ pub fn metrics_to_batch(rows: &[MetricRow], unit_of: &dyn Fn(&MetricRow) -> &'st
         Field::new("value", DataType::Float64, false),
         Field::new("unit", DataType::Utf8, false),
     ]);
-    let schema = super::parquet::documented(fields, METRICS_DICTIONARY);
+    let dictionary: Vec<(&str, &str, &str)> = keys.iter().map(|&(k, m)| (k, "", m)).chain(METRICS_DICTIONARY.iter().copied()).collect();
+    let schema = super::parquet::documented(fields, &dictionary);
     let s = |f: fn(&MetricRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
-    let mut cols: Vec<ArrayRef> = Vec::new();
-    if with_dataset {
-        cols.push(s(|r| r.dataset.as_deref().unwrap_or("")));
-    }
     cols.extend([
         s(|r| &r.model),
         Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.sampling_steps))),
@@ -177,7 +207,41 @@ pub fn metrics_to_batch(rows: &[MetricRow], unit_of: &dyn Fn(&MetricRow) -> &'st
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.value))),
         Arc::new(StringArray::from_iter_values(rows.iter().map(unit_of))) as ArrayRef,
     ]);
-    RecordBatch::try_new(schema, cols).expect("columns match the metrics schema")
+    Ok(RecordBatch::try_new(schema, cols)?)
+}
+
+/// Writes an evaluation's metric rows as `metrics.parquet` and `metrics.json` in `out`.
+pub fn write_metrics(out: &Path, rows: &[MetricRow], keys: &[KeyColumn], unit_of: &dyn Fn(&MetricRow) -> &'static str) -> Result<()> {
+    super::parquet::write_parquet_atomic(&out.join("metrics.parquet"), &metrics_to_batch(rows, keys, unit_of)?)?;
+    super::util::write_json_atomic(&out.join("metrics.json"), &rows)
+}
+
+/// The evaluate loop every domain feeds: each model at each seed, rows out, in model order
+/// then seed order. A deterministic model is scored at the first seed only; its rows stand
+/// for the other seeds too (the same numbers, the seed column changed), so that every model
+/// has a row per seed in the tables.
+pub fn score_models<M>(
+    models: &[M],
+    seeds: &[u64],
+    deterministic: impl Fn(&M) -> bool,
+    mut score: impl FnMut(&M, u64) -> Result<Vec<MetricRow>>,
+) -> Result<Vec<MetricRow>> {
+    let mut rows = Vec::new();
+    for m in models {
+        let mut once: Option<Vec<MetricRow>> = None;
+        for &seed in seeds {
+            if let Some(first) = &once {
+                rows.extend(first.iter().cloned().map(|r| MetricRow { seed, ..r }));
+                continue;
+            }
+            let r = score(m, seed)?;
+            if deterministic(m) {
+                once = Some(r.clone());
+            }
+            rows.extend(r);
+        }
+    }
+    Ok(rows)
 }
 
 /// Evenly spaced windows, at most `n` (0 = all): the same subset for every model.
@@ -186,4 +250,62 @@ pub fn subset<T: Clone>(v: &[T], n: usize) -> Vec<T> {
         return v.to_vec();
     }
     (0..n).map(|i| v[i * v.len() / n].clone()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(keys: &[(&str, serde_json::Value)], model: &str, value: f64) -> MetricRow {
+        let (aggregate, metric, feature) = ("mean_of_k".to_string(), "mae".to_string(), "x".to_string());
+        MetricRow {
+            keys: MetricRow::keys_of(keys),
+            model: model.into(),
+            sampling_steps: 0,
+            seed: 0,
+            aggregate,
+            k: 1,
+            metric,
+            feature,
+            horizon_min: 0.0,
+            value,
+        }
+    }
+
+    #[test]
+    fn a_domains_keys_come_first_typed_and_documented_and_round_trip_through_json() {
+        let rows = vec![row(&[("maze", "large".into()), ("episodes", 100.into())], "tcfm", 1.5)];
+        let keys: [KeyColumn; 2] = [("maze", "the maze"), ("episodes", "episodes averaged")];
+        let b = metrics_to_batch(&rows, &keys, &|_| "m").unwrap();
+        let names: Vec<String> = b.schema().fields().iter().map(|f| f.name().clone()).take(3).collect();
+        assert_eq!(names, ["maze", "episodes", "model"]);
+        assert_eq!(b.schema().field(1).data_type(), &DataType::UInt64);
+        assert_eq!(b.schema().field(0).metadata().get("description").map(String::as_str), Some("the maze"));
+        let json = serde_json::to_string(&rows).unwrap();
+        assert!(json.starts_with("[{\"episodes\":100,\"maze\":\"large\",\"model\""), "{json}");
+        assert_eq!(serde_json::from_str::<Vec<MetricRow>>(&json).unwrap(), rows);
+        // A row without a declared key is an error naming it, not a silent empty column.
+        let bad = vec![row(&[], "tcfm", 1.0)];
+        assert!(metrics_to_batch(&bad, &keys, &|_| "m").unwrap_err().to_string().contains("`maze`"));
+    }
+
+    #[test]
+    fn a_deterministic_model_is_scored_once_and_stands_for_every_seed() {
+        let mut calls = Vec::new();
+        let rows = score_models(
+            &["cv", "gen"],
+            &[0, 1, 2],
+            |m| *m == "cv",
+            |m, seed| {
+                calls.push((m.to_string(), seed));
+                Ok(vec![MetricRow { seed, ..row(&[], m, seed as f64) }])
+            },
+        )
+        .unwrap();
+        assert_eq!(calls.iter().filter(|c| c.0 == "cv").count(), 1);
+        assert_eq!(calls.iter().filter(|c| c.0 == "gen").count(), 3);
+        let seen: Vec<(String, u64, f64)> = rows.iter().map(|r| (r.model.clone(), r.seed, r.value)).collect();
+        let want = [("cv", 0, 0.0), ("cv", 1, 0.0), ("cv", 2, 0.0), ("gen", 0, 0.0), ("gen", 1, 1.0), ("gen", 2, 2.0)];
+        assert_eq!(seen, want.map(|(m, s, v)| (m.to_string(), s, v)));
+    }
 }

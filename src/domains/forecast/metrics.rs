@@ -77,7 +77,7 @@ pub fn evaluate(model: &str, sampling_steps: i64, seed: u64, preds: &[Vec<Vec<Po
             .map(|(p, t)| if aggregate == "mean_of_k" { mean_sample(p) } else { best_sample(p, t).clone() })
             .collect();
         let row = |metric: &str, feature: &str, horizon_min: f64, value: f64| MetricRow {
-            dataset: None,
+            keys: Default::default(),
             model: model.to_string(),
             sampling_steps,
             seed,
@@ -212,7 +212,7 @@ pub fn distribution_rows(
     }
     let future = truths[0].len();
     let row = |metric: &str, feature: &str, horizon_min: f64, value: f64| MetricRow {
-        dataset: None,
+        keys: Default::default(),
         model: model.to_string(),
         sampling_steps,
         seed,

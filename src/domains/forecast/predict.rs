@@ -8,7 +8,6 @@ use serde::Serialize;
 use crate::domains::forecast::models::tcfm::TcfmForecaster;
 use crate::domains::forecast::models::{Forecaster, Pos};
 use crate::domains::forecast::stages::train::ModelCard;
-use crate::engine::models::TrainedUnet;
 
 /// How `pipeline predict` prints its forecast.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -212,15 +211,21 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
         serde_json::from_str(&std::fs::read_to_string(&card_path).with_context(|| format!("reading {}", card_path.display()))?)
             .with_context(|| format!("parsing {}", card_path.display()))?;
     let h = read_history(history)?;
-    if h.len() != card.history {
-        bail!("{}: the model takes {} history points ({} s apart), the file has {}", history.display(), card.history, card.step_s, h.len());
+    if h.len() != card.domain.history {
+        bail!(
+            "{}: the model takes {} history points ({} s apart), the file has {}",
+            history.display(),
+            card.domain.history,
+            card.domain.step_s,
+            h.len()
+        );
     }
-    let warnings = check_history(&h, &card.normalisation, history)?;
+    let warnings = check_history(&h, &card.domain.normalisation, history)?;
     let kind = crate::engine::util::parse_serde_name::<crate::engine::models::DeviceKind>("device", device)?;
-    let steps = steps.unwrap_or(card.sampling_steps);
+    let steps = steps.unwrap_or(card.domain.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
-    let unet = TrainedUnet::load(model_dir, &card.unet, kind, card.model.sampler(card.ddpm_timesteps, card.cfm_prediction), 1)?;
-    let f = TcfmForecaster { unet, norm: card.normalisation.clone(), target: card.target.clone(), steps };
-    let samples = f.forecast(&h, card.future, card.step_s as f64, k, seed);
-    Ok(Prediction::new(card.model.name().to_string(), steps, card.step_s, seed, warnings, &samples))
+    let (_, unet) = crate::engine::models::card::load::<super::stages::train::ForecastCard>(model_dir, kind, 1)?;
+    let f = TcfmForecaster { unet, norm: card.domain.normalisation.clone(), target: card.domain.target.clone(), steps };
+    let samples = f.forecast(&h, card.horizon, card.domain.step_s as f64, k, seed);
+    Ok(Prediction::new(card.model.name().to_string(), steps, card.domain.step_s, seed, warnings, &samples))
 }

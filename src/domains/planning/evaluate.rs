@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{self, TRANSITION};
 use super::maze::{Maze, MazeKind, State};
 use super::{expert, mean_se, ModelCard, PlanningConfig, Task};
+use crate::engine::metrics::{KeyColumn, MetricRow};
 use crate::engine::models::cfm::Pin;
 use crate::engine::models::noise::tensor3;
 use crate::engine::models::unet::Cond;
@@ -35,14 +36,7 @@ pub struct Planner {
 impl Planner {
     pub fn load(cfg: &PlanningConfig, train_dir: &Path, maze: MazeKind, model: Generative) -> Result<Self> {
         let dir = train_dir.join(maze.name()).join(model.name());
-        let card: ModelCard = crate::engine::util::read_json(&dir.join("model.json"))?;
-        let unet = TrainedUnet::load(
-            &dir,
-            &card.unet,
-            cfg.models.device,
-            model.sampler(card.ddpm_timesteps, card.cfm_prediction),
-            cfg.models.eval_batch,
-        )?;
+        let (card, unet) = crate::engine::models::card::load(&dir, cfg.models.device, cfg.models.eval_batch)?;
         Ok(Self { model, card, unet })
     }
 
@@ -54,7 +48,7 @@ impl Planner {
     /// One plan per (start observation, goal), in the environment's units: H × [ux, uy, x, y, vx, vy].
     pub fn plan(&self, starts: &[[f64; 4]], goals: &[[f64; 2]], steps: usize, seed: u64) -> Result<Vec<Vec<[f64; TRANSITION]>>> {
         let device = &self.unet.device;
-        let (h, lim, ctx, pins) = (self.card.horizon, &self.card.limits, self.card.context, self.card.pins);
+        let (h, lim, ctx, pins) = (self.card.horizon, &self.card.domain.limits, self.card.domain.context, self.card.domain.pins);
         let f = ctx.channels();
         let mask = tensor3(dataset::pin_mask(h, ctx, pins), [1, h, f], device);
         let mut out = Vec::with_capacity(starts.len());
@@ -200,24 +194,54 @@ pub fn steps_in_wall(maze: &Maze, plan: &[[f64; TRANSITION]]) -> usize {
     plan.iter().filter(|s| maze.clearance([s[2], s[3]]) < 0.0).count()
 }
 
-/// One metric row: `metric` is `score` (mean of 100 × the normalised return over `episodes`),
-/// `score_se` (its standard error), `seconds_per_plan`, `through_wall_share` (the share of
-/// plans whose path enters a wall square, see [`steps_in_wall`]) or `in_wall_step_share` (the
-/// mean share of a plan's steps inside one).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PlanRow {
-    pub maze: MazeKind,
-    pub task: Task,
-    /// `tcfm`, `ddpm`, `retrieval` (the expert's nearest windows) or `expert` (D4RL's
-    /// controller on the true maze: no plan).
-    pub model: String,
-    pub sampling_steps: i64,
-    pub seed: u64,
-    pub episodes: u64,
-    /// `main` (the table's rows) or `steps_study`.
-    pub study: String,
-    pub metric: String,
-    pub value: f64,
+/// The key columns of planning's metric rows, before the shared ones.
+pub const KEYS: [KeyColumn; 4] = [
+    ("maze", "the maze: umaze, medium or large"),
+    ("task", "single (the layout's fixed goal, Maze2D) or multi (a random goal, Multi2D)"),
+    ("study", "main (the table's rows) or steps_study"),
+    ("episodes", "evaluation episodes the row averages over"),
+];
+
+/// A planning metric row. `metric` is `score` (mean of 100 × the normalised return over
+/// `episodes`, aggregate `episodes`: one plan each), `score_se` (its standard error),
+/// `seconds_per_plan`, `through_wall_share` (the share of plans whose path enters a wall
+/// square, see [`steps_in_wall`]) or `in_wall_step_share` (the mean share of a plan's steps
+/// inside one). `model` is `tcfm`, `ddpm`, `retrieval` (the expert's nearest windows) or
+/// `expert` (D4RL's controller on the true maze: no plan).
+#[allow(clippy::too_many_arguments)]
+pub fn plan_row(
+    maze: MazeKind,
+    task: Task,
+    model: &str,
+    steps: usize,
+    seed: u64,
+    episodes: usize,
+    study: &str,
+    metric: &str,
+    value: f64,
+) -> MetricRow {
+    let keys = [("maze", maze.name().into()), ("task", task.name().into()), ("study", study.into()), ("episodes", episodes.into())];
+    MetricRow {
+        keys: MetricRow::keys_of(&keys),
+        model: model.into(),
+        sampling_steps: steps as i64,
+        seed,
+        aggregate: "episodes".into(),
+        k: 1,
+        metric: metric.into(),
+        feature: "plan".into(),
+        horizon_min: 0.0,
+        value,
+    }
+}
+
+/// The unit of a planning metric row.
+pub fn unit(r: &MetricRow) -> &'static str {
+    match r.metric.as_str() {
+        "score" | "score_se" => "normalised_score",
+        "seconds_per_plan" => "s",
+        _ => "share",
+    }
 }
 
 /// The columns both kinds of planning rows start with: maze, task, model, sampling steps, seed.
@@ -237,24 +261,6 @@ fn key_columns<R>(rows: &[R], key: fn(&R) -> (MazeKind, Task, &str, i64, u64)) -
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| key(r).4))),
     ];
     (fields, cols)
-}
-
-pub fn rows_to_batch(rows: &[PlanRow]) -> Result<RecordBatch> {
-    let (mut fields, mut cols) = key_columns(rows, |r| (r.maze, r.task, &r.model, r.sampling_steps, r.seed));
-    fields.extend([
-        Field::new("episodes", DataType::UInt64, false),
-        Field::new("study", DataType::Utf8, false),
-        Field::new("metric", DataType::Utf8, false),
-        Field::new("value", DataType::Float64, false),
-    ]);
-    let s = |f: &dyn Fn(&PlanRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
-    cols.extend::<Vec<ArrayRef>>(vec![
-        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.episodes))),
-        s(&|r| &r.study),
-        s(&|r| &r.metric),
-        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.value))),
-    ]);
-    Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)?)
 }
 
 /// One episode of the main study (`evaluate/episodes.{parquet,json}`): where its score came from.
@@ -349,9 +355,8 @@ fn follow_all(maze: &Maze, plans: Vec<Vec<[f64; TRANSITION]>>, eps: &[Episode], 
     Scored { scores, seconds_per_plan, plans, paths, arrivals }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn push_rows(
-    rows: &mut Vec<PlanRow>,
+/// Score (mean and standard error over the episodes) and time per plan of one model at N steps.
+fn score_rows(
     maze: MazeKind,
     task: Task,
     model: &str,
@@ -360,24 +365,12 @@ fn push_rows(
     study: &str,
     scores: &[f64],
     seconds: Option<f64>,
-) {
+) -> Vec<MetricRow> {
     let (m, se) = mean_se(scores);
-    let base = PlanRow {
-        maze,
-        task,
-        model: model.into(),
-        sampling_steps: steps as i64,
-        seed,
-        episodes: scores.len() as u64,
-        study: study.into(),
-        metric: String::new(),
-        value: 0.0,
-    };
-    rows.push(PlanRow { metric: "score".into(), value: m, ..base.clone() });
-    rows.push(PlanRow { metric: "score_se".into(), value: se, ..base.clone() });
-    if let Some(s) = seconds {
-        rows.push(PlanRow { metric: "seconds_per_plan".into(), value: s, ..base });
-    }
+    let row = |metric: &str, value: f64| plan_row(maze, task, model, steps, seed, scores.len(), study, metric, value);
+    let mut rows = vec![row("score", m), row("score_se", se)];
+    rows.extend(seconds.map(|s| row("seconds_per_plan", s)));
+    rows
 }
 
 /// The retrieval baseline over the train windows of maze `k` (none when `retrieval_k` is 0).
@@ -399,7 +392,7 @@ fn steps_study_and_maps(
     maze: &Maze,
     planners: &[Planner],
     retrieval: Option<&Retrieval>,
-    rows: &mut Vec<PlanRow>,
+    rows: &mut Vec<MetricRow>,
     maps: &mut Vec<MapEpisode>,
 ) -> Result<()> {
     let (seed, k) = (cfg.evaluate.seed, maze.kind);
@@ -408,7 +401,7 @@ fn steps_study_and_maps(
     for p in planners {
         for &n in cfg.evaluate.steps_study.iter().filter(|&&n| n <= p.max_steps()) {
             let sc = score(maze, p, study, n, seed)?;
-            push_rows(rows, k, Task::Single, p.model.name(), n, seed, "steps_study", &sc.scores, Some(sc.seconds_per_plan));
+            rows.extend(score_rows(k, Task::Single, p.model.name(), n, seed, "steps_study", &sc.scores, Some(sc.seconds_per_plan)));
         }
     }
     for e in eps.iter().take(cfg.evaluate.map_episodes) {
@@ -431,118 +424,138 @@ fn steps_study_and_maps(
 
 /// How much of the plans lies inside walls: the share of plans whose path enters a wall square,
 /// and the mean share of their steps inside one (`inside`: each plan's steps in walls).
-#[allow(clippy::too_many_arguments)]
-fn push_wall_rows(
-    rows: &mut Vec<PlanRow>,
+fn wall_rows(
     k: MazeKind,
     task: Task,
     model: &str,
     n: usize,
     seed: u64,
-    episodes: usize,
     inside: &[usize],
     plans: &[Vec<[f64; TRANSITION]>],
-) {
+) -> Vec<MetricRow> {
     let count = plans.len().max(1) as f64;
     let through = inside.iter().filter(|&&c| c > 0).count() as f64 / count;
     let step_share = inside.iter().zip(plans).map(|(&c, pl)| c as f64 / pl.len().max(1) as f64).sum::<f64>() / count;
-    for (metric, value) in [("through_wall_share", through), ("in_wall_step_share", step_share)] {
-        rows.push(PlanRow {
-            maze: k,
-            task,
-            model: model.into(),
-            sampling_steps: n as i64,
-            seed,
-            episodes: episodes as u64,
-            study: "main".into(),
-            metric: metric.into(),
-            value,
-        });
-    }
+    [("through_wall_share", through), ("in_wall_step_share", step_share)]
+        .map(|(metric, value)| plan_row(k, task, model, n, seed, plans.len(), "main", metric, value))
+        .to_vec()
 }
 
 /// The evaluation's artefacts: map episodes, metric rows and episode rows (parquet and JSON).
-fn write_outputs(out: &Path, rows: &[PlanRow], maps: &[MapEpisode], per_episode: &[EpisodeRow]) -> Result<()> {
+fn write_outputs(out: &Path, rows: &[MetricRow], maps: &[MapEpisode], per_episode: &[EpisodeRow]) -> Result<()> {
     crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::engine::parquet::write_parquet_atomic(&out.join("metrics.parquet"), &rows_to_batch(rows)?)?;
-    crate::engine::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    crate::engine::metrics::write_metrics(out, rows, &KEYS, &unit)?;
     crate::engine::parquet::write_parquet_atomic(&out.join("episodes.parquet"), &episodes_to_batch(per_episode)?)?;
     crate::engine::util::write_json_atomic(&out.join("episodes.json"), &per_episode)?;
     Ok(())
+}
+
+/// What plans in the main study: the expert (no plan, the ceiling), a U-Net at N steps, or the
+/// retrieval baseline.
+enum Planning<'a> {
+    Expert,
+    Unet(&'a Planner, usize),
+    Retrieval(&'a Retrieval),
+}
+
+/// The main study of one maze and task: every model on the same episodes (one seed), its
+/// metric rows and one row per episode.
+#[allow(clippy::too_many_arguments)]
+fn main_study(
+    cfg: &PlanningConfig,
+    maze: &Maze,
+    task: Task,
+    planners: &[Planner],
+    retrieval: Option<&Retrieval>,
+    per_episode: &mut Vec<EpisodeRow>,
+    t0: std::time::Instant,
+) -> Result<Vec<MetricRow>> {
+    let (k, seed) = (maze.kind, cfg.evaluate.seed);
+    let eps = episodes(maze, task, cfg.evaluate.episodes, seed);
+    let moves: Vec<i64> = eps.iter().map(|e| expert::maze_moves(maze, e.start.pos, e.goal) as i64).collect();
+    let episode_row = |i: usize, model: &str, n: usize, score: f64, arrived: Option<usize>, in_wall: Option<usize>| {
+        let e = &eps[i];
+        let ([start_x, start_y], [goal_x, goal_y]) = (e.start.pos, e.goal);
+        let (steps_to_goal, plan_steps_in_wall) = (arrived.map(|t| t as i64), in_wall.map(|c| c as i64));
+        let (sampling_steps, episode, maze_moves) = (n as i64, i as u64, moves[i]);
+        EpisodeRow {
+            maze: k,
+            task,
+            model: model.into(),
+            sampling_steps,
+            seed,
+            episode,
+            start_x,
+            start_y,
+            goal_x,
+            goal_y,
+            maze_moves,
+            score,
+            steps_to_goal,
+            plan_steps_in_wall,
+        }
+    };
+    let mut models = vec![Planning::Expert];
+    models.extend(planners.iter().flat_map(|p| [1, p.max_steps()].map(|n| Planning::Unet(p, n))));
+    models.extend(retrieval.map(Planning::Retrieval));
+    crate::engine::metrics::score_models(
+        &models,
+        &[seed],
+        |_| true,
+        |m, seed| {
+            let (model, n, sc) = match m {
+                Planning::Expert => {
+                    // The expert on the same episodes, replanning for each (a fresh controller): the
+                    // ceiling the plans are measured against (D4RL's ref_max protocol does not replan).
+                    let expert: Vec<(f64, Option<usize>)> = eps
+                        .par_iter()
+                        .enumerate()
+                        .map(|(i, e)| {
+                            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ i as u64);
+                            let (ret, first) =
+                                expert::run_episode(maze, &mut expert::WaypointController::default(), e.start, e.goal, &mut rng);
+                            (maze.score(ret), first)
+                        })
+                        .collect();
+                    per_episode.extend(expert.iter().enumerate().map(|(i, &(sc, first))| episode_row(i, "expert", 0, sc, first, None)));
+                    let scores: Vec<f64> = expert.into_iter().map(|(sc, _)| sc).collect();
+                    return Ok(score_rows(k, task, "expert", 0, seed, "main", &scores, None));
+                }
+                Planning::Unet(p, n) => (p.model.name(), *n, score(maze, p, &eps, *n, seed)?),
+                Planning::Retrieval(r) => {
+                    let t1 = std::time::Instant::now();
+                    let plans = eps.par_iter().map(|e| r.plan(e.start.obs(), e.goal)).collect();
+                    (RETRIEVAL, 0, follow_all(maze, plans, &eps, t1))
+                }
+            };
+            let mut rows = score_rows(k, task, model, n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
+            let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(maze, pl)).collect();
+            per_episode.extend((0..eps.len()).map(|i| episode_row(i, model, n, sc.scores[i], sc.arrivals[i], Some(inside[i]))));
+            rows.extend(wall_rows(k, task, model, n, seed, &inside, &sc.plans));
+            let (m, se) = mean_se(&sc.scores);
+            let ms = sc.seconds_per_plan * 1e3;
+            println!(
+                "evaluate: {} {} {model} N={n}: score {m:.1} ± {se:.1} ({ms:.1} ms per plan) after {:.0} s",
+                k.name(),
+                task.name(),
+                t0.elapsed().as_secs_f64()
+            );
+            Ok(rows)
+        },
+    )
 }
 
 pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
     let (mut rows, mut maps, mut per_episode) = (Vec::new(), Vec::new(), Vec::new());
-    let seed = cfg.evaluate.seed;
     for &k in &cfg.run.mazes {
         let maze = Maze::new(k);
         let planners: Vec<Planner> = Generative::ALL.iter().map(|&g| Planner::load(cfg, train_dir, k, g)).collect::<Result<_>>()?;
         let retrieval = load_retrieval(cfg, sim_dir, k)?;
         for &task in &cfg.run.tasks {
-            let eps = episodes(&maze, task, cfg.evaluate.episodes, seed);
-            s.rows_in += eps.len() as u64;
-            // The expert on the same episodes, replanning for each (a fresh controller): the
-            // ceiling the plans are measured against (D4RL's ref_max protocol does not replan).
-            let moves: Vec<i64> = eps.iter().map(|e| expert::maze_moves(&maze, e.start.pos, e.goal) as i64).collect();
-            let episode_row = |i: usize, model: &str, n: usize, score: f64, arrived: Option<usize>, in_wall: Option<usize>| {
-                let e = &eps[i];
-                let [start_x, start_y] = e.start.pos;
-                let [goal_x, goal_y] = e.goal;
-                EpisodeRow {
-                    maze: k,
-                    task,
-                    model: model.into(),
-                    sampling_steps: n as i64,
-                    seed,
-                    episode: i as u64,
-                    start_x,
-                    start_y,
-                    goal_x,
-                    goal_y,
-                    maze_moves: moves[i],
-                    score,
-                    steps_to_goal: arrived.map(|t| t as i64),
-                    plan_steps_in_wall: in_wall.map(|c| c as i64),
-                }
-            };
-            let expert: Vec<(f64, Option<usize>)> = eps
-                .par_iter()
-                .enumerate()
-                .map(|(i, e)| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ i as u64);
-                    let (ret, first) = expert::run_episode(&maze, &mut expert::WaypointController::default(), e.start, e.goal, &mut rng);
-                    (maze.score(ret), first)
-                })
-                .collect();
-            per_episode.extend(expert.iter().enumerate().map(|(i, &(sc, first))| episode_row(i, "expert", 0, sc, first, None)));
-            let expert: Vec<f64> = expert.into_iter().map(|(sc, _)| sc).collect();
-            push_rows(&mut rows, k, task, "expert", 0, seed, "main", &expert, None);
-            let mut record = |model: &str, n: usize, sc: &Scored| {
-                push_rows(&mut rows, k, task, model, n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
-                let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(&maze, pl)).collect();
-                per_episode.extend((0..eps.len()).map(|i| episode_row(i, model, n, sc.scores[i], sc.arrivals[i], Some(inside[i]))));
-                push_wall_rows(&mut rows, k, task, model, n, seed, eps.len(), &inside, &sc.plans);
-                let (m, se) = mean_se(&sc.scores);
-                println!(
-                    "evaluate: {} {} {model} N={n}: score {m:.1} ± {se:.1} ({:.1} ms per plan) after {:.0} s",
-                    k.name(),
-                    task.name(),
-                    sc.seconds_per_plan * 1e3,
-                    t0.elapsed().as_secs_f64()
-                );
-            };
-            for p in &planners {
-                for n in [1, p.max_steps()] {
-                    record(p.model.name(), n, &score(&maze, p, &eps, n, seed)?);
-                }
-            }
-            if let Some(r) = &retrieval {
-                let t1 = std::time::Instant::now();
-                let plans = eps.par_iter().map(|e| r.plan(e.start.obs(), e.goal)).collect();
-                record(RETRIEVAL, 0, &follow_all(&maze, plans, &eps, t1));
-            }
+            s.rows_in += cfg.evaluate.episodes as u64;
+            rows.extend(main_study(cfg, &maze, task, &planners, retrieval.as_ref(), &mut per_episode, t0)?);
         }
         steps_study_and_maps(cfg, &maze, &planners, retrieval.as_ref(), &mut rows, &mut maps)?;
         s.add("mazes", 1);
@@ -651,14 +664,11 @@ mod tests {
             .unwrap();
             let card = ModelCard {
                 model: Generative::Tcfm,
-                maze: maze.kind,
                 unet,
                 horizon: h,
                 ddpm_timesteps: 8,
                 cfm_prediction: CfmPrediction::Data,
-                limits: lim.clone(),
-                context: ctx,
-                pins,
+                domain: super::super::PlanningCard { maze: maze.kind, limits: lim.clone(), context: ctx, pins },
             };
             crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card).unwrap();
             let p = Planner::load(&cfg, &dir.path().join(format!("{ctx:?}")), maze.kind, Generative::Tcfm).unwrap();

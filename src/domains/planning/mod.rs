@@ -19,8 +19,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::domain::{Domain, Outcome, RunOptions};
+use crate::engine::models::card::{train_families, Families};
 use crate::engine::models::train::TrainConfig;
-use crate::engine::models::train::{train_models, TrainJob};
 use crate::engine::models::unet::UnetConfig;
 use crate::engine::models::{Generative, Profile};
 use crate::engine::pipeline::{run_domain, Stage, StageCall, StageRunner};
@@ -474,15 +474,10 @@ fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
     Ok(s)
 }
 
-/// A trained planning model's description, beside its weights.
+/// Planning's part of a trained model's card: its maze, the data's limits, channels and pins.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ModelCard {
-    pub model: Generative,
+pub struct PlanningCard {
     pub maze: MazeKind,
-    pub unet: UnetConfig,
-    pub horizon: usize,
-    pub ddpm_timesteps: usize,
-    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
     pub limits: dataset::Limits,
     /// Cards written before the context existed describe Diffuser's six channels.
     #[serde(default = "diffuser_context")]
@@ -491,6 +486,9 @@ pub struct ModelCard {
     #[serde(default)]
     pub pins: dataset::PlanPins,
 }
+
+/// A trained planning model's card.
+pub type ModelCard = crate::engine::models::card::ModelCard<PlanningCard>;
 
 fn diffuser_context() -> dataset::PlanContext {
     dataset::PlanContext::Diffuser
@@ -508,41 +506,20 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
         let vw = dataset::read_windows(&win_dir.join(k.name()).join("val.parquet"))?;
         let (ctx, pins) = (cfg.models.context, cfg.models.pins);
         let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h, ctx, pins), dataset::window_set(&stream, &limits, &vw, h, ctx, pins));
-        s.rows_in += ts.n as u64;
-        let tcfg = cfg.models.train_of(k);
-        let objs: Vec<_> = Generative::ALL
-            .iter()
-            .map(|m| m.objective(cfg.models.sigma, k.diffusion_steps(), cfg.models.cfm_prediction, cfg.models.one_step_share))
-            .collect();
-        let mut jobs = Vec::new();
-        for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
-            let mdir = dir.join(k.name()).join(m.name());
-            std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard {
-                model: m,
-                maze: k,
-                unet: unet.clone(),
-                horizon: h,
-                ddpm_timesteps: k.diffusion_steps(),
-                cfm_prediction: cfg.models.cfm_prediction,
-                limits: limits.clone(),
-                context: ctx,
-                pins,
-            };
-            crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card)?;
-            jobs.push(TrainJob {
-                obj: obj.as_ref(),
-                unet: &unet,
-                cfg: &tcfg,
-                train_set: &ts,
-                val_set: &vs,
-                dir: mdir,
-                label: k.name().to_string(),
-            });
-        }
-        for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
-            s.add_trained(&format!("{}_{}", k.name(), m.name()), &trained);
-        }
+        let set = Families {
+            name: k.name(),
+            train_set: &ts,
+            val_set: &vs,
+            unet: &unet,
+            train: &cfg.models.train_of(k),
+            sigma: cfg.models.sigma,
+            ddpm_timesteps: k.diffusion_steps(),
+            cfm_prediction: cfg.models.cfm_prediction,
+            one_step_share: cfg.models.one_step_share,
+            horizon: h,
+            domain: &|_| PlanningCard { maze: k, limits: limits.clone(), context: ctx, pins },
+        };
+        train_families(&set, dir, cfg.models.device, progress, &mut s)?;
     }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

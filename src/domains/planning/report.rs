@@ -11,10 +11,11 @@ use anyhow::Result;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use super::evaluate::{EpisodeRow, MapEpisode, PlanRow, RETRIEVAL};
+use super::evaluate::{EpisodeRow, MapEpisode, RETRIEVAL};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
 use crate::engine::html::{err, line_chart, side_legend, Mark, Palette, LEGEND_W};
+use crate::engine::metrics::MetricRow;
 use crate::engine::report::git_commit;
 use crate::engine::stage::StageSummary;
 
@@ -27,15 +28,20 @@ struct Provenance<'a> {
     config: &'a PlanningConfig,
 }
 
-fn find(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
+fn find(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
     rows.iter()
         .find(|r| {
-            r.maze == maze && r.task == task && r.model == model && r.sampling_steps == steps && r.study == study && r.metric == metric
+            r.key("maze") == maze.name()
+                && r.key("task") == task.name()
+                && r.model == model
+                && r.sampling_steps == steps
+                && r.key("study") == study
+                && r.metric == metric
         })
         .map(|r| r.value)
 }
 
-fn cell(rows: &[PlanRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str) -> String {
+fn cell(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str) -> String {
     match (find(rows, maze, task, model, steps, study, "score"), find(rows, maze, task, model, steps, study, "score_se")) {
         (Some(m), Some(se)) => format!("{m:.1} ± {se:.1}"),
         _ => "–".into(),
@@ -59,7 +65,7 @@ fn paired_difference(eps: &[EpisodeRow], maze: MazeKind, task: Task, a: (&str, i
     Some(super::mean_se(&d))
 }
 
-pub fn findings(rows: &[PlanRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     let mut out = String::from("## Findings\n\n");
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
@@ -147,7 +153,7 @@ fn sim_table(sims: &[SimSummary]) -> String {
     out
 }
 
-fn table_four(rows: &[PlanRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+fn table_four(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     let mut out = String::from("## Table IV layout: normalised score (mean ± standard error over episodes)\n\n| maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | T | expert (same episodes) | retrieval | paper T-CFM N = 1 | paper diffusion N = 1 |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
@@ -257,12 +263,15 @@ fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> Str
     out
 }
 
-fn steps_table(rows: &[PlanRow], mazes: &[MazeKind]) -> String {
+fn steps_table(rows: &[MetricRow], mazes: &[MazeKind]) -> String {
     let mut out = String::from("## Score against sampling steps (single goal, the first study episodes)\n\n| maze | model | N | score | ms per plan |\n|---|---|---|---|---|\n");
     for &k in mazes {
         for m in ["tcfm", "ddpm"] {
-            let mut ns: Vec<i64> =
-                rows.iter().filter(|r| r.maze == k && r.model == m && r.study == "steps_study").map(|r| r.sampling_steps).collect();
+            let mut ns: Vec<i64> = rows
+                .iter()
+                .filter(|r| r.key("maze") == k.name() && r.model == m && r.key("study") == "steps_study")
+                .map(|r| r.sampling_steps)
+                .collect();
             ns.dedup();
             for n in ns {
                 let ms = find(rows, k, Task::Single, m, n, "steps_study", "seconds_per_plan")
@@ -322,7 +331,7 @@ fn maze_svg(e: &MapEpisode, which: &[(&str, usize)], title: &str) -> Result<Stri
 }
 
 /// The report's charts per maze: score against sampling steps, and the map episodes' plans.
-fn charts(mazes: &[MazeKind], rows: &[PlanRow], maps: &[MapEpisode]) -> Result<String> {
+fn charts(mazes: &[MazeKind], rows: &[MetricRow], maps: &[MapEpisode]) -> Result<String> {
     let mut body = String::new();
     for &k in mazes.iter() {
         let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", k.name());
@@ -331,7 +340,7 @@ fn charts(mazes: &[MazeKind], rows: &[PlanRow], maps: &[MapEpisode]) -> Result<S
             .map(|model| {
                 let pts = rows
                     .iter()
-                    .filter(|r| r.maze == k && r.model == *model && r.study == "steps_study" && r.metric == "score")
+                    .filter(|r| r.key("maze") == k.name() && r.model == *model && r.key("study") == "steps_study" && r.metric == "score")
                     .map(|r| (r.sampling_steps as f64, r.value))
                     .collect();
                 (model.to_string(), pts)
@@ -365,7 +374,7 @@ fn charts(mazes: &[MazeKind], rows: &[PlanRow], maps: &[MapEpisode]) -> Result<S
 pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("report");
-    let rows: Vec<PlanRow> = crate::engine::util::read_json(&ev.join("metrics.json"))?;
+    let rows: Vec<MetricRow> = crate::engine::util::read_json(&ev.join("metrics.json"))?;
     let maps: Vec<MapEpisode> = crate::engine::util::read_json(&ev.join("maps.json"))?;
     let eps: Vec<EpisodeRow> = crate::engine::util::read_json(&ev.join("episodes.json"))?;
     let sims: Vec<SimSummary> = cfg
@@ -447,18 +456,8 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
 mod tests {
     use super::*;
 
-    fn row(maze: MazeKind, model: &str, n: i64, metric: &str, v: f64) -> PlanRow {
-        PlanRow {
-            maze,
-            task: Task::Single,
-            model: model.into(),
-            sampling_steps: n,
-            seed: 0,
-            episodes: 100,
-            study: "main".into(),
-            metric: metric.into(),
-            value: v,
-        }
+    fn row(maze: MazeKind, model: &str, n: i64, metric: &str, v: f64) -> MetricRow {
+        super::super::evaluate::plan_row(maze, Task::Single, model, n as usize, 0, 100, "main", metric, v)
     }
 
     #[test]

@@ -11,14 +11,17 @@ use serde::{Deserialize, Serialize};
 
 use super::baselines::{constant_velocity, particle_filter};
 use super::dataset::{self, denormalise, Dataset, TrackWindow, HORIZON};
-use super::{ModelCard, TrackingConfig};
-use crate::engine::metrics::{sample_distance_errors, MetricRow};
+use super::{TrackingCard, TrackingConfig};
+use crate::engine::metrics::{sample_distance_errors, score_models, KeyColumn, MetricRow};
 use crate::engine::models::cfm::Pin;
 use crate::engine::models::{Generative, TrainedUnet};
 use crate::engine::stage::StageSummary;
 
 /// Reported horizons: future indices 0, 29, 59, 89, 119 as 0/30/60/90/120 min (the reference's).
 pub const HORIZONS: [(usize, f64); 5] = [(0, 0.0), (29, 30.0), (59, 60.0), (89, 90.0), (119, 120.0)];
+
+/// The key column of tracking's metric rows.
+pub const KEYS: [KeyColumn; 1] = [("dataset", "the simulated dataset (how often the evader is detected): low, medium or high")];
 
 /// Distance as a fraction of the map side (the papers' unit).
 fn map_distance(a: &[f64; 2], b: &[f64; 2]) -> f64 {
@@ -35,15 +38,8 @@ pub struct UnetTracker {
 impl UnetTracker {
     pub fn load(cfg: &TrackingConfig, train_dir: &Path, d: Dataset, model: Generative) -> Result<Self> {
         let dir = train_dir.join(d.name()).join(model.name());
-        let card: ModelCard = crate::engine::util::read_json(&dir.join("model.json"))?;
-        let unet = TrainedUnet::load(
-            &dir,
-            &card.unet,
-            cfg.models.device,
-            model.sampler(card.ddpm_timesteps, card.cfm_prediction),
-            cfg.models.eval_batch,
-        )?;
-        Ok(Self { model, unet, target: card.target })
+        let (card, unet) = crate::engine::models::card::load::<TrackingCard>(&dir, cfg.models.device, cfg.models.eval_batch)?;
+        Ok(Self { model, unet, target: card.domain.target })
     }
 
     /// K samples per window in map cells.
@@ -153,7 +149,7 @@ fn rows_of(
     let e = sample_distance_errors(preds, truths, map_distance, &HORIZONS);
     let k_eff = preds.first().map_or(k, |p| p.len()) as i64;
     let row = |aggregate: &str, h: f64, v: f64| MetricRow {
-        dataset: Some(d.name().into()),
+        keys: MetricRow::keys_of(&[("dataset", d.name().into())]),
         model: model.into(),
         sampling_steps: steps,
         seed,
@@ -243,27 +239,20 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
             .map(|i| (2 * i + 1) * test.len() / (2 * cfg.evaluate.map_windows.max(1)))
             .collect();
         let mut dmaps = map_windows(d, &test, &truths, &map_idx);
-        for m in &models {
-            let deterministic = matches!(m, Model::ConstantVelocity);
-            let mut first: Option<Vec<MetricRow>> = None;
-            for seed in 0..cfg.evaluate.seeds {
-                if let (true, Some(f)) = (deterministic, &first) {
-                    rows.extend(f.iter().cloned().map(|r| MetricRow { seed, ..r }));
-                    continue;
+        let seeds: Vec<u64> = (0..cfg.evaluate.seeds).collect();
+        let deterministic = |m: &Model| matches!(m, Model::ConstantVelocity);
+        rows.extend(score_models(&models, &seeds, deterministic, |m, seed| {
+            let preds = m.predict(cfg, &test, k, seed)?;
+            let (r, per_step) = rows_of(d, &m.name(), m.steps(), seed, k, &preds, &truths);
+            if seed == 0 {
+                curves.push(Curve { dataset: d, model: m.name(), per_step });
+                for (mw, &i) in dmaps.iter_mut().zip(&map_idx) {
+                    mw.samples.insert(m.name(), preds[i].iter().take(10).cloned().collect());
                 }
-                let preds = m.predict(cfg, &test, k, seed)?;
-                let (r, per_step) = rows_of(d, &m.name(), m.steps(), seed, k, &preds, &truths);
-                if seed == 0 {
-                    curves.push(Curve { dataset: d, model: m.name(), per_step });
-                    for (mw, &i) in dmaps.iter_mut().zip(&map_idx) {
-                        mw.samples.insert(m.name(), preds[i].iter().take(10).cloned().collect());
-                    }
-                }
-                first.get_or_insert_with(|| r.clone());
-                rows.extend(r);
             }
-            s.add("models", 1);
-        }
+            Ok(r)
+        })?);
+        s.add("models", models.len() as u64);
         steps_study(cfg, d, &test, &models, &mut rows, &mut timings)?;
         maps.extend(dmaps);
         println!("evaluate: {} done ({} test windows) after {:.0} s", d.name(), test.len(), t0.elapsed().as_secs_f64());
@@ -272,11 +261,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
     crate::engine::util::write_json_atomic(&out.join("curves.json"), &curves)?;
     crate::engine::util::write_json_atomic(&out.join("steps_study.json"), &timings)?;
     crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::engine::parquet::write_parquet_atomic(
-        &out.join("metrics.parquet"),
-        &crate::engine::metrics::metrics_to_batch(&rows, &|_| "map_side"),
-    )?;
-    crate::engine::util::write_json_atomic(&out.join("metrics.json"), &rows)?;
+    crate::engine::metrics::write_metrics(out, &rows, &KEYS, &|_| "map_side")?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }

@@ -17,8 +17,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::domain::{Domain, Outcome, RunOptions};
+use crate::engine::models::card::{train_families, Families};
 use crate::engine::models::train::TrainConfig;
-use crate::engine::models::train::{train_models, TrainJob};
 use crate::engine::models::unet::UnetConfig;
 use crate::engine::models::{Generative, Profile};
 use crate::engine::pipeline::{run_domain, Stage, StageCall, StageRunner};
@@ -472,16 +472,10 @@ fn window_stage(cfg: &TrackingConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
     Ok(s)
 }
 
-/// A trained tracking model's description, beside its weights.
+/// Tracking's part of a trained model's card: its dataset and the fitted target transform.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ModelCard {
-    pub model: Generative,
+pub struct TrackingCard {
     pub dataset: Dataset,
-    pub unet: UnetConfig,
-    pub ddpm_timesteps: usize,
-    #[serde(default)]
-    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
-    pub horizon: usize,
     pub target: dataset::FittedTarget,
 }
 
@@ -503,38 +497,20 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
             target.token_features()
         );
         let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
-        s.rows_in += ts.n as u64;
-        let objs: Vec<_> = Generative::ALL
-            .iter()
-            .map(|m| m.objective(cfg.models.sigma, cfg.models.ddpm_timesteps, cfg.models.cfm_prediction, 0.0))
-            .collect();
-        let mut jobs = Vec::new();
-        for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
-            let mdir = dir.join(d.name()).join(m.name());
-            std::fs::create_dir_all(&mdir)?;
-            let card = ModelCard {
-                model: m,
-                dataset: d,
-                unet: cfg.models.unet.clone(),
-                ddpm_timesteps: cfg.models.ddpm_timesteps,
-                cfm_prediction: cfg.models.cfm_prediction,
-                horizon: dataset::HORIZON,
-                target: target.clone(),
-            };
-            crate::engine::util::write_json_atomic(&mdir.join("model.json"), &card)?;
-            jobs.push(TrainJob {
-                obj: obj.as_ref(),
-                unet: &cfg.models.unet,
-                cfg: &cfg.models.train,
-                train_set: &ts,
-                val_set: &vs,
-                dir: mdir,
-                label: d.name().to_string(),
-            });
-        }
-        for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.models.device, progress)?) {
-            s.add_trained(&format!("{}_{}", d.name(), m.name()), &trained);
-        }
+        let set = Families {
+            name: d.name(),
+            train_set: &ts,
+            val_set: &vs,
+            unet: &cfg.models.unet,
+            train: &cfg.models.train,
+            sigma: cfg.models.sigma,
+            ddpm_timesteps: cfg.models.ddpm_timesteps,
+            cfm_prediction: cfg.models.cfm_prediction,
+            one_step_share: 0.0,
+            horizon: dataset::HORIZON,
+            domain: &|_| TrackingCard { dataset: d, target: target.clone() },
+        };
+        train_families(&set, dir, cfg.models.device, progress, &mut s)?;
     }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)

@@ -33,7 +33,7 @@ fn mean(rows: &[MetricRow], d: Dataset, model: &str, agg: &str, h: Option<f64>, 
     let v: Vec<f64> = rows
         .iter()
         .filter(|r| {
-            r.dataset.as_deref() == Some(d.name())
+            r.key("dataset") == d.name()
                 && r.model == model
                 && r.aggregate == agg
                 && h.is_none_or(|h| r.horizon_min == h)
@@ -112,11 +112,9 @@ fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     for &d in datasets {
         for m in MODELS {
             let of = |agg: &str, h: f64| -> Vec<&MetricRow> {
-                rows.iter()
-                    .filter(|r| r.dataset.as_deref() == Some(d.name()) && r.model == m && r.aggregate == agg && r.horizon_min == h)
-                    .collect()
+                rows.iter().filter(|r| r.key("dataset") == d.name() && r.model == m && r.aggregate == agg && r.horizon_min == h).collect()
             };
-            let steps = rows.iter().find(|r| r.dataset.as_deref() == Some(d.name()) && r.model == m).map_or(0, |r| r.sampling_steps);
+            let steps = rows.iter().find(|r| r.key("dataset") == d.name() && r.model == m).map_or(0, |r| r.sampling_steps);
             let _ = write!(md, "| {} | {m} | {steps} |", d.name());
             for agg in ["mean_of_k", "best_of_k"] {
                 for (_, h) in HORIZONS {
@@ -390,7 +388,7 @@ mod tests {
 
     fn row(model: &str, h: f64, v: f64) -> MetricRow {
         MetricRow {
-            dataset: Some("low".into()),
+            keys: MetricRow::keys_of(&[("dataset", "low".into())]),
             model: model.into(),
             sampling_steps: 0,
             seed: 0,

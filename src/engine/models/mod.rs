@@ -1,5 +1,6 @@
 //! The generative models on the shared U-Net: samplers, objectives, trainer, devices.
 
+pub mod card;
 pub mod cfm;
 pub mod ddpm;
 pub mod noise;

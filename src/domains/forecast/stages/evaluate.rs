@@ -3,24 +3,23 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field};
 
+use super::train::{ForecastCard, ModelCard};
 use super::window::read_windows;
 use crate::domains::forecast::config::ForecastConfig;
 use crate::domains::forecast::data::Normalisation;
 use crate::domains::forecast::metrics::{distribution_rows, evaluate, implausible_share, training_envelope, Envelope};
 use crate::domains::forecast::models::baselines::{ConstantVelocity, KalmanCv};
-use crate::domains::forecast::models::target::TargetTransform;
 use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::domains::forecast::models::Forecaster;
-use crate::engine::metrics::MetricRow;
-use crate::engine::metrics::{metrics_to_batch, subset};
-use crate::engine::models::{Generative, TrainedUnet};
+use crate::engine::metrics::{score_models, subset, write_metrics, MetricRow};
+use crate::engine::models::Generative;
 use crate::engine::stage::StageSummary;
 
-/// A trained U-Net model of a workdir's train stage, ready to sample.
+/// A trained U-Net model of a workdir's train stage, ready to sample (rebuilt from its card).
 pub fn load_model(
     train_dir: &Path,
     model: Generative,
@@ -29,11 +28,8 @@ pub fn load_model(
     steps: usize,
 ) -> Result<TcfmForecaster> {
     let dir = train_dir.join(model.name());
-    let target: TargetTransform = serde_json::from_str(&std::fs::read_to_string(dir.join("target.json")).context("reading target.json")?)?;
-    let unet_cfg = crate::domains::forecast::models::target::unet_for(&models.unet, &target);
-    let sampler = model.sampler(models.ddpm_timesteps, models.cfm_prediction);
-    let unet = TrainedUnet::load(&dir, &unet_cfg, models.device, sampler, models.eval_batch)?;
-    Ok(TcfmForecaster { unet, norm: norm.clone(), target, steps })
+    let (card, unet) = crate::engine::models::card::load::<ForecastCard>(&dir, models.device, models.eval_batch)?;
+    Ok(TcfmForecaster { unet, norm: norm.clone(), target: card.domain.target, steps })
 }
 
 /// The windows of one split, or of all three in split order.
@@ -65,10 +61,9 @@ fn load_models(
     let mut models: Vec<Box<dyn Forecaster>> = vec![Box::new(ConstantVelocity), Box::new(KalmanCv(fcfg.evaluate.kalman))];
     // The models' own normalisation (their card's): for models adopted from another store it is
     // not this store's.
-    let card: Option<super::train::ModelCard> =
-        crate::engine::util::read_json_if_present(&train_dir.join(Generative::Tcfm.name()).join("model.json"))?;
+    let card: Option<ModelCard> = crate::engine::util::read_json_if_present(&train_dir.join(Generative::Tcfm.name()).join("model.json"))?;
     let norm = match card {
-        Some(c) => Some(c.normalisation),
+        Some(c) => Some(c.domain.normalisation),
         None => super::train::metadata(window_dir)?.normalisation,
     };
     let mut study = Vec::new();
@@ -131,18 +126,17 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         .collect();
     let example_idx: Vec<usize> = (0..n_examples).map(|i| i * test.len() / n_examples.max(1)).collect();
     let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
-    let mut rows = Vec::new();
     let mut per_window = Vec::new();
-    for m in models {
-        let mut once: Option<Vec<MetricRow>> = None;
-        for seed in 0..cfg.seeds {
-            if let Some(first) = &once {
-                rows.extend(first.iter().cloned().map(|r| MetricRow { seed, ..r }));
-                continue;
-            }
-            let future = truths.first().map_or(0, |t| t.len());
+    let seeds: Vec<u64> = (0..cfg.seeds).collect();
+    let future = truths.first().map_or(0, |t| t.len());
+    let mut rows = score_models(
+        &models,
+        &seeds,
+        |m| m.deterministic(),
+        |m, seed| {
             let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed);
             let mut r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
+            let generative = !m.deterministic();
             r.extend(distribution_rows(
                 &m.name(),
                 m.sampling_steps(),
@@ -152,7 +146,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
                 &lasts,
                 step_s,
                 Some(&plaus.envelope),
-                !m.deterministic(),
+                generative,
             ));
             if seed == 0 {
                 curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
@@ -161,13 +155,10 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
                     e.forecasts.insert(m.name(), preds[i].clone());
                 }
             }
-            if m.deterministic() {
-                once = Some(r.clone());
-            }
-            rows.extend(r);
-        }
-        s.add("models", 1);
-    }
+            Ok(r)
+        },
+    )?;
+    s.add("models", models.len() as u64);
     if test.is_empty() {
         tracing::warn!("the test split holds no window: no metrics");
     }
@@ -177,11 +168,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
     }
     write_studies(train_dir, out_dir, &timings, &plaus, &curves, &examples, &per_window)?;
     s.rows_out = rows.len() as u64;
-    crate::engine::parquet::write_parquet_atomic(
-        &out_dir.join("metrics.parquet"),
-        &metrics_to_batch(&rows, &crate::domains::forecast::metrics::unit),
-    )?;
-    crate::engine::util::write_json_atomic(&out_dir.join("metrics.json"), &rows)?;
+    write_metrics(out_dir, &rows, &[], &crate::domains::forecast::metrics::unit)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }

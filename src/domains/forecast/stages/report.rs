@@ -506,7 +506,7 @@ mod tests {
 
     fn row(model: &str, steps: i64, seed: u64, metric: &str, feature: &str, horizon: f64, value: f64) -> MetricRow {
         MetricRow {
-            dataset: None,
+            keys: Default::default(),
             model: model.into(),
             sampling_steps: steps,
             seed,

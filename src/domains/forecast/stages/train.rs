@@ -9,7 +9,7 @@ use super::window::{read_windows, turned_copies, WindowMetadata};
 use crate::domains::forecast::data::Augment;
 use crate::domains::forecast::models::target::{unet_for, window_set, TargetTransform};
 use crate::domains::forecast::models::tcfm::ModelsConfig;
-use crate::engine::models::train::{train_models, TrainJob};
+use crate::engine::models::card::{train_families, Families};
 use crate::engine::models::Generative;
 use crate::engine::stage::StageSummary;
 
@@ -19,22 +19,19 @@ pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
         .with_context(|| format!("parsing {}", p.display()))
 }
 
-/// A trained model's description, beside its weights.
+/// Forecast's part of a trained model's card: everything `pipeline predict --model <dir>`
+/// needs besides the weights and the network.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-pub struct ModelCard {
-    pub model: Generative,
-    pub unet: crate::engine::models::unet::UnetConfig,
+pub struct ForecastCard {
     pub normalisation: crate::domains::forecast::data::Normalisation,
     pub target: TargetTransform,
-    pub ddpm_timesteps: usize,
-    /// Absent in cards written before the option existed: those models predict velocity.
-    #[serde(default)]
-    pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
     pub sampling_steps: usize,
     pub history: usize,
-    pub future: usize,
     pub step_s: i64,
 }
+
+/// A trained forecast model's card (`horizon`: the future steps).
+pub type ModelCard = crate::engine::models::card::ModelCard<ForecastCard>;
 
 pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
@@ -58,7 +55,6 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         .with_clock(cfg.clock);
     let (ts, vs) = (window_set(&train_w, &norm, &target), window_set(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
-    s.rows_in = ts.n as u64;
     // The FlightBERT-style baseline learns from the raw windows (its own binary encoding).
     {
         let fb_dir = out_dir.join("flightbert");
@@ -91,31 +87,32 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         }
         s.add("flightbert_steps", fit.kept_step as u64);
     }
-    let objs: Vec<_> = Generative::ALL.iter().map(|m| m.objective(cfg.sigma, cfg.ddpm_timesteps, cfg.cfm_prediction, 0.0)).collect();
-    let mut jobs = Vec::new();
-    for (model, obj) in Generative::ALL.into_iter().zip(&objs) {
+    for model in Generative::ALL {
         let dir = out_dir.join(model.name());
         std::fs::create_dir_all(&dir)?;
         crate::engine::util::write_json_atomic(&dir.join("target.json"), &target)?;
-        // Everything `pipeline predict --model <dir>` needs besides the weights.
-        let card = ModelCard {
-            model,
-            unet: unet.clone(),
-            normalisation: norm.clone(),
-            target: target.clone(),
-            ddpm_timesteps: cfg.ddpm_timesteps,
-            cfm_prediction: cfg.cfm_prediction,
-            sampling_steps: cfg.sampling_steps_of(model),
-            history: meta.history,
-            future: meta.future,
-            step_s: meta.step_s,
-        };
-        crate::engine::util::write_json_atomic(&dir.join("model.json"), &card)?;
-        jobs.push(TrainJob { obj: obj.as_ref(), unet: &unet, cfg: &cfg.train, train_set: &ts, val_set: &vs, dir, label: String::new() });
     }
-    for (model, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, cfg.device, show_progress)?) {
-        s.add_trained(model.name(), &trained);
-    }
+    let card = |model: Generative| ForecastCard {
+        normalisation: norm.clone(),
+        target: target.clone(),
+        sampling_steps: cfg.sampling_steps_of(model),
+        history: meta.history,
+        step_s: meta.step_s,
+    };
+    let set = Families {
+        name: "",
+        train_set: &ts,
+        val_set: &vs,
+        unet: &unet,
+        train: &cfg.train,
+        sigma: cfg.sigma,
+        ddpm_timesteps: cfg.ddpm_timesteps,
+        cfm_prediction: cfg.cfm_prediction,
+        one_step_share: 0.0,
+        horizon: meta.future,
+        domain: &card,
+    };
+    train_families(&set, out_dir, cfg.device, show_progress, &mut s)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }
@@ -214,10 +211,10 @@ pub fn check_adoptable(
         let card_path = train.join(model.name()).join("model.json");
         let card: ModelCard = crate::engine::util::read_json(&card_path)?;
         let want = [
-            ("window.history", card.history.to_string(), cfg.window.history.to_string()),
-            ("window.future", card.future.to_string(), cfg.window.future.to_string()),
-            ("resample.step_s", card.step_s.to_string(), cfg.resample.step_s.to_string()),
-            ("models.unet", format!("{:?}", card.unet), format!("{:?}", unet_for(&cfg.models.unet, &card.target))),
+            ("window.history", card.domain.history.to_string(), cfg.window.history.to_string()),
+            ("window.future", card.horizon.to_string(), cfg.window.future.to_string()),
+            ("resample.step_s", card.domain.step_s.to_string(), cfg.resample.step_s.to_string()),
+            ("models.unet", format!("{:?}", card.unet), format!("{:?}", unet_for(&cfg.models.unet, &card.domain.target))),
             ("models.ddpm_timesteps", card.ddpm_timesteps.to_string(), cfg.models.ddpm_timesteps.to_string()),
             (
                 "models.cfm_prediction",
