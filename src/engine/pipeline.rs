@@ -116,6 +116,20 @@ impl<'a, C> Stage<'a, C> {
     }
 }
 
+impl<'a, C: 'a> Stage<'a, C> {
+    /// The `report` stage of a domain: `report.md` written from what the upstream stages left,
+    /// fingerprinted by the upstream and by the folder it is also published to (`published`).
+    pub fn report(
+        published: impl Fn(&C) -> Option<&Path> + 'a,
+        write: impl Fn(&C, &StageRunner, &StageCall, &Path) -> Result<StageSummary> + 'a,
+    ) -> Self {
+        Self::new("report", move |c: &C, r: &StageRunner, s: &StageCall| {
+            let to = published(c).map(|d| d.to_string_lossy().into_owned()).unwrap_or_default();
+            r.run(s.name, &[s.upstream, &to], &[r.dir(s.name).join("report.md")], |dir| write(c, r, s, dir))
+        })
+    }
+}
+
 /// Runs the declared stages in order, up to and including `until` (all when `None`), each
 /// with its upstream's fingerprint.
 pub fn run_stages<C>(stages: &[Stage<C>], ctx: &C, runner: &StageRunner, until: Option<&str>) -> Result<()> {

@@ -450,6 +450,19 @@ fn write_outputs(out: &Path, rows: &[MetricRow], maps: &[MapEpisode], per_episod
     Ok(())
 }
 
+/// The expert on the episodes, replanning for each (a fresh controller): the ceiling the plans
+/// are measured against (D4RL's ref_max protocol does not replan). Score and arrival per episode.
+fn expert_scores(maze: &Maze, eps: &[Episode], seed: u64) -> Vec<(f64, Option<usize>)> {
+    eps.par_iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ i as u64);
+            let (ret, first) = expert::run_episode(maze, &mut expert::WaypointController::default(), e.start, e.goal, &mut rng);
+            (maze.score(ret), first)
+        })
+        .collect()
+}
+
 /// What plans in the main study: the expert (no plan, the ceiling), a U-Net at N steps, or the
 /// retrieval baseline.
 enum Planning<'a> {
@@ -505,18 +518,7 @@ fn main_study(
         |m, seed| {
             let (model, n, sc) = match m {
                 Planning::Expert => {
-                    // The expert on the same episodes, replanning for each (a fresh controller): the
-                    // ceiling the plans are measured against (D4RL's ref_max protocol does not replan).
-                    let expert: Vec<(f64, Option<usize>)> = eps
-                        .par_iter()
-                        .enumerate()
-                        .map(|(i, e)| {
-                            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ i as u64);
-                            let (ret, first) =
-                                expert::run_episode(maze, &mut expert::WaypointController::default(), e.start, e.goal, &mut rng);
-                            (maze.score(ret), first)
-                        })
-                        .collect();
+                    let expert = expert_scores(maze, &eps, seed);
                     per_episode.extend(expert.iter().enumerate().map(|(i, &(sc, first))| episode_row(i, "expert", 0, sc, first, None)));
                     let scores: Vec<f64> = expert.into_iter().map(|(sc, _)| sc).collect();
                     return Ok(score_rows(k, task, "expert", 0, seed, "main", &scores, None));

@@ -19,10 +19,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::domain::{Domain, Outcome, RunOptions};
-use crate::engine::models::card::{train_families, Families};
+use crate::engine::models::card::{family_outputs, train_families, Families};
 use crate::engine::models::train::TrainConfig;
 use crate::engine::models::unet::UnetConfig;
-use crate::engine::models::{Generative, Profile};
+use crate::engine::models::Profile;
 use crate::engine::pipeline::{run_domain, Stage, StageCall, StageRunner};
 use crate::engine::stage::StageSummary;
 use maze::{Maze, MazeKind};
@@ -328,15 +328,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c
-                .cfg
-                .run
-                .mazes
-                .iter()
-                .flat_map(|m| {
-                    Generative::ALL.map(|g| crate::engine::models::train::model_path(&r.dir(s.name).join(m.name()).join(g.name())))
-                })
-                .collect();
+            let outs = family_outputs(&r.dir(s.name), c.cfg.run.mazes.iter().map(|m| m.name()));
             let (sim_dir, win_dir) = (r.dir("simulate"), r.dir("window"));
             // Evaluation settings are not part of training: changing them retrains nothing.
             let m = &c.cfg.models;
@@ -354,15 +346,10 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 |dir| evaluate::run(&c.cfg, &r.dir("simulate"), &train_dir, dir),
             )
         }),
-        Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let ev = r.dir("evaluate");
-            r.run(
-                s.name,
-                &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()],
-                &[r.dir(s.name).join("report.md")],
-                |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir),
-            )
-        }),
+        Stage::report(
+            |c: &Ctx| c.cfg.run.reports_dir.as_deref(),
+            |c, r, s, dir| report::run(&c.cfg, &r.dir("evaluate"), &r.dir("simulate"), s.upstream, dir),
+        ),
     ]
 }
 

@@ -17,7 +17,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::domain::{Domain, Outcome, RunOptions};
-use crate::engine::models::card::{train_families, Families};
+use crate::engine::models::card::{family_outputs, train_families, Families};
 use crate::engine::models::train::TrainConfig;
 use crate::engine::models::unet::UnetConfig;
 use crate::engine::models::{Generative, Profile};
@@ -306,15 +306,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs: Vec<PathBuf> = c
-                .cfg
-                .run
-                .datasets
-                .iter()
-                .flat_map(|d| {
-                    Generative::ALL.map(|m| crate::engine::models::train::model_path(&r.dir(s.name).join(d.name()).join(m.name())))
-                })
-                .collect();
+            let outs = family_outputs(&r.dir(s.name), c.cfg.run.datasets.iter().map(|d| d.name()));
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
             let train_part = (
@@ -342,15 +334,10 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 |dir| evaluate::run(&c.cfg, &win_dir, &train_dir, dir),
             )
         }),
-        Stage::new("report", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let ev = r.dir("evaluate");
-            r.run(
-                s.name,
-                &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()],
-                &[r.dir(s.name).join("report.md")],
-                |dir| report::run(&c.cfg, &ev, &r.dir("simulate"), s.upstream, dir),
-            )
-        }),
+        Stage::report(
+            |c: &Ctx| c.cfg.run.reports_dir.as_deref(),
+            |c, r, s, dir| report::run(&c.cfg, &r.dir("evaluate"), &r.dir("simulate"), s.upstream, dir),
+        ),
     ]
 }
 

@@ -294,23 +294,8 @@ fn charts(ds: &[Dataset], curves: &[Curve], timings: &[Timing], rows: &[MetricRo
     Ok(body)
 }
 
-pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
-    let t0 = std::time::Instant::now();
-    let mut s = StageSummary::new("report");
-    let read = |name: &str| std::fs::read_to_string(ev.join(name)).with_context(|| format!("reading {}", ev.join(name).display()));
-    let rows: Vec<MetricRow> = serde_json::from_str(&read("metrics.json")?)?;
-    let curves: Vec<Curve> = serde_json::from_str(&read("curves.json")?)?;
-    let timings: Vec<Timing> = serde_json::from_str(&read("steps_study.json")?)?;
-    let maps: Vec<MapWindow> = serde_json::from_str(&read("maps.json")?)?;
-    let sims: Vec<SimSummary> = cfg
-        .run
-        .datasets
-        .iter()
-        .map(|d| crate::engine::util::read_json(&sim_dir.join(d.name()).join("summary.json")))
-        .collect::<Result<_>>()?;
-    s.rows_in = rows.len() as u64;
-    let run_id = crate::engine::report::run_id(fingerprint);
-    let terrain_sha = crate::engine::util::sha256_file(&cfg.run.terrain).unwrap_or_default();
+/// The report's title and its Data and Models paragraphs.
+fn opening(cfg: &TrackingConfig, run_id: &str, terrain_sha: &str) -> String {
     let ds = &cfg.run.datasets;
     let mut md = String::new();
     let _ = writeln!(
@@ -361,6 +346,29 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         cfg.evaluate.particle_filter.particles,
         (cfg.evaluate.particle_filter.hideout_share * 100.0).round()
     );
+    md
+}
+
+pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, out: &Path) -> Result<StageSummary> {
+    let t0 = std::time::Instant::now();
+    let mut s = StageSummary::new("report");
+    let read = |name: &str| std::fs::read_to_string(ev.join(name)).with_context(|| format!("reading {}", ev.join(name).display()));
+    let rows: Vec<MetricRow> = serde_json::from_str(&read("metrics.json")?)?;
+    let curves: Vec<Curve> = serde_json::from_str(&read("curves.json")?)?;
+    let timings: Vec<Timing> = serde_json::from_str(&read("steps_study.json")?)?;
+    let maps: Vec<MapWindow> = serde_json::from_str(&read("maps.json")?)?;
+    let sims: Vec<SimSummary> = cfg
+        .run
+        .datasets
+        .iter()
+        .map(|d| crate::engine::util::read_json(&sim_dir.join(d.name()).join("summary.json")))
+        .collect::<Result<_>>()?;
+    s.rows_in = rows.len() as u64;
+    let run_id = crate::engine::report::run_id(fingerprint);
+    let terrain_sha = crate::engine::util::sha256_file(&cfg.run.terrain).unwrap_or_default();
+    let ds = &cfg.run.datasets;
+    let mut md = opening(cfg, &run_id, &terrain_sha);
+    let m = &cfg.models;
     md.push_str(&findings(&rows, ds));
     md.push_str(&detection_table(&sims));
     md.push_str(&table_one(&rows, ds));

@@ -354,172 +354,239 @@ enum Mode {
     Dash,
 }
 
-/// Simulates one episode (B1–B5). `grid` is the planning grid of `terrain`.
-pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor: f64) -> Episode {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let ki = rng.random_range(0..KNOWN_HIDEOUTS.len());
-    let u1 = rng.random_range(0..UNKNOWN_HIDEOUTS.len());
-    let mut u2 = rng.random_range(0..UNKNOWN_HIDEOUTS.len() - 1);
-    if u2 >= u1 {
-        u2 += 1;
-    }
-    let known = KNOWN_HIDEOUTS[ki];
-    let unknown = [UNKNOWN_HIDEOUTS[u1], UNKNOWN_HIDEOUTS[u2]];
-    let start = (rng.random_range(2078..SIZE), rng.random_range(2078..SIZE));
-    let mut known_cams = world::listed_known_cameras();
-    known_cams.push(start);
-    known_cams.push(known);
-    let cameras: Vec<((i32, i32), f64)> =
-        known_cams.iter().chain(world::unknown_cameras().iter()).map(|&p| (p, terrain.density(p.0, p.1))).collect();
-    let mut agents: Vec<Agent> = (0..SEARCH_PARTIES)
-        .map(|_| Agent {
-            kind: Detector::SearchParty,
-            pos: random_free_point(&mut rng),
-            speed: SEARCH_PARTY_SPEED,
-            legs: VecDeque::new(),
-            follow: None,
-        })
-        .collect();
-    agents.push(Agent {
-        kind: Detector::Helicopter,
-        pos: random_free_point(&mut rng),
-        speed: HELICOPTER_SPEED,
-        legs: VecDeque::new(),
-        follow: None,
-    });
+fn fp(p: (i32, i32)) -> (f64, f64) {
+    (p.0 as f64, p.1 as f64)
+}
 
-    let f = |p: (i32, i32)| (p.0 as f64, p.1 as f64);
-    let closest = |from: (i32, i32), list: &[(i32, i32)]| {
-        *list.iter().min_by(|a, b| dist(f(from), f(**a)).total_cmp(&dist(f(from), f(**b)))).expect("non-empty")
-    };
-    let mut goal = closest(start, &unknown);
-    let mut path: VecDeque<(i32, i32)> = grid.plan(start, goal).into_iter().collect();
-    path.pop_front();
-    let mut mode = Mode::Plan;
-    let mut pos = start;
-    let mut tracked: VecDeque<bool> = VecDeque::with_capacity(200);
-    let mut steps = vec![Step { t: 0, x: start.0, y: start.1, speed: 0.0, detected_by: None, helicopter: agents[SEARCH_PARTIES].pos }];
-    let mut detections: Vec<(usize, (i32, i32))> = vec![(0, start)];
-    for t in 1..=MAX_STEPS {
-        // What the fugitive sees of the trackers (B2, centred on the fugitive).
-        let rho = terrain.density(pos.0, pos.1);
-        let heli = &agents[SEARCH_PARTIES];
-        let heli_d = dist(f(pos), f(heli.pos));
-        let seen_heli = helicopter_flying(t) && rng.random::<f64>() < detection_probability(heli_d, detection_factor * rho * 0.5 * 8.0);
-        let sp_d = agents[..SEARCH_PARTIES].iter().map(|a| dist(f(pos), f(a.pos))).fold(f64::INFINITY, f64::min);
-        let seen_sp = agents[..SEARCH_PARTIES]
-            .iter()
-            .any(|a| rng.random::<f64>() < detection_probability(dist(f(pos), f(a.pos)), detection_factor * rho * 0.75 * 3.0));
-        let cam_near = known_cams.iter().any(|&c| dist(f(pos), f(c)) <= 4.0 * 7.5 * 3.0 + 5.0);
-        if tracked.len() == 200 {
-            tracked.pop_front();
+fn heading_to(from: (i32, i32), to: (i32, i32)) -> f64 {
+    ((to.1 - from.1) as f64).atan2((to.0 - from.0) as f64)
+}
+
+/// What the fugitive perceives of its trackers this minute (B2, centred on the fugitive).
+struct Sensed {
+    seen_heli: bool,
+    seen_sp: bool,
+    cam_near: bool,
+    heli_d: f64,
+    sp_d: f64,
+}
+
+/// One episode in progress: the world drawn from its seed, the trackers and the fugitive.
+/// The random draws happen in one fixed order (setup, then each minute: perception, trackers'
+/// moves, detection, trackers' reaction), so a seed gives one episode.
+struct Chase<'a> {
+    terrain: &'a Terrain,
+    grid: &'a PlanGrid,
+    detection_factor: f64,
+    rng: ChaCha8Rng,
+    known: (i32, i32),
+    unknown: [(i32, i32); 2],
+    start: (i32, i32),
+    known_cams: Vec<(i32, i32)>,
+    /// Every camera with the forest density at it.
+    cameras: Vec<((i32, i32), f64)>,
+    /// The search parties, then the helicopter (index `SEARCH_PARTIES`).
+    agents: Vec<Agent>,
+    goal: (i32, i32),
+    path: VecDeque<(i32, i32)>,
+    mode: Mode,
+    pos: (i32, i32),
+    /// Whether the fugitive felt tracked, the last 200 minutes.
+    tracked: VecDeque<bool>,
+    detections: Vec<(usize, (i32, i32))>,
+}
+
+impl<'a> Chase<'a> {
+    /// The world of one seed (B1): hideouts, start, cameras, trackers, the first plan.
+    fn new(terrain: &'a Terrain, grid: &'a PlanGrid, seed: u64, detection_factor: f64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let ki = rng.random_range(0..KNOWN_HIDEOUTS.len());
+        let u1 = rng.random_range(0..UNKNOWN_HIDEOUTS.len());
+        let mut u2 = rng.random_range(0..UNKNOWN_HIDEOUTS.len() - 1);
+        if u2 >= u1 {
+            u2 += 1;
         }
-        tracked.push_back(seen_heli || seen_sp || cam_near);
-        let last_n = |n: usize| tracked.iter().rev().take(n).filter(|&&b| b).count();
-        let dense_here = terrain.is_dense(pos.0, pos.1);
+        let known = KNOWN_HIDEOUTS[ki];
+        let unknown = [UNKNOWN_HIDEOUTS[u1], UNKNOWN_HIDEOUTS[u2]];
+        let start = (rng.random_range(2078..SIZE), rng.random_range(2078..SIZE));
+        let mut known_cams = world::listed_known_cameras();
+        known_cams.push(start);
+        known_cams.push(known);
+        let cameras = known_cams.iter().chain(world::unknown_cameras().iter()).map(|&p| (p, terrain.density(p.0, p.1))).collect();
+        let agent = |kind, pos, speed| Agent { kind, pos, speed, legs: VecDeque::new(), follow: None };
+        let mut agents: Vec<Agent> =
+            (0..SEARCH_PARTIES).map(|_| agent(Detector::SearchParty, random_free_point(&mut rng), SEARCH_PARTY_SPEED)).collect();
+        agents.push(agent(Detector::Helicopter, random_free_point(&mut rng), HELICOPTER_SPEED));
+        let goal = *unknown.iter().min_by(|a, b| dist(fp(start), fp(**a)).total_cmp(&dist(fp(start), fp(**b)))).expect("two hideouts");
+        let mut path: VecDeque<(i32, i32)> = grid.plan(start, goal).into_iter().collect();
+        path.pop_front();
+        let (tracked, detections) = (VecDeque::with_capacity(200), vec![(0, start)]);
+        Self {
+            terrain,
+            grid,
+            detection_factor,
+            rng,
+            known,
+            unknown,
+            start,
+            known_cams,
+            cameras,
+            agents,
+            goal,
+            path,
+            mode: Mode::Plan,
+            pos: start,
+            tracked,
+            detections,
+        }
+    }
 
-        // The fugitive's policy (B3).
-        if mode != Mode::Dash {
-            if (cam_near && seen_heli && seen_sp) || (seen_heli && seen_sp && last_n(200) > 50) || last_n(200) > 180 {
-                mode = Mode::Dash;
-            } else if mode == Mode::Plan {
-                let threat = if seen_heli && last_n(10) >= 7 && !(heli_d > 100.0 || (dense_here && heli_d > 50.0)) {
-                    true
-                } else {
-                    seen_sp && last_n(10) >= 7 && !(sp_d > 50.0 || (dense_here && sp_d > 20.0))
-                };
-                if threat {
-                    let target = nearest_dense_patch(terrain, pos).unwrap_or((1500, 1500));
-                    mode = Mode::Evade { heading: ((target.1 - pos.1) as f64).atan2((target.0 - pos.0) as f64), first: true };
-                }
+    fn step_record(&self, t: usize, speed: f64, detected_by: Option<Detector>) -> Step {
+        Step { t, x: self.pos.0, y: self.pos.1, speed, detected_by, helicopter: self.agents[SEARCH_PARTIES].pos }
+    }
+
+    /// What the fugitive sees of the trackers at minute `t` (B2), remembered in `tracked`.
+    fn sense(&mut self, t: usize) -> Sensed {
+        let (pos, factor) = (self.pos, self.detection_factor);
+        let rho = self.terrain.density(pos.0, pos.1);
+        let heli_d = dist(fp(pos), fp(self.agents[SEARCH_PARTIES].pos));
+        let seen_heli = helicopter_flying(t) && self.rng.random::<f64>() < detection_probability(heli_d, factor * rho * 0.5 * 8.0);
+        let parties = &self.agents[..SEARCH_PARTIES];
+        let sp_d = parties.iter().map(|a| dist(fp(pos), fp(a.pos))).fold(f64::INFINITY, f64::min);
+        let rng = &mut self.rng;
+        let seen_sp =
+            parties.iter().any(|a| rng.random::<f64>() < detection_probability(dist(fp(pos), fp(a.pos)), factor * rho * 0.75 * 3.0));
+        let cam_near = self.known_cams.iter().any(|&c| dist(fp(pos), fp(c)) <= 4.0 * 7.5 * 3.0 + 5.0);
+        if self.tracked.len() == 200 {
+            self.tracked.pop_front();
+        }
+        self.tracked.push_back(seen_heli || seen_sp || cam_near);
+        Sensed { seen_heli, seen_sp, cam_near, heli_d, sp_d }
+    }
+
+    /// The fugitive's policy (B3): when to dash for the known hideout, when to evade.
+    fn decide(&mut self, e: &Sensed) {
+        let last_n = |n: usize| self.tracked.iter().rev().take(n).filter(|&&b| b).count();
+        let dense_here = self.terrain.is_dense(self.pos.0, self.pos.1);
+        if self.mode == Mode::Dash {
+            return;
+        }
+        if (e.cam_near && e.seen_heli && e.seen_sp) || (e.seen_heli && e.seen_sp && last_n(200) > 50) || last_n(200) > 180 {
+            self.mode = Mode::Dash;
+        } else if self.mode == Mode::Plan {
+            let heli_threat = e.seen_heli && last_n(10) >= 7 && !(e.heli_d > 100.0 || (dense_here && e.heli_d > 50.0));
+            let threat = heli_threat || (e.seen_sp && last_n(10) >= 7 && !(e.sp_d > 50.0 || (dense_here && e.sp_d > 20.0)));
+            if threat {
+                let target = nearest_dense_patch(self.terrain, self.pos).unwrap_or((1500, 1500));
+                self.mode = Mode::Evade { heading: heading_to(self.pos, target), first: true };
             }
         }
-        let (speed, heading) = match mode {
+    }
+
+    /// Speed and heading of this minute's move in the current mode (B3.1–B3.4).
+    fn steer(&mut self) -> (f64, f64) {
+        let pos = self.pos;
+        match self.mode {
             Mode::Plan => {
-                while let Some(&w) = path.front() {
-                    if w == pos {
-                        path.pop_front();
-                    } else {
-                        break;
-                    }
+                while self.path.front() == Some(&pos) {
+                    self.path.pop_front();
                 }
-                match path.front() {
-                    Some(&w) => {
-                        let d = dist(f(pos), f(w));
-                        (d.min(FUGITIVE_MAX_SPEED), ((w.1 - pos.1) as f64).atan2((w.0 - pos.0) as f64))
-                    }
-                    None => (0.0, 0.0),
-                }
+                self.path.front().map_or((0.0, 0.0), |&w| (dist(fp(pos), fp(w)).min(FUGITIVE_MAX_SPEED), heading_to(pos, w)))
             }
             Mode::Evade { heading, first } => {
-                if dense_here && !first {
+                if self.terrain.is_dense(pos.0, pos.1) && !first {
                     // Hidden: head for the other unknown hideout, on a new plan.
-                    goal = if goal == unknown[0] { unknown[1] } else { unknown[0] };
-                    path = grid.plan(pos, goal).into_iter().collect();
-                    path.pop_front();
-                    mode = Mode::Plan;
-                    (1.0_f64.min(dist(f(pos), f(goal))), ((goal.1 - pos.1) as f64).atan2((goal.0 - pos.0) as f64))
+                    self.goal = if self.goal == self.unknown[0] { self.unknown[1] } else { self.unknown[0] };
+                    self.path = self.grid.plan(pos, self.goal).into_iter().collect();
+                    self.path.pop_front();
+                    self.mode = Mode::Plan;
+                    (1.0_f64.min(dist(fp(pos), fp(self.goal))), heading_to(pos, self.goal))
                 } else {
-                    mode = Mode::Evade { heading, first: false };
+                    self.mode = Mode::Evade { heading, first: false };
                     (if first { 5.0 } else { FUGITIVE_MAX_SPEED }, avoid_mountain(pos, heading))
                 }
             }
-            Mode::Dash => {
-                // There is one known hideout, so it is the closest.
-                let k = known;
-                (FUGITIVE_MAX_SPEED.min(dist(f(pos), f(k))), avoid_mountain(pos, ((k.1 - pos.1) as f64).atan2((k.0 - pos.0) as f64)))
-            }
-        };
-        let next = (clip(pos.0 as f64 + speed * heading.cos()), clip(pos.1 as f64 + speed * heading.sin()));
-        if !in_mountain(next.0, next.1) {
-            pos = next;
+            // There is one known hideout, so it is the closest.
+            Mode::Dash => (FUGITIVE_MAX_SPEED.min(dist(fp(pos), fp(self.known))), avoid_mountain(pos, heading_to(pos, self.known))),
         }
-        // The trackers move (the helicopter only while its battery lasts).
-        for a in agents.iter_mut() {
-            if a.kind == Detector::Helicopter && !helicopter_flying(t) {
-                continue;
-            }
-            a.step(&mut rng);
-        }
-        // Detection of the fugitive (B2): cameras, then the helicopter, then the search parties.
-        let mut by = None;
-        for &(c, rho_c) in &cameras {
-            if rng.random::<f64>()
-                < detection_probability(dist(f(pos), f(c)), detection_radius(detection_factor, rho_c, Detector::Camera, speed))
+    }
+
+    /// Detection of the fugitive moving at `speed` (B2): cameras, then the helicopter, then the
+    /// search parties.
+    fn detect(&mut self, t: usize, speed: f64) -> Option<Detector> {
+        let (pos, factor) = (self.pos, self.detection_factor);
+        for &(c, rho_c) in &self.cameras {
+            if self.rng.random::<f64>()
+                < detection_probability(dist(fp(pos), fp(c)), detection_radius(factor, rho_c, Detector::Camera, speed))
             {
-                by = Some(Detector::Camera);
-                break;
+                return Some(Detector::Camera);
             }
         }
-        for a in &agents {
+        let mut by = None;
+        for a in &self.agents {
             if by.is_some() {
                 break;
             }
             if a.kind == Detector::Helicopter && !helicopter_flying(t) {
                 continue;
             }
-            let r = detection_radius(detection_factor, terrain.density(a.pos.0, a.pos.1), a.kind, speed);
-            if rng.random::<f64>() < detection_probability(dist(f(pos), f(a.pos)), r) {
+            let r = detection_radius(factor, self.terrain.density(a.pos.0, a.pos.1), a.kind, speed);
+            if self.rng.random::<f64>() < detection_probability(dist(fp(pos), fp(a.pos)), r) {
                 by = Some(a.kind);
             }
         }
-        if by.is_some() {
-            let prev = detections.last().copied();
-            detections.push((t, pos));
-            let velocity = prev
-                .filter(|&(tp, _)| t > tp)
-                .map(|(tp, p)| ((pos.0 - p.0) as f64 / (t - tp) as f64, (pos.1 - p.1) as f64 / (t - tp) as f64));
-            let velocity = if detections.len() > 2 { velocity } else { None };
-            for a in agents.iter_mut() {
-                a.on_detection(pos, velocity, &mut rng);
-            }
+        by
+    }
+
+    /// The trackers react to a detection at minute `t`, with the fugitive's velocity from the
+    /// previous detection once there are three.
+    fn on_detection(&mut self, t: usize) {
+        let pos = self.pos;
+        let prev = self.detections.last().copied();
+        self.detections.push((t, pos));
+        let velocity =
+            prev.filter(|&(tp, _)| t > tp).map(|(tp, p)| ((pos.0 - p.0) as f64 / (t - tp) as f64, (pos.1 - p.1) as f64 / (t - tp) as f64));
+        let velocity = if self.detections.len() > 2 { velocity } else { None };
+        for a in self.agents.iter_mut() {
+            a.on_detection(pos, velocity, &mut self.rng);
         }
-        steps.push(Step { t, x: pos.0, y: pos.1, speed, detected_by: by, helicopter: agents[SEARCH_PARTIES].pos });
-        if at_hideout(pos, &[known, unknown[0], unknown[1]]) {
+    }
+
+    /// One minute (B2–B5): perceive, decide, move, the trackers move, detection. The step.
+    fn minute(&mut self, t: usize) -> Step {
+        let sensed = self.sense(t);
+        self.decide(&sensed);
+        let (speed, heading) = self.steer();
+        let next = (clip(self.pos.0 as f64 + speed * heading.cos()), clip(self.pos.1 as f64 + speed * heading.sin()));
+        if !in_mountain(next.0, next.1) {
+            self.pos = next;
+        }
+        // The trackers move (the helicopter only while its battery lasts).
+        for a in self.agents.iter_mut() {
+            if a.kind == Detector::Helicopter && !helicopter_flying(t) {
+                continue;
+            }
+            a.step(&mut self.rng);
+        }
+        let by = self.detect(t, speed);
+        if by.is_some() {
+            self.on_detection(t);
+        }
+        self.step_record(t, speed, by)
+    }
+}
+
+/// Simulates one episode (B1–B5). `grid` is the planning grid of `terrain`.
+pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor: f64) -> Episode {
+    let mut chase = Chase::new(terrain, grid, seed, detection_factor);
+    let mut steps = vec![chase.step_record(0, 0.0, None)];
+    for t in 1..=MAX_STEPS {
+        steps.push(chase.minute(t));
+        if at_hideout(chase.pos, &[chase.known, chase.unknown[0], chase.unknown[1]]) {
             break;
         }
     }
-    Episode { seed, detection_factor, start, known_hideout: known, unknown_hideouts: unknown, steps }
+    Episode { seed, detection_factor, start: chase.start, known_hideout: chase.known, unknown_hideouts: chase.unknown, steps }
 }
 
 /// The nearest cell within ±250 whose 6 × 6 neighbourhood has at least 18 dense values (B3.3),

@@ -37,6 +37,11 @@ pub fn load<D: DeserializeOwned>(dir: &Path, device: DeviceKind, batch: usize) -
     Ok((card, unet))
 }
 
+/// The weights [`train_families`] leaves for each named set under `dir` (the train stage's outputs).
+pub fn family_outputs<'a>(dir: &Path, names: impl IntoIterator<Item = &'a str>) -> Vec<std::path::PathBuf> {
+    names.into_iter().flat_map(|n| Generative::ALL.map(|m| super::train::model_path(&dir.join(n).join(m.name())))).collect()
+}
+
 /// One window set for [`train_families`]: the data, the network and budget, the objectives'
 /// settings and the domain's part of the cards.
 pub struct Families<'a, D> {

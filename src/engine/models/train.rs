@@ -541,9 +541,46 @@ impl Run<'_> {
         Ok(Trained { net: if cfg.ema_decay > 0.0 { ema } else { net.valid() }, curve, resumed_from })
     }
 
+    /// One step's gradient and loss on the fused path: `accumulate` micro-batches, each drawn
+    /// from its own seeded stream, their gradients summed (each loss scaled by 1/accumulate).
+    fn fused_gradient(&self, fused: &crate::engine::models::unet::FusedUnet, step: usize, n_params: usize) -> Result<(Vec<f32>, f64)> {
+        use crate::engine::models::unet::Batch;
+        let (cfg, ws) = (self.cfg, self.train_set);
+        let mut grads = vec![0f32; n_params];
+        let mut step_loss = 0.0;
+        let micro_n = cfg.accumulate.max(1);
+        for micro in 0..micro_n {
+            let mut rng = self.rng(step, micro);
+            let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..ws.n)).collect();
+            let hb = ws.batch_host(&idx);
+            let d = self.obj.draw(&hb.future, [idx.len(), ws.h, ws.f], hb.pin.as_deref(), &mut rng);
+            let batch = Batch {
+                t: &d.t,
+                x: &d.xt,
+                h: ws.h,
+                tokens: &hb.tokens,
+                n_tokens: ws.t,
+                lengths: hb.lengths.as_deref(),
+                global: &hb.global,
+            };
+            let scale = 1.0 / micro_n as f32;
+            let value = std::cell::Cell::new(0.0);
+            let (_, g) = fused.forward_backward(&batch, |out| {
+                let (loss, dout) = masked_mse_host(out, &d.target, hb.pin.as_deref(), scale);
+                value.set(loss);
+                dout
+            });
+            let value = value.get();
+            self.finite(value, step)?;
+            step_loss += value;
+            grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
+        }
+        Ok((grads, step_loss))
+    }
+
     fn fused(&self, resume: Option<TrainState>, pb: Option<&indicatif::ProgressBar>) -> Result<Trained> {
-        use crate::engine::models::unet::{Adam, Batch, FlatParams, FusedUnet};
-        let (obj, cfg, dir, ws) = (self.obj, self.cfg, self.dir, self.train_set);
+        use crate::engine::models::unet::{Adam, FlatParams, FusedUnet};
+        let (cfg, dir) = (self.cfg, self.dir);
         let mut template = ConditionalUnet1d::new_seeded(self.unet, self.device, cfg.seed);
         let (mut start, mut curve, mut resumed_from) = (0, Vec::new(), None);
         let mut ema_net = template.clone();
@@ -572,40 +609,11 @@ impl Run<'_> {
             crate::engine::util::write_bytes_atomic(&dir.join("adam.bin"), &adam.to_bytes())?;
             self.save_state(step, curve)
         };
-        let (shape_h, shape_f) = (ws.h, ws.f);
         // A run resumed after its early stop trains no further.
         let last = if cfg.plateaued(&curve) { start } else { cfg.steps };
         for step in start..last {
             fused.load(&params);
-            let mut grads = vec![0f32; params.len()];
-            let mut step_loss = 0.0;
-            let micro_n = cfg.accumulate.max(1);
-            for micro in 0..micro_n {
-                let mut rng = self.rng(step, micro);
-                let idx: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..ws.n)).collect();
-                let hb = ws.batch_host(&idx);
-                let d = obj.draw(&hb.future, [idx.len(), shape_h, shape_f], hb.pin.as_deref(), &mut rng);
-                let batch = Batch {
-                    t: &d.t,
-                    x: &d.xt,
-                    h: shape_h,
-                    tokens: &hb.tokens,
-                    n_tokens: ws.t,
-                    lengths: hb.lengths.as_deref(),
-                    global: &hb.global,
-                };
-                let scale = 1.0 / micro_n as f32;
-                let value = std::cell::Cell::new(0.0);
-                let (_, g) = fused.forward_backward(&batch, |out| {
-                    let (loss, dout) = masked_mse_host(out, &d.target, hb.pin.as_deref(), scale);
-                    value.set(loss);
-                    dout
-                });
-                let value = value.get();
-                self.finite(value, step)?;
-                step_loss += value;
-                grads.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
-            }
+            let (grads, step_loss) = self.fused_gradient(&fused, step, params.len())?;
             adam.update(&mut params, &grads, cfg.lr_at(step) as f32);
             if cfg.ema_decay > 0.0 && step + 1 > cfg.ema_start {
                 let d = cfg.ema_decay as f32;

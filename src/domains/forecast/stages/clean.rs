@@ -37,6 +37,34 @@ struct Aircraft {
     consecutive_jumps: usize,
 }
 
+/// The rule a row breaks, if any, before the jump rule (in this order: a stale contact, no
+/// position, a repeated position, on the ground, no altitude, an impossible value). `alt` is the
+/// configured altitude source's value.
+pub fn drop_rule(cfg: &CleanConfig, r: &StateRow, alt: f64, stale: bool, repeated: bool) -> Option<&'static str> {
+    if stale {
+        Some("stale_contact")
+    } else if r.lat.is_nan() || r.lon.is_nan() {
+        Some("no_position")
+    } else if cfg.drop_repeated_positions && repeated {
+        Some("repeated_position")
+    } else if cfg.remove_onground && r.onground == Some(true) {
+        Some("onground")
+    } else if alt.is_nan() {
+        Some("no_altitude")
+    } else if !(-90.0..=90.0).contains(&r.lat)
+        || !(-180.0..=180.0).contains(&r.lon)
+        || alt < cfg.min_alt_m
+        || alt > cfg.max_alt_m
+        || r.velocity > cfg.max_speed_ms
+        || r.velocity < 0.0
+        || r.vertrate.abs() > cfg.max_vertrate_ms
+    {
+        Some("impossible_value")
+    } else {
+        None
+    }
+}
+
 pub struct Cleaner<'a> {
     cfg: &'a CleanConfig,
     max_gap_s: i64,
@@ -76,28 +104,7 @@ impl<'a> Cleaner<'a> {
             AltitudeSource::Geo => r.geoaltitude,
             AltitudeSource::Baro => r.baroaltitude,
         };
-        let rule = if stale {
-            Some("stale_contact")
-        } else if r.lat.is_nan() || r.lon.is_nan() {
-            Some("no_position")
-        } else if cfg.drop_repeated_positions && repeated {
-            Some("repeated_position")
-        } else if cfg.remove_onground && r.onground == Some(true) {
-            Some("onground")
-        } else if alt.is_nan() {
-            Some("no_altitude")
-        } else if !(-90.0..=90.0).contains(&r.lat)
-            || !(-180.0..=180.0).contains(&r.lon)
-            || alt < cfg.min_alt_m
-            || alt > cfg.max_alt_m
-            || r.velocity > cfg.max_speed_ms
-            || r.velocity < 0.0
-            || r.vertrate.abs() > cfg.max_vertrate_ms
-        {
-            Some("impossible_value")
-        } else {
-            None
-        };
+        let rule = drop_rule(cfg, r, alt, stale, repeated);
         if let Some(rule) = rule {
             self.summary.add(rule, 1);
             return;
@@ -107,28 +114,10 @@ impl<'a> Cleaner<'a> {
             let dt = (pos_time - pt).abs().max(1.0);
             Haversine.distance(GeoPoint::new(p.lon, p.lat), GeoPoint::new(r.lon, r.lat)) <= cfg.max_implied_speed_ms * dt + JUMP_SLACK_M
         };
-        let n = ac.run.len();
-        if n > 0 && !consistent(&ac.run[n - 1], ac.pos_times[n - 1]) {
-            if n >= 2 && consistent(&ac.run[n - 2], ac.pos_times[n - 2]) {
-                // The anchor itself was the glitch (accepted after a long position freeze): drop it.
-                ac.run.pop();
-                ac.pos_times.pop();
-                self.summary.add("position_jump", 1);
-            } else {
-                ac.consecutive_jumps += 1;
-                if ac.consecutive_jumps < cfg.jump_reset_after.max(1) {
-                    self.summary.add("position_jump", 1);
-                    return;
-                }
-                // The new positions keep disagreeing with the anchor: believe them, and make
-                // segment cut the flight here (a discontinuity counts as an endless gap).
-                self.summary.add_changed("discontinuity_cut", 1);
-                let run = std::mem::take(&mut ac.run);
-                ac.pos_times.clear();
-                emit_run(cfg, run, &mut self.out, &mut self.summary);
-                ac.gap_since_kept = i64::MAX;
-            }
+        if !self.accept_jump(r.icao24, &consistent) {
+            return;
         }
+        let ac = self.aircraft.get_mut(&r.icao24).expect("entered above");
         ac.consecutive_jumps = 0;
         ac.pos_times.push(pos_time);
         ac.run.push(Point {
@@ -145,6 +134,37 @@ impl<'a> Cleaner<'a> {
             contact_gap_s: ac.gap_since_kept,
         });
         ac.gap_since_kept = 0;
+    }
+
+    /// The jump rule against the run's last kept positions: drops the anchor when it was the
+    /// glitch, drops the new position while it disagrees (`jump_reset_after` times at most), then
+    /// believes it and cuts the flight. Whether the new position is kept.
+    fn accept_jump(&mut self, icao24: u32, consistent: &dyn Fn(&Point, f64) -> bool) -> bool {
+        let cfg = self.cfg;
+        let ac = self.aircraft.get_mut(&icao24).expect("entered by push");
+        let n = ac.run.len();
+        if n > 0 && !consistent(&ac.run[n - 1], ac.pos_times[n - 1]) {
+            if n >= 2 && consistent(&ac.run[n - 2], ac.pos_times[n - 2]) {
+                // The anchor itself was the glitch (accepted after a long position freeze): drop it.
+                ac.run.pop();
+                ac.pos_times.pop();
+                self.summary.add("position_jump", 1);
+            } else {
+                ac.consecutive_jumps += 1;
+                if ac.consecutive_jumps < cfg.jump_reset_after.max(1) {
+                    self.summary.add("position_jump", 1);
+                    return false;
+                }
+                // The new positions keep disagreeing with the anchor: believe them, and make
+                // segment cut the flight here (a discontinuity counts as an endless gap).
+                self.summary.add_changed("discontinuity_cut", 1);
+                let run = std::mem::take(&mut ac.run);
+                ac.pos_times.clear();
+                emit_run(cfg, run, &mut self.out, &mut self.summary);
+                ac.gap_since_kept = i64::MAX;
+            }
+        }
+        true
     }
 
     /// Closes runs of aircraft not seen for longer than the gap before `now`.

@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use super::window::{read_windows, turned_copies, WindowMetadata};
-use crate::domains::forecast::data::Augment;
+use crate::domains::forecast::data::{Augment, Window};
 use crate::domains::forecast::models::target::{unet_for, window_set, TargetTransform};
 use crate::domains::forecast::models::tcfm::ModelsConfig;
 use crate::engine::models::card::{train_families, Families};
@@ -33,6 +33,40 @@ pub struct ForecastCard {
 /// A trained forecast model's card (`horizon`: the future steps).
 pub type ModelCard = crate::engine::models::card::ModelCard<ForecastCard>;
 
+/// Trains the FlightBERT-style baseline into `fb_dir` (weights, curve, validation); returns the
+/// step whose weights it kept.
+fn train_flightbert(cfg: &ModelsConfig, train_w: &[Window], val_w: &[Window], step_s: i64, fb_dir: &Path) -> Result<usize> {
+    let device = cfg.device.device()?;
+    std::fs::create_dir_all(&fb_dir)?;
+    let hist: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.history.clone()).collect();
+    let fut: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.future.clone()).collect();
+    let val_hist: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.history.clone()).collect();
+    let val_fut: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.future.clone()).collect();
+    let (fb, fit) = crate::domains::forecast::models::flightbert::train_flightbert(
+        &cfg.flightbert,
+        &hist,
+        &fut,
+        (&val_hist, &val_fut),
+        step_s as f64,
+        &device,
+    )?;
+    let mut store = burn::store::BurnpackStore::from_file(fb_dir.join("model.bpk")).auto_extension(false).overwrite(true);
+    use burn::store::ModuleSnapshot;
+    fb.net.save_into(&mut store).map_err(|e| anyhow::anyhow!("saving flightbert: {e:?}"))?;
+    crate::engine::util::write_json_atomic(&fb_dir.join("curve.json"), &fit.curve)?;
+    crate::engine::util::write_json_atomic(&fb_dir.join("validation.json"), &fit.validation)?;
+    if let Some(l) = fit.curve.last() {
+        let val = fit
+            .validation
+            .iter()
+            .find(|(st, _)| *st == fit.kept_step)
+            .map(|(_, v)| format!(", validation ADE {v:.2} km"))
+            .unwrap_or_default();
+        println!("train: flightbert final loss {l:.4}, kept the weights of step {} of {}{val}", fit.kept_step, fit.curve.len());
+    }
+    Ok(fit.kept_step)
+}
+
 pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
@@ -49,44 +83,14 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         train_w.extend(turned);
     }
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
-    let device = cfg.device.device()?;
     let target = TargetTransform::of(cfg.target, &train_w, &norm)
         .with_altitude_knee(cfg.altitude_knee_ft / crate::domains::forecast::metrics::FT_PER_M, &train_w, &norm)
         .with_clock(cfg.clock);
     let (ts, vs) = (window_set(&train_w, &norm, &target), window_set(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
     // The FlightBERT-style baseline learns from the raw windows (its own binary encoding).
-    {
-        let fb_dir = out_dir.join("flightbert");
-        std::fs::create_dir_all(&fb_dir)?;
-        let hist: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.history.clone()).collect();
-        let fut: Vec<Vec<[f64; 3]>> = train_w.iter().map(|w| w.future.clone()).collect();
-        let val_hist: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.history.clone()).collect();
-        let val_fut: Vec<Vec<[f64; 3]>> = val_w.iter().map(|w| w.future.clone()).collect();
-        let (fb, fit) = crate::domains::forecast::models::flightbert::train_flightbert(
-            &cfg.flightbert,
-            &hist,
-            &fut,
-            (&val_hist, &val_fut),
-            meta.step_s as f64,
-            &device,
-        )?;
-        let mut store = burn::store::BurnpackStore::from_file(fb_dir.join("model.bpk")).auto_extension(false).overwrite(true);
-        use burn::store::ModuleSnapshot;
-        fb.net.save_into(&mut store).map_err(|e| anyhow::anyhow!("saving flightbert: {e:?}"))?;
-        crate::engine::util::write_json_atomic(&fb_dir.join("curve.json"), &fit.curve)?;
-        crate::engine::util::write_json_atomic(&fb_dir.join("validation.json"), &fit.validation)?;
-        if let Some(l) = fit.curve.last() {
-            let val = fit
-                .validation
-                .iter()
-                .find(|(st, _)| *st == fit.kept_step)
-                .map(|(_, v)| format!(", validation ADE {v:.2} km"))
-                .unwrap_or_default();
-            println!("train: flightbert final loss {l:.4}, kept the weights of step {} of {}{val}", fit.kept_step, fit.curve.len());
-        }
-        s.add("flightbert_steps", fit.kept_step as u64);
-    }
+    let kept = train_flightbert(cfg, &train_w, &val_w, meta.step_s, &out_dir.join("flightbert"))?;
+    s.add("flightbert_steps", kept as u64);
     for model in Generative::ALL {
         let dir = out_dir.join(model.name());
         std::fs::create_dir_all(&dir)?;

@@ -868,7 +868,9 @@ impl FusedUnet {
         (out, self.scatter(&grads))
     }
 
-    fn forward(&self, batch: &Batch) -> (Vec<f32>, Tape) {
+    /// The conditioning's forward pass: sinusoidal time embedding through its MLP, the history
+    /// LSTM's last state, the global vector; concatenated and activated once for every block.
+    fn embed(&self, batch: &Batch) -> CondTape {
         let b = batch.t.len();
         let half = self.freqs.len();
         let mut te0 = Vec::with_capacity(b * 2 * half);
@@ -894,7 +896,13 @@ impl FusedUnet {
             cond.extend_from_slice(&te[s * tdim..(s + 1) * tdim]);
         }
         let cond_act = mish_fwd(&cond);
+        CondTape { te0, a1, m1, cond, cond_act, lstm: lstm.map(|(_, c)| c), hd, e }
+    }
 
+    fn forward(&self, batch: &Batch) -> (Vec<f32>, Tape) {
+        let b = batch.t.len();
+        let ct = self.embed(batch);
+        let cond_act = &ct.cond_act;
         let (mut h, mut l, mut c) = (batch.x.to_vec(), batch.h, self.transition_dim);
         let mut down_tapes = Vec::new();
         let mut skips = Vec::new();
@@ -947,14 +955,14 @@ impl FusedUnet {
         (
             out,
             Tape {
-                te0,
-                a1,
-                m1,
-                cond,
-                cond_act,
-                lstm: lstm.map(|(_, c)| c),
-                hd,
-                e,
+                te0: ct.te0,
+                a1: ct.a1,
+                m1: ct.m1,
+                cond: ct.cond,
+                cond_act: ct.cond_act,
+                lstm: ct.lstm,
+                hd: ct.hd,
+                e: ct.e,
                 down_tapes,
                 mid_tapes,
                 up_tapes,
@@ -1032,6 +1040,18 @@ type DownTape = (ResCache, ResCache, Option<Vec<f32>>, usize, usize);
 type UpTape = (ResCache, ResCache, Vec<f32>, usize, usize, usize);
 
 /// What the backward pass needs of one forward pass.
+/// What [`FusedUnet::embed`] leaves for the backward pass (moved into the [`Tape`]).
+struct CondTape {
+    te0: Vec<f32>,
+    a1: Vec<f32>,
+    m1: Vec<f32>,
+    cond: Vec<f32>,
+    cond_act: Vec<f32>,
+    lstm: Option<LstmCache>,
+    hd: usize,
+    e: usize,
+}
+
 struct Tape {
     te0: Vec<f32>,
     a1: Vec<f32>,
