@@ -1,7 +1,7 @@
 //! `pipeline query "SQL"`: polars SQL over a workdir's parquet artefacts and the raw store.
 //!
 //! Every table is a lazy scan, so a query reads only the columns and row groups it needs and
-//! the store's Hive partitions (`date=`, `hour=`) are pruned by a `where` on them. Nothing here
+//! the store's Hive partitions (`year=`, `month=`, `day=`, `hour=`) are pruned by a `where` on them. Nothing here
 //! names a domain: the tables are whatever parquet files the workdir's stages wrote.
 
 use std::collections::BTreeMap;
@@ -48,7 +48,7 @@ impl Source {
     pub fn describe(&self) -> String {
         match self {
             Source::File(f) => f.display().to_string(),
-            Source::Hive(root) => format!("{}/**/*.parquet (Hive partitions)", root.display()),
+            Source::Hive(root) => format!("{}/{}/**/*.parquet (Hive partitions)", root.display(), crate::opensky::store::STATES),
             Source::Splits(fs) => fs.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(" + "),
         }
     }
@@ -100,8 +100,13 @@ pub fn tables(w: Option<&Path>, store: Option<&Path>, stage_order: &[&str]) -> R
         if !s.is_dir() {
             bail!("--store {}: no such folder", s.display());
         }
-        if parquet_files(s, &[])?.is_empty() {
-            bail!("--store {}: no parquet files (is it a store written by `pipeline ingest`?)", s.display());
+        if parquet_files(&s.join(crate::opensky::store::STATES), &[])?.is_empty() {
+            let legacy = if s.read_dir()?.flatten().any(|e| e.file_name().to_string_lossy().starts_with("date=")) {
+                " (a store of the layout before states/: any `pipeline ingest` into it moves its hours there)"
+            } else {
+                " (is it a store written by `pipeline ingest`?)"
+            };
+            bail!("--store {}: no parquet files under {}/{legacy}", s.display(), crate::opensky::store::STATES);
         }
         out.push(Table { name: "store".into(), source: Source::Hive(s.to_path_buf()) });
     }
@@ -176,10 +181,10 @@ fn frame(source: &Source) -> Result<LazyFrame> {
     match source {
         Source::File(f) => scan(f, ScanArgsParquet::default()),
         Source::Hive(root) => {
-            // `hour=07` must read as the integer 7, as DuckDB and pyarrow read it with our schema;
-            // only the part files: the store's manifest and lock are not data.
+            // The store's `states/` folder: integer partition keys (year, month, day, hour), read
+            // as DuckDB and pyarrow read them; the manifest and the lock beside it are not data.
             let hive_options = HiveOptions { enabled: Some(true), try_parse_dates: true, ..HiveOptions::new_enabled() };
-            scan(&root.join("**/*.parquet"), ScanArgsParquet { hive_options, ..Default::default() })
+            scan(&root.join(crate::opensky::store::STATES).join("**/*.parquet"), ScanArgsParquet { hive_options, ..Default::default() })
         }
         Source::Splits(files) => {
             let mut parts = Vec::new();

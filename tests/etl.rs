@@ -187,7 +187,7 @@ fn query_reads_the_store_and_every_artefact(store: &Path, work: &Path, raw_rows:
     ]));
     let ours = fs::read_to_string(&hours).unwrap();
     let theirs = python(
-        "import sys,glob,re,collections,pyarrow.parquet as pq\nc=collections.Counter()\nfor f in glob.glob(sys.argv[1]+'/date=*/hour=*/*.parquet'):\n  c[int(re.search('hour=([0-9]+)',f).group(1))]+=pq.read_metadata(f).num_rows\nprint('h,n'); [print(f'{h},{c[h]}') for h in sorted(c)]",
+        "import sys,glob,re,collections,pyarrow.parquet as pq\nc=collections.Counter()\nfor f in glob.glob(sys.argv[1]+'/states/year=*/month=*/day=*/hour=*/*.parquet'):\n  c[int(re.search('hour=([0-9]+)',f).group(1))]+=pq.read_metadata(f).num_rows\nprint('h,n'); [print(f'{h},{c[h]}') for h in sorted(c)]",
         &[s(store)],
     );
     assert_eq!(ours.trim(), theirs.trim());
@@ -262,15 +262,16 @@ fn n202ga_runs_on_the_authors_segments_and_split() {
         assert_eq!(in_test, authors_test.contains(&seg) && seg != 21 && seg != 29, "segment {seg}: {got}");
     }
     assert_eq!(count_in(line(&out, "window:"), "train_windows"), 456, "{out}");
-    // The README's readers of the raw store: an integer hour in DuckDB (hive_types) and pyarrow,
-    // every stored row, `_manifest/` in the folder notwithstanding.
+    // The README's readers of the raw store: integer partition keys in DuckDB, pyarrow and
+    // polars without a type hint, each reading `states/` as it is, every stored row.
     let hive = python(
-        "import duckdb,sys,pyarrow.dataset as ds\ns=sys.argv[1]\n\
-         print(*duckdb.sql(f\"select typeof(hour), count(*) from read_parquet('{s}/*/*/*.parquet', hive_partitioning = true, hive_types = {{'date': DATE, 'hour': INTEGER}}) group by all\").fetchall())\n\
-         t=ds.dataset(s, format='parquet', partitioning='hive', exclude_invalid_files=True).to_table()\nprint(t.schema.field('hour').type, t.num_rows)",
+        "import duckdb,sys,pyarrow.dataset as ds,polars as pl\ns=sys.argv[1]+'/states'\n\
+         print(*duckdb.sql(f\"select typeof(hour), typeof(day), count(*) from read_parquet('{s}/**/*.parquet', hive_partitioning = true) group by all\").fetchall())\n\
+         t=ds.dataset(s, format='parquet', partitioning='hive').to_table()\nprint(t.schema.field('hour').type, t.schema.field('day').type, t.num_rows)\n\
+         p=pl.scan_parquet(s).collect()\nprint(p.schema['hour'], p.schema['month'], p.height)",
         &[s(&work.join("store"))],
     );
-    assert_eq!(hive, "('INTEGER', 2875)\nint32 2875", "{hive}");
+    assert_eq!(hive, "('BIGINT', 'BIGINT', 2875)\nint32 int32 2875\nInt64 Int64 2875", "{hive}");
     assert_eq!(count_in(line(&out, "window:"), "test_windows"), 142, "{out}");
     // Moving segment 0 to test changes the split: window re-runs, the earlier stages do not.
     let edited =

@@ -1,12 +1,19 @@
 //! The raw store: typed OpenSky state vectors as Hive-partitioned parquet.
 //!
 //! ```text
-//! <store>/date=YYYY-MM-DD/hour=HH/part-<batch>.parquet   rows of that UTC hour, sorted by (icao24, time)
+//! <store>/states/year=Y/month=M/day=D/hour=H/part-<batch>.parquet
+//!                                                        rows of that UTC hour, sorted by (icao24, time)
 //! <store>/_manifest/<sha256>.json                        one per ingested source, written last
 //! <store>/_rejects/<batch>.csv                           malformed rows with file, line and reason
 //! <store>/_spool/*.json                                  REST snapshots fetched but not yet ingested
 //! <store>/.lock                                          held (flock) by the one job writing the store
 //! ```
+//!
+//! The partition keys are unpadded integers, so that DuckDB, pyarrow and polars all read them as
+//! integers (DuckDB reads `hour=07` as text, pyarrow a date as text), and `states/` holds parquet
+//! only, so that a reader may scan that folder as it is (polars refuses a folder with other
+//! files). Stores written before this layout (`<store>/date=YYYY-MM-DD/hour=HH/`) stay readable;
+//! the next job that writes the store moves their hours into `states/` ([`Store::migrate_legacy`]).
 //!
 //! Crash safety: every file is written to a temp name and renamed. A source's manifest entry is
 //! written only after its parts, and part names derive from the source's content hash, so a
@@ -128,9 +135,29 @@ pub fn reason_class(reason: &str) -> String {
     }
 }
 
+/// The folder under the store root that holds the state vectors (parquet only).
+pub const STATES: &str = "states";
+
+/// The folder of one UTC hour (hours since the epoch), relative to the store root.
 pub fn partition_rel(hour: i64) -> String {
+    use chrono::{Datelike, Timelike};
     let dt = chrono::DateTime::from_timestamp(hour * 3600, 0).unwrap_or_default();
-    format!("date={}/hour={}", dt.format("%Y-%m-%d"), dt.format("%H"))
+    format!("{STATES}/year={}/month={}/day={}/hour={}", dt.year(), dt.month(), dt.day(), dt.hour())
+}
+
+/// The integer after `key=` in a partition folder's name.
+fn key_value(dir: &Path, key: &str) -> Result<i64> {
+    let name = dir.file_name().unwrap_or_default().to_string_lossy();
+    name.strip_prefix(key)
+        .and_then(|v| v.strip_prefix('='))
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| anyhow!("bad partition folder {}: expected {key}=<integer>", dir.display()))
+}
+
+/// Hours since the epoch of a UTC date and hour; None for a date that does not exist.
+fn epoch_hour(year: i64, month: i64, day: i64, hour: i64) -> Option<i64> {
+    let d = chrono::NaiveDate::from_ymd_opt(i32::try_from(year).ok()?, u32::try_from(month).ok()?, u32::try_from(day).ok()?)?;
+    (0..24).contains(&hour).then(|| d.and_hms_opt(0, 0, 0).unwrap_or_default().and_utc().timestamp() / 3600 + hour)
 }
 
 impl Store {
@@ -166,7 +193,10 @@ impl Store {
         if removed > 0 {
             tracing::info!("removed {removed} temp files left by an interrupted run");
         }
-        Ok(StoreLock { _file: file })
+        let lock = StoreLock { _file: file };
+        // Before anything is written: a new hour must not land beside its legacy twin.
+        self.migrate_legacy(&lock)?;
+        Ok(lock)
     }
 
     fn manifest_path(&self, sha: &str) -> PathBuf {
@@ -388,22 +418,73 @@ impl Store {
         Ok((kept.len() as u64, dups))
     }
 
-    /// Hour partitions in time order.
+    /// Hour partitions in time order (those of the layout before `states/` too).
     pub fn partitions(&self) -> Result<Vec<Partition>> {
+        let mut out = Vec::new();
+        for y in sorted_dirs(&self.root.join(STATES), "year=")? {
+            for m in sorted_dirs(&y, "month=")? {
+                for d in sorted_dirs(&m, "day=")? {
+                    for h in sorted_dirs(&d, "hour=")? {
+                        let (year, month, day, hour) =
+                            (key_value(&y, "year")?, key_value(&m, "month")?, key_value(&d, "day")?, key_value(&h, "hour")?);
+                        let t = epoch_hour(year, month, day, hour)
+                            .ok_or_else(|| anyhow!("bad partition folder {}: no such UTC hour", h.display()))?;
+                        out.push(Partition { hour: t, dir: h });
+                    }
+                }
+            }
+        }
+        out.extend(self.legacy_partitions()?);
+        out.sort();
+        Ok(out)
+    }
+
+    /// Hour partitions of the layout before `states/`: `<store>/date=YYYY-MM-DD/hour=HH/`.
+    fn legacy_partitions(&self) -> Result<Vec<Partition>> {
         let mut out = Vec::new();
         for d in sorted_dirs(&self.root, "date=")? {
             for h in sorted_dirs(&d, "hour=")? {
                 let date = d.file_name().unwrap_or_default().to_string_lossy()[5..].to_string();
-                let hh = h.file_name().unwrap_or_default().to_string_lossy()[5..].to_string();
                 let day = chrono::NaiveDate::parse_from_str(&date, "%Y-%m-%d")
                     .with_context(|| format!("bad partition folder {}", d.display()))?;
-                let hour: i64 = hh.parse().with_context(|| format!("bad partition folder {}", h.display()))?;
+                let hour = key_value(&h, "hour")?;
                 let t = day.and_hms_opt(0, 0, 0).unwrap_or_default().and_utc().timestamp();
                 out.push(Partition { hour: t / 3600 + hour, dir: h });
             }
         }
-        out.sort();
         Ok(out)
+    }
+
+    /// Moves the hours of the layout before `states/` into it (renames on one file system, so
+    /// nothing is copied or lost; a part already there is kept). Only the writer holding the
+    /// store's lock does this. Returns the hours moved.
+    pub fn migrate_legacy(&self, _lock: &StoreLock) -> Result<usize> {
+        let legacy = self.legacy_partitions()?;
+        for p in &legacy {
+            let dest = self.root.join(partition_rel(p.hour));
+            fs::create_dir_all(&dest).with_context(|| format!("creating {}", dest.display()))?;
+            for f in fs::read_dir(&p.dir).with_context(|| format!("listing {}", p.dir.display()))? {
+                let f = f?.path();
+                let to = dest.join(f.file_name().unwrap_or_default());
+                if to.exists() {
+                    fs::remove_file(&f)?;
+                } else {
+                    fs::rename(&f, &to).with_context(|| format!("moving {} to {}", f.display(), to.display()))?;
+                }
+            }
+            fs::remove_dir(&p.dir).with_context(|| format!("removing {}", p.dir.display()))?;
+        }
+        for d in sorted_dirs(&self.root, "date=")? {
+            let _ = fs::remove_dir(&d);
+        }
+        if !legacy.is_empty() {
+            println!(
+                "store: moved {} hour partitions into {}/year=…/month=…/day=…/hour=… (integer keys every reader types alike)",
+                legacy.len(),
+                STATES
+            );
+        }
+        Ok(legacy.len())
     }
 
     /// All rows of one hour, sorted by (icao24, time).
@@ -532,5 +613,40 @@ mod tests {
         let got: Vec<(u32, i64, f64)> = first.iter().map(|r| (r.icao24, r.time, r.lat)).collect();
         assert_eq!(got, vec![(1, h + 5, 6.0), (1, h + 10, 4.0), (2, h + 10, 2.0), (2, h + 20, 1.0)]);
         assert_eq!(store.read_partition(&parts[1]).unwrap().len(), 1);
+    }
+
+    /// Hours are folders of unpadded integer keys under `states/`; a store of the older layout
+    /// (`date=YYYY-MM-DD/hour=HH/`) reads the same, and the first writer moves its hours over
+    /// without losing or doubling a row.
+    #[test]
+    fn an_hour_lives_under_states_by_integer_keys_and_older_stores_move_there_whole() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let h = 1_633_575_600; // 2021-10-07 03:00 UTC
+        assert_eq!(partition_rel(h / 3600), "states/year=2021/month=10/day=7/hour=3");
+        let rows = vec![row(h + 5, 1, 1.0), row(h + 3600, 2, 2.0), row(h + 7200 + 9, 1, 3.0)];
+        let src =
+            ParsedSource { sha256: "cd".repeat(32), source: "t.json".into(), kind: SourceKind::ApiJson, bytes: 0, rows, rejects: vec![] };
+        store.commit_batch("test", vec![src]).unwrap();
+        let read = |store: &Store| -> Vec<(i64, Vec<(u32, i64, f64)>)> {
+            let parts = store.partitions().unwrap();
+            parts.iter().map(|p| (p.hour, store.read_partition(p).unwrap().iter().map(|r| (r.icao24, r.time, r.lat)).collect())).collect()
+        };
+        let before = read(&store);
+        assert_eq!(before.len(), 3);
+        // The same hours as the older layout wrote them.
+        for p in store.partitions().unwrap() {
+            let dt = chrono::DateTime::from_timestamp(p.hour * 3600, 0).unwrap();
+            let legacy = dir.path().join(format!("date={}/hour={}", dt.format("%Y-%m-%d"), dt.format("%H")));
+            fs::create_dir_all(legacy.parent().unwrap()).unwrap();
+            fs::rename(&p.dir, &legacy).unwrap();
+        }
+        fs::remove_dir_all(dir.path().join(STATES)).unwrap();
+        assert_eq!(read(&store), before);
+        let _lock = store.lock().unwrap();
+        let after = store.partitions().unwrap();
+        assert!(after.iter().all(|p| p.dir.starts_with(dir.path().join(STATES))), "{after:?}");
+        assert!(!fs::read_dir(dir.path()).unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with("date=")));
+        assert_eq!(read(&store), before);
     }
 }

@@ -38,11 +38,31 @@ u = described(f"{work}/resample/flights.parquet", ["lon_min", "alt_m_max"])
 assert u["alt_m_min"] == "m" and u["lat_max"] == "deg", u
 described(f"{work}/resample/points.parquet", ["lon", "alt_m", "velocity"])
 # The raw store: OpenSky's columns, every part of every hour.
-parts = sorted(glob.glob(f"{store}/date=*/hour=*/*.parquet"))
-assert parts, f"no parts under {store}"
+parts = sorted(glob.glob(f"{store}/states/year=*/month=*/day=*/hour=*/*.parquet"))
+assert parts, f"no parts under {store}/states"
 for p in parts[:3]:
     u = described(p, ["time", "lat", "lon", "velocity", "baroaltitude", "geoaltitude"])
     assert u["baroaltitude"] == "m" and u["velocity"] == "m/s" and u["time"] == "s", u
+# The partition keys read alike: integers in pyarrow, DuckDB and polars, each reading the
+# states/ folder as it is (no glob, no type hints), and every row in the hour its folder names.
+import pyarrow.dataset as ds
+keys = ["year", "month", "day", "hour"]
+pa_schema = ds.dataset(f"{store}/states", format="parquet", partitioning="hive").schema
+assert all(str(pa_schema.field(k).type).startswith("int") for k in keys), pa_schema
+duck = {d[0]: str(d[1]) for d in duckdb.sql(f"select * from read_parquet('{store}/states/**/*.parquet', hive_partitioning = true) limit 1").description}
+assert all(duck[k] in ("BIGINT", "INTEGER") for k in keys), duck
+pl_schema = pl.scan_parquet(f"{store}/states").collect_schema()
+assert all(pl_schema[k].is_integer() for k in keys), pl_schema
+misplaced = duckdb.sql(
+    f"select count(*) from read_parquet('{store}/states/**/*.parquet', hive_partitioning = true) "
+    "where (year, month, day, hour) != (year(to_timestamp(time)), month(to_timestamp(time)), day(to_timestamp(time)), hour(to_timestamp(time)))"
+).fetchall()[0][0]
+assert misplaced == 0, f"{misplaced} rows outside the hour their folder names"
+n_pl = pl.scan_parquet(f"{store}/states").select(pl.len()).collect().item()
+n_pa = ds.dataset(f"{store}/states", format="parquet", partitioning="hive").count_rows()
+assert n_pl == n_pa > 0, (n_pl, n_pa)
+checked["<store>/states partition keys"] = len(keys)
+
 # The metric rows: each row names its value's unit, which DuckDB and polars read as pyarrow does.
 metrics = f"{work}/evaluate/metrics.parquet"
 described(metrics, ["horizon_min"])

@@ -19,7 +19,7 @@ con = duckdb.connect()
 
 # The raw store is Hive-partitioned parquet that DuckDB reads as is.
 raw = con.execute(
-    f"select icao24, time, lat, lon, baroaltitude, date, hour from read_parquet('{store}/**/*.parquet', hive_partitioning=true)"
+    f"select icao24, time, lat, lon, baroaltitude, year, month, day, hour from read_parquet('{store}/states/**/*.parquet', hive_partitioning=true)"
 ).fetchall()
 assert raw, "empty store"
 keys = {(r[0], r[1]) for r in raw}
@@ -27,9 +27,9 @@ assert len(keys) == len(raw), f"store rows not unique on (icao24, time): {len(ra
 for r in raw[:1000]:
     import datetime as dt
     d = dt.datetime.fromtimestamp(r[1], dt.timezone.utc)
-    assert str(r[5]) == d.strftime("%Y-%m-%d") and int(r[6]) == d.hour, f"row {r[:2]} in partition date={r[5]}/hour={r[6]}"
+    assert (r[5], r[6], r[7], r[8]) == (d.year, d.month, d.day, d.hour), f"row {r[:2]} in partition {r[5:]}"
 by_icao = {}
-for icao, t, lat, lon, alt, _, _ in raw:
+for icao, t, lat, lon, alt, *_ in raw:
     by_icao.setdefault(icao, []).append((t, lat, lon, alt))
 times = {}
 for k, v in by_icao.items():
