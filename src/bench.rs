@@ -82,7 +82,7 @@ fn replicate(files: &[PathBuf], scale: usize, dir: &Path) -> Result<u64> {
 }
 
 pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
-    let files = collect_sources(input)?;
+    let files = collect_sources(input)?.files;
     if files.is_empty() {
         bail!("no input files under {input:?}");
     }
@@ -125,7 +125,7 @@ pub fn etl(input: &[PathBuf], scale: usize, repeat: usize) -> Result<()> {
         peaks.push(std::fs::read_to_string(&peak).ok().and_then(|s| s.trim().parse::<u64>().ok()).unwrap_or(0));
         let _ = std::fs::remove_dir_all(&work);
     }
-    let run_files = collect_sources(&inputs)?;
+    let run_files = collect_sources(&inputs)?.files;
     let mut floors = Vec::new();
     for _ in 0..repeat.max(1) {
         floors.push(floor(&run_files)?);

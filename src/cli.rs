@@ -344,10 +344,11 @@ fn exit_code(skipped: usize) -> ExitCode {
 }
 
 fn ingest_dump(paths: &[PathBuf], store: &std::path::Path, progress: bool) -> Result<ExitCode> {
-    let files = collect_sources(paths)?;
+    let sources = collect_sources(paths)?;
     let store = Store::open(store)?;
     let _lock = store.lock()?;
-    let s = store.ingest_files(&files, progress)?;
+    let mut s = store.ingest_files(&sources.files, progress)?;
+    s.add_skipped(sources.skipped);
     println!("{}", s.line());
     for (f, why) in &s.files_failed {
         eprintln!("warning: skipped {f}: {why}");

@@ -648,16 +648,19 @@ fn bad_files_are_named_and_skipped_and_malformed_rows_kept_aside() {
         format!("{header}\n{good}\n1647421386,39b415,forty-three,6.77652,84.369,100.211,7.8029,SAVAN17 ,False,,,4720,3535.68,,1647421385.372,1647421386.0\n1647421387,39b415,43.2\n"),
     )
     .unwrap();
+    // A named pipe named like a dump: never opened (it would block), but counted as skipped.
+    assert!(std::process::Command::new("mkfifo").arg(input.join("states_pipe.csv.tar")).status().unwrap().success());
     let out = pipeline(&["ingest", "dump", s(&input), "--store", s(&store)]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(out.status.code(), Some(2), "partial success exits 2\n{stdout}\n{stderr}");
-    for name in ["states_truncated.csv.tar", "states_badgzip.csv.gz", "states_evil.csv.tar"] {
+    for name in ["states_truncated.csv.tar", "states_badgzip.csv.gz", "states_evil.csv.tar", "states_pipe.csv.tar"] {
         assert_eq!(stderr.lines().filter(|l| l.contains(name)).count(), 1, "{name} reported once:\n{stderr}");
         assert!(stderr.lines().any(|l| l.contains("skipped") && l.contains(name)), "{name} not reported:\n{stderr}");
     }
     assert!(stderr.contains("unsafe path"), "{stderr}");
-    assert!(stdout.contains("3 failed") && stdout.contains("2 rejected"), "{stdout}");
+    assert!(stdout.contains("4 failed") && stdout.contains("2 rejected"), "{stdout}");
+    assert!(stderr.contains("named pipe"), "{stderr}");
     assert!(!stderr.contains('\u{1b}'), "no colour codes when stderr is not a terminal:\n{stderr:?}");
     // The good tar and the good CSV row are stored (the CSV row repeats the tar's first row: stored once).
     let expected = rows_in_files(&{
@@ -1111,7 +1114,7 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
     assert!(fit.curve.len() < cfg.steps && fit.kept_step < fit.curve.len(), "{:?}", fit.validation);
     assert!(fit.validation.iter().rev().take(3).all(|&(_, v)| v >= best * (1.0 - 1e-3)), "{:?}", fit.validation);
     // The weights returned are the best validation's: their ADE on the same windows is it.
-    let again = validation_ade_km(&fb, &vh, &vf, step_s);
+    let again = validation_ade_km(&fb, &vh, &vf, step_s).unwrap();
     assert!((again - best).abs() <= 1e-9 * best, "kept weights score {again} km, the best validation was {best} km");
 }
 
@@ -1515,7 +1518,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
             ),
         );
         assert!(fused.unet.fast.is_some() && plain.unet.fast.is_none());
-        let (a, b) = (fused.forecast_batch(&hist, h, 30.0, 4, 9), plain.forecast_batch(&hist, h, 30.0, 4, 9));
+        let (a, b) = (fused.forecast_batch(&hist, h, 30.0, 4, 9).unwrap(), plain.forecast_batch(&hist, h, 30.0, 4, 9).unwrap());
         assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
         for (wa, wb) in a.iter().zip(&b) {
             for (sa, sb) in wa.iter().zip(wb) {
@@ -1552,7 +1555,10 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
     let mk = |kind: DeviceKind| {
         TcfmForecaster::new(Sampler::Cfm(Default::default()), net.clone(), norm.clone(), clocked.clone(), 3, 2, kind, device.clone())
     };
-    let (a, b) = (mk(DeviceKind::Flex).forecast_batch(&hist, h, 30.0, 4, 9), mk(DeviceKind::Wgpu).forecast_batch(&hist, h, 30.0, 4, 9));
+    let (a, b) = (
+        mk(DeviceKind::Flex).forecast_batch(&hist, h, 30.0, 4, 9).unwrap(),
+        mk(DeviceKind::Wgpu).forecast_batch(&hist, h, 30.0, 4, 9).unwrap(),
+    );
     assert_eq!((a.len(), a[0].len(), a[0][0].len()), (3, 4, h));
     for (pa, pb) in a.iter().flatten().flatten().zip(b.iter().flatten().flatten()) {
         assert!(
@@ -1574,7 +1580,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
         DeviceKind::Flex,
         device.clone(),
     );
-    for (hw, samples) in hist.iter().zip(still.forecast_batch(&hist, h, 30.0, 2, 9)) {
+    for (hw, samples) in hist.iter().zip(still.forecast_batch(&hist, h, 30.0, 2, 9).unwrap()) {
         let last = hw[hw.len() - 1];
         for p in samples.iter().flatten() {
             assert!(

@@ -198,10 +198,16 @@ pub fn trim(s: &str) -> &str {
 /// At most `max` characters of `s`, control characters escaped, "…" when cut: what an error
 /// message may quote from input.
 pub fn excerpt(s: &str, max: usize) -> String {
-    let mut out: String =
-        s.chars().take(max).flat_map(|c| if c.is_control() { c.escape_default().collect::<Vec<_>>() } else { vec![c] }).collect();
-    if s.chars().nth(max).is_some() {
-        out.push('…');
+    // Bounded after escaping: a control character escaped is several characters long.
+    let (mut out, mut n) = (String::new(), 0);
+    for c in s.chars() {
+        let piece: String = if c.is_control() { c.escape_default().collect() } else { c.to_string() };
+        n += piece.chars().count();
+        if n > max {
+            out.push('…');
+            return out;
+        }
+        out.push_str(&piece);
     }
     out
 }
@@ -210,6 +216,22 @@ pub fn excerpt(s: &str, max: usize) -> String {
 /// before the option existed unchanged.
 pub fn is_zero(v: &usize) -> bool {
     *v == 0
+}
+
+/// Every number in a config (as a TOML tree) is finite; the error names the first key that is
+/// not (`prefix`: the keys above `v`, "" at the top).
+pub fn ensure_finite(v: &toml::Value, prefix: &str) -> anyhow::Result<()> {
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => anyhow::bail!("{prefix} is {f}: every number in the config must be finite"),
+        toml::Value::Table(t) => {
+            for (k, x) in t {
+                ensure_finite(x, &if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") })?;
+            }
+            Ok(())
+        }
+        toml::Value::Array(a) => a.iter().enumerate().try_for_each(|(i, x)| ensure_finite(x, &format!("{prefix}[{i}]"))),
+        _ => Ok(()),
+    }
 }
 
 #[cfg(test)]

@@ -54,8 +54,9 @@ pub struct Reject {
 /// Expands files and folders (recursively, sorted) into ingestible sources. Each folder is
 /// listed once however it is reached (a symlink cycle ends there), and only regular files are
 /// taken: a named pipe or a device would block the reader, so it is named in a warning.
-pub fn collect_sources(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+pub fn collect_sources(paths: &[PathBuf]) -> Result<Sources> {
     let mut out = Vec::new();
+    let mut skipped = Vec::new();
     let mut seen = std::collections::HashSet::new();
     for p in &expand_patterns(paths)? {
         let md = std::fs::metadata(p).with_context(|| format!("{}: no such file or folder", p.display()))?;
@@ -76,10 +77,11 @@ pub fn collect_sources(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
                         Ok(m) if m.is_dir() => stack.push(e),
                         Ok(m) if m.is_file() && SourceKind::of(&e).is_some() => out.push(e),
                         Ok(m) if !m.is_file() && SourceKind::of(&e).is_some() => {
-                            tracing::warn!("{}: not a regular file (a named pipe or device), skipped", e.display())
+                            skipped.push((e.display().to_string(), "not a regular file (a named pipe or device)".to_string()))
                         }
                         Ok(_) => {}
-                        Err(err) => tracing::warn!("{}: {err}, skipped", e.display()),
+                        Err(err) if SourceKind::of(&e).is_some() => skipped.push((e.display().to_string(), err.to_string())),
+                        Err(_) => {}
                     }
                 }
             }
@@ -94,7 +96,15 @@ pub fn collect_sources(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     }
     out.sort();
     out.dedup();
-    Ok(out)
+    Ok(Sources { files: out, skipped })
+}
+
+/// The inputs found: the files to read, and those named like inputs but skipped (path, why),
+/// which a caller counts as failed inputs (exit status 2).
+#[derive(Debug, Default)]
+pub struct Sources {
+    pub files: Vec<PathBuf>,
+    pub skipped: Vec<(String, String)>,
 }
 
 /// Expands glob patterns (`*`, `?`, `[…]`) among the inputs, sorted; a path that exists as
@@ -145,7 +155,7 @@ pub fn for_each_csv(path: &Path, f: &mut dyn FnMut(&str, &mut dyn Read) -> Resul
         SourceKind::Csv => f(&name, &mut file),
         SourceKind::CsvGz => f(&name, &mut MultiGzDecoder::new(BufReader::with_capacity(1 << 16, file))),
         // The tar reader's errors can quote header bytes of a file that is no tar: bounded, escaped.
-        SourceKind::CsvTar => for_each_tar_csv(file, f).map_err(|e| anyhow!("{}", crate::engine::util::excerpt(&format!("{e:#}"), 300))),
+        SourceKind::CsvTar => for_each_tar_csv(file, f).map_err(|e| anyhow!("{}", crate::engine::util::excerpt(&format!("{e:#}"), 160))),
         SourceKind::ApiJson => bail!("{} is a REST snapshot, not a CSV", path.display()),
     }
 }
@@ -156,7 +166,7 @@ fn for_each_tar_csv(file: File, f: &mut dyn FnMut(&str, &mut dyn Read) -> Result
     for entry in archive.entries().context("reading tar")? {
         let mut entry = entry.context("reading tar header (truncated or not a tar?)")?;
         let path = entry.path().context("tar member name")?.into_owned();
-        let member = crate::engine::util::excerpt(&path.to_string_lossy(), 120);
+        let member = crate::engine::util::excerpt(&path.to_string_lossy(), 60);
         // We never extract to disk, but a member escaping its folder means the archive is not an OpenSky dump.
         if path.components().any(|c| matches!(c, Component::ParentDir | Component::RootDir | Component::Prefix(_))) {
             bail!("tar member {member:?} has an unsafe path");
@@ -233,6 +243,18 @@ impl Columns {
             header.iter().map(|h| String::from_utf8_lossy(h).trim().trim_start_matches('\u{feff}').to_ascii_lowercase()).collect();
         let idx: Vec<Option<usize>> =
             COLUMN_NAMES.iter().map(|(_, aliases)| names.iter().position(|h| aliases.contains(&h.as_str()))).collect();
+        // Two columns for one field (`lat` twice, or `lat` and `latitude`): which one is meant
+        // is not ours to guess.
+        for (n, aliases) in COLUMN_NAMES {
+            let at: Vec<usize> = names.iter().enumerate().filter(|(_, h)| aliases.contains(&h.as_str())).map(|(i, _)| i + 1).collect();
+            if at.len() > 1 {
+                bail!(
+                    "{member}: header has {} columns for \"{n}\" (columns {}): keep one",
+                    at.len(),
+                    at.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(", ")
+                );
+            }
+        }
         let missing: Vec<String> = COLUMN_NAMES
             .iter()
             .zip(&idx)
@@ -392,6 +414,18 @@ fn parse_csv_row(rec: &Fields, c: &Columns, latest: i64) -> Result<StateRow, Str
     r.geoaltitude = parse_f64(rec.get(c.geoaltitude), "geoaltitude")?;
     r.lastposupdate = parse_f64(rec.get(c.lastposupdate), "lastposupdate")?;
     r.lastcontact = parse_f64(rec.get(c.lastcontact), "lastcontact")?;
+    check_position(r)
+}
+
+/// A position is on the globe or absent: a latitude outside ±90° or a longitude outside ±180°
+/// is no measurement (both readers reject it here, before the store).
+fn check_position(r: StateRow) -> Result<StateRow, String> {
+    for (name, v, lim) in [("lat", r.lat, 90.0), ("lon", r.lon, 180.0)] {
+        if v.abs() > lim {
+            let shown = if v.abs() < 1e6 { v.to_string() } else { format!("{v:e}") };
+            return Err(format!("field {name}: {shown} is outside -{lim}..{lim} degrees"));
+        }
+    }
     Ok(r)
 }
 
@@ -572,7 +606,7 @@ fn parse_api_state(time: i64, s: &serde_json::Value) -> Result<StateRow, String>
     r.geoaltitude = num(13, "geo_altitude")?;
     r.squawk = text(14, "squawk")?;
     r.spi = boolean(15, "spi")?;
-    Ok(r)
+    check_position(r)
 }
 
 #[cfg(test)]
@@ -671,6 +705,9 @@ mod tests {
             (GOOD.replace("100.555", "-inf"), "field heading: not a finite number"),
             (GOOD.replace("3535.68", "1e400"), "field baroaltitude: not a finite number"),
             (GOOD.replace("84.369", "NaN"), "field velocity: not a finite number"),
+            (GOOD.replace("43.21407", "95"), "field lat: 95 is outside -90..90 degrees"),
+            (GOOD.replace("6.774968", "200"), "field lon: 200 is outside -180..180 degrees"),
+            (GOOD.replace("43.21407", "1e308"), "field lat: 1e308 is outside -90..90 degrees"),
             (GOOD.replacen("1647421385", "-5", 1), "before 2000"),
             (GOOD.replacen("1647421385", "32503680000", 1), "in the future"),
             (GOOD.replacen("1647421385", "1500000000.5", 1), "not whole seconds"),
@@ -708,19 +745,47 @@ mod tests {
         let fifo = d.path().join("p.csv");
         assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
         let got = collect_sources(&[d.path().to_path_buf()]).unwrap();
-        assert_eq!(got, vec![sub.join("x.csv")], "the cycle is walked once, the pipe is not opened");
+        assert_eq!(got.files, vec![sub.join("x.csv")], "the cycle is walked once, the pipe is not opened");
+        // The pipe is reported as skipped, for the caller to count (exit status 2).
+        assert_eq!(got.skipped.len(), 1);
+        assert!(got.skipped[0].0.ends_with("p.csv") && got.skipped[0].1.contains("named pipe"), "{:?}", got.skipped);
         let err = collect_sources(std::slice::from_ref(&fifo)).unwrap_err();
         assert!(format!("{err:#}").contains("not a regular file"), "{err:#}");
     }
 
+    /// A file that only claims to be a dump: random bytes, and a tar whose member name is binary
+    /// garbage. The message names the problem and quotes at most a short escaped excerpt.
     #[test]
-    fn a_file_that_is_no_tar_is_named_in_a_short_escaped_message() {
-        let d = tempfile::tempdir().unwrap();
-        let p = d.path().join("states_x.csv.tar");
-        let junk: Vec<u8> = (0..20_000u32).map(|i| (i * 7919 % 256) as u8).collect();
-        std::fs::write(&p, &junk).unwrap();
-        let err = format!("{:#}", read_source(&p, &mut |_| {}).unwrap_err());
-        assert!(err.chars().count() <= 301 && !err.chars().any(|c| c.is_control()), "{err:?}");
+    fn a_file_of_random_bytes_named_like_a_dump_gets_a_short_message() {
+        use rand::{RngCore, SeedableRng};
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut noise = vec![0u8; 64 * 1024];
+        rng.fill_bytes(&mut noise);
+        // A header that checks out, around a name of control bytes and invalid UTF-8.
+        let mut h = tar::Header::new_old();
+        h.as_old_mut().name.copy_from_slice(&noise[..100]);
+        h.set_size(512);
+        h.set_entry_type(tar::EntryType::Regular);
+        h.set_cksum();
+        let mut garbage_name = h.as_bytes().to_vec();
+        garbage_name.extend_from_slice(&noise[..512]);
+        garbage_name.extend_from_slice(&[0u8; 1024]);
+        for (name, bytes) in [("states_x.csv.tar", noise.clone()), ("states_y.csv.tar", garbage_name)] {
+            let p = dir.path().join(name);
+            std::fs::write(&p, bytes).unwrap();
+            let err = format!("{:#}", for_each_csv(&p, &mut |_, _| Ok(())).unwrap_err());
+            assert!(err.chars().count() <= 161 && !err.chars().any(|c| c.is_control()), "{name}: {} chars: {err}", err.chars().count());
+        }
+    }
+
+    #[test]
+    fn a_header_with_two_columns_for_one_field_is_an_error_naming_them() {
+        for header in [HEADER.replace("lon,", "lat,"), HEADER.replace("time,", "time,latitude,")] {
+            let err = read_csv(format!("{header}\n").as_bytes(), "two.csv", &mut |_| {}, &mut Vec::new()).unwrap_err();
+            let msg = format!("{err:#}");
+            assert!(msg.contains("two.csv") && msg.contains("2 columns for \"lat\""), "{msg}");
+        }
     }
 
     #[test]
@@ -747,5 +812,11 @@ mod tests {
         let mut n = 0;
         read_api_json(br#"{"time": 5, "states": null}"#, "e.json", &mut |_| n += 1, &mut Vec::new()).unwrap();
         assert_eq!(n, 0);
+        // Off the globe is a reject with its reason, as in a dump.
+        let off = br#"{"time": 1633608601, "states": [["0a0047", "X", null, 1633608600, 1633608601, 200.0, 48.47, 4000.5, false, 158.4, 321.4, -6.5, null, 4100.0, "1010", false, 0]]}"#;
+        let mut rejects = Vec::new();
+        read_api_json(off, "s.json", &mut |_| n += 1, &mut rejects).unwrap();
+        assert_eq!((n, rejects.len()), (0, 1));
+        assert!(rejects[0].reason.contains("field lon: 200 is outside -180..180 degrees"), "{}", rejects[0].reason);
     }
 }

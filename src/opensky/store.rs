@@ -90,6 +90,13 @@ impl IngestSummary {
         }
     }
 
+    /// Counts inputs skipped before reading (named like inputs but not regular files) as seen
+    /// and failed, as a file that fails to read is.
+    pub fn add_skipped(&mut self, skipped: Vec<(String, String)>) {
+        self.files_seen += skipped.len();
+        self.files_failed.extend(skipped);
+    }
+
     pub fn line(&self) -> String {
         let mut s = format!(
             "ingest: {} files ({} new, {} already stored, {} failed), {} rows read, {} stored, {} duplicates, {} rejected",

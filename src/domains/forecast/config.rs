@@ -310,6 +310,25 @@ impl ForecastConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
+        // A NaN compares false with everything, so range checks alone would let it through.
+        if let Ok(v) = toml::Value::try_from(self) {
+            crate::engine::util::ensure_finite(&v, "")?;
+        }
+        let c = &self.clean;
+        anyhow::ensure!(
+            c.min_alt_m < c.max_alt_m,
+            "clean.min_alt_m ({}) must be below clean.max_alt_m ({}): no altitude could pass",
+            c.min_alt_m,
+            c.max_alt_m
+        );
+        for (key, v) in [
+            ("clean.max_contact_age_s", c.max_contact_age_s),
+            ("clean.max_speed_ms", c.max_speed_ms),
+            ("clean.max_vertrate_ms", c.max_vertrate_ms),
+            ("clean.max_implied_speed_ms", c.max_implied_speed_ms),
+        ] {
+            anyhow::ensure!(v > 0.0, "{key} must be > 0, got {v}");
+        }
         anyhow::ensure!(self.resample.step_s > 0, "resample.step_s must be > 0");
         anyhow::ensure!(self.window.history >= 1, "window.history must be >= 1");
         anyhow::ensure!(self.window.future >= 1, "window.future must be >= 1");
@@ -375,6 +394,21 @@ mod tests {
             (&file.clean, &file.segment, &file.resample, &file.window, &file.evaluate),
             (&d.clean, &d.segment, &d.resample, &d.window, &d.evaluate)
         );
+    }
+
+    /// A NaN passes every range check by comparing false, and an empty altitude band drops every
+    /// row: both are refused before any data is read, naming the key.
+    #[test]
+    fn a_config_value_of_nan_or_an_empty_altitude_band_is_refused_by_key() {
+        let parse = |text: &str| crate::engine::pipeline::parse_config::<ForecastConfig>(text).and_then(|c| c.validate().map(|_| c));
+        let err = |text: &str| parse(text).unwrap_err().to_string();
+        assert!(err("[clean]\nmax_speed_ms = nan\n").contains("clean.max_speed_ms is NaN"), "{}", err("[clean]\nmax_speed_ms = nan\n"));
+        assert!(err("[clean.hampel]\nn_sigma = inf\n").contains("clean.hampel.n_sigma is inf"));
+        assert!(
+            err("[clean]\nmin_alt_m = 20000\nmax_alt_m = 100\n").contains("clean.min_alt_m (20000) must be below clean.max_alt_m (100)")
+        );
+        assert!(err("[clean]\nmax_implied_speed_ms = 0\n").contains("clean.max_implied_speed_ms must be > 0"));
+        assert!(parse("[clean]\nmin_alt_m = -100\nmax_alt_m = 15000\n").is_ok());
     }
 
     #[test]

@@ -106,12 +106,13 @@ fn ingest_stage(c: &Ctx) -> Result<StageResult> {
         Some(s) => Store::open_existing(s)?,
         None => {
             let store = Store::open(&cfg.run.workdir.join("store"))?;
-            let files = collect_sources(&cfg.run.input)?;
-            if files.is_empty() {
+            let sources = collect_sources(&cfg.run.input)?;
+            if sources.files.is_empty() {
                 bail!("no OpenSky files found under {:?}", cfg.run.input);
             }
             let _lock = store.lock()?;
-            let s = store.ingest_files(&files, opts.progress)?;
+            let mut s = store.ingest_files(&sources.files, opts.progress)?;
+            s.add_skipped(sources.skipped);
             if !opts.quiet {
                 println!("{}", s.line());
             }

@@ -149,7 +149,7 @@ fn check_history(h: &[Pos], norm: &crate::domains::forecast::data::Normalisation
         );
     }
     let mut warnings = Vec::new();
-    for (f, (name, r)) in ["lon", "lat", "alt_m"].iter().zip(norm.ranges()).enumerate() {
+    for (f, (name, r)) in crate::domains::forecast::stages::window::FEATURES.iter().zip(norm.ranges()).enumerate() {
         let slack = 0.1 * (r.max - r.min).abs();
         let (lo, hi) = h.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[f]), b.max(p[f])));
         if lo < r.min - slack || hi > r.max + slack {
@@ -226,6 +226,6 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
     let (_, unet) = crate::engine::models::card::load::<super::stages::train::ForecastCard>(model_dir, kind, 1)?;
     let f = TcfmForecaster { unet, norm: card.domain.normalisation.clone(), target: card.domain.target.clone(), steps };
-    let samples = f.forecast(&h, card.horizon, card.domain.step_s as f64, k, seed);
+    let samples = f.forecast(&h, card.horizon, card.domain.step_s as f64, k, seed)?;
     Ok(Prediction::new(card.model.name().to_string(), steps, card.domain.step_s, seed, warnings, &samples))
 }

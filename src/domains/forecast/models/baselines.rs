@@ -18,10 +18,10 @@ impl Forecaster for ConstantVelocity {
         true
     }
 
-    fn forecast(&self, h: &[Pos], future: usize, step_s: f64, _k: usize, _seed: u64) -> Vec<Vec<Pos>> {
+    fn forecast(&self, h: &[Pos], future: usize, step_s: f64, _k: usize, _seed: u64) -> anyhow::Result<Vec<Vec<Pos>>> {
         let n = h.len();
         if n < 2 {
-            return vec![vec![h.last().copied().unwrap_or([0.0; 3]); future]];
+            return Ok(vec![vec![h.last().copied().unwrap_or([0.0; 3]); future]]);
         }
         let (a, b) = (Point::new(h[n - 2][0], h[n - 2][1]), Point::new(h[n - 1][0], h[n - 1][1]));
         let speed = Geodesic.distance(a, b) / step_s;
@@ -34,7 +34,7 @@ impl Forecaster for ConstantVelocity {
                 [p.x(), p.y(), h[n - 1][2] + vr * dt]
             })
             .collect();
-        vec![out]
+        Ok(vec![out])
     }
 }
 
@@ -98,9 +98,9 @@ impl Forecaster for KalmanCv {
         true
     }
 
-    fn forecast(&self, h: &[Pos], future: usize, step_s: f64, _k: usize, _seed: u64) -> Vec<Vec<Pos>> {
+    fn forecast(&self, h: &[Pos], future: usize, step_s: f64, _k: usize, _seed: u64) -> anyhow::Result<Vec<Vec<Pos>>> {
         let c = self.0;
-        let Some(last) = h.last() else { return vec![vec![[0.0; 3]; future]] };
+        let Some(last) = h.last() else { return Ok(vec![vec![[0.0; 3]; future]]) };
         let centre = Point::new(last[0], last[1]);
         let enu = |p: &Pos| {
             let q = Point::new(p[0], p[1]);
@@ -129,7 +129,7 @@ impl Forecaster for KalmanCv {
                 [p.x(), p.y(), ax[2].x[0]]
             })
             .collect();
-        vec![out]
+        Ok(vec![out])
     }
 }
 
@@ -153,7 +153,7 @@ mod tests {
         let all = straight(70);
         let (h, truth) = (&all[..10], &all[10..]);
         for m in [&ConstantVelocity as &dyn Forecaster, &KalmanCv(KalmanConfig::default())] {
-            let f = &m.forecast(h, 60, 30.0, 1, 0)[0];
+            let f = &m.forecast(h, 60, 30.0, 1, 0).unwrap()[0];
             assert_eq!(f.len(), 60);
             let end = Geodesic.distance(Point::new(f[59][0], f[59][1]), Point::new(truth[59][0], truth[59][1]));
             assert!(end < 500.0, "{}: 30-min error {end} m on a straight line", m.name());
@@ -168,7 +168,7 @@ mod tests {
         let wrap = |x: f64| (x + 180.0).rem_euclid(360.0) - 180.0;
         let h: Vec<Pos> = (0..10).map(|i| [wrap(179.95 + 0.01 * i as f64), 0.0, 1000.0]).collect();
         for m in [&ConstantVelocity as &dyn Forecaster, &KalmanCv(KalmanConfig::default())] {
-            let f = &m.forecast(&h, 5, 30.0, 1, 0)[0];
+            let f = &m.forecast(&h, 5, 30.0, 1, 0).unwrap()[0];
             assert!(f.iter().all(|p| p[0] > -180.0 && p[0] < -179.8), "{}: {f:?}", m.name());
             assert!(f.windows(2).all(|w| w[1][0] > w[0][0]), "{}: still heading east: {f:?}", m.name());
             assert!((f[0][0] - wrap(180.05)).abs() < 1e-3, "{}: {f:?}", m.name());

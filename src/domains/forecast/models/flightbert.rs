@@ -228,7 +228,7 @@ pub fn train_flightbert(
         let done = step + 1;
         if validate && (done % cfg.val_every == 0 || done == cfg.steps) {
             let fc = FlightBertForecaster { net: net.valid(), device: device.clone() };
-            let vl = validation_ade_km(&fc, &vh, &vf, step_s);
+            let vl = validation_ade_km(&fc, &vh, &vf, step_s)?;
             anyhow::ensure!(vl.is_finite(), "flightbert validation ADE became {vl} at step {done}");
             fit.validation.push((done, vl));
             vals.push(vl);
@@ -254,10 +254,10 @@ pub fn train_flightbert(
 }
 
 /// The forecasts' ADE (km) on the given windows, as the evaluation scores it.
-pub fn validation_ade_km(fc: &FlightBertForecaster, hist: &[Vec<Pos>], fut: &[Vec<Pos>], step_s: f64) -> f64 {
+pub fn validation_ade_km(fc: &FlightBertForecaster, hist: &[Vec<Pos>], fut: &[Vec<Pos>], step_s: f64) -> anyhow::Result<f64> {
     let h = fut.first().map_or(0, |f| f.len());
-    let preds: Vec<Vec<Pos>> = fc.forecast_batch(hist, h, step_s, 1, 0).into_iter().map(|mut k| k.swap_remove(0)).collect();
-    crate::domains::forecast::metrics::ade_km(&preds, fut)
+    let preds: Vec<Vec<Pos>> = fc.forecast_batch(hist, h, step_s, 1, 0)?.into_iter().map(|mut k| k.swap_remove(0)).collect();
+    Ok(crate::domains::forecast::metrics::ade_km(&preds, fut))
 }
 
 impl Forecaster for FlightBertForecaster {
@@ -267,22 +267,32 @@ impl Forecaster for FlightBertForecaster {
     fn deterministic(&self) -> bool {
         true
     }
-    fn forecast(&self, history: &[Pos], future: usize, step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>> {
-        self.forecast_batch(&[history.to_vec()], future, step_s, k, seed).pop().unwrap_or_default()
+    fn forecast(&self, history: &[Pos], future: usize, step_s: f64, k: usize, seed: u64) -> anyhow::Result<Vec<Vec<Pos>>> {
+        Ok(self.forecast_batch(&[history.to_vec()], future, step_s, k, seed)?.swap_remove(0))
     }
-    fn forecast_batch(&self, histories: &[Vec<Pos>], future: usize, step_s: f64, _k: usize, _seed: u64) -> Vec<Vec<Vec<Pos>>> {
+    fn forecast_batch(
+        &self,
+        histories: &[Vec<Pos>],
+        future: usize,
+        step_s: f64,
+        _k: usize,
+        _seed: u64,
+    ) -> anyhow::Result<Vec<Vec<Vec<Pos>>>> {
         let mut out = Vec::with_capacity(histories.len());
         for chunk in histories.chunks(256) {
             let t = chunk[0].len();
             let x: Vec<f32> = chunk.iter().flat_map(|h| encode_history(h, step_s)).collect();
             let x = Tensor::<3>::from_data(TensorData::new(x, [chunk.len(), t, IN_BITS]), &self.device);
-            let p: Vec<f32> = burn::tensor::activation::sigmoid(self.net.forward(x)).into_data().try_to_vec::<f32>().unwrap_or_default();
+            let p: Vec<f32> = burn::tensor::activation::sigmoid(self.net.forward(x))
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| anyhow::anyhow!("reading FlightBERT-style outputs from the device: {e:?}"))?;
             for (i, h) in chunk.iter().enumerate() {
                 let per = future * OUT_BITS;
                 out.push(vec![decode_future(&h[t - 1], &p[i * per..(i + 1) * per], future)]);
             }
         }
-        out
+        Ok(out)
     }
 }
 

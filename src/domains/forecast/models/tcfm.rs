@@ -252,7 +252,7 @@ impl TcfmForecaster {
     }
 
     /// Samples for many windows: `k` per window, windows in chunks of the model's batch.
-    pub fn forecast_many(&self, histories: &[Vec<Pos>], future: usize, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
+    pub fn forecast_many(&self, histories: &[Vec<Pos>], future: usize, k: usize, seed: u64) -> anyhow::Result<Vec<Vec<Vec<Pos>>>> {
         let r = self.norm.ranges();
         let device = &self.unet.device;
         let mut out = Vec::with_capacity(histories.len());
@@ -272,7 +272,7 @@ impl TcfmForecaster {
                 mask: crate::engine::models::noise::tensor3(mask.clone(), [1, future, f], device),
                 values: crate::engine::models::noise::tensor3(one.repeat(chunk.len()), [chunk.len(), future, f], device),
             });
-            let v = self.unet.sample(&Cond::tokens(hist), chunk.len(), future, k, self.steps, seed, c, pin.as_ref()).unwrap_or_default();
+            let v = self.unet.sample(&Cond::tokens(hist), chunk.len(), future, k, self.steps, seed, c, pin.as_ref())?;
             for (w, hist_n) in hists_n.iter().enumerate() {
                 let samples = (0..k)
                     .map(|s| {
@@ -284,7 +284,7 @@ impl TcfmForecaster {
                 out.push(samples);
             }
         }
-        out
+        Ok(out)
     }
 }
 
@@ -292,10 +292,17 @@ impl Forecaster for TcfmForecaster {
     fn name(&self) -> String {
         self.unet.sampler.generative().name().into()
     }
-    fn forecast(&self, history: &[Pos], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Pos>> {
-        self.forecast_many(&[history.to_vec()], future, k, seed).pop().unwrap_or_default()
+    fn forecast(&self, history: &[Pos], future: usize, _step_s: f64, k: usize, seed: u64) -> anyhow::Result<Vec<Vec<Pos>>> {
+        Ok(self.forecast_many(&[history.to_vec()], future, k, seed)?.swap_remove(0))
     }
-    fn forecast_batch(&self, histories: &[Vec<Pos>], future: usize, _step_s: f64, k: usize, seed: u64) -> Vec<Vec<Vec<Pos>>> {
+    fn forecast_batch(
+        &self,
+        histories: &[Vec<Pos>],
+        future: usize,
+        _step_s: f64,
+        k: usize,
+        seed: u64,
+    ) -> anyhow::Result<Vec<Vec<Vec<Pos>>>> {
         self.forecast_many(histories, future, k, seed)
     }
     fn sampling_steps(&self) -> i64 {

@@ -751,7 +751,7 @@ mod tests {
     fn real_runs(set: &str) -> Vec<AltitudeRun> {
         // The state files only, as the pipelines' configs name them (n202ga also holds its segment list).
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/opensky").join(set).join("states_*");
-        let files = crate::opensky::source::collect_sources(&[dir.clone()]).unwrap();
+        let files = crate::opensky::source::collect_sources(&[dir.clone()]).unwrap().files;
         assert!(!files.is_empty(), "no recordings in {}", dir.display());
         let mut rows = Vec::new();
         for f in &files {

@@ -134,7 +134,7 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         &seeds,
         |m| m.deterministic(),
         |m, seed| {
-            let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed);
+            let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed)?;
             let mut r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
             let generative = !m.deterministic();
             r.extend(distribution_rows(
@@ -232,7 +232,7 @@ fn steps_study(
         let mut secs = 0.0;
         for seed in 0..fcfg.evaluate.seeds {
             let t0 = std::time::Instant::now();
-            let preds = m.forecast_batch(&histories, future, fcfg.resample.step_s as f64, k, seed);
+            let preds = m.forecast_batch(&histories, future, fcfg.resample.step_s as f64, k, seed)?;
             secs += t0.elapsed().as_secs_f64();
             let study = format!("{name}_steps_study");
             rows.extend(evaluate(&study, n as i64, seed, &preds, &truths, fcfg.resample.step_s));
