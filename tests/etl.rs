@@ -334,13 +334,15 @@ fn report_holds_the_models_table_and_flat_metrics() {
     };
     let trained = format!("(trained: T-CFM {}, DDPM {} steps; FlightBERT-style: the weights of step", step("tcfm"), step("ddpm"));
     assert!(md.contains(&trained), "{trained} missing from report:\n{}", &md[..800.min(md.len())]);
-    // The HTML report: the same tables plus the charts (error vs horizon, 3 maps, steps study).
+    // The HTML report: the same tables plus the charts (error vs horizon, 3 maps, the reliability
+    // diagram at 15 and 30 min, steps study).
     let html = fs::read_to_string(copied.with_file_name("report.html")).unwrap();
     assert!(
         html.starts_with("<!doctype html>") && html.contains("<table>") && html.contains("| tcfm |") == false,
         "tables rendered as HTML"
     );
-    assert_eq!(html.matches("<svg").count(), 5, "error-vs-horizon, three maps and the steps charts");
+    assert_eq!(html.matches("<svg").count(), 7, "error-vs-horizon, three maps, two reliability diagrams and the steps charts");
+    assert!(html.contains("Reliability: central-band coverage against its nominal level") && html.contains("nominal central band (%)"));
     for needle in [
         "Geodesic error of the mean forecast vs horizon",
         "history, truth and forecasts",
@@ -448,6 +450,7 @@ fn report_holds_the_models_table_and_flat_metrics() {
          print(all(abs(m[(d,1,'ensemble','crps',f,15.0)] - m[(d,1,'mean_of_k','mae',f,15.0)]) < 1e-9 for d in ('kalman_cv','flightbert') for f in ('lon','alt_ft')),\n\
                all(m[(g,0,'ensemble','crps','lat',30.0)] > 0 for g in ('tcfm','ddpm')),\n\
                all(0 <= m[(g,s,'ensemble',x,f,30.0)] <= 1 for g in ('tcfm','ddpm') for s in (0,1,2) for x in ('coverage_80',) for f in ('lon','lat','alt_ft')),\n\
+               all(m[(g,s,'ensemble',f'coverage_{a}',f,h)] <= m[(g,s,'ensemble',f'coverage_{b}',f,h)] for g in ('tcfm','ddpm') for s in (0,1,2) for f in ('lon','lat','alt_ft') for h in (15.0,30.0) for a,b in zip((10,20,30,40,50,60,70,80,90),(20,30,40,50,60,70,80,90,95))),\n\
                all(0 <= m[(g,s,'ensemble','implausible_share','pos',30.0)] <= 1 for g in ('tcfm','ddpm','tcfm_steps_study') for s in (0,1,2)),\n\
                all(max(e) <= m[(g,s,'ensemble','implausible_share','pos',30.0)] <= sum(e) + 1e-12 for g in ('tcfm','ddpm') for s in (0,1,2) for e in [[m[(g,s,'ensemble','implausible_share',f,30.0)] for f in ('ground_speed','vertical_rate','turn_rate')]]),\n\
                not any(r['metric'] in ('coverage_80','implausible_share') for r in t if r['model'] in ('constant_velocity','kalman_cv','flightbert')))",
@@ -455,18 +458,21 @@ fn report_holds_the_models_table_and_flat_metrics() {
     );
     let mut lines = got.lines();
     // + the sampling-steps studies: 2 models × 2 step counts × 3 seeds × 2 aggregates × 20;
-    // + the distribution rows: 5 models × 3 seeds × 9 CRPS, the 2 samplers × 3 seeds × (9 coverage
-    // + 4 implausible shares: beyond any limit and beyond each), the studies × 22 (CRPS,
-    // coverage, implausible shares).
+    // + the distribution rows: 5 models × 3 seeds × 9 CRPS, the 2 samplers × 3 seeds × (9 × 10
+    // coverages, one per central band, + 4 implausible shares: beyond any limit and beyond
+    // each), the studies × 103 (CRPS, coverages, implausible shares).
     assert_eq!(
         lines.next().unwrap(),
-        "1557 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'unit', 'value']"
+        "3015 ['aggregate', 'feature', 'horizon_min', 'k', 'metric', 'model', 'sampling_steps', 'seed', 'unit', 'value']"
     );
     assert_eq!(lines.next().unwrap(), "True True", "constant-velocity error must grow with the horizon");
-    // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for samplers.
-    assert_eq!(lines.next().unwrap(), "True True True True True True");
+    // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for
+    // samplers; a wider central band covers at least as much.
+    assert_eq!(lines.next().unwrap(), "True True True True True True True");
     assert!(
         md.contains("The distribution, not only its mean")
+            && md.contains("## Calibration: the truth inside the samples' central bands")
+            && md.contains("| tcfm | 95 % |")
             && md.contains("implausible steps")
             && md.contains("beyond speed / vertical / turn"),
         "distribution table missing:\n{md}"

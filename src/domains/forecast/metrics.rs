@@ -191,9 +191,14 @@ pub fn implausible_shares(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope
     bad.map(|b| b as f64 / all.max(1) as f64)
 }
 
+/// The central bands whose coverage is scored (`coverage_<p>`: the share of true values inside
+/// the samples' central p %, between their (100 − p)/2-th and (100 + p)/2-th percentiles): the
+/// reliability diagram's points, 50/80/95 among them.
+pub const COVERAGE_LEVELS: [u32; 10] = [10, 20, 30, 40, 50, 60, 70, 80, 90, 95];
+
 /// The distribution rows of one model and seed (aggregate `ensemble`): `crps` per feature and
-/// horizon, `coverage_80` (share of true values inside the samples' central 80 %, 10th–90th
-/// percentile) for models that sample, and `implausible_share` when an envelope is given.
+/// horizon, `coverage_<p>` for each of [`COVERAGE_LEVELS`] for models that sample, and
+/// `implausible_share` when an envelope is given.
 #[allow(clippy::too_many_arguments)]
 pub fn distribution_rows(
     model: &str,
@@ -226,20 +231,26 @@ pub fn distribution_rows(
     let mut x = Vec::new();
     for (idx, minutes) in horizons(step_s, future) {
         for (f, name, scale) in FEATURES {
-            let (mut c, mut inside) = (0.0, 0usize);
+            let (mut c, mut inside) = (0.0, [0usize; COVERAGE_LEVELS.len()]);
             for (p, t) in preds.iter().zip(truths) {
                 x.clear();
                 x.extend(p.iter().map(|s| s[idx][f] * scale));
                 let y = t[idx][f] * scale;
                 c += crps(&mut x, y); // sorts x for the quantiles below
-                if samples && (quantile_sorted(&x, 0.1)..=quantile_sorted(&x, 0.9)).contains(&y) {
-                    inside += 1;
+                if samples {
+                    for (n, &level) in inside.iter_mut().zip(&COVERAGE_LEVELS) {
+                        // Exact fractions (80: 0.1 and 0.9), so a band's edges are the same on every machine.
+                        let (lo, hi) = ((100 - level) as f64 / 200.0, (100 + level) as f64 / 200.0);
+                        *n += (quantile_sorted(&x, lo)..=quantile_sorted(&x, hi)).contains(&y) as usize;
+                    }
                 }
             }
             let n = truths.len() as f64;
             rows.push(row("crps", name, minutes, c / n));
             if samples {
-                rows.push(row("coverage_80", name, minutes, inside as f64 / n));
+                for (hits, level) in inside.iter().zip(COVERAGE_LEVELS) {
+                    rows.push(row(&format!("coverage_{level}"), name, minutes, *hits as f64 / n));
+                }
             }
         }
     }
@@ -261,7 +272,8 @@ pub fn training_envelope(train: &[crate::domains::forecast::data::Window], step_
 pub fn unit(r: &MetricRow) -> &'static str {
     match r.metric.as_str() {
         "ade_km" | "fde_km" => "km",
-        "coverage_80" | "implausible_share" => "share",
+        "implausible_share" => "share",
+        m if m.starts_with("coverage_") => "share",
         _ => match r.feature.as_str() {
             "lon" | "lat" => "deg",
             "alt_ft" => "ft",

@@ -163,6 +163,57 @@ fn steps_charts(timings: &[StepTiming], rows: &[MetricRow]) -> Result<String> {
 }
 
 /// The report's charts, from the evaluation's curves, examples and steps study.
+/// The reliability diagram at 15 and 30 min: for each sampling model and feature, the share of
+/// the truth inside the samples' central p % band (mean over seeds) against p, beside the
+/// diagonal a calibrated sampler lies on. Empty when no model samples.
+fn reliability_charts(rows: &[MetricRow]) -> Result<String> {
+    use crate::domains::forecast::metrics::COVERAGE_LEVELS;
+    let main: Vec<&MetricRow> = rows.iter().filter(|r| r.metric.starts_with("coverage_") && !r.model.ends_with("_steps_study")).collect();
+    let mut models: Vec<&str> = main.iter().map(|r| r.model.as_str()).collect();
+    models.sort();
+    models.dedup();
+    if models.is_empty() {
+        return Ok(String::new());
+    }
+    let mut names = vec!["nominal".to_string()];
+    for m in &models {
+        names.extend(["lon", "lat", "alt"].map(|f| format!("{} {f}", label(m))));
+    }
+    let palette = crate::engine::html::Palette::new(&names.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut out = String::from("<div class=\"maps\">");
+    for h in [15.0, 30.0] {
+        let mut series = vec![("nominal".to_string(), COVERAGE_LEVELS.iter().map(|&p| (p as f64, p as f64)).collect::<Vec<_>>())];
+        for m in &models {
+            for (f, short) in [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")] {
+                let pts: Vec<(f64, f64)> = COVERAGE_LEVELS
+                    .iter()
+                    .filter_map(|&p| {
+                        let v: Vec<f64> = main
+                            .iter()
+                            .filter(|r| r.model == *m && r.feature == f && r.horizon_min == h && r.metric == format!("coverage_{p}"))
+                            .map(|r| r.value)
+                            .collect();
+                        (!v.is_empty()).then(|| (p as f64, 100.0 * v.iter().sum::<f64>() / v.len() as f64))
+                    })
+                    .collect();
+                if !pts.is_empty() {
+                    series.push((format!("{} {short}", label(m)), pts));
+                }
+            }
+        }
+        out.push_str(&crate::engine::html::line_chart(
+            &format!("{h:.0} min ahead"),
+            "nominal central band (%)",
+            "truth inside the band (%)",
+            &series,
+            false,
+            &palette,
+        )?);
+    }
+    out.push_str("</div>\n");
+    Ok(out)
+}
+
 pub fn charts(metrics_dir: &Path, rows: &[MetricRow], step_s: i64) -> Result<String> {
     let read = |name: &str| std::fs::read_to_string(metrics_dir.join(name)).unwrap_or_else(|_| "[]".into());
     let curves: Vec<ErrorCurve> = serde_json::from_str(&read("curves.json"))?;
@@ -179,6 +230,11 @@ pub fn charts(metrics_dir: &Path, rows: &[MetricRow], step_s: i64) -> Result<Str
             body.push_str(&example_map(ex)?);
         }
         body.push_str("</div>\n");
+    }
+    let reliability = reliability_charts(rows)?;
+    if !reliability.is_empty() {
+        body.push_str("<h2>Reliability: central-band coverage against its nominal level</h2>\n");
+        body.push_str(&reliability);
     }
     if !timings.is_empty() {
         body.push_str("<h2>Accuracy and time vs sampling steps</h2>\n");

@@ -133,6 +133,38 @@ pub fn distribution_table(rows: &[MetricRow], plaus: Option<&crate::domains::for
     md
 }
 
+/// How often the truth lies inside the samples' central 50, 80 and 95 % bands, per feature at
+/// 15 and 30 min (mean ± std over seeds): a calibrated sampler covers each band's nominal share.
+pub fn calibration_table(rows: &[MetricRow]) -> String {
+    let mut models: Vec<String> = rows.iter().filter(|r| r.metric.starts_with("coverage_")).map(|r| r.model.clone()).collect();
+    models.sort();
+    models.dedup();
+    if models.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from(
+        "\n## Calibration: the truth inside the samples' central bands\n\nShare of test windows whose true value lies between the samples' (100 − p)/2-th and (100 + p)/2-th \
+         percentiles, per band p, feature and horizon (15 / 30 min, mean ± std over seeds); a calibrated sampler covers p % (the reliability diagram below draws every band from \
+         10 to 95 %).\n\n| model | band | lon 15 / 30 min | lat 15 / 30 min | alt 15 / 30 min |\n|---|---|---|---|---|\n",
+    );
+    for m in &models {
+        for band in [50, 80, 95] {
+            let metric = format!("coverage_{band}");
+            let at = |f: &str, h: f64| -> String {
+                cell(
+                    &rows
+                        .iter()
+                        .filter(|r| &r.model == m && r.metric == metric && r.feature == f && r.horizon_min == h)
+                        .collect::<Vec<_>>(),
+                )
+            };
+            let pair = |f: &str| format!("{} / {}", at(f, 15.0), at(f, 30.0));
+            let _ = writeln!(md, "| {m} | {band} % | {} | {} | {} |", pair("lon"), pair("lat"), pair("alt_ft"));
+        }
+    }
+    md
+}
+
 /// Accuracy and time per window against the number of sampling steps.
 fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::domains::forecast::config::EvalSplit) -> String {
     let timings: Vec<crate::domains::forecast::stages::evaluate::StepTiming> =
@@ -447,6 +479,7 @@ pub fn run(
     let plaus: Option<crate::domains::forecast::stages::evaluate::Plausibility> =
         crate::engine::util::read_json_if_present(&metrics_dir.join("plausibility.json"))?;
     md.push_str(&distribution_table(&main, plaus.as_ref()));
+    md.push_str(&calibration_table(&main));
     md.push_str(&steps_table(&rows, metrics_dir, cfg.evaluate.split));
     let _ = writeln!(
         md,
