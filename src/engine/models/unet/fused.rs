@@ -952,30 +952,14 @@ impl FusedUnet {
         }
         let (hf, fb) = self.final_block.forward(&h, b, l, c, None);
         let out = self.final_conv.forward(&hf, b * l);
-        (
-            out,
-            Tape {
-                te0: ct.te0,
-                a1: ct.a1,
-                m1: ct.m1,
-                cond: ct.cond,
-                cond_act: ct.cond_act,
-                lstm: ct.lstm,
-                hd: ct.hd,
-                e: ct.e,
-                down_tapes,
-                mid_tapes,
-                up_tapes,
-                final_in: (fb, hf, c, l),
-            },
-        )
+        (out, Tape { cond: ct, down_tapes, mid_tapes, up_tapes, final_in: (fb, hf, c, l) })
     }
 
     /// The gradients in the fused layout ([`Self::scatter`] maps them to the flat parameters).
     fn backward(&self, batch: &Batch, tape: Tape, dout: &[f32]) -> Vec<f32> {
         let b = batch.t.len();
         let mut grads = vec![0f32; self.fmap.len()];
-        let mut dcond = vec![0f32; tape.cond_act.len()];
+        let mut dcond = vec![0f32; tape.cond.cond_act.len()];
         let (fb, hf, mut c, mut l) = tape.final_in;
         let dhf = self.final_conv.backward(&hf, dout, b * l, &mut grads, true);
         let mut dh = self.final_block.backward(&fb, &dhf, b, l, c, &mut grads);
@@ -985,8 +969,8 @@ impl FusedUnet {
             l = l_in;
             let du = up.backward(&rows, &dh, b * l, &mut grads, true);
             let dh2 = fold(&du, b, l, c, 3, 1);
-            let dh1 = r2.backward(&rc2, &dh2, b, l, c, &tape.cond_act, &mut dcond, &mut grads);
-            let dcat = r1.backward(&rc1, &dh1, b, l, c_main + cs, &tape.cond_act, &mut dcond, &mut grads);
+            let dh1 = r2.backward(&rc2, &dh2, b, l, c, &tape.cond.cond_act, &mut dcond, &mut grads);
+            let dcat = r1.backward(&rc1, &dh1, b, l, c_main + cs, &tape.cond.cond_act, &mut dcond, &mut grads);
             let mut dmain = Vec::with_capacity(b * l * c_main);
             let mut dskip = Vec::with_capacity(b * l * cs);
             for row in dcat.chunks_exact(c_main + cs) {
@@ -998,7 +982,7 @@ impl FusedUnet {
             c = c_main;
         }
         for (r, rc) in self.mid.iter().zip(tape.mid_tapes).rev() {
-            dh = r.backward(&rc, &dh, b, l, c, &tape.cond_act, &mut dcond, &mut grads);
+            dh = r.backward(&rc, &dh, b, l, c, &tape.cond.cond_act, &mut dcond, &mut grads);
         }
         // Skips were pushed at down stages 1.. and popped by the up stages, the first up taking the
         // last skip; the ups ran backwards above, so dskips ends with the last-pushed skip.
@@ -1014,22 +998,22 @@ impl FusedUnet {
                 let ds = dskips.pop().expect("one skip gradient per skipping stage");
                 dh.iter_mut().zip(&ds).for_each(|(a, v)| *a += v);
             }
-            let dh1 = r2.backward(&rc2, &dh, b, l, c_out, &tape.cond_act, &mut dcond, &mut grads);
-            dh = r1.backward(&rc1, &dh1, b, l, c_in, &tape.cond_act, &mut dcond, &mut grads);
+            let dh1 = r2.backward(&rc2, &dh, b, l, c_out, &tape.cond.cond_act, &mut dcond, &mut grads);
+            dh = r1.backward(&rc1, &dh1, b, l, c_in, &tape.cond.cond_act, &mut dcond, &mut grads);
         }
         // cond_act = Mish([enc | te]).
-        let dc = mish_bwd(&tape.cond, &dcond);
-        let width = tape.e + self.time2.n;
+        let dc = mish_bwd(&tape.cond.cond, &dcond);
+        let width = tape.cond.e + self.time2.n;
         let mut dte = Vec::with_capacity(b * self.time2.n);
-        let mut denc = Vec::with_capacity(b * tape.hd);
+        let mut denc = Vec::with_capacity(b * tape.cond.hd);
         for row in dc.chunks_exact(width) {
-            denc.extend_from_slice(&row[..tape.hd]);
-            dte.extend_from_slice(&row[tape.e..]);
+            denc.extend_from_slice(&row[..tape.cond.hd]);
+            dte.extend_from_slice(&row[tape.cond.e..]);
         }
-        let dm1 = self.time2.backward(&tape.m1, &dte, b, &mut grads, true);
-        let da1 = mish_bwd(&tape.a1, &dm1);
-        self.time1.backward(&tape.te0, &da1, b, &mut grads, false);
-        if let (Some(lstm), Some(lc)) = (&self.lstm, &tape.lstm) {
+        let dm1 = self.time2.backward(&tape.cond.m1, &dte, b, &mut grads, true);
+        let da1 = mish_bwd(&tape.cond.a1, &dm1);
+        self.time1.backward(&tape.cond.te0, &da1, b, &mut grads, false);
+        if let (Some(lstm), Some(lc)) = (&self.lstm, &tape.cond.lstm) {
             lstm.backward(lc, &denc, b, &mut grads);
         }
         grads
@@ -1040,7 +1024,7 @@ type DownTape = (ResCache, ResCache, Option<Vec<f32>>, usize, usize);
 type UpTape = (ResCache, ResCache, Vec<f32>, usize, usize, usize);
 
 /// What the backward pass needs of one forward pass.
-/// What [`FusedUnet::embed`] leaves for the backward pass (moved into the [`Tape`]).
+/// What [`FusedUnet::embed`] leaves for the backward pass (the [`Tape`]'s first part).
 struct CondTape {
     te0: Vec<f32>,
     a1: Vec<f32>,
@@ -1053,14 +1037,7 @@ struct CondTape {
 }
 
 struct Tape {
-    te0: Vec<f32>,
-    a1: Vec<f32>,
-    m1: Vec<f32>,
-    cond: Vec<f32>,
-    cond_act: Vec<f32>,
-    lstm: Option<LstmCache>,
-    hd: usize,
-    e: usize,
+    cond: CondTape,
     down_tapes: Vec<DownTape>,
     mid_tapes: Vec<ResCache>,
     up_tapes: Vec<UpTape>,
