@@ -68,6 +68,21 @@ pub fn quantile_sorted(v: &[f64], q: f64) -> f64 {
     v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f
 }
 
+/// The p-quantile of a sorted ensemble of K samples read as a predictive distribution: at
+/// plotting position p·(K + 1) (Hyndman–Fan type 6; clamped to the extreme samples), so the
+/// band between the (1 − c)/2- and (1 + c)/2-quantiles of a calibrated ensemble holds the truth
+/// c of the time (the truth is one more draw: it falls below the i-th of K samples with
+/// probability i/(K + 1)). [`quantile_sorted`]'s p·(K − 1) makes the central 80 % band of 10
+/// samples cover 65 % for a perfect sampler.
+pub fn ensemble_quantile_sorted(v: &[f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let x = (p * (v.len() + 1) as f64 - 1.0).clamp(0.0, (v.len() - 1) as f64);
+    let (i, f) = (x.floor() as usize, x - x.floor());
+    v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f
+}
+
 /// The ensemble CRPS of K samples x against the truth y: E|X − y| − ½ E|X − X'| (the sample
 /// estimator; equals the absolute error when every sample is the same). Leaves `x` sorted.
 pub fn crps(x: &mut [f64], y: f64) -> f64 {

@@ -9,7 +9,7 @@ use geo::{Distance, Geodesic, Point};
 use serde::{Deserialize, Serialize};
 
 use crate::domains::forecast::models::Pos;
-use crate::engine::metrics::{crps, mae, quantile, quantile_sorted, rmse, MetricRow};
+use crate::engine::metrics::{crps, ensemble_quantile_sorted, mae, quantile, rmse, MetricRow};
 
 pub const FT_PER_M: f64 = 1.0 / 0.3048;
 
@@ -241,7 +241,7 @@ pub fn distribution_rows(
                     for (n, &level) in inside.iter_mut().zip(&COVERAGE_LEVELS) {
                         // Exact fractions (80: 0.1 and 0.9), so a band's edges are the same on every machine.
                         let (lo, hi) = ((100 - level) as f64 / 200.0, (100 + level) as f64 / 200.0);
-                        *n += (quantile_sorted(&x, lo)..=quantile_sorted(&x, hi)).contains(&y) as usize;
+                        *n += (ensemble_quantile_sorted(&x, lo)..=ensemble_quantile_sorted(&x, hi)).contains(&y) as usize;
                     }
                 }
             }

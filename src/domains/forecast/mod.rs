@@ -204,9 +204,13 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 return r.run(s.name, &[s.upstream, "adopt", &hashes.join(","), &config], &outs, |d| stages::train::adopt(src, &c.cfg, d));
             }
             // Evaluation settings are not part of training: changing them retrains nothing.
-            r.run(s.name, &[s.upstream, &ForecastConfig::section_json(&c.cfg.models.training_part())], &outs, |d| {
-                stages::train::run(&win_dir, &c.cfg.models, d, c.opts.progress)
-            })
+            let mut inputs = vec![s.upstream.to_string(), ForecastConfig::section_json(&c.cfg.models.training_part())];
+            // A fitted spread is fitted on K samples per validation window.
+            if c.cfg.models.spread != models::spread::Spread::None {
+                inputs.push(format!("spread_k={}", c.cfg.evaluate.k));
+            }
+            let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+            r.run(s.name, &inputs, &outs, |d| stages::train::run(&win_dir, &c.cfg.models, c.cfg.evaluate.k, d, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, train_dir, dir) = (r.dir("window"), r.dir("train"), r.dir(s.name));

@@ -85,7 +85,7 @@ impl Prediction {
                 // In the samples' order, not the sorted one: the same sum as the samples give.
                 let mean = |f: usize| raw.iter().map(|s| s[j][f]).sum::<f64>() / raw.len() as f64;
                 let band = |level: f64| {
-                    let q = |f: usize, p: f64| crate::engine::metrics::quantile_sorted(&cols[f], p);
+                    let q = |f: usize, p: f64| crate::engine::metrics::ensemble_quantile_sorted(&cols[f], p);
                     let lh = |f: usize| [q(f, (1.0 - level) / 2.0), q(f, (1.0 + level) / 2.0)];
                     Band { lon: lh(0), lat: lh(1), alt_m: lh(2) }
                 };
@@ -224,8 +224,9 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
     let kind = crate::engine::util::parse_serde_name::<crate::engine::models::DeviceKind>("device", device)?;
     let steps = steps.unwrap_or(card.domain.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
-    let (_, unet) = crate::engine::models::card::load::<super::stages::train::ForecastCard>(model_dir, kind, 1)?;
-    let f = TcfmForecaster { unet, norm: card.domain.normalisation.clone(), target: card.domain.target.clone(), steps };
-    let samples = f.forecast(&h, card.horizon, card.domain.step_s as f64, k, seed)?;
-    Ok(Prediction::new(card.model.name().to_string(), steps, card.domain.step_s, seed, warnings, &samples))
+    let (card, unet) = crate::engine::models::card::load::<super::stages::train::ForecastCard>(model_dir, kind, 1)?;
+    let (model, horizon, step_s) = (card.model, card.horizon, card.domain.step_s);
+    let f = TcfmForecaster::from_card(unet, card.domain, steps);
+    let samples = f.forecast(&h, horizon, step_s as f64, k, seed)?;
+    Ok(Prediction::new(model.name().to_string(), steps, step_s, seed, warnings, &samples))
 }

@@ -3,6 +3,7 @@
 
 pub mod baselines;
 pub mod flightbert;
+pub mod spread;
 pub mod target;
 pub mod tcfm;
 

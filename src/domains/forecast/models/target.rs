@@ -29,6 +29,35 @@ pub enum TargetKind {
     /// standard profiles' (README).
     #[default]
     IncrementsPosition,
+    /// `increments_position` anchored to constant velocity for the first minutes: step j of
+    /// longitude and latitude is measured from step j − 1 moved on by w_j times the last
+    /// history step's velocity, the altitude from the last point moved on by Σ w_i times its
+    /// vertical step, with w_j = 1 − j/A falling to 0 at A = [`KINEMATIC_STEPS`] (altitude:
+    /// [`KINEMATIC_ALTITUDE_STEPS`]). A sample that outputs zeros flies constant velocity at
+    /// first, so the near steps' scale (the 99th percentile of how far flights depart from it)
+    /// is a small fraction of a step and the network's error there a small fraction of constant
+    /// velocity's; far steps are plain increments, whose scale an anchor kept to 30 minutes
+    /// doubled (a turn's step departs from the old velocity by up to twice a step).
+    Kinematic,
+}
+
+/// `kinematic`: the horizontal anchor fades out over the first 10 minutes ...
+pub const KINEMATIC_STEPS: usize = 20;
+/// ... the vertical one over the first 2 (climbs and descents end).
+pub const KINEMATIC_ALTITUDE_STEPS: usize = 4;
+
+/// What the history encoder sees per history point (`models.history`).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum HistoryKind {
+    /// Normalised positions (the reference), and with a relative target each point's
+    /// displacement from the last one beside them.
+    #[default]
+    Positions,
+    /// No longitude or latitude: each point's displacement from the last one, its step's
+    /// velocity (over the train windows' 99th percentile of a step) and the normalised
+    /// altitude. The network cannot read a route off where the aircraft is, only how it moves.
+    Motion,
 }
 
 /// A known channel beside the future's features, pinned at every step (`models.clock`): with
@@ -87,6 +116,18 @@ pub struct TargetTransform {
     /// clamped to it (sinh grows fast, so an out-of-range sample must not fly to space).
     #[serde(default)]
     pub altitude_knee_max: f64,
+    /// Per feature A, over how many future steps the last history velocity's weight falls from
+    /// 1 to 0 (w_j = 1 − j/A; with `velocity_steps` > 0); empty: weight 1 at every step
+    /// (`residual`, which came first).
+    #[serde(default)]
+    pub anchor_steps: Vec<usize>,
+    /// What the encoder sees (targets written before the choice existed: `positions`).
+    #[serde(default)]
+    pub history: HistoryKind,
+    /// With `motion` histories: per feature, the 99th percentile of one history step's
+    /// displacement in the train windows.
+    #[serde(default)]
+    pub velocity_scale: Vec<f64>,
 }
 
 impl TargetTransform {
@@ -101,7 +142,30 @@ impl TargetTransform {
             altitude_relative: false,
             altitude_knee: 0.0,
             altitude_knee_max: 0.0,
+            anchor_steps: vec![],
+            history: HistoryKind::Positions,
+            velocity_scale: vec![],
         }
+    }
+
+    /// With `kind` histories; `motion` fits its velocity scales (and the displacement scales,
+    /// which only relative targets had) on `windows`.
+    pub fn with_history(self, kind: HistoryKind, windows: &[Window], norm: &Normalisation) -> Self {
+        if kind == HistoryKind::Positions {
+            return self;
+        }
+        let (mut oldest, mut step): (Vec<Vec<f64>>, Vec<Vec<f64>>) = (vec![vec![]; 3], vec![vec![]; 3]);
+        for w in windows {
+            let hist_n = normalised(&w.history, norm);
+            let last = hist_n[hist_n.len() - 1];
+            for f in 0..3 {
+                oldest[f].push((hist_n[0][f] - last[f]).abs());
+                step[f].extend(hist_n.windows(2).map(|p| (p[1][f] - p[0][f]).abs()));
+            }
+        }
+        let q = |v: &mut Vec<Vec<f64>>| v.iter_mut().map(|v| quantile99(v).max(1e-4)).collect::<Vec<f64>>();
+        let history_scale = if self.history_scale.is_empty() { q(&mut oldest) } else { self.history_scale.clone() };
+        Self { history: kind, velocity_scale: q(&mut step), history_scale, ..self }
     }
 
     /// With the altitude's displacements compressed above `knee_m` metres (0: unchanged; only
@@ -152,6 +216,14 @@ impl TargetTransform {
             TargetKind::Residual => Self { velocity_steps: 2, ..Self::absolute() }.fitted(windows, norm),
             TargetKind::Increments => Self { increments: true, ..Self::absolute() }.fitted(windows, norm),
             TargetKind::IncrementsPosition => Self { increments: true, altitude_relative: true, ..Self::absolute() }.fitted(windows, norm),
+            TargetKind::Kinematic => Self {
+                increments: true,
+                altitude_relative: true,
+                velocity_steps: 1,
+                anchor_steps: vec![KINEMATIC_STEPS, KINEMATIC_STEPS, KINEMATIC_ALTITUDE_STEPS],
+                ..Self::absolute()
+            }
+            .fitted(windows, norm),
         }
     }
 
@@ -161,15 +233,39 @@ impl TargetTransform {
         Ok(Self::of(kind, windows, norm))
     }
 
-    /// Where step j's target is measured from (normalised), given the normalised history.
+    /// Where step j's target is measured from (normalised), given the normalised history,
+    /// when it is not measured from step j − 1: the last point moved on by the velocity's
+    /// weights of steps 0..=j.
     pub fn origin(&self, hist_n: &[[f64; 3]], j: usize, f: usize) -> f64 {
-        let n = hist_n.len();
-        let last = hist_n[n - 1][f];
-        let k = self.velocity_steps;
-        if k == 0 || n <= k {
+        let last = hist_n[hist_n.len() - 1][f];
+        let v = self.velocity(hist_n, f);
+        if v == 0.0 {
             return last;
         }
-        last + (j + 1) as f64 * (last - hist_n[n - 1 - k][f]) / k as f64
+        last + (0..=j).map(|i| self.weight(f, i)).sum::<f64>() * v
+    }
+
+    /// The last history velocity of feature f per step (0 without `velocity_steps`).
+    fn velocity(&self, hist_n: &[[f64; 3]], f: usize) -> f64 {
+        let (n, k) = (hist_n.len(), self.velocity_steps);
+        if k == 0 || n <= k {
+            return 0.0;
+        }
+        (hist_n[n - 1][f] - hist_n[n - 1 - k][f]) / k as f64
+    }
+
+    /// The velocity's weight at future step j of feature f.
+    fn weight(&self, f: usize, j: usize) -> f64 {
+        match self.anchor_steps.get(f) {
+            None => 1.0,
+            Some(&a) => (1.0 - j as f64 / a as f64).max(0.0),
+        }
+    }
+
+    /// Where step j (> 0) of a feature measured step to step starts: the step before, moved
+    /// on by the velocity's weight at j.
+    fn after_previous(&self, hist_n: &[[f64; 3]], prev: f64, j: usize, f: usize) -> f64 {
+        prev + self.weight(f, j) * self.velocity(hist_n, f)
     }
 
     /// This kind of relative target (`velocity_steps`, `increments`) with its scales fitted on
@@ -203,7 +299,11 @@ impl TargetTransform {
         (0..fut_n.len())
             .map(|j| {
                 [0, 1, 2].map(|f| {
-                    let from = if self.steps_from_previous(f) && j > 0 { fut_n[j - 1][f] } else { self.origin(hist_n, j, f) };
+                    let from = if self.steps_from_previous(f) && j > 0 {
+                        self.after_previous(hist_n, fut_n[j - 1][f], j, f)
+                    } else {
+                        self.origin(hist_n, j, f)
+                    };
                     fut_n[j][f] - from
                 })
             })
@@ -239,7 +339,7 @@ impl TargetTransform {
                     return y(j, f);
                 }
                 let from = match out.last() {
-                    Some(prev) if self.steps_from_previous(f) => prev[f],
+                    Some(prev) if self.steps_from_previous(f) => self.after_previous(hist_n, prev[f], j, f),
                     _ => self.origin(hist_n, j, f),
                 };
                 from + self.expand(j, f, y(j, f))
@@ -280,23 +380,32 @@ impl TargetTransform {
         })
     }
 
-    /// Features per history step the encoder sees: 3 (positions) or 6 (displacement | position).
+    /// Features per history step the encoder sees: 3 (positions), 6 (displacement |
+    /// position) or, with `motion`, 7 (displacement | velocity | altitude).
     pub fn history_features(&self) -> usize {
-        if self.history_scale.is_empty() {
-            3
-        } else {
-            6
+        match (self.history, self.history_scale.is_empty()) {
+            (HistoryKind::Motion, _) => 7,
+            (HistoryKind::Positions, true) => 3,
+            (HistoryKind::Positions, false) => 6,
         }
     }
 
     /// Appends one window's encoder input: `hist_n` normalised positions, oldest first.
     pub fn encode_history(&self, hist_n: &[[f64; 3]], out: &mut Vec<f32>) {
         let Some(last) = hist_n.last() else { return };
-        for p in hist_n {
+        for (i, p) in hist_n.iter().enumerate() {
             if !self.history_scale.is_empty() {
                 out.extend((0..3).map(|f| ((p[f] - last[f]) / self.history_scale[f]) as f32));
             }
-            out.extend(p.iter().map(|&v| v as f32));
+            match self.history {
+                HistoryKind::Positions => out.extend(p.iter().map(|&v| v as f32)),
+                HistoryKind::Motion => {
+                    // The oldest point has no step before it: it repeats the next one's.
+                    let (a, b) = if i == 0 { (0, 1.min(hist_n.len() - 1)) } else { (i - 1, i) };
+                    out.extend((0..3).map(|f| ((hist_n[b][f] - hist_n[a][f]) / self.velocity_scale[f]) as f32));
+                    out.push(p[2] as f32);
+                }
+            }
         }
     }
 }
@@ -342,4 +451,111 @@ pub fn window_set(windows: &[Window], norm: &Normalisation, target: &TargetTrans
 /// The reference's target: normalised positions, nothing else.
 pub fn absolute_window_set(windows: &[Window], norm: &Normalisation) -> WindowSet {
     window_set(windows, norm, &TargetTransform::absolute())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domains::forecast::data::Range;
+
+    /// Turning, climbing aircraft at different speeds: 10 history points, 60 future ones.
+    fn windows() -> (Vec<Window>, Normalisation) {
+        let mut out = Vec::new();
+        for i in 0..40 {
+            let (v, turn, climb) = (0.01 + 0.0005 * i as f64, 0.002 * (i % 7) as f64 - 0.006, 5.0 * (i % 5) as f64 - 10.0);
+            let mut p = [10.0 + 0.1 * i as f64, 50.0 - 0.05 * i as f64, 3000.0 + 100.0 * i as f64];
+            let mut heading = 0.3 * i as f64;
+            let pts: Vec<[f64; 3]> = (0..70)
+                .map(|j| {
+                    if j >= 10 {
+                        heading += turn;
+                    }
+                    p = [p[0] + v * heading.cos(), p[1] + v * heading.sin(), p[2] + if j < 40 { climb * 30.0 } else { 0.0 }];
+                    p
+                })
+                .collect();
+            out.push(Window {
+                window_id: i,
+                flight_id: format!("f{i}"),
+                start_time: 0,
+                history: pts[..10].to_vec(),
+                future: pts[10..].to_vec(),
+            });
+        }
+        let norm = Normalisation {
+            lon: Range { min: 9.0, max: 16.0 },
+            lat: Range { min: 46.0, max: 52.0 },
+            alt_m: Range { min: 0.0, max: 12_000.0 },
+        };
+        (out, norm)
+    }
+
+    /// `kinematic`: a zero sample is the constant-velocity forecast at the first step and then
+    /// slows down to a stop at the anchor's end (lon/lat 10 min, the altitude 2), the futures
+    /// come back exactly, and the first step's scale is a small fraction of `increments_position`'s.
+    #[test]
+    fn the_kinematic_target_is_zero_on_constant_velocity_and_inverts_exactly() {
+        let (ws, norm) = windows();
+        let kin = TargetTransform::of(TargetKind::Kinematic, &ws, &norm);
+        let inc = TargetTransform::of(TargetKind::IncrementsPosition, &ws, &norm);
+        let h = ws[0].future.len();
+        for w in &ws {
+            let hist_n = normalised(&w.history, &norm);
+            let n = hist_n.len();
+            let v = [0, 1, 2].map(|f| hist_n[n - 1][f] - hist_n[n - 2][f]);
+            let zero = kin.decode_future(&hist_n, h, |_, _| 0.0);
+            // Σ_{i ≤ j} (1 − i/A)⁺ steps of velocity.
+            let travelled = |j: usize, a: usize| (0..=j.min(a)).map(|i| 1.0 - i as f64 / a as f64).sum::<f64>();
+            for (j, p) in zero.iter().enumerate() {
+                for f in 0..2 {
+                    let want = hist_n[n - 1][f] + travelled(j, KINEMATIC_STEPS) * v[f];
+                    assert!((p[f] - want).abs() < 1e-12, "step {j} feature {f}");
+                }
+                let alt = hist_n[n - 1][2] + travelled(j, KINEMATIC_ALTITUDE_STEPS) * v[2];
+                assert!((p[2] - alt).abs() < 1e-12, "step {j} altitude");
+            }
+            assert!((zero[0][0] - (hist_n[n - 1][0] + v[0])).abs() < 1e-12, "step 0 is constant velocity");
+            let fut_n = normalised(&w.future, &norm);
+            let enc = kin.encode_future(&hist_n, &fut_n);
+            let back = kin.decode_future(&hist_n, h, |j, f| enc[j][f]);
+            for j in 0..h {
+                for f in 0..3 {
+                    assert!((back[j][f] - fut_n[j][f]).abs() < 1e-9, "round trip step {j} feature {f}");
+                }
+            }
+        }
+        for f in 0..2 {
+            assert!(kin.scale[0][f] < 0.2 * inc.scale[0][f], "feature {f}: step-0 scale {} vs {}", kin.scale[0][f], inc.scale[0][f]);
+        }
+        assert_eq!(kin.history_features(), 6);
+    }
+
+    /// `motion` histories: no longitude or latitude among the encoder's inputs, so two windows
+    /// flown the same way in different places look the same; 7 features per point.
+    #[test]
+    fn motion_histories_hide_where_the_aircraft_is() {
+        let (ws, norm) = windows();
+        let t = TargetTransform::of(TargetKind::Kinematic, &ws, &norm).with_history(HistoryKind::Motion, &ws, &norm);
+        assert_eq!(t.history_features(), 7);
+        let mut moved = ws[3].clone();
+        for p in moved.history.iter_mut() {
+            p[0] += 2.0;
+            p[1] -= 1.5;
+        }
+        let (mut a, mut b) = (vec![], vec![]);
+        t.encode_history(&normalised(&ws[3].history, &norm), &mut a);
+        t.encode_history(&normalised(&moved.history, &norm), &mut b);
+        assert_eq!(a.len(), 10 * 7);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+        }
+        // The velocity channels are O(1) (the 99th percentile of a step), not 1/100 of the region.
+        let vmax = a.chunks(7).map(|c| c[3].abs().max(c[4].abs())).fold(0f32, f32::max);
+        assert!((0.2..=1.5).contains(&vmax), "velocity channel amplitude {vmax}");
+        let pos = TargetTransform::of(TargetKind::Kinematic, &ws, &norm);
+        let mut c = vec![];
+        pos.encode_history(&normalised(&moved.history, &norm), &mut c);
+        assert_eq!(c.len(), 10 * 6);
+        assert_eq!(pos.with_history(HistoryKind::Positions, &ws, &norm), TargetTransform::of(TargetKind::Kinematic, &ws, &norm));
+    }
 }

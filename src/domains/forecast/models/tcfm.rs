@@ -50,6 +50,12 @@ pub struct ModelsConfig {
     /// [`crate::domains::forecast::stages::window::turned_copies`]).
     pub augment: crate::domains::forecast::data::Augment,
     pub augment_copies: usize,
+    /// What the history encoder sees: "positions" (the reference's, with displacements beside
+    /// them for relative targets) or "motion" (no longitude or latitude), see [`super::target::HistoryKind`].
+    pub history: super::target::HistoryKind,
+    /// "none" (as sampled) or "fitted": the samples' spread about their mean scaled per step
+    /// and feature to the validation flights' errors, see [`super::spread`].
+    pub spread: super::spread::Spread,
     pub unet: UnetConfig,
     pub train: TrainConfig,
     pub flightbert: super::flightbert::FlightBertConfig,
@@ -97,10 +103,13 @@ impl ModelsConfig {
             crate::domains::forecast::data::Augment::Rotations => Part::Augmented(base, (self.augment, self.augment_copies)),
         };
         // Added later, like the augmentation: without a knee, what it was before.
-        if self.altitude_knee_ft > 0.0 {
-            Knee::Knee(part, self.altitude_knee_ft)
+        let knee = if self.altitude_knee_ft > 0.0 { Knee::Knee(part, self.altitude_knee_ft) } else { Knee::Linear(part) };
+        // Added later still: with the first choices, what it was before.
+        let later = (self.history, self.spread);
+        if later == Default::default() {
+            Part::Plain(knee)
         } else {
-            Knee::Linear(part)
+            Part::Augmented(knee, later)
         }
     }
 
@@ -163,6 +172,8 @@ impl ModelsConfig {
                 altitude_knee_ft: 0.0,
                 augment: Default::default(),
                 augment_copies: 3,
+                history: Default::default(),
+                spread: Default::default(),
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
                 // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
@@ -202,6 +213,8 @@ impl ModelsConfig {
                 altitude_knee_ft: 0.0,
                 augment: Default::default(),
                 augment_copies: 3,
+                history: Default::default(),
+                spread: Default::default(),
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
@@ -227,12 +240,29 @@ impl ModelsConfig {
     }
 }
 
+/// Forecast's part of a trained model's card: everything `pipeline predict --model <dir>`
+/// needs besides the weights and the network.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ForecastCard {
+    pub normalisation: Normalisation,
+    pub target: TargetTransform,
+    pub sampling_steps: usize,
+    pub history: usize,
+    pub step_s: i64,
+    /// Per future step and feature, the factor the samples' spread is scaled by (`models.spread`;
+    /// empty: as sampled, and what cards written before the option have).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread: Vec<[f64; 3]>,
+}
+
 /// A trained U-Net model (T-CFM or DDPM) as a forecaster.
 pub struct TcfmForecaster {
     pub unet: TrainedUnet,
     pub norm: Normalisation,
     pub target: TargetTransform,
     pub steps: usize,
+    /// Per future step and feature, the factor the samples' spread is scaled by (empty: as sampled).
+    pub spread: Vec<[f64; 3]>,
 }
 
 impl TcfmForecaster {
@@ -248,7 +278,12 @@ impl TcfmForecaster {
         device_kind: crate::engine::models::DeviceKind,
         device: Device,
     ) -> Self {
-        Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps }
+        Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps, spread: vec![] }
+    }
+
+    /// The model of a card's domain part (its normalisation, target and spread).
+    pub fn from_card(unet: TrainedUnet, card: ForecastCard, steps: usize) -> Self {
+        Self { unet, norm: card.normalisation, target: card.target, steps, spread: card.spread }
     }
 
     /// Samples for many windows: `k` per window, windows in chunks of the model's batch.
@@ -274,13 +309,14 @@ impl TcfmForecaster {
             });
             let v = self.unet.sample(&Cond::tokens(hist), chunk.len(), future, k, self.steps, seed, c, pin.as_ref())?;
             for (w, hist_n) in hists_n.iter().enumerate() {
-                let samples = (0..k)
+                let mut samples: Vec<Vec<Pos>> = (0..k)
                     .map(|s| {
                         let base = (w * k + s) * future * f;
                         let fut_n = self.target.decode_future(hist_n, future, |j, c| v[base + j * f + c] as f64);
                         fut_n.into_iter().map(|p| [0, 1, 2].map(|c| r[c].denormalise(p[c]))).collect()
                     })
                     .collect();
+                super::spread::apply(&mut samples, &self.spread);
                 out.push(samples);
             }
         }

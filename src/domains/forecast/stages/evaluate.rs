@@ -7,30 +7,15 @@ use anyhow::Result;
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field};
 
-use super::train::{ForecastCard, ModelCard};
+use super::train::ModelCard;
 use super::window::read_windows;
 use crate::domains::forecast::config::ForecastConfig;
-use crate::domains::forecast::data::Normalisation;
 use crate::domains::forecast::metrics::{distribution_rows, evaluate, implausible_share, training_envelope, Envelope};
 use crate::domains::forecast::models::baselines::{ConstantVelocity, KalmanCv};
-use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::domains::forecast::models::Forecaster;
 use crate::engine::metrics::{score_models, subset, write_metrics, MetricRow};
 use crate::engine::models::Generative;
 use crate::engine::stage::StageSummary;
-
-/// A trained U-Net model of a workdir's train stage, ready to sample (rebuilt from its card).
-pub fn load_model(
-    train_dir: &Path,
-    model: Generative,
-    models: &ModelsConfig,
-    norm: &Normalisation,
-    steps: usize,
-) -> Result<TcfmForecaster> {
-    let dir = train_dir.join(model.name());
-    let (card, unet) = crate::engine::models::card::load::<ForecastCard>(&dir, models.device, models.eval_batch)?;
-    Ok(TcfmForecaster { unet, norm: norm.clone(), target: card.domain.target, steps })
-}
 
 /// The windows of one split, or of all three in split order.
 pub fn scored_windows(
@@ -67,12 +52,12 @@ fn load_models(
         None => super::train::metadata(window_dir)?.normalisation,
     };
     let mut study = Vec::new();
-    if let (Some(norm), false) = (norm.as_ref(), test.is_empty()) {
+    if let (Some(_), false) = (norm.as_ref(), test.is_empty()) {
         models.push(Box::new(load_flightbert(train_dir, fcfg, test)?));
         for model in Generative::ALL {
             let n = fcfg.models.sampling_steps_of(model);
-            models.push(Box::new(load_model(train_dir, model, &fcfg.models, norm, n)?));
-            study.extend(steps_study(test, train_dir, model, fcfg, norm, envelope)?);
+            models.push(Box::new(super::train::load_model(train_dir, model, &fcfg.models, n)?));
+            study.extend(steps_study(test, train_dir, model, fcfg, envelope)?);
         }
     }
     Ok((models, study))
@@ -213,7 +198,6 @@ fn steps_study(
     train_dir: &Path,
     model: Generative,
     fcfg: &ForecastConfig,
-    norm: &Normalisation,
     env: &Envelope,
 ) -> Result<Vec<(StepTiming, Vec<MetricRow>)>> {
     let windows = subset(test, fcfg.models.steps_study_windows);
@@ -224,7 +208,7 @@ fn steps_study(
     let k = fcfg.evaluate.k;
     let mut out = Vec::new();
     // One load of the weights; only the number of steps changes between runs.
-    let mut m = load_model(train_dir, model, &fcfg.models, norm, 1)?;
+    let mut m = super::train::load_model(train_dir, model, &fcfg.models, 1)?;
     let name = model.name();
     for &n in &fcfg.models.steps_study {
         m.steps = n;

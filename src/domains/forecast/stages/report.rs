@@ -144,8 +144,8 @@ pub fn calibration_table(rows: &[MetricRow]) -> String {
     }
     let mut md = String::from(
         "\n## Calibration: the truth inside the samples' central bands\n\nShare of test windows whose true value lies between the samples' (100 − p)/2-th and (100 + p)/2-th \
-         percentiles, per band p, feature and horizon (15 / 30 min, mean ± std over seeds); a calibrated sampler covers p % (the reliability diagram below draws every band from \
-         10 to 95 %).\n\n| model | band | lon 15 / 30 min | lat 15 / 30 min | alt 15 / 30 min |\n|---|---|---|---|---|\n",
+         percentiles (read at plotting positions p·(K + 1): a calibrated ensemble of K samples covers p %), per band p, feature and horizon (15 / 30 min, mean ± std over seeds); a calibrated sampler covers p % (the reliability diagram below draws every band from \
+         10 to 95 %). A band wider than (K − 1)/(K + 1) (82 % for K = 10) has the extreme samples for edges and covers at most that share.\n\n| model | band | lon 15 / 30 min | lat 15 / 30 min | alt 15 / 30 min |\n|---|---|---|---|---|\n",
     );
     for m in &models {
         for band in [50, 80, 95] {
@@ -209,11 +209,24 @@ fn steps_table(rows: &[MetricRow], metrics_dir: &Path, split: crate::domains::fo
 
 /// Mean over seeds of one metric cell (None when absent).
 fn mean_of(rows: &[MetricRow], model: &str, steps: Option<i64>, metric: &str, feature: &str, horizon: Option<f64>) -> Option<f64> {
+    mean_in(rows, "mean_of_k", model, steps, metric, feature, horizon)
+}
+
+/// [`mean_of`] over the rows of another aggregate (`ensemble`: CRPS, coverage).
+fn mean_in(
+    rows: &[MetricRow],
+    aggregate: &str,
+    model: &str,
+    steps: Option<i64>,
+    metric: &str,
+    feature: &str,
+    horizon: Option<f64>,
+) -> Option<f64> {
     let v: Vec<f64> = rows
         .iter()
         .filter(|r| {
             r.model == model
-                && r.aggregate == "mean_of_k"
+                && r.aggregate == aggregate
                 && r.metric == metric
                 && r.feature == feature
                 && steps.is_none_or(|s| r.sampling_steps == s)
@@ -222,6 +235,62 @@ fn mean_of(rows: &[MetricRow], model: &str, steps: Option<i64>, metric: &str, fe
         .map(|r| r.value)
         .collect();
     (!v.is_empty()).then(|| mean_std(&v).0)
+}
+
+/// T-CFM judged as a probabilistic forecaster, goal by goal: its first step (30 s ahead)
+/// against constant velocity (within 1.1×), its central 80 % band's coverage at 15 and 30 min
+/// (75–85 %), and its CRPS against the best baseline's in each cell (10 % better); each line
+/// says met or not.
+fn goal_findings(rows: &[MetricRow]) -> String {
+    let mut md = String::new();
+    let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
+    let first: Vec<(&str, f64)> = FEATURES
+        .iter()
+        .filter_map(|(f, fl)| {
+            Some((*fl, mean_of(rows, "tcfm", None, "mae", f, Some(0.0))? / mean_of(rows, "constant_velocity", None, "mae", f, Some(0.0))?))
+        })
+        .collect();
+    if !first.is_empty() {
+        let cells: Vec<String> = first.iter().map(|(f, r)| format!("{f} {r:.2}×")).collect();
+        let ok = first.iter().all(|(_, r)| *r <= 1.1);
+        let _ = writeln!(
+            md,
+            "- First step (30 s ahead), T-CFM's MAE over constant velocity's: {} (goal within 1.1×: {}).",
+            cells.join(", "),
+            verdict(ok)
+        );
+    }
+    let (mut cover, mut crps) = (Vec::new(), Vec::new());
+    for h in [15.0, 30.0] {
+        for (f, fl) in FEATURES {
+            if let Some(c) = mean_in(rows, "ensemble", "tcfm", None, "coverage_80", f, Some(h)) {
+                cover.push((format!("{fl} {h:.0}"), c));
+            }
+            let best = ["constant_velocity", "kalman_cv", "flightbert"]
+                .iter()
+                .filter_map(|m| Some((*m, mean_in(rows, "ensemble", m, None, "crps", f, Some(h))?)))
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            if let (Some(t), Some((_, b))) = (mean_in(rows, "ensemble", "tcfm", None, "crps", f, Some(h)), best) {
+                crps.push((format!("{fl} {h:.0}"), 100.0 * (t - b) / b.abs().max(1e-12)));
+            }
+        }
+    }
+    if !cover.is_empty() {
+        let cells: Vec<String> = cover.iter().map(|(l, c)| format!("{l} min {:.0} %", 100.0 * c)).collect();
+        let ok = cover.iter().all(|(_, c)| (0.75..=0.85).contains(c));
+        let _ = writeln!(md, "- T-CFM's central 80 % band holds the truth for {} (goal 75–85 %: {}).", cells.join(", "), verdict(ok));
+    }
+    if !crps.is_empty() {
+        let cells: Vec<String> = crps.iter().map(|(l, p)| format!("{l} min {p:+.0} %")).collect();
+        let ok = crps.iter().all(|(_, p)| *p <= -10.0);
+        let _ = writeln!(
+            md,
+            "- T-CFM's CRPS against the best baseline of each cell: {} (goal 10 % better everywhere: {}).",
+            cells.join(", "),
+            verdict(ok)
+        );
+    }
+    md
 }
 
 /// The paper's question answered from the numbers: T-CFM's mean-of-K MAE against each
@@ -273,6 +342,7 @@ pub fn findings(rows: &[MetricRow]) -> String {
     if let Some(line) = paper_average_finding(rows) {
         md.push_str(&line);
     }
+    md.push_str(&goal_findings(rows));
     for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
         let v: Vec<f64> =
             rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
@@ -568,8 +638,25 @@ mod tests {
             rows.push(row("tcfm_steps_study", 1, seed, "ade_km", "pos", f64::NAN, 21.0));
             rows.push(row("tcfm_steps_study", 100, seed, "ade_km", "pos", f64::NAN, 20.0));
         }
+        for (f, cv) in [("lon", 0.01), ("lat", 0.02), ("alt_ft", 50.0)] {
+            // Step 0 (horizon 0) above: CV at 2×; CRPS and coverage at 15 and 30 min.
+            for h in [15.0, 30.0] {
+                let mut c = row("tcfm", 10, 0, "crps", f, h, 0.5 * cv);
+                c.aggregate = "ensemble".into();
+                let mut b = row("flightbert", 0, 0, "crps", f, h, if f == "alt_ft" { 0.52 * cv } else { cv });
+                b.aggregate = "ensemble".into();
+                let mut cov = row("tcfm", 10, 0, "coverage_80", f, h, if f == "lat" { 0.6 } else { 0.8 });
+                cov.aggregate = "ensemble".into();
+                rows.extend([c, b, cov]);
+            }
+        }
         let md = findings(&rows);
         let line = |who: &str| md.lines().find(|l| l.contains(who)).unwrap_or_else(|| panic!("no line for {who}:\n{md}")).to_string();
+        assert!(line("First step").contains("lon 0.50×") && line("First step").contains("(goal within 1.1×: met)"), "{md}");
+        let band = line("80 % band");
+        assert!(band.contains("lat 15 min 60 %") && band.contains("**not met**"), "{band}");
+        let crps = line("CRPS against the best baseline");
+        assert!(crps.contains("lon 15 min -50 %") && crps.contains("alt 30 min -4 %") && crps.contains("**not met**"), "{crps}");
         assert!(line("constant velocity").contains("**beats** it on every feature"), "{md}");
         let fb = line("FlightBERT");
         assert!(

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use super::window::{read_windows, turned_copies, WindowMetadata};
 use crate::domains::forecast::data::{Augment, Window};
 use crate::domains::forecast::models::target::{unet_for, window_set, TargetTransform};
-use crate::domains::forecast::models::tcfm::ModelsConfig;
+use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::engine::models::card::{train_families, Families};
 use crate::engine::models::Generative;
 use crate::engine::stage::StageSummary;
@@ -19,16 +19,7 @@ pub fn metadata(window_dir: &Path) -> Result<WindowMetadata> {
         .with_context(|| format!("parsing {}", p.display()))
 }
 
-/// Forecast's part of a trained model's card: everything `pipeline predict --model <dir>`
-/// needs besides the weights and the network.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-pub struct ForecastCard {
-    pub normalisation: crate::domains::forecast::data::Normalisation,
-    pub target: TargetTransform,
-    pub sampling_steps: usize,
-    pub history: usize,
-    pub step_s: i64,
-}
+pub use crate::domains::forecast::models::tcfm::ForecastCard;
 
 /// A trained forecast model's card (`horizon`: the future steps).
 pub type ModelCard = crate::engine::models::card::ModelCard<ForecastCard>;
@@ -67,7 +58,38 @@ fn train_flightbert(cfg: &ModelsConfig, train_w: &[Window], val_w: &[Window], st
     Ok(fit.kept_step)
 }
 
-pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
+/// A trained U-Net of `train_dir` as a forecaster sampling with `steps` Euler steps, its target,
+/// normalisation and spread from its card.
+pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, steps: usize) -> Result<TcfmForecaster> {
+    let dir = train_dir.join(model.name());
+    let (card, unet) = crate::engine::models::card::load::<ForecastCard>(&dir, models.device, models.eval_batch)?;
+    Ok(TcfmForecaster::from_card(unet, card.domain, steps))
+}
+
+/// Fits each U-Net model's spread on the validation windows (K samples each at its main
+/// sampling steps) and writes the factors into its card.
+fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s: &mut StageSummary) -> Result<()> {
+    let val = crate::engine::metrics::subset(val_w, cfg.train.val_windows);
+    anyhow::ensure!(!val.is_empty(), "a fitted models.spread needs validation windows; the val split is empty");
+    let hist: Vec<Vec<[f64; 3]>> = val.iter().map(|w| w.history.clone()).collect();
+    let truth: Vec<Vec<[f64; 3]>> = val.iter().map(|w| w.future.clone()).collect();
+    for model in Generative::ALL {
+        let f = load_model(out_dir, model, cfg, cfg.sampling_steps_of(model))?;
+        // A seed of its own: the evaluation's seeds 0.. must not redraw these samples.
+        let samples = f.forecast_many(&hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1d)?;
+        let factors = crate::domains::forecast::models::spread::fit(&samples, &truth, cfg.spread);
+        let path = out_dir.join(model.name()).join("model.json");
+        let mut card: ModelCard = crate::engine::util::read_json(&path)?;
+        let mean = factors.iter().flatten().sum::<f64>() / (3 * factors.len()).max(1) as f64;
+        println!("train: {} spread fitted on {} validation windows (mean factor {mean:.2})", model.name(), val.len());
+        card.domain.spread = factors;
+        crate::engine::util::write_json_atomic(&path, &card)?;
+        s.add(&format!("{}_spread_windows", model.name()), val.len() as u64);
+    }
+    Ok(())
+}
+
+pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
     // Left by an earlier `pipeline evaluate` into this workdir: these models are trained here.
@@ -85,6 +107,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
     let target = TargetTransform::of(cfg.target, &train_w, &norm)
         .with_altitude_knee(cfg.altitude_knee_ft / crate::domains::forecast::metrics::FT_PER_M, &train_w, &norm)
+        .with_history(cfg.history, &train_w, &norm)
         .with_clock(cfg.clock);
     let (ts, vs) = (window_set(&train_w, &norm, &target), window_set(&val_w, &norm, &target));
     let unet = unet_for(&cfg.unet, &target);
@@ -102,6 +125,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         sampling_steps: cfg.sampling_steps_of(model),
         history: meta.history,
         step_s: meta.step_s,
+        spread: vec![],
     };
     let set = Families {
         name: "",
@@ -117,6 +141,9 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, out_dir: &Path, show_progress:
         domain: &card,
     };
     train_families(&set, out_dir, cfg.device, show_progress, &mut s)?;
+    if cfg.spread != crate::domains::forecast::models::spread::Spread::None {
+        fit_spreads(out_dir, cfg, &val_w, k, &mut s)?;
+    }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }
