@@ -152,6 +152,26 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
         md.contains("trained on the train windows and 2 turned and mirrored copies of each"),
         "the report must say what the models learnt from"
     );
+
+    // The first-step, history and spread options together: the models retrain, each card
+    // carries a spread factor per future step and feature fitted on the validation windows,
+    // the encoder sees motion, and the Findings judge the first step.
+    let lev = d.path().join("levers.toml");
+    let models = TINY_MODELS.replacen("[models]\n", "[models]\ntarget = \"kinematic\"\nhistory = \"motion\"\nspread = \"coverage\"\n", 1);
+    fs::write(&lev, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{models}", s(&d.path().join("reports")))).unwrap();
+    let fifth = ok(&pipeline(&["run", "forecast", "--config", s(&lev), "--store", s(&store), "--workdir", s(&work)]));
+    let train = fifth.lines().find(|l| l.starts_with("train:") && l.contains(" rows in")).unwrap_or_default();
+    assert!(count_in(train, "tcfm_spread_windows") > 0 && count_in(train, "ddpm_spread_windows") > 0, "{train}");
+    for m in ["tcfm", "ddpm"] {
+        let card: serde_json::Value =
+            serde_json::from_str(&fs::read_to_string(work.join(format!("train/{m}/model.json"))).unwrap()).unwrap();
+        let spread = card["spread"].as_array().expect("a fitted spread in the card");
+        assert_eq!(spread.len() as u64, card["horizon"].as_u64().unwrap(), "{m}: one factor triple per future step");
+        assert!(spread.iter().flat_map(|f| f.as_array().unwrap()).all(|v| v.as_f64().is_some_and(|v| v > 0.0 && v.is_finite())));
+        assert_eq!(card["target"]["history"], "motion");
+    }
+    let md = fs::read_to_string(work.join("report/report.md")).unwrap();
+    assert!(md.contains("First step (30 s ahead), T-CFM's MAE over constant velocity's"), "the Findings judge the first step");
 }
 
 /// `pipeline query` (feature `query`) on a full forecast workdir: its answers are DuckDB's and pyarrow's on the

@@ -70,7 +70,11 @@ pub fn load_model(train_dir: &Path, model: Generative, models: &ModelsConfig, st
 /// sampling steps) and writes the factors into its card.
 fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s: &mut StageSummary) -> Result<()> {
     let val = crate::engine::metrics::subset(val_w, cfg.train.val_windows);
-    anyhow::ensure!(!val.is_empty(), "a fitted models.spread needs validation windows; the val split is empty");
+    if val.is_empty() {
+        // Nothing to fit on: the samples stay as drawn, and the run says so.
+        tracing::warn!("models.spread: the val split has no windows, so the samples' spread is left as sampled");
+        return Ok(());
+    }
     let hist: Vec<Vec<[f64; 3]>> = val.iter().map(|w| w.history.clone()).collect();
     let truth: Vec<Vec<[f64; 3]>> = val.iter().map(|w| w.future.clone()).collect();
     for model in Generative::ALL {
