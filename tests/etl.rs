@@ -527,10 +527,18 @@ fn report_holds_the_models_table_and_flat_metrics() {
 fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
     let cfg = d.join("e.toml");
     fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n{TINY_MODELS}", s(&d.join("reports")))).unwrap();
+    // Nine hours of the committed ga sample (three aircraft-days), so every window scores in seconds.
     let ga = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/opensky/ga");
+    let hours: Vec<String> = ["2017-12-01-1[2-6]", "2018-05-30-1[67]", "2020-06-25-0[89]"]
+        .iter()
+        .map(|h| ga.join(format!("states_{h}.csv.tar")).to_string_lossy().into_owned())
+        .collect();
     let ework = d.join("eval-ga");
     let weights = fs::read(work.join("train/tcfm/ema.bpk")).unwrap();
-    let out = ok(&pipeline(&["evaluate", "--model", s(work), "--input", s(&ga), "--workdir", s(&ework), "--config", s(&cfg)]));
+    let mut args = vec!["evaluate", "--model", s(work), "--workdir", s(&ework), "--config", s(&cfg), "--input"];
+    args.extend(hours.iter().map(String::as_str));
+    let out = ok(&pipeline(&args));
+    assert!(line(&out, "ingest:").contains("9 files"), "{out}");
     assert!(line(&out, "train:").contains("files_copied") && !out.contains("final loss"), "nothing is trained:\n{out}");
     assert_eq!(fs::read(ework.join("train/tcfm/ema.bpk")).unwrap(), weights);
     let all: usize =

@@ -63,7 +63,11 @@ pub fn quantile_sorted(v: &[f64], q: f64) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
-    let x = q * (v.len() - 1) as f64;
+    interpolate(v, q * (v.len() - 1) as f64)
+}
+
+/// The sorted values read at fractional index x (0 ≤ x ≤ len − 1), linear between neighbours.
+fn interpolate(v: &[f64], x: f64) -> f64 {
     let (i, f) = (x.floor() as usize, x - x.floor());
     v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f
 }
@@ -78,9 +82,7 @@ pub fn ensemble_quantile_sorted(v: &[f64], p: f64) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
-    let x = (p * (v.len() + 1) as f64 - 1.0).clamp(0.0, (v.len() - 1) as f64);
-    let (i, f) = (x.floor() as usize, x - x.floor());
-    v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f
+    interpolate(v, (p * (v.len() + 1) as f64 - 1.0).clamp(0.0, (v.len() - 1) as f64))
 }
 
 /// The ensemble CRPS of K samples x against the truth y: E|X − y| − ½ E|X − X'| (the sample
@@ -89,9 +91,14 @@ pub fn crps(x: &mut [f64], y: f64) -> f64 {
     let k = x.len() as f64;
     x.sort_by(f64::total_cmp);
     let e1 = x.iter().map(|v| (v - y).abs()).sum::<f64>() / k;
-    // Σ_i Σ_j |x_i − x_j| = 2 Σ_i (2i − k + 1) x_(i) over the sorted samples.
-    let e2 = 2.0 * x.iter().enumerate().map(|(i, v)| (2.0 * i as f64 - k + 1.0) * v).sum::<f64>() / (k * k);
-    e1 - 0.5 * e2
+    e1 - 0.5 * mean_pair_distance_sorted(x)
+}
+
+/// E|X − X'| over all ordered pairs of sorted samples (pairs of a sample with itself included,
+/// as the ensemble CRPS counts them): Σ_i Σ_j |x_i − x_j| = 2 Σ_i (2i − k + 1) x_(i), in O(K).
+pub fn mean_pair_distance_sorted(x: &[f64]) -> f64 {
+    let k = x.len() as f64;
+    2.0 * x.iter().enumerate().map(|(i, v)| (2.0 * i as f64 - k + 1.0) * v).sum::<f64>() / (k * k)
 }
 
 pub fn mae(e: &[f64]) -> f64 {

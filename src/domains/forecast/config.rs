@@ -16,6 +16,25 @@ pub struct ForecastConfig {
     pub window: WindowConfig,
     pub evaluate: EvaluateConfig,
     pub models: crate::domains::forecast::models::tcfm::ModelsConfig,
+    pub report: ReportConfig,
+}
+
+/// What the report prints beside our own tables.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReportConfig {
+    pub paper_table: PaperTable,
+}
+
+/// A published table of the T-CFM paper printed beside ours (`../shared/reference/paper-tables.md`).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PaperTable {
+    #[default]
+    None,
+    /// Table II: the authors' Cessna (n202ga), FlightBERT against T-CFM, MAE and RMSE at 0/15/30 min.
+    #[serde(rename = "table_ii")]
+    TableII,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -247,6 +266,7 @@ impl Default for ForecastConfig {
             window: WindowConfig::default(),
             evaluate: EvaluateConfig::default(),
             models: Default::default(),
+            report: ReportConfig::default(),
         }
     }
 }
@@ -391,9 +411,11 @@ mod tests {
         let d = ForecastConfig::default();
         assert_eq!(file.models, d.models, "[models] of {} differs from the quick profile", path.display());
         assert_eq!(
-            (&file.clean, &file.segment, &file.resample, &file.window, &file.evaluate),
-            (&d.clean, &d.segment, &d.resample, &d.window, &d.evaluate)
+            (&file.clean, &file.segment, &file.resample, &file.window, &file.evaluate, &file.report),
+            (&d.clean, &d.segment, &d.resample, &d.window, &d.evaluate, &d.report)
         );
+        let n202ga = ForecastConfig::load(&path.with_file_name("forecast-n202ga.toml")).unwrap();
+        assert_eq!(n202ga.report.paper_table, PaperTable::TableII, "the authors' data prints their Table II");
     }
 
     /// A NaN passes every range check by comparing false, and an empty altitude band drops every

@@ -228,7 +228,11 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let trained = r.summary("train").map(|t| t.counts).unwrap_or_default();
             r.run(
                 s.name,
-                &[s.upstream, &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default()],
+                &[
+                    s.upstream,
+                    &c.cfg.run.reports_dir.as_deref().map(|d| d.to_string_lossy()).unwrap_or_default(),
+                    &ForecastConfig::section_json(&c.cfg.report),
+                ],
                 &[r.dir(s.name).join("report.md")],
                 |d| stages::report::run(&ev_dir, &win_dir, &c.cfg, &trained, store_fp, s.upstream, c.cfg.run.reports_dir.as_deref(), d),
             )

@@ -7,7 +7,6 @@ use serde::Serialize;
 
 use crate::domains::forecast::models::tcfm::TcfmForecaster;
 use crate::domains::forecast::models::{Forecaster, Pos};
-use crate::domains::forecast::stages::train::ModelCard;
 
 /// How `pipeline predict` prints its forecast.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -207,9 +206,8 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
         };
         bail!("{}: {what} (no model.json); give a T-CFM or DDPM folder such as work/forecast/train/tcfm", model_dir.display());
     }
-    let card: ModelCard =
-        serde_json::from_str(&std::fs::read_to_string(&card_path).with_context(|| format!("reading {}", card_path.display()))?)
-            .with_context(|| format!("parsing {}", card_path.display()))?;
+    let kind = crate::engine::util::parse_serde_name::<crate::engine::models::DeviceKind>("device", device)?;
+    let (card, unet) = crate::engine::models::card::load::<super::stages::train::ForecastCard>(model_dir, kind, 1)?;
     let h = read_history(history)?;
     if h.len() != card.domain.history {
         bail!(
@@ -221,10 +219,8 @@ pub fn predict(model_dir: &Path, history: &Path, k: usize, steps: Option<usize>,
         );
     }
     let warnings = check_history(&h, &card.domain.normalisation, history)?;
-    let kind = crate::engine::util::parse_serde_name::<crate::engine::models::DeviceKind>("device", device)?;
     let steps = steps.unwrap_or(card.domain.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
-    let (card, unet) = crate::engine::models::card::load::<super::stages::train::ForecastCard>(model_dir, kind, 1)?;
     let (model, horizon, step_s) = (card.model, card.horizon, card.domain.step_s);
     let f = TcfmForecaster::from_card(unet, card.domain, steps);
     let samples = f.forecast(&h, horizon, step_s as f64, k, seed)?;

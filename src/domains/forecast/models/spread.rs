@@ -50,8 +50,9 @@ pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Vec<[f
             for f in 0..3 {
                 let x: Vec<f64> = ks.iter().map(|s| s[j][f]).collect();
                 let m = x.iter().sum::<f64>() / x.len() as f64;
-                let d: Vec<f64> = x.iter().map(|v| v - m).collect();
-                let pair = d.iter().flat_map(|a| d.iter().map(move |b| (a - b).abs())).sum::<f64>() / (d.len() * d.len()) as f64;
+                let mut d: Vec<f64> = x.iter().map(|v| v - m).collect();
+                d.sort_by(f64::total_cmp);
+                let pair = crate::engine::metrics::mean_pair_distance_sorted(&d);
                 cells[j][f].push((d, y[j][f] - m, pair));
             }
         }

@@ -130,6 +130,20 @@ pub struct TargetTransform {
     pub velocity_scale: Vec<f64>,
 }
 
+/// Per feature, the 99th percentile over `windows` of how far the oldest history point lies from
+/// the last (normalised): the scale of the history's displacement channels.
+fn oldest_scale(windows: &[Window], norm: &Normalisation) -> Vec<f64> {
+    let mut oldest: Vec<Vec<f64>> = vec![Vec::with_capacity(windows.len()); 3];
+    for w in windows {
+        let hist_n = normalised(&w.history, norm);
+        let (first, last) = (hist_n[0], hist_n[hist_n.len() - 1]);
+        for (f, v) in oldest.iter_mut().enumerate() {
+            v.push((first[f] - last[f]).abs());
+        }
+    }
+    oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect()
+}
+
 impl TargetTransform {
     pub fn absolute() -> Self {
         Self {
@@ -154,18 +168,15 @@ impl TargetTransform {
         if kind == HistoryKind::Positions {
             return self;
         }
-        let (mut oldest, mut step): (Vec<Vec<f64>>, Vec<Vec<f64>>) = (vec![vec![]; 3], vec![vec![]; 3]);
+        let mut step: Vec<Vec<f64>> = vec![vec![]; 3];
         for w in windows {
             let hist_n = normalised(&w.history, norm);
-            let last = hist_n[hist_n.len() - 1];
-            for f in 0..3 {
-                oldest[f].push((hist_n[0][f] - last[f]).abs());
-                step[f].extend(hist_n.windows(2).map(|p| (p[1][f] - p[0][f]).abs()));
+            for (f, v) in step.iter_mut().enumerate() {
+                v.extend(hist_n.windows(2).map(|p| (p[1][f] - p[0][f]).abs()));
             }
         }
-        let q = |v: &mut Vec<Vec<f64>>| v.iter_mut().map(|v| quantile99(v).max(1e-4)).collect::<Vec<f64>>();
-        let history_scale = if self.history_scale.is_empty() { q(&mut oldest) } else { self.history_scale.clone() };
-        Self { history: kind, velocity_scale: q(&mut step), history_scale, ..self }
+        let history_scale = if self.history_scale.is_empty() { oldest_scale(windows, norm) } else { self.history_scale.clone() };
+        Self { history: kind, velocity_scale: step.iter_mut().map(|v| quantile99(v).max(1e-4)).collect(), history_scale, ..self }
     }
 
     /// With the altitude's displacements compressed above `knee_m` metres (0: unchanged; only
@@ -275,13 +286,8 @@ impl TargetTransform {
         // A high quantile, not the maximum: one glitchy window must not shrink every other
         // window's targets (a maximum made T-CFM's near-term altitude noisy).
         let mut abs: Vec<Vec<Vec<f64>>> = vec![vec![Vec::with_capacity(windows.len()); 3]; h];
-        let mut oldest: Vec<Vec<f64>> = vec![Vec::with_capacity(windows.len()); 3];
         for w in windows {
             let hist_n = normalised(&w.history, norm);
-            let (first, last) = (hist_n[0], hist_n[hist_n.len() - 1]);
-            for f in 0..3 {
-                oldest[f].push((first[f] - last[f]).abs());
-            }
             for (j, d) in self.displacements(&hist_n, &normalised(&w.future, norm)).into_iter().enumerate() {
                 for f in 0..3 {
                     abs[j][f].push(d[f].abs());
@@ -289,8 +295,7 @@ impl TargetTransform {
             }
         }
         let scale: Vec<[f64; 3]> = abs.into_iter().map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4))).collect();
-        let history_scale = oldest.iter_mut().map(|v| quantile99(v).max(1e-4)).collect();
-        Self { relative: true, scale, history_scale, clock: FutureClock::None, ..self }
+        Self { relative: true, scale, history_scale: oldest_scale(windows, norm), clock: FutureClock::None, ..self }
     }
 
     /// The unscaled targets of one window: each normalised future step minus where it is

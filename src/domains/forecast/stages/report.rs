@@ -295,8 +295,12 @@ fn goal_findings(rows: &[MetricRow]) -> String {
 
 /// The paper's question answered from the numbers: T-CFM's mean-of-K MAE against each
 /// baseline at 15 and 30 min, and 1-step against many-step sampling.
-pub fn findings(rows: &[MetricRow]) -> String {
+pub fn findings(rows: &[MetricRow], per_flight: Option<&[(String, usize)]>) -> String {
     let mut md = String::from("\n## Findings (computed from the tables below)\n\n");
+    if let Some(p) = per_flight {
+        md.push_str(&sample_finding(p));
+    }
+    md.push_str(&ade_finding(rows));
     if !rows.iter().any(|r| r.model == "tcfm") {
         md.push_str("No T-CFM results in this run.\n");
         return md;
@@ -376,16 +380,165 @@ pub fn findings(rows: &[MetricRow]) -> String {
     md
 }
 
+/// Fewer scored flights than this, or one flight holding more than [`MAX_FLIGHT_SHARE`] of the
+/// scored windows, and the Findings say the report cannot judge a model: windows of one flight
+/// are not independent draws, so its numbers describe those flights, not the forecaster.
+const MIN_JUDGED_FLIGHTS: usize = 10;
+const MAX_FLIGHT_SHARE: f64 = 1.0 / 3.0;
+
+/// The first finding: how many flights the scored windows come from, and how unevenly.
+fn sample_finding(per_flight: &[(String, usize)]) -> String {
+    let n: usize = per_flight.iter().map(|f| f.1).sum();
+    let Some((top, top_n)) = per_flight.iter().max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0))) else {
+        return "- Scored: no windows.\n".into();
+    };
+    let mut counts: Vec<usize> = per_flight.iter().map(|f| f.1).collect();
+    counts.sort_unstable();
+    let share = *top_n as f64 / n.max(1) as f64;
+    let mut md = format!(
+        "- Scored: {n} windows of {} flights (windows per flight: median {}, most {top_n}, {:.0} % of them, from `{top}`).",
+        per_flight.len(),
+        counts[counts.len() / 2],
+        100.0 * share
+    );
+    if per_flight.len() < MIN_JUDGED_FLIGHTS || share > MAX_FLIGHT_SHARE {
+        let _ = write!(
+            md,
+            " **Too few flights to judge a model** (fewer than {MIN_JUDGED_FLIGHTS} flights, or one flight above {:.0} % of the windows): the comparisons below describe these flights, not how the models forecast other flying.",
+            100.0 * MAX_FLIGHT_SHARE
+        );
+    }
+    md.push('\n');
+    md
+}
+
+/// Every model's ADE (mean of K) against constant velocity's; a model worse than constant
+/// velocity is flagged (a baseline below it is broken or meets flying it cannot forecast).
+fn ade_finding(rows: &[MetricRow]) -> String {
+    let ade = |m: &str| mean_of(rows, m, None, "ade_km", "pos", None);
+    let Some(cv) = ade("constant_velocity") else { return String::new() };
+    let mut cells = Vec::new();
+    let mut worse = Vec::new();
+    for (m, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM"), ("flightbert", "FlightBERT-style"), ("kalman_cv", "the CV Kalman filter")] {
+        if let Some(a) = ade(m) {
+            cells.push(format!("{label} {a:.1} km ({:+.0} %)", 100.0 * (a - cv) / cv.max(1e-12)));
+            if a > cv {
+                worse.push(label);
+            }
+        }
+    }
+    if cells.is_empty() {
+        return String::new();
+    }
+    let flag = if worse.is_empty() {
+        "every model is ahead of constant velocity".to_string()
+    } else {
+        format!("**worse than constant velocity: {}**", worse.join(", "))
+    };
+    format!("- ADE (mean of K) against constant velocity's {cv:.1} km: {}; {flag}.\n", cells.join(", "))
+}
+
+/// The scored windows per flight, from `evaluate/window_errors.parquet` (flight, windows);
+/// None for an evaluation that did not write it.
+fn windows_per_flight(metrics_dir: &Path) -> Result<Option<Vec<(String, usize)>>> {
+    use arrow_array::{Int64Array, StringArray};
+    let path = metrics_dir.join("window_errors.parquet");
+    if !path.exists() {
+        return Ok(None);
+    }
+    // Window ids are unique across the splits, so a window is counted once over the models.
+    let mut per: BTreeMap<String, std::collections::BTreeSet<i64>> = BTreeMap::new();
+    for b in crate::engine::parquet::read_batches(&path)? {
+        let b = b?;
+        let (f, w) = (
+            crate::engine::parquet::column::<StringArray>(&b, "flight_id")?,
+            crate::engine::parquet::column::<Int64Array>(&b, "window_id")?,
+        );
+        for i in 0..b.num_rows() {
+            if let Some(set) = per.get_mut(f.value(i)) {
+                set.insert(w.value(i));
+            } else {
+                per.insert(f.value(i).to_string(), [w.value(i)].into());
+            }
+        }
+    }
+    Ok(Some(per.into_iter().map(|(f, w)| (f, w.len())).collect()))
+}
+
+/// The paper's Table II (`../shared/reference/paper-tables.md`): per model, MAE then RMSE, each
+/// lon, lat (deg) and alt (ft) at 0 / 15 / 30 min.
+const TABLE_II: [(&str, [[f64; 9]; 2]); 2] = [
+    (
+        "FlightBERT",
+        [
+            [0.036, 0.127, 0.164, 0.024, 0.087, 0.102, 390.1, 1060.8, 1014.1],
+            [0.057, 0.188, 0.267, 0.035, 0.122, 0.161, 509.9, 1430.6, 1375.1],
+        ],
+    ),
+    (
+        "T-CFM",
+        [
+            [0.010, 0.098, 0.130, 0.006, 0.067, 0.075, 145.3, 853.3, 782.6],
+            [0.014, 0.160, 0.234, 0.009, 0.107, 0.141, 205.5, 1242.6, 1135.4],
+        ],
+    ),
+];
+
+/// The paper's Table II printed beside the same cells of this run, with what differs between
+/// the two (data, split, horizons) and how T-CFM fares against FlightBERT-style in each.
+fn table_ii(rows: &[MetricRow], step_s: i64, future: usize) -> String {
+    let ours = [("flightbert", "FlightBERT-style (ours)"), ("tcfm", "T-CFM (ours)"), ("constant_velocity", "constant velocity (ours)"), ("kalman_cv", "CV Kalman (ours)")];
+    let cell = |m: &str, metric: &str, i: usize| -> Option<f64> {
+        let (f, _) = FEATURES[i / 3];
+        mean_of(rows, m, None, metric, f, Some([0.0, 15.0, 30.0][i % 3]))
+    };
+    let mut md = format!(
+        "\n## The paper's Table II beside ours\n\nThe paper: one Cessna over two years, 474 trajectories, an 80/10/10 split, horizons 0 / 15 / 30 min. \
+         Ours: the part of that aircraft's data its authors committed (36 segments of one month), their `segments.csv` train/test split, the quick profile; {}. \
+         So the rows are the same aircraft and task, not the same test set, and a difference of a few percent is not a disagreement. Mean of K, lon/lat in degrees, altitude in feet.\n",
+        horizon_text(step_s, future)
+    );
+    for (k, metric) in ["mae", "rmse"].iter().enumerate() {
+        let up = metric.to_uppercase();
+        let _ = writeln!(
+            md,
+            "\n| model | lon {up} 0 | 15 | 30 | lat {up} 0 | 15 | 30 | alt {up} 0 | 15 | 30 |\n|---|---|---|---|---|---|---|---|---|---|"
+        );
+        let fmt = |i: usize, v: f64| if i >= 6 { format!("{v:.1}") } else { format!("{v:.3}") };
+        for (name, t) in TABLE_II {
+            let c: Vec<String> = (0..9).map(|i| fmt(i, t[k][i])).collect();
+            let _ = writeln!(md, "| {name} (paper) | {} |", c.join(" | "));
+        }
+        for (m, label) in ours {
+            let c: Vec<String> = (0..9).map(|i| cell(m, metric, i).map(|v| fmt(i, v)).unwrap_or_else(|| "–".into())).collect();
+            if c.iter().any(|x| x != "–") {
+                let _ = writeln!(md, "| {label} | {} |", c.join(" | "));
+            }
+        }
+    }
+    // T-CFM against FlightBERT-style cell by cell, as the paper claims it (better on all 18).
+    let gains: Vec<f64> = ["mae", "rmse"]
+        .iter()
+        .flat_map(|metric| (0..9).filter_map(move |i| Some(1.0 - cell("tcfm", metric, i)? / cell("flightbert", metric, i)?.abs().max(1e-12))))
+        .collect();
+    if !gains.is_empty() {
+        let _ = writeln!(
+            md,
+            "\nT-CFM better than FlightBERT-style on {} of {} cells here, {:.1} % on average (the paper: 18 of 18, 35.4 %).",
+            gains.iter().filter(|g| **g > 0.0).count(),
+            gains.len(),
+            100.0 * gains.iter().sum::<f64>() / gains.len() as f64
+        );
+    }
+    md
+}
+
 /// The forecast features of the findings: metric-row name and label.
 const FEATURES: [(&str, &str); 3] = [("lon", "lon"), ("lat", "lat"), ("alt_ft", "alt")];
 
-/// Issue 9's accuracy bar: T-CFM at least 35 % better than the FlightBERT-style model on the
-/// paper's average.
-const PAPER_AVERAGE_TARGET: f64 = 0.35;
-
 /// The paper's average against the FlightBERT-style model, 1 − model / FlightBERT-style over
 /// every MAE and RMSE cell (lon/lat/alt at 0/15/30 min, mean of K), for T-CFM (and DDPM beside
-/// it), with the target's verdict and T-CFM's three weakest cells; None without both models.
+/// it), with T-CFM's three weakest cells; None without both models.
 fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
     let cells = |model: &str| -> Vec<(String, f64)> {
         let mut v = Vec::new();
@@ -408,7 +561,6 @@ fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
         return None;
     }
     let a = avg(&t);
-    let verdict = if a >= PAPER_AVERAGE_TARGET { "met" } else { "**not met**" };
     let d = cells("ddpm");
     let ddpm = if d.is_empty() { String::new() } else { format!("; DDPM {:.1} %", 100.0 * avg(&d)) };
     t.sort_by(|x, y| x.1.total_cmp(&y.1));
@@ -416,10 +568,10 @@ fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
     let weakest: Vec<String> =
         t.iter().take(3).map(|(l, x)| format!("{l} {:.0} % {}", 100.0 * x.abs(), if *x < 0.0 { "worse" } else { "better" })).collect();
     Some(format!(
-        "- T-CFM against the FlightBERT-style model on the paper's average (1 − T-CFM / FlightBERT-style over the {} MAE and RMSE cells, lon/lat/alt at 0/15/30 min, mean of K): {:.1} % better (target {:.0} %: {verdict}{ddpm}); its weakest cells: {}.\n",
+        "- T-CFM against the FlightBERT-style model on the paper's average (1 − T-CFM / FlightBERT-style over the {} MAE and RMSE cells, lon/lat/alt at 0/15/30 min, mean of K): {:.1} % {} (the paper's Table II: 35.4 % better on its data{ddpm}); its weakest cells: {}. The paper's metric, not a goal here: a mean over samples rewards a collapsed sampler, so the goals below judge the forecaster by CRPS and coverage.\n",
         t.len(),
-        100.0 * a,
-        100.0 * PAPER_AVERAGE_TARGET,
+        100.0 * a.abs(),
+        if a >= 0.0 { "better" } else { "worse" },
         weakest.join(", ")
     ))
 }
@@ -502,8 +654,7 @@ fn opening(
         let _ = writeln!(
             md,
             "Split: the committed split file `{}` (sha256 `{}`), not the seeded split by flight; its spans are the flights. \
-             For the T-CFM authors' n202ga data this is their train/test split: the paper's Table II figures are not in our reference material, \
-             so they are not printed here (see README, \"The authors' data\").\n",
+             For the T-CFM authors' n202ga data this is their train/test split (`report.paper_table = \"table_ii\"` prints the paper's Table II beside ours).\n",
             f.display(),
             crate::engine::util::sha256_file(f).map(|h| h[..12].to_string()).unwrap_or_else(|_| "unreadable".into())
         );
@@ -544,7 +695,10 @@ pub fn run(
         crate::engine::util::read_json_if_present(&metrics_dir.join("adopted.json"))?;
     let mut md = opening(cfg, &meta, &rows, &run_id, trained_steps, adopted.as_ref());
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
-    md.push_str(&findings(&rows));
+    md.push_str(&findings(&rows, windows_per_flight(metrics_dir)?.as_deref()));
+    if cfg.report.paper_table == crate::domains::forecast::config::PaperTable::TableII {
+        md.push_str(&table_ii(&main, cfg.resample.step_s, cfg.window.future));
+    }
     md.push_str(&tables(&main));
     let plaus: Option<crate::domains::forecast::stages::evaluate::Plausibility> =
         crate::engine::util::read_json_if_present(&metrics_dir.join("plausibility.json"))?;
@@ -650,15 +804,35 @@ mod tests {
                 rows.extend([c, b, cov]);
             }
         }
-        let md = findings(&rows);
+        for seed in 0..2 {
+            // ADE: FlightBERT-style behind constant velocity, T-CFM ahead.
+            for (m, v) in [("tcfm", 20.0), ("constant_velocity", 40.0), ("flightbert", 50.0)] {
+                rows.push(row(m, if m == "tcfm" { 10 } else { 0 }, seed, "ade_km", "pos", 30.0, v));
+            }
+        }
+        // Two flights, one with 96 of the 100 windows: the report cannot judge.
+        let few = [("a".to_string(), 96), ("b".to_string(), 4)];
+        let md = findings(&rows, Some(&few));
         let line = |who: &str| md.lines().find(|l| l.contains(who)).unwrap_or_else(|| panic!("no line for {who}:\n{md}")).to_string();
+        assert!(md.lines().nth(3).unwrap().starts_with("- Scored: 100 windows of 2 flights"), "the sample comes first:\n{md}");
+        let scored = line("- Scored:");
+        assert!(scored.contains("most 96, 96 % of them, from `a`") && scored.contains("**Too few flights to judge a model**"), "{scored}");
+        let ade = line("- ADE (mean of K)");
+        assert!(
+            ade.contains("constant velocity's 40.0 km") && ade.contains("T-CFM 20.0 km (-50 %)") && ade.contains("**worse than constant velocity: FlightBERT-style**"),
+            "{ade}"
+        );
+        // Fifteen flights of 10 windows each: judged, no flag.
+        let many: Vec<(String, usize)> = (0..15).map(|i| (format!("f{i}"), 10)).collect();
+        let md_many = findings(&rows, Some(&many));
+        assert!(md_many.contains("150 windows of 15 flights (windows per flight: median 10") && !md_many.contains("Too few"), "{md_many}");
         assert!(line("First step").contains("lon 0.50×") && line("First step").contains("(goal within 1.1×: met)"), "{md}");
         let band = line("80 % band");
         assert!(band.contains("lat 15 min 60 %") && band.contains("**not met**"), "{band}");
         let crps = line("CRPS against the best baseline");
         assert!(crps.contains("lon 15 min -50 %") && crps.contains("alt 30 min -4 %") && crps.contains("**not met**"), "{crps}");
-        assert!(line("constant velocity").contains("**beats** it on every feature"), "{md}");
-        let fb = line("FlightBERT");
+        assert!(line("T-CFM against constant velocity").contains("**beats** it on every feature"), "{md}");
+        let fb = line("T-CFM against the FlightBERT-style model:");
         assert!(
             fb.contains("beats it on 4 of 6") && fb.contains("**not** on alt 15, alt 30 min") && fb.contains("alt 15 min +25 %"),
             "{fb}"
@@ -669,10 +843,15 @@ mod tests {
         let avg = line("paper's average");
         assert!(
             avg.contains("over the 9 MAE and RMSE cells")
-                && avg.contains(": 5.0 % better")
-                && avg.contains("**not met**")
+                && avg.contains(": 5.0 % better (the paper's Table II: 35.4 %")
+                && !avg.contains("not met")
                 && avg.contains("alt MAE 0 min 25 % worse"),
             "{avg}"
         );
+        // Table II: the paper's rows, ours beside them, and the cell count as the paper claims it.
+        let t2 = table_ii(&rows, 60, 60);
+        assert!(t2.contains("| T-CFM (paper) | 0.010 | 0.098 | 0.130 | 0.006 | 0.067 | 0.075 | 145.3 | 853.3 | 782.6 |"), "{t2}");
+        assert!(t2.contains("| T-CFM (ours) | 0.20") && t2.contains("| FlightBERT-style (ours) | 0.25"), "{t2}");
+        assert!(t2.contains("T-CFM better than FlightBERT-style on 6 of 9 cells here") && t2.contains("0/15/30 min are future indices 0, 14, 29"), "{t2}");
     }
 }
