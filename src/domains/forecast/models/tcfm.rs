@@ -208,13 +208,21 @@ impl ModelsConfig {
                 // from `relative`'s per-step noise), ADE 29.19 → 29.15 km, the paper's average vs
                 // FlightBERT-style −11.7 → −12.5 %; `increments` on all three features: 0.52 %,
                 // 29.81 km, −8.5 % (its altitude and near-term cells lose).
-                target: super::target::TargetKind::IncrementsPosition,
+                //
+                // Then (2026-12-21, docs/log.md; savan + ga validation flights, seed 0): the
+                // kinematic target (a zero sample flies constant velocity at first), motion
+                // histories (no absolute position to read a route off), an 80 %-coverage spread
+                // fitted on the validation flights and a 100-ft altitude knee, together: the first
+                // step's MAE 1.76 / 1.63 / 1.17 → 0.92 / 0.85 / 1.03× constant velocity's
+                // (lon/lat/alt), the 80 % band's coverage 0.54–0.77 → 0.76–0.85, ADE 29.07 → 28.56
+                // km; on n202ga's flights (models of savan + ga) the first step 15.8× → 3.7×.
+                target: super::target::TargetKind::Kinematic,
                 clock: super::target::FutureClock::None,
-                altitude_knee_ft: 0.0,
+                altitude_knee_ft: 100.0,
                 augment: Default::default(),
                 augment_copies: 3,
-                history: Default::default(),
-                spread: Default::default(),
+                history: super::target::HistoryKind::Motion,
+                spread: super::spread::Spread::Coverage,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
@@ -368,7 +376,13 @@ mod tests {
 
     #[test]
     fn augmentation_off_leaves_the_training_fingerprint_as_it_was() {
-        let q = ModelsConfig::profile(Profile::Quick);
+        // The quick profile as it was before any of the later options (knee, history, spread).
+        let q = ModelsConfig {
+            altitude_knee_ft: 0.0,
+            history: Default::default(),
+            spread: Default::default(),
+            ..ModelsConfig::profile(Profile::Quick)
+        };
         let before_the_option =
             (q.device, q.sigma, q.ddpm_timesteps, q.cfm_prediction, &q.target, &q.unet, &q.train, &q.flightbert, q.clock);
         fn text<T: Serialize>(v: &T) -> String {
