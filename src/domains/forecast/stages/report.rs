@@ -241,7 +241,7 @@ fn mean_in(
 /// against constant velocity (within 1.1×), its central 80 % band's coverage at 15 and 30 min
 /// (75–85 %), and its CRPS against the best baseline's in each cell (10 % better); each line
 /// says met or not.
-fn goal_findings(rows: &[MetricRow]) -> String {
+fn goal_findings(rows: &[MetricRow], step_s: i64) -> String {
     let mut md = String::new();
     let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
     let first: Vec<(&str, f64)> = FEATURES
@@ -255,7 +255,8 @@ fn goal_findings(rows: &[MetricRow]) -> String {
         let ok = first.iter().all(|(_, r)| *r <= 1.1);
         let _ = writeln!(
             md,
-            "- First step (30 s ahead), T-CFM's MAE over constant velocity's: {} (goal within 1.1×: {}).",
+            "- First step ({} ahead), T-CFM's MAE over constant velocity's: {} (goal within 1.1×: {}).",
+            ahead(step_s),
             cells.join(", "),
             verdict(ok)
         );
@@ -295,7 +296,7 @@ fn goal_findings(rows: &[MetricRow]) -> String {
 
 /// The paper's question answered from the numbers: T-CFM's mean-of-K MAE against each
 /// baseline at 15 and 30 min, and 1-step against many-step sampling.
-pub fn findings(rows: &[MetricRow], per_flight: Option<&[(String, usize)]>) -> String {
+pub fn findings(rows: &[MetricRow], per_flight: Option<&[(String, usize)]>, step_s: i64) -> String {
     let mut md = String::from("\n## Findings (computed from the tables below)\n\n");
     if let Some(p) = per_flight {
         md.push_str(&sample_finding(p));
@@ -346,7 +347,7 @@ pub fn findings(rows: &[MetricRow], per_flight: Option<&[(String, usize)]>) -> S
     if let Some(line) = paper_average_finding(rows) {
         md.push_str(&line);
     }
-    md.push_str(&goal_findings(rows));
+    md.push_str(&goal_findings(rows, step_s));
     for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
         let v: Vec<f64> =
             rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
@@ -695,7 +696,7 @@ pub fn run(
         crate::engine::util::read_json_if_present(&metrics_dir.join("adopted.json"))?;
     let mut md = opening(cfg, &meta, &rows, &run_id, trained_steps, adopted.as_ref());
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
-    md.push_str(&findings(&rows, windows_per_flight(metrics_dir)?.as_deref()));
+    md.push_str(&findings(&rows, windows_per_flight(metrics_dir)?.as_deref(), cfg.resample.step_s));
     if cfg.report.paper_table == crate::domains::forecast::config::PaperTable::TableII {
         md.push_str(&table_ii(&main, cfg.resample.step_s, cfg.window.future));
     }
@@ -729,16 +730,18 @@ pub fn horizon_text(step_s: i64, future: usize) -> String {
     let idx: Vec<String> = h.iter().map(|(i, _)| i.to_string()).collect();
     let ahead: Vec<String> = h
         .iter()
-        .map(|(i, _)| {
-            let s = (*i as i64 + 1) * step_s;
-            if s < 60 {
-                format!("{s} s")
-            } else {
-                format!("{} min", s as f64 / 60.0)
-            }
-        })
+        .map(|(i, _)| ahead((*i as i64 + 1) * step_s))
         .collect();
     format!("{} min are future indices {} ({} ahead)", labels.join("/"), idx.join(", "), ahead.join(", "))
+}
+
+/// A lead time as the report writes it: "30 s", "1 min", "15 min".
+fn ahead(s: i64) -> String {
+    if s < 60 {
+        format!("{s} s")
+    } else {
+        format!("{} min", s as f64 / 60.0)
+    }
 }
 
 /// What data a report is about, for its title: the store or the inputs, each by its last two
@@ -812,7 +815,7 @@ mod tests {
         }
         // Two flights, one with 96 of the 100 windows: the report cannot judge.
         let few = [("a".to_string(), 96), ("b".to_string(), 4)];
-        let md = findings(&rows, Some(&few));
+        let md = findings(&rows, Some(&few), 30);
         let line = |who: &str| md.lines().find(|l| l.contains(who)).unwrap_or_else(|| panic!("no line for {who}:\n{md}")).to_string();
         assert!(md.lines().nth(3).unwrap().starts_with("- Scored: 100 windows of 2 flights"), "the sample comes first:\n{md}");
         let scored = line("- Scored:");
@@ -824,8 +827,9 @@ mod tests {
         );
         // Fifteen flights of 10 windows each: judged, no flag.
         let many: Vec<(String, usize)> = (0..15).map(|i| (format!("f{i}"), 10)).collect();
-        let md_many = findings(&rows, Some(&many));
+        let md_many = findings(&rows, Some(&many), 60);
         assert!(md_many.contains("150 windows of 15 flights (windows per flight: median 10") && !md_many.contains("Too few"), "{md_many}");
+        assert!(md.contains("First step (30 s ahead)") && md_many.contains("First step (1 min ahead)"), "the first step is one grid step ahead");
         assert!(line("First step").contains("lon 0.50×") && line("First step").contains("(goal within 1.1×: met)"), "{md}");
         let band = line("80 % band");
         assert!(band.contains("lat 15 min 60 %") && band.contains("**not met**"), "{band}");
