@@ -488,7 +488,12 @@ const TABLE_II: [(&str, [[f64; 9]; 2]); 2] = [
 /// The paper's Table II printed beside the same cells of this run, with what differs between
 /// the two (data, split, horizons) and how T-CFM fares against FlightBERT-style in each.
 fn table_ii(rows: &[MetricRow], step_s: i64, future: usize) -> String {
-    let ours = [("flightbert", "FlightBERT-style (ours)"), ("tcfm", "T-CFM (ours)"), ("constant_velocity", "constant velocity (ours)"), ("kalman_cv", "CV Kalman (ours)")];
+    let ours = [
+        ("flightbert", "FlightBERT-style (ours)"),
+        ("tcfm", "T-CFM (ours)"),
+        ("constant_velocity", "constant velocity (ours)"),
+        ("kalman_cv", "CV Kalman (ours)"),
+    ];
     let cell = |m: &str, metric: &str, i: usize| -> Option<f64> {
         let (f, _) = FEATURES[i / 3];
         mean_of(rows, m, None, metric, f, Some([0.0, 15.0, 30.0][i % 3]))
@@ -517,21 +522,46 @@ fn table_ii(rows: &[MetricRow], step_s: i64, future: usize) -> String {
             }
         }
     }
-    // T-CFM against FlightBERT-style cell by cell, as the paper claims it (better on all 18).
-    let gains: Vec<f64> = ["mae", "rmse"]
-        .iter()
-        .flat_map(|metric| (0..9).filter_map(move |i| Some(1.0 - cell("tcfm", metric, i)? / cell("flightbert", metric, i)?.abs().max(1e-12))))
-        .collect();
+    // T-CFM against FlightBERT-style cell by cell, as the paper claims it.
+    let gains: Vec<f64> = gains_over_flightbert(rows, "tcfm").into_iter().map(|(_, g)| g).collect();
     if !gains.is_empty() {
+        let (better, cells, mean) = table_ii_gains();
         let _ = writeln!(
             md,
-            "\nT-CFM better than FlightBERT-style on {} of {} cells here, {:.1} % on average (the paper: 18 of 18, 35.4 %).",
+            "\nT-CFM better than FlightBERT-style on {} of {} cells here, {:.1} % on average (the paper: {better} of {cells}, {:.1} %).",
             gains.iter().filter(|g| **g > 0.0).count(),
             gains.len(),
-            100.0 * gains.iter().sum::<f64>() / gains.len() as f64
+            100.0 * gains.iter().sum::<f64>() / gains.len() as f64,
+            100.0 * mean
         );
     }
     md
+}
+
+/// 1 − model / FlightBERT-style per MAE and RMSE cell (lon/lat/alt at 0/15/30 min, mean of K),
+/// each with its label: the paper's Table II comparison, cells absent from `rows` left out.
+fn gains_over_flightbert(rows: &[MetricRow], model: &str) -> Vec<(String, f64)> {
+    let mut v = Vec::new();
+    for metric in ["mae", "rmse"] {
+        for (f, fl) in FEATURES {
+            for h in [0.0, 15.0, 30.0] {
+                if let (Some(a), Some(b)) =
+                    (mean_of(rows, model, None, metric, f, Some(h)), mean_of(rows, "flightbert", None, metric, f, Some(h)))
+                {
+                    v.push((format!("{fl} {} {h:.0} min", metric.to_uppercase()), 1.0 - a / b.abs().max(1e-12)));
+                }
+            }
+        }
+    }
+    v
+}
+
+/// The same comparison in the paper's own Table II: (cells where T-CFM is better, cells, mean
+/// gain), from [`TABLE_II`] (18 of 18, 35.4 %).
+fn table_ii_gains() -> (usize, usize, f64) {
+    let [(_, fb), (_, t)] = TABLE_II;
+    let g: Vec<f64> = (0..2).flat_map(|k| (0..9).map(move |i| 1.0 - t[k][i] / fb[k][i])).collect();
+    (g.iter().filter(|x| **x > 0.0).count(), g.len(), g.iter().sum::<f64>() / g.len() as f64)
 }
 
 /// The forecast features of the findings: metric-row name and label.
@@ -541,21 +571,7 @@ const FEATURES: [(&str, &str); 3] = [("lon", "lon"), ("lat", "lat"), ("alt_ft", 
 /// every MAE and RMSE cell (lon/lat/alt at 0/15/30 min, mean of K), for T-CFM (and DDPM beside
 /// it), with T-CFM's three weakest cells; None without both models.
 fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
-    let cells = |model: &str| -> Vec<(String, f64)> {
-        let mut v = Vec::new();
-        for metric in ["mae", "rmse"] {
-            for (f, fl) in FEATURES {
-                for h in [0.0, 15.0, 30.0] {
-                    if let (Some(a), Some(b)) =
-                        (mean_of(rows, model, None, metric, f, Some(h)), mean_of(rows, "flightbert", None, metric, f, Some(h)))
-                    {
-                        v.push((format!("{fl} {} {h:.0} min", metric.to_uppercase()), 1.0 - a / b.abs().max(1e-12)));
-                    }
-                }
-            }
-        }
-        v
-    };
+    let cells = |model: &str| gains_over_flightbert(rows, model);
     let avg = |c: &[(String, f64)]| c.iter().map(|(_, x)| x).sum::<f64>() / c.len() as f64;
     let mut t = cells("tcfm");
     if t.is_empty() {
@@ -569,10 +585,11 @@ fn paper_average_finding(rows: &[MetricRow]) -> Option<String> {
     let weakest: Vec<String> =
         t.iter().take(3).map(|(l, x)| format!("{l} {:.0} % {}", 100.0 * x.abs(), if *x < 0.0 { "worse" } else { "better" })).collect();
     Some(format!(
-        "- T-CFM against the FlightBERT-style model on the paper's average (1 − T-CFM / FlightBERT-style over the {} MAE and RMSE cells, lon/lat/alt at 0/15/30 min, mean of K): {:.1} % {} (the paper's Table II: 35.4 % better on its data{ddpm}); its weakest cells: {}. The paper's metric, not a goal here: a mean over samples rewards a collapsed sampler, so the goals below judge the forecaster by CRPS and coverage.\n",
+        "- T-CFM against the FlightBERT-style model on the paper's average (1 − T-CFM / FlightBERT-style over the {} MAE and RMSE cells, lon/lat/alt at 0/15/30 min, mean of K): {:.1} % {} (the paper's Table II: {:.1} % better on its data{ddpm}); its weakest cells: {}. The paper's metric, not a goal here: a mean over samples rewards a collapsed sampler, so the goals below judge the forecaster by CRPS and coverage.\n",
         t.len(),
         100.0 * a.abs(),
         if a >= 0.0 { "better" } else { "worse" },
+        100.0 * table_ii_gains().2,
         weakest.join(", ")
     ))
 }
@@ -728,10 +745,7 @@ pub fn horizon_text(step_s: i64, future: usize) -> String {
     let h = crate::domains::forecast::metrics::horizons(step_s, future);
     let labels: Vec<String> = h.iter().map(|(_, m)| format!("{m:.0}")).collect();
     let idx: Vec<String> = h.iter().map(|(i, _)| i.to_string()).collect();
-    let ahead: Vec<String> = h
-        .iter()
-        .map(|(i, _)| ahead((*i as i64 + 1) * step_s))
-        .collect();
+    let ahead: Vec<String> = h.iter().map(|(i, _)| ahead((*i as i64 + 1) * step_s)).collect();
     format!("{} min are future indices {} ({} ahead)", labels.join("/"), idx.join(", "), ahead.join(", "))
 }
 
@@ -822,14 +836,19 @@ mod tests {
         assert!(scored.contains("most 96, 96 % of them, from `a`") && scored.contains("**Too few flights to judge a model**"), "{scored}");
         let ade = line("- ADE (mean of K)");
         assert!(
-            ade.contains("constant velocity's 40.0 km") && ade.contains("T-CFM 20.0 km (-50 %)") && ade.contains("**worse than constant velocity: FlightBERT-style**"),
+            ade.contains("constant velocity's 40.0 km")
+                && ade.contains("T-CFM 20.0 km (-50 %)")
+                && ade.contains("**worse than constant velocity: FlightBERT-style**"),
             "{ade}"
         );
         // Fifteen flights of 10 windows each: judged, no flag.
         let many: Vec<(String, usize)> = (0..15).map(|i| (format!("f{i}"), 10)).collect();
         let md_many = findings(&rows, Some(&many), 60);
         assert!(md_many.contains("150 windows of 15 flights (windows per flight: median 10") && !md_many.contains("Too few"), "{md_many}");
-        assert!(md.contains("First step (30 s ahead)") && md_many.contains("First step (1 min ahead)"), "the first step is one grid step ahead");
+        assert!(
+            md.contains("First step (30 s ahead)") && md_many.contains("First step (1 min ahead)"),
+            "the first step is one grid step ahead"
+        );
         assert!(line("First step").contains("lon 0.50×") && line("First step").contains("(goal within 1.1×: met)"), "{md}");
         let band = line("80 % band");
         assert!(band.contains("lat 15 min 60 %") && band.contains("**not met**"), "{band}");
@@ -856,6 +875,11 @@ mod tests {
         let t2 = table_ii(&rows, 60, 60);
         assert!(t2.contains("| T-CFM (paper) | 0.010 | 0.098 | 0.130 | 0.006 | 0.067 | 0.075 | 145.3 | 853.3 | 782.6 |"), "{t2}");
         assert!(t2.contains("| T-CFM (ours) | 0.20") && t2.contains("| FlightBERT-style (ours) | 0.25"), "{t2}");
-        assert!(t2.contains("T-CFM better than FlightBERT-style on 6 of 9 cells here") && t2.contains("0/15/30 min are future indices 0, 14, 29"), "{t2}");
+        assert!(
+            t2.contains("T-CFM better than FlightBERT-style on 6 of 9 cells here")
+                && t2.contains("0/15/30 min are future indices 0, 14, 29"),
+            "{t2}"
+        );
+        assert!(t2.contains("(the paper: 18 of 18, 35.4 %)"), "the paper's figures follow from its table: {t2}");
     }
 }
