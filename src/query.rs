@@ -40,6 +40,9 @@ pub enum Source {
     File(PathBuf),
     /// A Hive-partitioned folder (the raw store), scanned with its `key=value` columns.
     Hive(PathBuf),
+    /// A partition-wise stage's output folder (`clean/states/epoch_hour=H/…`), scanned with its
+    /// integer `epoch_hour` column.
+    Parts(PathBuf),
     /// Window splits read as one table, each file's stem as column `split` where it has none.
     Splits(Vec<PathBuf>),
 }
@@ -49,6 +52,7 @@ impl Source {
         match self {
             Source::File(f) => f.display().to_string(),
             Source::Hive(root) => format!("{}/{}/**/*.parquet (Hive partitions)", root.display(), crate::opensky::store::STATES),
+            Source::Parts(root) => format!("{}/**/*.parquet (Hive partitions)", root.display()),
             Source::Splits(fs) => fs.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(" + "),
         }
     }
@@ -81,6 +85,11 @@ fn parquet_files(dir: &Path, skip: &[PathBuf]) -> Result<Vec<PathBuf>> {
     }
     out.sort();
     Ok(out)
+}
+
+/// The folder above a file's `epoch_hour=` partition folder, if it lies in one.
+fn part_root(f: &Path) -> Option<PathBuf> {
+    f.ancestors().find(|a| a.file_name().is_some_and(|n| n.to_string_lossy().starts_with("epoch_hour="))).and_then(|a| a.parent()).map(Path::to_path_buf)
 }
 
 fn table_name(rel: &Path) -> String {
@@ -128,7 +137,15 @@ fn workdir_tables(w: &Path, store: Option<&Path>, stage_order: &[&str], out: &mu
         bail!("--workdir {}: no such folder", w.display());
     }
     let skip: Vec<PathBuf> = store.map(|s| s.to_path_buf()).into_iter().chain([w.join("store")]).collect();
-    let files = parquet_files(w, &skip)?;
+    // The files of a partition-wise stage's folder are one table, named after the folder.
+    let mut units: Vec<(PathBuf, Source)> = Vec::new();
+    for f in parquet_files(w, &skip)? {
+        match part_root(&f) {
+            Some(r) if units.iter().any(|(p, _)| p == &r) => {}
+            Some(r) => units.push((r.clone(), Source::Parts(r))),
+            None => units.push((f.clone(), Source::File(f))),
+        }
+    }
     // A file name held by several stages names the latest stage's file (stage order as given;
     // unknown folders after the known ones): resample's points, not segment's.
     let rank = |f: &PathBuf| {
@@ -142,28 +159,28 @@ fn workdir_tables(w: &Path, store: Option<&Path>, stage_order: &[&str], out: &mu
     };
     // Several files of one name in the latest stage (window/<maze>/train) leave the name out:
     // it would silently mean one of them.
-    let mut latest: BTreeMap<String, (usize, Vec<&PathBuf>)> = BTreeMap::new();
+    let mut latest: BTreeMap<String, (usize, Vec<&Source>)> = BTreeMap::new();
     let mut windows = Vec::new();
-    for f in &files {
+    for (f, src) in &units {
         let rel = f.strip_prefix(w).unwrap_or(f);
-        out.push(Table { name: table_name(rel), source: Source::File(f.clone()) });
+        out.push(Table { name: table_name(rel), source: src.clone() });
         let stem = table_name(Path::new(f.file_name().unwrap_or_default()));
-        if rel.starts_with("window") && matches!(stem.as_str(), "train" | "val" | "test") {
+        if rel.starts_with("window") && matches!(stem.as_str(), "train" | "val" | "test") && matches!(src, Source::File(_)) {
             windows.push(f.clone());
         }
         let r = rank(f);
         let e = latest.entry(stem).or_insert((r, Vec::new()));
         match r.cmp(&e.0) {
-            std::cmp::Ordering::Greater => *e = (r, vec![f]),
-            std::cmp::Ordering::Equal => e.1.push(f),
+            std::cmp::Ordering::Greater => *e = (r, vec![src]),
+            std::cmp::Ordering::Equal => e.1.push(src),
             std::cmp::Ordering::Less => {}
         }
     }
     let mut taken: Vec<String> = out.iter().map(|t| t.name.clone()).collect();
     taken.push("windows".into());
     for (stem, (_, fs)) in latest {
-        if let ([f], false) = (fs.as_slice(), taken.contains(&stem)) {
-            out.push(Table { name: stem, source: Source::File((*f).clone()) });
+        if let ([src], false) = (fs.as_slice(), taken.contains(&stem)) {
+            out.push(Table { name: stem, source: (*src).clone() });
         }
     }
     if !windows.is_empty() {
@@ -180,6 +197,10 @@ fn scan(path: &Path, args: ScanArgsParquet) -> Result<LazyFrame> {
 fn frame(source: &Source) -> Result<LazyFrame> {
     match source {
         Source::File(f) => scan(f, ScanArgsParquet::default()),
+        Source::Parts(root) => {
+            let hive_options = HiveOptions { enabled: Some(true), ..HiveOptions::new_enabled() };
+            scan(&root.join("**/*.parquet"), ScanArgsParquet { hive_options, ..Default::default() })
+        }
         Source::Hive(root) => {
             // The store's `states/` folder: integer partition keys (year, month, day, hour), read
             // as DuckDB and pyarrow read them; the manifest and the lock beside it are not data.
@@ -237,7 +258,8 @@ mod tests {
     fn a_name_two_stages_wrote_is_the_later_ones_and_one_several_files_share_is_left_out() {
         let d = tempfile::tempdir().unwrap();
         for f in [
-            "segment/points.parquet",
+            "segment/points/epoch_hour=7/part.parquet",
+            "segment/points/epoch_hour=8/part.parquet",
             "resample/points.parquet",
             "window/umaze/train.parquet",
             "window/large/train.parquet",
@@ -254,6 +276,8 @@ mod tests {
         let points = ts.iter().find(|t| t.name == "points").unwrap();
         assert_eq!(points.source, Source::File(d.path().join("resample/points.parquet")));
         assert!(!n.contains(&"train"), "train would mean one maze's windows: {n:?}");
+        let seg = ts.iter().find(|t| t.name == "segment_points").unwrap();
+        assert_eq!(seg.source, Source::Parts(d.path().join("segment/points")), "one table for the parts");
         for want in ["segment_points", "resample_points", "window_umaze_train", "window_large_train", "metrics", "windows"] {
             assert!(n.contains(&want), "{want} missing: {n:?}");
         }

@@ -101,7 +101,7 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
         assert!(l.contains("rows in") && l.contains(" out") && l.ends_with(" s"), "{l}");
     }
     let n_flights = python(
-        "import duckdb,sys; print(duckdb.connect().execute(f\"select count(distinct flight_id) from read_parquet('{sys.argv[1]}/segment/points.parquet')\").fetchone()[0])",
+        "import duckdb,sys; print(duckdb.connect().execute(f\"select count(distinct flight_id) from read_parquet('{sys.argv[1]}/segment/points/*/*.parquet')\").fetchone()[0])",
         &[s(&work)],
     );
     assert_eq!(n_flights, "18");
@@ -738,6 +738,72 @@ fn killed_ingest_leaves_every_row_once_after_a_rerun() {
     }
 }
 
+/// The scheduled-ingestion case: one more hour recomputes clean and segment for that hour only,
+/// a late hour in the middle recomputes from the start, and either way every artefact from
+/// segment to the windows equals a run from scratch on the same store (all columns, as pyarrow
+/// reads them). No flight already assigned changes split.
+#[test]
+fn one_more_hour_recomputes_that_hour_and_equals_a_run_from_scratch() {
+    let mut files: Vec<PathBuf> = fs::read_dir(shared().join("savan")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    let (last, middle) = (files.pop().unwrap(), files.remove(files.len() / 2));
+    let d = tmp();
+    let (store, work, fresh) = (d.path().join("store"), d.path().join("work"), d.path().join("fresh"));
+    let ingest = |fs_: &[&Path]| {
+        let mut args = vec!["ingest", "dump"];
+        args.extend(fs_.iter().map(|f| s(f)));
+        args.extend(["--store", s(&store)]);
+        ok(&pipeline(&args));
+    };
+    let run = |w: &Path| ok(&pipeline(&["run", "forecast", "--store", s(&store), "--workdir", s(w), "--until", "window"]));
+    ingest(&files.iter().map(PathBuf::as_path).collect::<Vec<_>>());
+    let first = run(&work);
+    // A partition-wise stage's line ends "{R of N hours reused} in … s".
+    let reused = |l: &str| -> (u64, u64) {
+        let t = l.split('{').nth(1).unwrap_or_default();
+        let n: Vec<u64> = t.split_whitespace().filter_map(|w| w.parse().ok()).collect();
+        (n[0], n[1])
+    };
+    let (n, hours) = reused(line(&first, "clean:"));
+    assert!(hours >= 10 && n == 0, "{first}");
+    let split_of = |w: &Path| {
+        python(
+            "import sys,json,pyarrow.parquet as pq\nm={}\nfor sp in ['train','val','test']:\n  for f in pq.read_table(f'{sys.argv[1]}/window/{sp}.parquet',columns=['flight_id']).column(0).to_pylist(): m[f]=sp\nprint(json.dumps(m,sort_keys=True))",
+            &[s(w)],
+        )
+    };
+    let before: serde_json::Map<String, serde_json::Value> = serde_json::from_str(&split_of(&work)).unwrap();
+
+    ingest(&[&last]);
+    let second = run(&work);
+    for st in ["clean:", "segment:"] {
+        assert_eq!(reused(line(&second, st)), (hours, hours + 1), "{second}");
+    }
+    let same = |w: &Path, f: &Path| {
+        python(
+            "import sys,glob,os,pyarrow.parquet as pq\na,b=sys.argv[1],sys.argv[2]\nfs=sorted(os.path.relpath(f,a) for f in glob.glob(a+'/segment/points/*/*.parquet'))\nassert fs==sorted(os.path.relpath(f,b) for f in glob.glob(b+'/segment/points/*/*.parquet')), 'segment parts differ'\nfs+=['resample/points.parquet','resample/flights.parquet','window/train.parquet','window/val.parquet','window/test.parquet']\nbad=[f for f in fs if not pq.read_table(os.path.join(a,f)).equals(pq.read_table(os.path.join(b,f)))]\nprint(len(fs), bad)",
+            &[s(w), s(f)],
+        )
+    };
+    let scratch = run(&fresh);
+    assert_eq!(reused(line(&scratch, "clean:")), (0, hours + 1), "{scratch}");
+    let cmp = same(&work, &fresh);
+    assert!(cmp.ends_with(" []"), "incremental and from-scratch artefacts differ: {cmp}");
+    let after: serde_json::Map<String, serde_json::Value> = serde_json::from_str(&split_of(&work)).unwrap();
+    let moved: Vec<&String> = before.keys().filter(|f| after.get(*f).is_some_and(|sp| sp != &before[*f])).collect();
+    assert!(moved.is_empty(), "flights changed split: {moved:?}");
+
+    // A late hour in the middle: the state carried into the hours after it changes, so clean
+    // recomputes from the start; the result still equals a run from scratch.
+    ingest(&[&middle]);
+    let third = run(&work);
+    assert_eq!(reused(line(&third, "clean:")), (0, hours + 2), "{third}");
+    fs::remove_dir_all(&fresh).unwrap();
+    run(&fresh);
+    let cmp = same(&work, &fresh);
+    assert!(cmp.ends_with(" []"), "after a late middle hour: {cmp}");
+}
+
 fn walk(dir: &Path) -> Vec<String> {
     let mut out = Vec::new();
     for e in fs::read_dir(dir).unwrap() {
@@ -1128,7 +1194,7 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
         n_heads: 2,
         n_layers: 1,
         d_ff: 32,
-        steps: 120,
+        steps: 300,
         batch_size: 16,
         lr: 1e-2,
         seed: 3,
@@ -1136,7 +1202,7 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
         patience: 0,
     };
     let (_, plain) = train_flightbert(&cfg, &th, &tf, (&vh, &vf), step_s, &device).unwrap();
-    assert!(plain.validation.is_empty() && plain.kept_step == 120, "without validation the last weights are kept");
+    assert!(plain.validation.is_empty() && plain.kept_step == 300, "without validation the last weights are kept");
     let with_val = FlightBertConfig { val_every: 10, patience: 3, ..cfg.clone() };
     let (fb, fit) = train_flightbert(&with_val, &th, &tf, (&vh, &vf), step_s, &device).unwrap();
     // Validation draws nothing: the training curve is the plain one up to where it stopped.

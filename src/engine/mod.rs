@@ -7,6 +7,7 @@ pub mod html;
 pub mod metrics;
 pub mod models;
 pub mod parquet;
+pub mod parts;
 pub mod pipeline;
 pub mod report;
 pub mod stage;

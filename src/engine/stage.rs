@@ -16,6 +16,9 @@ pub struct StageSummary {
     /// Values changed (or rows marked) with the row kept, per rule: never part of `counts`.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub changed: BTreeMap<String, u64>,
+    /// A partition-wise stage's parts: (reused from the previous run, all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parts: Option<(u64, u64)>,
     pub seconds: f64,
 }
 
@@ -64,6 +67,9 @@ impl StageSummary {
         let changed: Vec<String> = self.changed.iter().map(|(k, v)| format!("{k} {v}")).collect();
         if !changed.is_empty() {
             s.push_str(&format!(" [kept, changed: {}]", changed.join(", ")));
+        }
+        if let Some((reused, all)) = self.parts {
+            s.push_str(&format!(" {{{reused} of {all} hours reused}}"));
         }
         s.push_str(&format!(" in {:.3} s", self.seconds));
         s

@@ -10,7 +10,7 @@ use arrow_array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array, Recor
 use arrow_schema::{DataType, Field, SchemaRef};
 
 /// A string of at most 8 bytes stored inline (callsign, squawk): no allocation per row.
-#[derive(Clone, Copy, Default, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub struct ShortStr {
     len: u8,
     buf: [u8; 8],

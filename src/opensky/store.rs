@@ -508,6 +508,18 @@ impl Store {
         Ok(rows)
     }
 
+    /// What one hour holds, for a partition-wise stage's ledger: its part files' names and
+    /// sizes (a part's name derives from its batch's content hash, and parts are only ever
+    /// added or rewritten whole, so a changed hour changes this).
+    pub fn hour_identity(&self, p: &Partition) -> Result<String> {
+        let mut parts = Vec::new();
+        for f in part_files(&p.dir)? {
+            let len = fs::metadata(&f).with_context(|| format!("reading {}", f.display()))?.len();
+            parts.push(format!("{}:{len}", f.file_name().unwrap_or_default().to_string_lossy()));
+        }
+        Ok(parts.join(","))
+    }
+
     pub fn row_count(&self) -> Result<u64> {
         let mut n = 0;
         for p in self.partitions()? {

@@ -4,6 +4,7 @@ Usage: check_windows.py WORKDIR STORE. Exits non-zero, saying why, on the first 
 Prints one JSON line of what it checked.
 """
 import bisect
+import glob
 import json
 import sys
 
@@ -38,11 +39,16 @@ for k, v in by_icao.items():
 
 # Cleaned points that survived into flights, to know which raw rows the grid was built from.
 # Stage artefacts carry time as TIMESTAMP (UTC); epoch() gives the raw store's seconds back.
-seg = con.execute(f"select flight_id, epoch(time)::bigint, lat, lon, alt_m from read_parquet('{work}/segment/points.parquet')").fetchall()
-seg_type = con.execute(f"select typeof(time) from read_parquet('{work}/segment/points.parquet') limit 1").fetchall()[0][0]
-assert seg_type == "TIMESTAMP WITH TIME ZONE", f"segment/points.parquet time is {seg_type}"
+# Segment writes one Hive partition per store hour (segment/points/epoch_hour=H/*.parquet).
+seg_glob = f"{work}/segment/points/*/*.parquet"
+seg = con.execute(f"select flight_id, epoch(time)::bigint, lat, lon, alt_m from read_parquet('{seg_glob}')").fetchall()
+seg_type = con.execute(f"select typeof(time) from read_parquet('{seg_glob}') limit 1").fetchall()[0][0]
+assert seg_type == "TIMESTAMP WITH TIME ZONE", f"segment/points time is {seg_type}"
+hours = con.execute(f"select count(distinct epoch_hour), min(epoch_hour) from read_parquet('{seg_glob}', hive_partitioning = true)").fetchone()
+assert hours[0] >= 1 and 400_000 < hours[1] < 600_000, f"epoch_hour partitions: {hours}"
+seg_file = sorted(glob.glob(seg_glob))[0]
 # Units and meanings travel with the files as field metadata.
-md = pq.read_schema(f"{work}/segment/points.parquet").field("alt_m").metadata or {}
+md = pq.read_schema(seg_file).field("alt_m").metadata or {}
 assert md.get(b"unit") == b"m" and b"barometric" in md.get(b"description", b""), f"alt_m metadata: {md}"
 md = pq.read_schema(f"{work}/resample/points.parquet").field("velocity").metadata or {}
 assert md.get(b"unit") == b"m/s" and b"ground speed" in md.get(b"description", b""), f"velocity metadata: {md}"

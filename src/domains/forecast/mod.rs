@@ -134,32 +134,30 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
     vec![
         Stage::new("ingest", |c: &Ctx, _: &StageRunner, _: &StageCall| ingest_stage(c)),
         Stage::new("clean", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let out = r.dir(s.name).join("states.parquet");
             let (cfg, store) = (&c.cfg, &c.store()?.0);
             r.run(
                 s.name,
                 &[s.upstream, &ForecastConfig::section_json(&cfg.clean), &cfg.segment.max_gap_s.to_string()],
-                std::slice::from_ref(&out),
-                |_| stages::clean::run(store, &cfg.clean, &cfg.segment, &out, c.opts.progress),
+                &[r.dir(s.name).join("_parts.json")],
+                |d| stages::clean::run(store, &cfg.clean, &cfg.segment, d, c.opts.progress),
             )
         }),
         Stage::new("segment", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let (input, out) = (r.dir("clean").join("states.parquet"), r.dir(s.name).join("points.parquet"));
             let min_dur = c.cfg.min_flight_duration_s();
             r.run(
                 s.name,
                 &[s.upstream, &ForecastConfig::section_json(&c.cfg.segment), &min_dur.to_string()],
-                std::slice::from_ref(&out),
-                |_| stages::segment::run(&input, &c.cfg.segment, min_dur, &out),
+                &[r.dir(s.name).join("_parts.json")],
+                |d| stages::segment::run(&r.dir("clean"), &c.cfg.segment, min_dur, d),
             )
         }),
         Stage::new("resample", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let (input, dir) = (r.dir("segment").join("points.parquet"), r.dir(s.name));
+            let dir = r.dir(s.name);
             r.run(
                 s.name,
                 &[s.upstream, &ForecastConfig::section_json(&c.cfg.resample)],
                 &[dir.join("points.parquet"), dir.join("flights.parquet")],
-                |d| stages::resample::run(&input, &c.cfg.resample, d),
+                |d| stages::resample::run(&stages::segment::part_files(&r.dir("segment"), "points")?, &c.cfg.resample, d),
             )
         }),
         Stage::new("window", |c: &Ctx, r: &StageRunner, s: &StageCall| {

@@ -1,4 +1,4 @@
-//! Clean: raw store → `clean/states.parquet`.
+//! Clean: raw store → `clean/states/epoch_hour=H/{part,open}.parquet` (one folder per store hour).
 //!
 //! Streams the store hour by hour in time order and keeps, per aircraft, only the current
 //! continuous run (no silence longer than `segment.max_gap_s`), so memory follows the number of
@@ -12,6 +12,7 @@ use std::path::Path;
 
 use anyhow::Result;
 use geo::{Distance, Haversine, Point as GeoPoint};
+use serde::{Deserialize, Serialize};
 
 use super::points::{points_schema, points_to_batch, Point};
 use crate::domains::forecast::config::{AltitudeFilter, AltitudeSource, CleanConfig, HampelConfig, SegmentConfig, VertrateCheckConfig};
@@ -24,7 +25,7 @@ use crate::domains::forecast::metrics::FT_PER_M;
 /// Position quantisation and latency slack added to the implied-speed test, in metres.
 const JUMP_SLACK_M: f64 = 250.0;
 
-#[derive(Default)]
+#[derive(Default, Clone, Serialize, Deserialize)]
 struct Aircraft {
     run: Vec<Point>,
     /// Time of the last row that was not stale (the aircraft was heard).
@@ -546,24 +547,71 @@ pub fn median_filter(y: &[f64], k: usize) -> Vec<f64> {
     out
 }
 
-/// Runs the clean stage over a whole store. Aircraft are independent, so they are sharded by
-/// icao24 over the cores (a shard keeps its aircraft for the whole run, so results do not
-/// depend on the shard count); a reader thread decodes the next hour meanwhile. Output order
-/// is shard by shard within each hour: deterministic for a given shard count.
-pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Path, show_progress: bool) -> Result<StageSummary> {
-    use arrow_array::RecordBatch;
+/// The state the next hour resumes from: every aircraft's open run after the hour whose chained
+/// identity is `chain`.
+#[derive(Serialize, Deserialize)]
+struct Carry {
+    chain: String,
+    aircraft: Vec<(u32, Aircraft)>,
+}
+
+const CARRY: &str = "_carry.bin";
+
+fn read_carry(path: &Path) -> Option<Carry> {
+    let bytes = std::fs::read(path).ok()?;
+    bincode::serde::decode_from_slice(&bytes, bincode::config::standard()).ok().map(|(c, _)| c)
+}
+
+/// Runs the clean stage over a store, hour by hour, into `<dir>/states/epoch_hour=H/part.parquet`
+/// (the runs that ended while hour H was read) and the last hour's `open.parquet` (runs still
+/// open when the store ends). Hour H's identity chains the identities of every hour up to it (a
+/// run carries state across hours), so after one more hour is ingested the hours before it are
+/// reused and cleaning resumes from the state the previous run left after its last hour
+/// (`_carry.bin`); a changed earlier hour recomputes from the start. The output equals a run
+/// from scratch: each hour's part is what the whole-store pass writes for that hour.
+///
+/// Aircraft are independent, so they are sharded by icao24 over the cores (a shard keeps its
+/// aircraft for the whole run, so results do not depend on the shard count); a reader thread
+/// decodes the next hour meanwhile. Row order is shard by shard within each hour, so the shard
+/// count is part of the setup.
+pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, dir: &Path, show_progress: bool) -> Result<StageSummary> {
+    use crate::engine::parts::{self, Ledger, PartRecord};
+    use crate::engine::util::fingerprint;
     use rayon::prelude::*;
     let t0 = std::time::Instant::now();
     let parts = store.partitions()?;
-    let pb = show_progress.then(|| crate::engine::util::progress(parts.len() as u64, "clean"));
-    let mut writer = StreamingParquet::create(out_path, points_schema(false))?;
     let shards = rayon::current_num_threads().clamp(1, 8);
+    let cfg_json = serde_json::to_string(cfg)?;
+    let setup = fingerprint([crate::engine::pipeline::code_identity(), cfg_json, seg.max_gap_s.to_string(), shards.to_string()]);
+    let root = dir.join("states");
+    let ledger = Ledger::load(dir, &setup);
+    let mut chains = Vec::with_capacity(parts.len());
+    for p in &parts {
+        let prev = chains.last().cloned().unwrap_or_default();
+        chains.push(fingerprint([prev, p.hour.to_string(), store.hour_identity(p)?]));
+    }
+    let part_file = |hour: i64| parts::part_dir(&root, hour).join(parts::CLOSED);
+    let mut records: Vec<PartRecord> =
+        parts.iter().zip(&chains).map_while(|(p, c)| ledger.reusable(p.hour, c, &part_file(p.hour)).cloned()).collect();
+    let carry = match records.len() {
+        0 => None,
+        n => read_carry(&dir.join(CARRY)).filter(|c| c.chain == chains[n - 1]),
+    };
+    if carry.is_none() {
+        // Only the state after the last hour is kept: an earlier change recomputes all.
+        records.clear();
+    }
+    let reused = records.len();
     let mut cleaners: Vec<Cleaner> = (0..shards).map(|_| Cleaner::new(cfg, seg)).collect();
+    for (k, a) in carry.map(|c| c.aircraft).unwrap_or_default() {
+        cleaners[k as usize % shards].aircraft.insert(k, a);
+    }
+    let todo = &parts[reused..];
+    let pb = show_progress.then(|| crate::engine::util::progress(todo.len() as u64, "clean"));
     std::thread::scope(|scope| -> Result<()> {
         let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(i64, Vec<StateRow>)>>(1);
-        let parts = &parts;
         scope.spawn(move || {
-            for p in parts {
+            for p in todo {
                 let r = store.read_partition(p).map(|rows| (p.hour, rows));
                 let failed = r.is_err();
                 if tx.send(r).is_err() || failed {
@@ -573,7 +621,7 @@ pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Pat
         });
         for msg in rx {
             let (hour, rows) = msg?;
-            let batches: Vec<RecordBatch> = cleaners
+            let done: Vec<(arrow_array::RecordBatch, StageSummary)> = cleaners
                 .par_iter_mut()
                 .enumerate()
                 .map(|(k, c)| {
@@ -581,28 +629,53 @@ pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, out_path: &Pat
                         c.push(r);
                     }
                     c.close_idle((hour + 1) * 3600);
-                    points_to_batch(&c.take_output(), None)
+                    (points_to_batch(&c.take_output(), None), std::mem::replace(&mut c.summary, StageSummary::new("clean")))
                 })
                 .collect();
-            for b in &batches {
+            let mut writer = StreamingParquet::create(&part_file(hour), points_schema(false))?;
+            let mut summary = StageSummary::new("clean");
+            for (b, s) in &done {
                 writer.write(b)?;
+                summary.merge(s);
             }
+            writer.finish()?;
+            records.push(PartRecord { key: hour, input: chains[records.len()].clone(), summary });
             if let Some(pb) = &pb {
                 pb.inc(1);
             }
         }
         Ok(())
     })?;
-    let mut summary = StageSummary::new("clean");
-    for mut c in cleaners {
-        c.finish_all();
-        writer.write(&points_to_batch(&c.take_output(), None))?;
-        summary.merge(&c.summary);
+    let keys: Vec<i64> = parts.iter().map(|p| p.hour).collect();
+    let mut tail = StageSummary::new("clean");
+    if let (Some(last), Some(chain)) = (keys.last(), chains.last()) {
+        let mut aircraft: Vec<(u32, Aircraft)> = Vec::new();
+        for c in &cleaners {
+            aircraft.extend(c.aircraft.iter().map(|(k, a)| (*k, a.clone())));
+        }
+        aircraft.sort_unstable_by_key(|(k, _)| *k);
+        let bytes = bincode::serde::encode_to_vec(Carry { chain: chain.clone(), aircraft }, bincode::config::standard())?;
+        crate::engine::util::write_bytes_atomic(&dir.join(CARRY), &bytes)?;
+        let mut writer = StreamingParquet::create(&parts::part_dir(&root, *last).join(parts::OPEN), points_schema(false))?;
+        for c in &mut cleaners {
+            c.finish_all();
+            writer.write(&points_to_batch(&c.take_output(), None))?;
+            tail.merge(&c.summary);
+        }
+        writer.finish()?;
     }
-    writer.finish()?;
+    parts::remove_stale_open(&root, &keys)?;
+    parts::remove_other_parts(&root, &keys)?;
+    let mut summary = StageSummary::new("clean");
+    for r in &records {
+        summary.merge(&r.summary);
+    }
+    summary.merge(&tail);
+    Ledger { setup, parts: records }.save(dir)?;
     if let Some(pb) = pb {
         pb.finish_and_clear();
     }
+    summary.parts = Some((reused as u64, keys.len() as u64));
     summary.seconds = t0.elapsed().as_secs_f64();
     Ok(summary)
 }

@@ -11,7 +11,7 @@ use crate::engine::parquet::column;
 use crate::opensky::record::{icao_hex_bytes, nan_as_null, parse_icao, ShortStr};
 
 /// One cleaned position. Altitude is in metres (barometric unless configured otherwise).
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Point {
     pub icao24: u32,
     pub callsign: Option<ShortStr>,

@@ -1,4 +1,4 @@
-//! Resample: `segment/points.parquet` → `resample/points.parquet` + `resample/flights.parquet`.
+//! Resample: `segment/points/` (its parts in order) → `resample/points.parquet` + `resample/flights.parquet`.
 //!
 //! Each flight goes onto a regular grid of `step_s` seconds aligned to the Unix epoch (so grids
 //! of different flights share instants), by linear interpolation between the raw points around
@@ -270,7 +270,7 @@ pub fn read_flights(path: &Path) -> Result<Vec<FlightSummary>> {
     Ok(out)
 }
 
-pub fn run(input: &Path, cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSummary> {
+pub fn run(inputs: &[std::path::PathBuf], cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("resample");
     let mut points_w = StreamingParquet::create(&out_dir.join("points.parquet"), resampled_schema())?;
@@ -290,7 +290,7 @@ pub fn run(input: &Path, cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSu
         *pending_rows += r.time.len();
         pending.push(r);
     };
-    for batch in read_batches(input)? {
+    for batch in inputs.iter().map(|f| read_batches(f)).collect::<Result<Vec<_>>>()?.into_iter().flatten() {
         for_each_point(&batch?, &mut |id, p| {
             s.rows_in += 1;
             if cur_id.as_deref() != Some(id) {

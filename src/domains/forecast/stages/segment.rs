@@ -1,4 +1,4 @@
-//! Segment: `clean/states.parquet` → `segment/points.parquet`, one `flight_id` per flight.
+//! Segment: `clean/states/` → `segment/points/epoch_hour=H/{part,open}.parquet`, one `flight_id` per flight.
 //!
 //! Per icao24, a flight ends where the aircraft was silent for longer than `max_gap_s`
 //! (traffic's 10 min, measured on every received row, see `contact_gap_s`) or, when
@@ -103,8 +103,8 @@ impl Pending {
     }
 }
 
-pub fn run(input: &Path, cfg: &SegmentConfig, min_duration_s: i64, out_path: &Path) -> Result<StageSummary> {
-    let t0 = std::time::Instant::now();
+/// Segments one clean part into `out`.
+fn segment_file(input: &Path, cfg: &SegmentConfig, min_duration_s: i64, out_path: &Path) -> Result<StageSummary> {
     let mut out = Pending { ids: vec![], points: vec![], writer: StreamingParquet::create(out_path, points_schema(true))? };
     let mut seg = Segmenter::new(cfg, min_duration_s);
     for batch in read_batches(input)? {
@@ -115,6 +115,61 @@ pub fn run(input: &Path, cfg: &SegmentConfig, min_duration_s: i64, out_path: &Pa
     out.writer.finish()?;
     let mut s = seg.summary;
     s.add("flights", seg.flights as u64);
-    s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// Segments clean's parts one by one into `<dir>/points/epoch_hour=H/{part,open}.parquet`. A clean
+/// part holds whole runs (a run is written in the hour it ended), and a flight never spans two
+/// runs, so each part segments alone, in the order one pass over all of them would; a part is
+/// reused while clean's part is the one it was computed from. The open part (runs still in
+/// progress at the store's end) is segmented on every run.
+pub fn run(clean_dir: &Path, cfg: &SegmentConfig, min_duration_s: i64, dir: &Path) -> Result<StageSummary> {
+    use crate::engine::parts::{self, Ledger, PartRecord};
+    let t0 = std::time::Instant::now();
+    let clean = Ledger::read(clean_dir)?;
+    let (clean_root, root) = (clean_dir.join("states"), dir.join("points"));
+    let setup = crate::engine::util::fingerprint([
+        crate::engine::pipeline::code_identity(),
+        serde_json::to_string(cfg)?,
+        min_duration_s.to_string(),
+    ]);
+    let ledger = Ledger::load(dir, &setup);
+    let mut records = Vec::with_capacity(clean.parts.len());
+    let mut reused = 0;
+    for c in &clean.parts {
+        let out = parts::part_dir(&root, c.key).join(parts::CLOSED);
+        let rec = match ledger.reusable(c.key, &c.input, &out) {
+            Some(r) => {
+                reused += 1;
+                r.clone()
+            }
+            None => {
+                let input = parts::part_dir(&clean_root, c.key).join(parts::CLOSED);
+                PartRecord { key: c.key, input: c.input.clone(), summary: segment_file(&input, cfg, min_duration_s, &out)? }
+            }
+        };
+        records.push(rec);
+    }
+    let keys: Vec<i64> = records.iter().map(|r| r.key).collect();
+    let mut summary = StageSummary::new("segment");
+    if let Some(last) = keys.last() {
+        let open = parts::part_dir(&clean_root, *last).join(parts::OPEN);
+        if open.exists() {
+            summary.merge(&segment_file(&open, cfg, min_duration_s, &parts::part_dir(&root, *last).join(parts::OPEN))?);
+        }
+    }
+    parts::remove_stale_open(&root, &keys)?;
+    parts::remove_other_parts(&root, &keys)?;
+    for r in &records {
+        summary.merge(&r.summary);
+    }
+    Ledger { setup, parts: records }.save(dir)?;
+    summary.parts = Some((reused, keys.len() as u64));
+    summary.seconds = t0.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// The files a partition-wise stage (clean, segment) left, in the order one pass writes them.
+pub fn part_files(stage_dir: &Path, root: &str) -> Result<Vec<std::path::PathBuf>> {
+    Ok(crate::engine::parts::Ledger::read(stage_dir)?.files(&stage_dir.join(root)))
 }

@@ -1,7 +1,7 @@
 //! Window: `resample/` → `window/{train,val,test}.parquet` + `window/metadata.json`.
 //!
-//! Flights (never windows) are split train/val/test with a seeded shuffle, so no flight leaks
-//! across splits. lon/lat/alt are min/max-normalised to [−1, 1] with ranges taken from the
+//! Flights (never windows) are split train/val/test by a seeded hash of their id, so no flight
+//! leaks across splits and adding flights never moves one. lon/lat/alt are min/max-normalised to [−1, 1] with ranges taken from the
 //! train flights only and stored in the metadata. A window is `history` consecutive grid points
 //! followed directly by `future` points (future[0] is one step after the last history point).
 
@@ -13,7 +13,6 @@ use anyhow::{Context, Result};
 use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder};
 use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, SchemaRef};
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -145,30 +144,49 @@ fn span_ranges(resample_dir: &Path, spans: &[Span], icao_of: &HashMap<&str, u32>
     Ok(any.then(|| Normalisation { lon: range(0), lat: range(1), alt_m: range(2) }))
 }
 
-/// Assigns flights to splits: sort by id, shuffle with the seed, cut by the fractions.
-/// With three or more flights, a split with a non-zero fraction gets at least one flight.
+/// Assigns flights to splits by a hash of the seed and the flight id: each flight's split is its
+/// own, so adding flights (an hour more ingested) never moves a flight already assigned, and a
+/// test flight stays a test flight run after run. The fractions hold in expectation, not
+/// exactly. With three or more flights, a split with a non-zero fraction that got none takes the
+/// flight whose hash lies nearest its interval (only small stores meet this).
 pub fn assign_splits(mut ids: Vec<String>, fractions: [f64; 3], seed: u64) -> [Vec<String>; 3] {
     ids.sort();
     ids.dedup();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    ids.shuffle(&mut rng);
-    let n = ids.len();
-    let mut n_val = (fractions[1] * n as f64).round() as usize;
-    let mut n_test = (fractions[2] * n as f64).round() as usize;
-    if n >= 3 {
-        if fractions[1] > 0.0 {
-            n_val = n_val.max(1);
-        }
-        if fractions[2] > 0.0 {
-            n_test = n_test.max(1);
+    let total: f64 = fractions.iter().sum();
+    let cut = [fractions[0] / total, (fractions[0] + fractions[1]) / total];
+    let bounds = [(0.0, cut[0]), (cut[0], cut[1]), (cut[1], 1.0)];
+    let drawn: Vec<(f64, String)> = ids.into_iter().map(|id| (split_draw(&id, seed), id)).collect();
+    let mut split: Vec<usize> = drawn.iter().map(|(u, _)| bounds.iter().position(|b| *u < b.1).unwrap_or(2)).collect();
+    if drawn.len() >= 3 {
+        for k in 0..3 {
+            if fractions[k] > 0.0 && !split.contains(&k) {
+                let dist = |u: f64| if u < bounds[k].0 { bounds[k].0 - u } else { u - bounds[k].1 };
+                // Only from a split that keeps a flight, so no filled split is emptied.
+                let count = |s: usize, split: &[usize]| split.iter().filter(|x| **x == s).count();
+                let pick = (0..drawn.len())
+                    .filter(|i| count(split[*i], &split) > 1)
+                    .min_by(|a, b| dist(drawn[*a].0).total_cmp(&dist(drawn[*b].0)));
+                if let Some(i) = pick {
+                    split[i] = k;
+                }
+            }
         }
     }
-    n_val = n_val.min(n);
-    n_test = n_test.min(n - n_val);
-    let n_train = n - n_val - n_test;
-    let test = ids.split_off(n_train + n_val);
-    let val = ids.split_off(n_train);
-    [ids, val, test]
+    let mut out: [Vec<String>; 3] = Default::default();
+    for ((_, id), k) in drawn.into_iter().zip(split) {
+        out[k].push(id);
+    }
+    out
+}
+
+/// A flight's uniform draw in [0, 1): the first 8 bytes of SHA-256(seed, id).
+fn split_draw(id: &str, seed: u64) -> f64 {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(seed.to_le_bytes());
+    h.update(id.as_bytes());
+    let d = h.finalize();
+    u64::from_le_bytes(d[..8].try_into().expect("32-byte digest")) as f64 / 2f64.powi(64)
 }
 
 struct Buffers {
@@ -486,10 +504,12 @@ mod tests {
     }
 
     #[test]
-    fn splits_are_disjoint_complete_seeded() {
-        let ids: Vec<String> = (0..18).map(|i| format!("f{i:02}")).collect();
+    fn splits_are_disjoint_complete_seeded_and_stable() {
+        let ids: Vec<String> = (0..400).map(|i| format!("f{i:03}")).collect();
         let a = assign_splits(ids.clone(), [0.8, 0.1, 0.1], 42);
-        assert_eq!(a.iter().map(Vec::len).collect::<Vec<_>>(), vec![14, 2, 2]);
+        let n: Vec<usize> = a.iter().map(Vec::len).collect();
+        // Binomial(400, 0.1) has a standard deviation of 6.
+        assert!(n[1].abs_diff(40) <= 20 && n[2].abs_diff(40) <= 20, "{n:?}");
         let mut all: Vec<String> = a.iter().flatten().cloned().collect();
         all.sort();
         assert_eq!(all, ids);
@@ -497,8 +517,16 @@ mod tests {
         shuffled.reverse();
         assert_eq!(assign_splits(shuffled, [0.8, 0.1, 0.1], 42), a, "input order must not matter");
         assert_ne!(assign_splits(ids.clone(), [0.8, 0.1, 0.1], 7), a, "seed changes the split");
+        // More flights (another hour ingested) leave every earlier flight where it was.
+        let more: Vec<String> = (0..600).map(|i| format!("f{i:03}")).collect();
+        let b = assign_splits(more, [0.8, 0.1, 0.1], 42);
+        for k in 0..3 {
+            assert!(a[k].iter().all(|id| b[k].contains(id)), "split {k} lost a flight");
+        }
         let small = assign_splits(ids[..3].to_vec(), [0.8, 0.1, 0.1], 1);
         assert_eq!(small.iter().map(Vec::len).collect::<Vec<_>>(), vec![1, 1, 1]);
+        let none_val = assign_splits(ids[..5].to_vec(), [0.9, 0.0, 0.1], 3);
+        assert!(none_val[1].is_empty() && none_val[2].len() >= 1 && none_val[0].len() >= 1, "{none_val:?}");
     }
 
     #[test]
