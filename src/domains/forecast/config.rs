@@ -192,7 +192,9 @@ pub struct WindowConfig {
     pub history: usize,
     pub future: usize,
     pub stride: usize,
-    /// Fractions of flights (not windows) in train/val/test.
+    /// Fractions of flights (not windows) in train/val/test, each flight drawn by a hash of its
+    /// id. 15 % each for val and test: the committed sample's ~100 flights that hold windows
+    /// gave 6 test flights at 10 % (binomial spread ±3), too few to judge a model.
     pub split: [f64; 3],
     pub seed: u64,
     /// Leave out windows holding a point interpolated across a longer gap between raw positions
@@ -318,7 +320,7 @@ impl Default for ResampleConfig {
 
 impl Default for WindowConfig {
     fn default() -> Self {
-        Self { history: 10, future: 60, stride: 1, split: [0.8, 0.1, 0.1], seed: 42, max_position_gap_s: 120, split_file: None }
+        Self { history: 10, future: 60, stride: 1, split: [0.7, 0.15, 0.15], seed: 42, max_position_gap_s: 120, split_file: None }
     }
 }
 
