@@ -89,7 +89,10 @@ fn parquet_files(dir: &Path, skip: &[PathBuf]) -> Result<Vec<PathBuf>> {
 
 /// The folder above a file's `epoch_hour=` partition folder, if it lies in one.
 fn part_root(f: &Path) -> Option<PathBuf> {
-    f.ancestors().find(|a| a.file_name().is_some_and(|n| n.to_string_lossy().starts_with("epoch_hour="))).and_then(|a| a.parent()).map(Path::to_path_buf)
+    f.ancestors()
+        .find(|a| a.file_name().is_some_and(|n| n.to_string_lossy().starts_with("epoch_hour=")))
+        .and_then(|a| a.parent())
+        .map(Path::to_path_buf)
 }
 
 fn table_name(rel: &Path) -> String {
