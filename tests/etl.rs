@@ -802,6 +802,11 @@ fn one_more_hour_recomputes_that_hour_and_equals_a_run_from_scratch() {
     run(&fresh);
     let cmp = same(&work, &fresh);
     assert!(cmp.ends_with(" []"), "after a late middle hour: {cmp}");
+    // `--force` recomputes every hour.
+    let forced = ok(&pipeline(&["run", "forecast", "--store", s(&store), "--workdir", s(&work), "--until", "segment", "--force"]));
+    for st in ["clean:", "segment:"] {
+        assert_eq!(reused(line(&forced, st)), (0, hours + 2), "{forced}");
+    }
 }
 
 fn walk(dir: &Path) -> Vec<String> {

@@ -139,7 +139,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 s.name,
                 &[s.upstream, &ForecastConfig::section_json(&cfg.clean), &cfg.segment.max_gap_s.to_string()],
                 &[r.dir(s.name).join("_parts.json")],
-                |d| stages::clean::run(store, &cfg.clean, &cfg.segment, d, c.opts.progress),
+                |d| stages::clean::run(store, &cfg.clean, &cfg.segment, d, !c.opts.force, c.opts.progress),
             )
         }),
         Stage::new("segment", |c: &Ctx, r: &StageRunner, s: &StageCall| {
@@ -148,7 +148,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 s.name,
                 &[s.upstream, &ForecastConfig::section_json(&c.cfg.segment), &min_dur.to_string()],
                 &[r.dir(s.name).join("_parts.json")],
-                |d| stages::segment::run(&r.dir("clean"), &c.cfg.segment, min_dur, d),
+                |d| stages::segment::run(&r.dir("clean"), &c.cfg.segment, min_dur, d, !c.opts.force),
             )
         }),
         Stage::new("resample", |c: &Ctx, r: &StageRunner, s: &StageCall| {

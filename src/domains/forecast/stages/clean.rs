@@ -573,8 +573,8 @@ fn read_carry(path: &Path) -> Option<Carry> {
 /// Aircraft are independent, so they are sharded by icao24 over the cores (a shard keeps its
 /// aircraft for the whole run, so results do not depend on the shard count); a reader thread
 /// decodes the next hour meanwhile. Row order is shard by shard within each hour, so the shard
-/// count is part of the setup.
-pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, dir: &Path, show_progress: bool) -> Result<StageSummary> {
+/// count is part of the setup. `reuse` false (`--force`) recomputes every hour.
+pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, dir: &Path, reuse: bool, show_progress: bool) -> Result<StageSummary> {
     use crate::engine::parts::{self, Ledger, PartRecord};
     use crate::engine::util::fingerprint;
     use rayon::prelude::*;
@@ -584,7 +584,8 @@ pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, dir: &Path, sh
     let cfg_json = serde_json::to_string(cfg)?;
     let setup = fingerprint([crate::engine::pipeline::code_identity(), cfg_json, seg.max_gap_s.to_string(), shards.to_string()]);
     let root = dir.join("states");
-    let ledger = Ledger::load(dir, &setup);
+    // `--force` recomputes every hour.
+    let ledger = if reuse { Ledger::load(dir, &setup) } else { Ledger::default() };
     let mut chains = Vec::with_capacity(parts.len());
     for p in &parts {
         let prev = chains.last().cloned().unwrap_or_default();

@@ -122,8 +122,8 @@ fn segment_file(input: &Path, cfg: &SegmentConfig, min_duration_s: i64, out_path
 /// part holds whole runs (a run is written in the hour it ended), and a flight never spans two
 /// runs, so each part segments alone, in the order one pass over all of them would; a part is
 /// reused while clean's part is the one it was computed from. The open part (runs still in
-/// progress at the store's end) is segmented on every run.
-pub fn run(clean_dir: &Path, cfg: &SegmentConfig, min_duration_s: i64, dir: &Path) -> Result<StageSummary> {
+/// progress at the store's end) is segmented on every run; `reuse` false (`--force`) redoes all.
+pub fn run(clean_dir: &Path, cfg: &SegmentConfig, min_duration_s: i64, dir: &Path, reuse: bool) -> Result<StageSummary> {
     use crate::engine::parts::{self, Ledger, PartRecord};
     let t0 = std::time::Instant::now();
     let clean = Ledger::read(clean_dir)?;
@@ -133,7 +133,7 @@ pub fn run(clean_dir: &Path, cfg: &SegmentConfig, min_duration_s: i64, dir: &Pat
         serde_json::to_string(cfg)?,
         min_duration_s.to_string(),
     ]);
-    let ledger = Ledger::load(dir, &setup);
+    let ledger = if reuse { Ledger::load(dir, &setup) } else { Ledger::default() };
     let mut records = Vec::with_capacity(clean.parts.len());
     let mut reused = 0;
     for c in &clean.parts {
