@@ -125,6 +125,16 @@ enum IngestCmd {
     },
     /// Poll the live REST API `/api/states/all`.
     Api(ApiArgs),
+    /// Add the sources of other raw stores (e.g. the shards a cluster's ingest tasks wrote) that
+    /// this store lacks, keeping each (icao24, time) once.
+    Merge {
+        /// The stores to take sources from, in order (a key two of them hold is kept from the first).
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        /// The raw store to add to (created when missing).
+        #[arg(long)]
+        store: PathBuf,
+    },
 }
 
 #[derive(Args, Debug)]
@@ -296,6 +306,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Ingest(IngestCmd::Dump { paths, store }) => ingest_dump(&paths, &store, progress),
         Command::Ingest(IngestCmd::Api(a)) => ingest_api(a, progress),
+        Command::Ingest(IngestCmd::Merge { shards, store }) => ingest_merge(&shards, &store),
         Command::Run(r) => run_domain(r, cli.quiet, progress),
         Command::Bench(b) => bench(b),
         Command::Predict { model, history, k, steps, seed, device, format } => {
@@ -354,6 +365,20 @@ fn ingest_dump(paths: &[PathBuf], store: &std::path::Path, progress: bool) -> Re
         eprintln!("warning: skipped {f}: {why}");
     }
     Ok(exit_code(s.files_failed.len()))
+}
+
+fn ingest_merge(shards: &[PathBuf], store: &std::path::Path) -> Result<ExitCode> {
+    let store = Store::open(store)?;
+    let _lock = store.lock()?;
+    let mut total = crate::opensky::store::IngestSummary::default();
+    for shard in shards {
+        let from = Store::open_existing(shard)?;
+        // A shard still being written would be merged half: its own writer's lock says so.
+        let _shard_lock = from.lock()?;
+        total.merge(store.merge_from(&from, &_lock).with_context(|| format!("merging {}", shard.display()))?);
+    }
+    println!("{}", total.line().replacen("ingest:", "ingest merge:", 1));
+    Ok(ExitCode::SUCCESS)
 }
 
 fn ingest_api(a: ApiArgs, progress: bool) -> Result<ExitCode> {

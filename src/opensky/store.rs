@@ -396,6 +396,76 @@ impl Store {
         Ok(summary)
     }
 
+    /// Adds the sources another store holds and this one lacks: the shards that a cluster's
+    /// ingest tasks wrote (`scale/ray_pipeline.py`). Each source goes through the same per-hour
+    /// dedup as an ingest (a key already stored here is left out), its rejects are copied, and
+    /// its manifest entry is written last, so a merge killed half way is completed by the next,
+    /// and a source two shards both hold is stored once.
+    pub fn merge_from(&self, shard: &Store, _lock: &StoreLock) -> Result<IngestSummary> {
+        let (ours, theirs) = (fs::canonicalize(&self.root)?, fs::canonicalize(&shard.root)?);
+        anyhow::ensure!(ours != theirs, "store {} cannot be merged into itself", shard.root.display());
+        let mut by_batch: std::collections::BTreeMap<String, Vec<ManifestEntry>> = Default::default();
+        let mut total = IngestSummary::default();
+        for e in shard.manifest()? {
+            total.files_seen += 1;
+            if self.has_source(&e.sha256) {
+                total.files_already_stored += 1;
+            } else {
+                by_batch.entry(e.batch.clone()).or_default().push(e);
+            }
+        }
+        let results: Vec<Result<IngestSummary>> =
+            by_batch.into_par_iter().map(|(batch, entries)| self.merge_batch(shard, &batch, entries)).collect();
+        for r in results {
+            total.merge(r?);
+        }
+        Ok(total)
+    }
+
+    /// One batch of a shard (its parts are shared by its sources): parts, rejects, manifest.
+    fn merge_batch(&self, shard: &Store, batch: &str, entries: Vec<ManifestEntry>) -> Result<IngestSummary> {
+        let mut s = IngestSummary::default();
+        let file_name = format!("part-{batch}.parquet");
+        let hours: std::collections::BTreeSet<&String> = entries.iter().flat_map(|e| &e.partitions).collect();
+        let (mut stored, mut dups) = (0u64, 0u64);
+        for rel in hours {
+            let src = shard.root.join(rel).join(&file_name);
+            // No part: every row of that hour was already in the shard's other parts.
+            if !src.is_file() {
+                continue;
+            }
+            let mut rows = Vec::new();
+            read_parquet_rows(&src, &mut rows)?;
+            let Some(first) = rows.first() else { continue };
+            let (kept, d) = self.write_part(first.time.div_euclid(3600), batch, &rows)?;
+            stored += kept;
+            dups += d;
+        }
+        let rejects = shard.root.join("_rejects").join(format!("{batch}.csv"));
+        if rejects.is_file() {
+            let dest = self.root.join("_rejects").join(format!("{batch}.csv"));
+            util::write_atomic(&dest, |f| {
+                std::io::copy(&mut File::open(&rejects)?, f)?;
+                Ok(())
+            })?;
+        }
+        let single = entries.len() == 1;
+        for e in entries {
+            s.files_ingested += 1;
+            s.rows_read += e.rows_read;
+            s.rejects += e.rejects;
+            let entry = ManifestEntry {
+                rows_stored: if single { stored } else { e.rows_stored },
+                duplicates: if single { e.duplicates + dups } else { e.duplicates },
+                ..e
+            };
+            util::write_json_atomic(&self.manifest_path(&entry.sha256), &entry)?;
+        }
+        s.rows_stored = stored;
+        s.duplicates = dups;
+        Ok(s)
+    }
+
     fn partition_lock(&self, dir: &Path) -> Arc<Mutex<()>> {
         let mut map = self.partition_locks.lock().unwrap_or_else(|e| e.into_inner());
         map.entry(dir.to_path_buf()).or_default().clone()
@@ -632,6 +702,47 @@ mod tests {
         let got: Vec<(u32, i64, f64)> = first.iter().map(|r| (r.icao24, r.time, r.lat)).collect();
         assert_eq!(got, vec![(1, h + 5, 6.0), (1, h + 10, 4.0), (2, h + 10, 2.0), (2, h + 20, 1.0)]);
         assert_eq!(store.read_partition(&parts[1]).unwrap().len(), 1);
+    }
+
+    /// Shards ingested apart (as a cluster's tasks do) merge into the store one ingest of all
+    /// their sources would have written: the same rows per hour, each key once, every source in
+    /// the manifest; merging again adds nothing.
+    #[test]
+    fn shards_merge_into_the_store_one_ingest_would_write_and_a_second_merge_adds_nothing() {
+        let h = 1_633_608_000;
+        let src = |tag: &str, rows: Vec<StateRow>| ParsedSource {
+            sha256: tag.repeat(32),
+            source: format!("{tag}.json"),
+            kind: SourceKind::ApiJson,
+            bytes: 0,
+            rows,
+            rejects: vec![],
+        };
+        let a = || src("aa", vec![row(h + 5, 1, 1.0), row(h + 3605, 2, 2.0)]);
+        // Overlaps a's first hour, with one key a already holds.
+        let b = || src("bb", vec![row(h + 5, 1, 9.0), row(h + 15, 1, 3.0), row(h + 7205, 3, 4.0)]);
+        let dirs: Vec<tempfile::TempDir> = (0..4).map(|_| tempfile::tempdir().unwrap()).collect();
+        let [one, sa, sb, merged] = [0, 1, 2, 3].map(|i| Store::open(dirs[i].path()).unwrap());
+        one.commit_batch("aa", vec![a()]).unwrap();
+        one.commit_batch("bb", vec![b()]).unwrap();
+        sa.commit_batch("aa", vec![a()]).unwrap();
+        sb.commit_batch("bb", vec![b()]).unwrap();
+        let lock = merged.lock().unwrap();
+        let s = merged.merge_from(&sa, &lock).unwrap();
+        assert_eq!((s.files_ingested, s.rows_stored), (1, 2));
+        let s = merged.merge_from(&sb, &lock).unwrap();
+        assert_eq!((s.files_ingested, s.rows_stored, s.duplicates), (1, 2, 1));
+        let read = |store: &Store| -> Vec<(i64, Vec<(u32, i64, f64)>)> {
+            let parts = store.partitions().unwrap();
+            parts.iter().map(|p| (p.hour, store.read_partition(p).unwrap().iter().map(|r| (r.icao24, r.time, r.lat)).collect())).collect()
+        };
+        assert_eq!(read(&merged), read(&one));
+        assert_eq!(read(&merged)[0].1[0], (1, h + 5, 1.0), "the first shard's row of a shared key is kept");
+        assert_eq!(merged.fingerprint().unwrap(), one.fingerprint().unwrap());
+        let again = merged.merge_from(&sb, &lock).unwrap();
+        assert_eq!((again.files_ingested, again.files_already_stored, again.rows_stored), (0, 1, 0));
+        assert_eq!(read(&merged), read(&one));
+        assert!(merged.merge_from(&merged, &lock).is_err(), "a store merged into itself is refused");
     }
 
     /// Hours are folders of unpadded integer keys under `states/`; a store of the older layout
