@@ -422,6 +422,38 @@ impl Store {
         Ok(total)
     }
 
+    /// A shard's part taken as it is when its hour holds nothing else here (the common case:
+    /// the tasks ingested disjoint hours), since de-duplicating against nothing would rewrite
+    /// the same rows: hard-linked (same file system: no bytes move), else copied, under a temp
+    /// name and renamed. Its row count, or None when the hour holds other parts (then the rows
+    /// go through [`Store::write_part`]).
+    fn adopt_part(&self, rel: &str, file_name: &str, src: &Path) -> Result<Option<u64>> {
+        let dir = self.root.join(rel);
+        let lock = self.partition_lock(&dir);
+        let _guard = lock.lock().unwrap_or_else(|e| e.into_inner());
+        fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        if part_files(&dir)?.iter().any(|f| f.file_name().is_none_or(|n| n != file_name)) {
+            return Ok(None);
+        }
+        let rows = ParquetRecordBatchReaderBuilder::try_new(File::open(src).with_context(|| format!("opening {}", src.display()))?)
+            .with_context(|| format!("reading {}", src.display()))?
+            .metadata()
+            .file_metadata()
+            .num_rows() as u64;
+        let dest = dir.join(file_name);
+        let tmp = util::temp_path_for(&dest);
+        let _ = fs::remove_file(&tmp);
+        if fs::hard_link(src, &tmp).is_ok() {
+            util::commit_temp(&tmp, &dest)?;
+        } else {
+            util::write_atomic(&dest, |f| {
+                std::io::copy(&mut File::open(src)?, f)?;
+                Ok(())
+            })?;
+        }
+        Ok(Some(rows))
+    }
+
     /// One batch of a shard (its parts are shared by its sources): parts, rejects, manifest.
     fn merge_batch(&self, shard: &Store, batch: &str, entries: Vec<ManifestEntry>) -> Result<IngestSummary> {
         let mut s = IngestSummary::default();
@@ -432,6 +464,10 @@ impl Store {
             let src = shard.root.join(rel).join(&file_name);
             // No part: every row of that hour was already in the shard's other parts.
             if !src.is_file() {
+                continue;
+            }
+            if let Some(n) = self.adopt_part(rel, &file_name, &src)? {
+                stored += n;
                 continue;
             }
             let mut rows = Vec::new();
