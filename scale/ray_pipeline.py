@@ -21,7 +21,7 @@ What becomes tasks (each one `pipeline` process; see ARCHITECTURE.md, "Past one 
   one process, partition-wise and incremental inside; training and evaluation follow in it). It
   asks for a GPU when the config's `models.device` is one.
 * `run tracking` / `run planning`: one task per dataset (maze), each in `<workdir>/<name>/`, then
-  the union of their metric rows in `<workdir>/metrics.parquet`.
+  one `pipeline report` task: one report from the union of their rows in `<workdir>/report/`.
 * anything else: one task.
 
 Every task is idempotent and writes atomically (the store's content-hash parts and manifest, the
@@ -201,15 +201,8 @@ class Driver:
         ]
         for n, out in zip(names, self.wait(refs)):
             print(f"--- {domain} {n} ({work / n})\n{out.rstrip()}")
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        tables = [pq.read_table(work / n / "evaluate" / "metrics.parquet") for n in names]
-        union = pa.concat_tables(tables, promote_options="default")
-        tmp = work / "metrics.parquet.tmp"
-        pq.write_table(union, tmp)
-        os.replace(tmp, work / "metrics.parquet")
-        print(f"{domain}: {union.num_rows} metric rows of {len(names)} tasks → {work / 'metrics.parquet'}")
+        # One report from the union of the parts' rows, in <workdir>/report/.
+        self.task(["report", *rest[1:], "--workdir", str(work), "--parts", *(str(work / n) for n in names)])
 
 
 def main() -> int:

@@ -36,6 +36,16 @@ enum Command {
     Ingest(IngestCmd),
     /// Run a pipeline's stages in order (skipping those whose inputs and config did not change).
     Run(RunArgs),
+    /// One report from the workdirs of a tracking or planning run split one dataset (maze) per
+    /// workdir, as `scale/ray_pipeline.py` runs it; written to `<workdir>/report/`.
+    Report {
+        /// The run's own arguments (the domain, `--config`, `--workdir`, `--profile`, …).
+        #[command(flatten)]
+        run: RunArgs,
+        /// The parts' workdirs, in the order their datasets are reported.
+        #[arg(long, num_args = 1.., required = true)]
+        parts: Vec<PathBuf>,
+    },
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCmd),
@@ -308,6 +318,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Ingest(IngestCmd::Api(a)) => ingest_api(a, progress),
         Command::Ingest(IngestCmd::Merge { shards, store }) => ingest_merge(&shards, &store),
         Command::Run(r) => run_domain(r, cli.quiet, progress),
+        Command::Report { run, parts } => {
+            let domain = domains::find(&run.domain)?;
+            domain.union_report(&run_options(run, cli.quiet, progress), &parts)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Bench(b) => bench(b),
         Command::Predict { model, history, k, steps, seed, device, format } => {
             let out = crate::domains::forecast::predict::predict(&model, &history, k, steps, seed, &device)?;
@@ -416,7 +431,11 @@ fn ingest_api(a: ApiArgs, progress: bool) -> Result<ExitCode> {
 
 fn run_domain(r: RunArgs, quiet: bool, progress: bool) -> Result<ExitCode> {
     let domain = domains::find(&r.domain)?;
-    let opts = RunOptions {
+    Ok(exit_code(domain.run(&run_options(r, quiet, progress))?.skipped_inputs))
+}
+
+fn run_options(r: RunArgs, quiet: bool, progress: bool) -> RunOptions {
+    RunOptions {
         config: r.config,
         store: r.store,
         input: r.input,
@@ -430,8 +449,7 @@ fn run_domain(r: RunArgs, quiet: bool, progress: bool) -> Result<ExitCode> {
         dataset: r.dataset.or(r.maze),
         multi_task: r.multi_task,
         models: None,
-    };
-    Ok(exit_code(domain.run(&opts)?.skipped_inputs))
+    }
 }
 
 fn bench(b: BenchCmd) -> Result<ExitCode> {

@@ -41,4 +41,9 @@ pub trait Domain: Sync {
     /// Stage names in run order (what `--until` accepts).
     fn stages(&self) -> &'static [&'static str];
     fn run(&self, opts: &RunOptions) -> Result<Outcome>;
+    /// One report from the workdirs of a run split one dataset per workdir (`pipeline report`,
+    /// as a cluster runs it), written to the configured workdir's `report/`.
+    fn union_report(&self, _opts: &RunOptions, _parts: &[PathBuf]) -> Result<()> {
+        anyhow::bail!("{} does not run one dataset per workdir, so it has no parts to report on together", self.name())
+    }
 }

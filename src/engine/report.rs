@@ -83,3 +83,55 @@ pub fn write_report<P: serde::Serialize>(
     super::util::write_json_atomic(&out.join("provenance.json"), provenance)?;
     publish(metrics_dir, out, reports_dir.map(|d| d.join(run_id)).as_deref())
 }
+
+/// The parts of one run that a cluster ran one dataset each (`scale/ray_pipeline.py`, each in
+/// its own workdir), put back together in `out` for one report: each part's evaluation JSON
+/// arrays (`json`, e.g. `metrics.json`) concatenated in part order into `out/evaluate/`, and each
+/// part's `simulate/<dataset>/summary.json` beside them; `metrics.parquet` is their tables
+/// concatenated. Returns the datasets in part order and
+/// a fingerprint of the parts' evaluations (the report's run id).
+pub fn union_parts(parts: &[std::path::PathBuf], out: &Path, json: &[&str]) -> Result<(Vec<String>, String)> {
+    anyhow::ensure!(!parts.is_empty(), "name the parts' workdirs to report on together");
+    let ev = out.join("evaluate");
+    std::fs::create_dir_all(&ev).with_context(|| format!("creating {}", ev.display()))?;
+    for name in json {
+        let mut all: Vec<serde_json::Value> = Vec::new();
+        for p in parts {
+            all.extend(super::util::read_json::<Vec<serde_json::Value>>(&p.join("evaluate").join(name))?);
+        }
+        super::util::write_json_atomic(&ev.join(name), &all)?;
+    }
+    // The metric table from the parts' parquet, not from the JSON: the same f64s, bit for bit.
+    let mut batches = Vec::new();
+    for p in parts {
+        for b in super::parquet::read_batches(&p.join("evaluate").join("metrics.parquet"))? {
+            batches.push(b?);
+        }
+    }
+    let schema = batches.first().map(|b| b.schema()).ok_or_else(|| anyhow::anyhow!("the parts hold no metric rows"))?;
+    anyhow::ensure!(batches.iter().all(|b| b.schema() == schema), "the parts' metric tables differ in their columns");
+    super::parquet::write_parquet_batches_atomic(&ev.join("metrics.parquet"), schema, &batches, super::parquet::Codec::Fast)?;
+    let (mut datasets, mut stamps) = (Vec::new(), Vec::new());
+    for p in parts {
+        let record = p.join("evaluate").join("_stage.json");
+        stamps
+            .push(std::fs::read_to_string(&record).with_context(|| format!("{}: the part's evaluation did not finish", record.display()))?);
+        let sim = p.join("simulate");
+        let mut names: Vec<String> = std::fs::read_dir(&sim)
+            .with_context(|| format!("listing {}", sim.display()))?
+            .flatten()
+            .filter(|e| e.path().join("summary.json").is_file())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        for n in names {
+            anyhow::ensure!(!datasets.contains(&n), "dataset {n} is in two parts ({})", p.display());
+            let dest = out.join("simulate").join(&n);
+            std::fs::create_dir_all(&dest).with_context(|| format!("creating {}", dest.display()))?;
+            std::fs::copy(sim.join(&n).join("summary.json"), dest.join("summary.json"))
+                .with_context(|| format!("copying {n}'s summary"))?;
+            datasets.push(n);
+        }
+    }
+    Ok((datasets, super::util::fingerprint(stamps)))
+}

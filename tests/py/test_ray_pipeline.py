@@ -6,8 +6,8 @@
 Checks, each against a local run of the same command on the same data:
 1. the committed sample through `run forecast --until window` in 4 ingest tasks + merge: the same
    windows (every column, every row) and the same raw store rows, each (icao24, time) once;
-2. a tiny tracking config, one task per dataset: the union of the tasks' metric rows equals the
-   local two-dataset run's rows (all but wall-clock timings);
+2. a tiny tracking config, one task per dataset, then one report of both: its metric rows and
+   its report text equal the local two-dataset run's (but for run ids and timings);
 3. a worker node killed (kill -9 of its raylet and workers) while ingest tasks run on it: Ray
    retries them elsewhere, and the windows and store are still the local run's;
 4. the driver killed mid-run and started again: it completes from what is done, same windows.
@@ -15,6 +15,7 @@ Checks, each against a local run of the same command on the same data:
 
 from __future__ import annotations
 
+import difflib
 import os
 import re
 import signal
@@ -139,10 +140,21 @@ def main() -> None:
             out = run([sys.executable, str(DRIVER), "--address", address, "--pipeline", binary, "--",
                        "run", "tracking", "--config", str(cfg), "--workdir", str(tmp / "trk" / "ray")])
             want = comparable(pq.read_table(tmp / "trk" / "local" / "evaluate" / "metrics.parquet"))
-            got = comparable(pq.read_table(tmp / "trk" / "ray" / "metrics.parquet"))
+            got = comparable(pq.read_table(tmp / "trk" / "ray" / "report" / "metrics.parquet"))
             assert set(pc.unique(got["dataset"]).to_pylist()) == {"low", "medium"}, got["dataset"]
             assert want.num_rows > 0 and want.equals(got), f"tracking rows differ: {want.num_rows} local vs {got.num_rows} on the cluster"
-            print(f"ok: tracking on two tasks: {got.num_rows} metric rows equal the local run's")
+            # One report of both, as the local run's: the same text but for its run id and timings.
+            def text(work: Path) -> list[str]:
+                out, timed = [], False
+                for line in (work / "report" / "report.md").read_text().replace(str(work), "WORKDIR").splitlines():
+                    line = re.sub(r"\d{8}T\d{6}Z-[0-9a-f]{8}", "RUN", line)
+                    timed = line.startswith("|") and (timed or "ms per" in line)
+                    # A table of timings: its last column is wall-clock, the rest must agree.
+                    out.append(line.rsplit("|", 2)[0] if timed else line)
+                return out
+            want_md, got_md = text(tmp / "trk" / "local"), text(tmp / "trk" / "ray")
+            assert len(want_md) > 20 and want_md == got_md, "\n".join(difflib.unified_diff(want_md, got_md, lineterm=""))
+            print(f"ok: tracking on two tasks: {got.num_rows} metric rows and one report equal the local run's ({len(got_md)} lines compared)")
 
             # 3. kill -9 the worker node while ingest tasks run on it; Ray retries them on the head.
             work = tmp / "fault"

@@ -13,7 +13,7 @@ mod report;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -368,6 +368,17 @@ impl Domain for Planning {
         let workdir = cfg.run.workdir.clone();
         run_domain(&stages(), &Ctx { cfg, opts: opts.clone() }, &workdir, opts)?;
         Ok(Outcome::default())
+    }
+    fn union_report(&self, opts: &RunOptions, parts: &[PathBuf]) -> Result<()> {
+        let mut cfg = resolve_config(opts)?;
+        let union = cfg.run.workdir.join("union");
+        let (names, fingerprint) = crate::engine::report::union_parts(parts, &union, &["metrics.json", "maps.json", "episodes.json"])?;
+        cfg.run.mazes = names.iter().map(|n| crate::engine::util::parse_serde_name("maze", n)).collect::<Result<_>>()?;
+        let ev = union.join("evaluate");
+        let out = cfg.run.workdir.join("report");
+        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+        println!("{}", report::run(&cfg, &ev, &union.join("simulate"), &fingerprint, &out)?.line());
+        Ok(())
     }
 }
 
