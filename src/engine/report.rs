@@ -135,3 +135,19 @@ pub fn union_parts(parts: &[std::path::PathBuf], out: &Path, json: &[&str]) -> R
     }
     Ok((datasets, super::util::fingerprint(stamps)))
 }
+
+/// A domain's report from parts ([`union_parts`] into `<workdir>/union/`): `render` gets the
+/// datasets, the union's evaluate and simulate folders, its fingerprint and `<workdir>/report/`.
+pub fn union_report(
+    workdir: &Path,
+    parts: &[std::path::PathBuf],
+    json: &[&str],
+    render: impl FnOnce(&[String], &Path, &Path, &str, &Path) -> Result<super::stage::StageSummary>,
+) -> Result<()> {
+    let union = workdir.join("union");
+    let (names, fingerprint) = union_parts(parts, &union, json)?;
+    let out = workdir.join("report");
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    println!("{}", render(&names, &union.join("evaluate"), &union.join("simulate"), &fingerprint, &out)?.line());
+    Ok(())
+}

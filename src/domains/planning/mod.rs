@@ -13,7 +13,7 @@ mod report;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -371,14 +371,11 @@ impl Domain for Planning {
     }
     fn union_report(&self, opts: &RunOptions, parts: &[PathBuf]) -> Result<()> {
         let mut cfg = resolve_config(opts)?;
-        let union = cfg.run.workdir.join("union");
-        let (names, fingerprint) = crate::engine::report::union_parts(parts, &union, &["metrics.json", "maps.json", "episodes.json"])?;
-        cfg.run.mazes = names.iter().map(|n| crate::engine::util::parse_serde_name("maze", n)).collect::<Result<_>>()?;
-        let ev = union.join("evaluate");
-        let out = cfg.run.workdir.join("report");
-        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-        println!("{}", report::run(&cfg, &ev, &union.join("simulate"), &fingerprint, &out)?.line());
-        Ok(())
+        let json = ["metrics.json", "maps.json", "episodes.json"];
+        crate::engine::report::union_report(&cfg.run.workdir.clone(), parts, &json, |names, ev, sim, fingerprint, out| {
+            cfg.run.mazes = names.iter().map(|n| crate::engine::util::parse_serde_name("maze", n)).collect::<Result<_>>()?;
+            report::run(&cfg, ev, sim, fingerprint, out)
+        })
     }
 }
 

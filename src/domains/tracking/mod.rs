@@ -359,15 +359,11 @@ impl Domain for Tracking {
     }
     fn union_report(&self, opts: &RunOptions, parts: &[PathBuf]) -> Result<()> {
         let mut cfg = resolve_config(opts)?;
-        let union = cfg.run.workdir.join("union");
         let json = ["metrics.json", "curves.json", "steps_study.json", "maps.json"];
-        let (names, fingerprint) = crate::engine::report::union_parts(parts, &union, &json)?;
-        cfg.run.datasets = names.iter().map(|n| crate::engine::util::parse_serde_name("dataset", n)).collect::<Result<_>>()?;
-        let ev = union.join("evaluate");
-        let out = cfg.run.workdir.join("report");
-        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-        println!("{}", report::run(&cfg, &ev, &union.join("simulate"), &fingerprint, &out)?.line());
-        Ok(())
+        crate::engine::report::union_report(&cfg.run.workdir.clone(), parts, &json, |names, ev, sim, fingerprint, out| {
+            cfg.run.datasets = names.iter().map(|n| crate::engine::util::parse_serde_name("dataset", n)).collect::<Result<_>>()?;
+            report::run(&cfg, ev, sim, fingerprint, out)
+        })
     }
 }
 
