@@ -51,9 +51,6 @@ from pathlib import Path
 
 import ray
 
-INPUT_SUFFIXES = (".tar", ".csv.gz", ".csv", ".json")
-
-
 def die_with_parent() -> None:
     """In the child, before exec: SIGKILL when the Ray worker that started us dies."""
     ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
@@ -69,18 +66,7 @@ def run_pipeline(binary: str, argv: list[str], cwd: str) -> tuple[int, str]:
     return p.returncode, out
 
 
-def input_files(paths: list[str]) -> list[Path]:
-    """The OpenSky files under the inputs, as `pipeline` finds them (folders walked, sorted)."""
-    out: set[Path] = set()
-    for p in map(Path, paths):
-        if p.is_dir():
-            out.update(f for f in p.rglob("*") if f.is_file() and f.name.lower().endswith(INPUT_SUFFIXES))
-        else:
-            out.add(p)
-    return sorted(out)
-
-
-def ranges(files: list[Path], n: int) -> list[list[Path]]:
+def ranges(files: list[str], n: int) -> list[list[str]]:
     """n contiguous, nearly equal ranges (fewer when there are fewer files)."""
     n = max(1, min(n, len(files)))
     q, r = divmod(len(files), n)
@@ -117,24 +103,30 @@ class Driver:
             outs.append(out)
         return outs
 
+    def submit(self, argv: list[str], gpus: float = 0):
+        return run_pipeline.options(num_cpus=self.task_cpus, num_gpus=gpus).remote(self.binary, argv, self.cwd)
+
     def task(self, argv: list[str], gpus: float = 0) -> str:
-        ref = run_pipeline.options(num_cpus=self.task_cpus, num_gpus=gpus).remote(self.binary, argv, self.cwd)
-        out = self.wait([ref])[0]
+        out = self.wait([self.submit(argv, gpus)])[0]
         sys.stdout.write(out)
         return out
 
+    def input_files(self, inputs: list[str]) -> list[str]:
+        """The files `pipeline ingest dump` would read (its own walk; those it skips it names)."""
+        p = subprocess.run([self.binary, "ingest", "list", *inputs], capture_output=True, text=True)
+        sys.stderr.write(p.stderr)
+        if p.returncode not in (0, 2):
+            raise SystemExit(p.returncode)
+        self.skipped |= p.returncode == 2
+        return p.stdout.splitlines()
+
     def ingest(self, inputs: list[str], store: Path, shards: Path) -> None:
-        files = input_files(inputs)
+        files = self.input_files(inputs)
         if not files:
             raise SystemExit(f"error: no OpenSky files found under {inputs}")
         parts = ranges(files, self.ingest_tasks)
         dirs = [shards / f"{i:04d}" for i in range(len(parts))]
-        refs = [
-            run_pipeline.options(num_cpus=self.task_cpus).remote(
-                self.binary, ["ingest", "dump", *map(str, fs), "--store", str(d)], self.cwd
-            )
-            for fs, d in zip(parts, dirs)
-        ]
+        refs = [self.submit(["ingest", "dump", *fs, "--store", str(d)]) for fs, d in zip(parts, dirs)]
         t0 = time.monotonic()
         for d, out in zip(dirs, self.wait(refs)):
             line = next((l for l in out.splitlines() if l.startswith("ingest:")), out.strip()[-200:])
@@ -155,7 +147,7 @@ class Driver:
         elif argv[:1] == ["run"] and len(argv) > 1 and argv[1] in ("tracking", "planning"):
             self.per_dataset(argv)
         else:
-            self.task(argv, gpus=self.gpus(argv))
+            self.task(argv, gpus=self.gpus(self.config(argv)))
 
     def config(self, argv: list[str]) -> dict:
         path = None
@@ -165,40 +157,37 @@ class Driver:
             path = Path(f"pipelines/{argv[1]}.toml")
         return tomllib.loads(path.read_text()) if path else {}
 
-    def gpus(self, argv: list[str]) -> float:
-        device = self.config(argv).get("models", {}).get("device", "flex")
-        return 1.0 if device in ("wgpu", "cuda") else 0.0
+    @staticmethod
+    def gpus(cfg: dict) -> float:
+        return 1.0 if cfg.get("models", {}).get("device", "flex") in ("wgpu", "cuda") else 0.0
 
-    def workdir(self, argv: list[str], domain: str) -> Path:
+    @staticmethod
+    def workdir(argv: list[str], cfg: dict, domain: str) -> Path:
         if "--workdir" in argv:
             return Path(argv[argv.index("--workdir") + 1])
-        return Path(self.config(argv).get("run", {}).get("workdir", f"work/{domain}"))
+        return Path(cfg.get("run", {}).get("workdir", f"work/{domain}"))
 
     def forecast(self, argv: list[str]) -> None:
-        work = self.workdir(argv, "forecast")
+        cfg = self.config(argv)
+        work = self.workdir(argv, cfg, "forecast")
         rest, inputs = take(argv, "--input", many=True)
-        if inputs is None and "--store" not in argv:
-            inputs = self.config(argv).get("run", {}).get("input") if not self.config(argv).get("run", {}).get("store") else None
+        if inputs is None and "--store" not in argv and not cfg.get("run", {}).get("store"):
+            inputs = cfg.get("run", {}).get("input")
         if inputs:
             store = work / "store"
             self.ingest(inputs, store, work / "_ray" / "ingest")
             rest = [*rest, "--store", str(store)]
-        self.task(rest, gpus=self.gpus(argv))
+        self.task(rest, gpus=self.gpus(cfg))
 
     def per_dataset(self, argv: list[str]) -> None:
         domain = argv[1]
         flag, key, every = ("--dataset", "datasets", ["low", "medium", "high"]) if domain == "tracking" else ("--maze", "mazes", ["umaze", "medium", "large"])
+        cfg = self.config(argv)
         rest, chosen = take(argv, flag)
-        names = every if chosen == "all" else [chosen] if chosen else self.config(argv).get("run", {}).get(key, every)
-        work = self.workdir(argv, domain)
+        names = every if chosen == "all" else [chosen] if chosen else cfg.get("run", {}).get(key, every)
+        work = self.workdir(argv, cfg, domain)
         rest, _ = take(rest, "--workdir")
-        gpus = self.gpus(argv)
-        refs = [
-            run_pipeline.options(num_cpus=self.task_cpus, num_gpus=gpus).remote(
-                self.binary, [*rest, flag, n, "--workdir", str(work / n)], self.cwd
-            )
-            for n in names
-        ]
+        refs = [self.submit([*rest, flag, n, "--workdir", str(work / n)], self.gpus(cfg)) for n in names]
         for n, out in zip(names, self.wait(refs)):
             print(f"--- {domain} {n} ({work / n})\n{out.rstrip()}")
         # One report from the union of the parts' rows, in <workdir>/report/.

@@ -135,6 +135,12 @@ enum IngestCmd {
     },
     /// Poll the live REST API `/api/states/all`.
     Api(ApiArgs),
+    /// List the files `ingest dump` would read from these paths, one per line (folders walked,
+    /// patterns expanded, sorted); those it would skip are named on stderr (exit status 2).
+    List {
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+    },
     /// Add the sources of other raw stores (e.g. the shards a cluster's ingest tasks wrote) that
     /// this store lacks, keeping each (icao24, time) once.
     Merge {
@@ -317,6 +323,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Ingest(IngestCmd::Dump { paths, store }) => ingest_dump(&paths, &store, progress),
         Command::Ingest(IngestCmd::Api(a)) => ingest_api(a, progress),
         Command::Ingest(IngestCmd::Merge { shards, store }) => ingest_merge(&shards, &store),
+        Command::Ingest(IngestCmd::List { paths }) => {
+            let sources = collect_sources(&paths)?;
+            for f in &sources.files {
+                println!("{}", f.display());
+            }
+            for (f, why) in &sources.skipped {
+                eprintln!("warning: would skip {f}: {why}");
+            }
+            Ok(exit_code(sources.skipped.len()))
+        }
         Command::Run(r) => run_domain(r, cli.quiet, progress),
         Command::Report { run, parts } => {
             let domain = domains::find(&run.domain)?;
@@ -384,13 +400,13 @@ fn ingest_dump(paths: &[PathBuf], store: &std::path::Path, progress: bool) -> Re
 
 fn ingest_merge(shards: &[PathBuf], store: &std::path::Path) -> Result<ExitCode> {
     let store = Store::open(store)?;
-    let _lock = store.lock()?;
+    let lock = store.lock()?;
     let mut total = crate::opensky::store::IngestSummary::default();
     for shard in shards {
         let from = Store::open_existing(shard)?;
         // A shard still being written would be merged half: its own writer's lock says so.
         let _shard_lock = from.lock()?;
-        total.merge(store.merge_from(&from, &_lock).with_context(|| format!("merging {}", shard.display()))?);
+        total.merge(store.merge_from(&from, &lock).with_context(|| format!("merging {}", shard.display()))?);
     }
     println!("{}", total.line().replacen("ingest:", "ingest merge:", 1));
     Ok(ExitCode::SUCCESS)

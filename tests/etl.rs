@@ -696,6 +696,14 @@ fn bad_files_are_named_and_skipped_and_malformed_rows_kept_aside() {
     assert!(stdout.contains("4 failed") && stdout.contains("2 rejected"), "{stdout}");
     assert!(stderr.contains("named pipe"), "{stderr}");
     assert!(!stderr.contains('\u{1b}'), "no colour codes when stderr is not a terminal:\n{stderr:?}");
+    // `ingest list` (what the cluster driver splits into tasks) names the files that dump read,
+    // and the pipe it skipped, with the same exit status.
+    let listed = pipeline(&["ingest", "list", s(&input)]);
+    let seen: usize = stdout.split_whitespace().nth(1).and_then(|n| n.parse().ok()).expect("files seen");
+    let names = String::from_utf8_lossy(&listed.stdout).lines().map(str::to_owned).collect::<Vec<_>>();
+    assert_eq!((listed.status.code(), names.len()), (Some(2), seen - 1), "{names:?}");
+    assert!(names.iter().all(|n| !n.contains("states_pipe")) && names.iter().any(|n| n.ends_with("states_evil.csv.tar")), "{names:?}");
+    assert!(String::from_utf8_lossy(&listed.stderr).contains("states_pipe.csv.tar"));
     // The good tar and the good CSV row are stored (the CSV row repeats the tar's first row: stored once).
     let expected = rows_in_files(&{
         let one = d.path().join("one");

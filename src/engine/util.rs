@@ -47,6 +47,14 @@ pub fn commit_temp(tmp: &Path, dest: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Copies `src` to `dest` through a temp file and rename, as [`write_atomic`].
+pub fn copy_atomic(src: &Path, dest: &Path) -> Result<()> {
+    write_atomic(dest, |f| {
+        std::io::copy(&mut File::open(src).with_context(|| format!("opening {}", src.display()))?, f)?;
+        Ok(())
+    })
+}
+
 pub fn write_bytes_atomic(dest: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic(dest, |f| Ok(f.write_all(bytes)?))
 }

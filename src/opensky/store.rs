@@ -446,10 +446,7 @@ impl Store {
         if fs::hard_link(src, &tmp).is_ok() {
             util::commit_temp(&tmp, &dest)?;
         } else {
-            util::write_atomic(&dest, |f| {
-                std::io::copy(&mut File::open(src)?, f)?;
-                Ok(())
-            })?;
+            util::copy_atomic(src, &dest)?;
         }
         Ok(Some(rows))
     }
@@ -479,11 +476,7 @@ impl Store {
         }
         let rejects = shard.root.join("_rejects").join(format!("{batch}.csv"));
         if rejects.is_file() {
-            let dest = self.root.join("_rejects").join(format!("{batch}.csv"));
-            util::write_atomic(&dest, |f| {
-                std::io::copy(&mut File::open(&rejects)?, f)?;
-                Ok(())
-            })?;
+            util::copy_atomic(&rejects, &self.root.join("_rejects").join(format!("{batch}.csv")))?;
         }
         let single = entries.len() == 1;
         for e in entries {

@@ -584,7 +584,6 @@ pub fn run(store: &Store, cfg: &CleanConfig, seg: &SegmentConfig, dir: &Path, re
     let cfg_json = serde_json::to_string(cfg)?;
     let setup = fingerprint([crate::engine::pipeline::code_identity(), cfg_json, seg.max_gap_s.to_string(), shards.to_string()]);
     let root = dir.join("states");
-    // `--force` recomputes every hour.
     let ledger = if reuse { Ledger::load(dir, &setup) } else { Ledger::default() };
     let mut chains = Vec::with_capacity(parts.len());
     for p in &parts {
