@@ -205,6 +205,11 @@ pub struct WindowConfig {
     /// as the T-CFM authors' `n202ga/segments.csv`. Flights are cut to those spans (one piece
     /// per span, id `segment_<n>`); points outside every span are left out and counted.
     pub split_file: Option<std::path::PathBuf>,
+    /// With a split file: this share of its train spans is held out as validation, each span
+    /// drawn by the same seeded hash as the flights (0: the file's own val spans only). The
+    /// authors' n202ga file has none, and without validation flights neither the spread nor
+    /// patience can be fitted.
+    pub split_file_val: f64,
 }
 
 /// The split the evaluate stage scores (serde names as in the config files).
@@ -320,7 +325,16 @@ impl Default for ResampleConfig {
 
 impl Default for WindowConfig {
     fn default() -> Self {
-        Self { history: 10, future: 60, stride: 1, split: [0.7, 0.15, 0.15], seed: 42, max_position_gap_s: 120, split_file: None }
+        Self {
+            history: 10,
+            future: 60,
+            stride: 1,
+            split: [0.7, 0.15, 0.15],
+            seed: 42,
+            max_position_gap_s: 120,
+            split_file: None,
+            split_file_val: 0.0,
+        }
     }
 }
 
@@ -360,6 +374,11 @@ impl ForecastConfig {
             self.window.split.iter().all(|f| *f >= 0.0) && (s - 1.0).abs() < 1e-6,
             "window.split must be three non-negative fractions summing to 1, got {:?}",
             self.window.split
+        );
+        anyhow::ensure!(
+            (0.0..1.0).contains(&self.window.split_file_val),
+            "window.split_file_val must be a share in [0, 1), got {}",
+            self.window.split_file_val
         );
         anyhow::ensure!(
             self.evaluate.split != EvalSplit::All || self.run.models.is_some(),

@@ -63,4 +63,10 @@ pub enum Augment {
     None,
     /// `models.augment_copies` more of every window, see [`turned_copies`].
     Rotations,
+    /// The same copies, each also flown faster or slower: every point's distance from the
+    /// pivot times a factor drawn log-uniformly in [1/m, m], m = `models.augment_speed_max`.
+    /// Time, turn rates and the altitude stay, so a copy is the same manoeuvre at another
+    /// speed (a standard-rate turn's radius grows with the speed): the test flights of other
+    /// kinds of flying (n202ga's jets at a median 271 m/s) fly outside the training speeds.
+    RotationsAndSpeeds,
 }

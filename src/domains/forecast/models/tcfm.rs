@@ -45,11 +45,14 @@ pub struct ModelsConfig {
     /// Relative targets: the altitude's displacement is linear within ± this many feet and
     /// logarithmic beyond (0: linear, as before), see `TargetTransform::altitude_knee`.
     pub altitude_knee_ft: f64,
-    /// "none" (the reference) or "rotations": the learnt models (T-CFM, DDPM, FlightBERT-style)
+    /// "none" (the reference), "rotations" or "rotations_and_speeds": the learnt models (T-CFM, DDPM, FlightBERT-style)
     /// train on the windows and `augment_copies` turned copies of each (see
     /// [`crate::domains::forecast::stages::window::turned_copies`]).
     pub augment: crate::domains::forecast::data::Augment,
     pub augment_copies: usize,
+    /// With "rotations_and_speeds": the copies' speeds are scaled by up to this factor, either
+    /// way (see [`crate::domains::forecast::data::Augment::RotationsAndSpeeds`]).
+    pub augment_speed_max: f64,
     /// What the history encoder sees: "positions" (the reference's, with displacements beside
     /// them for relative targets) or "motion" (no longitude or latitude), see [`super::target::HistoryKind`].
     pub history: super::target::HistoryKind,
@@ -100,7 +103,12 @@ impl ModelsConfig {
         );
         let part = match self.augment {
             crate::domains::forecast::data::Augment::None => Part::Plain(base),
-            crate::domains::forecast::data::Augment::Rotations => Part::Augmented(base, (self.augment, self.augment_copies)),
+            crate::domains::forecast::data::Augment::Rotations => {
+                Part::Augmented(base, serde_json::json!([self.augment, self.augment_copies]))
+            }
+            crate::domains::forecast::data::Augment::RotationsAndSpeeds => {
+                Part::Augmented(base, serde_json::json!([self.augment, self.augment_copies, self.augment_speed_max]))
+            }
         };
         // Added later, like the augmentation: without a knee, what it was before.
         let knee = if self.altitude_knee_ft > 0.0 { Knee::Knee(part, self.altitude_knee_ft) } else { Knee::Linear(part) };
@@ -172,6 +180,7 @@ impl ModelsConfig {
                 altitude_knee_ft: 0.0,
                 augment: Default::default(),
                 augment_copies: 3,
+                augment_speed_max: 2.0,
                 history: Default::default(),
                 spread: Default::default(),
                 unet: UnetConfig::default(),
@@ -221,6 +230,7 @@ impl ModelsConfig {
                 altitude_knee_ft: 100.0,
                 augment: Default::default(),
                 augment_copies: 3,
+                augment_speed_max: 2.0,
                 history: super::target::HistoryKind::Motion,
                 spread: super::spread::Spread::Coverage,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
@@ -394,6 +404,13 @@ mod tests {
         let on = ModelsConfig { augment: crate::domains::forecast::data::Augment::Rotations, ..q.clone() };
         let on5 = ModelsConfig { augment_copies: 5, ..on.clone() };
         assert!(text(&on.training_part()) != text(&q.training_part()) && text(&on5.training_part()) != text(&on.training_part()));
+        // The turned copies' fingerprint as it was before speeds existed ...
+        assert!(text(&on.training_part()).contains(r#"["rotations",3]"#), "{}", text(&on.training_part()));
+        assert_eq!(text(&ModelsConfig { augment_speed_max: 3.0, ..on.clone() }.training_part()), text(&on.training_part()));
+        // ... and speeds, with their factor, retrain.
+        let fast = ModelsConfig { augment: crate::domains::forecast::data::Augment::RotationsAndSpeeds, ..q.clone() };
+        let faster = ModelsConfig { augment_speed_max: 3.0, ..fast.clone() };
+        assert!(text(&fast.training_part()) != text(&on.training_part()) && text(&faster.training_part()) != text(&fast.training_part()));
         let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
         assert!(text(&knee.training_part()) != text(&q.training_part()), "a knee retrains");
     }

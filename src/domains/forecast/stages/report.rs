@@ -654,6 +654,10 @@ fn opening(
         match cfg.models.augment {
             crate::domains::forecast::data::Augment::None => String::new(),
             crate::domains::forecast::data::Augment::Rotations => format!("; the learnt models trained on the train windows and {} turned and mirrored copies of each", cfg.models.augment_copies),
+            crate::domains::forecast::data::Augment::RotationsAndSpeeds => format!(
+                "; the learnt models trained on the train windows and {} turned and mirrored copies of each, flown at up to {}× or 1/{}× the speed",
+                cfg.models.augment_copies, cfg.models.augment_speed_max, cfg.models.augment_speed_max
+            ),
         },
         cfg.models.sampling_steps, cfg.models.ddpm_timesteps, cfg.models.ddpm_sampling_steps, cfg.evaluate.k, cfg.models.eval_windows, cfg.evaluate.split.name()
     );
@@ -672,9 +676,17 @@ fn opening(
         let _ = writeln!(
             md,
             "Split: the committed split file `{}` (sha256 `{}`), not the seeded split by flight; its spans are the flights. \
-             For the T-CFM authors' n202ga data this is their train/test split (`report.paper_table = \"table_ii\"` prints the paper's Table II beside ours).\n",
+             For the T-CFM authors' n202ga data this is their train/test split (`report.paper_table = \"table_ii\"` prints the paper's Table II beside ours){}.\n",
             f.display(),
-            crate::engine::util::sha256_file(f).map(|h| h[..12].to_string()).unwrap_or_else(|_| "unreadable".into())
+            crate::engine::util::sha256_file(f).map(|h| h[..12].to_string()).unwrap_or_else(|_| "unreadable".into()),
+            if cfg.window.split_file_val > 0.0 {
+                format!(
+                    "; {:.0} % of its train spans (a seeded hash, `window.split_file_val`) are held out as validation flights, so the models train on fewer",
+                    100.0 * cfg.window.split_file_val
+                )
+            } else {
+                String::new()
+            }
         );
     }
     md

@@ -103,8 +103,9 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show
     let meta = metadata(window_dir)?;
     let norm = meta.normalisation.context("no normalisation: the train split is empty, nothing to train on")?;
     let mut train_w = read_windows(&window_dir.join("train.parquet"))?;
-    if cfg.augment == Augment::Rotations {
-        let turned = turned_copies(&train_w, cfg.augment_copies, cfg.train.seed);
+    if cfg.augment != Augment::None {
+        let speed_max = if cfg.augment == Augment::RotationsAndSpeeds { cfg.augment_speed_max } else { 1.0 };
+        let turned = turned_copies(&train_w, cfg.augment_copies, cfg.train.seed, speed_max);
         s.add("turned_copies", turned.len() as u64);
         train_w.extend(turned);
     }

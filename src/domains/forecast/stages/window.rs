@@ -121,6 +121,16 @@ pub fn read_split_file(path: &Path) -> Result<Vec<Span>> {
     Ok(out)
 }
 
+/// Moves the train spans whose seeded hash falls below `share` to validation
+/// (`window.split_file_val`), before the normalisation is fitted on what stays train.
+fn hold_out_val(spans: &mut [Span], share: f64, seed: u64) {
+    for x in spans.iter_mut().filter(|x| x.split == 0) {
+        if split_draw(&x.id, seed) < share {
+            x.split = 1;
+        }
+    }
+}
+
 /// Normalisation ranges of the points inside train spans (a pass over the resampled points).
 fn span_ranges(resample_dir: &Path, spans: &[Span], icao_of: &HashMap<&str, u32>) -> Result<Option<Normalisation>> {
     let mut r = [(f64::INFINITY, f64::NEG_INFINITY); 3];
@@ -388,7 +398,10 @@ pub fn run(resample_dir: &Path, cfg: &ForecastConfig, store_fingerprint: &str, o
     let wcfg = &cfg.window;
     let mut s = StageSummary::new("window");
     let flights: Vec<FlightSummary> = read_flights(&resample_dir.join("flights.parquet"))?;
-    let spans = wcfg.split_file.as_deref().map(read_split_file).transpose()?;
+    let mut spans = wcfg.split_file.as_deref().map(read_split_file).transpose()?;
+    if let Some(sp) = spans.as_mut() {
+        hold_out_val(sp, wcfg.split_file_val, wcfg.seed);
+    }
     let icao_of: HashMap<&str, u32> = flights.iter().map(|f| (f.flight_id.as_str(), f.icao24)).collect();
     let splits: [Vec<String>; 3] = match &spans {
         Some(sp) => std::array::from_fn(|k| sp.iter().filter(|x| x.split == k).map(|x| x.id.clone()).collect()),
@@ -469,7 +482,7 @@ mod tests {
             })
             .collect();
         let w = Window { window_id: 7, flight_id: "f".into(), start_time: 0, history: track[..10].to_vec(), future: track[10..].to_vec() };
-        let copies = turned_copies(std::slice::from_ref(&w), 8, 0);
+        let copies = turned_copies(std::slice::from_ref(&w), 8, 0, 1.0);
         assert_eq!(copies.len(), 8);
         let steps = |w: &Window| -> Vec<f64> {
             let all: Vec<Point> = w.history.iter().chain(&w.future).map(|p| Point::new(p[0], p[1])).collect();
@@ -499,8 +512,73 @@ mod tests {
         assert!(signs.contains(&true) && signs.contains(&false), "{signs:?}");
         headings.sort_by(f64::total_cmp);
         assert!(headings[7] - headings[0] > 90.0, "the copies face other ways: {headings:?}");
-        assert_eq!(turned_copies(std::slice::from_ref(&w), 8, 0)[3].future, copies[3].future, "seeded");
-        assert_ne!(turned_copies(std::slice::from_ref(&w), 8, 1)[3].future, copies[3].future);
+        assert_eq!(turned_copies(std::slice::from_ref(&w), 8, 0, 1.0)[3].future, copies[3].future, "seeded");
+        assert_ne!(turned_copies(std::slice::from_ref(&w), 8, 1, 1.0)[3].future, copies[3].future);
+    }
+
+    #[test]
+    fn a_split_files_train_spans_lend_a_seeded_share_to_validation() {
+        let spans: Vec<Span> = (0..1000)
+            .map(|i| Span { id: format!("segment_{i}"), icao24: 1, start: i, end: i, split: if i % 5 == 0 { 2 } else { 0 } })
+            .collect();
+        let held = |share: f64, seed: u64| {
+            let mut sp = spans.clone();
+            hold_out_val(&mut sp, share, seed);
+            sp
+        };
+        assert_eq!(held(0.0, 42), spans, "share 0: the file's split as it is");
+        let a = held(0.15, 42);
+        let val: Vec<&str> = a.iter().filter(|x| x.split == 1).map(|x| x.id.as_str()).collect();
+        assert!((90..=150).contains(&val.len()), "about 15 % of 800 train spans (±3 sd): {}", val.len());
+        assert!(a.iter().zip(&spans).all(|(x, y)| y.split != 2 || x.split == 2), "test spans never move");
+        assert_eq!(held(0.15, 42), a, "seeded");
+        assert_ne!(held(0.15, 7), a);
+        // A larger share holds out a superset: raising it never moves a val span back to train.
+        let more = held(0.3, 42);
+        assert!(val.iter().all(|id| more.iter().any(|x| x.id == *id && x.split == 1)));
+    }
+
+    #[test]
+    fn speed_scaled_copies_fly_the_same_turn_faster_or_slower() {
+        use geo::{Bearing, Distance, Haversine, Point};
+        // A level right turn at ~90 m/s (a GA aircraft), 30-s steps.
+        let track: Vec<[f64; 3]> = (0..70)
+            .map(|i| {
+                let a = i as f64 * 0.015;
+                [-81.0 + 0.2 * a.sin(), 32.0 - 0.15 * (1.0 - a.cos()), 1500.0]
+            })
+            .collect();
+        let w = Window { window_id: 1, flight_id: "g".into(), start_time: 0, history: track[..10].to_vec(), future: track[10..].to_vec() };
+        let pts = |w: &Window| -> Vec<Point> { w.history.iter().chain(&w.future).map(|p| Point::new(p[0], p[1])).collect() };
+        let steps = |w: &Window| -> Vec<f64> { pts(w).windows(2).map(|p| Haversine.distance(p[0], p[1])).collect() };
+        // Heading change between consecutive steps: what a turn rate is on a fixed time grid.
+        let turns = |w: &Window| -> Vec<f64> {
+            let b: Vec<f64> = pts(w).windows(2).map(|p| Haversine.bearing(p[0], p[1])).collect();
+            b.windows(2).map(|x| ((x[1] - x[0]) + 540.0).rem_euclid(360.0) - 180.0).collect()
+        };
+        let (orig_steps, orig_turns) = (steps(&w), turns(&w));
+        let copies = turned_copies(std::slice::from_ref(&w), 40, 3, 2.0);
+        let mut factors = Vec::new();
+        for c in &copies {
+            assert_eq!(c.history[9], w.history[9], "the pivot stays");
+            let s = steps(c);
+            let k = s[0] / orig_steps[0];
+            assert!((0.5 - 1e-9..=2.0 + 1e-9).contains(&k), "speed factor {k} outside [1/2, 2]");
+            for (a, b) in s.iter().zip(&orig_steps) {
+                assert!((a / b - k).abs() < 2e-3 * k, "one factor for the whole window: {} against {k}", a / b);
+            }
+            // The same turn rate (mirrored copies turn the other way).
+            let sign = if turns(c)[30] * orig_turns[30] > 0.0 { 1.0 } else { -1.0 };
+            for (a, b) in turns(c).iter().zip(&orig_turns) {
+                assert!((a - sign * b).abs() < 0.02, "turn rate changed: {a} against {b} deg per step");
+            }
+            assert!(c.future.iter().all(|p| p[2] == 1500.0), "altitude kept");
+            factors.push(k);
+        }
+        assert!(factors.iter().any(|&k| k < 0.8) && factors.iter().any(|&k| k > 1.25), "both slower and faster copies: {factors:?}");
+        // Without speeds the copies are the turned copies, draw for draw.
+        let plain = turned_copies(std::slice::from_ref(&w), 4, 3, 1.0);
+        assert!(plain.iter().all(|c| steps(c).iter().zip(&orig_steps).all(|(a, b)| (a - b).abs() < 1e-6 * b)));
     }
 
     #[test]
@@ -542,8 +620,10 @@ mod tests {
 /// own uniform angle and mirrored east–west with probability ½, on the sphere (every point
 /// keeps its distance from the pivot, and the bearing turns), the altitude kept. A flight's
 /// physics is the same in every heading and in its mirror image, and the training flights
-/// (a few dozen) cover few headings.
-pub fn turned_copies(windows: &[Window], copies: usize, seed: u64) -> Vec<Window> {
+/// (a few dozen) cover few headings. With `speed_max` > 1 each copy's distances from the pivot
+/// are also scaled by a factor log-uniform in [1/speed_max, speed_max] (see
+/// [`Augment::RotationsAndSpeeds`]); at 1 the draws are the turned copies' alone.
+pub fn turned_copies(windows: &[Window], copies: usize, seed: u64, speed_max: f64) -> Vec<Window> {
     use geo::{Bearing, Destination, Distance, Haversine, Point};
     use rand::Rng;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -552,6 +632,8 @@ pub fn turned_copies(windows: &[Window], copies: usize, seed: u64) -> Vec<Window
         for w in windows {
             let turn_deg = rng.random::<f64>() * 360.0;
             let mirror = rng.random::<bool>();
+            // Drawn only when asked for, so the turned copies stay what they were.
+            let speed = if speed_max > 1.0 { speed_max.powf(2.0 * rng.random::<f64>() - 1.0) } else { 1.0 };
             let Some(&[lon0, lat0, _]) = w.history.last() else { continue };
             let pivot = Point::new(lon0, lat0);
             let turn = |p: &[f64; 3]| -> [f64; 3] {
@@ -561,7 +643,7 @@ pub fn turned_copies(windows: &[Window], copies: usize, seed: u64) -> Vec<Window
                     return *p;
                 }
                 let b = Haversine.bearing(pivot, q);
-                let moved = Haversine.destination(pivot, if mirror { -b } else { b } + turn_deg, d);
+                let moved = Haversine.destination(pivot, if mirror { -b } else { b } + turn_deg, d * speed);
                 [moved.x(), moved.y(), p[2]]
             };
             out.push(Window {
