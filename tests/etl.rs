@@ -270,7 +270,7 @@ fn n202ga_runs_on_the_authors_segments_and_split() {
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work), "--until", "window"]));
     assert!(line(&out, "ingest:").starts_with("ingest: 71 files (71 new, 0 already stored, 0 failed)"), "{out}");
     let got = python(
-        "import duckdb,sys\nw=sys.argv[1]\nfor sp in ('train','val','test'):\n    print(sp, duckdb.sql(f\"select count(*), string_agg(distinct flight_id, ',' order by flight_id) from read_parquet('{w}/window/{sp}.parquet')\").fetchall()[0])",
+        "import duckdb,sys\nw=sys.argv[1]\nfor sp in ('train','test'):\n    print(sp, duckdb.sql(f\"select count(*), string_agg(distinct flight_id, ',' order by flight_id) from read_parquet('{w}/window/{sp}.parquet')\").fetchall()[0])",
         &[s(&work)],
     );
     let authors_test = [9, 13, 15, 17, 21, 29, 34, 36];
@@ -281,15 +281,21 @@ fn n202ga_runs_on_the_authors_segments_and_split() {
         // segment_21 (70 rows) and segment_29 (34 rows) are too short for one 10 + 60 window.
         assert_eq!(in_test, authors_test.contains(&seg) && seg != 21 && seg != 29, "segment {seg}: {got}");
     }
-    // The shipped config holds 15 % of the authors' train segments out for validation (a seeded
-    // hash: 1, 11 and 30, which is too short for a window); with none held out, their train split.
-    let val_line = got.lines().find(|l| l.starts_with("val")).unwrap();
-    assert!(val_line.contains("'segment_1,segment_11'"), "{got}");
-    assert_eq!((count_in(line(&out, "window:"), "train_windows"), count_in(line(&out, "window:"), "val_windows")), (376, 80), "{out}");
-    let all_train = d.path().join("n2-all.toml");
-    fs::write(&all_train, cfg_text.replace("split_file_val = 0.15", "split_file_val = 0.0")).unwrap();
-    let own = ok(&pipeline(&["run", "forecast", "--config", s(&all_train), "--workdir", s(&d.path().join("w0")), "--until", "window"]));
-    assert_eq!((count_in(line(&own, "window:"), "train_windows"), count_in(line(&own, "window:"), "val_windows")), (456, 0), "{own}");
+    assert_eq!((count_in(line(&out, "window:"), "train_windows"), count_in(line(&out, "window:"), "val_windows")), (456, 0), "{out}");
+    // `window.split_file_val` holds 15 % of the authors' train segments out for validation (a
+    // seeded hash: 1, 11 and 30, which is too short for a window); the test segments stay.
+    let held = d.path().join("n2-val.toml");
+    assert!(cfg_text.contains("split_file_val = 0.0 "), "the shipped config's split_file_val changed:\n{cfg_text}");
+    fs::write(&held, cfg_text.replace("split_file_val = 0.0 ", "split_file_val = 0.15 ")).unwrap();
+    let w_val = d.path().join("w-val");
+    let val_run = ok(&pipeline(&["run", "forecast", "--config", s(&held), "--workdir", s(&w_val), "--until", "window"]));
+    let counts = |o: &str| ["train_windows", "val_windows", "test_windows"].map(|k| count_in(line(o, "window:"), k));
+    assert_eq!(counts(&val_run), [376, 80, 142], "{val_run}");
+    let val_ids = python(
+        "import duckdb,sys\nprint(duckdb.sql(f\"select string_agg(distinct flight_id, ',' order by flight_id) from read_parquet('{sys.argv[1]}/window/val.parquet')\").fetchall()[0][0])",
+        &[s(&w_val)],
+    );
+    assert_eq!(val_ids, "segment_1,segment_11", "{val_ids}");
     // The README's readers of the raw store: integer partition keys in DuckDB, pyarrow and
     // polars without a type hint, each reading `states/` as it is, every stored row.
     let hive = python(

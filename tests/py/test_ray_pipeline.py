@@ -68,6 +68,14 @@ def shard_manifests(work: Path) -> int:
     return len(list((work / "_ray" / "ingest").glob("*/_manifest/*.json")))
 
 
+def running(pid: int) -> bool:
+    """Whether `pid` exists and is not a zombie (killed, waiting to be reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
 def tasks_under(raylet: int, binary: str) -> list[int]:
     """`pipeline` processes started by a worker of the node whose raylet is `raylet`."""
     def ppid(pid: int) -> int:
@@ -165,8 +173,12 @@ def main() -> None:
                 time.sleep(0.05)
             assert drv.poll() is None and on_node, "no ingest task ran on the worker node before the driver finished"
             cluster.remove_node(worker, allow_graceful=False)
-            time.sleep(1)
-            assert not any(Path(f"/proc/{p}").exists() for p in on_node), "a task's pipeline process outlived its killed node"
+            # Dying takes a moment on a loaded machine (a CI run of 2 cores measured over 1 s),
+            # and a dead process not yet reaped is a zombie, not a survivor.
+            deadline = time.monotonic() + 30
+            while (alive := [p for p in on_node if running(p)]) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert not alive, f"a task's pipeline process outlived its killed node by 30 s: {alive}"
             print(f"killed the worker node (kill -9) while it ran ingest task(s) {on_node}; {shard_manifests(work)} shard sources stored by then")
             out, _ = drv.communicate(timeout=600)
             assert drv.returncode == 0, out

@@ -117,8 +117,8 @@ pub struct TargetTransform {
     #[serde(default)]
     pub altitude_knee_max: f64,
     /// Per feature A, over how many future steps the last history velocity's weight falls from
-    /// 1 to 0 (w_j = 1 − j/A; with `velocity_steps` > 0); empty: weight 1 at every step
-    /// (`residual`, which came first).
+    /// 1 to 0 (w_j = 1 − j/A; with `velocity_steps` > 0); empty or A = 0: weight 1 at every
+    /// step (`residual`, which came first).
     #[serde(default)]
     pub anchor_steps: Vec<usize>,
     /// What the encoder sees (targets written before the choice existed: `positions`).
@@ -221,6 +221,13 @@ impl TargetTransform {
 
     /// The target of `models.target`, fitted on `windows`.
     pub fn of(kind: TargetKind, windows: &[Window], norm: &Normalisation) -> Self {
+        Self::anchored(kind, KINEMATIC_STEPS, windows, norm)
+    }
+
+    /// [`Self::of`] with `kinematic`'s horizontal anchor fading over `anchor` future steps
+    /// (`models.kinematic_anchor_steps`; 0: it never fades, so a zero sample flies constant
+    /// velocity to the horizon). Other kinds ignore it.
+    pub fn anchored(kind: TargetKind, anchor: usize, windows: &[Window], norm: &Normalisation) -> Self {
         match kind {
             TargetKind::Absolute => Self::absolute(),
             TargetKind::Relative => Self::absolute().fitted(windows, norm),
@@ -231,7 +238,7 @@ impl TargetTransform {
                 increments: true,
                 altitude_relative: true,
                 velocity_steps: 1,
-                anchor_steps: vec![KINEMATIC_STEPS, KINEMATIC_STEPS, KINEMATIC_ALTITUDE_STEPS],
+                anchor_steps: vec![anchor, anchor, KINEMATIC_ALTITUDE_STEPS],
                 ..Self::absolute()
             }
             .fitted(windows, norm),
@@ -268,7 +275,7 @@ impl TargetTransform {
     /// The velocity's weight at future step j of feature f.
     fn weight(&self, f: usize, j: usize) -> f64 {
         match self.anchor_steps.get(f) {
-            None => 1.0,
+            None | Some(0) => 1.0,
             Some(&a) => (1.0 - j as f64 / a as f64).max(0.0),
         }
     }
@@ -533,6 +540,39 @@ mod tests {
             assert!(kin.scale[0][f] < 0.2 * inc.scale[0][f], "feature {f}: step-0 scale {} vs {}", kin.scale[0][f], inc.scale[0][f]);
         }
         assert_eq!(kin.history_features(), 6);
+    }
+
+    /// `kinematic_anchor_steps = 0`: a zero sample flies constant velocity to the horizon in
+    /// longitude and latitude (the altitude's anchor is unchanged), the futures still come back
+    /// exactly, and a window that flies straight and steady is all zeros there.
+    #[test]
+    fn an_anchor_that_never_fades_flies_constant_velocity_to_the_horizon() {
+        let (ws, norm) = windows();
+        let kin = TargetTransform::anchored(TargetKind::Kinematic, 0, &ws, &norm);
+        assert_eq!(kin, TargetTransform::anchored(TargetKind::Kinematic, 0, &ws, &norm));
+        assert_eq!(
+            TargetTransform::anchored(TargetKind::Kinematic, KINEMATIC_STEPS, &ws, &norm),
+            TargetTransform::of(TargetKind::Kinematic, &ws, &norm)
+        );
+        let h = ws[0].future.len();
+        for w in &ws {
+            let hist_n = normalised(&w.history, &norm);
+            let n = hist_n.len();
+            let zero = kin.decode_future(&hist_n, h, |_, _| 0.0);
+            for (j, p) in zero.iter().enumerate() {
+                for f in 0..2 {
+                    let want = hist_n[n - 1][f] + (j + 1) as f64 * (hist_n[n - 1][f] - hist_n[n - 2][f]);
+                    assert!((p[f] - want).abs() < 1e-9, "step {j} feature {f}: {} against {want}", p[f]);
+                }
+            }
+            let fut_n = normalised(&w.future, &norm);
+            let back = kin.decode_future(&hist_n, h, |j, f| kin.encode_future(&hist_n, &fut_n)[j][f]);
+            assert!(back.iter().zip(&fut_n).all(|(a, b)| (0..3).all(|f| (a[f] - b[f]).abs() < 1e-9)), "round trip");
+            // Straight and steady: what constant velocity predicts is all zeros in model space.
+            let straight: Vec<[f64; 3]> = zero.iter().map(|p| [p[0], p[1], fut_n[0][2]]).collect();
+            let enc = kin.encode_future(&hist_n, &straight);
+            assert!(enc.iter().all(|y| y[0].abs() < 1e-9 && y[1].abs() < 1e-9), "a straight flight leaves a residual");
+        }
     }
 
     /// `motion` histories: no longitude or latitude among the encoder's inputs, so two windows

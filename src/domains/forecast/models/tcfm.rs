@@ -53,6 +53,10 @@ pub struct ModelsConfig {
     /// With "rotations_and_speeds": the copies' speeds are scaled by up to this factor, either
     /// way (see [`crate::domains::forecast::data::Augment::RotationsAndSpeeds`]).
     pub augment_speed_max: f64,
+    /// With the `kinematic` target: the future steps over which the last history velocity's
+    /// weight falls to 0 for longitude and latitude (0: it stays 1 to the horizon), see
+    /// [`super::target::TargetTransform::anchored`].
+    pub kinematic_anchor_steps: usize,
     /// What the history encoder sees: "positions" (the reference's, with displacements beside
     /// them for relative targets) or "motion" (no longitude or latitude), see [`super::target::HistoryKind`].
     pub history: super::target::HistoryKind,
@@ -114,10 +118,13 @@ impl ModelsConfig {
         let knee = if self.altitude_knee_ft > 0.0 { Knee::Knee(part, self.altitude_knee_ft) } else { Knee::Linear(part) };
         // Added later still: with the first choices, what it was before.
         let later = (self.history, self.spread);
-        if later == Default::default() {
-            Part::Plain(knee)
+        let part = if later == Default::default() { Part::Plain(knee) } else { Part::Augmented(knee, later) };
+        // And the anchor: at its first length (or without the kinematic target) as before.
+        let anchored = self.target == super::target::TargetKind::Kinematic && self.kinematic_anchor_steps != super::target::KINEMATIC_STEPS;
+        if anchored {
+            Part::Augmented(part, Some(self.kinematic_anchor_steps))
         } else {
-            Part::Augmented(knee, later)
+            Part::Plain(part)
         }
     }
 
@@ -181,6 +188,7 @@ impl ModelsConfig {
                 augment: Default::default(),
                 augment_copies: 3,
                 augment_speed_max: 2.0,
+                kinematic_anchor_steps: super::target::KINEMATIC_STEPS,
                 history: Default::default(),
                 spread: Default::default(),
                 unet: UnetConfig::default(),
@@ -231,6 +239,7 @@ impl ModelsConfig {
                 augment: Default::default(),
                 augment_copies: 3,
                 augment_speed_max: 2.0,
+                kinematic_anchor_steps: super::target::KINEMATIC_STEPS,
                 history: super::target::HistoryKind::Motion,
                 spread: super::spread::Spread::Coverage,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
@@ -411,6 +420,12 @@ mod tests {
         let fast = ModelsConfig { augment: crate::domains::forecast::data::Augment::RotationsAndSpeeds, ..q.clone() };
         let faster = ModelsConfig { augment_speed_max: 3.0, ..fast.clone() };
         assert!(text(&fast.training_part()) != text(&on.training_part()) && text(&faster.training_part()) != text(&fast.training_part()));
+        // The kinematic anchor's length retrains only with the kinematic target.
+        let kq = ModelsConfig::profile(Profile::Quick);
+        let never = ModelsConfig { kinematic_anchor_steps: 0, ..kq.clone() };
+        assert!(text(&never.training_part()) != text(&kq.training_part()));
+        let inc = ModelsConfig { target: super::super::target::TargetKind::IncrementsPosition, ..q.clone() };
+        assert_eq!(text(&ModelsConfig { kinematic_anchor_steps: 0, ..inc.clone() }.training_part()), text(&inc.training_part()));
         let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
         assert!(text(&knee.training_part()) != text(&q.training_part()), "a knee retrains");
     }

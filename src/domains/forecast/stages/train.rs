@@ -110,7 +110,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show
         train_w.extend(turned);
     }
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
-    let target = TargetTransform::of(cfg.target, &train_w, &norm)
+    let target = TargetTransform::anchored(cfg.target, cfg.kinematic_anchor_steps, &train_w, &norm)
         .with_altitude_knee(cfg.altitude_knee_ft / crate::domains::forecast::metrics::FT_PER_M, &train_w, &norm)
         .with_history(cfg.history, &train_w, &norm)
         .with_clock(cfg.clock);
