@@ -206,6 +206,72 @@ fn table_four(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task]) -> String 
     out
 }
 
+/// Each planner's score relative to the replanning expert's on the same episodes (100 = the
+/// expert): Σ planner / Σ expert over the episodes both ran (paired by seed and episode), with
+/// the delta method's standard error. D4RL's normaliser is the expert under another protocol
+/// (no replanning after the first episode), so our scores of 150–216 on it cannot be read
+/// against the paper's; this ratio can.
+fn expert_relative_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+    let mut out = String::from(
+        "## Scores relative to the expert (100 = the replanning expert on the same episodes)\n\n\
+         Σ planner score / Σ expert score over the episodes both ran (paired by seed and episode), ± its standard error (delta method).\n\n\
+         | maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | retrieval | episodes |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for &k in mazes {
+        let t = k.diffusion_steps() as i64;
+        for &task in tasks {
+            let of = |model: &str, n: i64| -> std::collections::BTreeMap<(u64, u64), f64> {
+                eps.iter()
+                    .filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n)
+                    .map(|e| ((e.seed, e.episode), e.score))
+                    .collect()
+            };
+            let expert = of("expert", 0);
+            if expert.is_empty() {
+                continue;
+            }
+            let cell = |model: &str, n: i64| match relative_to(&of(model, n), &expert) {
+                Some((r, se, _)) => format!("{:.1} ± {:.1}", 100.0 * r, 100.0 * se),
+                None => "–".into(),
+            };
+            let paired = relative_to(&of("tcfm", 1), &expert).map_or(0, |x| x.2);
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} | {} | {} | {} | {} | {paired} |",
+                k.name(),
+                task.name(),
+                cell("tcfm", 1),
+                cell("ddpm", 1),
+                cell("tcfm", t),
+                cell("ddpm", t),
+                cell(RETRIEVAL, 0)
+            );
+        }
+    }
+    out.push('\n');
+    out
+}
+
+/// r = Σ a / Σ e over the keys both hold, its standard error (delta method:
+/// sd(a − r e) / (√n · mean e)) and the number of pairs; None without a pair or when the
+/// expert's total is not positive.
+fn relative_to(
+    a: &std::collections::BTreeMap<(u64, u64), f64>,
+    e: &std::collections::BTreeMap<(u64, u64), f64>,
+) -> Option<(f64, f64, usize)> {
+    let pairs: Vec<(f64, f64)> = a.iter().filter_map(|(key, &x)| e.get(key).map(|&y| (x, y))).collect();
+    let n = pairs.len();
+    let (sa, se) = pairs.iter().fold((0.0, 0.0), |(p, q), (x, y)| (p + x, q + y));
+    if n == 0 || se <= 0.0 {
+        return None;
+    }
+    let r = sa / se;
+    let mean_e = se / n as f64;
+    let d: Vec<f64> = pairs.iter().map(|(x, y)| x - r * y).collect();
+    let var = if n > 1 { d.iter().map(|v| v * v).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
+    Some((r, (var / n as f64).sqrt() / mean_e, n))
+}
+
 /// The mean score of some episodes (None for none).
 fn mean_score(v: &[&EpisodeRow]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().map(|e| e.score).sum::<f64>() / v.len() as f64)
@@ -440,6 +506,7 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&findings(&rows, &eps, mazes, tasks));
     md.push_str(&sim_table(&sims));
     md.push_str(&table_four(&rows, mazes, tasks));
+    md.push_str(&expert_relative_table(&eps, mazes, tasks));
     md.push_str(&distance_table(&eps, mazes, tasks));
     md.push_str(&steps_table(&rows, mazes));
     let commit = git_commit();
@@ -468,7 +535,8 @@ mod tests {
             model: model.into(),
             sampling_steps: n,
             seed: 0,
-            episode: 0,
+            // One episode per start distance: the expert and the planners ran the same ones.
+            episode: moves as u64,
             start_x: 1.0,
             start_y: 1.0,
             goal_x: 7.0,
@@ -488,6 +556,23 @@ mod tests {
             ep("tcfm", 256, 9, 1000.0, Some(1)),
             ep("ddpm", 1, 9, 60.0, Some(500)),
         ];
+        // Relative to the expert, paired by episode: T-CFM N = 1 scores 177.5 of the expert's 480
+        // (36.98 %); the N = 256 row has one pair; DDPM's one episode pairs with 150.
+        let r = expert_relative_table(&eps, &[MazeKind::Large], &[Task::Single]);
+        assert!(
+            r.contains("| large | single | 37.0 ± ") && r.contains("(100 = the replanning expert on the same episodes)\n\nΣ planner score"),
+            "{r}"
+        );
+        assert!(r.contains("| 40.0 ± 0.0 | 666.7 ± 0.0 | – | – | 3 |"), "{r}");
+        let (ratio, se, n) = relative_to(
+            &[((0, 0), 1.0), ((0, 1), 3.0), ((0, 2), 5.0)].into_iter().collect(),
+            &[((0, 0), 2.0), ((0, 1), 2.0), ((0, 3), 9.0)].into_iter().collect(),
+        )
+        .unwrap();
+        // Pairs (1, 2) and (3, 2): r = 4/4; d = (−1, 1), sd √2, SE = √2 / (√2 · 2) = 0.5.
+        assert_eq!((n, ratio), (2, 1.0));
+        assert!((se - 0.5).abs() < 1e-12, "{se}");
+        assert!(relative_to(&[((1, 1), 1.0)].into_iter().collect(), &[((2, 2), 1.0)].into_iter().collect()).is_none());
         let t = distance_table(&eps, &[MazeKind::Large], &[Task::Single]);
         assert!(t.contains("| large | single | 0–3 | 1 | 200.0 | 100.0 | – | 400 (1 of 1) |"), "{t}");
         // N = 256 rows stay out of the one-step columns; a plan that never arrives is counted.
