@@ -1756,7 +1756,7 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     assert!(eps[0].parse::<u32>().unwrap() >= 15 && eps[1..] == ["True", "True", "True"], "episodes: {got}");
     // Flat metric rows with a dataset column: four models × seeds × horizons × aggregates.
     let m = python(
-        "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if not r['model'].endswith('_steps_study')]; \
+        "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if not r['model'].endswith('_steps_study') and r['model'] != 'simulator']; \
          print(sorted({r['model'] for r in main}), sorted({r['horizon_min'] for r in main}), {r['dataset'] for r in t}, len(main), all(r['value'] >= 0 for r in t))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
@@ -1764,6 +1764,18 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
         m, "['constant_velocity', 'ddpm', 'particle_filter', 'tcfm'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 80 True",
         "metrics: {m}"
     );
+    // One detection_rate row per dataset: the mean over episodes of the share of minutes after
+    // the first in which anyone saw the fugitive, as DuckDB computes it from the episodes.
+    let dr = python(
+        "import duckdb,sys,pyarrow.parquet as pq; w=sys.argv[1]; \
+         print(round(duckdb.sql(f\"select avg(r) from (select seed, avg(detected::int) r from read_parquet('{w}/simulate/low/episodes.parquet') where t_min > 0 group by seed)\").fetchall()[0][0], 9)); \
+         t=[r for r in pq.read_table(w+'/evaluate/metrics.parquet').to_pylist() if r['metric']=='detection_rate']; \
+         print(len(t), t[0]['model'], t[0]['dataset'], t[0]['unit'], round(t[0]['value'], 9))",
+        &[s(&work)],
+    );
+    let (want, got_row) = dr.split_once('\n').unwrap();
+    assert!(want.parse::<f64>().unwrap() > 0.0, "{dr}");
+    assert_eq!(got_row, format!("1 simulator low share {want}"), "{dr}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(md.contains("## Table I layout") && md.contains("| low | tcfm |") && md.contains("detection rate"), "{md}");
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();

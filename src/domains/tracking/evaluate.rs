@@ -136,6 +136,34 @@ pub struct MapWindow {
     pub samples: BTreeMap<String, Vec<Vec<[f64; 2]>>>,
 }
 
+/// The metric of the simulated world's row (model `simulator`): the share of an episode's
+/// minutes in which a camera, the helicopter or a search party saw the fugitive, averaged over
+/// the dataset's episodes (GrAMMI's datasets: 12.9 / 44.0 / 63.1 %).
+pub const DETECTION_RATE: &str = "detection_rate";
+
+/// `<workdir>/simulate`, beside the window stage's folder.
+fn sim_dir_of(win_dir: &Path) -> std::path::PathBuf {
+    win_dir.parent().unwrap_or(Path::new(".")).join("simulate")
+}
+
+/// The `detection_rate` row of dataset `d` from the simulate stage's summary (none when a
+/// workdir has no summary, as an evaluation of adopted models may not).
+fn detection_rate_row(d: Dataset, sim_dir: &Path) -> Result<Option<MetricRow>> {
+    let summary: Option<super::SimSummary> = crate::engine::util::read_json_if_present(&sim_dir.join(d.name()).join("summary.json"))?;
+    Ok(summary.map(|sim| MetricRow {
+        keys: MetricRow::keys_of(&[("dataset", d.name().into())]),
+        model: "simulator".into(),
+        sampling_steps: 0,
+        seed: 0,
+        aggregate: "episodes".into(),
+        k: 0,
+        metric: DETECTION_RATE.into(),
+        feature: "detected".into(),
+        horizon_min: 0.0,
+        value: sim.detection_rate,
+    }))
+}
+
 #[allow(clippy::too_many_arguments)]
 fn rows_of(
     d: Dataset,
@@ -254,6 +282,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
         })?);
         s.add("models", models.len() as u64);
         steps_study(cfg, d, &test, &models, &mut rows, &mut timings)?;
+        rows.extend(detection_rate_row(d, &sim_dir_of(win_dir))?);
         maps.extend(dmaps);
         println!("evaluate: {} done ({} test windows) after {:.0} s", d.name(), test.len(), t0.elapsed().as_secs_f64());
     }
@@ -261,7 +290,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
     crate::engine::util::write_json_atomic(&out.join("curves.json"), &curves)?;
     crate::engine::util::write_json_atomic(&out.join("steps_study.json"), &timings)?;
     crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::engine::metrics::write_metrics(out, &rows, &KEYS, &|_| "map_side")?;
+    crate::engine::metrics::write_metrics(out, &rows, &KEYS, &|r| if r.metric == DETECTION_RATE { "share" } else { "map_side" })?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }
