@@ -230,22 +230,11 @@ fn expert_relative_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task])
             if expert.is_empty() {
                 continue;
             }
-            let cell = |model: &str, n: i64| match relative_to(&of(model, n), &expert) {
-                Some((r, se, _)) => format!("{:.1} ± {:.1}", 100.0 * r, 100.0 * se),
-                None => "–".into(),
-            };
-            let paired = relative_to(&of("tcfm", 1), &expert).map_or(0, |x| x.2);
-            let _ = writeln!(
-                out,
-                "| {} | {} | {} | {} | {} | {} | {} | {paired} |",
-                k.name(),
-                task.name(),
-                cell("tcfm", 1),
-                cell("ddpm", 1),
-                cell("tcfm", t),
-                cell("ddpm", t),
-                cell(RETRIEVAL, 0)
-            );
+            let rel = [("tcfm", 1), ("ddpm", 1), ("tcfm", t), ("ddpm", t), (RETRIEVAL, 0)].map(|(m, n)| relative_to(&of(m, n), &expert));
+            let cells = rel.map(|x| x.map_or("–".into(), |(r, se, _)| format!("{:.1} ± {:.1}", 100.0 * r, 100.0 * se)));
+            // Pairs counted on T-CFM N = 1's episodes.
+            let paired = rel[0].map_or(0, |x| x.2);
+            let _ = writeln!(out, "| {} | {} | {} | {paired} |", k.name(), task.name(), cells.join(" | "));
         }
     }
     out.push('\n');

@@ -141,11 +141,6 @@ pub struct MapWindow {
 /// the dataset's episodes (GrAMMI's datasets: 12.9 / 44.0 / 63.1 %).
 pub const DETECTION_RATE: &str = "detection_rate";
 
-/// `<workdir>/simulate`, beside the window stage's folder.
-fn sim_dir_of(win_dir: &Path) -> std::path::PathBuf {
-    win_dir.parent().unwrap_or(Path::new(".")).join("simulate")
-}
-
 /// The `detection_rate` row of dataset `d` from the simulate stage's summary (none when a
 /// workdir has no summary, as an evaluation of adopted models may not).
 fn detection_rate_row(d: Dataset, sim_dir: &Path) -> Result<Option<MetricRow>> {
@@ -246,7 +241,7 @@ fn map_windows(d: Dataset, test: &[TrackWindow], truths: &[Vec<[f64; 2]>], map_i
         .collect()
 }
 
-pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
+pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
     let (mut rows, mut curves, mut timings, mut maps) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -282,7 +277,7 @@ pub fn run(cfg: &TrackingConfig, win_dir: &Path, train_dir: &Path, out: &Path) -
         })?);
         s.add("models", models.len() as u64);
         steps_study(cfg, d, &test, &models, &mut rows, &mut timings)?;
-        rows.extend(detection_rate_row(d, &sim_dir_of(win_dir))?);
+        rows.extend(detection_rate_row(d, sim_dir)?);
         maps.extend(dmaps);
         println!("evaluate: {} done ({} test windows) after {:.0} s", d.name(), test.len(), t0.elapsed().as_secs_f64());
     }

@@ -324,14 +324,14 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             })
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let (win_dir, train_dir) = (r.dir("window"), r.dir("train"));
+            let (sim_dir, win_dir, train_dir) = (r.dir("simulate"), r.dir("window"), r.dir("train"));
             let eval_part = (&c.cfg.evaluate, c.cfg.models.sampling_steps, c.cfg.models.ddpm_sampling_steps, c.cfg.models.eval_batch);
             let dir = r.dir(s.name);
             r.run(
                 s.name,
                 &[s.upstream, &TrackingConfig::section(&eval_part)],
                 &[dir.join("metrics.parquet"), dir.join("metrics.json")],
-                |dir| evaluate::run(&c.cfg, &win_dir, &train_dir, dir),
+                |dir| evaluate::run(&c.cfg, &sim_dir, &win_dir, &train_dir, dir),
             )
         }),
         Stage::report(
