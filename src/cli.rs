@@ -120,6 +120,98 @@ enum Command {
         #[arg(long, value_enum, default_value_t = crate::domains::forecast::predict::Format::Json)]
         format: crate::domains::forecast::predict::Format,
     },
+    /// Live forecasts: every aircraft in view with its fan of futures, on a map page, as GeoJSON,
+    /// with conflict probabilities, health and Prometheus metrics.
+    Serve(ServeArgs),
+    /// Scores a `serve --out` forecast store against the positions later observed (the batch
+    /// report's metrics: mean-of-K and best-of-K MAE, CRPS, band coverage by horizon).
+    Verify {
+        /// The forecast store `pipeline serve --out` wrote.
+        #[arg(long)]
+        forecasts: PathBuf,
+        /// What the aircraft did: a raw store, or OpenSky files/folders (repeatable).
+        #[arg(long, required = true, num_args = 1..)]
+        store: Vec<PathBuf>,
+        /// Also write the metric rows as parquet (the columns of an evaluation's metrics.parquet).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Args, Debug)]
+struct ServeArgs {
+    /// A trained forecast run: its workdir (e.g. work/forecast) or train/ folder.
+    #[arg(long)]
+    model: PathBuf,
+    /// Which of its models: tcfm or ddpm.
+    #[arg(long, default_value = "tcfm")]
+    generative: String,
+    /// Replay recorded data: API snapshots (*.json), hourly dumps, or a raw store.
+    #[arg(long, conflicts_with = "api", required_unless_present = "api")]
+    replay: Option<PathBuf>,
+    /// Data seconds replayed per second (0: as fast as the cycles allow).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Poll the live REST API (credentials from OPENSKY_CLIENT_ID/_SECRET; anonymous without).
+    #[arg(long)]
+    api: bool,
+    /// With --api: the raw store the snapshots are spooled and stored in (resumed from on restart).
+    #[arg(long, required_if_eq("api", "true"))]
+    store: Option<PathBuf>,
+    /// With --api: bounding box LAMIN,LOMIN,LAMAX,LOMAX in degrees.
+    #[arg(long, value_parser = parse_bbox, allow_hyphen_values = true)]
+    bbox: Option<[f64; 4]>,
+    /// With --api: the REST API's base address.
+    #[arg(long, default_value = api::DEFAULT_API_URL)]
+    api_url: String,
+    /// With --api: the OAuth2 token endpoint.
+    #[arg(long, default_value = api::DEFAULT_TOKEN_URL, env = "OPENSKY_TOKEN_URL")]
+    token_url: String,
+    /// With --api: never spend more than this many API credits.
+    #[arg(long)]
+    credits: Option<u64>,
+    /// With --api: retries of a failed poll before it counts as a failure (the page goes stale).
+    #[arg(long, default_value_t = 2)]
+    max_retries: u32,
+    /// With --api: per-request timeout in seconds.
+    #[arg(long, default_value_t = 20.0)]
+    timeout: f64,
+    /// With --api: first retry delay in milliseconds (doubles per failure).
+    #[arg(long, default_value_t = 1000)]
+    backoff_ms: u64,
+    /// Where the HTTP server listens.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    listen: std::net::SocketAddr,
+    /// Sampled futures per aircraft.
+    #[arg(long, default_value_t = 10)]
+    k: usize,
+    /// Sampling steps (default: the model's evaluation setting).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Seed of the sampler's noise (each cycle mixes in its data time).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Seconds between forecast cycles (data time; with --api also the poll interval).
+    #[arg(long, default_value_t = 10)]
+    every: i64,
+    /// Append every cycle's forecasts to this forecast store (Hive-partitioned parquet).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Horizontal separation minimum in nautical miles.
+    #[arg(long, default_value_t = 5.0)]
+    separation_nm: f64,
+    /// Vertical separation minimum in feet.
+    #[arg(long, default_value_t = 1000.0)]
+    separation_ft: f64,
+    /// Exit when the replay ends (after its last cycle), printing a summary.
+    #[arg(long)]
+    once: bool,
+    /// Compute device: flex (the CPU), or wgpu in a `--features wgpu` build.
+    #[arg(long, default_value = "flex")]
+    device: String,
+    /// Histories per network call.
+    #[arg(long, default_value_t = 512)]
+    batch: usize,
 }
 
 #[derive(Subcommand, Debug)]
@@ -350,6 +442,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 r => r.map(|_| ExitCode::SUCCESS),
             }
         }
+        Command::Serve(a) => serve(a, progress),
+        Command::Verify { forecasts, store, out } => verify(&forecasts, &store, out.as_deref()),
         Command::Evaluate { model, store, input, workdir, config, seeds, force } => {
             let opts = RunOptions {
                 config,
@@ -442,6 +536,88 @@ fn ingest_api(a: ApiArgs, progress: bool) -> Result<ExitCode> {
     }
     let s = result.context("polling the OpenSky REST API")?;
     println!("{}", s.line());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn serve(a: ServeArgs, _progress: bool) -> Result<ExitCode> {
+    use crate::domains::forecast::serve::{self, SourceOptions};
+    let source = match (a.replay, a.api) {
+        (Some(path), false) => {
+            anyhow::ensure!(a.speed >= 0.0 && a.speed.is_finite(), "--speed must be a number >= 0 (0: as fast as possible)");
+            SourceOptions::Replay { path, speed: a.speed }
+        }
+        _ => {
+            let store = a.store.context("--api needs --store (the raw store its snapshots are kept in)")?;
+            let opts = ApiOptions {
+                api_url: a.api_url,
+                token_url: a.token_url,
+                bbox: a.bbox,
+                every: Duration::from_secs(a.every.max(1) as u64),
+                count: None,
+                credits: a.credits,
+                timeout: Duration::from_secs_f64(a.timeout.max(0.001)),
+                backoff: Duration::from_millis(a.backoff_ms),
+                max_retries: a.max_retries,
+                credentials: Credentials::from_env(),
+                ..ApiOptions::default()
+            };
+            if opts.credentials.is_none() {
+                tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
+            }
+            SourceOptions::Api { opts, store }
+        }
+    };
+    serve::run(serve::ServeOptions {
+        model: a.model,
+        generative: crate::engine::util::parse_serde_name("--generative", &a.generative)?,
+        source,
+        listen: a.listen,
+        k: a.k,
+        steps: a.steps,
+        seed: a.seed,
+        every_s: a.every,
+        out: a.out,
+        separation: serve::conflict::Separation { horizontal_nm: a.separation_nm, vertical_ft: a.separation_ft },
+        once: a.once,
+        device: a.device,
+        batch: a.batch,
+    })?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::path::Path>) -> Result<ExitCode> {
+    use crate::domains::forecast::serve::store;
+    let mut rows = store::read_observed(observed)?;
+    let v = store::verify(forecasts, &mut rows)?;
+    println!("verify: {} forecasts scored ({} not scored: a future step not observed)", v.scored, v.unobserved);
+    let get = |metric: &str, aggregate: &str, feature: &str, h: f64| {
+        v.rows
+            .iter()
+            .find(|r| r.metric == metric && r.aggregate == aggregate && r.feature == feature && r.horizon_min == h)
+            .map_or("-".to_string(), |r| format!("{:.4}", r.value))
+    };
+    println!("| horizon | feature | MAE mean of K | MAE best of K | CRPS | 50 % band | 80 % band | 95 % band |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let mut hs: Vec<f64> = v.rows.iter().filter(|r| r.metric == "crps").map(|r| r.horizon_min).collect();
+    hs.dedup();
+    for h in hs {
+        for f in ["lon", "lat", "alt_ft"] {
+            println!(
+                "| {h} min | {f} | {} | {} | {} | {} | {} | {} |",
+                get("mae", "mean_of_k", f, h),
+                get("mae", "best_of_k", f, h),
+                get("crps", "ensemble", f, h),
+                get("coverage_50", "ensemble", f, h),
+                get("coverage_80", "ensemble", f, h),
+                get("coverage_95", "ensemble", f, h)
+            );
+        }
+    }
+    if let Some(out) = out {
+        let batch = crate::engine::metrics::metrics_to_batch(&v.rows, &[], &crate::domains::forecast::metrics::unit)?;
+        crate::engine::parquet::write_parquet_atomic(out, &batch)?;
+        println!("metric rows: {}", out.display());
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -1944,3 +1944,201 @@ fn every_flag_has_help_text() {
         assert!(bare.is_empty(), "`pipeline {}` has flags without help: {bare:?}\n{help}", cmd.join(" "));
     }
 }
+
+/// A tiny forecast run for the serve tests: 2-min histories and futures (4 points at 30 s), so
+/// that the 5 minutes of recorded API snapshots give full histories and observed futures.
+fn tiny_short_run(d: &Path) -> PathBuf {
+    let work = d.join("short");
+    let cfg = d.join("short.toml");
+    fs::write(&cfg, format!("[window]\nhistory = 4\nfuture = 4\n{TINY_MODELS}")).unwrap();
+    ok(&pipeline(&[
+        "run",
+        "forecast",
+        "--config",
+        s(&cfg),
+        "--input",
+        s(&shared().join("savan")),
+        "--workdir",
+        s(&work),
+        "--until",
+        "train",
+    ]));
+    work
+}
+
+/// A `pipeline serve` child; killed when dropped.
+struct Server {
+    child: std::process::Child,
+    addr: String,
+}
+
+impl Server {
+    fn start(args: &[&str], env: &[(&str, &str)]) -> Self {
+        let mut child = Command::new(exe())
+            .arg("--no-progress")
+            .arg("serve")
+            .args(args)
+            .args(["--listen", "127.0.0.1:0"])
+            .envs(env.iter().copied())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+        let addr =
+            line.split("http://").nth(1).and_then(|r| r.split('/').next()).unwrap_or_else(|| panic!("no address in {line:?}")).to_string();
+        Self { child, addr }
+    }
+    fn get(&self, path: &str) -> (u16, String) {
+        let r = reqwest::blocking::get(format!("http://{}{path}", self.addr)).unwrap();
+        (r.status().as_u16(), r.text().unwrap())
+    }
+    fn json(&self, path: &str) -> serde_json::Value {
+        serde_json::from_str(&self.get(path).1).unwrap()
+    }
+    fn wait_for(&self, what: &str, timeout: Duration, f: impl Fn(&Self) -> bool) {
+        let t0 = Instant::now();
+        while !f(self) {
+            assert!(t0.elapsed() < timeout, "timed out waiting for {what}");
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(&format!("tcfm_serve_{name} ")))
+        .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+        .parse()
+        .unwrap()
+}
+
+/// `serve --replay` of the recorded API snapshots with one corrupt snapshot among them: every
+/// aircraft with a full history is forecast (K samples per aircraft, the bands ordered, the
+/// GeoJSON valid), the corrupt one is counted and skipped, the forecast store is read back by
+/// DuckDB, and `pipeline verify` gives exactly the errors that DuckDB computes against the
+/// batch pipeline's own resampled positions of the same recording.
+#[test]
+fn serve_replays_snapshots_and_verify_scores_them_as_the_batch_pipeline_would() {
+    let d = tmp();
+    let work = tiny_short_run(d.path());
+    let replay = d.path().join("replay");
+    fs::create_dir_all(&replay).unwrap();
+    for e in fs::read_dir(shared().join("api")).unwrap() {
+        let p = e.unwrap().path();
+        fs::copy(&p, replay.join(p.file_name().unwrap())).unwrap();
+    }
+    let good = fs::read(replay.join("states_all_1633608701.json")).unwrap();
+    fs::write(replay.join("states_all_1633608701.json"), &good[..good.len() / 2]).unwrap();
+    let fs_dir = d.path().join("forecasts");
+    // A live server over the replay: the GeoJSON and the metrics as a client sees them.
+    {
+        let srv = Server::start(&["--model", s(&work), "--replay", s(&replay), "--speed", "0", "--k", "6"], &[]);
+        srv.wait_for("the replay's end", Duration::from_secs(60), |s| s.json("/healthz")["replay_done"] == true);
+        let fc = srv.json("/api/forecasts");
+        assert_eq!(fc["type"], "FeatureCollection");
+        assert_eq!(fc["stale"], false, "a finished replay is not a failing source");
+        let feats = fc["features"].as_array().unwrap();
+        let of = |k: &str| feats.iter().filter(|f| f["properties"]["kind"] == k).collect::<Vec<_>>();
+        let (aircraft, fans, means, bands) = (of("aircraft"), of("samples"), of("mean"), of("band_80"));
+        let forecast: Vec<_> = aircraft.iter().filter(|a| a["properties"]["forecast"] == true).collect();
+        assert!(forecast.len() >= 5 && aircraft.len() > forecast.len(), "{} aircraft, {} forecast", aircraft.len(), forecast.len());
+        assert_eq!((fans.len(), means.len(), bands.len()), (forecast.len(), forecast.len(), forecast.len()));
+        for f in &fans {
+            let lines = f["geometry"]["coordinates"].as_array().unwrap();
+            assert_eq!(lines.len(), 6, "K = 6 samples");
+            assert!(lines.iter().all(|l| l.as_array().unwrap().len() == 5), "the last history point and 4 future steps");
+        }
+        for m in &means {
+            for st in m["properties"]["steps"].as_array().unwrap() {
+                for feat in ["lon", "lat", "alt_m"] {
+                    let b = |l: &str, i: usize| st[l][feat][i].as_f64().unwrap();
+                    assert!(
+                        b("band_95", 0) <= b("band_80", 0)
+                            && b("band_80", 0) <= b("band_50", 0)
+                            && b("band_50", 1) <= b("band_80", 1)
+                            && b("band_80", 1) <= b("band_95", 1)
+                    );
+                }
+            }
+        }
+        for a in &aircraft {
+            let c = a["geometry"]["coordinates"].as_array().unwrap();
+            assert!((1.0..5.0).contains(&c[0].as_f64().unwrap()) && (47.5..50.0).contains(&c[1].as_f64().unwrap()), "around Paris: {c:?}");
+        }
+        let light = srv.json("/api/forecasts?fans=false");
+        assert!(light["features"].as_array().unwrap().iter().all(|f| f["properties"]["kind"] != "samples"));
+        let m = srv.get("/metrics").1;
+        assert_eq!(metric(&m, "bad_snapshots_total"), 1.0, "{m}");
+        assert_eq!(metric(&m, "snapshots_total"), 29.0);
+        assert!(metric(&m, "forecasts_total") >= forecast.len() as f64 && metric(&m, "cycles_total") >= 10.0, "{m}");
+        assert_eq!(srv.get("/healthz").0, 200);
+        assert!(srv.get("/").1.contains("<svg id=\"map\""));
+    }
+    // The same replay into a forecast store.
+    let out = ok(&pipeline(&[
+        "serve",
+        "--model",
+        s(&work),
+        "--replay",
+        s(&replay),
+        "--speed",
+        "0",
+        "--k",
+        "6",
+        "--once",
+        "--out",
+        s(&fs_dir),
+        "--listen",
+        "127.0.0.1:0",
+    ]));
+    assert!(out.contains("replay done: 29 snapshots (1 unreadable"), "{out}");
+    let counts = python(
+        "import duckdb,sys; r=duckdb.sql(f\"select count(distinct icao24), count(distinct sample), max(offset_s), count(distinct cycle_time), min(time - issue_time) from read_parquet('{sys.argv[1]}/**/*.parquet', hive_partitioning=true)\").fetchall()[0]; print(*r)",
+        &[s(&fs_dir)],
+    );
+    let v: Vec<&str> = counts.split_whitespace().collect();
+    assert!(v[0].parse::<u32>().unwrap() >= 5 && v[1] == "6" && v[2] == "120", "{counts}");
+    // verify, and the same errors from DuckDB over the batch pipeline's resampled flights.
+    let v_out = pipeline(&["verify", "--forecasts", s(&fs_dir), "--store", s(&replay), "--out", s(&d.path().join("v.parquet"))]);
+    let verified = ok(&v_out);
+    assert!(
+        String::from_utf8_lossy(&v_out.stderr).contains("skipping")
+            && String::from_utf8_lossy(&v_out.stderr).contains("states_all_1633608701.json")
+    );
+    let scored: u64 = verified.split("verify: ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    assert!(scored >= 20, "{verified}");
+    let batch = d.path().join("batch");
+    let cfg = d.path().join("short.toml");
+    let run = pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&replay), "--workdir", s(&batch), "--until", "resample"]);
+    assert_eq!(run.status.code(), Some(2), "done, the corrupt snapshot skipped: {}", String::from_utf8_lossy(&run.stderr));
+    let duck = python(
+        r#"
+import duckdb, sys
+fs, batch, v = sys.argv[1:4]
+truth = f"""select split_part(flight_id, '_', 1) icao24, time, lon, lat, alt_m from read_parquet('{batch}/resample/points.parquet') where source_gap_s <= 120"""
+q = f"""
+with f as (select * from read_parquet('{fs}/**/*.parquet', hive_partitioning=true)),
+m as (select cycle_time, icao24, issue_time, offset_s, time, avg(lon) lon, avg(lat) lat, avg(alt_m) alt_m from f group by all),
+j as (select m.*, t.lon tlon, t.lat tlat, t.alt_m talt from m join ({truth}) t using (icao24, time)),
+whole as (select cycle_time, icao24, issue_time from j group by all having count(*) = 4)
+select count(*), avg(abs(lon - tlon)), avg(abs(lat - tlat)) from j join whole using (cycle_time, icao24, issue_time) where offset_s = 30
+"""
+n, lon, lat = duckdb.sql(q).fetchall()[0]
+ours = dict(((r[0], r[1]), r[2]) for r in duckdb.sql(f"select feature, aggregate, value from read_parquet('{v}') where metric = 'mae' and horizon_min = 0").fetchall())
+print(n, lon, lat, ours[('lon', 'mean_of_k')], ours[('lat', 'mean_of_k')])
+"#,
+        &[s(&fs_dir), s(&batch), s(&d.path().join("v.parquet"))],
+    );
+    let x: Vec<f64> = duck.split_whitespace().map(|t| t.parse().unwrap()).collect();
+    assert_eq!(x[0] as u64, scored, "the forecasts DuckDB can score against the batch grid: {duck}");
+    assert!((x[1] - x[3]).abs() < 1e-12 && (x[2] - x[4]).abs() < 1e-12, "verify's mean-of-K MAE at the first step equals DuckDB's: {duck}");
+}

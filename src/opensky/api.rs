@@ -238,6 +238,19 @@ impl<'a> Poller<'a> {
         Ok(self.summary.clone())
     }
 
+    /// One snapshot for a live consumer (`pipeline serve`): fetched under the same rules as
+    /// [`Poller::run`] (credits, 429, retries) and spooled before it is returned, so that a killed
+    /// server's snapshots still reach the store. `None`: the server repeated a snapshot.
+    pub fn next_snapshot(&mut self) -> Result<Option<Vec<u8>>> {
+        match self.fetch_snapshot()? {
+            Fetch::Stop(reason) => {
+                self.summary.stopped_early = Some(reason.clone());
+                bail!("{reason}")
+            }
+            Fetch::Body(body) => Ok(self.spool(&body)?.then_some(body)),
+        }
+    }
+
     /// Writes a body to the spool; false when the same snapshot is already stored or spooled.
     fn spool(&mut self, body: &[u8]) -> Result<bool> {
         let sha = util::sha256_bytes(body);

@@ -6,6 +6,7 @@ pub mod data;
 pub mod metrics;
 pub mod models;
 pub mod predict;
+pub mod serve;
 pub mod stages;
 
 use std::path::PathBuf;

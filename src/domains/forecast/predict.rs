@@ -30,7 +30,7 @@ pub struct Point {
 }
 
 /// A central band of the samples at one step: [low, high] per feature.
-#[derive(Serialize)]
+#[derive(Serialize, Clone, Debug)]
 pub struct Band {
     pub lon: [f64; 2],
     pub lat: [f64; 2],
@@ -38,7 +38,7 @@ pub struct Band {
 }
 
 /// The samples at one future step: their mean and central bands.
-#[derive(Serialize)]
+#[derive(Serialize, Clone, Debug)]
 pub struct Step {
     pub offset_s: i64,
     /// The mean of the K samples.
@@ -72,35 +72,41 @@ impl Prediction {
             .iter()
             .map(|s| s.iter().enumerate().map(|(j, p)| Point { offset_s: offset(j), lon: p[0], lat: p[1], alt_m: p[2] }).collect())
             .collect();
-        let future = raw.first().map_or(0, |s| s.len());
-        let steps = (0..future)
-            .map(|j| {
-                let col = |f: usize| -> Vec<f64> {
-                    let mut c: Vec<f64> = raw.iter().map(|s| s[j][f]).collect();
-                    c.sort_by(f64::total_cmp);
-                    c
-                };
-                let cols = [col(0), col(1), col(2)];
-                // In the samples' order, not the sorted one: the same sum as the samples give.
-                let mean = |f: usize| raw.iter().map(|s| s[j][f]).sum::<f64>() / raw.len() as f64;
-                let band = |level: f64| {
-                    let q = |f: usize, p: f64| crate::engine::metrics::ensemble_quantile_sorted(&cols[f], p);
-                    let lh = |f: usize| [q(f, (1.0 - level) / 2.0), q(f, (1.0 + level) / 2.0)];
-                    Band { lon: lh(0), lat: lh(1), alt_m: lh(2) }
-                };
-                Step {
-                    offset_s: offset(j),
-                    lon: mean(0),
-                    lat: mean(1),
-                    alt_m: mean(2),
-                    band_50: band(0.5),
-                    band_80: band(0.8),
-                    band_95: band(0.95),
-                }
-            })
-            .collect();
+        let steps = steps_of(raw, step_s);
         Self { model, sampling_steps, step_s, k: raw.len(), seed, warnings, steps, samples }
     }
+}
+
+/// Per future step of K samples: their mean and central 50/80/95 % bands.
+pub fn steps_of(raw: &[Vec<Pos>], step_s: i64) -> Vec<Step> {
+    let offset = |j: usize| (j as i64 + 1) * step_s;
+    let future = raw.first().map_or(0, |s| s.len());
+    (0..future)
+        .map(|j| {
+            let col = |f: usize| -> Vec<f64> {
+                let mut c: Vec<f64> = raw.iter().map(|s| s[j][f]).collect();
+                c.sort_by(f64::total_cmp);
+                c
+            };
+            let cols = [col(0), col(1), col(2)];
+            // In the samples' order, not the sorted one: the same sum as the samples give.
+            let mean = |f: usize| raw.iter().map(|s| s[j][f]).sum::<f64>() / raw.len() as f64;
+            let band = |level: f64| {
+                let q = |f: usize, p: f64| crate::engine::metrics::ensemble_quantile_sorted(&cols[f], p);
+                let lh = |f: usize| [q(f, (1.0 - level) / 2.0), q(f, (1.0 + level) / 2.0)];
+                Band { lon: lh(0), lat: lh(1), alt_m: lh(2) }
+            };
+            Step {
+                offset_s: offset(j),
+                lon: mean(0),
+                lat: mean(1),
+                alt_m: mean(2),
+                band_50: band(0.5),
+                band_80: band(0.8),
+                band_95: band(0.95),
+            }
+        })
+        .collect()
 }
 
 /// Prints a forecast in `format`.

@@ -190,15 +190,36 @@ impl<'a> Cleaner<'a> {
     pub fn take_output(&mut self) -> Vec<Point> {
         std::mem::take(&mut self.out)
     }
+
+    /// Every aircraft's open run (the points kept so far of its current flight, the jump rule
+    /// applied; the altitude rules need the run's points, see [`clean_altitudes`]) and the time
+    /// it was last heard: what `pipeline serve` forecasts from.
+    pub fn open_runs(&self) -> impl Iterator<Item = (u32, &[Point], Option<i64>)> {
+        self.aircraft.iter().map(|(k, a)| (*k, a.run.as_slice(), a.last_contact))
+    }
+
+    /// Aircraft with state (an open run or a recent contact).
+    pub fn aircraft(&self) -> usize {
+        self.aircraft.len()
+    }
+
+    /// Forgets the points of open runs before `before`, keeping each run's last two (the jump
+    /// rule's anchors): online, memory follows the aircraft in view, not their flights' lengths.
+    pub fn trim_runs(&mut self, before: i64) {
+        for a in self.aircraft.values_mut() {
+            let n = a.run.partition_point(|p| p.time < before).min(a.run.len().saturating_sub(2));
+            if n > 0 {
+                a.run.drain(..n);
+                a.pos_times.drain(..n);
+            }
+        }
+    }
 }
 
-fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summary: &mut StageSummary) {
-    if run.is_empty() {
-        return;
-    }
-    if cfg.altitude_filter == AltitudeFilter::None && !cfg.vertrate_check.enabled {
-        summary.rows_out += run.len() as u64;
-        out.extend(run);
+/// The altitude rules over one run (flagged altitudes replaced by interpolation in time, each
+/// replacement counted): what a closed run gets in the batch stage and an open one in `serve`.
+pub fn clean_altitudes(cfg: &CleanConfig, run: &mut [Point], summary: &mut StageSummary) {
+    if run.is_empty() || (cfg.altitude_filter == AltitudeFilter::None && !cfg.vertrate_check.enabled) {
         return;
     }
     let alt_ft: Vec<f64> = run.iter().map(|p| p.alt_m * FT_PER_M).collect();
@@ -214,8 +235,12 @@ fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summar
         if n > n_spikes {
             summary.add_changed("altitude_vertrate_replaced", (n - n_spikes) as u64);
         }
-        fill_altitudes(&mut run, &bad);
+        fill_altitudes(run, &bad);
     }
+}
+
+fn emit_run(cfg: &CleanConfig, mut run: Vec<Point>, out: &mut Vec<Point>, summary: &mut StageSummary) {
+    clean_altitudes(cfg, &mut run, summary);
     summary.rows_out += run.len() as u64;
     out.extend(run);
 }

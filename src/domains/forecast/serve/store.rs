@@ -1,0 +1,328 @@
+//! The forecast store `pipeline serve --out` appends to, and `pipeline verify`, which scores it
+//! against the positions the aircraft were later observed at.
+//!
+//! Layout (Hive-partitioned by the cycle's UTC hour, like the raw store):
+//! ```text
+//! <store>/serve.json                                   the server's settings and its run's config
+//! <store>/latest.geojson, latest-light.geojson         the last cycle published (a restart shows it)
+//! <store>/year=Y/month=M/day=D/hour=H/cycle_<t>.parquet one file per cycle, one row per sample step
+//! ```
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use arrow_array::{ArrayRef, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, SchemaRef};
+
+use super::live::Cycle;
+use crate::domains::forecast::config::ForecastConfig;
+use crate::domains::forecast::models::Pos;
+use crate::domains::forecast::stages::points::{secs, time_array, time_field, TimeArray};
+use crate::engine::metrics::MetricRow;
+use crate::engine::parquet::column;
+use crate::opensky::record::{icao_hex, parse_icao, StateRow};
+
+const DICTIONARY: &[(&str, &str, &str)] = &[
+    ("cycle_time", "UTC", "data time of the forecast cycle (its last snapshot)"),
+    ("icao24", "", "24-bit ICAO transponder address, 6 lowercase hex digits"),
+    ("callsign", "", "callsign of the aircraft's last history point"),
+    ("issue_time", "UTC", "grid time of the history's last point: the forecast's time zero"),
+    ("sample", "", "index of the sampled future, 0..K"),
+    ("offset_s", "s", "seconds after issue_time"),
+    ("time", "UTC", "issue_time + offset_s"),
+    ("lon", "deg", "sampled WGS84 longitude"),
+    ("lat", "deg", "sampled WGS84 latitude"),
+    ("alt_m", "m", "sampled altitude (the trained run's altitude source)"),
+    ("last_lon", "deg", "longitude of the history's last point"),
+    ("last_lat", "deg", "latitude of the history's last point"),
+    ("last_alt_m", "m", "altitude of the history's last point"),
+    ("implausible_share", "share", "share of this aircraft's sampled steps outside the training flights' envelope"),
+];
+
+pub fn schema() -> SchemaRef {
+    let f = |n: &str, t: DataType| Field::new(n, t, false);
+    crate::engine::parquet::documented(
+        vec![
+            time_field("cycle_time"),
+            f("icao24", DataType::Utf8),
+            Field::new("callsign", DataType::Utf8, true),
+            time_field("issue_time"),
+            f("sample", DataType::Int32),
+            f("offset_s", DataType::Int64),
+            time_field("time"),
+            f("lon", DataType::Float64),
+            f("lat", DataType::Float64),
+            f("alt_m", DataType::Float64),
+            f("last_lon", DataType::Float64),
+            f("last_lat", DataType::Float64),
+            f("last_alt_m", DataType::Float64),
+            f("implausible_share", DataType::Float64),
+        ],
+        DICTIONARY,
+    )
+}
+
+/// The settings `serve` writes beside its forecasts (what verify needs to read them).
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct ServeMeta {
+    pub serve: serde_json::Value,
+    pub config: ForecastConfig,
+}
+
+pub struct ForecastStore {
+    root: PathBuf,
+}
+
+fn hour_dir(root: &Path, t: i64) -> PathBuf {
+    use chrono::{Datelike, Timelike};
+    let dt = chrono::DateTime::from_timestamp(t, 0).unwrap_or_default();
+    root.join(format!("year={}/month={}/day={}/hour={}", dt.year(), dt.month(), dt.day(), dt.hour()))
+}
+
+impl ForecastStore {
+    pub fn open(root: &Path, meta: &serde_json::Value, cfg: &ForecastConfig) -> Result<Self> {
+        std::fs::create_dir_all(root).with_context(|| format!("creating forecast store {}", root.display()))?;
+        crate::engine::util::write_json_atomic(&root.join("serve.json"), &ServeMeta { serve: meta.clone(), config: cfg.clone() })?;
+        Ok(Self { root: root.to_path_buf() })
+    }
+
+    /// The last published cycle's GeoJSON (full, light), when a server wrote one here.
+    pub fn latest(&self) -> Result<Option<(Vec<u8>, Vec<u8>)>> {
+        let (f, l) = (self.root.join("latest.geojson"), self.root.join("latest-light.geojson"));
+        if !(f.is_file() && l.is_file()) {
+            return Ok(None);
+        }
+        let read = |p: &Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+        let (full, light) = (read(&f)?, read(&l)?);
+        // A torn or foreign file is not shown (and is replaced by the next cycle).
+        let ok = |b: &[u8]| serde_json::from_slice::<serde_json::Value>(b).is_ok_and(|v| v.get("type").is_some());
+        Ok((ok(&full) && ok(&light)).then_some((full, light)))
+    }
+
+    /// Appends a cycle (atomic per file: a killed server leaves whole cycles only).
+    pub fn append(&mut self, cy: &Cycle, step_s: i64, full: &[u8], light: &[u8]) -> Result<()> {
+        if !cy.forecasts.is_empty() {
+            let b = cycle_batch(cy, step_s)?;
+            let dest = hour_dir(&self.root, cy.time).join(format!("cycle_{}.parquet", cy.time));
+            crate::engine::parquet::write_parquet_batches_atomic(&dest, b.schema(), &[b], crate::engine::parquet::Codec::Fast)?;
+        }
+        crate::engine::util::write_bytes_atomic(&self.root.join("latest.geojson"), full)?;
+        crate::engine::util::write_bytes_atomic(&self.root.join("latest-light.geojson"), light)
+    }
+}
+
+fn cycle_batch(cy: &Cycle, step_s: i64) -> Result<RecordBatch> {
+    let (mut icao, mut call, mut issue, mut sample, mut off) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut lon, mut lat, mut alt, mut last, mut imp) = (vec![], vec![], vec![], vec![], vec![]);
+    for f in &cy.forecasts {
+        let id = icao_hex(f.ready.icao24);
+        let l = *f.ready.history.last().expect("a full history");
+        for (s, traj) in f.samples.iter().enumerate() {
+            for (j, p) in traj.iter().enumerate() {
+                icao.push(id.clone());
+                call.push(f.ready.callsign.clone());
+                issue.push(f.ready.issue_time);
+                sample.push(s as i32);
+                off.push((j as i64 + 1) * step_s);
+                lon.push(p[0]);
+                lat.push(p[1]);
+                alt.push(p[2]);
+                last.push(l);
+                imp.push(f.implausible_share);
+            }
+        }
+    }
+    let n = icao.len();
+    let times: Vec<i64> = issue.iter().zip(&off).map(|(a, b)| a + b).collect();
+    let cols: Vec<ArrayRef> = vec![
+        time_array(std::iter::repeat_n(cy.time, n)),
+        Arc::new(StringArray::from(icao)),
+        Arc::new(StringArray::from(call)),
+        time_array(issue),
+        Arc::new(Int32Array::from(sample)),
+        Arc::new(Int64Array::from(off)),
+        time_array(times),
+        Arc::new(Float64Array::from(lon)),
+        Arc::new(Float64Array::from(lat)),
+        Arc::new(Float64Array::from(alt)),
+        Arc::new(Float64Array::from_iter_values(last.iter().map(|p| p[0]))),
+        Arc::new(Float64Array::from_iter_values(last.iter().map(|p| p[1]))),
+        Arc::new(Float64Array::from_iter_values(last.iter().map(|p| p[2]))),
+        Arc::new(Float64Array::from(imp)),
+    ];
+    Ok(RecordBatch::try_new(schema(), cols)?)
+}
+
+/// One stored forecast: K samples of `future` steps from one history.
+struct Stored {
+    icao24: u32,
+    issue_time: i64,
+    last: Pos,
+    /// samples[s][j]
+    samples: Vec<Vec<Pos>>,
+}
+
+/// Every forecast of a store's cycle files, in (cycle, icao24) order.
+fn read_forecasts(root: &Path) -> Result<(Vec<Stored>, i64)> {
+    let mut files = Vec::new();
+    for e in walk(root)? {
+        if e.extension().is_some_and(|x| x == "parquet") && e.file_name().is_some_and(|n| n.to_string_lossy().starts_with("cycle_")) {
+            files.push(e);
+        }
+    }
+    files.sort();
+    let mut out: Vec<Stored> = Vec::new();
+    let mut index: HashMap<(i64, i64, u32), usize> = HashMap::new();
+    let mut step_s = 0;
+    for f in &files {
+        for b in crate::engine::parquet::read_batches(f)? {
+            let b = b?;
+            let cyc = column::<TimeArray>(&b, "cycle_time")?;
+            let ids = column::<StringArray>(&b, "icao24")?;
+            let iss = column::<TimeArray>(&b, "issue_time")?;
+            let smp = column::<Int32Array>(&b, "sample")?;
+            let off = column::<Int64Array>(&b, "offset_s")?;
+            let [lo, la, al, llo, lla, lal] =
+                ["lon", "lat", "alt_m", "last_lon", "last_lat", "last_alt_m"].map(|c| column::<Float64Array>(&b, c));
+            let (lo, la, al, llo, lla, lal) = (lo?, la?, al?, llo?, lla?, lal?);
+            for i in 0..b.num_rows() {
+                let icao =
+                    parse_icao(ids.value(i)).with_context(|| format!("{}: row {}: icao24 {:?}", f.display(), i + 1, ids.value(i)))?;
+                let key = (secs(cyc, i), secs(iss, i), icao);
+                let at = *index.entry(key).or_insert_with(|| {
+                    out.push(Stored { icao24: icao, issue_time: key.1, last: [llo.value(i), lla.value(i), lal.value(i)], samples: vec![] });
+                    out.len() - 1
+                });
+                let (s, o) = (smp.value(i) as usize, off.value(i));
+                if step_s == 0 {
+                    step_s = o;
+                }
+                let j = (o / step_s.max(1)) as usize - 1;
+                let st = &mut out[at];
+                if st.samples.len() <= s {
+                    st.samples.resize(s + 1, vec![]);
+                }
+                let traj = &mut st.samples[s];
+                if traj.len() <= j {
+                    traj.resize(j + 1, [f64::NAN; 3]);
+                }
+                traj[j] = [lo.value(i), la.value(i), al.value(i)];
+            }
+        }
+    }
+    Ok((out, step_s))
+}
+
+fn walk(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).with_context(|| format!("reading {}", d.display()))? {
+            let p = e?.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The observed positions on the model's grid: (icao24, grid time) → position, from the batch
+/// stages' own code (clean over the whole record, then resample per run), keeping the points
+/// the window stage would (no point interpolated across more than `window.max_position_gap_s`).
+pub fn observed_grid(rows: &mut [StateRow], cfg: &ForecastConfig) -> HashMap<(u32, i64), Pos> {
+    rows.sort_by_key(|r| (r.time, r.icao24));
+    let mut cleaner = crate::domains::forecast::stages::clean::Cleaner::new(&cfg.clean, &cfg.segment);
+    for r in rows.iter() {
+        cleaner.push(r);
+    }
+    cleaner.finish_all();
+    let pts = cleaner.take_output();
+    let mut grid = HashMap::new();
+    // Runs are contiguous in the output; a new one starts at another aircraft, a step back in
+    // time, or a point after a silence (or a discontinuity, whose gap is i64::MAX).
+    let mut start = 0;
+    for i in 1..=pts.len() {
+        if i == pts.len()
+            || pts[i].icao24 != pts[i - 1].icao24
+            || pts[i].time <= pts[i - 1].time
+            || pts[i].contact_gap_s > cfg.segment.max_gap_s
+        {
+            let r = crate::domains::forecast::stages::resample::resample_flight("", &pts[start..i], cfg.resample.step_s);
+            for k in 0..r.time.len() {
+                if r.source_gap_s[k] <= cfg.window.max_position_gap_s {
+                    grid.insert((pts[start].icao24, r.time[k]), [r.lon[k], r.lat[k], r.alt_m[k]]);
+                }
+            }
+            start = i;
+        }
+    }
+    grid
+}
+
+/// What verify found: the batch evaluation's metric rows over the forecasts whose every future
+/// step was observed, and how many could not be scored.
+pub struct Verified {
+    pub rows: Vec<MetricRow>,
+    pub scored: usize,
+    pub unobserved: usize,
+    pub model: String,
+}
+
+pub fn verify(forecasts: &Path, rows: &mut [StateRow]) -> Result<Verified> {
+    let meta: ServeMeta = crate::engine::util::read_json(&forecasts.join("serve.json"))
+        .with_context(|| format!("{}: not a forecast store of `pipeline serve --out`", forecasts.display()))?;
+    let (stored, step_s) = read_forecasts(forecasts)?;
+    let grid = observed_grid(rows, &meta.config);
+    let (mut preds, mut truths, mut lasts) = (vec![], vec![], vec![]);
+    let mut unobserved = 0;
+    for f in stored {
+        let future = f.samples.first().map_or(0, |s| s.len());
+        let truth: Option<Vec<Pos>> = (1..=future as i64).map(|j| grid.get(&(f.icao24, f.issue_time + j * step_s)).copied()).collect();
+        match truth {
+            Some(t) if future > 0 => {
+                truths.push(t);
+                preds.push(f.samples);
+                lasts.push(f.last);
+            }
+            _ => unobserved += 1,
+        }
+    }
+    let model = meta.serve.get("model").and_then(|m| m.as_str()).unwrap_or("tcfm").to_string();
+    let steps = meta.serve.get("sampling_steps").and_then(|s| s.as_i64()).unwrap_or(0);
+    let seed = meta.serve.get("seed").and_then(|s| s.as_u64()).unwrap_or(0);
+    let mut out = crate::domains::forecast::metrics::evaluate(&model, steps, seed, &preds, &truths, step_s);
+    out.extend(crate::domains::forecast::metrics::distribution_rows(&model, steps, seed, &preds, &truths, &lasts, step_s, None, true));
+    Ok(Verified { rows: out, scored: truths.len(), unobserved, model })
+}
+
+/// Every row of a raw store (all its hours) or of OpenSky files/folders, as verify reads them.
+pub fn read_observed(paths: &[PathBuf]) -> Result<Vec<StateRow>> {
+    let mut rows = Vec::new();
+    for p in paths {
+        if p.join("_manifest").is_dir() {
+            let s = crate::opensky::store::Store::open_existing(p)?;
+            for part in s.partitions()? {
+                rows.extend(s.read_partition(&part)?);
+            }
+        } else {
+            let sources = crate::opensky::source::collect_sources(std::slice::from_ref(p))?;
+            for (f, why) in &sources.skipped {
+                eprintln!("warning: skipping {f}: {why}");
+            }
+            for f in &sources.files {
+                // A file that cannot be read is named and skipped, as ingest skips it.
+                let mut mine = Vec::new();
+                match crate::opensky::source::read_source(f, &mut |r| mine.push(r)) {
+                    Ok(_) => rows.extend(mine),
+                    Err(e) => eprintln!("warning: skipping {}: {e:#}", f.display()),
+                }
+            }
+        }
+    }
+    Ok(rows)
+}
