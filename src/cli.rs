@@ -359,6 +359,32 @@ enum BenchCmd {
         #[arg(long, default_value = "../shared/tools/bench_torch_ref.py")]
         torch_ref: PathBuf,
     },
+    /// `pipeline serve`: forecast cycle time with many aircraft in view (synthetic straight
+    /// flights), memory with many tracked, and `/api/forecasts` latency under a paced load.
+    Serve {
+        /// A trained forecast run (workdir or train/ folder); its T-CFM model is timed.
+        #[arg(long)]
+        model: PathBuf,
+        /// Aircraft in view, one timed cycle set each (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "100,1000")]
+        aircraft: Vec<usize>,
+        #[arg(long, default_value_t = 10)]
+        k: usize,
+        /// Sampling steps (default: the model's evaluation setting).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Timed cycles per aircraft count.
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+        /// Aircraft tracked for the memory figure.
+        #[arg(long, default_value_t = 10000)]
+        tracked: usize,
+        /// Seconds of the paced /api/forecasts load, and its requests per second.
+        #[arg(long, default_value_t = 30.0)]
+        load_seconds: f64,
+        #[arg(long, default_value_t = 100.0)]
+        rate: f64,
+    },
     /// Prisoner Escape episodes simulated per second (one dataset's 300 train + 100 test episodes).
     Tracking {
         /// The terrain picture (forest density from its green channel).
@@ -647,6 +673,18 @@ fn run_options(r: RunArgs, quiet: bool, progress: bool) -> RunOptions {
 fn bench(b: BenchCmd) -> Result<ExitCode> {
     match b {
         BenchCmd::Etl { input, scale, repeat } => crate::bench::etl(&input, scale, repeat)?,
+        BenchCmd::Serve { model, aircraft, k, steps, repeat, tracked, load_seconds, rate } => {
+            crate::domains::forecast::serve::bench::run(&crate::domains::forecast::serve::bench::BenchOptions {
+                model: &model,
+                aircraft: &aircraft,
+                k,
+                steps,
+                repeat,
+                tracked,
+                load_s: load_seconds,
+                rate,
+            })?
+        }
         BenchCmd::Tracking { terrain, detection_factor, episodes } => {
             crate::domains::tracking::bench(&terrain, detection_factor, episodes)?
         }

@@ -2006,6 +2006,17 @@ impl Server {
     }
 }
 
+impl Server {
+    /// Kills the server (as a crash would) and returns what it logged.
+    fn kill(mut self) -> String {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut self.child.stderr.take().unwrap(), &mut err).unwrap();
+        err
+    }
+}
+
 impl Drop for Server {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -2141,4 +2152,84 @@ print(n, lon, lat, ours[('lon', 'mean_of_k')], ours[('lat', 'mean_of_k')])
     let x: Vec<f64> = duck.split_whitespace().map(|t| t.parse().unwrap()).collect();
     assert_eq!(x[0] as u64, scored, "the forecasts DuckDB can score against the batch grid: {duck}");
     assert!((x[1] - x[3]).abs() < 1e-12 && (x[2] - x[4]).abs() < 1e-12, "verify's mean-of-K MAE at the first step equals DuckDB's: {duck}");
+}
+
+/// `serve --api` against a local OpenSky server that fails: while polls fail (5xx past the
+/// retries) `/healthz` says degraded and the GeoJSON keeps the last forecasts marked stale, a 429
+/// is waited out, nothing crashes; killed and restarted, the server stores what it had spooled,
+/// resumes its tracks from the raw store and shows its last cycle from the forecast store.
+#[test]
+fn serve_api_degrades_on_faults_and_resumes_after_a_kill() {
+    let d = tmp();
+    let work = tiny_short_run(d.path());
+    let mut faults = vec!["ok"; 14];
+    faults.extend(["500"; 6]);
+    faults.push("429");
+    let (url, state) = serve(faults, false);
+    let (raw, fs_dir) = (d.path().join("raw"), d.path().join("forecasts"));
+    let args = [
+        "--model",
+        s(&work),
+        "--api",
+        "--store",
+        s(&raw),
+        "--out",
+        s(&fs_dir),
+        "--api-url",
+        &format!("{url}/api"),
+        "--token-url",
+        &format!("{url}/token"),
+        "--every",
+        "1",
+        "--max-retries",
+        "1",
+        "--backoff-ms",
+        "50",
+        "--timeout",
+        "2",
+        "--k",
+        "4",
+    ]
+    .map(String::from);
+    let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
+    let srv = Server::start(&args, &[]);
+    let forecasts = |s: &Server| metric(&s.get("/metrics").1, "forecasts_total");
+    srv.wait_for("forecasts", Duration::from_secs(40), |s| forecasts(s) > 0.0 && s.get("/healthz").0 == 200);
+    srv.wait_for("degraded", Duration::from_secs(40), |s| s.get("/healthz").0 == 503);
+    let h = srv.json("/healthz");
+    assert_eq!(h["status"], "degraded");
+    assert!(h["reason"].as_str().unwrap().contains("source failing"), "{h}");
+    let fc = srv.json("/api/forecasts");
+    assert_eq!(fc["stale"], true);
+    assert!(fc["features"].as_array().unwrap().iter().any(|f| f["properties"]["kind"] == "samples"), "the last forecasts stay on the page");
+    assert!(metric(&srv.get("/metrics").1, "degraded") == 1.0 && metric(&srv.get("/metrics").1, "source_errors_total") >= 1.0);
+    srv.wait_for("recovery after the 429", Duration::from_secs(40), |s| s.get("/healthz").0 == 200);
+    let before = forecasts(&srv);
+    srv.wait_for("forecasts again", Duration::from_secs(20), |s| forecasts(s) > before);
+    assert_eq!(srv.json("/api/forecasts")["stale"], false);
+    let log = srv.kill();
+    assert!(log.contains("rate limited (429)"), "{log}");
+    // Restarted: the spooled snapshots go into the store, the tracks resume from it.
+    let served_before = state.lock().unwrap().next;
+    let srv = Server::start(&args, &[]);
+    let first = srv.json("/api/forecasts");
+    assert!(
+        first["published"].as_u64().unwrap() >= 1 && !first["features"].as_array().unwrap().is_empty(),
+        "the last cycle is shown at once"
+    );
+    srv.wait_for("a new cycle", Duration::from_secs(20), |s| metric(&s.get("/metrics").1, "cycles_total") >= 1.0);
+    let log = srv.kill();
+    let resumed = log.lines().find(|l| l.contains("resumed")).unwrap_or_else(|| panic!("{log}"));
+    assert!(!resumed.contains("resumed 0 aircraft"), "{resumed}");
+    // Every snapshot served before the kill is in the store once.
+    let (rows, unique) = store_counts(&raw);
+    assert_eq!(rows, unique);
+    let mut keys = HashSet::new();
+    for snap in &snapshots()[..served_before] {
+        let v: serde_json::Value = serde_json::from_slice(snap).unwrap();
+        for st in v["states"].as_array().unwrap() {
+            keys.insert((st[0].as_str().unwrap().to_string(), v["time"].as_i64().unwrap()));
+        }
+    }
+    assert!(rows >= keys.len() as u64, "{rows} stored rows, {} served before the kill", keys.len());
 }

@@ -28,6 +28,7 @@ impl Default for Separation {
 
 /// One aircraft's fan: its last observed grid point (at `issue_time`) and K sampled futures on the
 /// grid (`samples[s][j]` at `issue_time + (j + 1) * step_s`).
+#[derive(Clone, Copy)]
 pub struct Fan<'a> {
     pub issue_time: i64,
     pub last: Pos,
@@ -62,26 +63,29 @@ pub fn conflicts(fans: &[Fan], step_s: i64, sep: Separation, now: i64) -> Vec<Co
     let v_m = sep.vertical_ft / FT_PER_M;
     let boxes: Vec<[f64; 6]> = fans.iter().map(bbox).collect();
     let dlat = h_m / 111_000.0;
-    let mut out = Vec::new();
-    for a in 0..fans.len() {
-        for b in a + 1..fans.len() {
-            let (ba, bb) = (&boxes[a], &boxes[b]);
-            let coslat = ba[2].abs().max(ba[3].abs()).max(bb[2].abs()).max(bb[3].abs()).to_radians().cos().max(0.01);
-            let dlon = dlat / coslat;
-            if ba[0] > bb[1] + dlon
-                || bb[0] > ba[1] + dlon
-                || ba[2] > bb[3] + dlat
-                || bb[2] > ba[3] + dlat
-                || ba[4] > bb[5] + v_m
-                || bb[4] > ba[5] + v_m
-            {
-                continue;
-            }
-            if let Some(c) = pair(&fans[a], &fans[b], step_s, h_m, v_m, now) {
-                out.push(Conflict { a, b, ..c });
-            }
-        }
-    }
+    // Pairs by their first aircraft, on every core.
+    use rayon::prelude::*;
+    let mut out: Vec<Conflict> = (0..fans.len())
+        .into_par_iter()
+        .flat_map_iter(|a| {
+            let boxes = &boxes;
+            (a + 1..fans.len()).filter_map(move |b| {
+                let (ba, bb) = (&boxes[a], &boxes[b]);
+                let coslat = ba[2].abs().max(ba[3].abs()).max(bb[2].abs()).max(bb[3].abs()).to_radians().cos().max(0.01);
+                let dlon = dlat / coslat;
+                if ba[0] > bb[1] + dlon
+                    || bb[0] > ba[1] + dlon
+                    || ba[2] > bb[3] + dlat
+                    || bb[2] > ba[3] + dlat
+                    || ba[4] > bb[5] + v_m
+                    || bb[4] > ba[5] + v_m
+                {
+                    return None;
+                }
+                pair(&fans[a], &fans[b], step_s, h_m, v_m, now).map(|c| Conflict { a, b, ..c })
+            })
+        })
+        .collect();
     out.sort_by(|x, y| y.probability.total_cmp(&x.probability).then(x.first_s.cmp(&y.first_s)));
     out
 }

@@ -8,6 +8,9 @@
 //! MultiLineString from the last history point); `conflict` (a LineString between two aircraft,
 //! with the probability of a loss of separation and when).
 
+use std::io::Write;
+
+use rayon::prelude::*;
 use serde_json::{json, Value};
 
 use super::live::{AircraftForecast, Cycle};
@@ -15,14 +18,122 @@ use crate::domains::forecast::metrics::FT_PER_M;
 use crate::domains::forecast::models::Pos;
 use crate::opensky::record::icao_hex;
 
-/// Rounded to ~1 m (5 decimals of a degree) and 1 m of altitude: the text is what a page loads.
-fn c(p: &Pos) -> Value {
-    let r = |v: f64, d: f64| (v * d).round() / d;
-    json!([r(p[0], 1e5), r(p[1], 1e5), r(p[2], 1.0)])
+/// A number rounded to `d` decimals (null when not finite): the text is what a page loads, and
+/// 5 decimals of a degree are ~1 m.
+fn num(b: &mut Vec<u8>, v: f64, d: i32) {
+    if v.is_finite() {
+        let f = 10f64.powi(d);
+        let _ = write!(b, "{}", (v * f).round() / f);
+    } else {
+        b.extend_from_slice(b"null");
+    }
 }
 
-fn line(points: impl Iterator<Item = Pos>) -> Value {
-    Value::Array(points.map(|p| c(&p)).collect())
+/// A position as [lon, lat, altitude in m] (1 m).
+fn coord(b: &mut Vec<u8>, p: &Pos) {
+    b.push(b'[');
+    num(b, p[0], 5);
+    b.push(b',');
+    num(b, p[1], 5);
+    b.push(b',');
+    num(b, p[2], 0);
+    b.push(b']');
+}
+
+fn line(b: &mut Vec<u8>, points: impl Iterator<Item = Pos>) {
+    b.push(b'[');
+    for (i, p) in points.enumerate() {
+        if i > 0 {
+            b.push(b',');
+        }
+        coord(b, &p);
+    }
+    b.push(b']');
+}
+
+fn string(b: &mut Vec<u8>, s: Option<&str>) {
+    let _ = serde_json::to_writer(&mut *b, &s);
+}
+
+/// `{"type":"Feature","geometry":{"type":<geometry>,"coordinates":` … the caller writes the
+/// coordinates, then [`props`].
+fn open(b: &mut Vec<u8>, geometry: &str) {
+    let _ = write!(b, r#"{{"type":"Feature","geometry":{{"type":"{geometry}","coordinates":"#);
+}
+
+/// Closes the geometry and writes the properties a forecast's features share, `extra` after them.
+fn props(b: &mut Vec<u8>, kind: &str, f: &AircraftForecast, extra: &dyn Fn(&mut Vec<u8>)) {
+    let _ = write!(b, r#"}},"properties":{{"kind":"{kind}","icao24":"{}","callsign":"#, icao_hex(f.ready.icao24));
+    string(b, f.ready.callsign.as_deref());
+    let _ = write!(b, r#","issue_time":{}"#, f.ready.issue_time);
+    extra(b);
+    b.extend_from_slice(b"}},");
+}
+
+/// A step's mean and bands, as `pipeline predict` names them, rounded like the coordinates.
+fn step(b: &mut Vec<u8>, s: &crate::domains::forecast::predict::Step) {
+    let _ = write!(b, r#"{{"offset_s":{},"lon":"#, s.offset_s);
+    num(b, s.lon, 5);
+    b.extend_from_slice(br#","lat":"#);
+    num(b, s.lat, 5);
+    b.extend_from_slice(br#","alt_m":"#);
+    num(b, s.alt_m, 0);
+    for (name, band) in [("band_50", &s.band_50), ("band_80", &s.band_80), ("band_95", &s.band_95)] {
+        let _ = write!(b, r#","{name}":{{"lon":["#);
+        num(b, band.lon[0], 5);
+        b.push(b',');
+        num(b, band.lon[1], 5);
+        b.extend_from_slice(br#"],"lat":["#);
+        num(b, band.lat[0], 5);
+        b.push(b',');
+        num(b, band.lat[1], 5);
+        b.extend_from_slice(br#"],"alt_m":["#);
+        num(b, band.alt_m[0], 0);
+        b.push(b',');
+        num(b, band.alt_m[1], 0);
+        b.extend_from_slice(b"]}");
+    }
+    b.push(b'}');
+}
+
+/// One forecast's features: (track, mean, band_80) and its samples, each ending in a comma.
+fn forecast_features(f: &AircraftForecast) -> (Vec<u8>, Vec<u8>) {
+    let last = *f.ready.history.last().expect("a full history");
+    let mut b = Vec::with_capacity(16 * 1024);
+    open(&mut b, "LineString");
+    line(&mut b, f.ready.history.iter().copied());
+    props(&mut b, "track", f, &|_| {});
+    open(&mut b, "LineString");
+    line(&mut b, std::iter::once(last).chain(f.steps.iter().map(|s| [s.lon, s.lat, s.alt_m])));
+    props(&mut b, "mean", f, &|b| {
+        let _ = write!(b, r#","plausible":{},"implausible_share":"#, f.plausible());
+        num(b, f.implausible_share, 4);
+        b.extend_from_slice(br#","steps":["#);
+        for (j, s) in f.steps.iter().enumerate() {
+            if j > 0 {
+                b.push(b',');
+            }
+            step(b, s);
+        }
+        b.push(b']');
+    });
+    open(&mut b, "Polygon");
+    b.push(b'[');
+    line(&mut b, band_ring(f, 0.8).into_iter());
+    b.push(b']');
+    props(&mut b, "band_80", f, &|_| {});
+    let mut s = Vec::with_capacity(24 * 1024);
+    open(&mut s, "MultiLineString");
+    s.push(b'[');
+    for (i, traj) in f.samples.iter().enumerate() {
+        if i > 0 {
+            s.push(b',');
+        }
+        line(&mut s, std::iter::once(last).chain(traj.iter().copied()));
+    }
+    s.push(b']');
+    props(&mut s, "samples", f, &|_| {});
+    (b, s)
 }
 
 /// The central `level` of the samples across the mean path, as a closed ring: at each step the
@@ -53,69 +164,88 @@ pub fn band_ring(f: &AircraftForecast, level: f64) -> Vec<Pos> {
     ring
 }
 
-/// The cycle's FeatureCollection; `fans` false leaves out the `samples` features.
-pub fn feature_collection(cy: &Cycle, meta: &Value, fans: bool) -> Value {
-    let mut features = Vec::new();
+/// The cycle's FeatureCollection as JSON text: (with the sample fans, without). Each aircraft's
+/// features are written in parallel, straight to text (no JSON tree: it is most of a cycle's
+/// cost with a thousand aircraft).
+pub fn feature_collections(cy: &Cycle, meta: &Value) -> (Vec<u8>, Vec<u8>) {
     let forecast_of: std::collections::HashMap<u32, &AircraftForecast> = cy.forecasts.iter().map(|f| (f.ready.icao24, f)).collect();
-    for p in &cy.positions {
-        let f = forecast_of.get(&p.icao24);
-        let callsign = p.callsign.map(|c| c.as_str().trim().to_string());
-        features.push(json!({
-            "type": "Feature",
-            "geometry": {"type": "Point", "coordinates": c(&[p.lon, p.lat, p.alt_m])},
-            "properties": {
-                "kind": "aircraft",
-                "icao24": icao_hex(p.icao24),
-                "callsign": callsign,
-                "time": p.time,
-                "alt_ft": (p.alt_m * FT_PER_M).round(),
-                "speed_ms": if p.velocity.is_finite() { Some(p.velocity) } else { None },
-                "track_deg": if p.heading.is_finite() { Some(p.heading) } else { None },
-                "vertrate_ms": if p.vertrate.is_finite() { Some(p.vertrate) } else { None },
-                "forecast": f.is_some(),
-                "issue_time": f.map(|f| f.ready.issue_time),
-                "implausible_share": f.map(|f| f.implausible_share),
-                "plausible": f.map(|f| f.plausible()),
-            },
-        }));
-    }
-    for f in &cy.forecasts {
-        let id = icao_hex(f.ready.icao24);
-        let props = |kind: &str| json!({"kind": kind, "icao24": id, "callsign": f.ready.callsign, "issue_time": f.ready.issue_time});
-        let last = *f.ready.history.last().unwrap();
-        features.push(json!({"type": "Feature", "geometry": {"type": "LineString", "coordinates": line(f.ready.history.iter().copied())}, "properties": props("track")}));
-        let mut mean = props("mean");
-        mean["steps"] = serde_json::to_value(&f.steps).unwrap_or(Value::Null);
-        mean["plausible"] = json!(f.plausible());
-        features.push(json!({"type": "Feature", "geometry": {"type": "LineString", "coordinates": line(std::iter::once(last).chain(f.steps.iter().map(|s| [s.lon, s.lat, s.alt_m])))}, "properties": mean}));
-        features.push(json!({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [line(band_ring(f, 0.8).into_iter())]}, "properties": props("band_80")}));
-        if fans {
-            let lines: Vec<Value> = f.samples.iter().map(|s| line(std::iter::once(last).chain(s.iter().copied()))).collect();
-            features.push(
-                json!({"type": "Feature", "geometry": {"type": "MultiLineString", "coordinates": lines}, "properties": props("samples")}),
-            );
-        }
-    }
+    let points: Vec<u8> = cy
+        .positions
+        .par_iter()
+        .map(|p| {
+            let f = forecast_of.get(&p.icao24);
+            let mut b = Vec::with_capacity(400);
+            open(&mut b, "Point");
+            coord(&mut b, &[p.lon, p.lat, p.alt_m]);
+            let _ = write!(b, r#"}},"properties":{{"kind":"aircraft","icao24":"{}","callsign":"#, icao_hex(p.icao24));
+            string(&mut b, p.callsign.map(|c| c.as_str().trim().to_string()).as_deref());
+            let _ = write!(b, r#","time":{},"alt_ft":"#, p.time);
+            num(&mut b, p.alt_m * FT_PER_M, 0);
+            for (k, v, d) in [("speed_ms", p.velocity, 1), ("track_deg", p.heading, 1), ("vertrate_ms", p.vertrate, 1)] {
+                let _ = write!(b, r#","{k}":"#);
+                num(&mut b, v, d);
+            }
+            match f {
+                Some(f) => {
+                    let _ = write!(
+                        b,
+                        r#","forecast":true,"issue_time":{},"plausible":{},"implausible_share":"#,
+                        f.ready.issue_time,
+                        f.plausible()
+                    );
+                    num(&mut b, f.implausible_share, 4);
+                }
+                None => b.extend_from_slice(br#","forecast":false,"issue_time":null,"plausible":null,"implausible_share":null"#),
+            }
+            b.extend_from_slice(b"}},");
+            b
+        })
+        .flatten_iter()
+        .collect();
+    let parts: Vec<(Vec<u8>, Vec<u8>)> = cy.forecasts.par_iter().map(forecast_features).collect();
+    let mut conflicts = Vec::new();
     for k in &cy.conflicts {
         let (a, b) = (&cy.forecasts[k.a], &cy.forecasts[k.b]);
-        features.push(json!({
+        let v = json!({
             "type": "Feature",
-            "geometry": {"type": "LineString", "coordinates": line([*a.ready.history.last().unwrap(), *b.ready.history.last().unwrap()].into_iter())},
+            "geometry": {"type": "LineString", "coordinates": [a.ready.history.last().unwrap(), b.ready.history.last().unwrap()]},
             "properties": {
                 "kind": "conflict",
                 "a": icao_hex(a.ready.icao24), "b": icao_hex(b.ready.icao24),
                 "a_callsign": a.ready.callsign, "b_callsign": b.ready.callsign,
                 "probability": k.probability, "first_s": k.first_s, "median_s": k.median_s,
             },
-        }));
+        });
+        let _ = serde_json::to_writer(&mut conflicts, &v);
+        conflicts.push(b',');
     }
     let mut cycle = meta.clone();
     cycle["time"] = json!(cy.time);
     cycle["time_utc"] = json!(chrono::DateTime::from_timestamp(cy.time, 0).map(|t| t.format("%Y-%m-%dT%H:%M:%SZ").to_string()));
     cycle["seconds"] = json!(cy.seconds);
-    cycle["seed"] = json!(cy.seed);
+    cycle["seed"] = json!(cy.seed.to_string());
     cycle["aircraft_tracked"] = json!(cy.aircraft_tracked);
     cycle["aircraft_forecast"] = json!(cy.forecasts.len());
     cycle["conflicts"] = json!(cy.conflicts.len());
-    json!({"type": "FeatureCollection", "cycle": cycle, "features": features})
+    let assemble = |fans: bool| {
+        let mut b =
+            Vec::with_capacity(points.len() + parts.iter().map(|(c, s)| c.len() + if fans { s.len() } else { 0 }).sum::<usize>() + 4096);
+        b.extend_from_slice(br#"{"type":"FeatureCollection","cycle":"#);
+        let _ = serde_json::to_writer(&mut b, &cycle);
+        b.extend_from_slice(br#","features":["#);
+        b.extend_from_slice(&points);
+        for (core, samples) in &parts {
+            b.extend_from_slice(core);
+            if fans {
+                b.extend_from_slice(samples);
+            }
+        }
+        b.extend_from_slice(&conflicts);
+        if b.last() == Some(&b',') {
+            b.pop();
+        }
+        b.extend_from_slice(b"]}");
+        b
+    };
+    (assemble(true), assemble(false))
 }

@@ -88,11 +88,13 @@ impl Tracks {
     /// most that old: the histories a window of the batch pipeline would hold, by icao24.
     pub fn ready(&self) -> Vec<Ready> {
         let (step, hist, max_gap) = (self.cfg.resample.step_s, self.cfg.window.history, self.cfg.window.max_position_gap_s);
-        let mut scratch = StageSummary::new("serve");
-        let mut out: Vec<Ready> = self
-            .cleaner
-            .open_runs()
-            .filter_map(|(icao, run, _)| {
+        // Each aircraft's clean-up and resampling on every core (a thousand of them in view).
+        use rayon::prelude::*;
+        let runs: Vec<(u32, &[Point])> = self.cleaner.open_runs().map(|(icao, run, _)| (icao, run)).collect();
+        let mut out: Vec<Ready> = runs
+            .into_par_iter()
+            .filter_map(|(icao, run)| {
+                let mut scratch = StageSummary::new("serve");
                 let last = run.last()?;
                 if self.now - last.time > max_gap {
                     return None;
@@ -144,6 +146,8 @@ pub struct Cycle {
     /// The data time of the cycle (the last snapshot's).
     pub time: i64,
     pub seconds: f64,
+    /// Of it, the network's batched sampling.
+    pub net_seconds: f64,
     pub aircraft_tracked: usize,
     pub positions: Vec<Point>,
     pub forecasts: Vec<AircraftForecast>,
@@ -164,9 +168,13 @@ pub fn cycle(tracks: &Tracks, model: &TcfmForecaster, future: usize, step_s: i64
     let ready = tracks.ready();
     let histories: Vec<Vec<Pos>> = ready.iter().map(|r| r.history.clone()).collect();
     let seed = cycle_seed(o.seed, tracks.now);
+    let t_net = std::time::Instant::now();
     let fans = if histories.is_empty() { vec![] } else { model.forecast_many(&histories, future, o.k, seed)? };
+    let net_seconds = t_net.elapsed().as_secs_f64();
+    // Per aircraft (bands, the envelope's geodesic steps) on every core.
+    use rayon::prelude::*;
     let forecasts: Vec<AircraftForecast> = ready
-        .into_iter()
+        .into_par_iter()
         .zip(fans)
         .map(|(ready, samples)| {
             let last = *ready.history.last().expect("a full history");
@@ -183,6 +191,7 @@ pub fn cycle(tracks: &Tracks, model: &TcfmForecaster, future: usize, step_s: i64
     Ok(Cycle {
         time: tracks.now,
         seconds: t0.elapsed().as_secs_f64(),
+        net_seconds,
         aircraft_tracked: tracks.aircraft(),
         positions: tracks.positions(),
         forecasts,

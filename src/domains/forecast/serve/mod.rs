@@ -6,6 +6,7 @@
 //! conflicts) → published to the HTTP thread as GeoJSON and appended to the forecast store.
 //! `pipeline verify` scores that store against what the aircraft did next.
 
+pub mod bench;
 pub mod conflict;
 pub mod geojson;
 pub mod http;
@@ -402,8 +403,7 @@ fn publish_cycle(
     fstore: Option<&mut store::ForecastStore>,
 ) -> Result<()> {
     let cy = live::cycle(tracks, &m.forecaster, m.future, m.step_s, &m.envelope, o)?;
-    let full = serde_json::to_vec(&geojson::feature_collection(&cy, meta, true))?;
-    let light = serde_json::to_vec(&geojson::feature_collection(&cy, meta, false))?;
+    let (full, light) = geojson::feature_collections(&cy, meta);
     let stored = fstore.map(|s| s.append(&cy, m.step_s, &full, &light));
     shared.publish(full, light);
     let mut c = shared.counters.lock().unwrap();
