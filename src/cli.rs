@@ -615,7 +615,13 @@ fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::p
     use crate::domains::forecast::serve::store;
     let mut rows = store::read_observed(observed)?;
     let v = store::verify(forecasts, &mut rows)?;
-    println!("verify: {} forecasts scored ({} not scored: a future step not observed)", v.scored, v.unobserved);
+    let at: Vec<String> = v.scored.iter().map(|(m, n)| format!("{n} at {m} min")).collect();
+    println!(
+        "verify: {} forecasts of {}; scored (observed at every step up to the horizon): {}; the last is the whole future",
+        v.forecasts,
+        v.model,
+        at.join(", ")
+    );
     let get = |metric: &str, aggregate: &str, feature: &str, h: f64| {
         v.rows
             .iter()
@@ -624,6 +630,7 @@ fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::p
     };
     println!("| horizon | feature | MAE mean of K | MAE best of K | CRPS | 50 % band | 80 % band | 95 % band |");
     println!("|---|---|---|---|---|---|---|---|");
+    let ade = v.rows.iter().find(|r| r.metric == "ade_km" && r.aggregate == "mean_of_k");
     let mut hs: Vec<f64> = v.rows.iter().filter(|r| r.metric == "crps").map(|r| r.horizon_min).collect();
     hs.dedup();
     for h in hs {
@@ -638,6 +645,9 @@ fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::p
                 get("coverage_95", "ensemble", f, h)
             );
         }
+    }
+    if let Some(r) = ade {
+        println!("ADE over the whole future ({} min): {:.2} km (mean of K)", r.horizon_min, r.value);
     }
     if let Some(out) = out {
         let batch = crate::engine::metrics::metrics_to_batch(&v.rows, &[], &crate::domains::forecast::metrics::unit)?;

@@ -232,72 +232,86 @@ fn walk(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 /// The observed positions on the model's grid: (icao24, grid time) → position, from the batch
-/// stages' own code (clean over the whole record, then resample per run), keeping the points
-/// the window stage would (no point interpolated across more than `window.max_position_gap_s`).
-pub fn observed_grid(rows: &mut [StateRow], cfg: &ForecastConfig) -> HashMap<(u32, i64), Pos> {
+/// stages' own code (clean over the whole record, segment's flights, resample per flight),
+/// keeping the points the window stage would (none interpolated across more than
+/// `window.max_position_gap_s`).
+pub fn observed_grid(rows: &mut [StateRow], cfg: &ForecastConfig) -> Result<HashMap<(u32, i64), Pos>> {
     rows.sort_by_key(|r| (r.time, r.icao24));
     let mut cleaner = crate::domains::forecast::stages::clean::Cleaner::new(&cfg.clean, &cfg.segment);
     for r in rows.iter() {
         cleaner.push(r);
     }
     cleaner.finish_all();
-    let pts = cleaner.take_output();
     let mut grid = HashMap::new();
-    // Runs are contiguous in the output; a new one starts at another aircraft, a step back in
-    // time, or a point after a silence (or a discontinuity, whose gap is i64::MAX).
-    let mut start = 0;
-    for i in 1..=pts.len() {
-        if i == pts.len()
-            || pts[i].icao24 != pts[i - 1].icao24
-            || pts[i].time <= pts[i - 1].time
-            || pts[i].contact_gap_s > cfg.segment.max_gap_s
-        {
-            let r = crate::domains::forecast::stages::resample::resample_flight("", &pts[start..i], cfg.resample.step_s);
-            for k in 0..r.time.len() {
-                if r.source_gap_s[k] <= cfg.window.max_position_gap_s {
-                    grid.insert((pts[start].icao24, r.time[k]), [r.lon[k], r.lat[k], r.alt_m[k]]);
-                }
+    let mut seg = crate::domains::forecast::stages::segment::Segmenter::new(&cfg.segment, cfg.min_flight_duration_s());
+    let mut emit = |_: String, pts: Vec<crate::domains::forecast::stages::points::Point>| -> Result<()> {
+        let r = crate::domains::forecast::stages::resample::resample_flight("", &pts, cfg.resample.step_s);
+        for k in 0..r.time.len() {
+            if r.source_gap_s[k] <= cfg.window.max_position_gap_s {
+                grid.insert((pts[0].icao24, r.time[k]), [r.lon[k], r.lat[k], r.alt_m[k]]);
             }
-            start = i;
         }
+        Ok(())
+    };
+    for p in cleaner.take_output() {
+        seg.push(p, &mut emit)?;
     }
-    grid
+    seg.close(&mut emit)?;
+    Ok(grid)
 }
 
-/// What verify found: the batch evaluation's metric rows over the forecasts whose every future
-/// step was observed, and how many could not be scored.
+/// What verify found: the batch evaluation's metric rows, each horizon's over the forecasts
+/// observed at every step up to it (so that an aircraft that landed or left the box still counts
+/// at the horizons it was seen), ADE/FDE over those observed to the end.
 pub struct Verified {
     pub rows: Vec<MetricRow>,
-    pub scored: usize,
-    pub unobserved: usize,
+    pub forecasts: usize,
+    /// (horizon in minutes, forecasts scored there); the last entry is the whole future.
+    pub scored: Vec<(f64, usize)>,
     pub model: String,
 }
 
 pub fn verify(forecasts: &Path, rows: &mut [StateRow]) -> Result<Verified> {
+    use crate::domains::forecast::metrics::{distribution_rows, evaluate, horizons};
     let meta: ServeMeta = crate::engine::util::read_json(&forecasts.join("serve.json"))
         .with_context(|| format!("{}: not a forecast store of `pipeline serve --out`", forecasts.display()))?;
     let (stored, step_s) = read_forecasts(forecasts)?;
-    let grid = observed_grid(rows, &meta.config);
-    let (mut preds, mut truths, mut lasts) = (vec![], vec![], vec![]);
-    let mut unobserved = 0;
-    for f in stored {
-        let future = f.samples.first().map_or(0, |s| s.len());
-        let truth: Option<Vec<Pos>> = (1..=future as i64).map(|j| grid.get(&(f.icao24, f.issue_time + j * step_s)).copied()).collect();
-        match truth {
-            Some(t) if future > 0 => {
-                truths.push(t);
-                preds.push(f.samples);
-                lasts.push(f.last);
-            }
-            _ => unobserved += 1,
-        }
-    }
+    let grid = observed_grid(rows, &meta.config)?;
+    // Each forecast's truth for as many leading steps as were observed.
+    let observed: Vec<(Stored, Vec<Pos>)> = stored
+        .into_iter()
+        .map(|f| {
+            let future = f.samples.first().map_or(0, |s| s.len()) as i64;
+            let t: Vec<Pos> = (1..=future).map_while(|j| grid.get(&(f.icao24, f.issue_time + j * step_s)).copied()).collect();
+            (f, t)
+        })
+        .collect();
     let model = meta.serve.get("model").and_then(|m| m.as_str()).unwrap_or("tcfm").to_string();
     let steps = meta.serve.get("sampling_steps").and_then(|s| s.as_i64()).unwrap_or(0);
     let seed = meta.serve.get("seed").and_then(|s| s.as_u64()).unwrap_or(0);
-    let mut out = crate::domains::forecast::metrics::evaluate(&model, steps, seed, &preds, &truths, step_s);
-    out.extend(crate::domains::forecast::metrics::distribution_rows(&model, steps, seed, &preds, &truths, &lasts, step_s, None, true));
-    Ok(Verified { rows: out, scored: truths.len(), unobserved, model })
+    let future = observed.iter().map(|(f, _)| f.samples.first().map_or(0, |s| s.len())).max().unwrap_or(0);
+    let (mut out, mut scored) = (Vec::new(), Vec::new());
+    // The reported horizons, then the whole future (for ADE and FDE).
+    let mut cuts: Vec<(usize, Option<f64>)> = horizons(step_s, future).into_iter().map(|(i, m)| (i + 1, Some(m))).collect();
+    cuts.push((future, None));
+    for (len, minutes) in cuts {
+        let (mut preds, mut truths, mut lasts) = (vec![], vec![], vec![]);
+        for (f, t) in &observed {
+            if t.len() >= len && len > 0 {
+                preds.push(f.samples.iter().map(|s| s[..len].to_vec()).collect::<Vec<_>>());
+                truths.push(t[..len].to_vec());
+                lasts.push(f.last);
+            }
+        }
+        scored.push((minutes.unwrap_or((len as i64 * step_s) as f64 / 60.0), truths.len()));
+        let mut rows = evaluate(&model, steps, seed, &preds, &truths, step_s);
+        rows.extend(distribution_rows(&model, steps, seed, &preds, &truths, &lasts, step_s, None, true));
+        out.extend(rows.into_iter().filter(|r| match minutes {
+            Some(m) => r.horizon_min == m && !r.metric.ends_with("de_km"),
+            None => r.metric.ends_with("de_km"),
+        }));
+    }
+    Ok(Verified { rows: out, forecasts: observed.len(), scored, model })
 }
 
 /// Every row of a raw store (all its hours) or of OpenSky files/folders, as verify reads them.
