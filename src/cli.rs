@@ -158,27 +158,11 @@ struct ServeArgs {
     /// With --api: the raw store the snapshots are spooled and stored in (resumed from on restart).
     #[arg(long, required_if_eq("api", "true"))]
     store: Option<PathBuf>,
-    /// With --api: bounding box LAMIN,LOMIN,LAMAX,LOMAX in degrees.
-    #[arg(long, value_parser = parse_bbox, allow_hyphen_values = true)]
-    bbox: Option<[f64; 4]>,
-    /// With --api: the REST API's base address.
-    #[arg(long, default_value = api::DEFAULT_API_URL)]
-    api_url: String,
-    /// With --api: the OAuth2 token endpoint.
-    #[arg(long, default_value = api::DEFAULT_TOKEN_URL, env = "OPENSKY_TOKEN_URL")]
-    token_url: String,
-    /// With --api: never spend more than this many API credits.
-    #[arg(long)]
-    credits: Option<u64>,
+    #[command(flatten)]
+    conn: ApiConnection,
     /// With --api: retries of a failed poll before it counts as a failure (the page goes stale).
     #[arg(long, default_value_t = 2)]
     max_retries: u32,
-    /// With --api: per-request timeout in seconds.
-    #[arg(long, default_value_t = 20.0)]
-    timeout: f64,
-    /// With --api: first retry delay in milliseconds (doubles per failure).
-    #[arg(long, default_value_t = 1000)]
-    backoff_ms: u64,
     /// Where the HTTP server listens.
     #[arg(long, default_value = "127.0.0.1:8080")]
     listen: std::net::SocketAddr,
@@ -245,23 +229,12 @@ enum IngestCmd {
     },
 }
 
+/// How to reach the REST API: shared by `ingest api` and `serve --api`.
 #[derive(Args, Debug)]
-struct ApiArgs {
-    /// The raw store to add to (created when missing).
-    #[arg(long)]
-    store: PathBuf,
+struct ApiConnection {
     /// Bounding box LAMIN,LOMIN,LAMAX,LOMAX in degrees.
     #[arg(long, value_parser = parse_bbox, allow_hyphen_values = true)]
     bbox: Option<[f64; 4]>,
-    /// Restrict to these aircraft (repeatable).
-    #[arg(long)]
-    icao24: Vec<String>,
-    /// Seconds between polls (OpenSky resolution: 10 s anonymous, 5 s authenticated).
-    #[arg(long, default_value_t = 10.0)]
-    every: f64,
-    /// Number of snapshots; 0 polls until stopped.
-    #[arg(long, default_value_t = 1)]
-    count: u64,
     /// The REST API's base address.
     #[arg(long, default_value = api::DEFAULT_API_URL)]
     api_url: String,
@@ -271,15 +244,56 @@ struct ApiArgs {
     /// Never spend more than this many API credits in this job.
     #[arg(long)]
     credits: Option<u64>,
-    /// Ingest spooled snapshots into parquet every N snapshots.
-    #[arg(long, default_value_t = 30)]
-    flush_every: usize,
     /// Per-request timeout in seconds.
     #[arg(long, default_value_t = 30.0)]
     timeout: f64,
     /// First retry delay in milliseconds (doubles per failure, capped at 120 s).
     #[arg(long, default_value_t = 1000)]
     backoff_ms: u64,
+}
+
+impl ApiConnection {
+    /// The poller's options; credentials from the environment (anonymous, and said so, without).
+    fn options(self, every: Duration, count: Option<u64>, max_retries: u32) -> ApiOptions {
+        let credentials = Credentials::from_env();
+        if credentials.is_none() {
+            tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
+        }
+        ApiOptions {
+            api_url: self.api_url,
+            token_url: self.token_url,
+            bbox: self.bbox,
+            every,
+            count,
+            credits: self.credits,
+            timeout: Duration::from_secs_f64(self.timeout.max(0.001)),
+            backoff: Duration::from_millis(self.backoff_ms),
+            max_retries,
+            credentials,
+            ..ApiOptions::default()
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+struct ApiArgs {
+    #[command(flatten)]
+    conn: ApiConnection,
+    /// The raw store to add to (created when missing).
+    #[arg(long)]
+    store: PathBuf,
+    /// Restrict to these aircraft (repeatable).
+    #[arg(long)]
+    icao24: Vec<String>,
+    /// Seconds between polls (OpenSky resolution: 10 s anonymous, 5 s authenticated).
+    #[arg(long, default_value_t = 10.0)]
+    every: f64,
+    /// Number of snapshots; 0 polls until stopped.
+    #[arg(long, default_value_t = 1)]
+    count: u64,
+    /// Ingest spooled snapshots into parquet every N snapshots.
+    #[arg(long, default_value_t = 30)]
+    flush_every: usize,
     /// Retries of a failed snapshot request before giving up (so at most N + 1 attempts).
     #[arg(long, default_value_t = 8)]
     max_retries: u32,
@@ -536,24 +550,11 @@ fn ingest_api(a: ApiArgs, progress: bool) -> Result<ExitCode> {
     let store = Store::open(&a.store)?;
     let _lock = store.lock()?;
     let opts = ApiOptions {
-        api_url: a.api_url,
-        token_url: a.token_url,
-        bbox: a.bbox,
         icao24: a.icao24,
-        every: Duration::from_secs_f64(a.every.max(0.0)),
-        count: (a.count > 0).then_some(a.count),
-        credits: a.credits,
         flush_every: a.flush_every,
-        timeout: Duration::from_secs_f64(a.timeout.max(0.001)),
-        backoff: Duration::from_millis(a.backoff_ms),
-        max_backoff: Duration::from_secs(120),
-        max_retries: a.max_retries,
-        credentials: Credentials::from_env(),
         show_progress: progress,
+        ..a.conn.options(Duration::from_secs_f64(a.every.max(0.0)), (a.count > 0).then_some(a.count), a.max_retries)
     };
-    if opts.credentials.is_none() {
-        tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
-    }
     let mut poller = Poller::new(&store, opts)?;
     let result = poller.run();
     if result.is_err() {
@@ -574,22 +575,7 @@ fn serve(a: ServeArgs, _progress: bool) -> Result<ExitCode> {
         }
         _ => {
             let store = a.store.context("--api needs --store (the raw store its snapshots are kept in)")?;
-            let opts = ApiOptions {
-                api_url: a.api_url,
-                token_url: a.token_url,
-                bbox: a.bbox,
-                every: Duration::from_secs(a.every.max(1) as u64),
-                count: None,
-                credits: a.credits,
-                timeout: Duration::from_secs_f64(a.timeout.max(0.001)),
-                backoff: Duration::from_millis(a.backoff_ms),
-                max_retries: a.max_retries,
-                credentials: Credentials::from_env(),
-                ..ApiOptions::default()
-            };
-            if opts.credentials.is_none() {
-                tracing::info!("OPENSKY_CLIENT_ID/OPENSKY_CLIENT_SECRET not set: polling anonymously");
-            }
+            let opts = a.conn.options(Duration::from_secs(a.every.max(1) as u64), None, a.max_retries);
             SourceOptions::Api { opts, store }
         }
     };
