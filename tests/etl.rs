@@ -2118,6 +2118,13 @@ fn serve_replays_snapshots_and_verify_scores_them_as_the_batch_pipeline_would() 
     );
     let v: Vec<&str> = counts.split_whitespace().collect();
     assert!(v[0].parse::<u32>().unwrap() >= 5 && v[1] == "6" && v[2] == "120", "{counts}");
+    // A history that gained no grid point keeps its forecast: each (aircraft, issue time) is
+    // drawn by one cycle only, though cycles come every 10 s and grid points every 30 s.
+    let redrawn = python(
+        "import duckdb,sys; print(duckdb.sql(f\"select count(*) from (select icao24, issue_time from read_parquet('{sys.argv[1]}/**/*.parquet', hive_partitioning=true) group by all having count(distinct cycle_time) > 1)\").fetchall()[0][0])",
+        &[s(&fs_dir)],
+    );
+    assert_eq!(redrawn, "0");
     // verify, and the same errors from DuckDB over the batch pipeline's resampled flights.
     let v_out = pipeline(&["verify", "--forecasts", s(&fs_dir), "--store", s(&replay), "--out", s(&d.path().join("v.parquet"))]);
     let verified = ok(&v_out);

@@ -125,7 +125,7 @@ pub fn run(o: &BenchOptions) -> Result<()> {
         let mut last = None;
         for _ in 0..o.repeat.max(1) {
             let t0 = Instant::now();
-            let cy = live::cycle(&tracks, &m.forecaster, m.future, m.step_s, &m.envelope, &copts)?;
+            let cy = live::cycle(&tracks, &m.forecaster, m.future, m.step_s, &m.envelope, &copts, &[])?;
             let tg = Instant::now();
             let (full, light) = geojson::feature_collections(&cy, &meta);
             gj.push(tg.elapsed().as_secs_f64());

@@ -132,6 +132,9 @@ pub struct AircraftForecast {
     pub steps: Vec<Step>,
     /// Share of the sampled grid steps outside the training flights' envelope (speed, climb, turn).
     pub implausible_share: f64,
+    /// Drawn in this cycle (else kept from the last: its history has no new grid point).
+    #[serde(skip)]
+    pub fresh: bool,
 }
 
 impl AircraftForecast {
@@ -150,6 +153,7 @@ pub struct Cycle {
     pub net_seconds: f64,
     pub aircraft_tracked: usize,
     pub positions: Vec<Point>,
+    /// Every ready aircraft's forecast, by icao24 (see [`AircraftForecast::fresh`]).
     pub forecasts: Vec<AircraftForecast>,
     /// Pairs (indices into `forecasts`) with a chance of losing separation, most likely first.
     pub conflicts: Vec<Conflict>,
@@ -162,27 +166,44 @@ pub fn cycle_seed(seed: u64, time: i64) -> u64 {
     seed ^ (time as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
-/// Forecasts every ready aircraft (one batched call) and the conflicts between their fans.
-pub fn cycle(tracks: &Tracks, model: &TcfmForecaster, future: usize, step_s: i64, env: &Envelope, o: &CycleOptions) -> Result<Cycle> {
+/// Forecasts every ready aircraft whose history gained a grid point since `previous` (one
+/// batched call; the others keep their forecast: the same history would only redraw the noise),
+/// and the conflicts between all their fans.
+pub fn cycle(
+    tracks: &Tracks,
+    model: &TcfmForecaster,
+    future: usize,
+    step_s: i64,
+    env: &Envelope,
+    o: &CycleOptions,
+    previous: &[AircraftForecast],
+) -> Result<Cycle> {
     let t0 = std::time::Instant::now();
-    let ready = tracks.ready();
-    let histories: Vec<Vec<Pos>> = ready.iter().map(|r| r.history.clone()).collect();
+    let before: std::collections::HashMap<(u32, i64), &AircraftForecast> =
+        previous.iter().map(|f| ((f.ready.icao24, f.ready.issue_time), f)).collect();
+    let (kept, new): (Vec<Ready>, Vec<Ready>) = tracks.ready().into_iter().partition(|r| before.contains_key(&(r.icao24, r.issue_time)));
+    let histories: Vec<Vec<Pos>> = new.iter().map(|r| r.history.clone()).collect();
     let seed = cycle_seed(o.seed, tracks.now);
     let t_net = std::time::Instant::now();
     let fans = if histories.is_empty() { vec![] } else { model.forecast_many(&histories, future, o.k, seed)? };
     let net_seconds = t_net.elapsed().as_secs_f64();
     // Per aircraft (bands, the envelope's geodesic steps) on every core.
     use rayon::prelude::*;
-    let forecasts: Vec<AircraftForecast> = ready
+    let mut forecasts: Vec<AircraftForecast> = new
         .into_par_iter()
         .zip(fans)
         .map(|(ready, samples)| {
             let last = *ready.history.last().expect("a full history");
             let implausible_share = implausible_share(std::slice::from_ref(&samples), &[last], env, step_s as f64);
             let steps = crate::domains::forecast::predict::steps_of(&samples, step_s);
-            AircraftForecast { ready, samples, steps, implausible_share }
+            AircraftForecast { ready, samples, steps, implausible_share, fresh: true }
         })
         .collect();
+    forecasts.extend(kept.into_iter().map(|ready| {
+        let f = before[&(ready.icao24, ready.issue_time)];
+        AircraftForecast { ready, fresh: false, ..f.clone() }
+    }));
+    forecasts.sort_by_key(|f| f.ready.icao24);
     let fan_refs: Vec<Fan> = forecasts
         .iter()
         .map(|f| Fan { issue_time: f.ready.issue_time, last: *f.ready.history.last().unwrap(), samples: &f.samples })

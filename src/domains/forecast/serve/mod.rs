@@ -328,6 +328,7 @@ pub fn run(o: ServeOptions) -> Result<()> {
     println!("serving on http://{addr}/ ({} of {}, K = {}, a cycle every {} s of data)", m.name, o.model.display(), o.k, o.every_s);
     let copts = live::CycleOptions { k: o.k, seed: o.seed, separation: o.separation };
     let mut last_cycle: Option<i64> = None;
+    let mut previous: Vec<live::AircraftForecast> = Vec::new();
     loop {
         match source.next() {
             Next::Snapshot(t, rows) => {
@@ -359,7 +360,7 @@ pub fn run(o: ServeOptions) -> Result<()> {
             Next::End => {
                 shared.counters.lock().unwrap().source_done = true;
                 if last_cycle != Some(tracks.now) && tracks.now > i64::MIN {
-                    publish_cycle(&tracks, &m, &copts, &meta, &shared, fstore.as_mut())?;
+                    publish_cycle(&tracks, &m, &copts, &meta, &shared, fstore.as_mut(), &previous)?;
                 }
                 if o.once {
                     println!("replay done: {}", summary_line(&shared));
@@ -373,7 +374,7 @@ pub fn run(o: ServeOptions) -> Result<()> {
         }
         if tracks.now > i64::MIN && last_cycle.is_none_or(|l| tracks.now - l >= o.every_s) {
             last_cycle = Some(tracks.now);
-            publish_cycle(&tracks, &m, &copts, &meta, &shared, fstore.as_mut())?;
+            previous = publish_cycle(&tracks, &m, &copts, &meta, &shared, fstore.as_mut(), &previous)?;
         }
     }
 }
@@ -392,8 +393,9 @@ fn summary_line(shared: &http::Shared) -> String {
     )
 }
 
-/// Runs one cycle, publishes it and appends it to the forecast store. A failed store write is
-/// counted and logged, never the end of the service.
+/// Runs one cycle, publishes it and appends its new forecasts to the forecast store; returns
+/// its forecasts (the next cycle keeps those whose history did not move). A failed store write
+/// is counted and logged, never the end of the service.
 fn publish_cycle(
     tracks: &live::Tracks,
     m: &LoadedModel,
@@ -401,8 +403,9 @@ fn publish_cycle(
     meta: &serde_json::Value,
     shared: &http::Shared,
     fstore: Option<&mut store::ForecastStore>,
-) -> Result<()> {
-    let cy = live::cycle(tracks, &m.forecaster, m.future, m.step_s, &m.envelope, o)?;
+    previous: &[live::AircraftForecast],
+) -> Result<Vec<live::AircraftForecast>> {
+    let cy = live::cycle(tracks, &m.forecaster, m.future, m.step_s, &m.envelope, o, previous)?;
     let (full, light) = geojson::feature_collections(&cy, meta);
     let stored = fstore.map(|s| s.append(&cy, m.step_s, &full, &light));
     shared.publish(full, light);
@@ -412,11 +415,11 @@ fn publish_cycle(
     c.last_cycle_seconds = cy.seconds;
     c.last_cycle_time = Some(cy.time);
     c.aircraft_forecast = cy.forecasts.len();
-    c.forecasts_total += cy.forecasts.len() as u64;
+    c.forecasts_total += cy.forecasts.iter().filter(|f| f.fresh).count() as u64;
     c.conflicts = cy.conflicts.len();
     if let Some(Err(e)) = stored {
         c.store_errors_total += 1;
         tracing::warn!("writing the forecast store: {e:#}");
     }
-    Ok(())
+    Ok(cy.forecasts)
 }

@@ -25,7 +25,11 @@ use crate::engine::parquet::column;
 use crate::opensky::record::{icao_hex, parse_icao, StateRow};
 
 const DICTIONARY: &[(&str, &str, &str)] = &[
-    ("cycle_time", "UTC", "data time of the forecast cycle (its last snapshot)"),
+    (
+        "cycle_time",
+        "UTC",
+        "data time of the forecast cycle that drew it (its last snapshot); later cycles keep it until the history gains a grid point",
+    ),
     ("icao24", "", "24-bit ICAO transponder address, 6 lowercase hex digits"),
     ("callsign", "", "callsign of the aircraft's last history point"),
     ("issue_time", "UTC", "grid time of the history's last point: the forecast's time zero"),
@@ -103,7 +107,7 @@ impl ForecastStore {
 
     /// Appends a cycle (atomic per file: a killed server leaves whole cycles only).
     pub fn append(&mut self, cy: &Cycle, step_s: i64, full: &[u8], light: &[u8]) -> Result<()> {
-        if !cy.forecasts.is_empty() {
+        if cy.forecasts.iter().any(|f| f.fresh) {
             let b = cycle_batch(cy, step_s)?;
             let dest = hour_dir(&self.root, cy.time).join(format!("cycle_{}.parquet", cy.time));
             crate::engine::parquet::write_parquet_batches_atomic(&dest, b.schema(), &[b], crate::engine::parquet::Codec::Fast)?;
@@ -116,7 +120,8 @@ impl ForecastStore {
 fn cycle_batch(cy: &Cycle, step_s: i64) -> Result<RecordBatch> {
     let (mut icao, mut call, mut issue, mut sample, mut off) = (vec![], vec![], vec![], vec![], vec![]);
     let (mut lon, mut lat, mut alt, mut last, mut imp) = (vec![], vec![], vec![], vec![], vec![]);
-    for f in &cy.forecasts {
+    // Each forecast once: in the cycle that drew it.
+    for f in cy.forecasts.iter().filter(|f| f.fresh) {
         let id = icao_hex(f.ready.icao24);
         let l = *f.ready.history.last().expect("a full history");
         for (s, traj) in f.samples.iter().enumerate() {
