@@ -135,6 +135,10 @@ enum Command {
         /// Also write the metric rows as parquet (the columns of an evaluation's metrics.parquet).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Score only the forecasts whose whole future was observed, at every horizon (the
+        /// windows a batch evaluation of the same record holds).
+        #[arg(long)]
+        whole_future: bool,
     },
 }
 
@@ -483,7 +487,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
         }
         Command::Serve(a) => serve(a, progress),
-        Command::Verify { forecasts, store, out } => verify(&forecasts, &store, out.as_deref()),
+        Command::Verify { forecasts, store, out, whole_future } => verify(&forecasts, &store, out.as_deref(), whole_future),
         Command::Evaluate { model, store, input, workdir, config, seeds, force } => {
             let opts = RunOptions {
                 config,
@@ -597,12 +601,16 @@ fn serve(a: ServeArgs, _progress: bool) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::path::Path>) -> Result<ExitCode> {
+fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::path::Path>, whole_future: bool) -> Result<ExitCode> {
     use crate::domains::forecast::serve::store;
     let mut rows = store::read_observed(observed)?;
-    let v = store::verify(forecasts, &mut rows)?;
+    let v = store::verify(forecasts, &mut rows, whole_future)?;
+    // One write at the end: a closed pipe (`| head`) ends the output quietly.
+    use std::fmt::Write as _;
+    let mut o = String::new();
     let at: Vec<String> = v.scored.iter().map(|(m, n)| format!("{n} at {m} min")).collect();
-    println!(
+    let _ = writeln!(
+        o,
         "verify: {} forecasts of {}; scored (observed at every step up to the horizon): {}; the last is the whole future",
         v.forecasts,
         v.model,
@@ -614,14 +622,15 @@ fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::p
             .find(|r| r.metric == metric && r.aggregate == aggregate && r.feature == feature && r.horizon_min == h)
             .map_or("-".to_string(), |r| format!("{:.4}", r.value))
     };
-    println!("| horizon | feature | MAE mean of K | MAE best of K | CRPS | 50 % band | 80 % band | 95 % band |");
-    println!("|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(o, "| horizon | feature | MAE mean of K | MAE best of K | CRPS | 50 % band | 80 % band | 95 % band |");
+    let _ = writeln!(o, "|---|---|---|---|---|---|---|---|");
     let ade = v.rows.iter().find(|r| r.metric == "ade_km" && r.aggregate == "mean_of_k");
     let mut hs: Vec<f64> = v.rows.iter().filter(|r| r.metric == "crps").map(|r| r.horizon_min).collect();
     hs.dedup();
     for h in hs {
         for f in ["lon", "lat", "alt_ft"] {
-            println!(
+            let _ = writeln!(
+                o,
                 "| {h} min | {f} | {} | {} | {} | {} | {} | {} |",
                 get("mae", "mean_of_k", f, h),
                 get("mae", "best_of_k", f, h),
@@ -633,14 +642,17 @@ fn verify(forecasts: &std::path::Path, observed: &[PathBuf], out: Option<&std::p
         }
     }
     if let Some(r) = ade {
-        println!("ADE over the whole future ({} min): {:.2} km (mean of K)", r.horizon_min, r.value);
+        let _ = writeln!(o, "ADE over the whole future ({} min): {:.2} km (mean of K)", r.horizon_min, r.value);
     }
     if let Some(out) = out {
         let batch = crate::engine::metrics::metrics_to_batch(&v.rows, &[], &crate::domains::forecast::metrics::unit)?;
         crate::engine::parquet::write_parquet_atomic(out, &batch)?;
-        println!("metric rows: {}", out.display());
+        let _ = writeln!(o, "metric rows: {}", out.display());
     }
-    Ok(ExitCode::SUCCESS)
+    match std::io::Write::write_all(&mut std::io::stdout().lock(), o.as_bytes()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(ExitCode::SUCCESS),
+        r => r.map(|_| ExitCode::SUCCESS).map_err(Into::into),
+    }
 }
 
 fn run_domain(r: RunArgs, quiet: bool, progress: bool) -> Result<ExitCode> {

@@ -276,7 +276,9 @@ pub struct Verified {
     pub model: String,
 }
 
-pub fn verify(forecasts: &Path, rows: &mut [StateRow]) -> Result<Verified> {
+/// `whole_future`: score only the forecasts observed at every future step, at every horizon: the
+/// windows the batch evaluation would cut from the same record.
+pub fn verify(forecasts: &Path, rows: &mut [StateRow], whole_future: bool) -> Result<Verified> {
     use crate::domains::forecast::metrics::{distribution_rows, evaluate, horizons};
     let meta: ServeMeta = crate::engine::util::read_json(&forecasts.join("serve.json"))
         .with_context(|| format!("{}: not a forecast store of `pipeline serve --out`", forecasts.display()))?;
@@ -302,7 +304,8 @@ pub fn verify(forecasts: &Path, rows: &mut [StateRow]) -> Result<Verified> {
     for (len, minutes) in cuts {
         let (mut preds, mut truths, mut lasts) = (vec![], vec![], vec![]);
         for (f, t) in &observed {
-            if t.len() >= len && len > 0 {
+            let whole = t.len() == f.samples.first().map_or(0, |s| s.len());
+            if t.len() >= len && len > 0 && (whole || !whole_future) {
                 preds.push(f.samples.iter().map(|s| s[..len].to_vec()).collect::<Vec<_>>());
                 truths.push(t[..len].to_vec());
                 lasts.push(f.last);
