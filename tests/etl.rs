@@ -2126,16 +2126,28 @@ fn serve_replays_snapshots_and_verify_scores_them_as_the_batch_pipeline_would() 
     );
     assert_eq!(redrawn, "0");
     // verify, and the same errors from DuckDB over the batch pipeline's resampled flights.
-    let v_out = pipeline(&["verify", "--forecasts", s(&fs_dir), "--store", s(&replay), "--out", s(&d.path().join("v.parquet"))]);
-    let verified = ok(&v_out);
+    let scored_at_first = |out: &str| -> u64 {
+        // "scored …: N at 0 min, M at 2 min": forecasts observed at the first step.
+        out.split("scored (observed at every step up to the horizon): ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap()
+    };
+    let v_out = pipeline(&["verify", "--forecasts", s(&fs_dir), "--store", s(&replay)]);
+    let every = scored_at_first(&ok(&v_out));
     assert!(
         String::from_utf8_lossy(&v_out.stderr).contains("skipping")
             && String::from_utf8_lossy(&v_out.stderr).contains("states_all_1633608701.json")
     );
-    // "scored …: N at 0 min, M at 2 min": forecasts observed at the first step.
-    let scored: u64 =
-        verified.split("scored (observed at every step up to the horizon): ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
-    assert!(scored >= 20, "{verified}");
+    let verified = ok(&pipeline(&[
+        "verify",
+        "--forecasts",
+        s(&fs_dir),
+        "--store",
+        s(&replay),
+        "--whole-future",
+        "--out",
+        s(&d.path().join("v.parquet")),
+    ]));
+    let scored = scored_at_first(&verified);
+    assert!(scored >= 20 && every > scored, "every observed first step ({every}) counts, not only whole windows ({scored}): {verified}");
     let batch = d.path().join("batch");
     let cfg = d.path().join("short.toml");
     let run = pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&replay), "--workdir", s(&batch), "--until", "resample"]);
@@ -2148,8 +2160,9 @@ truth = f"""select split_part(flight_id, '_', 1) icao24, time, lon, lat, alt_m f
 q = f"""
 with f as (select * from read_parquet('{fs}/**/*.parquet', hive_partitioning=true)),
 m as (select cycle_time, icao24, issue_time, offset_s, time, avg(lon) lon, avg(lat) lat, avg(alt_m) alt_m from f group by all),
-j as (select m.*, t.lon tlon, t.lat tlat, t.alt_m talt from m join ({truth}) t using (icao24, time))
-select count(*), avg(abs(lon - tlon)), avg(abs(lat - tlat)) from j where offset_s = 30
+j as (select m.*, t.lon tlon, t.lat tlat, t.alt_m talt from m join ({truth}) t using (icao24, time)),
+whole as (select cycle_time, icao24, issue_time from j group by all having count(*) = 4)
+select count(*), avg(abs(lon - tlon)), avg(abs(lat - tlat)) from j join whole using (cycle_time, icao24, issue_time) where offset_s = 30
 """
 n, lon, lat = duckdb.sql(q).fetchall()[0]
 ours = dict(((r[0], r[1]), r[2]) for r in duckdb.sql(f"select feature, aggregate, value from read_parquet('{v}') where metric = 'mae' and horizon_min = 0").fetchall())
@@ -2158,7 +2171,7 @@ print(n, lon, lat, ours[('lon', 'mean_of_k')], ours[('lat', 'mean_of_k')])
         &[s(&fs_dir), s(&batch), s(&d.path().join("v.parquet"))],
     );
     let x: Vec<f64> = duck.split_whitespace().map(|t| t.parse().unwrap()).collect();
-    assert_eq!(x[0] as u64, scored, "the forecasts DuckDB can score at the first step against the batch grid: {duck}");
+    assert_eq!(x[0] as u64, scored, "the batch grid's whole windows, as DuckDB finds them: {duck}");
     assert!((x[1] - x[3]).abs() < 1e-12 && (x[2] - x[4]).abs() < 1e-12, "verify's mean-of-K MAE at the first step equals DuckDB's: {duck}");
 }
 

@@ -239,8 +239,9 @@ fn walk(dir: &Path) -> Result<Vec<PathBuf>> {
 /// The observed positions on the model's grid: (icao24, grid time) → position, from the batch
 /// stages' own code (clean over the whole record, segment's flights, resample per flight),
 /// keeping the points the window stage would (none interpolated across more than
-/// `window.max_position_gap_s`).
-pub fn observed_grid(rows: &mut [StateRow], cfg: &ForecastConfig) -> Result<HashMap<(u32, i64), Pos>> {
+/// `window.max_position_gap_s`). Flights shorter than `min_duration_s` are left out, as segment
+/// leaves out those too short for a window (0 keeps them all).
+pub fn observed_grid(rows: &mut [StateRow], cfg: &ForecastConfig, min_duration_s: i64) -> Result<HashMap<(u32, i64), Pos>> {
     rows.sort_by_key(|r| (r.time, r.icao24));
     let mut cleaner = crate::domains::forecast::stages::clean::Cleaner::new(&cfg.clean, &cfg.segment);
     for r in rows.iter() {
@@ -248,7 +249,7 @@ pub fn observed_grid(rows: &mut [StateRow], cfg: &ForecastConfig) -> Result<Hash
     }
     cleaner.finish_all();
     let mut grid = HashMap::new();
-    let mut seg = crate::domains::forecast::stages::segment::Segmenter::new(&cfg.segment, cfg.min_flight_duration_s());
+    let mut seg = crate::domains::forecast::stages::segment::Segmenter::new(&cfg.segment, min_duration_s);
     let mut emit = |_: String, pts: Vec<crate::domains::forecast::stages::points::Point>| -> Result<()> {
         let r = crate::domains::forecast::stages::resample::resample_flight("", &pts, cfg.resample.step_s);
         for k in 0..r.time.len() {
@@ -276,14 +277,15 @@ pub struct Verified {
     pub model: String,
 }
 
-/// `whole_future`: score only the forecasts observed at every future step, at every horizon: the
-/// windows the batch evaluation would cut from the same record.
+/// `whole_future`: score only the forecasts observed at every future step, at every horizon, on
+/// flights long enough for a window: the windows the batch evaluation would cut from the same
+/// record. Otherwise a flight seen for ten minutes still verifies the forecasts' first minutes.
 pub fn verify(forecasts: &Path, rows: &mut [StateRow], whole_future: bool) -> Result<Verified> {
     use crate::domains::forecast::metrics::{distribution_rows, evaluate, horizons};
     let meta: ServeMeta = crate::engine::util::read_json(&forecasts.join("serve.json"))
         .with_context(|| format!("{}: not a forecast store of `pipeline serve --out`", forecasts.display()))?;
     let (stored, step_s) = read_forecasts(forecasts)?;
-    let grid = observed_grid(rows, &meta.config)?;
+    let grid = observed_grid(rows, &meta.config, if whole_future { meta.config.min_flight_duration_s() } else { 0 })?;
     // Each forecast's truth for as many leading steps as were observed.
     let observed: Vec<(Stored, Vec<Pos>)> = stored
         .into_iter()
