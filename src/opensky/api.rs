@@ -157,6 +157,8 @@ pub struct Poller<'a> {
     opts: ApiOptions,
     http: Client,
     token: Option<Token>,
+    /// Snapshots spooled since the spool was last ingested.
+    pending: usize,
     pub summary: PollSummary,
 }
 
@@ -180,7 +182,7 @@ impl<'a> Poller<'a> {
             .user_agent(concat!("tcfm-pipeline/", env!("CARGO_PKG_VERSION")))
             .build()
             .context("building HTTP client")?;
-        Ok(Self { store, opts, http, token: None, summary: PollSummary::default() })
+        Ok(Self { store, opts, http, token: None, pending: 0, summary: PollSummary::default() })
     }
 
     fn spool_dir(&self) -> PathBuf {
@@ -194,7 +196,6 @@ impl<'a> Poller<'a> {
         let start = Instant::now();
         let pb = self.opts.show_progress.then(|| util::progress(self.opts.count.unwrap_or(0), "poll"));
         let mut i: u64 = 0;
-        let mut pending = 0usize;
         while self.opts.count.is_none_or(|c| i < c) {
             let due = start + self.opts.every * (i as u32);
             if let Some(wait) = due.checked_duration_since(Instant::now()) {
@@ -218,17 +219,13 @@ impl<'a> Poller<'a> {
                 }
                 Fetch::Body(body) => {
                     if self.spool(&body)? {
-                        pending += 1;
+                        self.spooled()?;
                     }
                 }
             }
             i += 1;
             if let Some(pb) = &pb {
                 pb.inc(1);
-            }
-            if pending >= self.opts.flush_every.max(1) {
-                self.ingest_spool()?;
-                pending = 0;
             }
         }
         self.ingest_spool()?;
@@ -247,8 +244,27 @@ impl<'a> Poller<'a> {
                 self.summary.stopped_early = Some(reason.clone());
                 bail!("{reason}")
             }
-            Fetch::Body(body) => Ok(self.spool(&body)?.then_some(body)),
+            Fetch::Body(body) => {
+                if !self.spool(&body)? {
+                    return Ok(None);
+                }
+                // A store that cannot take the spool now loses nothing: it stays spooled.
+                if let Err(e) = self.spooled() {
+                    tracing::warn!("storing spooled snapshots: {e:#}");
+                }
+                Ok(Some(body))
+            }
         }
+    }
+
+    /// Counts a spooled snapshot; every `flush_every` of them the spool goes into the store.
+    fn spooled(&mut self) -> Result<()> {
+        self.pending += 1;
+        if self.pending >= self.opts.flush_every.max(1) {
+            self.pending = 0;
+            self.ingest_spool()?;
+        }
+        Ok(())
     }
 
     /// Writes a body to the spool; false when the same snapshot is already stored or spooled.

@@ -173,6 +173,11 @@ impl Store {
         Ok(Self { root: root.to_path_buf(), partition_locks: Mutex::new(HashMap::new()) })
     }
 
+    /// Whether `root` is a raw store (it has a manifest), not a folder of OpenSky files.
+    pub fn holds(root: &Path) -> bool {
+        root.join("_manifest").is_dir()
+    }
+
     /// Opens a store that must already exist (for readers).
     pub fn open_existing(root: &Path) -> Result<Self> {
         anyhow::ensure!(root.is_dir(), "store {} does not exist", root.display());

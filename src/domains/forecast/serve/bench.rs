@@ -8,6 +8,7 @@ use anyhow::Result;
 use rand::{Rng, SeedableRng};
 
 use super::{geojson, http, live, load_model};
+use crate::engine::metrics::quantile;
 use crate::engine::models::Generative;
 use crate::opensky::record::{ShortStr, StateRow};
 
@@ -55,10 +56,6 @@ fn rss_mb() -> f64 {
         .ok()
         .and_then(|s| s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
         .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-fn quantile(v: &mut [f64], q: f64) -> f64 {
-    crate::engine::metrics::quantile(v, q)
 }
 
 pub struct BenchOptions<'a> {

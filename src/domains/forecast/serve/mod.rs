@@ -91,13 +91,7 @@ pub fn load_model(model: &Path, generative: Generative, steps: Option<usize>, de
         meta.config.window.history,
         meta.config.resample.step_s
     );
-    let envelope = match crate::engine::util::read_json_if_present::<Envelope>(&train.join("envelope.json"))? {
-        Some(e) => e,
-        None => crate::domains::forecast::metrics::training_envelope(
-            &crate::domains::forecast::stages::window::read_windows(&window.join("train.parquet"))?,
-            step_s,
-        ),
-    };
+    let envelope = crate::domains::forecast::stages::evaluate::trained_envelope(&train, &window, step_s)?;
     Ok(LoadedModel {
         forecaster: TcfmForecaster::from_card(unet, card.domain, steps),
         cfg: meta.config,
@@ -130,59 +124,80 @@ trait Source {
     fn bad_rows(&self) -> u64;
 }
 
-/// Recorded data, paced by its own clock.
-struct Replay {
+/// Recorded data, a raw store's hours or OpenSky files, one source at a time: what a replay
+/// plays and what verify reads the observed positions from.
+pub struct Recorded {
     files: std::collections::VecDeque<PathBuf>,
     store: Option<(Store, std::collections::VecDeque<crate::opensky::store::Partition>)>,
-    /// Rows of the current file or hour, by time, consumed from the front.
-    rows: std::collections::VecDeque<StateRow>,
-    speed: f64,
-    start: Option<(i64, Instant)>,
-    bad_rows: u64,
+    /// Rows of the files read so far that could not be read (skipped).
+    pub bad_rows: u64,
 }
 
-impl Replay {
-    fn new(path: &Path, speed: f64) -> Result<Self> {
-        let (files, store) = if path.join("_manifest").is_dir() {
+impl Recorded {
+    pub fn open(path: &Path) -> Result<Self> {
+        let (files, store) = if Store::holds(path) {
             let s = Store::open_existing(path)?;
             let parts = s.partitions()?.into();
             (Default::default(), Some((s, parts)))
         } else {
             let sources = crate::opensky::source::collect_sources(&[path.to_path_buf()])?;
             for (f, why) in &sources.skipped {
-                tracing::warn!("replay skips {f}: {why}");
+                tracing::warn!("skipping {f}: {why}");
             }
-            anyhow::ensure!(!sources.files.is_empty(), "{}: no OpenSky files to replay", path.display());
             (sources.files.into(), None)
         };
-        Ok(Self { files, store, rows: Default::default(), speed, start: None, bad_rows: 0 })
+        Ok(Self { files, store, bad_rows: 0 })
     }
 
-    /// Loads the next file or hour; Err names a file that cannot be read.
-    fn refill(&mut self) -> Result<bool> {
+    fn is_empty(&self) -> bool {
+        self.files.is_empty() && self.store.as_ref().is_none_or(|(_, p)| p.is_empty())
+    }
+
+    /// The rows of the next file or hour by (time, icao24); `Some(Err)` names a file that
+    /// cannot be read (it is passed: the next call goes on with the one after).
+    pub fn next_rows(&mut self) -> Option<Result<Vec<StateRow>>> {
         let mut rows = Vec::new();
         if let Some((s, parts)) = &mut self.store {
-            let Some(p) = parts.pop_front() else { return Ok(false) };
-            rows = s.read_partition(&p)?;
+            let p = parts.pop_front()?;
+            if let Err(e) = s.read_partition(&p).map(|r| rows = r) {
+                return Some(Err(e));
+            }
         } else {
-            let Some(f) = self.files.pop_front() else { return Ok(false) };
-            let rejects =
-                crate::opensky::source::read_source(&f, &mut |r| rows.push(r)).with_context(|| format!("replaying {}", f.display()))?;
-            self.bad_rows += rejects.len() as u64;
+            let f = self.files.pop_front()?;
+            match crate::opensky::source::read_source(&f, &mut |r| rows.push(r)).with_context(|| format!("reading {}", f.display())) {
+                Ok(rejects) => self.bad_rows += rejects.len() as u64,
+                Err(e) => return Some(Err(e)),
+            }
         }
         rows.sort_by_key(|r| (r.time, r.icao24));
-        self.rows = rows.into();
-        Ok(true)
+        Some(Ok(rows))
+    }
+}
+
+/// Recorded data, paced by its own clock.
+struct Replay {
+    recorded: Recorded,
+    /// Rows of the current file or hour, by time, consumed from the front.
+    rows: std::collections::VecDeque<StateRow>,
+    speed: f64,
+    start: Option<(i64, Instant)>,
+}
+
+impl Replay {
+    fn new(path: &Path, speed: f64) -> Result<Self> {
+        let recorded = Recorded::open(path)?;
+        anyhow::ensure!(!recorded.is_empty(), "{}: no OpenSky files to replay", path.display());
+        Ok(Self { recorded, rows: Default::default(), speed, start: None })
     }
 }
 
 impl Source for Replay {
     fn next(&mut self) -> Next {
         while self.rows.is_empty() {
-            match self.refill() {
-                Ok(true) => {}
-                Ok(false) => return Next::End,
-                Err(e) => return Next::Failed { why: format!("{e:#}"), unreadable: true },
+            match self.recorded.next_rows() {
+                Some(Ok(rows)) => self.rows = rows.into(),
+                None => return Next::End,
+                Some(Err(e)) => return Next::Failed { why: format!("{e:#}"), unreadable: true },
             }
         }
         let t = self.rows[0].time;
@@ -198,7 +213,7 @@ impl Source for Replay {
         Next::Snapshot(t, snap)
     }
     fn bad_rows(&self) -> u64 {
-        self.bad_rows
+        self.recorded.bad_rows
     }
 }
 
@@ -207,8 +222,6 @@ struct Api {
     poller: Poller<'static>,
     every: Duration,
     due: Instant,
-    since_flush: usize,
-    flush_every: usize,
     bad_rows: u64,
 }
 
@@ -223,13 +236,6 @@ impl Source for Api {
             Ok(None) => return Next::Snapshot(0, vec![]),
             Err(e) => return Next::Failed { why: format!("{e:#}"), unreadable: false },
         };
-        self.since_flush += 1;
-        if self.since_flush >= self.flush_every.max(1) {
-            self.since_flush = 0;
-            if let Err(e) = self.poller.ingest_spool() {
-                tracing::warn!("storing spooled snapshots: {e:#}");
-            }
-        }
         let (mut rows, mut rejects) = (Vec::new(), Vec::new());
         match crate::opensky::source::read_api_json(&body, "api", &mut |r| rows.push(r), &mut rejects) {
             Ok(()) => {
@@ -281,22 +287,21 @@ pub fn run(o: ServeOptions) -> Result<()> {
             poller.ingest_spool()?;
             let span = (cfg.window.history as i64 + 2) * cfg.resample.step_s + cfg.segment.max_gap_s;
             let rows = resume_rows(store, span)?;
-            let mut i = 0;
-            while i < rows.len() {
-                let n = rows[i..].iter().take_while(|r| r.time == rows[i].time).count();
-                tracks.push(rows[i].time, &rows[i..i + n]);
-                i += n;
+            for snap in rows.chunk_by(|a, b| a.time == b.time) {
+                tracks.push(snap[0].time, snap);
             }
             if !rows.is_empty() {
                 tracing::info!("resumed {} aircraft from {} stored rows", tracks.aircraft(), rows.len());
             }
-            Box::new(Api { poller, every: opts.every, due: Instant::now(), since_flush: 0, flush_every: opts.flush_every, bad_rows: 0 })
+            Box::new(Api { poller, every: opts.every, due: Instant::now(), bad_rows: 0 })
         }
     };
-    let (refresh_s, stale_after) = match &o.source {
-        SourceOptions::Replay { speed, .. } if *speed > 0.0 => ((o.every_s as f64 / speed).max(0.2), (60.0 / speed).max(10.0)),
-        SourceOptions::Replay { .. } => (0.5, 3600.0),
-        SourceOptions::Api { opts, .. } => (opts.every.as_secs_f64().max(1.0), (3.0 * opts.every.as_secs_f64()).max(30.0)),
+    // A snapshot older than this makes the service degraded (the page long-polls, so there is
+    // no refresh period to tell it).
+    let stale_after = match &o.source {
+        SourceOptions::Replay { speed, .. } if *speed > 0.0 => (60.0 / speed).max(10.0),
+        SourceOptions::Replay { .. } => 3600.0,
+        SourceOptions::Api { opts, .. } => (3.0 * opts.every.as_secs_f64()).max(30.0),
     };
     let meta = serde_json::json!({
         "model": m.name,
@@ -308,7 +313,6 @@ pub fn run(o: ServeOptions) -> Result<()> {
         "future": m.future,
         "history": cfg.window.history,
         "every_s": o.every_s,
-        "refresh_s": refresh_s,
         "separation": o.separation,
         "commit": crate::engine::report::git_commit(),
     });

@@ -169,18 +169,13 @@ struct Stored {
     samples: Vec<Vec<Pos>>,
 }
 
-/// Every forecast of a store's cycle files, in (cycle, icao24) order.
-fn read_forecasts(root: &Path) -> Result<(Vec<Stored>, i64)> {
-    let mut files = Vec::new();
-    for e in walk(root)? {
-        if e.extension().is_some_and(|x| x == "parquet") && e.file_name().is_some_and(|n| n.to_string_lossy().starts_with("cycle_")) {
-            files.push(e);
-        }
-    }
+/// Every forecast of a store's cycle files (offsets on a grid of `step_s`), in (cycle, icao24) order.
+fn read_forecasts(root: &Path, step_s: i64) -> Result<Vec<Stored>> {
+    let pattern = format!("{}/**/cycle_*.parquet", glob::Pattern::escape(&root.to_string_lossy()));
+    let mut files: Vec<PathBuf> = glob::glob(&pattern)?.collect::<Result<_, _>>()?;
     files.sort();
     let mut out: Vec<Stored> = Vec::new();
     let mut index: HashMap<(i64, i64, u32), usize> = HashMap::new();
-    let mut step_s = 0;
     for f in &files {
         for b in crate::engine::parquet::read_batches(f)? {
             let b = b?;
@@ -201,10 +196,13 @@ fn read_forecasts(root: &Path) -> Result<(Vec<Stored>, i64)> {
                     out.len() - 1
                 });
                 let (s, o) = (smp.value(i) as usize, off.value(i));
-                if step_s == 0 {
-                    step_s = o;
-                }
-                let j = (o / step_s.max(1)) as usize - 1;
+                anyhow::ensure!(
+                    o >= step_s && o % step_s == 0,
+                    "{}: row {}: offset_s {o} is not on the {step_s}-s grid of serve.json",
+                    f.display(),
+                    i + 1
+                );
+                let j = (o / step_s) as usize - 1;
                 let st = &mut out[at];
                 if st.samples.len() <= s {
                     st.samples.resize(s + 1, vec![]);
@@ -214,22 +212,6 @@ fn read_forecasts(root: &Path) -> Result<(Vec<Stored>, i64)> {
                     traj.resize(j + 1, [f64::NAN; 3]);
                 }
                 traj[j] = [lo.value(i), la.value(i), al.value(i)];
-            }
-        }
-    }
-    Ok((out, step_s))
-}
-
-fn walk(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).with_context(|| format!("reading {}", d.display()))? {
-            let p = e?.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p);
             }
         }
     }
@@ -284,7 +266,8 @@ pub fn verify(forecasts: &Path, rows: &mut [StateRow], whole_future: bool) -> Re
     use crate::domains::forecast::metrics::{distribution_rows, evaluate, horizons};
     let meta: ServeMeta = crate::engine::util::read_json(&forecasts.join("serve.json"))
         .with_context(|| format!("{}: not a forecast store of `pipeline serve --out`", forecasts.display()))?;
-    let (stored, step_s) = read_forecasts(forecasts)?;
+    let step_s = meta.config.resample.step_s;
+    let stored = read_forecasts(forecasts, step_s)?;
     let grid = observed_grid(rows, &meta.config, if whole_future { meta.config.min_flight_duration_s() } else { 0 })?;
     // Each forecast's truth for as many leading steps as were observed.
     let observed: Vec<(Stored, Vec<Pos>)> = stored
@@ -324,27 +307,16 @@ pub fn verify(forecasts: &Path, rows: &mut [StateRow], whole_future: bool) -> Re
     Ok(Verified { rows: out, forecasts: observed.len(), scored, model })
 }
 
-/// Every row of a raw store (all its hours) or of OpenSky files/folders, as verify reads them.
+/// Every row of raw stores (all their hours) or OpenSky files/folders, as verify reads them; a
+/// file that cannot be read is named and skipped, as ingest skips it.
 pub fn read_observed(paths: &[PathBuf]) -> Result<Vec<StateRow>> {
     let mut rows = Vec::new();
     for p in paths {
-        if p.join("_manifest").is_dir() {
-            let s = crate::opensky::store::Store::open_existing(p)?;
-            for part in s.partitions()? {
-                rows.extend(s.read_partition(&part)?);
-            }
-        } else {
-            let sources = crate::opensky::source::collect_sources(std::slice::from_ref(p))?;
-            for (f, why) in &sources.skipped {
-                eprintln!("warning: skipping {f}: {why}");
-            }
-            for f in &sources.files {
-                // A file that cannot be read is named and skipped, as ingest skips it.
-                let mut mine = Vec::new();
-                match crate::opensky::source::read_source(f, &mut |r| mine.push(r)) {
-                    Ok(_) => rows.extend(mine),
-                    Err(e) => eprintln!("warning: skipping {}: {e:#}", f.display()),
-                }
+        let mut recorded = super::Recorded::open(p)?;
+        while let Some(next) = recorded.next_rows() {
+            match next {
+                Ok(r) => rows.extend(r),
+                Err(e) => eprintln!("warning: skipping: {e:#}"),
             }
         }
     }

@@ -166,6 +166,15 @@ pub struct Plausibility {
     pub test_truth_share: f64,
 }
 
+/// The envelope of a trained run's training flights: adopted models bring theirs (see
+/// `train::adopt`), else it is fitted on the run's train windows.
+pub fn trained_envelope(train_dir: &Path, window_dir: &Path, step_s: i64) -> Result<Envelope> {
+    Ok(match crate::engine::util::read_json_if_present::<Envelope>(&train_dir.join("envelope.json"))? {
+        Some(e) => e,
+        None => training_envelope(&read_windows(&window_dir.join("train.parquet"))?, step_s),
+    })
+}
+
 fn plausibility(
     window_dir: &Path,
     train_dir: &Path,
@@ -173,11 +182,7 @@ fn plausibility(
     lasts: &[[f64; 3]],
     step_s: i64,
 ) -> Result<Plausibility> {
-    // Adopted models bring their training flights' envelope (see `train::adopt`).
-    let envelope = match crate::engine::util::read_json_if_present::<Envelope>(&train_dir.join("envelope.json"))? {
-        Some(e) => e,
-        None => training_envelope(&read_windows(&window_dir.join("train.parquet"))?, step_s),
-    };
+    let envelope = trained_envelope(train_dir, window_dir, step_s)?;
     let truths: Vec<Vec<Vec<[f64; 3]>>> = test.iter().map(|w| vec![w.future.clone()]).collect();
     Ok(Plausibility { envelope, test_truth_share: implausible_share(&truths, lasts, &envelope, step_s as f64) })
 }
