@@ -1724,7 +1724,8 @@ fn tiny_tracking(dir: &Path) -> PathBuf {
         "[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nterrain = \"{t}\"\n[simulate]\ntrain_seeds = [0, 12]\nval_seeds = [400, 403]\ntest_seeds = [500, 504]\n\
          [window]\ntrain_stride = 10\neval_stride = 20\n[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\ntransition_dim = 2\nglobal_dim = 3\nhistory_dim = 6\n\
          [models.train]\nsteps = 4\nbatch_size = 8\naccumulate = 1\nval_every = 2\nval_windows = 8\ncheckpoint_every = 2\nema_start = 1\n\
-         [evaluate]\nseeds = 2\nk = 4\neval_windows = 6\nsteps_study = [1, 3]\nsteps_study_windows = 2\nmap_windows = 1\n[evaluate.particle_filter]\nparticles = 40\n",
+         [evaluate]\nseeds = 2\nk = 4\neval_windows = 6\nsteps_study = [1, 3]\nsteps_study_windows = 2\nmap_windows = 1\n[evaluate.particle_filter]\nparticles = 40\n\
+         [ablation]\ndatasets = [\"low\"]\nsteps = [1, 2]\nk = 3\n",
         w = s(&dir.join("work")),
         r = s(&dir.join("reports")),
         t = s(&Path::new(env!("CARGO_MANIFEST_DIR")).join("data/prisoner/forest.png")),
@@ -1754,15 +1755,31 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     assert_eq!(lines[1], "0", "train and test share episodes");
     let eps: Vec<&str> = lines[2].split_whitespace().collect();
     assert!(eps[0].parse::<u32>().unwrap() >= 15 && eps[1..] == ["True", "True", "True"], "episodes: {got}");
-    // Flat metric rows with a dataset column: four models × seeds × horizons × aggregates.
+    // Flat metric rows with a dataset column: six models (ours, the published baselines, the
+    // two baselines) × seeds × horizons × aggregates.
     let m = python(
-        "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if not r['model'].endswith('_steps_study') and r['model'] != 'simulator']; \
-         print(sorted({r['model'] for r in main}), sorted({r['horizon_min'] for r in main}), {r['dataset'] for r in t}, len(main), all(r['value'] >= 0 for r in t))",
+        "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if not r['model'].endswith('_steps_study') and r['model'] != 'simulator' and not r['aggregate'].startswith('ablation')]; \
+         print(sorted({r['model'] for r in main}), sorted({r['horizon_min'] for r in main}), {r['dataset'] for r in t}, len(main), all(r['value'] >= 0 for r in t if r['aggregate'] != 'ablation_change'))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     assert_eq!(
-        m, "['constant_velocity', 'ddpm', 'particle_filter', 'tcfm'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 80 True",
+        m,
+        "['cadence_ref', 'constant_velocity', 'ddpm', 'particle_filter', 'tcfm', 'tcfm_ref'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 120 True",
         "metrics: {m}"
+    );
+    // The ablation: per family the reference, one variant per departure that applies to it
+    // (DDPM already predicts the data) and ours, at each of the steps; every variant but the
+    // reference has its change against the reference and a standard error at each horizon.
+    let a = python(
+        "import pyarrow.parquet as pq,sys; t=[r for r in pq.read_table(sys.argv[1]).to_pylist() if r['aggregate'].startswith('ablation')]; \
+         m={(r['model'],r['sampling_steps']) for r in t if r['aggregate']=='ablation_mean_of_k'}; c={(r['model'],r['sampling_steps'],r['horizon_min']) for r in t if r['aggregate']=='ablation_change'}; \
+         print(sorted({x for x,_ in m})); print(len(m), {n for _,n in m}, len(c), {r['k'] for r in t}, all(r['value']>=0 for r in t if r['aggregate']=='ablation_change_se'), ('tcfm_ref', 1, 0.0) in c)",
+        &[s(&work.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(
+        a,
+        "['cadence_ref', 'cadence_ref+motion_tokens', 'cadence_ref+relative_target', 'cadence_ref+start_pin', 'ddpm', 'tcfm', 'tcfm_ref', 'tcfm_ref+data_prediction', 'tcfm_ref+motion_tokens', 'tcfm_ref+relative_target', 'tcfm_ref+start_pin']\n22 {1, 2} 90 {3} True False",
+        "ablation rows: {a}"
     );
     // One detection_rate row per dataset: the mean over episodes of the share of minutes after
     // the first in which anyone saw the fugitive, as DuckDB computes it from the episodes.

@@ -157,7 +157,24 @@ where
         mean_of_k: horizons.iter().map(|&(j, label)| (label, per_step[j])).collect(),
         best_of_k: horizons.iter().map(|&(j, label)| (label, best_step[j])).collect(),
         per_step,
+        window_mean_of_k: per_window.into_iter().map(|(m, _)| horizons.iter().map(|&(j, _)| m[j]).collect()).collect(),
     }
+}
+
+/// The paired difference of two models' per-window scores `a − b`, averaged first within each
+/// group (an episode: its windows share one evader's run, so they are not independent draws),
+/// then over groups: (mean, its standard error over groups; 0 with one group). Groups are the
+/// distinct values of `group`, in any order.
+pub fn paired_by_group(a: &[f64], b: &[f64], group: &[u64]) -> (f64, f64) {
+    let mut by: std::collections::BTreeMap<u64, (f64, usize)> = std::collections::BTreeMap::new();
+    for ((x, y), g) in a.iter().zip(b).zip(group) {
+        let e = by.entry(*g).or_default();
+        e.0 += x - y;
+        e.1 += 1;
+    }
+    let d: Vec<f64> = by.values().map(|(s, n)| s / *n as f64).collect();
+    let (m, sd) = mean_std(&d);
+    (m, if d.len() > 1 { sd / (d.len() as f64).sqrt() } else { 0.0 })
 }
 
 /// See [`sample_distance_errors`].
@@ -166,6 +183,8 @@ pub struct SampleErrors {
     pub mean_of_k: Vec<(f64, f64)>,
     pub best_of_k: Vec<(f64, f64)>,
     pub per_step: Vec<f64>,
+    /// Per window, the mean-of-K error at each of the horizons asked for (for paired comparisons).
+    pub window_mean_of_k: Vec<Vec<f64>>,
 }
 
 /// The metric table's columns: (column, unit, meaning), kept in `metrics.parquet` as field
@@ -174,7 +193,7 @@ const METRICS_DICTIONARY: &[(&str, &str, &str)] = &[
     ("model", "", "the model scored (a `*_steps_study` model: the same model at other sampling steps)"),
     ("sampling_steps", "", "sampling steps of a generative model; 0 for deterministic baselines"),
     ("seed", "", "evaluation seed (the samples' noise)"),
-    ("aggregate", "", "mean_of_k (the mean over K samples), best_of_k (the best sample), ensemble (the K samples as a distribution), episodes (over evaluation episodes, one sample each)"),
+    ("aggregate", "", "mean_of_k (the mean over K samples), best_of_k (the best sample), ensemble (the K samples as a distribution), episodes (over evaluation episodes, one sample each), ablation_mean_of_k / ablation_change / ablation_change_se (an ablation variant's mean of K, its change against the reference model paired by window and averaged per episode, and that change's standard error over episodes)"),
     ("k", "", "samples drawn per window"),
     ("metric", "", "what is measured (mae, rmse, crps, coverage_80, ade_km, ...); the row's unit column gives its unit"),
     ("feature", "", "the feature it is measured on"),
@@ -277,6 +296,18 @@ pub fn subset<T: Clone>(v: &[T], n: usize) -> Vec<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_paired_difference_averages_within_an_episode_first() {
+        // Episode 7 has three windows, episode 9 one: per-episode means 1 and 3, not the pooled 1.5.
+        let a = [2.0, 2.0, 2.0, 5.0];
+        let b = [1.0, 1.0, 1.0, 2.0];
+        let (m, se) = paired_by_group(&a, &b, &[7, 7, 7, 9]);
+        assert!((m - 2.0).abs() < 1e-12, "{m}");
+        // sd of [1, 3] is √2, over √2 groups: 1.
+        assert!((se - 1.0).abs() < 1e-12, "{se}");
+        assert_eq!(paired_by_group(&a[..1], &b[..1], &[7]), (1.0, 0.0));
+    }
 
     fn row(keys: &[(&str, serde_json::Value)], model: &str, value: f64) -> MetricRow {
         let (aggregate, metric, feature) = ("mean_of_k".to_string(), "mae".to_string(), "x".to_string());

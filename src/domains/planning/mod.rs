@@ -512,6 +512,7 @@ fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path,
             cfm_prediction: cfg.models.cfm_prediction,
             one_step_share: cfg.models.one_step_share,
             horizon: h,
+            models: &crate::engine::models::Generative::ALL,
             domain: &|_| PlanningCard { maze: k, limits: limits.clone(), context: ctx, pins },
         };
         train_families(&set, dir, cfg.models.device, progress, &mut s)?;

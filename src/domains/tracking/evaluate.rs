@@ -9,6 +9,7 @@ use anyhow::Result;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::ablation;
 use super::baselines::{constant_velocity, particle_filter};
 use super::dataset::{self, denormalise, Dataset, TrackWindow, HORIZON};
 use super::{TrackingCard, TrackingConfig};
@@ -31,15 +32,22 @@ fn map_distance(a: &[f64; 2], b: &[f64; 2]) -> f64 {
 /// A trained U-Net of one dataset, ready to sample (fused CPU path on flex).
 pub struct UnetTracker {
     pub model: Generative,
+    /// Its rows' model name (the family's, or an ablation variant's).
+    pub name: String,
     unet: TrainedUnet,
     target: dataset::FittedTarget,
 }
 
 impl UnetTracker {
     pub fn load(cfg: &TrackingConfig, train_dir: &Path, d: Dataset, model: Generative) -> Result<Self> {
-        let dir = train_dir.join(d.name()).join(model.name());
-        let (card, unet) = crate::engine::models::card::load::<TrackingCard>(&dir, cfg.models.device, cfg.models.eval_batch)?;
-        Ok(Self { model, unet, target: card.domain.target })
+        Self::load_from(cfg, &train_dir.join(d.name()), model, model.name().into())
+    }
+
+    /// The `model` family trained under `dir` (a dataset's folder, or an ablation variant's).
+    pub fn load_from(cfg: &TrackingConfig, dir: &Path, model: Generative, name: String) -> Result<Self> {
+        let (card, unet) =
+            crate::engine::models::card::load::<TrackingCard>(&dir.join(model.name()), cfg.models.device, cfg.models.eval_batch)?;
+        Ok(Self { model, name, unet, target: card.domain.target })
     }
 
     /// K samples per window in map cells.
@@ -84,7 +92,7 @@ impl Model {
         match self {
             Model::ConstantVelocity => "constant_velocity".into(),
             Model::ParticleFilter => "particle_filter".into(),
-            Model::Unet(u, _) => u.model.name().into(),
+            Model::Unet(u, _) => u.name.clone(),
         }
     }
     fn steps(&self) -> i64 {
@@ -208,11 +216,11 @@ fn steps_study(
             let t1 = std::time::Instant::now();
             let preds = u.predict(&study, study_k, n, 0)?;
             let secs = t1.elapsed().as_secs_f64();
-            let (r, _) = rows_of(d, &format!("{}_steps_study", u.model.name()), n as i64, 0, study_k, &preds, &study_truths);
+            let (r, _) = rows_of(d, &format!("{}_steps_study", u.name), n as i64, 0, study_k, &preds, &study_truths);
             rows.extend(r);
             timings.push(Timing {
                 dataset: d,
-                model: u.model.name().into(),
+                model: u.name.clone(),
                 sampling_steps: n,
                 windows: study.len(),
                 k: study_k,
@@ -221,6 +229,71 @@ fn steps_study(
         }
     }
     Ok(())
+}
+
+fn variant_dir(train_dir: &Path, d: Dataset, v: ablation::Variant) -> std::path::PathBuf {
+    train_dir.join(d.name()).join("ablation").join(v.folder())
+}
+
+/// The ablation table's rows (evaluation seed 0, `[ablation]`'s K, each of its step counts, the
+/// main table's windows): per family, the reference, each one-departure variant and our model
+/// (every departure; `main`'s U-Nets): `ablation_mean_of_k` ADE, and the change against the
+/// reference paired by window and averaged per episode first (`ablation_change`, with
+/// `ablation_change_se` its standard error over episodes).
+fn ablation_rows(
+    cfg: &TrackingConfig,
+    d: Dataset,
+    test: &[TrackWindow],
+    truths: &[Vec<[f64; 2]>],
+    train_dir: &Path,
+    main: &[Model],
+) -> Result<Vec<MetricRow>> {
+    let k = cfg.ablation.k;
+    let episodes: Vec<u64> = test.iter().map(|w| w.seed).collect();
+    let mut rows = Vec::new();
+    for m in Generative::ALL {
+        let mut trackers: Vec<Box<UnetTracker>> = Vec::new();
+        for v in ablation::Variant::all().filter(|v| v.models().contains(&m)) {
+            trackers.push(Box::new(UnetTracker::load_from(cfg, &variant_dir(train_dir, d, v), m, v.model_name(m))?));
+        }
+        let ours = main.iter().find_map(|x| match x {
+            Model::Unet(u, _) if u.model == m && u.name == m.name() => Some(u),
+            _ => None,
+        });
+        for &n in &cfg.ablation.steps {
+            let mut reference: Option<Vec<Vec<f64>>> = None;
+            for u in trackers.iter().chain(ours) {
+                let preds = u.predict(test, k, n, 0)?;
+                let e = sample_distance_errors(&preds, truths, map_distance, &HORIZONS);
+                let row = |aggregate: &str, h: f64, value: f64| MetricRow {
+                    keys: MetricRow::keys_of(&[("dataset", d.name().into())]),
+                    model: u.name.clone(),
+                    sampling_steps: n as i64,
+                    seed: 0,
+                    aggregate: aggregate.into(),
+                    k: k as i64,
+                    metric: "ade".into(),
+                    feature: "pos".into(),
+                    horizon_min: h,
+                    value,
+                };
+                rows.extend(e.mean_of_k.iter().map(|&(h, v)| row("ablation_mean_of_k", h, v)));
+                match &reference {
+                    None => reference = Some(e.window_mean_of_k),
+                    Some(r) => {
+                        for (i, &(_, h)) in HORIZONS.iter().enumerate() {
+                            let a: Vec<f64> = e.window_mean_of_k.iter().map(|w| w[i]).collect();
+                            let b: Vec<f64> = r.iter().map(|w| w[i]).collect();
+                            let (change, se) = crate::engine::metrics::paired_by_group(&a, &b, &episodes);
+                            rows.push(row("ablation_change", h, change));
+                            rows.push(row("ablation_change_se", h, se));
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Ok(rows)
 }
 
 /// The windows drawn on maps, their samples filled in as the models are scored.
@@ -258,6 +331,15 @@ pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Pat
         for m in Generative::ALL {
             models.push(Model::Unet(Box::new(UnetTracker::load(cfg, train_dir, d, m)?), cfg.models.sampling_steps_of(m)));
         }
+        let ablate = ablation::datasets(cfg).contains(&d);
+        if ablate {
+            // The published baselines beside ours, at the same steps, windows, K and seeds.
+            let v = ablation::Variant(None);
+            for m in Generative::ALL {
+                let u = UnetTracker::load_from(cfg, &variant_dir(train_dir, d, v), m, v.model_name(m))?;
+                models.push(Model::Unet(Box::new(u), cfg.models.sampling_steps_of(m)));
+            }
+        }
         let map_idx: Vec<usize> = (0..cfg.evaluate.map_windows.min(test.len()))
             .map(|i| (2 * i + 1) * test.len() / (2 * cfg.evaluate.map_windows.max(1)))
             .collect();
@@ -277,6 +359,9 @@ pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Pat
         })?);
         s.add("models", models.len() as u64);
         steps_study(cfg, d, &test, &models, &mut rows, &mut timings)?;
+        if ablate {
+            rows.extend(ablation_rows(cfg, d, &test, &truths, train_dir, &models)?);
+        }
         rows.extend(detection_rate_row(d, sim_dir)?);
         maps.extend(dmaps);
         println!("evaluate: {} done ({} test windows) after {:.0} s", d.name(), test.len(), t0.elapsed().as_secs_f64());

@@ -3,6 +3,7 @@
 //! stage runner and report rendering are the shared engine's; this folder brings the world, its
 //! datasets, its baselines and its report layout.
 
+pub mod ablation;
 pub mod baselines;
 pub mod dataset;
 mod evaluate;
@@ -35,6 +36,7 @@ pub struct TrackingConfig {
     pub window: WindowConfig,
     pub models: ModelsConfig,
     pub evaluate: EvaluateConfig,
+    pub ablation: ablation::AblationConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -241,6 +243,11 @@ impl TrackingConfig {
         );
         anyhow::ensure!(self.evaluate.k >= 1 && self.evaluate.seeds >= 1, "evaluate.k and evaluate.seeds must be at least 1");
         anyhow::ensure!(self.window.train_stride >= 1 && self.window.eval_stride >= 1, "window strides must be at least 1");
+        anyhow::ensure!(
+            self.ablation.datasets.is_empty()
+                || (self.ablation.k >= 1 && !self.ablation.steps.is_empty() && !self.ablation.steps.contains(&0)),
+            "ablation: k must be at least 1 and steps a non-empty list of step counts of at least 1"
+        );
         Ok(())
     }
 
@@ -306,7 +313,13 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs = family_outputs(&r.dir(s.name), c.cfg.run.datasets.iter().map(|d| d.name()));
+            let mut outs = family_outputs(&r.dir(s.name), c.cfg.run.datasets.iter().map(|d| d.name()));
+            for d in ablation::datasets(&c.cfg) {
+                for v in ablation::Variant::all() {
+                    let vdir = r.dir(s.name).join(d.name()).join("ablation").join(v.folder());
+                    outs.extend(v.models().iter().map(|m| crate::engine::models::train::model_path(&vdir.join(m.name()))));
+                }
+            }
             let win_dir = r.dir("window");
             // Evaluation settings are not part of training: changing them retrains nothing.
             let train_part = (
@@ -318,6 +331,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 c.cfg.models.target,
                 c.cfg.models.cfm_prediction,
                 (c.cfg.models.pin_detected_start, c.cfg.models.token_motion),
+                ablation::datasets(&c.cfg),
             );
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&train_part)], &outs, |dir| {
                 train_stage(&c.cfg, &win_dir, dir, c.opts.progress)
@@ -325,7 +339,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (sim_dir, win_dir, train_dir) = (r.dir("simulate"), r.dir("window"), r.dir("train"));
-            let eval_part = (&c.cfg.evaluate, c.cfg.models.sampling_steps, c.cfg.models.ddpm_sampling_steps, c.cfg.models.eval_batch);
+            let eval_part =
+                (&c.cfg.evaluate, c.cfg.models.sampling_steps, c.cfg.models.ddpm_sampling_steps, c.cfg.models.eval_batch, &c.cfg.ablation);
             let dir = r.dir(s.name);
             r.run(
                 s.name,
@@ -477,38 +492,67 @@ pub struct TrackingCard {
 fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
+    let ablate = ablation::datasets(cfg);
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
-        let mut target =
-            dataset::FittedTarget { pin_start: cfg.models.pin_detected_start, ..dataset::FittedTarget::fit(cfg.models.target, &train_w) };
-        if cfg.models.token_motion {
-            target = target.with_token_motion(&train_w);
-        }
+        let main = ablation::Settings::of(&cfg.models);
+        let tokens = if main.token_motion { dataset::TOKEN + 3 } else { dataset::TOKEN };
         anyhow::ensure!(
-            cfg.models.unet.history_dim == target.token_features(),
-            "models.unet.history_dim is {} but a detection token has {} features (3, or 6 with models.token_motion)",
+            cfg.models.unet.history_dim == tokens,
+            "models.unet.history_dim is {} but a detection token has {tokens} features (3, or 6 with models.token_motion)",
             cfg.models.unet.history_dim,
-            target.token_features()
         );
-        let (ts, vs) = (dataset::window_set(&train_w, &target), dataset::window_set(&val_w, &target));
-        let set = Families {
-            name: d.name(),
-            train_set: &ts,
-            val_set: &vs,
-            unet: &cfg.models.unet,
-            train: &cfg.models.train,
-            sigma: cfg.models.sigma,
-            ddpm_timesteps: cfg.models.ddpm_timesteps,
-            cfm_prediction: cfg.models.cfm_prediction,
-            one_step_share: 0.0,
-            horizon: dataset::HORIZON,
-            domain: &|_| TrackingCard { dataset: d, target: target.clone() },
-        };
-        train_families(&set, dir, cfg.models.device, progress, &mut s)?;
+        let sets = TrainSets { cfg, d, train_w: &train_w, val_w: &val_w, dir, progress };
+        sets.train(d.name(), main, &Generative::ALL, &mut s)?;
+        if ablate.contains(&d) {
+            for v in ablation::Variant::all() {
+                sets.train(&format!("{}/ablation/{}", d.name(), v.folder()), v.settings(), &v.models(), &mut s)?;
+            }
+        }
     }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// One dataset's windows, trained into models of the given settings.
+struct TrainSets<'a> {
+    cfg: &'a TrackingConfig,
+    d: Dataset,
+    train_w: &'a [dataset::TrackWindow],
+    val_w: &'a [dataset::TrackWindow],
+    dir: &'a Path,
+    progress: bool,
+}
+
+impl TrainSets<'_> {
+    /// The `models` families of `settings` into `dir/<name>/<model>` (the network of
+    /// `[models.unet]`, its token width the settings').
+    fn train(&self, name: &str, settings: ablation::Settings, models: &[Generative], s: &mut StageSummary) -> Result<()> {
+        let mut target =
+            dataset::FittedTarget { pin_start: settings.pin_detected_start, ..dataset::FittedTarget::fit(settings.target, self.train_w) };
+        if settings.token_motion {
+            target = target.with_token_motion(self.train_w);
+        }
+        let unet = UnetConfig { history_dim: target.token_features(), ..self.cfg.models.unet.clone() };
+        let (ts, vs) = (dataset::window_set(self.train_w, &target), dataset::window_set(self.val_w, &target));
+        let d = self.d;
+        let set = Families {
+            name,
+            train_set: &ts,
+            val_set: &vs,
+            unet: &unet,
+            train: &self.cfg.models.train,
+            sigma: self.cfg.models.sigma,
+            ddpm_timesteps: self.cfg.models.ddpm_timesteps,
+            cfm_prediction: settings.cfm_prediction,
+            one_step_share: 0.0,
+            horizon: dataset::HORIZON,
+            models,
+            domain: &|_| TrackingCard { dataset: d, target: target.clone() },
+        };
+        train_families(&set, self.dir, self.cfg.models.device, self.progress, s)
+    }
 }
 
 /// `pipeline bench tracking`: simulation speed on this machine.

@@ -110,7 +110,8 @@ fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     md.push_str(&"---|".repeat(2 * HORIZONS.len()));
     md.push('\n');
     for &d in datasets {
-        for m in MODELS {
+        let refs = ["tcfm_ref", "cadence_ref"].into_iter().filter(|m| rows.iter().any(|r| r.key("dataset") == d.name() && r.model == *m));
+        for m in MODELS.into_iter().chain(refs) {
             let of = |agg: &str, h: f64| -> Vec<&MetricRow> {
                 rows.iter().filter(|r| r.key("dataset") == d.name() && r.model == m && r.aggregate == agg && r.horizon_min == h).collect()
             };

@@ -58,11 +58,13 @@ pub struct Families<'a, D> {
     /// The share of training draws at the one-step start (0: the reference's uniform times).
     pub one_step_share: f64,
     pub horizon: usize,
+    /// The families trained on it (usually [`Generative::ALL`]).
+    pub models: &'a [Generative],
     /// The domain's part of each family's card.
     pub domain: &'a dyn Fn(Generative) -> D,
 }
 
-/// Trains every generative family on the set, each into `dir/<name>/<model>` beside its card,
+/// Trains each of the set's generative families on it, each into `dir/<name>/<model>` beside its card,
 /// and counts their steps in `s` (`<name>_<model>_steps`, `<model>_steps` without a name).
 pub fn train_families<D: Serialize>(
     set: &Families<'_, D>,
@@ -72,9 +74,9 @@ pub fn train_families<D: Serialize>(
     s: &mut StageSummary,
 ) -> Result<()> {
     let objs: Vec<_> =
-        Generative::ALL.iter().map(|m| m.objective(set.sigma, set.ddpm_timesteps, set.cfm_prediction, set.one_step_share)).collect();
+        set.models.iter().map(|m| m.objective(set.sigma, set.ddpm_timesteps, set.cfm_prediction, set.one_step_share)).collect();
     let mut jobs = Vec::new();
-    for (m, obj) in Generative::ALL.into_iter().zip(&objs) {
+    for (&m, obj) in set.models.iter().zip(&objs) {
         let mdir = dir.join(set.name).join(m.name());
         std::fs::create_dir_all(&mdir)?;
         let card = ModelCard {
@@ -90,7 +92,7 @@ pub fn train_families<D: Serialize>(
         jobs.push(TrainJob { obj: obj.as_ref(), unet: set.unet, cfg: set.train, train_set, val_set, dir: mdir, label });
     }
     s.rows_in += set.train_set.n as u64;
-    for (m, trained) in Generative::ALL.into_iter().zip(train_models(&jobs, device, progress)?) {
+    for (&m, trained) in set.models.iter().zip(train_models(&jobs, device, progress)?) {
         let key = if set.name.is_empty() { m.name().to_string() } else { format!("{}_{}", set.name, m.name()) };
         s.add_trained(&key, &trained);
     }

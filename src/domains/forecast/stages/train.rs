@@ -143,6 +143,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show
         cfm_prediction: cfg.cfm_prediction,
         one_step_share: 0.0,
         horizon: meta.future,
+        models: &crate::engine::models::Generative::ALL,
         domain: &card,
     };
     train_families(&set, out_dir, cfg.device, show_progress, &mut s)?;
