@@ -42,7 +42,8 @@ enum Command {
         /// The run's own arguments (the domain, `--config`, `--workdir`, `--profile`, …).
         #[command(flatten)]
         run: RunArgs,
-        /// The parts' workdirs, in the order their datasets are reported.
+        /// The parts' workdirs, in the order their datasets are reported (tracking's in the paper's order:
+        /// low, medium, high; a whole run's workdir is one part).
         #[arg(long, num_args = 1.., required = true)]
         parts: Vec<PathBuf>,
     },

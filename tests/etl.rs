@@ -1795,6 +1795,18 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     assert_eq!(got_row, format!("1 simulator low share {want}"), "{dr}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(md.contains("## Table I layout") && md.contains("| low | tcfm |") && md.contains("detection rate"), "{md}");
+    // The paper's Table I beside ours, the ablation table and the claims with a verdict each.
+    assert!(md.contains("| low | paper | T-CFM | 0.055 |") && md.contains("| low | ours | tcfm_ref |"), "{md}");
+    assert!(
+        md.contains("| `tcfm_ref+start_pin` | + start_pin |")
+            && md.contains("| `ddpm` | ours: + relative_target, start_pin, motion_tokens |"),
+        "{md}"
+    );
+    let claim = md.lines().find(|l| l.starts_with("| low: T-CFM beats the particle filter")).expect("the particle-filter claim");
+    assert!(
+        claim.ends_with("holds** |") || claim.ends_with("holds only with our departures |") || claim.ends_with("**does not hold** |"),
+        "{claim}"
+    );
     let html = fs::read_to_string(work.join("report/report.html")).unwrap();
     assert!(html.matches("<svg").count() >= 3, "charts and a map");
     // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.

@@ -5,6 +5,7 @@
 
 pub mod ablation;
 pub mod baselines;
+mod claims;
 pub mod dataset;
 mod evaluate;
 mod report;
@@ -377,6 +378,8 @@ impl Domain for Tracking {
         let json = ["metrics.json", "curves.json", "steps_study.json", "maps.json"];
         crate::engine::report::union_report(&cfg.run.workdir.clone(), parts, &json, |names, ev, sim, fingerprint, out| {
             cfg.run.datasets = names.iter().map(|n| crate::engine::util::parse_serde_name("dataset", n)).collect::<Result<_>>()?;
+            // One part may hold several datasets (a whole run's workdir): report them in the paper's order.
+            cfg.run.datasets.sort_by_key(|d| Dataset::ALL.iter().position(|x| x == d));
             report::run(&cfg, ev, sim, fingerprint, out)
         })
     }

@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use plotters::prelude::*;
 use serde::Serialize;
 
+use super::claims;
 use super::dataset::Dataset;
 use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
 use super::{SimSummary, TrackingConfig};
@@ -71,6 +72,20 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
             };
             let _ = writeln!(md, "- {}: T-CFM against {base}: {verdict} (ADE, T-CFM relative to it: {}).", d.name(), gaps.join(", "));
         }
+        for base in ["constant_velocity", "particle_filter"] {
+            if let Some(lost) = claims::not_clearly_ahead(rows, d, "tcfm", base) {
+                let verdict = if lost.is_empty() {
+                    "at every horizon (goal met)".to_string()
+                } else {
+                    format!("**not** at {} min (goal not met)", claims::join(&lost))
+                };
+                let _ = writeln!(
+                    md,
+                    "- {}: T-CFM ahead of {base} by more than two seed std of their per-seed difference: {verdict}.",
+                    d.name()
+                );
+            }
+        }
         let avg = |m: &str, n: i64| -> Option<f64> { mean(rows, d, m, "mean_of_k", None, Some(n)) };
         for m in ["tcfm", "ddpm"] {
             let study = format!("{m}_steps_study");
@@ -126,8 +141,8 @@ fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
         }
     }
     md.push_str(
-        "\nThe T-CFM paper's Table I figures are not in our reference material, so they are not printed here. The one published reference run we have is the \
-         authors' notebook output for the CADENCE (DDPM) baseline on their 4-detect (Medium) data: ADE 0.0455 / 0.0760 / 0.1034 and best-of-30 0.0288 / 0.0455 / 0.0603 at 0 / 30 / 60 min.\n\n",
+        "\nThe paper's Table I is printed beside ours below. The authors' notebook output for the CADENCE (DDPM) baseline on their 4-detect (Medium) data \
+         gives ADE 0.0455 / 0.0760 / 0.1034 and best-of-30 0.0288 / 0.0455 / 0.0603 at 0 / 30 / 60 min.\n\n",
     );
     md
 }
@@ -371,8 +386,11 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let mut md = opening(cfg, &run_id, &terrain_sha);
     let m = &cfg.models;
     md.push_str(&findings(&rows, ds));
+    md.push_str(&claims::claims(&rows, ds, m.sampling_steps as i64));
     md.push_str(&detection_table(&sims));
     md.push_str(&table_one(&rows, ds));
+    md.push_str(&claims::paper_table(&rows, ds));
+    md.push_str(&claims::ablation_table(&rows, ds));
     md.push_str(&steps_table(&rows, &timings, ds));
     let commit = git_commit();
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: episodes as above; training seed {}; evaluation seeds 0..{}\n", commit.as_deref().unwrap_or("unknown"), m.profile, m.train.seed, cfg.evaluate.seeds);
@@ -422,5 +440,10 @@ mod tests {
         let f = findings(&rows, &[Dataset::Low]);
         assert!(f.contains("against particle_filter: **beats** it at every horizon"), "{f}");
         assert!(f.contains("against constant_velocity: does **not** beat it at 0 min"), "{f}");
+        assert!(
+            f.contains("low: T-CFM ahead of particle_filter by more than two seed std of their per-seed difference: at every horizon"),
+            "{f}"
+        );
+        assert!(f.contains("ahead of constant_velocity by more than two seed std of their per-seed difference: **not** at 0 min"), "{f}");
     }
 }
