@@ -369,7 +369,7 @@ fn sampling(
                 let x = crate::engine::models::cfm::cfm_sample(
                     denoiser,
                     Default::default(),
-                    &crate::engine::models::unet::Cond::tokens(h),
+                    denoiser.encode(&crate::engine::models::unet::Cond::tokens(h).repeat_each(k)),
                     1,
                     60,
                     k,

@@ -1389,7 +1389,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     // Samples of the trained model stay in (a margin around) the data range.
     let (cond, _, _) = set.batch(&[0, 1, 2, 3], &device);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
-    let x = cfm_sample(&full.net, Default::default(), &cond, 4, set.h, 5, 20, &mut rng, None, &device);
+    let x = cfm_sample(&full.net, Default::default(), full.net.encode(&cond.repeat_each(5)), 4, set.h, 5, 20, &mut rng, None, &device);
     let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
     let inside = v.iter().filter(|x| x.is_finite() && x.abs() <= 1.2).count() as f64 / v.len() as f64;
     eprintln!("first {first:.4} last {last:.4} inside {inside:.4} max {}", v.iter().fold(0f32, |m, x| m.max(x.abs())));
@@ -1429,8 +1429,22 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
     let sched = tcfm_pipeline::engine::models::ddpm::Schedule::cosine(20);
     for (name, x) in [
-        ("cfm", cfm_sample(&net, Default::default(), &cond, 2, h, 3, 4, &mut rng, Some(&pin), &device)),
-        ("ddpm", tcfm_pipeline::engine::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&pin), &device)),
+        ("cfm", cfm_sample(&net, Default::default(), net.encode(&cond.repeat_each(3)), 2, h, 3, 4, &mut rng, Some(&pin), &device)),
+        (
+            "ddpm",
+            tcfm_pipeline::engine::models::ddpm::ddpm_sample(
+                &net,
+                &sched,
+                net.encode(&cond.repeat_each(3)),
+                2,
+                h,
+                3,
+                5,
+                &mut rng,
+                Some(&pin),
+                &device,
+            ),
+        ),
     ] {
         let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
         for s in 0..6 {
@@ -1451,8 +1465,22 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
         values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device),
     };
     for (name, x) in [
-        ("cfm", cfm_sample(&net, Default::default(), &cond, 2, h, 3, 4, &mut rng, Some(&per_row), &device)),
-        ("ddpm", tcfm_pipeline::engine::models::ddpm::ddpm_sample(&net, &sched, &cond, 2, h, 3, 5, &mut rng, Some(&per_row), &device)),
+        ("cfm", cfm_sample(&net, Default::default(), net.encode(&cond.repeat_each(3)), 2, h, 3, 4, &mut rng, Some(&per_row), &device)),
+        (
+            "ddpm",
+            tcfm_pipeline::engine::models::ddpm::ddpm_sample(
+                &net,
+                &sched,
+                net.encode(&cond.repeat_each(3)),
+                2,
+                h,
+                3,
+                5,
+                &mut rng,
+                Some(&per_row),
+                &device,
+            ),
+        ),
     ] {
         let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
         for s in 0..3 {

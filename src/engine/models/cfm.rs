@@ -11,7 +11,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::noise::{randn, tensor3};
-use super::unet::{Cond, Denoiser};
+use super::unet::Denoiser;
 
 /// Inpainting: some entries of the generated trajectory are known (a plan's start and goal
 /// states; a position reported at the start). `mask` (1, H, F)
@@ -120,13 +120,14 @@ pub fn one_step_times<T: Copy>(t: &mut [T], share: f64, start: T, rng: &mut ChaC
 }
 
 /// K samples for each of `b` windows → (B·K, H, F), sample r of window r / K (samples of one
-/// window are adjacent). `steps` Euler steps from t = 0 to 1; a pin is applied to the initial
-/// noise and after every step (inpainting). `prediction`: what the network outputs.
+/// window are adjacent), each row conditioned on its row of `enc` (the encoding of its window,
+/// B·K rows). `steps` Euler steps from t = 0 to 1; a pin is applied to the initial noise and
+/// after every step (inpainting). `prediction`: what the network outputs.
 #[allow(clippy::too_many_arguments)]
 pub fn cfm_sample(
     net: &dyn Denoiser,
     prediction: CfmPrediction,
-    cond: &Cond,
+    enc: Option<Tensor<2>>,
     b: usize,
     horizon: usize,
     k: usize,
@@ -136,7 +137,6 @@ pub fn cfm_sample(
     device: &Device,
 ) -> Tensor<3> {
     let f = net.transition_dim();
-    let enc = net.encode(&cond.repeat_each(k));
     let pin = pin.map(|p| p.repeat_each(k));
     let mut x = tensor3(randn(rng, b * k * horizon * f), [b * k, horizon, f], device);
     if let Some(p) = &pin {

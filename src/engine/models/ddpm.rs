@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::cfm::Pin;
 use super::noise::{randn, tensor3};
-use super::unet::{Cond, Denoiser};
+use super::unet::Denoiser;
 
 #[derive(Debug, Clone)]
 pub struct Schedule {
@@ -68,13 +68,14 @@ impl super::objective::Objective for Ddpm {
     }
 }
 
-/// K samples for each of `b` windows (B·K, H, F) in `steps` steps (see the module doc); a pin
+/// K samples for each of `b` windows (B·K, H, F) in `steps` steps (see the module doc), each row
+/// conditioned on its row of `enc` (B·K rows, as [`super::cfm::cfm_sample`]); a pin
 /// holds its entries at every step, as Diffuser's apply_conditioning.
 #[allow(clippy::too_many_arguments)]
 pub fn ddpm_sample(
     net: &dyn Denoiser,
     sched: &Schedule,
-    cond: &Cond,
+    enc: Option<Tensor<2>>,
     b: usize,
     horizon: usize,
     k: usize,
@@ -85,7 +86,6 @@ pub fn ddpm_sample(
 ) -> Tensor<3> {
     let f = net.transition_dim();
     let n_rows = b * k;
-    let enc = net.encode(&cond.repeat_each(k));
     let pin = pin.map(|p| p.repeat_each(k));
     let mut x = tensor3(randn(rng, n_rows * horizon * f), [n_rows, horizon, f], device);
     if let Some(p) = &pin {

@@ -173,13 +173,13 @@ pub enum Sampler {
 }
 
 impl Sampler {
-    /// K samples for each of `b` windows (B·K, H, F), see [`cfm::cfm_sample`] / [`ddpm::ddpm_sample`];
-    /// a pin (B rows) holds its entries at every step.
+    /// K samples for each of `b` windows (B·K, H, F), see [`cfm::cfm_sample`] / [`ddpm::ddpm_sample`]
+    /// (`enc`: B·K rows); a pin (B rows) holds its entries at every step.
     #[allow(clippy::too_many_arguments)]
     pub fn sample(
         &self,
         net: &dyn unet::Denoiser,
-        cond: &unet::Cond,
+        enc: Option<burn::prelude::Tensor<2>>,
         b: usize,
         horizon: usize,
         k: usize,
@@ -189,8 +189,8 @@ impl Sampler {
         device: &burn::prelude::Device,
     ) -> burn::prelude::Tensor<3> {
         match self {
-            Sampler::Cfm(p) => cfm::cfm_sample(net, *p, cond, b, horizon, k, steps, rng, pin, device),
-            Sampler::Ddpm(s) => ddpm::ddpm_sample(net, s, cond, b, horizon, k, steps, rng, pin, device),
+            Sampler::Cfm(p) => cfm::cfm_sample(net, *p, enc, b, horizon, k, steps, rng, pin, device),
+            Sampler::Ddpm(s) => ddpm::ddpm_sample(net, s, enc, b, horizon, k, steps, rng, pin, device),
         }
     }
 
@@ -213,6 +213,11 @@ pub struct TrainedUnet {
     pub device: burn::prelude::Device,
     /// Windows per sampling call.
     pub batch: usize,
+    /// Encode each window's history once for its K samples (the same vectors up to float
+    /// rounding: burn-flex's matrix products sum in another order for another row count, so
+    /// the samples move in the last bits). Off for evaluations, whose committed rows stay bit
+    /// for bit; on for live serving, where it takes a quarter off a one-step cycle.
+    pub share_encoding: bool,
 }
 
 impl TrainedUnet {
@@ -226,7 +231,7 @@ impl TrainedUnet {
         batch: usize,
     ) -> Self {
         let fast = device_kind.fused().then(|| unet::FastUnet::new(&net));
-        Self { sampler, net, fast, device, batch: batch.max(1) }
+        Self { sampler, net, fast, device, batch: batch.max(1), share_encoding: false }
     }
 
     /// The model a train stage left in `dir` (its EMA weights).
@@ -250,6 +255,16 @@ impl TrainedUnet {
         }
     }
 
+    /// The conditioning vectors of K samples per window (B·K rows, a window's K adjacent).
+    pub fn encoding(&self, cond: &unet::Cond, k: usize) -> Option<burn::prelude::Tensor<2>> {
+        let net = self.denoiser();
+        if self.share_encoding {
+            net.encode(cond).map(|e| unet::repeat_rows(e, k))
+        } else {
+            net.encode(&cond.repeat_each(k))
+        }
+    }
+
     /// K samples for each of the `b` windows of chunk `chunk` (B·K·H·F values, row-major): the
     /// chunk's noise is stream `chunk` of `seed`, so a window's samples do not depend on how
     /// many windows came before it in other chunks.
@@ -268,7 +283,34 @@ impl TrainedUnet {
         use rand::SeedableRng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(chunk as u64);
-        let x = self.sampler.sample(self.denoiser(), cond, b, horizon, k, steps, &mut rng, pin, &self.device);
+        let x = self.sampler.sample(self.denoiser(), self.encoding(cond, k), b, horizon, k, steps, &mut rng, pin, &self.device);
         x.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("reading samples back from the device: {e:?}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_shared_encoding_gives_the_same_samples_up_to_rounding() {
+        use rand::SeedableRng;
+        let device = DeviceKind::Flex.device().unwrap();
+        let cfg = unet::UnetConfig { dim: 8, ..unet::UnetConfig::default() };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let hist = noise::tensor3(noise::randn(&mut rng, 6 * 10 * 3), [6, 10, 3], &device);
+        let cond = unet::Cond::tokens(hist);
+        for sampler in [Sampler::Cfm(cfm::CfmPrediction::Data), Sampler::Ddpm(ddpm::Schedule::cosine(20))] {
+            let mut m =
+                TrainedUnet::new(sampler, unet::ConditionalUnet1d::new_seeded(&cfg, &device, 5), DeviceKind::Flex, device.clone(), 6);
+            let each = m.sample(&cond, 6, 16, 4, 3, 9, 0, None).unwrap();
+            m.share_encoding = true;
+            let shared = m.sample(&cond, 6, 16, 4, 3, 9, 0, None).unwrap();
+            assert_eq!(each.len(), 6 * 4 * 16 * 3);
+            let worst = each.iter().zip(&shared).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "{}: samples differ by {worst}", m.sampler.generative().name());
+            // The K samples of a window still differ (each its own noise).
+            assert!((0..16 * 3).any(|i| shared[i] != shared[16 * 3 + i]));
+        }
     }
 }

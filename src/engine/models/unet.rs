@@ -109,13 +109,16 @@ impl Cond {
             let [b, l, f] = t.dims();
             t.clone().unsqueeze_dim::<4>(1).repeat_dim(1, k).reshape([b * k, l, f])
         });
-        let global = self.global.as_ref().map(|g| {
-            let [b, f] = g.dims();
-            g.clone().unsqueeze_dim::<3>(1).repeat_dim(1, k).reshape([b * k, f])
-        });
+        let global = self.global.as_ref().map(|g| repeat_rows(g.clone(), k));
         let lengths = self.lengths.as_ref().map(|ls| ls.iter().flat_map(|&l| std::iter::repeat_n(l, k)).collect());
         Self { tokens, lengths, global }
     }
+}
+
+/// Every row of `t` (B, E) repeated `k` times in place (row r → rows r·k .. r·k + k − 1).
+pub fn repeat_rows(t: Tensor<2>, k: usize) -> Tensor<2> {
+    let [b, f] = t.dims();
+    t.unsqueeze_dim::<3>(1).repeat_dim(1, k).reshape([b * k, f])
 }
 
 /// The network as the samplers see it: burn's forward ([`ConditionalUnet1d`], any device) or

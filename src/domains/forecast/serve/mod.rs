@@ -78,7 +78,10 @@ pub fn load_model(model: &Path, generative: Generative, steps: Option<usize>, de
         .with_context(|| format!("reading {}", window.join("metadata.json").display()))?;
     let kind = crate::engine::util::parse_serde_name::<crate::engine::models::DeviceKind>("device", device)?;
     let dir = train.join(generative.name());
-    let (card, unet) = crate::engine::models::card::load::<ForecastCard>(&dir, kind, batch.max(1))?;
+    let (card, mut unet) = crate::engine::models::card::load::<ForecastCard>(&dir, kind, batch.max(1))?;
+    // A live cycle is mostly one network pass: each history encoded once for its K samples
+    // (1,000 aircraft, one Euler step: the network 3.73 → 2.75 s, 2026-12-21, docs/log.md).
+    unet.share_encoding = true;
     let steps = steps.unwrap_or(card.domain.sampling_steps);
     anyhow::ensure!((1..=256).contains(&steps), "--steps must be in 1..=256");
     let (future, step_s) = (card.horizon, card.domain.step_s);
