@@ -1428,24 +1428,16 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
     };
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
     let sched = tcfm_pipeline::engine::models::ddpm::Schedule::cosine(20);
-    for (name, x) in [
-        ("cfm", cfm_sample(&net, Default::default(), net.encode(&cond.repeat_each(3)), 2, h, 3, 4, &mut rng, Some(&pin), &device)),
-        (
-            "ddpm",
-            tcfm_pipeline::engine::models::ddpm::ddpm_sample(
-                &net,
-                &sched,
-                net.encode(&cond.repeat_each(3)),
-                2,
-                h,
-                3,
-                5,
-                &mut rng,
-                Some(&pin),
-                &device,
-            ),
-        ),
-    ] {
+    // Both samplers at K = 3 with a pin, the noise drawn from `rng` in this order.
+    let draw = |pin: &Pin, rng: &mut rand_chacha::ChaCha8Rng| {
+        let enc = || net.encode(&cond.repeat_each(3));
+        let ddpm = tcfm_pipeline::engine::models::ddpm::ddpm_sample;
+        [
+            ("cfm", cfm_sample(&net, Default::default(), enc(), 2, h, 3, 4, rng, Some(pin), &device)),
+            ("ddpm", ddpm(&net, &sched, enc(), 2, h, 3, 5, rng, Some(pin), &device)),
+        ]
+    };
+    for (name, x) in draw(&pin, &mut rng) {
         let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
         for s in 0..6 {
             let want = if s < 3 { 0.25 } else { -0.5 };
@@ -1464,24 +1456,7 @@ fn inpainting_pins_states_at_every_step_for_cfm_and_ddpm_and_the_loss_skips_them
         mask: Tensor::from_data(TensorData::new(rows, [2, h, f]), &device),
         values: Tensor::from_data(TensorData::new(values, [2, h, f]), &device),
     };
-    for (name, x) in [
-        ("cfm", cfm_sample(&net, Default::default(), net.encode(&cond.repeat_each(3)), 2, h, 3, 4, &mut rng, Some(&per_row), &device)),
-        (
-            "ddpm",
-            tcfm_pipeline::engine::models::ddpm::ddpm_sample(
-                &net,
-                &sched,
-                net.encode(&cond.repeat_each(3)),
-                2,
-                h,
-                3,
-                5,
-                &mut rng,
-                Some(&per_row),
-                &device,
-            ),
-        ),
-    ] {
+    for (name, x) in draw(&per_row, &mut rng) {
         let v: Vec<f32> = x.into_data().try_to_vec::<f32>().unwrap();
         for s in 0..3 {
             assert!((0..f).all(|ff| v[s * h * f + ff] == 0.25), "{name}: row 0's sample {s} lost its pin");

@@ -289,14 +289,15 @@ pub(super) fn join(hs: &[f64]) -> String {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
-    fn row(model: &str, seed: u64, h: f64, v: f64) -> MetricRow {
+    /// A main-table ADE row (mean of K = 30) of `model` at horizon `h`, for the report's tests too.
+    pub(in crate::domains::tracking) fn ade_row(d: Dataset, model: &str, steps: i64, seed: u64, h: f64, v: f64) -> MetricRow {
         MetricRow {
-            keys: MetricRow::keys_of(&[("dataset", "medium".into())]),
+            keys: MetricRow::keys_of(&[("dataset", d.name().into())]),
             model: model.into(),
-            sampling_steps: 10,
+            sampling_steps: steps,
             seed,
             aggregate: "mean_of_k".into(),
             k: 30,
@@ -305,6 +306,10 @@ mod tests {
             horizon_min: h,
             value: v,
         }
+    }
+
+    fn row(model: &str, seed: u64, h: f64, v: f64) -> MetricRow {
+        ade_row(Dataset::Medium, model, 10, seed, h, v)
     }
 
     #[test]

@@ -414,18 +414,7 @@ mod tests {
     use super::*;
 
     fn row(model: &str, h: f64, v: f64) -> MetricRow {
-        MetricRow {
-            keys: MetricRow::keys_of(&[("dataset", "low".into())]),
-            model: model.into(),
-            sampling_steps: 0,
-            seed: 0,
-            aggregate: "mean_of_k".into(),
-            k: 30,
-            metric: "ade".into(),
-            feature: "pos".into(),
-            horizon_min: h,
-            value: v,
-        }
+        super::claims::tests::ade_row(Dataset::Low, model, 0, 0, h, v)
     }
 
     #[test]
