@@ -118,6 +118,11 @@ impl Variant {
         self.0.map_or("ref".into(), |d| format!("ref+{}", d.name()))
     }
 
+    /// Its models' folder relative to the train stage's: `<dataset>/ablation/<folder>`.
+    pub fn set_name(self, d: Dataset) -> String {
+        format!("{}/ablation/{}", d.name(), self.folder())
+    }
+
     /// The metric rows' model name: `tcfm_ref`, `cadence_ref`, `tcfm_ref+start_pin`, ….
     pub fn model_name(self, m: Generative) -> String {
         let family = m.pick("tcfm_ref", "cadence_ref");

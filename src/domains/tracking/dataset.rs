@@ -344,6 +344,16 @@ pub fn read_windows(path: &Path) -> Result<Vec<TrackWindow>> {
     Ok(out)
 }
 
+/// Features per detection token: the reference's [Δt, x, y], and with `motion` its Δt in hours
+/// and displacement to the last detection (see [`FittedTarget::with_token_motion`]).
+pub fn token_features(motion: bool) -> usize {
+    if motion {
+        TOKEN + 3
+    } else {
+        TOKEN
+    }
+}
+
 /// What the U-Net generates from a window's normalised future.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -412,11 +422,7 @@ impl FittedTarget {
 
     /// Features per detection token.
     pub fn token_features(&self) -> usize {
-        if self.token_motion.is_some() {
-            TOKEN + 3
-        } else {
-            TOKEN
-        }
+        token_features(self.token_motion.is_some())
     }
 
     /// The window's pinned start (future index 0, both axes) in model space, from its

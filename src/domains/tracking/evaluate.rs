@@ -31,7 +31,6 @@ fn map_distance(a: &[f64; 2], b: &[f64; 2]) -> f64 {
 
 /// A trained U-Net of one dataset, ready to sample (fused CPU path on flex).
 pub struct UnetTracker {
-    pub model: Generative,
     /// Its rows' model name (the family's, or an ablation variant's).
     pub name: String,
     unet: TrainedUnet,
@@ -47,7 +46,7 @@ impl UnetTracker {
     pub fn load_from(cfg: &TrackingConfig, dir: &Path, model: Generative, name: String) -> Result<Self> {
         let (card, unet) =
             crate::engine::models::card::load::<TrackingCard>(&dir.join(model.name()), cfg.models.device, cfg.models.eval_batch)?;
-        Ok(Self { model, name, unet, target: card.domain.target })
+        Ok(Self { name, unet, target: card.domain.target })
     }
 
     /// K samples per window in map cells.
@@ -231,10 +230,6 @@ fn steps_study(
     Ok(())
 }
 
-fn variant_dir(train_dir: &Path, d: Dataset, v: ablation::Variant) -> std::path::PathBuf {
-    train_dir.join(d.name()).join("ablation").join(v.folder())
-}
-
 /// The ablation table's rows (evaluation seed 0, `[ablation]`'s K, each of its step counts, the
 /// main table's windows): per family, the reference, each one-departure variant and our model
 /// (every departure; `main`'s U-Nets): `ablation_mean_of_k` ADE, and the change against the
@@ -251,18 +246,25 @@ fn ablation_rows(
     let k = cfg.ablation.k;
     let episodes: Vec<u64> = test.iter().map(|w| w.seed).collect();
     let mut rows = Vec::new();
-    for m in Generative::ALL {
-        let mut trackers: Vec<Box<UnetTracker>> = Vec::new();
-        for v in ablation::Variant::all().filter(|v| v.models().contains(&m)) {
-            trackers.push(Box::new(UnetTracker::load_from(cfg, &variant_dir(train_dir, d, v), m, v.model_name(m))?));
-        }
-        let ours = main.iter().find_map(|x| match x {
-            Model::Unet(u, _) if u.model == m && u.name == m.name() => Some(u),
+    // The main table's U-Nets (ours, the published models) are scored here too, not loaded again.
+    let scored = |name: &str| {
+        main.iter().find_map(|x| match x {
+            Model::Unet(u, _) if u.name == name => Some(&**u),
             _ => None,
-        });
+        })
+    };
+    for m in Generative::ALL {
+        let variants: Vec<ablation::Variant> = ablation::Variant::all().filter(|v| v.models().contains(&m)).collect();
+        let mut loaded = Vec::new();
+        for v in variants.iter().filter(|v| scored(&v.model_name(m)).is_none()) {
+            loaded.push(UnetTracker::load_from(cfg, &train_dir.join(v.set_name(d)), m, v.model_name(m))?);
+        }
+        // The published model first (the reference of every change), then each variant, then ours.
+        let names = variants.iter().map(|v| v.model_name(m)).chain(std::iter::once(m.name().to_string()));
+        let trackers: Vec<&UnetTracker> = names.filter_map(|n| scored(&n).or_else(|| loaded.iter().find(|u| u.name == n))).collect();
         for &n in &cfg.ablation.steps {
             let mut reference: Option<Vec<Vec<f64>>> = None;
-            for u in trackers.iter().chain(ours) {
+            for u in &trackers {
                 let preds = u.predict(test, k, n, 0)?;
                 let e = sample_distance_errors(&preds, truths, map_distance, &HORIZONS);
                 let row = |aggregate: &str, h: f64, value: f64| MetricRow {
@@ -336,7 +338,7 @@ pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Pat
             // The published baselines beside ours, at the same steps, windows, K and seeds.
             let v = ablation::Variant(None);
             for m in Generative::ALL {
-                let u = UnetTracker::load_from(cfg, &variant_dir(train_dir, d, v), m, v.model_name(m))?;
+                let u = UnetTracker::load_from(cfg, &train_dir.join(v.set_name(d)), m, v.model_name(m))?;
                 models.push(Model::Unet(Box::new(u), cfg.models.sampling_steps_of(m)));
             }
         }

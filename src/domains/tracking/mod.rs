@@ -317,7 +317,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             let mut outs = family_outputs(&r.dir(s.name), c.cfg.run.datasets.iter().map(|d| d.name()));
             for d in ablation::datasets(&c.cfg) {
                 for v in ablation::Variant::all() {
-                    let vdir = r.dir(s.name).join(d.name()).join("ablation").join(v.folder());
+                    let vdir = r.dir(s.name).join(v.set_name(d));
                     outs.extend(v.models().iter().map(|m| crate::engine::models::train::model_path(&vdir.join(m.name()))));
                 }
             }
@@ -496,11 +496,11 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
     let ablate = ablation::datasets(cfg);
+    let main = ablation::Settings::of(&cfg.models);
+    let tokens = dataset::token_features(main.token_motion);
     for &d in &cfg.run.datasets {
         let train_w = dataset::read_windows(&win_dir.join(d.name()).join("train.parquet"))?;
         let val_w = dataset::read_windows(&win_dir.join(d.name()).join("val.parquet"))?;
-        let main = ablation::Settings::of(&cfg.models);
-        let tokens = if main.token_motion { dataset::TOKEN + 3 } else { dataset::TOKEN };
         anyhow::ensure!(
             cfg.models.unet.history_dim == tokens,
             "models.unet.history_dim is {} but a detection token has {tokens} features (3, or 6 with models.token_motion)",
@@ -510,7 +510,7 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
         sets.train(d.name(), main, &Generative::ALL, &mut s)?;
         if ablate.contains(&d) {
             for v in ablation::Variant::all() {
-                sets.train(&format!("{}/ablation/{}", d.name(), v.folder()), v.settings(), &v.models(), &mut s)?;
+                sets.train(&v.set_name(d), v.settings(), &v.models(), &mut s)?;
             }
         }
     }
