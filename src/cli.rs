@@ -415,6 +415,15 @@ enum BenchCmd {
         /// Episodes to simulate.
         #[arg(long, default_value_t = 400)]
         episodes: u64,
+        /// Helicopters (`[simulate.trackers]`).
+        #[arg(long, default_value_t = crate::domains::tracking::sim::Trackers::default().helicopters)]
+        helicopters: usize,
+        /// How the helicopters react to a detection.
+        #[arg(long, value_enum, default_value_t = crate::domains::tracking::sim::Trackers::default().helicopter_chase)]
+        helicopter_chase: crate::domains::tracking::sim::HelicopterChase,
+        /// Minutes between a detection and the trackers acting on it.
+        #[arg(long, default_value_t = crate::domains::tracking::sim::Trackers::default().report_delay_min)]
+        report_delay_min: usize,
     },
 }
 
@@ -694,8 +703,9 @@ fn bench(b: BenchCmd) -> Result<ExitCode> {
                 rate,
             })?
         }
-        BenchCmd::Tracking { terrain, detection_factor, episodes } => {
-            crate::domains::tracking::bench(&terrain, detection_factor, episodes)?
+        BenchCmd::Tracking { terrain, detection_factor, episodes, helicopters, helicopter_chase, report_delay_min } => {
+            let trackers = crate::domains::tracking::sim::Trackers { helicopters, helicopter_chase, report_delay_min };
+            crate::domains::tracking::bench(&terrain, detection_factor, episodes, trackers)?
         }
         BenchCmd::Models { device, repeat, dim, fused_training_only, torch_ref } => {
             let ours = crate::bench::models(&device, repeat, dim, fused_training_only)?;

@@ -61,6 +61,7 @@ pub struct SimulateConfig {
     pub test_seeds: [u64; 2],
     /// Episodes this long or longer are discarded, as the reference's collector does ("got stuck").
     pub max_episode_steps: usize,
+    pub trackers: sim::Trackers,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -194,7 +195,13 @@ impl Default for RunConfig {
 }
 impl Default for SimulateConfig {
     fn default() -> Self {
-        Self { train_seeds: [0, 300], val_seeds: [400, 450], test_seeds: [500, 600], max_episode_steps: 2000 }
+        Self {
+            train_seeds: [0, 300],
+            val_seeds: [400, 450],
+            test_seeds: [500, 600],
+            max_episode_steps: 2000,
+            trackers: sim::Trackers::default(),
+        }
     }
 }
 impl Default for WindowConfig {
@@ -393,9 +400,10 @@ pub fn simulate_split(
     d: Dataset,
     seeds: [u64; 2],
     max_steps: usize,
+    trackers: sim::Trackers,
 ) -> (Vec<sim::Episode>, u64) {
     let all: Vec<sim::Episode> =
-        (seeds[0]..seeds[1]).into_par_iter().map(|s| sim::simulate(terrain, grid, s, d.detection_factor())).collect();
+        (seeds[0]..seeds[1]).into_par_iter().map(|s| sim::simulate(terrain, grid, s, d.detection_factor(), trackers)).collect();
     let n = all.len();
     let kept: Vec<sim::Episode> = all.into_iter().filter(|e| e.steps.len() < max_steps).collect();
     let dropped = (n - kept.len()) as u64;
@@ -427,7 +435,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
         let mut dropped = 0;
         let mut train_rate = 0.0;
         for (split, seeds) in [("train", cfg.simulate.train_seeds), ("val", cfg.simulate.val_seeds), ("test", cfg.simulate.test_seeds)] {
-            let (eps, drop) = simulate_split(&terrain, &grid, d, seeds, cfg.simulate.max_episode_steps);
+            let (eps, drop) = simulate_split(&terrain, &grid, d, seeds, cfg.simulate.max_episode_steps, cfg.simulate.trackers);
             dropped += drop;
             if split == "train" {
                 train_rate = eps.iter().map(|e| e.detection_rate()).sum::<f64>() / eps.len().max(1) as f64;
@@ -559,13 +567,14 @@ impl TrainSets<'_> {
 }
 
 /// `pipeline bench tracking`: simulation speed on this machine.
-pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64) -> Result<()> {
+pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64, trackers: sim::Trackers) -> Result<()> {
     let t0 = std::time::Instant::now();
     let terrain = world::Terrain::load(terrain)?;
     let grid = sim::PlanGrid::new(&terrain);
     let setup = t0.elapsed().as_secs_f64();
     let t1 = std::time::Instant::now();
-    let eps: Vec<sim::Episode> = (0..episodes).into_par_iter().map(|s| sim::simulate(&terrain, &grid, s, detection_factor)).collect();
+    let eps: Vec<sim::Episode> =
+        (0..episodes).into_par_iter().map(|s| sim::simulate(&terrain, &grid, s, detection_factor, trackers)).collect();
     let secs = t1.elapsed().as_secs_f64();
     let minutes: usize = eps.iter().map(|e| e.steps.len()).sum();
     let rate = eps.iter().map(|e| e.detection_rate()).sum::<f64>() / eps.len().max(1) as f64;

@@ -12,6 +12,7 @@ use serde::Serialize;
 use super::claims;
 use super::dataset::Dataset;
 use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
+use super::sim;
 use super::{SimSummary, TrackingConfig};
 use crate::engine::html::{bounds, err, line_chart, side_legend, Mark, Palette, LEGEND_W};
 use crate::engine::metrics::{mean_std, MetricRow};
@@ -178,7 +179,7 @@ fn steps_table(rows: &[MetricRow], timings: &[Timing], datasets: &[Dataset]) -> 
     md
 }
 
-fn detection_table(sims: &[SimSummary]) -> String {
+fn detection_table(sims: &[SimSummary], trackers: sim::Trackers) -> String {
     let mut md = String::from("## The simulated datasets\n\n| dataset | detection factor | episodes kept | discarded (≥ 2000 min) | reached a hideout | mean length (min) | detection rate | GrAMMI's |\n|---|---|---|---|---|---|---|---|\n");
     let mut notes = Vec::new();
     for s in sims {
@@ -200,11 +201,15 @@ fn detection_table(sims: &[SimSummary]) -> String {
     if !notes.is_empty() {
         let _ = writeln!(
             md,
-            "\nOur detection rates differ from GrAMMI's by more than five points on {}. We did not tune the world to hit them. Why they differ: the forest map is the \
+            "\nOur detection rates differ from GrAMMI's by more than five points on {}. The trackers here: {} helicopter(s), chase `{}`, detections acted on after \
+             {} min (`[simulate.trackers]`); no setting measured brings all three datasets within 3 points (docs/log, 2026-12-22: two helicopters that pursue the \
+             last detection with one minute of delay come to 14.5 / 49.1 / 78.0 %), so the world is not tuned to one dataset. Other causes: the forest map is the \
              authors' rendered picture (ρ = G/255, dense patches 0.25 where the simulator's map has 0.2), the camera list is `original_and_more.txt` while GrAMMI's \
-             datasets report 55 known / 26 unknown cameras and possibly two helicopters (unverified), and our trackers' chase is a simplified intercept rule \
-             (ARCHITECTURE.md); GrAMMI's rates themselves are unverified in our reference.",
-            notes.join(", ")
+             datasets report 55 known / 26 unknown cameras (unverified); GrAMMI's rates themselves are unverified in our reference.",
+            notes.join(", "),
+            trackers.helicopters,
+            crate::engine::util::serde_name(&trackers.helicopter_chase),
+            trackers.report_delay_min
         );
     }
     md.push('\n');
@@ -387,7 +392,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     let m = &cfg.models;
     md.push_str(&findings(&rows, ds));
     md.push_str(&claims::claims(&rows, ds, m.sampling_steps as i64));
-    md.push_str(&detection_table(&sims));
+    md.push_str(&detection_table(&sims, cfg.simulate.trackers));
     md.push_str(&table_one(&rows, ds));
     md.push_str(&claims::paper_table(&rows, ds));
     md.push_str(&claims::ablation_table(&rows, ds));

@@ -43,6 +43,42 @@ impl Detector {
     }
 }
 
+/// How the helicopters react to a detection (the search parties always intercept).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum HelicopterChase {
+    /// B4's rule, simplified: fly to the foot of the perpendicular onto the fugitive's estimated
+    /// line, then follow it (what the search parties do).
+    #[default]
+    Intercept,
+    /// Fly to the last detection reported and hover there until the next one, as the trackers
+    /// of the authors' later data collector do (`SimplifiedBlueHeuristic` steers every tracker
+    /// at the last detected location each minute).
+    Pursue,
+}
+
+/// The trackers of a world: how many helicopters, how they chase, and how late a detection
+/// reaches them. With the detection factor these set how often the fugitive is seen. The
+/// default is the reference's balance_game world; docs/log (2026-12-22) measures the others
+/// against GrAMMI's detection rates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Trackers {
+    /// Helicopters (balance_game: one; GrAMMI's dataset code comments "5 search parties and 2
+    /// helicopters").
+    pub helicopters: usize,
+    pub helicopter_chase: HelicopterChase,
+    /// Minutes between a detection and the trackers acting on it (0: they head for it the
+    /// next minute).
+    pub report_delay_min: usize,
+}
+
+impl Default for Trackers {
+    fn default() -> Self {
+        Self { helicopters: 1, helicopter_chase: HelicopterChase::Intercept, report_delay_min: 0 }
+    }
+}
+
 pub const FUGITIVE_MAX_SPEED: f64 = 7.5;
 pub const SEARCH_PARTY_SPEED: f64 = 6.5;
 pub const HELICOPTER_SPEED: f64 = 127.0;
@@ -234,6 +270,9 @@ struct Agent {
     legs: VecDeque<((i32, i32), f64)>,
     /// After the intercept point: follow this heading (the fugitive's estimated direction).
     follow: Option<f64>,
+    /// Pursuing: the last detection reported, flown to and hovered over.
+    hover: Option<(i32, i32)>,
+    chase: HelicopterChase,
 }
 
 fn random_free_point(rng: &mut ChaCha8Rng) -> (i32, i32) {
@@ -273,6 +312,18 @@ fn avoid_mountain(pos: (i32, i32), desired: f64) -> f64 {
 impl Agent {
     /// One minute of movement toward the current leg (or along the followed heading).
     fn step(&mut self, rng: &mut ChaCha8Rng) {
+        if let Some(target) = self.hover {
+            let d = dist(fp(self.pos), fp(target));
+            if d >= 0.5 {
+                let dir = avoid_mountain(self.pos, heading_to(self.pos, target));
+                let speed = d.min(self.speed);
+                let next = (clip(self.pos.0 as f64 + speed * dir.cos()), clip(self.pos.1 as f64 + speed * dir.sin()));
+                if !in_mountain(next.0, next.1) {
+                    self.pos = next;
+                }
+            }
+            return;
+        }
         if self.legs.is_empty() && self.follow.is_none() {
             self.plan_search(rng);
         }
@@ -320,6 +371,10 @@ impl Agent {
 
     /// A detection arrived: go where it was (the first one), or intercept the fugitive's line.
     fn on_detection(&mut self, last: (i32, i32), velocity: Option<(f64, f64)>, rng: &mut ChaCha8Rng) {
+        if self.chase == HelicopterChase::Pursue {
+            self.hover = Some(last);
+            return;
+        }
         self.legs.clear();
         self.follow = None;
         match velocity {
@@ -371,6 +426,9 @@ struct Sensed {
     sp_d: f64,
 }
 
+/// A detection on its way to the trackers: minute, place, the fugitive's estimated velocity.
+type Report = (usize, (i32, i32), Option<(f64, f64)>);
+
 /// One episode in progress: the world drawn from its seed, the trackers and the fugitive.
 /// The random draws happen in one fixed order (setup, then each minute: perception, trackers'
 /// moves, detection, trackers' reaction), so a seed gives one episode.
@@ -378,6 +436,7 @@ struct Chase<'a> {
     terrain: &'a Terrain,
     grid: &'a PlanGrid,
     detection_factor: f64,
+    trackers: Trackers,
     rng: ChaCha8Rng,
     known: (i32, i32),
     unknown: [(i32, i32); 2],
@@ -385,7 +444,7 @@ struct Chase<'a> {
     known_cams: Vec<(i32, i32)>,
     /// Every camera with the forest density at it.
     cameras: Vec<((i32, i32), f64)>,
-    /// The search parties, then the helicopter (index `SEARCH_PARTIES`).
+    /// The search parties, then the helicopters (from index `SEARCH_PARTIES`).
     agents: Vec<Agent>,
     goal: (i32, i32),
     path: VecDeque<(i32, i32)>,
@@ -394,11 +453,13 @@ struct Chase<'a> {
     /// Whether the fugitive felt tracked, the last 200 minutes.
     tracked: VecDeque<bool>,
     detections: Vec<(usize, (i32, i32))>,
+    /// Detections the trackers have not yet been told of (`Trackers::report_delay_min`).
+    reports: VecDeque<Report>,
 }
 
 impl<'a> Chase<'a> {
     /// The world of one seed (B1): hideouts, start, cameras, trackers, the first plan.
-    fn new(terrain: &'a Terrain, grid: &'a PlanGrid, seed: u64, detection_factor: f64) -> Self {
+    fn new(terrain: &'a Terrain, grid: &'a PlanGrid, seed: u64, detection_factor: f64, trackers: Trackers) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let ki = rng.random_range(0..KNOWN_HIDEOUTS.len());
         let u1 = rng.random_range(0..UNKNOWN_HIDEOUTS.len());
@@ -413,10 +474,13 @@ impl<'a> Chase<'a> {
         known_cams.push(start);
         known_cams.push(known);
         let cameras = known_cams.iter().chain(world::unknown_cameras().iter()).map(|&p| (p, terrain.density(p.0, p.1))).collect();
-        let agent = |kind, pos, speed| Agent { kind, pos, speed, legs: VecDeque::new(), follow: None };
-        let mut agents: Vec<Agent> =
-            (0..SEARCH_PARTIES).map(|_| agent(Detector::SearchParty, random_free_point(&mut rng), SEARCH_PARTY_SPEED)).collect();
-        agents.push(agent(Detector::Helicopter, random_free_point(&mut rng), HELICOPTER_SPEED));
+        let agent = |kind, pos, speed, chase| Agent { kind, pos, speed, legs: VecDeque::new(), follow: None, hover: None, chase };
+        let mut agents: Vec<Agent> = (0..SEARCH_PARTIES)
+            .map(|_| agent(Detector::SearchParty, random_free_point(&mut rng), SEARCH_PARTY_SPEED, HelicopterChase::Intercept))
+            .collect();
+        for _ in 0..trackers.helicopters {
+            agents.push(agent(Detector::Helicopter, random_free_point(&mut rng), HELICOPTER_SPEED, trackers.helicopter_chase));
+        }
         let goal = *unknown.iter().min_by(|a, b| dist(fp(start), fp(**a)).total_cmp(&dist(fp(start), fp(**b)))).expect("two hideouts");
         let mut path: VecDeque<(i32, i32)> = grid.plan(start, goal).into_iter().collect();
         path.pop_front();
@@ -425,6 +489,7 @@ impl<'a> Chase<'a> {
             terrain,
             grid,
             detection_factor,
+            trackers,
             rng,
             known,
             unknown,
@@ -438,22 +503,25 @@ impl<'a> Chase<'a> {
             pos: start,
             tracked,
             detections,
+            reports: VecDeque::new(),
         }
     }
 
     fn step_record(&self, t: usize, speed: f64, detected_by: Option<Detector>) -> Step {
-        Step { t, x: self.pos.0, y: self.pos.1, speed, detected_by, helicopter: self.agents[SEARCH_PARTIES].pos }
+        let helicopter = self.agents.get(SEARCH_PARTIES).map_or((-1, -1), |a| a.pos);
+        Step { t, x: self.pos.0, y: self.pos.1, speed, detected_by, helicopter }
     }
 
     /// What the fugitive sees of the trackers at minute `t` (B2), remembered in `tracked`.
     fn sense(&mut self, t: usize) -> Sensed {
         let (pos, factor) = (self.pos, self.detection_factor);
         let rho = self.terrain.density(pos.0, pos.1);
-        let heli_d = dist(fp(pos), fp(self.agents[SEARCH_PARTIES].pos));
-        let seen_heli = helicopter_flying(t) && self.rng.random::<f64>() < detection_probability(heli_d, factor * rho * 0.5 * 8.0);
-        let parties = &self.agents[..SEARCH_PARTIES];
-        let sp_d = parties.iter().map(|a| dist(fp(pos), fp(a.pos))).fold(f64::INFINITY, f64::min);
+        let (parties, helis) = self.agents.split_at(SEARCH_PARTIES);
+        let heli_d = helis.iter().map(|a| dist(fp(pos), fp(a.pos))).fold(f64::INFINITY, f64::min);
         let rng = &mut self.rng;
+        let seen_heli = helicopter_flying(t)
+            && helis.iter().any(|a| rng.random::<f64>() < detection_probability(dist(fp(pos), fp(a.pos)), factor * rho * 0.5 * 8.0));
+        let sp_d = parties.iter().map(|a| dist(fp(pos), fp(a.pos))).fold(f64::INFINITY, f64::min);
         let seen_sp =
             parties.iter().any(|a| rng.random::<f64>() < detection_probability(dist(fp(pos), fp(a.pos)), factor * rho * 0.75 * 3.0));
         let cam_near = self.known_cams.iter().any(|&c| dist(fp(pos), fp(c)) <= 4.0 * 7.5 * 3.0 + 5.0);
@@ -547,8 +615,19 @@ impl<'a> Chase<'a> {
         let velocity =
             prev.filter(|&(tp, _)| t > tp).map(|(tp, p)| ((pos.0 - p.0) as f64 / (t - tp) as f64, (pos.1 - p.1) as f64 / (t - tp) as f64));
         let velocity = if self.detections.len() > 2 { velocity } else { None };
-        for a in self.agents.iter_mut() {
-            a.on_detection(pos, velocity, &mut self.rng);
+        self.reports.push_back((t, pos, velocity));
+    }
+
+    /// The trackers act on the detections reported by the end of minute `t`.
+    fn deliver_reports(&mut self, t: usize) {
+        while let Some(&(t0, pos, velocity)) = self.reports.front() {
+            if t0 + self.trackers.report_delay_min > t {
+                break;
+            }
+            self.reports.pop_front();
+            for a in self.agents.iter_mut() {
+                a.on_detection(pos, velocity, &mut self.rng);
+            }
         }
     }
 
@@ -572,13 +651,14 @@ impl<'a> Chase<'a> {
         if by.is_some() {
             self.on_detection(t);
         }
+        self.deliver_reports(t);
         self.step_record(t, speed, by)
     }
 }
 
 /// Simulates one episode (B1–B5). `grid` is the planning grid of `terrain`.
-pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor: f64) -> Episode {
-    let mut chase = Chase::new(terrain, grid, seed, detection_factor);
+pub fn simulate(terrain: &Terrain, grid: &PlanGrid, seed: u64, detection_factor: f64, trackers: Trackers) -> Episode {
+    let mut chase = Chase::new(terrain, grid, seed, detection_factor, trackers);
     let mut steps = vec![chase.step_record(0, 0.0, None)];
     for t in 1..=MAX_STEPS {
         steps.push(chase.minute(t));
@@ -644,7 +724,7 @@ mod tests {
         let grid = PlanGrid::new(&terrain);
         let mut reached = 0;
         for seed in 0..6 {
-            let e = simulate(&terrain, &grid, seed, 4.0);
+            let e = simulate(&terrain, &grid, seed, 4.0, Trackers::default());
             assert!(e.steps.iter().all(|s| !in_mountain(s.x, s.y)), "seed {seed} entered the mountain");
             assert!(
                 e.steps
@@ -657,10 +737,49 @@ mod tests {
             } else {
                 assert_eq!(e.steps.len(), MAX_STEPS + 1, "seed {seed} stopped before a hideout and before the time limit");
             }
-            let again = simulate(&terrain, &grid, seed, 4.0);
+            let again = simulate(&terrain, &grid, seed, 4.0, Trackers::default());
             assert_eq!(again.steps, e.steps, "seed {seed} is not reproducible");
         }
         assert!(reached >= 5, "only {reached} of 6 episodes reached a hideout");
+    }
+
+    #[test]
+    fn a_pursuing_helicopter_hovers_over_a_detection_once_it_is_reported() {
+        let terrain = Terrain::uniform(0.8);
+        let grid = PlanGrid::new(&terrain);
+        let trackers = Trackers { helicopters: 2, helicopter_chase: HelicopterChase::Pursue, report_delay_min: 2 };
+        let mut chase = Chase::new(&terrain, &grid, 7, 4.0, trackers);
+        assert_eq!(chase.agents.len(), SEARCH_PARTIES + 2);
+        chase.pos = (1200, 600);
+        chase.on_detection(10);
+        for t in [10, 11] {
+            chase.deliver_reports(t);
+            assert!(chase.agents.iter().all(|a| a.hover.is_none()), "told at minute {t}, before the delay");
+        }
+        chase.deliver_reports(12);
+        for a in &chase.agents {
+            let want = (a.kind == Detector::Helicopter).then_some((1200, 600));
+            assert_eq!(a.hover, want, "{:?}", a.kind);
+        }
+        // It flies there at its own speed, then stays put.
+        let heli = &mut chase.agents[SEARCH_PARTIES];
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for _ in 0..40 {
+            heli.step(&mut rng);
+        }
+        assert_eq!(heli.pos, (1200, 600));
+    }
+
+    #[test]
+    fn pursuing_helicopters_see_the_fugitive_more_often_and_a_delay_less() {
+        let terrain = Terrain::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/prisoner/forest.png")).unwrap();
+        let grid = PlanGrid::new(&terrain);
+        let rate =
+            |trackers: Trackers| (0..60).map(|seed| simulate(&terrain, &grid, seed, 4.0, trackers).detection_rate()).sum::<f64>() / 60.0;
+        let pursue = Trackers { helicopters: 2, helicopter_chase: HelicopterChase::Pursue, report_delay_min: 0 };
+        let (base, hovering, late) = (rate(Trackers::default()), rate(pursue), rate(Trackers { report_delay_min: 2, ..pursue }));
+        assert!(hovering > base + 0.1, "pursuit {hovering:.3} against intercept {base:.3}");
+        assert!(late < hovering - 0.1, "two minutes late {late:.3} against at once {hovering:.3}");
     }
 
     #[test]
