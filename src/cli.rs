@@ -421,6 +421,9 @@ enum BenchCmd {
         /// How the helicopters react to a detection.
         #[arg(long, value_enum, default_value_t = crate::domains::tracking::sim::Trackers::default().helicopter_chase)]
         helicopter_chase: crate::domains::tracking::sim::HelicopterChase,
+        /// The rule of every tracker that intercepts.
+        #[arg(long, value_enum, default_value_t = crate::domains::tracking::sim::Trackers::default().intercept)]
+        intercept: crate::domains::tracking::sim::Intercept,
         /// Minutes between a detection and the trackers acting on it.
         #[arg(long, default_value_t = crate::domains::tracking::sim::Trackers::default().report_delay_min)]
         report_delay_min: usize,
@@ -703,8 +706,8 @@ fn bench(b: BenchCmd) -> Result<ExitCode> {
                 rate,
             })?
         }
-        BenchCmd::Tracking { terrain, detection_factor, episodes, helicopters, helicopter_chase, report_delay_min } => {
-            let trackers = crate::domains::tracking::sim::Trackers { helicopters, helicopter_chase, report_delay_min };
+        BenchCmd::Tracking { terrain, detection_factor, episodes, helicopters, helicopter_chase, intercept, report_delay_min } => {
+            let trackers = crate::domains::tracking::sim::Trackers { helicopters, helicopter_chase, intercept, report_delay_min };
             crate::domains::tracking::bench(&terrain, detection_factor, episodes, trackers)?
         }
         BenchCmd::Models { device, repeat, dim, fused_training_only, torch_ref } => {

@@ -201,14 +201,16 @@ fn detection_table(sims: &[SimSummary], trackers: sim::Trackers) -> String {
     if !notes.is_empty() {
         let _ = writeln!(
             md,
-            "\nOur detection rates differ from GrAMMI's by more than five points on {}. The trackers here: {} helicopter(s), chase `{}`, detections acted on after \
-             {} min (`[simulate.trackers]`); no setting measured brings all three datasets within 3 points (docs/log, 2026-12-22: two helicopters that pursue the \
-             last detection with one minute of delay come to 14.5 / 49.1 / 78.0 %), so the world is not tuned to one dataset. Other causes: the forest map is the \
-             authors' rendered picture (ρ = G/255, dense patches 0.25 where the simulator's map has 0.2), the camera list is `original_and_more.txt` while GrAMMI's \
-             datasets report 55 known / 26 unknown cameras (unverified); GrAMMI's rates themselves are unverified in our reference.",
+            "\nOur detection rates differ from GrAMMI's by more than five points on {}. The trackers here: {} helicopter(s), helicopters that {}, the `{}` \
+             intercept rule, detections acted on after {} min (`[simulate.trackers]`). No setting of these measured brings all three datasets within 3 points of \
+             GrAMMI's (docs/log, 2026-12-22: every one that lifts Medium toward 44 % lifts High past 70 %), so the world is not tuned to one dataset. Other causes: \
+             the forest map is the authors' rendered picture (ρ = G/255, dense patches 0.25 where the simulator's map has 0.2), the camera list is \
+             `original_and_more.txt` while GrAMMI's datasets report 55 known / 26 unknown cameras (unverified); GrAMMI's rates themselves are unverified in our \
+             reference.",
             notes.join(", "),
             trackers.helicopters,
             crate::engine::util::serde_name(&trackers.helicopter_chase),
+            crate::engine::util::serde_name(&trackers.intercept),
             trackers.report_delay_min
         );
     }

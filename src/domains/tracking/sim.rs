@@ -3,9 +3,9 @@
 //! a helicopter that search, then chase the detections; static cameras. Every episode is a pure
 //! function of (seed, detection factor): the world and the policies draw from one ChaCha8 stream.
 //!
-//! Simplified on purpose (documented in ARCHITECTURE.md): the trackers' chase is one intercept
-//! rule (go to the foot of the perpendicular onto the fugitive's estimated line, then follow it)
-//! instead of the reference's chase/meet phases and buffers; the fugitive's evasion follows
+//! The trackers intercept by B4's rule with its chase and meet phases (`Intercept::Phased`;
+//! `[simulate.trackers]` also offers the earlier simplified rule, more helicopters, pursuit and
+//! a reporting delay). Simplified on purpose (ARCHITECTURE.md): the fugitive's evasion follows
 //! rules B3.1–B3.5 with one evasive heading per episode of being tracked.
 
 use std::collections::{BinaryHeap, VecDeque};
@@ -57,6 +57,23 @@ pub enum HelicopterChase {
     Pursue,
 }
 
+/// How an intercepting tracker uses the fugitive's line estimated from the last two detections.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Intercept {
+    /// Fly to the foot of the perpendicular onto the line, then along it at up to 22 cells/min
+    /// (this simulator's rule until 2026-12-22).
+    Simplified,
+    /// B4 in full (OM `plan_path_to_intercept`): within one step of the detection, go there
+    /// (and spiral around it); ahead of the fugitive, go to the foot and then chase along the
+    /// line (22 cells/min) if the fugitive passes the foot first, or meet it against the line
+    /// (8 cells/min) if the tracker is there first, each after as many full-speed minutes as
+    /// close the gap to a buffer (30 cells chasing, 200 meeting); behind it, go to the
+    /// detection and chase.
+    #[default]
+    Phased,
+}
+
 /// The trackers of a world: how many helicopters, how they chase, and how late a detection
 /// reaches them. With the detection factor these set how often the fugitive is seen. The
 /// default is the reference's balance_game world; docs/log (2026-12-22) measures the others
@@ -68,6 +85,8 @@ pub struct Trackers {
     /// helicopters").
     pub helicopters: usize,
     pub helicopter_chase: HelicopterChase,
+    /// The rule of every tracker that intercepts.
+    pub intercept: Intercept,
     /// Minutes between a detection and the trackers acting on it (0: they head for it the
     /// next minute).
     pub report_delay_min: usize,
@@ -75,7 +94,7 @@ pub struct Trackers {
 
 impl Default for Trackers {
     fn default() -> Self {
-        Self { helicopters: 1, helicopter_chase: HelicopterChase::Intercept, report_delay_min: 0 }
+        Self { helicopters: 1, helicopter_chase: HelicopterChase::Intercept, intercept: Intercept::Phased, report_delay_min: 0 }
     }
 }
 
@@ -268,11 +287,20 @@ struct Agent {
     pos: (i32, i32),
     speed: f64,
     legs: VecDeque<((i32, i32), f64)>,
-    /// After the intercept point: follow this heading (the fugitive's estimated direction).
-    follow: Option<f64>,
+    /// After the intercept point: move along the fugitive's estimated line.
+    follow: Option<Follow>,
     /// Pursuing: the last detection reported, flown to and hovered over.
     hover: Option<(i32, i32)>,
     chase: HelicopterChase,
+    intercept: Intercept,
+}
+
+/// Along the fugitive's line: the heading, full-speed minutes left, then the slow speed.
+#[derive(Debug, Clone, Copy)]
+struct Follow {
+    heading: f64,
+    fast_min: f64,
+    slow: f64,
 }
 
 fn random_free_point(rng: &mut ChaCha8Rng) -> (i32, i32) {
@@ -338,8 +366,14 @@ impl Agent {
                 return;
             }
             (dy.atan2(dx), d.min(self.speed.min(cap)))
-        } else if let Some(h) = self.follow {
-            (h, self.speed.min(22.0))
+        } else if let Some(f) = self.follow.as_mut() {
+            let speed = if f.fast_min > 0.0 {
+                f.fast_min -= 1.0;
+                self.speed
+            } else {
+                self.speed.min(f.slow)
+            };
+            (f.heading, speed)
         } else {
             return;
         };
@@ -377,6 +411,12 @@ impl Agent {
         }
         self.legs.clear();
         self.follow = None;
+        if self.intercept == Intercept::Phased {
+            if let Some(v) = velocity.filter(|v| v.0.hypot(v.1) > 1e-6) {
+                self.plan_phased(last, v);
+                return;
+            }
+        }
         match velocity {
             Some((vx, vy)) if vx.hypot(vy) > 1e-6 => {
                 let heading = vy.atan2(vx);
@@ -386,7 +426,7 @@ impl Agent {
                 let along = (ax * ux + ay * uy).max(0.0);
                 let foot = (clip(last.0 as f64 + along * ux), clip(last.1 as f64 + along * uy));
                 self.legs.push_back((foot, self.speed));
-                self.follow = Some(heading);
+                self.follow = Some(Follow { heading, fast_min: 0.0, slow: 22.0 });
             }
             _ => {
                 let mut p = last;
@@ -395,6 +435,54 @@ impl Agent {
                 }
                 self.legs.push_back((p, self.speed));
             }
+        }
+    }
+}
+
+impl Agent {
+    /// B4's intercept with its chase and meet phases (`Intercept::Phased`); `v` is the
+    /// fugitive's estimated velocity, `last` the detection.
+    fn plan_phased(&mut self, last: (i32, i32), v: (f64, f64)) {
+        let (own, speed) = (self.speed, v.0.hypot(v.1));
+        let heading = v.1.atan2(v.0);
+        // Full-speed minutes that close `gap` to `buffer` at the closing speed, less one.
+        let fast = |gap: f64, buffer: f64, closing: f64| {
+            let t = if closing > 0.0 { (gap - buffer) / closing } else { 0.0 };
+            if t > 1.0 {
+                t - 1.0
+            } else {
+                0.0
+            }
+        };
+        let to_last = dist(fp(self.pos), fp(last));
+        if to_last < own {
+            // Within a step: go there, and spiral around it on arrival.
+            self.legs.push_back((last, own));
+            return;
+        }
+        let (ux, uy) = (heading.cos(), heading.sin());
+        let along = (self.pos.0 - last.0) as f64 * ux + (self.pos.1 - last.1) as f64 * uy;
+        if along > 0.0 {
+            let foot = ((last.0 as f64 + along * ux).round(), (last.1 as f64 + along * uy).round());
+            let on_map = |c: f64| (0.0..SIZE as f64).contains(&c);
+            let cell = (clip(foot.0), clip(foot.1));
+            if !on_map(foot.0) || !on_map(foot.1) {
+                self.legs.push_back((cell, own));
+                return;
+            }
+            let to_foot = dist(fp(self.pos), foot);
+            let (t_fugitive, t_self) = (along / speed, to_foot / own);
+            self.follow = Some(if t_fugitive < t_self {
+                Follow { heading, fast_min: fast(speed * t_self - along, 30.0, own - speed), slow: 22.0 }
+            } else {
+                Follow { heading: heading + std::f64::consts::PI, fast_min: fast(along - speed * t_self, 200.0, own + speed), slow: 8.0 }
+            });
+            if to_foot > 0.0 {
+                self.legs.push_back((cell, own));
+            }
+        } else {
+            self.legs.push_back((last, own));
+            self.follow = Some(Follow { heading, fast_min: fast(speed * to_last / own, 30.0, own - speed), slow: 22.0 });
         }
     }
 }
@@ -474,7 +562,9 @@ impl<'a> Chase<'a> {
         known_cams.push(start);
         known_cams.push(known);
         let cameras = known_cams.iter().chain(world::unknown_cameras().iter()).map(|&p| (p, terrain.density(p.0, p.1))).collect();
-        let agent = |kind, pos, speed, chase| Agent { kind, pos, speed, legs: VecDeque::new(), follow: None, hover: None, chase };
+        let intercept = trackers.intercept;
+        let agent =
+            |kind, pos, speed, chase| Agent { kind, pos, speed, legs: VecDeque::new(), follow: None, hover: None, chase, intercept };
         let mut agents: Vec<Agent> = (0..SEARCH_PARTIES)
             .map(|_| agent(Detector::SearchParty, random_free_point(&mut rng), SEARCH_PARTY_SPEED, HelicopterChase::Intercept))
             .collect();
@@ -747,7 +837,7 @@ mod tests {
     fn a_pursuing_helicopter_hovers_over_a_detection_once_it_is_reported() {
         let terrain = Terrain::uniform(0.8);
         let grid = PlanGrid::new(&terrain);
-        let trackers = Trackers { helicopters: 2, helicopter_chase: HelicopterChase::Pursue, report_delay_min: 2 };
+        let trackers = Trackers { helicopters: 2, helicopter_chase: HelicopterChase::Pursue, report_delay_min: 2, ..Trackers::default() };
         let mut chase = Chase::new(&terrain, &grid, 7, 4.0, trackers);
         assert_eq!(chase.agents.len(), SEARCH_PARTIES + 2);
         chase.pos = (1200, 600);
@@ -771,13 +861,63 @@ mod tests {
     }
 
     #[test]
-    fn pursuing_helicopters_see_the_fugitive_more_often_and_a_delay_less() {
+    fn the_reference_intercept_meets_a_fugitive_it_is_ahead_of_and_chases_one_it_is_behind() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let tracker = |kind: Detector, pos, speed| Agent {
+            kind,
+            pos,
+            speed,
+            legs: VecDeque::new(),
+            follow: None,
+            hover: None,
+            chase: HelicopterChase::Intercept,
+            intercept: Intercept::Phased,
+        };
+        // The fugitive was seen at (1000, 1000) heading east at 7.5 cells/min.
+        let (last, v) = ((1000, 1000), Some((7.5, 0.0)));
+        // A helicopter ahead reaches the foot (1500, 1000) long before the fugitive: it meets it,
+        // flying west, first at full speed until 200 cells of gap are left, then at 8.
+        let mut heli = tracker(Detector::Helicopter, (1500, 1300), HELICOPTER_SPEED);
+        heli.on_detection(last, v, &mut rng);
+        assert_eq!(heli.legs.front().map(|l| l.0), Some((1500, 1000)));
+        let f = heli.follow.expect("a meet phase");
+        assert!((f.heading.cos() + 1.0).abs() < 1e-9 && f.slow == 8.0, "{f:?}");
+        let t_self = 300.0 / HELICOPTER_SPEED;
+        assert!((f.fast_min - ((500.0 - 7.5 * t_self - 200.0) / (HELICOPTER_SPEED + 7.5) - 1.0)).abs() < 1e-9, "{f:?}");
+        // Three minutes to the foot, one to turn, two at full speed (1.1 minutes: the reference
+        // flies whole minutes while any is left), then one at 8.
+        for _ in 0..7 {
+            heli.step(&mut rng);
+        }
+        assert_eq!(heli.pos, (1500 - 2 * 127 - 8, 1000));
+        // A search party ahead but slow: the fugitive passes the foot first, so it chases east.
+        let mut party = tracker(Detector::SearchParty, (1100, 1400), SEARCH_PARTY_SPEED);
+        party.on_detection(last, v, &mut rng);
+        let f = party.follow.expect("a chase phase");
+        assert!((f.heading.cos() - 1.0).abs() < 1e-9 && f.slow == 22.0 && f.fast_min == 0.0, "{f:?}");
+        // Behind the fugitive: to the detection, then along the line.
+        let mut behind = tracker(Detector::Helicopter, (600, 1000), HELICOPTER_SPEED);
+        behind.on_detection(last, v, &mut rng);
+        assert_eq!(behind.legs.front().map(|l| l.0), Some(last));
+        assert!((behind.follow.expect("a chase").heading).abs() < 1e-9);
+        // Within one step: straight there, no line to follow (a spiral starts on arrival).
+        let mut near = tracker(Detector::Helicopter, (1050, 1050), HELICOPTER_SPEED);
+        near.on_detection(last, v, &mut rng);
+        assert!(near.follow.is_none() && near.legs.front().map(|l| l.0) == Some(last));
+    }
+
+    #[test]
+    fn the_trackers_settings_move_the_detection_rate_as_they_should() {
         let terrain = Terrain::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/prisoner/forest.png")).unwrap();
         let grid = PlanGrid::new(&terrain);
         let rate =
             |trackers: Trackers| (0..60).map(|seed| simulate(&terrain, &grid, seed, 4.0, trackers).detection_rate()).sum::<f64>() / 60.0;
-        let pursue = Trackers { helicopters: 2, helicopter_chase: HelicopterChase::Pursue, report_delay_min: 0 };
-        let (base, hovering, late) = (rate(Trackers::default()), rate(pursue), rate(Trackers { report_delay_min: 2, ..pursue }));
+        let simplified = Trackers { intercept: Intercept::Simplified, ..Trackers::default() };
+        let pursue = Trackers { helicopters: 2, helicopter_chase: HelicopterChase::Pursue, ..simplified };
+        let (base, phased, hovering, late) =
+            (rate(simplified), rate(Trackers::default()), rate(pursue), rate(Trackers { report_delay_min: 2, ..pursue }));
+        // The reference's chase and meet phases keep trackers on the fugitive's line longer.
+        assert!(phased > base + 0.05, "phased {phased:.3} against simplified {base:.3}");
         assert!(hovering > base + 0.1, "pursuit {hovering:.3} against intercept {base:.3}");
         assert!(late < hovering - 0.1, "two minutes late {late:.3} against at once {hovering:.3}");
     }
