@@ -438,7 +438,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
             let (eps, drop) = simulate_split(&terrain, &grid, d, seeds, cfg.simulate.max_episode_steps, cfg.simulate.trackers);
             dropped += drop;
             if split == "train" {
-                train_rate = eps.iter().map(|e| e.detection_rate()).sum::<f64>() / eps.len().max(1) as f64;
+                train_rate = sim::mean_detection_rate(&eps);
             }
             batches.push(dataset::episodes_batch(d, split, &eps)?);
             all.extend(eps);
@@ -458,7 +458,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
             discarded_long: dropped,
             reached_hideout: all.iter().filter(|e| e.reached_hideout()).count() as u64,
             mean_minutes: all.iter().map(|e| e.steps.len() as f64).sum::<f64>() / all.len().max(1) as f64,
-            detection_rate: all.iter().map(|e| e.detection_rate()).sum::<f64>() / all.len().max(1) as f64,
+            detection_rate: sim::mean_detection_rate(&all),
             detection_rate_train: train_rate,
             seconds: t1.elapsed().as_secs_f64(),
         };
@@ -577,7 +577,7 @@ pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64, trackers: sim
         (0..episodes).into_par_iter().map(|s| sim::simulate(&terrain, &grid, s, detection_factor, trackers)).collect();
     let secs = t1.elapsed().as_secs_f64();
     let minutes: usize = eps.iter().map(|e| e.steps.len()).sum();
-    let rate = eps.iter().map(|e| e.detection_rate()).sum::<f64>() / eps.len().max(1) as f64;
+    let rate = sim::mean_detection_rate(&eps);
     println!(
         "bench tracking [detection factor {detection_factor}, {} threads]: terrain + planning grid {setup:.2} s; {episodes} episodes ({minutes} simulated minutes) in {secs:.2} s = {:.1} episodes/s, {:.0} minutes/s; detection rate {:.1} %",
         rayon::current_num_threads(),

@@ -165,6 +165,11 @@ impl Episode {
     }
 }
 
+/// The detection rate of a set of episodes: the mean of theirs (0 for none).
+pub fn mean_detection_rate(episodes: &[Episode]) -> f64 {
+    episodes.iter().map(Episode::detection_rate).sum::<f64>() / episodes.len().max(1) as f64
+}
+
 /// The evader's coarse planning grid (B3): the forest map with mountain cells at −1, min-pooled
 /// over 20 × 20 blocks, the last 8 blocks cut (114 × 114; the reference's cut of blocks, not
 /// pixels, kept), read back at 2428/114 cells per index.
@@ -343,12 +348,7 @@ impl Agent {
         if let Some(target) = self.hover {
             let d = dist(fp(self.pos), fp(target));
             if d >= 0.5 {
-                let dir = avoid_mountain(self.pos, heading_to(self.pos, target));
-                let speed = d.min(self.speed);
-                let next = (clip(self.pos.0 as f64 + speed * dir.cos()), clip(self.pos.1 as f64 + speed * dir.sin()));
-                if !in_mountain(next.0, next.1) {
-                    self.pos = next;
-                }
+                self.advance(heading_to(self.pos, target), d.min(self.speed));
             }
             return;
         }
@@ -377,14 +377,27 @@ impl Agent {
         } else {
             return;
         };
-        let dir = avoid_mountain(self.pos, dir);
+        let next = self.advance(dir, speed);
+        if self.follow.is_some() && (next.0 == 0 || next.1 == 0 || next.0 == SIZE - 1 || next.1 == SIZE - 1) {
+            self.follow = None;
+        }
+    }
+
+    /// One move of `speed` cells toward `desired`, bent around the mountain; a move into it is
+    /// not made. Returns the cell aimed at.
+    fn advance(&mut self, desired: f64, speed: f64) -> (i32, i32) {
+        let dir = avoid_mountain(self.pos, desired);
         let next = (clip(self.pos.0 as f64 + speed * dir.cos()), clip(self.pos.1 as f64 + speed * dir.sin()));
         if !in_mountain(next.0, next.1) {
             self.pos = next;
         }
-        if self.follow.is_some() && (next.0 == 0 || next.1 == 0 || next.0 == SIZE - 1 || next.1 == SIZE - 1) {
-            self.follow = None;
-        }
+        next
+    }
+
+    /// How far ahead of `last` along `heading` the tracker stands (its foot of the
+    /// perpendicular onto the fugitive's line; negative: behind the detection).
+    fn along_line(&self, last: (i32, i32), heading: f64) -> f64 {
+        (self.pos.0 - last.0) as f64 * heading.cos() + (self.pos.1 - last.1) as f64 * heading.sin()
     }
 
     fn plan_search(&mut self, rng: &mut ChaCha8Rng) {
@@ -421,9 +434,8 @@ impl Agent {
             Some((vx, vy)) if vx.hypot(vy) > 1e-6 => {
                 let heading = vy.atan2(vx);
                 let (ux, uy) = (heading.cos(), heading.sin());
-                let (ax, ay) = ((self.pos.0 - last.0) as f64, (self.pos.1 - last.1) as f64);
                 // Foot of the perpendicular from the agent onto the line, not behind the detection.
-                let along = (ax * ux + ay * uy).max(0.0);
+                let along = self.along_line(last, heading).max(0.0);
                 let foot = (clip(last.0 as f64 + along * ux), clip(last.1 as f64 + along * uy));
                 self.legs.push_back((foot, self.speed));
                 self.follow = Some(Follow { heading, fast_min: 0.0, slow: 22.0 });
@@ -461,7 +473,7 @@ impl Agent {
             return;
         }
         let (ux, uy) = (heading.cos(), heading.sin());
-        let along = (self.pos.0 - last.0) as f64 * ux + (self.pos.1 - last.1) as f64 * uy;
+        let along = self.along_line(last, heading);
         if along > 0.0 {
             let foot = ((last.0 as f64 + along * ux).round(), (last.1 as f64 + along * uy).round());
             let on_map = |c: f64| (0.0..SIZE as f64).contains(&c);
