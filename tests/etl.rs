@@ -155,9 +155,14 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
 
     // The first-step, history and spread options together: the models retrain, each card
     // carries a spread factor per future step and feature fitted on the validation windows,
-    // the encoder sees motion, and the Findings judge the first step.
+    // the encoder sees motion in each window's heading frame with its speed, and the Findings
+    // judge the first step.
     let lev = d.path().join("levers.toml");
-    let models = TINY_MODELS.replacen("[models]\n", "[models]\ntarget = \"kinematic\"\nhistory = \"motion\"\nspread = \"coverage\"\n", 1);
+    let models = TINY_MODELS.replacen(
+        "[models]\n",
+        "[models]\ntarget = \"kinematic\"\nhistory = \"motion\"\nframe = \"heading_and_speed\"\nspread = \"coverage\"\n",
+        1,
+    );
     fs::write(&lev, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{models}", s(&d.path().join("reports")))).unwrap();
     let fifth = ok(&pipeline(&["run", "forecast", "--config", s(&lev), "--store", s(&store), "--workdir", s(&work)]));
     let train = fifth.lines().find(|l| l.starts_with("train:") && l.contains(" rows in")).unwrap_or_default();
@@ -169,6 +174,8 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
         assert_eq!(spread.len() as u64, card["horizon"].as_u64().unwrap(), "{m}: one factor triple per future step");
         assert!(spread.iter().flat_map(|f| f.as_array().unwrap()).all(|v| v.as_f64().is_some_and(|v| v > 0.0 && v.is_finite())));
         assert_eq!(card["target"]["history"], "motion");
+        let frame = &card["target"]["heading"];
+        assert!(frame["speed_scale"].as_f64().is_some_and(|v| v > frame["floor_km"].as_f64().unwrap()), "{frame}");
     }
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(md.contains("First step (30 s ahead), T-CFM's MAE over constant velocity's"), "the Findings judge the first step");

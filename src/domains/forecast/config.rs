@@ -407,6 +407,12 @@ impl ForecastConfig {
             knee == 0.0 || self.models.target != crate::domains::forecast::models::target::TargetKind::Absolute,
             "models.altitude_knee_ft compresses displacements: it needs a relative target, not models.target = \"absolute\""
         );
+        anyhow::ensure!(
+            self.models.frame == crate::domains::forecast::models::target::Frame::Map
+                || self.models.target != crate::domains::forecast::models::target::TargetKind::Absolute,
+            "models.frame = \"{}\" measures each window from its last point: it needs a relative target, not models.target = \"absolute\"",
+            crate::engine::util::serde_name(&self.models.frame)
+        );
         Ok(())
     }
 
@@ -452,6 +458,10 @@ mod tests {
         );
         assert!(err("[clean]\nmax_implied_speed_ms = 0\n").contains("clean.max_implied_speed_ms must be > 0"));
         assert!(parse("[clean]\nmin_alt_m = -100\nmax_alt_m = 15000\n").is_ok());
+        // A frame measures from the last point: the absolute target has none.
+        let framed = err("[models]\ntarget = \"absolute\"\naltitude_knee_ft = 0\nframe = \"heading\"\n");
+        assert!(framed.contains("models.frame = \"heading\"") && framed.contains("needs a relative target"), "{framed}");
+        assert!(err("[models]\nframe = \"north_up\"\n").contains("north_up"));
     }
 
     #[test]

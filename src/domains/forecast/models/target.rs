@@ -74,6 +74,107 @@ pub enum FutureClock {
     Step,
 }
 
+/// The horizontal axes the target and the history are measured in (`models.frame`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Frame {
+    /// Normalised longitude and latitude.
+    #[default]
+    Map,
+    /// Along and across the last history step's track, in lengths of that step (at least
+    /// [`HEADING_FLOOR_MS`] of speed); the altitude as in `map`. A window flown the same way
+    /// in another direction or at another speed is the same window, so a model can neither
+    /// read a route off the heading nor meet a speed it never learnt: a jet at 270 m/s and
+    /// a light aircraft at 60 m/s flying straight both look like (−1, 0), (−2, 0), …
+    Heading,
+    /// `heading`, and the history carries the speed (see [`HeadingFrame::speed_scale`]).
+    HeadingAndSpeed,
+}
+
+/// `heading`: slower than this the step's length is not the unit (its direction is noise).
+pub const HEADING_FLOOR_MS: f64 = 10.0;
+
+/// `frame = "heading"`: what turns normalised lon/lat into kilometres (the normalisation's
+/// ranges) and the unit's floor.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct HeadingFrame {
+    pub lon: crate::domains::forecast::data::Range,
+    pub lat: crate::domains::forecast::data::Range,
+    /// [`HEADING_FLOOR_MS`] times the grid step, in km.
+    pub floor_km: f64,
+    /// `heading_and_speed`: the 99th percentile of the unit (km) over the train windows; the
+    /// history's speed channel is the unit over this, at most 1 (0: no speed channel). The
+    /// frame hides the speed, and how fast an aircraft flies says what it is about to do (a
+    /// slow one near the ground lands); capped, a jet faster than every training flight reads
+    /// as the fastest of them.
+    #[serde(default)]
+    pub speed_scale: f64,
+}
+
+/// One window's heading frame: its origin (the last history point, normalised), kilometres per
+/// normalised unit of lon and lat there, the track's direction and the unit length (km).
+#[derive(Debug, Clone, Copy)]
+struct WindowFrame {
+    origin: [f64; 2],
+    km: [f64; 2],
+    cos: f64,
+    sin: f64,
+    unit: f64,
+}
+
+impl HeadingFrame {
+    pub fn new(norm: &Normalisation, step_s: f64) -> Self {
+        Self { lon: norm.lon, lat: norm.lat, floor_km: HEADING_FLOOR_MS * step_s / 1000.0, speed_scale: 0.0 }
+    }
+
+    /// `models.frame` on this data (none for `map`): with `heading_and_speed`, the speed
+    /// channel's scale fitted on `windows`.
+    pub fn of_config(frame: Frame, norm: &Normalisation, step_s: f64, windows: &[Window]) -> Option<Self> {
+        match frame {
+            Frame::Map => None,
+            Frame::Heading => Some(Self::new(norm, step_s)),
+            Frame::HeadingAndSpeed => Some(Self::new(norm, step_s).with_speed(windows, norm)),
+        }
+    }
+
+    /// With the speed channel, its scale fitted on `windows`.
+    fn with_speed(self, windows: &[Window], norm: &Normalisation) -> Self {
+        let mut units: Vec<f64> = windows.iter().map(|w| self.of(&normalised(&w.history, norm)).unit).collect();
+        Self { speed_scale: quantile99(&mut units).max(self.floor_km), ..self }
+    }
+
+    fn of(&self, hist_n: &[[f64; 3]]) -> WindowFrame {
+        let n = hist_n.len();
+        let last = hist_n[n - 1];
+        let lat_deg = self.lat.denormalise(last[1]);
+        // Degrees per normalised unit times km per degree (lon shrinks with the latitude).
+        let km = [111.32 * lat_deg.to_radians().cos() / self.lon.normalise_length(1.0), 110.57 / self.lat.normalise_length(1.0)];
+        let (dx, dy) = if n >= 2 { ((last[0] - hist_n[n - 2][0]) * km[0], (last[1] - hist_n[n - 2][1]) * km[1]) } else { (0.0, 0.0) };
+        let len = dx.hypot(dy);
+        let (cos, sin) = if len > 0.0 { (dx / len, dy / len) } else { (1.0, 0.0) };
+        WindowFrame { origin: [last[0], last[1]], km, cos, sin, unit: len.max(self.floor_km) }
+    }
+}
+
+impl WindowFrame {
+    /// Normalised point → (along, across, altitude).
+    fn to(&self, p: &[f64; 3]) -> [f64; 3] {
+        let (x, y) = ((p[0] - self.origin[0]) * self.km[0], (p[1] - self.origin[1]) * self.km[1]);
+        [(x * self.cos + y * self.sin) / self.unit, (y * self.cos - x * self.sin) / self.unit, p[2]]
+    }
+
+    /// The inverse of [`Self::to`].
+    fn back(&self, q: &[f64; 3]) -> [f64; 3] {
+        let (a, c) = (q[0] * self.unit, q[1] * self.unit);
+        let (x, y) = (a * self.cos - c * self.sin, a * self.sin + c * self.cos);
+        [self.origin[0] + x / self.km[0], self.origin[1] + y / self.km[1], q[2]]
+    }
+
+    fn all(&self, pts: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        pts.iter().map(|p| self.to(p)).collect()
+    }
+}
+
 /// What the generative models learn to produce from the normalised future.
 /// `absolute` is the reference (normalised positions); `relative` is the displacement from the
 /// last history point, divided per future step and feature by `scale` (the 99th percentile of
@@ -128,14 +229,18 @@ pub struct TargetTransform {
     /// displacement in the train windows.
     #[serde(default)]
     pub velocity_scale: Vec<f64>,
+    /// `frame = "heading"`: every window's history and future are measured in its heading
+    /// frame (targets written before the choice existed: the map's axes).
+    #[serde(default)]
+    pub heading: Option<HeadingFrame>,
 }
 
 /// Per feature, the 99th percentile over `windows` of how far the oldest history point lies from
-/// the last (normalised): the scale of the history's displacement channels.
-fn oldest_scale(windows: &[Window], norm: &Normalisation) -> Vec<f64> {
+/// the last (normalised, in `target`'s frame): the scale of the history's displacement channels.
+fn oldest_scale(target: &TargetTransform, windows: &[Window], norm: &Normalisation) -> Vec<f64> {
     let mut oldest: Vec<Vec<f64>> = vec![Vec::with_capacity(windows.len()); 3];
     for w in windows {
-        let hist_n = normalised(&w.history, norm);
+        let hist_n = target.framed(&normalised(&w.history, norm));
         let (first, last) = (hist_n[0], hist_n[hist_n.len() - 1]);
         for (f, v) in oldest.iter_mut().enumerate() {
             v.push((first[f] - last[f]).abs());
@@ -159,6 +264,7 @@ impl TargetTransform {
             anchor_steps: vec![],
             history: HistoryKind::Positions,
             velocity_scale: vec![],
+            heading: None,
         }
     }
 
@@ -170,12 +276,12 @@ impl TargetTransform {
         }
         let mut step: Vec<Vec<f64>> = vec![vec![]; 3];
         for w in windows {
-            let hist_n = normalised(&w.history, norm);
+            let hist_n = self.framed(&normalised(&w.history, norm));
             for (f, v) in step.iter_mut().enumerate() {
                 v.extend(hist_n.windows(2).map(|p| (p[1][f] - p[0][f]).abs()));
             }
         }
-        let history_scale = if self.history_scale.is_empty() { oldest_scale(windows, norm) } else { self.history_scale.clone() };
+        let history_scale = if self.history_scale.is_empty() { oldest_scale(&self, windows, norm) } else { self.history_scale.clone() };
         Self { history: kind, velocity_scale: step.iter_mut().map(|v| quantile99(v).max(1e-4)).collect(), history_scale, ..self }
     }
 
@@ -228,20 +334,39 @@ impl TargetTransform {
     /// (`models.kinematic_anchor_steps`; 0: it never fades, so a zero sample flies constant
     /// velocity to the horizon). Other kinds ignore it.
     pub fn anchored(kind: TargetKind, anchor: usize, windows: &[Window], norm: &Normalisation) -> Self {
-        match kind {
-            TargetKind::Absolute => Self::absolute(),
-            TargetKind::Relative => Self::absolute().fitted(windows, norm),
-            TargetKind::Residual => Self { velocity_steps: 2, ..Self::absolute() }.fitted(windows, norm),
-            TargetKind::Increments => Self { increments: true, ..Self::absolute() }.fitted(windows, norm),
-            TargetKind::IncrementsPosition => Self { increments: true, altitude_relative: true, ..Self::absolute() }.fitted(windows, norm),
+        Self::built(kind, anchor, None, windows, norm)
+    }
+
+    /// [`Self::anchored`], measured in each window's heading frame with `heading` (the
+    /// absolute target has no frame: it ignores it).
+    pub fn built(kind: TargetKind, anchor: usize, heading: Option<HeadingFrame>, windows: &[Window], norm: &Normalisation) -> Self {
+        let base = match kind {
+            TargetKind::Absolute => return Self::absolute(),
+            TargetKind::Relative => Self::absolute(),
+            TargetKind::Residual => Self { velocity_steps: 2, ..Self::absolute() },
+            TargetKind::Increments => Self { increments: true, ..Self::absolute() },
+            TargetKind::IncrementsPosition => Self { increments: true, altitude_relative: true, ..Self::absolute() },
             TargetKind::Kinematic => Self {
                 increments: true,
                 altitude_relative: true,
                 velocity_steps: 1,
                 anchor_steps: vec![anchor, anchor, KINEMATIC_ALTITUDE_STEPS],
                 ..Self::absolute()
-            }
-            .fitted(windows, norm),
+            },
+        };
+        Self { heading, ..base }.fitted(windows, norm)
+    }
+
+    /// This window's heading frame (none on the map's axes).
+    fn window_frame(&self, hist_n: &[[f64; 3]]) -> Option<WindowFrame> {
+        self.heading.as_ref().filter(|_| !hist_n.is_empty()).map(|h| h.of(hist_n))
+    }
+
+    /// The normalised history in its own frame (unchanged on the map's axes).
+    fn framed(&self, hist_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        match self.window_frame(hist_n) {
+            Some(wf) => wf.all(hist_n),
+            None => hist_n.to_vec(),
         }
     }
 
@@ -295,14 +420,19 @@ impl TargetTransform {
         let mut abs: Vec<Vec<Vec<f64>>> = vec![vec![Vec::with_capacity(windows.len()); 3]; h];
         for w in windows {
             let hist_n = normalised(&w.history, norm);
-            for (j, d) in self.displacements(&hist_n, &normalised(&w.future, norm)).into_iter().enumerate() {
+            let (hist_f, fut_f) = match self.window_frame(&hist_n) {
+                Some(wf) => (wf.all(&hist_n), wf.all(&normalised(&w.future, norm))),
+                None => (hist_n, normalised(&w.future, norm)),
+            };
+            for (j, d) in self.displacements(&hist_f, &fut_f).into_iter().enumerate() {
                 for f in 0..3 {
                     abs[j][f].push(d[f].abs());
                 }
             }
         }
         let scale: Vec<[f64; 3]> = abs.into_iter().map(|mut per| [0, 1, 2].map(|f| quantile99(&mut per[f]).max(1e-4))).collect();
-        Self { relative: true, scale, history_scale: oldest_scale(windows, norm), clock: FutureClock::None, ..self }
+        let history_scale = oldest_scale(&self, windows, norm);
+        Self { relative: true, scale, history_scale, clock: FutureClock::None, ..self }
     }
 
     /// The unscaled targets of one window: each normalised future step minus where it is
@@ -332,6 +462,14 @@ impl TargetTransform {
         if !self.relative {
             return fut_n.to_vec();
         }
+        match self.window_frame(hist_n) {
+            Some(wf) => self.encode_framed(&wf.all(hist_n), &wf.all(fut_n)),
+            None => self.encode_framed(hist_n, fut_n),
+        }
+    }
+
+    /// [`Self::encode_future`] of a history and future already in their frame.
+    fn encode_framed(&self, hist_n: &[[f64; 3]], fut_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
         let mut d = self.displacements(hist_n, fut_n);
         for (j, v) in d.iter_mut().enumerate() {
             for f in 0..3 {
@@ -344,6 +482,14 @@ impl TargetTransform {
     /// Model space → the normalised future; `y(j, f)` is step j's feature f. With
     /// `increments` the positions are the running sum of the decoded steps.
     pub fn decode_future(&self, hist_n: &[[f64; 3]], h: usize, y: impl Fn(usize, usize) -> f64) -> Vec<[f64; 3]> {
+        match self.window_frame(hist_n).filter(|_| self.relative) {
+            Some(wf) => self.decode_framed(&wf.all(hist_n), h, y).iter().map(|q| wf.back(q)).collect(),
+            None => self.decode_framed(hist_n, h, y),
+        }
+    }
+
+    /// [`Self::decode_future`] into the history's frame.
+    fn decode_framed(&self, hist_n: &[[f64; 3]], h: usize, y: impl Fn(usize, usize) -> f64) -> Vec<[f64; 3]> {
         let mut out: Vec<[f64; 3]> = Vec::with_capacity(h);
         for j in 0..h {
             let step = [0, 1, 2].map(|f| {
@@ -393,17 +539,45 @@ impl TargetTransform {
     }
 
     /// Features per history step the encoder sees: 3 (positions), 6 (displacement |
-    /// position) or, with `motion`, 7 (displacement | velocity | altitude).
+    /// position) or, with `motion`, 7 (displacement | velocity | altitude);
+    /// `heading_and_speed` adds the speed channel.
     pub fn history_features(&self) -> usize {
-        match (self.history, self.history_scale.is_empty()) {
+        let framed = match (self.history, self.history_scale.is_empty()) {
             (HistoryKind::Motion, _) => 7,
             (HistoryKind::Positions, true) => 3,
             (HistoryKind::Positions, false) => 6,
-        }
+        };
+        // `heading_and_speed`: and the speed channel.
+        framed + usize::from(self.speed_channel().is_some())
     }
 
     /// Appends one window's encoder input: `hist_n` normalised positions, oldest first.
     pub fn encode_history(&self, hist_n: &[[f64; 3]], out: &mut Vec<f32>) {
+        match (self.window_frame(hist_n), self.speed_channel()) {
+            (Some(wf), Some(scale)) => {
+                let speed = (wf.unit / scale).min(1.0) as f32;
+                let start = out.len();
+                self.encode_history_framed(&wf.all(hist_n), out);
+                // The speed channel after each point's others.
+                let per = self.history_features() - 1;
+                let framed: Vec<f32> = out.split_off(start);
+                for p in framed.chunks(per) {
+                    out.extend_from_slice(p);
+                    out.push(speed);
+                }
+            }
+            (Some(wf), None) => self.encode_history_framed(&wf.all(hist_n), out),
+            (None, _) => self.encode_history_framed(hist_n, out),
+        }
+    }
+
+    /// `heading_and_speed`: the speed channel's scale.
+    fn speed_channel(&self) -> Option<f64> {
+        self.heading.as_ref().map(|h| h.speed_scale).filter(|&s| s > 0.0)
+    }
+
+    /// [`Self::encode_history`] of a history already in its frame.
+    fn encode_history_framed(&self, hist_n: &[[f64; 3]], out: &mut Vec<f32>) {
         let Some(last) = hist_n.last() else { return };
         for (i, p) in hist_n.iter().enumerate() {
             if !self.history_scale.is_empty() {
@@ -602,5 +776,76 @@ mod tests {
         pos.encode_history(&normalised(&moved.history, &norm), &mut c);
         assert_eq!(c.len(), 10 * 6);
         assert_eq!(pos.with_history(HistoryKind::Positions, &ws, &norm), TargetTransform::of(TargetKind::Kinematic, &ws, &norm));
+    }
+
+    /// `frame = "heading"`: a window turned to another heading and flown 3× faster (in
+    /// kilometres about its last point) has the same history channels but its speed and the
+    /// same targets, a zero sample with a never-fading anchor flies constant velocity, and
+    /// futures come back exactly.
+    #[test]
+    fn the_heading_frame_hides_direction_and_speed() {
+        let (ws, norm) = windows();
+        let heading = HeadingFrame::new(&norm, 30.0);
+        let with_speed = HeadingFrame::of_config(Frame::HeadingAndSpeed, &norm, 30.0, &ws);
+        let t = TargetTransform::built(TargetKind::Kinematic, 0, with_speed, &ws, &norm).with_history(HistoryKind::Motion, &ws, &norm);
+        let plain = TargetTransform::built(TargetKind::Kinematic, 0, Some(heading.clone()), &ws, &norm).with_history(
+            HistoryKind::Motion,
+            &ws,
+            &norm,
+        );
+        assert_eq!(plain.history_features(), 7);
+        let h = ws[0].future.len();
+        for w in ws.iter().step_by(7) {
+            let hist_n = normalised(&w.history, &norm);
+            let fut_n = normalised(&w.future, &norm);
+            // The same window turned by 2 rad and flown 3× faster, about its last point.
+            let wf = heading.of(&hist_n);
+            let (c, s) = (2f64.cos(), 2f64.sin());
+            let turn = |p: &[f64; 3]| {
+                let (x, y) = ((p[0] - wf.origin[0]) * wf.km[0], (p[1] - wf.origin[1]) * wf.km[1]);
+                let (x, y) = (3.0 * (x * c - y * s), 3.0 * (x * s + y * c));
+                [wf.origin[0] + x / wf.km[0], wf.origin[1] + y / wf.km[1], p[2]]
+            };
+            let (hist_t, fut_t): (Vec<_>, Vec<_>) = (hist_n.iter().map(turn).collect(), fut_n.iter().map(turn).collect());
+            let (mut a, mut b) = (vec![], vec![]);
+            t.encode_history(&hist_n, &mut a);
+            t.encode_history(&hist_t, &mut b);
+            assert_eq!(a.len(), 10 * 8);
+            // Without the speed channel the two histories are the same.
+            let (mut pa, mut pb) = (vec![], vec![]);
+            plain.encode_history(&hist_n, &mut pa);
+            plain.encode_history(&hist_t, &mut pb);
+            assert!(pa.iter().zip(&pb).all(|(x, y)| (x - y).abs() < 1e-4) && pa.len() == 70);
+            for (x, y) in a.chunks(8).zip(b.chunks(8)) {
+                assert!(x[..7].iter().zip(&y[..7]).all(|(x, y)| (x - y).abs() < 1e-4), "history channels differ");
+                // The speed channel: the unit over the train windows' 99th percentile, capped at 1.
+                let scale = t.heading.as_ref().unwrap().speed_scale;
+                assert!((x[7] as f64 - (wf.unit / scale).min(1.0)).abs() < 1e-6);
+                assert!((y[7] as f64 - (3.0 * wf.unit / scale).min(1.0)).abs() < 1e-6);
+            }
+            let (ea, eb) = (t.encode_future(&hist_n, &fut_n), t.encode_future(&hist_t, &fut_t));
+            assert!(ea.iter().zip(&eb).all(|(x, y)| (0..3).all(|f| (x[f] - y[f]).abs() < 1e-6)), "targets differ");
+            let back = t.decode_future(&hist_t, h, |j, f| eb[j][f]);
+            assert!(back.iter().zip(&fut_t).all(|(x, y)| (0..3).all(|f| (x[f] - y[f]).abs() < 1e-9)), "round trip");
+            let n = hist_n.len();
+            let zero = t.decode_future(&hist_n, h, |_, _| 0.0);
+            for (j, p) in zero.iter().enumerate() {
+                for f in 0..2 {
+                    let want = hist_n[n - 1][f] + (j + 1) as f64 * (hist_n[n - 1][f] - hist_n[n - 2][f]);
+                    assert!((p[f] - want).abs() < 1e-9, "step {j} feature {f}: {} against {want}", p[f]);
+                }
+            }
+        }
+        // On the map's axes the turned copy is another window.
+        let map = TargetTransform::of(TargetKind::Kinematic, &ws, &norm).with_history(HistoryKind::Motion, &ws, &norm);
+        let hist_n = normalised(&ws[0].history, &norm);
+        let moved: Vec<[f64; 3]> = hist_n.iter().map(|p| [2.0 * p[0], 2.0 * p[1], p[2]]).collect();
+        let (mut a, mut b) = (vec![], vec![]);
+        map.encode_history(&hist_n, &mut a);
+        map.encode_history(&moved, &mut b);
+        assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-3));
+        // The absolute target has no frame.
+        assert_eq!(TargetTransform::built(TargetKind::Absolute, 0, Some(heading), &ws, &norm), TargetTransform::absolute());
+        assert_eq!(map.history_features(), 7);
     }
 }

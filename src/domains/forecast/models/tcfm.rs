@@ -60,6 +60,9 @@ pub struct ModelsConfig {
     /// What the history encoder sees: "positions" (the reference's, with displacements beside
     /// them for relative targets) or "motion" (no longitude or latitude), see [`super::target::HistoryKind`].
     pub history: super::target::HistoryKind,
+    /// "map" (normalised lon/lat) or "heading" (along and across the last step's track, in
+    /// lengths of that step), see [`super::target::Frame`].
+    pub frame: super::target::Frame,
     /// "none" (as sampled) or "fitted": the samples' spread about their mean scaled per step
     /// and feature to the validation flights' errors, see [`super::spread`].
     pub spread: super::spread::Spread,
@@ -121,10 +124,12 @@ impl ModelsConfig {
         let part = if later == Default::default() { Part::Plain(knee) } else { Part::Augmented(knee, later) };
         // And the anchor: at its first length (or without the kinematic target) as before.
         let anchored = self.target == super::target::TargetKind::Kinematic && self.kinematic_anchor_steps != super::target::KINEMATIC_STEPS;
-        if anchored {
-            Part::Augmented(part, Some(self.kinematic_anchor_steps))
-        } else {
+        let part = if anchored { Part::Augmented(part, Some(self.kinematic_anchor_steps)) } else { Part::Plain(part) };
+        // And the frame: on the map's axes as before.
+        if self.frame == super::target::Frame::Map {
             Part::Plain(part)
+        } else {
+            Part::Augmented(part, Some(self.frame))
         }
     }
 
@@ -190,6 +195,7 @@ impl ModelsConfig {
                 augment_speed_max: 2.0,
                 kinematic_anchor_steps: super::target::KINEMATIC_STEPS,
                 history: Default::default(),
+                frame: Default::default(),
                 spread: Default::default(),
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
@@ -241,6 +247,12 @@ impl ModelsConfig {
                 augment_speed_max: 2.0,
                 kinematic_anchor_steps: super::target::KINEMATIC_STEPS,
                 history: super::target::HistoryKind::Motion,
+                // Judged (2026-12-22, docs/log.md; savan + ga validation flights, training
+                // seeds 0 and 1, then the same models on Paris and n202ga): each window in its
+                // heading frame with the speed channel, against the map's axes: the first step
+                // 0.88 / 0.86 → 0.69 / 0.64× constant velocity's on lon / lat; on n202ga's
+                // flights T-CFM's ADE 75 → 51–58 km, on Paris 13.6 → 11.9–12.8 km.
+                frame: super::target::Frame::HeadingAndSpeed,
                 spread: super::spread::Spread::Coverage,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
@@ -400,6 +412,7 @@ mod tests {
             altitude_knee_ft: 0.0,
             history: Default::default(),
             spread: Default::default(),
+            frame: super::super::target::Frame::Map,
             ..ModelsConfig::profile(Profile::Quick)
         };
         let before_the_option =
@@ -428,6 +441,11 @@ mod tests {
         assert_eq!(text(&ModelsConfig { kinematic_anchor_steps: 0, ..inc.clone() }.training_part()), text(&inc.training_part()));
         let knee = ModelsConfig { altitude_knee_ft: 1000.0, ..q.clone() };
         assert!(text(&knee.training_part()) != text(&q.training_part()), "a knee retrains");
+        // Each frame retrains.
+        let framed = [super::super::target::Frame::Heading, super::super::target::Frame::HeadingAndSpeed]
+            .map(|frame| text(&ModelsConfig { frame, ..kq.clone() }.training_part()));
+        let map = text(&ModelsConfig { frame: super::super::target::Frame::Map, ..kq.clone() }.training_part());
+        assert!(framed[0] != map && framed[1] != map && framed[0] != framed[1]);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 
 use super::window::{read_windows, turned_copies, WindowMetadata};
 use crate::domains::forecast::data::{Augment, Window};
-use crate::domains::forecast::models::target::{unet_for, window_set, TargetTransform};
+use crate::domains::forecast::models::target::{unet_for, window_set, HeadingFrame, TargetTransform};
 use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
 use crate::engine::models::card::{train_families, Families};
 use crate::engine::models::Generative;
@@ -110,7 +110,8 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show
         train_w.extend(turned);
     }
     let val_w = read_windows(&window_dir.join("val.parquet"))?;
-    let target = TargetTransform::anchored(cfg.target, cfg.kinematic_anchor_steps, &train_w, &norm)
+    let heading = HeadingFrame::of_config(cfg.frame, &norm, meta.step_s as f64, &train_w);
+    let target = TargetTransform::built(cfg.target, cfg.kinematic_anchor_steps, heading, &train_w, &norm)
         .with_altitude_knee(cfg.altitude_knee_ft / crate::domains::forecast::metrics::FT_PER_M, &train_w, &norm)
         .with_history(cfg.history, &train_w, &norm)
         .with_clock(cfg.clock);
