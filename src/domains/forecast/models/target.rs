@@ -147,7 +147,10 @@ impl HeadingFrame {
         let n = hist_n.len();
         let last = hist_n[n - 1];
         let lat_deg = self.lat.denormalise(last[1]);
-        // Degrees per normalised unit times km per degree (lon shrinks with the latitude).
+        // Degrees per normalised unit times km per degree (lon shrinks with the latitude): a
+        // local equirectangular plane, not geodesic, because the map must invert exactly; it is
+        // a representation, so its ~1 % distortion 100 km north or south only blurs the
+        // invariance, never a decoded position.
         let km = [111.32 * lat_deg.to_radians().cos() / self.lon.normalise_length(1.0), 110.57 / self.lat.normalise_length(1.0)];
         let (dx, dy) = if n >= 2 { ((last[0] - hist_n[n - 2][0]) * km[0], (last[1] - hist_n[n - 2][1]) * km[1]) } else { (0.0, 0.0) };
         let len = dx.hypot(dy);
