@@ -365,6 +365,14 @@ impl TargetTransform {
         self.heading.as_ref().filter(|_| !hist_n.is_empty()).map(|h| h.of(hist_n))
     }
 
+    /// A normalised history and its future in the history's frame (unchanged on the map's axes).
+    fn framed_pair(&self, hist_n: &[[f64; 3]], fut_n: &[[f64; 3]]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+        match self.window_frame(hist_n) {
+            Some(wf) => (wf.all(hist_n), wf.all(fut_n)),
+            None => (hist_n.to_vec(), fut_n.to_vec()),
+        }
+    }
+
     /// The normalised history in its own frame (unchanged on the map's axes).
     fn framed(&self, hist_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
         match self.window_frame(hist_n) {
@@ -422,11 +430,7 @@ impl TargetTransform {
         // window's targets (a maximum made T-CFM's near-term altitude noisy).
         let mut abs: Vec<Vec<Vec<f64>>> = vec![vec![Vec::with_capacity(windows.len()); 3]; h];
         for w in windows {
-            let hist_n = normalised(&w.history, norm);
-            let (hist_f, fut_f) = match self.window_frame(&hist_n) {
-                Some(wf) => (wf.all(&hist_n), wf.all(&normalised(&w.future, norm))),
-                None => (hist_n, normalised(&w.future, norm)),
-            };
+            let (hist_f, fut_f) = self.framed_pair(&normalised(&w.history, norm), &normalised(&w.future, norm));
             for (j, d) in self.displacements(&hist_f, &fut_f).into_iter().enumerate() {
                 for f in 0..3 {
                     abs[j][f].push(d[f].abs());
@@ -465,15 +469,8 @@ impl TargetTransform {
         if !self.relative {
             return fut_n.to_vec();
         }
-        match self.window_frame(hist_n) {
-            Some(wf) => self.encode_framed(&wf.all(hist_n), &wf.all(fut_n)),
-            None => self.encode_framed(hist_n, fut_n),
-        }
-    }
-
-    /// [`Self::encode_future`] of a history and future already in their frame.
-    fn encode_framed(&self, hist_n: &[[f64; 3]], fut_n: &[[f64; 3]]) -> Vec<[f64; 3]> {
-        let mut d = self.displacements(hist_n, fut_n);
+        let (hist_f, fut_f) = self.framed_pair(hist_n, fut_n);
+        let mut d = self.displacements(&hist_f, &fut_f);
         for (j, v) in d.iter_mut().enumerate() {
             for f in 0..3 {
                 v[f] = self.compress(j, f, v[f]);
@@ -556,21 +553,12 @@ impl TargetTransform {
 
     /// Appends one window's encoder input: `hist_n` normalised positions, oldest first.
     pub fn encode_history(&self, hist_n: &[[f64; 3]], out: &mut Vec<f32>) {
-        match (self.window_frame(hist_n), self.speed_channel()) {
-            (Some(wf), Some(scale)) => {
-                let speed = (wf.unit / scale).min(1.0) as f32;
-                let start = out.len();
-                self.encode_history_framed(&wf.all(hist_n), out);
-                // The speed channel after each point's others.
-                let per = self.history_features() - 1;
-                let framed: Vec<f32> = out.split_off(start);
-                for p in framed.chunks(per) {
-                    out.extend_from_slice(p);
-                    out.push(speed);
-                }
+        match self.window_frame(hist_n) {
+            Some(wf) => {
+                let speed = self.speed_channel().map(|scale| (wf.unit / scale).min(1.0) as f32);
+                self.encode_history_framed(&wf.all(hist_n), speed, out)
             }
-            (Some(wf), None) => self.encode_history_framed(&wf.all(hist_n), out),
-            (None, _) => self.encode_history_framed(hist_n, out),
+            None => self.encode_history_framed(hist_n, None, out),
         }
     }
 
@@ -579,8 +567,9 @@ impl TargetTransform {
         self.heading.as_ref().map(|h| h.speed_scale).filter(|&s| s > 0.0)
     }
 
-    /// [`Self::encode_history`] of a history already in its frame.
-    fn encode_history_framed(&self, hist_n: &[[f64; 3]], out: &mut Vec<f32>) {
+    /// [`Self::encode_history`] of a history already in its frame; `speed`, the speed channel
+    /// after each point's others.
+    fn encode_history_framed(&self, hist_n: &[[f64; 3]], speed: Option<f32>, out: &mut Vec<f32>) {
         let Some(last) = hist_n.last() else { return };
         for (i, p) in hist_n.iter().enumerate() {
             if !self.history_scale.is_empty() {
@@ -595,6 +584,7 @@ impl TargetTransform {
                     out.push(p[2] as f32);
                 }
             }
+            out.extend(speed);
         }
     }
 }
