@@ -1947,6 +1947,48 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     let bad = pipeline(&["run", "planning", "--config", s(&cfg), "--maze", "huge"]);
     let why = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && why.contains("unknown maze \"huge\"") && why.contains("`large`") && why.contains("`all`"), "{why}");
+
+    // The published planners and the ablation on U-Maze: Diffuser's path windows are cut beside
+    // the trip windows, every variant is planned on the main episodes, its change against its
+    // family's published planner is the mean of the per-episode differences, and the report
+    // judges the paper's claims.
+    let text = fs::read_to_string(&cfg).unwrap() + "\n[ablation]\nmazes = [\"umaze\"]\n";
+    fs::write(&cfg, text).unwrap();
+    let fourth = ok(&pipeline(&["run", "planning", "--config", s(&cfg)]));
+    assert!(fourth.contains("umaze_paths_train") && fourth.contains("ablation/ref+trip_windows"), "{fourth}");
+    let paths = python(
+        "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); print(len(t) > 0, all(r['stream_rows'] == r['horizon'] for r in t))",
+        &[s(&work.join("window/umaze/paths/train.parquet"))],
+    );
+    assert_eq!(paths, "True True", "Diffuser's windows are H-step stretches: {paths}");
+    let a = python(
+        "import duckdb,sys; c=duckdb.connect(); e,m=sys.argv[1:]; \
+         print(sorted({r[0] for r in c.execute(f\"select distinct model from read_parquet('{m}') where study = 'main' and metric = 'score'\").fetchall()})); \
+         print(c.execute(f\"select count(*) from read_parquet('{m}') where study = 'steps_study' and metric = 'score' and model in ('tcfm_ref', 'diffuser_ref')\").fetchone()[0]); \
+         print(*c.execute(f\"select count(*), bool_and(abs(a.d - b.value) < 1e-9) from (select v.task, v.model, v.sampling_steps, avg(v.score - r.score) d from read_parquet('{e}') v join read_parquet('{e}') r on r.task = v.task and r.episode = v.episode and r.sampling_steps = v.sampling_steps and r.model = (case when v.model like 'tcfm%' then 'tcfm_ref' else 'diffuser_ref' end) where v.model like '%+%' group by all) a join read_parquet('{m}') b using (task, model, sampling_steps) where b.metric = 'score_change'\").fetchone()); \
+         print(c.execute(f\"select count(*) from read_parquet('{m}') where metric = 'score_vs_expert' and model = 'tcfm_ref' and value is not null\").fetchone()[0])",
+        &[s(&work.join("evaluate/episodes.parquet")), s(&work.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(
+        a,
+        "['ddpm', 'diffuser_ref', 'diffuser_ref+context_channels', 'diffuser_ref+one_step_draws', 'diffuser_ref+trip_windows', 'expert', 'retrieval', 'tcfm', 'tcfm_ref', 'tcfm_ref+context_channels', 'tcfm_ref+data_prediction', 'tcfm_ref+one_step_draws', 'tcfm_ref+trip_windows']\n4\n28 True\n4",
+        "ablation rows: {a}"
+    );
+    let md = fs::read_to_string(work.join("report/report.md")).unwrap();
+    for want in [
+        "## The paper's claims, checked",
+        "| Diffuser collapses at N = 1 and T-CFM does not",
+        "| T-CFM at N = 1 matches Diffuser at N = T",
+        "## The paper's Table IV beside ours",
+        "| umaze | single | paper: Diffuser, T-CFM (N = 256) | 50.7 ± 6.7 | 106.7 ± 2.7 | 112.5 ± 11.2 | 122.1 ± 1.4 |",
+        "## Ablation: the published planners",
+        "| `tcfm_ref+data_prediction` | + data_prediction |",
+    ] {
+        assert!(md.contains(want), "the report lacks {want:?}: {md}");
+    }
+    // Each claim line ends with a verdict.
+    let verdicts = md.lines().filter(|l| l.starts_with("| Diffuser collapses") || l.starts_with("| T-CFM at N = 1")).count();
+    assert_eq!(verdicts, 4, "two claims on U-Maze, each task: {md}");
 }
 
 /// Every flag and argument of every command says what it is for in `--help`.

@@ -108,6 +108,15 @@ pub enum PlanWindows {
 }
 
 impl PlanWindows {
+    /// Its serde name: the folder of its windows where a maze cuts more than one kind.
+    pub fn name(self) -> &'static str {
+        match self {
+            PlanWindows::Paths => "paths",
+            PlanWindows::Trips => "trips",
+            PlanWindows::TripsStretched => "trips_stretched",
+        }
+    }
+
     /// For the report.
     pub fn describe(self) -> &'static str {
         match self {

@@ -5,6 +5,7 @@
 //! (plan velocity − velocity). Rows: normalised score (mean and standard error over episodes)
 //! per maze, task, model and sampling steps, and time per plan.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -16,6 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::ablation;
 use super::dataset::{self, TRANSITION};
 use super::maze::{Maze, MazeKind, State};
 use super::{expert, mean_se, ModelCard, PlanningConfig, Task};
@@ -29,15 +31,23 @@ use crate::engine::stage::StageSummary;
 /// A trained planning U-Net (fused CPU path on flex).
 pub struct Planner {
     pub model: Generative,
+    /// Its rows' model name: the family's (`tcfm`, `ddpm`), or a published planner's or an
+    /// ablation variant's (`tcfm_ref`, `diffuser_ref+trip_windows`, …).
+    pub name: String,
     pub card: ModelCard,
     unet: TrainedUnet,
 }
 
 impl Planner {
+    /// The main `model` of a maze, trained under `train_dir`.
     pub fn load(cfg: &PlanningConfig, train_dir: &Path, maze: MazeKind, model: Generative) -> Result<Self> {
-        let dir = train_dir.join(maze.name()).join(model.name());
-        let (card, unet) = crate::engine::models::card::load(&dir, cfg.models.device, cfg.models.eval_batch)?;
-        Ok(Self { model, card, unet })
+        Self::load_set(cfg, &train_dir.join(maze.name()), model, model.name().into())
+    }
+
+    /// The `model` family of the set trained into `set_dir` (a maze's folder, or a variant's).
+    fn load_set(cfg: &PlanningConfig, set_dir: &Path, model: Generative, name: String) -> Result<Self> {
+        let (card, unet) = crate::engine::models::card::load(&set_dir.join(model.name()), cfg.models.device, cfg.models.eval_batch)?;
+        Ok(Self { model, name, card, unet })
     }
 
     /// The most sampling steps this model takes (DDPM: its T; T-CFM: the same, for the comparison).
@@ -198,7 +208,7 @@ pub fn steps_in_wall(maze: &Maze, plan: &[[f64; TRANSITION]]) -> usize {
 pub const KEYS: [KeyColumn; 4] = [
     ("maze", "the maze: umaze, medium or large"),
     ("task", "single (the layout's fixed goal, Maze2D) or multi (a random goal, Multi2D)"),
-    ("study", "main (the table's rows) or steps_study"),
+    ("study", "main (the table's rows), steps_study, or ablation (each variant's change against its family's published planner)"),
     ("episodes", "evaluation episodes the row averages over"),
 ];
 
@@ -206,8 +216,12 @@ pub const KEYS: [KeyColumn; 4] = [
 /// `episodes`, aggregate `episodes`: one plan each), `score_se` (its standard error),
 /// `seconds_per_plan`, `through_wall_share` (the share of plans whose path enters a wall
 /// square, see [`steps_in_wall`]) or `in_wall_step_share` (the mean share of a plan's steps
-/// inside one). `model` is `tcfm`, `ddpm`, `retrieval` (the expert's nearest windows) or
-/// `expert` (D4RL's controller on the true maze: no plan).
+/// inside one), `score_vs_expert` (100 × Σ score / Σ the expert's on the same episodes, with
+/// `score_vs_expert_se`), or in study `ablation` `score_change` (the mean change against the
+/// family's published planner at the same N, paired by episode, with `score_change_se`).
+/// `model` is `tcfm`, `ddpm`, `tcfm_ref` / `diffuser_ref` (the published planners) or one of
+/// their one-departure variants (`tcfm_ref+context_channels`, …), `retrieval` (the expert's
+/// nearest windows) or `expert` (D4RL's controller on the true maze: no plan).
 #[allow(clippy::too_many_arguments)]
 pub fn plan_row(
     maze: MazeKind,
@@ -238,7 +252,8 @@ pub fn plan_row(
 /// The unit of a planning metric row.
 pub fn unit(r: &MetricRow) -> &'static str {
     match r.metric.as_str() {
-        "score" | "score_se" => "normalised_score",
+        "score" | "score_se" | "score_change" | "score_change_se" => "normalised_score",
+        "score_vs_expert" | "score_vs_expert_se" => "percent_of_expert",
         "seconds_per_plan" => "s",
         _ => "share",
     }
@@ -401,7 +416,7 @@ fn steps_study_and_maps(
     for p in planners {
         for &n in cfg.evaluate.steps_study.iter().filter(|&&n| n <= p.max_steps()) {
             let sc = score(maze, p, study, n, seed)?;
-            rows.extend(score_rows(k, Task::Single, p.model.name(), n, seed, "steps_study", &sc.scores, Some(sc.seconds_per_plan)));
+            rows.extend(score_rows(k, Task::Single, &p.name, n, seed, "steps_study", &sc.scores, Some(sc.seconds_per_plan)));
         }
     }
     for e in eps.iter().take(cfg.evaluate.map_episodes) {
@@ -409,9 +424,9 @@ fn steps_study_and_maps(
         let mut drawn = |model: &str, n: usize, sc: Scored| {
             plans.push((model.to_string(), n, sc.plans[0].iter().map(|x| [x[2], x[3]]).collect(), sc.paths[0].clone()))
         };
-        for p in planners {
+        for p in planners.iter().filter(|p| p.name == p.model.name()) {
             for n in [1, 2] {
-                drawn(p.model.name(), n, score(maze, p, std::slice::from_ref(e), n, seed)?);
+                drawn(&p.name, n, score(maze, p, std::slice::from_ref(e), n, seed)?);
             }
         }
         if let Some(r) = retrieval {
@@ -523,7 +538,7 @@ fn main_study(
                     let scores: Vec<f64> = expert.into_iter().map(|(sc, _)| sc).collect();
                     return Ok(score_rows(k, task, "expert", 0, seed, "main", &scores, None));
                 }
-                Planning::Unet(p, n) => (p.model.name(), *n, score(maze, p, &eps, *n, seed)?),
+                Planning::Unet(p, n) => (p.name.as_str(), *n, score(maze, p, &eps, *n, seed)?),
                 Planning::Retrieval(r) => {
                     let t1 = std::time::Instant::now();
                     let plans = eps.par_iter().map(|e| r.plan(e.start.obs(), e.goal)).collect();
@@ -547,19 +562,109 @@ fn main_study(
     )
 }
 
+/// A maze's planners: the main models, then (ablation mazes) the published planners and each
+/// variant's families.
+fn load_planners(cfg: &PlanningConfig, train_dir: &Path, k: MazeKind) -> Result<Vec<Planner>> {
+    let mut planners: Vec<Planner> = Generative::ALL.iter().map(|&g| Planner::load(cfg, train_dir, k, g)).collect::<Result<_>>()?;
+    if ablation::mazes(cfg).contains(&k) {
+        for v in ablation::Variant::all(ablation::Settings::of(cfg)) {
+            for g in v.models() {
+                planners.push(Planner::load_set(cfg, &train_dir.join(v.set_name(k)), g, v.model_name(g))?);
+            }
+        }
+    }
+    Ok(planners)
+}
+
+/// Rows from the main study's episodes of one maze and task: each planner's score relative to
+/// the replanning expert's on the same episodes (`score_vs_expert`, 100 = the expert, with
+/// `score_vs_expert_se`), and each ablation variant's change against its family's published
+/// planner at the same N, paired by episode (`score_change`, `score_change_se`, study `ablation`).
+/// `planners`: (row name, family, N = T) of each.
+pub(super) fn paired_rows(
+    k: MazeKind,
+    task: Task,
+    seed: u64,
+    planners: &[(&str, Generative, usize)],
+    eps: &[EpisodeRow],
+    rows: &mut Vec<MetricRow>,
+) {
+    let of = |model: &str, n: i64| -> BTreeMap<(u64, u64), f64> {
+        eps.iter()
+            .filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n)
+            .map(|e| ((e.seed, e.episode), e.score))
+            .collect()
+    };
+    let expert = of("expert", 0);
+    let mut runs: Vec<(&str, i64, Option<&str>)> = vec![(RETRIEVAL, 0, None)];
+    for &(name, model, t) in planners {
+        let family = ablation::reference_name(model);
+        let vs = (name != family).then_some(family);
+        runs.extend([1, t as i64].map(|n| (name, n, vs)));
+    }
+    for (model, n, against) in runs {
+        let mine = of(model, n);
+        if mine.is_empty() {
+            continue;
+        }
+        let row =
+            |study: &str, pairs: usize, metric: &str, value: f64| plan_row(k, task, model, n as usize, seed, pairs, study, metric, value);
+        if let Some((r, se, pairs)) = relative_to(&mine, &expert) {
+            rows.extend([row("main", pairs, "score_vs_expert", 100.0 * r), row("main", pairs, "score_vs_expert_se", 100.0 * se)]);
+        }
+        if let Some((d, se, pairs)) = against.and_then(|f| paired_difference(&mine, &of(f, n))) {
+            rows.extend([row("ablation", pairs, "score_change", d), row("ablation", pairs, "score_change_se", se)]);
+        }
+    }
+}
+
+/// The mean and standard error of `a − b` over the episodes both ran; None unless `a` and `b`
+/// hold the same episodes.
+pub fn paired_difference(a: &BTreeMap<(u64, u64), f64>, b: &BTreeMap<(u64, u64), f64>) -> Option<(f64, f64, usize)> {
+    if a.is_empty() || a.len() != b.len() {
+        return None;
+    }
+    let d: Vec<f64> = a.iter().map(|(e, v)| b.get(e).map(|w| v - w)).collect::<Option<_>>()?;
+    let (m, se) = mean_se(&d);
+    Some((m, se, d.len()))
+}
+
+/// r = Σ a / Σ e over the keys both hold, its standard error (delta method:
+/// sd(a − r e) / (√n · mean e)) and the number of pairs; None without a pair or when the
+/// expert's total is not positive. D4RL's normaliser is the expert under another protocol (no
+/// replanning after the first episode), so our scores of 150–216 on it cannot be read against
+/// the paper's; this ratio can.
+pub fn relative_to(a: &BTreeMap<(u64, u64), f64>, e: &BTreeMap<(u64, u64), f64>) -> Option<(f64, f64, usize)> {
+    let pairs: Vec<(f64, f64)> = a.iter().filter_map(|(key, &x)| e.get(key).map(|&y| (x, y))).collect();
+    let n = pairs.len();
+    let (sa, se) = pairs.iter().fold((0.0, 0.0), |(p, q), (x, y)| (p + x, q + y));
+    if n == 0 || se <= 0.0 {
+        return None;
+    }
+    let r = sa / se;
+    let mean_e = se / n as f64;
+    let d: Vec<f64> = pairs.iter().map(|(x, y)| x - r * y).collect();
+    let var = if n > 1 { d.iter().map(|v| v * v).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
+    Some((r, (var / n as f64).sqrt() / mean_e, n))
+}
+
 pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
     let (mut rows, mut maps, mut per_episode) = (Vec::new(), Vec::new(), Vec::new());
     for &k in &cfg.run.mazes {
         let maze = Maze::new(k);
-        let planners: Vec<Planner> = Generative::ALL.iter().map(|&g| Planner::load(cfg, train_dir, k, g)).collect::<Result<_>>()?;
+        let planners = load_planners(cfg, train_dir, k)?;
         let retrieval = load_retrieval(cfg, sim_dir, k)?;
         for &task in &cfg.run.tasks {
             s.rows_in += cfg.evaluate.episodes as u64;
             rows.extend(main_study(cfg, &maze, task, &planners, retrieval.as_ref(), &mut per_episode, t0)?);
+            let named: Vec<(&str, Generative, usize)> = planners.iter().map(|p| (p.name.as_str(), p.model, p.max_steps())).collect();
+            paired_rows(k, task, cfg.evaluate.seed, &named, &per_episode, &mut rows);
         }
-        steps_study_and_maps(cfg, &maze, &planners, retrieval.as_ref(), &mut rows, &mut maps)?;
+        // The steps study: ours and the published planners (N = 1 … T), not every variant.
+        let studied: Vec<Planner> = planners.into_iter().filter(|p| !p.name.contains('+')).collect();
+        steps_study_and_maps(cfg, &maze, &studied, retrieval.as_ref(), &mut rows, &mut maps)?;
         s.add("mazes", 1);
     }
     s.rows_out = rows.len() as u64;

@@ -78,15 +78,6 @@ impl MazeKind {
             MazeKind::Medium | MazeKind::Large => 256,
         }
     }
-
-    /// The paper's Table IV figures at N = 1 and N = 256 for (T-CFM, diffusion), where known.
-    /// Only U-Maze's N = 1 pair is in our reference material (UNVERIFIED there).
-    pub fn paper_single_step(self) -> Option<(f64, f64)> {
-        match self {
-            MazeKind::Umaze => Some((106.7, 50.7)),
-            _ => None,
-        }
-    }
 }
 
 pub const RADIUS: f64 = 0.1;

@@ -4,6 +4,8 @@
 //! report. The models, trainer, samplers, pin, stage runner and report rendering are the shared
 //! engine's; this folder brings the mazes, the point mass, the expert and the score.
 
+pub mod ablation;
+mod claims;
 pub mod dataset;
 mod evaluate;
 pub mod expert;
@@ -55,6 +57,7 @@ pub struct PlanningConfig {
     pub data: DataConfig,
     pub models: ModelsConfig,
     pub evaluate: EvaluateConfig,
+    pub ablation: ablation::AblationConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -176,14 +179,15 @@ impl ModelsConfig {
                     ..q
                 }
             }
-            // Diffuser's Maze2D settings (DIFF-cfg): dim 32, 2e6 steps, batch 32 × 2, lr 2e-4.
+            // Diffuser's Maze2D settings (DIFF-cfg): dim 32, 2e6 steps, batch 32 × 2, lr 2e-4, its
+            // six channels (with `data.windows = "paths"`, the published planners of the ablation).
             Profile::Paper => Self {
                 profile: p,
                 device: Default::default(),
                 sigma: 0.0,
                 cfm_prediction: crate::engine::models::cfm::CfmPrediction::Velocity,
                 eval_batch: 50,
-                context: Default::default(),
+                context: dataset::PlanContext::Diffuser,
                 pins: Default::default(),
                 one_step_share: 0.0,
                 unet,
@@ -321,19 +325,36 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 .run
                 .mazes
                 .iter()
-                .flat_map(|m| ["train", "val"].map(|sp| r.dir(s.name).join(m.name()).join(format!("{sp}.parquet"))))
+                .flat_map(|&m| {
+                    let d = r.dir(s.name);
+                    ablation::window_kinds(&c.cfg, m)
+                        .into_iter()
+                        .flat_map(move |kind| ["train", "val"].map(|sp| windows_dir(&d, &c.cfg, m, kind).join(format!("{sp}.parquet"))))
+                })
                 .collect();
             let sim_dir = r.dir("simulate");
+            let kinds: Vec<_> = c.cfg.run.mazes.iter().map(|&m| ablation::window_kinds(&c.cfg, m)).collect();
             let part = (c.cfg.data.train_windows, c.cfg.data.val_share, c.cfg.data.val_windows, c.cfg.data.windows);
-            r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
+            r.run(s.name, &[s.upstream, &section(&part), &section(&kinds)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let outs = family_outputs(&r.dir(s.name), c.cfg.run.mazes.iter().map(|m| m.name()));
+            let d = r.dir(s.name);
+            let mut outs = family_outputs(&d, c.cfg.run.mazes.iter().map(|m| m.name()));
+            let main = ablation::Settings::of(&c.cfg);
+            for k in ablation::mazes(&c.cfg) {
+                for v in ablation::Variant::all(main) {
+                    let set = d.join(v.set_name(k));
+                    outs.extend(v.models().iter().map(|m| crate::engine::models::train::model_path(&set.join(m.name()))));
+                }
+            }
             let (sim_dir, win_dir) = (r.dir("simulate"), r.dir("window"));
             // Evaluation settings are not part of training: changing them retrains nothing.
             let m = &c.cfg.models;
             let part = (&m.unet, &m.train, &m.steps, m.sigma, &m.device, m.cfm_prediction, m.context, m.pins, m.one_step_share);
-            r.run(s.name, &[s.upstream, &section(&part)], &outs, |dir| train_stage(&c.cfg, &sim_dir, &win_dir, dir, c.opts.progress))
+            let ablate = ablation::mazes(&c.cfg);
+            r.run(s.name, &[s.upstream, &section(&part), &section(&ablate)], &outs, |dir| {
+                train_stage(&c.cfg, &sim_dir, &win_dir, dir, c.opts.progress)
+            })
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let train_dir = r.dir("train");
@@ -444,6 +465,17 @@ fn simulate_stage(cfg: &PlanningConfig, dir: &Path) -> Result<StageSummary> {
     Ok(s)
 }
 
+/// Where the windows of `kind` lie: the main models' kind in the maze's folder, another kind
+/// (the ablation's) in a folder of its name inside it.
+fn windows_dir(win_dir: &Path, cfg: &PlanningConfig, k: MazeKind, kind: dataset::PlanWindows) -> PathBuf {
+    let d = win_dir.join(k.name());
+    if kind == cfg.data.windows {
+        d
+    } else {
+        d.join(kind.name())
+    }
+}
+
 fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("window");
@@ -452,17 +484,24 @@ fn window_stage(cfg: &PlanningConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
         s.rows_in += paths.len() as u64;
         let h = k.horizon();
         let train_rows = dataset::train_rows(&paths, cfg.data.val_share);
-        let (train, val) = (
-            dataset::windows_in(cfg.data.windows, &stream, &paths, 0, train_rows, h, cfg.data.train_windows),
-            dataset::windows_in(cfg.data.windows, &stream, &paths, train_rows, paths.len(), h, cfg.data.val_windows),
-        );
-        anyhow::ensure!(!train.is_empty(), "{}: the train rows hold no window (no path of {h} steps for windows = \"paths\", no finished trip for \"trips\" or \"trips_stretched\"); generate a longer stream (data.stream_steps)", k.name());
-        let out = dir.join(k.name());
-        std::fs::create_dir_all(&out)?;
-        for (split, w) in [("train", &train), ("val", &val)] {
-            crate::engine::parquet::write_parquet_atomic(&out.join(format!("{split}.parquet")), &dataset::windows_batch(k, split, w, h)?)?;
-            s.add(&format!("{}_{split}", k.name()), w.len() as u64);
-            s.rows_out += w.len() as u64;
+        for kind in ablation::window_kinds(cfg, k) {
+            let (train, val) = (
+                dataset::windows_in(kind, &stream, &paths, 0, train_rows, h, cfg.data.train_windows),
+                dataset::windows_in(kind, &stream, &paths, train_rows, paths.len(), h, cfg.data.val_windows),
+            );
+            anyhow::ensure!(!train.is_empty(), "{}: the train rows hold no window (no path of {h} steps for windows = \"paths\", no finished trip for \"trips\" or \"trips_stretched\"); generate a longer stream (data.stream_steps)", k.name());
+            let out = windows_dir(dir, cfg, k, kind);
+            std::fs::create_dir_all(&out)?;
+            // Counted under the maze for the main models' windows, under maze_kind for the ablation's.
+            let label = if kind == cfg.data.windows { k.name().to_string() } else { format!("{}_{}", k.name(), kind.name()) };
+            for (split, w) in [("train", &train), ("val", &val)] {
+                crate::engine::parquet::write_parquet_atomic(
+                    &out.join(format!("{split}.parquet")),
+                    &dataset::windows_batch(k, split, w, h)?,
+                )?;
+                s.add(&format!("{label}_{split}"), w.len() as u64);
+                s.rows_out += w.len() as u64;
+            }
         }
     }
     s.seconds = t0.elapsed().as_secs_f64();
@@ -492,33 +531,60 @@ fn diffuser_context() -> dataset::PlanContext {
 fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
-    let unet = cfg.models.unet_config();
+    let (main, ablate) = (ablation::Settings::of(cfg), ablation::mazes(cfg));
     for &k in &cfg.run.mazes {
         let (stream, _) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
-        let limits = dataset::Limits::fit(&stream);
-        let h = k.horizon();
-        let tw = dataset::read_windows(&win_dir.join(k.name()).join("train.parquet"))?;
-        let vw = dataset::read_windows(&win_dir.join(k.name()).join("val.parquet"))?;
-        let (ctx, pins) = (cfg.models.context, cfg.models.pins);
-        let (ts, vs) = (dataset::window_set(&stream, &limits, &tw, h, ctx, pins), dataset::window_set(&stream, &limits, &vw, h, ctx, pins));
-        let set = Families {
-            name: k.name(),
-            train_set: &ts,
-            val_set: &vs,
-            unet: &unet,
-            train: &cfg.models.train_of(k),
-            sigma: cfg.models.sigma,
-            ddpm_timesteps: k.diffusion_steps(),
-            cfm_prediction: cfg.models.cfm_prediction,
-            one_step_share: cfg.models.one_step_share,
-            horizon: h,
-            models: &crate::engine::models::Generative::ALL,
-            domain: &|_| PlanningCard { maze: k, limits: limits.clone(), context: ctx, pins },
-        };
-        train_families(&set, dir, cfg.models.device, progress, &mut s)?;
+        let maze = MazeSet { cfg, k, limits: dataset::Limits::fit(&stream), stream, win_dir, dir, progress };
+        maze.train(k.name(), main, &crate::engine::models::Generative::ALL, &mut s)?;
+        if ablate.contains(&k) {
+            for v in ablation::Variant::all(main) {
+                maze.train(&v.set_name(k), v.settings(), &v.models(), &mut s)?;
+            }
+        }
     }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// One maze's stream, trained into planners of the given settings.
+struct MazeSet<'a> {
+    cfg: &'a PlanningConfig,
+    k: MazeKind,
+    stream: expert::Stream,
+    limits: dataset::Limits,
+    win_dir: &'a Path,
+    dir: &'a Path,
+    progress: bool,
+}
+
+impl MazeSet<'_> {
+    /// The `models` families of `settings` into `dir/<name>/<model>` (the network and budget of
+    /// `[models]`, its channels the settings' context).
+    fn train(&self, name: &str, st: ablation::Settings, models: &[crate::engine::models::Generative], s: &mut StageSummary) -> Result<()> {
+        let (k, h) = (self.k, self.k.horizon());
+        let wdir = windows_dir(self.win_dir, self.cfg, k, st.windows);
+        let tw = dataset::read_windows(&wdir.join("train.parquet"))?;
+        let vw = dataset::read_windows(&wdir.join("val.parquet"))?;
+        let (ctx, pins, lim) = (st.context, st.pins, &self.limits);
+        let (ts, vs) =
+            (dataset::window_set(&self.stream, lim, &tw, h, ctx, pins), dataset::window_set(&self.stream, lim, &vw, h, ctx, pins));
+        let unet = UnetConfig { transition_dim: ctx.channels(), ..self.cfg.models.unet_config() };
+        let set = Families {
+            name,
+            train_set: &ts,
+            val_set: &vs,
+            unet: &unet,
+            train: &self.cfg.models.train_of(k),
+            sigma: self.cfg.models.sigma,
+            ddpm_timesteps: k.diffusion_steps(),
+            cfm_prediction: st.cfm_prediction,
+            one_step_share: st.one_step_share,
+            horizon: h,
+            models,
+            domain: &|_| PlanningCard { maze: k, limits: lim.clone(), context: ctx, pins },
+        };
+        train_families(&set, self.dir, self.cfg.models.device, self.progress, s)
+    }
 }
 
 #[cfg(test)]

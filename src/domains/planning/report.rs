@@ -51,18 +51,13 @@ fn cell(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64,
 /// The mean and standard error of `a − b` episode by episode (the same episodes), where both
 /// models have rows for every one of them.
 fn paired_difference(eps: &[EpisodeRow], maze: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
-    let scores = |(m, n): (&str, i64)| -> std::collections::BTreeMap<u64, f64> {
+    let scores = |(m, n): (&str, i64)| -> std::collections::BTreeMap<(u64, u64), f64> {
         eps.iter()
             .filter(|e| e.maze == maze && e.task == task && e.model == m && e.sampling_steps == n)
-            .map(|e| (e.episode, e.score))
+            .map(|e| ((e.seed, e.episode), e.score))
             .collect()
     };
-    let (x, y) = (scores(a), scores(b));
-    if x.is_empty() || x.len() != y.len() {
-        return None;
-    }
-    let d: Vec<f64> = x.iter().map(|(e, v)| y.get(e).map(|w| v - w)).collect::<Option<_>>()?;
-    Some(super::mean_se(&d))
+    super::evaluate::paired_difference(&scores(a), &scores(b)).map(|(d, se, _)| (d, se))
 }
 
 pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
@@ -125,8 +120,11 @@ pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], task
                     "  Retrieval (no network: the plan is looked up among the expert's train windows) scores {r:.1}: {than}."
                 );
             }
-            if let (Some((pc, pd)), Task::Single) = (k.paper_single_step(), task) {
-                let _ = writeln!(out, "  The paper's N = 1 figures for this maze: T-CFM {pc}, diffusion {pd} (UNVERIFIED in our reference): ours are {:+.1} and {:+.1} from them.", c1 - pc, d1 - pd);
+            if let Some(r) = find(rows, k, task, "tcfm", 1, "main", "score_vs_expert") {
+                let _ = writeln!(out, "  One-step T-CFM scores {r:.1} % of the replanning expert on the same episodes (the goals: 95 % on every maze at the standard budget, 85 % on Large at the quick one).");
+            }
+            if let Some(p) = super::claims::paper(k, task) {
+                let _ = writeln!(out, "  The paper's N = 1 figures for this maze and task: T-CFM {}, Diffuser {} (on D4RL's normaliser under MuJoCo; ours: {:+.1} and {:+.1} from them).", p[1].0, p[0].0, c1 - p[1].0, d1 - p[0].0);
             }
         }
     }
@@ -158,10 +156,8 @@ fn table_four(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task]) -> String 
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
-            let paper = match (k.paper_single_step(), task) {
-                (Some((c, d)), Task::Single) => (format!("{c}"), format!("{d}")),
-                _ => ("–".into(), "–".into()),
-            };
+            let paper =
+                super::claims::paper(k, task).map_or(("–".into(), "–".into()), |p| (format!("{}", p[1].0), format!("{}", p[0].0)));
             let _ = writeln!(
                 out,
                 "| {} | {} | {} | {} | {} | {} | {t} | {} | {} | {} | {} |",
@@ -202,63 +198,48 @@ fn table_four(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task]) -> String 
             );
         }
     }
-    out.push_str("\nThe paper's Table IV is in our reference material only as U-Maze's N = 1 pair (T-CFM 106.7, diffusion 50.7; average over the mazes 109.9 vs 34.2, both N = 256 near 116); Diffuser's own Table 1 (N = T): 113.9 / 121.5 / 123.0 single goal, 128.9 / 127.2 / 132.1 Multi2D (UNVERIFIED).\n\n");
+    out.push_str(
+        "\nThe paper's whole Table IV is printed beside ours, with the published planners, under \"The paper's Table IV beside ours\".\n\n",
+    );
     out
 }
 
 /// Each planner's score relative to the replanning expert's on the same episodes (100 = the
-/// expert): Σ planner / Σ expert over the episodes both ran (paired by seed and episode), with
-/// the delta method's standard error. D4RL's normaliser is the expert under another protocol
-/// (no replanning after the first episode), so our scores of 150–216 on it cannot be read
-/// against the paper's; this ratio can.
-fn expert_relative_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+/// expert; the evaluation's `score_vs_expert` rows).
+fn expert_relative_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
     let mut out = String::from(
         "## Scores relative to the expert (100 = the replanning expert on the same episodes)\n\n\
-         Σ planner score / Σ expert score over the episodes both ran (paired by seed and episode), ± its standard error (delta method).\n\n\
+         Σ planner score / Σ expert score over the episodes both ran (paired by seed and episode), ± its standard error (delta method). \
+         D4RL's normaliser is the expert under another protocol (no replanning after the first episode), so our scores of 150–216 on it cannot be read against the paper's; this ratio can.\n\n\
          | maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | retrieval | episodes |\n|---|---|---|---|---|---|---|---|\n",
     );
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
-            let of = |model: &str, n: i64| -> std::collections::BTreeMap<(u64, u64), f64> {
-                eps.iter()
-                    .filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n)
-                    .map(|e| ((e.seed, e.episode), e.score))
-                    .collect()
-            };
-            let expert = of("expert", 0);
-            if expert.is_empty() {
+            let rel = [("tcfm", 1), ("ddpm", 1), ("tcfm", t), ("ddpm", t), (RETRIEVAL, 0)].map(|(m, n)| {
+                find(rows, k, task, m, n, "main", "score_vs_expert").zip(find(rows, k, task, m, n, "main", "score_vs_expert_se"))
+            });
+            if rel.iter().all(Option::is_none) {
                 continue;
             }
-            let rel = [("tcfm", 1), ("ddpm", 1), ("tcfm", t), ("ddpm", t), (RETRIEVAL, 0)].map(|(m, n)| relative_to(&of(m, n), &expert));
-            let cells = rel.map(|x| x.map_or("–".into(), |(r, se, _)| format!("{:.1} ± {:.1}", 100.0 * r, 100.0 * se)));
+            let cells = rel.map(|x| x.map_or("–".into(), |(r, se)| format!("{r:.1} ± {se:.1}")));
             // Pairs counted on T-CFM N = 1's episodes.
-            let paired = rel[0].map_or(0, |x| x.2);
+            let paired = rows
+                .iter()
+                .find(|r| {
+                    r.key("maze") == k.name()
+                        && r.key("task") == task.name()
+                        && r.model == "tcfm"
+                        && r.sampling_steps == 1
+                        && r.metric == "score_vs_expert"
+                })
+                .and_then(|r| r.keys.get("episodes").and_then(|v| v.as_u64()))
+                .unwrap_or(0);
             let _ = writeln!(out, "| {} | {} | {} | {paired} |", k.name(), task.name(), cells.join(" | "));
         }
     }
     out.push('\n');
     out
-}
-
-/// r = Σ a / Σ e over the keys both hold, its standard error (delta method:
-/// sd(a − r e) / (√n · mean e)) and the number of pairs; None without a pair or when the
-/// expert's total is not positive.
-fn relative_to(
-    a: &std::collections::BTreeMap<(u64, u64), f64>,
-    e: &std::collections::BTreeMap<(u64, u64), f64>,
-) -> Option<(f64, f64, usize)> {
-    let pairs: Vec<(f64, f64)> = a.iter().filter_map(|(key, &x)| e.get(key).map(|&y| (x, y))).collect();
-    let n = pairs.len();
-    let (sa, se) = pairs.iter().fold((0.0, 0.0), |(p, q), (x, y)| (p + x, q + y));
-    if n == 0 || se <= 0.0 {
-        return None;
-    }
-    let r = sa / se;
-    let mean_e = se / n as f64;
-    let d: Vec<f64> = pairs.iter().map(|(x, y)| x - r * y).collect();
-    let var = if n > 1 { d.iter().map(|v| v * v).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
-    Some((r, (var / n as f64).sqrt() / mean_e, n))
 }
 
 /// The mean score of some episodes (None for none).
@@ -318,10 +299,13 @@ fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> Str
     out
 }
 
+/// The planners of the sampling-steps study: ours, then the published ones (ablation mazes).
+const STUDIED: [&str; 4] = ["tcfm", "ddpm", "tcfm_ref", "diffuser_ref"];
+
 fn steps_table(rows: &[MetricRow], mazes: &[MazeKind]) -> String {
     let mut out = String::from("## Score against sampling steps (single goal, the first study episodes)\n\n| maze | model | N | score | ms per plan |\n|---|---|---|---|---|\n");
     for &k in mazes {
-        for m in ["tcfm", "ddpm"] {
+        for m in STUDIED {
             let mut ns: Vec<i64> = rows
                 .iter()
                 .filter(|r| r.key("maze") == k.name() && r.model == m && r.key("study") == "steps_study")
@@ -390,7 +374,7 @@ fn charts(mazes: &[MazeKind], rows: &[MetricRow], maps: &[MapEpisode]) -> Result
     let mut body = String::new();
     for &k in mazes.iter() {
         let _ = write!(body, "<h2>{}</h2>\n<div class=\"maps\">", k.name());
-        let study: Vec<(String, Vec<(f64, f64)>)> = ["tcfm", "ddpm"]
+        let study: Vec<(String, Vec<(f64, f64)>)> = STUDIED
             .iter()
             .map(|model| {
                 let pts = rows
@@ -400,6 +384,7 @@ fn charts(mazes: &[MazeKind], rows: &[MetricRow], maps: &[MapEpisode]) -> Result
                     .collect();
                 (model.to_string(), pts)
             })
+            .filter(|(_, pts): &(String, Vec<(f64, f64)>)| !pts.is_empty())
             .collect();
         body.push_str(&line_chart(
             &format!("{}: score vs sampling steps", k.name()),
@@ -407,7 +392,7 @@ fn charts(mazes: &[MazeKind], rows: &[MetricRow], maps: &[MapEpisode]) -> Result
             "normalised score",
             &study,
             true,
-            &Palette::new(&["tcfm", "ddpm"]),
+            &Palette::new(&STUDIED),
         )?);
         for (i, e) in maps.iter().filter(|e| e.maze == k).enumerate() {
             body.push_str(&maze_svg(
@@ -492,10 +477,14 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
             cfg.data.windows.describe()
         );
     }
+    let main = super::ablation::Settings::of(cfg);
     md.push_str(&findings(&rows, &eps, mazes, tasks));
+    md.push_str(&super::claims::claims(&rows, &eps, mazes, tasks, main));
     md.push_str(&sim_table(&sims));
     md.push_str(&table_four(&rows, mazes, tasks));
-    md.push_str(&expert_relative_table(&eps, mazes, tasks));
+    md.push_str(&super::claims::paper_table(&rows, mazes, tasks));
+    md.push_str(&super::claims::ablation_table(&rows, mazes, tasks, main));
+    md.push_str(&expert_relative_table(&rows, mazes, tasks));
     md.push_str(&distance_table(&eps, mazes, tasks));
     md.push_str(&steps_table(&rows, mazes));
     let commit = git_commit();
@@ -547,13 +536,16 @@ mod tests {
         ];
         // Relative to the expert, paired by episode: T-CFM N = 1 scores 177.5 of the expert's 480
         // (36.98 %); the N = 256 row has one pair; DDPM's one episode pairs with 150.
-        let r = expert_relative_table(&eps, &[MazeKind::Large], &[Task::Single]);
+        let mut rel = Vec::new();
+        let planners = [("tcfm", crate::engine::models::Generative::Tcfm, 256), ("ddpm", crate::engine::models::Generative::Ddpm, 256)];
+        super::super::evaluate::paired_rows(MazeKind::Large, Task::Single, 0, &planners, &eps, &mut rel);
+        let r = expert_relative_table(&rel, &[MazeKind::Large], &[Task::Single]);
         assert!(
             r.contains("| large | single | 37.0 ± ") && r.contains("(100 = the replanning expert on the same episodes)\n\nΣ planner score"),
             "{r}"
         );
         assert!(r.contains("| 40.0 ± 0.0 | 666.7 ± 0.0 | – | – | 3 |"), "{r}");
-        let (ratio, se, n) = relative_to(
+        let (ratio, se, n) = super::super::evaluate::relative_to(
             &[((0, 0), 1.0), ((0, 1), 3.0), ((0, 2), 5.0)].into_iter().collect(),
             &[((0, 0), 2.0), ((0, 1), 2.0), ((0, 3), 9.0)].into_iter().collect(),
         )
@@ -561,7 +553,9 @@ mod tests {
         // Pairs (1, 2) and (3, 2): r = 4/4; d = (−1, 1), sd √2, SE = √2 / (√2 · 2) = 0.5.
         assert_eq!((n, ratio), (2, 1.0));
         assert!((se - 0.5).abs() < 1e-12, "{se}");
-        assert!(relative_to(&[((1, 1), 1.0)].into_iter().collect(), &[((2, 2), 1.0)].into_iter().collect()).is_none());
+        assert!(
+            super::super::evaluate::relative_to(&[((1, 1), 1.0)].into_iter().collect(), &[((2, 2), 1.0)].into_iter().collect()).is_none()
+        );
         let t = distance_table(&eps, &[MazeKind::Large], &[Task::Single]);
         assert!(t.contains("| large | single | 0–3 | 1 | 200.0 | 100.0 | – | 400 (1 of 1) |"), "{t}");
         // N = 256 rows stay out of the one-step columns; a plan that never arrives is counted.
@@ -639,7 +633,11 @@ mod tests {
             f.contains("medium single: T-CFM with one sampling step scores 71.5 (falls **short** of the target of 100 by 28.5)"),
             "{f}"
         );
-        assert!(f.contains("ours are -2.7 and -30.7"), "the paper's U-Maze pair: {f}");
+        assert!(
+            f.contains("T-CFM 106.7, Diffuser 50.7 (on D4RL's normaliser under MuJoCo; ours: -2.7 and -30.7 from them)"),
+            "the paper's U-Maze pair: {f}"
+        );
+        assert!(f.contains("T-CFM 112.2, Diffuser 21.7"), "the paper's Medium pair: {f}");
         let t = table_four(&rows, &[MazeKind::Umaze], &[Task::Single]);
         assert!(t.contains("| umaze | single | 104.0 ± 2.0 | 20.0 ± 2.0 | 110.0 ± 2.0 | 112.0 ± 2.0 | 64 |"), "{t}");
     }
