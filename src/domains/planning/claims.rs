@@ -28,6 +28,11 @@ pub const PAPER_TABLE_IV: [(MazeKind, Task, [(f64, f64); 4]); 6] = [
 /// paper's Diffuser keeps 18–55 % of it, its T-CFM 87–106 %).
 const COLLAPSE_SHARE: f64 = 0.75;
 
+/// A published planner whose best score (N = 1 or N = T) stays under this share of the
+/// replanning expert's, in percent, has not learnt to plan at the run's budget: the claims
+/// about it are not judged (a planner that never plans cannot collapse or match another).
+const LEARNT_SHARE: f64 = 50.0;
+
 pub fn paper(k: MazeKind, task: Task) -> Option<[(f64, f64); 4]> {
     PAPER_TABLE_IV.iter().find(|(m, t, _)| *m == k && *t == task).map(|(_, _, v)| *v)
 }
@@ -222,6 +227,18 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         let t = k.diffusion_steps() as i64;
         let p = paper(k, task);
         let s = |m: &str, n: i64| score(rows, k, task, m, n).map_or(0.0, |x| x.0);
+        // The published planners' best share of the expert; under LEARNT_SHARE no claim is judged.
+        let best = |m: &str| [1, t].iter().filter_map(|&n| find(rows, k, task, m, n, "main", "score_vs_expert")).reduce(f64::max);
+        let unlearnt: Vec<String> = ["diffuser_ref", "tcfm_ref"]
+            .into_iter()
+            .filter_map(|m| best(m).filter(|&b| b < LEARNT_SHARE).map(|b| format!("{m} {b:.0} %")))
+            .collect();
+        let not_judged = (!unlearnt.is_empty()).then(|| {
+            format!(
+                "**not judged at this budget**: the published planners have not learnt to plan (best score, % of the expert: {}; under {LEARNT_SHARE:.0} %)",
+                unlearnt.join(", ")
+            )
+        });
         // 1. Diffuser collapses at N = 1 and T-CFM does not.
         // A share of a score at or below 0 says nothing: there the paired drop alone decides.
         let collapsed = |m: &str| {
@@ -232,6 +249,7 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         let share =
             |m: &str| if s(m, t) > 0.0 { format!("{:.0} %", 100.0 * s(m, 1) / s(m, t)) } else { "– (N = T scores 0 or less)".into() };
         let verdict = match (dc, cc) {
+            _ if not_judged.is_some() => not_judged.clone().unwrap_or_default(),
             (true, false) => "**holds**".to_string(),
             (true, true) => "**does not hold**: both published planners collapse".into(),
             (false, true) => "**does not hold**: T-CFM collapses, diffusion does not".into(),
@@ -262,6 +280,7 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         // 2. T-CFM at N = 1 matches Diffuser at N = T.
         let refs = paired(eps, k, task, ("tcfm_ref", 1), ("diffuser_ref", t));
         let verdict = match refs {
+            _ if not_judged.is_some() => not_judged.clone().unwrap_or_default(),
             Some((d, se)) if d >= -2.0 * se => "**holds**".to_string(),
             Some((d, _)) => format!("**does not hold**: {:.1} behind", -d),
             None => "not measured".into(),
@@ -279,6 +298,7 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         if k == MazeKind::Large {
             let refs = paired(eps, k, task, ("diffuser_ref", t), ("tcfm_ref", t));
             let verdict = match refs {
+                _ if not_judged.is_some() => not_judged.clone().unwrap_or_default(),
                 Some((d, se)) if d > 2.0 * se => "**holds**".to_string(),
                 Some((d, _)) if d > 0.0 => "holds in direction only (within two standard errors)".into(),
                 Some(_) => "**does not hold**".into(),
@@ -377,6 +397,16 @@ mod tests {
         assert!(line(&md, "Diffuser collapses").contains("**does not hold**: the published Diffuser keeps"), "{md}");
         assert!(line(&md, "T-CFM at N = 1 matches").contains("**does not hold**: 15.0 behind"), "{md}");
         assert!(line(&md, "On Large").ends_with("| **does not hold** |"), "{md}");
+        // Published planners far below the expert have not learnt: no claim is judged.
+        let (mut rows, eps) =
+            world(&[("diffuser_ref", 1, 30.0), ("diffuser_ref", 256, 25.0), ("tcfm_ref", 1, 31.0), ("tcfm_ref", 256, 28.0)]);
+        for (m, n, v) in [("diffuser_ref", 1, 16.0), ("diffuser_ref", 256, 13.0), ("tcfm_ref", 1, 60.0), ("tcfm_ref", 256, 15.0)] {
+            rows.push(plan_row(MazeKind::Large, Task::Single, m, n, 0, 40, "main", "score_vs_expert", v));
+        }
+        let md = claims(&rows, &eps, &[MazeKind::Large], &[Task::Single], main);
+        for claim in ["Diffuser collapses", "T-CFM at N = 1 matches", "On Large"] {
+            assert!(line(&md, claim).contains("**not judged at this budget**: the published planners have not learnt to plan (best score, % of the expert: diffuser_ref 16 %; under 50 %)"), "{md}");
+        }
         // Without published planners nothing is judged.
         let md = claims(&[], &[], &[MazeKind::Large], &[Task::Single], main);
         assert!(md.contains("not judged"), "{md}");
