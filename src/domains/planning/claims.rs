@@ -9,6 +9,7 @@ use std::fmt::Write as _;
 use super::ablation::{self, Departure};
 use super::evaluate::{paired_difference, EpisodeRow};
 use super::maze::MazeKind;
+use super::report::find;
 use super::Task;
 use crate::engine::metrics::MetricRow;
 use crate::engine::models::Generative;
@@ -37,19 +38,6 @@ pub fn paper(k: MazeKind, task: Task) -> Option<[(f64, f64); 4]> {
     PAPER_TABLE_IV.iter().find(|(m, t, _)| *m == k && *t == task).map(|(_, _, v)| *v)
 }
 
-fn find(rows: &[MetricRow], k: MazeKind, task: Task, model: &str, n: i64, study: &str, metric: &str) -> Option<f64> {
-    rows.iter()
-        .find(|r| {
-            r.key("maze") == k.name()
-                && r.key("task") == task.name()
-                && r.model == model
-                && r.sampling_steps == n
-                && r.key("study") == study
-                && r.metric == metric
-        })
-        .map(|r| r.value)
-}
-
 /// A main-study score: (mean, standard error).
 fn score(rows: &[MetricRow], k: MazeKind, task: Task, model: &str, n: i64) -> Option<(f64, f64)> {
     find(rows, k, task, model, n, "main", "score").zip(find(rows, k, task, model, n, "main", "score_se"))
@@ -75,7 +63,7 @@ fn scores(eps: &[EpisodeRow], k: MazeKind, task: Task, model: &str, n: i64) -> B
 }
 
 /// `a − b` paired by episode: (mean, standard error), where both ran the same episodes.
-fn paired(eps: &[EpisodeRow], k: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
+pub(super) fn paired(eps: &[EpisodeRow], k: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
     paired_difference(&scores(eps, k, task, a.0, a.1), &scores(eps, k, task, b.0, b.1)).map(|(d, se, _)| (d, se))
 }
 

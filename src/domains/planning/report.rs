@@ -28,7 +28,8 @@ struct Provenance<'a> {
     config: &'a PlanningConfig,
 }
 
-fn find(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
+/// The value of one planning metric row, if the rows hold it.
+pub(super) fn find(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
     rows.iter()
         .find(|r| {
             r.key("maze") == maze.name()
@@ -46,18 +47,6 @@ fn cell(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64,
         (Some(m), Some(se)) => format!("{m:.1} ± {se:.1}"),
         _ => "–".into(),
     }
-}
-
-/// The mean and standard error of `a − b` episode by episode (the same episodes), where both
-/// models have rows for every one of them.
-fn paired_difference(eps: &[EpisodeRow], maze: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
-    let scores = |(m, n): (&str, i64)| -> std::collections::BTreeMap<(u64, u64), f64> {
-        eps.iter()
-            .filter(|e| e.maze == maze && e.task == task && e.model == m && e.sampling_steps == n)
-            .map(|e| ((e.seed, e.episode), e.score))
-            .collect()
-    };
-    super::evaluate::paired_difference(&scores(a), &scores(b)).map(|(d, se, _)| (d, se))
 }
 
 pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
@@ -102,7 +91,7 @@ pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], task
                 (None, None) => {}
             }
             if let Some(r) = get(RETRIEVAL, 0) {
-                let than = match paired_difference(eps, k, task, (RETRIEVAL, 0), ("tcfm", 1)) {
+                let than = match super::claims::paired(eps, k, task, (RETRIEVAL, 0), ("tcfm", 1)) {
                     Some((d, se)) if d > 2.0 * se => format!(
                         "{d:.1} ± {se:.1} more than one-step T-CFM on the same episodes, so its data supports more than the network learnt"
                     ),
