@@ -29,9 +29,9 @@ pub const PAPER_TABLE_IV: [(MazeKind, Task, [(f64, f64); 4]); 6] = [
 /// paper's Diffuser keeps 18–55 % of it, its T-CFM 87–106 %).
 const COLLAPSE_SHARE: f64 = 0.75;
 
-/// A published planner whose best score (N = 1 or N = T) stays under this share of the
-/// replanning expert's, in percent, has not learnt to plan at the run's budget: the claims
-/// about it are not judged (a planner that never plans cannot collapse or match another).
+/// When both published planners' best scores (N = 1 or N = T) stay under this share of the
+/// replanning expert's, in percent, neither has learnt to plan at the run's budget and no claim
+/// is judged (planners that never plan cannot collapse or match each other).
 const LEARNT_SHARE: f64 = 50.0;
 
 pub fn paper(k: MazeKind, task: Task) -> Option<[(f64, f64); 4]> {
@@ -215,13 +215,13 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         let t = k.diffusion_steps() as i64;
         let p = paper(k, task);
         let s = |m: &str, n: i64| score(rows, k, task, m, n).map_or(0.0, |x| x.0);
-        // The published planners' best share of the expert; under LEARNT_SHARE no claim is judged.
+        // The published planners' best shares of the expert; both under LEARNT_SHARE: nothing is judged.
         let best = |m: &str| [1, t].iter().filter_map(|&n| find(rows, k, task, m, n, "main", "score_vs_expert")).reduce(f64::max);
         let unlearnt: Vec<String> = ["diffuser_ref", "tcfm_ref"]
             .into_iter()
             .filter_map(|m| best(m).filter(|&b| b < LEARNT_SHARE).map(|b| format!("{m} {b:.0} %")))
             .collect();
-        let not_judged = (!unlearnt.is_empty()).then(|| {
+        let not_judged = (unlearnt.len() == 2).then(|| {
             format!(
                 "**not judged at this budget**: the published planners have not learnt to plan (best score, % of the expert: {}; under {LEARNT_SHARE:.0} %)",
                 unlearnt.join(", ")
@@ -388,13 +388,18 @@ mod tests {
         // Published planners far below the expert have not learnt: no claim is judged.
         let (mut rows, eps) =
             world(&[("diffuser_ref", 1, 30.0), ("diffuser_ref", 256, 25.0), ("tcfm_ref", 1, 31.0), ("tcfm_ref", 256, 28.0)]);
-        for (m, n, v) in [("diffuser_ref", 1, 16.0), ("diffuser_ref", 256, 13.0), ("tcfm_ref", 1, 60.0), ("tcfm_ref", 256, 15.0)] {
+        for (m, n, v) in [("diffuser_ref", 1, 16.0), ("diffuser_ref", 256, 13.0), ("tcfm_ref", 1, 45.0), ("tcfm_ref", 256, 15.0)] {
             rows.push(plan_row(MazeKind::Large, Task::Single, m, n, 0, 40, "main", "score_vs_expert", v));
         }
         let md = claims(&rows, &eps, &[MazeKind::Large], &[Task::Single], main);
         for claim in ["Diffuser collapses", "T-CFM at N = 1 matches", "On Large"] {
-            assert!(line(&md, claim).contains("**not judged at this budget**: the published planners have not learnt to plan (best score, % of the expert: diffuser_ref 16 %; under 50 %)"), "{md}");
+            assert!(line(&md, claim).contains("**not judged at this budget**: the published planners have not learnt to plan (best score, % of the expert: diffuser_ref 16 %, tcfm_ref 45 %; under 50 %)"), "{md}");
         }
+        // One of them planning is enough to judge.
+        rows.retain(|r| !(r.model == "tcfm_ref" && r.metric == "score_vs_expert" && r.sampling_steps == 1));
+        rows.push(plan_row(MazeKind::Large, Task::Single, "tcfm_ref", 1, 0, 40, "main", "score_vs_expert", 60.0));
+        let md = claims(&rows, &eps, &[MazeKind::Large], &[Task::Single], main);
+        assert!(!md.contains("not judged"), "{md}");
         // Without published planners nothing is judged.
         let md = claims(&[], &[], &[MazeKind::Large], &[Task::Single], main);
         assert!(md.contains("not judged"), "{md}");
