@@ -168,15 +168,22 @@ pub fn mazes(cfg: &PlanningConfig) -> Vec<MazeKind> {
     cfg.ablation.mazes.iter().copied().filter(|k| cfg.run.mazes.contains(k)).collect()
 }
 
+/// The variants that maze `k` trains beside the main models (none off the ablation's mazes).
+pub fn variants(cfg: &PlanningConfig, k: MazeKind) -> Vec<Variant> {
+    if mazes(cfg).contains(&k) {
+        Variant::all(Settings::of(cfg))
+    } else {
+        Vec::new()
+    }
+}
+
 /// The window kinds a maze's models train on: the main models' first, then the variants' others.
 pub fn window_kinds(cfg: &PlanningConfig, k: MazeKind) -> Vec<PlanWindows> {
     let mut kinds = vec![cfg.data.windows];
-    if mazes(cfg).contains(&k) {
-        for v in Variant::all(Settings::of(cfg)) {
-            let w = v.settings().windows;
-            if !kinds.contains(&w) {
-                kinds.push(w);
-            }
+    for v in variants(cfg, k) {
+        let w = v.settings().windows;
+        if !kinds.contains(&w) {
+            kinds.push(w);
         }
     }
     kinds

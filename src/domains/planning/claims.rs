@@ -3,13 +3,11 @@
 //! each claim with our measurement on the published planners and a verdict computed from the
 //! metric rows (scores) and the episode rows (differences paired by episode).
 
-use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use super::ablation::{self, Departure};
-use super::evaluate::{paired_difference, EpisodeRow};
+use super::evaluate::{find, paired, EpisodeRow};
 use super::maze::MazeKind;
-use super::report::find;
 use super::Task;
 use crate::engine::metrics::MetricRow;
 use crate::engine::models::Generative;
@@ -52,19 +50,6 @@ fn cell(rows: &[MetricRow], k: MazeKind, task: Task, model: &str, n: i64) -> Str
         },
         None => "–".into(),
     }
-}
-
-/// The episodes' scores of one planner at N steps, keyed by (seed, episode).
-fn scores(eps: &[EpisodeRow], k: MazeKind, task: Task, model: &str, n: i64) -> BTreeMap<(u64, u64), f64> {
-    eps.iter()
-        .filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n)
-        .map(|e| ((e.seed, e.episode), e.score))
-        .collect()
-}
-
-/// `a − b` paired by episode: (mean, standard error), where both ran the same episodes.
-pub(super) fn paired(eps: &[EpisodeRow], k: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
-    paired_difference(&scores(eps, k, task, a.0, a.1), &scores(eps, k, task, b.0, b.1)).map(|(d, se, _)| (d, se))
 }
 
 fn signed((d, se): (f64, f64)) -> String {
@@ -227,6 +212,8 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
                 unlearnt.join(", ")
             )
         });
+        // Each verdict below gives way to that one.
+        let judged = |v: String| not_judged.clone().unwrap_or(v);
         // 1. Diffuser collapses at N = 1 and T-CFM does not.
         // A share of a score at or below 0 says nothing: there the paired drop alone decides.
         let collapsed = |m: &str| {
@@ -236,8 +223,7 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         let (dc, cc) = (collapsed("diffuser_ref"), collapsed("tcfm_ref"));
         let share =
             |m: &str| if s(m, t) > 0.0 { format!("{:.0} %", 100.0 * s(m, 1) / s(m, t)) } else { "– (N = T scores 0 or less)".into() };
-        let verdict = match (dc, cc) {
-            _ if not_judged.is_some() => not_judged.clone().unwrap_or_default(),
+        let verdict = judged(match (dc, cc) {
             (true, false) => "**holds**".to_string(),
             (true, true) => "**does not hold**: both published planners collapse".into(),
             (false, true) => "**does not hold**: T-CFM collapses, diffusion does not".into(),
@@ -246,7 +232,7 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
                     .map_or(String::new(), |(d, g)| format!("; of our departures, {d} lifts Diffuser's one-step score most ({g:+.1})"));
                 format!("**does not hold**: the published Diffuser keeps its one-step score at this budget{why}")
             }
-        };
+        });
         let paper_cell = p.map_or("–".into(), |p| {
             format!("Diffuser N = 1 {:.0} % of N = 256, T-CFM {:.0} %", 100.0 * p[0].0 / p[2].0, 100.0 * p[1].0 / p[3].0)
         });
@@ -267,12 +253,11 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         );
         // 2. T-CFM at N = 1 matches Diffuser at N = T.
         let refs = paired(eps, k, task, ("tcfm_ref", 1), ("diffuser_ref", t));
-        let verdict = match refs {
-            _ if not_judged.is_some() => not_judged.clone().unwrap_or_default(),
+        let verdict = judged(match refs {
             Some((d, se)) if d >= -2.0 * se => "**holds**".to_string(),
             Some((d, _)) => format!("**does not hold**: {:.1} behind", -d),
             None => "not measured".into(),
-        };
+        });
         let _ = writeln!(
             md,
             "| T-CFM at N = 1 matches Diffuser at N = T (not behind by more than two standard errors) | {} {} | {} | T-CFM N = 1 − Diffuser N = T: {} | {} | {verdict} |",
@@ -285,13 +270,12 @@ pub fn claims(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks:
         // 3. On Large, Diffuser at N = 256 beats T-CFM.
         if k == MazeKind::Large {
             let refs = paired(eps, k, task, ("diffuser_ref", t), ("tcfm_ref", t));
-            let verdict = match refs {
-                _ if not_judged.is_some() => not_judged.clone().unwrap_or_default(),
+            let verdict = judged(match refs {
                 Some((d, se)) if d > 2.0 * se => "**holds**".to_string(),
                 Some((d, _)) if d > 0.0 => "holds in direction only (within two standard errors)".into(),
                 Some(_) => "**does not hold**".into(),
                 None => "not measured".into(),
-            };
+            });
             let _ = writeln!(
                 md,
                 "| On Large, Diffuser at N = 256 beats T-CFM | {} {} | {} | Diffuser − T-CFM at N = T: {} | {} | {verdict} |",

@@ -566,11 +566,9 @@ fn main_study(
 /// variant's families.
 fn load_planners(cfg: &PlanningConfig, train_dir: &Path, k: MazeKind) -> Result<Vec<Planner>> {
     let mut planners: Vec<Planner> = Generative::ALL.iter().map(|&g| Planner::load(cfg, train_dir, k, g)).collect::<Result<_>>()?;
-    if ablation::mazes(cfg).contains(&k) {
-        for v in ablation::Variant::all(ablation::Settings::of(cfg)) {
-            for g in v.models() {
-                planners.push(Planner::load_set(cfg, &train_dir.join(v.set_name(k)), g, v.model_name(g))?);
-            }
+    for v in ablation::variants(cfg, k) {
+        for g in v.models() {
+            planners.push(Planner::load_set(cfg, &train_dir.join(v.set_name(k)), g, v.model_name(g))?);
         }
     }
     Ok(planners)
@@ -589,12 +587,7 @@ pub(super) fn paired_rows(
     eps: &[EpisodeRow],
     rows: &mut Vec<MetricRow>,
 ) {
-    let of = |model: &str, n: i64| -> BTreeMap<(u64, u64), f64> {
-        eps.iter()
-            .filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n)
-            .map(|e| ((e.seed, e.episode), e.score))
-            .collect()
-    };
+    let of = |model: &str, n: i64| episode_scores(eps, k, task, model, n);
     let expert = of("expert", 0);
     let mut runs: Vec<(&str, i64, Option<&str>)> = vec![(RETRIEVAL, 0, None)];
     for &(name, model, t) in planners {
@@ -618,9 +611,36 @@ pub(super) fn paired_rows(
     }
 }
 
+/// The value of one planning metric row, if the rows hold it.
+pub(super) fn find(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
+    rows.iter()
+        .find(|r| {
+            r.key("maze") == maze.name()
+                && r.key("task") == task.name()
+                && r.model == model
+                && r.sampling_steps == steps
+                && r.key("study") == study
+                && r.metric == metric
+        })
+        .map(|r| r.value)
+}
+
+/// The episodes' scores of one planner at N steps, keyed by (seed, episode).
+pub(super) fn episode_scores(eps: &[EpisodeRow], k: MazeKind, task: Task, model: &str, n: i64) -> BTreeMap<(u64, u64), f64> {
+    eps.iter()
+        .filter(|e| e.maze == k && e.task == task && e.model == model && e.sampling_steps == n)
+        .map(|e| ((e.seed, e.episode), e.score))
+        .collect()
+}
+
+/// `a − b` paired by episode: (mean, standard error), where both ran the same episodes.
+pub(super) fn paired(eps: &[EpisodeRow], k: MazeKind, task: Task, a: (&str, i64), b: (&str, i64)) -> Option<(f64, f64)> {
+    paired_difference(&episode_scores(eps, k, task, a.0, a.1), &episode_scores(eps, k, task, b.0, b.1)).map(|(d, se, _)| (d, se))
+}
+
 /// The mean and standard error of `a − b` over the episodes both ran; None unless `a` and `b`
 /// hold the same episodes.
-pub fn paired_difference(a: &BTreeMap<(u64, u64), f64>, b: &BTreeMap<(u64, u64), f64>) -> Option<(f64, f64, usize)> {
+fn paired_difference(a: &BTreeMap<(u64, u64), f64>, b: &BTreeMap<(u64, u64), f64>) -> Option<(f64, f64, usize)> {
     if a.is_empty() || a.len() != b.len() {
         return None;
     }
@@ -656,10 +676,10 @@ pub fn run(cfg: &PlanningConfig, sim_dir: &Path, train_dir: &Path, out: &Path) -
         let maze = Maze::new(k);
         let planners = load_planners(cfg, train_dir, k)?;
         let retrieval = load_retrieval(cfg, sim_dir, k)?;
+        let named: Vec<(&str, Generative, usize)> = planners.iter().map(|p| (p.name.as_str(), p.model, p.max_steps())).collect();
         for &task in &cfg.run.tasks {
             s.rows_in += cfg.evaluate.episodes as u64;
             rows.extend(main_study(cfg, &maze, task, &planners, retrieval.as_ref(), &mut per_episode, t0)?);
-            let named: Vec<(&str, Generative, usize)> = planners.iter().map(|p| (p.name.as_str(), p.model, p.max_steps())).collect();
             paired_rows(k, task, cfg.evaluate.seed, &named, &per_episode, &mut rows);
         }
         // The steps study: ours and the published planners (N = 1 … T), not every variant.

@@ -340,9 +340,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let d = r.dir(s.name);
             let mut outs = family_outputs(&d, c.cfg.run.mazes.iter().map(|m| m.name()));
-            let main = ablation::Settings::of(&c.cfg);
-            for k in ablation::mazes(&c.cfg) {
-                for v in ablation::Variant::all(main) {
+            for &k in &c.cfg.run.mazes {
+                for v in ablation::variants(&c.cfg, k) {
                     let set = d.join(v.set_name(k));
                     outs.extend(v.models().iter().map(|m| crate::engine::models::train::model_path(&set.join(m.name()))));
                 }
@@ -531,15 +530,12 @@ fn diffuser_context() -> dataset::PlanContext {
 fn train_stage(cfg: &PlanningConfig, sim_dir: &Path, win_dir: &Path, dir: &Path, progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
-    let (main, ablate) = (ablation::Settings::of(cfg), ablation::mazes(cfg));
     for &k in &cfg.run.mazes {
         let (stream, _) = dataset::read_stream(&sim_dir.join(k.name()).join("stream.parquet"))?;
         let maze = MazeSet { cfg, k, limits: dataset::Limits::fit(&stream), stream, win_dir, dir, progress };
-        maze.train(k.name(), main, &crate::engine::models::Generative::ALL, &mut s)?;
-        if ablate.contains(&k) {
-            for v in ablation::Variant::all(main) {
-                maze.train(&v.set_name(k), v.settings(), &v.models(), &mut s)?;
-            }
+        maze.train(k.name(), ablation::Settings::of(cfg), &crate::engine::models::Generative::ALL, &mut s)?;
+        for v in ablation::variants(cfg, k) {
+            maze.train(&v.set_name(k), v.settings(), &v.models(), &mut s)?;
         }
     }
     s.seconds = t0.elapsed().as_secs_f64();

@@ -11,7 +11,7 @@ use anyhow::Result;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use super::evaluate::{EpisodeRow, MapEpisode, RETRIEVAL};
+use super::evaluate::{find, paired, EpisodeRow, MapEpisode, RETRIEVAL};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
 use crate::engine::html::{err, line_chart, side_legend, Mark, Palette, LEGEND_W};
@@ -26,20 +26,6 @@ struct Provenance<'a> {
     commit: Option<String>,
     simulated: &'a [SimSummary],
     config: &'a PlanningConfig,
-}
-
-/// The value of one planning metric row, if the rows hold it.
-pub(super) fn find(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str, metric: &str) -> Option<f64> {
-    rows.iter()
-        .find(|r| {
-            r.key("maze") == maze.name()
-                && r.key("task") == task.name()
-                && r.model == model
-                && r.sampling_steps == steps
-                && r.key("study") == study
-                && r.metric == metric
-        })
-        .map(|r| r.value)
 }
 
 fn cell(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str) -> String {
@@ -91,7 +77,7 @@ pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], task
                 (None, None) => {}
             }
             if let Some(r) = get(RETRIEVAL, 0) {
-                let than = match super::claims::paired(eps, k, task, (RETRIEVAL, 0), ("tcfm", 1)) {
+                let than = match paired(eps, k, task, (RETRIEVAL, 0), ("tcfm", 1)) {
                     Some((d, se)) if d > 2.0 * se => format!(
                         "{d:.1} ± {se:.1} more than one-step T-CFM on the same episodes, so its data supports more than the network learnt"
                     ),
