@@ -154,13 +154,14 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
     );
 
     // The first-step, history and spread options together: the models retrain, each card
-    // carries a spread factor per future step and feature fitted on the validation windows,
+    // carries a spread factor per future step and feature fitted on the validation windows
+    // (and, where one paid for itself there, a floor, never negative),
     // the encoder sees motion in each window's heading frame with its speed, and the Findings
     // judge the first step.
     let lev = d.path().join("levers.toml");
     let models = TINY_MODELS.replacen(
         "[models]\n",
-        "[models]\ntarget = \"kinematic\"\nhistory = \"motion\"\nframe = \"heading_and_speed\"\nspread = \"coverage\"\n",
+        "[models]\ntarget = \"kinematic\"\nhistory = \"motion\"\nframe = \"heading_and_speed\"\nspread = \"coverage_and_floor\"\n",
         1,
     );
     fs::write(&lev, format!("[run]\nreports_dir = {:?}\n[window]\nstride = 5\n{models}", s(&d.path().join("reports")))).unwrap();
@@ -173,6 +174,10 @@ fn savan_gives_its_18_flights_and_windows_match_the_raw_rows() {
         let spread = card["spread"].as_array().expect("a fitted spread in the card");
         assert_eq!(spread.len() as u64, card["horizon"].as_u64().unwrap(), "{m}: one factor triple per future step");
         assert!(spread.iter().flat_map(|f| f.as_array().unwrap()).all(|v| v.as_f64().is_some_and(|v| v > 0.0 && v.is_finite())));
+        if let Some(floors) = card.get("spread_floor").and_then(|f| f.as_array()) {
+            assert_eq!(floors.len(), spread.len(), "{m}: one floor triple per future step");
+            assert!(floors.iter().flat_map(|f| f.as_array().unwrap()).all(|v| v.as_f64().is_some_and(|v| v >= 0.0 && v.is_finite())));
+        }
         assert_eq!(card["target"]["history"], "motion");
         let frame = &card["target"]["heading"];
         assert!(frame["speed_scale"].as_f64().is_some_and(|v| v > frame["floor_km"].as_f64().unwrap()), "{frame}");

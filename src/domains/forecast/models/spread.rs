@@ -18,7 +18,17 @@ pub enum Spread {
     /// Scaled per step and feature so that the central 80 % band holds 80 % of the validation
     /// windows' truth (split-conformal calibration of the ensemble's width).
     Coverage,
+    /// As `coverage`, after a floor: before scaling, every window's samples are moved apart by
+    /// a·z, z evenly spaced in (−1, 1) by their rank, with a per step and feature the CRPS-best
+    /// of a few fractions of the validation errors' median. Where the network is sure (level
+    /// flight: samples nearly one altitude) no factor widens its samples, so a band wide enough
+    /// for 80 % of all windows overwidens the rest; the floor spreads the sure ones.
+    CoverageAndFloor,
 }
+
+/// The fitted calibration per future step and feature: the floor added before the factor
+/// (empty: none).
+pub type Fit = (Vec<[f64; 3]>, Vec<[f64; 3]>);
 
 /// One window's cell (a step and feature): the samples' distances from their mean, the
 /// truth's, and the samples' mean pairwise distance.
@@ -29,19 +39,32 @@ fn grid() -> impl Iterator<Item = f64> {
     (-35..=70).map(|i| 1.04f64.powi(i))
 }
 
+/// The floors tried, as fractions of the median absolute validation error of the step and
+/// feature (0: `coverage` alone).
+const FLOORS: [f64; 6] = [0.0, 0.125, 0.25, 0.5, 1.0, 1.5];
+
+/// The share of the validation CRPS a floor must save to be kept.
+const FLOOR_GAIN: f64 = 0.01;
+
+/// The floor's offset of the sample of rank `r` of `k`: evenly spaced in (−1, 1).
+fn floor_offset(r: usize, k: usize) -> f64 {
+    (2 * r + 1) as f64 / k as f64 - 1.0
+}
+
 /// Steps pooled on each side of a step when fitting its factor (its neighbours' errors are
 /// nearly the same draw; pooling halves the factor's noise on a few hundred windows).
 const POOL: usize = 2;
 
 /// Per future step and feature, the factor minimising the validation CRPS of `samples` (or,
-/// `coverage`, the smallest whose central 80 % band holds 80 % of the truth)
+/// `coverage`, the smallest whose central 80 % band holds 80 % of the truth; with a floor, the
+/// floor and factor of least CRPS among those holding 80 %)
 /// (windows × K × steps) against `truth` (windows × steps). Windows with fewer than two
 /// samples say nothing about spread and are skipped; none at all: factors of 1.
-pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Vec<[f64; 3]> {
+pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Fit {
     let h = truth.first().map_or(0, |t| t.len());
-    // Per step and feature: for each window, the samples' distances from their mean, the
-    // truth's, and the mean pairwise distance (CRPS(s) = E|s·d − e| − s·E|d − d'|/2).
-    let mut cells: Vec<[Vec<Cell>; 3]> = (0..h).map(|_| [vec![], vec![], vec![]]).collect();
+    // Per step and feature: for each window, the samples' sorted distances from their mean and
+    // the truth's (CRPS(s) = E|s·d − e| − s·E|d − d'|/2).
+    let mut cells: Vec<[Vec<(Vec<f64>, f64)>; 3]> = (0..h).map(|_| [vec![], vec![], vec![]]).collect();
     for (ks, y) in samples.iter().zip(truth) {
         if ks.len() < 2 {
             continue;
@@ -52,43 +75,69 @@ pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Vec<[f
                 let m = x.iter().sum::<f64>() / x.len() as f64;
                 let mut d: Vec<f64> = x.iter().map(|v| v - m).collect();
                 d.sort_by(f64::total_cmp);
-                let pair = crate::engine::metrics::mean_pair_distance_sorted(&d);
-                cells[j][f].push((d, y[j][f] - m, pair));
+                cells[j][f].push((d, y[j][f] - m));
             }
         }
     }
-    (0..h)
+    let fitted: Vec<[(f64, f64); 3]> = (0..h)
         .map(|j| {
             [0, 1, 2].map(|f| {
-                let pooled: Vec<&Cell> = (j.saturating_sub(POOL)..(j + POOL + 1).min(h)).flat_map(|i| cells[i][f].iter()).collect();
+                let pooled: Vec<&(Vec<f64>, f64)> =
+                    (j.saturating_sub(POOL)..(j + POOL + 1).min(h)).flat_map(|i| cells[i][f].iter()).collect();
                 if pooled.is_empty() {
-                    return 1.0;
+                    return (0.0, 1.0);
                 }
-                if how == Spread::Coverage {
-                    return coverage_factor(&pooled);
-                }
-                let crps = |s: f64| {
-                    pooled
-                        .iter()
-                        .map(|(d, e, pair)| d.iter().map(|v| (s * v - e).abs()).sum::<f64>() / d.len() as f64 - 0.5 * s * pair)
-                        .sum::<f64>()
-                };
-                grid().map(|s| (crps(s), s)).min_by(|a, b| a.0.total_cmp(&b.0)).map_or(1.0, |(_, s)| s)
+                let floors: &[f64] = if how == Spread::CoverageAndFloor { &FLOORS } else { &[0.0] };
+                let mut errors: Vec<f64> = pooled.iter().map(|(_, e)| e.abs()).collect();
+                errors.sort_by(f64::total_cmp);
+                let unit = crate::engine::metrics::ensemble_quantile_sorted(&errors, 0.5);
+                let tried: Vec<(f64, f64, f64)> = floors
+                    .iter()
+                    .map(|c| {
+                        let a = c * unit;
+                        let floored: Vec<Cell> = pooled
+                            .iter()
+                            .map(|(d, e)| {
+                                let d: Vec<f64> = d.iter().enumerate().map(|(r, v)| v + a * floor_offset(r, d.len())).collect();
+                                let pair = crate::engine::metrics::mean_pair_distance_sorted(&d);
+                                (d, *e, pair)
+                            })
+                            .collect();
+                        let crps = |s: f64| {
+                            floored
+                                .iter()
+                                .map(|(d, e, pair)| d.iter().map(|v| (s * v - e).abs()).sum::<f64>() / d.len() as f64 - 0.5 * s * pair)
+                                .sum::<f64>()
+                        };
+                        let s = match how {
+                            Spread::Coverage | Spread::CoverageAndFloor => coverage_factor(&floored),
+                            _ => grid().map(|s| (crps(s), s)).min_by(|a, b| a.0.total_cmp(&b.0)).map_or(1.0, |(_, s)| s),
+                        };
+                        (crps(s), a, s)
+                    })
+                    .collect();
+                // A floor must pay for itself: one that saves under FLOOR_GAIN of the validation
+                // CRPS is fitting noise (on savan + ga it would narrow latitude's band on the
+                // test flights for nothing), so the factor alone is kept.
+                let best = tried.iter().min_by(|x, y| x.0.total_cmp(&y.0)).copied().unwrap_or((0.0, 0.0, 1.0));
+                let (_, a, s) = if best.0 < (1.0 - FLOOR_GAIN) * tried[0].0 { best } else { tried[0] };
+                (a, s)
             })
         })
-        .collect()
+        .collect();
+    let factors = fitted.iter().map(|c| c.map(|(_, s)| s)).collect();
+    let floors = if how == Spread::CoverageAndFloor { fitted.iter().map(|c| c.map(|(a, _)| a)).collect() } else { vec![] };
+    (factors, floors)
 }
 
 /// The smallest factor of the grid whose scaled central 80 % band (the band's edges move with
 /// the samples) holds at least 80 % of the truths; the largest when none does.
-fn coverage_factor(cells: &[&Cell]) -> f64 {
-    // Per window, the band's edges as distances from the mean, before scaling.
+fn coverage_factor(cells: &[Cell]) -> f64 {
+    // Per window, the band's edges as distances from the mean (sorted), before scaling.
     let edges: Vec<(f64, f64, f64)> = cells
         .iter()
         .map(|(d, e, _)| {
-            let mut x = d.clone();
-            x.sort_by(f64::total_cmp);
-            let q = |p| crate::engine::metrics::ensemble_quantile_sorted(&x, p);
+            let q = |p| crate::engine::metrics::ensemble_quantile_sorted(d, p);
             (q(0.1), q(0.9), *e)
         })
         .collect();
@@ -104,15 +153,24 @@ fn coverage_factor(cells: &[&Cell]) -> f64 {
 }
 
 /// Scales one window's samples (K × steps) about their mean by `factors` (per step and
-/// feature; empty: unchanged).
-pub fn apply(samples: &mut [Vec<Pos>], factors: &[[f64; 3]]) {
+/// feature; empty: unchanged), after moving them apart by `floors` (empty: none).
+pub fn apply(samples: &mut [Vec<Pos>], factors: &[[f64; 3]], floors: &[[f64; 3]]) {
     if factors.is_empty() || samples.len() < 2 {
         return;
     }
-    let k = samples.len() as f64;
+    let k = samples.len();
+    let mut order: Vec<usize> = (0..k).collect();
     for (j, fac) in factors.iter().enumerate() {
         for f in 0..3 {
-            let m = samples.iter().map(|s| s[j][f]).sum::<f64>() / k;
+            let m = samples.iter().map(|s| s[j][f]).sum::<f64>() / k as f64;
+            let a = floors.get(j).map_or(0.0, |fl| fl[f]);
+            if a != 0.0 {
+                // The floor follows the samples' order, so it never swaps two of them.
+                order.sort_by(|&x, &y| samples[x][j][f].total_cmp(&samples[y][j][f]));
+                for (r, &i) in order.iter().enumerate() {
+                    samples[i][j][f] += a * floor_offset(r, k);
+                }
+            }
             for s in samples.iter_mut() {
                 s[j][f] = m + fac[f] * (s[j][f] - m);
             }
@@ -147,8 +205,8 @@ mod tests {
                     .collect::<Vec<Vec<Pos>>>(),
             );
         }
-        let fac = fit(&samples, &truth, Spread::Fitted);
-        let conformal = fit(&samples, &truth, Spread::Coverage);
+        let fac = fit(&samples, &truth, Spread::Fitted).0;
+        let conformal = fit(&samples, &truth, Spread::Coverage).0;
         assert!(conformal.iter().flatten().all(|v| (2.3..4.0).contains(v)), "{conformal:?}");
         assert_eq!(fac.len(), h);
         for (j, f) in fac.iter().enumerate() {
@@ -158,7 +216,7 @@ mod tests {
         }
         let mut inside = 0usize;
         for (ks, y) in samples.iter_mut().zip(&truth) {
-            apply(ks, &fac);
+            apply(ks, &fac, &[]);
             let mut x: Vec<f64> = ks.iter().map(|s| s[3][1]).collect();
             x.sort_by(f64::total_cmp);
             let (lo, hi) =
@@ -168,20 +226,77 @@ mod tests {
         let cover = inside as f64 / n as f64;
         assert!((0.68..0.86).contains(&cover), "80 % band covers {cover}");
         // Already calibrated samples keep a factor near 1.
-        let fac1 = fit(&samples, &truth, Spread::Fitted);
+        let fac1 = fit(&samples, &truth, Spread::Fitted).0;
         assert!(fac1.iter().flatten().all(|v| (0.8..1.25).contains(v)), "{fac1:?}");
+    }
+
+    /// Half the windows sure of themselves (samples a fifth as wide) yet erring like the rest,
+    /// as level flight before a climb: the floor spreads them, so on fresh windows of the same
+    /// kind the band still holds about 80 % and the CRPS is lower than with the factor alone.
+    #[test]
+    fn a_floor_spreads_the_windows_a_factor_cannot() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut normal = move || {
+            let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        let (k, h) = (10, 3);
+        let mut draw = |n: usize| {
+            let (mut samples, mut truth) = (vec![], vec![]);
+            for w in 0..n {
+                let width = if w % 2 == 0 { 0.2 } else { 1.0 };
+                truth.push((0..h).map(|_| [normal(), normal(), normal()]).collect::<Vec<Pos>>());
+                samples.push((0..k).map(|_| (0..h).map(|_| [0.0; 3].map(|_| width * normal())).collect()).collect::<Vec<Vec<Pos>>>());
+            }
+            (samples, truth)
+        };
+        let (fit_s, fit_t) = draw(600);
+        let (mut test_a, test_t) = draw(600);
+        let mut test_b = test_a.clone();
+        let (fac, floors) = fit(&fit_s, &fit_t, Spread::CoverageAndFloor);
+        assert_eq!(floors.len(), h);
+        assert!(floors.iter().flatten().all(|a| *a > 0.0), "a floor is fitted: {floors:?}");
+        let (fac0, none) = fit(&fit_s, &fit_t, Spread::Coverage);
+        assert!(none.is_empty());
+        let score = |samples: &mut [Vec<Vec<Pos>>], factors: &[[f64; 3]], floors: &[[f64; 3]]| {
+            let (mut crps, mut inside, mut n) = (0.0, 0usize, 0usize);
+            for (ks, y) in samples.iter_mut().zip(&test_t) {
+                apply(ks, factors, floors);
+                for j in 0..h {
+                    for f in 0..3 {
+                        let mut x: Vec<f64> = ks.iter().map(|s| s[j][f]).collect();
+                        crps += crate::engine::metrics::crps(&mut x, y[j][f]);
+                        let q = |p| crate::engine::metrics::ensemble_quantile_sorted(&x, p);
+                        inside += (q(0.1)..=q(0.9)).contains(&y[j][f]) as usize;
+                        n += 1;
+                    }
+                }
+            }
+            (crps / n as f64, inside as f64 / n as f64)
+        };
+        let (crps_floor, cover_floor) = score(&mut test_a, &fac, &floors);
+        let (crps_factor, cover_factor) = score(&mut test_b, &fac0, &[]);
+        assert!((0.74..0.86).contains(&cover_floor), "80 % band with the floor covers {cover_floor}");
+        assert!((0.74..0.86).contains(&cover_factor), "80 % band with the factor covers {cover_factor}");
+        assert!(crps_floor < 0.95 * crps_factor, "CRPS {crps_floor} with the floor against {crps_factor}");
+        // The floor keeps each window's samples in their order.
+        let mut one = vec![vec![[0.0, 0.0, 3.0]], vec![[1.0, 0.0, 2.0]], vec![[2.0, 0.0, 1.0]]];
+        apply(&mut one, &[[1.0; 3]], &[[3.0; 3]]);
+        assert!(one[0][0][0] < one[1][0][0] && one[1][0][0] < one[2][0][0]);
+        assert!(one[0][0][2] > one[1][0][2] && one[1][0][2] > one[2][0][2]);
+        assert_eq!(one.iter().map(|s| s[0][1]).sum::<f64>(), 0.0, "the mean stays: {one:?}");
     }
 
     #[test]
     fn one_sample_or_no_factors_leave_samples_as_they_are() {
         let mut one = vec![vec![[1.0, 2.0, 3.0]]];
-        apply(&mut one, &[[5.0; 3]]);
+        apply(&mut one, &[[5.0; 3]], &[[1.0; 3]]);
         assert_eq!(one, vec![vec![[1.0, 2.0, 3.0]]]);
         let mut two = vec![vec![[0.0; 3]], vec![[2.0; 3]]];
-        apply(&mut two, &[]);
+        apply(&mut two, &[], &[]);
         assert_eq!(two[1], vec![[2.0; 3]]);
-        apply(&mut two, &[[2.0, 1.0, 0.0]]);
+        apply(&mut two, &[[2.0, 1.0, 0.0]], &[]);
         assert_eq!((two[0][0], two[1][0]), ([-1.0, 0.0, 1.0], [3.0, 2.0, 1.0]));
-        assert_eq!(fit(&[one], &[vec![[0.0; 3]]], Spread::Fitted), vec![[1.0; 3]]);
+        assert_eq!(fit(&[one], &[vec![[0.0; 3]]], Spread::Fitted), (vec![[1.0; 3]], vec![]));
     }
 }

@@ -63,8 +63,8 @@ pub struct ModelsConfig {
     /// "map" (normalised lon/lat) or "heading" (along and across the last step's track, in
     /// lengths of that step), see [`super::target::Frame`].
     pub frame: super::target::Frame,
-    /// "none" (as sampled) or "fitted": the samples' spread about their mean scaled per step
-    /// and feature to the validation flights' errors, see [`super::spread`].
+    /// "none" (as sampled), "fitted", "coverage" or "coverage_and_floor": the samples' spread
+    /// about their mean scaled per step and feature to the validation flights' errors, see [`super::spread`].
     pub spread: super::spread::Spread,
     pub unet: UnetConfig,
     pub train: TrainConfig,
@@ -253,7 +253,12 @@ impl ModelsConfig {
                 // 0.88 / 0.86 → 0.69 / 0.64× constant velocity's on lon / lat; on n202ga's
                 // flights T-CFM's ADE 75 → 51–58 km, on Paris 13.6 → 11.9–12.8 km.
                 frame: super::target::Frame::HeadingAndSpeed,
-                spread: super::spread::Spread::Coverage,
+                // Judged (2026-12-24, docs/log.md; the same trained weights, savan + ga
+                // validation flights, then the test flights, Paris and n202ga): a floor under the
+                // coverage factor, kept for the altitude, takes its validation CRPS at 15 / 30 min
+                // 3 % lower with the 80 % band still at 80 %; on the test flights −4 / −8 → −14 /
+                // −11 % against the best baseline.
+                spread: super::spread::Spread::CoverageAndFloor,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
@@ -292,6 +297,10 @@ pub struct ForecastCard {
     /// empty: as sampled, and what cards written before the option have).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub spread: Vec<[f64; 3]>,
+    /// Per future step and feature, the floor added to the samples' spread before the factor
+    /// (`models.spread = "coverage_and_floor"`; empty: none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_floor: Vec<[f64; 3]>,
 }
 
 /// A trained U-Net model (T-CFM or DDPM) as a forecaster.
@@ -302,6 +311,8 @@ pub struct TcfmForecaster {
     pub steps: usize,
     /// Per future step and feature, the factor the samples' spread is scaled by (empty: as sampled).
     pub spread: Vec<[f64; 3]>,
+    /// ... and the floor added before it (empty: none).
+    pub spread_floor: Vec<[f64; 3]>,
 }
 
 impl TcfmForecaster {
@@ -317,12 +328,12 @@ impl TcfmForecaster {
         device_kind: crate::engine::models::DeviceKind,
         device: Device,
     ) -> Self {
-        Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps, spread: vec![] }
+        Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps, spread: vec![], spread_floor: vec![] }
     }
 
     /// The model of a card's domain part (its normalisation, target and spread).
     pub fn from_card(unet: TrainedUnet, card: ForecastCard, steps: usize) -> Self {
-        Self { unet, norm: card.normalisation, target: card.target, steps, spread: card.spread }
+        Self { unet, norm: card.normalisation, target: card.target, steps, spread: card.spread, spread_floor: card.spread_floor }
     }
 
     /// Samples for many windows: `k` per window, windows in chunks of the model's batch.
@@ -355,7 +366,7 @@ impl TcfmForecaster {
                         fut_n.into_iter().map(|p| [0, 1, 2].map(|c| r[c].denormalise(p[c]))).collect()
                     })
                     .collect();
-                super::spread::apply(&mut samples, &self.spread);
+                super::spread::apply(&mut samples, &self.spread, &self.spread_floor);
                 out.push(samples);
             }
         }

@@ -81,12 +81,13 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
         let f = load_model(out_dir, model, cfg, cfg.sampling_steps_of(model))?;
         // A seed of its own: the evaluation's seeds 0.. must not redraw these samples.
         let samples = f.forecast_many(&hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1d)?;
-        let factors = crate::domains::forecast::models::spread::fit(&samples, &truth, cfg.spread);
+        let (factors, floors) = crate::domains::forecast::models::spread::fit(&samples, &truth, cfg.spread);
         let path = out_dir.join(model.name()).join("model.json");
         let mut card: ModelCard = crate::engine::util::read_json(&path)?;
         let mean = factors.iter().flatten().sum::<f64>() / (3 * factors.len()).max(1) as f64;
         println!("train: {} spread fitted on {} validation windows (mean factor {mean:.2})", model.name(), val.len());
         card.domain.spread = factors;
+        card.domain.spread_floor = floors;
         crate::engine::util::write_json_atomic(&path, &card)?;
         s.add(&format!("{}_spread_windows", model.name()), val.len() as u64);
     }
@@ -132,6 +133,7 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show
         history: meta.history,
         step_s: meta.step_s,
         spread: vec![],
+        spread_floor: vec![],
     };
     let set = Families {
         name: "",
