@@ -183,15 +183,20 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// Standard normal draws (Box–Muller) from a seeded stream.
+    fn normals(seed: u64) -> impl FnMut() -> f64 {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        move || {
+            let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        }
+    }
+
     /// Samples drawn 3× too narrow around a centre that errs like the truth's spread: the fitted
     /// factor widens them back to about 3, and the scaled samples' 80 % band covers about 80 %.
     #[test]
     fn a_too_narrow_ensemble_is_widened_to_its_errors() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let mut normal = move || {
-            let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
-            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-        };
+        let mut normal = normals(7);
         let (n, k, h) = (400, 10, 6);
         let (mut samples, mut truth) = (vec![], vec![]);
         for _ in 0..n {
@@ -235,11 +240,7 @@ mod tests {
     /// kind the band still holds about 80 % and the CRPS is lower than with the factor alone.
     #[test]
     fn a_floor_spreads_the_windows_a_factor_cannot() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let mut normal = move || {
-            let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
-            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-        };
+        let mut normal = normals(11);
         let (k, h) = (10, 3);
         let mut draw = |n: usize| {
             let (mut samples, mut truth) = (vec![], vec![]);
