@@ -19,8 +19,8 @@ pub enum Spread {
     /// windows' truth (split-conformal calibration of the ensemble's width).
     Coverage,
     /// As `coverage`, after a floor: before scaling, every window's samples are moved apart by
-    /// a·z, z evenly spaced in (−1, 1) by their rank, with a per step and feature the CRPS-best
-    /// of a few fractions of the validation errors' median. Where the network is sure (level
+    /// a·z, z evenly spaced in (−1, 1) by their rank, with a at each step a multiple of the
+    /// validation errors' median there, one multiple per feature (the CRPS-best of a few). Where the network is sure (level
     /// flight: samples nearly one altitude) no factor widens its samples, so a band wide enough
     /// for 80 % of all windows overwidens the rest; the floor spreads the sure ones.
     CoverageAndFloor,
@@ -43,7 +43,7 @@ fn grid() -> impl Iterator<Item = f64> {
 /// feature (0: `coverage` alone).
 const FLOORS: [f64; 6] = [0.0, 0.125, 0.25, 0.5, 1.0, 1.5];
 
-/// The share of the validation CRPS a floor must save to be kept.
+/// The share of a feature's validation CRPS (summed over the steps) a floor must save to be kept.
 const FLOOR_GAIN: f64 = 0.01;
 
 /// The floor's offset of the sample of rank `r` of `k`: evenly spaced in (−1, 1).
@@ -79,19 +79,21 @@ pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Fit {
             }
         }
     }
-    let fitted: Vec<[(f64, f64); 3]> = (0..h)
+    let floors: &[f64] = if how == Spread::CoverageAndFloor { &FLOORS } else { &[0.0] };
+    // Per step and feature, for each floor tried: the validation CRPS at its factor, the floor
+    // and the factor.
+    let tried: Vec<[Vec<(f64, f64, f64)>; 3]> = (0..h)
         .map(|j| {
             [0, 1, 2].map(|f| {
                 let pooled: Vec<&(Vec<f64>, f64)> =
                     (j.saturating_sub(POOL)..(j + POOL + 1).min(h)).flat_map(|i| cells[i][f].iter()).collect();
                 if pooled.is_empty() {
-                    return (0.0, 1.0);
+                    return vec![(0.0, 0.0, 1.0); floors.len()];
                 }
-                let floors: &[f64] = if how == Spread::CoverageAndFloor { &FLOORS } else { &[0.0] };
                 let mut errors: Vec<f64> = pooled.iter().map(|(_, e)| e.abs()).collect();
                 errors.sort_by(f64::total_cmp);
                 let unit = crate::engine::metrics::ensemble_quantile_sorted(&errors, 0.5);
-                let tried: Vec<(f64, f64, f64)> = floors
+                floors
                     .iter()
                     .map(|c| {
                         let a = c * unit;
@@ -115,18 +117,26 @@ pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Fit {
                         };
                         (crps(s), a, s)
                     })
-                    .collect();
-                // A floor must pay for itself: one that saves under FLOOR_GAIN of the validation
-                // CRPS is fitting noise (on savan + ga it would narrow latitude's band on the
-                // test flights for nothing), so the factor alone is kept.
-                let best = tried.iter().min_by(|x, y| x.0.total_cmp(&y.0)).copied().unwrap_or((0.0, 0.0, 1.0));
-                let (_, a, s) = if best.0 < (1.0 - FLOOR_GAIN) * tried[0].0 { best } else { tried[0] };
-                (a, s)
+                    .collect()
             })
         })
         .collect();
-    let factors = fitted.iter().map(|c| c.map(|(_, s)| s)).collect();
-    let floors = if how == Spread::CoverageAndFloor { fitted.iter().map(|c| c.map(|(a, _)| a)).collect() } else { vec![] };
+    // One floor multiple per feature, on the CRPS summed over the steps: chosen step by step it
+    // followed the noise of one validation draw (scattered steps; a floor starting at a step
+    // makes the samples jump there). And a floor must pay for itself: one that saves under
+    // FLOOR_GAIN of that sum is fitting noise, so the factor alone is kept.
+    let chosen: [usize; 3] = [0, 1, 2].map(|f| {
+        let total = |c: usize| tried.iter().map(|t| t[f][c].0).sum::<f64>();
+        let best = (0..floors.len()).min_by(|&x, &y| total(x).total_cmp(&total(y))).unwrap_or(0);
+        if total(best) < (1.0 - FLOOR_GAIN) * total(0) {
+            best
+        } else {
+            0
+        }
+    });
+    let factors = tried.iter().map(|t| [0, 1, 2].map(|f| t[f][chosen[f]].2)).collect();
+    let floors =
+        if how == Spread::CoverageAndFloor { tried.iter().map(|t| [0, 1, 2].map(|f| t[f][chosen[f]].1)).collect() } else { vec![] };
     (factors, floors)
 }
 
