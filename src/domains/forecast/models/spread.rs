@@ -20,9 +20,10 @@ pub enum Spread {
     Coverage,
     /// As `coverage`, after a floor: before scaling, every window's samples are moved apart by
     /// a·z, z evenly spaced in (−1, 1) by their rank, with a at each step a multiple of the
-    /// validation errors' median there, one multiple per feature (the CRPS-best of a few). Where the network is sure (level
-    /// flight: samples nearly one altitude) no factor widens its samples, so a band wide enough
-    /// for 80 % of all windows overwidens the rest; the floor spreads the sure ones.
+    /// validation errors' median there, one multiple per feature (the CRPS-best of a few). Where
+    /// the network is sure (level flight: samples nearly one altitude) no factor widens its
+    /// samples, so a band wide enough for 80 % of all windows overwidens the rest; the floor
+    /// spreads the sure ones.
     CoverageAndFloor,
 }
 
@@ -56,9 +57,9 @@ fn floor_offset(r: usize, k: usize) -> f64 {
 const POOL: usize = 2;
 
 /// Per future step and feature, the factor minimising the validation CRPS of `samples` (or,
-/// `coverage`, the smallest whose central 80 % band holds 80 % of the truth; with a floor, the
-/// floor and factor of least CRPS among those holding 80 %)
-/// (windows × K × steps) against `truth` (windows × steps). Windows with fewer than two
+/// `coverage`, the smallest whose central 80 % band holds 80 % of the truth; with a floor, per
+/// feature the floor multiple whose factors holding 80 % give the least CRPS summed over the
+/// steps) (windows × K × steps) against `truth` (windows × steps). Windows with fewer than two
 /// samples say nothing about spread and are skipped; none at all: factors of 1.
 pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Fit {
     let h = truth.first().map_or(0, |t| t.len());
@@ -296,6 +297,40 @@ mod tests {
         assert!(one[0][0][0] < one[1][0][0] && one[1][0][0] < one[2][0][0]);
         assert!(one[0][0][2] > one[1][0][2] && one[1][0][2] > one[2][0][2]);
         assert_eq!(one.iter().map(|s| s[0][1]).sum::<f64>(), 0.0, "the mean stays: {one:?}");
+    }
+
+    /// The floor is one decision per feature over all steps: a feature whose sure windows it
+    /// spreads gets it at every step, as one share of each step's errors; features whose
+    /// samples are already the truth's quantiles get none at any step (chosen step by step,
+    /// one validation draw's noise put floors on scattered steps, and a sample's offset jumped
+    /// where one started).
+    #[test]
+    fn one_floor_decision_per_feature_over_all_steps() {
+        let mut normal = normals(5);
+        let (n, k, h) = (400, 10, 12);
+        // The standard normal's quantiles at (2r + 1)/2K, read off a large sorted sample.
+        let mut big: Vec<f64> = (0..200_000).map(|_| normal()).collect();
+        big.sort_by(f64::total_cmp);
+        let q: Vec<f64> = (0..k).map(|r| big[(2 * r + 1) * big.len() / (2 * k)]).collect();
+        let scale = |j: usize| 1.0 + j as f64 / 4.0;
+        let (mut samples, mut truth) = (vec![], vec![]);
+        for w in 0..n {
+            // Longitude: half the windows five times too sure; latitude and altitude: the
+            // samples are the truth's quantiles.
+            let width = if w % 2 == 0 { 0.2 } else { 1.0 };
+            truth.push((0..h).map(|j| [0.0; 3].map(|_| scale(j) * normal())).collect::<Vec<Pos>>());
+            samples.push(
+                (0..k).map(|r| (0..h).map(|j| [width, 1.0, 1.0].map(|wf| wf * scale(j) * q[r])).collect()).collect::<Vec<Vec<Pos>>>(),
+            );
+        }
+        let (_, floors) = fit(&samples, &truth, Spread::CoverageAndFloor);
+        assert_eq!(floors.len(), h);
+        assert!(floors.iter().all(|a| a[0] > 0.0), "the longitude floor at every step: {floors:?}");
+        assert!(floors.iter().all(|a| a[1] == 0.0 && a[2] == 0.0), "no floor on calibrated features: {floors:?}");
+        // One multiple: the floor grows with the step's errors as one share of them.
+        let ratio: Vec<f64> = floors.iter().enumerate().map(|(j, a)| a[0] / scale(j)).collect();
+        let (lo, hi) = ratio.iter().fold((f64::MAX, 0.0f64), |(l, u), r| (l.min(*r), u.max(*r)));
+        assert!(hi < 1.5 * lo, "one share of the errors at every step: {ratio:?}");
     }
 
     #[test]
