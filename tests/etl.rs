@@ -515,6 +515,18 @@ fn report_holds_the_models_table_and_flat_metrics() {
     // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for
     // samplers; a wider central band covers at least as much.
     assert_eq!(lines.next().unwrap(), "True True True True True True True");
+    // The per-window scores, every seed, are the metric rows' own: their means are the rows'
+    // CRPS and coverage, and the report's goal cells carry intervals over the test flights.
+    let per_window = python(
+        "import pyarrow.parquet as pq,sys\nw=pq.read_table(sys.argv[1]).to_pandas()\nt=pq.read_table(sys.argv[2]).to_pandas()\n\
+         def row(g,x,f,h): return t[(t.model==g)&(t['aggregate']=='ensemble')&(t.metric==x)&(t.feature==f)&(t.horizon_min==h)].value.mean()\n\
+         ok=[abs(w[(w.model==g)&(w.horizon_min==h)][c].astype(float).mean()-row(g,x,f,h)) for g in ('tcfm','ddpm','kalman_cv') for h in sorted(w.horizon_min.unique())[1:]\n\
+             for (c,x,f) in (('crps_lat','crps','lat'),('crps_alt_ft','crps','alt_ft'))+((('in_band_80_alt_ft','coverage_80','alt_ft'),('in_band_80_lon','coverage_80','lon')) if g!='kalman_cv' else ())]\n\
+         print(len(ok), all(x<1e-9 for x in ok), [int(v) for v in sorted(w[w.model=='tcfm'].seed.unique())], [int(v) for v in sorted(w[w.model=='kalman_cv'].seed.unique())])",
+        &[s(&work.join("evaluate/window_errors.parquet")), s(&work.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(per_window.trim(), "20 True [0, 1, 2] [0]", "{per_window}");
+    assert!(md.contains("In brackets: the 90 % interval of the same number when the") && md.contains("(1000 draws"), "{md}");
     assert!(
         md.contains("The distribution, not only its mean")
             && md.contains("## Calibration: the truth inside the samples' central bands")

@@ -249,11 +249,15 @@ pub struct EvaluateConfig {
     /// Samples drawn per window by the generative models.
     pub k: usize,
     pub kalman: crate::domains::forecast::models::baselines::KalmanConfig,
+    /// Resamples of the test flights behind the report's 90 % intervals on its goals (0: none).
+    pub flight_bootstrap: usize,
+    /// The seed of those resamples.
+    pub bootstrap_seed: u64,
 }
 
 impl Default for EvaluateConfig {
     fn default() -> Self {
-        Self { split: EvalSplit::Test, seeds: 3, k: 10, kalman: Default::default() }
+        Self { split: EvalSplit::Test, seeds: 3, k: 10, kalman: Default::default(), flight_bootstrap: 1000, bootstrap_seed: 0 }
     }
 }
 

@@ -196,6 +196,24 @@ pub fn implausible_shares(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope
 /// reliability diagram's points, 50/80/95 among them.
 pub const COVERAGE_LEVELS: [u32; 10] = [10, 20, 30, 40, 50, 60, 70, 80, 90, 95];
 
+/// One window's cell (future index `idx`, feature `f`, in the reported units): the CRPS of its
+/// samples and, per band of [`COVERAGE_LEVELS`], whether the samples' central band holds the
+/// truth. `x` is scratch space. The one definition behind the metric rows and the per-window
+/// scores (`evaluate/window_errors.parquet`).
+pub fn cell_score(x: &mut Vec<f64>, samples: &[Vec<Pos>], truth: &[Pos], idx: usize, f: usize) -> (f64, [bool; COVERAGE_LEVELS.len()]) {
+    let scale = FEATURES[f].2;
+    x.clear();
+    x.extend(samples.iter().map(|s| s[idx][f] * scale));
+    let y = truth[idx][f] * scale;
+    let c = crps(x, y); // sorts x for the quantiles below
+    let held = COVERAGE_LEVELS.map(|level| {
+        // Exact fractions (80: 0.1 and 0.9), so a band's edges are the same on every machine.
+        let (lo, hi) = ((100 - level) as f64 / 200.0, (100 + level) as f64 / 200.0);
+        (ensemble_quantile_sorted(x, lo)..=ensemble_quantile_sorted(x, hi)).contains(&y)
+    });
+    (c, held)
+}
+
 /// The distribution rows of one model and seed (aggregate `ensemble`): `crps` per feature and
 /// horizon, `coverage_<p>` for each of [`COVERAGE_LEVELS`] for models that sample, and
 /// `implausible_share` when an envelope is given.
@@ -230,19 +248,13 @@ pub fn distribution_rows(
     };
     let mut x = Vec::new();
     for (idx, minutes) in horizons(step_s, future) {
-        for (f, name, scale) in FEATURES {
+        for (f, name, _) in FEATURES {
             let (mut c, mut inside) = (0.0, [0usize; COVERAGE_LEVELS.len()]);
             for (p, t) in preds.iter().zip(truths) {
-                x.clear();
-                x.extend(p.iter().map(|s| s[idx][f] * scale));
-                let y = t[idx][f] * scale;
-                c += crps(&mut x, y); // sorts x for the quantiles below
-                if samples {
-                    for (n, &level) in inside.iter_mut().zip(&COVERAGE_LEVELS) {
-                        // Exact fractions (80: 0.1 and 0.9), so a band's edges are the same on every machine.
-                        let (lo, hi) = ((100 - level) as f64 / 200.0, (100 + level) as f64 / 200.0);
-                        *n += (ensemble_quantile_sorted(&x, lo)..=ensemble_quantile_sorted(&x, hi)).contains(&y) as usize;
-                    }
+                let (one, held) = cell_score(&mut x, p, t, idx, f);
+                c += one;
+                for (n, h) in inside.iter_mut().zip(held) {
+                    *n += h as usize;
                 }
             }
             let n = truths.len() as f64;

@@ -4,7 +4,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::Result;
-use arrow_array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_array::{ArrayRef, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field};
 
 use super::train::ModelCard;
@@ -133,9 +133,9 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
                 Some(&plaus.envelope),
                 generative,
             ));
+            per_window.push(WindowErrors::of(&m.name(), seed, &test, &preds, step_s));
             if seed == 0 {
                 curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
-                per_window.push(WindowErrors::of(&m.name(), &test, &preds, step_s));
                 for (e, &i) in examples.iter_mut().zip(&example_idx) {
                     e.forecasts.insert(m.name(), preds[i].clone());
                 }
@@ -249,22 +249,32 @@ pub struct Example {
     pub forecasts: std::collections::BTreeMap<String, Vec<Vec<[f64; 3]>>>,
 }
 
-/// One model's errors per test window at the report's horizons (seed 0, the mean of K as in
-/// the tables): `evaluate/window_errors.parquet`, for per-flight analysis.
+/// One model's scores per test window at the report's horizons and evaluation seed (a
+/// deterministic model: seed 0 only): `evaluate/window_errors.parquet`, for per-flight analysis
+/// and the report's intervals over the test flights. Errors are the mean of K's, as in the
+/// tables; CRPS and the 80 % band's hit are the ensemble's, by the metric rows' definition.
 struct WindowErrors {
     model: String,
-    /// (window_id, flight_id, forecast_time, horizon_min, error_km, alt_error_ft)
-    rows: Vec<(i64, String, i64, f64, f64, f64)>,
+    seed: u64,
+    rows: Vec<WindowRow>,
 }
 
+/// (window_id, flight_id, forecast_time, horizon_min, error_km, alt_error_ft, CRPS per feature,
+/// 80 % band holds the truth per feature)
+type WindowRow = (i64, String, i64, f64, f64, f64, [f64; 3], [bool; 3]);
+
 impl WindowErrors {
-    fn of(model: &str, test: &[crate::domains::forecast::data::Window], preds: &[Vec<Vec<[f64; 3]>>], step_s: i64) -> Self {
+    fn of(model: &str, seed: u64, test: &[crate::domains::forecast::data::Window], preds: &[Vec<Vec<[f64; 3]>>], step_s: i64) -> Self {
+        use crate::domains::forecast::metrics::{cell_score, COVERAGE_LEVELS};
+        let band80 = COVERAGE_LEVELS.iter().position(|&l| l == 80).expect("80 % is a scored band");
         let mut rows = Vec::new();
+        let mut x = Vec::new();
         for (w, p) in test.iter().zip(preds) {
             let m = crate::domains::forecast::metrics::mean_sample(p);
             let forecast_time = w.start_time + (w.history.len() as i64 - 1) * step_s;
             for (j, minutes) in crate::domains::forecast::metrics::horizons(step_s, w.future.len()) {
                 let alt_ft = (m[j][2] - w.future[j][2]) * crate::domains::forecast::metrics::FT_PER_M;
+                let scores = [0, 1, 2].map(|f| cell_score(&mut x, p, &w.future, j, f));
                 rows.push((
                     w.window_id,
                     w.flight_id.clone(),
@@ -272,25 +282,29 @@ impl WindowErrors {
                     minutes,
                     crate::domains::forecast::metrics::geodesic_km(&m[j], &w.future[j]),
                     alt_ft,
+                    scores.map(|(c, _)| c),
+                    scores.map(|(_, held)| held[band80]),
                 ));
             }
         }
-        Self { model: model.into(), rows }
+        Self { model: model.into(), seed, rows }
     }
 
     fn batch(all: &[WindowErrors]) -> RecordBatch {
-        let rows = || all.iter().flat_map(|e| e.rows.iter().map(move |r| (e.model.as_str(), r)));
-        let schema = super::points::documented(vec![
+        let rows = || all.iter().flat_map(|e| e.rows.iter().map(move |r| (e, r)));
+        let mut fields = vec![
             Field::new("model", DataType::Utf8, false),
+            Field::new("seed", DataType::Int64, false),
             Field::new("window_id", DataType::Int64, false),
             Field::new("flight_id", DataType::Utf8, false),
             super::points::time_field("forecast_time"),
             Field::new("horizon_min", DataType::Float64, false),
             Field::new("error_km", DataType::Float64, false),
             Field::new("alt_error_ft", DataType::Float64, false),
-        ]);
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from_iter_values(rows().map(|(m, _)| m))),
+        ];
+        let mut cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(rows().map(|(e, _)| e.model.as_str()))),
+            Arc::new(Int64Array::from_iter_values(rows().map(|(e, _)| e.seed as i64))),
             Arc::new(Int64Array::from_iter_values(rows().map(|(_, r)| r.0))),
             Arc::new(StringArray::from_iter_values(rows().map(|(_, r)| r.1.as_str()))),
             super::points::time_array(rows().map(|(_, r)| r.2)),
@@ -298,9 +312,20 @@ impl WindowErrors {
             Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.4))),
             Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.5))),
         ];
-        RecordBatch::try_new(schema, cols).expect("window error columns match their schema")
+        for (f, name) in WINDOW_FEATURES.iter().enumerate() {
+            fields.push(Field::new(format!("crps_{name}"), DataType::Float64, false));
+            cols.push(Arc::new(Float64Array::from_iter_values(rows().map(|(_, r)| r.6[f]))));
+        }
+        for (f, name) in WINDOW_FEATURES.iter().enumerate() {
+            fields.push(Field::new(format!("in_band_80_{name}"), DataType::Boolean, false));
+            cols.push(Arc::new(BooleanArray::from(rows().map(|(_, r)| r.7[f]).collect::<Vec<bool>>())));
+        }
+        RecordBatch::try_new(super::points::documented(fields), cols).expect("window error columns match their schema")
     }
 }
+
+/// The features of `window_errors.parquet`'s per-feature columns, in position order.
+pub const WINDOW_FEATURES: [&str; 3] = ["lon", "lat", "alt_ft"];
 
 fn per_step_error(preds: &[Vec<Vec<[f64; 3]>>], truths: &[Vec<[f64; 3]>]) -> Vec<f64> {
     let h = truths.first().map_or(0, |t| t.len());

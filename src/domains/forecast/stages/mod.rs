@@ -3,6 +3,7 @@
 pub mod clean;
 pub mod evaluate;
 pub mod html;
+pub mod intervals;
 pub mod points;
 pub mod report;
 pub mod resample;

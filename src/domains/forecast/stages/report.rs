@@ -241,7 +241,24 @@ fn mean_in(
 /// against constant velocity (within 1.1×), its central 80 % band's coverage at 15 and 30 min
 /// (75–85 %), and its CRPS against the best baseline's in each cell (10 % better); each line
 /// says met or not.
-fn goal_findings(rows: &[MetricRow], step_s: i64) -> String {
+/// The baseline of least CRPS in a cell (metric feature name, horizon) and that CRPS.
+fn best_baseline(rows: &[MetricRow], feature: &str, h: f64) -> Option<(&'static str, f64)> {
+    ["constant_velocity", "kalman_cv", "flightbert"]
+        .into_iter()
+        .filter_map(|m| Some((m, mean_in(rows, "ensemble", m, None, "crps", feature, Some(h))?)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+/// The flight bootstrap's intervals of the goal cells (T-CFM's 80 % band and CRPS gain over
+/// each cell's best baseline), from the evaluation's per-window scores.
+fn goal_intervals(rows: &[MetricRow], metrics_dir: &Path, cfg: &ForecastConfig) -> Result<Option<super::intervals::FlightIntervals>> {
+    let Some(per) = super::intervals::PerFlight::read(&metrics_dir.join("window_errors.parquet"))? else { return Ok(None) };
+    Ok(per.intervals(cfg.evaluate.flight_bootstrap, cfg.evaluate.bootstrap_seed, |f, h| {
+        best_baseline(rows, FEATURES[f].0, h).map(|(m, _)| m.to_string())
+    }))
+}
+
+fn goal_findings(rows: &[MetricRow], step_s: i64, iv: Option<&super::intervals::FlightIntervals>) -> String {
     let mut md = String::new();
     let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
     let first: Vec<(&str, f64)> = FEATURES
@@ -262,27 +279,36 @@ fn goal_findings(rows: &[MetricRow], step_s: i64) -> String {
         );
     }
     let (mut cover, mut crps) = (Vec::new(), Vec::new());
+    // "[lo, hi]" of a cell's flight-bootstrap interval, when there is one.
+    let bracket = |m: Option<&BTreeMap<(usize, i64), super::intervals::Interval>>, fi: usize, h: f64, scale: f64, signed: bool| {
+        m.and_then(|m| m.get(&(fi, h as i64)))
+            .map(|(lo, hi)| {
+                if signed {
+                    format!(" [{:+.0}, {:+.0}]", scale * lo, scale * hi)
+                } else {
+                    format!(" [{:.0}, {:.0}]", scale * lo, scale * hi)
+                }
+            })
+            .unwrap_or_default()
+    };
     for h in [15.0, 30.0] {
-        for (f, fl) in FEATURES {
+        for (fi, (f, fl)) in FEATURES.iter().enumerate() {
             if let Some(c) = mean_in(rows, "ensemble", "tcfm", None, "coverage_80", f, Some(h)) {
-                cover.push((format!("{fl} {h:.0}"), c));
+                cover.push((format!("{fl} {h:.0} min {:.0} %{}", 100.0 * c, bracket(iv.map(|i| &i.coverage), fi, h, 100.0, false)), c));
             }
-            let best = ["constant_velocity", "kalman_cv", "flightbert"]
-                .iter()
-                .filter_map(|m| Some((*m, mean_in(rows, "ensemble", m, None, "crps", f, Some(h))?)))
-                .min_by(|a, b| a.1.total_cmp(&b.1));
-            if let (Some(t), Some((_, b))) = (mean_in(rows, "ensemble", "tcfm", None, "crps", f, Some(h)), best) {
-                crps.push((format!("{fl} {h:.0}"), 100.0 * (t - b) / b.abs().max(1e-12)));
+            if let (Some(t), Some((_, b))) = (mean_in(rows, "ensemble", "tcfm", None, "crps", f, Some(h)), best_baseline(rows, f, h)) {
+                let p = 100.0 * (t - b) / b.abs().max(1e-12);
+                crps.push((format!("{fl} {h:.0} min {p:+.0} %{}", bracket(iv.map(|i| &i.crps_gain), fi, h, 1.0, true)), p));
             }
         }
     }
     if !cover.is_empty() {
-        let cells: Vec<String> = cover.iter().map(|(l, c)| format!("{l} min {:.0} %", 100.0 * c)).collect();
+        let cells: Vec<&str> = cover.iter().map(|(l, _)| l.as_str()).collect();
         let ok = cover.iter().all(|(_, c)| (0.75..=0.85).contains(c));
         let _ = writeln!(md, "- T-CFM's central 80 % band holds the truth for {} (goal 75–85 %: {}).", cells.join(", "), verdict(ok));
     }
     if !crps.is_empty() {
-        let cells: Vec<String> = crps.iter().map(|(l, p)| format!("{l} min {p:+.0} %")).collect();
+        let cells: Vec<&str> = crps.iter().map(|(l, _)| l.as_str()).collect();
         let ok = crps.iter().all(|(_, p)| *p <= -10.0);
         let _ = writeln!(
             md,
@@ -291,12 +317,25 @@ fn goal_findings(rows: &[MetricRow], step_s: i64) -> String {
             verdict(ok)
         );
     }
+    if let Some(iv) = iv.filter(|i| !i.coverage.is_empty()) {
+        let _ = writeln!(
+            md,
+            "- In brackets: the 90 % interval of the same number when the {} test flights are drawn again with replacement ({} draws, \
+             `evaluate.flight_bootstrap`): how far it could move on other flights of the same kind. The verdicts read the numbers themselves.",
+            iv.flights, iv.draws
+        );
+    }
     md
 }
 
 /// The paper's question answered from the numbers: T-CFM's mean-of-K MAE against each
 /// baseline at 15 and 30 min, and 1-step against many-step sampling.
-pub fn findings(rows: &[MetricRow], per_flight: Option<&[(String, usize)]>, step_s: i64) -> String {
+pub fn findings(
+    rows: &[MetricRow],
+    per_flight: Option<&[(String, usize)]>,
+    step_s: i64,
+    iv: Option<&super::intervals::FlightIntervals>,
+) -> String {
     let mut md = String::from("\n## Findings (computed from the tables below)\n\n");
     if let Some(p) = per_flight {
         md.push_str(&sample_finding(p));
@@ -347,7 +386,7 @@ pub fn findings(rows: &[MetricRow], per_flight: Option<&[(String, usize)]>, step
     if let Some(line) = paper_average_finding(rows) {
         md.push_str(&line);
     }
-    md.push_str(&goal_findings(rows, step_s));
+    md.push_str(&goal_findings(rows, step_s, iv));
     for (model, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM")] {
         let v: Vec<f64> =
             rows.iter().filter(|r| r.model == model && r.metric == "implausible_share" && r.feature == "pos").map(|r| r.value).collect();
@@ -725,7 +764,8 @@ pub fn run(
         crate::engine::util::read_json_if_present(&metrics_dir.join("adopted.json"))?;
     let mut md = opening(cfg, &meta, &rows, &run_id, trained_steps, adopted.as_ref());
     let main: Vec<MetricRow> = rows.iter().filter(|r| !r.model.ends_with("_steps_study")).cloned().collect();
-    md.push_str(&findings(&rows, windows_per_flight(metrics_dir)?.as_deref(), cfg.resample.step_s));
+    let iv = goal_intervals(&rows, metrics_dir, cfg)?;
+    md.push_str(&findings(&rows, windows_per_flight(metrics_dir)?.as_deref(), cfg.resample.step_s, iv.as_ref()));
     if cfg.report.paper_table == crate::domains::forecast::config::PaperTable::TableII {
         md.push_str(&table_ii(&main, cfg.resample.step_s, cfg.window.future));
     }
@@ -841,7 +881,7 @@ mod tests {
         }
         // Two flights, one with 96 of the 100 windows: the report cannot judge.
         let few = [("a".to_string(), 96), ("b".to_string(), 4)];
-        let md = findings(&rows, Some(&few), 30);
+        let md = findings(&rows, Some(&few), 30, None);
         let line = |who: &str| md.lines().find(|l| l.contains(who)).unwrap_or_else(|| panic!("no line for {who}:\n{md}")).to_string();
         assert!(md.lines().nth(3).unwrap().starts_with("- Scored: 100 windows of 2 flights"), "the sample comes first:\n{md}");
         let scored = line("- Scored:");
@@ -855,7 +895,7 @@ mod tests {
         );
         // Fifteen flights of 10 windows each: judged, no flag.
         let many: Vec<(String, usize)> = (0..15).map(|i| (format!("f{i}"), 10)).collect();
-        let md_many = findings(&rows, Some(&many), 60);
+        let md_many = findings(&rows, Some(&many), 60, None);
         assert!(md_many.contains("150 windows of 15 flights (windows per flight: median 10") && !md_many.contains("Too few"), "{md_many}");
         assert!(
             md.contains("First step (30 s ahead)") && md_many.contains("First step (1 min ahead)"),
