@@ -237,10 +237,6 @@ fn mean_in(
     (!v.is_empty()).then(|| mean_std(&v).0)
 }
 
-/// T-CFM judged as a probabilistic forecaster, goal by goal: its first step (30 s ahead)
-/// against constant velocity (within 1.1×), its central 80 % band's coverage at 15 and 30 min
-/// (75–85 %), and its CRPS against the best baseline's in each cell (10 % better); each line
-/// says met or not.
 /// The baseline of least CRPS in a cell (metric feature name, horizon) and that CRPS.
 fn best_baseline(rows: &[MetricRow], feature: &str, h: f64) -> Option<(&'static str, f64)> {
     ["constant_velocity", "kalman_cv", "flightbert"]
@@ -258,6 +254,10 @@ fn goal_intervals(rows: &[MetricRow], metrics_dir: &Path, cfg: &ForecastConfig) 
     }))
 }
 
+/// T-CFM judged as a probabilistic forecaster, goal by goal: its first step (30 s ahead)
+/// against constant velocity (within 1.1×), its central 80 % band's coverage at 15 and 30 min
+/// (75–85 %), and its CRPS against the best baseline's in each cell (10 % better); each line
+/// says met or not, beside the cells' intervals over the test flights when there are any.
 fn goal_findings(rows: &[MetricRow], step_s: i64, iv: Option<&super::intervals::FlightIntervals>) -> String {
     let mut md = String::new();
     let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
