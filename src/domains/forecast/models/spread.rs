@@ -35,6 +35,10 @@ pub type Fit = (Vec<[f64; 3]>, Vec<[f64; 3]>);
 /// truth's, and the samples' mean pairwise distance.
 type Cell = (Vec<f64>, f64, f64);
 
+/// The same before a floor moves the samples: their sorted distances from their mean and the
+/// truth's.
+type RawCell = (Vec<f64>, f64);
+
 /// The factors tried: 1/4 … 16, 4 % apart.
 fn grid() -> impl Iterator<Item = f64> {
     (-35..=70).map(|i| 1.04f64.powi(i))
@@ -65,7 +69,7 @@ pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Fit {
     let h = truth.first().map_or(0, |t| t.len());
     // Per step and feature: for each window, the samples' sorted distances from their mean and
     // the truth's (CRPS(s) = E|s·d − e| − s·E|d − d'|/2).
-    let mut cells: Vec<[Vec<(Vec<f64>, f64)>; 3]> = (0..h).map(|_| [vec![], vec![], vec![]]).collect();
+    let mut cells: Vec<[Vec<RawCell>; 3]> = (0..h).map(|_| [vec![], vec![], vec![]]).collect();
     for (ks, y) in samples.iter().zip(truth) {
         if ks.len() < 2 {
             continue;
@@ -86,8 +90,7 @@ pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Fit {
     let tried: Vec<[Vec<(f64, f64, f64)>; 3]> = (0..h)
         .map(|j| {
             [0, 1, 2].map(|f| {
-                let pooled: Vec<&(Vec<f64>, f64)> =
-                    (j.saturating_sub(POOL)..(j + POOL + 1).min(h)).flat_map(|i| cells[i][f].iter()).collect();
+                let pooled: Vec<&RawCell> = (j.saturating_sub(POOL)..(j + POOL + 1).min(h)).flat_map(|i| cells[i][f].iter()).collect();
                 if pooled.is_empty() {
                     return vec![(0.0, 0.0, 1.0); floors.len()];
                 }

@@ -49,7 +49,8 @@ impl PerFlight {
         }
         use crate::engine::parquet::column;
         let (mut index, mut flights) = (BTreeMap::<String, usize>::new(), Vec::<String>::new());
-        let mut raw: Vec<(String, i64, usize, [f64; 3], [bool; 3])> = Vec::new();
+        // A cell's vector grows to the flights seen so far; a flight it lacks weighs nothing.
+        let mut sums: BTreeMap<(String, i64), Vec<Sums>> = BTreeMap::new();
         for b in crate::engine::parquet::read_batches(path)? {
             let b = b?;
             if b.column_by_name("crps_lon").is_none() {
@@ -62,28 +63,20 @@ impl PerFlight {
             let inside: Vec<&BooleanArray> =
                 WINDOW_FEATURES.iter().map(|f| column::<BooleanArray>(&b, &format!("in_band_80_{f}"))).collect::<Result<_>>()?;
             for i in 0..b.num_rows() {
-                let next = index.len();
-                let fi = *index.entry(flight.value(i).to_string()).or_insert(next);
-                if fi == flights.len() {
+                let fi = *index.entry(flight.value(i).to_string()).or_insert_with(|| {
                     flights.push(flight.value(i).to_string());
+                    flights.len() - 1
+                });
+                let cell = sums.entry((model.value(i).to_string(), key(horizon.value(i)))).or_default();
+                if cell.len() <= fi {
+                    cell.resize(fi + 1, (0.0, [0.0; 3], [0.0; 3]));
                 }
-                raw.push((
-                    model.value(i).to_string(),
-                    key(horizon.value(i)),
-                    fi,
-                    [0, 1, 2].map(|f| crps[f].value(i)),
-                    [0, 1, 2].map(|f| inside[f].value(i)),
-                ));
-            }
-        }
-        let mut sums: BTreeMap<(String, i64), Vec<Sums>> = BTreeMap::new();
-        for (model, h, fi, c, held) in raw {
-            let cell = sums.entry((model, h)).or_insert_with(|| vec![(0.0, [0.0; 3], [0.0; 3]); flights.len()]);
-            let s = &mut cell[fi];
-            s.0 += 1.0;
-            for f in 0..3 {
-                s.1[f] += c[f];
-                s.2[f] += held[f] as u8 as f64;
+                let s = &mut cell[fi];
+                s.0 += 1.0;
+                for f in 0..3 {
+                    s.1[f] += crps[f].value(i);
+                    s.2[f] += inside[f].value(i) as u8 as f64;
+                }
             }
         }
         Ok(Some(Self { flights, sums }))
@@ -122,8 +115,10 @@ impl PerFlight {
             for _ in 0..n {
                 w[rng.random_range(0..n)] += 1.0;
             }
+            // T-CFM's means once per horizon; the cells read their feature of them.
+            let tcfm = [15.0, 30.0].map(|h| self.stats("tcfm", h, &w));
             for (i, (f, h, b)) in cells.iter().enumerate() {
-                let Some((c, held)) = self.stats("tcfm", *h, &w) else { continue };
+                let Some((c, held)) = tcfm[(*h == 30.0) as usize] else { continue };
                 cover[i].push(held[*f]);
                 if let Some((cb, _)) = b.as_deref().and_then(|b| self.stats(b, *h, &w)) {
                     gain[i].push(100.0 * (c[*f] - cb[*f]) / cb[*f].abs().max(1e-12));
