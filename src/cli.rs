@@ -324,6 +324,11 @@ struct RunArgs {
     /// Stop after this stage.
     #[arg(long)]
     until: Option<String>,
+    /// Take this stage's and the earlier stages' finished artefacts as they stand, even when an
+    /// older binary made them (their config and upstream must not have changed): e.g.
+    /// `--reuse train` re-runs evaluation and report with new code on models trained before.
+    #[arg(long)]
+    reuse: Option<String>,
     /// Re-run every stage even when up to date.
     #[arg(long)]
     force: bool,
@@ -680,6 +685,7 @@ fn run_options(r: RunArgs, quiet: bool, progress: bool) -> RunOptions {
         input: r.input,
         workdir: r.workdir,
         until: r.until,
+        reuse: r.reuse,
         force: r.force,
         quiet,
         progress,

@@ -1839,6 +1839,12 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.
     let again = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
     assert_eq!(again.matches("up to date, skipped").count(), 5, "{again}");
+    // --reuse takes the stages up to train as they stand (an older binary's would do too).
+    let reused = ok(&pipeline(&["run", "planning", "--config", s(&cfg), "--reuse", "train"]));
+    assert_eq!((reused.matches("(reused: made").count(), reused.matches("up to date, skipped").count()), (3, 2), "{reused}");
+    let bad = pipeline(&["run", "planning", "--config", s(&cfg), "--reuse", "fit"]);
+    let why = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && why.contains("unknown stage \"fit\" for --reuse; stages: simulate, window, train"), "{why}");
     let text = fs::read_to_string(&cfg).unwrap().replace("eval_windows = 6", "eval_windows = 5");
     fs::write(&cfg, text).unwrap();
     let third = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
@@ -1902,7 +1908,7 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     // Beside each planner's score, the share of its plans that pass through a wall.
     assert_eq!(
         m,
-        "['ddpm', 'expert', 'retrieval', 'tcfm'] ['multi', 'single'] [1, 64] {'umaze'} 12 True\n20 ['ddpm', 'retrieval', 'tcfm'] True\n\
+        "['ddpm', 'ddpm+replanning', 'expert', 'retrieval', 'tcfm', 'tcfm+replanning'] ['multi', 'single'] [1, 64] {'umaze'} 16 True\n20 ['ddpm', 'retrieval', 'tcfm'] True\n\
          ['maze', 'task', 'study', 'episodes', 'model'] True [('score', 'normalised_score'), ('seconds_per_plan', 's'), ('through_wall_share', 'share')]",
         "metrics: {m}"
     );
@@ -1910,11 +1916,19 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     // average to the metric rows' scores.
     let e = python(
         "import duckdb,sys; c=duckdb.connect(); e,m=sys.argv[1:]; \
-         print(*c.execute(f\"select count(*), min(maze_moves) >= 0 and max(maze_moves) <= 6, bool_and((plan_steps_in_wall is null) = (model = 'expert')), bool_and(steps_to_goal is not null or score < 0), count(distinct episode) from read_parquet('{e}')\").fetchone()); \
+         print(*c.execute(f\"select count(*), min(maze_moves) >= 0 and max(maze_moves) <= 6, bool_and((plan_steps_in_wall is null) = (model = 'expert' or model like '%+replanning')), bool_and(steps_to_goal is not null or score < 0), count(distinct episode) from read_parquet('{e}')\").fetchone()); \
          print(c.execute(f\"select count(*) from (select task, model, sampling_steps, avg(score) s from read_parquet('{e}') group by all) a join read_parquet('{m}') b using (task, model, sampling_steps) where b.metric = 'score' and b.study = 'main' and abs(a.s - b.value) < 1e-9\").fetchone()[0])",
         &[s(&work.join("evaluate/episodes.parquet")), s(&work.join("evaluate/metrics.parquet"))],
     );
-    assert_eq!(e, "48 True True True 4\n12", "episodes: {e}");
+    assert_eq!(e, "64 True True True 4\n16", "episodes: {e}");
+    // The closed loop (our planners at N = 1, planned again every 50 steps): its change against
+    // the same planner's open loop is the mean of the per-episode differences.
+    let cl = python(
+        "import duckdb,sys; c=duckdb.connect(); e,m=sys.argv[1:]; \
+         print(*c.execute(f\"select count(*), bool_and(abs(a.d - b.value) < 1e-9) from (select v.task, v.model, avg(v.score - r.score) d from read_parquet('{e}') v join read_parquet('{e}') r on r.task = v.task and r.episode = v.episode and r.sampling_steps = 1 and r.model = replace(v.model, '+replanning', '') where v.model like '%+replanning' group by all) a join read_parquet('{m}') b using (task, model) where b.metric = 'score_change' and b.study = 'replanning'\").fetchone())",
+        &[s(&work.join("evaluate/episodes.parquet")), s(&work.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(cl, "4 True", "closed-loop rows: {cl}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(
         md.contains("## Table IV layout")
@@ -1928,6 +1942,7 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
         md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"),
         "{md}"
     );
+    assert!(md.contains("## Closed loop: one-step plans made again every 50 control steps") && md.contains("| umaze | multi |"), "{md}");
     // The report says how training drew its times (the default moves half to the one-step start).
     assert!(
         md.contains("50 % of the training draws at the time a one-step plan starts from")
@@ -1953,6 +1968,12 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
     // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.
     let again = ok(&pipeline(&["run", "planning", "--config", s(&cfg)]));
     assert_eq!(again.matches("up to date, skipped").count(), 5, "{again}");
+    // --reuse takes the stages up to train as they stand (an older binary's would do too).
+    let reused = ok(&pipeline(&["run", "planning", "--config", s(&cfg), "--reuse", "train"]));
+    assert_eq!((reused.matches("(reused: made").count(), reused.matches("up to date, skipped").count()), (3, 2), "{reused}");
+    let bad = pipeline(&["run", "planning", "--config", s(&cfg), "--reuse", "fit"]);
+    let why = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && why.contains("unknown stage \"fit\" for --reuse; stages: simulate, window, train"), "{why}");
     let text = fs::read_to_string(&cfg).unwrap().replace("episodes = 4\n", "episodes = 3\n");
     fs::write(&cfg, text).unwrap();
     let third = ok(&pipeline(&["run", "planning", "--config", s(&cfg), "--multi-task"]));
@@ -1982,13 +2003,13 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
         "import duckdb,sys; c=duckdb.connect(); e,m=sys.argv[1:]; \
          print(sorted({r[0] for r in c.execute(f\"select distinct model from read_parquet('{m}') where study = 'main' and metric = 'score'\").fetchall()})); \
          print(c.execute(f\"select count(*) from read_parquet('{m}') where study = 'steps_study' and metric = 'score' and model in ('tcfm_ref', 'diffuser_ref')\").fetchone()[0]); \
-         print(*c.execute(f\"select count(*), bool_and(abs(a.d - b.value) < 1e-9) from (select v.task, v.model, v.sampling_steps, avg(v.score - r.score) d from read_parquet('{e}') v join read_parquet('{e}') r on r.task = v.task and r.episode = v.episode and r.sampling_steps = v.sampling_steps and r.model = (case when v.model like 'tcfm%' then 'tcfm_ref' else 'diffuser_ref' end) where v.model like '%+%' group by all) a join read_parquet('{m}') b using (task, model, sampling_steps) where b.metric = 'score_change'\").fetchone()); \
+         print(*c.execute(f\"select count(*), bool_and(abs(a.d - b.value) < 1e-9) from (select v.task, v.model, v.sampling_steps, avg(v.score - r.score) d from read_parquet('{e}') v join read_parquet('{e}') r on r.task = v.task and r.episode = v.episode and r.sampling_steps = v.sampling_steps and r.model = (case when v.model like 'tcfm%' then 'tcfm_ref' else 'diffuser_ref' end) where v.model like '%+%' and v.model not like '%+replanning' group by all) a join read_parquet('{m}') b using (task, model, sampling_steps) where b.metric = 'score_change' and b.study = 'ablation'\").fetchone()); \
          print(c.execute(f\"select count(*) from read_parquet('{m}') where metric = 'score_vs_expert' and model = 'tcfm_ref' and value is not null\").fetchone()[0])",
         &[s(&work.join("evaluate/episodes.parquet")), s(&work.join("evaluate/metrics.parquet"))],
     );
     assert_eq!(
         a,
-        "['ddpm', 'diffuser_ref', 'diffuser_ref+context_channels', 'diffuser_ref+one_step_draws', 'diffuser_ref+trip_windows', 'expert', 'retrieval', 'tcfm', 'tcfm_ref', 'tcfm_ref+context_channels', 'tcfm_ref+data_prediction', 'tcfm_ref+one_step_draws', 'tcfm_ref+trip_windows']\n4\n28 True\n4",
+        "['ddpm', 'ddpm+replanning', 'diffuser_ref', 'diffuser_ref+context_channels', 'diffuser_ref+one_step_draws', 'diffuser_ref+trip_windows', 'expert', 'retrieval', 'tcfm', 'tcfm+replanning', 'tcfm_ref', 'tcfm_ref+context_channels', 'tcfm_ref+data_prediction', 'tcfm_ref+one_step_draws', 'tcfm_ref+trip_windows']\n4\n28 True\n4",
         "ablation rows: {a}"
     );
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();

@@ -13,6 +13,8 @@ pub struct RunOptions {
     pub input: Vec<PathBuf>,
     pub workdir: Option<PathBuf>,
     pub until: Option<String>,
+    /// Take this stage's and the earlier stages' artefacts as they stand (another binary's too).
+    pub reuse: Option<String>,
     pub force: bool,
     pub quiet: bool,
     pub progress: bool,

@@ -26,6 +26,10 @@ pub fn code_identity() -> String {
 struct StageRecord {
     stage: String,
     fingerprint: String,
+    /// The fingerprint without the code's identity (its config and upstream only): what
+    /// `--reuse` checks. Records written before it existed lack it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    inputs: Option<String>,
     summary: StageSummary,
     finished_at: String,
 }
@@ -34,6 +38,10 @@ pub struct StageRunner {
     pub workdir: PathBuf,
     pub force: bool,
     pub quiet: bool,
+    /// Stages whose finished artefacts are taken as they stand even when another binary made
+    /// them (`--reuse STAGE`: that stage and those before it), provided their config and
+    /// upstream did not change: hours of training survive a change to the evaluation code.
+    pub reuse: Vec<String>,
 }
 
 pub struct StageResult {
@@ -69,8 +77,12 @@ impl StageRunner {
         let mut parts = vec![stage, code.as_str()];
         parts.extend_from_slice(inputs);
         let fingerprint = util::fingerprint(parts);
+        let inputs_fingerprint = util::fingerprint(std::iter::once(stage).chain(inputs.iter().copied()));
         let dir = self.dir(stage);
         let record_path = dir.join("_stage.json");
+        if self.reuse.iter().any(|r| r == stage) {
+            return self.reused(stage, &inputs_fingerprint, outputs);
+        }
         if !self.force {
             if let Some(rec) = self.record(stage) {
                 if rec.fingerprint == fingerprint && outputs.iter().all(|o| o.exists()) {
@@ -88,10 +100,45 @@ impl StageRunner {
         if !self.quiet {
             println!("{}", summary.line());
         }
-        let rec =
-            StageRecord { stage: stage.into(), fingerprint: fingerprint.clone(), summary: summary.clone(), finished_at: util::now_iso() };
+        let rec = StageRecord {
+            stage: stage.into(),
+            fingerprint: fingerprint.clone(),
+            inputs: Some(inputs_fingerprint),
+            summary: summary.clone(),
+            finished_at: util::now_iso(),
+        };
         util::write_json_atomic(&record_path, &rec)?;
         Ok(StageResult { fingerprint, summary, skipped: false })
+    }
+}
+
+impl StageRunner {
+    /// A stage named by `--reuse`: its record and outputs as they stand, its recorded
+    /// fingerprint passed downstream (so the stages after it re-run under this binary). An
+    /// error when it never finished here, an output is gone, or its config or upstream changed.
+    fn reused(&self, stage: &str, inputs_fingerprint: &str, outputs: &[PathBuf]) -> Result<StageResult> {
+        let dir = self.dir(stage);
+        let rec = self
+            .record(stage)
+            .with_context(|| format!("--reuse: stage {stage} has no finished record in {} (run it first)", dir.display()))?;
+        if let Some(missing) = outputs.iter().find(|o| !o.exists()) {
+            anyhow::bail!("--reuse: stage {stage}'s output {} is gone; run without --reuse to make it again", missing.display());
+        }
+        match rec.inputs.as_deref() {
+            Some(recorded) if recorded != inputs_fingerprint => anyhow::bail!(
+                "--reuse: stage {stage}'s config or upstream changed since it ran ({}); run without --reuse to make it again",
+                rec.finished_at
+            ),
+            Some(_) => {}
+            None => eprintln!(
+                "--reuse: stage {stage}'s record ({}) predates config checks: its artefacts are taken as they stand",
+                rec.finished_at
+            ),
+        }
+        if !self.quiet {
+            println!("{} (reused: made {})", rec.summary.line(), rec.finished_at);
+        }
+        Ok(StageResult { fingerprint: rec.fingerprint, summary: rec.summary, skipped: true })
     }
 }
 
@@ -135,9 +182,7 @@ impl<'a, C: 'a> Stage<'a, C> {
 pub fn run_stages<C>(stages: &[Stage<C>], ctx: &C, runner: &StageRunner, until: Option<&str>) -> Result<()> {
     let last = match until {
         None => stages.len().saturating_sub(1),
-        Some(u) => stages.iter().position(|s| s.name == u).ok_or_else(|| {
-            anyhow::anyhow!("unknown stage {u:?} for --until; stages: {}", stages.iter().map(|s| s.name).collect::<Vec<_>>().join(", "))
-        })?,
+        Some(u) => stage_index(stages, u, "--until")?,
     };
     let mut upstream = String::new();
     for s in &stages[..=last.min(stages.len().saturating_sub(1))] {
@@ -203,8 +248,19 @@ fn overlay(base: &mut toml::Table, over: toml::Table) {
 /// Runs a domain's declared stages in its workdir (created first).
 pub fn run_domain<C>(stages: &[Stage<C>], ctx: &C, workdir: &std::path::Path, opts: &crate::engine::domain::RunOptions) -> Result<()> {
     std::fs::create_dir_all(workdir).with_context(|| format!("creating {}", workdir.display()))?;
-    let runner = StageRunner { workdir: workdir.to_path_buf(), force: opts.force, quiet: opts.quiet };
+    let reuse = match opts.reuse.as_deref() {
+        None => Vec::new(),
+        Some(r) => stages[..=stage_index(stages, r, "--reuse")?].iter().map(|s| s.name.to_string()).collect(),
+    };
+    let runner = StageRunner { workdir: workdir.to_path_buf(), force: opts.force, quiet: opts.quiet, reuse };
     run_stages(stages, ctx, &runner, opts.until.as_deref())
+}
+
+/// The position of stage `name` in the declared list, or an error naming the option and the stages.
+fn stage_index<C>(stages: &[Stage<C>], name: &str, option: &str) -> Result<usize> {
+    stages.iter().position(|s| s.name == name).ok_or_else(|| {
+        anyhow::anyhow!("unknown stage {name:?} for {option}; stages: {}", stages.iter().map(|s| s.name).collect::<Vec<_>>().join(", "))
+    })
 }
 
 #[cfg(test)]
@@ -271,5 +327,61 @@ mod tests {
         assert!(err.contains("line 4") && err.contains("step"), "{err}");
         let err = format!("{:#}", parse_config::<Cfg>("[models]\nprofile = \"fast\"\n").unwrap_err());
         assert!(err.contains("line 2") && err.contains("fast"), "{err}");
+    }
+
+    /// Two stages: `train` writes `model` from its config, `evaluate` writes `score` from it.
+    /// Each call appends the stage's name to the context's log.
+    fn two_stages() -> Vec<Stage<'static, (String, std::cell::RefCell<Vec<&'static str>>)>> {
+        type C = (String, std::cell::RefCell<Vec<&'static str>>);
+        vec![
+            Stage::new("train", |c: &C, r: &StageRunner, s: &StageCall| {
+                let out = r.dir(s.name).join("model");
+                r.run(s.name, &[s.upstream, &c.0], &[out.clone()], |_| {
+                    c.1.borrow_mut().push("train");
+                    std::fs::write(&out, &c.0)?;
+                    Ok(StageSummary::new("train"))
+                })
+            }),
+            Stage::new("evaluate", |c: &C, r: &StageRunner, s: &StageCall| {
+                let out = r.dir(s.name).join("score");
+                r.run(s.name, &[s.upstream], &[out.clone()], |_| {
+                    c.1.borrow_mut().push("evaluate");
+                    std::fs::write(&out, std::fs::read(r.dir("train").join("model"))?)?;
+                    Ok(StageSummary::new("evaluate"))
+                })
+            }),
+        ]
+    }
+
+    #[test]
+    fn reuse_keeps_another_binarys_stages_and_reruns_the_rest_unless_their_config_changed() {
+        let d = tempfile::tempdir().unwrap();
+        let stages = two_stages();
+        let ctx = ("lr=1".to_string(), std::cell::RefCell::new(Vec::new()));
+        let opts =
+            |reuse: Option<&str>| crate::engine::domain::RunOptions { reuse: reuse.map(Into::into), quiet: true, ..Default::default() };
+        run_domain(&stages, &ctx, d.path(), &opts(None)).unwrap();
+        assert_eq!(*ctx.1.borrow(), ["train", "evaluate"]);
+        // As if another binary had made train: its fingerprint no longer matches this one's.
+        let rec_path = d.path().join("train").join("_stage.json");
+        let mut rec: StageRecord = serde_json::from_str(&std::fs::read_to_string(&rec_path).unwrap()).unwrap();
+        rec.fingerprint = "made-by-an-older-binary".into();
+        std::fs::write(&rec_path, serde_json::to_string(&rec).unwrap()).unwrap();
+        run_domain(&stages, &ctx, d.path(), &opts(Some("train"))).unwrap();
+        assert_eq!(*ctx.1.borrow(), ["train", "evaluate", "evaluate"], "train kept, evaluate made again downstream of it");
+        // Without --reuse the older binary's train is not trusted.
+        run_domain(&stages, &ctx, d.path(), &opts(None)).unwrap();
+        assert_eq!(ctx.1.borrow().len(), 5);
+        // A changed config, a lost output or an unknown stage is an error, and nothing runs.
+        let changed = ("lr=2".to_string(), std::cell::RefCell::new(Vec::new()));
+        let err = format!("{:#}", run_domain(&stages, &changed, d.path(), &opts(Some("train"))).unwrap_err());
+        assert!(err.contains("stage train's config or upstream changed"), "{err}");
+        assert!(changed.1.borrow().is_empty());
+        std::fs::remove_file(d.path().join("train").join("model")).unwrap();
+        let err = format!("{:#}", run_domain(&stages, &ctx, d.path(), &opts(Some("train"))).unwrap_err());
+        assert!(err.contains("output") && err.contains("model") && err.contains("is gone"), "{err}");
+        let err = format!("{:#}", run_domain(&stages, &ctx, d.path(), &opts(Some("fit"))).unwrap_err());
+        assert!(err.contains("unknown stage \"fit\" for --reuse; stages: train, evaluate"), "{err}");
+        assert_eq!(ctx.1.borrow().len(), 5);
     }
 }

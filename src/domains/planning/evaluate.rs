@@ -3,7 +3,9 @@
 //! plans once with the start observation and [goal, 0, 0] pinned at the plan's first and last
 //! step, then follows the plan for the whole episode with action = (plan position − position) +
 //! (plan velocity − velocity). Rows: normalised score (mean and standard error over episodes)
-//! per maze, task, model and sampling steps, and time per plan.
+//! per maze, task, model and sampling steps, and time per plan. Beside that open loop, our two
+//! planners also run closed loop at one step (`closed_loop`: planned again every
+//! `evaluate.replan_every` control steps from the reached state).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -19,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ablation;
 use super::dataset::{self, TRANSITION};
-use super::maze::{Maze, MazeKind, State};
+use super::maze::{EpisodeRun, Maze, MazeKind, State};
 use super::{expert, mean_se, ModelCard, PlanningConfig, Task};
 use crate::engine::metrics::{KeyColumn, MetricRow};
 use crate::engine::models::cfm::Pin;
@@ -187,15 +189,65 @@ pub fn episodes(maze: &Maze, task: Task, n: usize, seed: u64) -> Vec<Episode> {
 /// Follows a plan for the maze's whole episode (A5 step 4): the return, the first step in the
 /// goal's disc and the executed positions.
 pub fn follow(maze: &Maze, plan: &[[f64; TRANSITION]], ep: &Episode) -> (f64, Option<usize>, Vec<[f64; 2]>) {
-    let h = plan.len();
     let mut path = Vec::with_capacity(maze.kind.episode_steps() + 1);
     path.push(ep.start.pos);
-    let action = |t: usize, s: &State| {
-        let wp = if t + 1 < h { plan[t + 1] } else { [0.0, 0.0, plan[h - 1][2], plan[h - 1][3], 0.0, 0.0] };
-        [0, 1].map(|k| (wp[2 + k] - s.pos[k]) + (wp[4 + k] - s.vel[k]))
-    };
-    let (ret, first) = maze.rollout(ep.start, ep.goal, action, |s| path.push(s.pos));
+    let (ret, first) = maze.rollout(ep.start, ep.goal, |t, s| track(plan, t, s), |s| path.push(s.pos));
     (ret, first, path)
+}
+
+/// The controller's action `u` steps into a plan: (waypoint position − position) + (waypoint
+/// velocity − velocity) toward the plan's next step, and toward its last position at rest once
+/// the plan has run out.
+fn track(plan: &[[f64; TRANSITION]], u: usize, s: &State) -> [f64; 2] {
+    let h = plan.len();
+    let wp = if u + 1 < h { plan[u + 1] } else { [0.0, 0.0, plan[h - 1][2], plan[h - 1][3], 0.0, 0.0] };
+    [0, 1].map(|k| (wp[2 + k] - s.pos[k]) + (wp[4 + k] - s.vel[k]))
+}
+
+/// Closed loop: every `every` control steps (0: never) each episode is planned again from the
+/// state it has reached, all episodes in one call `plan(observations, goals, round)`, and the
+/// controller follows the newest plan from its first step. Round 0 plans from the episodes'
+/// starts, so with `every` = 0 this is [`follow`] of the first plans. `plans` holds those first
+/// plans; the time per plan counts the planning calls only.
+fn closed_loop(
+    maze: &Maze,
+    eps: &[Episode],
+    every: usize,
+    mut plan: impl FnMut(&[[f64; 4]], &[[f64; 2]], u64) -> Result<Vec<Vec<[f64; TRANSITION]>>>,
+) -> Result<Scored> {
+    let goals: Vec<[f64; 2]> = eps.iter().map(|e| e.goal).collect();
+    let mut runs: Vec<EpisodeRun> = eps.iter().map(|e| EpisodeRun::new(e.start)).collect();
+    let mut paths: Vec<Vec<[f64; 2]>> = eps.iter().map(|e| vec![e.start.pos]).collect();
+    let (mut first_plans, mut current, mut since, mut calls) = (Vec::new(), Vec::new(), 0usize, 0usize);
+    let mut planning = std::time::Duration::ZERO;
+    for t in 0..maze.kind.episode_steps() {
+        if t == 0 || (every > 0 && t % every == 0) {
+            let obs: Vec<[f64; 4]> = runs.iter().map(|r| r.state.obs()).collect();
+            let t0 = std::time::Instant::now();
+            current = plan(&obs, &goals, calls as u64)?;
+            planning += t0.elapsed();
+            anyhow::ensure!(
+                current.len() == eps.len() && current.iter().all(|p| !p.is_empty()),
+                "a planner returned no plan for an episode"
+            );
+            if t == 0 {
+                first_plans = current.clone();
+            }
+            (since, calls) = (t, calls + 1);
+        }
+        for ((r, pl), (e, path)) in runs.iter_mut().zip(&current).zip(eps.iter().zip(paths.iter_mut())) {
+            let a = track(pl, t - since, &r.state);
+            r.step(maze, e.goal, a);
+            path.push(r.state.pos);
+        }
+    }
+    Ok(Scored {
+        scores: runs.iter().map(|r| maze.score(r.ret)).collect(),
+        seconds_per_plan: planning.as_secs_f64() / (calls * eps.len()).max(1) as f64,
+        plans: first_plans,
+        paths,
+        arrivals: runs.iter().map(|r| r.first).collect(),
+    })
 }
 
 /// The steps at which a plan's ball centre lies inside a wall square: where the controller
@@ -208,7 +260,7 @@ pub fn steps_in_wall(maze: &Maze, plan: &[[f64; TRANSITION]]) -> usize {
 pub const KEYS: [KeyColumn; 4] = [
     ("maze", "the maze: umaze, medium or large"),
     ("task", "single (the layout's fixed goal, Maze2D) or multi (a random goal, Multi2D)"),
-    ("study", "main (the table's rows), steps_study, or ablation (each variant's change against its family's published planner)"),
+    ("study", "main (the table's rows), steps_study, ablation (each variant's change against its family's published planner), or replanning (a closed loop's change against its planner's open loop)"),
     ("episodes", "evaluation episodes the row averages over"),
 ];
 
@@ -218,9 +270,11 @@ pub const KEYS: [KeyColumn; 4] = [
 /// square, see [`steps_in_wall`]) or `in_wall_step_share` (the mean share of a plan's steps
 /// inside one), `score_vs_expert` (100 × Σ score / Σ the expert's on the same episodes, with
 /// `score_vs_expert_se`), or in study `ablation` `score_change` (the mean change against the
-/// family's published planner at the same N, paired by episode, with `score_change_se`).
+/// family's published planner at the same N, paired by episode, with `score_change_se`), and in
+/// study `replanning` the same change of a closed loop against its planner's open loop at N = 1.
 /// `model` is `tcfm`, `ddpm`, `tcfm_ref` / `diffuser_ref` (the published planners) or one of
-/// their one-departure variants (`tcfm_ref+context_channels`, …), `retrieval` (the expert's
+/// their one-departure variants (`tcfm_ref+context_channels`, …), `tcfm+replanning` /
+/// `ddpm+replanning` (one-step plans made again every `evaluate.replan_every` control steps), `retrieval` (the expert's
 /// nearest windows) or `expert` (D4RL's controller on the true maze: no plan).
 #[allow(clippy::too_many_arguments)]
 pub fn plan_row(
@@ -342,6 +396,15 @@ pub struct MapEpisode {
 
 /// The retrieval baseline's `model` name in the rows (sampling steps 0: it samples nothing).
 pub const RETRIEVAL: &str = "retrieval";
+
+/// The suffix of a main planner's rows when its one-step plans are made again in closed loop
+/// (`evaluate.replan_every`): `tcfm+replanning`, `ddpm+replanning`.
+pub const REPLANNING: &str = "+replanning";
+
+/// The closed-loop rows' name of a main planner (`tcfm` → `tcfm+replanning`).
+pub fn replanning_name(model: &str) -> String {
+    format!("{model}{REPLANNING}")
+}
 
 /// Scores of one model at N steps over the episodes, with the time per plan.
 struct Scored {
@@ -478,11 +541,13 @@ fn expert_scores(maze: &Maze, eps: &[Episode], seed: u64) -> Vec<(f64, Option<us
         .collect()
 }
 
-/// What plans in the main study: the expert (no plan, the ceiling), a U-Net at N steps, or the
-/// retrieval baseline.
+/// What plans in the main study: the expert (no plan, the ceiling), a U-Net at N steps, one of
+/// our U-Nets at one step planning again every `replan_every` control steps, or the retrieval
+/// baseline.
 enum Planning<'a> {
     Expert,
     Unet(&'a Planner, usize),
+    Replanning(&'a Planner, usize),
     Retrieval(&'a Retrieval),
 }
 
@@ -525,6 +590,9 @@ fn main_study(
     };
     let mut models = vec![Planning::Expert];
     models.extend(planners.iter().flat_map(|p| [1, p.max_steps()].map(|n| Planning::Unet(p, n))));
+    if cfg.evaluate.replan_every > 0 {
+        models.extend(planners.iter().filter(|p| is_main(p)).map(|p| Planning::Replanning(p, cfg.evaluate.replan_every)));
+    }
     models.extend(retrieval.map(Planning::Retrieval));
     crate::engine::metrics::score_models(
         &models,
@@ -538,17 +606,28 @@ fn main_study(
                     let scores: Vec<f64> = expert.into_iter().map(|(sc, _)| sc).collect();
                     return Ok(score_rows(k, task, "expert", 0, seed, "main", &scores, None));
                 }
-                Planning::Unet(p, n) => (p.name.as_str(), *n, score(maze, p, &eps, *n, seed)?),
+                Planning::Unet(p, n) => (p.name.clone(), *n, score(maze, p, &eps, *n, seed)?),
+                Planning::Replanning(p, every) => {
+                    // Round r plans with seed + r: round 0 is the open-loop one-step plan.
+                    let sc = closed_loop(maze, &eps, *every, |obs, goals, round| p.plan(obs, goals, 1, seed.wrapping_add(round)))?;
+                    (replanning_name(&p.name), 1, sc)
+                }
                 Planning::Retrieval(r) => {
                     let t1 = std::time::Instant::now();
                     let plans = eps.par_iter().map(|e| r.plan(e.start.obs(), e.goal)).collect();
-                    (RETRIEVAL, 0, follow_all(maze, plans, &eps, t1))
+                    (RETRIEVAL.to_string(), 0, follow_all(maze, plans, &eps, t1))
                 }
             };
+            let model = model.as_str();
             let mut rows = score_rows(k, task, model, n, seed, "main", &sc.scores, Some(sc.seconds_per_plan));
-            let inside: Vec<usize> = sc.plans.iter().map(|pl| steps_in_wall(maze, pl)).collect();
-            per_episode.extend((0..eps.len()).map(|i| episode_row(i, model, n, sc.scores[i], sc.arrivals[i], Some(inside[i]))));
-            rows.extend(wall_rows(k, task, model, n, seed, &inside, &sc.plans));
+            // A closed loop's first plan is the open-loop one: its wall rows would repeat those.
+            let inside: Option<Vec<usize>> =
+                (!matches!(m, Planning::Replanning(..))).then(|| sc.plans.iter().map(|pl| steps_in_wall(maze, pl)).collect());
+            let wall = |i: usize| inside.as_ref().map(|v| v[i]);
+            per_episode.extend((0..eps.len()).map(|i| episode_row(i, model, n, sc.scores[i], sc.arrivals[i], wall(i))));
+            if let Some(inside) = &inside {
+                rows.extend(wall_rows(k, task, model, n, seed, inside, &sc.plans));
+            }
             let (m, se) = mean_se(&sc.scores);
             let ms = sc.seconds_per_plan * 1e3;
             println!(
@@ -560,6 +639,11 @@ fn main_study(
             Ok(rows)
         },
     )
+}
+
+/// One of the maze's main planners (`tcfm`, `ddpm`), not a published one or a variant.
+fn is_main(p: &Planner) -> bool {
+    p.name == p.model.name()
 }
 
 /// A maze's planners: the main models, then (ablation mazes) the published planners and each
@@ -577,7 +661,8 @@ fn load_planners(cfg: &PlanningConfig, train_dir: &Path, k: MazeKind) -> Result<
 /// Rows from the main study's episodes of one maze and task: each planner's score relative to
 /// the replanning expert's on the same episodes (`score_vs_expert`, 100 = the expert, with
 /// `score_vs_expert_se`), and each ablation variant's change against its family's published
-/// planner at the same N, paired by episode (`score_change`, `score_change_se`, study `ablation`).
+/// planner at the same N, paired by episode (`score_change`, `score_change_se`, study `ablation`);
+/// a closed loop's change against its planner's open loop at N = 1 is study `replanning`.
 /// `planners`: (row name, family, N = T) of each.
 pub(super) fn paired_rows(
     k: MazeKind,
@@ -595,7 +680,13 @@ pub(super) fn paired_rows(
         let vs = (name != family).then_some(family);
         runs.extend([1, t as i64].map(|n| (name, n, vs)));
     }
-    for (model, n, against) in runs {
+    // Closed loop (when it ran): against the expert, and against the same planner's open loop.
+    let replanned: Vec<(String, &str)> = planners.iter().filter(|p| p.0 == p.1.name()).map(|p| (replanning_name(p.0), p.0)).collect();
+    for (model, n, against, study) in runs
+        .into_iter()
+        .map(|(m, n, a)| (m, n, a, "ablation"))
+        .chain(replanned.iter().map(|(m, open)| (m.as_str(), 1, Some(*open), "replanning")))
+    {
         let mine = of(model, n);
         if mine.is_empty() {
             continue;
@@ -606,7 +697,7 @@ pub(super) fn paired_rows(
             rows.extend([row("main", pairs, "score_vs_expert", 100.0 * r), row("main", pairs, "score_vs_expert_se", 100.0 * se)]);
         }
         if let Some((d, se, pairs)) = against.and_then(|f| paired_difference(&mine, &of(f, n))) {
-            rows.extend([row("ablation", pairs, "score_change", d), row("ablation", pairs, "score_change_se", se)]);
+            rows.extend([row(study, pairs, "score_change", d), row(study, pairs, "score_change_se", se)]);
         }
     }
 }
@@ -699,6 +790,49 @@ mod tests {
     use super::*;
     use crate::engine::models::cfm::{Cfm, CfmPrediction};
     use crate::engine::models::unet::UnetConfig;
+
+    /// The expert's next `len` steps from an observation, as a plan (its first step the observation).
+    fn expert_stretch(maze: &Maze, obs: [f64; 4], goal: [f64; 2], len: usize) -> Vec<[f64; TRANSITION]> {
+        let (mut st, mut ctl) = (State { pos: [obs[0], obs[1]], vel: [obs[2], obs[3]] }, expert::WaypointController::default());
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        (0..len)
+            .map(|_| {
+                let (a, _) = ctl.action(maze, &st, goal, &mut rng);
+                let step = [a[0], a[1], st.pos[0], st.pos[1], st.vel[0], st.vel[1]];
+                maze.step(&mut st, a);
+                step
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_closed_loop_plans_again_from_where_the_ball_is() {
+        // Plans that reach only 40 steps ahead: followed once, the ball stops short of far
+        // goals; planned again every 25 steps from the reached state, it gets there.
+        let maze = Maze::new(MazeKind::Umaze);
+        let eps = episodes(&maze, Task::Multi, 12, 5);
+        let mut rounds = Vec::new();
+        let mut short = |obs: &[[f64; 4]], goals: &[[f64; 2]], round: u64| -> Result<Vec<Vec<[f64; TRANSITION]>>> {
+            rounds.push(round);
+            Ok(obs.iter().zip(goals).map(|(o, g)| expert_stretch(&maze, *o, *g, 40)).collect())
+        };
+        let open = closed_loop(&maze, &eps, 0, &mut short).unwrap();
+        let closed = closed_loop(&maze, &eps, 25, &mut short).unwrap();
+        assert_eq!(rounds, [[0].as_slice(), &(0..12).collect::<Vec<u64>>()].concat(), "one round open loop, 300 / 25 closed");
+        // Open loop is `follow` of the first plans, bit for bit.
+        for (i, e) in eps.iter().enumerate() {
+            let (ret, first, path) = follow(&maze, &open.plans[i], e);
+            assert_eq!((maze.score(ret), first, &path), (open.scores[i], open.arrivals[i], &open.paths[i]));
+            assert_eq!(closed.plans[i], open.plans[i], "round 0 plans from the start");
+            assert_eq!(closed.paths[i].len(), maze.kind.episode_steps() + 1);
+        }
+        let arrived = |s: &Scored| s.arrivals.iter().filter(|a| a.is_some()).count();
+        assert_eq!(arrived(&closed), eps.len(), "planned again, every episode reaches its goal");
+        assert!(arrived(&open) < eps.len() / 2, "followed once, most stop short ({} arrived)", arrived(&open));
+        let expert: f64 = expert_scores(&maze, &eps, 0).iter().map(|e| e.0).sum();
+        let total: f64 = closed.scores.iter().sum();
+        assert!(total > 0.8 * expert, "closed loop {total:.0} against the expert's {expert:.0}");
+    }
 
     #[test]
     fn following_the_experts_own_path_scores_like_the_expert() {

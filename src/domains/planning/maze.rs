@@ -116,6 +116,34 @@ impl State {
     }
 }
 
+/// One episode under way: the ball's state, the steps taken, the return so far and the first
+/// step after which the ball lay in the goal's disc. [`Maze::rollout`] drives one to the end; a
+/// closed-loop planner steps many side by side between its plans.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeRun {
+    pub state: State,
+    pub t: usize,
+    pub ret: f64,
+    pub first: Option<usize>,
+}
+
+impl EpisodeRun {
+    pub fn new(start: State) -> Self {
+        Self { state: start, t: 0, ret: 0.0, first: None }
+    }
+
+    /// One control step toward `goal` under action `a`.
+    pub fn step(&mut self, maze: &Maze, goal: [f64; 2], a: [f64; 2]) {
+        maze.step(&mut self.state, a);
+        self.t += 1;
+        let r = Maze::reward(self.state.pos, goal);
+        if r > 0.0 && self.first.is_none() {
+            self.first = Some(self.t);
+        }
+        self.ret += r;
+    }
+}
+
 impl Maze {
     pub fn new(kind: MazeKind) -> Self {
         let lines: Vec<&str> = kind.layout().lines().collect();
@@ -226,19 +254,13 @@ impl Maze {
         mut action: impl FnMut(usize, &State) -> [f64; 2],
         mut on_step: impl FnMut(&State),
     ) -> (f64, Option<usize>) {
-        let mut s = start;
-        let (mut ret, mut first) = (0.0, None);
+        let mut run = EpisodeRun::new(start);
         for t in 0..self.kind.episode_steps() {
-            let a = action(t, &s);
-            self.step(&mut s, a);
-            on_step(&s);
-            let r = Self::reward(s.pos, goal);
-            if r > 0.0 && first.is_none() {
-                first = Some(t + 1);
-            }
-            ret += r;
+            let a = action(t, &run.state);
+            run.step(self, goal, a);
+            on_step(&run.state);
         }
-        (ret, first)
+        (run.ret, run.first)
     }
 
     /// Sparse reward of a post-step position.

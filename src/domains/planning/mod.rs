@@ -125,6 +125,10 @@ pub struct EvaluateConfig {
     /// windows (cut as `data.windows` cuts them) whose first and last plan positions lie nearest
     /// the pinned start and goal; 0 leaves it out.
     pub retrieval_k: usize,
+    /// Closed loop: our planners' one-step plans made again from the reached state every this
+    /// many control steps (rows `tcfm+replanning`, `ddpm+replanning`, beside the open-loop
+    /// protocol the paper's tables use); 0 leaves it out.
+    pub replan_every: usize,
 }
 
 impl Default for RunConfig {
@@ -156,6 +160,7 @@ impl Default for EvaluateConfig {
             steps_study_episodes: 20,
             map_episodes: 3,
             retrieval_k: 1,
+            replan_every: 50,
         }
     }
 }

@@ -11,7 +11,7 @@ use anyhow::Result;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use super::evaluate::{find, paired, EpisodeRow, MapEpisode, RETRIEVAL};
+use super::evaluate::{find, paired, replanning_name, EpisodeRow, MapEpisode, RETRIEVAL};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
 use crate::engine::html::{err, line_chart, side_legend, Mark, Palette, LEGEND_W};
@@ -35,7 +35,8 @@ fn cell(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64,
     }
 }
 
-pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> String {
+/// `replan_every`: the closed loop's interval in control steps (0: it did not run).
+pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task], replan_every: usize) -> String {
     let mut out = String::from("## Findings\n\n");
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
@@ -98,9 +99,74 @@ pub fn findings(rows: &[MetricRow], eps: &[EpisodeRow], mazes: &[MazeKind], task
             if let Some(r) = find(rows, k, task, "tcfm", 1, "main", "score_vs_expert") {
                 let _ = writeln!(out, "  One-step T-CFM scores {r:.1} % of the replanning expert on the same episodes (the goals: 95 % on every maze at the standard budget, 85 % on Large at the quick one).");
             }
+            if let Some(line) = closed_loop_line(rows, eps, k, task, replan_every) {
+                let _ = writeln!(out, "  {line}");
+            }
             if let Some(p) = super::claims::paper(k, task) {
                 let _ = writeln!(out, "  The paper's N = 1 figures for this maze and task: T-CFM {}, Diffuser {} (on D4RL's normaliser under MuJoCo; ours: {:+.1} and {:+.1} from them).", p[1].0, p[0].0, c1 - p[1].0, d1 - p[0].0);
             }
+        }
+    }
+    out.push('\n');
+    out
+}
+
+/// One Findings line on the closed loop of one maze and task: T-CFM's and DDPM's score relative
+/// to the expert when their one-step plans are made again every `every` control steps, and the
+/// change against the open loop, paired by episode.
+fn closed_loop_line(rows: &[MetricRow], eps: &[EpisodeRow], k: MazeKind, task: Task, every: usize) -> Option<String> {
+    let of = |m: &str| {
+        let name = replanning_name(m);
+        let vs = find(rows, k, task, &name, 1, "main", "score_vs_expert")?;
+        let d = find(rows, k, task, &name, 1, "replanning", "score_change")?;
+        let se = find(rows, k, task, &name, 1, "replanning", "score_change_se")?;
+        Some(format!("{vs:.1} % of the expert ({d:+.1} ± {se:.1} on its open loop, paired)"))
+    };
+    let (c, d) = (of("tcfm")?, of("ddpm").unwrap_or_else(|| "–".into()));
+    let retrieval = paired(eps, k, task, (RETRIEVAL, 0), (&replanning_name("tcfm"), 1)).map_or(String::new(), |(d, se)| {
+        format!(" Retrieval (open loop) scores {d:+.1} ± {se:.1} against closed-loop T-CFM on the same episodes.")
+    });
+    Some(format!(
+        "Planning again every {every} control steps from where the ball is (closed loop, one sampling step per plan; not the paper's protocol): T-CFM scores {c}, DDPM {d}.{retrieval}"
+    ))
+}
+
+/// The closed loop beside the open loop, per maze and task: each of our planners at one
+/// sampling step, planning once (the paper's protocol) and again every `every` control steps.
+fn closed_loop_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task], every: usize) -> String {
+    if every == 0 {
+        return String::new();
+    }
+    let mut out = format!(
+        "## Closed loop: one-step plans made again every {every} control steps
+
+         The tables above follow the paper's protocol: one plan per episode, followed open loop. A planner that needs one network call per plan can plan again as the ball moves:          here, every {every} control steps ({:.1} s) each episode's plan is made anew from the reached observation to [goal, 0, 0] (the same pins, N = 1, sampling seed + the round), and the controller follows the newest plan from its first step.          Round 0 is the open-loop plan, so the change is the closed loop's alone (paired by episode, ± its standard error). The claims above are judged open loop only.
+
+         | maze | task | T-CFM open loop | T-CFM closed loop | change | % of expert | DDPM open loop | DDPM closed loop | change | % of expert | plans per episode | ms per plan (T-CFM, closed loop) |
+|---|---|---|---|---|---|---|---|---|---|---|---|
+",
+        every as f64 * 0.01
+    );
+    for &k in mazes {
+        for &task in tasks {
+            let mut cells = Vec::new();
+            for m in ["tcfm", "ddpm"] {
+                let name = replanning_name(m);
+                let change = find(rows, k, task, &name, 1, "replanning", "score_change")
+                    .zip(find(rows, k, task, &name, 1, "replanning", "score_change_se"))
+                    .map_or("–".into(), |(d, se)| format!("{d:+.1} ± {se:.1}"));
+                let rel = find(rows, k, task, &name, 1, "main", "score_vs_expert")
+                    .zip(find(rows, k, task, &name, 1, "main", "score_vs_expert_se"))
+                    .map_or("–".into(), |(r, se)| format!("{r:.1} ± {se:.1}"));
+                cells.extend([cell(rows, k, task, m, 1, "main"), cell(rows, k, task, &name, 1, "main"), change, rel]);
+            }
+            if find(rows, k, task, &replanning_name("tcfm"), 1, "main", "score").is_none() {
+                continue;
+            }
+            let ms = find(rows, k, task, &replanning_name("tcfm"), 1, "main", "seconds_per_plan")
+                .map_or("–".into(), |s| format!("{:.1}", s * 1e3));
+            let plans = k.episode_steps().div_ceil(every);
+            let _ = writeln!(out, "| {} | {} | {} | {plans} | {ms} |", k.name(), task.name(), cells.join(" | "));
         }
     }
     out.push('\n');
@@ -186,12 +252,15 @@ fn expert_relative_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task])
         "## Scores relative to the expert (100 = the replanning expert on the same episodes)\n\n\
          Σ planner score / Σ expert score over the episodes both ran (paired by seed and episode), ± its standard error (delta method). \
          D4RL's normaliser is the expert under another protocol (no replanning after the first episode), so our scores of 150–216 on it cannot be read against the paper's; this ratio can.\n\n\
-         | maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | retrieval | episodes |\n|---|---|---|---|---|---|---|---|\n",
+         | maze | task | T-CFM N = 1 | DDPM N = 1 | T-CFM N = T | DDPM N = T | retrieval | T-CFM N = 1, closed loop | DDPM N = 1, closed loop | episodes |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
+    let (tcfm_loop, ddpm_loop) = (replanning_name("tcfm"), replanning_name("ddpm"));
     for &k in mazes {
         let t = k.diffusion_steps() as i64;
         for &task in tasks {
-            let rel = [("tcfm", 1), ("ddpm", 1), ("tcfm", t), ("ddpm", t), (RETRIEVAL, 0)].map(|(m, n)| {
+            let runs =
+                [("tcfm", 1), ("ddpm", 1), ("tcfm", t), ("ddpm", t), (RETRIEVAL, 0), (tcfm_loop.as_str(), 1), (ddpm_loop.as_str(), 1)];
+            let rel = runs.map(|(m, n)| {
                 find(rows, k, task, m, n, "main", "score_vs_expert").zip(find(rows, k, task, m, n, "main", "score_vs_expert_se"))
             });
             if rel.iter().all(Option::is_none) {
@@ -231,7 +300,7 @@ fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> Str
     let mut out = String::from(
         "## Score by the start's distance from the goal\n\nThe main study's episodes by how many moves the expert's grid path takes from the start's cell to the goal's cell: their mean score, and when the ball reached the goal's disc after following a one-step T-CFM plan. \
          A plan of H steps covers at most 0.05 H cells (the speed limit of 5 cells per second).\n\n\
-         | maze | task | moves | episodes | expert | T-CFM N = 1 | DDPM N = 1 | T-CFM N = 1: steps to the goal (median of arrivals; arrived) |\n|---|---|---|---|---|---|---|---|\n",
+         | maze | task | moves | episodes | expert | T-CFM N = 1 | DDPM N = 1 | T-CFM N = 1: steps to the goal (median of arrivals; arrived) | T-CFM N = 1, closed loop |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for &k in mazes {
         for &task in tasks {
@@ -259,13 +328,14 @@ fn distance_table(eps: &[EpisodeRow], mazes: &[MazeKind], tasks: &[Task]) -> Str
                 let moves = if hi == i64::MAX { format!("{lo}+") } else { format!("{lo}–{hi}") };
                 let _ = writeln!(
                     out,
-                    "| {} | {} | {moves} | {} | {} | {} | {} | {arrived} |",
+                    "| {} | {} | {moves} | {} | {} | {} | {} | {arrived} | {} |",
                     k.name(),
                     task.name(),
                     expert.len(),
                     mean(&expert),
                     mean(&tcfm),
-                    mean(&band("ddpm", 1))
+                    mean(&band("ddpm", 1)),
+                    mean(&band(&replanning_name("tcfm"), 1))
                 );
             }
         }
@@ -453,12 +523,13 @@ pub fn run(cfg: &PlanningConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
         );
     }
     let main = super::ablation::Settings::of(cfg);
-    md.push_str(&findings(&rows, &eps, mazes, tasks));
+    md.push_str(&findings(&rows, &eps, mazes, tasks, cfg.evaluate.replan_every));
     md.push_str(&super::claims::claims(&rows, &eps, mazes, tasks, main));
     md.push_str(&sim_table(&sims));
     md.push_str(&table_four(&rows, mazes, tasks));
     md.push_str(&super::claims::paper_table(&rows, mazes, tasks));
     md.push_str(&super::claims::ablation_table(&rows, mazes, tasks, main));
+    md.push_str(&closed_loop_table(&rows, mazes, tasks, cfg.evaluate.replan_every));
     md.push_str(&expert_relative_table(&rows, mazes, tasks));
     md.push_str(&distance_table(&eps, mazes, tasks));
     md.push_str(&steps_table(&rows, mazes));
@@ -508,6 +579,10 @@ mod tests {
             ep("tcfm", 1, 10, -2.5, None),
             ep("tcfm", 256, 9, 1000.0, Some(1)),
             ep("ddpm", 1, 9, 60.0, Some(500)),
+            // Closed loop: the expert's scores on all three (100 %), 100.8 above its open loop.
+            ep("tcfm+replanning", 1, 2, 200.0, Some(60)),
+            ep("tcfm+replanning", 1, 9, 150.0, Some(310)),
+            ep("tcfm+replanning", 1, 10, 130.0, Some(360)),
         ];
         // Relative to the expert, paired by episode: T-CFM N = 1 scores 177.5 of the expert's 480
         // (36.98 %); the N = 256 row has one pair; DDPM's one episode pairs with 150.
@@ -519,7 +594,14 @@ mod tests {
             r.contains("| large | single | 37.0 ± ") && r.contains("(100 = the replanning expert on the same episodes)\n\nΣ planner score"),
             "{r}"
         );
-        assert!(r.contains("| 40.0 ± 0.0 | 666.7 ± 0.0 | – | – | 3 |"), "{r}");
+        assert!(r.contains("| 40.0 ± 0.0 | 666.7 ± 0.0 | – | – | 100.0 ± 0.0 | – | 3 |"), "{r}");
+        let change = |m: &str| find(&rel, MazeKind::Large, Task::Single, "tcfm+replanning", 1, "replanning", m).unwrap();
+        assert!((change("score_change") - (100.0 + 70.0 + 132.5) / 3.0).abs() < 1e-9);
+        let loop_line = closed_loop_line(&rel, &eps, MazeKind::Large, Task::Single, 50).unwrap();
+        assert!(
+            loop_line.contains("every 50 control steps") && loop_line.contains("T-CFM scores 100.0 % of the expert (+100.8 ± "),
+            "{loop_line}"
+        );
         let (ratio, se, n) = super::super::evaluate::relative_to(
             &[((0, 0), 1.0), ((0, 1), 3.0), ((0, 2), 5.0)].into_iter().collect(),
             &[((0, 0), 2.0), ((0, 1), 2.0), ((0, 3), 9.0)].into_iter().collect(),
@@ -532,9 +614,9 @@ mod tests {
             super::super::evaluate::relative_to(&[((1, 1), 1.0)].into_iter().collect(), &[((2, 2), 1.0)].into_iter().collect()).is_none()
         );
         let t = distance_table(&eps, &[MazeKind::Large], &[Task::Single]);
-        assert!(t.contains("| large | single | 0–3 | 1 | 200.0 | 100.0 | – | 400 (1 of 1) |"), "{t}");
+        assert!(t.contains("| large | single | 0–3 | 1 | 200.0 | 100.0 | – | 400 (1 of 1) | 200.0 |"), "{t}");
         // N = 256 rows stay out of the one-step columns; a plan that never arrives is counted.
-        assert!(t.contains("| large | single | 8–11 | 2 | 140.0 | 38.8 | 60.0 | 420 (1 of 2) |"), "{t}");
+        assert!(t.contains("| large | single | 8–11 | 2 | 140.0 | 38.8 | 60.0 | 420 (1 of 2) | 140.0 |"), "{t}");
         assert!(!t.contains("| 4–7 |") && !t.contains("| 16+ |"), "empty bands are left out: {t}");
     }
 
@@ -570,12 +652,12 @@ mod tests {
             ep(MazeKind::Medium, 100.0, Some(250)),
             ep(MazeKind::Medium, -5.0, None),
         ];
-        let never = findings(&rows, &[ep(MazeKind::Medium, -5.0, None)], &[MazeKind::Medium], &[Task::Single]);
+        let never = findings(&rows, &[ep(MazeKind::Medium, -5.0, None)], &[MazeKind::Medium], &[Task::Single], 0);
         assert!(
             never.contains("reached the goal in none of the 1 episodes (mean score -5.0)."),
             "no arrivals are not a mean of 0: {never}"
         );
-        let f = findings(&rows, &eps, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single]);
+        let f = findings(&rows, &eps, &[MazeKind::Umaze, MazeKind::Medium], &[Task::Single], 0);
         // Retrieval against one-step T-CFM is judged episode by episode.
         let mut with_r = rows.clone();
         with_r.push(row(MazeKind::Medium, RETRIEVAL, 0, "score", 80.0));
@@ -593,7 +675,7 @@ mod tests {
             for (i, x) in e.iter_mut().filter(|x| x.maze == MazeKind::Medium && x.model == "tcfm").enumerate() {
                 x.episode = i as u64;
             }
-            findings(&with_r, &e, &[MazeKind::Medium], &[Task::Single])
+            findings(&with_r, &e, &[MazeKind::Medium], &[Task::Single], 0)
         };
         let ahead = on([130.0, 111.0, 6.0]);
         assert!(ahead.contains("scores 80.0: 10.7 ± 0.3 more than one-step T-CFM on the same episodes"), "{ahead}");
