@@ -1942,7 +1942,11 @@ fn planning_runs_end_to_end_and_analysts_read_its_parquet() {
         md.contains("## Score by the start's distance from the goal") && md.contains("| maze | task | moves | episodes | expert |"),
         "{md}"
     );
-    assert!(md.contains("## Closed loop: one-step plans made again every 50 control steps") && md.contains("| umaze | multi |"), "{md}");
+    assert!(
+        md.contains("## Closed loop: one-step plans made again every 50 control steps\n\nThe tables above")
+            && md.contains(" judged open loop only.\n\n| maze | task | T-CFM open loop | T-CFM closed loop |"),
+        "the closed loop's section, its table a markdown table: {md}"
+    );
     // The report says how training drew its times (the default moves half to the one-step start).
     assert!(
         md.contains("50 % of the training draws at the time a one-step plan starts from")

@@ -138,13 +138,11 @@ fn closed_loop_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task], eve
         return String::new();
     }
     let mut out = format!(
-        "## Closed loop: one-step plans made again every {every} control steps
-
-         The tables above follow the paper's protocol: one plan per episode, followed open loop. A planner that needs one network call per plan can plan again as the ball moves:          here, every {every} control steps ({:.1} s) each episode's plan is made anew from the reached observation to [goal, 0, 0] (the same pins, N = 1, sampling seed + the round), and the controller follows the newest plan from its first step.          Round 0 is the open-loop plan, so the change is the closed loop's alone (paired by episode, ± its standard error). The claims above are judged open loop only.
-
-         | maze | task | T-CFM open loop | T-CFM closed loop | change | % of expert | DDPM open loop | DDPM closed loop | change | % of expert | plans per episode | ms per plan (T-CFM, closed loop) |
-|---|---|---|---|---|---|---|---|---|---|---|---|
-",
+        "## Closed loop: one-step plans made again every {every} control steps\n\n\
+         The tables above follow the paper's protocol: one plan per episode, followed open loop. A planner that needs one network call per plan can plan again as the ball moves: \
+         here, every {every} control steps ({:.1} s) each episode's plan is made anew from the reached observation to [goal, 0, 0] (the same pins, N = 1, sampling seed + the round), and the controller follows the newest plan from its first step. \
+         Round 0 is the open-loop plan, so the change is the closed loop's alone (paired by episode, ± its standard error). The claims above are judged open loop only.\n\n\
+         | maze | task | T-CFM open loop | T-CFM closed loop | change | % of expert | DDPM open loop | DDPM closed loop | change | % of expert | plans per episode | ms per plan (T-CFM, closed loop) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         every as f64 * 0.01
     );
     for &k in mazes {
