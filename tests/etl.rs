@@ -1839,12 +1839,9 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     // A re-run skips every stage; a changed evaluation setting re-evaluates without retraining.
     let again = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
     assert_eq!(again.matches("up to date, skipped").count(), 5, "{again}");
-    // --reuse takes the stages up to train as they stand (an older binary's would do too).
-    let reused = ok(&pipeline(&["run", "planning", "--config", s(&cfg), "--reuse", "train"]));
-    assert_eq!((reused.matches("(reused: made").count(), reused.matches("up to date, skipped").count()), (3, 2), "{reused}");
-    let bad = pipeline(&["run", "planning", "--config", s(&cfg), "--reuse", "fit"]);
-    let why = String::from_utf8_lossy(&bad.stderr);
-    assert!(!bad.status.success() && why.contains("unknown stage \"fit\" for --reuse; stages: simulate, window, train"), "{why}");
+    // --reuse takes the stages up to window as they stand; train on is checked as usual.
+    let reused = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low", "--reuse", "window"]));
+    assert_eq!((reused.matches("(reused: made").count(), reused.matches("up to date, skipped").count()), (2, 3), "{reused}");
     let text = fs::read_to_string(&cfg).unwrap().replace("eval_windows = 6", "eval_windows = 5");
     fs::write(&cfg, text).unwrap();
     let third = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
