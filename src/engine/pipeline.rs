@@ -73,16 +73,16 @@ impl StageRunner {
         outputs: &[PathBuf],
         f: impl FnOnce(&Path) -> Result<StageSummary>,
     ) -> Result<StageResult> {
+        let inputs_fingerprint = util::fingerprint(std::iter::once(stage).chain(inputs.iter().copied()));
+        if self.reuse.iter().any(|r| r == stage) {
+            return self.reused(stage, &inputs_fingerprint, outputs);
+        }
         let code = code_identity();
         let mut parts = vec![stage, code.as_str()];
         parts.extend_from_slice(inputs);
         let fingerprint = util::fingerprint(parts);
-        let inputs_fingerprint = util::fingerprint(std::iter::once(stage).chain(inputs.iter().copied()));
         let dir = self.dir(stage);
         let record_path = dir.join("_stage.json");
-        if self.reuse.iter().any(|r| r == stage) {
-            return self.reused(stage, &inputs_fingerprint, outputs);
-        }
         if !self.force {
             if let Some(rec) = self.record(stage) {
                 if rec.fingerprint == fingerprint && outputs.iter().all(|o| o.exists()) {
@@ -110,9 +110,7 @@ impl StageRunner {
         util::write_json_atomic(&record_path, &rec)?;
         Ok(StageResult { fingerprint, summary, skipped: false })
     }
-}
 
-impl StageRunner {
     /// A stage named by `--reuse`: its record and outputs as they stand, its recorded
     /// fingerprint passed downstream (so the stages after it re-run under this binary). An
     /// error when it never finished here, an output is gone, or its config or upstream changed.

@@ -6,7 +6,7 @@
 use std::fmt::Write as _;
 
 use super::ablation::{self, Departure};
-use super::evaluate::{find, paired, EpisodeRow};
+use super::evaluate::{find, find_se, paired, EpisodeRow};
 use super::maze::MazeKind;
 use super::Task;
 use crate::engine::metrics::MetricRow;
@@ -38,7 +38,7 @@ pub fn paper(k: MazeKind, task: Task) -> Option<[(f64, f64); 4]> {
 
 /// A main-study score: (mean, standard error).
 fn score(rows: &[MetricRow], k: MazeKind, task: Task, model: &str, n: i64) -> Option<(f64, f64)> {
-    find(rows, k, task, model, n, "main", "score").zip(find(rows, k, task, model, n, "main", "score_se"))
+    find_se(rows, k, task, model, n, "main", "score")
 }
 
 /// "score ± se (r % of the expert)", or "–".
@@ -146,12 +146,9 @@ pub fn ablation_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task], ma
                 for &(task, n) in &cols {
                     let c = match score(rows, k, task, &name, n) {
                         None => "–".to_string(),
-                        Some((s, _)) => match (
-                            find(rows, k, task, &name, n, "ablation", "score_change"),
-                            find(rows, k, task, &name, n, "ablation", "score_change_se"),
-                        ) {
-                            (Some(d), Some(se)) => format!("{s:.1} ({})", signed((d, se))),
-                            _ => format!("{s:.1}"),
+                        Some((s, _)) => match find_se(rows, k, task, &name, n, "ablation", "score_change") {
+                            Some(change) => format!("{s:.1} ({})", signed(change)),
+                            None => format!("{s:.1}"),
                         },
                     };
                     let _ = write!(md, " {c} |");

@@ -591,7 +591,7 @@ fn main_study(
     let mut models = vec![Planning::Expert];
     models.extend(planners.iter().flat_map(|p| [1, p.max_steps()].map(|n| Planning::Unet(p, n))));
     if cfg.evaluate.replan_every > 0 {
-        models.extend(planners.iter().filter(|p| is_main(p)).map(|p| Planning::Replanning(p, cfg.evaluate.replan_every)));
+        models.extend(planners.iter().filter(|p| is_main(&p.name, p.model)).map(|p| Planning::Replanning(p, cfg.evaluate.replan_every)));
     }
     models.extend(retrieval.map(Planning::Retrieval));
     crate::engine::metrics::score_models(
@@ -641,9 +641,10 @@ fn main_study(
     )
 }
 
-/// One of the maze's main planners (`tcfm`, `ddpm`), not a published one or a variant.
-fn is_main(p: &Planner) -> bool {
-    p.name == p.model.name()
+/// Whether the planner whose rows are called `name` is one of the maze's main planners (`tcfm`,
+/// `ddpm`), not a published one or a variant.
+fn is_main(name: &str, model: Generative) -> bool {
+    name == model.name()
 }
 
 /// A maze's planners: the main models, then (ablation mazes) the published planners and each
@@ -681,7 +682,7 @@ pub(super) fn paired_rows(
         runs.extend([1, t as i64].map(|n| (name, n, vs)));
     }
     // Closed loop (when it ran): against the expert, and against the same planner's open loop.
-    let replanned: Vec<(String, &str)> = planners.iter().filter(|p| p.0 == p.1.name()).map(|p| (replanning_name(p.0), p.0)).collect();
+    let replanned: Vec<(String, &str)> = planners.iter().filter(|p| is_main(p.0, p.1)).map(|p| (replanning_name(p.0), p.0)).collect();
     for (model, n, against, study) in runs
         .into_iter()
         .map(|(m, n, a)| (m, n, a, "ablation"))
@@ -714,6 +715,19 @@ pub(super) fn find(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, 
                 && r.metric == metric
         })
         .map(|r| r.value)
+}
+
+/// A metric row's value and its standard error's (`<metric>_se`), if the rows hold both.
+pub(super) fn find_se(
+    rows: &[MetricRow],
+    maze: MazeKind,
+    task: Task,
+    model: &str,
+    steps: i64,
+    study: &str,
+    metric: &str,
+) -> Option<(f64, f64)> {
+    find(rows, maze, task, model, steps, study, metric).zip(find(rows, maze, task, model, steps, study, &format!("{metric}_se")))
 }
 
 /// The episodes' scores of one planner at N steps, keyed by (seed, episode).

@@ -11,7 +11,7 @@ use anyhow::Result;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use super::evaluate::{find, paired, replanning_name, EpisodeRow, MapEpisode, RETRIEVAL};
+use super::evaluate::{find, find_se, paired, replanning_name, EpisodeRow, MapEpisode, RETRIEVAL};
 use super::maze::{Maze, MazeKind};
 use super::{PlanningConfig, SimSummary, Task};
 use crate::engine::html::{err, line_chart, side_legend, Mark, Palette, LEGEND_W};
@@ -29,10 +29,7 @@ struct Provenance<'a> {
 }
 
 fn cell(rows: &[MetricRow], maze: MazeKind, task: Task, model: &str, steps: i64, study: &str) -> String {
-    match (find(rows, maze, task, model, steps, study, "score"), find(rows, maze, task, model, steps, study, "score_se")) {
-        (Some(m), Some(se)) => format!("{m:.1} ± {se:.1}"),
-        _ => "–".into(),
-    }
+    find_se(rows, maze, task, model, steps, study, "score").map_or("–".into(), |(m, se)| format!("{m:.1} ± {se:.1}"))
 }
 
 /// `replan_every`: the closed loop's interval in control steps (0: it did not run).
@@ -118,8 +115,7 @@ fn closed_loop_line(rows: &[MetricRow], eps: &[EpisodeRow], k: MazeKind, task: T
     let of = |m: &str| {
         let name = replanning_name(m);
         let vs = find(rows, k, task, &name, 1, "main", "score_vs_expert")?;
-        let d = find(rows, k, task, &name, 1, "replanning", "score_change")?;
-        let se = find(rows, k, task, &name, 1, "replanning", "score_change_se")?;
+        let (d, se) = find_se(rows, k, task, &name, 1, "replanning", "score_change")?;
         Some(format!("{vs:.1} % of the expert ({d:+.1} ± {se:.1} on its open loop, paired)"))
     };
     let (c, d) = (of("tcfm")?, of("ddpm").unwrap_or_else(|| "–".into()));
@@ -145,24 +141,22 @@ fn closed_loop_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task], eve
          | maze | task | T-CFM open loop | T-CFM closed loop | change | % of expert | DDPM open loop | DDPM closed loop | change | % of expert | plans per episode | ms per plan (T-CFM, closed loop) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         every as f64 * 0.01
     );
+    let tcfm_loop = replanning_name("tcfm");
     for &k in mazes {
         for &task in tasks {
+            if find(rows, k, task, &tcfm_loop, 1, "main", "score").is_none() {
+                continue;
+            }
             let mut cells = Vec::new();
             for m in ["tcfm", "ddpm"] {
                 let name = replanning_name(m);
-                let change = find(rows, k, task, &name, 1, "replanning", "score_change")
-                    .zip(find(rows, k, task, &name, 1, "replanning", "score_change_se"))
+                let change = find_se(rows, k, task, &name, 1, "replanning", "score_change")
                     .map_or("–".into(), |(d, se)| format!("{d:+.1} ± {se:.1}"));
-                let rel = find(rows, k, task, &name, 1, "main", "score_vs_expert")
-                    .zip(find(rows, k, task, &name, 1, "main", "score_vs_expert_se"))
-                    .map_or("–".into(), |(r, se)| format!("{r:.1} ± {se:.1}"));
+                let rel =
+                    find_se(rows, k, task, &name, 1, "main", "score_vs_expert").map_or("–".into(), |(r, se)| format!("{r:.1} ± {se:.1}"));
                 cells.extend([cell(rows, k, task, m, 1, "main"), cell(rows, k, task, &name, 1, "main"), change, rel]);
             }
-            if find(rows, k, task, &replanning_name("tcfm"), 1, "main", "score").is_none() {
-                continue;
-            }
-            let ms = find(rows, k, task, &replanning_name("tcfm"), 1, "main", "seconds_per_plan")
-                .map_or("–".into(), |s| format!("{:.1}", s * 1e3));
+            let ms = find(rows, k, task, &tcfm_loop, 1, "main", "seconds_per_plan").map_or("–".into(), |s| format!("{:.1}", s * 1e3));
             let plans = k.episode_steps().div_ceil(every);
             let _ = writeln!(out, "| {} | {} | {} | {plans} | {ms} |", k.name(), task.name(), cells.join(" | "));
         }
@@ -258,9 +252,7 @@ fn expert_relative_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task])
         for &task in tasks {
             let runs =
                 [("tcfm", 1), ("ddpm", 1), ("tcfm", t), ("ddpm", t), (RETRIEVAL, 0), (tcfm_loop.as_str(), 1), (ddpm_loop.as_str(), 1)];
-            let rel = runs.map(|(m, n)| {
-                find(rows, k, task, m, n, "main", "score_vs_expert").zip(find(rows, k, task, m, n, "main", "score_vs_expert_se"))
-            });
+            let rel = runs.map(|(m, n)| find_se(rows, k, task, m, n, "main", "score_vs_expert"));
             if rel.iter().all(Option::is_none) {
                 continue;
             }
