@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// A model configuration small enough for tests (seconds on 2 cores).
-const TINY_MODELS: &str = "[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\neval_windows = 12\nsteps_study = [1, 2]\nsteps_study_windows = 4\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\n[models.train]\nsteps = 6\nbatch_size = 8\nval_every = 3\nval_windows = 16\ncheckpoint_every = 3\nema_start = 2\n[models.flightbert]\nd_model = 16\nn_layers = 1\nd_ff = 32\nsteps = 5\nbatch_size = 8\n";
+const TINY_MODELS: &str = "[models]\nreplicas = 1\nsampling_steps = 2\nddpm_sampling_steps = 2\neval_windows = 12\nsteps_study = [1, 2]\nsteps_study_windows = 4\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\n[models.train]\nsteps = 6\nbatch_size = 8\nval_every = 3\nval_windows = 16\ncheckpoint_every = 3\nema_start = 2\n[models.flightbert]\nd_model = 16\nn_layers = 1\nd_ff = 32\nsteps = 5\nbatch_size = 8\n";
 
 fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_pipeline")
@@ -348,7 +348,10 @@ fn report_holds_the_models_table_and_flat_metrics() {
     let d = tmp();
     let work = d.path().join("work");
     let cfg = d.path().join("c.toml");
-    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n{TINY_MODELS}", s(&d.path().join("reports")))).unwrap();
+    // Two trainings of every learnt model (`models.replicas`): evaluation seeds 0 and 2 sample
+    // the first, seed 1 the second.
+    let two = TINY_MODELS.replacen("replicas = 1", "replicas = 2", 1);
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n{two}", s(&d.path().join("reports")))).unwrap();
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
     // The report's own place is printed; the copy under reports_dir was asked for by the config.
     assert!(out.lines().any(|l| l == format!("report file: {}", s(&work.join("report/report.html")))), "{out}");
@@ -380,6 +383,12 @@ fn report_holds_the_models_table_and_flat_metrics() {
     };
     let trained = format!("(trained: T-CFM {}, DDPM {} steps; FlightBERT-style: the weights of step", step("tcfm"), step("ddpm"));
     assert!(md.contains(&trained), "{trained} missing from report:\n{}", &md[..800.min(md.len())]);
+    assert!(md.contains("was trained 2 times"), "the seeds' spread says it holds two trainings:\n{}", &md[..1200.min(md.len())]);
+    for m in ["tcfm/ema.bpk", "ddpm/ema.bpk", "flightbert/model.bpk"] {
+        let (first, second) = (fs::read(work.join("train").join(m)).unwrap(), fs::read(work.join("train/replicas/1").join(m)).unwrap());
+        assert_ne!(first, second, "{m}: the second training has its own seed");
+    }
+    assert!(!work.join("train/replicas/2").exists());
     // The HTML report: the same tables plus the charts (error vs horizon, 3 maps, the reliability
     // diagram at 15 and 30 min, steps study).
     let html = fs::read_to_string(copied.with_file_name("report.html")).unwrap();
@@ -515,6 +524,15 @@ fn report_holds_the_models_table_and_flat_metrics() {
     // A point forecast's CRPS is its MAE; coverage and implausible shares are shares, only for
     // samplers; a wider central band covers at least as much.
     assert_eq!(lines.next().unwrap(), "True True True True True True True");
+    // FlightBERT-style is deterministic, so its seeds differ only by training: seed 1 (the second
+    // training) differs from seed 0, and seed 2 is the first training's again.
+    let fb = python(
+        "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pandas()\n\
+         f=t[(t.model=='flightbert')&(t.metric=='mae')].sort_values(['aggregate','feature','horizon_min'])\n\
+         v={s:list(f[f.seed==s].value) for s in (0,1,2)}\nprint(len(v[0]), v[0]==v[2], v[0]!=v[1])",
+        &[s(&work.join("evaluate/metrics.parquet"))],
+    );
+    assert_eq!(fb.trim(), "18 True True", "{fb}");
     // The per-window scores, every seed, are the metric rows' own: their means are the rows'
     // CRPS and coverage, and the report's goal cells carry intervals over the test flights.
     let per_window = python(
@@ -522,10 +540,10 @@ fn report_holds_the_models_table_and_flat_metrics() {
          def row(g,x,f,h): return t[(t.model==g)&(t['aggregate']=='ensemble')&(t.metric==x)&(t.feature==f)&(t.horizon_min==h)].value.mean()\n\
          ok=[abs(w[(w.model==g)&(w.horizon_min==h)][c].astype(float).mean()-row(g,x,f,h)) for g in ('tcfm','ddpm','kalman_cv') for h in sorted(w.horizon_min.unique())[1:]\n\
              for (c,x,f) in (('crps_lat','crps','lat'),('crps_alt_ft','crps','alt_ft'))+((('in_band_80_alt_ft','coverage_80','alt_ft'),('in_band_80_lon','coverage_80','lon')) if g!='kalman_cv' else ())]\n\
-         print(len(ok), all(x<1e-9 for x in ok), [int(v) for v in sorted(w[w.model=='tcfm'].seed.unique())], [int(v) for v in sorted(w[w.model=='kalman_cv'].seed.unique())])",
+         print(len(ok), all(x<1e-9 for x in ok), [int(v) for v in sorted(w[w.model=='tcfm'].seed.unique())], [int(v) for v in sorted(w[w.model=='kalman_cv'].seed.unique())], [int(v) for v in sorted(w[w.model=='flightbert'].seed.unique())])",
         &[s(&work.join("evaluate/window_errors.parquet")), s(&work.join("evaluate/metrics.parquet"))],
     );
-    assert_eq!(per_window.trim(), "20 True [0, 1, 2] [0]", "{per_window}");
+    assert_eq!(per_window.trim(), "20 True [0, 1, 2] [0] [0, 1, 2]", "{per_window}");
     assert!(md.contains("In brackets: the 90 % interval of the same number when the") && md.contains("(1000 draws"), "{md}");
     assert!(
         md.contains("The distribution, not only its mean")
@@ -537,11 +555,8 @@ fn report_holds_the_models_table_and_flat_metrics() {
     );
     // Judging on validation windows re-runs evaluate only (evaluation settings retrain
     // nothing), says so in the report, and an unknown split name is an error.
-    fs::write(
-        &cfg,
-        format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 1\n{TINY_MODELS}", s(&d.path().join("reports"))),
-    )
-    .unwrap();
+    fs::write(&cfg, format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 2\n{two}", s(&d.path().join("reports"))))
+        .unwrap();
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
     assert!(line(&out, "train:").contains("up to date, skipped") && !line(&out, "evaluate:").contains("skipped"), "{out}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
@@ -579,6 +594,11 @@ fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
     assert!(line(&out, "ingest:").contains("9 files"), "{out}");
     assert!(line(&out, "train:").contains("files_copied") && !out.contains("final loss"), "nothing is trained:\n{out}");
     assert_eq!(fs::read(ework.join("train/tcfm/ema.bpk")).unwrap(), weights);
+    // Every training of the models comes along, whatever this config's own `models.replicas`.
+    assert_eq!(
+        fs::read(ework.join("train/replicas/1/tcfm/ema.bpk")).unwrap(),
+        fs::read(work.join("train/replicas/1/tcfm/ema.bpk")).unwrap()
+    );
     let all: usize =
         ["train", "val", "test"].iter().map(|sp| read_windows(&ework.join(format!("window/{sp}.parquet"))).unwrap().len()).sum();
     assert!(all > 12, "ga gives windows in every split: {all}");
@@ -653,6 +673,7 @@ fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
     let md = fs::read_to_string(ework.join("report/report.md")).unwrap();
     assert!(!md.contains("Models not trained here") && md.contains("Test split:"), "{}", &md[..600.min(md.len())]);
     assert!(!ework.join("train/envelope.json").exists() && !ework.join("evaluate/adopted.json").exists());
+    assert!(!ework.join("train/replicas").join("1").exists(), "the adopted second training is not scored beside one trained here");
 }
 
 #[test]

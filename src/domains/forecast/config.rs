@@ -389,6 +389,12 @@ impl ForecastConfig {
             "evaluate.split = \"all\" scores the training windows too: it is only for models trained on another store (run.models, `pipeline evaluate --model`)"
         );
         anyhow::ensure!(self.evaluate.seeds >= 1 && self.evaluate.k >= 1, "evaluate.seeds and evaluate.k must be >= 1");
+        anyhow::ensure!(
+            self.models.replicas >= 1 && self.evaluate.seeds >= self.models.replicas as u64,
+            "models.replicas must be >= 1 and at most evaluate.seeds (seed s samples replica s mod replicas), got {} replicas and {} seeds",
+            self.models.replicas,
+            self.evaluate.seeds
+        );
         anyhow::ensure!(self.segment.max_gap_s > 0, "segment.max_gap_s must be > 0");
         let h = &self.clean.hampel;
         anyhow::ensure!(h.window >= 3 && h.window % 2 == 1, "clean.hampel.window must be odd and at least 3, got {}", h.window);

@@ -180,11 +180,14 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, dir) = (r.dir("window"), r.dir(s.name));
-            let outs = [
-                crate::engine::models::train::model_path(&dir.join("tcfm")),
-                crate::engine::models::train::model_path(&dir.join("ddpm")),
-                dir.join("flightbert/model.bpk"),
-            ];
+            let trained = |d: &std::path::Path| {
+                [
+                    crate::engine::models::train::model_path(&d.join("tcfm")),
+                    crate::engine::models::train::model_path(&d.join("ddpm")),
+                    d.join("flightbert/model.bpk"),
+                ]
+            };
+            let outs = trained(&dir);
             if let Some(src) = &c.cfg.run.models {
                 // `pipeline evaluate`: the models of another run, fingerprinted by their content.
                 let (train, window) = stages::train::trained_run(src)?;
@@ -209,6 +212,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
                 inputs.push(format!("spread_k={}", c.cfg.evaluate.k));
             }
             let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+            // A lost replica trains again like a lost replica 0.
+            let outs: Vec<PathBuf> = (0..c.cfg.models.replicas).flat_map(|i| trained(&stages::train::replica_dir(&dir, i))).collect();
             r.run(s.name, &inputs, &outs, |d| stages::train::run(&win_dir, &c.cfg.models, c.cfg.evaluate.k, d, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {

@@ -66,6 +66,12 @@ pub struct ModelsConfig {
     /// "none" (as sampled), "fitted", "coverage" or "coverage_and_floor": the samples' spread
     /// about their mean scaled per step and feature to the validation flights' errors, see [`super::spread`].
     pub spread: super::spread::Spread,
+    /// Each learnt model (T-CFM, DDPM, FlightBERT-style) trained this many times, replica r with
+    /// training seeds `train.seed + r` and `flightbert.seed + r` (which also redraw the turned
+    /// copies); evaluation seed s samples replica s mod this (see [`super::Replicas`]), so the
+    /// reports' ± over seeds is over trainings too. Replica 0 lives in `train/`, the others in
+    /// `train/replicas/<r>/`; `pipeline serve` and `predict` use replica 0.
+    pub replicas: usize,
     pub unet: UnetConfig,
     pub train: TrainConfig,
     pub flightbert: super::flightbert::FlightBertConfig,
@@ -126,11 +132,21 @@ impl ModelsConfig {
         let anchored = self.target == super::target::TargetKind::Kinematic && self.kinematic_anchor_steps != super::target::KINEMATIC_STEPS;
         let part = if anchored { Part::Augmented(part, Some(self.kinematic_anchor_steps)) } else { Part::Plain(part) };
         // And the frame: on the map's axes as before.
-        if self.frame == super::target::Frame::Map {
+        let part = if self.frame == super::target::Frame::Map { Part::Plain(part) } else { Part::Augmented(part, Some(self.frame)) };
+        // And the replicas: one training per model as before.
+        if self.replicas == 1 {
             Part::Plain(part)
         } else {
-            Part::Augmented(part, Some(self.frame))
+            Part::Augmented(part, Some(self.replicas))
         }
+    }
+
+    /// The config replica `r` trains with: the training seeds moved by `r`.
+    pub fn replica(&self, r: usize) -> Self {
+        let mut c = self.clone();
+        c.train.seed += r as u64;
+        c.flightbert.seed += r as u64;
+        c
     }
 
     pub fn profile(p: crate::engine::models::Profile) -> Self {
@@ -197,6 +213,8 @@ impl ModelsConfig {
                 history: Default::default(),
                 frame: Default::default(),
                 spread: Default::default(),
+                // "Three models per method (different seeds)", as the paper's tables.
+                replicas: 3,
                 unet: UnetConfig::default(),
                 train: TrainConfig { steps: 500_000, ema_start: 2000, val_every: 2000, checkpoint_every: 2000, ..TrainConfig::default() },
                 // FlightBERT++'s encoder width and depth; its batch and schedule are not ours to copy on 30-s data.
@@ -259,6 +277,9 @@ impl ModelsConfig {
                 // 3 % lower with the 80 % band still at 80 %; on the test flights −4 / −8 → −14 /
                 // −11 % against the best baseline.
                 spread: super::spread::Spread::CoverageAndFloor,
+                // Three trainings per learnt model, as the paper's "three models per method":
+                // the goals are judged over trainings, not over one training's draws.
+                replicas: 3,
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
@@ -424,6 +445,7 @@ mod tests {
             history: Default::default(),
             spread: Default::default(),
             frame: super::super::target::Frame::Map,
+            replicas: 1,
             ..ModelsConfig::profile(Profile::Quick)
         };
         let before_the_option =
@@ -457,6 +479,14 @@ mod tests {
             .map(|frame| text(&ModelsConfig { frame, ..kq.clone() }.training_part()));
         let map = text(&ModelsConfig { frame: super::super::target::Frame::Map, ..kq.clone() }.training_part());
         assert!(framed[0] != map && framed[1] != map && framed[0] != framed[1]);
+        // More trainings retrain; one is what it was before the option.
+        let twice = text(&ModelsConfig { replicas: 2, ..q.clone() }.training_part());
+        assert!(twice != text(&q.training_part()) && twice != text(&ModelsConfig { replicas: 3, ..q.clone() }.training_part()));
+        let r = kq.replica(2);
+        assert_eq!(
+            (r.train.seed, r.flightbert.seed, ModelsConfig { train: kq.train.clone(), flightbert: kq.flightbert.clone(), ..r }),
+            (kq.train.seed + 2, kq.flightbert.seed + 2, kq.clone())
+        );
     }
 
     #[test]

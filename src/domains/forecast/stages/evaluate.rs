@@ -12,7 +12,7 @@ use super::window::read_windows;
 use crate::domains::forecast::config::ForecastConfig;
 use crate::domains::forecast::metrics::{distribution_rows, evaluate, implausible_share, training_envelope, Envelope};
 use crate::domains::forecast::models::baselines::{ConstantVelocity, KalmanCv};
-use crate::domains::forecast::models::Forecaster;
+use crate::domains::forecast::models::{Forecaster, Replicas};
 use crate::engine::metrics::{score_models, subset, write_metrics, MetricRow};
 use crate::engine::models::Generative;
 use crate::engine::stage::StageSummary;
@@ -53,14 +53,26 @@ fn load_models(
     };
     let mut study = Vec::new();
     if let (Some(_), false) = (norm.as_ref(), test.is_empty()) {
-        models.push(Box::new(load_flightbert(train_dir, fcfg, test)?));
+        // Every replica the train directory holds (an adopted run brings its own count).
+        let replicas = super::train::replica_dirs(train_dir);
+        models.push(Box::new(Replicas(replicas.iter().map(|d| load_flightbert(d, fcfg, test)).collect::<Result<Vec<_>>>()?)));
         for model in Generative::ALL {
             let n = fcfg.models.sampling_steps_of(model);
-            models.push(Box::new(super::train::load_model(train_dir, model, &fcfg.models, n)?));
-            study.extend(steps_study(test, train_dir, model, fcfg, envelope)?);
+            models.push(Box::new(load_replicas(&replicas, model, fcfg, n)?));
+            study.extend(steps_study(test, &replicas, model, fcfg, envelope)?);
         }
     }
     Ok((models, study))
+}
+
+/// One U-Net model's replicas (see [`super::train::replica_dirs`]), sampling with `steps`.
+fn load_replicas(
+    replicas: &[std::path::PathBuf],
+    model: Generative,
+    fcfg: &ForecastConfig,
+    steps: usize,
+) -> Result<Replicas<crate::domains::forecast::models::tcfm::TcfmForecaster>> {
+    Ok(Replicas(replicas.iter().map(|d| super::train::load_model(d, model, &fcfg.models, steps)).collect::<Result<Vec<_>>>()?))
 }
 
 /// The evaluation's side outputs the report reads: adopted models, the steps study, the
@@ -121,7 +133,9 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         |m, seed| {
             let preds = m.forecast_batch(&histories, future, step_s as f64, cfg.k, seed)?;
             let mut r = evaluate(&m.name(), m.sampling_steps(), seed, &preds, &truths, step_s);
-            let generative = !m.deterministic();
+            // A sampler has coverage and plausibility rows; FlightBERT-style trained more than once
+            // is no longer `deterministic` (each seed its training), yet still one point forecast.
+            let generative = m.sampling_steps() > 0;
             r.extend(distribution_rows(
                 &m.name(),
                 m.sampling_steps(),
@@ -200,7 +214,7 @@ pub struct StepTiming {
 /// Accuracy and time per window of T-CFM at each N of `models.steps_study`, over all seeds.
 fn steps_study(
     test: &[crate::domains::forecast::data::Window],
-    train_dir: &Path,
+    replicas: &[std::path::PathBuf],
     model: Generative,
     fcfg: &ForecastConfig,
     env: &Envelope,
@@ -213,10 +227,12 @@ fn steps_study(
     let k = fcfg.evaluate.k;
     let mut out = Vec::new();
     // One load of the weights; only the number of steps changes between runs.
-    let mut m = super::train::load_model(train_dir, model, &fcfg.models, 1)?;
+    let mut m = load_replicas(replicas, model, fcfg, 1)?;
     let name = model.name();
     for &n in &fcfg.models.steps_study {
-        m.steps = n;
+        for r in &mut m.0 {
+            r.steps = n;
+        }
         let mut rows = Vec::new();
         let mut secs = 0.0;
         for seed in 0..fcfg.evaluate.seeds {

@@ -644,6 +644,19 @@ fn trained_text(steps: &BTreeMap<String, u64>, flightbert_cap: usize) -> String 
     format!(" (trained: T-CFM {t}, DDPM {d} steps{fb})")
 }
 
+/// What the seeds' spread holds: with `models.replicas` > 1, the trainings' as well as the draws'.
+fn replicas_text(counts: &BTreeMap<String, u64>, seeds: u64) -> String {
+    match counts.get("replicas").copied().unwrap_or(1) {
+        0 | 1 => "; the learnt models were trained once, so that spread is the sampling's alone".into(),
+        n => format!(
+            "; every learnt model (FlightBERT-style too) was trained {n} times (training seeds moved by 0–{}) and evaluation seed s samples training s mod {n}, \
+             so that spread holds the trainings' as well as the draws' (the steps trained below are the first training's){}",
+            n - 1,
+            if seeds % n != 0 { format!("; {seeds} seeds over {n} trainings weigh them unevenly") } else { String::new() }
+        ),
+    }
+}
+
 /// The report's title and the paragraphs before its findings: what was scored, the models and
 /// their training, adopted models, the split file.
 fn opening(
@@ -665,7 +678,7 @@ fn opening(
         md,
         "{} split: {} windows (history {} × {} s, future {} steps); every model is scored on {}. Errors un-normalised: lon/lat in degrees, altitude in feet; \
          horizons {} (index 0 is the first forecast step, one grid step after the last history point). \
-         Each cell: mean ± std over {} seeds.\n",
+         Each cell: mean ± std over {} seeds{}.\n",
         match cfg.evaluate.split {
             crate::domains::forecast::config::EvalSplit::Test => "Test",
             crate::domains::forecast::config::EvalSplit::Val => "Validation (evaluate.split = \"val\": for judging model choices, not a result)",
@@ -683,7 +696,8 @@ fn opening(
             })
             .unwrap_or_else(|| "none of them".into()),
         horizon_text(cfg.resample.step_s, cfg.window.future),
-        cfg.evaluate.seeds
+        cfg.evaluate.seeds,
+        replicas_text(trained_steps, cfg.evaluate.seeds)
     );
     let _ = writeln!(
         md,

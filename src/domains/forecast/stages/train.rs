@@ -94,6 +94,43 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
     Ok(())
 }
 
+/// Where replica `r` of a train directory's models lives (`models.replicas`): replica 0 in the
+/// directory itself, so one-replica runs and `pipeline serve` / `predict` see what they always did.
+pub fn replica_dir(train_dir: &Path, r: usize) -> std::path::PathBuf {
+    if r == 0 {
+        train_dir.to_path_buf()
+    } else {
+        train_dir.join("replicas").join(r.to_string())
+    }
+}
+
+/// The replica directories a train directory holds: replica 0, then 1, 2, … while they hold
+/// trained models (what `pipeline evaluate` adopts and scores, whatever its own config says).
+pub fn replica_dirs(train_dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut v = vec![train_dir.to_path_buf()];
+    loop {
+        let d = replica_dir(train_dir, v.len());
+        if !d.join(Generative::Tcfm.name()).join("model.json").is_file() {
+            return v;
+        }
+        v.push(d);
+    }
+}
+
+/// Replicas beyond `n` left by a run with more of them (they would be scored otherwise).
+fn remove_replicas_from(train_dir: &Path, n: usize) -> Result<()> {
+    for r in n.max(1).. {
+        let d = replica_dir(train_dir, r);
+        if !d.exists() {
+            return Ok(());
+        }
+        std::fs::remove_dir_all(&d).with_context(|| format!("removing {}", d.display()))?;
+    }
+    Ok(())
+}
+
+/// Trains `models.replicas` replicas of every learnt model (see [`replica_dir`]); the summary's
+/// counts are replica 0's, with `replicas` beside them.
 pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show_progress: bool) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("train");
@@ -101,6 +138,21 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show
     for stale in ["envelope.json", "adopted.json"] {
         let _ = std::fs::remove_file(out_dir.join(stale));
     }
+    remove_replicas_from(out_dir, cfg.replicas)?;
+    for r in 0..cfg.replicas {
+        if cfg.replicas > 1 {
+            println!("train: replica {r} of {} (training seed {})", cfg.replicas, cfg.train.seed + r as u64);
+        }
+        let mut other = StageSummary::new("train");
+        train_replica(window_dir, &cfg.replica(r), k, &replica_dir(out_dir, r), show_progress, if r == 0 { &mut s } else { &mut other })?;
+    }
+    s.add("replicas", cfg.replicas as u64);
+    s.seconds = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// One replica: FlightBERT-style, then T-CFM and DDPM side by side, then their spreads.
+fn train_replica(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show_progress: bool, s: &mut StageSummary) -> Result<()> {
     let meta = metadata(window_dir)?;
     let norm = meta.normalisation.context("no normalisation: the train split is empty, nothing to train on")?;
     let mut train_w = read_windows(&window_dir.join("train.parquet"))?;
@@ -149,12 +201,11 @@ pub fn run(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path, show
         models: &crate::engine::models::Generative::ALL,
         domain: &card,
     };
-    train_families(&set, out_dir, cfg.device, show_progress, &mut s)?;
+    train_families(&set, out_dir, cfg.device, show_progress, s)?;
     if cfg.spread != crate::domains::forecast::models::spread::Spread::None {
-        fit_spreads(out_dir, cfg, &val_w, k, &mut s)?;
+        fit_spreads(out_dir, cfg, &val_w, k, s)?;
     }
-    s.seconds = t0.elapsed().as_secs_f64();
-    Ok(s)
+    Ok(())
 }
 
 /// Where a trained forecast run keeps what `adopt` takes: `<workdir>/train` (the models) and
@@ -179,11 +230,13 @@ pub fn trained_run(dir: &Path) -> Result<(std::path::PathBuf, std::path::PathBuf
 /// windows the envelope is fitted on (what the adopt stage's fingerprint hashes).
 pub fn trained_files(train: &Path, window: &Path) -> Vec<std::path::PathBuf> {
     let mut v = Vec::new();
-    for model in Generative::ALL {
-        let d = train.join(model.name());
-        v.extend([crate::engine::models::train::model_path(&d), d.join("model.json"), d.join("target.json")]);
+    for replica in replica_dirs(train) {
+        for model in Generative::ALL {
+            let d = replica.join(model.name());
+            v.extend([crate::engine::models::train::model_path(&d), d.join("model.json"), d.join("target.json")]);
+        }
+        v.push(replica.join("flightbert/model.bpk"));
     }
-    v.push(train.join("flightbert/model.bpk"));
     v.push(window.join("train.parquet"));
     v
 }
@@ -211,18 +264,23 @@ pub fn adopt(source: &Path, cfg: &crate::domains::forecast::config::ForecastConf
             crate::engine::util::read_json_if_present(&train.join(model.name()).join("curve.json"))?.unwrap_or_default();
         steps.insert(model.name().to_string(), curve.last().map_or(0, |p| p.step));
     }
-    for sub in Generative::ALL.iter().map(|m| m.name()).chain(["flightbert"]) {
-        let (from, to) = (train.join(sub), out_dir.join(sub));
-        std::fs::create_dir_all(&to)?;
-        for e in std::fs::read_dir(&from).with_context(|| format!("reading {}", from.display()))? {
-            let e = e?;
-            if e.file_type()?.is_file() {
-                let bytes = std::fs::read(e.path()).with_context(|| format!("reading {}", e.path().display()))?;
-                crate::engine::util::write_bytes_atomic(&to.join(e.file_name()), &bytes)?;
-                s.add("files_copied", 1);
+    let replicas = replica_dirs(&train);
+    remove_replicas_from(out_dir, replicas.len())?;
+    for (r, replica) in replicas.iter().enumerate() {
+        for sub in Generative::ALL.iter().map(|m| m.name()).chain(["flightbert"]) {
+            let (from, to) = (replica.join(sub), replica_dir(out_dir, r).join(sub));
+            std::fs::create_dir_all(&to)?;
+            for e in std::fs::read_dir(&from).with_context(|| format!("reading {}", from.display()))? {
+                let e = e?;
+                if e.file_type()?.is_file() {
+                    let bytes = std::fs::read(e.path()).with_context(|| format!("reading {}", e.path().display()))?;
+                    crate::engine::util::write_bytes_atomic(&to.join(e.file_name()), &bytes)?;
+                    s.add("files_copied", 1);
+                }
             }
         }
     }
+    s.add("replicas", replicas.len() as u64);
     let trained = read_windows(&window.join("train.parquet"))?;
     let envelope = crate::domains::forecast::metrics::training_envelope(&trained, cfg.resample.step_s);
     crate::engine::util::write_json_atomic(&out_dir.join("envelope.json"), &envelope)?;
