@@ -268,16 +268,7 @@ pub fn adopt(source: &Path, cfg: &crate::domains::forecast::config::ForecastConf
     remove_replicas_from(out_dir, replicas.len())?;
     for (r, replica) in replicas.iter().enumerate() {
         for sub in Generative::ALL.iter().map(|m| m.name()).chain(["flightbert"]) {
-            let (from, to) = (replica.join(sub), replica_dir(out_dir, r).join(sub));
-            std::fs::create_dir_all(&to)?;
-            for e in std::fs::read_dir(&from).with_context(|| format!("reading {}", from.display()))? {
-                let e = e?;
-                if e.file_type()?.is_file() {
-                    let bytes = std::fs::read(e.path()).with_context(|| format!("reading {}", e.path().display()))?;
-                    crate::engine::util::write_bytes_atomic(&to.join(e.file_name()), &bytes)?;
-                    s.add("files_copied", 1);
-                }
-            }
+            copy_files(&replica.join(sub), &replica_dir(out_dir, r).join(sub), &mut s)?;
         }
     }
     s.add("replicas", replicas.len() as u64);
@@ -292,6 +283,19 @@ pub fn adopt(source: &Path, cfg: &crate::domains::forecast::config::ForecastConf
     s.rows_in = trained.len() as u64;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// Copies the files of folder `from` (not its subfolders) into `to`, each atomically.
+fn copy_files(from: &Path, to: &Path, s: &mut StageSummary) -> Result<()> {
+    std::fs::create_dir_all(to)?;
+    for e in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
+        let e = e?;
+        if e.file_type()?.is_file() {
+            crate::engine::util::copy_atomic(&e.path(), &to.join(e.file_name()))?;
+            s.add("files_copied", 1);
+        }
+    }
+    Ok(())
 }
 
 /// Before any stage runs: `source` is a trained run (see [`trained_run`]) whose models fit this
