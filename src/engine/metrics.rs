@@ -101,6 +101,21 @@ pub fn mean_pair_distance_sorted(x: &[f64]) -> f64 {
     2.0 * x.iter().enumerate().map(|(i, v)| (2.0 * i as f64 - k + 1.0) * v).sum::<f64>() / (k * k)
 }
 
+/// The central bands whose coverage is scored (`coverage_<p>`: the share of true values inside
+/// the samples' central p %, between their (100 − p)/2-th and (100 + p)/2-th percentiles): the
+/// reliability diagram's points, 50/80/95 among them.
+pub const COVERAGE_LEVELS: [u32; 10] = [10, 20, 30, 40, 50, 60, 70, 80, 90, 95];
+
+/// Whether the central `level` % band of a sorted ensemble (read as [`ensemble_quantile_sorted`]
+/// does) holds `y`, for each of [`COVERAGE_LEVELS`].
+pub fn central_bands_hold(sorted: &[f64], y: f64) -> [bool; COVERAGE_LEVELS.len()] {
+    COVERAGE_LEVELS.map(|level| {
+        // Exact fractions (80: 0.1 and 0.9), so a band's edges are the same on every machine.
+        let (lo, hi) = ((100 - level) as f64 / 200.0, (100 + level) as f64 / 200.0);
+        (ensemble_quantile_sorted(sorted, lo)..=ensemble_quantile_sorted(sorted, hi)).contains(&y)
+    })
+}
+
 pub fn mae(e: &[f64]) -> f64 {
     e.iter().map(|x| x.abs()).sum::<f64>() / e.len() as f64
 }
@@ -120,7 +135,10 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
 /// Distance errors of K samples per window at the given (future index, horizon label) pairs,
 /// for any trajectory type and distance: the mean over samples and windows (`mean_of_k`, the
 /// ADE of the trajectory-prediction papers), and the sample with the smallest summed distance over the whole
-/// horizon (`best_of_k`), each averaged over windows. Also the mean-of-K error at every step.
+/// horizon (`best_of_k`), each averaged over windows. Also the mean-of-K error at every step, and
+/// the energy score at the horizons (`energy_score`: E‖X − y‖ − ½ E‖X − X′‖, the CRPS of a
+/// position: mean of K less half the samples' mean distance to each other, pairs of a sample with
+/// itself counted as [`crps`] counts them; a single sample's is its error).
 pub fn sample_distance_errors<P>(
     preds: &[Vec<Vec<P>>],
     truths: &[Vec<P>],
@@ -133,7 +151,7 @@ where
     use rayon::prelude::*;
     let h = truths.first().map_or(0, |t| t.len());
     let n = truths.len().max(1) as f64;
-    let per_window: Vec<(Vec<f64>, Vec<f64>)> = preds
+    let per_window: Vec<(Vec<f64>, Vec<f64>, Vec<f64>)> = preds
         .par_iter()
         .zip(truths)
         .map(|(samples, truth)| {
@@ -142,22 +160,40 @@ where
             let mean: Vec<f64> = (0..h).map(|j| d.iter().map(|row| row[j]).sum::<f64>() / k).collect();
             let best =
                 d.iter().min_by(|a, b| a.iter().sum::<f64>().total_cmp(&b.iter().sum::<f64>())).cloned().unwrap_or_else(|| vec![0.0; h]);
-            (mean, best)
+            // ½ E‖X − X′‖ over the K² ordered pairs (self-pairs at 0) is the sum over unordered pairs / K².
+            let energy = horizons
+                .iter()
+                .map(|&(j, _)| {
+                    let mut pairs = 0.0;
+                    for (a, x) in samples.iter().enumerate() {
+                        for y in &samples[a + 1..] {
+                            pairs += dist(&x[j], &y[j]);
+                        }
+                    }
+                    mean[j] - pairs / (k * k)
+                })
+                .collect();
+            (mean, best, energy)
         })
         .collect();
     let mut per_step = vec![0.0; h];
     let mut best_step = vec![0.0; h];
-    for (m, b) in &per_window {
+    let mut energy = vec![0.0; horizons.len()];
+    for (m, b, e) in &per_window {
         for j in 0..h {
             per_step[j] += m[j] / n;
             best_step[j] += b[j] / n;
+        }
+        for (acc, v) in energy.iter_mut().zip(e) {
+            *acc += v / n;
         }
     }
     SampleErrors {
         mean_of_k: horizons.iter().map(|&(j, label)| (label, per_step[j])).collect(),
         best_of_k: horizons.iter().map(|&(j, label)| (label, best_step[j])).collect(),
+        energy_score: horizons.iter().zip(energy).map(|(&(_, label), v)| (label, v)).collect(),
         per_step,
-        window_mean_of_k: per_window.into_iter().map(|(m, _)| horizons.iter().map(|&(j, _)| m[j]).collect()).collect(),
+        window_mean_of_k: per_window.into_iter().map(|(m, _, _)| horizons.iter().map(|&(j, _)| m[j]).collect()).collect(),
     }
 }
 
@@ -182,6 +218,8 @@ pub fn paired_by_group(a: &[f64], b: &[f64], group: &[u64]) -> (f64, f64) {
 pub struct SampleErrors {
     pub mean_of_k: Vec<(f64, f64)>,
     pub best_of_k: Vec<(f64, f64)>,
+    /// (horizon label, energy score averaged over windows).
+    pub energy_score: Vec<(f64, f64)>,
     pub per_step: Vec<f64>,
     /// Per window, the mean-of-K error at each of the horizons asked for (for paired comparisons).
     pub window_mean_of_k: Vec<Vec<f64>>,
@@ -340,6 +378,23 @@ mod tests {
         // A row without a declared key is an error naming it, not a silent empty column.
         let bad = vec![row(&[], "tcfm", 1.0)];
         assert!(metrics_to_batch(&bad, &keys, &|_| "m").unwrap_err().to_string().contains("`maze`"));
+    }
+
+    #[test]
+    fn the_energy_score_of_points_on_a_line_is_their_crps_and_a_single_samples_is_its_error() {
+        // One window, two steps, K = 4 samples on a line: the energy score is the CRPS there.
+        let samples = vec![vec![vec![0.0, 1.0], vec![2.0, 1.5], vec![3.5, -1.0], vec![1.0, 4.0]]];
+        let samples: Vec<Vec<Vec<f64>>> = vec![(0..4).map(|k| samples[0][k].clone()).collect()];
+        let truth = vec![vec![1.2, 0.5]];
+        let e = sample_distance_errors(&samples, &truth, |a: &f64, b: &f64| (a - b).abs(), &[(0, 0.0), (1, 30.0)]);
+        for (j, &(label, es)) in e.energy_score.iter().enumerate() {
+            let mut x: Vec<f64> = samples[0].iter().map(|s| s[j]).collect();
+            let c = crps(&mut x, truth[0][j]);
+            assert!((es - c).abs() < 1e-12, "step {j} ({label} min): energy {es} vs CRPS {c}");
+            assert!(es < e.mean_of_k[j].1, "a spread ensemble pays less than its mean error");
+        }
+        let one = sample_distance_errors(&[vec![vec![2.0, 3.0]]], &truth, |a: &f64, b: &f64| (a - b).abs(), &[(0, 0.0), (1, 30.0)]);
+        assert_eq!(one.energy_score, vec![(0.0, 0.8), (30.0, 2.5)]);
     }
 
     #[test]

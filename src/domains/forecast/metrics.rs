@@ -9,7 +9,7 @@ use geo::{Distance, Geodesic, Point};
 use serde::{Deserialize, Serialize};
 
 use crate::domains::forecast::models::Pos;
-use crate::engine::metrics::{crps, ensemble_quantile_sorted, mae, quantile, rmse, MetricRow};
+use crate::engine::metrics::{central_bands_hold, crps, mae, quantile, rmse, MetricRow};
 
 pub const FT_PER_M: f64 = 1.0 / 0.3048;
 
@@ -191,10 +191,7 @@ pub fn implausible_shares(preds: &[Vec<Vec<Pos>>], lasts: &[Pos], env: &Envelope
     bad.map(|b| b as f64 / all.max(1) as f64)
 }
 
-/// The central bands whose coverage is scored (`coverage_<p>`: the share of true values inside
-/// the samples' central p %, between their (100 − p)/2-th and (100 + p)/2-th percentiles): the
-/// reliability diagram's points, 50/80/95 among them.
-pub const COVERAGE_LEVELS: [u32; 10] = [10, 20, 30, 40, 50, 60, 70, 80, 90, 95];
+pub use crate::engine::metrics::COVERAGE_LEVELS;
 
 /// One window's cell (future index `idx`, feature `f`, in the reported units): the CRPS of its
 /// samples and, per band of [`COVERAGE_LEVELS`], whether the samples' central band holds the
@@ -205,13 +202,8 @@ pub fn cell_score(x: &mut Vec<f64>, samples: &[Vec<Pos>], truth: &[Pos], idx: us
     x.clear();
     x.extend(samples.iter().map(|s| s[idx][f] * scale));
     let y = truth[idx][f] * scale;
-    let c = crps(x, y); // sorts x for the quantiles below
-    let held = COVERAGE_LEVELS.map(|level| {
-        // Exact fractions (80: 0.1 and 0.9), so a band's edges are the same on every machine.
-        let (lo, hi) = ((100 - level) as f64 / 200.0, (100 + level) as f64 / 200.0);
-        (ensemble_quantile_sorted(x, lo)..=ensemble_quantile_sorted(x, hi)).contains(&y)
-    });
-    (c, held)
+    let c = crps(x, y); // sorts x for the bands below
+    (c, central_bands_hold(x, y))
 }
 
 /// The distribution rows of one model and seed (aggregate `ensemble`): `crps` per feature and

@@ -1,6 +1,7 @@
 //! Evaluate: every model on the same test windows of each dataset, all seeds → flat metric rows
 //! (`dataset`, `model`, `sampling_steps`, `seed`, `aggregate`, `k`, metric `ade`, feature `pos`,
-//! `horizon_min`), the sampling-steps study with time per window, and a few windows for the maps.
+//! `horizon_min`; and, aggregate `ensemble`, the energy score and the central bands' coverage per
+//! axis), the sampling-steps study with time per window, and a few windows for the maps.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -13,7 +14,7 @@ use super::ablation;
 use super::baselines::{constant_velocity, particle_filter};
 use super::dataset::{self, denormalise, Dataset, TrackWindow, HORIZON};
 use super::{TrackingCard, TrackingConfig};
-use crate::engine::metrics::{sample_distance_errors, score_models, KeyColumn, MetricRow};
+use crate::engine::metrics::{central_bands_hold, sample_distance_errors, score_models, KeyColumn, MetricRow, COVERAGE_LEVELS};
 use crate::engine::models::cfm::Pin;
 use crate::engine::models::{Generative, TrainedUnet};
 use crate::engine::stage::StageSummary;
@@ -192,7 +193,44 @@ fn rows_of(
     };
     let mut rows: Vec<MetricRow> = e.mean_of_k.iter().map(|&(h, v)| row("mean_of_k", h, v)).collect();
     rows.extend(e.best_of_k.iter().map(|&(h, v)| row("best_of_k", h, v)));
+    // The samples as a distribution (the guide's CRPS and bands beside the paper's mean of K).
+    let ensemble = |metric: &str, feature: &str, h: f64, v: f64| MetricRow {
+        aggregate: "ensemble".into(),
+        metric: metric.into(),
+        feature: feature.into(),
+        ..row("", h, v)
+    };
+    rows.extend(e.energy_score.iter().map(|&(h, v)| ensemble(ENERGY_SCORE, "pos", h, v)));
+    if k_eff > 1 {
+        rows.extend(band_coverage(preds, truths).into_iter().map(|(level, axis, h, v)| ensemble(&format!("coverage_{level}"), axis, h, v)));
+    }
     (rows, e.per_step)
+}
+
+/// The energy score's metric name (`ensemble` rows, feature `pos`, fraction of the map side).
+pub const ENERGY_SCORE: &str = "energy_score";
+
+/// The share of windows whose truth lies inside the samples' central band, per level of
+/// [`COVERAGE_LEVELS`], axis (`x`, `y`) and reported horizon: (level, axis, horizon, share).
+fn band_coverage(preds: &[Vec<Vec<[f64; 2]>>], truths: &[Vec<[f64; 2]>]) -> Vec<(u32, &'static str, f64, f64)> {
+    let mut out = Vec::new();
+    let n = truths.len().max(1) as f64;
+    for &(j, h) in &HORIZONS {
+        for (a, axis) in ["x", "y"].into_iter().enumerate() {
+            let mut held = [0usize; COVERAGE_LEVELS.len()];
+            let mut x = Vec::new();
+            for (samples, truth) in preds.iter().zip(truths) {
+                x.clear();
+                x.extend(samples.iter().map(|s| s[j][a]));
+                x.sort_by(f64::total_cmp);
+                for (c, hold) in held.iter_mut().zip(central_bands_hold(&x, truth[j][a])) {
+                    *c += hold as usize;
+                }
+            }
+            out.extend(COVERAGE_LEVELS.iter().zip(held).map(|(&level, c)| (level, axis, h, c as f64 / n)));
+        }
+    }
+    out
 }
 
 /// The sampling-steps study (seed 0): accuracy and time per window at each N, for the U-Nets.
@@ -316,6 +354,15 @@ fn map_windows(d: Dataset, test: &[TrackWindow], truths: &[Vec<[f64; 2]>], map_i
         .collect()
 }
 
+/// The unit of a tracking metric row's value.
+fn unit(r: &MetricRow) -> &'static str {
+    if r.metric == DETECTION_RATE || r.metric.starts_with("coverage_") {
+        "share"
+    } else {
+        "map_side"
+    }
+}
+
 pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Path, out: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("evaluate");
@@ -372,7 +419,7 @@ pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Pat
     crate::engine::util::write_json_atomic(&out.join("curves.json"), &curves)?;
     crate::engine::util::write_json_atomic(&out.join("steps_study.json"), &timings)?;
     crate::engine::util::write_json_atomic(&out.join("maps.json"), &maps)?;
-    crate::engine::metrics::write_metrics(out, &rows, &KEYS, &|r| if r.metric == DETECTION_RATE { "share" } else { "map_side" })?;
+    crate::engine::metrics::write_metrics(out, &rows, &KEYS, &unit)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }

@@ -1,5 +1,6 @@
 //! The tracking report: the paper's Table I layout (ADE and best-of-K at 0–120 min per dataset
-//! and model, mean ± std over seeds), detection rates against GrAMMI's, the sampling-steps study,
+//! and model, mean ± std over seeds), the samples as a distribution (energy score, the 80 %
+//! band's coverage), detection rates against GrAMMI's, the sampling-steps study,
 //! findings computed from the numbers, maps, provenance.
 
 use std::fmt::Write as _;
@@ -11,7 +12,7 @@ use serde::Serialize;
 
 use super::claims;
 use super::dataset::Dataset;
-use super::evaluate::{Curve, MapWindow, Timing, HORIZONS};
+use super::evaluate::{Curve, MapWindow, Timing, ENERGY_SCORE, HORIZONS};
 use super::sim;
 use super::{SimSummary, TrackingConfig};
 use crate::engine::html::{bounds, err, line_chart, side_legend, Mark, Palette, LEGEND_W};
@@ -73,6 +74,7 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
             };
             let _ = writeln!(md, "- {}: T-CFM against {base}: {verdict} (ADE, T-CFM relative to it: {}).", d.name(), gaps.join(", "));
         }
+        md.push_str(&energy_findings(rows, d));
         for base in ["constant_velocity", "particle_filter"] {
             if let Some(lost) = claims::not_clearly_ahead(rows, d, "tcfm", base) {
                 let verdict = if lost.is_empty() {
@@ -145,6 +147,87 @@ fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
         "\nThe paper's Table I is printed beside ours below. The authors' notebook output for the CADENCE (DDPM) baseline on their 4-detect (Medium) data \
          gives ADE 0.0455 / 0.0760 / 0.1034 and best-of-30 0.0288 / 0.0455 / 0.0603 at 0 / 30 / 60 min.\n\n",
     );
+    md
+}
+
+/// The mean over seeds of a model's `ensemble` row (`metric`, `feature`, horizon `h`).
+fn ensemble_mean(rows: &[MetricRow], d: Dataset, model: &str, metric: &str, feature: &str, h: f64) -> Option<f64> {
+    let v: Vec<f64> = rows
+        .iter()
+        .filter(|r| {
+            r.key("dataset") == d.name()
+                && r.model == model
+                && r.aggregate == "ensemble"
+                && r.metric == metric
+                && r.feature == feature
+                && r.horizon_min == h
+        })
+        .map(|r| r.value)
+        .collect();
+    (!v.is_empty()).then(|| mean_std(&v).0)
+}
+
+/// Per dataset, T-CFM's energy score against each baseline at every horizon (a line each).
+fn energy_findings(rows: &[MetricRow], d: Dataset) -> String {
+    let mut md = String::new();
+    for base in ["particle_filter", "constant_velocity"] {
+        let pairs: Vec<(f64, f64, f64)> = HORIZONS
+            .iter()
+            .filter_map(|&(_, h)| {
+                Some((h, ensemble_mean(rows, d, "tcfm", ENERGY_SCORE, "pos", h)?, ensemble_mean(rows, d, base, ENERGY_SCORE, "pos", h)?))
+            })
+            .collect();
+        if pairs.is_empty() {
+            continue;
+        }
+        let lost: Vec<String> = pairs.iter().filter(|(_, t, b)| t >= b).map(|(h, _, _)| format!("{h:.0}")).collect();
+        let gaps: Vec<String> = pairs.iter().map(|(h, t, b)| format!("{h:.0} min {:+.0} %", 100.0 * (t - b) / b)).collect();
+        let verdict =
+            if lost.is_empty() { "lower at every horizon".to_string() } else { format!("**not** lower at {} min", lost.join(", ")) };
+        let _ = writeln!(md, "- {}: T-CFM's energy score against {base}: {verdict} ({}).", d.name(), gaps.join(", "));
+    }
+    md
+}
+
+/// The samples as a distribution: energy score and the central 80 % band's coverage per axis.
+fn distribution_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
+    if !rows.iter().any(|r| r.metric == ENERGY_SCORE) {
+        return String::new();
+    }
+    let mut md = String::from(
+        "## The samples as a distribution: energy score and the 80 % band\n\n\
+         Energy score E‖X − y‖ − ½ E‖X − X′‖ over the K samples X (the CRPS of a position, fraction of the map side; a single forecast's is its ADE, so \
+         constant velocity's equals its row above), and the share of the scored windows whose true position lies inside the samples' central 80 % band \
+         on each axis (x / y; nominal 80 %), mean over seeds. Mean of K charges a sampler its spread; the energy score credits the spread back where it \
+         covers the truth, so a calibrated sampler scores below its mean of K and a collapsed one does not.\n\n| dataset | model |",
+    );
+    for (_, h) in HORIZONS {
+        let _ = write!(md, " energy {h:.0} min |");
+    }
+    for (_, h) in HORIZONS {
+        let _ = write!(md, " 80 % x / y {h:.0} min |");
+    }
+    md.push_str("\n|---|---|");
+    md.push_str(&"---|".repeat(2 * HORIZONS.len()));
+    md.push('\n');
+    for &d in datasets {
+        let refs = ["tcfm_ref", "cadence_ref"].into_iter().filter(|m| rows.iter().any(|r| r.key("dataset") == d.name() && r.model == *m));
+        for m in MODELS.into_iter().chain(refs) {
+            let _ = write!(md, "| {} | {m} |", d.name());
+            for (_, h) in HORIZONS {
+                let _ = write!(md, " {} |", ensemble_mean(rows, d, m, ENERGY_SCORE, "pos", h).map_or("–".into(), |v| format!("{v:.4}")));
+            }
+            for (_, h) in HORIZONS {
+                let band = |axis: &str| ensemble_mean(rows, d, m, "coverage_80", axis, h);
+                let _ = match (band("x"), band("y")) {
+                    (Some(x), Some(y)) => write!(md, " {:.0} / {:.0} % |", 100.0 * x, 100.0 * y),
+                    _ => write!(md, " – |"),
+                };
+            }
+            md.push('\n');
+        }
+    }
+    md.push('\n');
     md
 }
 
@@ -396,6 +479,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&claims::claims(&rows, ds, m.sampling_steps as i64));
     md.push_str(&detection_table(&sims, cfg.simulate.trackers));
     md.push_str(&table_one(&rows, ds));
+    md.push_str(&distribution_table(&rows, ds));
     md.push_str(&claims::paper_table(&rows, ds));
     md.push_str(&claims::ablation_table(&rows, ds));
     md.push_str(&steps_table(&rows, &timings, ds));
@@ -441,5 +525,35 @@ mod tests {
             "{f}"
         );
         assert!(f.contains("ahead of constant_velocity by more than two seed std of their per-seed difference: **not** at 0 min"), "{f}");
+        assert!(!f.contains("energy score"), "no energy rows, no energy line: {f}");
+    }
+
+    #[test]
+    fn the_energy_score_is_judged_from_its_own_rows_and_tabled_with_the_bands() {
+        let ens = |model: &str, metric: &str, feature: &str, h: f64, v: f64| MetricRow {
+            aggregate: "ensemble".into(),
+            metric: metric.into(),
+            feature: feature.into(),
+            ..row(model, h, v)
+        };
+        let mut rows = Vec::new();
+        for (_, h) in HORIZONS {
+            // Mean of K: T-CFM behind constant velocity everywhere; energy: ahead but at 120 min.
+            rows.push(row("tcfm", h, 0.2));
+            rows.push(row("constant_velocity", h, 0.1));
+            rows.push(ens("tcfm", ENERGY_SCORE, "pos", h, if h == 120.0 { 0.3 } else { 0.05 }));
+            rows.push(ens("constant_velocity", ENERGY_SCORE, "pos", h, 0.1));
+            rows.push(ens("tcfm", "coverage_80", "x", h, 0.78));
+            rows.push(ens("tcfm", "coverage_80", "y", h, 0.91));
+            // A coverage row is never read as an energy score.
+            rows.push(ens("constant_velocity", "coverage_80", "x", h, 0.0));
+        }
+        let f = findings(&rows, &[Dataset::Low]);
+        assert!(f.contains("against constant_velocity: does **not** beat it at 0, 30, 60, 90, 120 min"), "{f}");
+        assert!(f.contains("low: T-CFM's energy score against constant_velocity: **not** lower at 120 min (0 min -50 %"), "{f}");
+        let t = distribution_table(&rows, &[Dataset::Low]);
+        assert!(t.contains("| low | tcfm | 0.0500 | 0.0500 | 0.0500 | 0.0500 | 0.3000 | 78 / 91 % |"), "{t}");
+        assert!(t.contains("| low | constant_velocity | 0.1000 |"), "{t}");
+        assert!(t.contains("| low | particle_filter | – |"), "{t}");
     }
 }
