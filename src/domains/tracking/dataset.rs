@@ -371,6 +371,23 @@ pub enum Target {
     /// network learns what the evader does beyond keeping its course, so where the course is
     /// known (dense detections) the target is small and its error with it.
     Residual,
+    /// `residual` with a fading course: the displacement from the last detection moved on along
+    /// the last two detections' velocity, whose weight falls linearly from 1 at the last
+    /// detection to 0 after [`KINEMATIC_ANCHOR_MIN`] minutes (the extrapolation then stops,
+    /// (A + 1)/2 minutes of the velocity out): near the detections a zero sample is constant
+    /// velocity, far from them it is a point the fugitive was heading for, not a position
+    /// `residual`'s straight line carries off the map.
+    Kinematic,
+}
+
+/// `kinematic`: the minutes after the last detection over which its course's weight fades to 0.
+pub const KINEMATIC_ANCHOR_MIN: f64 = 30.0;
+
+/// Minutes of the last course flown by `m` minutes after the last detection, its weight falling
+/// as 1 − i/A over minute i (Σ over i < m, capped at A).
+fn faded_minutes(m: f64, a: f64) -> f64 {
+    let m = m.min(a);
+    m - m * (m - 1.0) / (2.0 * a)
 }
 
 /// A target with its fitted scale (`scale[j]` per axis; empty for `absolute`).
@@ -477,13 +494,14 @@ impl Target {
         match (self, w.detections.last()) {
             (Target::Absolute, _) | (_, None) => [0.0, 0.0],
             (Target::Relative, Some(d)) => [d[1], d[2]],
-            (Target::Residual, Some(d)) if n < 2 => [d[1], d[2]],
-            (Target::Residual, Some(d)) => {
+            (Target::Residual | Target::Kinematic, Some(d)) if n < 2 => [d[1], d[2]],
+            (Target::Residual | Target::Kinematic, Some(d)) => {
                 // Minutes as the baseline counts them (Δt is stored over 4320).
                 let minutes = |dt: f32| (dt as f64 * super::world::MAX_STEPS as f64).round();
                 let p = w.detections[n - 2];
                 let (ago, ago0) = (minutes(d[0]), minutes(p[0]));
-                let k = ((ago + j as f64) / (ago0 - ago).max(1.0)) as f32;
+                let flown = if self == Target::Kinematic { faded_minutes(ago + j as f64, KINEMATIC_ANCHOR_MIN) } else { ago + j as f64 };
+                let k = (flown / (ago0 - ago).max(1.0)) as f32;
                 [d[1] + k * (d[1] - p[1]), d[2] + k * (d[2] - p[2])]
             }
         }
@@ -587,6 +605,20 @@ mod tests {
             let y = window_set(&w, &res).future[20 * 120 * 2 + j * 2];
             assert!((res.inverse(w20, j, 0, y) - w20.future[j][0]).abs() < 1e-5, "and back");
         }
+        // Kinematic: the residual's origin while the course's weight is near 1, then it stops
+        // (A + 1)/2 minutes of the course out, and the transform still inverts.
+        let kin = FittedTarget::fit(Target::Kinematic, &w);
+        let (d, p) = (w20.detections[2], w20.detections[1]);
+        let (ago, step) = (5.0, 10.0); // minutes: the last detection 5 before the start, the one before 10 earlier
+        assert!((d[0] * 4320.0 - ago as f32).abs() < 1e-3 && ((p[0] - d[0]) * 4320.0 - step as f32).abs() < 1e-3);
+        for (j, flown) in [(0usize, ago - ago * (ago - 1.0) / 60.0), (40, 15.5), (119, 15.5)] {
+            let want = d[1] as f64 + flown / step * (d[1] - p[1]) as f64;
+            assert!((kin.inverse(w20, j, 0, 0.0) as f64 - want).abs() < 1e-6, "step {j}: {} vs {want}", kin.inverse(w20, j, 0, 0.0));
+            let y = window_set(&w, &kin).future[20 * 120 * 2 + j * 2];
+            assert!((kin.inverse(w20, j, 0, y) - w20.future[j][0]).abs() < 1e-5, "and back");
+        }
+        assert!((faded_minutes(1.0, 30.0) - 1.0).abs() < 1e-12 && (faded_minutes(2.0, 30.0) - (2.0 - 1.0 / 30.0)).abs() < 1e-12);
+        assert_eq!(faded_minutes(500.0, 30.0), faded_minutes(30.0, 30.0));
         assert_eq!(ws.history.len(), 49 * 32 * 3);
         assert_eq!(ws.future.len(), 49 * 120 * 2);
         assert!(ws.pin_mask.is_none() && rel.pin_mask.is_none(), "nothing pinned unless asked");

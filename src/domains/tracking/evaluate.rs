@@ -370,10 +370,10 @@ pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Pat
     let k = cfg.evaluate.k;
     for &d in &cfg.run.datasets {
         let test = crate::engine::metrics::subset(
-            &dataset::read_windows(&win_dir.join(d.name()).join("test.parquet"))?,
+            &dataset::read_windows(&win_dir.join(d.name()).join(cfg.evaluate.split.file()))?,
             cfg.evaluate.eval_windows,
         );
-        anyhow::ensure!(!test.is_empty(), "{}: no test windows", d.name());
+        anyhow::ensure!(!test.is_empty(), "{}: no {} windows", d.name(), cfg.evaluate.split.file());
         s.rows_in += test.len() as u64;
         let truths: Vec<Vec<[f64; 2]>> = test.iter().map(|w| w.truth()).collect();
         let mut models = vec![Model::ConstantVelocity, Model::ParticleFilter];

@@ -167,6 +167,8 @@ impl ModelsConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvaluateConfig {
+    /// The windows scored: the test episodes (the report) or the validation ones (model choices).
+    pub split: EvalSplit,
     /// Results are mean ± std over seeds 0..seeds.
     pub seeds: u64,
     /// Samples per window (the reference: 30).
@@ -219,9 +221,29 @@ impl crate::engine::pipeline::ConfigDefaults for TrackingConfig {
         Self { models: ModelsConfig::profile(p), ..Self::default() }
     }
 }
+/// `evaluate.split` (serde names as in the config files).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalSplit {
+    #[default]
+    Test,
+    Val,
+}
+
+impl EvalSplit {
+    /// Its windows' file name in the window stage's dataset folder.
+    pub fn file(self) -> &'static str {
+        match self {
+            EvalSplit::Test => "test.parquet",
+            EvalSplit::Val => "val.parquet",
+        }
+    }
+}
+
 impl Default for EvaluateConfig {
     fn default() -> Self {
         Self {
+            split: EvalSplit::Test,
             seeds: 3,
             k: 30,
             eval_windows: 150,

@@ -409,6 +409,11 @@ fn opening(cfg: &TrackingConfig, run_id: &str, terrain_sha: &str) -> String {
         "# Tracking report `{run_id}`: Prisoner Escape, {} (simulated)\n",
         ds.iter().map(|d| d.name()).collect::<Vec<_>>().join(", ")
     );
+    if cfg.evaluate.split == super::EvalSplit::Val {
+        md.push_str(
+            "**Scored on the validation episodes** (`evaluate.split = \"val\"`, where model choices are judged), not the test ones.\n\n",
+        );
+    }
     let sc = &cfg.simulate;
     let _ = writeln!(
         md,
@@ -526,6 +531,20 @@ mod tests {
         );
         assert!(f.contains("ahead of constant_velocity by more than two seed std of their per-seed difference: **not** at 0 min"), "{f}");
         assert!(!f.contains("energy score"), "no energy rows, no energy line: {f}");
+    }
+
+    #[test]
+    fn a_run_scored_on_validation_episodes_says_so_before_anything_else() {
+        let test: TrackingConfig = crate::engine::pipeline::parse_config("").unwrap();
+        let val: TrackingConfig = crate::engine::pipeline::parse_config("[evaluate]\nsplit = \"val\"\n").unwrap();
+        assert_eq!((test.evaluate.split.file(), val.evaluate.split.file()), ("test.parquet", "val.parquet"));
+        assert!(!opening(&test, "r", "s").contains("validation episodes**"));
+        let md = opening(&val, "r", "s");
+        assert!(md.find("**Scored on the validation episodes**").is_some_and(|i| i < md.find("Data:").unwrap()), "{md}");
+        assert!(
+            crate::engine::pipeline::parse_config::<TrackingConfig>("[evaluate]\nsplit = \"train\"\n").is_err(),
+            "an unknown split is an error"
+        );
     }
 
     #[test]
