@@ -1842,7 +1842,7 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     );
     assert_eq!(
         a,
-        "['cadence_ref', 'cadence_ref+motion_tokens', 'cadence_ref+relative_target', 'cadence_ref+start_pin', 'ddpm', 'tcfm', 'tcfm_ref', 'tcfm_ref+data_prediction', 'tcfm_ref+motion_tokens', 'tcfm_ref+relative_target', 'tcfm_ref+start_pin']\n22 {1, 2} 90 {3} True False",
+        "['cadence_ref', 'cadence_ref+kinematic_target', 'cadence_ref+motion_tokens', 'cadence_ref+relative_target', 'cadence_ref+start_pin', 'ddpm', 'tcfm', 'tcfm_ref', 'tcfm_ref+data_prediction', 'tcfm_ref+kinematic_target', 'tcfm_ref+motion_tokens', 'tcfm_ref+relative_target', 'tcfm_ref+start_pin']\n26 {1, 2} 110 {3} True False",
         "ablation rows: {a}"
     );
     // One detection_rate row per dataset: the mean over episodes of the share of minutes after
@@ -1864,7 +1864,7 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     assert!(md.contains("| low | paper | T-CFM | 0.055 |") && md.contains("| low | ours | tcfm_ref |"), "{md}");
     assert!(
         md.contains("| `tcfm_ref+start_pin` | + start_pin |")
-            && md.contains("| `ddpm` | ours: + relative_target, start_pin, motion_tokens |"),
+            && md.contains("| `ddpm` | ours: + kinematic_target, start_pin, motion_tokens |"),
         "{md}"
     );
     let claim = md.lines().find(|l| l.starts_with("| low: T-CFM beats the particle filter")).expect("the particle-filter claim");

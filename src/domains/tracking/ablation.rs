@@ -19,7 +19,7 @@ use crate::engine::models::Generative;
 #[serde(default, deny_unknown_fields)]
 pub struct AblationConfig {
     /// Datasets that train `tcfm_ref`, `cadence_ref` and one variant per departure
-    /// (nine more trainings each); [] = none. Those not in `run.datasets` are skipped.
+    /// (eleven more trainings each); [] = none. Those not in `run.datasets` are skipped.
     pub datasets: Vec<Dataset>,
     /// Sampling steps each variant is scored at (one-step and many-step).
     pub steps: Vec<usize>,
@@ -38,6 +38,9 @@ impl Default for AblationConfig {
 pub enum Departure {
     /// The target is the displacement from the last detection (the reference's: positions).
     RelativeTarget,
+    /// The target is the displacement from the last detection moved on along its fading course
+    /// (`kinematic`, ours since 2026-12-24).
+    KinematicTarget,
     /// Future index 0 pinned by inpainting where the last detection is at the window's start.
     StartPin,
     /// Each detection token also carries its Δt and displacement in readable units.
@@ -47,11 +50,19 @@ pub enum Departure {
 }
 
 impl Departure {
-    pub const ALL: [Departure; 4] = [Departure::RelativeTarget, Departure::StartPin, Departure::MotionTokens, Departure::DataPrediction];
+    pub const ALL: [Departure; 5] =
+        [Departure::RelativeTarget, Departure::KinematicTarget, Departure::StartPin, Departure::MotionTokens, Departure::DataPrediction];
+
+    /// The departures the main models make (`[models]`): those that leave its settings as they are.
+    pub fn ours(m: &ModelsConfig) -> Vec<Departure> {
+        let s = Settings::of(m);
+        Self::ALL.into_iter().filter(|&d| s.with(d) == s).collect()
+    }
 
     pub fn name(self) -> &'static str {
         match self {
             Departure::RelativeTarget => "relative_target",
+            Departure::KinematicTarget => "kinematic_target",
             Departure::StartPin => "start_pin",
             Departure::MotionTokens => "motion_tokens",
             Departure::DataPrediction => "data_prediction",
@@ -87,6 +98,7 @@ impl Settings {
     pub fn with(self, d: Departure) -> Self {
         match d {
             Departure::RelativeTarget => Self { target: Target::Relative, ..self },
+            Departure::KinematicTarget => Self { target: Target::Kinematic, ..self },
             Departure::StartPin => Self { pin_detected_start: true, ..self },
             Departure::MotionTokens => Self { token_motion: true, ..self },
             Departure::DataPrediction => Self { cfm_prediction: CfmPrediction::Data, ..self },
@@ -143,7 +155,7 @@ mod tests {
     fn each_variant_is_the_reference_with_exactly_one_departure() {
         let r = Settings::reference();
         let vs: Vec<Variant> = Variant::all().collect();
-        assert_eq!(vs.len(), 5);
+        assert_eq!(vs.len(), 6);
         assert_eq!(vs[0].settings(), r);
         for v in &vs[1..] {
             let s = v.settings();
@@ -155,9 +167,13 @@ mod tests {
             ];
             assert_eq!(changed.iter().filter(|&&c| c).count(), 1, "{}", v.folder());
         }
-        // The quick models are the reference with every departure.
-        let all = Departure::ALL.into_iter().fold(r, Settings::with);
-        assert_eq!(all, Settings::of(&ModelsConfig::profile(crate::engine::models::Profile::Quick)));
+        // The quick models are the reference with their departures, and those are ours.
+        let quick = ModelsConfig::profile(crate::engine::models::Profile::Quick);
+        let ours = Departure::ours(&quick);
+        assert_eq!(ours, [Departure::KinematicTarget, Departure::StartPin, Departure::MotionTokens, Departure::DataPrediction]);
+        assert_eq!(ours.into_iter().fold(r, Settings::with), Settings::of(&quick));
+        let relative = ModelsConfig { target: Target::Relative, ..quick };
+        assert_eq!(Departure::ours(&relative)[0], Departure::RelativeTarget, "the target named is the config's");
         // The paper profile is the reference.
         assert_eq!(r, Settings::of(&ModelsConfig::profile(crate::engine::models::Profile::Paper)));
         // DDPM already predicts data: that variant trains T-CFM alone.

@@ -136,12 +136,12 @@ fn ablation_mean(rows: &[MetricRow], d: Dataset, model: &str, n: i64) -> Option<
 }
 
 /// The rows of one family's ablation: (model name, what it is).
-fn family_rows(m: Generative) -> Vec<(String, String)> {
+fn family_rows(m: Generative, ours: &[Departure]) -> Vec<(String, String)> {
     let mut v: Vec<(String, String)> = Variant::all()
         .filter(|v| v.models().contains(&m))
         .map(|v| (v.model_name(m), v.0.map_or("the published model".to_string(), |d| format!("+ {}", d.name()))))
         .collect();
-    let all: Vec<&str> = Departure::ALL.into_iter().filter(|d| d.applies_to(m)).map(Departure::name).collect();
+    let all: Vec<&str> = ours.iter().copied().filter(|d| d.applies_to(m)).map(Departure::name).collect();
     v.push((m.name().to_string(), format!("ours: + {}", all.join(", "))));
     v
 }
@@ -150,7 +150,7 @@ fn family_rows(m: Generative) -> Vec<(String, String)> {
 /// count the mean ADE over the horizons and the change against the reference at 0, 60 and
 /// 120 min, paired by window and averaged per episode first, ± its standard error over
 /// episodes (bold: more than two standard errors from 0).
-pub fn ablation_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
+pub fn ablation_table(rows: &[MetricRow], datasets: &[Dataset], ours: &[Departure]) -> String {
     let ds: Vec<Dataset> = datasets.iter().copied().filter(|&d| !step_counts(rows, d).is_empty()).collect();
     if ds.is_empty() {
         return String::new();
@@ -172,7 +172,7 @@ pub fn ablation_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
         md.push_str(&"---|---|---|---|".repeat(ns.len()));
         md.push('\n');
         for m in Generative::ALL {
-            for (name, what) in family_rows(m) {
+            for (name, what) in family_rows(m, ours) {
                 let _ = write!(md, "| `{name}` | {what} |");
                 for &n in &ns {
                     let _ = write!(md, " {} |", ablation_mean(rows, d, &name, n).map_or("–".into(), |v| format!("{v:.4}")));

@@ -87,7 +87,8 @@ pub struct ModelsConfig {
     pub cfm_prediction: crate::engine::models::cfm::CfmPrediction,
     /// Windows per network call when sampling.
     pub eval_batch: usize,
-    /// "absolute" (the reference's normalised positions) or "relative" (from the last detection).
+    /// What the network generates (see [`dataset::Target`]): "absolute" (the reference's
+    /// normalised positions), "relative", "residual" or "kinematic" (quick and standard).
     pub target: dataset::Target,
     /// Pin the start position where a detection reports it (see [`dataset::FittedTarget::pin_start`]).
     pub pin_detected_start: bool,
@@ -140,7 +141,9 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 10,
                 cfm_prediction: crate::engine::models::cfm::CfmPrediction::Data,
                 eval_batch: 8,
-                target: dataset::Target::Relative,
+                // Measured on the validation episodes (docs/log, 2026-12-24): 3–17 % below
+                // `relative` at every horizon on every dataset.
+                target: dataset::Target::Kinematic,
                 pin_detected_start: true,
                 token_motion: true,
                 unet: UnetConfig { dim: 16, history_dim: dataset::TOKEN + 3, ..unet },

@@ -486,7 +486,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&table_one(&rows, ds));
     md.push_str(&distribution_table(&rows, ds));
     md.push_str(&claims::paper_table(&rows, ds));
-    md.push_str(&claims::ablation_table(&rows, ds));
+    md.push_str(&claims::ablation_table(&rows, ds, &super::ablation::Departure::ours(&cfg.models)));
     md.push_str(&steps_table(&rows, &timings, ds));
     let commit = git_commit();
     let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: episodes as above; training seed {}; evaluation seeds 0..{}\n", commit.as_deref().unwrap_or("unknown"), m.profile, m.train.seed, cfg.evaluate.seeds);
