@@ -141,7 +141,7 @@ impl ModelsConfig {
                 ddpm_sampling_steps: 10,
                 cfm_prediction: crate::engine::models::cfm::CfmPrediction::Data,
                 eval_batch: 8,
-                // Measured on the validation episodes (docs/log, 2026-12-24): 3–17 % below
+                // Measured on the validation episodes (docs/log, 2026-12-24): 1–17 % below
                 // `relative` at every horizon on every dataset.
                 target: dataset::Target::Kinematic,
                 pin_detected_start: true,
