@@ -1824,11 +1824,11 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
          es={(r['model'],r['seed'],r['horizon_min']):r['value'] for r in t if r['metric']=='energy_score'}; \
          cov=[r for r in t if r['metric'].startswith('coverage_')]; c={(r['model'],r['seed'],r['feature'],r['horizon_min'],int(r['metric'][9:])):r['value'] for r in cov}; \
          print(sorted(es)==sorted(ade), all(abs(es[x]-ade[x])<1e-12 for x in es if x[0]=='constant_velocity'), all(es[x]<ade[x] for x in es if x[0] in ('tcfm','particle_filter') and x[2]>0)); \
-         print(sorted({r['model'] for r in cov}), {r['feature'] for r in cov}, {r['unit'] for r in cov}, all(0<=v<=1 for v in c.values()), all(c[x[:4]+(10,)]<=c[x[:4]+(95,)] for x in c))",
+         print(sorted({r['model'] for r in cov}), sorted({r['feature'] for r in cov}), sorted({r['unit'] for r in cov}), all(0<=v<=1 for v in c.values()), all(c[x[:4]+(10,)]<=c[x[:4]+(95,)] for x in c))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     assert_eq!(
-        e, "True True True\n['cadence_ref', 'ddpm', 'particle_filter', 'tcfm', 'tcfm_ref'] {'x', 'y'} {'share'} True True",
+        e, "True True True\n['cadence_ref', 'ddpm', 'particle_filter', 'tcfm', 'tcfm_ref'] ['x', 'y'] ['share'] True True",
         "distribution rows: {e}"
     );
     // The ablation: per family the reference, one variant per departure that applies to it
