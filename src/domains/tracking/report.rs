@@ -115,21 +115,34 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     md
 }
 
+/// A table's header: the leading columns, then two column groups over the horizons.
+fn horizons_header(md: &mut String, lead: &[&str], groups: [&str; 2]) {
+    md.push('|');
+    for c in lead {
+        let _ = write!(md, " {c} |");
+    }
+    for g in groups {
+        for (_, h) in HORIZONS {
+            let _ = write!(md, " {g} {h:.0} min |");
+        }
+    }
+    md.push_str("\n|");
+    md.push_str(&"---|".repeat(lead.len() + 2 * HORIZONS.len()));
+    md.push('\n');
+}
+
+/// The models a table lists for dataset `d`: ours and the baselines, then the published models
+/// where this run trained them.
+fn table_models(rows: &[MetricRow], d: Dataset) -> impl Iterator<Item = &'static str> + '_ {
+    let refs = ["tcfm_ref", "cadence_ref"].into_iter().filter(move |m| rows.iter().any(|r| r.key("dataset") == d.name() && r.model == *m));
+    MODELS.into_iter().chain(refs)
+}
+
 fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     let mut md = String::from("## Table I layout: ADE (mean of K) and best of K, fraction of the map side\n\n");
-    md.push_str("| dataset | model | steps |");
-    for (_, h) in HORIZONS {
-        let _ = write!(md, " ADE {h:.0} min |");
-    }
-    for (_, h) in HORIZONS {
-        let _ = write!(md, " best {h:.0} min |");
-    }
-    md.push_str("\n|---|---|---|");
-    md.push_str(&"---|".repeat(2 * HORIZONS.len()));
-    md.push('\n');
+    horizons_header(&mut md, &["dataset", "model", "steps"], ["ADE", "best"]);
     for &d in datasets {
-        let refs = ["tcfm_ref", "cadence_ref"].into_iter().filter(|m| rows.iter().any(|r| r.key("dataset") == d.name() && r.model == *m));
-        for m in MODELS.into_iter().chain(refs) {
+        for m in table_models(rows, d) {
             let of = |agg: &str, h: f64| -> Vec<&MetricRow> {
                 rows.iter().filter(|r| r.key("dataset") == d.name() && r.model == m && r.aggregate == agg && r.horizon_min == h).collect()
             };
@@ -199,20 +212,11 @@ fn distribution_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
          Energy score E‖X − y‖ − ½ E‖X − X′‖ over the K samples X (the CRPS of a position, fraction of the map side; a single forecast's is its ADE, so \
          constant velocity's equals its row above), and the share of the scored windows whose true position lies inside the samples' central 80 % band \
          on each axis (x / y; nominal 80 %), mean over seeds. Mean of K charges a sampler its spread; the energy score credits the spread back where it \
-         covers the truth, so a calibrated sampler scores below its mean of K and a collapsed one does not.\n\n| dataset | model |",
+         covers the truth, so a calibrated sampler scores below its mean of K and a collapsed one does not.\n\n",
     );
-    for (_, h) in HORIZONS {
-        let _ = write!(md, " energy {h:.0} min |");
-    }
-    for (_, h) in HORIZONS {
-        let _ = write!(md, " 80 % x / y {h:.0} min |");
-    }
-    md.push_str("\n|---|---|");
-    md.push_str(&"---|".repeat(2 * HORIZONS.len()));
-    md.push('\n');
+    horizons_header(&mut md, &["dataset", "model"], ["energy", "80 % x / y"]);
     for &d in datasets {
-        let refs = ["tcfm_ref", "cadence_ref"].into_iter().filter(|m| rows.iter().any(|r| r.key("dataset") == d.name() && r.model == *m));
-        for m in MODELS.into_iter().chain(refs) {
+        for m in table_models(rows, d) {
             let _ = write!(md, "| {} | {m} |", d.name());
             for (_, h) in HORIZONS {
                 let _ = write!(md, " {} |", ensemble_mean(rows, d, m, ENERGY_SCORE, "pos", h).map_or("–".into(), |v| format!("{v:.4}")));
