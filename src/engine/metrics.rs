@@ -383,8 +383,7 @@ mod tests {
     #[test]
     fn the_energy_score_of_points_on_a_line_is_their_crps_and_a_single_samples_is_its_error() {
         // One window, two steps, K = 4 samples on a line: the energy score is the CRPS there.
-        let samples = vec![vec![vec![0.0, 1.0], vec![2.0, 1.5], vec![3.5, -1.0], vec![1.0, 4.0]]];
-        let samples: Vec<Vec<Vec<f64>>> = vec![(0..4).map(|k| samples[0][k].clone()).collect()];
+        let samples: Vec<Vec<Vec<f64>>> = vec![vec![vec![0.0, 1.0], vec![2.0, 1.5], vec![3.5, -1.0], vec![1.0, 4.0]]];
         let truth = vec![vec![1.2, 0.5]];
         let e = sample_distance_errors(&samples, &truth, |a: &f64, b: &f64| (a - b).abs(), &[(0, 0.0), (1, 30.0)]);
         for (j, &(label, es)) in e.energy_score.iter().enumerate() {

@@ -32,19 +32,16 @@ struct Provenance<'a> {
     config: &'a TrackingConfig,
 }
 
-fn mean(rows: &[MetricRow], d: Dataset, model: &str, agg: &str, h: Option<f64>, steps: Option<i64>) -> Option<f64> {
-    let v: Vec<f64> = rows
-        .iter()
-        .filter(|r| {
-            r.key("dataset") == d.name()
-                && r.model == model
-                && r.aggregate == agg
-                && h.is_none_or(|h| r.horizon_min == h)
-                && steps.is_none_or(|s| r.sampling_steps == s)
-        })
-        .map(|r| r.value)
-        .collect();
+/// The mean value of dataset `d`'s rows of `model` that `keep` accepts (None: no such rows).
+fn mean_where(rows: &[MetricRow], d: Dataset, model: &str, keep: impl Fn(&MetricRow) -> bool) -> Option<f64> {
+    let v: Vec<f64> = rows.iter().filter(|r| r.key("dataset") == d.name() && r.model == model && keep(r)).map(|r| r.value).collect();
     (!v.is_empty()).then(|| mean_std(&v).0)
+}
+
+fn mean(rows: &[MetricRow], d: Dataset, model: &str, agg: &str, h: Option<f64>, steps: Option<i64>) -> Option<f64> {
+    mean_where(rows, d, model, |r| {
+        r.aggregate == agg && h.is_none_or(|h| r.horizon_min == h) && steps.is_none_or(|s| r.sampling_steps == s)
+    })
 }
 
 /// What the numbers say, per dataset: T-CFM against each baseline at every horizon, 1 vs 100 steps, DDPM.
@@ -165,19 +162,7 @@ fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
 
 /// The mean over seeds of a model's `ensemble` row (`metric`, `feature`, horizon `h`).
 fn ensemble_mean(rows: &[MetricRow], d: Dataset, model: &str, metric: &str, feature: &str, h: f64) -> Option<f64> {
-    let v: Vec<f64> = rows
-        .iter()
-        .filter(|r| {
-            r.key("dataset") == d.name()
-                && r.model == model
-                && r.aggregate == "ensemble"
-                && r.metric == metric
-                && r.feature == feature
-                && r.horizon_min == h
-        })
-        .map(|r| r.value)
-        .collect();
-    (!v.is_empty()).then(|| mean_std(&v).0)
+    mean_where(rows, d, model, |r| r.aggregate == "ensemble" && r.metric == metric && r.feature == feature && r.horizon_min == h)
 }
 
 /// Per dataset, T-CFM's energy score against each baseline at every horizon (a line each).
