@@ -381,7 +381,7 @@ pub enum Target {
 }
 
 /// `kinematic`: the minutes after the last detection over which its course's weight fades to 0.
-pub const KINEMATIC_ANCHOR_MIN: f64 = 30.0;
+pub const KINEMATIC_ANCHOR_MIN: f64 = 60.0;
 
 /// Minutes of the last course flown by `m` minutes after the last detection, its weight falling
 /// as 1 − i/A over minute i (Σ over i < m, capped at A).
@@ -611,7 +611,11 @@ mod tests {
         let (d, p) = (w20.detections[2], w20.detections[1]);
         let (ago, step) = (5.0, 10.0); // minutes: the last detection 5 before the start, the one before 10 earlier
         assert!((d[0] * 4320.0 - ago as f32).abs() < 1e-3 && ((p[0] - d[0]) * 4320.0 - step as f32).abs() < 1e-3);
-        for (j, flown) in [(0usize, ago - ago * (ago - 1.0) / 60.0), (40, 15.5), (119, 15.5)] {
+        let a = KINEMATIC_ANCHOR_MIN;
+        assert!(ago + 119.0 > a, "the last step is past the fade");
+        let mid = ago + 20.0;
+        for (j, flown) in [(0usize, ago - ago * (ago - 1.0) / (2.0 * a)), (20, mid - mid * (mid - 1.0) / (2.0 * a)), (119, (a + 1.0) / 2.0)]
+        {
             let want = d[1] as f64 + flown / step * (d[1] - p[1]) as f64;
             assert!((kin.inverse(w20, j, 0, 0.0) as f64 - want).abs() < 1e-6, "step {j}: {} vs {want}", kin.inverse(w20, j, 0, 0.0));
             let y = window_set(&w, &kin).future[20 * 120 * 2 + j * 2];
