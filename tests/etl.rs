@@ -1804,7 +1804,7 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     let eps: Vec<&str> = lines[2].split_whitespace().collect();
     assert!(eps[0].parse::<u32>().unwrap() >= 15 && eps[1..] == ["True", "True", "True"], "episodes: {got}");
     // Flat metric rows with a dataset column: six models (ours, the published baselines, the
-    // two baselines) × seeds × horizons × aggregates.
+    // two baselines) × seeds × horizons × aggregates (mean and best of K, the samples' mean).
     let m = python(
         "import pyarrow.parquet as pq,sys; t=pq.read_table(sys.argv[1]).to_pylist(); main=[r for r in t if not r['model'].endswith('_steps_study') and r['model'] != 'simulator' and not r['aggregate'].startswith('ablation') and r['aggregate'] != 'ensemble']; \
          print(sorted({r['model'] for r in main}), sorted({r['horizon_min'] for r in main}), {r['dataset'] for r in t}, len(main), all(r['value'] >= 0 for r in t if r['aggregate'] != 'ablation_change'))",
@@ -1812,23 +1812,26 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     );
     assert_eq!(
         m,
-        "['cadence_ref', 'constant_velocity', 'ddpm', 'particle_filter', 'tcfm', 'tcfm_ref'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 120 True",
+        "['cadence_ref', 'constant_velocity', 'ddpm', 'particle_filter', 'tcfm', 'tcfm_ref'] [0.0, 30.0, 60.0, 90.0, 120.0] {'low'} 180 True",
         "metrics: {m}"
     );
     // The samples as a distribution: an energy score per model, seed and horizon (a single
-    // forecast's is its ADE; a sampler's is below its mean of K) and the bands' coverage per axis
-    // for the samplers only, shares in [0, 1] that grow with the band.
+    // forecast's is its ADE; a sampler's is below its mean of K), the ADE of the samples' mean
+    // (the same: a spread sampler's mean is nearer the truth than its samples on average) and
+    // the bands' coverage per axis for the samplers only, shares in [0, 1] that grow with the band.
     let e = python(
         "import pyarrow.parquet as pq,sys; t=[r for r in pq.read_table(sys.argv[1]).to_pylist() if not r['model'].endswith('_steps_study')]; \
          ade={(r['model'],r['seed'],r['horizon_min']):r['value'] for r in t if r['aggregate']=='mean_of_k'}; \
          es={(r['model'],r['seed'],r['horizon_min']):r['value'] for r in t if r['metric']=='energy_score'}; \
          cov=[r for r in t if r['metric'].startswith('coverage_')]; c={(r['model'],r['seed'],r['feature'],r['horizon_min'],int(r['metric'][9:])):r['value'] for r in cov}; \
+         sm={(r['model'],r['seed'],r['horizon_min']):r['value'] for r in t if r['aggregate']=='sample_mean'}; \
          print(sorted(es)==sorted(ade), all(abs(es[x]-ade[x])<1e-12 for x in es if x[0]=='constant_velocity'), all(es[x]<ade[x] for x in es if x[0] in ('tcfm','particle_filter') and x[2]>0)); \
+         print(sorted(sm)==sorted(ade), all(abs(sm[x]-ade[x])<1e-12 for x in sm if x[0]=='constant_velocity'), all(sm[x]<ade[x] for x in sm if x[0] in ('tcfm','particle_filter') and x[2]>0)); \
          print(sorted({r['model'] for r in cov}), sorted({r['feature'] for r in cov}), sorted({r['unit'] for r in cov}), all(0<=v<=1 for v in c.values()), all(c[x[:4]+(10,)]<=c[x[:4]+(95,)] for x in c))",
         &[s(&work.join("evaluate/metrics.parquet"))],
     );
     assert_eq!(
-        e, "True True True\n['cadence_ref', 'ddpm', 'particle_filter', 'tcfm', 'tcfm_ref'] ['x', 'y'] ['share'] True True",
+        e, "True True True\nTrue True True\n['cadence_ref', 'ddpm', 'particle_filter', 'tcfm', 'tcfm_ref'] ['x', 'y'] ['share'] True True",
         "distribution rows: {e}"
     );
     // The ablation: per family the reference, one variant per departure that applies to it
@@ -1859,7 +1862,12 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     assert_eq!(got_row, format!("1 simulator low share {want}"), "{dr}");
     let md = fs::read_to_string(work.join("report/report.md")).unwrap();
     assert!(md.contains("## Table I layout") && md.contains("| low | tcfm |") && md.contains("detection rate"), "{md}");
-    assert!(md.contains("## The samples as a distribution") && md.contains("T-CFM's energy score against constant_velocity"), "{md}");
+    assert!(
+        md.contains("## The samples as a distribution")
+            && md.contains("T-CFM's energy score against constant_velocity")
+            && md.contains("T-CFM's samples' mean (ADE) against constant_velocity"),
+        "{md}"
+    );
     // The paper's Table I beside ours, the ablation table and the claims with a verdict each.
     assert!(md.contains("| low | paper | T-CFM | 0.055 |") && md.contains("| low | ours | tcfm_ref |"), "{md}");
     assert!(

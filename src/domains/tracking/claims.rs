@@ -44,10 +44,11 @@ fn gain(a: &[f64], b: &[f64]) -> f64 {
     100.0 * a.iter().zip(b).map(|(x, y)| 1.0 - x / y).sum::<f64>() / a.len().max(1) as f64
 }
 
-/// A model's main-table mean-of-K ADE per seed: seed → the five horizons' values (complete only).
-fn by_seed(rows: &[MetricRow], d: Dataset, model: &str) -> BTreeMap<u64, Vec<f64>> {
+/// A model's main-table ADE of aggregate `agg` (`mean_of_k`, the paper's, or `sample_mean`) per
+/// seed: seed → the five horizons' values (complete only).
+fn by_seed(rows: &[MetricRow], d: Dataset, model: &str, agg: &str) -> BTreeMap<u64, Vec<f64>> {
     let mut m: BTreeMap<u64, Vec<Option<f64>>> = BTreeMap::new();
-    for r in rows.iter().filter(|r| r.key("dataset") == d.name() && r.model == model && r.aggregate == "mean_of_k") {
+    for r in rows.iter().filter(|r| r.key("dataset") == d.name() && r.model == model && r.aggregate == agg && r.metric == "ade") {
         if let Some(i) = HORIZONS.iter().position(|&(_, h)| h == r.horizon_min) {
             m.entry(r.seed).or_insert_with(|| vec![None; HORIZONS.len()])[i] = Some(r.value);
         }
@@ -57,15 +58,15 @@ fn by_seed(rows: &[MetricRow], d: Dataset, model: &str) -> BTreeMap<u64, Vec<f64
 
 /// `a`'s gain on `b` per shared seed: (mean, std over seeds), none without a shared seed.
 fn seed_gain(rows: &[MetricRow], d: Dataset, a: &str, b: &str) -> Option<(f64, f64)> {
-    let (x, y) = (by_seed(rows, d, a), by_seed(rows, d, b));
+    let (x, y) = (by_seed(rows, d, a, "mean_of_k"), by_seed(rows, d, b, "mean_of_k"));
     let g: Vec<f64> = x.iter().filter_map(|(s, v)| y.get(s).map(|w| gain(v, w))).collect();
     (!g.is_empty()).then(|| mean_std(&g))
 }
 
-/// Horizons at which `a` is not ahead of `b` by more than two seed std of their per-seed
-/// difference (their labels in minutes); none when either has no rows.
-pub(super) fn not_clearly_ahead(rows: &[MetricRow], d: Dataset, a: &str, b: &str) -> Option<Vec<f64>> {
-    let (x, y) = (by_seed(rows, d, a), by_seed(rows, d, b));
+/// Horizons at which `a` is not ahead of `b` in ADE of aggregate `agg` by more than two seed std
+/// of their per-seed difference (their labels in minutes); none when either has no rows.
+pub(super) fn not_clearly_ahead(rows: &[MetricRow], d: Dataset, a: &str, b: &str, agg: &str) -> Option<Vec<f64>> {
+    let (x, y) = (by_seed(rows, d, a, agg), by_seed(rows, d, b, agg));
     if x.is_empty() || y.is_empty() {
         return None;
     }
@@ -93,7 +94,7 @@ pub fn paper_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
             let _ = writeln!(md, "| {} | paper | {m} | {} |", d.name(), v.map(|x| format!("{x:.3}")).join(" | "));
         }
         for m in ["particle_filter", "cadence_ref", "tcfm_ref", "ddpm", "tcfm"] {
-            let s = by_seed(rows, d, m);
+            let s = by_seed(rows, d, m, "mean_of_k");
             if s.is_empty() {
                 continue;
             }
@@ -245,7 +246,7 @@ pub fn claims(rows: &[MetricRow], datasets: &[Dataset], main_steps: i64) -> Stri
     }
     for &d in datasets {
         let said = |a: &str| -> Option<String> {
-            not_clearly_ahead(rows, d, a, "particle_filter").map(|lost| {
+            not_clearly_ahead(rows, d, a, "particle_filter", "mean_of_k").map(|lost| {
                 if lost.is_empty() {
                     "ahead at every horizon".into()
                 } else {

@@ -1,7 +1,8 @@
 //! Evaluate: every model on the same test windows of each dataset, all seeds → flat metric rows
 //! (`dataset`, `model`, `sampling_steps`, `seed`, `aggregate`, `k`, metric `ade`, feature `pos`,
-//! `horizon_min`; and, aggregate `ensemble`, the energy score and the central bands' coverage per
-//! axis), the sampling-steps study with time per window, and a few windows for the maps.
+//! `horizon_min`; aggregate `sample_mean`, the ADE of the samples' mean; and, aggregate
+//! `ensemble`, the energy score and the central bands' coverage per axis), the sampling-steps
+//! study with time per window, and a few windows for the maps.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -193,6 +194,12 @@ fn rows_of(
     };
     let mut rows: Vec<MetricRow> = e.mean_of_k.iter().map(|&(h, v)| row("mean_of_k", h, v)).collect();
     rows.extend(e.best_of_k.iter().map(|&(h, v)| row("best_of_k", h, v)));
+    // The K samples' mean as one point forecast: what a sampler knows beyond its spread (mean of
+    // K charges a calibrated sampler its spread, up to √2 × a point forecast's error where the
+    // motion cannot be told from the detections). A single forecast's equals its mean of K.
+    let means: Vec<Vec<Vec<[f64; 2]>>> = preds.iter().map(|samples| vec![sample_mean(samples)]).collect();
+    let of_mean = sample_distance_errors(&means, truths, map_distance, &HORIZONS);
+    rows.extend(of_mean.mean_of_k.iter().map(|&(h, v)| row(SAMPLE_MEAN, h, v)));
     // The samples as a distribution (the guide's CRPS and bands beside the paper's mean of K).
     let ensemble = |metric: &str, feature: &str, h: f64, v: f64| MetricRow {
         aggregate: "ensemble".into(),
@@ -209,6 +216,16 @@ fn rows_of(
 
 /// The energy score's metric name (`ensemble` rows, feature `pos`, fraction of the map side).
 pub const ENERGY_SCORE: &str = "energy_score";
+
+/// The aggregate of the `ade` rows scoring the mean of the K samples as one forecast.
+pub const SAMPLE_MEAN: &str = "sample_mean";
+
+/// The per-step mean position of a window's samples.
+fn sample_mean(samples: &[Vec<[f64; 2]>]) -> Vec<[f64; 2]> {
+    let k = samples.len().max(1) as f64;
+    let steps = samples.first().map_or(0, |s| s.len());
+    (0..steps).map(|j| [0, 1].map(|a| samples.iter().map(|s| s[j][a]).sum::<f64>() / k)).collect()
+}
 
 /// The share of windows whose truth lies inside the samples' central band, per level of
 /// [`COVERAGE_LEVELS`], axis (`x`, `y`) and reported horizon: (level, axis, horizon, share).
@@ -422,4 +439,32 @@ pub fn run(cfg: &TrackingConfig, sim_dir: &Path, win_dir: &Path, train_dir: &Pat
     crate::engine::metrics::write_metrics(out, &rows, &KEYS, &unit)?;
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ade(rows: &[MetricRow], agg: &str) -> Vec<f64> {
+        rows.iter().filter(|r| r.aggregate == agg && r.metric == "ade").map(|r| r.value).collect()
+    }
+
+    #[test]
+    fn the_samples_mean_is_scored_as_one_forecast() {
+        let side = super::super::world::SIZE as f64;
+        let truths = vec![vec![[100.0, 100.0]; HORIZON]];
+        // Two samples either side of the truth: each 30 cells off, their mean on it.
+        let spread = vec![vec![vec![[130.0, 100.0]; HORIZON], vec![[70.0, 100.0]; HORIZON]]];
+        let (rows, _) = rows_of(Dataset::High, "m", 1, 0, 2, &spread, &truths);
+        let at = |agg: &str| ade(&rows, agg);
+        assert_eq!(at(SAMPLE_MEAN).len(), HORIZONS.len(), "a row per horizon");
+        assert!(at(SAMPLE_MEAN).iter().all(|v| v.abs() < 1e-12), "{:?}", at(SAMPLE_MEAN));
+        assert!(at("mean_of_k").iter().all(|v| (v - 30.0 / side).abs() < 1e-12), "{:?}", at("mean_of_k"));
+        // One forecast: its mean is itself.
+        let one = vec![vec![vec![[110.0, 100.0]; HORIZON]]];
+        let (rows, _) = rows_of(Dataset::High, "m", 1, 0, 1, &one, &truths);
+        let at = |agg: &str| ade(&rows, agg);
+        assert_eq!(at(SAMPLE_MEAN), at("mean_of_k"));
+        assert!((at(SAMPLE_MEAN)[0] - 10.0 / side).abs() < 1e-12);
+    }
 }

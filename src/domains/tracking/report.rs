@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use super::claims;
 use super::dataset::Dataset;
-use super::evaluate::{Curve, MapWindow, Timing, ENERGY_SCORE, HORIZONS};
+use super::evaluate::{Curve, MapWindow, Timing, ENERGY_SCORE, HORIZONS, SAMPLE_MEAN};
 use super::sim;
 use super::{SimSummary, TrackingConfig};
 use crate::engine::html::{bounds, err, line_chart, side_legend, Mark, Palette, LEGEND_W};
@@ -71,19 +71,27 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
             };
             let _ = writeln!(md, "- {}: T-CFM against {base}: {verdict} (ADE, T-CFM relative to it: {}).", d.name(), gaps.join(", "));
         }
-        md.push_str(&energy_findings(rows, d));
-        for base in ["constant_velocity", "particle_filter"] {
-            if let Some(lost) = claims::not_clearly_ahead(rows, d, "tcfm", base) {
-                let verdict = if lost.is_empty() {
-                    "at every horizon (goal met)".to_string()
-                } else {
-                    format!("**not** at {} min (goal not met)", claims::join(&lost))
-                };
-                let _ = writeln!(
-                    md,
-                    "- {}: T-CFM ahead of {base} by more than two seed std of their per-seed difference: {verdict}.",
-                    d.name()
-                );
+        md.push_str(&score_findings(d, "energy score", |m, h| ensemble_mean(rows, d, m, ENERGY_SCORE, "pos", h)));
+        md.push_str(&score_findings(d, "samples' mean (ADE)", |m, h| mean(rows, d, m, SAMPLE_MEAN, Some(h), None)));
+        for (agg, what) in [("mean_of_k", "ADE (mean of K)"), (SAMPLE_MEAN, "ADE of the samples' mean")] {
+            for base in ["constant_velocity", "particle_filter"] {
+                if let Some(lost) = claims::not_clearly_ahead(rows, d, "tcfm", base, agg) {
+                    let verdict =
+                        if lost.is_empty() { "at every horizon".to_string() } else { format!("**not** at {} min", claims::join(&lost)) };
+                    // The issue's goal is stated in the paper's metric, mean of K.
+                    let goal = if agg != "mean_of_k" {
+                        ""
+                    } else if lost.is_empty() {
+                        " (goal met)"
+                    } else {
+                        " (goal not met)"
+                    };
+                    let _ = writeln!(
+                        md,
+                        "- {}: T-CFM ahead of {base} in {what} by more than two seed std of their per-seed difference: {verdict}{goal}.",
+                        d.name()
+                    );
+                }
             }
         }
         let avg = |m: &str, n: i64| -> Option<f64> { mean(rows, d, m, "mean_of_k", None, Some(n)) };
@@ -113,7 +121,7 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
 }
 
 /// A table's header: the leading columns, then two column groups over the horizons.
-fn horizons_header(md: &mut String, lead: &[&str], groups: [&str; 2]) {
+fn horizons_header(md: &mut String, lead: &[&str], groups: &[&str]) {
     md.push('|');
     for c in lead {
         let _ = write!(md, " {c} |");
@@ -124,7 +132,7 @@ fn horizons_header(md: &mut String, lead: &[&str], groups: [&str; 2]) {
         }
     }
     md.push_str("\n|");
-    md.push_str(&"---|".repeat(lead.len() + 2 * HORIZONS.len()));
+    md.push_str(&"---|".repeat(lead.len() + groups.len() * HORIZONS.len()));
     md.push('\n');
 }
 
@@ -137,7 +145,7 @@ fn table_models(rows: &[MetricRow], d: Dataset) -> impl Iterator<Item = &'static
 
 fn table_one(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     let mut md = String::from("## Table I layout: ADE (mean of K) and best of K, fraction of the map side\n\n");
-    horizons_header(&mut md, &["dataset", "model", "steps"], ["ADE", "best"]);
+    horizons_header(&mut md, &["dataset", "model", "steps"], &["ADE", "best"]);
     for &d in datasets {
         for m in table_models(rows, d) {
             let of = |agg: &str, h: f64| -> Vec<&MetricRow> {
@@ -165,16 +173,12 @@ fn ensemble_mean(rows: &[MetricRow], d: Dataset, model: &str, metric: &str, feat
     mean_where(rows, d, model, |r| r.aggregate == "ensemble" && r.metric == metric && r.feature == feature && r.horizon_min == h)
 }
 
-/// Per dataset, T-CFM's energy score against each baseline at every horizon (a line each).
-fn energy_findings(rows: &[MetricRow], d: Dataset) -> String {
+/// Per dataset, T-CFM's score `what` (`value(model, horizon)`, lower is better) against each
+/// baseline at every horizon (a line each).
+fn score_findings(d: Dataset, what: &str, value: impl Fn(&str, f64) -> Option<f64>) -> String {
     let mut md = String::new();
     for base in ["particle_filter", "constant_velocity"] {
-        let pairs: Vec<(f64, f64, f64)> = HORIZONS
-            .iter()
-            .filter_map(|&(_, h)| {
-                Some((h, ensemble_mean(rows, d, "tcfm", ENERGY_SCORE, "pos", h)?, ensemble_mean(rows, d, base, ENERGY_SCORE, "pos", h)?))
-            })
-            .collect();
+        let pairs: Vec<(f64, f64, f64)> = HORIZONS.iter().filter_map(|&(_, h)| Some((h, value("tcfm", h)?, value(base, h)?))).collect();
         if pairs.is_empty() {
             continue;
         }
@@ -182,7 +186,7 @@ fn energy_findings(rows: &[MetricRow], d: Dataset) -> String {
         let gaps: Vec<String> = pairs.iter().map(|(h, t, b)| format!("{h:.0} min {:+.0} %", 100.0 * (t - b) / b)).collect();
         let verdict =
             if lost.is_empty() { "lower at every horizon".to_string() } else { format!("**not** lower at {} min", lost.join(", ")) };
-        let _ = writeln!(md, "- {}: T-CFM's energy score against {base}: {verdict} ({}).", d.name(), gaps.join(", "));
+        let _ = writeln!(md, "- {}: T-CFM's {what} against {base}: {verdict} ({}).", d.name(), gaps.join(", "));
     }
     md
 }
@@ -193,13 +197,15 @@ fn distribution_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
         return String::new();
     }
     let mut md = String::from(
-        "## The samples as a distribution: energy score and the 80 % band\n\n\
+        "## The samples as a distribution: energy score, the 80 % band, the samples' mean\n\n\
          Energy score E‖X − y‖ − ½ E‖X − X′‖ over the K samples X (the CRPS of a position, fraction of the map side; a single forecast's is its ADE, so \
          constant velocity's equals its row above), and the share of the scored windows whose true position lies inside the samples' central 80 % band \
          on each axis (x / y; nominal 80 %), mean over seeds. Mean of K charges a sampler its spread; the energy score credits the spread back where it \
-         covers the truth, so a calibrated sampler scores below its mean of K and a collapsed one does not.\n\n",
+         covers the truth, so a calibrated sampler scores below its mean of K and a collapsed one does not. Last, the ADE of the samples' mean taken \
+         as one forecast (a single forecast's is its ADE): what the sampler knows beyond its spread. Where the motion cannot be told from the \
+         detections a calibrated sampler's mean of K is up to √2 × this.\n\n",
     );
-    horizons_header(&mut md, &["dataset", "model"], ["energy", "80 % x / y"]);
+    horizons_header(&mut md, &["dataset", "model"], &["energy", "80 % x / y", "ADE of the mean"]);
     for &d in datasets {
         for m in table_models(rows, d) {
             let _ = write!(md, "| {} | {m} |", d.name());
@@ -212,6 +218,9 @@ fn distribution_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
                     (Some(x), Some(y)) => write!(md, " {:.0} / {:.0} % |", 100.0 * x, 100.0 * y),
                     _ => write!(md, " – |"),
                 };
+            }
+            for (_, h) in HORIZONS {
+                let _ = write!(md, " {} |", mean(rows, d, m, SAMPLE_MEAN, Some(h), None).map_or("–".into(), |v| format!("{v:.4}")));
             }
             md.push('\n');
         }
@@ -515,11 +524,11 @@ mod tests {
         assert!(f.contains("against particle_filter: **beats** it at every horizon"), "{f}");
         assert!(f.contains("against constant_velocity: does **not** beat it at 0 min"), "{f}");
         assert!(
-            f.contains("low: T-CFM ahead of particle_filter by more than two seed std of their per-seed difference: at every horizon"),
+            f.contains("low: T-CFM ahead of particle_filter in ADE (mean of K) by more than two seed std of their per-seed difference: at every horizon (goal met)"),
             "{f}"
         );
-        assert!(f.contains("ahead of constant_velocity by more than two seed std of their per-seed difference: **not** at 0 min"), "{f}");
-        assert!(!f.contains("energy score"), "no energy rows, no energy line: {f}");
+        assert!(f.contains("ahead of constant_velocity in ADE (mean of K) by more than two seed std of their per-seed difference: **not** at 0 min (goal not met)"), "{f}");
+        assert!(!f.contains("energy score") && !f.contains("samples' mean"), "no energy or sample-mean rows, no such line: {f}");
     }
 
     #[test]
@@ -555,12 +564,34 @@ mod tests {
             rows.push(ens("tcfm", "coverage_80", "y", h, 0.91));
             // A coverage row is never read as an energy score.
             rows.push(ens("constant_velocity", "coverage_80", "x", h, 0.0));
+            // The samples' mean: ahead of constant velocity but at 0 min, by a margin clear of
+            // the seeds' spread at 30 min only (seed 1 is far off elsewhere).
+            for seed in 0..3u64 {
+                let ours = if h == 0.0 {
+                    0.12
+                } else if h == 30.0 || seed != 1 {
+                    0.08
+                } else {
+                    0.099
+                };
+                rows.push(MetricRow { aggregate: SAMPLE_MEAN.into(), seed, ..row("tcfm", h, ours) });
+                rows.push(MetricRow { aggregate: SAMPLE_MEAN.into(), seed, ..row("constant_velocity", h, 0.1) });
+            }
         }
         let f = findings(&rows, &[Dataset::Low]);
         assert!(f.contains("against constant_velocity: does **not** beat it at 0, 30, 60, 90, 120 min"), "{f}");
         assert!(f.contains("low: T-CFM's energy score against constant_velocity: **not** lower at 120 min (0 min -50 %"), "{f}");
+        assert!(
+            f.contains("low: T-CFM's samples' mean (ADE) against constant_velocity: **not** lower at 0 min (0 min +20 %, 30 min -20 %"),
+            "{f}"
+        );
+        assert!(
+            f.contains("low: T-CFM ahead of constant_velocity in ADE of the samples' mean by more than two seed std of their per-seed difference: **not** at 0, 60, 90, 120 min."),
+            "{f}"
+        );
         let t = distribution_table(&rows, &[Dataset::Low]);
         assert!(t.contains("| low | tcfm | 0.0500 | 0.0500 | 0.0500 | 0.0500 | 0.3000 | 78 / 91 % |"), "{t}");
+        assert!(t.contains("| 0.1200 | 0.0800 | 0.0863 | 0.0863 | 0.0863 |\n"), "the samples' mean, last: {t}");
         assert!(t.contains("| low | constant_velocity | 0.1000 |"), "{t}");
         assert!(t.contains("| low | particle_filter | – |"), "{t}");
     }
