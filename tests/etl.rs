@@ -1770,7 +1770,7 @@ fn relative_target_shows_the_encoder_displacements_and_inverts_exactly() {
 fn tiny_tracking(dir: &Path) -> PathBuf {
     let text = format!(
         "[run]\nworkdir = \"{w}\"\nreports_dir = \"{r}\"\nterrain = \"{t}\"\n[simulate]\ntrain_seeds = [0, 12]\nval_seeds = [400, 403]\ntest_seeds = [500, 504]\n\
-         [window]\ntrain_stride = 10\neval_stride = 20\n[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\ntransition_dim = 2\nglobal_dim = 3\nhistory_dim = 6\n\
+         [window]\ntrain_stride = 10\neval_stride = 20\n[models]\nsampling_steps = 2\nddpm_sampling_steps = 2\nreplicas = 2\n[models.unet]\ndim = 8\ndim_mults = [1, 2]\ntransition_dim = 2\nglobal_dim = 3\nhistory_dim = 6\n\
          [models.train]\nsteps = 4\nbatch_size = 8\naccumulate = 1\nval_every = 2\nval_windows = 8\ncheckpoint_every = 2\nema_start = 1\n\
          [evaluate]\nseeds = 2\nk = 4\neval_windows = 6\nsteps_study = [1, 3]\nsteps_study_windows = 2\nmap_windows = 1\n[evaluate.particle_filter]\nparticles = 40\n\
          [ablation]\ndatasets = [\"low\"]\nsteps = [1, 2]\nk = 3\n",
@@ -1790,6 +1790,15 @@ fn tracking_runs_end_to_end_and_analysts_read_its_parquet() {
     let out = ok(&pipeline(&["run", "tracking", "--config", s(&cfg), "--dataset", "low"]));
     assert!(out.contains("simulate:") && out.contains("report:"), "{out}");
     let work = d.path().join("work");
+    // Two trainings of ours (seeds 0 and 1: different weights), the published models once.
+    for m in ["tcfm", "ddpm"] {
+        let (first, second) = (
+            fs::read(work.join("train/low").join(m).join("ema.bpk")).unwrap(),
+            fs::read(work.join("train/low/replicas/1").join(m).join("ema.bpk")).unwrap(),
+        );
+        assert_ne!(first, second, "{m}: the second training has its own seed");
+    }
+    assert!(!work.join("train/low/replicas/2").exists() && !work.join("train/low/ablation/ref/replicas").exists());
     // Windows as the reference encodes them, read by DuckDB; train and test episodes disjoint.
     let got = python(
         "import duckdb,sys; c=duckdb.connect(); w=sys.argv[1]; \

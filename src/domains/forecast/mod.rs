@@ -213,7 +213,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             }
             let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
             // A lost replica trains again like a lost replica 0.
-            let outs: Vec<PathBuf> = (0..c.cfg.models.replicas).flat_map(|i| trained(&stages::train::replica_dir(&dir, i))).collect();
+            let outs: Vec<PathBuf> =
+                (0..c.cfg.models.replicas).flat_map(|i| trained(&crate::engine::models::card::replica_dir(&dir, i))).collect();
             r.run(s.name, &inputs, &outs, |d| stages::train::run(&win_dir, &c.cfg.models, c.cfg.evaluate.k, d, c.opts.progress))
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {

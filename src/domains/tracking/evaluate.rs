@@ -31,12 +31,12 @@ fn map_distance(a: &[f64; 2], b: &[f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() / super::world::SIZE as f64
 }
 
-/// A trained U-Net of one dataset, ready to sample (fused CPU path on flex).
+/// A trained U-Net of one dataset, ready to sample (fused CPU path on flex): each of its
+/// trainings (`models.replicas`) with its target; seed `s` samples training `s mod n`.
 pub struct UnetTracker {
     /// Its rows' model name (the family's, or an ablation variant's).
     pub name: String,
-    unet: TrainedUnet,
-    target: dataset::FittedTarget,
+    trainings: Vec<(TrainedUnet, dataset::FittedTarget)>,
 }
 
 impl UnetTracker {
@@ -44,29 +44,37 @@ impl UnetTracker {
         Self::load_from(cfg, &train_dir.join(d.name()), model, model.name().into())
     }
 
-    /// The `model` family trained under `dir` (a dataset's folder, or an ablation variant's).
+    /// The `model` family trained under `dir` (a dataset's folder, or an ablation variant's),
+    /// every training of it that `dir` holds.
     pub fn load_from(cfg: &TrackingConfig, dir: &Path, model: Generative, name: String) -> Result<Self> {
-        let (card, unet) =
-            crate::engine::models::card::load::<TrackingCard>(&dir.join(model.name()), cfg.models.device, cfg.models.eval_batch)?;
-        Ok(Self { name, unet, target: card.domain.target })
+        let trainings = crate::engine::models::card::replica_dirs(dir)
+            .iter()
+            .map(|r| {
+                let (card, unet) =
+                    crate::engine::models::card::load::<TrackingCard>(&r.join(model.name()), cfg.models.device, cfg.models.eval_batch)?;
+                Ok((unet, card.domain.target))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { name, trainings })
     }
 
-    /// K samples per window in map cells.
+    /// K samples per window in map cells, from training `seed mod n`.
     pub fn predict(&self, windows: &[TrackWindow], k: usize, steps: usize, seed: u64) -> Result<Vec<Vec<Vec<[f64; 2]>>>> {
-        let device = &self.unet.device;
+        let (unet, target) = &self.trainings[(seed % self.trainings.len() as u64) as usize];
+        let device = &unet.device;
         let mut out = Vec::with_capacity(windows.len());
-        for (c, chunk) in windows.chunks(self.unet.batch).enumerate() {
-            let ws = dataset::window_set(chunk, &self.target);
+        for (c, chunk) in windows.chunks(unet.batch).enumerate() {
+            let ws = dataset::window_set(chunk, target);
             let idx: Vec<usize> = (0..chunk.len()).collect();
             let (cond, _, mask) = ws.batch(&idx, device);
             // The pinned values come from the detections, never from the truth in `ws.future`.
             let pin = mask.map(|mask| Pin {
                 mask,
-                values: crate::engine::models::noise::tensor3(self.target.pin_values(chunk), [chunk.len(), HORIZON, 2], device),
+                values: crate::engine::models::noise::tensor3(target.pin_values(chunk), [chunk.len(), HORIZON, 2], device),
             });
-            let v = self.unet.sample(&cond, chunk.len(), HORIZON, k, steps, seed, c, pin.as_ref())?;
+            let v = unet.sample(&cond, chunk.len(), HORIZON, k, steps, seed, c, pin.as_ref())?;
             for (w, win) in chunk.iter().enumerate() {
-                let back = |j: usize, a: usize, y: f32| denormalise(self.target.inverse(win, j, a, y) as f64);
+                let back = |j: usize, a: usize, y: f32| denormalise(target.inverse(win, j, a, y) as f64);
                 out.push(
                     (0..k)
                         .map(|s| {

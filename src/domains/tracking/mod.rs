@@ -97,6 +97,11 @@ pub struct ModelsConfig {
     pub token_motion: bool,
     pub unet: UnetConfig,
     pub train: TrainConfig,
+    /// T-CFM and DDPM are each trained this many times per dataset (training seeds
+    /// `train.seed + r`, in `train/<dataset>/replicas/<r>` beyond the first); evaluation seed `s`
+    /// samples training `s mod replicas`, so the seeds' spread holds a retraining's as well as
+    /// the draws' (the forecast pipeline's `models.replicas`). The ablation's variants once.
+    pub replicas: usize,
 }
 
 impl ModelsConfig {
@@ -121,6 +126,7 @@ impl ModelsConfig {
                 pin_detected_start: false,
                 token_motion: false,
                 unet,
+                replicas: 1,
                 train: TrainConfig {
                     steps: 500_000,
                     batch_size: 32,
@@ -147,6 +153,8 @@ impl ModelsConfig {
                 pin_detected_start: true,
                 token_motion: true,
                 unet: UnetConfig { dim: 16, history_dim: dataset::TOKEN + 3, ..unet },
+                // Three trainings, as evaluate's three seeds: "two seed std" then spans retraining.
+                replicas: 3,
                 train: TrainConfig {
                     steps: 1000,
                     batch_size: 32,
@@ -275,6 +283,7 @@ impl TrackingConfig {
             "simulate: train, validation and test seeds must be disjoint"
         );
         anyhow::ensure!(self.evaluate.k >= 1 && self.evaluate.seeds >= 1, "evaluate.k and evaluate.seeds must be at least 1");
+        anyhow::ensure!(self.models.replicas >= 1, "models.replicas must be at least 1 (the trainings of each model)");
         anyhow::ensure!(self.window.train_stride >= 1 && self.window.eval_stride >= 1, "window strides must be at least 1");
         anyhow::ensure!(
             self.ablation.datasets.is_empty()
@@ -346,7 +355,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             r.run(s.name, &[s.upstream, &TrackingConfig::section(&c.cfg.window)], &outs, |dir| window_stage(&c.cfg, &sim_dir, dir))
         }),
         Stage::new("train", |c: &Ctx, r: &StageRunner, s: &StageCall| {
-            let mut outs = family_outputs(&r.dir(s.name), c.cfg.run.datasets.iter().map(|d| d.name()));
+            let sets: Vec<String> = c.cfg.run.datasets.iter().flat_map(|d| replica_sets(*d, c.cfg.models.replicas)).collect();
+            let mut outs = family_outputs(&r.dir(s.name), sets.iter().map(String::as_str));
             for d in ablation::datasets(&c.cfg) {
                 for v in ablation::Variant::all() {
                     let vdir = r.dir(s.name).join(v.set_name(d));
@@ -357,7 +367,7 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             // Evaluation settings are not part of training: changing them retrains nothing.
             let train_part = (
                 &c.cfg.models.unet,
-                &c.cfg.models.train,
+                (&c.cfg.models.train, c.cfg.models.replicas),
                 c.cfg.models.sigma,
                 c.cfg.models.ddpm_timesteps,
                 &c.cfg.models.device,
@@ -540,15 +550,24 @@ fn train_stage(cfg: &TrackingConfig, win_dir: &Path, dir: &Path, progress: bool)
             cfg.models.unet.history_dim,
         );
         let sets = TrainSets { cfg, d, train_w: &train_w, val_w: &val_w, dir, progress };
-        sets.train(d.name(), main, &Generative::ALL, &mut s)?;
+        crate::engine::models::card::remove_replicas_from(&dir.join(d.name()), cfg.models.replicas)?;
+        for (r, name) in replica_sets(d, cfg.models.replicas).iter().enumerate() {
+            sets.train(name, main, &Generative::ALL, r, &mut s)?;
+        }
         if ablate.contains(&d) {
             for v in ablation::Variant::all() {
-                sets.train(&v.set_name(d), v.settings(), &v.models(), &mut s)?;
+                sets.train(&v.set_name(d), v.settings(), &v.models(), 0, &mut s)?;
             }
         }
     }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// The train stage's set names of dataset `d`'s main models, one per training (see
+/// [`ModelsConfig::replicas`]): `low`, `low/replicas/1`, …
+fn replica_sets(d: Dataset, replicas: usize) -> Vec<String> {
+    (0..replicas).map(|r| crate::engine::models::card::replica_dir(Path::new(d.name()), r).to_string_lossy().into_owned()).collect()
 }
 
 /// One dataset's windows, trained into models of the given settings.
@@ -563,8 +582,8 @@ struct TrainSets<'a> {
 
 impl TrainSets<'_> {
     /// The `models` families of `settings` into `dir/<name>/<model>` (the network of
-    /// `[models.unet]`, its token width the settings').
-    fn train(&self, name: &str, settings: ablation::Settings, models: &[Generative], s: &mut StageSummary) -> Result<()> {
+    /// `[models.unet]`, its token width the settings'), training `replica` (seed `train.seed + replica`).
+    fn train(&self, name: &str, settings: ablation::Settings, models: &[Generative], replica: usize, s: &mut StageSummary) -> Result<()> {
         let mut target =
             dataset::FittedTarget { pin_start: settings.pin_detected_start, ..dataset::FittedTarget::fit(settings.target, self.train_w) };
         if settings.token_motion {
@@ -578,7 +597,7 @@ impl TrainSets<'_> {
             train_set: &ts,
             val_set: &vs,
             unet: &unet,
-            train: &self.cfg.models.train,
+            train: &TrainConfig { seed: self.cfg.models.train.seed + replica as u64, ..self.cfg.models.train.clone() },
             sigma: self.cfg.models.sigma,
             ddpm_timesteps: self.cfg.models.ddpm_timesteps,
             cfm_prediction: settings.cfm_prediction,

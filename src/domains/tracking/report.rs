@@ -418,7 +418,7 @@ fn opening(cfg: &TrackingConfig, run_id: &str, terrain_sha: &str) -> String {
         "Data: episodes simulated in Rust on the authors' terrain picture (`{}`, sha256 `{}`), train seeds {}–{}, validation {}–{}, test {}–{} (split by episode); \
          train windows every {} minutes, test windows every {} minutes, {} of them scored per dataset (evenly spaced; 0 = all). \
          ADE: Euclidean distance over 2428 (the map side) at future indices 0, 29, 59, 89, 119 (0/30/60/90/120 min; index 0 is the position at the window's start), \
-         for the mean over K = {} samples and for the best of K (the sample with the smallest summed distance); mean ± std over {} evaluation seeds.\n",
+         for the mean over K = {} samples and for the best of K (the sample with the smallest summed distance); mean ± std over {} evaluation seeds{}.\n",
         cfg.run.terrain.display(),
         &terrain_sha[..12.min(terrain_sha.len())],
         sc.train_seeds[0],
@@ -431,7 +431,15 @@ fn opening(cfg: &TrackingConfig, run_id: &str, terrain_sha: &str) -> String {
         cfg.window.eval_stride,
         cfg.evaluate.eval_windows,
         cfg.evaluate.k,
-        cfg.evaluate.seeds
+        cfg.evaluate.seeds,
+        match cfg.models.replicas {
+            1 => " (sampling one training of each model: the ± is the draws', not a retraining's)".to_string(),
+            n => format!(
+                " (seed s samples training s mod {n} of T-CFM and of DDPM, trained with seeds {}–{}: the ± holds a retraining's spread; the published models and the ablation's variants trained once)",
+                cfg.models.train.seed,
+                cfg.models.train.seed + n as u64 - 1
+            ),
+        }
     );
     let m = &cfg.models;
     let _ = writeln!(
@@ -487,7 +495,7 @@ pub fn run(cfg: &TrackingConfig, ev: &Path, sim_dir: &Path, fingerprint: &str, o
     md.push_str(&claims::ablation_table(&rows, ds, &super::ablation::Departure::ours(&cfg.models)));
     md.push_str(&steps_table(&rows, &timings, ds));
     let commit = git_commit();
-    let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: episodes as above; training seed {}; evaluation seeds 0..{}\n", commit.as_deref().unwrap_or("unknown"), m.profile, m.train.seed, cfg.evaluate.seeds);
+    let _ = writeln!(md, "## Provenance\n\n- commit: `{}`\n- config: `provenance.json` (whole), profile {:?}\n- seeds: episodes as above; training seeds {}..{} ({} trainings of T-CFM and DDPM); evaluation seeds 0..{}\n", commit.as_deref().unwrap_or("unknown"), m.profile, m.train.seed, m.train.seed + m.replicas as u64, m.replicas, cfg.evaluate.seeds);
     let body = charts(ds, &curves, &timings, &rows, &maps)?;
     let prov = Provenance {
         run_id: run_id.clone(),

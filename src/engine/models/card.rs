@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
@@ -35,6 +35,42 @@ pub fn load<D: DeserializeOwned>(dir: &Path, device: DeviceKind, batch: usize) -
     let sampler = card.model.sampler(card.ddpm_timesteps, card.cfm_prediction);
     let unet = TrainedUnet::load(dir, &card.unet, device, sampler, batch)?;
     Ok((card, unet))
+}
+
+/// Where replica `r` of a train directory's models lives (a domain's `models.replicas`: the same
+/// models trained with seeds `train.seed + r`): replica 0 in the directory itself, so one-replica
+/// runs (and forecast's `pipeline serve` / `predict`) see what they always did.
+pub fn replica_dir(train_dir: &Path, r: usize) -> std::path::PathBuf {
+    if r == 0 {
+        train_dir.to_path_buf()
+    } else {
+        train_dir.join("replicas").join(r.to_string())
+    }
+}
+
+/// The replica directories a train directory holds: replica 0, then 1, 2, … while they hold
+/// trained models (what an evaluation scores, whatever its own config says).
+pub fn replica_dirs(train_dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut v = vec![train_dir.to_path_buf()];
+    loop {
+        let d = replica_dir(train_dir, v.len());
+        if !d.join(Generative::Tcfm.name()).join("model.json").is_file() {
+            return v;
+        }
+        v.push(d);
+    }
+}
+
+/// Replicas beyond `n` left by a run with more of them (they would be scored otherwise).
+pub fn remove_replicas_from(train_dir: &Path, n: usize) -> Result<()> {
+    for r in n.max(1).. {
+        let d = replica_dir(train_dir, r);
+        if !d.exists() {
+            return Ok(());
+        }
+        std::fs::remove_dir_all(&d).with_context(|| format!("removing {}", d.display()))?;
+    }
+    Ok(())
 }
 
 /// The weights [`train_families`] leaves for each named set under `dir` (the train stage's outputs).

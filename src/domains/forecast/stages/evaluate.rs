@@ -54,7 +54,7 @@ fn load_models(
     let mut study = Vec::new();
     if let (Some(_), false) = (norm.as_ref(), test.is_empty()) {
         // Every replica the train directory holds (an adopted run brings its own count).
-        let replicas = super::train::replica_dirs(train_dir);
+        let replicas = crate::engine::models::card::replica_dirs(train_dir);
         models.push(Box::new(Replicas(replicas.iter().map(|d| load_flightbert(d, fcfg, test)).collect::<Result<Vec<_>>>()?)));
         for model in Generative::ALL {
             let n = fcfg.models.sampling_steps_of(model);
@@ -65,7 +65,7 @@ fn load_models(
     Ok((models, study))
 }
 
-/// One U-Net model's replicas (see [`super::train::replica_dirs`]), sampling with `steps`.
+/// One U-Net model's replicas (see [`crate::engine::models::card::replica_dirs`]), sampling with `steps`.
 fn load_replicas(
     replicas: &[std::path::PathBuf],
     model: Generative,

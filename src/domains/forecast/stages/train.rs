@@ -9,7 +9,7 @@ use super::window::{read_windows, turned_copies, WindowMetadata};
 use crate::domains::forecast::data::{Augment, Window};
 use crate::domains::forecast::models::target::{unet_for, window_set, HeadingFrame, TargetTransform};
 use crate::domains::forecast::models::tcfm::{ModelsConfig, TcfmForecaster};
-use crate::engine::models::card::{train_families, Families};
+use crate::engine::models::card::{remove_replicas_from, replica_dir, replica_dirs, train_families, Families};
 use crate::engine::models::Generative;
 use crate::engine::stage::StageSummary;
 
@@ -90,41 +90,6 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
         card.domain.spread_floor = floors;
         crate::engine::util::write_json_atomic(&path, &card)?;
         s.add(&format!("{}_spread_windows", model.name()), val.len() as u64);
-    }
-    Ok(())
-}
-
-/// Where replica `r` of a train directory's models lives (`models.replicas`): replica 0 in the
-/// directory itself, so one-replica runs and `pipeline serve` / `predict` see what they always did.
-pub fn replica_dir(train_dir: &Path, r: usize) -> std::path::PathBuf {
-    if r == 0 {
-        train_dir.to_path_buf()
-    } else {
-        train_dir.join("replicas").join(r.to_string())
-    }
-}
-
-/// The replica directories a train directory holds: replica 0, then 1, 2, … while they hold
-/// trained models (what `pipeline evaluate` adopts and scores, whatever its own config says).
-pub fn replica_dirs(train_dir: &Path) -> Vec<std::path::PathBuf> {
-    let mut v = vec![train_dir.to_path_buf()];
-    loop {
-        let d = replica_dir(train_dir, v.len());
-        if !d.join(Generative::Tcfm.name()).join("model.json").is_file() {
-            return v;
-        }
-        v.push(d);
-    }
-}
-
-/// Replicas beyond `n` left by a run with more of them (they would be scored otherwise).
-fn remove_replicas_from(train_dir: &Path, n: usize) -> Result<()> {
-    for r in n.max(1).. {
-        let d = replica_dir(train_dir, r);
-        if !d.exists() {
-            return Ok(());
-        }
-        std::fs::remove_dir_all(&d).with_context(|| format!("removing {}", d.display()))?;
     }
     Ok(())
 }
