@@ -20,7 +20,8 @@ use serde::{Deserialize, Serialize};
 use super::sim::Episode;
 use super::world::{MAX_STEPS, SIZE};
 
-/// Prisoner-Low / Medium / High: detection factor 3 / 4 / 7.
+/// Prisoner-Low / Medium / High: detection factor 3 / 4 / 7 in the reference (see
+/// [`DetectionRanges`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
 #[serde(rename_all = "snake_case")]
 pub enum Dataset {
@@ -31,13 +32,6 @@ pub enum Dataset {
 
 impl Dataset {
     pub const ALL: [Dataset; 3] = [Dataset::Low, Dataset::Medium, Dataset::High];
-    pub fn detection_factor(self) -> f64 {
-        match self {
-            Dataset::Low => 3.0,
-            Dataset::Medium => 4.0,
-            Dataset::High => 7.0,
-        }
-    }
     pub fn name(self) -> &'static str {
         match self {
             Dataset::Low => "low",
@@ -51,6 +45,36 @@ impl Dataset {
             Dataset::Low => 0.129,
             Dataset::Medium => 0.440,
             Dataset::High => 0.631,
+        }
+    }
+}
+
+/// How large each dataset's detection ranges are: the factor of r = factor · ρ · c_type · s
+/// ([`super::sim::detection_radius`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DetectionRanges {
+    /// Each dataset's factor scaled until its detection rate over the train episodes (seeds
+    /// 0–299) is GrAMMI's: 2.7 / 4.35 / 5.5, rates 12.6 / 42.8 / 61.5 % over the kept train
+    /// episodes against 12.9 / 44.0 / 63.1 % (a scan in steps of 0.05–0.5, docs/log
+    /// 2026-12-24). In this world the reference's factors give rates that rise too slowly from
+    /// Low to Medium and too fast from Medium to High, and no tracker setting measured bends
+    /// that curve (docs/log 2026-12-22); the ranges are the mechanism left.
+    #[default]
+    Matched,
+    /// The reference's factors 3 / 4 / 7 (rates 18.8 / 38.8 / 75.4 % over seeds 0–299).
+    Reference,
+}
+
+impl DetectionRanges {
+    pub fn factor(self, d: Dataset) -> f64 {
+        match (self, d) {
+            (DetectionRanges::Matched, Dataset::Low) => 2.7,
+            (DetectionRanges::Matched, Dataset::Medium) => 4.35,
+            (DetectionRanges::Matched, Dataset::High) => 5.5,
+            (DetectionRanges::Reference, Dataset::Low) => 3.0,
+            (DetectionRanges::Reference, Dataset::Medium) => 4.0,
+            (DetectionRanges::Reference, Dataset::High) => 7.0,
         }
     }
 }
@@ -179,7 +203,8 @@ pub fn episodes_batch(dataset: Dataset, split: &str, episodes: &[Episode]) -> Re
 }
 
 /// Episodes of `dataset` back from its `episodes.parquet`, with their split, in file order.
-pub fn read_episodes(path: &Path, dataset: Dataset) -> Result<Vec<(String, Episode)>> {
+/// The episodes of `path`, simulated with detection factor `detection_factor`.
+pub fn read_episodes(path: &Path, detection_factor: f64) -> Result<Vec<(String, Episode)>> {
     use super::sim::{Detector, Step};
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
@@ -237,7 +262,7 @@ pub fn read_episodes(path: &Path, dataset: Dataset) -> Result<Vec<(String, Episo
                     split.value(i).to_string(),
                     Episode {
                         seed: seed.value(i),
-                        detection_factor: dataset.detection_factor(),
+                        detection_factor,
                         start: (step.x, step.y),
                         known_hideout: (kx.value(i), ky.value(i)),
                         unknown_hideouts: [(u1x.value(i), u1y.value(i)), (u2x.value(i), u2y.value(i))],
@@ -673,7 +698,7 @@ mod tests {
         let p = dir.path().join("e.parquet");
         crate::engine::parquet::write_parquet_atomic(&p, &episodes_batch(Dataset::Medium, "val", std::slice::from_ref(&e)).unwrap())
             .unwrap();
-        let back = read_episodes(&p, Dataset::Medium).unwrap();
+        let back = read_episodes(&p, 4.0).unwrap();
         assert_eq!(back.len(), 1);
         assert_eq!(back[0].0, "val");
         assert_eq!(back[0].1.steps, e.steps);

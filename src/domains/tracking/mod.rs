@@ -62,6 +62,9 @@ pub struct SimulateConfig {
     /// Episodes this long or longer are discarded, as the reference's collector does ("got stuck").
     pub max_episode_steps: usize,
     pub trackers: sim::Trackers,
+    /// "matched" (each dataset's detection ranges scaled to GrAMMI's detection rates) or
+    /// "reference" (the reference's factors 3 / 4 / 7); see [`dataset::DetectionRanges`].
+    pub detection_ranges: dataset::DetectionRanges,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -214,6 +217,7 @@ impl Default for SimulateConfig {
             test_seeds: [500, 600],
             max_episode_steps: 2000,
             trackers: sim::Trackers::default(),
+            detection_ranges: dataset::DetectionRanges::default(),
         }
     }
 }
@@ -432,13 +436,13 @@ impl Domain for Tracking {
 pub fn simulate_split(
     terrain: &world::Terrain,
     grid: &sim::PlanGrid,
-    d: Dataset,
+    detection_factor: f64,
     seeds: [u64; 2],
     max_steps: usize,
     trackers: sim::Trackers,
 ) -> (Vec<sim::Episode>, u64) {
     let all: Vec<sim::Episode> =
-        (seeds[0]..seeds[1]).into_par_iter().map(|s| sim::simulate(terrain, grid, s, d.detection_factor(), trackers)).collect();
+        (seeds[0]..seeds[1]).into_par_iter().map(|s| sim::simulate(terrain, grid, s, detection_factor, trackers)).collect();
     let n = all.len();
     let kept: Vec<sim::Episode> = all.into_iter().filter(|e| e.steps.len() < max_steps).collect();
     let dropped = (n - kept.len()) as u64;
@@ -449,6 +453,8 @@ pub fn simulate_split(
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SimSummary {
     pub dataset: Dataset,
+    /// The factor its detection ranges were simulated with (`simulate.detection_ranges`).
+    pub detection_factor: f64,
     pub episodes: u64,
     pub discarded_long: u64,
     pub reached_hideout: u64,
@@ -470,7 +476,8 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
         let mut dropped = 0;
         let mut train_rate = 0.0;
         for (split, seeds) in [("train", cfg.simulate.train_seeds), ("val", cfg.simulate.val_seeds), ("test", cfg.simulate.test_seeds)] {
-            let (eps, drop) = simulate_split(&terrain, &grid, d, seeds, cfg.simulate.max_episode_steps, cfg.simulate.trackers);
+            let factor = cfg.simulate.detection_ranges.factor(d);
+            let (eps, drop) = simulate_split(&terrain, &grid, factor, seeds, cfg.simulate.max_episode_steps, cfg.simulate.trackers);
             dropped += drop;
             if split == "train" {
                 train_rate = sim::mean_detection_rate(&eps);
@@ -489,6 +496,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
         )?;
         let summary = SimSummary {
             dataset: d,
+            detection_factor: cfg.simulate.detection_ranges.factor(d),
             episodes: all.len() as u64,
             discarded_long: dropped,
             reached_hideout: all.iter().filter(|e| e.reached_hideout()).count() as u64,
@@ -511,7 +519,7 @@ fn window_stage(cfg: &TrackingConfig, sim_dir: &Path, dir: &Path) -> Result<Stag
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("window");
     for &d in &cfg.run.datasets {
-        let eps = dataset::read_episodes(&sim_dir.join(d.name()).join("episodes.parquet"), d)?;
+        let eps = dataset::read_episodes(&sim_dir.join(d.name()).join("episodes.parquet"), cfg.simulate.detection_ranges.factor(d))?;
         s.rows_in += eps.len() as u64;
         let out = dir.join(d.name());
         std::fs::create_dir_all(&out)?;
@@ -634,6 +642,26 @@ pub fn bench(terrain: &Path, detection_factor: f64, episodes: u64, trackers: sim
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn matched_ranges_give_grammis_detection_rates_on_the_train_episodes_and_the_reference_factors_do_not() {
+        use super::dataset::DetectionRanges;
+        let cfg = super::TrackingConfig::default();
+        let terrain = super::world::Terrain::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(&cfg.run.terrain)).unwrap();
+        let grid = super::sim::PlanGrid::new(&terrain);
+        let (seeds, max, trackers) = (cfg.simulate.train_seeds, cfg.simulate.max_episode_steps, cfg.simulate.trackers);
+        let rate = |ranges: DetectionRanges, d: super::Dataset| {
+            super::sim::mean_detection_rate(&super::simulate_split(&terrain, &grid, ranges.factor(d), seeds, max, trackers).0)
+        };
+        assert_eq!(cfg.simulate.detection_ranges, DetectionRanges::Matched, "the default");
+        let mut reference_off = 0.0f64;
+        for d in super::Dataset::ALL {
+            let (ours, grammi) = (rate(DetectionRanges::Matched, d), d.paper_detection_rate());
+            assert!((ours - grammi).abs() < 0.03, "{}: {:.1} % against GrAMMI's {:.1} %", d.name(), 100.0 * ours, 100.0 * grammi);
+            reference_off = reference_off.max((rate(DetectionRanges::Reference, d) - grammi).abs());
+        }
+        assert!(reference_off > 0.05, "the reference's factors are more than 5 points off on some dataset: {reference_off:.3}");
+    }
+
     #[test]
     fn the_standard_profile_trains_quicks_network_longer() {
         use crate::engine::models::Profile;

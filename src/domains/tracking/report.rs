@@ -269,7 +269,7 @@ fn detection_table(sims: &[SimSummary], trackers: sim::Trackers) -> String {
             md,
             "| {} | {} | {} | {} | {} | {:.0} | {ours:.1} % | {paper:.1} % |",
             s.dataset.name(),
-            s.dataset.detection_factor(),
+            s.detection_factor,
             s.episodes,
             s.discarded_long,
             s.reached_hideout,
@@ -284,7 +284,8 @@ fn detection_table(sims: &[SimSummary], trackers: sim::Trackers) -> String {
             md,
             "\nOur detection rates differ from GrAMMI's by more than five points on {}. The trackers here: {} helicopter(s), helicopters that {}, the `{}` \
              intercept rule, detections acted on after {} min (`[simulate.trackers]`). No setting of these measured brings all three datasets within 3 points of \
-             GrAMMI's (docs/log, 2026-12-22: every one that lifts Medium toward 44 % lifts High past 70 %), so the world is not tuned to one dataset. Other causes: \
+             GrAMMI's (docs/log, 2026-12-22: every one that lifts Medium toward 44 % lifts High past 70 %); `simulate.detection_ranges = \"matched\"` (the default) \
+             scales each dataset's detection ranges to GrAMMI's rates instead of the reference's factors. Other causes: \
              the forest map is the authors' rendered picture (ρ = G/255, dense patches 0.25 where the simulator's map has 0.2), the camera list is \
              `original_and_more.txt` while GrAMMI's datasets report 55 known / 26 unknown cameras (unverified); GrAMMI's rates themselves are unverified in our \
              reference.",
