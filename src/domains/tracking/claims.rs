@@ -109,8 +109,10 @@ pub fn paper_table(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     }
     md.push_str(
         "\nWhat differs: the paper's datasets are GrAMMI's, simulated by the authors' Python environment (detection rates 12.9 / 44.0 / 63.1 %); ours are simulated in \
-         Rust from the same rules (the detection rates are in the table above). The paper trains for 500,000 steps at dim 32 with three models per method; the rows \
-         here are one training per model at this profile's budget, ± over evaluation seeds only. `cadence_ref` and `tcfm_ref` are the published models \
+         Rust from the same rules, each dataset's detection ranges scaled to GrAMMI's rates by default (`simulate.detection_ranges`; the rates are in the table \
+         above). The paper trains for 500,000 steps at dim 32 with three models per method; here at this profile's budget `tcfm` and `ddpm` are trained \
+         `models.replicas` times (3 in quick and standard; evaluation seed s samples training s mod replicas, so their ± holds a retraining's spread) and the \
+         published models once (their ± is the draws' only). `cadence_ref` and `tcfm_ref` are the published models \
          (the reference's GaussianDiffusion and CFM: absolute target, no start pin, the token [Δt, x, y], T-CFM predicting the velocity); `ddpm` and `tcfm` \
          carry our departures (the ablation below).\n\n",
     );
@@ -279,7 +281,7 @@ pub fn claims(rows: &[MetricRow], datasets: &[Dataset], main_steps: i64) -> Stri
     }
     md.push_str(
         "\nThe paper states 12 % for High; its own Table I gives the figure in the second column by the rule that gives its 17 % on Medium (without the 0-min \
-         horizon it would be 12.4 % on High but 12.9 % on Medium). ± over evaluation seeds (one training per model). A claim about CADENCE is judged on the \
+         horizon it would be 12.4 % on High but 12.9 % on Medium). ± over evaluation seeds (ours: over their trainings too, see above; the published models: one training). A claim about CADENCE is judged on the \
          published models (`tcfm_ref` against `cadence_ref`, the main table's steps); \"holds\" needs T-CFM ahead by more than two seed std and within 5 points of the claimed gain.\n\n",
     );
     md

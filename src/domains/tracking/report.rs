@@ -262,7 +262,7 @@ fn steps_table(rows: &[MetricRow], timings: &[Timing], datasets: &[Dataset]) -> 
 
 fn detection_table(sims: &[SimSummary], trackers: sim::Trackers) -> String {
     let mut md = String::from("## The simulated datasets\n\n| dataset | detection factor | episodes kept | discarded (≥ 2000 min) | reached a hideout | mean length (min) | detection rate | GrAMMI's |\n|---|---|---|---|---|---|---|---|\n");
-    let mut notes = Vec::new();
+    let (mut notes, mut off) = (Vec::new(), Vec::new());
     for s in sims {
         let (ours, paper) = (s.detection_rate * 100.0, s.dataset.paper_detection_rate() * 100.0);
         let _ = writeln!(
@@ -278,6 +278,25 @@ fn detection_table(sims: &[SimSummary], trackers: sim::Trackers) -> String {
         if (ours - paper).abs() > 5.0 {
             notes.push(format!("{} ({ours:.1} % vs {paper:.1} %)", s.dataset.name()));
         }
+        if (ours - paper).abs() > 3.0 {
+            off.push(s.dataset.name());
+        }
+    }
+    if !sims.is_empty() {
+        let _ = if off.is_empty() {
+            writeln!(
+                md,
+                "
+Detection rates within 3 points of GrAMMI's on every dataset here (goal met)."
+            )
+        } else {
+            writeln!(
+                md,
+                "
+Detection rates **not** within 3 points of GrAMMI's on {} (goal not met).",
+                off.join(", ")
+            )
+        };
     }
     if !notes.is_empty() {
         let _ = writeln!(
@@ -552,6 +571,27 @@ mod tests {
             crate::engine::pipeline::parse_config::<TrackingConfig>("[evaluate]\nsplit = \"train\"\n").is_err(),
             "an unknown split is an error"
         );
+    }
+
+    #[test]
+    fn the_detection_table_says_whether_the_rates_are_within_three_points_of_grammis() {
+        let sim = |dataset: Dataset, rate: f64| SimSummary {
+            dataset,
+            detection_factor: 2.7,
+            episodes: 446,
+            discarded_long: 4,
+            reached_hideout: 400,
+            mean_minutes: 900.0,
+            detection_rate: rate,
+            detection_rate_train: rate,
+            seconds: 0.5,
+        };
+        let within = detection_table(&[sim(Dataset::Low, 0.126), sim(Dataset::High, 0.655)], sim::Trackers::default());
+        assert!(within.contains("| low | 2.7 | 446 |") && within.contains("12.6 % | 12.9 % |"), "{within}");
+        assert!(within.contains("within 3 points of GrAMMI's on every dataset here (goal met)"), "{within}");
+        let off = detection_table(&[sim(Dataset::Low, 0.126), sim(Dataset::Medium, 0.40)], sim::Trackers::default());
+        assert!(off.contains("**not** within 3 points of GrAMMI's on medium (goal not met)"), "{off}");
+        assert!(!off.contains("more than five points"), "4 points off is not 5: {off}");
     }
 
     #[test]
