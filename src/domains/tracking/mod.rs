@@ -677,6 +677,17 @@ mod tests {
     }
 
     #[test]
+    fn the_standard_config_is_the_default_at_the_standard_budget_without_the_ablation() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/tracking-standard.toml");
+        let cfg: super::TrackingConfig = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let mut want = super::TrackingConfig::default();
+        want.run.workdir = "work/tracking-standard".into();
+        want.models = super::ModelsConfig::profile(crate::engine::models::Profile::Standard);
+        want.ablation.datasets.clear();
+        assert_eq!(cfg, want, "{} is tracking.toml's defaults but for the budget and the ablation", path.display());
+    }
+
+    #[test]
     fn the_declared_stages_are_the_listed_ones() {
         // `pipeline list` and `--until` read STAGES; the run loop reads the declared list.
         assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
