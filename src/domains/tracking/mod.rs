@@ -475,8 +475,8 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
         let mut all = Vec::new();
         let mut dropped = 0;
         let mut train_rate = 0.0;
+        let factor = cfg.simulate.detection_ranges.factor(d);
         for (split, seeds) in [("train", cfg.simulate.train_seeds), ("val", cfg.simulate.val_seeds), ("test", cfg.simulate.test_seeds)] {
-            let factor = cfg.simulate.detection_ranges.factor(d);
             let (eps, drop) = simulate_split(&terrain, &grid, factor, seeds, cfg.simulate.max_episode_steps, cfg.simulate.trackers);
             dropped += drop;
             if split == "train" {
@@ -496,7 +496,7 @@ fn simulate_stage(cfg: &TrackingConfig, dir: &Path) -> Result<StageSummary> {
         )?;
         let summary = SimSummary {
             dataset: d,
-            detection_factor: cfg.simulate.detection_ranges.factor(d),
+            detection_factor: factor,
             episodes: all.len() as u64,
             discarded_long: dropped,
             reached_hideout: all.iter().filter(|e| e.reached_hideout()).count() as u64,

@@ -120,7 +120,7 @@ pub fn findings(rows: &[MetricRow], datasets: &[Dataset]) -> String {
     md
 }
 
-/// A table's header: the leading columns, then two column groups over the horizons.
+/// A table's header: the leading columns, then one column group over the horizons per group name.
 fn horizons_header(md: &mut String, lead: &[&str], groups: &[&str]) {
     md.push('|');
     for c in lead {
@@ -284,18 +284,9 @@ fn detection_table(sims: &[SimSummary], trackers: sim::Trackers) -> String {
     }
     if !sims.is_empty() {
         let _ = if off.is_empty() {
-            writeln!(
-                md,
-                "
-Detection rates within 3 points of GrAMMI's on every dataset here (goal met)."
-            )
+            writeln!(md, "\nDetection rates within 3 points of GrAMMI's on every dataset here (goal met).")
         } else {
-            writeln!(
-                md,
-                "
-Detection rates **not** within 3 points of GrAMMI's on {} (goal not met).",
-                off.join(", ")
-            )
+            writeln!(md, "\nDetection rates **not** within 3 points of GrAMMI's on {} (goal not met).", off.join(", "))
         };
     }
     if !notes.is_empty() {
