@@ -1272,6 +1272,7 @@ fn flightbert_keeps_the_weights_of_its_best_validation_and_stops_on_patience() {
         seed: 3,
         val_every: 0,
         patience: 0,
+        decode: Default::default(),
     };
     let (_, plain) = train_flightbert(&cfg, &th, &tf, (&vh, &vf), step_s, &device).unwrap();
     assert!(plain.validation.is_empty() && plain.kept_step == 300, "without validation the last weights are kept");

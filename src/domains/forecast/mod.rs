@@ -219,9 +219,12 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
         }),
         Stage::new("evaluate", |c: &Ctx, r: &StageRunner, s: &StageCall| {
             let (win_dir, train_dir, dir) = (r.dir("window"), r.dir("train"), r.dir(s.name));
+            // How FlightBERT-style's bits are read is not part of its training where no
+            // validation chose its weights (`FlightBertConfig::training_part`), so it is here.
+            let decode = ForecastConfig::section_json(&c.cfg.models.flightbert.decode);
             r.run(
                 s.name,
-                &[s.upstream, &ForecastConfig::section_json(&c.cfg.evaluate)],
+                &[s.upstream, &ForecastConfig::section_json(&c.cfg.evaluate), &decode],
                 &[dir.join("metrics.parquet"), dir.join("metrics.json")],
                 |d| stages::evaluate::run(&win_dir, &train_dir, &c.cfg, d),
             )

@@ -8,7 +8,9 @@
 //! positions, east/north/up in m/s (sign + 10 bits each). Target per future step (24 bits): the
 //! change of the quantised lon, lat (0.001°) and altitude (10 m) since the previous step, sign +
 //! 7 bits each; a change that does not fit is coded as 0, as in FlightBERT++. Decoding
-//! thresholds each bit at 0.5 and sums the changes from the last observed position.
+//! (`FlightBertDecode`) turns each step's bit probabilities into a change, by FlightBERT++'s
+//! thresholds at 0.5 or as the change's expected value, and sums the changes from the last
+//! observed position.
 
 use burn::module::Module;
 use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
@@ -44,11 +46,92 @@ pub struct FlightBertConfig {
     /// With validation: stop once this many validations in a row have not lowered the best by
     /// 0.1 %, and keep the best validation's weights (0: train every step, still keep the best).
     pub patience: usize,
+    /// How the bit probabilities become changes (validation scores the forecasts so decoded).
+    pub decode: FlightBertDecode,
+}
+
+/// How a step's bit probabilities become a change of longitude, latitude and altitude.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FlightBertDecode {
+    /// Every bit thresholded at 0.5 (FlightBERT++). Where the network is unsure of a bit it
+    /// decodes as 0, so a feature whose changes are mostly 0 (the altitude in level flight)
+    /// decodes as no change at all.
+    #[default]
+    Thresholds,
+    /// Each change as its expected value under the bits' probabilities, taken as independent:
+    /// (1 − 2·p_sign)·Σ p_i·2^i. Smooth where thresholds jump a whole bit; on the altitude the
+    /// small probabilities of its high bits add up to a drift over the 60 steps.
+    Expected,
+    /// Expected values on longitude and latitude, thresholds on the altitude: the decoding
+    /// chosen on the savan + ga validation flights (docs/log.md, 2026-12-24).
+    ExpectedHorizontal,
+}
+
+impl FlightBertDecode {
+    fn expected(self, feature: usize) -> bool {
+        match self {
+            Self::Thresholds => false,
+            Self::Expected => true,
+            Self::ExpectedHorizontal => feature < 2,
+        }
+    }
 }
 
 impl Default for FlightBertConfig {
     fn default() -> Self {
-        Self { d_model: 64, n_heads: 4, n_layers: 2, d_ff: 128, steps: 400, batch_size: 64, lr: 1e-3, seed: 0, val_every: 0, patience: 0 }
+        Self {
+            d_model: 64,
+            n_heads: 4,
+            n_layers: 2,
+            d_ff: 128,
+            steps: 400,
+            batch_size: 64,
+            lr: 1e-3,
+            seed: 0,
+            val_every: 0,
+            patience: 0,
+            decode: FlightBertDecode::Thresholds,
+        }
+    }
+}
+
+impl FlightBertConfig {
+    /// What the trained weights depend on: every field but `decode`, which chooses the weights
+    /// kept only through validation (`val_every > 0`). So without validation a new decoding
+    /// retrains nothing, and the fingerprint is the one the config had before `decode` existed.
+    pub fn training_part(&self) -> impl Serialize + '_ {
+        struct Weights<'a>(&'a FlightBertConfig);
+        impl Serialize for Weights<'_> {
+            fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                use serde::ser::SerializeStruct;
+                let c = self.0;
+                let mut st = s.serialize_struct("FlightBertConfig", 10)?;
+                st.serialize_field("d_model", &c.d_model)?;
+                st.serialize_field("n_heads", &c.n_heads)?;
+                st.serialize_field("n_layers", &c.n_layers)?;
+                st.serialize_field("d_ff", &c.d_ff)?;
+                st.serialize_field("steps", &c.steps)?;
+                st.serialize_field("batch_size", &c.batch_size)?;
+                st.serialize_field("lr", &c.lr)?;
+                st.serialize_field("seed", &c.seed)?;
+                st.serialize_field("val_every", &c.val_every)?;
+                st.serialize_field("patience", &c.patience)?;
+                st.end()
+            }
+        }
+        #[derive(Serialize)]
+        #[serde(untagged)]
+        enum Part<'a> {
+            Weights(Weights<'a>),
+            Validated(Weights<'a>, FlightBertDecode),
+        }
+        // FlightBERT++'s thresholds validated as before the option existed.
+        if self.val_every > 0 && self.decode != FlightBertDecode::Thresholds {
+            Part::Validated(Weights(self), self.decode)
+        } else {
+            Part::Weights(Weights(self))
+        }
     }
 }
 
@@ -72,6 +155,13 @@ fn decode_signed(b: &[f32]) -> i64 {
     } else {
         m
     }
+}
+
+/// The change's expected value under independent bit probabilities (sign bit first, then the
+/// magnitude's bits from the highest).
+fn expected_signed(b: &[f32]) -> f64 {
+    let m = b[1..].iter().fold(0.0, |acc, p| 2.0 * acc + *p as f64);
+    (1.0 - 2.0 * b[0] as f64) * m
 }
 
 /// Quantised (lon, lat, alt) as FlightBERT codes them.
@@ -117,18 +207,21 @@ pub fn encode_future(last: &Pos, fut: &[Pos]) -> Vec<f32> {
 }
 
 /// Decodes per-step bit probabilities back to positions.
-pub fn decode_future(last: &Pos, probs: &[f32], steps: usize) -> Vec<Pos> {
-    let mut q = quantise(last);
+pub fn decode_future(last: &Pos, probs: &[f32], steps: usize, decode: FlightBertDecode) -> Vec<Pos> {
     // Start from the exact last position; only the changes are quantised.
     let mut cur = [last[0], last[1], last[2]];
     let mut out = Vec::with_capacity(steps);
     for j in 0..steps {
         let b = &probs[j * OUT_BITS..(j + 1) * OUT_BITS];
-        let d = [decode_signed(&b[0..8]), decode_signed(&b[8..16]), decode_signed(&b[16..24])];
-        for f in 0..3 {
-            q[f] += d[f];
-        }
-        cur = [cur[0] + d[0] as f64 / 1000.0, cur[1] + d[1] as f64 / 1000.0, cur[2] + d[2] as f64 * 10.0];
+        let d: [f64; 3] = std::array::from_fn(|f| {
+            let bits = &b[8 * f..8 * (f + 1)];
+            if decode.expected(f) {
+                expected_signed(bits)
+            } else {
+                decode_signed(bits) as f64
+            }
+        });
+        cur = [cur[0] + d[0] / 1000.0, cur[1] + d[1] / 1000.0, cur[2] + d[2] * 10.0];
         out.push([(cur[0] + 180.0).rem_euclid(360.0) - 180.0, cur[1], cur[2]]);
     }
     out
@@ -174,6 +267,7 @@ pub fn bce_logits(z: Tensor<2>, y: Tensor<2>) -> Tensor<1> {
 pub struct FlightBertForecaster {
     pub net: FlightBert,
     pub device: Device,
+    pub decode: FlightBertDecode,
 }
 
 /// What a FlightBERT-style training did: the loss per step, the validation losses, and the
@@ -227,7 +321,7 @@ pub fn train_flightbert(
         net = optim.step(cfg.lr, net, g);
         let done = step + 1;
         if validate && (done % cfg.val_every == 0 || done == cfg.steps) {
-            let fc = FlightBertForecaster { net: net.valid(), device: device.clone() };
+            let fc = FlightBertForecaster { net: net.valid(), device: device.clone(), decode: cfg.decode };
             let vl = validation_ade_km(&fc, &vh, &vf, step_s)?;
             anyhow::ensure!(vl.is_finite(), "flightbert validation ADE became {vl} at step {done}");
             fit.validation.push((done, vl));
@@ -250,7 +344,7 @@ pub fn train_flightbert(
             net.valid()
         }
     };
-    Ok((FlightBertForecaster { net, device: device.clone() }, fit))
+    Ok((FlightBertForecaster { net, device: device.clone(), decode: cfg.decode }, fit))
 }
 
 /// The forecasts' ADE (km) on the given windows, as the evaluation scores it.
@@ -289,7 +383,7 @@ impl Forecaster for FlightBertForecaster {
                 .map_err(|e| anyhow::anyhow!("reading FlightBERT-style outputs from the device: {e:?}"))?;
             for (i, h) in chunk.iter().enumerate() {
                 let per = future * OUT_BITS;
-                out.push(vec![decode_future(&h[t - 1], &p[i * per..(i + 1) * per], future)]);
+                out.push(vec![decode_future(&h[t - 1], &p[i * per..(i + 1) * per], future, self.decode)]);
             }
         }
         Ok(out)
@@ -307,11 +401,54 @@ mod tests {
         let fut: Vec<Pos> = (1..=60).map(|j| [-77.0369 + 0.01 * j as f64, -12.0464 - 0.004 * j as f64, 3048.0 + 50.0 * j as f64]).collect();
         let code = encode_future(&last, &fut);
         assert_eq!(code.len(), 60 * OUT_BITS);
-        let back = decode_future(&last, &code, 60);
-        for (a, b) in back.iter().zip(&fut) {
-            assert!((a[0] - b[0]).abs() < 2e-3 && (a[1] - b[1]).abs() < 2e-3 && (a[2] - b[2]).abs() < 20.0, "{a:?} vs {b:?}");
+        // Certain bits decode alike either way.
+        for decode in [FlightBertDecode::Thresholds, FlightBertDecode::Expected, FlightBertDecode::ExpectedHorizontal] {
+            let back = decode_future(&last, &code, 60, decode);
+            for (a, b) in back.iter().zip(&fut) {
+                assert!((a[0] - b[0]).abs() < 2e-3 && (a[1] - b[1]).abs() < 2e-3 && (a[2] - b[2]).abs() < 20.0, "{a:?} vs {b:?}");
+            }
         }
         let h: Vec<Pos> = (0..10).map(|i| [-77.0 + 0.01 * i as f64, -12.0, 3000.0]).collect();
         assert_eq!(encode_history(&h, 30.0).len(), 10 * IN_BITS);
+    }
+
+    #[test]
+    fn an_unsure_bit_moves_the_expected_change_by_its_share_and_thresholds_not_at_all() {
+        // One step: longitude +3 (bits 0b11) certain, latitude's lowest two bits at 0.4 (a
+        // change of 0 or up to +3), altitude's sign at 0.5 and its lowest bit at 0.9.
+        let mut p = vec![0.0f32; OUT_BITS];
+        p[6] = 1.0;
+        p[7] = 1.0;
+        p[8 + 6] = 0.4;
+        p[8 + 7] = 0.4;
+        p[16] = 0.5;
+        p[16 + 7] = 0.9;
+        let last = [10.0, 50.0, 1000.0];
+        let th = decode_future(&last, &p, 1, FlightBertDecode::Thresholds)[0];
+        let ex = decode_future(&last, &p, 1, FlightBertDecode::Expected)[0];
+        let hz = decode_future(&last, &p, 1, FlightBertDecode::ExpectedHorizontal)[0];
+        assert!((th[0] - 10.003).abs() < 1e-9 && (ex[0] - 10.003).abs() < 1e-9, "a certain change is the same: {th:?} {ex:?}");
+        assert!((th[1] - 50.0).abs() < 1e-9, "thresholds read 0.4 as 0: {th:?}");
+        assert!((ex[1] - (50.0 + 1.2e-3)).abs() < 1e-9, "expected: 0.4·2 + 0.4·1 = 1.2 thousandths: {ex:?}");
+        // A fair sign cancels the magnitude in expectation; thresholds read the bit 0.9 as +1.
+        assert!((ex[2] - 1000.0).abs() < 1e-9 && (th[2] - 1010.0).abs() < 1e-9, "{ex:?} {th:?}");
+        assert_eq!((hz[0], hz[1], hz[2]), (ex[0], ex[1], th[2]), "expected on lon/lat, thresholds on the altitude");
+    }
+
+    #[test]
+    fn the_decoding_changes_the_training_fingerprint_only_where_validation_keeps_weights() {
+        let text = |c: &FlightBertConfig| serde_json::to_string(&c.training_part()).unwrap();
+        let plain = FlightBertConfig::default();
+        // Every field but `decode`, in the order the derived form writes them.
+        let mut whole = serde_json::to_value(&plain).unwrap();
+        whole.as_object_mut().unwrap().remove("decode");
+        let part: serde_json::Value = serde_json::from_str(&text(&plain)).unwrap();
+        assert_eq!(part, whole, "the training part is the config without its decoding");
+        assert!(text(&plain).starts_with(r#"{"d_model":64,"n_heads":4,"#), "{}", text(&plain));
+        let expected = FlightBertConfig { decode: FlightBertDecode::ExpectedHorizontal, ..plain.clone() };
+        assert_eq!(text(&expected), text(&plain), "without validation the decoding trains nothing");
+        let validated = FlightBertConfig { val_every: 100, patience: 5, ..plain.clone() };
+        let validated_expected = FlightBertConfig { decode: FlightBertDecode::ExpectedHorizontal, ..validated.clone() };
+        assert!(text(&validated_expected) != text(&validated), "with validation it chooses the weights kept");
     }
 }

@@ -111,7 +111,7 @@ impl ModelsConfig {
             &self.target,
             &self.unet,
             &self.train,
-            &self.flightbert,
+            self.flightbert.training_part(),
             self.clock,
         );
         let part = match self.augment {
@@ -229,6 +229,8 @@ impl ModelsConfig {
                     seed: 0,
                     val_every: 0,
                     patience: 0,
+                    // FlightBERT++'s own decoding.
+                    decode: super::flightbert::FlightBertDecode::Thresholds,
                 },
             },
             crate::engine::models::Profile::Quick => Self {
@@ -292,7 +294,15 @@ impl ModelsConfig {
                     patience: 4,
                     ..TrainConfig::default()
                 },
-                flightbert: Default::default(),
+                // Judged (2026-12-24, docs/log.md; the same three trainings' weights, 1,000
+                // savan + ga validation windows): expected longitude and latitude changes
+                // against FlightBERT++'s thresholds, ADE 29.45 → 27.19 km, longitude MAE at 15 /
+                // 30 min −11 / −17 %; expected altitude changes drift (MAE at 15 min 716 → 1,756
+                // ft), so the altitude keeps the thresholds.
+                flightbert: super::flightbert::FlightBertConfig {
+                    decode: super::flightbert::FlightBertDecode::ExpectedHorizontal,
+                    ..Default::default()
+                },
             },
         }
     }
@@ -449,7 +459,7 @@ mod tests {
             ..ModelsConfig::profile(Profile::Quick)
         };
         let before_the_option =
-            (q.device, q.sigma, q.ddpm_timesteps, q.cfm_prediction, &q.target, &q.unet, &q.train, &q.flightbert, q.clock);
+            (q.device, q.sigma, q.ddpm_timesteps, q.cfm_prediction, &q.target, &q.unet, &q.train, q.flightbert.training_part(), q.clock);
         fn text<T: Serialize>(v: &T) -> String {
             serde_json::to_string(v).unwrap()
         }

@@ -367,5 +367,5 @@ fn load_flightbert(
     let path = train_dir.join("flightbert/model.bpk");
     let mut store = BurnpackStore::from_file(&path).auto_extension(false);
     net.load_from(&mut store).map_err(|e| anyhow::anyhow!("loading {}: {e:?}", path.display()))?;
-    Ok(crate::domains::forecast::models::flightbert::FlightBertForecaster { net, device })
+    Ok(crate::domains::forecast::models::flightbert::FlightBertForecaster { net, device, decode: fcfg.models.flightbert.decode })
 }
