@@ -568,6 +568,28 @@ fn report_holds_the_models_table_and_flat_metrics() {
         "{}",
         &md[..400.min(md.len())]
     );
+    // FlightBERT-style's decoding is read at evaluation: FlightBERT++'s thresholds instead of
+    // the expected changes retrain nothing (no validation chose its weights here), and only its
+    // rows move, on longitude and latitude; the altitude is thresholded either way.
+    let fb_rows = "import pyarrow.parquet as pq,sys\nt=pq.read_table(sys.argv[1]).to_pandas()\n\
+         t=t[t['aggregate']=='mean_of_k'].sort_values(['model','seed','metric','feature','horizon_min'])\n\
+         for g in ('flightbert','tcfm'):\n    print(g, ' '.join(f'{f}:{v!r}' for f,v in zip(t[t.model==g].feature, t[t.model==g].value)))";
+    let expected = python(fb_rows, &[s(&work.join("evaluate/metrics.parquet"))]);
+    fs::write(
+        &cfg,
+        format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 2\n{two}decode = \"thresholds\"\n", s(&d.path().join("reports"))),
+    )
+    .unwrap();
+    let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));
+    assert!(line(&out, "train:").contains("up to date, skipped") && !line(&out, "evaluate:").contains("skipped"), "{out}");
+    let thresholds = python(fb_rows, &[s(&work.join("evaluate/metrics.parquet"))]);
+    let rows = |text: &str, g: &str| -> Vec<String> {
+        text.lines().find(|l| l.starts_with(&format!("{g} "))).unwrap().split(' ').skip(1).map(str::to_string).collect()
+    };
+    assert_eq!(rows(&expected, "tcfm"), rows(&thresholds, "tcfm"), "T-CFM's rows must not move");
+    let (a, b) = (rows(&expected, "flightbert"), rows(&thresholds, "flightbert"));
+    let moved = |f: &str| a.iter().zip(&b).filter(|(x, y)| x.starts_with(f) && x != y).count();
+    assert!(moved("lon:") > 0 && moved("lat:") > 0 && moved("alt_ft:") == 0, "{a:?}\n{b:?}");
     fs::write(&cfg, "[evaluate]\nsplit = \"holdout\"\n").unwrap();
     let bad = pipeline(&["run", "forecast", "--config", s(&cfg), "--workdir", s(&work)]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("holdout"), "{}", String::from_utf8_lossy(&bad.stderr));
