@@ -577,7 +577,10 @@ fn report_holds_the_models_table_and_flat_metrics() {
     let expected = python(fb_rows, &[s(&work.join("evaluate/metrics.parquet"))]);
     fs::write(
         &cfg,
-        format!("[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 2\n{two}decode = \"thresholds\"\n", s(&d.path().join("reports"))),
+        format!(
+            "[run]\nreports_dir = {:?}\n[evaluate]\nsplit = \"val\"\nseeds = 2\n{two}decode = \"thresholds\"\n",
+            s(&d.path().join("reports"))
+        ),
     )
     .unwrap();
     let out = ok(&pipeline(&["run", "forecast", "--config", s(&cfg), "--input", s(&shared().join("savan")), "--workdir", s(&work)]));

@@ -35,6 +35,25 @@ pub struct FlightIntervals {
     pub coverage: BTreeMap<(usize, i64), Interval>,
     /// T-CFM's CRPS against the named baseline's, in % (negative: T-CFM better).
     pub crps_gain: BTreeMap<(usize, i64), Interval>,
+    /// Per cell, the flights behind its CRPS gain (with two flights or more).
+    pub costliest: BTreeMap<(usize, i64), FlightCost>,
+}
+
+/// Which flights a cell's CRPS gain rests on: a verdict that one flight carries reads
+/// differently from one every flight shares (on the savan + ga validation flights one
+/// recurring route turned T-CFM's longitude CRPS at 30 min from −26 % to +27 %: docs/log.md,
+/// 2026-12-24).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlightCost {
+    /// Flights on which T-CFM's mean CRPS is above the baseline's, of `flights`.
+    pub behind: usize,
+    pub flights: usize,
+    /// The flight whose removal moves the gain most in T-CFM's favour ...
+    pub flight: String,
+    /// ... its share of T-CFM's scored windows ...
+    pub share: f64,
+    /// ... and the gain (%) without it.
+    pub without: f64,
 }
 
 fn key(minutes: f64) -> i64 {
@@ -131,16 +150,50 @@ impl PerFlight {
                 (crate::engine::metrics::quantile_sorted(v, 0.05), crate::engine::metrics::quantile_sorted(v, 0.95))
             })
         };
-        let mut out = FlightIntervals { flights: n, draws, coverage: BTreeMap::new(), crps_gain: BTreeMap::new() };
-        for (i, (f, h, _)) in cells.iter().enumerate() {
+        let mut out =
+            FlightIntervals { flights: n, draws, coverage: BTreeMap::new(), crps_gain: BTreeMap::new(), costliest: BTreeMap::new() };
+        for (i, (f, h, b)) in cells.iter().enumerate() {
             if let Some(iv) = band(&mut cover[i]) {
                 out.coverage.insert((*f, *h as i64), iv);
             }
             if let Some(iv) = band(&mut gain[i]) {
                 out.crps_gain.insert((*f, *h as i64), iv);
             }
+            if let Some(c) = b.as_deref().and_then(|b| self.costliest("tcfm", b, *f, *h)) {
+                out.costliest.insert((*f, *h as i64), c);
+            }
         }
         Some(out)
+    }
+
+    /// `a`'s CRPS on feature `f` at `minutes` against `b`'s, flight by flight, and the flight
+    /// without which `a`'s gain over `b` would be the largest (None below two flights both
+    /// models scored).
+    pub fn costliest(&self, a: &str, b: &str, f: usize, minutes: f64) -> Option<FlightCost> {
+        let (ca, cb) = (self.sums.get(&(a.to_string(), key(minutes)))?, self.sums.get(&(b.to_string(), key(minutes)))?);
+        let both: Vec<usize> = (0..ca.len().min(cb.len())).filter(|&i| ca[i].0 > 0.0 && cb[i].0 > 0.0).collect();
+        if both.len() < 2 {
+            return None;
+        }
+        let behind = both.iter().filter(|&&i| ca[i].1[f] / ca[i].0 > cb[i].1[f] / cb[i].0).count();
+        let gain = |w: &[f64]| -> Option<f64> {
+            let (sa, sb) = (self.stats(a, minutes, w)?, self.stats(b, minutes, w)?);
+            Some(100.0 * (sa.0[f] - sb.0[f]) / sb.0[f].abs().max(1e-12))
+        };
+        let rows: f64 = both.iter().map(|&i| ca[i].0).sum();
+        let mut w: Vec<f64> = (0..self.flights.len()).map(|i| both.contains(&i) as u8 as f64).collect();
+        let mut best: Option<(usize, f64)> = None;
+        for &i in &both {
+            w[i] = 0.0;
+            if let Some(g) = gain(&w) {
+                if best.is_none_or(|(_, bg)| g < bg) {
+                    best = Some((i, g));
+                }
+            }
+            w[i] = 1.0;
+        }
+        let (i, without) = best?;
+        Some(FlightCost { behind, flights: both.len(), flight: self.flights[i].clone(), share: ca[i].0 / rows, without })
     }
 }
 
@@ -183,5 +236,35 @@ mod tests {
         // Seeded: the same draws again.
         assert_eq!(mk(10).intervals(1000, 0, best).unwrap().coverage, few.coverage);
         assert!(mk(10).intervals(0, 0, best).is_none());
+        // T-CFM half the baseline's CRPS on every flight: behind on none, and without any one
+        // flight still −50 %.
+        let c = &few.costliest[&(0, 30)];
+        assert_eq!((c.behind, c.flights), (0, 10));
+        assert!((c.without + 50.0).abs() < 1e-9, "{c:?}");
+    }
+
+    /// One flight where T-CFM is far behind carries a cell: it is the one named, and without it
+    /// the gain is the other flights'.
+    #[test]
+    fn the_flight_that_carries_a_loss_is_named_with_the_gain_without_it() {
+        let names: Vec<String> = ["a", "b", "c", "d"].map(String::from).to_vec();
+        let mut sums = BTreeMap::new();
+        // Flights a–c: T-CFM 1 against 2 (−50 %); flight d (twice their windows): 10 against 2.
+        let tcfm: Vec<Sums> =
+            vec![(10.0, [10.0; 3], [8.0; 3]), (10.0, [10.0; 3], [8.0; 3]), (10.0, [10.0; 3], [8.0; 3]), (20.0, [200.0; 3], [16.0; 3])];
+        let base: Vec<Sums> =
+            vec![(10.0, [20.0; 3], [0.0; 3]), (10.0, [20.0; 3], [0.0; 3]), (10.0, [20.0; 3], [0.0; 3]), (20.0, [40.0; 3], [0.0; 3])];
+        for h in [15.0, 30.0] {
+            sums.insert(("tcfm".to_string(), key(h)), tcfm.clone());
+            sums.insert(("flightbert".to_string(), key(h)), base.clone());
+        }
+        let per = PerFlight { flights: names, sums };
+        let c = per.costliest("tcfm", "flightbert", 1, 15.0).expect("four flights");
+        assert_eq!((c.behind, c.flights, c.flight.as_str()), (1, 4, "d"));
+        assert!((c.share - 0.4).abs() < 1e-12 && (c.without + 50.0).abs() < 1e-9, "{c:?}");
+        // Pooled the cell is a loss: (230 / 50) against (100 / 50) CRPS per window, +130 %.
+        let iv = per.intervals(200, 0, |_, _| Some("flightbert".to_string())).unwrap();
+        assert_eq!(iv.costliest[&(1, 15)], c);
+        assert!(per.costliest("tcfm", "constant_velocity", 1, 15.0).is_none(), "a model without rows names no flight");
     }
 }

@@ -237,6 +237,16 @@ fn mean_in(
     (!v.is_empty()).then(|| mean_std(&v).0)
 }
 
+/// A baseline's name in the Findings' prose.
+fn model_name(model: &str) -> &str {
+    match model {
+        "constant_velocity" => "constant velocity",
+        "kalman_cv" => "the CV Kalman filter",
+        "flightbert" => "FlightBERT-style",
+        m => m,
+    }
+}
+
 /// The baseline of least CRPS in a cell (metric feature name, horizon) and that CRPS.
 fn best_baseline(rows: &[MetricRow], feature: &str, h: f64) -> Option<(&'static str, f64)> {
     ["constant_velocity", "kalman_cv", "flightbert"]
@@ -296,9 +306,9 @@ fn goal_findings(rows: &[MetricRow], step_s: i64, iv: Option<&super::intervals::
             if let Some(c) = mean_in(rows, "ensemble", "tcfm", None, "coverage_80", f, Some(h)) {
                 cover.push((format!("{fl} {h:.0} min {:.0} %{}", 100.0 * c, bracket(iv.map(|i| &i.coverage), fi, h, 100.0, false)), c));
             }
-            if let (Some(t), Some((_, b))) = (mean_in(rows, "ensemble", "tcfm", None, "crps", f, Some(h)), best_baseline(rows, f, h)) {
+            if let (Some(t), Some((m, b))) = (mean_in(rows, "ensemble", "tcfm", None, "crps", f, Some(h)), best_baseline(rows, f, h)) {
                 let p = 100.0 * (t - b) / b.abs().max(1e-12);
-                crps.push((format!("{fl} {h:.0} min {p:+.0} %{}", bracket(iv.map(|i| &i.crps_gain), fi, h, 1.0, true)), p));
+                crps.push((format!("{fl} {h:.0} min {p:+.0} %{}", bracket(iv.map(|i| &i.crps_gain), fi, h, 1.0, true)), p, fi, h, m));
             }
         }
     }
@@ -308,14 +318,32 @@ fn goal_findings(rows: &[MetricRow], step_s: i64, iv: Option<&super::intervals::
         let _ = writeln!(md, "- T-CFM's central 80 % band holds the truth for {} (goal 75–85 %: {}).", cells.join(", "), verdict(ok));
     }
     if !crps.is_empty() {
-        let cells: Vec<&str> = crps.iter().map(|(l, _)| l.as_str()).collect();
-        let ok = crps.iter().all(|(_, p)| *p <= -10.0);
+        let cells: Vec<&str> = crps.iter().map(|(l, ..)| l.as_str()).collect();
+        let ok = crps.iter().all(|(_, p, ..)| *p <= -10.0);
         let _ = writeln!(
             md,
             "- T-CFM's CRPS against the best baseline of each cell: {} (goal 10 % better everywhere: {}).",
             cells.join(", "),
             verdict(ok)
         );
+    }
+    // Whether the weakest cell's number is every flight's or one flight's.
+    let weakest = crps.iter().max_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((_, p, fi, h, m)) = weakest {
+        if let Some(c) = iv.and_then(|i| i.costliest.get(&(*fi, *h as i64))) {
+            let _ = writeln!(
+                md,
+                "- Flight by flight, in the weakest of these cells ({} {h:.0} min, {p:+.0} % against {}), T-CFM's CRPS is the higher on {} of {} \
+                 flights; without `{}` ({:.0} % of the windows), the flight whose removal helps T-CFM most, the cell would read {:+.0} %.",
+                FEATURES[*fi].1,
+                model_name(m),
+                c.behind,
+                c.flights,
+                c.flight,
+                100.0 * c.share,
+                c.without
+            );
+        }
     }
     if let Some(iv) = iv.filter(|i| !i.coverage.is_empty()) {
         let _ = writeln!(
@@ -920,6 +948,25 @@ mod tests {
         assert!(band.contains("lat 15 min 60 %") && band.contains("**not met**"), "{band}");
         let crps = line("CRPS against the best baseline");
         assert!(crps.contains("lon 15 min -50 %") && crps.contains("alt 30 min -4 %") && crps.contains("**not met**"), "{crps}");
+        assert!(!md.contains("Flight by flight"), "no per-window scores, no flights named");
+        // With the flights' scores, the weakest cell (the altitude, −4 %) names the flight it rests on.
+        let cost = super::super::intervals::FlightCost { behind: 1, flights: 4, flight: "d".into(), share: 0.4, without: -48.0 };
+        let iv = super::super::intervals::FlightIntervals {
+            flights: 4,
+            draws: 10,
+            coverage: Default::default(),
+            crps_gain: Default::default(),
+            costliest: [((2, 30), cost)].into_iter().collect(),
+        };
+        let md_iv = findings(&rows, Some(&many), 30, Some(&iv));
+        let by = md_iv.lines().find(|l| l.starts_with("- Flight by flight")).unwrap_or_else(|| panic!("{md_iv}"));
+        assert!(
+            by.contains("(alt 30 min, -4 % against FlightBERT-style)")
+                && by.contains("the higher on 1 of 4 flights")
+                && by.contains("without `d` (40 % of the windows)")
+                && by.ends_with("would read -48 %."),
+            "{by}"
+        );
         assert!(line("T-CFM against constant velocity").contains("**beats** it on every feature"), "{md}");
         let fb = line("T-CFM against the FlightBERT-style model:");
         assert!(
