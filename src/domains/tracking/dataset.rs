@@ -403,6 +403,11 @@ pub enum Target {
     /// velocity, far from them it is a point the fugitive was heading for, not a position
     /// `residual`'s straight line carries off the map.
     Kinematic,
+    /// `kinematic` with the course at full weight up to the forecast time (at most
+    /// [`KINEMATIC_ANCHOR_MIN`] minutes of it) and fading over the future's first A minutes from
+    /// there: at the first future step a zero sample is constant velocity's position, however
+    /// long ago the last detection was (below A minutes), where `kinematic` has already faded it.
+    KinematicNow,
 }
 
 /// `kinematic`: the minutes after the last detection over which its course's weight fades to 0.
@@ -519,13 +524,18 @@ impl Target {
         match (self, w.detections.last()) {
             (Target::Absolute, _) | (_, None) => [0.0, 0.0],
             (Target::Relative, Some(d)) => [d[1], d[2]],
-            (Target::Residual | Target::Kinematic, Some(d)) if n < 2 => [d[1], d[2]],
-            (Target::Residual | Target::Kinematic, Some(d)) => {
+            (Target::Residual | Target::Kinematic | Target::KinematicNow, Some(d)) if n < 2 => [d[1], d[2]],
+            (Target::Residual | Target::Kinematic | Target::KinematicNow, Some(d)) => {
                 // Minutes as the baseline counts them (Δt is stored over 4320).
                 let minutes = |dt: f32| (dt as f64 * super::world::MAX_STEPS as f64).round();
                 let p = w.detections[n - 2];
                 let (ago, ago0) = (minutes(d[0]), minutes(p[0]));
-                let flown = if self == Target::Kinematic { faded_minutes(ago + j as f64, KINEMATIC_ANCHOR_MIN) } else { ago + j as f64 };
+                let a = KINEMATIC_ANCHOR_MIN;
+                let flown = match self {
+                    Target::Kinematic => faded_minutes(ago + j as f64, a),
+                    Target::KinematicNow => ago.min(a) + faded_minutes(j as f64, a),
+                    _ => ago + j as f64,
+                };
                 let k = (flown / (ago0 - ago).max(1.0)) as f32;
                 [d[1] + k * (d[1] - p[1]), d[2] + k * (d[2] - p[2])]
             }
@@ -646,6 +656,16 @@ mod tests {
             let y = window_set(&w, &kin).future[20 * 120 * 2 + j * 2];
             assert!((kin.inverse(w20, j, 0, y) - w20.future[j][0]).abs() < 1e-5, "and back");
         }
+        // Faded from the forecast time: the first step is constant velocity's (the residual's
+        // origin), the last A minutes of the course plus (A + 1)/2 out at most.
+        let now = FittedTarget::fit(Target::KinematicNow, &w);
+        for (j, flown) in [(0usize, ago), (20, ago + 20.0 - 20.0 * 19.0 / (2.0 * a)), (119, ago + (a + 1.0) / 2.0)] {
+            let want = d[1] as f64 + flown / step * (d[1] - p[1]) as f64;
+            assert!((now.inverse(w20, j, 0, 0.0) as f64 - want).abs() < 1e-6, "step {j}: {} vs {want}", now.inverse(w20, j, 0, 0.0));
+            let y = window_set(&w, &now).future[20 * 120 * 2 + j * 2];
+            assert!((now.inverse(w20, j, 0, y) - w20.future[j][0]).abs() < 1e-5, "and back");
+        }
+        assert!((now.inverse(w20, 0, 0, 0.0) - res.inverse(w20, 0, 0, 0.0)).abs() < 1e-6, "constant velocity at the first step");
         assert!((faded_minutes(1.0, 30.0) - 1.0).abs() < 1e-12 && (faded_minutes(2.0, 30.0) - (2.0 - 1.0 / 30.0)).abs() < 1e-12);
         assert_eq!(faded_minutes(500.0, 30.0), faded_minutes(30.0, 30.0));
         assert_eq!(ws.history.len(), 49 * 32 * 3);
