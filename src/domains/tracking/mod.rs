@@ -688,6 +688,22 @@ mod tests {
     }
 
     #[test]
+    fn the_unseen_config_is_the_default_on_other_test_episodes_without_the_ablation() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/tracking-unseen.toml");
+        let cfg: super::TrackingConfig = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let mut want = super::TrackingConfig::default();
+        want.run.workdir = "work/tracking-unseen".into();
+        want.simulate.test_seeds = [600, 800];
+        want.evaluate.eval_windows = 300;
+        want.ablation.datasets.clear();
+        assert_eq!(cfg, want, "{} is tracking.toml's defaults but for the test episodes, their windows and the ablation", path.display());
+        // The trainings are the reference's only while the episodes they learn from are.
+        assert_eq!((cfg.simulate.train_seeds, cfg.simulate.val_seeds), (want.simulate.train_seeds, want.simulate.val_seeds));
+        let reference = super::TrackingConfig::default().simulate.test_seeds;
+        assert!(cfg.simulate.test_seeds[0] >= reference[1], "the unseen episodes must not overlap the reference's test episodes");
+    }
+
+    #[test]
     fn the_declared_stages_are_the_listed_ones() {
         // `pipeline list` and `--until` read STAGES; the run loop reads the declared list.
         assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
