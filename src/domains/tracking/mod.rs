@@ -676,10 +676,16 @@ mod tests {
         assert_eq!(file, super::TrackingConfig::default(), "{} differs from the code's defaults", path.display());
     }
 
+    /// A committed config under `pipelines/`, read over the code's defaults as a run reads it.
+    fn committed(name: &str) -> (std::path::PathBuf, super::TrackingConfig) {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines").join(name);
+        let cfg = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        (path, cfg)
+    }
+
     #[test]
     fn the_standard_config_is_the_default_at_the_standard_budget_without_the_ablation() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/tracking-standard.toml");
-        let cfg: super::TrackingConfig = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let (path, cfg) = committed("tracking-standard.toml");
         let mut want = super::TrackingConfig::default();
         want.run.workdir = "work/tracking-standard".into();
         want.models = super::ModelsConfig::profile(crate::engine::models::Profile::Standard);
@@ -689,8 +695,7 @@ mod tests {
 
     #[test]
     fn the_unseen_config_is_the_default_on_other_test_episodes_without_the_ablation() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/tracking-unseen.toml");
-        let cfg: super::TrackingConfig = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let (path, cfg) = committed("tracking-unseen.toml");
         let mut want = super::TrackingConfig::default();
         want.run.workdir = "work/tracking-unseen".into();
         want.simulate.test_seeds = [600, 800];

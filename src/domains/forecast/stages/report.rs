@@ -237,9 +237,11 @@ fn mean_in(
     (!v.is_empty()).then(|| mean_std(&v).0)
 }
 
-/// A baseline's name in the Findings' prose.
+/// A model's name in the Findings' prose.
 fn model_name(model: &str) -> &str {
     match model {
+        "tcfm" => "T-CFM",
+        "ddpm" => "DDPM",
         "constant_velocity" => "constant velocity",
         "kalman_cv" => "the CV Kalman filter",
         "flightbert" => "FlightBERT-style",
@@ -487,7 +489,8 @@ fn ade_finding(rows: &[MetricRow]) -> String {
     let Some(cv) = ade("constant_velocity") else { return String::new() };
     let mut cells = Vec::new();
     let mut worse = Vec::new();
-    for (m, label) in [("tcfm", "T-CFM"), ("ddpm", "DDPM"), ("flightbert", "FlightBERT-style"), ("kalman_cv", "the CV Kalman filter")] {
+    for m in ["tcfm", "ddpm", "flightbert", "kalman_cv"] {
+        let label = model_name(m);
         if let Some(a) = ade(m) {
             cells.push(format!("{label} {a:.1} km ({:+.0} %)", 100.0 * (a - cv) / cv.max(1e-12)));
             if a > cv {
