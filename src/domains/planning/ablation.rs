@@ -23,11 +23,34 @@ pub struct AblationConfig {
     /// more trainings each, at the `[models]` network and budget); [] = none. Those not in
     /// `run.mazes` are skipped.
     pub mazes: Vec<MazeKind>,
+    /// Which of them: the published planners and the departures' variants, or the published
+    /// planners alone. Left out of the config's JSON at its default, so the train stage's
+    /// fingerprint of runs before the key existed stands.
+    #[serde(skip_serializing_if = "AblationVariants::is_default")]
+    pub variants: AblationVariants,
 }
 
 impl Default for AblationConfig {
     fn default() -> Self {
-        Self { mazes: vec![MazeKind::Medium, MazeKind::Large] }
+        Self { mazes: vec![MazeKind::Medium, MazeKind::Large], variants: AblationVariants::default() }
+    }
+}
+
+/// `ablation.variants`: what an ablation maze trains beside the main models.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AblationVariants {
+    /// `tcfm_ref`, `diffuser_ref` and one variant of each per departure (up to nine trainings).
+    #[default]
+    PublishedAndDepartures,
+    /// `tcfm_ref` and `diffuser_ref` alone (two trainings): the paper's claims judged at a
+    /// budget where nine more trainings per maze do not fit (the standard profile on 2 cores).
+    Published,
+}
+
+impl AblationVariants {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
     }
 }
 
@@ -170,11 +193,25 @@ pub fn mazes(cfg: &PlanningConfig) -> Vec<MazeKind> {
 
 /// The variants that maze `k` trains beside the main models (none off the ablation's mazes).
 pub fn variants(cfg: &PlanningConfig, k: MazeKind) -> Vec<Variant> {
-    if mazes(cfg).contains(&k) {
-        Variant::all(Settings::of(cfg))
-    } else {
-        Vec::new()
+    if !mazes(cfg).contains(&k) {
+        return Vec::new();
     }
+    let mut all = Variant::all(Settings::of(cfg));
+    if cfg.ablation.variants == AblationVariants::Published {
+        all.retain(|v| v.departure.is_none());
+    }
+    all
+}
+
+/// What of `[ablation]` the train stage's fingerprint holds: the mazes that train variants and,
+/// where not the default, which variants.
+pub fn fingerprint(cfg: &PlanningConfig) -> String {
+    let ks = mazes(cfg);
+    match cfg.ablation.variants {
+        AblationVariants::PublishedAndDepartures => serde_json::to_string(&ks),
+        v => serde_json::to_string(&(ks, v)),
+    }
+    .unwrap_or_default()
 }
 
 /// The window kinds a maze's models train on: the main models' first, then the variants' others.

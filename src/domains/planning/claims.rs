@@ -142,6 +142,10 @@ pub fn ablation_table(rows: &[MetricRow], mazes: &[MazeKind], tasks: &[Task], ma
         let _ = writeln!(md, "\n|---|---|{}", "---|".repeat(cols.len()));
         for m in Generative::ALL {
             for (name, what) in family_rows(m, main) {
+                // A variant this run did not train (`ablation.variants = "published"`) has no row.
+                if cols.iter().all(|&(task, n)| score(rows, k, task, &name, n).is_none()) {
+                    continue;
+                }
                 let _ = write!(md, "| `{name}` | {what} |");
                 for &(task, n) in &cols {
                     let c = match score(rows, k, task, &name, n) {

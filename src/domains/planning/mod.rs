@@ -355,8 +355,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             // Evaluation settings are not part of training: changing them retrains nothing.
             let m = &c.cfg.models;
             let part = (&m.unet, &m.train, &m.steps, m.sigma, &m.device, m.cfm_prediction, m.context, m.pins, m.one_step_share);
-            let ablate = ablation::mazes(&c.cfg);
-            r.run(s.name, &[s.upstream, &section(&part), &section(&ablate)], &outs, |dir| {
+            let ablate = ablation::fingerprint(&c.cfg);
+            r.run(s.name, &[s.upstream, &section(&part), &ablate], &outs, |dir| {
                 train_stage(&c.cfg, &sim_dir, &win_dir, dir, c.opts.progress)
             })
         }),
@@ -617,6 +617,32 @@ mod tests {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/planning.toml");
         let file: super::PlanningConfig = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
         assert_eq!(file, super::PlanningConfig::default(), "{} differs from the code's defaults", path.display());
+    }
+
+    #[test]
+    fn the_standard_config_is_the_default_at_the_standard_budget_with_the_published_planners_on_medium() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/planning-standard.toml");
+        let cfg: super::PlanningConfig = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let mut want = super::PlanningConfig::default();
+        want.run.workdir = "work/planning-standard".into();
+        want.models = super::ModelsConfig::profile(crate::engine::models::Profile::Standard);
+        want.ablation = super::ablation::AblationConfig {
+            mazes: vec![super::MazeKind::Medium],
+            variants: super::ablation::AblationVariants::Published,
+        };
+        assert_eq!(cfg, want, "{} is planning.toml's defaults but for the budget and the ablation", path.display());
+        // Medium trains the main pair and the two published planners; the other mazes the main pair.
+        let names: Vec<String> = super::ablation::variants(&cfg, super::MazeKind::Medium)
+            .iter()
+            .flat_map(|v| v.models().into_iter().map(move |m| v.model_name(m)))
+            .collect();
+        assert_eq!(names, ["tcfm_ref", "diffuser_ref"]);
+        assert!(super::ablation::variants(&cfg, super::MazeKind::Large).is_empty());
+        // The default writes no `variants` key: runs before it keep their train fingerprint.
+        let default = super::PlanningConfig::default();
+        assert_eq!(super::ablation::fingerprint(&default), serde_json::to_string(&super::ablation::mazes(&default)).unwrap());
+        assert_ne!(super::ablation::fingerprint(&cfg), serde_json::to_string(&super::ablation::mazes(&cfg)).unwrap());
+        assert!(!serde_json::to_string(&default.ablation).unwrap().contains("variants"));
     }
 
     #[test]
