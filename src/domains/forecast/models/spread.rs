@@ -27,6 +27,35 @@ pub enum Spread {
     CoverageAndFloor,
 }
 
+/// `models.spread_by`: which windows are calibrated apart.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpreadBy {
+    /// One calibration for every window.
+    #[default]
+    All,
+    /// Windows whose history holds its altitude (it spans under [`LEVEL_SPAN_FT`]) get an
+    /// altitude calibration of their own, fitted on the validation windows of that kind, the
+    /// others one fitted on the rest (longitude and latitude keep one for all, [`fit_apart`]):
+    /// level and climbing windows need different altitude widths, and the share of level ones
+    /// differs between flights (a third of the validation windows, half the test windows of
+    /// the quick reference), so one width fitted on their mix misses both.
+    AltitudeLevel,
+}
+
+/// The altitude span (ft) under which a history counts as level: ADS-B's barometric altitude
+/// is quantised to 25 ft, so two steps of it.
+pub const LEVEL_SPAN_FT: f64 = 50.0;
+
+/// Fewer validation windows of one kind than this and that kind keeps the pooled calibration.
+pub const MIN_GROUP_WINDOWS: usize = 30;
+
+/// Whether a history (lon, lat, altitude in metres) holds its altitude.
+pub fn is_level(history: &[Pos]) -> bool {
+    let (lo, hi) = history.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p[2]), hi.max(p[2])));
+    !history.is_empty() && (hi - lo) * crate::domains::forecast::metrics::FT_PER_M < LEVEL_SPAN_FT
+}
+
 /// The fitted calibration per future step and feature: the floor added before the factor
 /// (empty: none).
 pub type Fit = (Vec<[f64; 3]>, Vec<[f64; 3]>);
@@ -144,6 +173,35 @@ pub fn fit(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], how: Spread) -> Fit {
     (factors, floors)
 }
 
+/// As [`fit`], with the altitude's calibration fitted for the two kinds of window apart
+/// (`level[i]`: window i's history holds its altitude): (the other windows' fit, the level
+/// windows' fit). Longitude and latitude keep the fit over all windows in both: a level
+/// history says how sure the altitude can be, not the track (measured 2026-12-24: grouped on
+/// every feature, the level jets of n202ga got longitude and latitude bands too narrow). A
+/// kind with fewer than [`MIN_GROUP_WINDOWS`] windows takes the pooled altitude too.
+pub fn fit_apart(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], level: &[bool], how: Spread) -> (Fit, Fit) {
+    let pooled = fit(samples, truth, how);
+    let group = |want: bool| {
+        let idx: Vec<usize> = (0..samples.len()).filter(|&i| level.get(i) == Some(&want)).collect();
+        let ks: Vec<Vec<Vec<Pos>>> = idx.iter().map(|&i| samples[i].clone()).collect();
+        let ys: Vec<Vec<Pos>> = idx.iter().map(|&i| truth[i].clone()).collect();
+        let Some(own) = (idx.len() >= MIN_GROUP_WINDOWS).then(|| fit(&ks, &ys, how)) else { return pooled.clone() };
+        // The pooled fit with this kind's altitude column (a floor on one side only: zeros on the other).
+        let column = |all: &[[f64; 3]], mine: &[[f64; 3]]| -> Vec<[f64; 3]> {
+            let h = all.len().max(mine.len());
+            (0..h)
+                .map(|j| {
+                    let a = all.get(j).copied().unwrap_or([0.0; 3]);
+                    [a[0], a[1], mine.get(j).map_or(0.0, |m| m[2])]
+                })
+                .collect()
+        };
+        let floors = if pooled.1.is_empty() && own.1.is_empty() { vec![] } else { column(&pooled.1, &own.1) };
+        (column(&pooled.0, &own.0), floors)
+    };
+    (group(false), group(true))
+}
+
 /// The smallest factor of the grid whose scaled central 80 % band (the band's edges move with
 /// the samples) holds at least 80 % of the truths; the largest when none does.
 fn coverage_factor(cells: &[Cell]) -> f64 {
@@ -204,6 +262,56 @@ mod tests {
             let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
             (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
         }
+    }
+
+    /// Two kinds of window, one whose samples are twice too wide (level flight) and one five
+    /// times too narrow (a climb), in altitude: one factor for both misses each kind's 80 % band by far;
+    /// fitted apart, each kind's band holds about 80 % of its truth.
+    #[test]
+    fn level_and_climbing_windows_fitted_apart_are_each_calibrated() {
+        let mut normal = normals(11);
+        let (n, k, h) = (300, 10, 4);
+        let (mut samples, mut truth, mut level) = (vec![], vec![], vec![]);
+        for i in 0..n {
+            let flat = i % 2 == 0;
+            let (err, width) = if flat { (20.0, 40.0) } else { (500.0, 100.0) };
+            truth.push((0..h).map(|_| [0.0, 0.0, 1000.0 + err * normal()]).collect::<Vec<Pos>>());
+            samples.push((0..k).map(|_| (0..h).map(|_| [0.0, 0.0, 1000.0 + width * normal()]).collect()).collect::<Vec<Vec<Pos>>>());
+            level.push(flat);
+        }
+        let coverage = |fit: &Fit, want: bool| {
+            let mut inside = 0usize;
+            let mut count = 0usize;
+            for ((ks, y), &l) in samples.iter().zip(&truth).zip(&level) {
+                if l != want {
+                    continue;
+                }
+                let mut ks = ks.clone();
+                apply(&mut ks, &fit.0, &fit.1);
+                let mut x: Vec<f64> = ks.iter().map(|s| s[1][2]).collect();
+                x.sort_by(f64::total_cmp);
+                let q = |p| crate::engine::metrics::ensemble_quantile_sorted(&x, p);
+                inside += usize::from((q(0.1)..=q(0.9)).contains(&y[1][2]));
+                count += 1;
+            }
+            inside as f64 / count as f64
+        };
+        let pooled = fit(&samples, &truth, Spread::Coverage);
+        let (other, flat) = fit_apart(&samples, &truth, &level, Spread::Coverage);
+        // Longitude and latitude keep the pooled factors.
+        assert!(other.0.iter().zip(&flat.0).zip(&pooled.0).all(|((o, f), p)| o[..2] == p[..2] && f[..2] == p[..2]));
+        assert!(coverage(&pooled, true) > 0.95, "one factor overwidens the level windows: {}", coverage(&pooled, true));
+        assert!(coverage(&pooled, false) < 0.70, "and leaves the climbs too narrow: {}", coverage(&pooled, false));
+        for (f, want) in [(&flat, true), (&other, false)] {
+            let c = coverage(f, want);
+            assert!((0.72..0.9).contains(&c), "fitted apart, level = {want}: coverage {c}");
+        }
+        // Too few windows of a kind: it keeps the pooled fit.
+        let few: Vec<bool> = (0..n).map(|i| i < MIN_GROUP_WINDOWS - 1).collect();
+        assert_eq!(fit_apart(&samples, &truth, &few, Spread::Coverage).1, pooled);
+        // A history is level when its altitude spans under 50 ft.
+        assert!(is_level(&[[0.0, 0.0, 1000.0], [0.1, 0.0, 1000.0 + 45.0 / crate::domains::forecast::metrics::FT_PER_M]]));
+        assert!(!is_level(&[[0.0, 0.0, 1000.0], [0.1, 0.0, 1000.0 + 55.0 / crate::domains::forecast::metrics::FT_PER_M]]));
     }
 
     /// Samples drawn 3× too narrow around a centre that errs like the truth's spread: the fitted

@@ -66,6 +66,9 @@ pub struct ModelsConfig {
     /// "none" (as sampled), "fitted", "coverage" or "coverage_and_floor": the samples' spread
     /// about their mean scaled per step and feature to the validation flights' errors, see [`super::spread`].
     pub spread: super::spread::Spread,
+    /// "all" (one calibration) or "altitude_level" (windows whose history holds its altitude
+    /// calibrated apart from the others), see [`super::spread::SpreadBy`].
+    pub spread_by: super::spread::SpreadBy,
     /// Each learnt model (T-CFM, DDPM, FlightBERT-style) trained this many times, replica r with
     /// training seeds `train.seed + r` and `flightbert.seed + r` (which also redraw the turned
     /// copies); evaluation seed s samples replica s mod this (see [`super::Replicas`]), so the
@@ -134,10 +137,12 @@ impl ModelsConfig {
         // And the frame: on the map's axes as before.
         let part = if self.frame == super::target::Frame::Map { Part::Plain(part) } else { Part::Augmented(part, Some(self.frame)) };
         // And the replicas: one training per model as before.
-        if self.replicas == 1 {
+        let part = if self.replicas == 1 { Part::Plain(part) } else { Part::Augmented(part, Some(self.replicas)) };
+        // And the spread's groups: one for every window as before.
+        if self.spread_by == super::spread::SpreadBy::All {
             Part::Plain(part)
         } else {
-            Part::Augmented(part, Some(self.replicas))
+            Part::Augmented(part, Some(self.spread_by))
         }
     }
 
@@ -213,6 +218,7 @@ impl ModelsConfig {
                 history: Default::default(),
                 frame: Default::default(),
                 spread: Default::default(),
+                spread_by: Default::default(),
                 // "Three models per method (different seeds)", as the paper's tables.
                 replicas: 3,
                 unet: UnetConfig::default(),
@@ -279,6 +285,12 @@ impl ModelsConfig {
                 // 3 % lower with the 80 % band still at 80 %; on the test flights −4 / −8 → −14 /
                 // −11 % against the best baseline.
                 spread: super::spread::Spread::CoverageAndFloor,
+                // Judged (2026-12-24, docs/log.md; the same trained weights, savan + ga
+                // validation flights, then the test flights, Paris and n202ga): the altitude
+                // calibrated apart for level and other histories takes the test flights' altitude
+                // band at 15 min 0.86 → 0.80 (validation 0.80 → 0.80, Paris 0.74 → 0.80), its
+                // CRPS within 1 % everywhere; longitude and latitude as before.
+                spread_by: super::spread::SpreadBy::AltitudeLevel,
                 // Three trainings per learnt model, as the paper's "three models per method":
                 // the goals are judged over trainings, not over one training's draws.
                 replicas: 3,
@@ -332,6 +344,12 @@ pub struct ForecastCard {
     /// (`models.spread = "coverage_and_floor"`; empty: none).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub spread_floor: Vec<[f64; 3]>,
+    /// The same two for windows whose history holds its altitude (`models.spread_by =
+    /// "altitude_level"`; empty: those windows take `spread` and `spread_floor`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_level: Vec<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_floor_level: Vec<[f64; 3]>,
 }
 
 /// A trained U-Net model (T-CFM or DDPM) as a forecaster.
@@ -344,6 +362,9 @@ pub struct TcfmForecaster {
     pub spread: Vec<[f64; 3]>,
     /// ... and the floor added before it (empty: none).
     pub spread_floor: Vec<[f64; 3]>,
+    /// The same two for windows with a level history (empty: those take the two above).
+    pub spread_level: Vec<[f64; 3]>,
+    pub spread_floor_level: Vec<[f64; 3]>,
 }
 
 impl TcfmForecaster {
@@ -359,12 +380,30 @@ impl TcfmForecaster {
         device_kind: crate::engine::models::DeviceKind,
         device: Device,
     ) -> Self {
-        Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps, spread: vec![], spread_floor: vec![] }
+        Self {
+            unet: TrainedUnet::new(sampler, net, device_kind, device, batch),
+            norm,
+            target,
+            steps,
+            spread: vec![],
+            spread_floor: vec![],
+            spread_level: vec![],
+            spread_floor_level: vec![],
+        }
     }
 
     /// The model of a card's domain part (its normalisation, target and spread).
     pub fn from_card(unet: TrainedUnet, card: ForecastCard, steps: usize) -> Self {
-        Self { unet, norm: card.normalisation, target: card.target, steps, spread: card.spread, spread_floor: card.spread_floor }
+        Self {
+            unet,
+            norm: card.normalisation,
+            target: card.target,
+            steps,
+            spread: card.spread,
+            spread_floor: card.spread_floor,
+            spread_level: card.spread_level,
+            spread_floor_level: card.spread_floor_level,
+        }
     }
 
     /// Samples for many windows: `k` per window, windows in chunks of the model's batch.
@@ -397,7 +436,10 @@ impl TcfmForecaster {
                         fut_n.into_iter().map(|p| [0, 1, 2].map(|c| r[c].denormalise(p[c]))).collect()
                     })
                     .collect();
-                super::spread::apply(&mut samples, &self.spread, &self.spread_floor);
+                let level = !self.spread_level.is_empty() && super::spread::is_level(&chunk[w]);
+                let (factors, floors) =
+                    if level { (&self.spread_level, &self.spread_floor_level) } else { (&self.spread, &self.spread_floor) };
+                super::spread::apply(&mut samples, factors, floors);
                 out.push(samples);
             }
         }
@@ -454,6 +496,7 @@ mod tests {
             altitude_knee_ft: 0.0,
             history: Default::default(),
             spread: Default::default(),
+            spread_by: Default::default(),
             frame: super::super::target::Frame::Map,
             replicas: 1,
             ..ModelsConfig::profile(Profile::Quick)
