@@ -82,27 +82,29 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
         // A seed of its own: the evaluation's seeds 0.. must not redraw these samples.
         let samples = f.forecast_many(&hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1d)?;
         use crate::domains::forecast::models::spread;
-        let (factors, floors) = spread::fit(&samples, &truth, cfg.spread);
+        // One fit over all windows, or (`altitude_level`) the altitude fitted apart for level
+        // histories, whose pooled fit `fit_apart` already makes.
+        let level: Option<Vec<bool>> =
+            (cfg.spread_by == spread::SpreadBy::AltitudeLevel).then(|| hist.iter().map(|h| spread::is_level(h)).collect());
+        let ((factors, floors), (level_factors, level_floors)) = match &level {
+            Some(level) => spread::fit_apart(&samples, &truth, level, cfg.spread),
+            None => (spread::fit(&samples, &truth, cfg.spread), (vec![], vec![])),
+        };
         let path = out_dir.join(model.name()).join("model.json");
         let mut card: ModelCard = crate::engine::util::read_json(&path)?;
         let mean = factors.iter().flatten().sum::<f64>() / (3 * factors.len()).max(1) as f64;
         println!("train: {} spread fitted on {} validation windows (mean factor {mean:.2})", model.name(), val.len());
-        card.domain.spread = factors;
-        card.domain.spread_floor = floors;
-        (card.domain.spread_level, card.domain.spread_floor_level) = (vec![], vec![]);
-        if cfg.spread_by == spread::SpreadBy::AltitudeLevel {
-            let level: Vec<bool> = hist.iter().map(|h| spread::is_level(h)).collect();
-            let (other, flat) = spread::fit_apart(&samples, &truth, &level, cfg.spread);
+        if let Some(level) = &level {
             let n_level = level.iter().filter(|&&l| l).count();
             println!(
                 "train: {} spread fitted apart on {n_level} level and {} other validation windows",
                 model.name(),
                 level.len() - n_level
             );
-            (card.domain.spread, card.domain.spread_floor) = other;
-            (card.domain.spread_level, card.domain.spread_floor_level) = flat;
             s.add(&format!("{}_spread_level_windows", model.name()), n_level as u64);
         }
+        (card.domain.spread, card.domain.spread_floor) = (factors, floors);
+        (card.domain.spread_level, card.domain.spread_floor_level) = (level_factors, level_floors);
         crate::engine::util::write_json_atomic(&path, &card)?;
         s.add(&format!("{}_spread_windows", model.name()), val.len() as u64);
     }
