@@ -620,7 +620,7 @@ mod tests {
     }
 
     #[test]
-    fn the_standard_config_is_the_default_at_the_standard_budget_with_the_published_planners_on_medium() {
+    fn the_standard_config_is_the_default_at_the_standard_budget_with_the_ablation_on_medium() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/planning-standard.toml");
         let cfg: super::PlanningConfig = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
         let mut want = super::PlanningConfig::default();
@@ -628,20 +628,25 @@ mod tests {
         want.models = super::ModelsConfig::profile(crate::engine::models::Profile::Standard);
         want.ablation = super::ablation::AblationConfig {
             mazes: vec![super::MazeKind::Medium],
-            variants: super::ablation::AblationVariants::Published,
+            variants: super::ablation::AblationVariants::PublishedAndDepartures,
         };
-        assert_eq!(cfg, want, "{} is planning.toml's defaults but for the budget and the ablation", path.display());
-        // Medium trains the main pair and the two published planners; the other mazes the main pair.
+        assert_eq!(cfg, want, "{} is planning.toml's defaults but for the budget and the ablation's mazes", path.display());
+        // Medium trains the main pair, the two published planners and their one-departure
+        // variants; the other mazes the main pair.
         let names: Vec<String> = super::ablation::variants(&cfg, super::MazeKind::Medium)
             .iter()
             .flat_map(|v| v.models().into_iter().map(move |m| v.model_name(m)))
             .collect();
-        assert_eq!(names, ["tcfm_ref", "diffuser_ref"]);
+        assert_eq!(names[..2], ["tcfm_ref", "diffuser_ref"]);
+        assert!(names.len() > 2 && names[2..].iter().all(|n| n.contains('+')), "{names:?}");
         assert!(super::ablation::variants(&cfg, super::MazeKind::Large).is_empty());
-        // The default writes no `variants` key: runs before it keep their train fingerprint.
+        // The default writes no `variants` key: runs before it keep their train fingerprint; the
+        // published planners alone write it.
         let default = super::PlanningConfig::default();
         assert_eq!(super::ablation::fingerprint(&default), serde_json::to_string(&super::ablation::mazes(&default)).unwrap());
-        assert_ne!(super::ablation::fingerprint(&cfg), serde_json::to_string(&super::ablation::mazes(&cfg)).unwrap());
+        let mut published = cfg.clone();
+        published.ablation.variants = super::ablation::AblationVariants::Published;
+        assert_ne!(super::ablation::fingerprint(&published), serde_json::to_string(&super::ablation::mazes(&published)).unwrap());
         assert!(!serde_json::to_string(&default.ablation).unwrap().contains("variants"));
     }
 
