@@ -224,6 +224,38 @@ fn coverage_factor(cells: &[Cell]) -> f64 {
     last
 }
 
+/// A model's fitted spread, as its card keeps it: the factors and floors per future step and
+/// feature, and those of windows whose history holds its altitude (`spread_by =
+/// "altitude_level"`). Empty: as sampled (cards written before the option); no level ones:
+/// every window takes the first two.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread: Vec<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_floor: Vec<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_level: Vec<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_floor_level: Vec<[f64; 3]>,
+}
+
+impl Calibration {
+    /// From the fit over all windows (or the other windows') and the level windows' (empty: none).
+    pub fn new((spread, spread_floor): Fit, (spread_level, spread_floor_level): Fit) -> Self {
+        Self { spread, spread_floor, spread_level, spread_floor_level }
+    }
+
+    /// Scales one window's samples (K × steps) by the calibration its `history` takes.
+    pub fn apply(&self, samples: &mut [Vec<Pos>], history: &[Pos]) {
+        if !self.spread_level.is_empty() && is_level(history) {
+            apply(samples, &self.spread_level, &self.spread_floor_level);
+        } else {
+            apply(samples, &self.spread, &self.spread_floor);
+        }
+    }
+}
+
 /// Scales one window's samples (K × steps) about their mean by `factors` (per step and
 /// feature; empty: unchanged), after moving them apart by `floors` (empty: none).
 pub fn apply(samples: &mut [Vec<Pos>], factors: &[[f64; 3]], floors: &[[f64; 3]]) {

@@ -336,20 +336,10 @@ pub struct ForecastCard {
     pub sampling_steps: usize,
     pub history: usize,
     pub step_s: i64,
-    /// Per future step and feature, the factor the samples' spread is scaled by (`models.spread`;
-    /// empty: as sampled, and what cards written before the option have).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub spread: Vec<[f64; 3]>,
-    /// Per future step and feature, the floor added to the samples' spread before the factor
-    /// (`models.spread = "coverage_and_floor"`; empty: none).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub spread_floor: Vec<[f64; 3]>,
-    /// The same two for windows whose history holds its altitude (`models.spread_by =
-    /// "altitude_level"`; empty: those windows take `spread` and `spread_floor`).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub spread_level: Vec<[f64; 3]>,
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub spread_floor_level: Vec<[f64; 3]>,
+    /// The samples' fitted spread (`models.spread`, `models.spread_by`), its keys at the card's
+    /// top level as before the two options were one struct.
+    #[serde(flatten)]
+    pub calibration: super::spread::Calibration,
 }
 
 /// A trained U-Net model (T-CFM or DDPM) as a forecaster.
@@ -358,13 +348,8 @@ pub struct TcfmForecaster {
     pub norm: Normalisation,
     pub target: TargetTransform,
     pub steps: usize,
-    /// Per future step and feature, the factor the samples' spread is scaled by (empty: as sampled).
-    pub spread: Vec<[f64; 3]>,
-    /// ... and the floor added before it (empty: none).
-    pub spread_floor: Vec<[f64; 3]>,
-    /// The same two for windows with a level history (empty: those take the two above).
-    pub spread_level: Vec<[f64; 3]>,
-    pub spread_floor_level: Vec<[f64; 3]>,
+    /// The samples' spread, per window by its history (empty: as sampled).
+    pub calibration: super::spread::Calibration,
 }
 
 impl TcfmForecaster {
@@ -380,30 +365,12 @@ impl TcfmForecaster {
         device_kind: crate::engine::models::DeviceKind,
         device: Device,
     ) -> Self {
-        Self {
-            unet: TrainedUnet::new(sampler, net, device_kind, device, batch),
-            norm,
-            target,
-            steps,
-            spread: vec![],
-            spread_floor: vec![],
-            spread_level: vec![],
-            spread_floor_level: vec![],
-        }
+        Self { unet: TrainedUnet::new(sampler, net, device_kind, device, batch), norm, target, steps, calibration: Default::default() }
     }
 
     /// The model of a card's domain part (its normalisation, target and spread).
     pub fn from_card(unet: TrainedUnet, card: ForecastCard, steps: usize) -> Self {
-        Self {
-            unet,
-            norm: card.normalisation,
-            target: card.target,
-            steps,
-            spread: card.spread,
-            spread_floor: card.spread_floor,
-            spread_level: card.spread_level,
-            spread_floor_level: card.spread_floor_level,
-        }
+        Self { unet, norm: card.normalisation, target: card.target, steps, calibration: card.calibration }
     }
 
     /// Samples for many windows: `k` per window, windows in chunks of the model's batch.
@@ -436,10 +403,7 @@ impl TcfmForecaster {
                         fut_n.into_iter().map(|p| [0, 1, 2].map(|c| r[c].denormalise(p[c]))).collect()
                     })
                     .collect();
-                let level = !self.spread_level.is_empty() && super::spread::is_level(&chunk[w]);
-                let (factors, floors) =
-                    if level { (&self.spread_level, &self.spread_floor_level) } else { (&self.spread, &self.spread_floor) };
-                super::spread::apply(&mut samples, factors, floors);
+                self.calibration.apply(&mut samples, &chunk[w]);
                 out.push(samples);
             }
         }

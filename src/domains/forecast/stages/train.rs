@@ -86,10 +86,11 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
         // histories, whose pooled fit `fit_apart` already makes.
         let level: Option<Vec<bool>> =
             (cfg.spread_by == spread::SpreadBy::AltitudeLevel).then(|| hist.iter().map(|h| spread::is_level(h)).collect());
-        let ((factors, floors), (level_factors, level_floors)) = match &level {
+        let (pooled, level_fit) = match &level {
             Some(level) => spread::fit_apart(&samples, &truth, level, cfg.spread),
             None => (spread::fit(&samples, &truth, cfg.spread), (vec![], vec![])),
         };
+        let factors = &pooled.0;
         let path = out_dir.join(model.name()).join("model.json");
         let mut card: ModelCard = crate::engine::util::read_json(&path)?;
         let mean = factors.iter().flatten().sum::<f64>() / (3 * factors.len()).max(1) as f64;
@@ -103,8 +104,7 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
             );
             s.add(&format!("{}_spread_level_windows", model.name()), n_level as u64);
         }
-        (card.domain.spread, card.domain.spread_floor) = (factors, floors);
-        (card.domain.spread_level, card.domain.spread_floor_level) = (level_factors, level_floors);
+        card.domain.calibration = spread::Calibration::new(pooled, level_fit);
         crate::engine::util::write_json_atomic(&path, &card)?;
         s.add(&format!("{}_spread_windows", model.name()), val.len() as u64);
     }
@@ -166,10 +166,7 @@ fn train_replica(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path
         sampling_steps: cfg.sampling_steps_of(model),
         history: meta.history,
         step_s: meta.step_s,
-        spread: vec![],
-        spread_floor: vec![],
-        spread_level: vec![],
-        spread_floor_level: vec![],
+        calibration: Default::default(),
     };
     let set = Families {
         name: "",
