@@ -1437,6 +1437,25 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     assert!(vals[vals.len() - 3..].iter().all(|&v| v >= best * (1.0 - 1e-3)), "the last three validations did not improve: {vals:?}");
     let again = train(&obj, &tiny_unet(), &stop, &set, &other, flex, fused, &d.path().join("stop"), false).unwrap();
     assert_eq!((again.resumed_from, again.curve.len()), (Some(at), stopped.curve.len()), "a re-run after the stop trains nothing more");
+    // A longer patience resumes the stopped run and trains on to where a run with it from the
+    // start stops, loss for loss; a shorter one trains afresh.
+    let longer = TrainConfig { patience: 6, ..stop.clone() };
+    let resumed = train(&obj, &tiny_unet(), &longer, &set, &other, flex, fused, &d.path().join("stop"), false).unwrap();
+    let direct = train(&obj, &tiny_unet(), &longer, &set, &other, flex, fused, &d.path().join("longer"), false).unwrap();
+    assert_eq!(resumed.resumed_from, Some(at));
+    assert!(direct.curve.len() > stopped.curve.len(), "patience 6 trains past patience 3's stop at {at}");
+    assert_eq!(resumed.curve.len(), direct.curve.len());
+    for (a, b) in resumed.curve.iter().zip(&direct.curve) {
+        assert!(
+            a.step == b.step && (a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3),
+            "step {}: {} vs {}",
+            a.step,
+            a.train,
+            b.train
+        );
+    }
+    let shorter = TrainConfig { patience: 2, ..stop.clone() };
+    assert_eq!(train(&obj, &tiny_unet(), &shorter, &set, &other, flex, fused, &d.path().join("longer"), false).unwrap().resumed_from, None);
 
     // The fused CPU path (above) and burn's autodiff train the same model: same draws, losses
     // equal to float rounding at first, and still within a few per cent after 30 steps.

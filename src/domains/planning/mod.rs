@@ -634,10 +634,8 @@ mod tests {
         // Medium and Large train the main pair, the two published planners and their
         // one-departure variants; U-Maze the main pair.
         for maze in [super::MazeKind::Medium, super::MazeKind::Large] {
-            let names: Vec<String> = super::ablation::variants(&cfg, maze)
-                .iter()
-                .flat_map(|v| v.models().into_iter().map(move |m| v.model_name(m)))
-                .collect();
+            let names: Vec<String> =
+                super::ablation::variants(&cfg, maze).iter().flat_map(|v| v.models().into_iter().map(move |m| v.model_name(m))).collect();
             assert_eq!(names[..2], ["tcfm_ref", "diffuser_ref"]);
             assert!(names.len() > 2 && names[2..].iter().all(|n| n.contains('+')), "{maze:?}: {names:?}");
         }

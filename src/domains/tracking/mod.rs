@@ -111,10 +111,13 @@ impl ModelsConfig {
     pub fn profile(p: Profile) -> Self {
         let unet = UnetConfig { transition_dim: 2, history_dim: dataset::TOKEN, global_dim: dataset::GLOBAL, ..UnetConfig::default() };
         match p {
-            // Quick's networks trained five times longer, stopping when validation does.
+            // Quick's networks trained five times longer, stopping when validation does. With
+            // patience 5 (250 steps) a training of High stopped at 1,500 steps with twice its
+            // siblings' validation loss while its curve still fell about 1 % per 100 steps
+            // (docs/log, 2026-12-25): 20 validations (1,000 steps) ride out such bumps.
             Profile::Standard => {
                 let q = Self::profile(Profile::Quick);
-                Self { profile: p, train: TrainConfig { steps: 5000, checkpoint_every: 500, patience: 5, ..q.train }, ..q }
+                Self { profile: p, train: TrainConfig { steps: 5000, checkpoint_every: 500, patience: 20, ..q.train }, ..q }
             }
             Profile::Paper => Self {
                 profile: p,

@@ -427,13 +427,19 @@ impl Run<'_> {
         let cfg = self.cfg;
         // More steps may continue a constant-rate run; a cosine schedule depends on the total.
         let steps_ok = st.config.steps == cfg.steps || cfg.lr_schedule == LrSchedule::Constant;
+        // A longer patience continues an early-stopped run exactly: the stop saved its whole
+        // state, the draws are per step, and a run that waits longer stops at the same step or
+        // later. A shorter one would have stopped earlier, so it trains afresh.
+        let waits = |p: usize| if p == 0 { usize::MAX } else { p };
+        let patience_ok = waits(cfg.patience) >= waits(st.config.patience);
         let same = steps_ok
+            && patience_ok
             && st.unet == *self.unet
             && st.objective == self.obj.name()
             && st.objective_settings == self.obj.settings()
             && st.data == self.data
             && st.path == self.path
-            && TrainConfig { steps: cfg.steps, ..st.config.clone() } == *cfg;
+            && TrainConfig { steps: cfg.steps, patience: cfg.patience, ..st.config.clone() } == *cfg;
         Ok((same && st.step <= cfg.steps).then_some(st))
     }
 
