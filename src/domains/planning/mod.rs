@@ -620,26 +620,26 @@ mod tests {
     }
 
     #[test]
-    fn the_standard_config_is_the_default_at_the_standard_budget_with_the_ablation_on_medium_and_large() {
+    fn the_standard_config_is_the_default_at_the_standard_budget_with_the_ablation_on_medium() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/planning-standard.toml");
         let cfg: super::PlanningConfig = crate::engine::pipeline::parse_config(&std::fs::read_to_string(&path).unwrap()).unwrap();
         let mut want = super::PlanningConfig::default();
         want.run.workdir = "work/planning-standard".into();
         want.models = super::ModelsConfig::profile(crate::engine::models::Profile::Standard);
         want.ablation = super::ablation::AblationConfig {
-            mazes: vec![super::MazeKind::Medium, super::MazeKind::Large],
+            mazes: vec![super::MazeKind::Medium],
             variants: super::ablation::AblationVariants::PublishedAndDepartures,
         };
-        assert_eq!(cfg, want, "{} is planning.toml's defaults but for the budget", path.display());
-        // Medium and Large train the main pair, the two published planners and their
-        // one-departure variants; U-Maze the main pair.
-        for maze in [super::MazeKind::Medium, super::MazeKind::Large] {
-            let names: Vec<String> =
-                super::ablation::variants(&cfg, maze).iter().flat_map(|v| v.models().into_iter().map(move |m| v.model_name(m))).collect();
-            assert_eq!(names[..2], ["tcfm_ref", "diffuser_ref"]);
-            assert!(names.len() > 2 && names[2..].iter().all(|n| n.contains('+')), "{maze:?}: {names:?}");
-        }
-        assert!(super::ablation::variants(&cfg, super::MazeKind::Umaze).is_empty());
+        assert_eq!(cfg, want, "{} is planning.toml's defaults but for the budget and the ablation's mazes", path.display());
+        // Medium trains the main pair, the two published planners and their one-departure
+        // variants; the other mazes the main pair.
+        let names: Vec<String> = super::ablation::variants(&cfg, super::MazeKind::Medium)
+            .iter()
+            .flat_map(|v| v.models().into_iter().map(move |m| v.model_name(m)))
+            .collect();
+        assert_eq!(names[..2], ["tcfm_ref", "diffuser_ref"]);
+        assert!(names.len() > 2 && names[2..].iter().all(|n| n.contains('+')), "{names:?}");
+        assert!(super::ablation::variants(&cfg, super::MazeKind::Large).is_empty());
         // The default writes no `variants` key: runs before it keep their train fingerprint; the
         // published planners alone write it.
         let default = super::PlanningConfig::default();
