@@ -712,6 +712,17 @@ mod tests {
     }
 
     #[test]
+    fn the_unseen_standard_config_is_the_standard_one_on_the_unseen_episodes() {
+        let (path, cfg) = committed("tracking-unseen-standard.toml");
+        let (_, mut want) = committed("tracking-standard.toml");
+        let (_, unseen) = committed("tracking-unseen.toml");
+        want.run.workdir = "work/tracking-unseen-standard".into();
+        want.simulate.test_seeds = unseen.simulate.test_seeds;
+        want.evaluate.eval_windows = unseen.evaluate.eval_windows;
+        assert_eq!(cfg, want, "{} is tracking-standard.toml but for tracking-unseen.toml's test episodes and windows", path.display());
+    }
+
+    #[test]
     fn the_declared_stages_are_the_listed_ones() {
         // `pipeline list` and `--until` read STAGES; the run loop reads the declared list.
         assert_eq!(super::stages().iter().map(|s| s.name).collect::<Vec<_>>(), super::STAGES);
