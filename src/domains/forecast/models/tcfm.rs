@@ -297,17 +297,13 @@ impl ModelsConfig {
                 unet: UnetConfig { dim: 16, ..UnetConfig::default() },
                 // Until validation stops improving, within what 2 cores train in the main job's
                 // ~15 minutes (side by side: 2,400 steps take what 1,600 did one after the other).
-                // Patience 4 (200 steps) stopped one T-CFM training at 1,150 steps with validation
-                // loss 0.0698 against its siblings' 0.0585 / 0.0612; at 20 it trains on to 0.0643
-                // and the validation altitude CRPS at 15 min of that training 625 → 555 ft
-                // (docs/log, 2026-12-25).
                 train: TrainConfig {
                     steps: 2400,
                     lr: 1e-3,
                     ema_start: 100,
                     val_every: 50,
                     checkpoint_every: 100,
-                    patience: 20,
+                    patience: 4,
                     ..TrainConfig::default()
                 },
                 // Judged (2026-12-24, docs/log.md; the same three trainings' weights, 1,000
