@@ -1387,6 +1387,19 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
         patience: 0,
     };
     let obj = Cfm::default();
+    // Two training curves are one: the same steps, losses equal to float rounding.
+    let same_curve = |x: &[tcfm_pipeline::engine::models::train::LossPoint], y: &[tcfm_pipeline::engine::models::train::LossPoint]| {
+        assert_eq!(x.len(), y.len());
+        for (a, b) in x.iter().zip(y) {
+            assert!(
+                a.step == b.step && (a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3),
+                "step {}: {} vs {}",
+                a.step,
+                a.train,
+                b.train
+            );
+        }
+    };
     let full = train(&obj, &tiny_unet(), &cfg, &set, &set, flex, fused, &d.path().join("full"), false).unwrap();
     let first: f64 = full.curve[..10].iter().map(|p| p.train).sum::<f64>() / 10.0;
     let last: f64 = full.curve[390..].iter().map(|p| p.train).sum::<f64>() / 10.0;
@@ -1422,9 +1435,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
         "resumed a checkpoint of another prediction"
     );
     assert_eq!(train(&data, &tiny_unet(), &short, &set, &set, flex, fused, &settings, false).unwrap().resumed_from, Some(20));
-    for (a, b) in resumed.curve.iter().zip(&full.curve) {
-        assert!((a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3), "step {}: {} vs {}", a.step, a.train, b.train);
-    }
+    same_curve(&resumed.curve, &full.curve);
 
     // With patience, training stops once validation (on other windows: it overfits these 8)
     // stops improving, and a re-run resumes into the stop instead of training on.
@@ -1444,16 +1455,7 @@ fn tiny_tcfm_overfits_real_windows_resumes_exactly_and_samples_in_range() {
     let direct = train(&obj, &tiny_unet(), &longer, &set, &other, flex, fused, &d.path().join("longer"), false).unwrap();
     assert_eq!(resumed.resumed_from, Some(at));
     assert!(direct.curve.len() > stopped.curve.len(), "patience 6 trains past patience 3's stop at {at}");
-    assert_eq!(resumed.curve.len(), direct.curve.len());
-    for (a, b) in resumed.curve.iter().zip(&direct.curve) {
-        assert!(
-            a.step == b.step && (a.train - b.train).abs() <= 1e-6 * b.train.abs().max(1e-3),
-            "step {}: {} vs {}",
-            a.step,
-            a.train,
-            b.train
-        );
-    }
+    same_curve(&resumed.curve, &direct.curve);
     let shorter = TrainConfig { patience: 2, ..stop.clone() };
     assert_eq!(train(&obj, &tiny_unet(), &shorter, &set, &other, flex, fused, &d.path().join("longer"), false).unwrap().resumed_from, None);
 
