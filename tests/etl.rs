@@ -638,6 +638,24 @@ fn evaluate_scores_trained_models_on_another_store(d: &Path, work: &Path) {
         &[s(&ework.join("evaluate/metrics.parquet"))],
     );
     assert_eq!(models, "['constant_velocity', 'ddpm', 'ddpm_steps_study', 'flightbert', 'kalman_cv', 'tcfm', 'tcfm_steps_study']");
+    // Every scored window knows how far apart the raw reports around its last history point
+    // were (the resample stage's `source_gap_s` there); ga reports every few seconds, so no
+    // window is scored apart.
+    let gaps = python(
+        "import pyarrow.parquet as pq,sys\n\
+         w=pq.read_table(sys.argv[1]).to_pandas(); p=pq.read_table(sys.argv[2]).to_pandas(); r=pq.read_table(sys.argv[3]).to_pandas()\n\
+         g=w.merge(p, how='left', left_on=['flight_id','forecast_time'], right_on=['flight_id','time']).source_gap_s\n\
+         print(len(w), int(w.last_point_source_gap_s.notna().sum()), bool((w.last_point_source_gap_s == g).all()), \
+         int((w.last_point_source_gap_s > 30).sum()), int(r.metric.str.contains('last_reported').sum()))",
+        &[
+            s(&ework.join("evaluate/window_errors.parquet")),
+            s(&ework.join("resample/points.parquet")),
+            s(&ework.join("evaluate/metrics.parquet")),
+        ],
+    );
+    let v: Vec<&str> = gaps.split_whitespace().collect();
+    assert!(v[0] != "0" && v[0] == v[1] && v[2] == "True", "every window's gap is the resampled point's: {gaps}");
+    assert!(v[3].parse::<f64>().unwrap() < 0.1 * v[0].parse::<f64>().unwrap() && v[4] == "0", "{gaps}");
     // The scored forecast is the trained model's own: `pipeline predict` with the same model,
     // seed and steps on the first scored window gives the same samples (a normalisation fitted
     // on ga, not savan, would move every point).

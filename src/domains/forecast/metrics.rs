@@ -276,7 +276,7 @@ pub fn training_envelope(train: &[crate::domains::forecast::data::Window], step_
 pub fn unit(r: &MetricRow) -> &'static str {
     match r.metric.as_str() {
         "ade_km" | "fde_km" => "km",
-        "implausible_share" => "share",
+        "implausible_share" | "last_reported_share" => "share",
         m if m.starts_with("coverage_") => "share",
         _ => match r.feature.as_str() {
             "lon" | "lat" => "deg",

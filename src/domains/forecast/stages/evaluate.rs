@@ -101,6 +101,77 @@ fn write_studies(
     Ok(())
 }
 
+/// When at least this share of the scored windows' last history points lie between raw reports
+/// more than one grid step apart, the first step is also scored on the other windows alone
+/// (metric `mae_last_reported`). On such a point constant velocity extrapolates a line the
+/// resample stage drew, so its first step there is the interpolation's own: a store reporting
+/// every 60 s on a 30-s grid makes it exact for every other window (n202ga), and the first step
+/// over all windows then measures the store's report rate, not the forecaster. Below the share
+/// (savan + ga's test windows: 4 %) the two scores differ by noise, and no row is written.
+pub const SPARSE_SHARE: f64 = 0.1;
+
+/// Per window, the time between the raw reports its last history point was interpolated from
+/// (s, 0 where one sits on it; `resample/points.parquet`'s `source_gap_s`); `None` for all when
+/// that file is not there, for one when it does not hold the point.
+pub fn last_point_gaps(resample_dir: &Path, windows: &[crate::domains::forecast::data::Window], step_s: i64) -> Result<Vec<Option<i64>>> {
+    use crate::engine::parquet::{column, read_batches};
+    let path = resample_dir.join("points.parquet");
+    if windows.is_empty() || !path.exists() {
+        return Ok(vec![None; windows.len()]);
+    }
+    let want: std::collections::HashSet<&str> = windows.iter().map(|w| w.flight_id.as_str()).collect();
+    let mut gaps = std::collections::HashMap::new();
+    for b in read_batches(&path)? {
+        let b = b?;
+        let (ids, t, gap) = (
+            column::<StringArray>(&b, "flight_id")?,
+            column::<super::points::TimeArray>(&b, "time")?,
+            column::<Int64Array>(&b, "source_gap_s")?,
+        );
+        for i in 0..b.num_rows() {
+            if want.contains(ids.value(i)) {
+                gaps.insert((ids.value(i).to_string(), super::points::secs(t, i)), gap.value(i));
+            }
+        }
+    }
+    Ok(windows.iter().map(|w| gaps.get(&(w.flight_id.clone(), w.start_time + (w.history.len() as i64 - 1) * step_s)).copied()).collect())
+}
+
+/// Which windows end their history within one grid step of a raw report, when enough of the
+/// others do not for that to matter ([`SPARSE_SHARE`]); `None`: score all alike.
+fn last_reported(gaps: &[Option<i64>], step_s: i64) -> Option<Vec<bool>> {
+    let known: Vec<i64> = gaps.iter().flatten().copied().collect();
+    let sparse = known.iter().filter(|&&g| g > step_s).count();
+    let enough = !known.is_empty() && sparse as f64 >= SPARSE_SHARE * gaps.len() as f64 && sparse < known.len();
+    enough.then(|| gaps.iter().map(|g| g.is_some_and(|g| g <= step_s)).collect())
+}
+
+/// The first step's mean-of-K MAE per feature on the windows `keep` marks (metric
+/// `mae_last_reported`, horizon 0), and the share of the scored windows they are
+/// (`last_reported_share`, feature `pos`).
+fn first_step_rows(
+    model: &str,
+    steps: i64,
+    seed: u64,
+    preds: &[Vec<Vec<[f64; 3]>>],
+    truths: &[Vec<[f64; 3]>],
+    keep: &[bool],
+    step_s: i64,
+) -> Vec<MetricRow> {
+    let p: Vec<Vec<Vec<[f64; 3]>>> = preds.iter().zip(keep).filter(|(_, &k)| k).map(|(x, _)| x.clone()).collect();
+    let t: Vec<Vec<[f64; 3]>> = truths.iter().zip(keep).filter(|(_, &k)| k).map(|(x, _)| x.clone()).collect();
+    let mut rows: Vec<MetricRow> = evaluate(model, steps, seed, &p, &t, step_s)
+        .into_iter()
+        .filter(|r| r.metric == "mae" && r.aggregate == "mean_of_k" && r.horizon_min == 0.0)
+        .map(|r| MetricRow { metric: "mae_last_reported".into(), ..r })
+        .collect();
+    if let Some(first) = rows.first() {
+        let share = p.len() as f64 / preds.len().max(1) as f64;
+        rows.push(MetricRow { metric: "last_reported_share".into(), feature: "pos".into(), value: share, ..first.clone() });
+    }
+    rows
+}
+
 pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let cfg = &fcfg.evaluate;
@@ -123,6 +194,9 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
         .collect();
     let example_idx: Vec<usize> = (0..n_examples).map(|i| i * test.len() / n_examples.max(1)).collect();
     let truths: Vec<Vec<[f64; 3]>> = test.iter().map(|w| w.future.clone()).collect();
+    // The resample stage's points sit beside the window stage's (one workdir).
+    let gaps = last_point_gaps(&window_dir.with_file_name("resample"), &test, step_s)?;
+    let reported = last_reported(&gaps, step_s);
     let mut per_window = Vec::new();
     let seeds: Vec<u64> = (0..cfg.seeds).collect();
     let future = truths.first().map_or(0, |t| t.len());
@@ -147,7 +221,10 @@ pub fn run(window_dir: &Path, train_dir: &Path, fcfg: &ForecastConfig, out_dir: 
                 Some(&plaus.envelope),
                 generative,
             ));
-            per_window.push(WindowErrors::of(&m.name(), seed, &test, &preds, step_s));
+            if let Some(keep) = &reported {
+                r.extend(first_step_rows(&m.name(), m.sampling_steps(), seed, &preds, &truths, keep, step_s));
+            }
+            per_window.push(WindowErrors::of(&m.name(), seed, &test, &preds, &gaps, step_s));
             if seed == 0 {
                 curves.push(ErrorCurve { model: m.name(), km: per_step_error(&preds, &truths) });
                 for (e, &i) in examples.iter_mut().zip(&example_idx) {
@@ -276,16 +353,23 @@ struct WindowErrors {
 }
 
 /// (window_id, flight_id, forecast_time, horizon_min, error_km, alt_error_ft, CRPS per feature,
-/// 80 % band holds the truth per feature)
-type WindowRow = (i64, String, i64, f64, f64, f64, [f64; 3], [bool; 3]);
+/// 80 % band holds the truth per feature, the last history point's source gap)
+type WindowRow = (i64, String, i64, f64, f64, f64, [f64; 3], [bool; 3], Option<i64>);
 
 impl WindowErrors {
-    fn of(model: &str, seed: u64, test: &[crate::domains::forecast::data::Window], preds: &[Vec<Vec<[f64; 3]>>], step_s: i64) -> Self {
+    fn of(
+        model: &str,
+        seed: u64,
+        test: &[crate::domains::forecast::data::Window],
+        preds: &[Vec<Vec<[f64; 3]>>],
+        gaps: &[Option<i64>],
+        step_s: i64,
+    ) -> Self {
         use crate::domains::forecast::metrics::{cell_score, COVERAGE_LEVELS};
         let band80 = COVERAGE_LEVELS.iter().position(|&l| l == 80).expect("80 % is a scored band");
         let mut rows = Vec::new();
         let mut x = Vec::new();
-        for (w, p) in test.iter().zip(preds) {
+        for ((w, p), gap) in test.iter().zip(preds).zip(gaps) {
             let m = crate::domains::forecast::metrics::mean_sample(p);
             let forecast_time = w.start_time + (w.history.len() as i64 - 1) * step_s;
             for (j, minutes) in crate::domains::forecast::metrics::horizons(step_s, w.future.len()) {
@@ -300,6 +384,7 @@ impl WindowErrors {
                     alt_ft,
                     scores.map(|(c, _)| c),
                     scores.map(|(_, held)| held[band80]),
+                    *gap,
                 ));
             }
         }
@@ -336,6 +421,8 @@ impl WindowErrors {
             fields.push(Field::new(format!("in_band_80_{name}"), DataType::Boolean, false));
             cols.push(Arc::new(BooleanArray::from(rows().map(|(_, r)| r.7[f]).collect::<Vec<bool>>())));
         }
+        fields.push(Field::new("last_point_source_gap_s", DataType::Int64, true));
+        cols.push(Arc::new(Int64Array::from(rows().map(|(_, r)| r.8).collect::<Vec<Option<i64>>>())));
         RecordBatch::try_new(super::points::documented(fields), cols).expect("window error columns match their schema")
     }
 }
@@ -368,4 +455,83 @@ fn load_flightbert(
     let mut store = BurnpackStore::from_file(&path).auto_extension(false);
     net.load_from(&mut store).map_err(|e| anyhow::anyhow!("loading {}: {e:?}", path.display()))?;
     Ok(crate::domains::forecast::models::flightbert::FlightBertForecaster { net, device, decode: fcfg.models.flightbert.decode })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domains::forecast::data::Window;
+    use crate::domains::forecast::stages::points::Point;
+    use crate::domains::forecast::stages::resample::{resample_flight, resampled_to_batch};
+
+    /// A jet reporting every 60 s put on a 30-s grid: every other grid point is a drawn line.
+    /// The windows ending on those are told apart from those ending on a report, by the
+    /// resample stage's own file.
+    #[test]
+    fn windows_ending_between_sparse_reports_are_found_from_the_resampled_points() {
+        let pts: Vec<Point> = (0..40)
+            .map(|i| Point {
+                icao24: 1,
+                callsign: None,
+                time: 60 * i,
+                lat: 40.0 + 0.02 * i as f64 + 0.001 * ((i * i) % 7) as f64,
+                lon: 5.0,
+                alt_m: 10_000.0,
+                velocity: 250.0,
+                heading: 0.0,
+                vertrate: 0.0,
+                onground: None,
+                contact_gap_s: 60,
+            })
+            .collect();
+        let r = resample_flight("jet", &pts, 30);
+        let d = tempfile::tempdir().unwrap();
+        crate::engine::parquet::write_parquet_atomic(&d.path().join("points.parquet"), &resampled_to_batch(std::slice::from_ref(&r)))
+            .unwrap();
+        let at = |k: usize, flight: &str| Window {
+            window_id: k as i64,
+            flight_id: flight.into(),
+            start_time: r.time[k],
+            history: (k..k + 10).map(|i| [r.lon[i], r.lat[i], r.alt_m[i]]).collect(),
+            future: (k + 10..k + 20).map(|i| [r.lon[i], r.lat[i], r.alt_m[i]]).collect(),
+        };
+        let windows: Vec<Window> = (0..20).map(|k| at(k, "jet")).chain([at(0, "another")]).collect();
+        let gaps = last_point_gaps(d.path(), &windows, 30).unwrap();
+        // The last history point, index k + 9, sits on a report when it is even (t = 30·(k + 9)).
+        for (k, g) in gaps[..20].iter().enumerate() {
+            assert_eq!(*g, Some(if (k + 9) % 2 == 0 { 0 } else { 60 }), "window {k}");
+        }
+        assert_eq!(gaps[20], None, "a flight the file does not hold is not known");
+        let keep = last_reported(&gaps, 30).expect("half the windows end on drawn lines");
+        assert_eq!(keep.iter().filter(|&&k| k).count(), 10);
+        // Constant velocity is exact on the drawn ones, and only there.
+        for (w, &kept) in windows[..20].iter().zip(&keep) {
+            let (a, b) = (w.history[8], w.history[9]);
+            let err = (b[1] + (b[1] - a[1]) - w.future[0][1]).abs();
+            assert_eq!(err < 1e-9, !kept, "window {}: {err}", w.window_id);
+        }
+        assert!(last_point_gaps(&d.path().join("none"), &windows, 30).unwrap().iter().all(Option::is_none));
+    }
+
+    #[test]
+    fn the_first_step_is_scored_apart_only_where_enough_windows_end_on_drawn_lines() {
+        // 5 of 100 windows between sparse reports: all scored alike.
+        let few: Vec<Option<i64>> = (0..100).map(|i| Some(if i < 5 { 120 } else { 5 })).collect();
+        assert_eq!(last_reported(&few, 30), None);
+        let many: Vec<Option<i64>> = (0..100).map(|i| Some(if i < 40 { 120 } else { 5 })).collect();
+        let keep = last_reported(&many, 30).unwrap();
+        assert!(keep[..40].iter().all(|k| !k) && keep[40..].iter().all(|&k| k));
+        assert_eq!(last_reported(&[Some(120); 10], 30), None, "nothing left to score apart");
+        assert_eq!(last_reported(&[None; 10], 30), None);
+        // The rows are the kept windows' first-step MAE (the others' large errors left out).
+        let truth: Vec<Vec<[f64; 3]>> = (0..4).map(|_| vec![[0.0, 0.0, 0.0]; 60]).collect();
+        let preds: Vec<Vec<Vec<[f64; 3]>>> =
+            [0.1, 0.3, 5.0, 9.0].iter().map(|&e| vec![vec![[e, -e, 0.0]; 60], vec![[e, -e, 0.0]; 60]]).collect();
+        let rows = first_step_rows("tcfm", 10, 2, &preds, &truth, &[true, true, false, false], 30);
+        let get = |metric: &str, f: &str| rows.iter().find(|r| r.metric == metric && r.feature == f).map(|r| r.value);
+        assert!((get("mae_last_reported", "lon").unwrap() - 0.2).abs() < 1e-12, "{rows:?}");
+        assert!((get("mae_last_reported", "lat").unwrap() - 0.2).abs() < 1e-12);
+        assert_eq!(get("last_reported_share", "pos"), Some(0.5));
+        assert!(rows.iter().all(|r| r.horizon_min == 0.0 && r.seed == 2 && r.model == "tcfm"));
+    }
 }

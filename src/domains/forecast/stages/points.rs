@@ -92,6 +92,11 @@ pub const DICTIONARY: &[(&str, &str, &str)] = &[
     ("in_band_80_lon", "", "the K samples' central 80 % band (10th–90th percentile at p·(K + 1)) holds the true longitude"),
     ("in_band_80_lat", "", "the same for the latitude"),
     ("in_band_80_alt_ft", "", "the same for the altitude"),
+    (
+        "last_point_source_gap_s",
+        "s",
+        "source_gap_s of the window's last history point: over one grid step, the forecast starts from an interpolated line (null: not known)",
+    ),
     ("n_raw", "", "raw (cleaned) points of the flight"),
     ("n_points", "", "grid points of the flight after resampling"),
     ("lon_min", "deg", "westernmost grid point of the flight"),

@@ -266,6 +266,34 @@ fn goal_intervals(rows: &[MetricRow], metrics_dir: &Path, cfg: &ForecastConfig) 
     }))
 }
 
+/// The first step again on the windows whose last history point lies within one grid step of a
+/// raw report, when the evaluation scored them apart (`mae_last_reported`, a store reporting
+/// more sparsely than the grid: see `evaluate::SPARSE_SHARE`); empty otherwise.
+fn first_step_where_reported(rows: &[MetricRow]) -> String {
+    let ratio = |f: &str| {
+        Some(
+            mean_of(rows, "tcfm", None, "mae_last_reported", f, Some(0.0))?
+                / mean_of(rows, "constant_velocity", None, "mae_last_reported", f, Some(0.0))?,
+        )
+    };
+    let first: Vec<(&str, f64)> = FEATURES.iter().filter_map(|(f, fl)| Some((*fl, ratio(f)?))).collect();
+    let Some(share) = mean_of(rows, "constant_velocity", None, "last_reported_share", "pos", Some(0.0)) else { return String::new() };
+    if first.is_empty() {
+        return String::new();
+    }
+    let cells: Vec<String> = first.iter().map(|(f, r)| format!("{f} {r:.2}×")).collect();
+    format!(
+        "  - {:.0} % of these windows end their history on a point interpolated between raw reports more than one grid step apart: \
+         the store reports more sparsely than the grid, and constant velocity's first step there extrapolates a line the resample \
+         stage drew (exactly, where the next point lies on the same line). On the other {:.0} % (whose first future point may \
+         still be one such): {} (goal within 1.1×: {}).\n",
+        100.0 * (1.0 - share),
+        100.0 * share,
+        cells.join(", "),
+        if first.iter().all(|(_, r)| *r <= 1.1) { "met" } else { "**not met**" }
+    )
+}
+
 /// T-CFM judged as a probabilistic forecaster, goal by goal: its first step (30 s ahead)
 /// against constant velocity (within 1.1×), its central 80 % band's coverage at 15 and 30 min
 /// (75–85 %), and its CRPS against the best baseline's in each cell (10 % better); each line
@@ -289,6 +317,7 @@ fn goal_findings(rows: &[MetricRow], step_s: i64, iv: Option<&super::intervals::
             cells.join(", "),
             verdict(ok)
         );
+        md.push_str(&first_step_where_reported(rows));
     }
     let (mut cover, mut crps) = (Vec::new(), Vec::new());
     // "[lo, hi]" of a cell's flight-bootstrap interval, when there is one.
@@ -997,5 +1026,31 @@ mod tests {
             "{t2}"
         );
         assert!(t2.contains("(the paper: 18 of 18, 35.4 %)"), "the paper's figures follow from its table: {t2}");
+        assert!(!md.contains("more sparsely than the grid"), "no windows scored apart, no line: {md}");
+    }
+
+    /// A store reporting more sparsely than the grid: the first step's line is followed by the
+    /// same ratio on the windows that end on a report, with the share of the others.
+    #[test]
+    fn the_first_step_on_windows_ending_on_a_report_follows_the_first_step() {
+        let mut rows = Vec::new();
+        for (f, cv, t, cv_rep, t_rep) in
+            [("lon", 0.001, 0.004, 0.002, 0.0021), ("lat", 0.001, 0.002, 0.002, 0.00218), ("alt_ft", 50.0, 54.0, 60.0, 63.0)]
+        {
+            rows.push(row("constant_velocity", 0, 0, "mae", f, 0.0, cv));
+            rows.push(row("tcfm", 10, 0, "mae", f, 0.0, t));
+            rows.push(row("constant_velocity", 0, 0, "mae_last_reported", f, 0.0, cv_rep));
+            rows.push(row("tcfm", 10, 0, "mae_last_reported", f, 0.0, t_rep));
+        }
+        rows.push(row("constant_velocity", 0, 0, "last_reported_share", "pos", 0.0, 0.48));
+        let md = goal_findings(&rows, 30, None);
+        let lines: Vec<&str> = md.lines().collect();
+        assert!(lines[0].contains("lon 4.00×") && lines[0].contains("**not met**"), "{md}");
+        assert!(
+            lines[1].starts_with("  - 52 % of these windows end their history on a point interpolated")
+                && lines[1].contains("On the other 48 %")
+                && lines[1].contains("lon 1.05×, lat 1.09×, alt 1.05× (goal within 1.1×: met)"),
+            "{md}"
+        );
     }
 }

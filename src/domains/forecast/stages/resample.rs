@@ -270,6 +270,10 @@ pub fn read_flights(path: &Path) -> Result<Vec<FlightSummary>> {
     Ok(out)
 }
 
+/// The share of grid points interpolated over more than one grid step from which the stage
+/// warns (OpenSky's live feed reports every few seconds; a store at 60 s on a 30-s grid gives half).
+pub const SPARSE_WARN_SHARE: f64 = 0.25;
+
 pub fn run(inputs: &[std::path::PathBuf], cfg: &ResampleConfig, out_dir: &Path) -> Result<StageSummary> {
     let t0 = std::time::Instant::now();
     let mut s = StageSummary::new("resample");
@@ -287,6 +291,8 @@ pub fn run(inputs: &[std::path::PathBuf], cfg: &ResampleConfig, out_dir: &Path) 
             return;
         }
         s.rows_out += r.time.len() as u64;
+        // A store reporting more sparsely than the grid: its grid points are drawn lines.
+        s.add("grid_points_interpolated_over_step", r.source_gap_s.iter().filter(|&&g| g > cfg.step_s).count() as u64);
         *pending_rows += r.time.len();
         pending.push(r);
     };
@@ -316,6 +322,16 @@ pub fn run(inputs: &[std::path::PathBuf], cfg: &ResampleConfig, out_dir: &Path) 
     points_w.finish()?;
     crate::engine::parquet::write_parquet_atomic(&out_dir.join("flights.parquet"), &flights_to_batch(&all_flights))?;
     s.add("flights", all_flights.len() as u64);
+    let over = s.counts.get("grid_points_interpolated_over_step").copied().unwrap_or(0);
+    if over as f64 >= SPARSE_WARN_SHARE * s.rows_out.max(1) as f64 {
+        tracing::warn!(
+            "{over} of {} grid points ({:.0} %) lie between raw reports more than one grid step ({} s) apart: the store reports \
+             more sparsely than the grid, so those points are interpolated lines (constant velocity extrapolates them exactly)",
+            s.rows_out,
+            100.0 * over as f64 / s.rows_out.max(1) as f64,
+            cfg.step_s
+        );
+    }
     s.seconds = t0.elapsed().as_secs_f64();
     Ok(s)
 }
