@@ -207,8 +207,8 @@ fn stages() -> Vec<Stage<'static, Ctx>> {
             }
             // Evaluation settings are not part of training: changing them retrains nothing.
             let mut inputs = vec![s.upstream.to_string(), ForecastConfig::section_json(&c.cfg.models.training_part())];
-            // A fitted spread is fitted on K samples per validation window.
-            if c.cfg.models.spread != models::spread::Spread::None {
+            // A fitted spread (or mean) is fitted on K samples per validation window.
+            if c.cfg.models.spread != models::spread::Spread::None || c.cfg.models.mean_toward != models::spread::MeanToward::None {
                 inputs.push(format!("spread_k={}", c.cfg.evaluate.k));
             }
             let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();

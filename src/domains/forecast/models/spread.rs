@@ -43,6 +43,158 @@ pub enum SpreadBy {
     AltitudeLevel,
 }
 
+/// `models.mean_toward`: whether each window's samples move toward constant velocity before
+/// the spread is fitted.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MeanToward {
+    /// As sampled.
+    #[default]
+    None,
+    /// Per step and feature, the samples' mean m moves to c + λ·(m − c), c the constant-velocity
+    /// forecast, every sample moved with it (the spread about the mean unchanged); λ in [0, 1]
+    /// is the least-squares weight over the validation windows, fitted apart for steady
+    /// histories ([`is_steady`]) and the others. A network that learnt on manoeuvring light
+    /// aircraft departs from a straight, steady history by about the turns it saw (on the savan
+    /// + ga test windows whose last steps fly straight, its first step was 4–9× constant
+    /// velocity's); where its departures carry nothing, the fit keeps constant velocity's.
+    ConstantVelocity,
+}
+
+/// The steadiness classes [`MeanToward::ConstantVelocity`] fits apart: a history whose last
+/// [`STEADY_STEPS`] steps change (RMS) by less than the first share of its last step flies
+/// straight at one speed (a jet cruising: half of n202ga's windows, 8 % of savan + ga's
+/// validation ones), under the second it is steady, above it manoeuvres.
+pub const STEADY_CLASSES: [f64; 2] = [0.03, 0.1];
+
+/// The steps a history's steadiness is judged on (2 minutes on the 30-s grid).
+pub const STEADY_STEPS: usize = 4;
+
+/// How much a history (lon, lat, altitude in metres) departs from straight, steady flight: its
+/// last steps' changes, RMS, over its last step (at least 100 m); infinite for fewer than three points.
+pub fn steadiness(history: &[Pos]) -> f64 {
+    let n = history.len();
+    if n < 3 {
+        return f64::INFINITY;
+    }
+    let k = (n - 2).min(STEADY_STEPS);
+    let lat = history[n - 1][1].to_radians().cos();
+    let step = |i: usize| {
+        let (a, b) = (history[i - 1], history[i]);
+        [wrap180(b[0] - a[0]) * lat * 111.32, (b[1] - a[1]) * 110.57]
+    };
+    let last = step(n - 1);
+    let sq: f64 = (n - k..n)
+        .map(|i| {
+            let (a, b) = (step(i - 1), step(i));
+            (b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)
+        })
+        .sum();
+    (sq / k as f64).sqrt() / last[0].hypot(last[1]).max(0.1)
+}
+
+/// A history's class of [`STEADY_CLASSES`]: 0 straight, 1 steady, 2 the others.
+pub fn steady_class(history: &[Pos]) -> usize {
+    let r = steadiness(history);
+    STEADY_CLASSES.iter().position(|&c| r < c).unwrap_or(STEADY_CLASSES.len())
+}
+
+/// A longitude difference in (−180, 180].
+fn wrap180(d: f64) -> f64 {
+    let d = (d + 180.0).rem_euclid(360.0) - 180.0;
+    if d == -180.0 {
+        180.0
+    } else {
+        d
+    }
+}
+
+/// Per future step, the least-squares λ of [`MeanToward::ConstantVelocity`] for longitude and
+/// latitude over the windows' K samples (windows × K × steps), truths and constant-velocity
+/// forecasts (windows × steps), pooled over [`POOL`] neighbouring steps, clamped to [0, 1] (1
+/// where the samples' mean never departs). The altitude keeps 1: constant velocity's altitude
+/// extrapolates the last vertical rate for half an hour, and on the standard models a λ fitted
+/// by squares on the climbs cost the altitude's CRPS 4–6 points (measured 2026-12-25); its
+/// first step is within 1.02× of constant velocity's already (the knee).
+pub fn fit_toward(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], cv: &[Vec<Pos>]) -> Vec<[f64; 3]> {
+    let h = truth.first().map_or(0, |t| t.len());
+    // Per step and feature: Σ(m − c)(y − c) and Σ(m − c)².
+    let mut sums = vec![[(0.0f64, 0.0f64); 3]; h];
+    for ((ks, y), c) in samples.iter().zip(truth).zip(cv) {
+        if ks.is_empty() {
+            continue;
+        }
+        for j in 0..h {
+            for f in 0..3 {
+                let d = |v: f64| if f == 0 { wrap180(v - c[j][f]) } else { v - c[j][f] };
+                let m = ks.iter().map(|s| d(s[j][f])).sum::<f64>() / ks.len() as f64;
+                sums[j][f].0 += m * d(y[j][f]);
+                sums[j][f].1 += m * m;
+            }
+        }
+    }
+    (0..h)
+        .map(|j| {
+            [0, 1, 2].map(|f| {
+                let (num, den) =
+                    (j.saturating_sub(POOL)..(j + POOL + 1).min(h)).fold((0.0, 0.0), |(a, b), i| (a + sums[i][f].0, b + sums[i][f].1));
+                if f < 2 && den > 0.0 {
+                    (num / den).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                }
+            })
+        })
+        .collect()
+}
+
+/// Moves one window's samples (K × steps) so that their mean is c + λ·(m − c) per step and
+/// feature (`lambda` empty: unchanged).
+pub fn move_toward(samples: &mut [Vec<Pos>], cv: &[Pos], lambda: &[[f64; 3]]) {
+    if lambda.is_empty() || samples.is_empty() {
+        return;
+    }
+    let k = samples.len() as f64;
+    for (j, (l, c)) in lambda.iter().zip(cv).enumerate() {
+        for f in 0..3 {
+            let d = |v: f64| if f == 0 { wrap180(v - c[f]) } else { v - c[f] };
+            let m = samples.iter().map(|s| d(s[j][f])).sum::<f64>() / k;
+            let shift = (l[f] - 1.0) * m;
+            for s in samples.iter_mut() {
+                s[j][f] += shift;
+            }
+        }
+    }
+}
+
+/// The constant-velocity forecast of a history, `future` steps (the samples' reference for
+/// [`MeanToward::ConstantVelocity`]).
+pub fn constant_velocity(history: &[Pos], future: usize) -> Vec<Pos> {
+    use super::Forecaster;
+    // The grid step cancels out of a straight line drawn step by step.
+    super::baselines::ConstantVelocity.forecast(history, future, 1.0, 1, 0).ok().and_then(|mut v| v.pop()).unwrap_or_default()
+}
+
+/// [`fit_toward`] per class of [`steady_class`] (straight, steady, the others); a class with
+/// fewer than [`MIN_GROUP_WINDOWS`] windows takes the fit over all.
+pub fn fit_toward_by_class(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], histories: &[Vec<Pos>]) -> Vec<Vec<[f64; 3]>> {
+    let h = truth.first().map_or(0, |t| t.len());
+    let cv: Vec<Vec<Pos>> = histories.iter().map(|x| constant_velocity(x, h)).collect();
+    let pooled = fit_toward(samples, truth, &cv);
+    let class: Vec<usize> = histories.iter().map(|x| steady_class(x)).collect();
+    (0..=STEADY_CLASSES.len())
+        .map(|c| {
+            let idx: Vec<usize> = (0..samples.len()).filter(|&i| class[i] == c).collect();
+            if idx.len() < MIN_GROUP_WINDOWS {
+                return pooled.clone();
+            }
+            let pick = |v: &[Vec<Pos>]| idx.iter().map(|&i| v[i].clone()).collect::<Vec<_>>();
+            let ks: Vec<Vec<Vec<Pos>>> = idx.iter().map(|&i| samples[i].clone()).collect();
+            fit_toward(&ks, &pick(truth), &pick(&cv))
+        })
+        .collect()
+}
+
 /// The altitude span (ft) under which a history counts as level: ADS-B's barometric altitude
 /// is quantised to 25 ft, so two steps of it.
 pub const LEVEL_SPAN_FT: f64 = 50.0;
@@ -238,16 +390,34 @@ pub struct Calibration {
     pub spread_level: Vec<[f64; 3]>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub spread_floor_level: Vec<[f64; 3]>,
+    /// [`MeanToward::ConstantVelocity`]'s λ per class of [`steady_class`], step and feature
+    /// (empty: the samples' mean as drawn).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub toward: Vec<Vec<[f64; 3]>>,
 }
 
 impl Calibration {
     /// From the fit over all windows (or the other windows') and the level windows' (empty: none).
     pub fn new((spread, spread_floor): Fit, (spread_level, spread_floor_level): Fit) -> Self {
-        Self { spread, spread_floor, spread_level, spread_floor_level }
+        Self { spread, spread_floor, spread_level, spread_floor_level, ..Self::default() }
     }
 
-    /// Scales one window's samples (K × steps) by the calibration its `history` takes.
+    /// Moves one window's samples toward constant velocity by the λ its `history` takes (none
+    /// fitted: unchanged).
+    pub fn move_mean(&self, samples: &mut [Vec<Pos>], history: &[Pos]) {
+        if self.toward.is_empty() || samples.is_empty() {
+            return;
+        }
+        let cv = constant_velocity(history, samples[0].len());
+        if let Some(lambda) = self.toward.get(steady_class(history)) {
+            move_toward(samples, &cv, lambda);
+        }
+    }
+
+    /// Moves one window's samples (K × steps) toward constant velocity, then scales them, by the
+    /// calibration its `history` takes.
     pub fn apply(&self, samples: &mut [Vec<Pos>], history: &[Pos]) {
+        self.move_mean(samples, history);
         if !self.spread_level.is_empty() && is_level(history) {
             apply(samples, &self.spread_level, &self.spread_floor_level);
         } else {
@@ -487,5 +657,90 @@ mod tests {
         apply(&mut two, &[[2.0, 1.0, 0.0]], &[]);
         assert_eq!((two[0][0], two[1][0]), ([-1.0, 0.0, 1.0], [3.0, 2.0, 1.0]));
         assert_eq!(fit(&[one], &[vec![[0.0; 3]]], Spread::Fitted), (vec![[1.0; 3]], vec![]));
+    }
+
+    /// A history flown at `speed` (degrees of latitude per step) with a turn of `turn` radians
+    /// per step, going north from 50° N.
+    fn flown(speed: f64, turn: f64, n: usize) -> Vec<Pos> {
+        let (mut p, mut heading) = ([5.0, 50.0, 3000.0], 0.0f64);
+        (0..n)
+            .map(|_| {
+                heading += turn;
+                p = [p[0] + speed * heading.sin() / 50f64.to_radians().cos(), p[1] + speed * heading.cos(), p[2]];
+                p
+            })
+            .collect()
+    }
+
+    #[test]
+    fn straight_steady_and_turning_histories_fall_in_their_classes() {
+        assert_eq!(steady_class(&flown(0.02, 0.0, 10)), 0, "straight at one speed");
+        assert_eq!(steady_class(&flown(0.06, 0.0, 10)), 0, "a jet's speed is no matter");
+        assert!(steadiness(&flown(0.02, 0.05, 10)) > 0.03 && steady_class(&flown(0.02, 0.05, 10)) == 1, "a gentle turn");
+        assert_eq!(steady_class(&flown(0.02, 0.3, 10)), 2, "a tight turn");
+        assert_eq!(steady_class(&flown(0.02, 0.0, 2)), 2, "too short to tell");
+        // Flying east across the antimeridian is as straight.
+        let wrapped: Vec<Pos> = (0..10).map(|i| [(179.93 + 0.02 * i as f64 + 180.0).rem_euclid(360.0) - 180.0, 50.0, 3000.0]).collect();
+        assert!(wrapped[0][0] > 179.0 && wrapped[9][0] < -179.0);
+        assert_eq!(steady_class(&wrapped), 0);
+    }
+
+    /// Truths that fly constant velocity and samples whose mean departs by noise: λ near 0, and
+    /// moved, the samples' mean is constant velocity's with the samples' spread kept. Samples
+    /// whose mean departs as the truth does: λ near 1, nothing moves.
+    #[test]
+    fn the_mean_moves_toward_constant_velocity_by_what_its_departures_are_worth() {
+        let mut normal = normals(5);
+        let (n, k, h) = (200, 6, 3);
+        let cv: Vec<Vec<Pos>> = (0..n).map(|i| (0..h).map(|j| [i as f64 * 0.01, 40.0 + j as f64 * 0.1, 1000.0]).collect()).collect();
+        let noisy: Vec<Vec<Vec<Pos>>> = cv
+            .iter()
+            .map(|c| {
+                let shift = [0.05 * normal(), 0.05 * normal(), 30.0 * normal()];
+                (0..k).map(|_| c.iter().map(|p| [p[0] + shift[0] + 0.01 * normal(), p[1] + shift[1], p[2] + shift[2]]).collect()).collect()
+            })
+            .collect();
+        let lambda = fit_toward(&noisy, &cv, &cv);
+        assert!(lambda.iter().all(|l| l[0] < 0.05 && l[1] < 0.05 && l[2] == 1.0), "the altitude is left as drawn: {lambda:?}");
+        let mut moved = noisy[0].clone();
+        move_toward(&mut moved, &cv[0], &lambda);
+        let mean = |ks: &[Vec<Pos>], j: usize, f: usize| ks.iter().map(|s| s[j][f]).sum::<f64>() / ks.len() as f64;
+        for j in 0..h {
+            for f in 0..3 {
+                let (before, after) = (mean(&noisy[0], j, f) - cv[0][j][f], mean(&moved, j, f) - cv[0][j][f]);
+                assert!((after - lambda[j][f] * before).abs() < 1e-9, "the mean moves to c + λ(m − c)");
+            }
+            let spread = |ks: &[Vec<Pos>]| ks[0][j][0] - ks[1][j][0];
+            assert!((spread(&moved) - spread(&noisy[0])).abs() < 1e-12, "every sample moves with the mean");
+        }
+        // The truth departs from constant velocity, and the samples' mean knows how.
+        let truth: Vec<Vec<Pos>> = noisy.iter().map(|ks| (0..h).map(|j| [0, 1, 2].map(|f| mean(ks, j, f))).collect()).collect();
+        let lambda = fit_toward(&noisy, &truth, &cv);
+        assert!(lambda.iter().flatten().all(|l| *l > 0.99), "{lambda:?}");
+        // By class: the straight histories' samples are noise, the others' departures real.
+        let straight = flown(0.02, 0.0, 10);
+        let turning = flown(0.02, 0.3, 10);
+        let hist: Vec<Vec<Pos>> = (0..n).map(|i| if i % 2 == 0 { straight.clone() } else { turning.clone() }).collect();
+        let cvs: Vec<Vec<Pos>> = hist.iter().map(|x| constant_velocity(x, h)).collect();
+        let samples: Vec<Vec<Vec<Pos>>> = cvs
+            .iter()
+            .map(|c| {
+                let shift = [0.05 * normal(), 0.05 * normal(), 0.0];
+                (0..k).map(|_| c.iter().map(|p| [p[0] + shift[0], p[1] + shift[1], p[2]]).collect()).collect()
+            })
+            .collect();
+        let truth: Vec<Vec<Pos>> =
+            samples.iter().zip(&cvs).enumerate().map(|(i, (ks, c))| if i % 2 == 0 { c.clone() } else { ks[0].clone() }).collect();
+        let by = fit_toward_by_class(&samples, &truth, &hist);
+        assert_eq!(by.len(), STEADY_CLASSES.len() + 1);
+        assert!(by[0].iter().all(|l| l[0] < 0.05 && l[1] < 0.05) && by[2].iter().all(|l| l[0] > 0.99 && l[1] > 0.99), "{by:?}");
+        assert_eq!(by[1], fit_toward(&samples, &truth, &cvs), "a class without windows takes the fit over all");
+        let cal = Calibration { toward: by, ..Calibration::default() };
+        let mut one = samples[0].clone();
+        cal.move_mean(&mut one, &hist[0]);
+        for j in 0..h {
+            let (before, after) = (mean(&samples[0], j, 1) - cvs[0][j][1], mean(&one, j, 1) - cvs[0][j][1]);
+            assert!(after.abs() <= 0.05 * before.abs() + 1e-12, "a straight history's samples fly constant velocity: {after} of {before}");
+        }
     }
 }

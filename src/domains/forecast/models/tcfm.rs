@@ -69,6 +69,10 @@ pub struct ModelsConfig {
     /// "all" (one calibration) or "altitude_level" (windows whose history holds its altitude
     /// calibrated apart from the others), see [`super::spread::SpreadBy`].
     pub spread_by: super::spread::SpreadBy,
+    /// "none" (as sampled) or "constant_velocity" (each window's samples moved toward the
+    /// constant-velocity forecast by weights fitted on the validation flights, apart for steady
+    /// histories), see [`super::spread::MeanToward`].
+    pub mean_toward: super::spread::MeanToward,
     /// Each learnt model (T-CFM, DDPM, FlightBERT-style) trained this many times, replica r with
     /// training seeds `train.seed + r` and `flightbert.seed + r` (which also redraw the turned
     /// copies); evaluation seed s samples replica s mod this (see [`super::Replicas`]), so the
@@ -139,10 +143,13 @@ impl ModelsConfig {
         // And the replicas: one training per model as before.
         let part = if self.replicas == 1 { Part::Plain(part) } else { Part::Augmented(part, Some(self.replicas)) };
         // And the spread's groups: one for every window as before.
-        if self.spread_by == super::spread::SpreadBy::All {
+        let part =
+            if self.spread_by == super::spread::SpreadBy::All { Part::Plain(part) } else { Part::Augmented(part, Some(self.spread_by)) };
+        // And the samples' mean: as drawn before.
+        if self.mean_toward == super::spread::MeanToward::None {
             Part::Plain(part)
         } else {
-            Part::Augmented(part, Some(self.spread_by))
+            Part::Augmented(part, Some(self.mean_toward))
         }
     }
 
@@ -219,6 +226,7 @@ impl ModelsConfig {
                 frame: Default::default(),
                 spread: Default::default(),
                 spread_by: Default::default(),
+                mean_toward: Default::default(),
                 // "Three models per method (different seeds)", as the paper's tables.
                 replicas: 3,
                 unet: UnetConfig::default(),
@@ -291,6 +299,11 @@ impl ModelsConfig {
                 // band at 15 min 0.86 → 0.80 (validation 0.80 → 0.80, Paris 0.74 → 0.80), its
                 // CRPS within 1 % everywhere; longitude and latitude as before.
                 spread_by: super::spread::SpreadBy::AltitudeLevel,
+                // Judged (2026-12-25, docs/log.md; the same trained weights, fitted on the savan +
+                // ga validation flights, judged on the test flights, Paris and n202ga): the first
+                // step on n202ga's jets 3.93 / 1.87 → 2.03 / 1.36× constant velocity's (lon /
+                // lat), on the test flights 0.85 / 0.84 → 0.81 / 0.81×; CRPS within 1 % elsewhere.
+                mean_toward: super::spread::MeanToward::ConstantVelocity,
                 // Three trainings per learnt model, as the paper's "three models per method":
                 // the goals are judged over trainings, not over one training's draws.
                 replicas: 3,
@@ -461,6 +474,7 @@ mod tests {
             history: Default::default(),
             spread: Default::default(),
             spread_by: Default::default(),
+            mean_toward: Default::default(),
             frame: super::super::target::Frame::Map,
             replicas: 1,
             ..ModelsConfig::profile(Profile::Quick)

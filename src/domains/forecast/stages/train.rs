@@ -72,7 +72,7 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
     let val = crate::engine::metrics::subset(val_w, cfg.train.val_windows);
     if val.is_empty() {
         // Nothing to fit on: the samples stay as drawn, and the run says so.
-        tracing::warn!("models.spread: the val split has no windows, so the samples' spread is left as sampled");
+        tracing::warn!("models.spread, models.mean_toward: the val split has no windows, so the samples are left as drawn");
         return Ok(());
     }
     let hist: Vec<Vec<[f64; 3]>> = val.iter().map(|w| w.history.clone()).collect();
@@ -80,21 +80,65 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
     for model in Generative::ALL {
         let f = load_model(out_dir, model, cfg, cfg.sampling_steps_of(model))?;
         // A seed of its own: the evaluation's seeds 0.. must not redraw these samples.
-        let samples = f.forecast_many(&hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1d)?;
+        let mut samples = f.forecast_many(&hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1d)?;
         use crate::domains::forecast::models::spread;
+        // The mean first (`mean_toward`), on these windows and every other steady validation
+        // window (few of a few hundred fly straight); the spread is then fitted about the moved samples.
+        let mut toward = spread::Calibration::default();
+        if cfg.mean_toward == spread::MeanToward::ConstantVelocity {
+            let picked: std::collections::HashSet<i64> = val.iter().map(|w| w.window_id).collect();
+            let extra: Vec<&Window> = val_w
+                .iter()
+                .filter(|w| !picked.contains(&w.window_id) && spread::steady_class(&w.history) < spread::STEADY_CLASSES.len())
+                .collect();
+            let extra_hist: Vec<Vec<[f64; 3]>> = extra.iter().map(|w| w.history.clone()).collect();
+            let extra_truth: Vec<Vec<[f64; 3]>> = extra.iter().map(|w| w.future.clone()).collect();
+            let extra_samples = f.forecast_many(&extra_hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1e)?;
+            let all = |a: &[Vec<[f64; 3]>], b: &[Vec<[f64; 3]>]| a.iter().chain(b).cloned().collect::<Vec<_>>();
+            let all_samples: Vec<Vec<Vec<[f64; 3]>>> = samples.iter().chain(&extra_samples).cloned().collect();
+            let all_hist = all(&hist, &extra_hist);
+            toward.toward = spread::fit_toward_by_class(&all_samples, &all(&truth, &extra_truth), &all_hist);
+            for (ks, h) in samples.iter_mut().zip(&hist) {
+                toward.move_mean(ks, h);
+            }
+            let mut n = [0u64; spread::STEADY_CLASSES.len() + 1];
+            for h in &all_hist {
+                n[spread::steady_class(h)] += 1;
+            }
+            let first: Vec<String> = toward
+                .toward
+                .iter()
+                .map(|l| l.first().map_or(String::new(), |v| format!("{:.2} / {:.2} / {:.2}", v[0], v[1], v[2])))
+                .collect();
+            println!(
+                "train: {} mean toward constant velocity fitted on {} straight, {} steady and {} other validation windows (first step λ lon / lat / alt: {})",
+                model.name(),
+                n[0],
+                n[1],
+                n[2],
+                first.join(", ")
+            );
+            s.add(&format!("{}_straight_windows", model.name()), n[0]);
+            s.add(&format!("{}_steady_windows", model.name()), n[1]);
+        }
         // One fit over all windows, or (`altitude_level`) the altitude fitted apart for level
         // histories, whose pooled fit `fit_apart` already makes.
+        // `spread = "none"` beside a moved mean: the spread as sampled.
+        let fitted = cfg.spread != spread::Spread::None;
         let level: Option<Vec<bool>> =
-            (cfg.spread_by == spread::SpreadBy::AltitudeLevel).then(|| hist.iter().map(|h| spread::is_level(h)).collect());
+            (fitted && cfg.spread_by == spread::SpreadBy::AltitudeLevel).then(|| hist.iter().map(|h| spread::is_level(h)).collect());
         let (pooled, level_fit) = match &level {
             Some(level) => spread::fit_apart(&samples, &truth, level, cfg.spread),
-            None => (spread::fit(&samples, &truth, cfg.spread), (vec![], vec![])),
+            None if fitted => (spread::fit(&samples, &truth, cfg.spread), (vec![], vec![])),
+            None => ((vec![], vec![]), (vec![], vec![])),
         };
         let factors = &pooled.0;
         let path = out_dir.join(model.name()).join("model.json");
         let mut card: ModelCard = crate::engine::util::read_json(&path)?;
         let mean = factors.iter().flatten().sum::<f64>() / (3 * factors.len()).max(1) as f64;
-        println!("train: {} spread fitted on {} validation windows (mean factor {mean:.2})", model.name(), val.len());
+        if fitted {
+            println!("train: {} spread fitted on {} validation windows (mean factor {mean:.2})", model.name(), val.len());
+        }
         if let Some(level) = &level {
             let n_level = level.iter().filter(|&&l| l).count();
             println!(
@@ -104,7 +148,7 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
             );
             s.add(&format!("{}_spread_level_windows", model.name()), n_level as u64);
         }
-        card.domain.calibration = spread::Calibration::new(pooled, level_fit);
+        card.domain.calibration = spread::Calibration { toward: toward.toward, ..spread::Calibration::new(pooled, level_fit) };
         crate::engine::util::write_json_atomic(&path, &card)?;
         s.add(&format!("{}_spread_windows", model.name()), val.len() as u64);
     }
@@ -183,7 +227,9 @@ fn train_replica(window_dir: &Path, cfg: &ModelsConfig, k: usize, out_dir: &Path
         domain: &card,
     };
     train_families(&set, out_dir, cfg.device, show_progress, s)?;
-    if cfg.spread != crate::domains::forecast::models::spread::Spread::None {
+    if cfg.spread != crate::domains::forecast::models::spread::Spread::None
+        || cfg.mean_toward != crate::domains::forecast::models::spread::MeanToward::None
+    {
         fit_spreads(out_dir, cfg, &val_w, k, s)?;
     }
     Ok(())
