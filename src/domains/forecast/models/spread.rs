@@ -51,13 +51,14 @@ pub enum MeanToward {
     /// As sampled.
     #[default]
     None,
-    /// Per step and feature, the samples' mean m moves to c + λ·(m − c), c the constant-velocity
-    /// forecast, every sample moved with it (the spread about the mean unchanged); λ in [0, 1]
-    /// is the least-squares weight over the validation windows, fitted apart for steady
-    /// histories ([`is_steady`]) and the others. A network that learnt on manoeuvring light
-    /// aircraft departs from a straight, steady history by about the turns it saw (on the savan
-    /// + ga test windows whose last steps fly straight, its first step was 4–9× constant
-    /// velocity's); where its departures carry nothing, the fit keeps constant velocity's.
+    /// Per step, the samples' mean m of longitude and latitude moves to c + λ·(m − c), c the
+    /// constant-velocity forecast, every sample moved with it (the spread about the mean
+    /// unchanged); λ in [0, 1] is the least-squares weight over the validation windows, fitted
+    /// apart per class of history ([`steady_class`]: straight, steady, manoeuvring). A network
+    /// that learnt on manoeuvring light aircraft departs from a straight history by about the
+    /// turns it saw (on the savan and ga test windows whose last steps fly straight, its first
+    /// step was 4–9× constant velocity's); where its departures carry nothing, the fit keeps
+    /// constant velocity's.
     ConstantVelocity,
 }
 
@@ -111,7 +112,7 @@ fn wrap180(d: f64) -> f64 {
 
 /// Per future step, the least-squares λ of [`MeanToward::ConstantVelocity`] for longitude and
 /// latitude over the windows' K samples (windows × K × steps), truths and constant-velocity
-/// forecasts (windows × steps), pooled over [`POOL`] neighbouring steps, clamped to [0, 1] (1
+/// forecasts (windows × steps), pooled over `POOL` neighbouring steps, clamped to [0, 1] (1
 /// where the samples' mean never departs). The altitude keeps 1: constant velocity's altitude
 /// extrapolates the last vertical rate for half an hour, and on the standard models a λ fitted
 /// by squares on the climbs cost the altitude's CRPS 4–6 points (measured 2026-12-25); its

@@ -82,49 +82,18 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
         // A seed of its own: the evaluation's seeds 0.. must not redraw these samples.
         let mut samples = f.forecast_many(&hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1d)?;
         use crate::domains::forecast::models::spread;
-        // The mean first (`mean_toward`), on these windows and every other steady validation
-        // window (few of a few hundred fly straight); the spread is then fitted about the moved samples.
+        // The mean first (`mean_toward`); the spread is then fitted about the moved samples.
         let mut toward = spread::Calibration::default();
         if cfg.mean_toward == spread::MeanToward::ConstantVelocity {
-            let picked: std::collections::HashSet<i64> = val.iter().map(|w| w.window_id).collect();
-            let extra: Vec<&Window> = val_w
-                .iter()
-                .filter(|w| !picked.contains(&w.window_id) && spread::steady_class(&w.history) < spread::STEADY_CLASSES.len())
-                .collect();
-            let extra_hist: Vec<Vec<[f64; 3]>> = extra.iter().map(|w| w.history.clone()).collect();
-            let extra_truth: Vec<Vec<[f64; 3]>> = extra.iter().map(|w| w.future.clone()).collect();
-            let extra_samples = f.forecast_many(&extra_hist, truth[0].len(), k.max(2), cfg.train.seed ^ 0x5eed_5b1e)?;
-            let all = |a: &[Vec<[f64; 3]>], b: &[Vec<[f64; 3]>]| a.iter().chain(b).cloned().collect::<Vec<_>>();
-            let all_samples: Vec<Vec<Vec<[f64; 3]>>> = samples.iter().chain(&extra_samples).cloned().collect();
-            let all_hist = all(&hist, &extra_hist);
-            toward.toward = spread::fit_toward_by_class(&all_samples, &all(&truth, &extra_truth), &all_hist);
+            toward.toward = fit_mean_toward(&f, model, (&val, val_w), (&samples, &hist, &truth), k, cfg.train.seed, s)?;
             for (ks, h) in samples.iter_mut().zip(&hist) {
                 toward.move_mean(ks, h);
             }
-            let mut n = [0u64; spread::STEADY_CLASSES.len() + 1];
-            for h in &all_hist {
-                n[spread::steady_class(h)] += 1;
-            }
-            let first: Vec<String> = toward
-                .toward
-                .iter()
-                .map(|l| l.first().map_or(String::new(), |v| format!("{:.2} / {:.2} / {:.2}", v[0], v[1], v[2])))
-                .collect();
-            println!(
-                "train: {} mean toward constant velocity fitted on {} straight, {} steady and {} other validation windows (first step λ lon / lat / alt: {})",
-                model.name(),
-                n[0],
-                n[1],
-                n[2],
-                first.join(", ")
-            );
-            s.add(&format!("{}_straight_windows", model.name()), n[0]);
-            s.add(&format!("{}_steady_windows", model.name()), n[1]);
         }
-        // One fit over all windows, or (`altitude_level`) the altitude fitted apart for level
-        // histories, whose pooled fit `fit_apart` already makes.
         // `spread = "none"` beside a moved mean: the spread as sampled.
         let fitted = cfg.spread != spread::Spread::None;
+        // One fit over all windows, or (`altitude_level`) the altitude fitted apart for level
+        // histories, whose pooled fit `fit_apart` already makes.
         let level: Option<Vec<bool>> =
             (fitted && cfg.spread_by == spread::SpreadBy::AltitudeLevel).then(|| hist.iter().map(|h| spread::is_level(h)).collect());
         let (pooled, level_fit) = match &level {
@@ -153,6 +122,52 @@ fn fit_spreads(out_dir: &Path, cfg: &ModelsConfig, val_w: &[Window], k: usize, s
         s.add(&format!("{}_spread_windows", model.name()), val.len() as u64);
     }
     Ok(())
+}
+
+/// `mean_toward`'s weights per class of history ([`spread::fit_toward_by_class`]), on the
+/// spread's validation windows (`val`, with their samples, histories and truths) and every other
+/// straight or steady window of `val_all` (a few hundred windows hold two dozen straight ones).
+#[allow(clippy::type_complexity)]
+fn fit_mean_toward(
+    f: &crate::domains::forecast::models::tcfm::TcfmForecaster,
+    model: Generative,
+    (val, val_all): (&[Window], &[Window]),
+    (samples, hist, truth): (&[Vec<Vec<[f64; 3]>>], &[Vec<[f64; 3]>], &[Vec<[f64; 3]>]),
+    k: usize,
+    seed: u64,
+    s: &mut StageSummary,
+) -> Result<Vec<Vec<[f64; 3]>>> {
+    use crate::domains::forecast::models::spread;
+    let picked: std::collections::HashSet<i64> = val.iter().map(|w| w.window_id).collect();
+    let extra: Vec<&Window> = val_all
+        .iter()
+        .filter(|w| !picked.contains(&w.window_id) && spread::steady_class(&w.history) < spread::STEADY_CLASSES.len())
+        .collect();
+    let mut all_hist = hist.to_vec();
+    all_hist.extend(extra.iter().map(|w| w.history.clone()));
+    let mut all_truth = truth.to_vec();
+    all_truth.extend(extra.iter().map(|w| w.future.clone()));
+    // A seed of its own again: the extra windows' draws are not the spread windows'.
+    let mut all_samples = samples.to_vec();
+    all_samples.extend(f.forecast_many(&all_hist[hist.len()..], truth[0].len(), k.max(2), seed ^ 0x5eed_5b1e)?);
+    let toward = spread::fit_toward_by_class(&all_samples, &all_truth, &all_hist);
+    let mut n = [0u64; spread::STEADY_CLASSES.len() + 1];
+    for h in &all_hist {
+        n[spread::steady_class(h)] += 1;
+    }
+    let first: Vec<String> =
+        toward.iter().map(|l| l.first().map_or(String::new(), |v| format!("{:.2} / {:.2} / {:.2}", v[0], v[1], v[2]))).collect();
+    println!(
+        "train: {} mean toward constant velocity fitted on {} straight, {} steady and {} other validation windows (first step λ lon / lat / alt: {})",
+        model.name(),
+        n[0],
+        n[1],
+        n[2],
+        first.join(", ")
+    );
+    s.add(&format!("{}_straight_windows", model.name()), n[0]);
+    s.add(&format!("{}_steady_windows", model.name()), n[1]);
+    Ok(toward)
 }
 
 /// Trains `models.replicas` replicas of every learnt model (see [`replica_dir`]); the summary's
