@@ -283,7 +283,7 @@ fn first_step_where_reported(rows: &[MetricRow]) -> String {
     }
     let cells: Vec<String> = first.iter().map(|(f, r)| format!("{f} {r:.2}×")).collect();
     format!(
-        "  - {:.0} % of these windows end their history on a point interpolated between raw reports more than one grid step apart: \
+        "  - {:.0} % of the scored windows end their history on a point interpolated between raw reports more than one grid step apart: \
          the store reports more sparsely than the grid, and constant velocity's first step there extrapolates a line the resample \
          stage drew (exactly, where the next point lies on the same line). On the other {:.0} % (whose first future point may \
          still be one such): {} (goal within 1.1×: {}).\n",
@@ -1047,7 +1047,7 @@ mod tests {
         let lines: Vec<&str> = md.lines().collect();
         assert!(lines[0].contains("lon 4.00×") && lines[0].contains("**not met**"), "{md}");
         assert!(
-            lines[1].starts_with("  - 52 % of these windows end their history on a point interpolated")
+            lines[1].starts_with("  - 52 % of the scored windows end their history on a point interpolated")
                 && lines[1].contains("On the other 48 %")
                 && lines[1].contains("lon 1.05×, lat 1.09×, alt 1.05× (goal within 1.1×: met)"),
             "{md}"
