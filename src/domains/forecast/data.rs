@@ -53,6 +53,23 @@ pub struct Window {
     pub future: Vec<[f64; 3]>,
 }
 
+/// A longitude (or a difference of two) in [−180, 180], 180 kept where it came from the east.
+pub fn wrap_lon(x: f64) -> f64 {
+    let w = (x + 180.0).rem_euclid(360.0) - 180.0;
+    if w == -180.0 && x > 0.0 {
+        180.0
+    } else {
+        w
+    }
+}
+
+impl Window {
+    /// The time of its last history point, where the forecast is issued (`step_s`: the grid's).
+    pub fn forecast_time(&self, step_s: i64) -> i64 {
+        self.start_time + (self.history.len() as i64 - 1) * step_s
+    }
+}
+
 /// How the train stage widens the training windows (`models.augment`); the windows on disk,
 /// the validation windows and the envelope are never changed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -5,6 +5,7 @@
 //! few flights is sure of itself: its 80 % band covered about half the truth).
 
 use super::Pos;
+use crate::domains::forecast::data::wrap_lon;
 
 /// `models.spread` of the aircraft pipeline.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -82,7 +83,7 @@ pub fn steadiness(history: &[Pos]) -> f64 {
     let lat = history[n - 1][1].to_radians().cos();
     let step = |i: usize| {
         let (a, b) = (history[i - 1], history[i]);
-        [wrap180(b[0] - a[0]) * lat * 111.32, (b[1] - a[1]) * 110.57]
+        [wrap_lon(b[0] - a[0]) * lat * 111.32, (b[1] - a[1]) * 110.57]
     };
     let last = step(n - 1);
     let sq: f64 = (n - k..n)
@@ -98,16 +99,6 @@ pub fn steadiness(history: &[Pos]) -> f64 {
 pub fn steady_class(history: &[Pos]) -> usize {
     let r = steadiness(history);
     STEADY_CLASSES.iter().position(|&c| r < c).unwrap_or(STEADY_CLASSES.len())
-}
-
-/// A longitude difference in (−180, 180].
-fn wrap180(d: f64) -> f64 {
-    let d = (d + 180.0).rem_euclid(360.0) - 180.0;
-    if d == -180.0 {
-        180.0
-    } else {
-        d
-    }
 }
 
 /// Per future step, the least-squares λ of [`MeanToward::ConstantVelocity`] for longitude and
@@ -127,7 +118,7 @@ pub fn fit_toward(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], cv: &[Vec<Pos>]
         }
         for j in 0..h {
             for f in 0..3 {
-                let d = |v: f64| if f == 0 { wrap180(v - c[j][f]) } else { v - c[j][f] };
+                let d = |v: f64| if f == 0 { wrap_lon(v - c[j][f]) } else { v - c[j][f] };
                 let m = ks.iter().map(|s| d(s[j][f])).sum::<f64>() / ks.len() as f64;
                 sums[j][f].0 += m * d(y[j][f]);
                 sums[j][f].1 += m * m;
@@ -158,7 +149,7 @@ pub fn move_toward(samples: &mut [Vec<Pos>], cv: &[Pos], lambda: &[[f64; 3]]) {
     let k = samples.len() as f64;
     for (j, (l, c)) in lambda.iter().zip(cv).enumerate() {
         for f in 0..3 {
-            let d = |v: f64| if f == 0 { wrap180(v - c[f]) } else { v - c[f] };
+            let d = |v: f64| if f == 0 { wrap_lon(v - c[f]) } else { v - c[f] };
             let m = samples.iter().map(|s| d(s[j][f])).sum::<f64>() / k;
             let shift = (l[f] - 1.0) * m;
             for s in samples.iter_mut() {
@@ -189,11 +180,14 @@ pub fn fit_toward_by_class(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], histor
             if idx.len() < MIN_GROUP_WINDOWS {
                 return pooled.clone();
             }
-            let pick = |v: &[Vec<Pos>]| idx.iter().map(|&i| v[i].clone()).collect::<Vec<_>>();
-            let ks: Vec<Vec<Vec<Pos>>> = idx.iter().map(|&i| samples[i].clone()).collect();
-            fit_toward(&ks, &pick(truth), &pick(&cv))
+            fit_toward(&pick(samples, &idx), &pick(truth, &idx), &pick(&cv, &idx))
         })
         .collect()
+}
+
+/// The windows' items at `idx` (one kind of window, fitted apart).
+fn pick<T: Clone>(v: &[T], idx: &[usize]) -> Vec<T> {
+    idx.iter().map(|&i| v[i].clone()).collect()
 }
 
 /// The altitude span (ft) under which a history counts as level: ADS-B's barometric altitude
@@ -336,9 +330,9 @@ pub fn fit_apart(samples: &[Vec<Vec<Pos>>], truth: &[Vec<Pos>], level: &[bool], 
     let pooled = fit(samples, truth, how);
     let group = |want: bool| {
         let idx: Vec<usize> = (0..samples.len()).filter(|&i| level.get(i) == Some(&want)).collect();
-        let ks: Vec<Vec<Vec<Pos>>> = idx.iter().map(|&i| samples[i].clone()).collect();
-        let ys: Vec<Vec<Pos>> = idx.iter().map(|&i| truth[i].clone()).collect();
-        let Some(own) = (idx.len() >= MIN_GROUP_WINDOWS).then(|| fit(&ks, &ys, how)) else { return pooled.clone() };
+        let Some(own) = (idx.len() >= MIN_GROUP_WINDOWS).then(|| fit(&pick(samples, &idx), &pick(truth, &idx), how)) else {
+            return pooled.clone();
+        };
         // The pooled fit with this kind's altitude column (a floor on one side only: zeros on the other).
         let column = |all: &[[f64; 3]], mine: &[[f64; 3]]| -> Vec<[f64; 3]> {
             let h = all.len().max(mine.len());
@@ -406,13 +400,12 @@ impl Calibration {
     /// Moves one window's samples toward constant velocity by the λ its `history` takes (none
     /// fitted: unchanged).
     pub fn move_mean(&self, samples: &mut [Vec<Pos>], history: &[Pos]) {
-        if self.toward.is_empty() || samples.is_empty() {
+        let Some(lambda) = self.toward.get(steady_class(history)) else { return };
+        // Where λ is 1 at every step (most manoeuvring windows) nothing moves: no forecast to draw.
+        if samples.is_empty() || lambda.iter().all(|l| *l == [1.0; 3]) {
             return;
         }
-        let cv = constant_velocity(history, samples[0].len());
-        if let Some(lambda) = self.toward.get(steady_class(history)) {
-            move_toward(samples, &cv, lambda);
-        }
+        move_toward(samples, &constant_velocity(history, samples[0].len()), lambda);
     }
 
     /// Moves one window's samples (K × steps) toward constant velocity, then scales them, by the

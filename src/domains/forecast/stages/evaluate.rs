@@ -134,7 +134,7 @@ pub fn last_point_gaps(resample_dir: &Path, windows: &[crate::domains::forecast:
             }
         }
     }
-    Ok(windows.iter().map(|w| gaps.get(&(w.flight_id.clone(), w.start_time + (w.history.len() as i64 - 1) * step_s)).copied()).collect())
+    Ok(windows.iter().map(|w| gaps.get(&(w.flight_id.clone(), w.forecast_time(step_s))).copied()).collect())
 }
 
 /// Which windows end their history within one grid step of a raw report, when enough of the
@@ -371,7 +371,7 @@ impl WindowErrors {
         let mut x = Vec::new();
         for ((w, p), gap) in test.iter().zip(preds).zip(gaps) {
             let m = crate::domains::forecast::metrics::mean_sample(p);
-            let forecast_time = w.start_time + (w.history.len() as i64 - 1) * step_s;
+            let forecast_time = w.forecast_time(step_s);
             for (j, minutes) in crate::domains::forecast::metrics::horizons(step_s, w.future.len()) {
                 let alt_ft = (m[j][2] - w.future[j][2]) * crate::domains::forecast::metrics::FT_PER_M;
                 let scores = [0, 1, 2].map(|f| cell_score(&mut x, p, &w.future, j, f));

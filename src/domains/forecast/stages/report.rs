@@ -270,28 +270,40 @@ fn goal_intervals(rows: &[MetricRow], metrics_dir: &Path, cfg: &ForecastConfig) 
 /// raw report, when the evaluation scored them apart (`mae_last_reported`, a store reporting
 /// more sparsely than the grid: see `evaluate::SPARSE_SHARE`); empty otherwise.
 fn first_step_where_reported(rows: &[MetricRow]) -> String {
-    let ratio = |f: &str| {
-        Some(
-            mean_of(rows, "tcfm", None, "mae_last_reported", f, Some(0.0))?
-                / mean_of(rows, "constant_velocity", None, "mae_last_reported", f, Some(0.0))?,
-        )
-    };
-    let first: Vec<(&str, f64)> = FEATURES.iter().filter_map(|(f, fl)| Some((*fl, ratio(f)?))).collect();
+    let first = first_step_ratios(rows, "mae_last_reported");
     let Some(share) = mean_of(rows, "constant_velocity", None, "last_reported_share", "pos", Some(0.0)) else { return String::new() };
     if first.is_empty() {
         return String::new();
     }
-    let cells: Vec<String> = first.iter().map(|(f, r)| format!("{f} {r:.2}×")).collect();
     format!(
         "  - {:.0} % of the scored windows end their history on a point interpolated between raw reports more than one grid step apart: \
          the store reports more sparsely than the grid, and constant velocity's first step there extrapolates a line the resample \
          stage drew (exactly, where the next point lies on the same line). On the other {:.0} % (whose first future point may \
-         still be one such): {} (goal within 1.1×: {}).\n",
+         still be one such): {}.\n",
         100.0 * (1.0 - share),
         100.0 * share,
-        cells.join(", "),
-        if first.iter().all(|(_, r)| *r <= 1.1) { "met" } else { "**not met**" }
+        first_step_cells(&first)
     )
+}
+
+/// Per feature, T-CFM's first-step `metric` (mean of K, horizon 0) over constant velocity's.
+fn first_step_ratios<'a>(rows: &[MetricRow], metric: &str) -> Vec<(&'a str, f64)> {
+    FEATURES
+        .iter()
+        .filter_map(|(f, fl)| {
+            Some((
+                *fl,
+                mean_of(rows, "tcfm", None, metric, f, Some(0.0))? / mean_of(rows, "constant_velocity", None, metric, f, Some(0.0))?,
+            ))
+        })
+        .collect()
+}
+
+/// "lon 0.81×, lat 0.81×, alt 1.02× (goal within 1.1×: met)".
+fn first_step_cells(first: &[(&str, f64)]) -> String {
+    let cells: Vec<String> = first.iter().map(|(f, r)| format!("{f} {r:.2}×")).collect();
+    let ok = first.iter().all(|(_, r)| *r <= 1.1);
+    format!("{} (goal within 1.1×: {})", cells.join(", "), if ok { "met" } else { "**not met**" })
 }
 
 /// T-CFM judged as a probabilistic forecaster, goal by goal: its first step (30 s ahead)
@@ -301,22 +313,9 @@ fn first_step_where_reported(rows: &[MetricRow]) -> String {
 fn goal_findings(rows: &[MetricRow], step_s: i64, iv: Option<&super::intervals::FlightIntervals>) -> String {
     let mut md = String::new();
     let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
-    let first: Vec<(&str, f64)> = FEATURES
-        .iter()
-        .filter_map(|(f, fl)| {
-            Some((*fl, mean_of(rows, "tcfm", None, "mae", f, Some(0.0))? / mean_of(rows, "constant_velocity", None, "mae", f, Some(0.0))?))
-        })
-        .collect();
+    let first = first_step_ratios(rows, "mae");
     if !first.is_empty() {
-        let cells: Vec<String> = first.iter().map(|(f, r)| format!("{f} {r:.2}×")).collect();
-        let ok = first.iter().all(|(_, r)| *r <= 1.1);
-        let _ = writeln!(
-            md,
-            "- First step ({} ahead), T-CFM's MAE over constant velocity's: {} (goal within 1.1×: {}).",
-            ahead(step_s),
-            cells.join(", "),
-            verdict(ok)
-        );
+        let _ = writeln!(md, "- First step ({} ahead), T-CFM's MAE over constant velocity's: {}.", ahead(step_s), first_step_cells(&first));
         md.push_str(&first_step_where_reported(rows));
     }
     let (mut cover, mut crps) = (Vec::new(), Vec::new());

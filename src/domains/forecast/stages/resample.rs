@@ -94,15 +94,6 @@ pub fn unwrap_deg(v: &[f64]) -> Vec<f64> {
     out
 }
 
-fn wrap_lon(x: f64) -> f64 {
-    let w = (x + 180.0).rem_euclid(360.0) - 180.0;
-    if w == -180.0 && x > 0.0 {
-        180.0
-    } else {
-        w
-    }
-}
-
 fn lerp(a: f64, b: f64, w: f64) -> f64 {
     if a.is_nan() || b.is_nan() {
         // A speed or track missing on one side: take the side that has it rather than lose the point.
@@ -147,7 +138,7 @@ pub fn resample_flight(flight_id: &str, pts: &[Point], step_s: i64) -> Resampled
         let w = if b.time > a.time { (g - a.time) as f64 / (b.time - a.time) as f64 } else { 0.0 };
         let jb = (j + 1).min(pts.len() - 1);
         r.time.push(g);
-        r.lon.push(wrap_lon(lon_u[j] + (lon_u[jb] - lon_u[j]) * w));
+        r.lon.push(crate::domains::forecast::data::wrap_lon(lon_u[j] + (lon_u[jb] - lon_u[j]) * w));
         r.lat.push(a.lat + (b.lat - a.lat) * w);
         r.alt_m.push(a.alt_m + (b.alt_m - a.alt_m) * w);
         r.velocity.push(lerp(a.velocity, b.velocity, w));
